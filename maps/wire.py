@@ -1,0 +1,96 @@
+"""Wire units shared by every side: geodesy about a map's origin and MAVLink field precisions.
+
+The SITL vehicle encodes with these functions, the autopilot decodes with them, and the batch
+world applies the round trip, so a value near a distance level or a sector edge reads the same
+everywhere (``docs/MODEL.md``, "Wire units"). All functions are numba-compiled and callable
+from plain Python; they import nothing of the world model.
+"""
+
+import math
+
+import numba as nb
+import numpy as np
+
+from sitl.params import EARTH_RADIUS_M, MAX_TURN_RAD, SONAR_NO_HIT_CM, SONAR_RANGE_M, STEP_S
+
+_DEG_PER_RAD = 180.0 / math.pi
+_RAD_PER_DEG = math.pi / 180.0
+_RAD_PER_CDEG = math.pi / 18000.0
+
+
+@nb.njit(cache=True, inline="always")
+def round_half_up(v):
+    """floor(v + 0.5) as float64: the one rounding rule of every wire quantity."""
+    return math.floor(v + 0.5)
+
+
+@nb.njit(cache=True)
+def metres_to_e7(x_m, y_m, origin_lat_deg, origin_lon_deg):
+    """Local metres -> (lat_e7, lon_e7) integers (degrees * 1e7), equirectangular about the origin."""
+    lat_deg = origin_lat_deg + (y_m / EARTH_RADIUS_M) * _DEG_PER_RAD
+    lon_deg = origin_lon_deg + (x_m / (EARTH_RADIUS_M * math.cos(origin_lat_deg * _RAD_PER_DEG))) * _DEG_PER_RAD
+    return np.int64(round_half_up(lat_deg * 1e7)), np.int64(round_half_up(lon_deg * 1e7))
+
+
+@nb.njit(cache=True)
+def e7_to_metres(lat_e7, lon_e7, origin_lat_deg, origin_lon_deg):
+    """(lat_e7, lon_e7) -> local metres (x_m, y_m)."""
+    y_m = (lat_e7 / 1e7 - origin_lat_deg) * _RAD_PER_DEG * EARTH_RADIUS_M
+    x_m = (lon_e7 / 1e7 - origin_lon_deg) * _RAD_PER_DEG * (EARTH_RADIUS_M * math.cos(origin_lat_deg * _RAD_PER_DEG))
+    return x_m, y_m
+
+
+@nb.njit(cache=True)
+def position_roundtrip_m(x_m, y_m, origin_lat_deg, origin_lon_deg):
+    """What a receiver of GPS_RAW_INT / GLOBAL_POSITION_INT decodes for a true position."""
+    lat_e7, lon_e7 = metres_to_e7(x_m, y_m, origin_lat_deg, origin_lon_deg)
+    return e7_to_metres(lat_e7, lon_e7, origin_lat_deg, origin_lon_deg)
+
+
+@nb.njit(cache=True)
+def heading_to_cdeg(heading_rad):
+    """Compass heading (rad, clockwise from north) -> GLOBAL_POSITION_INT.hdg (centidegrees, 0..35999)."""
+    c = np.int64(round_half_up(heading_rad * _DEG_PER_RAD * 100.0)) % 36000
+    return c
+
+
+@nb.njit(cache=True)
+def cdeg_to_heading(hdg_cdeg):
+    """GLOBAL_POSITION_INT.hdg (centidegrees) -> compass heading in rad."""
+    return hdg_cdeg * _RAD_PER_CDEG
+
+
+@nb.njit(cache=True)
+def heading_roundtrip_rad(heading_rad):
+    return cdeg_to_heading(heading_to_cdeg(heading_rad))
+
+
+@nb.njit(cache=True)
+def range_to_cm(range_m):
+    """Sonar range (m, or NaN / > range for no hit) -> DISTANCE_SENSOR.current_distance (cm)."""
+    if not (range_m <= SONAR_RANGE_M):
+        return np.int64(SONAR_NO_HIT_CM)
+    return np.int64(round_half_up(range_m * 100.0))
+
+
+@nb.njit(cache=True)
+def turn_to_yaw_rate(turn_rad):
+    """Turn for one step (rad) -> SET_ATTITUDE_TARGET.body_yaw_rate (float32, rad/s)."""
+    return np.float32(turn_rad / STEP_S)
+
+
+@nb.njit(cache=True)
+def yaw_rate_to_turn(yaw_rate_rad_s):
+    """SET_ATTITUDE_TARGET.body_yaw_rate (float32, rad/s) -> turn applied over one step (rad), clipped."""
+    t = np.float64(np.float32(yaw_rate_rad_s)) * STEP_S
+    if t > MAX_TURN_RAD:
+        t = MAX_TURN_RAD
+    elif t < -MAX_TURN_RAD:
+        t = -MAX_TURN_RAD
+    return t
+
+
+@nb.njit(cache=True)
+def turn_roundtrip_rad(turn_rad):
+    """The turn a vehicle applies for the turn its autopilot computed."""
+    return yaw_rate_to_turn(turn_to_yaw_rate(turn_rad))
