@@ -1,0 +1,519 @@
+"""Genetic algorithms with an ask/tell interface (after evosax): the paper's baseline and experiment C.
+
+This module owns the optimizers that evolve network genomes: `PaperGA` (the paper's baseline
+GA), `VariantC` (experiment C's roulette, neuron-wise crossover and immigrants), their
+hyper-parameters (frozen dataclasses), their checkpointable state (`OptState`), and the small
+pure operator functions they are built from. It knows nothing of the world, the network or the
+fitness formulas: a genome is a float64 vector of length G laid out neuron-major
+(docs/MODEL.md, "Network"), and the layout reaches the optimizer only as `neuron_slices`.
+
+**Fitness is higher-is-better** throughout. A NaN fitness counts as the worst possible score
+(-inf) and is counted in `OptState.nan_count`; +inf is refused with a ValueError (it is a bug in
+a fitness function, not a score).
+
+Loop::
+
+    opt = PaperGA(PaperGAParams(), genome_length, neuron_slices, run_seed)
+    state = opt.init()
+    while ...:
+        genomes = opt.ask(state)                  # (pop, G) float64, the population of state.generation
+        state = opt.tell(state, fitness(genomes))  # (pop,) -> population of generation + 1
+
+Randomness: no generator is passed in or kept. Every draw is made by
+`np.random.default_rng([run_seed, generation, stream])` with one stream per operator (the
+STREAM_* constants): the initial population uses (run_seed, 0, STREAM_INIT), and `tell` at
+generation g uses (run_seed, g, STREAM_SELECT / STREAM_CROSSOVER / STREAM_MUTATE /
+STREAM_IMMIGRANTS). So `OptState` (arrays and ints only) is a complete checkpoint: a run
+resumed from `state_from_dict(state_to_dict(s))` continues bit for bit without saving generator
+state, and no generator feeds two operators.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import ClassVar, Protocol
+
+import numpy as np
+
+# Random streams: the third word of every seed, one per operator (see the module docstring).
+STREAM_INIT = 0
+STREAM_SELECT = 1
+STREAM_CROSSOVER = 2
+STREAM_MUTATE = 3
+STREAM_IMMIGRANTS = 4
+
+
+# ----------------------------------------------------------------------------------------------
+# Genome layout
+# ----------------------------------------------------------------------------------------------
+def neuron_slices_for(n_in: int, n_hidden: int, n_out: int = 2) -> np.ndarray:
+    """(start, stop) of each non-input neuron's genes in a neuron-major genome, shape (K, 2) int64.
+
+    K = n_hidden + n_out. Hidden neuron j owns [bias_j, w_j1 .. w_j n_in] (n_in + 1 genes), then
+    output k owns [bias_k, v_k1 .. v_k n_hidden] (n_hidden + 1 genes): 7-15-2 gives 15 slices of 8
+    then 2 of 16 (152 genes), 9-18-2 gives 18 of 10 then 2 of 19 (218 genes).
+    """
+    if n_in < 1 or n_hidden < 1 or n_out < 1:
+        raise ValueError(f"layer sizes must be >= 1, got {n_in}-{n_hidden}-{n_out}")
+    lengths = np.array([n_in + 1] * n_hidden + [n_hidden + 1] * n_out, dtype=np.int64)
+    stops = np.cumsum(lengths)
+    return np.stack([stops - lengths, stops], axis=1)
+
+
+def validate_neuron_slices(neuron_slices: np.ndarray, genome_length: int) -> np.ndarray:
+    """Return `neuron_slices` as (K, 2) int64 after checking it tiles [0, genome_length) in order."""
+    s = np.asarray(neuron_slices)
+    if s.ndim != 2 or s.shape[1] != 2 or s.shape[0] < 1:
+        raise ValueError(f"neuron_slices must have shape (K, 2) with K >= 1, got {s.shape}")
+    if not np.issubdtype(s.dtype, np.integer):
+        raise ValueError(f"neuron_slices must be integers, got dtype {s.dtype}")
+    s = s.astype(np.int64)
+    if s[0, 0] != 0 or s[-1, 1] != genome_length:
+        raise ValueError(f"neuron_slices must cover [0, {genome_length}), got [{s[0, 0]}, {s[-1, 1]})")
+    if np.any(s[:, 1] <= s[:, 0]) or np.any(s[1:, 0] != s[:-1, 1]):
+        raise ValueError("neuron_slices must be non-empty, in order and contiguous")
+    return s
+
+
+def _gene_to_neuron(neuron_slices: np.ndarray) -> np.ndarray:
+    """Neuron index of every gene, shape (G,): lets neuron-level masks expand to genes without loops."""
+    return np.repeat(np.arange(len(neuron_slices)), neuron_slices[:, 1] - neuron_slices[:, 0])
+
+
+# ----------------------------------------------------------------------------------------------
+# Operators: small pure functions; the ones that draw take the generator explicitly.
+# ----------------------------------------------------------------------------------------------
+def sanitize_fitness(fitness: np.ndarray, pop_size: int) -> tuple[np.ndarray, int]:
+    """Fitness as ranked, shape (pop_size,) float64, with NaN -> -inf; and the number of NaNs."""
+    f = np.array(fitness, dtype=np.float64)  # a copy: the caller's array is never modified
+    if f.shape != (pop_size,):
+        raise ValueError(f"fitness must have shape ({pop_size},), got {f.shape}")
+    if np.any(f == np.inf):
+        raise ValueError("fitness contains +inf; fitness must be finite, -inf or NaN")
+    nan = np.isnan(f)
+    f[nan] = -np.inf
+    return f, int(nan.sum())
+
+
+def rank_order(fitness: np.ndarray) -> np.ndarray:
+    """Indices from best to worst, shape (pop,); ties go to the lower index (stable sort)."""
+    return np.argsort(-fitness, kind="stable")
+
+
+def uniform_genomes(rng: np.random.Generator, n: int, genome_length: int, init_range: float) -> np.ndarray:
+    """n fresh genomes, genes i.i.d. U[-init_range, init_range), shape (n, G) float64."""
+    return rng.uniform(-init_range, init_range, size=(n, genome_length))
+
+
+def gene_mutation(
+    rng: np.random.Generator, genomes: np.ndarray, p_mutation: float, mutation_range: float
+) -> np.ndarray:
+    """Each gene independently, with probability p_mutation, shifted by U[-range, +range).
+
+    genomes: (n, G). Returns a new (n, G) array; genes left alone are bit-identical (np.where,
+    not `+ 0.0`, which would turn -0.0 into +0.0).
+    """
+    hit = rng.random(genomes.shape) < p_mutation
+    shift = rng.uniform(-mutation_range, mutation_range, size=genomes.shape)
+    return np.where(hit, genomes + shift, genomes)
+
+
+def neuron_crossover(
+    rng: np.random.Generator, parents_a: np.ndarray, parents_b: np.ndarray, neuron_slices: np.ndarray
+) -> np.ndarray:
+    """One child per pair: each neuron's slice (bias + incoming weights) from a or b, chosen 50/50.
+
+    parents_a, parents_b: (n, G); neuron_slices: (K, 2). Returns (n, G): every slice of child i
+    equals that slice of parents_a[i] or of parents_b[i].
+    """
+    from_a = rng.random((parents_a.shape[0], len(neuron_slices))) < 0.5
+    return np.where(from_a[:, _gene_to_neuron(neuron_slices)], parents_a, parents_b)
+
+
+def neuron_mutation(
+    rng: np.random.Generator,
+    genomes: np.ndarray,
+    neuron_slices: np.ndarray,
+    n_neurons: int,
+    mutation_range: float,
+) -> np.ndarray:
+    """In each genome, n_neurons distinct random neurons get every gene shifted by U[-range, +range).
+
+    genomes: (n, G); neuron_slices: (K, 2), n_neurons <= K. Returns a new (n, G) array; the other
+    neurons' genes are bit-identical.
+    """
+    n, k = genomes.shape[0], len(neuron_slices)
+    if not 0 <= n_neurons <= k:
+        raise ValueError(f"n_neurons must be in [0, {k}], got {n_neurons}")
+    # The first n_neurons of a random permutation per row: a uniform subset of distinct neurons.
+    chosen = np.argsort(rng.random((n, k)), axis=1)[:, :n_neurons]
+    neuron_hit = np.zeros((n, k), dtype=bool)
+    np.put_along_axis(neuron_hit, chosen, True, axis=1)
+    shift = rng.uniform(-mutation_range, mutation_range, size=genomes.shape)
+    return np.where(neuron_hit[:, _gene_to_neuron(neuron_slices)], genomes + shift, genomes)
+
+
+def roulette_expected_values(
+    fitness: np.ndarray, sigma_scaling: bool = False, sigma_floor: float = 0.1
+) -> np.ndarray:
+    """Expected number of offspring of each individual per pop_size roulette spins, shape (pop,).
+
+    fitness: (pop,) float64, no NaN (see `sanitize_fitness`); -inf allowed.
+    Unscaled: ev = f / mean(f), the paper's rule. If any finite fitness is negative, f is first
+    shifted by its minimum (f - min f), so the worst gets 0; non-negative fitness is used as is.
+    Sigma scaling: ev = max(1 + (f - mean) / (2 sigma), sigma_floor), sigma the population std
+    (ddof 0); sigma == 0 gives every finite individual ev = 1.
+    The minimum, and sigma scaling's mean and sigma, are taken over finite fitness; a -inf
+    individual gets the lowest value the scheme can give (0 unscaled, sigma_floor scaled). If every weight is 0 (all equal
+    fitness at 0 after the shift, or all -inf) every individual gets ev = 1.
+    """
+    finite = np.isfinite(fitness)
+    ev = np.zeros(fitness.shape, dtype=np.float64)
+    if finite.any():
+        f = fitness[finite]
+        if sigma_scaling:
+            sigma = f.std()
+            if sigma > 0.0:
+                ev[finite] = np.maximum(1.0 + (f - f.mean()) / (2.0 * sigma), sigma_floor)
+            else:
+                ev[finite] = 1.0
+            ev[~finite] = sigma_floor
+        else:
+            ev[finite] = f - min(f.min(), 0.0)
+            mean = ev.mean()  # over everyone, -inf at weight 0, so that ev sums to pop
+            if mean > 0.0:
+                ev /= mean
+    if not np.any(ev > 0.0):
+        ev[:] = 1.0
+    return ev
+
+
+def roulette_select(rng: np.random.Generator, weights: np.ndarray, size: int | tuple[int, ...]) -> np.ndarray:
+    """Independent roulette spins: index i with probability weights[i] / sum(weights).
+
+    weights: (pop,) non-negative with a positive sum. Returns int64 indices of shape `size`.
+    A zero-weight individual is never drawn: the cdf is normalised so its last entry is exactly
+    1.0, every u < 1, and searchsorted(side="right") skips flat steps of the cdf.
+    """
+    cdf = np.cumsum(weights, dtype=np.float64)
+    cdf /= cdf[-1]
+    return np.searchsorted(cdf, rng.random(size), side="right").astype(np.int64)
+
+
+# ----------------------------------------------------------------------------------------------
+# State and checkpoints
+# ----------------------------------------------------------------------------------------------
+@dataclass(eq=False)
+class OptState:
+    """Everything an optimizer carries between generations; a complete checkpoint.
+
+    population:   (pop, G) float64, the genomes of `generation` (what ask returns).
+    fitness:      (pop,) float64, the last tell's fitness as ranked (NaN -> -inf); it belongs to
+                  the population of generation - 1. All -inf before the first tell.
+    generation:   number of tells so far.
+    best_genome:  (G,) float64, the genome with the highest fitness of any tell; all NaN before
+                  a finite fitness has been seen. With noisy fitness this is the best single
+                  score, not necessarily the best genome: re-evaluate it before trusting it.
+    best_fitness: its fitness; -inf until a finite fitness has been seen.
+    nan_count:    NaN fitness values received over all tells.
+    """
+
+    population: np.ndarray
+    fitness: np.ndarray
+    generation: int
+    best_genome: np.ndarray
+    best_fitness: float
+    nan_count: int
+
+
+_ARRAY_FIELDS = ("population", "fitness", "best_genome")
+_SCALAR_FIELDS = {"generation": np.int64, "best_fitness": np.float64, "nan_count": np.int64}
+
+
+def state_to_dict(state: OptState) -> dict[str, np.ndarray]:
+    """The state as arrays only, for `np.savez(path, **state_to_dict(state))`; copies, not views."""
+    d = {name: np.array(getattr(state, name), dtype=np.float64) for name in _ARRAY_FIELDS}
+    for name, dtype in _SCALAR_FIELDS.items():
+        d[name] = np.array(getattr(state, name), dtype=dtype)
+    return d
+
+
+def state_from_dict(d: Mapping[str, np.ndarray]) -> OptState:
+    """Inverse of `state_to_dict` (accepts the NpzFile from np.load); bit-exact round trip.
+
+    Refuses missing or unknown keys, naming them, and inconsistent shapes.
+    """
+    expected = set(_ARRAY_FIELDS) | set(_SCALAR_FIELDS)
+    keys = set(d.keys())
+    if keys != expected:
+        raise ValueError(
+            f"optimizer state: missing keys {sorted(expected - keys)}, unknown keys {sorted(keys - expected)}"
+        )
+    population = np.array(d["population"], dtype=np.float64)
+    fitness = np.array(d["fitness"], dtype=np.float64)
+    best_genome = np.array(d["best_genome"], dtype=np.float64)
+    if (
+        population.ndim != 2
+        or fitness.shape != population.shape[:1]
+        or best_genome.shape != population.shape[1:]
+    ):
+        raise ValueError(
+            f"optimizer state: inconsistent shapes population {population.shape}, "
+            f"fitness {fitness.shape}, best_genome {best_genome.shape}"
+        )
+    return OptState(
+        population=population,
+        fitness=fitness,
+        generation=int(d["generation"]),
+        best_genome=best_genome,
+        best_fitness=float(d["best_fitness"]),
+        nan_count=int(d["nan_count"]),
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# Optimizers
+# ----------------------------------------------------------------------------------------------
+class _Params(Protocol):
+    """What the base class reads from any algorithm's params."""
+
+    @property
+    def pop_size(self) -> int: ...
+
+    @property
+    def init_range(self) -> float: ...
+
+
+class Optimizer(abc.ABC):
+    """Bookkeeping shared by every algorithm; subclasses write `_next_population` only.
+
+    Construct with (params, genome_length, neuron_slices, run_seed); run_seed is a non-negative
+    int. `ask` and `tell` are pure: neither modifies the state it is given.
+    """
+
+    params_class: ClassVar[type]
+    params: _Params
+
+    def __init__(self, params: _Params, genome_length: int, neuron_slices: np.ndarray, run_seed: int) -> None:
+        if not isinstance(params, self.params_class):
+            raise TypeError(
+                f"{type(self).__name__} needs {self.params_class.__name__}, got {type(params).__name__}"
+            )
+        if genome_length < 1:
+            raise ValueError(f"genome_length must be >= 1, got {genome_length}")
+        if int(run_seed) != run_seed or run_seed < 0:
+            raise ValueError(f"run_seed must be a non-negative integer, got {run_seed!r}")
+        self.params = params
+        self.genome_length = int(genome_length)
+        self.neuron_slices = validate_neuron_slices(neuron_slices, self.genome_length)
+        self.run_seed = int(run_seed)
+
+    @property
+    def pop_size(self) -> int:
+        return self.params.pop_size
+
+    def rng(self, generation: int, stream: int) -> np.random.Generator:
+        """The generator of one operator at one generation (see the module docstring)."""
+        return np.random.default_rng([self.run_seed, generation, stream])
+
+    def init(self) -> OptState:
+        """State of generation 0: U[-init_range, init_range) genomes, nothing told yet."""
+        population = uniform_genomes(
+            self.rng(0, STREAM_INIT), self.pop_size, self.genome_length, self.params.init_range
+        )
+        return OptState(
+            population=population,
+            fitness=np.full(self.pop_size, -np.inf),
+            generation=0,
+            best_genome=np.full(self.genome_length, np.nan),
+            best_fitness=-np.inf,
+            nan_count=0,
+        )
+
+    def ask(self, state: OptState) -> np.ndarray:
+        """Genomes to evaluate, shape (pop, G) float64: a copy of the population of state.generation."""
+        self._check_state(state)
+        return state.population.copy()
+
+    def tell(self, state: OptState, fitness: np.ndarray) -> OptState:
+        """Take the fitness of ask(state), shape (pop,); return the state of generation + 1."""
+        self._check_state(state)
+        f, n_nan = sanitize_fitness(fitness, self.pop_size)
+        best_genome, best_fitness = state.best_genome, state.best_fitness
+        i_best = int(np.argmax(f))  # first index of the maximum: ties go to the lower index
+        if f[i_best] > best_fitness:
+            best_genome, best_fitness = state.population[i_best].copy(), float(f[i_best])
+        population = self._next_population(state.population, f, state.generation)
+        return OptState(
+            population=population,
+            fitness=f,
+            generation=state.generation + 1,
+            best_genome=best_genome.copy(),
+            best_fitness=best_fitness,
+            nan_count=state.nan_count + n_nan,
+        )
+
+    @abc.abstractmethod
+    def _next_population(self, population: np.ndarray, fitness: np.ndarray, generation: int) -> np.ndarray:
+        """Population of generation + 1, shape (pop, G), from the ranked fitness (pop,), no NaN."""
+
+    def _check_state(self, state: OptState) -> None:
+        if state.population.shape != (self.pop_size, self.genome_length):
+            raise ValueError(
+                f"state population has shape {state.population.shape}, "
+                f"this optimizer expects ({self.pop_size}, {self.genome_length})"
+            )
+
+
+@dataclass(frozen=True)
+class PaperGAParams:
+    """The paper's baseline GA: truncation selection, copies, per-gene mutation.
+
+    pop_size = n_parents * copies. Each gene of a copy mutates with probability p_mutation by
+    U[-mutation_range, +mutation_range); initial genes U[-init_range, +init_range). With elitism
+    the best individual's first copy is not mutated.
+    """
+
+    pop_size: int = 100
+    n_parents: int = 20
+    copies: int = 5
+    p_mutation: float = 0.25
+    mutation_range: float = 0.5
+    init_range: float = 1.0
+    elitism: bool = True
+
+    def __post_init__(self) -> None:
+        if self.n_parents < 1 or self.copies < 1:
+            raise ValueError(f"n_parents and copies must be >= 1, got {self.n_parents}, {self.copies}")
+        if self.n_parents * self.copies != self.pop_size:
+            raise ValueError(
+                f"n_parents * copies must equal pop_size: {self.n_parents} * {self.copies} "
+                f"= {self.n_parents * self.copies} != {self.pop_size}"
+            )
+        if not 0.0 <= self.p_mutation <= 1.0:
+            raise ValueError(f"p_mutation must be in [0, 1], got {self.p_mutation}")
+        if self.mutation_range < 0.0 or self.init_range <= 0.0:
+            raise ValueError(
+                f"need mutation_range >= 0 and init_range > 0, got {self.mutation_range}, {self.init_range}"
+            )
+
+
+class PaperGA(Optimizer):
+    """The paper's baseline: the best n_parents (ties by index) each make `copies` mutated copies.
+
+    Layout of the next population: parent of rank r fills rows r*copies .. r*copies + copies - 1;
+    with elitism row 0 is the best individual, bit-identical.
+    """
+
+    params_class = PaperGAParams
+    params: PaperGAParams
+
+    def _next_population(self, population: np.ndarray, fitness: np.ndarray, generation: int) -> np.ndarray:
+        p = self.params
+        parents = rank_order(fitness)[: p.n_parents]
+        children = np.repeat(population[parents], p.copies, axis=0)
+        first = 1 if p.elitism else 0
+        children[first:] = gene_mutation(
+            self.rng(generation, STREAM_MUTATE), children[first:], p.p_mutation, p.mutation_range
+        )
+        return children
+
+
+@dataclass(frozen=True)
+class VariantCParams:
+    """Experiment C: elitism, roulette pairs, neuron-wise crossover and mutation, immigrants.
+
+    pop_size = n_elite + n_pairs + n_immigrants (1 + 94 + 5 = 100). Every child gets
+    n_mutated_neurons distinct neurons shifted by U[-mutation_range, +mutation_range) per gene.
+    sigma_scaling picks the scaled roulette; sigma_floor is its lowest expected value.
+    """
+
+    pop_size: int = 100
+    n_elite: int = 1
+    n_pairs: int = 94
+    n_immigrants: int = 5
+    n_mutated_neurons: int = 3
+    mutation_range: float = 0.5
+    init_range: float = 1.0
+    sigma_scaling: bool = False
+    sigma_floor: float = 0.1
+
+    def __post_init__(self) -> None:
+        if min(self.n_elite, self.n_pairs, self.n_immigrants) < 0:
+            raise ValueError(
+                f"n_elite, n_pairs, n_immigrants must be >= 0, got {self.n_elite}, {self.n_pairs}, {self.n_immigrants}"
+            )
+        if self.n_elite + self.n_pairs + self.n_immigrants != self.pop_size:
+            raise ValueError(
+                f"n_elite + n_pairs + n_immigrants must equal pop_size: {self.n_elite} + {self.n_pairs} + "
+                f"{self.n_immigrants} = {self.n_elite + self.n_pairs + self.n_immigrants} != {self.pop_size}"
+            )
+        if self.n_mutated_neurons < 0:
+            raise ValueError(f"n_mutated_neurons must be >= 0, got {self.n_mutated_neurons}")
+        if self.mutation_range < 0.0 or self.init_range <= 0.0:
+            raise ValueError(
+                f"need mutation_range >= 0 and init_range > 0, got {self.mutation_range}, {self.init_range}"
+            )
+        if self.sigma_floor <= 0.0:
+            raise ValueError(f"sigma_floor must be > 0, got {self.sigma_floor}")
+
+
+class VariantC(Optimizer):
+    """Experiment C's operators (the paper's section "other genetic operators").
+
+    Next population: rows [0, n_elite) the best individuals unchanged (ties by index); then
+    n_pairs children, each from a roulette pair by neuron-wise crossover, then neuron mutation;
+    then n_immigrants fresh U[-init_range, init_range) genomes.
+
+    Choices where the paper is silent:
+    - Negative fitness: the roulette needs non-negative weights, so if any fitness is negative
+      all are shifted by the minimum (the worst gets expected value 0). Non-negative fitness is
+      used unshifted, which is exactly the paper's f / mean f (experiment C's fitness (2) is never
+      negative). Sigma scaling is shift-invariant and needs no shift. See
+      `roulette_expected_values`.
+    - The two parents of a pair are independent spins, so a pair may be one individual twice
+      (its child is then a mutated clone); refusing that would bend the stated expected values.
+    - Every draw is with replacement from the whole current population, the elite included.
+    """
+
+    params_class = VariantCParams
+    params: VariantCParams
+
+    def __init__(
+        self, params: VariantCParams, genome_length: int, neuron_slices: np.ndarray, run_seed: int
+    ) -> None:
+        super().__init__(params, genome_length, neuron_slices, run_seed)
+        if self.params.n_mutated_neurons > len(self.neuron_slices):
+            raise ValueError(
+                f"n_mutated_neurons = {self.params.n_mutated_neurons} exceeds the "
+                f"{len(self.neuron_slices)} neurons of neuron_slices"
+            )
+
+    def _next_population(self, population: np.ndarray, fitness: np.ndarray, generation: int) -> np.ndarray:
+        p = self.params
+        elite = population[rank_order(fitness)[: p.n_elite]]
+        ev = roulette_expected_values(fitness, p.sigma_scaling, p.sigma_floor)
+        pairs = roulette_select(self.rng(generation, STREAM_SELECT), ev, (p.n_pairs, 2))
+        children = neuron_crossover(
+            self.rng(generation, STREAM_CROSSOVER),
+            population[pairs[:, 0]],
+            population[pairs[:, 1]],
+            self.neuron_slices,
+        )
+        children = neuron_mutation(
+            self.rng(generation, STREAM_MUTATE),
+            children,
+            self.neuron_slices,
+            p.n_mutated_neurons,
+            p.mutation_range,
+        )
+        immigrants = uniform_genomes(
+            self.rng(generation, STREAM_IMMIGRANTS), p.n_immigrants, self.genome_length, p.init_range
+        )
+        return np.concatenate([elite, children, immigrants], axis=0)
+
+
+# Name -> optimizer class, for configs ("optimizer = 'paper_ga'"); each class names its params.
+OPTIMIZERS: dict[str, type[Optimizer]] = {"paper_ga": PaperGA, "variant_c": VariantC}
