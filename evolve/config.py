@@ -1,0 +1,435 @@
+"""Experiment configs: the schema, loading and checking of experiment TOML files, and writing back.
+
+An experiment is a small TOML file (DESIGN.md, "Evolution and records"); the paper's experiments
+ship as ``evolve/experiments/NAME.toml`` and a user may copy and edit one, or pass any path.
+Schema (every key has the default shown, except ``world.evader_speed_divisor``)::
+
+    name = "A1"                      # defaults to the file's stem; letters, digits, . _ -
+    description = "..."
+    [world]   map = "downtown"  target = "fixed" | "evader"  evader_speed_divisor (evader only, > 1)
+              cooperative = false
+    [network] hidden = 15            # inputs (7, or 9 when cooperative) are derived, not a key
+    [fitness] kind = "individual" | "cooperative" | "generalization"
+    [ga]      algorithm = "paper" | "variant_c"  population = 100  parents = 20  copies = 5
+              mutation_rate = 0.25  mutation_range = 0.5  sigma_scaling = false
+              pairs = 94  immigrants = 5  mutated_neurons = 3
+    [budget]  generations = 2500  tests = 4  runs = 10
+    [record]  checkpoint_every = 25  flights_every = 250
+
+Which GA keys an algorithm reads: "paper" (truncation: the best ``parents`` each make ``copies``
+copies, every gene mutated with probability ``mutation_rate`` by uniform
+[-mutation_range, +mutation_range], the best's first copy unmutated) reads population, parents,
+copies, mutation_rate, mutation_range; it needs parents * copies == population. "variant_c" (one
+elite, ``pairs`` roulette pairs each giving one neuron-wise crossover child whose
+``mutated_neurons`` random non-input neurons are shifted by uniform [-mutation_range,
++mutation_range], ``immigrants`` new random individuals; roulette on sigma-scaled expected values
+when ``sigma_scaling``) reads population, pairs, immigrants, mutated_neurons, mutation_range,
+sigma_scaling; it needs 1 + pairs + immigrants == population. The keys an algorithm does not read
+keep their defaults harmlessly; ``sigma_scaling = true`` with "paper" is refused.
+``record.checkpoint_every`` and ``record.flights_every`` are in generations; 0 means "only at the
+end of the run".
+
+Anything wrong is a ``ConfigError`` naming the file and the dotted key: an unknown key (with the
+closest known one, by difflib), a wrong type, a value out of range, a missing required key.
+"""
+
+import dataclasses
+import difflib
+import math
+import re
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+TARGET_MODES = ("fixed", "evader")
+FITNESS_KINDS = ("individual", "cooperative", "generalization")  # evolve.fitness.FITNESS keys
+ALGORITHMS = ("paper", "variant_c")
+VARIANT_C_ELITES = 1  # the paper's experiment C keeps exactly one elite
+N_OUTPUTS = 2  # steering and tag
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+class ConfigError(ValueError):
+    """A bad experiment file or override; the CLI prints it as one line, without a traceback."""
+
+    user_facing = True
+
+
+@dataclass(frozen=True)
+class _Spec:
+    kind: type  # str, int, float or bool
+    doc: str
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False  # lo itself is refused
+    choices: tuple[str, ...] | None = None
+
+
+def _key(default: Any, kind: type, doc: str, **limits: Any) -> Any:
+    return field(default=default, metadata={"spec": _Spec(kind, doc, **limits)})
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    map: str = _key("downtown", str, "map name (maps/NAME.geojson) or path to a .geojson file")
+    target: str = _key("fixed", str, "fixed, or evader (flees MAVs it detects)", choices=TARGET_MODES)
+    evader_speed_divisor: float | None = _key(
+        None, float, "evader speed = MAV speed / divisor; required for an evader", lo=1.0, lo_open=True
+    )
+    cooperative: bool = _key(False, bool, "two tags capture (experiment B); adds 2 inputs")
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    hidden: int = _key(15, int, "hidden neurons; inputs (7, or 9 if cooperative) are derived", lo=1)
+
+
+@dataclass(frozen=True)
+class FitnessConfig:
+    kind: str = _key(
+        "individual",
+        str,
+        "formula (1) individual, (2) cooperative, (3) generalization",
+        choices=FITNESS_KINDS,
+    )
+
+
+@dataclass(frozen=True)
+class GAConfig:
+    algorithm: str = _key(
+        "paper", str, "paper (truncation + copies) or variant_c (roulette + crossover)", choices=ALGORITHMS
+    )
+    population: int = _key(100, int, "teams (genomes) per generation", lo=2)
+    parents: int = _key(20, int, "paper: best teams that reproduce", lo=1)
+    copies: int = _key(5, int, "paper: copies per parent (parents * copies = population)", lo=1)
+    mutation_rate: float = _key(
+        0.25, float, "paper: probability that a gene of a copy mutates", lo=0.0, hi=1.0
+    )
+    mutation_range: float = _key(0.5, float, "mutation adds uniform [-range, +range]", lo=0.0)
+    sigma_scaling: bool = _key(False, bool, "variant_c: sigma-scale the roulette's expected values")
+    pairs: int = _key(94, int, "variant_c: roulette parent pairs, one child each", lo=0)
+    immigrants: int = _key(5, int, "variant_c: new random individuals per generation", lo=0)
+    mutated_neurons: int = _key(3, int, "variant_c: non-input neurons mutated per child", lo=0)
+
+
+@dataclass(frozen=True)
+class BudgetConfig:
+    generations: int = _key(2500, int, "generations per run", lo=1)
+    tests: int = _key(4, int, "episodes per team per generation (half inside the enclosure)", lo=1)
+    runs: int = _key(10, int, "independent runs (replications) of the experiment", lo=1)
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    checkpoint_every: int = _key(25, int, "generations between checkpoints (0: only at the end)", lo=0)
+    flights_every: int = _key(
+        250, int, "generations between recorded best-team flights (0: only at the end)", lo=0
+    )
+
+
+_SECTIONS: dict[str, type] = {
+    "world": WorldConfig,
+    "network": NetworkConfig,
+    "fitness": FitnessConfig,
+    "ga": GAConfig,
+    "budget": BudgetConfig,
+    "record": RecordConfig,
+}
+_TOP_KEYS = ("name", "description")
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """A resolved experiment: every key has its value; compare two with ``==``."""
+
+    name: str
+    description: str = ""
+    world: WorldConfig = field(default_factory=WorldConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    fitness: FitnessConfig = field(default_factory=FitnessConfig)
+    ga: GAConfig = field(default_factory=GAConfig)
+    budget: BudgetConfig = field(default_factory=BudgetConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
+
+    @property
+    def n_inputs(self) -> int:
+        """7 network inputs (distance, 3 bearing bits, 3 sonars), 9 in cooperative mode."""
+        return 9 if self.world.cooperative else 7
+
+    @property
+    def network_layout(self) -> tuple[int, int, int]:
+        """(inputs, hidden, outputs) of the team's feed-forward network."""
+        return (self.n_inputs, self.network.hidden, N_OUTPUTS)
+
+
+def _section_keys(section: str) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(_SECTIONS[section]))
+
+
+# Flat override names ("generations") -> dotted ("budget.generations"); every key name is unique.
+_FLAT: dict[str, str] = {k: k for k in _TOP_KEYS}
+for _sec in _SECTIONS:
+    for _k in _section_keys(_sec):
+        assert _k not in _FLAT, f"config key {_k!r} appears in two sections"
+        _FLAT[_k] = f"{_sec}.{_k}"
+
+
+def _suggest(word: str, candidates: list[str] | tuple[str, ...]) -> str | None:
+    lowered = {c.lower(): c for c in candidates}
+    hit = difflib.get_close_matches(word.lower(), list(lowered), n=1, cutoff=0.6)
+    return lowered[hit[0]] if hit else None
+
+
+def _unknown(source: str, dotted: str, key: str, candidates: tuple[str, ...]) -> ConfigError:
+    guess = _suggest(key, candidates)
+    if guess is not None:
+        hint = f"did you mean '{guess}'?"
+    elif key in _FLAT and "." in _FLAT[key]:
+        hint = f"it belongs in [{_FLAT[key].split('.')[0]}]"
+    else:
+        hint = "known keys: " + ", ".join(candidates)
+    return ConfigError(f"{source}: unknown key '{dotted}' ({hint})")
+
+
+def _describe(value: Any) -> str:
+    kind = {bool: "boolean", int: "integer", float: "float", str: "string", dict: "table", list: "array"}
+    return f"{kind.get(type(value), type(value).__name__)} {value!r}"
+
+
+def _check_value(source: str, dotted: str, value: Any, spec: _Spec) -> Any:
+    """The value converted to spec.kind, or a ConfigError saying what is wrong with it."""
+    if spec.kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{source}: '{dotted}' must be true or false, got {_describe(value)}")
+        return value
+    if spec.kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{source}: '{dotted}' must be a string, got {_describe(value)}")
+        if spec.choices is not None and value not in spec.choices:
+            options = ", ".join(f"'{c}'" for c in spec.choices)
+            guess = _suggest(value, spec.choices)
+            hint = f" (did you mean '{guess}'?)" if guess else ""
+            raise ConfigError(f"{source}: '{dotted}' must be one of {options}, got '{value}'{hint}")
+        return value
+    if spec.kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{source}: '{dotted}' must be an integer, got {_describe(value)}")
+    else:  # float: an integer is accepted and converted
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{source}: '{dotted}' must be a number, got {_describe(value)}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{source}: '{dotted}' must be finite, got {value!r}")
+    if spec.lo is not None and (value < spec.lo or (spec.lo_open and value == spec.lo)):
+        op = ">" if spec.lo_open else ">="
+        raise ConfigError(f"{source}: '{dotted}' must be {op} {spec.lo:g}, got {value!r}")
+    if spec.hi is not None and value > spec.hi:
+        raise ConfigError(f"{source}: '{dotted}' must be <= {spec.hi:g}, got {value!r}")
+    return value
+
+
+def _build_section(source: str, section: str, table: Any) -> Any:
+    cls = _SECTIONS[section]
+    if not isinstance(table, dict):
+        raise ConfigError(f"{source}: '{section}' must be a table ([{section}]), got {_describe(table)}")
+    keys = _section_keys(section)
+    for key in table:
+        if key not in keys:
+            raise _unknown(source, f"{section}.{key}", key, keys)
+    values = {}
+    for f in dataclasses.fields(cls):
+        if f.name in table:
+            values[f.name] = _check_value(source, f"{section}.{f.name}", table[f.name], f.metadata["spec"])
+    return cls(**values)
+
+
+def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
+    w, ga = cfg.world, cfg.ga
+    if w.target == "evader" and w.evader_speed_divisor is None:
+        raise ConfigError(
+            f"{source}: 'world.evader_speed_divisor' is required when world.target = 'evader' "
+            "(the evader moves at MAV speed / divisor; the paper's A1..A5 use 2..6)"
+        )
+    if w.target == "fixed" and w.evader_speed_divisor is not None:
+        raise ConfigError(f"{source}: 'world.evader_speed_divisor' applies only to world.target = 'evader'")
+    if ga.algorithm == "paper":
+        if ga.parents > ga.population:
+            raise ConfigError(
+                f"{source}: 'ga.parents' ({ga.parents}) exceeds ga.population ({ga.population})"
+            )
+        if ga.parents * ga.copies != ga.population:
+            raise ConfigError(
+                f"{source}: ga.parents * ga.copies ({ga.parents} * {ga.copies} = {ga.parents * ga.copies}) "
+                f"must equal ga.population ({ga.population}) for algorithm 'paper'"
+            )
+        if ga.sigma_scaling:
+            raise ConfigError(f"{source}: 'ga.sigma_scaling' applies only to algorithm 'variant_c'")
+    else:
+        total = VARIANT_C_ELITES + ga.pairs + ga.immigrants
+        if total != ga.population:
+            raise ConfigError(
+                f"{source}: 1 elite + ga.pairs + ga.immigrants (1 + {ga.pairs} + {ga.immigrants} = {total}) "
+                f"must equal ga.population ({ga.population}) for algorithm 'variant_c'"
+            )
+        if ga.pairs < 1:
+            raise ConfigError(f"{source}: 'ga.pairs' must be >= 1 for algorithm 'variant_c', got {ga.pairs}")
+        neurons = cfg.network.hidden + N_OUTPUTS
+        if ga.mutated_neurons > neurons:
+            raise ConfigError(
+                f"{source}: 'ga.mutated_neurons' ({ga.mutated_neurons}) exceeds the network's "
+                f"{neurons} non-input neurons ({cfg.network.hidden} hidden + {N_OUTPUTS} outputs)"
+            )
+
+
+def experiment_from_dict(
+    data: dict[str, Any], *, source: str, default_name: str | None = None
+) -> ExperimentConfig:
+    """Check a parsed TOML document and resolve it; ``source`` names it in error messages and
+    ``default_name`` is the name when the document has none (a file's stem)."""
+    allowed = _TOP_KEYS + tuple(_SECTIONS)
+    for key in data:
+        if key not in allowed:
+            raise _unknown(source, key, key, allowed)
+    name = data.get("name", default_name)
+    if name is None:
+        raise ConfigError(f"{source}: 'name' is required")
+    name = _check_value(source, "name", name, _Spec(str, "experiment name"))
+    if not _NAME_RE.match(name):
+        raise ConfigError(
+            f"{source}: 'name' must be letters, digits, '.', '_' or '-' (a run folder's name), got {name!r}"
+        )
+    description = _check_value(source, "description", data.get("description", ""), _Spec(str, "description"))
+    sections = {sec: _build_section(source, sec, data.get(sec, {})) for sec in _SECTIONS}
+    cfg = ExperimentConfig(name=name, description=description, **sections)
+    _check_consistency(source, cfg)
+    return cfg
+
+
+def loads_experiment(
+    text: str, *, source: str = "<string>", default_name: str | None = None
+) -> ExperimentConfig:
+    """Parse and resolve experiment TOML text."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    return experiment_from_dict(data, source=source, default_name=default_name)
+
+
+def _packaged_dir() -> Any:
+    return resources.files("evolve").joinpath("experiments")
+
+
+def _packaged_files() -> dict[str, Any]:
+    """Shipped experiment files by stem, sorted by stem."""
+    found = {e.name[: -len(".toml")]: e for e in _packaged_dir().iterdir() if e.name.endswith(".toml")}
+    return dict(sorted(found.items()))
+
+
+def load_experiment(name_or_path: str | Path) -> ExperimentConfig:
+    """An experiment by shipped name ("A1" -> evolve/experiments/A1.toml) or by path to a TOML file
+    (a ``Path``, or a string that ends in ``.toml`` or contains a ``/``)."""
+    text_name = str(name_or_path)
+    if isinstance(name_or_path, Path) or text_name.endswith(".toml") or "/" in text_name or "\\" in text_name:
+        path = Path(name_or_path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise ConfigError(f"{path}: no such experiment file") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{path}: cannot read: {exc}") from None
+        return loads_experiment(text, source=str(path), default_name=path.stem)
+    shipped = _packaged_files()
+    if text_name not in shipped:
+        guess = _suggest(text_name, list(shipped))
+        hint = f"did you mean '{guess}'? " if guess else ""
+        raise ConfigError(
+            f"unknown experiment '{text_name}' ({hint}shipped: {', '.join(shipped)}; or give a path to a .toml file)"
+        )
+    entry = shipped[text_name]
+    return loads_experiment(entry.read_text(encoding="utf-8"), source=entry.name, default_name=text_name)
+
+
+def list_experiments() -> list[tuple[str, str]]:
+    """(name, description) of every shipped experiment, sorted by file name."""
+    return [(cfg.name, cfg.description) for cfg in (load_experiment(stem) for stem in _packaged_files())]
+
+
+def to_dict(cfg: ExperimentConfig) -> dict[str, Any]:
+    """The config as a TOML-shaped dict (sections as sub-dicts); unset optional keys are left out."""
+    out: dict[str, Any] = {"name": cfg.name, "description": cfg.description}
+    for sec in _SECTIONS:
+        out[sec] = {k: v for k, v in dataclasses.asdict(getattr(cfg, sec)).items() if v is not None}
+    return out
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return repr(value)  # shortest round-tripping form, always with '.' or an exponent
+    if isinstance(value, str):
+        escaped = value.replace("\\", "\\\\").replace('"', '\\"')
+        escaped = "".join(c if (ord(c) >= 0x20 and ord(c) != 0x7F) else f"\\u{ord(c):04x}" for c in escaped)
+        return f'"{escaped}"'
+    raise TypeError(f"no TOML form for {value!r}")
+
+
+def to_toml(cfg: ExperimentConfig) -> str:
+    """The resolved config as TOML with every key written (an unset evader divisor as a comment);
+    ``loads_experiment(to_toml(cfg)) == cfg``. This is what a run directory saves."""
+    lines = [
+        "# Resolved mavswarm experiment config: every key written, as the run used it.",
+        f"name = {_toml_value(cfg.name)}",
+        f"description = {_toml_value(cfg.description)}",
+    ]
+    for sec, cls in _SECTIONS.items():
+        lines += ["", f"[{sec}]"]
+        part = getattr(cfg, sec)
+        for f in dataclasses.fields(cls):
+            value = getattr(part, f.name)
+            doc = f.metadata["spec"].doc
+            if value is None:
+                lines.append(f"# {f.name} = (not set)  # {doc}")
+            else:
+                lines.append(f"{f.name} = {_toml_value(value)}  # {doc}")
+    return "\n".join(lines) + "\n"
+
+
+def with_overrides(cfg: ExperimentConfig, **overrides: Any) -> ExperimentConfig:
+    """A copy of ``cfg`` with some keys replaced, checked like a file. Keys are bare names
+    (``generations=10``; every key name is unique across sections) or dotted ones passed as
+    ``**{"budget.generations": 10}``. A value of None leaves the key as it is (so CLI flags that
+    were not given can be passed straight through). Overriding ``target="fixed"`` also drops the
+    evader divisor, which a fixed target does not have."""
+    data = to_dict(cfg)
+    source = f"{cfg.name} (overrides)"
+    given = {k: v for k, v in overrides.items() if v is not None}
+    for key, value in given.items():
+        dotted = key if key in _FLAT.values() else _FLAT.get(key)
+        if dotted is None:
+            guess = _suggest(key, list(_FLAT))
+            hint = f"did you mean '{guess}'?" if guess else "known: " + ", ".join(_FLAT)
+            raise ConfigError(f"{source}: unknown key '{key}' ({hint})")
+        if "." in dotted:
+            sec, k = dotted.split(".")
+            data[sec][k] = value
+        else:
+            data[dotted] = value
+    target_keys = {"target", "world.target"}
+    divisor_keys = {"evader_speed_divisor", "world.evader_speed_divisor"}
+    if (
+        data["world"].get("target") == "fixed"
+        and given.keys() & target_keys
+        and not given.keys() & divisor_keys
+    ):
+        data["world"].pop("evader_speed_divisor", None)
+    return experiment_from_dict(data, source=source)

@@ -1,0 +1,170 @@
+"""The paper's fitness formulas (1), (2) and (3), and the per-team summary that history.csv records.
+
+Fitness is higher-is-better, everywhere in this project.
+
+Every function reads an ``EpisodeStats`` (``evolve/stats.py``) of E = T * tests episodes ordered
+team-major (episode ``e = team * tests + test``) and returns float64 arrays over episodes [E] or
+teams [T]; all of it is vectorized over episodes and MAVs.
+
+Per-episode measures (``docs/MODEL.md``, "Episode statistics"):
+  captured   the target's final state is CAPTURED
+  hit        some MAV tagged within TAG_RADIUS_M (2.2 m; ``<=``)
+  approached some MAV tagged within APPROACH_RADIUS_M (56 m; ``<=``)
+  alpha      the smallest tag distance, m; the map diagonal when no MAV tagged
+  beta       energy left of the MAV that tagged closest; 0.0 when no MAV tagged
+  phi        MAVs whose flight had not ended (end_reason FLYING) when the episode ended
+  v          mean over the team's MAVs of (start distance - end distance), m
+
+Choices where the paper is silent (listed in the README's "Model choices"):
+  * No MAV tagged: alpha = map diagonal (the worst possible distance), beta = 0.0; such tests
+    stay in the averages, so a team that never tags is penalized, not skipped.
+  * Two MAVs tied for the closest tag: beta is the energy of the lower MAV id.
+  * "Average" in alpha and beta is the mean over the team's tests; sigma and phi are sums over
+    the tests (phi is "summed, at most 12 over 4 tests"). The paper's (1) averages beta, and (2)
+    and (3) say "as in (1)", so beta is the mean over tests in all three; alpha and v are means
+    over tests in (3) too.
+  * (2)'s gamma, eta and lambda count tests independently: a captured test is also hit and
+    approached and scores all three terms (this is what lets Table II's best reach 1285.8).
+  * v counts every MAV of the team, dead or flying, each with its own end position.
+"""
+
+from collections.abc import Callable
+
+import numpy as np
+
+from evolve.stats import EpisodeStats
+from sitl.params import APPROACH_RADIUS_M, CAPTURED, END_REASON_NAMES, FLYING, TAG_RADIUS_M
+
+OMEGA = 50.0  # the weight omega of formula (2)
+
+FitnessFn = Callable[[EpisodeStats, int], np.ndarray]
+
+
+def episode_measures(stats: EpisodeStats) -> dict[str, np.ndarray]:
+    """The per-episode measures of the module docstring, each an [E] array:
+    captured/hit/approached/tagged (bool), alpha (m), beta (energy units), phi (int64), v (m)."""
+    tag_d = stats.tag_distance_m  # [E, N], NaN where the MAV did not tag
+    did_tag = np.isfinite(tag_d)
+    tag_d_or_inf = np.where(did_tag, tag_d, np.inf)
+    tagged = did_tag.any(axis=1)
+    closest = np.argmin(tag_d_or_inf, axis=1)  # lowest MAV id among ties; 0 when none tagged
+    alpha = np.where(tagged, np.min(tag_d_or_inf, axis=1), stats.diagonal_m)
+    beta_closest = np.take_along_axis(stats.energy_left, closest[:, None], axis=1)[:, 0]
+    beta = np.where(tagged, beta_closest, 0.0)
+    return {
+        "captured": stats.target_state == CAPTURED,
+        "hit": np.any(tag_d_or_inf <= TAG_RADIUS_M, axis=1),
+        "approached": np.any(tag_d_or_inf <= APPROACH_RADIUS_M, axis=1),
+        "tagged": tagged,
+        "alpha": alpha.astype(np.float64),
+        "beta": beta.astype(np.float64),
+        "phi": np.count_nonzero(stats.end_reason == FLYING, axis=1).astype(np.int64),
+        "v": np.mean(stats.start_distance_m - stats.end_distance_m, axis=1),
+    }
+
+
+def _per_team(values: np.ndarray, tests: int) -> np.ndarray:
+    """[E, ...] -> [T, tests, ...], refusing an episode count that is not a whole number of teams."""
+    tests = int(tests)
+    if tests < 1 or values.shape[0] % tests != 0:
+        raise ValueError(f"{values.shape[0]} episodes are not a whole number of teams of {tests} tests")
+    return values.reshape(values.shape[0] // tests, tests, *values.shape[1:])
+
+
+def _team_terms(stats: EpisodeStats, tests: int) -> dict[str, np.ndarray]:
+    """Each episode measure as a [T, tests] float64 array."""
+    return {k: _per_team(v.astype(np.float64), tests) for k, v in episode_measures(stats).items()}
+
+
+def fitness_individual(stats: EpisodeStats, tests: int) -> np.ndarray:
+    """Formula (1), per team [T]: f = -mean(alpha) + mean(beta)/50 + 50*sigma + 10*phi,
+    sigma = tests that captured the target, phi = flying MAVs summed over the tests."""
+    m = _team_terms(stats, tests)
+    return (
+        -m["alpha"].mean(axis=1)
+        + m["beta"].mean(axis=1) / 50.0
+        + 50.0 * m["captured"].sum(axis=1)
+        + 10.0 * m["phi"].sum(axis=1)
+    )
+
+
+def fitness_cooperative(stats: EpisodeStats, tests: int) -> np.ndarray:
+    """Formula (2), per team [T]: f = gamma*w/4 + eta*w/2 + lambda*w + 10*phi + mean(beta)/50, w = 50;
+    gamma, eta, lambda = tests with the target approached, hit, captured; phi summed over tests;
+    beta averaged over tests as in (1)."""
+    m = _team_terms(stats, tests)
+    return (
+        m["approached"].sum(axis=1) * (OMEGA / 4.0)
+        + m["hit"].sum(axis=1) * (OMEGA / 2.0)
+        + m["captured"].sum(axis=1) * OMEGA
+        + 10.0 * m["phi"].sum(axis=1)
+        + m["beta"].mean(axis=1) / 50.0
+    )
+
+
+def fitness_generalization(stats: EpisodeStats, tests: int) -> np.ndarray:
+    """Formula (3), per team [T]: f = mean(v)/8 - mean(alpha) + mean(beta)/10 + 50*sigma + 10*phi;
+    v, alpha, beta averaged over tests, sigma (captures) and phi (flying MAVs) summed."""
+    m = _team_terms(stats, tests)
+    return (
+        m["v"].mean(axis=1) / 8.0
+        - m["alpha"].mean(axis=1)
+        + m["beta"].mean(axis=1) / 10.0
+        + 50.0 * m["captured"].sum(axis=1)
+        + 10.0 * m["phi"].sum(axis=1)
+    )
+
+
+FITNESS: dict[str, FitnessFn] = {
+    "individual": fitness_individual,
+    "cooperative": fitness_cooperative,
+    "generalization": fitness_generalization,
+}
+
+
+def fitness(kind: str, stats: EpisodeStats, tests: int) -> np.ndarray:
+    """``FITNESS[kind](stats, tests)``, with a clear error for an unknown kind."""
+    try:
+        fn = FITNESS[kind]
+    except KeyError:
+        raise ValueError(f"unknown fitness kind {kind!r}; known: {', '.join(FITNESS)}") from None
+    return fn(stats, tests)
+
+
+def team_summary(stats: EpisodeStats, tests: int) -> dict[str, np.ndarray]:
+    """Per-team statistics over its tests, each a float64 [T] array (history.csv columns):
+
+    success_pct, hit_pct, approach_pct, tagged_pct   % of tests captured / hit / approached / with a tag
+    tag_distance_mean_m, tag_distance_min_m          closest-tag distance (alpha), mean and min over
+                                                     the tests in which some MAV tagged; NaN if none did
+    alpha_mean_m                                     mean alpha as fitness sees it (diagonal if no tag)
+    energy_left_mean                                 mean beta (energy of the closest tagger; 0 if none)
+    flying_mean                                      mean phi per test
+    closing_mean_m                                   mean v per test
+    steps_mean                                       mean episode length, steps
+    end_<reason>_pct                                 % of the team's MAV flights that ended by each
+                                                     reason of sitl.params (flying, tag, edge, ...)
+    """
+    m = _team_terms(stats, tests)
+    tagged = m["tagged"] > 0.5
+    n_tagged = tagged.sum(axis=1)
+    some = n_tagged > 0
+    alpha_sum = np.where(tagged, m["alpha"], 0.0).sum(axis=1)
+    alpha_min = np.where(tagged, m["alpha"], np.inf).min(axis=1)
+    out = {
+        "success_pct": 100.0 * m["captured"].mean(axis=1),
+        "hit_pct": 100.0 * m["hit"].mean(axis=1),
+        "approach_pct": 100.0 * m["approached"].mean(axis=1),
+        "tagged_pct": 100.0 * m["tagged"].mean(axis=1),
+        "tag_distance_mean_m": np.where(some, alpha_sum / np.maximum(n_tagged, 1), np.nan),
+        "tag_distance_min_m": np.where(some, alpha_min, np.nan),
+        "alpha_mean_m": m["alpha"].mean(axis=1),
+        "energy_left_mean": m["beta"].mean(axis=1),
+        "flying_mean": m["phi"].mean(axis=1),
+        "closing_mean_m": m["v"].mean(axis=1),
+        "steps_mean": _per_team(stats.steps.astype(np.float64), tests).mean(axis=1),
+    }
+    reasons = _per_team(stats.end_reason, tests)  # [T, tests, N]
+    for code, name in enumerate(END_REASON_NAMES):
+        out[f"end_{name}_pct"] = 100.0 * (reasons == code).mean(axis=(1, 2))
+    return out
