@@ -18,7 +18,19 @@ numpy or numba in anything that steps):
 
 Every formula is written in MODEL.md's operation order so that IEEE float64 results agree bit for
 bit with any other faithful implementation. Where MODEL.md left a choice open to this reader, the
-reading taken is marked ``AMBIGUITY:`` in a comment.
+reading taken is marked ``AMBIGUITY:`` in a comment. In short:
+
+- default start headings are atan2(W/2 - x, H/2 - y) unwrapped (MAV 1's is negative); only
+  phase 2 wraps headings into [0, 2*pi);
+- a MAV that dies keeps p' as its end position and energy' (it paid for the fatal step);
+- every MAV whose tag fired ends `tag` even after the target was captured earlier in the same
+  step; a counted tag on a captured target changes nothing;
+- the evader's sub-steps a, b, c run in sequence on the updated state (released in (a) ->
+  may detect again in (b) of the same step); delta = deg * pi / 180; a + delta is not wrapped;
+  the move's r is p' - p (not s*(sin, cos));
+- placement: "inside" is shapely ``Point.within(enclosure)``; edge clearance is the shapely
+  distance to the map's boundary ring; search gives up with ValueError after 1,000,000 tries;
+- a map's own ``start_poses[4]`` replace the default corners when present.
 """
 
 from __future__ import annotations
@@ -347,6 +359,8 @@ class RefEpisode:
         self.mavs = [RefMAV(x, y, h) for x, y, h in starts]
         self.k = 0
         self.done = False
+        # record=True: after each step, append snapshot() (MAVs' x, y, heading, flying; the
+        # target's x, y, state and the id of the MAV it flees from) to self.trace.
         self.record = bool(record)
         self.trace: list[dict] = []
 
@@ -511,11 +525,17 @@ class RefEpisode:
         if self.target_state == "captured" or not any(m.flying for m in self.mavs):
             self.done = True
         if self.record:
-            self.trace.append({
-                "k": self.k,
-                "mavs": [(m.x, m.y, m.heading, m.flying) for m in self.mavs],
-                "target": (self.target_x, self.target_y, self.target_state, self.fleeing_from),
-            })
+            self.trace.append(self.snapshot())
+
+    def snapshot(self) -> dict:
+        """State k as one trace entry: {"k", "mavs": [(x, y, heading, flying)],
+        "target": (x, y, state, fleeing_from)}. ``trace[n]`` is the snapshot after step n, i.e.
+        of state n + 1; call this before the first step for state 0."""
+        return {
+            "k": self.k,
+            "mavs": [(m.x, m.y, m.heading, m.flying) for m in self.mavs],
+            "target": (self.target_x, self.target_y, self.target_state, self.fleeing_from),
+        }
 
     def _end(self, m: RefMAV, reason: str, k: int) -> None:
         m.flying = False

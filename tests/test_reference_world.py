@@ -148,6 +148,7 @@ def test_step_ignores_dead_mavs_and_refuses_after_done():
     assert (ep.mavs[0].x, ep.mavs[0].y, ep.mavs[0].energy) == before
     assert ep.mavs[0].end_reason == "edge" and ep.mavs[0].end_step == 1
     assert len(ep.trace) == 2 and ep.trace[1]["mavs"][0][3] is False
+    assert ep.trace[-1] == ep.snapshot() and ep.snapshot()["k"] == 2
     fly(ep)
     with pytest.raises(RuntimeError):
         ep.step([0.0, 0.0], [False, False])
