@@ -362,13 +362,9 @@ def enclosure_openings_m(m: MapData) -> list[float]:
     rest = LineString(m.enclosure.exterior.coords).difference(buildings_union(m))
     if rest.is_empty:
         return []
-    pieces = [g for g in getattr(rest, "geoms", [rest]) if g.length > _SLIVER_M]
-    if not pieces:
-        return []
     # The ring's start vertex may split one opening in two: merge pieces that share an end.
-    merged = unary_union(pieces)
-    lines = linemerge(merged) if merged.geom_type == "MultiLineString" else merged
-    return sorted(round(g.length, 3) for g in getattr(lines, "geoms", [lines]))
+    lines = linemerge(rest) if rest.geom_type == "MultiLineString" else rest
+    return sorted(round(g.length, 3) for g in getattr(lines, "geoms", [lines]) if g.length > _SLIVER_M)
 
 
 def ring_segment_count(m: MapData) -> int:

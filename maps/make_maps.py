@@ -13,8 +13,9 @@ Design, in metres (1 px = 1 m; x east, y north, origin at the south-west corner)
   map edge; towers set back from the street widen some stretches to 36 m), built up with towers that share walls, some
   L- and U-shaped blocks, a few plazas with rotated towers. The centre cell is a ring of 7
   buildings 30 m deep around a 120 x 120 m enclosed area with 3 entrances (south 14 m, east
-  16 m, north 12 m). Each corner block leaves a plaza so that nothing stands within 40 m of a
-  default start pose.
+  16 m, north 12 m). Each corner block steps back 30 m from the map edges, leaving an L-shaped
+  plaza open to both neighbouring streets, so that nothing stands within 50 m of a default start
+  pose.
 - defense (after Fig. 8): 600 x 600, a walled compound of 6 buildings 22 m deep around an
   80 x 80 m enclosed area with 2 entrances (south 12 m, west 10 m), and 7 scattered buildings.
 """
@@ -83,20 +84,28 @@ DOWNTOWN_W, DOWNTOWN_H = 710, 760
 DT_COLS = ((16, 108), (130, 240), (265, 445), (470, 570), (598, 694))
 DT_ROWS = ((16, 106), (136, 265), (290, 470), (495, 628), (648, 744))
 DT_ENCLOSURE = (295, 320, 415, 440)  # the ring's free interior: 120 x 120 m
-CORNER_PLAZA_M = 44  # each corner block leaves a 44 x 44 m plaza at the map corner
+CORNER_PLAZA_M = 30  # corner blocks step back this far from both map-edge sides
 
 
 def _corner_block(c: int, r: int) -> list[Polygon]:
-    """A corner block as two towers in an L around a plaza at the map's corner."""
+    """A corner block: two towers sharing a wall, set back CORNER_PLAZA_M from the block's
+    map-edge sides, so the corner start stands in an L-shaped plaza (46 m wide with the edge
+    margin) that opens onto both streets beside the block."""
     (x0, x1), (y0, y1) = DT_COLS[c], DT_ROWS[r]
     p = CORNER_PLAZA_M
-    west, south = c == 0, r == 0
-    px0, px1 = (x0, x0 + p) if west else (x1 - p, x1)
-    py0, py1 = (y0, y0 + p) if south else (y1 - p, y1)
-    # Tower A fills the columns beside the plaza, tower B the rest of the plaza's columns.
-    a = rect(px1, y0, x1, y1) if west else rect(x0, y0, px0, y1)
-    b = rect(px0, py1, px1, y1) if south else rect(px0, y0, px1, py0)
-    return [a, b]
+    if c == 0:
+        x0 += p
+    else:
+        x1 -= p
+    if r == 0:
+        y0 += p
+    else:
+        y1 -= p
+    mid = round((x0 + x1) / 2)
+    inner_top = r == 0  # the lower tower steps back 6 m from the street away from the map edge
+    return row_of_towers(
+        x0, y0, x1, y1, [mid], "x", [(0, 0, 0, 0), (0, 0, 6, 0) if inner_top else (6, 0, 0, 0)]
+    )
 
 
 def downtown_buildings() -> list[tuple[str, Polygon]]:

@@ -1,0 +1,173 @@
+"""``mav-gs map``: list the packaged maps, check a map file, draw a map to a PNG.
+
+    mav-gs map list
+    mav-gs map check NAME|FILE
+    mav-gs map show NAME|FILE --out FILE.png [--scale PX_PER_M]
+
+A map that breaks a rule raises ``maps.loader.MapError``, which ``ground_station.cli`` prints as
+one line with exit status 2. The drawing is north-up (y north = up in the image).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from maps.loader import (
+    enclosure_enterable,
+    enclosure_openings_m,
+    list_maps,
+    load_map,
+    start_poses_for,
+    target_space,
+)
+from maps.mapdata import MapData
+
+MAX_IMAGE_PX = 16000  # per side; a larger --scale is refused
+
+# Colours (RGB).
+_BACKGROUND = (246, 244, 238)
+_EDGE = (40, 40, 40)
+_BUILDING_FILL = (120, 124, 134)
+_BUILDING_LINE = (60, 62, 70)
+_ENCLOSURE_FILL = (206, 232, 200)
+_ENCLOSURE_LINE = (60, 140, 60)
+_POSE_COLOURS = ((214, 39, 40), (31, 119, 180), (255, 127, 14), (148, 103, 189))
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``map`` and its actions to the ``mav-gs`` parser."""
+    p = subparsers.add_parser("map", help="list, check and draw maps", description=__doc__.split("\n\n")[0])
+    actions = p.add_subparsers(dest="map_action", metavar="ACTION")
+    actions.required = True
+
+    a = actions.add_parser("list", help="list the packaged maps")
+    a.set_defaults(func=cmd_list)
+
+    a = actions.add_parser("check", help="validate a map and print a one-line summary")
+    a.add_argument(
+        "map", metavar="NAME|FILE", help="a packaged map name (see `mav-gs map list`) or a .geojson file"
+    )
+    a.set_defaults(func=cmd_check)
+
+    a = actions.add_parser("show", help="draw a map (buildings, enclosure, start poses) to a PNG")
+    a.add_argument("map", metavar="NAME|FILE", help="a packaged map name or a .geojson file")
+    a.add_argument("--out", required=True, type=Path, metavar="FILE.png", help="PNG file to write")
+    a.add_argument(
+        "--scale", type=float, default=1.0, metavar="PX_PER_M", help="pixels per metre (default 1)"
+    )
+    a.set_defaults(func=cmd_show)
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    for name in list_maps():
+        m = load_map(name)
+        print(
+            f"{name}\t{m.width_m:g} x {m.height_m:g} m, {len(m.buildings)} buildings"
+            f"{', enclosure' if m.enclosure is not None else ''}"
+        )
+    return 0
+
+
+def summary(m: MapData) -> str:
+    """The one-line description ``map check`` prints for a valid map."""
+    text = f"{m.name}: {m.width_m:g} x {m.height_m:g} m, {len(m.buildings)} buildings"
+    if m.enclosure is None:
+        text += ", no enclosure"
+    else:
+        widths = enclosure_openings_m(m)
+        gaps = ", ".join(f"{w:g}" for w in widths)
+        entrances = f"{len(widths)} entrance{'s' if len(widths) != 1 else ''}" + (
+            f" ({gaps} m)" if widths else ""
+        )
+        ok = "OK" if enclosure_enterable(m) else "NOT enterable"
+        text += f", enclosure {m.enclosure.area:.0f} m², {entrances}: {ok}"
+    inside, outside = target_space(m)
+    if m.enclosure is None:
+        text += f"; target space {outside.area:.0f} m²"
+    else:
+        text += f"; target space {inside.area:.0f} m² inside, {outside.area:.0f} m² outside"
+    sizes = sorted({4, *m.start_poses})
+    text += "; start poses for teams of " + ", ".join(str(n) for n in sizes)
+    return text
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    print(summary(load_map(args.map)))
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from ground_station.cli import UserError
+
+    m = load_map(args.map)
+    scale = float(args.scale)
+    if not (math.isfinite(scale) and scale > 0):
+        raise UserError(f"--scale must be a positive number of pixels per metre (got {args.scale})")
+    w_px, h_px = image_size(m, scale)
+    if max(w_px, h_px) > MAX_IMAGE_PX:
+        raise UserError(
+            f"--scale {scale:g} gives a {w_px} x {h_px} image; the limit is {MAX_IMAGE_PX} px a side"
+        )
+    image = render(m, scale)
+    try:
+        image.save(args.out, format="PNG")
+    except OSError as exc:
+        raise UserError(f"{args.out}: cannot write PNG: {exc.strerror or exc}") from None
+    print(f"wrote {args.out} ({w_px} x {h_px} px, {scale:g} px/m)")
+    return 0
+
+
+def image_size(m: MapData, scale: float) -> tuple[int, int]:
+    """(width_px, height_px) of the drawing of ``m`` at ``scale`` px per metre."""
+    return max(1, round(m.width_m * scale)), max(1, round(m.height_m * scale))
+
+
+def render(m: MapData, scale: float = 1.0):
+    """A PIL image of the map, north up: edge, enclosure, buildings, start poses of every team
+    the map defines (the default 4-MAV corners if it defines none for 4) with heading arrows."""
+    from PIL import Image, ImageDraw
+
+    w_px, h_px = image_size(m, scale)
+
+    def px(x: float, y: float) -> tuple[float, float]:
+        return x * scale, (m.height_m - y) * scale
+
+    img = Image.new("RGB", (w_px, h_px), _BACKGROUND)
+    draw = ImageDraw.Draw(img)
+    line_w = max(1, round(scale))
+
+    def polygon(poly, fill, outline) -> None:
+        draw.polygon([px(x, y) for x, y in poly.exterior.coords], fill=fill, outline=outline, width=line_w)
+        for hole in poly.interiors:
+            draw.polygon([px(x, y) for x, y in hole.coords], fill=_BACKGROUND, outline=outline, width=line_w)
+
+    if m.enclosure is not None:
+        polygon(m.enclosure, _ENCLOSURE_FILL, _ENCLOSURE_LINE)
+    for poly in m.buildings:
+        polygon(poly, _BUILDING_FILL, _BUILDING_LINE)
+    draw.rectangle([0, 0, w_px - 1, h_px - 1], outline=_EDGE, width=line_w)
+
+    teams = {n: start_poses_for(m, n) for n in sorted({4, *m.start_poses})}
+    radius_px = max(2.0, 3.0 * scale)
+    arrow_px = max(8.0, 18.0 * scale)
+    for poses in teams.values():
+        for j, pose in enumerate(poses):
+            colour = _POSE_COLOURS[j % len(_POSE_COLOURS)]
+            cx, cy = px(pose.x_m, pose.y_m)
+            # Compass heading: 0 = north (up in the image), clockwise.
+            dx, dy = math.sin(pose.heading_rad), -math.cos(pose.heading_rad)
+            tx, ty = cx + dx * arrow_px, cy + dy * arrow_px
+            draw.line([(cx, cy), (tx, ty)], fill=colour, width=max(1, line_w))
+            head = arrow_px * 0.35
+            for side in (+1, -1):
+                a = math.atan2(dy, dx) + math.pi + side * math.radians(28)
+                draw.line(
+                    [(tx, ty), (tx + head * math.cos(a), ty + head * math.sin(a))], fill=colour, width=line_w
+                )
+            draw.ellipse([cx - radius_px, cy - radius_px, cx + radius_px, cy + radius_px], fill=colour)
+    label = f"{m.name}  {m.width_m:g} x {m.height_m:g} m"
+    left, _, right, _ = draw.textbbox((0, 0), label)
+    draw.text(((w_px - (right - left)) / 2, 2 * line_w), label, fill=_EDGE)  # top centre, clear of starts
+    return img
