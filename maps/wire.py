@@ -12,19 +12,20 @@ import numba as nb
 import numpy as np
 
 from sitl.params import EARTH_RADIUS_M, MAX_TURN_RAD, SONAR_NO_HIT_CM, SONAR_RANGE_M, STEP_S
+from sitl.jit import kernel
 
 _DEG_PER_RAD = 180.0 / math.pi
 _RAD_PER_DEG = math.pi / 180.0
 _RAD_PER_CDEG = math.pi / 18000.0
 
 
-@nb.njit(cache=True, inline="always")
+@kernel(inline=True)
 def round_half_up(v):
     """floor(v + 0.5) as float64: the one rounding rule of every wire quantity."""
     return math.floor(v + 0.5)
 
 
-@nb.njit(cache=True)
+@kernel
 def metres_to_e7(x_m, y_m, origin_lat_deg, origin_lon_deg):
     """Local metres -> (lat_e7, lon_e7) integers (degrees * 1e7), equirectangular about the origin."""
     lat_deg = origin_lat_deg + (y_m / EARTH_RADIUS_M) * _DEG_PER_RAD
@@ -32,7 +33,7 @@ def metres_to_e7(x_m, y_m, origin_lat_deg, origin_lon_deg):
     return np.int64(round_half_up(lat_deg * 1e7)), np.int64(round_half_up(lon_deg * 1e7))
 
 
-@nb.njit(cache=True)
+@kernel
 def e7_to_metres(lat_e7, lon_e7, origin_lat_deg, origin_lon_deg):
     """(lat_e7, lon_e7) -> local metres (x_m, y_m)."""
     y_m = (lat_e7 / 1e7 - origin_lat_deg) * _RAD_PER_DEG * EARTH_RADIUS_M
@@ -40,32 +41,32 @@ def e7_to_metres(lat_e7, lon_e7, origin_lat_deg, origin_lon_deg):
     return x_m, y_m
 
 
-@nb.njit(cache=True)
+@kernel
 def position_roundtrip_m(x_m, y_m, origin_lat_deg, origin_lon_deg):
     """What a receiver of GPS_RAW_INT / GLOBAL_POSITION_INT decodes for a true position."""
     lat_e7, lon_e7 = metres_to_e7(x_m, y_m, origin_lat_deg, origin_lon_deg)
     return e7_to_metres(lat_e7, lon_e7, origin_lat_deg, origin_lon_deg)
 
 
-@nb.njit(cache=True)
+@kernel
 def heading_to_cdeg(heading_rad):
     """Compass heading (rad, clockwise from north) -> GLOBAL_POSITION_INT.hdg (centidegrees, 0..35999)."""
     c = np.int64(round_half_up(heading_rad * _DEG_PER_RAD * 100.0)) % 36000
     return c
 
 
-@nb.njit(cache=True)
+@kernel
 def cdeg_to_heading(hdg_cdeg):
     """GLOBAL_POSITION_INT.hdg (centidegrees) -> compass heading in rad."""
     return hdg_cdeg * _RAD_PER_CDEG
 
 
-@nb.njit(cache=True)
+@kernel
 def heading_roundtrip_rad(heading_rad):
     return cdeg_to_heading(heading_to_cdeg(heading_rad))
 
 
-@nb.njit(cache=True)
+@kernel
 def range_to_cm(range_m):
     """Sonar range (m, or NaN / > range for no hit) -> DISTANCE_SENSOR.current_distance (cm)."""
     if not (range_m <= SONAR_RANGE_M):
@@ -73,13 +74,13 @@ def range_to_cm(range_m):
     return np.int64(round_half_up(range_m * 100.0))
 
 
-@nb.njit(cache=True)
+@kernel
 def turn_to_yaw_rate(turn_rad):
     """Turn for one step (rad) -> SET_ATTITUDE_TARGET.body_yaw_rate (float32, rad/s)."""
     return np.float32(turn_rad / STEP_S)
 
 
-@nb.njit(cache=True)
+@kernel
 def yaw_rate_to_turn(yaw_rate_rad_s):
     """SET_ATTITUDE_TARGET.body_yaw_rate (float32, rad/s) -> turn applied over one step (rad), clipped."""
     t = np.float64(np.float32(yaw_rate_rad_s)) * STEP_S
@@ -90,7 +91,7 @@ def yaw_rate_to_turn(yaw_rate_rad_s):
     return t
 
 
-@nb.njit(cache=True)
+@kernel
 def turn_roundtrip_rad(turn_rad):
     """The turn a vehicle applies for the turn its autopilot computed."""
     return yaw_rate_to_turn(turn_to_yaw_rate(turn_rad))

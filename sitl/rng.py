@@ -6,6 +6,7 @@ numbers in a batch of 10,000, alone in a SITL process, and on any number of thre
 
 import numba as nb
 import numpy as np
+from sitl.jit import kernel
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _K_STEP = np.uint64(0x632BE59BD9B4E019)
@@ -20,14 +21,14 @@ _S11 = np.uint64(11)
 _INV53 = 1.0 / 9007199254740992.0  # 2**-53
 
 
-@nb.njit(cache=True, inline="always")
+@kernel(inline=True)
 def _mix(z):
     z = (z ^ (z >> _S30)) * _M1
     z = (z ^ (z >> _S27)) * _M2
     return z ^ (z >> _S31)
 
 
-@nb.njit(cache=True)
+@kernel
 def uniform01(seed, step, mav, stream):
     """A float64 in [0, 1) fixed by the key; all four arguments are non-negative integers."""
     h = _mix(np.uint64(seed) + _GOLDEN)

@@ -1,0 +1,252 @@
+"""The batch evaluator: world model + network + input encoding over many episodes at once.
+
+One numba kernel runs each episode start to finish in a parallel loop over episodes (threads
+share nothing but read-only inputs), so an episode's result never depends on the batch it is in
+or on the thread count. Each step is the contract of ``docs/MODEL.md``: sense (wire round trip,
+sonar in cm) -> network -> steering wire round trip -> ``sitl.world.world_step``.
+
+Episodes are team-major: with T teams and ``tests`` seeds, episode e = team * tests + test and
+every team sees the same seeds (the same target placements and random draws).
+"""
+
+import math
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from autopilot.inputs import encode_inputs, teammate_nearby
+from autopilot.network import Layout, decide, forward, layout_for, prepare
+from evolve.stats import EpisodeStats
+from maps.mapdata import MapData
+from maps.wire import heading_roundtrip_rad, position_roundtrip_m, range_to_cm, turn_roundtrip_rad
+from sitl.geometry import MapGrid, build_grid
+from sitl.params import ENERGY_START, FLYING, MAX_STEPS, STEP_LENGTH_M, TAGGED, UNTAGGED
+from sitl.scenario import default_starts, place_target
+from sitl.world import sonar_ranges_m, world_step
+from sitl.jit import kernel
+
+TWO_PI = 2.0 * math.pi
+
+
+@kernel
+def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, evader_speed_m,
+             out_reason, out_end_step, out_end_pos, out_energy, out_tagdist, tr_slot,
+             tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
+             fs, flags, w1t, b1, w2, b2, hbuf, inp):
+    """Run one episode to its end; returns (steps, target state, tx, ty). Trace arrays are
+    written at index ``tr_slot`` when it is >= 0. Scratch (no allocation in a kernel):
+    fs float64 (11, N), flags bool (4, N), and the network's w1t, b1, w2, b2, hbuf, inp."""
+    n = starts.shape[0]
+    lat0 = grid.origin_lat_deg
+    lon0 = grid.origin_lon_deg
+    prepare(genome, n_in, n_hidden, w1t, b1, w2, b2)
+    x = fs[0]
+    y = fs[1]
+    hd = fs[2]
+    sh = fs[3]
+    ch = fs[4]
+    energy = fs[5]
+    xw = fs[6]
+    yw = fs[7]
+    turns = fs[8]
+    x0 = fs[9]
+    y0 = fs[10]
+    flying = flags[0]
+    tags = flags[1]
+    moved = flags[2]
+    hit = flags[3]
+    reason = out_reason
+    end_step = out_end_step
+    tagdist = out_tagdist
+    for i in range(n):
+        x[i] = starts[i, 0]
+        y[i] = starts[i, 1]
+        h = starts[i, 2]
+        h = h - TWO_PI * math.floor(h / TWO_PI)
+        hd[i] = h
+        sh[i] = math.sin(h)
+        ch[i] = math.cos(h)
+        energy[i] = ENERGY_START
+        reason[i] = FLYING
+        end_step[i] = 0
+        tagdist[i] = np.nan
+        turns[i] = 0.0
+        tags[i] = False
+    tx = tx0
+    ty = ty0
+    state = UNTAGGED
+    tagged_step = -1
+    fleeing = -1
+    k = 0
+    while True:
+        # Phase 1: sense and decide, from state k, through the wire.
+        for i in range(n):
+            flying[i] = reason[i] == FLYING
+            if flying[i]:
+                xw[i], yw[i] = position_roundtrip_m(x[i], y[i], lat0, lon0)
+        txw, tyw = position_roundtrip_m(tx, ty, lat0, lon0)
+        for i in range(n):
+            if not flying[i]:
+                tags[i] = False
+                continue
+            m0, m1, m2 = sonar_ranges_m(grid, i, x, y, sh, ch, flying, tx, ty)
+            r0 = range_to_cm(m0)
+            r1 = range_to_cm(m1)
+            r2 = range_to_cm(m2)
+            near = cooperative and teammate_nearby(i, xw, yw, flying)
+            encode_inputs(xw[i], yw[i], heading_roundtrip_rad(hd[i]), txw, tyw, r0, r1, r2, grid.diagonal_m,
+                          cooperative, state == TAGGED, near, inp)
+            o0, o1 = forward(w1t, b1, w2, b2, inp, hbuf)
+            turn, tag = decide(o0, o1)
+            turns[i] = turn_roundtrip_rad(turn)
+            tags[i] = tag
+            if tr_slot >= 0:
+                tr_ranges[tr_slot, k, i, 0] = r0
+                tr_ranges[tr_slot, k, i, 1] = r1
+                tr_ranges[tr_slot, k, i, 2] = r2
+                tr_turn[tr_slot, k, i] = turns[i]
+                tr_tag[tr_slot, k, i] = tag
+        if tr_slot >= 0:
+            _trace_state(tr_slot, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate)
+        # Phases 2-6.
+        tx, ty, state, tagged_step, fleeing, over = world_step(
+            grid, k, seed, cooperative, evader_speed_m, x, y, hd, sh, ch, energy, reason, end_step, tagdist,
+            turns, tags, x0, y0, moved, hit, tx, ty, state, tagged_step, fleeing)
+        k += 1
+        if over or k >= MAX_STEPS:
+            break
+    for i in range(n):
+        if reason[i] == FLYING:
+            end_step[i] = k
+        out_end_pos[i, 0] = x[i]
+        out_end_pos[i, 1] = y[i]
+        out_energy[i] = energy[i]
+    if tr_slot >= 0:
+        _trace_state(tr_slot, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate)
+    return k, state, tx, ty
+
+
+@kernel
+def _trace_state(s, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate):
+    for i in range(x.shape[0]):
+        tr_pos[s, k, i, 0] = x[i]
+        tr_pos[s, k, i, 1] = y[i]
+        tr_heading[s, k, i] = hd[i]
+        tr_reason[s, k, i] = reason[i]
+    tr_target[s, k, 0] = tx
+    tr_target[s, k, 1] = ty
+    tr_tstate[s, k] = state
+
+
+@nb.njit(parallel=True, cache=True)
+def _run_batch(grid, genomes, team_of, seeds, targets, starts, n_in, n_hidden, cooperative, evader_speed_m,
+               o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos, o_steps, trace_slot,
+               tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate):
+    n = starts.shape[0]
+    for e in nb.prange(seeds.shape[0]):
+        fs = np.empty((11, n))
+        flags = np.empty((4, n), dtype=np.bool_)
+        w1t = np.empty((n_in, n_hidden))
+        b1 = np.empty(n_hidden)
+        w2 = np.empty((2, n_hidden))
+        b2 = np.empty(2)
+        hbuf = np.empty(n_hidden)
+        inp = np.zeros(n_in)
+        k, state, tx, ty = _episode(
+            grid, genomes[team_of[e]], seeds[e], targets[e, 0], targets[e, 1], starts, n_in, n_hidden,
+            cooperative, evader_speed_m, o_reason[e], o_end_step[e], o_end_pos[e], o_energy[e], o_tagdist[e],
+            trace_slot[e], tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
+            fs, flags, w1t, b1, w2, b2, hbuf, inp)
+        o_steps[e] = k
+        o_tstate[e] = state
+        o_tpos[e, 0] = tx
+        o_tpos[e, 1] = ty
+
+
+@dataclass
+class Trace:
+    """Per-step record of traced episodes (S of them), T = MAX_STEPS + 1 state slots.
+    State slots k = 0..steps hold state k; step slots k = 0..steps-1 hold what was sensed and
+    decided at step k. Beyond an episode's ``steps`` the arrays hold zeros."""
+
+    pos_m: np.ndarray  # (S, T, N, 2) float64
+    heading_rad: np.ndarray  # (S, T, N)
+    reason: np.ndarray  # (S, T, N) int8, end reason as of that state (FLYING while flying)
+    ranges_cm: np.ndarray  # (S, T, N, 3) int32: sonar left/front/right sensed at step k
+    turn_rad: np.ndarray  # (S, T, N): applied turn (after the wire round trip)
+    tag: np.ndarray  # (S, T, N) bool: tag output at step k
+    target_m: np.ndarray  # (S, T, 2)
+    target_state: np.ndarray  # (S, T) int8
+
+    @classmethod
+    def empty(cls, s: int, n: int) -> "Trace":
+        t = MAX_STEPS + 1
+        return cls(np.zeros((s, t, n, 2)), np.zeros((s, t, n)), np.zeros((s, t, n), np.int8),
+                   np.zeros((s, t, n, 3), np.int32), np.zeros((s, t, n)), np.zeros((s, t, n), np.bool_),
+                   np.zeros((s, t, 2)), np.zeros((s, t), np.int8))
+
+
+class BatchEvaluator:
+    """Evaluates genomes on one map and target mode. ``evaluate`` is the hot path."""
+
+    def __init__(self, map_data: MapData, *, cooperative: bool = False, evader_divisor: float | None = None,
+                 n_hidden: int | None = None, team_size: int = 4, starts: np.ndarray | None = None):
+        self.map_data = map_data
+        self.grid: MapGrid = build_grid(map_data)
+        self.cooperative = bool(cooperative)
+        self.evader_divisor = evader_divisor
+        self.evader_speed_m = STEP_LENGTH_M / evader_divisor if evader_divisor else 0.0
+        self.layout: Layout = layout_for(self.cooperative, n_hidden)
+        self.starts = np.ascontiguousarray(default_starts(map_data, team_size) if starts is None else starts,
+                                           dtype=np.float64)
+        self.team_size = self.starts.shape[0]
+        self._targets: dict[int, tuple[float, float]] = {}
+
+    def target_for_seed(self, seed: int) -> tuple[float, float]:
+        t = self._targets.get(int(seed))
+        if t is None:
+            t = self._targets[int(seed)] = place_target(self.map_data, int(seed))
+        return t
+
+    def evaluate(self, genomes: np.ndarray, seeds, *, targets: np.ndarray | None = None,
+                 trace_episodes=()) -> tuple[EpisodeStats, Trace | None]:
+        """Run every team of ``genomes`` (T, G) on every seed of ``seeds`` (tests,): E = T * tests
+        episodes, team-major. ``targets`` (tests, 2) overrides the seeds' placements.
+        ``trace_episodes``: episode indices to record step by step (returned Trace, in that order)."""
+        genomes = np.ascontiguousarray(np.atleast_2d(genomes), dtype=np.float64)
+        if genomes.shape[1] != self.layout.genome_length:
+            raise ValueError(f"genomes have {genomes.shape[1]} genes; layout {self.layout.describe()} "
+                             f"needs {self.layout.genome_length}")
+        seeds = np.asarray(seeds, dtype=np.uint64).ravel()
+        n_teams, tests, n = genomes.shape[0], seeds.shape[0], self.team_size
+        e_count = n_teams * tests
+        if targets is None:
+            targets = np.array([self.target_for_seed(int(s)) for s in seeds], dtype=np.float64).reshape(tests, 2)
+        targets = np.asarray(targets, dtype=np.float64).reshape(tests, 2)
+        team_of = np.repeat(np.arange(n_teams, dtype=np.int64), tests)
+        ep_seeds = np.tile(seeds, n_teams)
+        ep_targets = np.ascontiguousarray(np.tile(targets, (n_teams, 1)))
+        trace_slot = np.full(e_count, -1, dtype=np.int64)
+        for s, e in enumerate(trace_episodes):
+            trace_slot[int(e)] = s
+        trace = Trace.empty(len(trace_episodes), n) if len(trace_episodes) else Trace.empty(0, n)
+        o_reason = np.zeros((e_count, n), np.int8)
+        o_end_step = np.zeros((e_count, n), np.int32)
+        o_end_pos = np.zeros((e_count, n, 2))
+        o_energy = np.zeros((e_count, n))
+        o_tagdist = np.zeros((e_count, n))
+        o_tstate = np.zeros(e_count, np.int8)
+        o_tpos = np.zeros((e_count, 2))
+        o_steps = np.zeros(e_count, np.int32)
+        _run_batch(self.grid, genomes, team_of, ep_seeds, ep_targets, self.starts, self.layout.n_in,
+                   self.layout.n_hidden, self.cooperative, self.evader_speed_m, o_reason, o_end_step, o_end_pos,
+                   o_energy, o_tagdist, o_tstate, o_tpos, o_steps, trace_slot, trace.pos_m, trace.heading_rad,
+                   trace.reason, trace.ranges_cm, trace.turn_rad, trace.tag, trace.target_m, trace.target_state)
+        start_d = np.hypot(self.starts[None, :, 0] - ep_targets[:, None, 0], self.starts[None, :, 1] - ep_targets[:, None, 1])
+        end_d = np.hypot(o_end_pos[..., 0] - o_tpos[:, None, 0], o_end_pos[..., 1] - o_tpos[:, None, 1])
+        stats = EpisodeStats(end_reason=o_reason, end_step=o_end_step, end_pos_m=o_end_pos, energy_left=o_energy,
+                             tag_distance_m=o_tagdist, start_distance_m=start_d, end_distance_m=end_d,
+                             target_state=o_tstate, target_pos_m=o_tpos, steps=o_steps,
+                             diagonal_m=self.grid.diagonal_m)
+        return stats, (trace if len(trace_episodes) else None)

@@ -1,0 +1,202 @@
+"""The map as the fast world sees it: building edges in a uniform grid, and the exact geometric
+primitives (ray vs segment, ray vs disc, segment vs segment) of ``docs/MODEL.md``.
+
+The grid only chooses *which* edges to test; every test is exact, so a grid answer equals a
+test against all edges. Each cell keeps two candidate lists (CSR arrays):
+- sonar: every edge within SONAR_RANGE_M of the cell, so a ray of that length cast from
+  anywhere in the cell can only hit one of them;
+- move: every edge within MOVE_REACH_M of the cell, so a step of a MAV (2.24 m) or of the
+  evader (at most half that) that starts in the cell can only cross one of them.
+"""
+
+import math
+from typing import NamedTuple
+
+import numba as nb
+import numpy as np
+import shapely
+from shapely.strtree import STRtree
+
+from maps.mapdata import MapData
+from sitl.params import SONAR_RANGE_M, STEP_LENGTH_M
+from sitl.jit import kernel
+
+CELL_M = 10.0  # grid cell side: small enough that a cell's sonar list stays short
+MOVE_REACH_M = STEP_LENGTH_M + 0.01  # a step never reaches farther than this from where it began
+PARALLEL_EPS = 1e-12  # |cross| below this: parallel lines, no crossing (measure zero)
+
+
+class MapGrid(NamedTuple):
+    """Numba-friendly map geometry (a NamedTuple of scalars and arrays)."""
+
+    width_m: float
+    height_m: float
+    diagonal_m: float
+    origin_lat_deg: float
+    origin_lon_deg: float
+    cell_m: float
+    nx: int
+    ny: int
+    edges: np.ndarray  # (M, 4) float64: x0, y0, x1, y1
+    sonar_start: np.ndarray  # (nx*ny + 1,) int64, CSR offsets into sonar_idx
+    sonar_idx: np.ndarray  # int32 edge indices
+    move_start: np.ndarray  # (nx*ny + 1,) int64
+    move_idx: np.ndarray  # int32
+
+
+def _csr_lists(tree: STRtree, n_cells: int, cells, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+    if len(tree.geometries) == 0:
+        return np.zeros(n_cells + 1, dtype=np.int64), np.zeros(0, dtype=np.int32)
+    cell_i, edge_i = tree.query(cells, predicate="dwithin", distance=distance_m)
+    order = np.lexsort((edge_i, cell_i))
+    cell_i, edge_i = cell_i[order], edge_i[order]
+    counts = np.bincount(cell_i, minlength=n_cells)
+    start = np.zeros(n_cells + 1, dtype=np.int64)
+    np.cumsum(counts, out=start[1:])
+    return start, edge_i.astype(np.int32)
+
+
+def build_grid(map_data: MapData, cell_m: float = CELL_M) -> MapGrid:
+    """Edges of ``map_data`` in a grid of ``cell_m`` cells (cell (ix, iy) has index iy*nx + ix)."""
+    w, h = float(map_data.width_m), float(map_data.height_m)
+    nx, ny = max(1, math.ceil(w / cell_m)), max(1, math.ceil(h / cell_m))
+    edges = np.ascontiguousarray(map_data.building_edges(), dtype=np.float64)
+    lines = shapely.linestrings(edges.reshape(-1, 2, 2)) if len(edges) else np.empty(0, dtype=object)
+    tree = STRtree(lines)
+    ix, iy = np.meshgrid(np.arange(nx), np.arange(ny))
+    ix, iy = ix.ravel(), iy.ravel()
+    cells = shapely.box(ix * cell_m, iy * cell_m, (ix + 1) * cell_m, (iy + 1) * cell_m)
+    # A small margin on each list so that rounding in the query can never drop an edge.
+    sonar_start, sonar_idx = _csr_lists(tree, nx * ny, cells, SONAR_RANGE_M + 0.01)
+    move_start, move_idx = _csr_lists(tree, nx * ny, cells, MOVE_REACH_M + 0.01)
+    return MapGrid(
+        width_m=w,
+        height_m=h,
+        diagonal_m=math.sqrt(w * w + h * h),
+        origin_lat_deg=float(map_data.origin_lat_deg),
+        origin_lon_deg=float(map_data.origin_lon_deg),
+        cell_m=float(cell_m),
+        nx=int(nx),
+        ny=int(ny),
+        edges=edges,
+        sonar_start=sonar_start,
+        sonar_idx=sonar_idx,
+        move_start=move_start,
+        move_idx=move_idx,
+    )
+
+
+@kernel
+def cell_index(grid, x_m, y_m):
+    """Index of the cell holding (x, y); points on or past the map edge use the nearest cell."""
+    ix = int(x_m / grid.cell_m)
+    iy = int(y_m / grid.cell_m)
+    if ix < 0:
+        ix = 0
+    elif ix >= grid.nx:
+        ix = grid.nx - 1
+    if iy < 0:
+        iy = 0
+    elif iy >= grid.ny:
+        iy = grid.ny - 1
+    return iy * grid.nx + ix
+
+
+@kernel(inline=True)
+def ray_segment_t(px, py, dx, dy, ax, ay, bx, by):
+    """Distance along the unit ray (p, d) to segment a-b, or inf if the ray misses it.
+
+    The sign tests before each division reject most candidates without dividing; they are exact
+    (a quotient's sign is its operands'), so the result is that of the plain formula."""
+    ex = bx - ax
+    ey = by - ay
+    denom = dx * ey - dy * ex
+    if abs(denom) < PARALLEL_EPS:
+        return np.inf
+    wx = ax - px
+    wy = ay - py
+    tn = wx * ey - wy * ex
+    if tn != 0.0 and (tn < 0.0) != (denom < 0.0):
+        return np.inf  # t < 0: behind the ray
+    un = wx * dy - wy * dx
+    if un != 0.0 and (un < 0.0) != (denom < 0.0):
+        return np.inf  # u < 0
+    if abs(un) > 2.0 * abs(denom):
+        return np.inf  # u > 1 by far
+    u = un / denom
+    if u > 1.0:
+        return np.inf
+    return tn / denom
+
+
+@kernel(inline=True)
+def ray_disc_t(px, py, dx, dy, cx, cy, radius):
+    """Distance along the unit ray (p, d) to a disc, 0 if p is inside it, inf if it misses."""
+    mx = cx - px
+    my = cy - py
+    b = mx * dx + my * dy
+    c2 = mx * mx + my * my - radius * radius
+    if c2 <= 0.0:
+        return 0.0
+    disc = b * b - c2
+    if disc < 0.0:
+        return np.inf
+    t = b - math.sqrt(disc)
+    if t >= 0.0:
+        return t
+    return np.inf
+
+
+@kernel(inline=True)
+def segments_cross(px, py, qx, qy, ax, ay, bx, by):
+    """True if the segment p-q meets the segment a-b (touching counts)."""
+    rx = qx - px
+    ry = qy - py
+    ex = bx - ax
+    ey = by - ay
+    denom = rx * ey - ry * ex
+    if abs(denom) < PARALLEL_EPS:
+        return False
+    wx = ax - px
+    wy = ay - py
+    t = (wx * ey - wy * ex) / denom
+    u = (wx * ry - wy * rx) / denom
+    return t >= 0.0 and t <= 1.0 and u >= 0.0 and u <= 1.0
+
+
+@kernel
+def move_hits_building(grid, px, py, qx, qy):
+    """True if the step p -> q (at most MOVE_REACH_M long, p inside the map) crosses a building edge."""
+    c = cell_index(grid, px, py)
+    e = grid.edges
+    for n in range(grid.move_start[c], grid.move_start[c + 1]):
+        j = grid.move_idx[n]
+        if segments_cross(px, py, qx, qy, e[j, 0], e[j, 1], e[j, 2], e[j, 3]):
+            return True
+    return False
+
+
+@kernel
+def sonar_buildings_t(grid, px, py, s, c, h):
+    """Nearest building hit (t0, t1, t2) along the left, front and right rays from p for the
+    heading with sine s and cosine c (inf where none); h = sqrt(0.5); see MODEL.md."""
+    lx = (s - c) * h
+    ly = (c + s) * h
+    rx = (s + c) * h
+    ry = (c - s) * h
+    t0 = np.inf
+    t1 = np.inf
+    t2 = np.inf
+    cell = cell_index(grid, px, py)
+    e = grid.edges
+    idx = grid.sonar_idx
+    for n in range(grid.sonar_start[cell], grid.sonar_start[cell + 1]):
+        j = idx[n]
+        ax = e[j, 0]
+        ay = e[j, 1]
+        bx = e[j, 2]
+        by = e[j, 3]
+        t0 = min(t0, ray_segment_t(px, py, lx, ly, ax, ay, bx, by))
+        t1 = min(t1, ray_segment_t(px, py, s, c, ax, ay, bx, by))
+        t2 = min(t2, ray_segment_t(px, py, rx, ry, ax, ay, bx, by))
+    return t0, t1, t2

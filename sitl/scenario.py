@@ -1,0 +1,90 @@
+"""Where an episode starts: the target's placement from the episode seed, and the MAVs' start
+poses (``docs/MODEL.md``, "Episodes and target placement"). Plain Python with shapely: it runs
+once per episode, outside the stepping kernels, and the SITL target process calls it too."""
+
+import math
+
+import numpy as np
+import shapely
+from shapely.geometry import Point
+from shapely.ops import unary_union
+
+from maps.mapdata import MapData
+from sitl.params import START_INSET_M, STREAM_PLACE, TARGET_CLEARANCE_M
+from sitl.rng import uniform01
+
+MAX_PLACEMENT_ATTEMPTS = 1_000_000  # a validated map accepts a point long before this
+CORNER_SPACING_M = 15.0  # extra MAVs at a corner line up this far apart toward the centre
+
+
+def region_of_seed(map_data: MapData, seed: int) -> str:
+    """'inside' (even seed) or 'outside' (odd seed) of the enclosure; 'anywhere' without one."""
+    if map_data.enclosure is None:
+        return "anywhere"
+    return "inside" if int(seed) % 2 == 0 else "outside"
+
+
+class _Placer:
+    """Prepared shapely geometry of one map, reused over many placements."""
+
+    def __init__(self, map_data: MapData):
+        w, h = map_data.width_m, map_data.height_m
+        blocked = unary_union(list(map_data.buildings)) if map_data.buildings else None
+        self.blocked = blocked
+        self.w, self.h = w, h
+        if blocked is not None:
+            shapely.prepare(blocked)
+        self.enclosure = map_data.enclosure
+        if self.enclosure is not None:
+            shapely.prepare(self.enclosure)
+
+    def accepts(self, x: float, y: float, region: str) -> bool:
+        c = TARGET_CLEARANCE_M
+        if x < c or x > self.w - c or y < c or y > self.h - c:
+            return False
+        p = Point(x, y)
+        if region == "inside" and not self.enclosure.contains(p):
+            return False
+        if region == "outside" and self.enclosure.intersects(p):
+            return False
+        if self.blocked is not None and self.blocked.distance(p) < c:
+            return False
+        return True
+
+
+_PLACERS: dict[int, _Placer] = {}
+
+
+def place_target(map_data: MapData, seed: int) -> tuple[float, float]:
+    """The target's start for episode ``seed``: rejection sampling keyed by (seed, attempt)."""
+    placer = _PLACERS.get(id(map_data))
+    if placer is None:
+        placer = _PLACERS[id(map_data)] = _Placer(map_data)
+    region = region_of_seed(map_data, seed)
+    s = np.uint64(seed)
+    for a in range(MAX_PLACEMENT_ATTEMPTS):
+        x = uniform01(s, a, 0, STREAM_PLACE) * map_data.width_m
+        y = uniform01(s, a, 1, STREAM_PLACE) * map_data.height_m
+        if placer.accepts(x, y, region):
+            return float(x), float(y)
+    raise ValueError(f"map {map_data.name!r}: no free point for a target {region} the enclosure")
+
+
+def default_starts(map_data: MapData, n: int = 4) -> np.ndarray:
+    """Start poses (n, 3) of x_m, y_m, heading_rad. The map's own poses for a team of n if it has
+    them; else MAV i starts at corner i mod 4 (SW, SE, NE, NW, START_INSET_M in), moved
+    CORNER_SPACING_M * (i // 4) along the diagonal toward the centre, heading to the centre."""
+    if n in map_data.start_poses:
+        return np.array([(p.x_m, p.y_m, p.heading_rad) for p in map_data.start_poses[n]], dtype=np.float64)
+    w, h, d = map_data.width_m, map_data.height_m, START_INSET_M
+    corners = ((d, d), (w - d, d), (w - d, h - d), (d, h - d))
+    out = np.zeros((n, 3), dtype=np.float64)
+    for i in range(n):
+        cx, cy = corners[i % 4]
+        ux, uy = w / 2 - cx, h / 2 - cy
+        norm = math.sqrt(ux * ux + uy * uy)
+        x = cx + ux / norm * CORNER_SPACING_M * (i // 4)
+        y = cy + uy / norm * CORNER_SPACING_M * (i // 4)
+        psi = math.atan2(w / 2 - x, h / 2 - y)
+        out[i] = (x, y, psi - 2 * math.pi * math.floor(psi / (2 * math.pi)))
+    return out

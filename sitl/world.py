@@ -1,0 +1,343 @@
+"""The world model: the paper's rules as numba step functions over one episode's arrays.
+
+This is the only implementation of the rules (``docs/MODEL.md``). ``evolve.evaluator`` runs it
+over thousands of episodes at once (one episode per loop iteration, in parallel); the SITL
+processes run it for a single episode, a vehicle calling the per-MAV phases for its own MAV
+and the target process (step arbiter) the phases that span vehicles. ``Episode`` at the end of
+the file is the same thing for plain Python callers (tests, scripted steering).
+
+State of one episode, N MAVs (all arrays of length N unless said):
+  x_m, y_m        position (m)            heading_rad  compass heading (rad, [0, 2π))
+  sin_h, cos_h    sin and cos of heading (kept so each is computed once per step)
+  energy          energy units left       reason       end reason code (params.FLYING while flying)
+  end_step        steps flown when the flight ended    tag_distance_m  NaN unless it tagged
+Target: tx_m, ty_m, state (UNTAGGED/TAGGED/CAPTURED), tagged_step (step index of the first tag),
+fleeing_from (MAV index or -1).
+"""
+
+import math
+
+import numba as nb
+import numpy as np
+
+from maps.wire import range_to_cm, turn_roundtrip_rad
+from sitl.geometry import MapGrid, build_grid, move_hits_building, ray_disc_t, sonar_buildings_t
+from sitl.params import (
+    BODY_RADIUS_M,
+    BUILDING,
+    CAPTURED,
+    COLLISION,
+    COLLISION_DISTANCE_M,
+    EDGE,
+    ENERGY,
+    ENERGY_PER_STEP,
+    ENERGY_START,
+    EVADER_DETECT_M,
+    EVADER_DETECT_P,
+    EVADER_DODGE_DEG,
+    EVADER_RELEASE_M,
+    FLYING,
+    SONAR_RANGE_M,
+    STEP_LENGTH_M,
+    STREAM_DETECT,
+    TAG,
+    TAG_RADIUS_M,
+    TAG_WINDOW_STEPS,
+    TAGGED,
+    UNTAGGED,
+)
+from sitl.rng import uniform01
+from sitl.jit import kernel
+
+TWO_PI = 2.0 * math.pi
+SQRT_HALF = math.sqrt(0.5)
+DODGE_RAD = np.array([d * math.pi / 180.0 for d in EVADER_DODGE_DEG], dtype=np.float64)
+COLLISION_D2 = COLLISION_DISTANCE_M * COLLISION_DISTANCE_M
+DISC_FAR_M2 = (SONAR_RANGE_M + BODY_RADIUS_M + 1.0) ** 2
+
+
+# ---------------------------------------------------------------- phase 1: sense (per MAV)
+@kernel(inline=True)
+def _nearer_disc(best, px, py, dx, dy, cx, cy):
+    t = ray_disc_t(px, py, dx, dy, cx, cy, BODY_RADIUS_M)
+    return t if t < best else best
+
+
+@kernel
+def sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m):
+    """Ranges (m) of MAV i's (left, front, right) rays at the current state; inf = nothing in
+    range. ``flying`` is a bool mask of the MAVs whose discs the sonar sees (teammates).
+    A disc whose centre is farther than SONAR_RANGE_M + BODY_RADIUS_M (+1 m of slack) cannot be
+    hit within range, so its three ray tests are skipped."""
+    px = x_m[i]
+    py = y_m[i]
+    s = sin_h[i]
+    c = cos_h[i]
+    lx = (s - c) * SQRT_HALF
+    ly = (c + s) * SQRT_HALF
+    rx = (s + c) * SQRT_HALF
+    ry = (c - s) * SQRT_HALF
+    t0, t1, t2 = sonar_buildings_t(grid, px, py, s, c, SQRT_HALF)
+    for m in range(x_m.shape[0] + 1):
+        if m < x_m.shape[0]:
+            if m == i or not flying[m]:
+                continue
+            cx = x_m[m]
+            cy = y_m[m]
+        else:
+            cx = tx_m
+            cy = ty_m
+        mx = cx - px
+        my = cy - py
+        if mx * mx + my * my > DISC_FAR_M2:
+            continue
+        t0 = _nearer_disc(t0, px, py, lx, ly, cx, cy)
+        t1 = _nearer_disc(t1, px, py, s, c, cx, cy)
+        t2 = _nearer_disc(t2, px, py, rx, ry, cx, cy)
+    return (t0 if t0 <= SONAR_RANGE_M else np.inf, t1 if t1 <= SONAR_RANGE_M else np.inf,
+            t2 if t2 <= SONAR_RANGE_M else np.inf)
+
+
+@kernel
+def sonar_ranges_cm(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m):
+    """The three ranges as DISTANCE_SENSOR carries them (whole cm; 3001 = nothing in range)."""
+    t0, t1, t2 = sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m)
+    return range_to_cm(t0), range_to_cm(t1), range_to_cm(t2)
+
+
+# ---------------------------------------------------------------- phases 2-3 (per MAV)
+@kernel(inline=True)
+def move_mav(x_m, y_m, heading_rad, energy, turn_rad):
+    """Phase 2: turn (already at wire precision), then fly one step; returns the new
+    (x, y, heading, sin, cos, energy)."""
+    h = heading_rad + turn_rad
+    h = h - TWO_PI * math.floor(h / TWO_PI)
+    s = math.sin(h)
+    c = math.cos(h)
+    return x_m + STEP_LENGTH_M * s, y_m + STEP_LENGTH_M * c, h, s, c, energy - ENERGY_PER_STEP
+
+
+@kernel
+def own_death(grid, x0_m, y0_m, x1_m, y1_m, energy):
+    """Phase 3 for one MAV that moved p0 -> p1: its end reason code, or FLYING."""
+    if x1_m < 0.0 or x1_m > grid.width_m or y1_m < 0.0 or y1_m > grid.height_m:
+        return EDGE
+    if move_hits_building(grid, x0_m, y0_m, x1_m, y1_m):
+        return BUILDING
+    if energy < ENERGY_PER_STEP:
+        return ENERGY
+    return FLYING
+
+
+@kernel
+def fly_own(grid, k, i, x_m, y_m, heading_rad, sin_h, cos_h, energy, reason, end_step, turn_rad, x0_m, y0_m):
+    """Phases 2-3 for MAV i (if flying) during step k: move, pay energy, own deaths. Keeps the
+    position before the move in x0_m/y0_m for the collision phase."""
+    x0_m[i] = x_m[i]
+    y0_m[i] = y_m[i]
+    if reason[i] != FLYING:
+        return
+    x1, y1, h, s, c, e = move_mav(x_m[i], y_m[i], heading_rad[i], energy[i], turn_rad)
+    x_m[i] = x1
+    y_m[i] = y1
+    heading_rad[i] = h
+    sin_h[i] = s
+    cos_h[i] = c
+    energy[i] = e
+    r = own_death(grid, x0_m[i], y0_m[i], x1, y1, e)
+    if r != FLYING:
+        reason[i] = r
+        end_step[i] = k + 1
+
+
+# ---------------------------------------------------------------- phases 4-6 (span vehicles)
+@kernel
+def resolve_collisions(k, x0_m, y0_m, x_m, y_m, reason, end_step, moved, hit):
+    """Phase 4: teammates whose closest approach during the step is within COLLISION_DISTANCE_M
+    both end with COLLISION. ``moved`` marks the MAVs that were flying at the start of the
+    step; only those still flying after phase 3 take part. All pairs are tested first
+    (``hit`` is bool scratch of length N)."""
+    n = x_m.shape[0]
+    for i in range(n):
+        hit[i] = False
+    for i in range(n):
+        if not (moved[i] and reason[i] == FLYING):
+            continue
+        for j in range(i + 1, n):
+            if not (moved[j] and reason[j] == FLYING):
+                continue
+            px = x0_m[i] - x0_m[j]
+            py = y0_m[i] - y0_m[j]
+            vx = (x_m[i] - x0_m[i]) - (x_m[j] - x0_m[j])
+            vy = (y_m[i] - y0_m[i]) - (y_m[j] - y0_m[j])
+            vv = vx * vx + vy * vy
+            t = 0.0
+            if vv != 0.0:
+                t = -(px * vx + py * vy) / vv
+                if t < 0.0:
+                    t = 0.0
+                elif t > 1.0:
+                    t = 1.0
+            qx = px + t * vx
+            qy = py + t * vy
+            if qx * qx + qy * qy <= COLLISION_D2:
+                hit[i] = True
+                hit[j] = True
+    for i in range(n):
+        if hit[i]:
+            reason[i] = COLLISION
+            end_step[i] = k + 1
+
+
+@kernel
+def resolve_tags(k, cooperative, x_m, y_m, reason, end_step, tag_distance_m, tag_fired, tx_m, ty_m, state, tagged_step):
+    """Phase 5: every flying MAV whose tag output fired ends its flight here; a tag within
+    TAG_RADIUS_M of the target counts. Returns the target's (state, tagged_step)."""
+    for i in range(x_m.shape[0]):
+        if reason[i] != FLYING or not tag_fired[i]:
+            continue
+        dx = tx_m - x_m[i]
+        dy = ty_m - y_m[i]
+        d = math.sqrt(dx * dx + dy * dy)
+        reason[i] = TAG
+        end_step[i] = k + 1
+        tag_distance_m[i] = d
+        if d <= TAG_RADIUS_M and state != CAPTURED:
+            if not cooperative or state == TAGGED:
+                state = CAPTURED
+            else:
+                state = TAGGED
+                tagged_step = k
+    if cooperative and state == TAGGED and k - tagged_step >= TAG_WINDOW_STEPS:
+        state = UNTAGGED
+    return state, tagged_step
+
+
+@kernel
+def move_target(grid, k, seed, speed_m, tx_m, ty_m, fleeing_from, x_m, y_m, reason):
+    """Phase 6 (evader): stop fleeing a pursuer that ended or got farther than EVADER_RELEASE_M;
+    otherwise maybe detect a MAV closer than EVADER_DETECT_M; flee the pursuer along the free
+    direction closest to straight away. Returns (tx, ty, fleeing_from)."""
+    if fleeing_from >= 0:
+        j = fleeing_from
+        dx = tx_m - x_m[j]
+        dy = ty_m - y_m[j]
+        if reason[j] != FLYING or math.sqrt(dx * dx + dy * dy) > EVADER_RELEASE_M:
+            fleeing_from = -1
+    if fleeing_from < 0:
+        for i in range(x_m.shape[0]):
+            if reason[i] != FLYING:
+                continue
+            dx = tx_m - x_m[i]
+            dy = ty_m - y_m[i]
+            if math.sqrt(dx * dx + dy * dy) < EVADER_DETECT_M:
+                if uniform01(seed, k, i, STREAM_DETECT) < EVADER_DETECT_P:
+                    fleeing_from = i
+                    break
+    if fleeing_from >= 0:
+        j = fleeing_from
+        away = math.atan2(tx_m - x_m[j], ty_m - y_m[j])
+        for n in range(DODGE_RAD.shape[0]):
+            a = away + DODGE_RAD[n]
+            nx = tx_m + speed_m * math.sin(a)
+            ny = ty_m + speed_m * math.cos(a)
+            if nx < 0.0 or nx > grid.width_m or ny < 0.0 or ny > grid.height_m:
+                continue
+            if move_hits_building(grid, tx_m, ty_m, nx, ny):
+                continue
+            return nx, ny, fleeing_from
+    return tx_m, ty_m, fleeing_from
+
+
+@kernel
+def any_flying(reason):
+    for i in range(reason.shape[0]):
+        if reason[i] == FLYING:
+            return True
+    return False
+
+
+# ---------------------------------------------------------------- one whole step
+@kernel
+def world_step(grid, k, seed, cooperative, evader_speed_m, x_m, y_m, heading_rad, sin_h, cos_h, energy,
+               reason, end_step, tag_distance_m, turn_rad, tag_fired, x0_m, y0_m, moved, hit,
+               tx_m, ty_m, state, tagged_step, fleeing_from):
+    """Phases 2-6 of step k for one episode, given each MAV's turn (already at wire precision)
+    and tag output. ``evader_speed_m`` <= 0 means a fixed target. x0_m, y0_m, moved and hit are
+    scratch arrays of length N. Returns the target's
+    (tx, ty, state, tagged_step, fleeing_from, over)."""
+    n = x_m.shape[0]
+    for i in range(n):
+        moved[i] = reason[i] == FLYING
+        fly_own(grid, k, i, x_m, y_m, heading_rad, sin_h, cos_h, energy, reason, end_step, turn_rad[i], x0_m, y0_m)
+    resolve_collisions(k, x0_m, y0_m, x_m, y_m, reason, end_step, moved, hit)
+    state, tagged_step = resolve_tags(k, cooperative, x_m, y_m, reason, end_step, tag_distance_m, tag_fired,
+                                      tx_m, ty_m, state, tagged_step)
+    if evader_speed_m > 0.0 and state != CAPTURED:
+        tx_m, ty_m, fleeing_from = move_target(grid, k, seed, evader_speed_m, tx_m, ty_m, fleeing_from,
+                                               x_m, y_m, reason)
+    over = state == CAPTURED or not any_flying(reason)
+    return tx_m, ty_m, state, tagged_step, fleeing_from, over
+
+
+# ---------------------------------------------------------------- plain-Python driver
+class Episode:
+    """One episode for Python callers (tests, scripted steering). Same functions as the batch
+    evaluator; turns are taken *before* the steering wire round trip, as an autopilot computes them."""
+
+    def __init__(self, grid: MapGrid, seed: int, target_xy, starts, *, cooperative: bool = False,
+                 evader_divisor: float | None = None):
+        starts = np.asarray(starts, dtype=np.float64)
+        n = starts.shape[0]
+        self.grid = grid
+        self.seed = np.uint64(seed)
+        self.cooperative = bool(cooperative)
+        self.evader_speed_m = STEP_LENGTH_M / evader_divisor if evader_divisor else 0.0
+        self.x_m = starts[:, 0].copy()
+        self.y_m = starts[:, 1].copy()
+        self.heading_rad = starts[:, 2] - TWO_PI * np.floor(starts[:, 2] / TWO_PI)
+        self.sin_h = np.array([math.sin(h) for h in self.heading_rad])
+        self.cos_h = np.array([math.cos(h) for h in self.heading_rad])
+        self.energy = np.full(n, ENERGY_START)
+        self.reason = np.full(n, FLYING, dtype=np.int8)
+        self.end_step = np.zeros(n, dtype=np.int32)
+        self.tag_distance_m = np.full(n, np.nan)
+        self.tx_m, self.ty_m = float(target_xy[0]), float(target_xy[1])
+        self.state, self.tagged_step, self.fleeing_from = UNTAGGED, -1, -1
+        self.k = 0
+        self.over = False
+        self._x0, self._y0 = np.zeros(n), np.zeros(n)
+        self._moved = np.zeros(n, dtype=np.bool_)
+        self._hit = np.zeros(n, dtype=np.bool_)
+
+    @classmethod
+    def for_map(cls, map_name_or_data, seed: int, target_xy=None, starts=None, **kw) -> "Episode":
+        from maps.loader import load_map
+        from sitl.scenario import default_starts, place_target
+
+        m = load_map(map_name_or_data) if isinstance(map_name_or_data, str) else map_name_or_data
+        tgt = place_target(m, seed) if target_xy is None else target_xy
+        st = default_starts(m) if starts is None else starts
+        return cls(build_grid(m), seed, tgt, st, **kw)
+
+    @property
+    def flying(self) -> np.ndarray:
+        return self.reason == FLYING
+
+    def sonar_cm(self, i: int) -> np.ndarray:
+        return np.array(sonar_ranges_cm(self.grid, i, self.x_m, self.y_m, self.sin_h, self.cos_h,
+                                        self.flying, self.tx_m, self.ty_m), dtype=np.int64)
+
+    def step(self, turns_rad, tags) -> None:
+        if self.over:
+            raise RuntimeError("the episode is over")
+        turns = np.array([turn_roundtrip_rad(float(t)) for t in turns_rad], dtype=np.float64)
+        fired = np.asarray(tags, dtype=np.bool_)
+        (self.tx_m, self.ty_m, self.state, self.tagged_step, self.fleeing_from, self.over) = world_step(
+            self.grid, self.k, self.seed, self.cooperative, self.evader_speed_m, self.x_m, self.y_m,
+            self.heading_rad, self.sin_h, self.cos_h, self.energy, self.reason, self.end_step,
+            self.tag_distance_m, turns, fired, self._x0, self._y0, self._moved, self._hit,
+            self.tx_m, self.ty_m, self.state, self.tagged_step, self.fleeing_from)
+        self.k += 1
+        if self.over:
+            self.end_step[self.reason == FLYING] = self.k
