@@ -7,10 +7,8 @@ bits. Nothing here imports the world model.
 
 import math
 
-import numba as nb
-
-from sitl.params import SONAR_RANGE_CM, TEAMMATE_NEARBY_M
 from sitl.jit import kernel
+from sitl.params import SONAR_RANGE_CM, TEAMMATE_NEARBY_M
 
 TWO_PI = 2.0 * math.pi
 SECTOR_RAD = math.pi / 4.0

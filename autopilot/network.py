@@ -13,11 +13,10 @@ The batch evaluator and the onboard autopilot both call ``prepare`` once per gen
 
 from dataclasses import dataclass
 
-import numba as nb
 import numpy as np
 
-from sitl.params import MAX_TURN_RAD
 from sitl.jit import kernel
+from sitl.params import MAX_TURN_RAD
 
 MODEL_VERSION = 1  # bump when the meaning of a genome changes (layout, activation, inputs)
 

@@ -21,10 +21,10 @@ from evolve.stats import EpisodeStats
 from maps.mapdata import MapData
 from maps.wire import heading_roundtrip_rad, position_roundtrip_m, range_to_cm, turn_roundtrip_rad
 from sitl.geometry import MapGrid, build_grid
+from sitl.jit import kernel
 from sitl.params import ENERGY_START, FLYING, MAX_STEPS, STEP_LENGTH_M, TAGGED, UNTAGGED
 from sitl.scenario import default_starts, place_target
 from sitl.world import sonar_ranges_m, world_step
-from sitl.jit import kernel
 
 TWO_PI = 2.0 * math.pi
 

@@ -8,11 +8,10 @@ from plain Python; they import nothing of the world model.
 
 import math
 
-import numba as nb
 import numpy as np
 
-from sitl.params import EARTH_RADIUS_M, MAX_TURN_RAD, SONAR_NO_HIT_CM, SONAR_RANGE_M, STEP_S
 from sitl.jit import kernel
+from sitl.params import EARTH_RADIUS_M, MAX_TURN_RAD, SONAR_NO_HIT_CM, SONAR_RANGE_M, STEP_S
 
 _DEG_PER_RAD = 180.0 / math.pi
 _RAD_PER_DEG = math.pi / 180.0

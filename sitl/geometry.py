@@ -12,14 +12,13 @@ test against all edges. Each cell keeps two candidate lists (CSR arrays):
 import math
 from typing import NamedTuple
 
-import numba as nb
 import numpy as np
 import shapely
 from shapely.strtree import STRtree
 
 from maps.mapdata import MapData
-from sitl.params import SONAR_RANGE_M, STEP_LENGTH_M
 from sitl.jit import kernel
+from sitl.params import SONAR_RANGE_M, STEP_LENGTH_M
 
 CELL_M = 10.0  # grid cell side: small enough that a cell's sonar list stays short
 MOVE_REACH_M = STEP_LENGTH_M + 0.01  # a step never reaches farther than this from where it began

@@ -4,8 +4,8 @@ A draw depends only on its key, never on what was drawn before, so an episode se
 numbers in a batch of 10,000, alone in a SITL process, and on any number of threads.
 """
 
-import numba as nb
 import numpy as np
+
 from sitl.jit import kernel
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)

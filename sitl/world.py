@@ -17,11 +17,11 @@ fleeing_from (MAV index or -1).
 
 import math
 
-import numba as nb
 import numpy as np
 
 from maps.wire import range_to_cm, turn_roundtrip_rad
 from sitl.geometry import MapGrid, build_grid, move_hits_building, ray_disc_t, sonar_buildings_t
+from sitl.jit import kernel
 from sitl.params import (
     BODY_RADIUS_M,
     BUILDING,
@@ -47,7 +47,6 @@ from sitl.params import (
     UNTAGGED,
 )
 from sitl.rng import uniform01
-from sitl.jit import kernel
 
 TWO_PI = 2.0 * math.pi
 SQRT_HALF = math.sqrt(0.5)
