@@ -1,0 +1,52 @@
+"""The outcome of one episode as JSON (schema_version 1): what ``mav-gs replay --json`` prints
+and what the swarm writes to outcome.json, built in this one place so the two cannot drift."""
+
+import math
+
+import numpy as np
+
+from sitl.params import END_REASON_NAMES, TAG, TARGET_STATE_NAMES
+
+SCHEMA_VERSION = 1
+
+
+def _num(v: float) -> float:
+    return float(v)
+
+
+def outcome_dict(*, map_name: str, seed: int, cooperative: bool, steps: int, target_state: int,
+                 target_pos_m, end_reason, end_step, end_pos_m, energy_left, tag_distance_m,
+                 extra: dict | None = None) -> dict:
+    """Arrays are per MAV (N,), end_pos_m (N, 2); codes are sitl.params end reasons / target states."""
+    mavs = []
+    for i in range(len(end_reason)):
+        td = float(tag_distance_m[i])
+        mavs.append({
+            "id": i,
+            "end_reason": END_REASON_NAMES[int(end_reason[i])],
+            "end_step": int(end_step[i]),
+            "end_position_m": [_num(end_pos_m[i][0]), _num(end_pos_m[i][1])],
+            "energy_left": _num(energy_left[i]),
+            "tag_distance_m": td if int(end_reason[i]) == TAG and not math.isnan(td) else None,
+        })
+    out = {
+        "schema_version": SCHEMA_VERSION,
+        "map": map_name,
+        "seed": int(seed),
+        "cooperative": bool(cooperative),
+        "steps": int(steps),
+        "target": {"state": TARGET_STATE_NAMES[int(target_state)],
+                   "position_m": [_num(target_pos_m[0]), _num(target_pos_m[1])]},
+        "mavs": mavs,
+    }
+    if extra:
+        out.update(extra)
+    return out
+
+
+def outcome_from_stats(stats, e: int, *, map_name: str, seed: int, cooperative: bool) -> dict:
+    """Episode e of an ``evolve.stats.EpisodeStats``."""
+    return outcome_dict(map_name=map_name, seed=seed, cooperative=cooperative, steps=int(stats.steps[e]),
+                        target_state=int(stats.target_state[e]), target_pos_m=stats.target_pos_m[e],
+                        end_reason=stats.end_reason[e], end_step=stats.end_step[e], end_pos_m=stats.end_pos_m[e],
+                        energy_left=stats.energy_left[e], tag_distance_m=np.asarray(stats.tag_distance_m[e]))
