@@ -11,6 +11,8 @@ _COMMAND_MODULES = (
     "ground_station.map_cmd",
     "ground_station.genome_cmd",
     "ground_station.replay_cmd",
+    "ground_station.evolve_cmd",
+    "ground_station.fly_cmd",
 )
 
 
