@@ -1,0 +1,493 @@
+"""The run directory of one evolution run: its files, checkpoints, history and replay lookups.
+
+Layout of ``DIR`` (default ``runs/<experiment>-s<seed>``)::
+
+    config.toml               the resolved experiment, every key written (``evolve.config.to_toml``)
+    history.csv               one row per evaluated generation (columns: ``history_columns``)
+    best.npz                  the best team of the last generation (``autopilot.genome_file``)
+    run.json                  provenance: run seed, status, versions, host, sessions and wall
+                              times; the only file that holds wall-clock values
+    evolution.rrd             rerun recording: fitness curves on a ``generation`` timeline, the
+                              map, the best team's flight every ``record.flights_every`` generations
+    checkpoints/gen-NNNNNN.npz  optimizer state after N generations (the population of
+                              generation N), every ``record.checkpoint_every`` generations and at
+                              the end; all are kept (about 8 bytes x population x genes each)
+
+Determinism: history.csv and best.npz depend only on (config, run seed) and the code, never on
+time, host, directory or interruptions. A checkpoint records the byte length and SHA-256 of
+history.csv as it stood when the checkpoint was written, so a resume can check that prefix,
+truncate the file to it and recompute the generations after it bit for bit; a checkpoint whose
+prefix does not match is skipped for an earlier one (generation 0 needs no checkpoint: the
+initial population is a pure function of the run seed).
+
+``resolve_replay(run_dir, generation, test)`` recomputes generation G from the nearest checkpoint
+at or below it and returns the best team of G with the episode seed of test T: what ``mav-gs
+replay DIR --generation G --test T`` flies.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import math
+import os
+import re
+import tempfile
+import zipfile
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from autopilot.network import Layout
+from evolve.config import ConfigError, ExperimentConfig, loads_experiment, to_dict, to_toml
+from evolve.optimizers import OptState, state_from_dict, state_to_dict
+
+CONFIG_FILE = "config.toml"
+HISTORY_FILE = "history.csv"
+BEST_FILE = "best.npz"
+RUN_FILE = "run.json"
+RECORDING_FILE = "evolution.rrd"
+CHECKPOINT_DIR = "checkpoints"
+LOCK_FILE = ".lock"
+RUN_FILES = (CONFIG_FILE, HISTORY_FILE, BEST_FILE, RUN_FILE, RECORDING_FILE)
+
+CHECKPOINT_FORMAT = "mavswarm-checkpoint"
+CHECKPOINT_VERSION = 1
+RUN_FORMAT = "mavswarm-run"
+_CHECKPOINT_RE = re.compile(r"^gen-(\d{6,})\.npz$")
+
+STATUS_RUNNING = "running"
+STATUS_INTERRUPTED = "interrupted"
+STATUS_FINISHED = "finished"
+
+
+class RunDirError(ValueError):
+    """A run directory that cannot be used as asked (finished, foreign, different config, ...);
+    the CLI prints it as one line with exit status 2."""
+
+    user_facing = True
+
+
+def default_run_dir(experiment: str, run_seed: int) -> Path:
+    """``runs/<experiment>-s<seed>``, relative to the working directory."""
+    return Path("runs") / f"{experiment}-s{int(run_seed)}"
+
+
+# ----------------------------------------------------------------------------------------------
+# Atomic writes
+# ----------------------------------------------------------------------------------------------
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _file_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+FILE_MODE = _file_mode()  # what open() would give; mkstemp's files are 0600
+
+
+def atomic_write_bytes(path: Path, data: bytes, *, durable: bool = True) -> None:
+    """Write ``data`` to a temporary file beside ``path``, fsync it, then rename it over ``path``:
+    a reader (or a resume after ``kill -9``) sees the old file or the new one, never half of one."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            os.fchmod(fh.fileno(), FILE_MODE)
+            fh.write(data)
+            if durable:
+                fh.flush()
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    if durable:
+        _fsync_dir(path.parent)
+
+
+def atomic_write_text(path: Path, text: str, *, durable: bool = True) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"), durable=durable)
+
+
+def atomic_write_json(path: Path, obj: Any, *, durable: bool = True) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n", durable=durable)
+
+
+def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
+    """``np.savez`` into memory (entries dated 1980-01-01 by zipfile: the bytes depend only on the arrays)."""
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------------------------
+# history.csv
+# ----------------------------------------------------------------------------------------------
+def history_columns(cooperative: bool) -> tuple[str, ...]:
+    """history.csv columns. Fitness is higher-is-better. ``_pct`` columns and distances are
+    population means of ``evolve.fitness.team_summary`` (per team over its tests), except
+    ``tag_distance_min_m`` (the population's minimum) and the ``best_team_`` columns:
+
+    generation           0-based
+    fitness_max          best team's fitness this generation
+    fitness_mean         population mean fitness
+    fitness_best_so_far  highest fitness of any team in generations 0..g (optimizer bookkeeping)
+    success_pct          population mean of the % of tests that captured the target
+    hit_pct, approach_pct  (cooperative only) % of tests hit / approached
+    tag_distance_mean_m  mean over teams (that tagged at all) of their mean closest-tag distance
+    tag_distance_min_m   smallest closest-tag distance in the population; nan if nobody tagged
+    best_team            index of the best team in the generation (first of ties)
+    best_team_success_pct  its success %
+    steps_mean           mean episode length, steps
+    agent_steps          MAV-steps flown in the generation (sum of every MAV's end_step)
+    """
+    cols = ["generation", "fitness_max", "fitness_mean", "fitness_best_so_far", "success_pct"]
+    if cooperative:
+        cols += ["hit_pct", "approach_pct"]
+    cols += ["tag_distance_mean_m", "tag_distance_min_m", "best_team", "best_team_success_pct",
+             "steps_mean", "agent_steps"]
+    return tuple(cols)
+
+
+def format_value(value: float | int) -> str:
+    """A history.csv cell: integers as is, floats in Python's shortest round-tripping form."""
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    return repr(float(value))
+
+
+def history_line(columns: tuple[str, ...], row: Mapping[str, float | int]) -> str:
+    return ",".join(format_value(row[c]) for c in columns) + "\n"
+
+
+def history_header(columns: tuple[str, ...]) -> str:
+    return ",".join(columns) + "\n"
+
+
+def read_history(path: Path) -> list[dict[str, float]]:
+    """The complete rows of a history.csv (a torn last line is dropped), values as floats
+    (``generation``, ``best_team`` and ``agent_steps`` as ints)."""
+    text = Path(path).read_text(encoding="utf-8")
+    lines = text.split("\n")
+    complete = lines[:-1]  # the part after the last newline is torn or empty
+    rows: list[dict[str, float]] = []
+    if not complete:
+        return rows
+    reader = csv.reader(complete)
+    header = next(reader)
+    for values in reader:
+        if len(values) != len(header):
+            break
+        row: dict[str, float] = {}
+        for name, v in zip(header, values):
+            row[name] = int(v) if name in ("generation", "best_team", "agent_steps") else float(v)
+        rows.append(row)
+    return rows
+
+
+def sha256_prefix(path: Path, n_bytes: int) -> str | None:
+    """SHA-256 hex of the first ``n_bytes`` of the file, or None if it is shorter or missing."""
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(n_bytes)
+    except OSError:
+        return None
+    if len(data) != n_bytes:
+        return None
+    return hashlib.sha256(data).hexdigest()
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoints
+# ----------------------------------------------------------------------------------------------
+@dataclass(eq=False)
+class Checkpoint:
+    """What a run needs to continue after ``generation`` generations (0..generation-1 done).
+
+    state             optimizer state holding the population of ``generation``
+    run_seed          the run seed
+    config_sha256     SHA-256 of config.toml's text
+    history_bytes     length of history.csv (header + ``generation`` rows) when written
+    history_sha256    SHA-256 of those bytes
+    last_best_genome  (G,) best team of generation - 1 (empty at generation 0)
+    last_best_fitness its fitness (nan at generation 0)
+    last_best_generation  generation - 1
+    flight_generations  (F,) int64 generations whose best team's flight is in evolution.rrd
+    flight_genomes    (F, G) those teams' genomes, to re-simulate the flights on resume
+    """
+
+    state: OptState
+    run_seed: int
+    config_sha256: str
+    history_bytes: int
+    history_sha256: str
+    last_best_genome: np.ndarray
+    last_best_fitness: float
+    flight_generations: np.ndarray
+    flight_genomes: np.ndarray
+
+    @property
+    def generation(self) -> int:
+        return int(self.state.generation)
+
+
+def checkpoint_path(run_dir: Path, generation: int) -> Path:
+    return Path(run_dir) / CHECKPOINT_DIR / f"gen-{int(generation):06d}.npz"
+
+
+def write_checkpoint(run_dir: Path, ckpt: Checkpoint) -> Path:
+    """Atomically write ``checkpoints/gen-NNNNNN.npz`` and return its path."""
+    arrays: dict[str, np.ndarray] = {
+        "format": np.array(CHECKPOINT_FORMAT),
+        "version": np.array(CHECKPOINT_VERSION, dtype=np.int64),
+        "run_seed": np.array(ckpt.run_seed, dtype=np.uint64),
+        "config_sha256": np.array(ckpt.config_sha256),
+        "history_bytes": np.array(ckpt.history_bytes, dtype=np.int64),
+        "history_sha256": np.array(ckpt.history_sha256),
+        "last_best_genome": np.asarray(ckpt.last_best_genome, dtype=np.float64),
+        "last_best_fitness": np.array(ckpt.last_best_fitness, dtype=np.float64),
+        "flight_generations": np.asarray(ckpt.flight_generations, dtype=np.int64),
+        "flight_genomes": np.asarray(ckpt.flight_genomes, dtype=np.float64),
+    }
+    for key, value in state_to_dict(ckpt.state).items():
+        arrays[f"opt_{key}"] = value
+    path = checkpoint_path(run_dir, ckpt.generation)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, npz_bytes(arrays))
+    return path
+
+
+def read_checkpoint(path: Path) -> Checkpoint:
+    """Load one checkpoint; a RunDirError names the file if it is not a valid one."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+        if str(d["format"]) != CHECKPOINT_FORMAT or int(d["version"]) != CHECKPOINT_VERSION:
+            raise ValueError(f"format {str(d['format'])!r} version {int(d['version'])}")
+        state = state_from_dict({k[4:]: v for k, v in d.items() if k.startswith("opt_")})
+        flights = np.asarray(d["flight_genomes"], dtype=np.float64)
+        if flights.ndim != 2:
+            flights = flights.reshape(0, state.population.shape[1])
+        return Checkpoint(
+            state=state,
+            run_seed=int(d["run_seed"]),
+            config_sha256=str(d["config_sha256"]),
+            history_bytes=int(d["history_bytes"]),
+            history_sha256=str(d["history_sha256"]),
+            last_best_genome=np.asarray(d["last_best_genome"], dtype=np.float64),
+            last_best_fitness=float(d["last_best_fitness"]),
+            flight_generations=np.asarray(d["flight_generations"], dtype=np.int64),
+            flight_genomes=flights,
+        )
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise RunDirError(f"{path}: not a valid checkpoint: {exc}") from None
+
+
+def checkpoint_generations(run_dir: Path) -> list[int]:
+    """Generations that have a checkpoint file, ascending (temporary files are ignored)."""
+    folder = Path(run_dir) / CHECKPOINT_DIR
+    if not folder.is_dir():
+        return []
+    gens = [int(m.group(1)) for p in folder.iterdir() if (m := _CHECKPOINT_RE.match(p.name))]
+    return sorted(gens)
+
+
+def iter_checkpoints_desc(run_dir: Path, at_most: int | None = None) -> Iterator[tuple[int, Path]]:
+    for g in reversed(checkpoint_generations(run_dir)):
+        if at_most is None or g <= at_most:
+            yield g, checkpoint_path(run_dir, g)
+
+
+def config_sha256(cfg: ExperimentConfig) -> str:
+    return hashlib.sha256(to_toml(cfg).encode("utf-8")).hexdigest()
+
+
+def latest_resumable(run_dir: Path, cfg: ExperimentConfig, run_seed: int) -> Checkpoint | None:
+    """The latest checkpoint that belongs to this (config, seed) and whose history.csv prefix is
+    intact; None if there is none (the run restarts from generation 0)."""
+    want_cfg = config_sha256(cfg)
+    history = Path(run_dir) / HISTORY_FILE
+    for _, path in iter_checkpoints_desc(run_dir):
+        try:
+            ckpt = read_checkpoint(path)
+        except RunDirError:
+            continue
+        if ckpt.run_seed != run_seed or ckpt.config_sha256 != want_cfg:
+            continue
+        if sha256_prefix(history, ckpt.history_bytes) != ckpt.history_sha256:
+            continue
+        return ckpt
+    return None
+
+
+# ----------------------------------------------------------------------------------------------
+# Run metadata, config comparison, directory state
+# ----------------------------------------------------------------------------------------------
+def read_run_json(run_dir: Path) -> dict[str, Any] | None:
+    path = Path(run_dir) / RUN_FILE
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None
+    return data if isinstance(data, dict) and data.get("format") == RUN_FORMAT else None
+
+
+def read_run_config(run_dir: Path) -> ExperimentConfig:
+    path = Path(run_dir) / CONFIG_FILE
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise RunDirError(f"{run_dir}: no readable {CONFIG_FILE} ({exc.strerror or exc}); is this a run directory?") from None
+    try:
+        return loads_experiment(text, source=str(path))
+    except ConfigError as exc:
+        raise RunDirError(str(exc)) from None
+
+
+def run_seed_of(run_dir: Path) -> int:
+    meta = read_run_json(run_dir)
+    if meta is None or not isinstance(meta.get("run_seed"), int):
+        raise RunDirError(f"{run_dir}: no valid {RUN_FILE} with the run seed; is this a run directory?")
+    return int(meta["run_seed"])
+
+
+def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_differences(saved: ExperimentConfig, given: ExperimentConfig) -> list[str]:
+    """'key (run: X, given: Y)' for every dotted key whose value differs, sorted."""
+    a, b = _flatten(to_dict(saved)), _flatten(to_dict(given))
+    out = []
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key, "(not set)"), b.get(key, "(not set)")
+        if va != vb:
+            out.append(f"{key} (run: {va!r}, given: {vb!r})")
+    return out
+
+
+def is_run_dir(run_dir: Path) -> bool:
+    return (Path(run_dir) / CONFIG_FILE).is_file() or (Path(run_dir) / RUN_FILE).is_file()
+
+
+def is_finished(run_dir: Path) -> bool:
+    meta = read_run_json(run_dir)
+    return meta is not None and meta.get("status") == STATUS_FINISHED
+
+
+def clear_run_files(run_dir: Path) -> None:
+    """Remove this project's run files (not anything else a user put in the directory)."""
+    run_dir = Path(run_dir)
+    for name in RUN_FILES:
+        (run_dir / name).unlink(missing_ok=True)
+    folder = run_dir / CHECKPOINT_DIR
+    if folder.is_dir():
+        for p in folder.iterdir():
+            if _CHECKPOINT_RE.match(p.name) or (p.name.startswith(".gen-") and p.name.endswith(".tmp")):
+                p.unlink(missing_ok=True)
+        try:
+            folder.rmdir()
+        except OSError:
+            pass
+
+
+# ----------------------------------------------------------------------------------------------
+# Replay
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class ReplaySource:
+    """One test of one generation of a run, as ``mav-gs replay`` flies it.
+
+    genome          (G,) float64, the best team of ``generation`` (first of ties), as evaluated
+    layout          its network layout
+    map_name        the config's world.map (a packaged name or a .geojson path)
+    cooperative     two tags capture
+    evader_divisor  evader speed divisor; None for a fixed target
+    seed            the episode seed of test ``test`` in ``generation``
+    experiment      the experiment's name
+    """
+
+    genome: np.ndarray
+    layout: Layout
+    map_name: str
+    cooperative: bool
+    evader_divisor: float | None
+    seed: int
+    experiment: str
+    generation: int = 0
+    test: int = 0
+    team: int = 0
+    fitness: float = math.nan
+
+
+def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySource:
+    """The best team of generation ``generation`` on test ``test`` of the run in ``run_dir``,
+    recomputed exactly: the population is rebuilt from the nearest valid checkpoint at or below
+    the generation (or from the run seed), then the generation is evaluated as evolution did."""
+    from evolve import trainer  # trainer imports this module; import here to keep one direction
+
+    run_dir = Path(run_dir)
+    cfg = read_run_config(run_dir)
+    run_seed = run_seed_of(run_dir)
+    rows = read_history(run_dir / HISTORY_FILE) if (run_dir / HISTORY_FILE).is_file() else []
+    done = len(rows)
+    if int(generation) != generation or not 0 <= generation < max(done, 1) or done == 0:
+        have = f"generations 0..{done - 1}" if done else "no generations yet"
+        raise RunDirError(f"{run_dir}: --generation {generation} is not in this run ({have})")
+    if int(test) != test or not 0 <= test < cfg.budget.tests:
+        raise RunDirError(f"{run_dir}: --test {test} is not in 0..{cfg.budget.tests - 1} ({cfg.budget.tests} tests)")
+    parts = trainer.build_parts(cfg, run_seed)
+    state = None
+    for _, path in iter_checkpoints_desc(run_dir, at_most=int(generation)):
+        try:
+            ckpt = read_checkpoint(path)
+        except RunDirError:
+            continue
+        if ckpt.run_seed == run_seed and ckpt.config_sha256 == config_sha256(cfg):
+            state = ckpt.state
+            break
+    if state is None:
+        state = parts.optimizer.init()
+    while state.generation < generation:
+        result = trainer.evaluate_generation(parts, state)
+        state = parts.optimizer.tell(state, result.fitness)
+    result = trainer.evaluate_generation(parts, state)
+    team = result.best_team
+    return ReplaySource(
+        genome=result.genomes[team].copy(),
+        layout=parts.layout,
+        map_name=cfg.world.map,
+        cooperative=cfg.world.cooperative,
+        evader_divisor=cfg.world.evader_speed_divisor if cfg.world.target == "evader" else None,
+        seed=int(result.seeds[int(test)]),
+        experiment=cfg.name,
+        generation=int(generation),
+        test=int(test),
+        team=team,
+        fitness=float(result.fitness[team]),
+    )
+

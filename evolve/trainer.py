@@ -1,0 +1,608 @@
+"""The evolution loop of one run: ask -> evaluate -> fitness -> tell, and the run directory's files.
+
+The loop only wires the parts (after EvoJAX's trainer): the optimizer (``evolve.optimizers``),
+the batch evaluator (``evolve.evaluator``), the fitness formula (``evolve.fitness``) and the
+episode seeds (``evolve.seeds``). Everyone in generation g is scored on the same ``tests``
+episodes, seeded by ``episode_seeds(run_seed, g, tests)``. Fitness is higher-is-better.
+
+Per generation g, in this order: evaluate the population of g; ``tell`` (population of g + 1);
+append g's row to history.csv; log the row (and, every ``record.flights_every`` generations and
+at the last one, the best team's flight on test 0) to the recording; every
+``record.checkpoint_every`` generations and at the end, write ``checkpoints/gen-(g+1).npz``,
+best.npz and run.json. The files and their guarantees are described in ``evolve.run_dir``.
+
+Resume (``resume=True``) loads the latest checkpoint whose history.csv prefix is intact,
+truncates history.csv to it and recomputes from there: the generations after the checkpoint are
+recomputed identically, so history.csv and best.npz end byte-identical to an uninterrupted run.
+The recording is rebuilt from the kept history rows and re-simulated flights (each recorder
+writes a fresh file). A finished run is refused unless ``force``; a resume whose config or seed
+differs from the run's is refused, naming the differing key.
+
+The recording is optional and injected (``recorder_factory``, e.g.
+``ground_station.recording.EvolutionRecorder``): ``evolve`` never imports ``ground_station``.
+
+SIGINT (Ctrl-C) while ``run`` is active in the main thread: the current generation is finished,
+a checkpoint written, and ``run`` returns with ``interrupted=True`` (the CLI exits 130). A second
+Ctrl-C raises KeyboardInterrupt at once; the files are still consistent (all writes are atomic
+or appends that a resume truncates).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import math
+import os
+import platform
+import signal
+import sys
+import threading
+import time
+import warnings
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from autopilot.genome_file import GenomeFile, save_genome
+from autopilot.network import Layout, layout_for
+from evolve import run_dir as rd
+from evolve.config import ExperimentConfig, to_toml
+from evolve.evaluator import BatchEvaluator, Trace
+from evolve.fitness import FITNESS, FitnessFn, team_summary
+from evolve.optimizers import (
+    Optimizer,
+    OptState,
+    PaperGA,
+    PaperGAParams,
+    VariantC,
+    VariantCParams,
+)
+from evolve.seeds import episode_seeds
+from evolve.stats import EpisodeStats
+from maps.loader import load_map
+from maps.mapdata import MapData
+from sitl.outcome import outcome_from_stats
+
+
+# ----------------------------------------------------------------------------------------------
+# The parts and one generation
+# ----------------------------------------------------------------------------------------------
+def make_optimizer(cfg: ExperimentConfig, layout: Layout, run_seed: int) -> Optimizer:
+    """The optimizer that ``cfg.ga`` names, for genomes of ``layout``."""
+    ga = cfg.ga
+    slices = layout.neuron_slices()
+    if ga.algorithm == "paper":
+        params = PaperGAParams(pop_size=ga.population, n_parents=ga.parents, copies=ga.copies,
+                               p_mutation=ga.mutation_rate, mutation_range=ga.mutation_range)
+        return PaperGA(params, layout.genome_length, slices, run_seed)
+    if ga.algorithm == "variant_c":
+        params_c = VariantCParams(pop_size=ga.population, n_pairs=ga.pairs, n_immigrants=ga.immigrants,
+                                  n_mutated_neurons=ga.mutated_neurons, mutation_range=ga.mutation_range,
+                                  sigma_scaling=ga.sigma_scaling)
+        return VariantC(params_c, layout.genome_length, slices, run_seed)
+    raise ValueError(f"unknown ga.algorithm {ga.algorithm!r}")
+
+
+@dataclass(eq=False)
+class Parts:
+    """Everything one run wires together, built from (config, run seed) alone."""
+
+    cfg: ExperimentConfig
+    run_seed: int
+    map_data: MapData
+    evaluator: BatchEvaluator
+    optimizer: Optimizer
+    fitness_fn: FitnessFn
+    layout: Layout
+
+    @property
+    def tests(self) -> int:
+        return self.cfg.budget.tests
+
+
+def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
+    map_data = load_map(cfg.world.map)
+    divisor = cfg.world.evader_speed_divisor if cfg.world.target == "evader" else None
+    evaluator = BatchEvaluator(map_data, cooperative=cfg.world.cooperative, evader_divisor=divisor,
+                               n_hidden=cfg.network.hidden)
+    layout = layout_for(cfg.world.cooperative, cfg.network.hidden)
+    return Parts(cfg=cfg, run_seed=int(run_seed), map_data=map_data, evaluator=evaluator,
+                 optimizer=make_optimizer(cfg, layout, run_seed), fitness_fn=FITNESS[cfg.fitness.kind],
+                 layout=layout)
+
+
+@dataclass(eq=False)
+class GenerationResult:
+    """One evaluated generation: genomes (T, G), seeds (tests,) uint64, stats of T * tests
+    episodes (team-major), fitness (T,) higher-is-better, and the wall time of each part."""
+
+    generation: int
+    genomes: np.ndarray
+    seeds: np.ndarray
+    stats: EpisodeStats
+    fitness: np.ndarray
+    ask_s: float = 0.0
+    evaluate_s: float = 0.0
+
+    @property
+    def best_team(self) -> int:
+        """Index of the highest fitness (first of ties; NaN counts as worst, as the optimizer ranks)."""
+        return int(np.argmax(np.where(np.isnan(self.fitness), -np.inf, self.fitness)))
+
+
+def evaluate_generation(parts: Parts, state: OptState) -> GenerationResult:
+    """Evaluate the population of ``state.generation`` on that generation's episode seeds."""
+    t0 = time.perf_counter()
+    genomes = parts.optimizer.ask(state)
+    t1 = time.perf_counter()
+    seeds = episode_seeds(parts.run_seed, state.generation, parts.tests)
+    stats, _ = parts.evaluator.evaluate(genomes, seeds)
+    fitness = np.asarray(parts.fitness_fn(stats, parts.tests), dtype=np.float64)
+    t2 = time.perf_counter()
+    return GenerationResult(state.generation, genomes, seeds, stats, fitness, ask_s=t1 - t0, evaluate_s=t2 - t1)
+
+
+def _nanmean(x: np.ndarray) -> float:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return float(np.nanmean(x)) if np.any(np.isfinite(x)) else math.nan
+
+
+def history_row(parts: Parts, result: GenerationResult, best_so_far: float) -> dict[str, float | int]:
+    """The history.csv row of a generation (columns: ``evolve.run_dir.history_columns``)."""
+    summary = team_summary(result.stats, parts.tests)
+    best = result.best_team
+    row: dict[str, float | int] = {
+        "generation": int(result.generation),
+        "fitness_max": float(result.fitness[best]),
+        "fitness_mean": float(np.mean(result.fitness)),
+        "fitness_best_so_far": float(best_so_far),
+        "success_pct": float(np.mean(summary["success_pct"])),
+    }
+    if parts.cfg.world.cooperative:
+        row["hit_pct"] = float(np.mean(summary["hit_pct"]))
+        row["approach_pct"] = float(np.mean(summary["approach_pct"]))
+    tag_min = summary["tag_distance_min_m"]
+    row["tag_distance_mean_m"] = _nanmean(summary["tag_distance_mean_m"])
+    row["tag_distance_min_m"] = float(np.nanmin(tag_min)) if np.any(np.isfinite(tag_min)) else math.nan
+    row["best_team"] = best
+    row["best_team_success_pct"] = float(summary["success_pct"][best])
+    row["steps_mean"] = float(np.mean(result.stats.steps))
+    row["agent_steps"] = int(np.sum(result.stats.end_step, dtype=np.int64))
+    return row
+
+
+def fly_best(parts: Parts, genome: np.ndarray, generation: int, test: int = 0) -> tuple[Trace, dict[str, Any]]:
+    """Re-fly ``genome`` on test ``test`` of ``generation`` with a step trace: (trace, outcome dict).
+    The episode is the one evolution scored (an episode never depends on its batch)."""
+    seed = int(episode_seeds(parts.run_seed, generation, parts.tests)[test])
+    stats, trace = parts.evaluator.evaluate(genome[None, :], np.array([seed], dtype=np.uint64), trace_episodes=[0])
+    assert trace is not None
+    outcome = outcome_from_stats(stats, 0, map_name=parts.map_data.name, seed=seed,
+                                 cooperative=parts.cfg.world.cooperative)
+    outcome["generation"] = int(generation)
+    outcome["test"] = int(test)
+    return trace, outcome
+
+
+# ----------------------------------------------------------------------------------------------
+# The run
+# ----------------------------------------------------------------------------------------------
+class Recorder(Protocol):
+    """What the trainer logs to (``ground_station.recording.EvolutionRecorder``)."""
+
+    def log_generation(self, generation: int, row: dict[str, float]) -> None: ...
+
+    def log_flight(self, generation: int, trace: Trace, slot: int, outcome: dict) -> None: ...
+
+    def close(self) -> None: ...
+
+
+RecorderFactory = Callable[[Path, MapData, str, str], Recorder]
+"""(path, map_data, experiment_name, recording_id) -> Recorder."""
+
+
+@dataclass
+class Timings:
+    """Wall seconds spent in each part of this session's generations."""
+
+    ask_s: float = 0.0
+    evaluate_s: float = 0.0
+    tell_s: float = 0.0
+    history_s: float = 0.0
+    record_s: float = 0.0
+    checkpoint_s: float = 0.0
+    generations: int = 0
+    agent_steps: int = 0
+
+    @property
+    def ga_s(self) -> float:
+        """The optimizer's own time: ask + tell."""
+        return self.ask_s + self.tell_s
+
+    @property
+    def total_s(self) -> float:
+        return self.ask_s + self.evaluate_s + self.tell_s + self.history_s + self.record_s + self.checkpoint_s
+
+
+@dataclass
+class RunResult:
+    run_dir: Path
+    generations_done: int
+    generations: int
+    finished: bool
+    interrupted: bool
+    already_finished: bool = False
+    resumed_from: int | None = None
+    best_fitness: float = math.nan
+    best_generation: int = -1
+    last_row: dict[str, float | int] | None = None
+    timings: Timings = field(default_factory=Timings)
+    wall_s: float = 0.0
+
+
+ProgressFn = Callable[[dict[str, float | int], Timings], None]
+
+
+def _utc_now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def _versions() -> dict[str, str | None]:
+    return {"python": platform.python_version(), "mavswarm": _version("mavswarm"), "numpy": np.__version__,
+            "numba": _version("numba"), "rerun-sdk": _version("rerun-sdk")}
+
+
+def _host() -> dict[str, Any]:
+    return {"hostname": platform.node(), "platform": platform.platform(), "machine": platform.machine(),
+            "cpu_count": os.cpu_count(), "numba_threads": _numba_threads()}
+
+
+def _numba_threads() -> int | None:
+    try:
+        import numba
+
+        return int(numba.get_num_threads())
+    except Exception:  # noqa: BLE001 - provenance only
+        return None
+
+
+@contextlib.contextmanager
+def _dir_lock(run_dir: Path) -> Iterator[None]:
+    """An exclusive lock on DIR/.lock for the run's lifetime (released by the OS on kill -9)."""
+    fh = open(run_dir / rd.LOCK_FILE, "a+")  # noqa: SIM115 - held for the whole block
+    try:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise rd.RunDirError(f"{run_dir}: another mav-gs evolve is running in this directory") from None
+        yield
+    finally:
+        fh.close()
+
+
+class Trainer:
+    """One run of ``cfg`` with ``run_seed`` into ``run_dir``; call ``run()`` once.
+
+    resume: continue the run in run_dir (its config and seed must match).
+    force: replace whatever run is in run_dir.
+    recorder_factory: makes the evolution.rrd recorder; None records nothing.
+    on_start(generation): called once with the first generation this session computes.
+    on_generation(row, timings): called after every generation (progress bars).
+    on_result(result): called with every evaluated ``GenerationResult`` (tests, tools).
+    stop_after: stop as if interrupted once this many generations are done (tests).
+    """
+
+    def __init__(self, cfg: ExperimentConfig, run_seed: int, run_dir: str | Path, *, resume: bool = False,
+                 force: bool = False, recorder_factory: RecorderFactory | None = None,
+                 on_start: Callable[[int], None] | None = None,
+                 on_generation: ProgressFn | None = None,
+                 on_result: Callable[[GenerationResult], None] | None = None,
+                 handle_sigint: bool = True, stop_after: int | None = None) -> None:
+        if int(run_seed) != run_seed or run_seed < 0 or run_seed >= 1 << 63:
+            raise rd.RunDirError(f"--seed must be an integer in [0, 2**63), got {run_seed!r}")
+        if resume and force:
+            raise rd.RunDirError("give --resume (continue the run) or --force (start it over), not both")
+        self.cfg = cfg
+        self.run_seed = int(run_seed)
+        self.run_dir = Path(run_dir)
+        self.resume = resume
+        self.force = force
+        self.recorder_factory = recorder_factory
+        self.on_start = on_start
+        self.on_generation = on_generation
+        self.on_result = on_result
+        self.handle_sigint = handle_sigint
+        self.stop_after = stop_after
+        self.columns = rd.history_columns(cfg.world.cooperative)
+        self._stop_requested = False
+        self._sigint_count = 0
+
+    # -- paths ---------------------------------------------------------------------------------
+    @property
+    def history_path(self) -> Path:
+        return self.run_dir / rd.HISTORY_FILE
+
+    def recording_id(self) -> str:
+        return f"mavswarm-evolve-{self.cfg.name}-s{self.run_seed}"
+
+    # -- entry point ---------------------------------------------------------------------------
+    def run(self) -> RunResult:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        with _dir_lock(self.run_dir), self._sigint_guard():
+            return self._run_locked()
+
+    @contextlib.contextmanager
+    def _sigint_guard(self) -> Iterator[None]:
+        if not self.handle_sigint or threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def handler(signum: int, frame: Any) -> None:
+            self._sigint_count += 1
+            if self._sigint_count > 1:
+                raise KeyboardInterrupt
+            self._stop_requested = True
+            print("\nmav-gs evolve: finishing this generation, then stopping (Ctrl-C again to abort)",
+                  file=sys.stderr, flush=True)
+
+        old = signal.signal(signal.SIGINT, handler)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, old)
+
+    def _run_locked(self) -> RunResult:
+        started = time.time()
+        t_start = time.perf_counter()
+        n_gen = self.cfg.budget.generations
+        ckpt = self._open()
+        if ckpt == "finished":
+            return RunResult(self.run_dir, n_gen, n_gen, finished=True, interrupted=False, already_finished=True)
+        parts = build_parts(self.cfg, self.run_seed)
+        if isinstance(ckpt, rd.Checkpoint):
+            state = ckpt.state
+            last_best = (ckpt.last_best_genome, ckpt.last_best_fitness) if state.generation > 0 else None
+            flight_gens = [int(g) for g in ckpt.flight_generations]
+            flight_genomes = [g.copy() for g in ckpt.flight_genomes]
+            resumed_from: int | None = state.generation
+        else:
+            state = parts.optimizer.init()
+            last_best = None
+            flight_gens, flight_genomes = [], []
+            resumed_from = 0 if self.resume else None
+        timings = Timings()
+        recorder = self._make_recorder(parts, flight_gens, flight_genomes)
+        result = RunResult(self.run_dir, state.generation, n_gen, finished=False, interrupted=False,
+                           resumed_from=resumed_from, timings=timings)
+        session = {"started_utc": _utc_now(), "from_generation": int(state.generation),
+                   "resumed": resumed_from is not None}
+        last_ckpt_gen = state.generation
+        if self.on_start is not None:
+            self.on_start(state.generation)
+        try:
+            with open(self.history_path, "a", encoding="utf-8") as hist:
+                while state.generation < n_gen:
+                    gres = evaluate_generation(parts, state)
+                    t0 = time.perf_counter()
+                    state = parts.optimizer.tell(state, gres.fitness)
+                    t1 = time.perf_counter()
+                    g = gres.generation
+                    row = history_row(parts, gres, state.best_fitness)
+                    hist.write(rd.history_line(self.columns, row))
+                    hist.flush()
+                    t2 = time.perf_counter()
+                    team = gres.best_team
+                    last_best = (gres.genomes[team].copy(), float(gres.fitness[team]))
+                    if recorder is not None:
+                        recorder.log_generation(g, self._numeric(row))
+                    if self._is_flight_generation(g):
+                        flight_gens.append(g)
+                        flight_genomes.append(last_best[0])
+                        if recorder is not None:
+                            trace, outcome = fly_best(parts, last_best[0], g)
+                            outcome["fitness"] = last_best[1]
+                            recorder.log_flight(g, trace, 0, outcome)
+                    t3 = time.perf_counter()
+                    timings.ask_s += gres.ask_s
+                    timings.evaluate_s += gres.evaluate_s
+                    timings.tell_s += t1 - t0
+                    timings.history_s += t2 - t1
+                    timings.record_s += t3 - t2
+                    timings.generations += 1
+                    timings.agent_steps += int(row["agent_steps"])
+                    result.last_row = row
+                    if self.stop_after is not None and state.generation >= self.stop_after:
+                        self._stop_requested = True
+                    due = (self.cfg.record.checkpoint_every > 0
+                           and state.generation % self.cfg.record.checkpoint_every == 0)
+                    if due or state.generation == n_gen or self._stop_requested:
+                        t4 = time.perf_counter()
+                        hist.flush()
+                        os.fsync(hist.fileno())
+                        self._checkpoint(parts, state, last_best, flight_gens, flight_genomes)
+                        last_ckpt_gen = state.generation
+                        session.update(ended_utc=_utc_now(), to_generation=int(state.generation),
+                                       wall_s=round(time.perf_counter() - t_start, 3))
+                        status = rd.STATUS_FINISHED if state.generation == n_gen else rd.STATUS_RUNNING
+                        self._write_run_json(status, state.generation, session, timings, started)
+                        timings.checkpoint_s += time.perf_counter() - t4
+                    if self.on_result is not None:
+                        self.on_result(gres)
+                    if self.on_generation is not None:
+                        self.on_generation(row, timings)
+                    if self._stop_requested:
+                        break
+            if state.generation == n_gen and last_ckpt_gen != n_gen:
+                self._checkpoint(parts, state, last_best, flight_gens, flight_genomes)
+            elif state.generation == n_gen and last_best is not None:  # resumed at the end: same bytes again
+                self._write_best(parts, state.generation - 1, *last_best)
+            interrupted = state.generation < n_gen
+            session.update(ended_utc=_utc_now(), to_generation=int(state.generation),
+                           wall_s=round(time.perf_counter() - t_start, 3))
+            status = rd.STATUS_INTERRUPTED if interrupted else rd.STATUS_FINISHED
+            self._write_run_json(status, state.generation, session, timings, started)
+        finally:
+            if recorder is not None:
+                recorder.close()
+        result.generations_done = state.generation
+        result.finished = state.generation == n_gen
+        result.interrupted = not result.finished
+        if last_best is not None:
+            result.best_fitness = last_best[1]
+            result.best_generation = state.generation - 1
+        result.wall_s = time.perf_counter() - t_start
+        return result
+
+    # -- pieces --------------------------------------------------------------------------------
+    def _is_flight_generation(self, g: int) -> bool:
+        every = self.cfg.record.flights_every
+        return g == self.cfg.budget.generations - 1 or (every > 0 and g % every == 0)
+
+    @staticmethod
+    def _numeric(row: dict[str, float | int]) -> dict[str, float]:
+        return {k: float(v) for k, v in row.items() if k != "generation"}
+
+    def _open(self) -> rd.Checkpoint | str | None:
+        """Decide fresh start / resume / refusal; prepare the files. Returns the checkpoint to
+        resume from, None to start at generation 0, or "finished" when a resume finds the run done."""
+        d = self.run_dir
+        exists = rd.is_run_dir(d)
+        if self.force and exists:
+            rd.clear_run_files(d)
+            exists = False
+        if self.resume and exists:
+            saved = rd.read_run_config(d)
+            diffs = rd.config_differences(saved, self.cfg)
+            if diffs:
+                raise rd.RunDirError(f"{d}: --resume with a different experiment config: " + "; ".join(diffs))
+            seed = rd.run_seed_of(d)
+            if seed != self.run_seed:
+                raise rd.RunDirError(f"{d}: --resume with --seed {self.run_seed}, but the run's seed is {seed}")
+            if rd.is_finished(d):
+                return "finished"
+            ckpt = rd.latest_resumable(d, self.cfg, self.run_seed)
+            keep = ckpt.history_bytes if ckpt is not None else len(rd.history_header(self.columns).encode())
+            self._truncate_history(keep)
+            return ckpt
+        if self.resume:
+            raise rd.RunDirError(f"{d}: nothing to resume (no run there); start it without --resume")
+        if exists:
+            if rd.is_finished(d):
+                raise rd.RunDirError(f"{d} holds a finished run; it is never overwritten: add --force to "
+                                     "replace it, or choose another --out")
+            gens = rd.checkpoint_generations(d)
+            where = f"generation {gens[-1]} checkpointed" if gens else "no checkpoint yet"
+            raise rd.RunDirError(f"{d} holds an unfinished run ({where}): add --resume to continue it, "
+                                 "or --force to start over")
+        rd.clear_run_files(d)  # stray checkpoints of nothing
+        self._write_run_json(rd.STATUS_RUNNING, 0, None, Timings(), time.time())
+        rd.atomic_write_text(d / rd.CONFIG_FILE, to_toml(self.cfg))
+        rd.atomic_write_text(self.history_path, rd.history_header(self.columns))
+        return None
+
+    def _truncate_history(self, n_bytes: int) -> None:
+        header = rd.history_header(self.columns).encode()
+        path = self.history_path
+        if n_bytes == len(header) and rd.sha256_prefix(path, n_bytes) is None:
+            rd.atomic_write_bytes(path, header)
+            return
+        with open(path, "r+b") as fh:
+            if fh.read(len(header)) != header:
+                fh.seek(0)
+                fh.write(header)
+                n_bytes = len(header)
+            fh.truncate(n_bytes)
+
+    def _make_recorder(self, parts: Parts, flight_gens: list[int], flight_genomes: list[np.ndarray]) -> Recorder | None:
+        if self.recorder_factory is None:
+            return None
+        recorder = self.recorder_factory(self.run_dir / rd.RECORDING_FILE, parts.map_data, self.cfg.name,
+                                         self.recording_id())
+        flights = dict(zip(flight_gens, flight_genomes))
+        for row in rd.read_history(self.history_path):  # a resume: rebuild what was recorded
+            g = int(row["generation"])
+            recorder.log_generation(g, self._numeric(row))
+            if g in flights:
+                trace, outcome = fly_best(parts, flights[g], g)
+                outcome["fitness"] = float(row["fitness_max"])
+                recorder.log_flight(g, trace, 0, outcome)
+        return recorder
+
+    def _checkpoint(self, parts: Parts, state: OptState, last_best: tuple[np.ndarray, float] | None,
+                    flight_gens: list[int], flight_genomes: list[np.ndarray]) -> None:
+        g_len = parts.layout.genome_length
+        size = self.history_path.stat().st_size
+        ckpt = rd.Checkpoint(
+            state=state, run_seed=self.run_seed, config_sha256=rd.config_sha256(self.cfg), history_bytes=size,
+            history_sha256=rd.sha256_prefix(self.history_path, size) or "",
+            last_best_genome=last_best[0] if last_best is not None else np.zeros(0),
+            last_best_fitness=last_best[1] if last_best is not None else math.nan,
+            flight_generations=np.array(flight_gens, dtype=np.int64),
+            flight_genomes=np.array(flight_genomes, dtype=np.float64).reshape(len(flight_gens), g_len))
+        if last_best is not None:  # best.npz first: a checkpoint at the end implies best.npz is there
+            self._write_best(parts, state.generation - 1, *last_best)
+        rd.write_checkpoint(self.run_dir, ckpt)
+
+    def _write_best(self, parts: Parts, generation: int, genome: np.ndarray, fitness: float) -> None:
+        seeds = episode_seeds(self.run_seed, generation, parts.tests)
+        provenance = {
+            "source": "mav-gs evolve",
+            "experiment": self.cfg.name,
+            "run_seed": self.run_seed,
+            "generation": int(generation),
+            "what": "best team of the generation (first of ties) on that generation's tests",
+            "episode_seeds": [int(s) for s in seeds],
+            "config_sha256": rd.config_sha256(self.cfg),
+            "mavswarm": _version("mavswarm"),
+        }
+        path = save_genome(self.run_dir / rd.BEST_FILE, GenomeFile(genome=genome, layout=parts.layout,
+                                                            experiment=self.cfg.name, fitness=float(fitness),
+                                                            provenance=provenance))
+        os.chmod(path, rd.FILE_MODE)
+
+    def _write_run_json(self, status: str, generations_done: int, session: dict[str, Any] | None,
+                        timings: Timings, started: float) -> None:
+        old = rd.read_run_json(self.run_dir) if (self.resume or session is not None) else None
+        sessions = list(old.get("sessions", [])) if old else []
+        if session is not None:
+            if sessions and sessions[-1].get("started_utc") == session["started_utc"]:
+                sessions[-1] = dict(session)
+            else:
+                sessions.append(dict(session))
+        per_gen = timings.total_s / timings.generations if timings.generations else None
+        data = {
+            "format": rd.RUN_FORMAT,
+            "experiment": self.cfg.name,
+            "run_seed": self.run_seed,
+            "status": status,
+            "generations_done": int(generations_done),
+            "generations": self.cfg.budget.generations,
+            "created_utc": (old or {}).get("created_utc", datetime.fromtimestamp(started, timezone.utc)
+                                           .isoformat(timespec="seconds")),
+            "updated_utc": _utc_now(),
+            "command": sys.argv,
+            "versions": _versions(),
+            "host": _host(),
+            "sessions": sessions,
+            "last_session_timing_s": {
+                "generations": timings.generations, "per_generation": per_gen, "ask": timings.ask_s,
+                "evaluate": timings.evaluate_s, "tell": timings.tell_s, "history": timings.history_s,
+                "record": timings.record_s, "checkpoint": timings.checkpoint_s,
+                "agent_steps": timings.agent_steps,
+                "agent_steps_per_s": timings.agent_steps / timings.evaluate_s if timings.evaluate_s else None,
+            },
+        }
+        rd.atomic_write_json(self.run_dir / rd.RUN_FILE, data)

@@ -1,0 +1,136 @@
+"""``mav-gs evolve`` (one evolution run into a run directory) and ``mav-gs experiments``.
+
+    mav-gs evolve --experiment NAME|FILE.toml [--generations N] [--seed S] [--out DIR]
+                  [--resume] [--force] [--quiet]
+    mav-gs evolve --resume --out DIR          (experiment and seed from DIR)
+    mav-gs experiments
+
+S is the run seed (default 0): with the same experiment and seed, history.csv and best.npz are
+byte-identical, interrupted and resumed or not. DIR defaults to ``runs/<experiment>-s<seed>``; its
+files are described in ``evolve.run_dir``. A finished run is never overwritten without --force.
+Ctrl-C finishes the current generation, writes a checkpoint, prints how to resume and exits 130.
+The progress bar (stderr) shows the generation, best and mean fitness, the population's success %
+and the ETA; --quiet turns it off.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from evolve.config import ExperimentConfig, list_experiments, load_experiment, with_overrides
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``evolve`` and ``experiments`` to the ``mav-gs`` parser."""
+    p = subparsers.add_parser("evolve", help="evolve a team controller (one run of an experiment)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--experiment", "-e", metavar="NAME|FILE.toml", default=None,
+                   help="a shipped experiment (see `mav-gs experiments`) or an experiment TOML file; "
+                        "optional with --resume (DIR's config.toml is used)")
+    p.add_argument("--generations", type=int, default=None, metavar="N",
+                   help="override budget.generations")
+    p.add_argument("--seed", type=int, default=None, metavar="S",
+                   help="run seed (default 0; with --resume, the run's own)")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="run directory (default runs/<experiment>-s<seed>)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in DIR from its latest checkpoint (exactly as if never stopped)")
+    p.add_argument("--force", action="store_true", help="replace a run already in DIR, finished or not")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_evolve)
+
+    e = subparsers.add_parser("experiments", help="list the shipped experiments")
+    e.set_defaults(func=cmd_experiments)
+
+
+def cmd_experiments(args: argparse.Namespace) -> int:
+    entries = list_experiments()
+    width = max(len(name) for name, _ in entries)
+    for name, description in entries:
+        print(f"{name:<{width}}  {description}")
+    return 0
+
+
+def _resolve(args: argparse.Namespace) -> tuple[ExperimentConfig, int, Path]:
+    from evolve import run_dir as rd
+    from ground_station.cli import UserError
+
+    if args.generations is not None and args.generations < 1:
+        raise UserError(f"--generations must be >= 1, got {args.generations}")
+    if args.seed is not None and not 0 <= args.seed < 1 << 63:
+        raise UserError(f"--seed must be in [0, 2**63), got {args.seed}")
+    if args.experiment is None:
+        if not (args.resume and args.out is not None):
+            raise UserError("give --experiment NAME|FILE.toml (or --resume --out DIR to continue a run)")
+        cfg = rd.read_run_config(args.out)
+        seed = rd.run_seed_of(args.out) if args.seed is None else args.seed
+    else:
+        cfg = load_experiment(args.experiment)
+        seed = 0 if args.seed is None else args.seed
+        if args.resume and args.seed is None and args.out is not None and rd.is_run_dir(args.out):
+            seed = rd.run_seed_of(args.out)
+    cfg = with_overrides(cfg, generations=args.generations)
+    out = args.out if args.out is not None else rd.default_run_dir(cfg.name, seed)
+    return cfg, seed, out
+
+
+class _Progress:
+    """tqdm bar on stderr: generation, best / mean fitness, success %, ETA. The bar starts when
+    the trainer knows its first generation (a resume starts mid-way)."""
+
+    def __init__(self, total: int, name: str, quiet: bool) -> None:
+        self.total, self.name, self.quiet = total, name, quiet
+        self.bar = None
+
+    def start(self, generation: int) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=self.total, initial=generation, desc=self.name, unit="gen", file=sys.stderr,
+                        disable=self.quiet, dynamic_ncols=True, smoothing=0.1)
+
+    def __call__(self, row: dict, timings: object) -> None:
+        if self.bar is None:
+            self.start(int(row["generation"]))
+        self.bar.set_postfix_str(f"gen {int(row['generation'])} best {row['fitness_max']:.1f} "
+                                 f"mean {row['fitness_mean']:.1f} success {row['success_pct']:.1f}%",
+                                 refresh=False)
+        self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def cmd_evolve(args: argparse.Namespace) -> int:
+    from evolve.trainer import Trainer
+    from ground_station.recording import EvolutionRecorder
+
+    cfg, seed, out = _resolve(args)
+
+    def recorder(path, map_data, name, recording_id):  # noqa: ANN001, ANN202 - RecorderFactory
+        return EvolutionRecorder(path, map_data, name, recording_id=recording_id)
+
+    progress = _Progress(cfg.budget.generations, cfg.name, args.quiet)
+    trainer = Trainer(cfg, seed, out, resume=args.resume, force=args.force, recorder_factory=recorder,
+                      on_start=progress.start, on_generation=progress)
+    try:
+        result = trainer.run()
+    finally:
+        progress.close()
+    resume_cmd = f"mav-gs evolve --resume --out {shlex.quote(str(out))}"
+    if result.already_finished:
+        print(f"{out}: the run of {cfg.name} (seed {seed}) is already finished ({result.generations} "
+              "generations); nothing to do (--force starts it over)")
+        return 0
+    if result.interrupted:
+        print(f"mav-gs evolve: stopped after generation {result.generations_done - 1} of {result.generations} "
+              f"(checkpoint written); resume with: {resume_cmd}", file=sys.stderr)
+        return 130
+    row = result.last_row or {}
+    success = f", success {row['success_pct']:.1f}%" if "success_pct" in row else ""
+    print(f"{cfg.name} seed {seed}: {result.generations} generations done in {result.wall_s:.1f} s; "
+          f"best fitness {result.best_fitness:.2f} (generation {result.best_generation}){success}; {out}")
+    return 0
