@@ -45,12 +45,21 @@ class Layout:
 
 
 LAYOUT_INDIVIDUAL = Layout(7, 15)
+HIDDEN_PAD = 16  # hidden arrays are padded to a multiple of this many lanes (see ``padded_hidden``)
 LAYOUT_COOPERATIVE = Layout(9, 18)
 
 
 def layout_for(cooperative: bool, n_hidden: int | None = None) -> Layout:
     base = LAYOUT_COOPERATIVE if cooperative else LAYOUT_INDIVIDUAL
     return base if n_hidden is None else Layout(base.n_in, int(n_hidden))
+
+
+def padded_hidden(n_hidden: int) -> int:
+    """Width of the hidden-layer arrays: n_hidden rounded up to a multiple of HIDDEN_PAD. LLVM
+    vectorizes the hidden layer 16 lanes at a time; with 15 neurons and no padding every lane
+    would run in the scalar remainder loop (measured: 3x slower). Padded neurons have zero
+    weights and bias and zero outgoing weights, so they add exactly +0.0 to each output sum."""
+    return -(-int(n_hidden) // HIDDEN_PAD) * HIDDEN_PAD
 
 
 @kernel(inline=True)
@@ -60,9 +69,12 @@ def activation(a):
 
 @kernel
 def prepare(genome, n_in, n_hidden, w1t, b1, w2, b2):
-    """Unpack a genome into the arrays ``forward`` reads: w1t (n_in, n_hidden) transposed so
-    the hidden layer is accumulated input by input over a contiguous row, b1 (n_hidden,),
-    w2 (2, n_hidden), b2 (2,)."""
+    """Unpack a genome into the arrays ``forward`` reads: w1t (n_in, H) transposed so the
+    hidden layer is accumulated input by input over a contiguous row, b1 (H,), w2 (2, H),
+    b2 (2,), with H = padded_hidden(n_hidden) and zeros beyond n_hidden."""
+    w1t[:, :] = 0.0
+    b1[:] = 0.0
+    w2[:, :] = 0.0
     at = 0
     for j in range(n_hidden):
         b1[j] = genome[at]
@@ -78,8 +90,9 @@ def prepare(genome, n_in, n_hidden, w1t, b1, w2, b2):
 
 @kernel
 def forward(w1t, b1, w2, b2, x, h):
-    """Outputs (o0, o1) for inputs x; h is a scratch array of n_hidden. Each pre-activation is
-    bias + w1*x1 + w2*x2 + ... summed in that order (the oracle sums the same way)."""
+    """Outputs (o0, o1) for inputs x; h is scratch of the padded hidden width. Each
+    pre-activation is bias + w1*x1 + w2*x2 + ... summed in that order (the oracle sums the same
+    way; the padding adds +0.0 terms at the end of each output sum, which change no bit)."""
     n_in = w1t.shape[0]
     n_hidden = w1t.shape[1]
     for j in range(n_hidden):
@@ -113,11 +126,12 @@ class Network:
         if genome.shape != (layout.genome_length,):
             raise ValueError(f"genome has {genome.size} genes; layout {layout.describe()} needs {layout.genome_length}")
         self.layout = layout
-        self.w1t = np.zeros((layout.n_in, layout.n_hidden))
-        self.b1 = np.zeros(layout.n_hidden)
-        self.w2 = np.zeros((2, layout.n_hidden))
+        hp = padded_hidden(layout.n_hidden)
+        self.w1t = np.zeros((layout.n_in, hp))
+        self.b1 = np.zeros(hp)
+        self.w2 = np.zeros((2, hp))
         self.b2 = np.zeros(2)
-        self._h = np.zeros(layout.n_hidden)
+        self._h = np.zeros(hp)
         prepare(genome, layout.n_in, layout.n_hidden, self.w1t, self.b1, self.w2, self.b2)
 
     def outputs(self, x: np.ndarray) -> tuple[float, float]:

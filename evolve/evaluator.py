@@ -16,17 +16,18 @@ import numba as nb
 import numpy as np
 
 from autopilot.inputs import encode_inputs, teammate_nearby
-from autopilot.network import Layout, decide, forward, layout_for, prepare
+from autopilot.network import Layout, decide, forward, layout_for, padded_hidden, prepare
 from evolve.stats import EpisodeStats
 from maps.mapdata import MapData
 from maps.wire import heading_roundtrip_rad, position_roundtrip_m, range_to_cm, turn_roundtrip_rad
 from sitl.geometry import MapGrid, build_grid
-from sitl.jit import kernel
+from sitl.jit import kernel, parallel_kernel
 from sitl.params import ENERGY_START, FLYING, MAX_STEPS, STEP_LENGTH_M, TAGGED, UNTAGGED
 from sitl.scenario import default_starts, place_target
 from sitl.world import sonar_ranges_m, world_step
 
 TWO_PI = 2.0 * math.pi
+PARALLEL_CHUNK = 4  # episodes per work item of the parallel loop
 
 
 @kernel
@@ -139,19 +140,19 @@ def _trace_state(s, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_r
     tr_tstate[s, k] = state
 
 
-@nb.njit(parallel=True, cache=True)
-def _run_batch(grid, genomes, team_of, seeds, targets, starts, n_in, n_hidden, cooperative, evader_speed_m,
+@parallel_kernel
+def _run_batch(grid, genomes, team_of, seeds, targets, starts, n_in, n_hidden, h_pad, cooperative, evader_speed_m,
                o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos, o_steps, trace_slot,
                tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate):
     n = starts.shape[0]
     for e in nb.prange(seeds.shape[0]):
         fs = np.empty((11, n))
         flags = np.empty((4, n), dtype=np.bool_)
-        w1t = np.empty((n_in, n_hidden))
-        b1 = np.empty(n_hidden)
-        w2 = np.empty((2, n_hidden))
+        w1t = np.empty((n_in, h_pad))
+        b1 = np.empty(h_pad)
+        w2 = np.empty((2, h_pad))
         b2 = np.empty(2)
-        hbuf = np.empty(n_hidden)
+        hbuf = np.empty(h_pad)
         inp = np.zeros(n_in)
         k, state, tx, ty = _episode(
             grid, genomes[team_of[e]], seeds[e], targets[e, 0], targets[e, 1], starts, n_in, n_hidden,
@@ -239,11 +240,19 @@ class BatchEvaluator:
         o_tstate = np.zeros(e_count, np.int8)
         o_tpos = np.zeros((e_count, 2))
         o_steps = np.zeros(e_count, np.int32)
-        _run_batch(self.grid, genomes, team_of, ep_seeds, ep_targets, self.starts, self.layout.n_in,
-                   self.layout.n_hidden, self.cooperative, self.evader_speed_m, o_reason, o_end_step, o_end_pos,
-                   o_energy, o_tagdist, o_tstate, o_tpos, o_steps, trace_slot, trace.pos_m, trace.heading_rad,
-                   trace.reason, trace.ranges_cm, trace.turn_rad, trace.tag, trace.target_m, trace.target_state)
-        start_d = np.hypot(self.starts[None, :, 0] - ep_targets[:, None, 0], self.starts[None, :, 1] - ep_targets[:, None, 1])
+        # Episodes differ in length by 100x: small dynamic chunks keep both threads busy (numba's
+        # default static split can leave one thread idle for a large part of a generation).
+        previous = nb.set_parallel_chunksize(PARALLEL_CHUNK)
+        try:
+            _run_batch(self.grid, genomes, team_of, ep_seeds, ep_targets, self.starts, self.layout.n_in,
+                       self.layout.n_hidden, padded_hidden(self.layout.n_hidden), self.cooperative,
+                       self.evader_speed_m, o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos,
+                       o_steps, trace_slot, trace.pos_m, trace.heading_rad, trace.reason, trace.ranges_cm,
+                       trace.turn_rad, trace.tag, trace.target_m, trace.target_state)
+        finally:
+            nb.set_parallel_chunksize(previous)
+        start_d = np.hypot(self.starts[None, :, 0] - ep_targets[:, None, 0],
+                           self.starts[None, :, 1] - ep_targets[:, None, 1])
         end_d = np.hypot(o_end_pos[..., 0] - o_tpos[:, None, 0], o_end_pos[..., 1] - o_tpos[:, None, 1])
         stats = EpisodeStats(end_reason=o_reason, end_step=o_end_step, end_pos_m=o_end_pos, energy_left=o_energy,
                              tag_distance_m=o_tagdist, start_distance_m=start_d, end_distance_m=end_d,

@@ -3,8 +3,9 @@ primitives (ray vs segment, ray vs disc, segment vs segment) of ``docs/MODEL.md`
 
 The grid only chooses *which* edges to test; every test is exact, so a grid answer equals a
 test against all edges. Each cell keeps two candidate lists (CSR arrays):
-- sonar: every edge within SONAR_RANGE_M of the cell, so a ray of that length cast from
-  anywhere in the cell can only hit one of them;
+- sonar, per cell and per direction sector (16 sectors of 22.5 degrees): every edge that meets
+  the region a ray of SONAR_RANGE_M can sweep from anywhere in the cell with a direction in the
+  sector (widened by SECTOR_MARGIN_RAD, so the float rounding of a ray's sector never matters);
 - move: every edge within MOVE_REACH_M of the cell, so a step of a MAV (2.24 m) or of the
   evader (at most half that) that starts in the cell can only cross one of them.
 """
@@ -21,6 +22,10 @@ from sitl.jit import kernel
 from sitl.params import SONAR_RANGE_M, STEP_LENGTH_M
 
 CELL_M = 10.0  # grid cell side: small enough that a cell's sonar list stays short
+N_SECTORS = 16  # direction sectors of the sonar lists (a ray only scans its own sector's list)
+SECTOR_MARGIN_RAD = math.radians(1.0)  # each sector's list covers this much more on both sides
+_TAN_22_5 = math.tan(math.radians(22.5))
+_TAN_67_5 = math.tan(math.radians(67.5))
 MOVE_REACH_M = STEP_LENGTH_M + 0.01  # a step never reaches farther than this from where it began
 PARALLEL_EPS = 1e-12  # |cross| below this: parallel lines, no crossing (measure zero)
 
@@ -37,7 +42,7 @@ class MapGrid(NamedTuple):
     nx: int
     ny: int
     edges: np.ndarray  # (M, 4) float64: x0, y0, x1, y1
-    sonar_start: np.ndarray  # (nx*ny + 1,) int64, CSR offsets into sonar_idx
+    sonar_start: np.ndarray  # (nx*ny*N_SECTORS + 1,) int64, CSR offsets (key cell*N_SECTORS + sector)
     sonar_idx: np.ndarray  # int32 edge indices
     move_start: np.ndarray  # (nx*ny + 1,) int64
     move_idx: np.ndarray  # int32
@@ -55,6 +60,59 @@ def _csr_lists(tree: STRtree, n_cells: int, cells, distance_m: float) -> tuple[n
     return start, edge_i.astype(np.int32)
 
 
+def _sector_regions(ix: np.ndarray, iy: np.ndarray, cell_m: float):
+    """For every cell (in cell order) and sector: the convex region swept by rays of
+    SONAR_RANGE_M from the cell with directions in the widened sector. It is the Minkowski sum
+    of the cell square and the wedge; the wedge's arc is covered by two chords pushed out to
+    radius R / cos(span / 4)."""
+    width = 2.0 * math.pi / N_SECTORS
+    span = width + 2.0 * SECTOR_MARGIN_RAD
+    radius = SONAR_RANGE_M / math.cos(span / 4.0) + 0.01
+    wedges = []
+    for sct in range(N_SECTORS):
+        a0 = sct * width - SECTOR_MARGIN_RAD
+        pts = [(0.0, 0.0)] + [(radius * math.sin(a), radius * math.cos(a)) for a in (a0, a0 + span / 2, a0 + span)]
+        wedges.append(pts)
+    corners = [(0.0, 0.0), (cell_m, 0.0), (cell_m, cell_m), (0.0, cell_m)]
+    # The swept region of a sector has the same shape in every cell: build it once per sector
+    # for the cell at the origin, then translate it to every cell.
+    shapes = []
+    for pts in wedges:
+        hull = shapely.convex_hull(shapely.multipoints([(cx + px, cy + py) for cx, cy in corners for px, py in pts]))
+        shapes.append(np.asarray(hull.exterior.coords))
+    n_vertices = max(len(c) for c in shapes)
+    # Pad each ring to the same length by repeating its closing vertex, so one array holds all.
+    rings = np.stack([np.concatenate([c, np.repeat(c[-1:], n_vertices - len(c), axis=0)]) for c in shapes])
+    base = np.stack([ix * cell_m, iy * cell_m], axis=1).astype(np.float64)  # (C, 2)
+    coords = base[:, None, None, :] + rings[None, :, :, :]  # (C, S, V, 2)
+    return shapely.polygons(coords.reshape(len(ix) * N_SECTORS, n_vertices, 2))
+
+
+@kernel(inline=True)
+def direction_sector(dx, dy):
+    """Sector 0..N_SECTORS-1 of the compass direction of (dx, dy) (0 = north, clockwise), by
+    comparisons (no atan2). A direction within rounding of a sector edge may land in either
+    neighbour; the lists' SECTOR_MARGIN_RAD makes both right."""
+    if dx >= 0.0:
+        if dy >= 0.0:
+            q, u, v = 0, dy, dx
+        else:
+            q, u, v = 1, dx, -dy
+    elif dy < 0.0:
+        q, u, v = 2, -dy, -dx
+    else:
+        q, u, v = 3, -dx, dy
+    if v < u * _TAN_22_5:
+        sub = 0
+    elif v < u:
+        sub = 1
+    elif v < u * _TAN_67_5:
+        sub = 2
+    else:
+        sub = 3
+    return q * 4 + sub
+
+
 def build_grid(map_data: MapData, cell_m: float = CELL_M) -> MapGrid:
     """Edges of ``map_data`` in a grid of ``cell_m`` cells (cell (ix, iy) has index iy*nx + ix)."""
     w, h = float(map_data.width_m), float(map_data.height_m)
@@ -66,7 +124,7 @@ def build_grid(map_data: MapData, cell_m: float = CELL_M) -> MapGrid:
     ix, iy = ix.ravel(), iy.ravel()
     cells = shapely.box(ix * cell_m, iy * cell_m, (ix + 1) * cell_m, (iy + 1) * cell_m)
     # A small margin on each list so that rounding in the query can never drop an edge.
-    sonar_start, sonar_idx = _csr_lists(tree, nx * ny, cells, SONAR_RANGE_M + 0.01)
+    sonar_start, sonar_idx = _csr_lists(tree, nx * ny * N_SECTORS, _sector_regions(ix, iy, cell_m), 0.01)
     move_start, move_idx = _csr_lists(tree, nx * ny, cells, MOVE_REACH_M + 0.01)
     return MapGrid(
         width_m=w,
@@ -175,27 +233,25 @@ def move_hits_building(grid, px, py, qx, qy):
     return False
 
 
+@kernel(inline=True)
+def _ray_buildings_t(grid, cell, px, py, dx, dy):
+    """Nearest building hit along one unit ray from p in cell ``cell`` (inf where none)."""
+    key = cell * N_SECTORS + direction_sector(dx, dy)
+    e = grid.edges
+    idx = grid.sonar_idx
+    t = np.inf
+    for n in range(grid.sonar_start[key], grid.sonar_start[key + 1]):
+        j = idx[n]
+        t = min(t, ray_segment_t(px, py, dx, dy, e[j, 0], e[j, 1], e[j, 2], e[j, 3]))
+    return t
+
+
 @kernel
 def sonar_buildings_t(grid, px, py, s, c, h):
     """Nearest building hit (t0, t1, t2) along the left, front and right rays from p for the
     heading with sine s and cosine c (inf where none); h = sqrt(0.5); see MODEL.md."""
-    lx = (s - c) * h
-    ly = (c + s) * h
-    rx = (s + c) * h
-    ry = (c - s) * h
-    t0 = np.inf
-    t1 = np.inf
-    t2 = np.inf
     cell = cell_index(grid, px, py)
-    e = grid.edges
-    idx = grid.sonar_idx
-    for n in range(grid.sonar_start[cell], grid.sonar_start[cell + 1]):
-        j = idx[n]
-        ax = e[j, 0]
-        ay = e[j, 1]
-        bx = e[j, 2]
-        by = e[j, 3]
-        t0 = min(t0, ray_segment_t(px, py, lx, ly, ax, ay, bx, by))
-        t1 = min(t1, ray_segment_t(px, py, s, c, ax, ay, bx, by))
-        t2 = min(t2, ray_segment_t(px, py, rx, ry, ax, ay, bx, by))
+    t0 = _ray_buildings_t(grid, cell, px, py, (s - c) * h, (c + s) * h)
+    t1 = _ray_buildings_t(grid, cell, px, py, s, c)
+    t2 = _ray_buildings_t(grid, cell, px, py, (s + c) * h, (c - s) * h)
     return t0, t1, t2

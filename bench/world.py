@@ -1,0 +1,127 @@
+"""Benchmark of the world model: the batch evaluator beside the plain-Python reference, same run.
+
+Episodes of the paper's world on the downtown map, 4-MAV teams with sonar, fixed target and
+evader, flown by evolved-looking populations (bench/genomes, made by bench/make_genomes.py: teams
+that fly long, not random ones that crash at once). Only live agent-steps count (one MAV flying
+one step). The reference (tests/reference_world.py) flies a sample of the same episodes, and the
+outcomes of the two are checked equal.
+
+    python bench/world.py --quick     # < 60 s; last line: agent_steps_per_s=N reference_agent_steps_per_s=M
+    python bench/world.py             # adds one generation of experiment A (100 x 4) and B (100 x 12), peak memory
+"""
+
+import argparse
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from evolve.evaluator import BatchEvaluator  # noqa: E402
+from maps.loader import load_map  # noqa: E402
+from sitl.outcome import outcome_from_stats  # noqa: E402
+from tests.reference_world import RefEpisode  # noqa: E402
+
+GENOMES = ROOT / "bench" / "genomes"
+
+
+def population(cooperative: bool) -> np.ndarray:
+    name = "downtown-9-18-2.npz" if cooperative else "downtown-7-15-2.npz"
+    return np.load(GENOMES / name)["population"]
+
+
+def time_batch(ev: BatchEvaluator, genomes: np.ndarray, seeds: np.ndarray, repeats: int):
+    """Best-of-``repeats`` wall time of one evaluate call, the live agent-steps it flew, and stats."""
+    best, stats = np.inf, None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        stats, _ = ev.evaluate(genomes, seeds)
+        best = min(best, time.perf_counter() - t0)
+    return best, int(stats.end_step.sum()), stats
+
+
+def reference_sample(ev: BatchEvaluator, genomes, seeds, stats, episodes, budget_s: float):
+    """Fly the given episodes in the reference until the time budget is spent; compare outcomes.
+    Returns (agent-steps, seconds, episodes compared, mismatches)."""
+    m = ev.map_data
+    tests = len(seeds)
+    steps = 0
+    t_used = 0.0
+    compared = 0
+    mismatches = []
+    for e in episodes:
+        if t_used > budget_s:
+            break
+        team, test = divmod(int(e), tests)
+        seed = int(seeds[test])
+        t0 = time.perf_counter()
+        ref = RefEpisode(m, seed, cooperative=ev.cooperative, evader_divisor=ev.evader_divisor,
+                         target_xy=ev.target_for_seed(seed))
+        out = ref.run([float(v) for v in genomes[team]])
+        t_used += time.perf_counter() - t0
+        steps += sum(mv["end_step"] for mv in out["mavs"])
+        fast = outcome_from_stats(stats, int(e), map_name=m.name, seed=seed, cooperative=ev.cooperative)
+        compared += 1
+        if fast != out:
+            mismatches.append(int(e))
+    return steps, t_used, compared, mismatches
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="a short run (< 60 s)")
+    args = ap.parse_args()
+    threads = os.environ.get("NUMBA_NUM_THREADS", str(os.cpu_count()))
+    print(f"# bench/world.py on {os.cpu_count()} CPUs, numba threads {threads}")
+    m = load_map("downtown")
+    pop_a, pop_b = population(False), population(True)
+
+    # Compile once (cached on disk after the first run) outside the timed calls.
+    for coop, div in ((False, None), (False, 5.0), (True, None)):
+        BatchEvaluator(m, cooperative=coop, evader_divisor=div).evaluate(
+            (pop_b if coop else pop_a)[:1], np.arange(2, dtype=np.uint64))
+
+    rows = []
+    total_steps, total_s = 0, 0.0
+    ref_steps, ref_s, ref_compared, ref_bad = 0, 0.0, 0, []
+    cases = [("fixed target, 100 teams x 4 tests", False, None, pop_a, 4),
+             ("evader /5 (A5), 100 teams x 4 tests", False, 5.0, pop_a, 4)]
+    if not args.quick:
+        cases.append(("cooperative fixed (B), 100 teams x 12 tests", True, None, pop_b, 12))
+    ref_budget = 8.0 if args.quick else 30.0
+    for label, coop, div, pop, tests in cases:
+        ev = BatchEvaluator(m, cooperative=coop, evader_divisor=div)
+        seeds = np.arange(1000, 1000 + tests, dtype=np.uint64)
+        wall, steps, stats = time_batch(ev, pop, seeds, repeats=2 if args.quick else 3)
+        total_steps += steps
+        total_s += wall
+        rows.append((label, wall, steps, stats))
+        print(f"{label}: {wall:.3f} s per generation, {steps / 1e6:.2f} M live agent-steps, "
+              f"{steps / wall / 1e6:.2f} M agent-steps/s, mean episode {stats.steps.mean():.0f} steps")
+        # Reference: a sample that mixes short and long episodes (every 37th episode).
+        sample = np.arange(0, stats.steps.size, 37)
+        rs, rt, rc, bad = reference_sample(ev, pop, seeds, stats, sample, ref_budget / len(cases))
+        ref_steps += rs
+        ref_s += rt
+        ref_compared += rc
+        ref_bad += [(label, e) for e in bad]
+    ref_rate = ref_steps / ref_s if ref_s else float("nan")
+    print(f"reference: {ref_compared} episodes, {ref_steps} agent-steps in {ref_s:.1f} s; outcomes equal to the "
+          f"batch evaluator's: {ref_compared - len(ref_bad)}/{ref_compared}")
+    if ref_bad:
+        print(f"MISMATCH in episodes: {ref_bad}")
+    if not args.quick:
+        peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        print(f"peak memory (max RSS of this process): {peak_kib / 1024:.0f} MiB")
+    rate = total_steps / total_s
+    print(f"agent_steps_per_s={rate:.0f} reference_agent_steps_per_s={ref_rate:.0f}")
+    return 1 if ref_bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,97 @@
+"""``mav-gs replay``: fly one episode of a genome in the batch world and report or record it.
+
+The episode runs inside a batch of REPLAY_BATCH episodes (the others use the following seeds),
+so a replay is exactly what evolution saw: batching can never change an episode. The source is
+a genome file, or an evolution run directory with --generation and --test (the best team of
+that generation on that test, recomputed exactly)."""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from autopilot.genome_file import load_genome
+from autopilot.network import layout_for
+from ground_station.cli import UserError
+from sitl.outcome import outcome_from_stats
+from sitl.scenario_args import Scenario, add_scenario_args, scenario_from_args
+
+REPLAY_BATCH = 64
+
+
+def run_replay(genome: np.ndarray, n_hidden: int, scenario: Scenario, *, trace: bool = False):
+    """(outcome dict, evaluator, stats, trace or None) of the scenario's episode."""
+    from evolve.evaluator import BatchEvaluator
+
+    ev = BatchEvaluator(scenario.map_data, cooperative=scenario.cooperative,
+                        evader_divisor=scenario.evader_divisor, n_hidden=n_hidden)
+    seeds = np.array([scenario.seed + i for i in range(REPLAY_BATCH)], dtype=np.uint64)
+    targets = np.array([scenario.target_xy()] + [ev.target_for_seed(int(s)) for s in seeds[1:]])
+    stats, tr = ev.evaluate(genome[None, :], seeds, targets=targets, trace_episodes=[0] if trace else ())
+    out = outcome_from_stats(stats, 0, map_name=scenario.map_data.name, seed=scenario.seed,
+                             cooperative=scenario.cooperative)
+    return out, ev, stats, tr
+
+
+def _source(args) -> tuple[np.ndarray, int, Scenario, str]:
+    src = Path(args.source)
+    if src.is_dir():
+        if args.generation is None or args.test is None:
+            raise UserError(f"{src} is a run directory: give --generation G and --test T")
+        from evolve.run_dir import resolve_replay
+
+        rs = resolve_replay(src, args.generation, args.test)
+        ns = argparse.Namespace(**vars(args))
+        ns.cooperative, ns.seed, ns.target_at = rs.cooperative, int(rs.seed), args.target_at
+        ns.target = "fixed" if rs.evader_divisor is None else "evader"
+        ns.evader_speed_divisor = rs.evader_divisor
+        scenario = scenario_from_args(ns, map_override=rs.map_name)
+        return np.asarray(rs.genome, dtype=np.float64), rs.layout.n_hidden, scenario, f"{src} gen {args.generation} test {args.test}"
+    if args.generation is not None or args.test is not None:
+        raise UserError("--generation and --test need a run directory, not a genome file")
+    gf = load_genome(src)
+    scenario = scenario_from_args(args)
+    if gf.cooperative != scenario.cooperative:
+        need = "--cooperative" if gf.cooperative else "no --cooperative"
+        raise UserError(f"{src}: a {gf.layout.describe()} genome needs {need} "
+                        f"(layout {layout_for(scenario.cooperative).describe()} was asked for)")
+    return gf.genome, gf.layout.n_hidden, scenario, str(src)
+
+
+def _replay(args: argparse.Namespace) -> int:
+    genome, n_hidden, scenario, label = _source(args)
+    out, ev, stats, tr = run_replay(genome, n_hidden, scenario, trace=args.record is not None)
+    if args.record is not None:
+        from ground_station.recording import write_flight_rrd
+
+        rec = Path(args.record)
+        rec.mkdir(parents=True, exist_ok=True)
+        (rec / "outcome.json").write_text(json.dumps(out, indent=2) + "\n")
+        write_flight_rrd(rec / "flight.rrd", scenario.map_data, tr, 0, out)
+    if args.json:
+        json.dump(out, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    else:
+        t = out["target"]
+        print(f"{label} on {out['map']} seed {out['seed']}: {out['steps']} steps, target {t['state']} at "
+              f"({t['position_m'][0]:.1f}, {t['position_m'][1]:.1f})")
+        for m in out["mavs"]:
+            extra = f", tagged at {m['tag_distance_m']:.2f} m" if m["tag_distance_m"] is not None else ""
+            print(f"  MAV {m['id']}: {m['end_reason']} at step {m['end_step']}, energy {m['energy_left']:.2f}{extra}")
+        if args.record is not None:
+            print(f"recorded {Path(args.record) / 'flight.rrd'} (open with: rerun {Path(args.record) / 'flight.rrd'})")
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("replay", help="fly one episode of a genome in the batch world", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("source", help="genome .npz, or an evolution run directory (with --generation and --test)")
+    p.add_argument("--generation", type=int, default=None, help="run directory: generation to replay")
+    p.add_argument("--test", type=int, default=None, help="run directory: test index within the generation")
+    add_scenario_args(p)
+    p.add_argument("--record", metavar="DIR", default=None, help="write DIR/flight.rrd and DIR/outcome.json")
+    p.add_argument("--json", action="store_true", help="print the outcome as JSON")
+    p.set_defaults(func=_replay)
