@@ -8,11 +8,13 @@ import sys
 
 # Sub-command modules, in the order --help lists them.
 _COMMAND_MODULES = (
+    "ground_station.demo_cmd",
     "ground_station.map_cmd",
     "ground_station.genome_cmd",
     "ground_station.replay_cmd",
     "ground_station.evolve_cmd",
     "ground_station.fly_cmd",
+    "ground_station.warm_cmd",
 )
 
 
@@ -57,4 +59,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run through the imported module, not __main__, so that the command modules' imports of
+    # UserError name the same class that main() catches.
+    from ground_station.cli import main as _main
+
+    sys.exit(_main())

@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# Install mavswarm and everything it needs on a fresh machine (idempotent). Sourced by demo.sh and
+# test.sh; CI runs test.sh.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+"$PY" -m pip install --quiet --disable-pip-version-check -e ".[test]"
+# rerun: never phone home from here (the SDK writes .rrd files only; the viewer is not started).
+rerun analytics disable >/dev/null 2>&1 || true
+export RERUN_ANALYTICS=0

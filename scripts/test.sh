@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# The whole test suite: set up, lint, compile the numba kernels once, run every test.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/setup.sh
+ruff check .
+mav-gs warm-cache
+exec python3 -m pytest -q "$@"
