@@ -116,11 +116,15 @@ def cmd_evolve(args: argparse.Namespace) -> int:
     progress = _Progress(cfg.budget.generations, cfg.name, args.quiet)
     trainer = Trainer(cfg, seed, out, resume=args.resume, force=args.force, recorder_factory=recorder,
                       on_start=progress.start, on_generation=progress)
+    resume_cmd = f"mav-gs evolve --resume --out {shlex.quote(str(out))}"
     try:
         result = trainer.run()
+    except KeyboardInterrupt:  # a second Ctrl-C: stopped mid-generation, the files are still consistent
+        progress.close()
+        print(f"mav-gs evolve: aborted; resume with: {resume_cmd}", file=sys.stderr)
+        return 130
     finally:
         progress.close()
-    resume_cmd = f"mav-gs evolve --resume --out {shlex.quote(str(out))}"
     if result.already_finished:
         print(f"{out}: the run of {cfg.name} (seed {seed}) is already finished ({result.generations} "
               "generations); nothing to do (--force starts it over)")
