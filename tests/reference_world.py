@@ -20,8 +20,8 @@ Every formula is written in MODEL.md's operation order so that IEEE float64 resu
 bit with any other faithful implementation. Where MODEL.md left a choice open to this reader, the
 reading taken is marked ``AMBIGUITY:`` in a comment. In short:
 
-- default start headings are atan2(W/2 - x, H/2 - y) unwrapped (MAV 1's is negative); only
-  phase 2 wraps headings into [0, 2*pi);
+- (resolved, no longer an ambiguity: MODEL.md wraps default start headings into [0, 2*pi)
+  with psi - 2*pi*floor(psi / (2*pi)); ``default_starts`` does so);
 - a MAV that dies keeps p' as its end position and energy' (it paid for the fatal step);
 - every MAV whose tag fired ends `tag` even after the target was captured earlier in the same
   step; a counted tag on a captured target changes nothing;
@@ -292,9 +292,16 @@ def default_starts(map_data) -> list[tuple[float, float, float]]:
     h = float(map_data.height_m)
     ins = START_INSET_M
     corners = [(ins, ins), (w - ins, ins), (w - ins, h - ins), (ins, h - ins)]
-    # AMBIGUITY: the start heading is atan2(W/2 - x, H/2 - y) as computed, in (-pi, pi]; it is not
-    # wrapped into [0, 2*pi) (MODEL.md wraps only in phase 2). MAV 1's start heading is negative.
-    return [(x, y, math.atan2(w / 2 - x, h / 2 - y)) for x, y in corners]
+    # MODEL.md "Starts": psi = atan2(W/2 - x, H/2 - y), then psi = psi - 2*pi*floor(psi/(2*pi)),
+    # so every start heading is in [0, 2*pi) (MAV 1's atan2 is negative and gains 2*pi). An earlier
+    # version left it unwrapped; sin/cos of the unwrapped and the wrapped angle differ in the last
+    # bits, so the first move of MAV 1 differed from the fast world's.
+    out = []
+    for x, y in corners:
+        psi = math.atan2(w / 2 - x, h / 2 - y)
+        psi = psi - TWO_PI * math.floor(psi / TWO_PI)
+        out.append((x, y, psi))
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

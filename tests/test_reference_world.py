@@ -482,7 +482,9 @@ def test_default_starts_and_outcome_schema():
     ep = RefEpisode(mp, 3, record=True)
     assert [(m.x, m.y) for m in ep.mavs] == [(10.0, 10.0), (700.0, 10.0), (700.0, 750.0), (10.0, 750.0)]
     for m in ep.mavs:
-        assert m.heading == math.atan2(355.0 - m.x, 380.0 - m.y)
+        psi = math.atan2(355.0 - m.x, 380.0 - m.y)
+        assert m.heading == psi - 2 * math.pi * math.floor(psi / (2 * math.pi))  # MODEL.md wraps
+        assert 0.0 <= m.heading < 2 * math.pi
     rnd = random.Random(5)
     genome = [rnd.uniform(-1, 1) for _ in range(152)]
     out = ep.run(genome, max_steps=60)
