@@ -24,11 +24,18 @@ def round_half_up(v):
     return math.floor(v + 0.5)
 
 
+@kernel(inline=True)
+def _cos_lat0(origin_lat_deg):
+    """cos(lat0 * pi / 180) in MODEL.md's operation order: (lat0 * pi) / 180, not lat0 * (pi / 180);
+    the two differ in the last bit for about one latitude in seven, and so would x_wire."""
+    return math.cos(origin_lat_deg * math.pi / 180.0)
+
+
 @kernel
 def metres_to_e7(x_m, y_m, origin_lat_deg, origin_lon_deg):
     """Local metres -> (lat_e7, lon_e7) integers (degrees * 1e7), equirectangular about the origin."""
     lat_deg = origin_lat_deg + (y_m / EARTH_RADIUS_M) * _DEG_PER_RAD
-    lon_deg = origin_lon_deg + (x_m / (EARTH_RADIUS_M * math.cos(origin_lat_deg * _RAD_PER_DEG))) * _DEG_PER_RAD
+    lon_deg = origin_lon_deg + (x_m / (EARTH_RADIUS_M * _cos_lat0(origin_lat_deg))) * _DEG_PER_RAD
     return np.int64(round_half_up(lat_deg * 1e7)), np.int64(round_half_up(lon_deg * 1e7))
 
 
@@ -36,7 +43,7 @@ def metres_to_e7(x_m, y_m, origin_lat_deg, origin_lon_deg):
 def e7_to_metres(lat_e7, lon_e7, origin_lat_deg, origin_lon_deg):
     """(lat_e7, lon_e7) -> local metres (x_m, y_m)."""
     y_m = (lat_e7 / 1e7 - origin_lat_deg) * _RAD_PER_DEG * EARTH_RADIUS_M
-    x_m = (lon_e7 / 1e7 - origin_lon_deg) * _RAD_PER_DEG * (EARTH_RADIUS_M * math.cos(origin_lat_deg * _RAD_PER_DEG))
+    x_m = (lon_e7 / 1e7 - origin_lon_deg) * _RAD_PER_DEG * (EARTH_RADIUS_M * _cos_lat0(origin_lat_deg))
     return x_m, y_m
 
 
