@@ -1,0 +1,349 @@
+"""The fast world (``evolve.evaluator.BatchEvaluator`` over ``sitl.world``) equals the separately
+written oracle (``tests/reference_world.RefEpisode``) step by step, bit for bit.
+
+For every episode of ``PARITY_CASES`` both sides run from the same map, seed, mode, genome,
+target override and starts, and every state and step is compared with ``==`` on float64:
+MAV positions and headings, flying flags, the target's position and state, what each flying
+MAV sensed (sonar in cm) and decided (applied turn after the steering wire round trip, tag),
+and the final outcome (end reasons, end steps, energy left, tag distances, end positions,
+steps). No tolerance is used anywhere: MODEL.md writes every formula in evaluation order so
+that two faithful implementations agree in every bit, and they do.
+
+The set is built to cover every end reason, a flee, an individual and a cooperative capture, an
+expired cooperative tag and an episode longer than 1,000 steps; ``test_parity_set_coverage``
+checks that union on the recorded outcomes, so the set cannot silently stop covering.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cache, lru_cache
+
+import numpy as np
+import pytest
+from shapely.geometry import box
+
+from evolve.evaluator import BatchEvaluator
+from maps.loader import load_map
+from maps.mapdata import MapData
+from maps.wire import position_roundtrip_m
+from sitl.params import END_REASON_NAMES, FLYING, MAX_TURN_RAD, STEP_LENGTH_M, TARGET_STATE_NAMES
+from sitl.scenario import default_starts
+from tests.reference_world import RefEpisode, position_wire
+
+L = STEP_LENGTH_M
+EAST, WEST = math.pi / 2, 3 * math.pi / 2
+
+# A latitude where R*cos(lat0*pi/180) (MODEL.md's order) and R*cos(lat0*(pi/180)) differ in the
+# last bit, so x_wire differs unless the fast wire code follows MODEL.md's operation order.
+LAT_ORDER_SENSITIVE = 53.514
+
+
+def lat_order_map() -> MapData:
+    return MapData(name="lat53", path=None, width_m=300.0, height_m=260.0, origin_lat_deg=LAT_ORDER_SENSITIVE,
+                   origin_lon_deg=-2.2, buildings=(box(60, 50, 120, 90), box(170, 140, 230, 200),
+                                                   box(40, 160, 90, 230)),
+                   enclosure=box(120, 90, 170, 140))
+
+
+# --------------------------------------------------------------------------------------------
+# Hand-built genomes
+# --------------------------------------------------------------------------------------------
+def layout(cooperative: bool) -> tuple[int, int]:
+    return (9, 18) if cooperative else (7, 15)
+
+
+def out_index(cooperative: bool) -> tuple[int, int]:
+    """Genome index of output 0's and output 1's bias."""
+    n_in, n_h = layout(cooperative)
+    o0 = n_h * (n_in + 1)
+    return o0, o0 + n_h + 1
+
+
+def hand_genome(cooperative: bool, *, turn_bias: float = 0.0, tag_at_most_m: int | None = None,
+                diag_m: float = 1.0) -> np.ndarray:
+    """Zero weights except: output 0's bias (constant turn (2 s(b) - 1) MAX_TURN_RAD; 0 flies
+    straight: s(0) = 0.5 exactly) and, with ``tag_at_most_m``, a tag whenever the distance level
+    round_half_up(d) is at most that many metres (hidden neuron 0 = level <= threshold, output 1
+    reads it); otherwise output 1's bias keeps the tag off."""
+    n_in, n_h = layout(cooperative)
+    g = np.zeros(n_h * (n_in + 1) + 2 * (n_h + 1))
+    o0, o1 = out_index(cooperative)
+    g[o0] = turn_bias
+    if tag_at_most_m is None:
+        g[o1] = -1e9
+    else:
+        p = 1e4  # hidden 0: a = p (thr - x1), |a| >= p * 0.5 / diag, never 0
+        g[0] = p * (tag_at_most_m + 0.5) / diag_m
+        g[1] = -p
+        g[o1] = -500.0
+        g[o1 + 1] = 1000.0
+    return g
+
+
+def random_genome(cooperative: bool, seed: int) -> np.ndarray:
+    n_in, n_h = layout(cooperative)
+    return np.random.default_rng(seed).uniform(-1.0, 1.0, n_h * (n_in + 1) + 2 * (n_h + 1))
+
+
+def circling_genome(cooperative: bool, seed: int) -> np.ndarray:
+    """Random hidden layer, output 0 biased to a right turn of 0.6..0.9 MAX_TURN_RAD that still
+    depends on every input (weights 0.3 x U(-1, 1)), tag never: tight input-dependent circles."""
+    g = random_genome(cooperative, seed)
+    o0, o1 = out_index(cooperative)
+    g[o0] = 6.0
+    g[o0 + 1:o1] *= 0.3
+    g[o1] = -1e9
+    return g
+
+
+# --------------------------------------------------------------------------------------------
+# The parity set
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Case:
+    name: str
+    map_name: str
+    genome: tuple
+    seed: int
+    cooperative: bool = False
+    divisor: float | None = None
+    target: tuple[float, float] | None = None
+    starts: tuple[tuple[float, float, float], ...] | None = None
+
+
+def get_map(name: str) -> MapData:
+    return lat_order_map() if name == "lat53" else load_map(name)
+
+
+def ahead_of(map_name: str, mav: int, dist_m: float) -> tuple[float, float]:
+    """The point ``dist_m`` straight ahead of MAV ``mav``'s default start."""
+    x, y, h = default_starts(get_map(map_name))[mav]
+    return (float(x + dist_m * math.sin(h)), float(y + dist_m * math.cos(h)))
+
+
+def _case(name, map_name, genome, seed, **kw) -> Case:
+    return Case(name, map_name, tuple(float(v) for v in genome), seed, **kw)
+
+
+PLAIN_INNER = ((100.0, 100.0, 0.0), (600.0, 100.0, 0.0), (600.0, 650.0, 0.0), (100.0, 650.0, 0.0))
+PLAIN_CLOSE = ((300.0, 300.0, 0.0), (318.0, 300.0, 3.0), (300.0, 318.0, 1.5), (318.0, 318.0, 4.5))
+# defense: each MAV circles a few metres off a building wall, so its sonar sees the wall
+DEFENSE_WALLS = ((133.0, 152.0, 0.0), (460.0, 130.0, 0.0), (152.0, 340.0, 0.0), (445.0, 503.0, 0.0))
+
+
+def coop_pair_starts(tx: float, ty: float, second_step: int) -> tuple:
+    """MAV 0 flies north along x = tx and fires its tag (level <= 3 m) at step 21, ending 0.72 m
+    from the target; MAV 1 flies west 1 m north of the target and fires at ``second_step``,
+    ending about 1 m from it; MAVs 2 and 3 fly north, far away."""
+    along = 2.5 + L * second_step
+    return ((tx, ty - 50.0, 0.0), (tx + along, ty + 1.0, WEST), (600.0, 600.0, 0.0), (650.0, 600.0, 0.0))
+
+
+def build_cases() -> list[Case]:
+    cases: list[Case] = []
+    # random genomes, seed placements, every map and mode
+    for mi, map_name in enumerate(("plain", "downtown", "defense", "lat53")):
+        for j, (coop, div) in enumerate(((False, None), (True, None), (False, 2.0), (True, 3.0))):
+            for rep in range(2):
+                g = random_genome(coop, 1000 + 16 * mi + 4 * j + rep)
+                if rep == 1:
+                    g[out_index(coop)[1]] -= 3.0  # tags less often: longer flights
+                cases.append(_case(f"random-{map_name}-{j}-{rep}", map_name, g, 7 * mi + 2 * j + rep,
+                                   cooperative=coop, divisor=div))
+    diag = {n: math.hypot(get_map(n).width_m, get_map(n).height_m) for n in ("plain", "downtown", "defense")}
+    # straight flight: plain -> all four meet at the centre (collision), downtown -> buildings
+    cases.append(_case("straight-plain", "plain", hand_genome(False), 0))
+    cases.append(_case("straight-downtown-coop", "downtown", hand_genome(True), 1, cooperative=True))
+    cases.append(_case("straight-defense-evader", "defense", hand_genome(False), 2, divisor=2.0))
+    # target right ahead of MAV 0 + tag when close: individual captures (fixed and fleeing)
+    for map_name in ("plain", "defense"):
+        g = hand_genome(False, tag_at_most_m=3, diag_m=diag[map_name])
+        cases.append(_case(f"capture-{map_name}", map_name, g, 3, target=ahead_of(map_name, 0, 60.0)))
+        cases.append(_case(f"capture-evader-{map_name}", map_name, g, 4, divisor=3.0,
+                           target=ahead_of(map_name, 0, 60.0)))
+    # MAV 0 flies through the evader's position without tagging: it flees, then is released
+    cases.append(_case("flee-through-downtown", "downtown", hand_genome(False), 5, divisor=2.0,
+                       target=ahead_of("downtown", 0, 40.0)))
+    cases.append(_case("flee-through-plain-coop", "plain", hand_genome(True, turn_bias=0.05), 6, cooperative=True,
+                       divisor=3.0, target=ahead_of("plain", 0, 30.0)))
+    # cooperative: second tag 6 steps after the first (capture) and 12 steps after (expired)
+    gc = hand_genome(True, tag_at_most_m=3, diag_m=diag["plain"])
+    for second, tag in ((27, "capture"), (33, "expired")):
+        cases.append(_case(f"coop-{tag}", "plain", gc, 8, cooperative=True, target=(300.0, 400.0),
+                           starts=coop_pair_starts(300.0, 400.0, second)))
+    cases.append(_case("coop-two-tags-evader", "plain", gc, 9, cooperative=True, divisor=6.0,
+                       target=(300.0, 400.0), starts=coop_pair_starts(300.0, 400.0, 27)))
+    # long episodes: input-dependent circles until the energy runs out (2336 steps)
+    cases.append(_case("circles-plain", "plain", circling_genome(False, 7), 10, starts=PLAIN_INNER))
+    cases.append(_case("circles-plain-coop-evader", "plain", circling_genome(True, 8), 11, cooperative=True,
+                       divisor=3.0, starts=PLAIN_INNER))
+    cases.append(_case("circles-defense-walls", "defense", circling_genome(False, 9), 12, starts=DEFENSE_WALLS))
+    # four circles 18 m apart: the sonar sees teammates, the teammate-nearby input is on
+    cases.append(_case("circles-plain-coop-teammates", "plain", circling_genome(True, 20), 13, cooperative=True,
+                       starts=PLAIN_CLOSE))
+    return cases
+
+
+PARITY_CASES = build_cases()
+
+
+# --------------------------------------------------------------------------------------------
+# Running both sides
+# --------------------------------------------------------------------------------------------
+class RecordingRefEpisode(RefEpisode):
+    """The oracle, also recording per step what each flying MAV sensed and decided."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.sensed: list[dict[int, tuple]] = []
+        self._obs: dict[int, dict] = {}
+
+    def observe(self, i):
+        ob = super().observe(i)
+        self._obs[i] = ob
+        return ob
+
+    def step_with_genome(self, genome) -> None:
+        self._obs = {}
+        super().step_with_genome(genome)
+        self.sensed.append({i: (tuple(ob["ranges_cm"]), self.mavs[i].turn, self.mavs[i].tag)
+                            for i, ob in self._obs.items()})
+
+
+@lru_cache(maxsize=8)
+def evaluator(map_name: str, cooperative: bool, divisor: float | None, starts) -> BatchEvaluator:
+    st = None if starts is None else np.array(starts, dtype=np.float64)
+    return BatchEvaluator(get_map(map_name), cooperative=cooperative, evader_divisor=divisor, starts=st)
+
+
+def run_fast(case: Case):
+    ev = evaluator(case.map_name, case.cooperative, case.divisor, case.starts)
+    targets = None if case.target is None else np.array([case.target], dtype=np.float64)
+    return ev.evaluate(np.array([case.genome]), [case.seed], targets=targets, trace_episodes=[0])
+
+
+def run_ref(case: Case) -> RecordingRefEpisode:
+    ep = RecordingRefEpisode(get_map(case.map_name), case.seed, cooperative=case.cooperative,
+                             evader_divisor=case.divisor, target_xy=case.target,
+                             starts=None if case.starts is None else list(case.starts), record=True)
+    ep.snap0 = ep.snapshot()
+    ep.out = ep.run(list(case.genome))
+    return ep
+
+
+@cache
+def run_pair(name: str):
+    case = next(c for c in PARITY_CASES if c.name == name)
+    stats, trace = run_fast(case)
+    return case, stats, trace, run_ref(case)
+
+
+def compare(case: Case, stats, trace, ref: RecordingRefEpisode) -> None:
+    steps = int(stats.steps[0])
+    assert steps == ref.k == len(ref.trace) == len(ref.sensed), f"{case.name}: steps differ"
+    snaps = [ref.snap0, *ref.trace]
+    for k, snap in enumerate(snaps):
+        for i, (x, y, h, flying) in enumerate(snap["mavs"]):
+            fx, fy = trace.pos_m[0, k, i]
+            where = f"{case.name}: state {k}, MAV {i}"
+            assert (fx, fy) == (x, y), f"{where}: position fast {(fx, fy)!r} oracle {(x, y)!r}"
+            assert trace.heading_rad[0, k, i] == h, f"{where}: heading {trace.heading_rad[0, k, i]!r} vs {h!r}"
+            assert (trace.reason[0, k, i] == FLYING) == flying, f"{where}: flying flag"
+        tx, ty, tstate, _ = snap["target"]
+        assert tuple(trace.target_m[0, k]) == (tx, ty), f"{case.name}: state {k}: target position"
+        assert TARGET_STATE_NAMES[trace.target_state[0, k]] == tstate, f"{case.name}: state {k}: target state"
+    for k, sensed in enumerate(ref.sensed):
+        for i, (ranges, turn, tag) in sensed.items():
+            where = f"{case.name}: step {k}, MAV {i}"
+            assert tuple(int(v) for v in trace.ranges_cm[0, k, i]) == ranges, f"{where}: sonar cm"
+            assert trace.turn_rad[0, k, i] == turn, f"{where}: turn {trace.turn_rad[0, k, i]!r} vs {turn!r}"
+            assert bool(trace.tag[0, k, i]) == tag, f"{where}: tag output"
+    out = ref.out
+    assert out["steps"] == steps
+    assert TARGET_STATE_NAMES[stats.target_state[0]] == out["target"]["state"]
+    assert tuple(stats.target_pos_m[0]) == tuple(out["target"]["position_m"])
+    for i, m in enumerate(out["mavs"]):
+        where = f"{case.name}: MAV {i} outcome"
+        assert END_REASON_NAMES[stats.end_reason[0, i]] == m["end_reason"], where
+        assert stats.end_step[0, i] == m["end_step"], where
+        assert stats.energy_left[0, i] == m["energy_left"], where
+        assert tuple(stats.end_pos_m[0, i]) == tuple(m["end_position_m"]), where
+        if m["tag_distance_m"] is None:
+            assert math.isnan(stats.tag_distance_m[0, i]), where
+        else:
+            assert stats.tag_distance_m[0, i] == m["tag_distance_m"], where
+
+
+@pytest.mark.parametrize("name", [c.name for c in PARITY_CASES])
+def test_fast_equals_oracle_step_by_step(name):
+    compare(*run_pair(name))
+
+
+def test_parity_set_coverage():
+    """The set covers every end reason, a flee, captures in both modes, an expired cooperative
+    tag and a long episode (read from the oracle's records, which equal the fast ones)."""
+    reasons: dict[str, int] = {}
+    flees = captures_individual = captures_coop = expired = 0
+    longest = 0
+    seen = {"buildings map": 0, "plain": 0}  # sonar readings in range (< 3001 cm)
+    for case in PARITY_CASES:
+        _, stats, _, ref = run_pair(case.name)
+        in_range = sum(r < 3001 for step in ref.sensed for ranges, _, _ in step.values() for r in ranges)
+        seen["plain" if case.map_name == "plain" else "buildings map"] += in_range
+        for m in ref.out["mavs"]:
+            reasons[m["end_reason"]] = reasons.get(m["end_reason"], 0) + 1
+        longest = max(longest, ref.out["steps"])
+        captured = ref.out["target"]["state"] == "captured"
+        captures_coop += captured and case.cooperative
+        captures_individual += captured and not case.cooperative
+        snaps = [ref.snap0, *ref.trace]
+        fled = any(s["target"][3] is not None for s in snaps)
+        moved = any(s["target"][:2] != snaps[0]["target"][:2] for s in snaps)
+        released = any(a["target"][3] is not None and b["target"][3] is None
+                       for a, b in zip(snaps, snaps[1:], strict=False))
+        flees += fled and moved and released
+        states = [s["target"][2] for s in snaps]
+        expired += any(a == "tagged" and b == "untagged" for a, b in zip(states, states[1:], strict=False))
+    print(f"parity set: {len(PARITY_CASES)} episodes, end reasons {reasons}, flees (with release) {flees}, "
+          f"captures individual {captures_individual} cooperative {captures_coop}, expired tags {expired}, "
+          f"longest {longest} steps, sonar readings in range {seen}")
+    for reason in ("tag", "edge", "building", "collision", "energy", "flying"):
+        assert reasons.get(reason, 0) >= 1, f"no MAV in the parity set ends with {reason!r}"
+    assert flees >= 1
+    assert captures_individual >= 1 and captures_coop >= 1
+    assert expired >= 1
+    assert longest > 1000
+    assert seen["buildings map"] >= 1000 and seen["plain"] >= 1000  # walls; teammates and targets
+
+
+def test_wire_position_matches_oracle_at_an_order_sensitive_latitude():
+    """x_wire = ... * (R * cos(lat0 * pi / 180)): the fast wire code computes the cosine's
+    argument in MODEL.md's order, so it equals the oracle's at a latitude where the other order
+    gives a different last bit."""
+    lat0, lon0 = LAT_ORDER_SENSITIVE, -2.2
+    r = 6378137.0
+    assert r * math.cos(lat0 * math.pi / 180) != r * math.cos(lat0 * (math.pi / 180))
+    rng = np.random.default_rng(53)
+    for x, y in rng.uniform(0.0, 300.0, size=(2000, 2)):
+        assert position_roundtrip_m(float(x), float(y), lat0, lon0) == position_wire(float(x), float(y), lat0, lon0)
+
+
+def test_start_headings_are_wrapped_on_both_sides():
+    """MODEL.md: start headings in [0, 2 pi); MAV 1's atan2 is negative before the wrap."""
+    for name in ("plain", "downtown", "defense"):
+        m = get_map(name)
+        fast = default_starts(m)
+        ref = RefEpisode(m, 0).mavs
+        for i in range(4):
+            assert (fast[i, 0], fast[i, 1], fast[i, 2]) == (ref[i].x, ref[i].y, ref[i].heading)
+            assert 0.0 <= ref[i].heading < 2 * math.pi
+        assert math.atan2(m.width_m / 2 - fast[1, 0], m.height_m / 2 - fast[1, 1]) < 0.0
+
+
+def test_turn_bias_of_zero_flies_straight():
+    # hand_genome's premise: s(0) = 0.5 exactly, so the turn is exactly 0
+    from tests.reference_world import forward
+    o0, o1 = forward(hand_genome(False), 7, 15, [0.3] * 7)
+    assert (2 * o0 - 1) * MAX_TURN_RAD == 0.0 and o1 < 0.5
