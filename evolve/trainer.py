@@ -483,6 +483,9 @@ class Trainer:
         if self.force and exists:
             rd.clear_run_files(d)
             exists = False
+        if self.resume and exists and not (d / rd.CONFIG_FILE).is_file() and not rd.checkpoint_generations(d):
+            exists = False  # killed while the run was being created: nothing was computed yet
+            self.resume = False
         if self.resume and exists:
             saved = rd.read_run_config(d)
             diffs = rd.config_differences(saved, self.cfg)

@@ -243,6 +243,19 @@ def test_resume_at_the_very_end_completes_the_run(tmp_path):
     assert rd.is_finished(out)
 
 
+def test_resume_of_a_run_killed_while_being_created_starts_it(tmp_path):
+    """Only run.json was written (killed before config.toml): --resume starts the run afresh."""
+    cfg = small(generations=6, checkpoint_every=5, flights_every=0, tests=2)
+    run(cfg, 6, tmp_path / "ref")
+    out = tmp_path / "run"
+    run(cfg, 6, out, stop_after=1)
+    for p in [out / rd.CONFIG_FILE, out / rd.HISTORY_FILE, out / rd.BEST_FILE, *out.glob("checkpoints/*")]:
+        p.unlink()
+    res = run(cfg, 6, out, resume=True)
+    assert res.finished
+    assert_same_results(tmp_path / "ref", out)
+
+
 def test_checkpoints_hold_the_exact_optimizer_state(tmp_path):
     """A checkpoint's population is bit-identical to the one an uninterrupted run evaluates next."""
     cfg = small(generations=9, checkpoint_every=3, flights_every=0, tests=2)
