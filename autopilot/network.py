@@ -102,7 +102,8 @@ def forward(w1t, b1, w2, b2, x, h):
         for j in range(n_hidden):
             h[j] += w1t[i, j] * xi
     for j in range(n_hidden):
-        h[j] = activation(h[j])
+        a = h[j]
+        h[j] = 0.5 + 0.5 * a / (1.0 + abs(a))  # activation(), written out so that LLVM vectorizes it
     a0 = b2[0]
     a1 = b2[1]
     for j in range(n_hidden):

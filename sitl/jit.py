@@ -5,7 +5,10 @@
 function that LLVM does not inline otherwise pays an atomic increment and decrement per array,
 about 100 ns per call with this project's argument lists, more than the physics of a whole MAV
 step. The price is that a kernel may not allocate: callers pass scratch arrays in.
-``inline=True`` asks numba to inline at the IR level (for tiny scalar helpers).
+``inline=True`` asks numba to inline at the IR level (for tiny scalar helpers). Kernels use
+numpy's error model: a float division by zero gives inf instead of raising, which removes a
+branch from every division (so LLVM can vectorize loops that divide); no kernel divides by a
+value that can be zero.
 
 Cache: numba's on-disk cache checks only the source file of the function it compiled, not the
 files of the kernels inlined into it, so an edit to ``sitl/geometry.py`` would leave a stale
@@ -43,7 +46,7 @@ nb.config.CACHE_DIR = CACHE_DIR
 
 def kernel(fn=None, *, inline: bool = False):
     def wrap(f):
-        opts = {"cache": True, "_nrt": False}
+        opts = {"cache": True, "_nrt": False, "error_model": "numpy"}
         if inline:
             opts["inline"] = "always"
         return nb.njit(**opts)(f)
