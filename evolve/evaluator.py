@@ -20,7 +20,7 @@ from autopilot.network import Layout, decide, forward, layout_for, padded_hidden
 from evolve.stats import EpisodeStats
 from maps.mapdata import MapData
 from maps.wire import heading_roundtrip_rad, position_roundtrip_m, range_to_cm, turn_roundtrip_rad
-from sitl.geometry import MapGrid, build_grid
+from sitl.geometry import MapGrid, build_grid, heading_sector
 from sitl.jit import kernel, parallel_kernel
 from sitl.params import ENERGY_START, FLYING, MAX_STEPS, STEP_LENGTH_M, TAGGED, UNTAGGED
 from sitl.scenario import default_starts, place_target
@@ -91,7 +91,7 @@ def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, 
             if not flying[i]:
                 tags[i] = False
                 continue
-            m0, m1, m2 = sonar_ranges_m(grid, i, x, y, sh, ch, flying, tx, ty)
+            m0, m1, m2 = sonar_ranges_m(grid, i, x, y, sh, ch, flying, tx, ty, heading_sector(hd[i]))
             r0 = range_to_cm(m0)
             r1 = range_to_cm(m1)
             r2 = range_to_cm(m2)

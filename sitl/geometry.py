@@ -6,8 +6,9 @@ test against all edges. Each cell keeps two candidate lists (CSR arrays):
 - sonar, per cell and per direction sector (16 sectors of 22.5 degrees): every edge that meets
   the region a ray of SONAR_RANGE_M can sweep from anywhere in the cell with a direction in the
   sector (widened by SECTOR_MARGIN_RAD, so the float rounding of a ray's sector never matters);
-- move: every edge within MOVE_REACH_M of the cell, so a step of a MAV (2.24 m) or of the
-  evader (at most half that) that starts in the cell can only cross one of them.
+- move: every edge within MOVE_REACH_M of the cell, so a step of a MAV (2.24 m) or of an
+  evader no faster than a MAV that starts in the cell can only cross one of them (a longer
+  evader step is tested against every edge, see ``move_hits_building``).
 """
 
 import math
@@ -223,9 +224,19 @@ def segments_cross(px, py, qx, qy, ax, ay, bx, by):
 
 @kernel
 def move_hits_building(grid, px, py, qx, qy):
-    """True if the step p -> q (at most MOVE_REACH_M long, p inside the map) crosses a building edge."""
-    c = cell_index(grid, px, py)
+    """True if the step p -> q (p inside the map) crosses a building edge. A step of at most
+    MOVE_REACH_M (every MAV step; an evader no faster than the MAVs) tests its cell's move list;
+    a longer one (an evader with divisor < 1) could cross edges outside that list, so it tests
+    every edge. Either way the answer is that of the test against all edges."""
     e = grid.edges
+    rx = qx - px
+    ry = qy - py
+    if rx * rx + ry * ry > MOVE_REACH_M * MOVE_REACH_M:
+        for j in range(e.shape[0]):
+            if segments_cross(px, py, qx, qy, e[j, 0], e[j, 1], e[j, 2], e[j, 3]):
+                return True
+        return False
+    c = cell_index(grid, px, py)
     for n in range(grid.move_start[c], grid.move_start[c + 1]):
         j = grid.move_idx[n]
         if segments_cross(px, py, qx, qy, e[j, 0], e[j, 1], e[j, 2], e[j, 3]):
@@ -234,9 +245,10 @@ def move_hits_building(grid, px, py, qx, qy):
 
 
 @kernel(inline=True)
-def _ray_buildings_t(grid, cell, px, py, dx, dy):
-    """Nearest building hit along one unit ray from p in cell ``cell`` (inf where none)."""
-    key = cell * N_SECTORS + direction_sector(dx, dy)
+def _ray_buildings_t(grid, cell, sector, px, py, dx, dy):
+    """Nearest building hit along one unit ray from p in cell ``cell`` whose direction lies in
+    ``sector`` (to within SECTOR_MARGIN_RAD); inf where none."""
+    key = cell * N_SECTORS + sector
     e = grid.edges
     idx = grid.sonar_idx
     t = np.inf
@@ -246,12 +258,31 @@ def _ray_buildings_t(grid, cell, px, py, dx, dy):
     return t
 
 
+@kernel(inline=True)
+def heading_sector(heading_rad):
+    """Sector of a compass heading in [0, 2*pi): a multiply instead of ``direction_sector``'s
+    comparisons (whose branches the CPU cannot predict); the margin covers the rounding."""
+    sct = int(heading_rad * (N_SECTORS / (2.0 * math.pi)))
+    return sct if sct < N_SECTORS else N_SECTORS - 1
+
+
 @kernel
-def sonar_buildings_t(grid, px, py, s, c, h):
+def sonar_buildings_t(grid, px, py, s, c, h, front_sector=-1):
     """Nearest building hit (t0, t1, t2) along the left, front and right rays from p for the
-    heading with sine s and cosine c (inf where none); h = sqrt(0.5); see MODEL.md."""
+    heading with sine s and cosine c (inf where none); h = sqrt(0.5); see MODEL.md.
+    ``front_sector``: the heading's sector if the caller knows it (``heading_sector``), else -1.
+    The left and right rays, 45 degrees = 2 sectors away, then use the sectors 2 either side."""
     cell = cell_index(grid, px, py)
-    t0 = _ray_buildings_t(grid, cell, px, py, (s - c) * h, (c + s) * h)
-    t1 = _ray_buildings_t(grid, cell, px, py, s, c)
-    t2 = _ray_buildings_t(grid, cell, px, py, (s + c) * h, (c - s) * h)
+    lx = (s - c) * h
+    ly = (c + s) * h
+    rx = (s + c) * h
+    ry = (c - s) * h
+    if front_sector < 0:
+        t0 = _ray_buildings_t(grid, cell, direction_sector(lx, ly), px, py, lx, ly)
+        t1 = _ray_buildings_t(grid, cell, direction_sector(s, c), px, py, s, c)
+        t2 = _ray_buildings_t(grid, cell, direction_sector(rx, ry), px, py, rx, ry)
+    else:
+        t0 = _ray_buildings_t(grid, cell, (front_sector + N_SECTORS - 2) % N_SECTORS, px, py, lx, ly)
+        t1 = _ray_buildings_t(grid, cell, front_sector, px, py, s, c)
+        t2 = _ray_buildings_t(grid, cell, (front_sector + 2) % N_SECTORS, px, py, rx, ry)
     return t0, t1, t2

@@ -63,11 +63,12 @@ def _nearer_disc(best, px, py, dx, dy, cx, cy):
 
 
 @kernel
-def sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m):
+def sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, front_sector=-1):
     """Ranges (m) of MAV i's (left, front, right) rays at the current state; inf = nothing in
     range. ``flying`` is a bool mask of the MAVs whose discs the sonar sees (teammates).
     A disc whose centre is farther than SONAR_RANGE_M + BODY_RADIUS_M (+1 m of slack) cannot be
-    hit within range, so its three ray tests are skipped."""
+    hit within range, so its three ray tests are skipped. ``front_sector``: see
+    ``sitl.geometry.sonar_buildings_t`` (an optimisation only; the ranges do not depend on it)."""
     px = x_m[i]
     py = y_m[i]
     s = sin_h[i]
@@ -76,7 +77,7 @@ def sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m):
     ly = (c + s) * SQRT_HALF
     rx = (s + c) * SQRT_HALF
     ry = (c - s) * SQRT_HALF
-    t0, t1, t2 = sonar_buildings_t(grid, px, py, s, c, SQRT_HALF)
+    t0, t1, t2 = sonar_buildings_t(grid, px, py, s, c, SQRT_HALF, front_sector)
     for m in range(x_m.shape[0] + 1):
         if m < x_m.shape[0]:
             if m == i or not flying[m]:
