@@ -166,6 +166,9 @@ def build_cases() -> list[Case]:
     # MAV 0 flies through the evader's position without tagging: it flees, then is released
     cases.append(_case("flee-through-downtown", "downtown", hand_genome(False), 5, divisor=2.0,
                        target=ahead_of("downtown", 0, 40.0)))
+    # an evader faster than the MAVs (divisor < 1): its moves are longer than a MAV step
+    cases.append(_case("flee-fast-evader-downtown", "downtown", hand_genome(False, turn_bias=0.03), 14,
+                       divisor=0.5, target=ahead_of("downtown", 0, 30.0)))
     cases.append(_case("flee-through-plain-coop", "plain", hand_genome(True, turn_bias=0.05), 6, cooperative=True,
                        divisor=3.0, target=ahead_of("plain", 0, 30.0)))
     # cooperative: second tag 6 steps after the first (capture) and 12 steps after (expired)

@@ -376,6 +376,21 @@ def test_evader_dodges_a_wall_by_the_first_free_direction():
     assert ep.ty_m == pytest.approx(100.0 + s * math.cos(a), abs=1e-12)
 
 
+def test_an_evader_faster_than_the_mavs_does_not_pass_through_a_thin_wall():
+    # divisor 0.5: s = 4.48 m, longer than a MAV step. Wall y in [103, 103.5], 3 m above the
+    # target's grid cell (its move list only reaches MOVE_REACH_M = 2.25 m past the cell).
+    # North, +-22.5 degrees would end inside or beyond the wall; +45 degrees ends at 102.67.
+    wall = box(50, 103.0, 200, 103.5)
+    seed = next(sd for sd in range(100) if ref_uniform01(sd, 0, 0, 0) < 0.5)
+    ep = episode(make_map(200, 200, [wall]), [(100.0, 90.0 - L, NORTH)], target=(100.0, 99.5), seed=seed,
+                 evader_divisor=0.5)
+    ep.step([0.0], [False])
+    assert ep.fleeing_from == 0
+    s, a = 2 * L, math.radians(45.0)
+    assert (ep.tx_m, ep.ty_m) == pytest.approx((100.0 + s * math.sin(a), 99.5 + s * math.cos(a)), abs=1e-12)
+    assert not LineString([(100.0, 99.5), (ep.tx_m, ep.ty_m)]).intersects(wall)
+
+
 def test_evader_released_when_its_pursuer_flies_away_past_38_m():
     # MAV 0 flies north along x = 100 through the target: the target flees north ahead of it,
     # is overtaken, flees south, and is released at the first step its pursuer is > 38 m away.
