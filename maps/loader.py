@@ -321,10 +321,15 @@ def target_space(m: MapData) -> tuple[BaseGeometry, BaseGeometry]:
 
 def default_start_poses(width_m: float, height_m: float) -> tuple[StartPose, ...]:
     """The 4-MAV corner starts of ``docs/MODEL.md``: START_INSET_M in from each corner (SW, SE,
-    NE, NW), each heading to the map centre: psi = atan2(W/2 - x, H/2 - y)."""
+    NE, NW), each heading to the map centre: psi = atan2(W/2 - x, H/2 - y), kept in [0, 2*pi)."""
     i = START_INSET_M
     corners = ((i, i), (width_m - i, i), (width_m - i, height_m - i), (i, height_m - i))
-    return tuple(StartPose(x, y, math.atan2(width_m / 2.0 - x, height_m / 2.0 - y)) for x, y in corners)
+    return tuple(StartPose(x, y, _to_centre(width_m, height_m, x, y)) for x, y in corners)
+
+
+def _to_centre(width_m: float, height_m: float, x: float, y: float) -> float:
+    psi = math.atan2(width_m / 2.0 - x, height_m / 2.0 - y)
+    return psi - 2.0 * math.pi * math.floor(psi / (2.0 * math.pi))
 
 
 def start_poses_for(m: MapData, team_size: int = TEAM_SIZE) -> tuple[StartPose, ...]:

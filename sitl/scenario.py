@@ -9,8 +9,9 @@ import shapely
 from shapely.geometry import Point
 from shapely.ops import unary_union
 
+from maps.loader import default_start_poses, start_poses_for
 from maps.mapdata import MapData
-from sitl.params import START_INSET_M, STREAM_PLACE, TARGET_CLEARANCE_M
+from sitl.params import STREAM_PLACE, TARGET_CLEARANCE_M
 from sitl.rng import uniform01
 
 MAX_PLACEMENT_ATTEMPTS = 1_000_000  # a validated map accepts a point long before this
@@ -72,19 +73,20 @@ def place_target(map_data: MapData, seed: int) -> tuple[float, float]:
 
 def default_starts(map_data: MapData, n: int = 4) -> np.ndarray:
     """Start poses (n, 3) of x_m, y_m, heading_rad. The map's own poses for a team of n if it has
-    them; else MAV i starts at corner i mod 4 (SW, SE, NE, NW, START_INSET_M in), moved
-    CORNER_SPACING_M * (i // 4) along the diagonal toward the centre, heading to the centre."""
-    if n in map_data.start_poses:
-        return np.array([(p.x_m, p.y_m, p.heading_rad) for p in map_data.start_poses[n]], dtype=np.float64)
-    w, h, d = map_data.width_m, map_data.height_m, START_INSET_M
-    corners = ((d, d), (w - d, d), (w - d, h - d), (d, h - d))
+    them, else for n = 4 the corners of ``maps.loader.default_start_poses``; for other n, MAV i
+    starts at corner i mod 4 (SW, SE, NE, NW), moved CORNER_SPACING_M * (i // 4) along the
+    diagonal toward the centre, heading to the centre."""
+    if n in map_data.start_poses or n == 4:
+        return np.array([(p.x_m, p.y_m, p.heading_rad) for p in start_poses_for(map_data, n)], dtype=np.float64)
+    corners = default_start_poses(map_data.width_m, map_data.height_m)
+    w, h = map_data.width_m, map_data.height_m
     out = np.zeros((n, 3), dtype=np.float64)
     for i in range(n):
-        cx, cy = corners[i % 4]
-        ux, uy = w / 2 - cx, h / 2 - cy
+        c = corners[i % 4]
+        ux, uy = w / 2 - c.x_m, h / 2 - c.y_m
         norm = math.sqrt(ux * ux + uy * uy)
-        x = cx + ux / norm * CORNER_SPACING_M * (i // 4)
-        y = cy + uy / norm * CORNER_SPACING_M * (i // 4)
+        x = c.x_m + ux / norm * CORNER_SPACING_M * (i // 4)
+        y = c.y_m + uy / norm * CORNER_SPACING_M * (i // 4)
         psi = math.atan2(w / 2 - x, h / 2 - y)
         out[i] = (x, y, psi - 2 * math.pi * math.floor(psi / (2 * math.pi)))
     return out

@@ -110,8 +110,10 @@ def test_start_corners_are_clear(name):
         (m.width_m - 10, m.height_m - 10),
         (10, m.height_m - 10),
     ]
-    for p in poses:  # heading to the centre: atan2(W/2 - x, H/2 - y)
-        assert p.heading_rad == math.atan2(m.width_m / 2 - p.x_m, m.height_m / 2 - p.y_m)
+    for p in poses:  # heading to the centre: atan2(W/2 - x, H/2 - y), kept in [0, 2*pi)
+        psi = math.atan2(m.width_m / 2 - p.x_m, m.height_m / 2 - p.y_m)
+        assert p.heading_rad == psi - 2 * math.pi * math.floor(psi / (2 * math.pi))
+        assert 0.0 <= p.heading_rad < 2 * math.pi
         if m.buildings:
             assert buildings_union(m).distance(Point(p.x_m, p.y_m)) >= 40.0
 
