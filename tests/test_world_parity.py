@@ -345,6 +345,18 @@ def test_start_headings_are_wrapped_on_both_sides():
         assert math.atan2(m.width_m / 2 - fast[1, 0], m.height_m / 2 - fast[1, 1]) < 0.0
 
 
+@pytest.mark.parametrize("map_name", ["plain", "downtown", "defense", "lat53"])
+def test_target_placement_matches_oracle(map_name):
+    """sitl.scenario.place_target (prepared union of the buildings, box test for the edge) and
+    the oracle's (per-building distances, distance to the boundary ring) accept the same first
+    candidate for 150 seeds: even seeds inside the enclosure, odd ones outside."""
+    from sitl.scenario import place_target as fast_place
+    from tests.reference_world import place_target as ref_place
+    m = get_map(map_name)
+    for seed in range(150):
+        assert fast_place(m, seed) == ref_place(m, seed), f"{map_name} seed {seed}"
+
+
 def test_turn_bias_of_zero_flies_straight():
     # hand_genome's premise: s(0) = 0.5 exactly, so the turn is exactly 0
     from tests.reference_world import forward
