@@ -25,7 +25,7 @@ def sonar_input(range_cm):
     return 1.0 - range_cm / SONAR_RANGE_CM
 
 
-@kernel
+@kernel(inline=True)
 def bearing_sector(own_x_m, own_y_m, heading_rad, target_x_m, target_y_m):
     """Target bearing relative to the heading as one of 8 sectors: 0 ahead, 2 right, 4 behind, 6 left."""
     dx = target_x_m - own_x_m
@@ -35,7 +35,7 @@ def bearing_sector(own_x_m, own_y_m, heading_rad, target_x_m, target_y_m):
     return int(math.floor((rel + HALF_SECTOR_RAD) / SECTOR_RAD)) % 8
 
 
-@kernel
+@kernel(inline=True)
 def encode_inputs(own_x_m, own_y_m, heading_rad, target_x_m, target_y_m, range_cm_left, range_cm_front,
                   range_cm_right, diagonal_m, cooperative, target_tagged, teammate_near, out):
     """Fill ``out`` (7 or 9 floats) from wire values: distance level, Gray-coded bearing sector
@@ -59,7 +59,7 @@ def encode_inputs(own_x_m, own_y_m, heading_rad, target_x_m, target_y_m, range_c
         out[8] = 1.0 if teammate_near else 0.0
 
 
-@kernel
+@kernel(inline=True)
 def teammate_nearby(i, x_wire_m, y_wire_m, flying):
     """True if some other flying MAV's wire position is within TEAMMATE_NEARBY_M of MAV i's."""
     for m in range(x_wire_m.shape[0]):

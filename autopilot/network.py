@@ -88,7 +88,7 @@ def prepare(genome, n_in, n_hidden, w1t, b1, w2, b2):
         at += n_hidden + 1
 
 
-@kernel
+@kernel(inline=True)
 def forward(w1t, b1, w2, b2, x, h):
     """Outputs (o0, o1) for inputs x; h is scratch of the padded hidden width. Each
     pre-activation is bias + w1*x1 + w2*x2 + ... summed in that order (the oracle sums the same

@@ -31,7 +31,7 @@ def _cos_lat0(origin_lat_deg):
     return math.cos(origin_lat_deg * math.pi / 180.0)
 
 
-@kernel
+@kernel(inline=True)
 def metres_to_e7(x_m, y_m, origin_lat_deg, origin_lon_deg):
     """Local metres -> (lat_e7, lon_e7) integers (degrees * 1e7), equirectangular about the origin."""
     lat_deg = origin_lat_deg + (y_m / EARTH_RADIUS_M) * _DEG_PER_RAD
@@ -39,7 +39,7 @@ def metres_to_e7(x_m, y_m, origin_lat_deg, origin_lon_deg):
     return np.int64(round_half_up(lat_deg * 1e7)), np.int64(round_half_up(lon_deg * 1e7))
 
 
-@kernel
+@kernel(inline=True)
 def e7_to_metres(lat_e7, lon_e7, origin_lat_deg, origin_lon_deg):
     """(lat_e7, lon_e7) -> local metres (x_m, y_m)."""
     y_m = (lat_e7 / 1e7 - origin_lat_deg) * _RAD_PER_DEG * EARTH_RADIUS_M
@@ -47,32 +47,32 @@ def e7_to_metres(lat_e7, lon_e7, origin_lat_deg, origin_lon_deg):
     return x_m, y_m
 
 
-@kernel
+@kernel(inline=True)
 def position_roundtrip_m(x_m, y_m, origin_lat_deg, origin_lon_deg):
     """What a receiver of GPS_RAW_INT / GLOBAL_POSITION_INT decodes for a true position."""
     lat_e7, lon_e7 = metres_to_e7(x_m, y_m, origin_lat_deg, origin_lon_deg)
     return e7_to_metres(lat_e7, lon_e7, origin_lat_deg, origin_lon_deg)
 
 
-@kernel
+@kernel(inline=True)
 def heading_to_cdeg(heading_rad):
     """Compass heading (rad, clockwise from north) -> GLOBAL_POSITION_INT.hdg (centidegrees, 0..35999)."""
     c = np.int64(round_half_up(heading_rad * _DEG_PER_RAD * 100.0)) % 36000
     return c
 
 
-@kernel
+@kernel(inline=True)
 def cdeg_to_heading(hdg_cdeg):
     """GLOBAL_POSITION_INT.hdg (centidegrees) -> compass heading in rad."""
     return hdg_cdeg * _RAD_PER_CDEG
 
 
-@kernel
+@kernel(inline=True)
 def heading_roundtrip_rad(heading_rad):
     return cdeg_to_heading(heading_to_cdeg(heading_rad))
 
 
-@kernel
+@kernel(inline=True)
 def range_to_cm(range_m):
     """Sonar range (m, or NaN / > range for no hit) -> DISTANCE_SENSOR.current_distance (cm)."""
     if not (range_m <= SONAR_RANGE_M):
@@ -80,13 +80,13 @@ def range_to_cm(range_m):
     return np.int64(round_half_up(range_m * 100.0))
 
 
-@kernel
+@kernel(inline=True)
 def turn_to_yaw_rate(turn_rad):
     """Turn for one step (rad) -> SET_ATTITUDE_TARGET.body_yaw_rate (float32, rad/s)."""
     return np.float32(turn_rad / STEP_S)
 
 
-@kernel
+@kernel(inline=True)
 def yaw_rate_to_turn(yaw_rate_rad_s):
     """SET_ATTITUDE_TARGET.body_yaw_rate (float32, rad/s) -> turn applied over one step (rad), clipped."""
     t = np.float64(np.float32(yaw_rate_rad_s)) * STEP_S
@@ -97,7 +97,7 @@ def yaw_rate_to_turn(yaw_rate_rad_s):
     return t
 
 
-@kernel
+@kernel(inline=True)
 def turn_roundtrip_rad(turn_rad):
     """The turn a vehicle applies for the turn its autopilot computed."""
     return yaw_rate_to_turn(turn_to_yaw_rate(turn_rad))

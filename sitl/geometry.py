@@ -144,7 +144,7 @@ def build_grid(map_data: MapData, cell_m: float = CELL_M) -> MapGrid:
     )
 
 
-@kernel
+@kernel(inline=True)
 def cell_index(grid, x_m, y_m):
     """Index of the cell holding (x, y); points on or past the map edge use the nearest cell."""
     ix = int(x_m / grid.cell_m)
@@ -222,7 +222,7 @@ def segments_cross(px, py, qx, qy, ax, ay, bx, by):
     return t >= 0.0 and t <= 1.0 and u >= 0.0 and u <= 1.0
 
 
-@kernel
+@kernel(inline=True)
 def move_hits_building(grid, px, py, qx, qy):
     """True if the step p -> q (p inside the map) crosses a building edge. A step of at most
     MOVE_REACH_M (every MAV step; an evader no faster than the MAVs) tests its cell's move list;
@@ -266,7 +266,7 @@ def heading_sector(heading_rad):
     return sct if sct < N_SECTORS else N_SECTORS - 1
 
 
-@kernel
+@kernel(inline=True)
 def sonar_buildings_t(grid, px, py, s, c, h, front_sector=-1):
     """Nearest building hit (t0, t1, t2) along the left, front and right rays from p for the
     heading with sine s and cosine c (inf where none); h = sqrt(0.5); see MODEL.md.

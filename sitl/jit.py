@@ -5,7 +5,9 @@
 function that LLVM does not inline otherwise pays an atomic increment and decrement per array,
 about 100 ns per call with this project's argument lists, more than the physics of a whole MAV
 step. The price is that a kernel may not allocate: callers pass scratch arrays in.
-``inline=True`` asks numba to inline at the IR level (for tiny scalar helpers). Kernels use
+``inline=True`` asks numba to inline at the IR level. Every function on the per-MAV-step path
+is inlined into the batch kernel: a call that passes the MapGrid tuple copies about 400 bytes,
+and removing those calls took 267 to 205 ns per agent-step (one thread, downtown). Kernels use
 numpy's error model: a float division by zero gives inf instead of raising, which removes a
 branch from every division (so LLVM can vectorize loops that divide); no kernel divides by a
 value that can be zero.

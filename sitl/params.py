@@ -49,5 +49,5 @@ TARGET_STATE_NAMES = ("untagged", "tagged", "captured")
 STREAM_DETECT = 0
 STREAM_PLACE = 1
 
-# The last step that can be flown: ENERGY_START / ENERGY_PER_STEP rounded down (2336).
+# A cap on the steps of an episode, one more than the last step energy allows (2336): never reached.
 MAX_STEPS = int(ENERGY_START // ENERGY_PER_STEP) + 1

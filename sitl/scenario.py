@@ -46,7 +46,7 @@ class _Placer:
         p = Point(x, y)
         if region == "inside" and not self.enclosure.contains(p):
             return False
-        if region == "outside" and self.enclosure.intersects(p):
+        if region == "outside" and self.enclosure.contains(p):  # MODEL.md: outside = not within
             return False
         if self.blocked is not None and self.blocked.distance(p) < c:
             return False

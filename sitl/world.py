@@ -62,7 +62,7 @@ def _nearer_disc(best, px, py, dx, dy, cx, cy):
     return t if t < best else best
 
 
-@kernel
+@kernel(inline=True)
 def sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, front_sector=-1):
     """Ranges (m) of MAV i's (left, front, right) rays at the current state; inf = nothing in
     range. ``flying`` is a bool mask of the MAVs whose discs the sonar sees (teammates).
@@ -117,7 +117,7 @@ def move_mav(x_m, y_m, heading_rad, energy, turn_rad):
     return x_m + STEP_LENGTH_M * s, y_m + STEP_LENGTH_M * c, h, s, c, energy - ENERGY_PER_STEP
 
 
-@kernel
+@kernel(inline=True)
 def own_death(grid, x0_m, y0_m, x1_m, y1_m, energy):
     """Phase 3 for one MAV that moved p0 -> p1: its end reason code, or FLYING."""
     if x1_m < 0.0 or x1_m > grid.width_m or y1_m < 0.0 or y1_m > grid.height_m:
@@ -129,7 +129,7 @@ def own_death(grid, x0_m, y0_m, x1_m, y1_m, energy):
     return FLYING
 
 
-@kernel
+@kernel(inline=True)
 def fly_own(grid, k, i, x_m, y_m, heading_rad, sin_h, cos_h, energy, reason, end_step, turn_rad, x0_m, y0_m):
     """Phases 2-3 for MAV i (if flying) during step k: move, pay energy, own deaths. Keeps the
     position before the move in x0_m/y0_m for the collision phase."""
@@ -151,7 +151,7 @@ def fly_own(grid, k, i, x_m, y_m, heading_rad, sin_h, cos_h, energy, reason, end
 
 
 # ---------------------------------------------------------------- phases 4-6 (span vehicles)
-@kernel
+@kernel(inline=True)
 def resolve_collisions(k, x0_m, y0_m, x_m, y_m, reason, end_step, moved, hit):
     """Phase 4: teammates whose closest approach during the step is within COLLISION_DISTANCE_M
     both end with COLLISION. ``moved`` marks the MAVs that were flying at the start of the
@@ -189,7 +189,7 @@ def resolve_collisions(k, x0_m, y0_m, x_m, y_m, reason, end_step, moved, hit):
             end_step[i] = k + 1
 
 
-@kernel
+@kernel(inline=True)
 def resolve_tags(k, cooperative, x_m, y_m, reason, end_step, tag_distance_m, tag_fired, tx_m, ty_m, state, tagged_step):
     """Phase 5: every flying MAV whose tag output fired ends its flight here; a tag within
     TAG_RADIUS_M of the target counts. Returns the target's (state, tagged_step)."""
@@ -213,7 +213,7 @@ def resolve_tags(k, cooperative, x_m, y_m, reason, end_step, tag_distance_m, tag
     return state, tagged_step
 
 
-@kernel
+@kernel(inline=True)
 def move_target(grid, k, seed, speed_m, tx_m, ty_m, fleeing_from, x_m, y_m, reason):
     """Phase 6 (evader): stop fleeing a pursuer that ended or got farther than EVADER_RELEASE_M;
     otherwise maybe detect a MAV closer than EVADER_DETECT_M; flee the pursuer along the free
@@ -249,7 +249,7 @@ def move_target(grid, k, seed, speed_m, tx_m, ty_m, fleeing_from, x_m, y_m, reas
     return tx_m, ty_m, fleeing_from
 
 
-@kernel
+@kernel(inline=True)
 def any_flying(reason):
     for i in range(reason.shape[0]):
         if reason[i] == FLYING:
@@ -258,7 +258,7 @@ def any_flying(reason):
 
 
 # ---------------------------------------------------------------- one whole step
-@kernel
+@kernel(inline=True)
 def world_step(grid, k, seed, cooperative, evader_speed_m, x_m, y_m, heading_rad, sin_h, cos_h, energy,
                reason, end_step, tag_distance_m, turn_rad, tag_fired, x0_m, y0_m, moved, hit,
                tx_m, ty_m, state, tagged_step, fleeing_from):
