@@ -15,6 +15,7 @@ _COMMAND_MODULES = (
     "ground_station.evolve_cmd",
     "ground_station.fly_cmd",
     "ground_station.warm_cmd",
+    "ground_station.reproduce_cmd",
 )
 
 

@@ -4,7 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
-"$PY" -m pip install --quiet --disable-pip-version-check -e ".[test]"
+"$PY" -m pip install --quiet --disable-pip-version-check -e ".[test,ray]"
 # rerun: never phone home from here (the SDK writes .rrd files only; the viewer is not started).
 rerun analytics disable >/dev/null 2>&1 || true
 export RERUN_ANALYTICS=0

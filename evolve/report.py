@@ -1,0 +1,768 @@
+"""The reproduction report: every figure of the paper beside ours, built from run directories.
+
+``build_report(root)`` reads every run directory under ``root`` (= ``results/<budget>``, laid
+out ``<experiment>/s<seed>/`` by ``evolve.sweep``), and writes ``root/REPRODUCTION.md`` and
+PNG plots under ``root/plots/``. Nothing in the report is typed in except the paper's own
+values (``PAPER_FIGURES``) and the explanatory notes (``NOTES``); every number of ours is
+computed from the files, by the same code for a smoke sweep in the tests and for the real one.
+
+What is compared (like with like):
+  * "ours, last generation": the paper's "Av." figures are means over the last generation's
+    population (and over runs); history.csv's last row holds exactly those population means
+    (``success_pct``, ``fitness_mean``, ``tag_distance_mean_m``, ...), and ``fitness_max`` /
+    ``tag_distance_min_m`` are the generation's best fitness / smallest tag distance. Each run
+    gives one value; the column is the mean over finished runs +- the half-width of a 95%
+    Student-t interval (n = 1: "n=1, no CI").
+  * "best team, fresh placements": ``best.npz`` (the last generation's best team) flown on
+    ``DEFAULT_FRESH_EPISODES`` episodes whose seeds evolution never used (run seed
+    ``FRESH_SEED_BASE + seed``; a sweep's run seeds are small), in blocks of the experiment's
+    ``tests`` with the same inside/outside split, so fitness is on the training scale (the mean
+    over blocks). Cached per run in ``summary.json`` (keyed by best.npz's SHA-256).
+Only finished runs count; unfinished ones are listed with their progress.
+
+The plots are our reading of the paper's figures (the spec gives their subject, not their
+axes): ``fig3-A.png`` average and maximum fitness per generation of A1-A5, ``fig5-B.png``
+approach / hit / capture % per generation of B fixed and evader, ``fig6-table2.png`` average
+fitness and capture % of B fixed and the two C variants, and one ``<experiment>.png`` each
+(average and max fitness, success %), all as means over runs with a band from the smallest to
+the largest run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evolve import run_dir as rd
+from evolve.config import ExperimentConfig
+
+DEFAULT_FRESH_EPISODES = 200
+FRESH_SEED_BASE = 1 << 62
+SUMMARY_FILE = "summary.json"
+SUMMARY_FORMAT = "mavswarm-run-summary"
+SUMMARY_VERSION = 1
+REPORT_FILE = "REPRODUCTION.md"
+PLOTS_DIR = "plots"
+
+
+# ----------------------------------------------------------------------------------------------
+# The paper's figures
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PaperFigure:
+    """One number of the paper: ``column`` is the history.csv column (last generation) that is
+    its like-for-like counterpart, ``fresh`` the summary key of the best team on fresh placements."""
+
+    group: str
+    experiment: str
+    metric: str
+    column: str
+    fresh: str
+    paper: float | None
+    paper_text: str
+    unit: str = ""
+
+
+def _table1() -> list[PaperFigure]:
+    rows = {"A1": (138.93, 395.18, 54.48, 92.94, 1.34), "A2": (198.08, 409.67, 78.28, 107.0, 1.09),
+            "A3": (250.68, 411.74, 81.89, 72.47, 0.95), "A4": (258.72, 409.9, 83.3, 70.03, 0.98),
+            "A5": (242.42, 413.05, 84.06, 95.53, 0.81)}
+    cols = (("Av. fitness", "fitness_mean", "fitness_mean", ""), ("Max fitness", "fitness_max", "fitness_mean", ""),
+            ("Av. success %", "success_pct", "success_pct", "%"),
+            ("Av. dist from target (m)", "tag_distance_mean_m", "tag_distance_mean_m", "m"),
+            ("Min. dist from target (m)", "tag_distance_min_m", "tag_distance_min_m", "m"))
+    out = []
+    for exp, vals in rows.items():
+        for (metric, col, fresh, unit), v in zip(cols, vals):
+            out.append(PaperFigure("Table I (experiment A: evader)", exp, metric, col, fresh, v, f"{v:g}", unit))
+    return out
+
+
+def _table2() -> list[PaperFigure]:
+    rows = {"B-fixed": (1023.8, 1285.8, 71.82), "C-unscaled": (771.3, 1133.7, 47.47),
+            "C-scaled": (856.59, 1253.9, 56.69)}
+    out = []
+    for exp, (av, mx, succ) in rows.items():
+        out += [PaperFigure("Table II (B fixed and C)", exp, "Av. fitness", "fitness_mean", "fitness_mean", av, f"{av:g}"),
+                PaperFigure("Table II (B fixed and C)", exp, "Max fitness", "fitness_max", "fitness_mean", mx, f"{mx:g}"),
+                PaperFigure("Table II (B fixed and C)", exp, "Av. succ. %", "success_pct", "success_pct", succ,
+                            f"{succ:g}", "%")]
+    return out
+
+
+PAPER_FIGURES: tuple[PaperFigure, ...] = (
+    PaperFigure("Preliminary (fixed target)", "prelim-plain", "tests succeeded %", "success_pct", "success_pct",
+                93.46, "93.46", "%"),
+    PaperFigure("Preliminary (fixed target)", "prelim-downtown", "tests succeeded %", "success_pct", "success_pct",
+                87.18, "87.18", "%"),
+    *_table1(),
+    PaperFigure("B (cooperative capture)", "B-fixed", "approached %", "approach_pct", "approach_pct", None,
+                "not stated", "%"),
+    PaperFigure("B (cooperative capture)", "B-fixed", "hit %", "hit_pct", "hit_pct", 90.0, "about 90 (text)", "%"),
+    PaperFigure("B (cooperative capture)", "B-fixed", "captured %", "success_pct", "success_pct", 71.82,
+                "71.82 (\"more than 70%\")", "%"),
+    PaperFigure("B (cooperative capture)", "B-evader", "approached %", "approach_pct", "approach_pct", None,
+                "not stated (\"comparable to the fixed target\")", "%"),
+    PaperFigure("B (cooperative capture)", "B-evader", "hit %", "hit_pct", "hit_pct", 90.0,
+                "comparable to fixed (about 90)", "%"),
+    PaperFigure("B (cooperative capture)", "B-evader", "captured %", "success_pct", "success_pct", 50.0,
+                "about 50 (text)", "%"),
+    *_table2(),
+    PaperFigure("D (generalization, map 2)", "D-defense", "tests succeeded %", "success_pct", "success_pct", 85.0,
+                "85 (text, after 2,000 generations)", "%"),
+)
+
+# Why ours may differ, by experiment family: printed for rows outside the CI. Each names the
+# model choice (README "Model choices") or the paper's ambiguity that plausibly matters.
+NOTES: dict[str, list[str]] = {
+    "fitness": [
+        "Fitness levels depend on alpha when no MAV tagged: we use the map diagonal (1,040 m on the plain and "
+        "downtown maps, 849 m on map 2), the worst distance. A population still holding teams that never "
+        "tag has a much lower *average* fitness under this choice than under a smaller default; the "
+        "paper does not say what alpha is then.",
+        "phi (flying MAVs at the end) is worth 10 each: teams that never tag and survive score up to "
+        "120, so average fitness also depends on how MAVs die (our edge, building, collision and "
+        "energy rules).",
+    ],
+    "success": [
+        "Success needs a tag within 2.2 m of a target that is a point; with our sonar (3 rays at "
+        "-45/0/+45 deg, 30 m) and the rational sigmoid, the last metres of an approach are a "
+        "steering problem at a 6.4 m turning radius. The paper's sonar range and encoding are not "
+        "given.",
+        "Targets are placed by rejection sampling in free space >= 5 m from buildings, half of them "
+        "inside the enclosure, which our map reaches only through entrances >= 6 m wide; the "
+        "paper's Fig. 2 entrances may be wider.",
+    ],
+    "distance": [
+        "Distances are those of MAVs that tagged: the population mean depends on how many teams tag "
+        "at all (teams that never tag are left out of our mean, as the paper's 'distance from "
+        "target' implies).",
+    ],
+    "evader": [
+        "The evader's moves at walls (straight away, else the first free of +-22.5..90 deg, else "
+        "stay) and its detection (first success in MAV id order) are our choices.",
+    ],
+    "cooperative": [
+        "The cooperative window (a second tag exactly 10 steps later captures), 'teammate nearby' "
+        "(30 m) and the levels of fitness (2) (a capture also counts as hit and approached) are our "
+        "readings; B-evader's speed (MAV/3) is assumed.",
+    ],
+    "generalization": [
+        "D's target mode (fixed) and tests per generation (4) are not stated by the paper; map 2 is "
+        "drawn after its Fig. 8.",
+    ],
+    "variant_c": [
+        "With negative fitness the roulette shifts by the minimum; the paper's f / mean f is "
+        "undefined then.",
+    ],
+}
+
+
+# ----------------------------------------------------------------------------------------------
+# Statistics
+# ----------------------------------------------------------------------------------------------
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+         2.045, 2.042)
+
+
+def t975(df: int) -> float:
+    """The 97.5% quantile of Student's t with ``df`` degrees of freedom (table to 30, then the
+    Cornish-Fisher expansion, within 0.001)."""
+    if df < 1:
+        raise ValueError("df must be >= 1")
+    if df <= len(_T975):
+        return _T975[df - 1]
+    z = 1.959964
+    return z + (z ** 3 + z) / (4 * df) + (5 * z ** 5 + 16 * z ** 3 + 3 * z) / (96 * df ** 2)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Mean of ``n`` per-run values and the half-width of its 95% t-interval (nan when n < 2)."""
+
+    mean: float
+    half: float
+    n: int
+    values: tuple[float, ...] = ()
+
+    @classmethod
+    def of(cls, values: Sequence[float]) -> Estimate:
+        v = np.array([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
+        n = int(v.size)
+        if n == 0:
+            return cls(math.nan, math.nan, 0)
+        mean = float(v.mean())
+        half = float(t975(n - 1) * v.std(ddof=1) / math.sqrt(n)) if n >= 2 else math.nan
+        return cls(mean, half, n, tuple(float(x) for x in v))
+
+    def contains(self, x: float) -> bool | None:
+        if self.n < 2 or not math.isfinite(self.half):
+            return None
+        return self.mean - self.half <= x <= self.mean + self.half
+
+    def text(self, digits: int = 2) -> str:
+        if self.n == 0:
+            return "–"
+        if self.n == 1:
+            return f"{self.mean:.{digits}f} (n=1, no CI)"
+        return f"{self.mean:.{digits}f} ± {self.half:.{digits}f}"
+
+
+# ----------------------------------------------------------------------------------------------
+# Run summaries (fresh placements)
+# ----------------------------------------------------------------------------------------------
+def fresh_seeds(run_seed: int, tests: int, episodes: int) -> np.ndarray:
+    """(blocks, tests) uint64 episode seeds never used by evolution: block b is
+    ``episode_seeds(FRESH_SEED_BASE + run_seed, b, tests)`` (same inside/outside split)."""
+    from evolve.seeds import episode_seeds
+
+    blocks = max(1, math.ceil(episodes / tests))
+    return np.stack([episode_seeds(FRESH_SEED_BASE + int(run_seed), b, tests) for b in range(blocks)])
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _num(v: Any) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, episodes: int) -> dict[str, Any]:
+    """The best team on fresh placements: mean fitness per block of ``tests`` episodes (training
+    scale), success / hit / approach %, mean and min closest-tag distance (of the episodes in
+    which some MAV tagged)."""
+    from evolve.fitness import episode_measures, team_summary
+    from evolve.trainer import build_parts
+
+    parts = build_parts(cfg, run_seed)
+    tests = cfg.budget.tests
+    seeds = fresh_seeds(run_seed, tests, episodes)
+    stats, _ = parts.evaluator.evaluate(np.asarray(genome, dtype=np.float64)[None, :], seeds.ravel())
+    fit = np.asarray(parts.fitness_fn(stats, tests), dtype=np.float64)  # one value per block
+    summ = team_summary(stats, tests)
+    m = episode_measures(stats)
+    tag_d = m["alpha"][m["tagged"]]
+    return {
+        "episodes": int(seeds.size), "blocks": int(seeds.shape[0]), "tests": int(tests),
+        "seed_base": FRESH_SEED_BASE + int(run_seed),
+        "fitness_mean": float(fit.mean()),
+        "success_pct": float(np.mean(summ["success_pct"])),
+        "hit_pct": float(np.mean(summ["hit_pct"])),
+        "approach_pct": float(np.mean(summ["approach_pct"])),
+        "tag_distance_mean_m": _num(tag_d.mean()) if tag_d.size else None,
+        "tag_distance_min_m": _num(tag_d.min()) if tag_d.size else None,
+        "agent_steps": int(np.sum(stats.end_step, dtype=np.int64)),
+    }
+
+
+def ensure_summary(run_dir: str | Path, fresh_episodes: int = DEFAULT_FRESH_EPISODES) -> dict[str, Any]:
+    """``run_dir/summary.json`` of a finished run (written when missing or stale): the last
+    history row and ``evaluate_fresh`` of best.npz. Deterministic: no times, no host."""
+    from autopilot.genome_file import load_genome
+
+    run_dir = Path(run_dir)
+    best = run_dir / rd.BEST_FILE
+    sha = _sha256(best)
+    path = run_dir / SUMMARY_FILE
+    try:
+        old = json.loads(path.read_text(encoding="utf-8"))
+        if (old.get("format") == SUMMARY_FORMAT and old.get("version") == SUMMARY_VERSION
+                and old.get("best_sha256") == sha and old.get("fresh", {}).get("requested") == fresh_episodes):
+            return old
+    except (OSError, ValueError, AttributeError):
+        pass
+    cfg = rd.read_run_config(run_dir)
+    seed = rd.run_seed_of(run_dir)
+    rows = rd.read_history(run_dir / rd.HISTORY_FILE)
+    fresh = evaluate_fresh(cfg, seed, load_genome(best).genome, fresh_episodes)
+    fresh["requested"] = int(fresh_episodes)
+    data = {
+        "format": SUMMARY_FORMAT, "version": SUMMARY_VERSION, "experiment": cfg.name, "run_seed": seed,
+        "generations": len(rows), "best_sha256": sha,
+        "last_generation": {k: (_num(v) if isinstance(v, float) else v) for k, v in rows[-1].items()},
+        "fresh": fresh,
+    }
+    rd.atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+    return data
+
+
+# ----------------------------------------------------------------------------------------------
+# Collecting runs
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class RunRecord:
+    experiment: str
+    seed: int
+    run_dir: Path
+    cfg: ExperimentConfig
+    rows: list[dict[str, float]]
+    finished: bool
+    summary: dict[str, Any] | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def last(self) -> dict[str, float]:
+        return self.rows[-1] if self.rows else {}
+
+    @property
+    def wall_s(self) -> float:
+        return float(sum(s.get("wall_s", 0.0) or 0.0 for s in self.meta.get("sessions", [])))
+
+    @property
+    def agent_steps(self) -> int:
+        return int(sum(int(r["agent_steps"]) for r in self.rows))
+
+
+def collect_runs(root: str | Path, *, fresh_episodes: int = DEFAULT_FRESH_EPISODES,
+                 experiments: Sequence[str] | None = None) -> dict[str, list[RunRecord]]:
+    """Every run directory ``root/<experiment>/s<seed>/`` (summaries made for finished runs),
+    by experiment, seeds ascending."""
+    root = Path(root)
+    out: dict[str, list[RunRecord]] = {}
+    if not root.is_dir():
+        return out
+    for exp_dir in sorted(p for p in root.iterdir() if p.is_dir()):
+        if experiments is not None and exp_dir.name not in experiments:
+            continue
+        recs = []
+        for d in sorted((p for p in exp_dir.iterdir() if p.is_dir() and p.name[:1] == "s" and p.name[1:].isdigit()),
+                        key=lambda p: int(p.name[1:])):
+            if not (d / rd.CONFIG_FILE).is_file() or not (d / rd.HISTORY_FILE).is_file():
+                continue
+            meta = rd.read_run_json(d) or {}
+            cfg = rd.read_run_config(d)
+            rows = rd.read_history(d / rd.HISTORY_FILE)
+            finished = meta.get("status") == rd.STATUS_FINISHED and (d / rd.BEST_FILE).is_file() \
+                and len(rows) == cfg.budget.generations
+            rec = RunRecord(cfg.name, int(meta.get("run_seed", d.name[1:])), d, cfg, rows, finished, meta=meta)
+            if finished:
+                rec.summary = ensure_summary(d, fresh_episodes)
+            recs.append(rec)
+        if recs:
+            out[exp_dir.name] = recs
+    return out
+
+
+def budget_text(cfg: ExperimentConfig) -> str:
+    return f"pop {cfg.ga.population}, {cfg.budget.generations} gen, {cfg.budget.tests} tests"
+
+
+def paper_generations(experiment: str) -> int | None:
+    from evolve.config import load_experiment
+
+    try:
+        return load_experiment(experiment).budget.generations
+    except ValueError:
+        return None
+
+
+# ----------------------------------------------------------------------------------------------
+# Rows of the comparison
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class ComparisonRow:
+    figure: PaperFigure
+    ours: Estimate
+    fresh: Estimate
+    budget: str
+    unfinished: int
+
+    @property
+    def diff(self) -> float | None:
+        if self.figure.paper is None or self.ours.n == 0:
+            return None
+        return self.ours.mean - self.figure.paper
+
+    @property
+    def within(self) -> bool | None:
+        if self.figure.paper is None:
+            return None
+        return self.ours.contains(self.figure.paper)
+
+
+def comparison_rows(runs: Mapping[str, list[RunRecord]]) -> list[ComparisonRow]:
+    out = []
+    for fig in PAPER_FIGURES:
+        recs = runs.get(fig.experiment, [])
+        done = [r for r in recs if r.finished]
+        ours = Estimate.of([_num(r.last.get(fig.column)) for r in done])
+        fresh = Estimate.of([_num((r.summary or {}).get("fresh", {}).get(fig.fresh)) for r in done])
+        budget = budget_text(done[0].cfg) if done else (budget_text(recs[0].cfg) if recs else "–")
+        out.append(ComparisonRow(fig, ours, fresh, budget, len(recs) - len(done)))
+    return out
+
+
+def _metric_kind(fig: PaperFigure) -> str:
+    if "fitness" in fig.column:
+        return "fitness"
+    if "distance" in fig.column:
+        return "distance"
+    return "success"
+
+
+def trend(recs: Sequence[RunRecord], column: str) -> float | None:
+    """Mean over runs of (mean of the last 10% of generations - mean of the 10% before): > 0
+    means the metric was still rising when the run ended."""
+    vals = []
+    for r in recs:
+        y = np.array([_num(row.get(column)) if _num(row.get(column)) is not None else np.nan for row in r.rows])
+        k = max(1, len(y) // 10)
+        if len(y) < 2 * k or len(y) < 4:
+            continue
+        a, b = y[-k:], y[-2 * k:-k]
+        if np.isfinite(a).any() and np.isfinite(b).any():
+            vals.append(float(np.nanmean(a) - np.nanmean(b)))
+    return float(np.mean(vals)) if vals else None
+
+
+# ----------------------------------------------------------------------------------------------
+# Plots
+# ----------------------------------------------------------------------------------------------
+def curves(recs: Sequence[RunRecord], column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(generations, mean, min, max) over finished runs of a history column (runs of one config
+    have the same length)."""
+    done = [r for r in recs if r.finished and r.rows]
+    if not done:
+        e = np.zeros(0)
+        return e, e, e, e
+    n = min(len(r.rows) for r in done)
+    y = np.array([[(_num(row.get(column)) if _num(row.get(column)) is not None else np.nan) for row in r.rows[:n]]
+                  for r in done])
+    x = np.arange(n, dtype=np.float64)
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return x, np.nanmean(y, axis=0), np.nanmin(y, axis=0), np.nanmax(y, axis=0)
+
+
+def make_plots(root: Path, runs: Mapping[str, list[RunRecord]]) -> list[Path]:
+    from evolve.plots import PALETTE, Panel, Series, save_figure
+
+    out: list[Path] = []
+    pdir = root / PLOTS_DIR
+
+    def series(exp: str, col: str, label: str, color: tuple[int, int, int] | None = None,
+               band: bool = True) -> Series | None:
+        x, m, lo, hi = curves(runs.get(exp, []), col)
+        if x.size == 0:
+            return None
+        return Series(label, x, m, color, lo if band else None, hi if band else None)
+
+    def ref(value: float, x_end: float, label: str, color: tuple[int, int, int]) -> Series:
+        return Series(label, np.array([0.0, max(1.0, x_end)]), np.array([value, value]), color, dashed=True)
+
+    for exp, recs in runs.items():
+        if not any(r.finished for r in recs):
+            continue
+        n = sum(r.finished for r in recs)
+        fp = Panel(f"{exp}: fitness per generation (mean over {n} runs, band: min-max run)", "generation", "fitness")
+        sp = Panel(f"{exp}: % of tests (population mean)", "generation", "%")
+        for col, label, c in (("fitness_mean", "average", PALETTE[0]), ("fitness_max", "max", PALETTE[1])):
+            s = series(exp, col, label, c)
+            if s is not None:
+                fp.series.append(s)
+        cols = [("success_pct", "captured" if recs[0].cfg.world.cooperative else "success", PALETTE[2])]
+        if recs[0].cfg.world.cooperative:
+            cols += [("hit_pct", "hit", PALETTE[3]), ("approach_pct", "approached", PALETTE[4])]
+        for col, label, c in cols:
+            s = series(exp, col, label, c)
+            if s is not None:
+                sp.series.append(s)
+        x_end = float(fp.series[0].x[-1]) if fp.series else 1.0
+        for fig in PAPER_FIGURES:
+            if fig.experiment == exp and fig.paper is not None:
+                if fig.column == "fitness_mean":
+                    fp.series.append(ref(fig.paper, x_end, "paper average", PALETTE[0]))
+                elif fig.column == "fitness_max":
+                    fp.series.append(ref(fig.paper, x_end, "paper max", PALETTE[1]))
+                elif fig.column == "success_pct":
+                    sp.series.append(ref(fig.paper, x_end, "paper success", PALETTE[2]))
+        out.append(save_figure(pdir / f"{exp}.png", [fp, sp]))
+
+    def group(name: str, title: str, panels_spec: list[tuple[str, str, str, list[tuple[str, str]]]]) -> None:
+        panels = []
+        for ptitle, ylabel, col, members in panels_spec:
+            p = Panel(ptitle, "generation", ylabel)
+            for i, (exp, label) in enumerate(members):
+                s = series(exp, col, label, PALETTE[i % len(PALETTE)], band=False)
+                if s is not None:
+                    p.series.append(s)
+            if p.series:
+                panels.append(p)
+        if panels:
+            out.append(save_figure(pdir / name, panels, title=title))
+
+    a = [(f"A{i}", f"A{i} (/{i + 1})") for i in range(1, 6)]
+    group("fig3-A.png", "Analogue of Fig. 3: experiment A (evader speed = MAV speed / k), mean over runs",
+          [("average fitness", "fitness", "fitness_mean", a), ("max fitness", "fitness", "fitness_max", a),
+           ("success % (population mean)", "%", "success_pct", a)])
+    bm = [("B-fixed", "fixed"), ("B-evader", "evader")]
+    group("fig5-B.png", "Analogue of Fig. 5: experiment B, cooperative capture, mean over runs",
+          [("approached %", "%", "approach_pct", bm), ("hit %", "%", "hit_pct", bm),
+           ("captured %", "%", "success_pct", bm)])
+    c = [("B-fixed", "B fixed"), ("C-unscaled", "C unscaled"), ("C-scaled", "C sigma-scaled")]
+    group("fig6-table2.png", "Analogue of Fig. 6: B fixed vs the operators of C, mean over runs",
+          [("average fitness", "fitness", "fitness_mean", c), ("max fitness", "fitness", "fitness_max", c),
+           ("captured %", "%", "success_pct", c)])
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# The best team of each experiment, flown
+# ----------------------------------------------------------------------------------------------
+def best_run(recs: Sequence[RunRecord]) -> RunRecord | None:
+    """The finished run whose best team did best on fresh placements (fitness; lowest seed on ties)."""
+    done = [r for r in recs if r.finished and r.summary]
+    if not done:
+        return None
+    return max(done, key=lambda r: (r.summary["fresh"]["fitness_mean"], -r.seed))
+
+
+def best_flight(rec: RunRecord) -> tuple[Any, Any, dict[str, Any]]:
+    """(map_data, trace, outcome) of the run's best team on its first fresh placement."""
+    from autopilot.genome_file import load_genome
+    from evolve.trainer import build_parts
+    from sitl.outcome import outcome_from_stats
+
+    parts = build_parts(rec.cfg, rec.seed)
+    seed = int(fresh_seeds(rec.seed, rec.cfg.budget.tests, 1)[0, 0])
+    genome = load_genome(rec.run_dir / rd.BEST_FILE).genome
+    stats, trace = parts.evaluator.evaluate(genome[None, :], np.array([seed], dtype=np.uint64), trace_episodes=[0])
+    outcome = outcome_from_stats(stats, 0, map_name=parts.map_data.name, seed=seed,
+                                 cooperative=rec.cfg.world.cooperative)
+    outcome["experiment"] = rec.experiment
+    outcome["run_seed"] = rec.seed
+    outcome["source"] = str(rec.run_dir / rd.BEST_FILE)
+    return parts.map_data, trace, outcome
+
+
+# ----------------------------------------------------------------------------------------------
+# The markdown
+# ----------------------------------------------------------------------------------------------
+def _f(v: float | None, digits: int = 2, sign: bool = False) -> str:
+    if v is None or not math.isfinite(v):
+        return "–"
+    return f"{v:+.{digits}f}" if sign else f"{v:.{digits}f}"
+
+
+def _within_text(row: ComparisonRow) -> str:
+    if row.figure.paper is None or row.ours.n == 0:
+        return "–"
+    w = row.within
+    if w is None:
+        return "n<2"
+    return "yes" if w else "**no**"
+
+
+def render_markdown(root: Path, budget: str, runs: Mapping[str, list[RunRecord]], rows: Sequence[ComparisonRow],
+                    plots: Sequence[Path], flights: Mapping[str, Path] | None = None,
+                    fresh_episodes: int = DEFAULT_FRESH_EPISODES) -> str:
+    ns = sorted({sum(r.finished for r in recs) for recs in runs.values()})
+    lines = [
+        f"# Reproduction report — budget `{budget}`",
+        "",
+        "Generated by `evolve/report.py` (`mav-gs reproduce`) from the run directories under "
+        f"`{root.as_posix()}/`; do not edit by hand. Every number of ours is computed from the "
+        "runs' history.csv, best.npz and summary.json.",
+        "",
+        f"- **Budget:** `{budget}` (per experiment in the tables: population, generations, tests). "
+        "The paper's budget is population 100, 2,500 generations (5,000 for B and C, 2,000 for D), "
+        "10 runs. A reduced budget is not a reproduction of the paper's numbers: it shows where "
+        "evolution stands after that many generations.",
+        f"- **Runs:** finished runs per experiment: {', '.join(str(n) for n in ns) or 'none'} "
+        "(n in each row). Ours = mean over finished runs ± half-width of the 95% Student-t "
+        "interval; with n = 1 there is no interval.",
+        "- **Ours, last gen.** is like-for-like with the paper's \"Av.\" figures: the mean over the last "
+        "generation's population (Max: the last generation's best team; Min. dist: its smallest tag "
+        "distance). **Best team, fresh** is the last generation's best team (best.npz) flown on "
+        f"{fresh_episodes} episodes with seeds evolution never used, in blocks of the experiment's tests "
+        "(fitness on the training scale; for the Max row too).",
+        "- **Diff** = ours − paper. **In CI**: whether the paper's value lies inside our 95% interval "
+        "(n<2: cannot tell).",
+        "",
+    ]
+    groups: dict[str, list[ComparisonRow]] = {}
+    for r in rows:
+        groups.setdefault(r.figure.group, []).append(r)
+    flagged: list[ComparisonRow] = []
+    for g, grows in groups.items():
+        lines += [f"## {g}", "",
+                  "| Sim | figure | paper | ours, last gen. | n | diff | in CI | best team, fresh | budget |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for r in grows:
+            fig = r.figure
+            n_text = str(r.ours.n) + (f" (+{r.unfinished} unfinished)" if r.unfinished else "")
+            lines.append(f"| {fig.experiment} | {fig.metric} | {fig.paper_text} | {r.ours.text()} | {n_text} | "
+                         f"{_f(r.diff, sign=True)} | {_within_text(r)} | {r.fresh.text()} | {r.budget} |")
+            if fig.paper is not None and r.ours.n > 0 and r.within is not True:
+                flagged.append(r)
+        lines.append("")
+    lines += _discussion(runs, flagged, budget)
+    lines += ["## Runs", "",
+              "| experiment | finished | unfinished (generations done) | budget | wall s per run (mean) | "
+              "agent-steps per run (mean) | M agent-steps/s | projected paper-budget run (h) |",
+              "|---|---|---|---|---|---|---|---|"]
+    for exp, recs in runs.items():
+        done = [r for r in recs if r.finished]
+        unf = [f"s{r.seed} ({len(r.rows)}/{r.cfg.budget.generations})" for r in recs if not r.finished]
+        wall = np.mean([r.wall_s for r in done]) if done else math.nan
+        steps = np.mean([r.agent_steps for r in done]) if done else math.nan
+        rate = (sum(r.agent_steps for r in done) / sum(r.wall_s for r in done) / 1e6) if done and \
+            sum(r.wall_s for r in done) > 0 else math.nan
+        proj = _projection_h(done, exp)
+        lines.append(f"| {exp} | {len(done)} | {', '.join(unf) or '–'} | {budget_text(recs[0].cfg)} | {_f(wall, 1)} | "
+                     f"{_f(steps / 1e6, 1) + ' M' if math.isfinite(steps) else '–'} | {_f(rate, 2)} | {_f(proj, 2)} |")
+    lines += ["", "Projected paper-budget run: this budget's wall seconds per agent-step times the agent-steps "
+              "of its last 10% of generations per generation, times the paper's generations and the paper's "
+              "population × tests over this budget's: later generations may fly longer or shorter episodes, "
+              "so it is a rough figure.", ""]
+    if plots:
+        lines += ["## Plots", ""]
+        for p in plots:
+            rel = p.relative_to(root).as_posix()
+            lines.append(f"- [`{rel}`]({rel})")
+        lines += ["", "The same curves (mean over runs, per run, and the paper's values as flat lines) are in "
+                  "`reproduction.rrd` (open with `rerun reproduction.rrd`).", ""]
+    if flights:
+        lines += ["## Best team of each experiment, flown", "",
+                  "The run whose best team did best on fresh placements, flown on its first fresh "
+                  "placement (`flight.rrd` via `write_flight_rrd`, with `outcome.json`).", "",
+                  "| experiment | run | recording | outcome |", "|---|---|---|---|"]
+        for exp, path in flights.items():
+            rel = path.relative_to(root).as_posix()
+            oc = path.parent / "outcome.json"
+            state = "–"
+            if oc.is_file():
+                o = json.loads(oc.read_text())
+                state = f"target {o['target']['state']}, {o['steps']} steps"
+                run = f"s{o.get('run_seed', '?')}"
+            else:
+                run = "?"
+            lines.append(f"| {exp} | {run} | `{rel}` | {state} |")
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def _projection_h(done: Sequence[RunRecord], exp: str) -> float:
+    if not done:
+        return math.nan
+    pg = paper_generations(exp)
+    if pg is None:
+        return math.nan
+    from evolve.config import load_experiment
+
+    paper_cfg = load_experiment(exp)
+    vals = []
+    for r in done:
+        if r.wall_s <= 0 or r.agent_steps <= 0:
+            continue
+        k = max(1, len(r.rows) // 10)
+        late = float(np.mean([row["agent_steps"] for row in r.rows[-k:]]))
+        scale = (paper_cfg.ga.population * paper_cfg.budget.tests) / (r.cfg.ga.population * r.cfg.budget.tests)
+        vals.append(r.wall_s / r.agent_steps * late * scale * pg / 3600.0)
+    return float(np.mean(vals)) if vals else math.nan
+
+
+def _note_ids(kinds: set[str], cfg: ExperimentConfig | None) -> list[str]:
+    keys = [k for k in ("fitness", "success", "distance") if k in kinds]
+    if cfg is not None:
+        keys += [k for k, on in (("evader", cfg.world.target == "evader"), ("cooperative", cfg.world.cooperative),
+                                 ("generalization", cfg.fitness.kind == "generalization"),
+                                 ("variant_c", cfg.ga.algorithm == "variant_c")) if on]
+    return keys
+
+
+def _discussion(runs: Mapping[str, list[RunRecord]], flagged: Sequence[ComparisonRow], budget: str) -> list[str]:
+    lines = ["## Where ours differ from the paper", ""]
+    if not flagged:
+        return lines + ["No row with a paper value lies outside our interval (or none could be judged).", ""]
+    lines += ["Rows whose paper value lies outside our 95% interval, or that cannot be judged (n = 1), "
+              "with what may explain them: first the budget, then the model choices (README \"Model "
+              "choices\") and the paper's silences that plausibly matter, as notes below. These are "
+              "explanations to test, not tuning: the model is not adjusted to the table.", ""]
+    by_exp: dict[str, list[ComparisonRow]] = {}
+    for r in flagged:
+        by_exp.setdefault(r.figure.experiment, []).append(r)
+    used: list[str] = []
+    for exp, frs in by_exp.items():
+        recs = [r for r in runs.get(exp, []) if r.finished]
+        cfg = recs[0].cfg if recs else None
+        pg = paper_generations(exp)
+        items = "; ".join(f"{r.figure.metric} {r.ours.mean:.2f} vs {r.figure.paper:g}" for r in frs)
+        lines.append(f"**{exp}** ({items}):")
+        if cfg is not None and pg is not None and cfg.budget.generations < pg:
+            rising = []
+            for col in dict.fromkeys(r.figure.column for r in frs):
+                t = trend(recs, col)
+                if t is not None:
+                    rising.append(f"{col} {t:+.2f}")
+            share = 100 * cfg.budget.generations / pg
+            lines.append(f"- Budget: {cfg.budget.generations} of the paper's {pg} generations ({share:.3g}%), "
+                         f"population {cfg.ga.population}, {cfg.budget.tests} tests (budget `{budget}`). The "
+                         "paper's figures come after its full budget, so this gap says little about the model "
+                         "until the paper budget has run."
+                         + (f" Change between the last two tenths of the run (mean over runs): {', '.join(rising)}"
+                            " (> 0 for fitness and success: still improving when the budget ended)." if rising else ""))
+        if any(r.ours.n == 1 for r in frs):
+            lines.append("- n = 1: one run, so the spread between runs is unknown and no difference can be "
+                         "called significant.")
+        ids = _note_ids({_metric_kind(r.figure) for r in frs}, cfg)
+        refs = []
+        for key in ids:
+            for i in range(len(NOTES[key])):
+                ref = f"{key}-{i + 1}"
+                refs.append(f"[{ref}]")
+                if ref not in used:
+                    used.append(ref)
+        if refs:
+            lines.append(f"- Model choices that may matter: {', '.join(refs)}.")
+        lines.append("")
+    if used:
+        lines += ["Notes:", ""]
+        for ref in used:
+            key, i = ref.rsplit("-", 1)
+            lines.append(f"- [{ref}] {NOTES[key][int(i) - 1]}")
+        lines.append("")
+    return lines
+
+
+@dataclass
+class Report:
+    root: Path
+    path: Path
+    runs: dict[str, list[RunRecord]]
+    rows: list[ComparisonRow]
+    plots: list[Path]
+    markdown: str
+
+
+def build_report(root: str | Path, *, budget: str | None = None, fresh_episodes: int = DEFAULT_FRESH_EPISODES,
+                 flights: Mapping[str, Path] | None = None, plots: bool = True,
+                 experiments: Sequence[str] | None = None) -> Report:
+    """Collect the runs under ``root`` (= results/<budget>), write the PNG plots and
+    ``root/REPRODUCTION.md``; returns what it wrote."""
+    root = Path(root)
+    budget = budget or root.name
+    runs = collect_runs(root, fresh_episodes=fresh_episodes, experiments=experiments)
+    rows = comparison_rows(runs)
+    pngs = make_plots(root, runs) if plots else []
+    md = render_markdown(root, budget, runs, rows, pngs, flights, fresh_episodes)
+    path = root / REPORT_FILE
+    root.mkdir(parents=True, exist_ok=True)
+    rd.atomic_write_text(path, md)
+    return Report(root, path, runs, rows, pngs, md)

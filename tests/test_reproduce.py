@@ -1,0 +1,240 @@
+"""``mav-gs reproduce``: a tiny smoke sweep, the report built from it by the same code as the real
+one, identical results on the local and Ray backends, and a sweep killed with ``kill -9`` that
+resumes without redoing its finished runs.
+
+The subprocess test polls the run directories (never sleeps tuned to a machine's speed)."""
+
+from __future__ import annotations
+
+import fcntl
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from evolve import report, sweep
+from evolve import run_dir as rd
+from evolve.seeds import episode_seeds
+
+TIMEOUT_S = 90.0
+SMOKE_EXPERIMENTS = ["prelim-plain", "A2", "B-fixed", "C-unscaled"]
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A smoke sweep (2 runs of 4 experiments) and its full report, as `mav-gs reproduce` makes it."""
+    from ground_station.cli import main
+
+    out = tmp_path_factory.mktemp("results")
+    rc = main(["reproduce", "--budget", "smoke", "--runs", "2", "--experiments", ",".join(SMOKE_EXPERIMENTS),
+               "--out", str(out), "--quiet", "--fresh-episodes", "40"])
+    assert rc == 0
+    return out / "smoke"
+
+
+def test_budgets_are_what_help_says() -> None:
+    from evolve.config import load_experiment
+
+    a1 = load_experiment("A1")
+    assert sweep.budget_config(a1, "paper") == a1
+    short = sweep.budget_config(a1, "short")
+    assert (short.ga.population, short.budget.generations, short.budget.tests) == (100, 250, 4)
+    smoke = sweep.budget_config(a1, "smoke")
+    assert (smoke.ga.population, smoke.ga.parents, smoke.budget.generations, smoke.budget.tests) == (20, 4, 3, 2)
+    c = sweep.budget_config(load_experiment("C-scaled"), "smoke")
+    assert (c.ga.population, c.ga.pairs, c.ga.immigrants) == (20, 18, 1)
+    b = sweep.budget_config(load_experiment("B-fixed"), "short")
+    assert (b.budget.generations, b.budget.tests) == (500, 12)
+    assert "budget 'short'" in b.description
+
+
+def test_smoke_sweep_makes_ordinary_run_dirs(smoke: Path) -> None:
+    for exp in SMOKE_EXPERIMENTS:
+        for seed in (0, 1):
+            d = smoke / exp / f"s{seed}"
+            assert rd.is_finished(d) and rd.run_seed_of(d) == seed
+            assert len(rd.read_history(d / rd.HISTORY_FILE)) == 3
+            for name in (rd.CONFIG_FILE, rd.BEST_FILE, report.SUMMARY_FILE, rd.RECORDING_FILE):
+                assert (d / name).is_file(), d / name
+
+
+def _row(md: str, exp: str, metric: str) -> list[str]:
+    for line in md.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 8 and cells[0] == exp and cells[1] == metric:
+            return cells
+    raise AssertionError(f"no row {exp} / {metric}")
+
+
+def test_report_rows_match_the_run_dirs(smoke: Path) -> None:
+    md = (smoke / report.REPORT_FILE).read_text()
+    assert "budget `smoke`" in md
+    for group in ("Preliminary", "Table I", "B (cooperative capture)", "Table II", "D (generalization"):
+        assert f"## {group}" in md
+    for fig in report.PAPER_FIGURES:  # every figure of the paper has its row
+        cells = _row(md, fig.experiment, fig.metric)
+        assert cells[2] == fig.paper_text
+    # Our numbers are the run directories' own: last history row, mean over runs, t-interval.
+    for exp, metric, col in (("prelim-plain", "tests succeeded %", "success_pct"),
+                             ("A2", "Av. fitness", "fitness_mean"), ("A2", "Max fitness", "fitness_max"),
+                             ("B-fixed", "hit %", "hit_pct"), ("C-unscaled", "Av. fitness", "fitness_mean")):
+        vals = [rd.read_history(smoke / exp / f"s{s}" / rd.HISTORY_FILE)[-1][col] for s in (0, 1)]
+        mean = float(np.mean(vals))
+        half = 12.706 * float(np.std(vals, ddof=1)) / math.sqrt(2)
+        cells = _row(md, exp, metric)
+        assert cells[3] == f"{mean:.2f} ± {half:.2f}", (exp, metric, cells)
+        assert cells[4] == "2"
+        fig = next(f for f in report.PAPER_FIGURES if f.experiment == exp and f.metric == metric)
+        if fig.paper is not None:
+            assert cells[5] == f"{mean - fig.paper:+.2f}"
+        assert cells[8] == "pop 20, 3 gen, 2 tests"
+    # The fresh column is the best team re-flown, from summary.json.
+    fresh = [report.ensure_summary(smoke / "A2" / f"s{s}", 40)["fresh"]["success_pct"] for s in (0, 1)]
+    assert _row(md, "A2", "Av. success %")[7].startswith(f"{np.mean(fresh):.2f}")
+    # Experiments not in the sweep are there with n = 0.
+    assert _row(md, "D-defense", "tests succeeded %")[4] == "0"
+    assert "## Where ours differ from the paper" in md and "[success-1]" in md
+
+
+def test_report_artifacts(smoke: Path) -> None:
+    md = (smoke / report.REPORT_FILE).read_text()
+    for name in ("fig3-A.png", "fig5-B.png", "fig6-table2.png", *(f"{e}.png" for e in SMOKE_EXPERIMENTS)):
+        p = smoke / report.PLOTS_DIR / name
+        with Image.open(p) as im:
+            assert im.format == "PNG" and im.size[0] > 500
+        assert f"plots/{name}" in md
+    assert (smoke / "reproduction.rrd").stat().st_size > 1000
+    for exp in SMOKE_EXPERIMENTS:
+        assert (smoke / "flights" / exp / "flight.rrd").stat().st_size > 1000
+        assert (smoke / "flights" / exp / "outcome.json").is_file()
+
+
+def test_curves_in_reproduction_rrd(smoke: Path) -> None:
+    from rerun.chunk import RrdReader
+
+    batches: dict[str, list] = {}
+    for chunk in RrdReader(smoke / "reproduction.rrd").stream():
+        if not chunk.is_static:
+            batches.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+    for exp in SMOKE_EXPERIMENTS:
+        got = batches[f"/reproduction/{exp}/runs/s1/fitness_max"]
+        gens = [g for b in got for g in b.column("generation").to_pylist()]
+        vals = [v[0] for b in got for v in b.column("Scalars:scalars").to_pylist()]
+        want = [r["fitness_max"] for r in rd.read_history(smoke / exp / "s1" / rd.HISTORY_FILE)]
+        assert [v for _, v in sorted(zip(gens, vals))] == pytest.approx(want)
+        assert f"/reproduction/{exp}/mean/success_pct" in batches
+
+
+def test_statistics() -> None:
+    one = report.Estimate.of([42.0])
+    assert one.text() == "42.00 (n=1, no CI)" and one.contains(42.0) is None
+    e = report.Estimate.of([1.0, 2.0, 3.0, 4.0])
+    assert e.mean == 2.5 and e.half == pytest.approx(3.182 * np.std([1, 2, 3, 4], ddof=1) / 2)
+    assert report.t975(40) == pytest.approx(2.021, abs=1e-3)
+    assert report.t975(120) == pytest.approx(1.980, abs=1e-3)
+
+
+def test_fresh_seeds_are_not_evolution_seeds() -> None:
+    fresh = set(report.fresh_seeds(0, 4, 200).ravel().tolist())
+    used = {int(s) for g in range(300) for r in range(10) for s in episode_seeds(r, g, 4)}
+    assert len(fresh) == 200 and not fresh & used
+    inside = report.fresh_seeds(3, 12, 200) % 2 == 0  # same inside/outside split as evolution
+    assert inside[:, :6].all() and not inside[:, 6:].any()
+
+
+def test_changed_config_is_refused(smoke: Path) -> None:
+    with pytest.raises(sweep.SweepError, match="different config"):
+        sweep.plan_sweep(["A2"], 1, "smoke", smoke.parent, generations=5)
+
+
+def test_local_and_ray_give_identical_history(tmp_path: Path) -> None:
+    from evolve import sweep_ray
+
+    if not sweep_ray.ray_available():
+        pytest.skip("Ray is not installed here (optional extra: pip install -e '.[ray]')")
+    names = ["prelim-downtown", "B-evader"]
+    local = sweep.plan_sweep(names, 2, "smoke", tmp_path / "local", generations=4)
+    ray_specs = sweep.plan_sweep(names, 2, "smoke", tmp_path / "ray", generations=4)
+    res_local = sweep.run_local(local, record=False, fresh_episodes=8)
+    res_ray = sweep_ray.run_ray(ray_specs, record=False, fresh_episodes=8)
+    assert not res_local.failed and not res_ray.failed, (res_local.results, res_ray.results)
+    for a, b in zip(local, ray_specs):
+        for name in (rd.HISTORY_FILE, rd.BEST_FILE, report.SUMMARY_FILE):
+            assert (a.run_dir / name).read_bytes() == (b.run_dir / name).read_bytes(), (a.label, name)
+
+
+def _files(d: Path) -> dict[str, tuple[int, bytes]]:
+    out = {}
+    for p in sorted(d.rglob("*")):
+        if p.is_file() and not p.name.startswith("."):
+            out[str(p.relative_to(d))] = (p.stat().st_mtime_ns, p.read_bytes())
+    return out
+
+
+def _locked(d: Path) -> bool:
+    try:
+        fh = open(d / rd.LOCK_FILE, "a+")  # noqa: SIM115
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        fh.close()
+    return False
+
+
+def test_killed_sweep_resumes_without_redoing_finished_runs(tmp_path: Path) -> None:
+    runs = 4
+    cmd = [sys.executable, "-m", "ground_station.cli", "reproduce", "--budget", "smoke", "--generations", "120",
+           "--runs", str(runs), "--experiments", "prelim-downtown", "--out", str(tmp_path), "--processes", "2",
+           "--quiet", "--no-report", "--fresh-episodes", "8"]
+    dirs = [tmp_path / "smoke" / "prelim-downtown" / f"s{s}" for s in range(runs)]
+
+    def rows(d: Path) -> int:
+        try:
+            return len(rd.read_history(d / rd.HISTORY_FILE))
+        except (OSError, ValueError, StopIteration):
+            return 0
+
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + TIMEOUT_S
+    try:
+        while True:
+            finished = [d for d in dirs if rd.is_finished(d) and (d / report.SUMMARY_FILE).is_file()]
+            midway = [d for d in dirs if not rd.is_finished(d) and 1 <= rows(d) < 120]
+            if finished and midway:
+                break
+            if proc.poll() is not None:
+                pytest.fail(f"the sweep ended before it could be killed mid-way: {proc.communicate()[1][-2000:]}")
+            if time.monotonic() > deadline:
+                pytest.fail("timed out waiting for a finished run and one mid-way")
+            time.sleep(0.005)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    # The workers die with the sweep (no orphan keeps writing or holding a run's lock).
+    deadline = time.monotonic() + 20
+    while any(_locked(d) for d in dirs if d.is_dir()):
+        assert time.monotonic() < deadline, "a sweep worker outlived the killed sweep"
+        time.sleep(0.05)
+    before = {d.name: _files(d) for d in finished}
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=TIMEOUT_S)
+    assert again.returncode == 0, again.stderr[-2000:]
+    m = re.search(r"\((\d+) already finished\)", again.stderr)
+    assert m and int(m.group(1)) >= len(finished)
+    for d in finished:
+        assert _files(d) == before[d.name], f"{d.name}: a finished run was touched"
+    for d in dirs:
+        assert rd.is_finished(d) and rows(d) == 120
