@@ -594,6 +594,7 @@ def render_markdown(root: Path, budget: str, runs: Mapping[str, list[RunRecord]]
         "(fitness on the training scale; for the Max row too).",
         "- **Diff** = ours − paper. **In CI**: whether the paper's value lies inside our 95% interval "
         "(n<2: cannot tell).",
+        *_code_lines(root),
         "",
     ]
     groups: dict[str, list[ComparisonRow]] = {}
@@ -656,6 +657,23 @@ def render_markdown(root: Path, budget: str, runs: Mapping[str, list[RunRecord]]
             lines.append(f"| {exp} | {run} | `{rel}` | {state} |")
         lines.append("")
     return "\n".join(lines) + "\n"
+
+
+def _code_lines(root: Path) -> list[str]:
+    """Which code ran the sweep sessions (from ``sweeps.jsonl``)."""
+    path = root / "sweeps.jsonl"
+    if not path.is_file():
+        return []
+    seen: dict[str, bool] = {}
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            e = json.loads(line)
+        except ValueError:
+            continue
+        c = e.get("git_commit") or "unknown"
+        seen[c] = seen.get(c, False) or bool(e.get("tracked_changes"))
+    parts = [f"`{c[:12]}`" + (" (with uncommitted changes)" if d else "") for c, d in seen.items()]
+    return [f"- **Code:** the sweep sessions ran commit {', '.join(parts)} (`sweeps.jsonl`)."] if parts else []
 
 
 def _projection_h(done: Sequence[RunRecord], exp: str) -> float:

@@ -177,6 +177,35 @@ def check_existing(spec: RunSpec) -> None:
         raise SweepError(f"{d} holds run seed {meta.get('run_seed')}, not {spec.seed}")
 
 
+SWEEP_LOG = "sweeps.jsonl"
+
+
+def code_version() -> dict[str, Any]:
+    """The git commit of this code and whether tracked files differ from it (None outside git)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                                timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return {"git_commit": None, "tracked_changes": None}
+    return {"git_commit": commit, "tracked_changes": bool(dirty)}
+
+
+def log_sweep(root: Path, entry: dict[str, Any]) -> None:
+    """Append one line to ``root/sweeps.jsonl``: which code ran which part of the sweep, when."""
+    import json
+    from datetime import datetime, timezone
+
+    root.mkdir(parents=True, exist_ok=True)
+    line = {"started_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"), **code_version(), **entry}
+    with open(root / SWEEP_LOG, "a", encoding="utf-8") as fh:
+        fh.write(json.dumps(line, sort_keys=True) + "\n")
+
+
 def run_state(spec: RunSpec) -> str:
     """'finished', 'unfinished' (a run directory to resume) or 'new'."""
     d = spec.run_dir

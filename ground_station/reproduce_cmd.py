@@ -83,6 +83,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         todo = [s for s in specs if sweep.run_state(s) != "finished"]
         print(f"mav-gs reproduce: budget {args.budget}, {len(names)} experiments x {args.runs} runs = {len(specs)} "
               f"runs ({len(specs) - len(todo)} already finished) into {root}/", file=sys.stderr)
+        if todo:
+            sweep.log_sweep(root, {"backend": args.backend, "processes": args.processes, "runs": args.runs,
+                                   "experiments": names, "to_run": [s.label for s in todo],
+                                   "argv": sys.argv[1:]})
         progress = sweep.SweepProgress(specs, quiet=args.quiet)
         try:
             if args.backend == "ray":
