@@ -1,0 +1,169 @@
+"""The autopilot's MAVLink link to its own vehicle: decoded telemetry per step, and commands.
+
+The autopilot is the onboard companion computer of vehicle I: system id I + 1, component
+MAV_COMP_ID_ONBOARD_COMPUTER. It reads only frames that come from its vehicle's address with
+the vehicle's system id and component (and, with signing on, a good signature), and keeps,
+per step (named by time_boot_ms), what the network needs: GLOBAL_POSITION_INT (lat, lon in
+degE7, hdg in cdeg) and the three DISTANCE_SENSOR ranges (cm). Nothing here knows the world.
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+import time
+from dataclasses import dataclass, field
+
+import pymavlink.dialects.v20.common as mavdef
+
+from sitl.mavlink_io import (
+    AUTOPILOT_COMPID,
+    MSGS,
+    STEPS_PER_SECOND,
+    VEHICLE_COMPID,
+    Encoder,
+    ParseCounters,
+    SignatureChecker,
+    Signer,
+    pack_datagrams,
+    parse_datagram,
+    step_of_time_ms,
+    step_time_ms,
+    unpack_payload,
+)
+
+_GPI = MSGS["GLOBAL_POSITION_INT"]
+_DS = MSGS["DISTANCE_SENSOR"]
+_ACK = MSGS["COMMAND_ACK"]
+STEER_TYPE_MASK = (mavdef.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                   | mavdef.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                   | mavdef.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+                   | mavdef.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)
+TAG_ACK_TIMEOUT_S = 0.25
+TAG_RETRIES = 20
+
+
+@dataclass
+class StepTelemetry:
+    """What the vehicle said about state k."""
+
+    lat_e7: int | None = None
+    lon_e7: int | None = None
+    hdg_cdeg: int | None = None
+    ranges_cm: dict = field(default_factory=dict)  # sensor id (0 left, 1 front, 2 right) -> cm
+
+    def complete(self) -> bool:
+        return self.lat_e7 is not None and len(self.ranges_cm) == 3
+
+
+@dataclass
+class AutopilotCounters:
+    foreign: int = 0  # frames not from the own vehicle (address, system or component)
+    unsigned: int = 0
+    bad_signature: int = 0
+    replay: int = 0
+    tag_retries: int = 0
+
+
+class AutopilotLink:
+    def __init__(self, instance: int, bind_port: int, vehicle_addr: tuple[str, int], signing_key: bytes | None):
+        self.sysid = instance + 1
+        self.vehicle_addr = (socket.gethostbyname(vehicle_addr[0]), int(vehicle_addr[1]))
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.sock.bind(("127.0.0.1", bind_port))
+        self.sock.setblocking(False)
+        self.enc = Encoder(self.sysid, AUTOPILOT_COMPID, Signer(signing_key, 0) if signing_key else None)
+        self.checker = SignatureChecker(signing_key) if signing_key else None
+        self.parse = ParseCounters()
+        self.counters = AutopilotCounters()
+        self.steps: dict[int, StepTelemetry] = {}
+        self.acks: dict[int, int] = {}  # step -> MAV_RESULT of the DO_FLIGHTTERMINATION ack
+        self.newest_step = -1
+        self.confirmation = 0
+
+    def poll(self) -> None:
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                continue
+            if addr != self.vehicle_addr:
+                self.counters.foreign += 1
+                continue
+            for fr in parse_datagram(data, self.parse):
+                if fr.sysid != self.sysid or fr.compid != VEHICLE_COMPID:
+                    self.counters.foreign += 1
+                    continue
+                if self.checker is not None:
+                    verdict = self.checker.check(fr.raw, fr.sysid, fr.compid)
+                    if verdict != "ok":
+                        setattr(self.counters, verdict, getattr(self.counters, verdict) + 1)
+                        continue
+                if fr.msgid == _GPI.id:
+                    f = unpack_payload(_GPI, fr.payload)
+                    t = self._step(step_of_time_ms(f["time_boot_ms"]))
+                    t.lat_e7, t.lon_e7, t.hdg_cdeg = f["lat"], f["lon"], f["hdg"]
+                elif fr.msgid == _DS.id:
+                    f = unpack_payload(_DS, fr.payload)
+                    if 0 <= f["id"] <= 2:
+                        self._step(step_of_time_ms(f["time_boot_ms"])).ranges_cm[f["id"]] = f["current_distance"]
+                elif fr.msgid == _ACK.id:
+                    f = unpack_payload(_ACK, fr.payload)
+                    if f["command"] == mavdef.MAV_CMD_DO_FLIGHTTERMINATION and f["target_system"] == self.sysid:
+                        self.acks[f["result_param2"]] = f["result"]
+
+    def _step(self, k: int) -> StepTelemetry:
+        t = self.steps.get(k)
+        if t is None:
+            t = self.steps[k] = StepTelemetry()
+            if k > self.newest_step:
+                self.newest_step = k
+            for old in [s for s in self.steps if s < k - 8]:
+                del self.steps[old]
+        return t
+
+    def wait(self, timeout_s: float) -> None:
+        try:
+            select.select([self.sock], [], [], max(0.0, timeout_s))
+        except InterruptedError:
+            pass
+        self.poll()
+
+    def _send(self, frames: list[bytes]) -> None:
+        for dg in pack_datagrams(frames):
+            try:
+                self.sock.sendto(dg, self.vehicle_addr)
+            except OSError:
+                pass
+
+    def steer(self, k: int, yaw_rate_rad_s: float) -> None:
+        """SET_ATTITUDE_TARGET for step k (time_boot_ms names the step): only the body yaw rate."""
+        frames = [self.enc.encode("SET_ATTITUDE_TARGET", time_boot_ms=step_time_ms(k), target_system=self.sysid,
+                                  target_component=VEHICLE_COMPID, type_mask=STEER_TYPE_MASK, q=[1.0, 0.0, 0.0, 0.0],
+                                  body_roll_rate=0.0, body_pitch_rate=0.0, body_yaw_rate=yaw_rate_rad_s,
+                                  thrust=0.0)]
+        if k % STEPS_PER_SECOND == 0:
+            frames.append(self.enc.encode("HEARTBEAT", type=mavdef.MAV_TYPE_ONBOARD_CONTROLLER,
+                                          autopilot=mavdef.MAV_AUTOPILOT_INVALID, base_mode=0, custom_mode=0,
+                                          system_status=mavdef.MAV_STATE_ACTIVE, mavlink_version=3))
+        self._send(frames)
+
+    def tag(self, k: int) -> bool:
+        """MAV_CMD_DO_FLIGHTTERMINATION for step k (param2 = k), repeated until acknowledged."""
+        for attempt in range(TAG_RETRIES):
+            self._send([self.enc.encode("COMMAND_LONG", target_system=self.sysid, target_component=VEHICLE_COMPID,
+                                        command=mavdef.MAV_CMD_DO_FLIGHTTERMINATION, confirmation=attempt,
+                                        param1=1.0, param2=float(k))])
+            deadline = time.monotonic() + TAG_ACK_TIMEOUT_S
+            while time.monotonic() < deadline:
+                self.wait(deadline - time.monotonic())
+                if k in self.acks:
+                    return self.acks[k] == mavdef.MAV_RESULT_ACCEPTED
+            self.counters.tag_retries += 1
+        return False
+
+    def stats(self) -> dict:
+        return {**self.parse.as_dict(), **self.counters.__dict__}

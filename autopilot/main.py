@@ -1,0 +1,201 @@
+"""``mav-autopilot``: the onboard controller of vehicle I, a process of its own.
+
+It knows only what its messages say: its vehicle's GLOBAL_POSITION_INT (position in degE7,
+heading in cdeg) and three DISTANCE_SENSOR ranges over MAVLink (``autopilot.link``), and on
+zenoh the target broadcast (degE7 and tagged state) with every MAV's own broadcast position
+(for the cooperative "teammate nearby" input). It turns them into the network's inputs with the
+shared wire and encoding functions (``maps.wire``, ``autopilot.inputs``), runs the same network
+module as evolution and commands its vehicle every step: the tag (when it fires) as
+MAV_CMD_DO_FLIGHTTERMINATION, waited for until acknowledged, then the steering as
+SET_ATTITUDE_TARGET body_yaw_rate. It never imports the world model (``sitl.world``,
+``sitl.geometry``) nor ``evolve``; a test checks ``sys.modules``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from autopilot.genome_file import GenomeError, load_genome
+from autopilot.inputs import N_INPUTS_COOPERATIVE, N_INPUTS_INDIVIDUAL, encode_inputs, teammate_nearby
+from autopilot.link import AutopilotLink
+from autopilot.network import Network
+from maps.loader import load_map
+from maps.wire import cdeg_to_heading, e7_to_metres, turn_to_yaw_rate
+from sitl.bus import BroadcastMsg, Bus, ReadyAnnouncer
+from sitl.mavlink_io import (
+    DEFAULT_BASE_PORT,
+    is_loopback,
+    load_signing_key,
+    parse_hostport,
+    ports_for,
+    process_start_s,
+    zenoh_port_for,
+)
+from sitl.params import TAGGED
+from sitl.proc import UsageError, die_with_parent, run_main
+
+SILENCE_EXIT_S = 60.0  # nothing from the swarm for this long: stop
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mav-autopilot", description="Onboard controller of one MAV: an evolved "
+                                "network fed only by MAVLink telemetry and zenoh broadcasts.")
+    p.add_argument("--instance", type=int, required=True)
+    p.add_argument("--genome", required=True, metavar="G.npz")
+    p.add_argument("--map", default="downtown", help="map name or file (geodetic origin and size)")
+    p.add_argument("--cooperative", action="store_true", help="cooperative inputs (9-input genomes)")
+    p.add_argument("--count", type=int, default=4)
+    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT)
+    p.add_argument("--zenoh-port", type=int, default=None)
+    p.add_argument("--prefix", default="mavswarm/default")
+    p.add_argument("--vehicle", metavar="HOST:PORT", default=None,
+                   help="the vehicle's MAVLink address (default 127.0.0.1:P + 10·I)")
+    p.add_argument("--bind-port", type=int, default=None, help="own UDP port (default P + 10·I + 1)")
+    p.add_argument("--signing-key", metavar="FILE", default=None)
+    return p
+
+
+class Autopilot:
+    def __init__(self, args: argparse.Namespace):
+        self.i = i = args.instance
+        if args.count < 1 or not 0 <= i < args.count:
+            raise UsageError(f"--instance must be in [0, --count), got {i} of {args.count}")
+        gf = load_genome(args.genome)
+        want = N_INPUTS_COOPERATIVE if args.cooperative else N_INPUTS_INDIVIDUAL
+        if gf.layout.n_in != want:
+            raise GenomeError(f"{args.genome}: layout {gf.layout.describe()} does not fit this scenario, which needs "
+                              f"{want} inputs ({'cooperative' if args.cooperative else 'individual'})")
+        self.net = Network(gf.genome, gf.layout)
+        self.cooperative = bool(args.cooperative)
+        m = load_map(args.map)
+        self.lat0, self.lon0 = float(m.origin_lat_deg), float(m.origin_lon_deg)
+        w, h = float(m.width_m), float(m.height_m)
+        self.diagonal_m = math.sqrt(w * w + h * h)
+        ports = ports_for(args.base_port, i)
+        vehicle = ("127.0.0.1", ports.vehicle)
+        if args.vehicle:
+            try:
+                vehicle = parse_hostport(args.vehicle)
+            except ValueError as exc:
+                raise UsageError(str(exc)) from None
+            if not is_loopback(vehicle[0]):
+                raise UsageError(f"--vehicle {args.vehicle} is not on 127.0.0.1")
+        key = None
+        if args.signing_key:
+            try:
+                key = load_signing_key(args.signing_key)
+            except (OSError, ValueError) as exc:
+                raise UsageError(f"--signing-key: {exc}") from None
+        self.link = AutopilotLink(i, args.bind_port or ports.autopilot, vehicle, key)
+        self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix)
+        self.bus.subscribe(self.bus.keys.broadcast)
+        self.inp = np.zeros(self.net.layout.n_in)
+        self.xw = np.zeros(args.count)
+        self.yw = np.zeros(args.count)
+        self.fly = np.zeros(args.count, dtype=np.bool_)
+        self.steps = 0
+        self.tags = 0
+        self.broadcast: BroadcastMsg | None = None
+
+    def _drain_bus(self, timeout: float) -> bool:
+        item = self.bus.get(timeout)
+        got = False
+        while item is not None:
+            b = BroadcastMsg.unpack(item[1])
+            if b is not None and (self.broadcast is None or b.k >= self.broadcast.k):
+                self.broadcast = b
+                got = True
+            item = self.bus.get(0)
+        return got
+
+    def warm_up(self) -> None:
+        """Load (or compile) every kernel a decision calls before the barrier."""
+        x, y = e7_to_metres(0, 0, self.lat0, self.lon0)
+        teammate_nearby(self.i, self.xw.copy(), self.yw.copy(), self.fly.copy())
+        inp = self.inp.copy()
+        encode_inputs(x, y, cdeg_to_heading(0), x, y, 3001, 3001, 3001, self.diagonal_m, self.cooperative, False,
+                      False, inp)
+        turn, _ = self.net.decide(inp)
+        turn_to_yaw_rate(turn)
+
+    def run(self) -> int:
+        self.warm_up()
+        print(f"mav-autopilot {self.i}: ready {process_start_s():.2f} s after start", file=sys.stderr, flush=True)
+        announcer = ReadyAnnouncer(self.bus, "autopilot", self.i, os.getpid())
+        while self.broadcast is None:
+            announcer.tick()
+            self.link.poll()
+            self._drain_bus(0.02)
+        done_k = -1
+        last_news = time.monotonic()
+        while True:
+            b = self.broadcast
+            if b.over or not b.flying[self.i]:
+                break
+            if b.k <= done_k:
+                if self._drain_bus(0.5):
+                    last_news = time.monotonic()
+                elif time.monotonic() - last_news > SILENCE_EXIT_S:
+                    print(f"mav-autopilot {self.i}: the swarm is silent; stopping", file=sys.stderr)
+                    return 3
+                continue
+            t = self.link.steps.get(b.k)
+            if t is None or not t.complete():
+                self.link.wait(0.005)
+                self._drain_bus(0)
+                continue
+            self.decide(b, t)
+            done_k = b.k
+            last_news = time.monotonic()
+        print("mav-autopilot stats " + json.dumps({"instance": self.i, "steps": self.steps, "tags": self.tags,
+                                                   **self.link.stats()}), file=sys.stderr)
+        return 0
+
+    def decide(self, b: BroadcastMsg, t) -> None:
+        """Inputs from the decoded messages, the network, and the step's commands."""
+        i = self.i
+        xw, yw = e7_to_metres(t.lat_e7, t.lon_e7, self.lat0, self.lon0)
+        txw, tyw = e7_to_metres(int(b.target_lat_e7), int(b.target_lon_e7), self.lat0, self.lon0)
+        near = False
+        if self.cooperative:
+            for m in range(self.xw.shape[0]):
+                self.xw[m], self.yw[m] = e7_to_metres(int(b.lat_e7[m]), int(b.lon_e7[m]), self.lat0, self.lon0)
+            self.xw[i], self.yw[i] = xw, yw
+            self.fly[:] = b.flying != 0
+            near = bool(teammate_nearby(i, self.xw, self.yw, self.fly))
+        encode_inputs(xw, yw, cdeg_to_heading(t.hdg_cdeg), txw, tyw, t.ranges_cm[0], t.ranges_cm[1], t.ranges_cm[2],
+                      self.diagonal_m, self.cooperative, b.target_state == TAGGED, near, self.inp)
+        turn, tag = self.net.decide(self.inp)
+        if tag:
+            self.tags += 1
+            self.link.tag(b.k)
+        self.link.steer(b.k, float(turn_to_yaw_rate(turn)))
+        self.steps += 1
+
+    def close(self) -> None:
+        self.bus.close()
+        self.link.sock.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    def go() -> int:
+        die_with_parent()
+        args = build_parser().parse_args(argv)
+        a = Autopilot(args)
+        try:
+            return a.run()
+        finally:
+            a.close()
+
+    return run_main("mav-autopilot", go)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,330 @@
+"""The target process and step arbiter of a swarm (``python -m sitl.arbiter``, started by
+``mav-swarm up``).
+
+It hosts the swarm's zenoh router (``sitl.bus``), simulates the fixed target or the evader,
+runs the lockstep barrier and resolves what spans vehicles with the world model's own
+functions: teammate collisions (``resolve_collisions``), tags and capture (``resolve_tags``)
+and the evader's move (``move_target``), in the phase order of ``docs/MODEL.md``. Each vehicle
+process has already run phases 2-3 for itself (``fly_own``) and reports the result.
+
+Step k:
+  publish state k (true poses for the vehicles' sonar) and broadcast k (the target broadcast
+  with every MAV's own broadcast position, degE7, for the autopilots) -> wait for the move of
+  every vehicle flying at state k -> phases 4-6 -> state k + 1.
+A vehicle whose move does not come within ``--lost-timeout`` seconds is declared ``lost`` at
+step k (end_step = k: it flew k steps) and takes no further part; the swarm goes on.
+In real time (``--realtime``) state k is published at t0 + k·STEP_S/speedup; a step is late
+when a vehicle held its last command (its autopilot was late) or the step's moves came after
+the next step was due.
+
+At the end it writes the outcome (``sitl.outcome.outcome_dict`` with ``lost`` end reasons and
+``late_steps``) and the per-step trace (.npz, the fields of ``evolve.evaluator.Trace`` for one
+episode) where asked, and publishes both on ``<prefix>/final`` for a ground station.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from maps.wire import metres_to_e7
+from sitl.bus import (
+    MOVE_FAILSAFE,
+    MOVE_LATE,
+    MOVE_TAG,
+    BroadcastMsg,
+    Bus,
+    MoveMsg,
+    StateMsg,
+    pack_final,
+    parse_ready,
+)
+from sitl.geometry import build_grid
+from sitl.grid_file import load_grid
+from sitl.mavlink_io import DEFAULT_BASE_PORT, zenoh_port_for
+from sitl.outcome import outcome_dict
+from sitl.params import CAPTURED, ENERGY_START, FLYING, LOST, MAX_STEPS, STEP_LENGTH_M, STEP_S, UNTAGGED
+from sitl.proc import UsageError, die_with_parent, run_main
+from sitl.scenario import default_starts
+from sitl.scenario_args import add_scenario_args, scenario_from_args
+from sitl.world import any_flying, move_target, resolve_collisions, resolve_tags
+
+TWO_PI = 2.0 * np.pi
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mav-sitl-arbiter", description="The swarm's target process: zenoh "
+                                "router, lockstep barrier, collisions, tags, capture and the evader.")
+    p.add_argument("--count", type=int, default=4, help="MAVs in the swarm (default %(default)s)")
+    add_scenario_args(p)
+    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT)
+    p.add_argument("--grid", metavar="FILE", default=None, help="the map's grid saved by the launcher")
+    p.add_argument("--zenoh-port", type=int, default=None, help="router port (default base port + 9)")
+    p.add_argument("--prefix", default="mavswarm/default")
+    p.add_argument("--realtime", action="store_true")
+    p.add_argument("--speedup", type=float, default=1.0)
+    p.add_argument("--lost-timeout", type=float, default=5.0, metavar="S",
+                   help="a vehicle silent this long (s of wall time) in a step is lost (default %(default)s)")
+    p.add_argument("--ready-timeout", type=float, default=120.0, metavar="S")
+    p.add_argument("--expect-gs", type=int, default=0, help="ground stations that join the ready barrier")
+    p.add_argument("--no-autopilots", action="store_true", help="do not wait for autopilots at the barrier")
+    p.add_argument("--outcome", metavar="FILE", default=None, help="write outcome.json here")
+    p.add_argument("--trace", metavar="FILE", default=None, help="write the per-step trace (.npz) here")
+    p.add_argument("--final-wait", type=float, default=5.0, metavar="S",
+                   help="wait this long for ground stations to acknowledge the final message")
+    return p
+
+
+class Arbiter:
+    def __init__(self, args: argparse.Namespace):
+        if args.count < 1:
+            raise UsageError(f"--count must be >= 1, got {args.count}")
+        if args.realtime and not args.speedup > 0:
+            raise UsageError(f"--speedup must be > 0, got {args.speedup}")
+        self.args = args
+        self.sc = scenario_from_args(args)
+        self.n = n = args.count
+        self.grid = load_grid(args.grid, self.sc.map_data) if args.grid else build_grid(self.sc.map_data)
+        self.lat0, self.lon0 = self.grid.origin_lat_deg, self.grid.origin_lon_deg
+        starts = default_starts(self.sc.map_data, n)
+        self.x = starts[:, 0].copy()
+        self.y = starts[:, 1].copy()
+        self.heading = starts[:, 2] - TWO_PI * np.floor(starts[:, 2] / TWO_PI)
+        self.energy = np.full(n, ENERGY_START)
+        self.reason = np.full(n, FLYING, dtype=np.int8)
+        self.end_step = np.zeros(n, dtype=np.int32)
+        self.tag_distance = np.full(n, np.nan)
+        self.x0 = np.zeros(n)
+        self.y0 = np.zeros(n)
+        self.moved = np.zeros(n, dtype=np.bool_)
+        self.hit = np.zeros(n, dtype=np.bool_)
+        self.fired = np.zeros(n, dtype=np.bool_)
+        self.lat_e7 = np.zeros(n, dtype=np.int32)
+        self.lon_e7 = np.zeros(n, dtype=np.int32)
+        for i in range(n):
+            self.lat_e7[i], self.lon_e7[i] = metres_to_e7(self.x[i], self.y[i], self.lat0, self.lon0)
+        self.tx, self.ty = (float(v) for v in self.sc.target_xy())
+        self.tstate, self.tagged_step, self.fleeing = UNTAGGED, -1, -1
+        self.seed = np.uint64(self.sc.seed)
+        self.evader_speed = STEP_LENGTH_M / self.sc.evader_divisor if self.sc.evader_divisor else 0.0
+        t = MAX_STEPS + 1
+        self.tr = {"pos_m": np.zeros((t, n, 2)), "heading_rad": np.zeros((t, n)), "reason": np.zeros((t, n), np.int8),
+                   "ranges_cm": np.zeros((t, n, 3), np.int32), "turn_rad": np.zeros((t, n)),
+                   "tag": np.zeros((t, n), np.bool_), "target_m": np.zeros((t, 2)), "target_state": np.zeros(t, np.int8)}
+        self.late_steps = 0
+        self.failsafe: dict[int, int] = {}
+        self.lost: dict[int, int] = {}
+        self.k = 0
+        port = args.zenoh_port or zenoh_port_for(args.base_port)
+        self.bus = Bus.open_router(port, args.prefix)
+        keys = self.bus.keys
+        for key in (keys.ready, keys.move_all, keys.final_ack):
+            self.bus.subscribe(key)
+        print(f"arbiter: zenoh router on tcp/127.0.0.1:{port}, prefix {args.prefix}", flush=True)
+
+    # ------------------------------------------------------------ barrier
+    def barrier(self) -> None:
+        want = {("vehicle", i) for i in range(self.n)}
+        if not self.args.no_autopilots:
+            want |= {("autopilot", i) for i in range(self.n)}
+        gs_want = self.args.expect_gs
+        seen: dict[tuple[str, int], int] = {}
+        gs_seen = set()
+        deadline = time.monotonic() + self.args.ready_timeout
+        while not (want <= set(seen) and len(gs_seen) >= gs_want):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                missing = sorted(f"{r} {i}" for r, i in want - set(seen))
+                if len(gs_seen) < gs_want:
+                    missing.append("ground station")
+                raise UsageError(f"not ready after {self.args.ready_timeout:g} s: {', '.join(missing)}")
+            item = self.bus.get(min(left, 0.5))
+            if item is None or item[0] != self.bus.keys.ready:
+                continue
+            r = parse_ready(item[1])
+            if r is None:
+                continue
+            if r[0] == "gs":
+                gs_seen.add(r[2])
+            else:
+                seen[(r[0], r[1])] = r[2]
+        pids = {f"{r}{i}": pid for (r, i), pid in sorted(seen.items())}
+        print(f"arbiter: all ready {json.dumps(pids)}", flush=True)
+
+    # ------------------------------------------------------------ steps
+    def publish_state(self, over: bool) -> None:
+        k = self.k
+        self.bus.publish(self.bus.keys.state, StateMsg(k, over, self.tx, self.ty, self.tstate, self.x, self.y,
+                                                       self.reason, self.end_step).pack())
+        tla, tlo = metres_to_e7(self.tx, self.ty, self.lat0, self.lon0)
+        self.bus.publish(self.bus.keys.broadcast, BroadcastMsg(
+            k, over, int(tla), int(tlo), self.tstate, self.lat_e7, self.lon_e7,
+            (self.reason == FLYING).astype(np.uint8)).pack())
+
+    def record_state(self) -> None:
+        k = self.k
+        self.tr["pos_m"][k, :, 0] = self.x
+        self.tr["pos_m"][k, :, 1] = self.y
+        self.tr["heading_rad"][k] = self.heading
+        self.tr["reason"][k] = self.reason
+        self.tr["target_m"][k] = (self.tx, self.ty)
+        self.tr["target_state"][k] = self.tstate
+
+    def collect_moves(self, k: int) -> tuple[dict[int, MoveMsg], bool]:
+        """Moves of step k from every vehicle flying at state k; (moves, late)."""
+        waiting = {i for i in range(self.n) if self.reason[i] == FLYING}
+        moves: dict[int, MoveMsg] = {}
+        deadline = time.monotonic() + self.args.lost_timeout
+        while waiting:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            item = self.bus.get(left)
+            if item is None:
+                continue
+            key, payload = item
+            if key == self.bus.keys.final_ack or key == self.bus.keys.ready:
+                continue
+            mv = MoveMsg.unpack(payload)
+            if mv is None or mv.k != k or mv.i not in waiting:
+                continue  # another step's move (a repeat), or a vehicle already lost
+            moves[mv.i] = mv
+            waiting.discard(mv.i)
+        for i in sorted(waiting):
+            self.reason[i] = LOST
+            self.end_step[i] = k
+            self.lost[i] = k
+            print(f"arbiter: vehicle {i} silent for {self.args.lost_timeout:g} s in step {k}: lost", flush=True)
+        return moves, False
+
+    def step(self) -> bool:
+        """Run step k (phases 4-6 here, 2-3 in the vehicles); True when the episode is over."""
+        k = self.k
+        moves, _ = self.collect_moves(k)
+        late = any(mv.flags & MOVE_LATE for mv in moves.values())
+        self.moved[:] = False
+        self.fired[:] = False
+        self.x0[:] = self.x
+        self.y0[:] = self.y
+        for i, mv in moves.items():
+            self.moved[i] = True
+            self.x[i], self.y[i], self.heading[i], self.energy[i] = mv.x_m, mv.y_m, mv.heading_rad, mv.energy
+            self.reason[i], self.end_step[i] = mv.reason, mv.end_step
+            self.fired[i] = bool(mv.flags & MOVE_TAG)
+            self.lat_e7[i], self.lon_e7[i] = mv.lat_e7, mv.lon_e7
+            self.tr["ranges_cm"][k, i] = mv.range_cm
+            self.tr["turn_rad"][k, i] = mv.turn_rad
+            self.tr["tag"][k, i] = self.fired[i]
+            if mv.flags & MOVE_FAILSAFE and i not in self.failsafe:
+                self.failsafe[i] = k
+        resolve_collisions(k, self.x0, self.y0, self.x, self.y, self.reason, self.end_step, self.moved, self.hit)
+        state, tagged = resolve_tags(k, self.sc.cooperative, self.x, self.y, self.reason, self.end_step,
+                                     self.tag_distance, self.fired, self.tx, self.ty, self.tstate, self.tagged_step)
+        self.tstate, self.tagged_step = int(state), int(tagged)
+        if self.evader_speed > 0.0 and self.tstate != CAPTURED:
+            tx, ty, fl = move_target(self.grid, k, self.seed, self.evader_speed, self.tx, self.ty, self.fleeing,
+                                     self.x, self.y, self.reason)
+            self.tx, self.ty, self.fleeing = float(tx), float(ty), int(fl)
+        over = self.tstate == CAPTURED or not any_flying(self.reason)
+        self.k = k + 1
+        if self.args.realtime and time.monotonic() > self.t0 + self.k * self.period_s:
+            late = True
+        if late:
+            self.late_steps += 1
+        if over or self.k >= MAX_STEPS:
+            self.end_step[self.reason == FLYING] = self.k
+            return True
+        return False
+
+    def warm_up(self) -> None:
+        """Load (or compile) the kernels of phases 4-6 on scratch copies before the barrier."""
+        x, y, r, e = self.x.copy(), self.y.copy(), self.reason.copy(), self.end_step.copy()
+        resolve_collisions(0, x, y, x.copy(), y.copy(), r, e, self.moved.copy(), self.hit.copy())
+        resolve_tags(0, self.sc.cooperative, x, y, r, e, self.tag_distance.copy(), self.fired.copy(), self.tx,
+                     self.ty, self.tstate, self.tagged_step)
+        move_target(self.grid, 0, self.seed, 1.0, self.tx, self.ty, self.fleeing, x, y, r)
+        any_flying(r)
+
+    def run(self) -> int:
+        self.warm_up()
+        self.barrier()
+        self.period_s = STEP_S / self.args.speedup
+        self.t0 = time.monotonic()
+        t_start = time.perf_counter()
+        while True:
+            if self.args.realtime:
+                wait = self.t0 + self.k * self.period_s - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+            self.record_state()
+            self.publish_state(over=False)
+            if self.step():
+                break
+        wall = time.perf_counter() - t_start
+        self.record_state()
+        self.publish_state(over=True)
+        outcome = self.outcome(wall)
+        self.finish(outcome)
+        print(f"arbiter: over after {self.k} steps in {wall:.2f} s "
+              f"({self.k * STEP_S / max(wall, 1e-9):.1f}x real time)", flush=True)
+        return 0
+
+    def outcome(self, wall_s: float) -> dict:
+        extra = {"late_steps": int(self.late_steps), "clock": "realtime" if self.args.realtime else "lockstep",
+                 "lost": [{"id": i, "step": s} for i, s in sorted(self.lost.items())],
+                 "failsafe": [{"id": i, "step": s} for i, s in sorted(self.failsafe.items())],
+                 "wall_s": round(wall_s, 3)}
+        return outcome_dict(map_name=self.sc.map_data.name, seed=self.sc.seed, cooperative=self.sc.cooperative,
+                            steps=self.k, target_state=self.tstate, target_pos_m=(self.tx, self.ty),
+                            end_reason=self.reason, end_step=self.end_step,
+                            end_pos_m=np.stack([self.x, self.y], axis=1), energy_left=self.energy,
+                            tag_distance_m=self.tag_distance, extra=extra)
+
+    def finish(self, outcome: dict) -> None:
+        buf = io.BytesIO()
+        np.savez(buf, steps=np.int64(self.k), map=np.array(self.args.map), **self.tr)
+        trace_npz = buf.getvalue()
+        if self.args.outcome:
+            _write_atomic(self.args.outcome, (json.dumps(outcome, indent=2) + "\n").encode())
+        if self.args.trace:
+            _write_atomic(self.args.trace, trace_npz)
+        self.bus.publish(self.bus.keys.final, pack_final(outcome, trace_npz))
+        acks = 0
+        deadline = time.monotonic() + (self.args.final_wait if self.args.expect_gs else 0.0)
+        while acks < self.args.expect_gs and time.monotonic() < deadline:
+            item = self.bus.get(deadline - time.monotonic())
+            if item is not None and item[0] == self.bus.keys.final_ack:
+                acks += 1
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+def _write_atomic(path: str, data: bytes) -> None:
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    def go() -> int:
+        die_with_parent()
+        args = build_parser().parse_args(argv)
+        a = Arbiter(args)
+        try:
+            return a.run()
+        finally:
+            a.close()
+
+    return run_main("mav-sitl-arbiter", go)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,330 @@
+"""``mav-swarm up``: launch a swarm of separate processes on 127.0.0.1, watch it, stop it.
+
+  mav-swarm up --count N --genome G.npz [scenario options of replay] [--lockstep | --realtime
+               [--speedup K]] [--base-port P] [--record DIR]
+
+starts the target process (``sitl.arbiter``: zenoh router and step arbiter), N vehicles
+(``mav-sitl``), N autopilots (``mav-autopilot``) and, with ``--record``, the ground station
+(``mav-gs fly``), each as its own OS process under its own zenoh key prefix; prints every
+vehicle's MAVLink port; waits for the episode to end; reports the outcome and writes
+outcome.json (the schema of ``mav-gs replay --json`` with ``lost`` end reasons and
+``late_steps``). On exit, Ctrl-C, SIGTERM or a crashed arbiter it stops every child (SIGTERM,
+then SIGKILL); children also get SIGTERM from the kernel if the launcher itself is killed.
+A crashed vehicle is reported ``lost`` by the arbiter and the others fly on; a crashed
+autopilot makes its vehicle's failsafe engage (``sitl.vehicle``).
+
+Ports: ``sitl.mavlink_io.ports_for`` (P + 10·I ...), zenoh router on P + 9; ``--base-port 0``
+picks a free base.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from autopilot.genome_file import GenomeError, load_genome
+from sitl.grid_file import save_grid
+from sitl.mavlink_io import DEFAULT_BASE_PORT, ports_for, swarm_port_span, zenoh_port_for
+from sitl.params import END_REASON_NAMES
+from sitl.proc import Stopped, UsageError, run_main
+from sitl.scenario_args import add_scenario_args, scenario_from_args
+
+STOP_GRACE_S = 3.0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mav-swarm", description="Fly an evolved genome as a swarm of MAVLink "
+                                "processes on 127.0.0.1.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    up = sub.add_parser("up", help="start a swarm, fly one episode, report the outcome")
+    up.add_argument("--count", type=int, default=4, help="MAVs (default %(default)s)")
+    up.add_argument("--genome", required=True, metavar="G.npz")
+    add_scenario_args(up)
+    clock = up.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", action="store_true", help="lockstep steps (the default)")
+    clock.add_argument("--realtime", action="store_true", help="wall-clock steps")
+    up.add_argument("--speedup", type=float, default=1.0, help="real-time speed-up K (default %(default)s)")
+    up.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT,
+                    help="base port P (default %(default)s; 0 picks a free one)")
+    up.add_argument("--record", metavar="DIR", default=None,
+                    help="run the ground station: one .tlog per vehicle, flight.rrd and outcome.json in DIR")
+    up.add_argument("--outcome", metavar="FILE", default=None, help="also write outcome.json here")
+    up.add_argument("--json", action="store_true", help="print the outcome JSON on stdout")
+    up.add_argument("--signing-key", metavar="FILE", default=None, help="MAVLink 2 signing on every link")
+    up.add_argument("--external", action="store_true",
+                    help="also send each vehicle's telemetry to P + 10·I + 3, for an external tool")
+    up.add_argument("--lost-timeout", type=float, default=5.0, metavar="S",
+                    help="a vehicle silent this long in a step is lost (default %(default)s)")
+    up.add_argument("--command-timeout", type=float, default=2.0, metavar="S",
+                    help="autopilot silence that engages a vehicle's failsafe (default %(default)s)")
+    up.add_argument("--log-dir", metavar="DIR", default=None,
+                    help="keep every process's log here (default: DIR/logs with --record, else discarded)")
+    up.set_defaults(func=cmd_up)
+    return p
+
+
+# ---------------------------------------------------------------- ports
+def _port_free(port: int, kind: int) -> bool:
+    s = socket.socket(socket.AF_INET, kind)
+    try:
+        s.bind(("127.0.0.1", port))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def ports_free(base: int, count: int) -> list[int]:
+    """Ports of the span that are taken (empty: all free)."""
+    zp = zenoh_port_for(base)
+    busy = []
+    for p in swarm_port_span(base, count):
+        kind = socket.SOCK_STREAM if p == zp else socket.SOCK_DGRAM
+        if not _port_free(p, kind):
+            busy.append(p)
+    return busy
+
+
+def pick_base_port(count: int, tries: int = 200) -> int:
+    rng = random.Random()
+    hi = 60000 - 10 * count - 10
+    for _ in range(tries):
+        base = rng.randrange(20000, hi) // 10 * 10
+        if not ports_free(base, count):
+            return base
+    raise UsageError("no free range of ports found on 127.0.0.1")
+
+
+# ---------------------------------------------------------------- children
+class Children:
+    """Every process the launcher started, in start order."""
+
+    def __init__(self, log_dir: Path):
+        self.log_dir = log_dir
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs = {}
+
+    def start(self, name: str, argv: list[str], stdout=None) -> subprocess.Popen:
+        log = open(self.log_dir / f"{name}.log", "wb")
+        self.logs[name] = log
+        p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=stdout if stdout is not None else log,
+                             stderr=log, close_fds=True)
+        self.procs[name] = p
+        return p
+
+    def stop_all(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                try:
+                    p.send_signal(signal.SIGTERM)
+                except OSError:
+                    pass
+        deadline = time.monotonic() + STOP_GRACE_S
+        for p in self.procs.values():
+            left = deadline - time.monotonic()
+            try:
+                p.wait(timeout=max(0.05, left))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for log in self.logs.values():
+            log.close()
+
+
+def _py(module: str) -> list[str]:
+    return [sys.executable, "-m", module]
+
+
+def _scenario_argv(args: argparse.Namespace) -> list[str]:
+    out = ["--map", args.map, "--target", args.target, "--seed", str(args.seed)]
+    if args.evader_speed_divisor is not None:
+        out += ["--evader-speed-divisor", repr(args.evader_speed_divisor)]
+    if args.cooperative:
+        out.append("--cooperative")
+    if args.target_at is not None:
+        out += ["--target-at", f"{args.target_at[0]!r},{args.target_at[1]!r}"]
+    return out
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    if args.count < 1:
+        raise UsageError(f"--count must be >= 1, got {args.count}")
+    if args.realtime and not args.speedup > 0:
+        raise UsageError(f"--speedup must be > 0, got {args.speedup}")
+    sc = scenario_from_args(args)
+    gf = load_genome(args.genome)
+    want = 9 if sc.cooperative else 7
+    if gf.layout.n_in != want:
+        raise GenomeError(f"{args.genome}: layout {gf.layout.describe()} does not fit this scenario, which needs "
+                          f"{want} inputs ({'cooperative' if sc.cooperative else 'individual'}: "
+                          f"{'drop' if want == 7 else 'add'} --cooperative or use another genome)")
+    if args.signing_key and not Path(args.signing_key).is_file():
+        raise UsageError(f"--signing-key {args.signing_key}: no such file")
+    base = args.base_port if args.base_port else pick_base_port(args.count)
+    busy = ports_free(base, args.count)
+    if busy:
+        raise UsageError(f"ports already in use on 127.0.0.1: {', '.join(map(str, busy[:8]))} "
+                         f"(choose another --base-port, or 0 for a free one)")
+    zport = zenoh_port_for(base)
+    prefix = f"mavswarm/{base}-{os.getpid()}"
+    record = Path(args.record).resolve() if args.record else None
+    if record:
+        record.mkdir(parents=True, exist_ok=True)
+    tmp_logs = None
+    if args.log_dir:
+        log_dir = Path(args.log_dir)
+    elif record:
+        log_dir = record / "logs"
+    else:
+        log_dir = tmp_logs = Path(tempfile.mkdtemp(prefix="mavswarm-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    outcome_path = log_dir / "outcome.json"
+    common = ["--base-port", str(base), "--zenoh-port", str(zport), "--prefix", prefix]
+    clock = ["--realtime", "--speedup", repr(args.speedup)] if args.realtime else []
+    signing = ["--signing-key", str(Path(args.signing_key).resolve())] if args.signing_key else []
+    grid_path = log_dir / "grid.npz"
+    save_grid(grid_path, sc.map_data)
+    grid = ["--grid", str(grid_path)]
+    kids = Children(log_dir)
+    try:
+        arb = kids.start("arbiter", _py("sitl.arbiter") + ["--count", str(args.count)] + _scenario_argv(args)
+                         + common + grid + clock + ["--lost-timeout", repr(args.lost_timeout),
+                                             "--outcome", str(outcome_path), "--trace", str(log_dir / "trace.npz"),
+                                             "--expect-gs", "1" if record else "0"], stdout=subprocess.PIPE)
+        lines = _LineReader(arb.stdout)
+        for i in range(args.count):  # the clients connect as soon as the router listens
+            vargv = (_py("sitl.vehicle") + ["--instance", str(i), "--count", str(args.count), "--map", args.map]
+                     + common + grid + clock + signing + ["--command-timeout", repr(args.command_timeout)])
+            if not record:
+                vargv += ["--gs", "none"]
+            if args.external:
+                vargv += ["--peer", f"127.0.0.1:{ports_for(base, i).external}"]
+            kids.start(f"vehicle{i}", vargv)
+            aargv = (_py("autopilot.main") + ["--instance", str(i), "--count", str(args.count), "--genome",
+                                               str(Path(args.genome).resolve()), "--map", args.map] + common + signing)
+            if sc.cooperative:
+                aargv.append("--cooperative")
+            kids.start(f"autopilot{i}", aargv)
+        if record:
+            kids.start("gs", _py("ground_station.cli") + ["fly", "--count", str(args.count), "--record", str(record),
+                                                          "--join-barrier"] + common + signing)
+        print(f"mav-swarm: {args.count} MAVs on 127.0.0.1, zenoh tcp/127.0.0.1:{zport}, prefix {prefix}",
+              file=sys.stderr)
+        for i in range(args.count):
+            pt = ports_for(base, i)
+            extra = f", external tool {pt.external}" if args.external else ""
+            print(f"mav-swarm: MAV {i} (system id {i + 1}): MAVLink udp 127.0.0.1:{pt.vehicle}, autopilot "
+                  f"{pt.autopilot}, ground station {pt.gs}{extra}", file=sys.stderr)
+        sys.stderr.flush()
+        rc = _watch(kids, arb, lines)
+        gs = kids.procs.get("gs")
+        if gs is not None:
+            try:
+                gs.wait(timeout=15.0)
+            except subprocess.TimeoutExpired:
+                pass
+    finally:
+        kids.stop_all()
+    if rc != 0 or not outcome_path.is_file():
+        print(f"mav-swarm: the target process failed (exit {rc}); logs in {log_dir}", file=sys.stderr)
+        _tail(log_dir / "arbiter.log")
+        return 1
+    outcome = json.loads(outcome_path.read_text())
+    text = json.dumps(outcome, indent=2) + "\n"
+    for dest in [record / "outcome.json" if record else None, Path(args.outcome) if args.outcome else None]:
+        if dest is not None:
+            tmp = dest.with_name(dest.name + f".tmp{os.getpid()}")
+            tmp.write_text(text)
+            os.replace(tmp, dest)
+    _summary(outcome)
+    if args.json:
+        sys.stdout.write(text)
+    if tmp_logs is not None:
+        shutil.rmtree(tmp_logs, ignore_errors=True)
+    return 0
+
+
+class _LineReader:
+    """Reads the arbiter's stdout in a thread and echoes it to stderr."""
+
+    def __init__(self, stream):
+        self.lines: list[str] = []
+        self.cv = threading.Condition()
+        threading.Thread(target=self._run, args=(stream,), daemon=True).start()
+
+    def _run(self, stream):
+        for raw in stream:
+            line = raw.decode(errors="replace").rstrip()
+            with self.cv:
+                self.lines.append(line)
+                self.cv.notify_all()
+            print(f"mav-swarm: {line}", file=sys.stderr, flush=True)
+
+    def wait_for(self, text: str, timeout: float, proc) -> bool:
+        deadline = time.monotonic() + timeout
+        with self.cv:
+            while not any(text in ln for ln in self.lines):
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    return False
+                self.cv.wait(0.1)
+        return True
+
+
+def _watch(kids: Children, arb: subprocess.Popen, lines: _LineReader) -> int:
+    reported = set()
+    while True:
+        rc = arb.poll()
+        if rc is not None:
+            return rc
+        for name, p in kids.procs.items():
+            code = p.poll()
+            if code is not None and name not in reported and name != "arbiter":
+                reported.add(name)
+                if code != 0:
+                    print(f"mav-swarm: {name} exited with status {code}", file=sys.stderr, flush=True)
+        time.sleep(0.05)
+
+
+def _tail(path: Path, n: int = 5) -> None:
+    try:
+        for line in path.read_text(errors="replace").splitlines()[-n:]:
+            print(f"  {line}", file=sys.stderr)
+    except OSError:
+        pass
+
+
+def _summary(o: dict) -> None:
+    print(f"mav-swarm: {o['steps']} steps, target {o['target']['state']}, late steps {o.get('late_steps', 0)}",
+          file=sys.stderr)
+    for m in o["mavs"]:
+        td = f", tag distance {m['tag_distance_m']:.2f} m" if m.get("tag_distance_m") is not None else ""
+        print(f"mav-swarm:   MAV {m['id']}: {m['end_reason']} at step {m['end_step']}{td}", file=sys.stderr)
+    assert all(m["end_reason"] in END_REASON_NAMES for m in o["mavs"])
+
+
+def main(argv: list[str] | None = None) -> int:
+    def go() -> int:
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+
+    try:
+        return run_main("mav-swarm", go)
+    except Stopped:
+        return 143
+
+
+if __name__ == "__main__":
+    sys.exit(main())

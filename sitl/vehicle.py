@@ -1,0 +1,380 @@
+"""``mav-sitl``: one simulated MAV per process, behind a MAVLink 2 endpoint on 127.0.0.1.
+
+The vehicle steps its own airframe and sensors with the world model's functions
+(``sitl.world.sonar_ranges_cm`` for phase 1, ``sitl.world.fly_own`` for phases 2-3: move,
+energy, its own deaths at the map edge, a building or an empty battery) and nothing else: the
+phases that span vehicles are the target process's (``sitl.arbiter``).
+
+One step k, lockstep (the default):
+ 1. the arbiter publishes state k on zenoh (every MAV's true position and end reason, the
+    target's true position); the vehicle takes its teammates' positions and the target from it;
+ 2. it senses (sonar in whole cm) and sends its telemetry of state k to every peer: to its
+    autopilot GLOBAL_POSITION_INT and three DISTANCE_SENSOR (time_boot_ms = step k's simulated
+    time), to the ground station the full set at that link's rates;
+ 3. it waits for its autopilot's command for step k: SET_ATTITUDE_TARGET whose time_boot_ms
+    names step k (body_yaw_rate, float32 rad/s, turned back into the step's turn with
+    ``maps.wire.yaw_rate_to_turn``), preceded when the tag fires by COMMAND_LONG
+    MAV_CMD_DO_FLIGHTTERMINATION (param1 = 1, param2 = k), which it acknowledges with
+    COMMAND_ACK (result_param2 = k). A repeat of either for a step already taken changes nothing;
+ 4. it applies phases 2-3 and publishes its move for step k on zenoh; the arbiter resolves the
+    step and publishes state k + 1.
+
+Failsafe (documented behaviour when the autopilot goes silent): if no command for the awaited
+step arrives within ``--command-timeout`` seconds of wall time (lockstep), or for that long in a
+row (real time), the vehicle announces "failsafe" (STATUSTEXT, HEARTBEAT system_status
+MAV_STATE_CRITICAL) and loiters: it turns clockwise at the maximum turn rate every step, never
+tags, and keeps flying until its battery or the world ends the flight. In lockstep it stops
+waiting for commands; a command for the current step that has arrived by then clears it.
+
+Real time (``--realtime``): the arbiter paces the steps; a command that is not there
+0.6 step periods after state k arrived is late, and the vehicle holds the last one (the last
+yaw rate, never a repeated tag) and reports the step as late.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import select
+import sys
+import time
+
+import numpy as np
+import pymavlink.dialects.v20.common as mavdef  # noqa: E402  (after numpy: import order only)
+
+from maps.loader import load_map
+from maps.wire import heading_to_cdeg, metres_to_e7, yaw_rate_to_turn
+from sitl.bus import MOVE_FAILSAFE, MOVE_LATE, MOVE_TAG, Bus, MoveMsg, ReadyAnnouncer, StateMsg
+from sitl.geometry import build_grid
+from sitl.grid_file import load_grid
+from sitl.mavlink_io import (
+    DEFAULT_BASE_PORT,
+    is_loopback,
+    load_signing_key,
+    parse_hostport,
+    ports_for,
+    process_start_s,
+    step_of_time_ms,
+    step_time_ms,
+    step_time_us,
+    zenoh_port_for,
+)
+from sitl.params import END_REASON_NAMES, ENERGY_START, FLYING, MAX_TURN_RAD, STEP_S, TAG
+from sitl.proc import UsageError, die_with_parent, run_main
+from sitl.scenario import default_starts
+from sitl.vehicle_link import Snapshot, VehicleLink
+from sitl.world import fly_own, sonar_ranges_cm
+
+TWO_PI = 2.0 * math.pi
+REALTIME_COMMAND_FRACTION = 0.6  # of a step period: the autopilot's budget in real time
+PRESTART_HEARTBEAT_S = 1.0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mav-sitl", description="One simulated MAV (MAVLink 2 over UDP on "
+                                "127.0.0.1), stepped in lockstep or real time by the swarm's target process.")
+    p.add_argument("--instance", type=int, required=True, help="instance I: system id I + 1, ports P + 10·I")
+    p.add_argument("--count", type=int, default=4, help="MAVs in the swarm (start poses; default %(default)s)")
+    p.add_argument("--map", default="downtown", help="map name or .geojson file (default %(default)s)")
+    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT, help="base port P (default %(default)s)")
+    p.add_argument("--grid", metavar="FILE", default=None, help="the map's grid saved by the launcher "
+                   "(sitl.grid_file; built from the map when absent)")
+    p.add_argument("--zenoh-port", type=int, default=None, help="the arbiter's zenoh router port (default P + 9)")
+    p.add_argument("--prefix", default="mavswarm/default", help="zenoh key prefix of the swarm")
+    p.add_argument("--autopilot", metavar="HOST:PORT", default=None,
+                   help="the autopilot's address (default 127.0.0.1:P + 10·I + 1)")
+    p.add_argument("--gs", metavar="HOST:PORT", default=None,
+                   help="the ground station's address (default 127.0.0.1:P + 10·I + 2; 'none' for none)")
+    p.add_argument("--peer", metavar="HOST:PORT", action="append", default=[],
+                   help="another telemetry peer (an external tool such as MAVProxy); repeatable")
+    p.add_argument("--allow-remote", action="store_true", help="allow peers off 127.0.0.1 (off by default)")
+    p.add_argument("--signing-key", metavar="FILE", default=None, help="MAVLink 2 signing key: sign everything, "
+                   "refuse unsigned, wrongly signed and replayed frames")
+    p.add_argument("--command-timeout", type=float, default=2.0, metavar="S",
+                   help="autopilot silence (s of wall time) that engages the failsafe (default %(default)s)")
+    p.add_argument("--arbiter-timeout", type=float, default=30.0, metavar="S",
+                   help="give up when the target process is silent this long (default %(default)s)")
+    p.add_argument("--realtime", action="store_true", help="real-time steps (the arbiter paces them)")
+    p.add_argument("--speedup", type=float, default=1.0, help="real-time speed-up (default %(default)s)")
+    return p
+
+
+class Vehicle:
+    def __init__(self, args: argparse.Namespace):
+        if args.count < 1 or not 0 <= args.instance < args.count:
+            raise UsageError(f"--instance must be in [0, --count), got {args.instance} of {args.count}")
+        self.args = args
+        self.i = i = args.instance
+        self.n = n = args.count
+        map_data = load_map(args.map)
+        self.grid = load_grid(args.grid, map_data) if args.grid else build_grid(map_data)
+        self.lat0, self.lon0 = self.grid.origin_lat_deg, self.grid.origin_lon_deg
+        starts = default_starts(map_data, n)
+        self.x = np.zeros(n)
+        self.y = np.zeros(n)
+        self.heading = np.zeros(n)
+        self.sin_h = np.zeros(n)
+        self.cos_h = np.zeros(n)
+        self.energy = np.full(n, ENERGY_START)
+        self.reason = np.full(n, FLYING, dtype=np.int8)
+        self.end_step = np.zeros(n, dtype=np.int32)
+        self.x0 = np.zeros(n)
+        self.y0 = np.zeros(n)
+        self.flying = np.zeros(n, dtype=np.bool_)
+        h = starts[i, 2]
+        h = h - TWO_PI * math.floor(h / TWO_PI)
+        self.x[i], self.y[i], self.heading[i] = starts[i, 0], starts[i, 1], h
+        self.sin_h[i], self.cos_h[i] = math.sin(h), math.cos(h)
+        self.my_x, self.my_y = self.x[i], self.y[i]
+
+        ports = ports_for(args.base_port, i)
+        peers = [("autopilot", self._addr(args.autopilot, ports.autopilot, args))]
+        if (args.gs or "").lower() != "none":
+            peers.append(("gs", self._addr(args.gs, ports.gs, args)))
+        for k, text in enumerate(args.peer):
+            peers.append((f"peer{k}", self._addr(text, None, args)))
+        key = None
+        if args.signing_key:
+            try:
+                key = load_signing_key(args.signing_key)
+            except (OSError, ValueError) as exc:
+                raise UsageError(f"--signing-key: {exc}") from None
+        self.link = VehicleLink(i, ports.vehicle, peers, key, args.command_timeout)
+        self.autopilot_peer = self.link.peers[0]
+        self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix)
+        self.bus.subscribe(self.bus.keys.state)
+        self.realtime = bool(args.realtime)
+        self.period_s = STEP_S / max(args.speedup, 1e-9)
+        self.last_yaw_rate = 0.0
+        self.last_turn = 0.0
+        self.failsafe = False
+        self.failsafe_step = -1
+        self.last_command_wall = time.monotonic()
+        self.late_steps = 0
+        self.tag_step = -1
+        self.k = 0
+        self.next_k = 0
+        self.ended_reported = False
+
+    @staticmethod
+    def _addr(text, default_port, args):
+        if text is None:
+            return ("127.0.0.1", default_port)
+        try:
+            host, port = parse_hostport(text)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        if not is_loopback(host) and not args.allow_remote:
+            raise UsageError(f"peer {text} is not on 127.0.0.1 (pass --allow-remote to allow it)")
+        return (host, port)
+
+    # ------------------------------------------------------------ telemetry
+    def snapshot(self, k: int, ranges=(3001, 3001, 3001)) -> Snapshot:
+        i = self.i
+        lat, lon = metres_to_e7(self.x[i], self.y[i], self.lat0, self.lon0)
+        if self.reason[i] != FLYING:
+            status = mavdef.MAV_STATE_FLIGHT_TERMINATION
+        elif self.failsafe:
+            status = mavdef.MAV_STATE_CRITICAL
+        else:
+            status = mavdef.MAV_STATE_ACTIVE
+        return Snapshot(k=k, time_boot_ms=step_time_ms(k), time_usec=step_time_us(k), lat_e7=int(lat),
+                        lon_e7=int(lon), hdg_cdeg=int(heading_to_cdeg(self.heading[i])),
+                        heading_rad=float(self.heading[i]), yaw_rate_rad_s=self.last_turn / STEP_S,
+                        energy=float(self.energy[i]), ranges_cm=tuple(int(r) for r in ranges),
+                        system_status=status, errors_comm=self.link.parse.bad_crc)
+
+    def warm_up(self) -> None:
+        """Load (or compile) every kernel the step calls, on scratch copies, before the barrier."""
+        i = self.i
+        sonar_ranges_cm(self.grid, i, self.x.copy(), self.y.copy(), self.sin_h.copy(), self.cos_h.copy(),
+                        np.ones(self.n, dtype=np.bool_), 0.0, 0.0)
+        fly_own(self.grid, 0, i, self.x.copy(), self.y.copy(), self.heading.copy(), self.sin_h.copy(),
+                self.cos_h.copy(), self.energy.copy(), self.reason.copy(), self.end_step.copy(), 0.0,
+                self.x0.copy(), self.y0.copy())
+        yaw_rate_to_turn(0.0)
+        self.snapshot(0)
+
+    # ------------------------------------------------------------ the run
+    def run(self) -> int:
+        self.warm_up()
+        print(f"mav-sitl {self.i}: ready {process_start_s():.2f} s after start", file=sys.stderr, flush=True)
+        announcer = ReadyAnnouncer(self.bus, "vehicle", self.i, os.getpid())
+        snap0 = self.snapshot(0)
+        snap0.system_status = mavdef.MAV_STATE_STANDBY
+        next_hb = 0.0
+        state = None
+        while state is None:  # before step 0: answer tools, announce ready, wait for state 0
+            announcer.tick()
+            now = time.monotonic()
+            if now >= next_hb:
+                self.link.telemetry(snap0, flying=True, prestart=True)
+                next_hb = now + PRESTART_HEARTBEAT_S
+            self.link.poll(snap0)
+            state = self._next_state(0.02)
+        silent_since = time.monotonic()
+        while True:
+            if state is None:
+                if time.monotonic() - silent_since > self.args.arbiter_timeout:
+                    print(f"mav-sitl {self.i}: the target process is silent; stopping", file=sys.stderr)
+                    return 3
+                self.link.poll(None)
+                state = self._next_state(0.005)
+                continue
+            silent_since = time.monotonic()
+            if not self.step(state):
+                break
+            state = self._next_state(0.005)
+        self._report()
+        return 0
+
+    def _next_state(self, timeout: float) -> StateMsg | None:
+        item = self.bus.get(timeout)
+        while item is not None:
+            msg = StateMsg.unpack(item[1])
+            if msg is not None and msg.k >= self.next_k:
+                self.next_k = msg.k + 1
+                return msg
+            item = self.bus.get(0)
+        return None
+
+    def step(self, st: StateMsg) -> bool:
+        """Handle state k; False once the episode is over."""
+        i, k = self.i, st.k
+        self.k = k
+        if self.reason[i] == FLYING and st.reason[i] != FLYING:  # collision, tag or lost (the arbiter's)
+            self.reason[i] = st.reason[i]
+            self.end_step[i] = st.end_step[i]
+        if self.reason[i] != FLYING:
+            first = not self.ended_reported
+            if first:  # the state where the flight ended: its position once more, and the event
+                self._announce_end()
+            self.link.telemetry(self.snapshot(k), flying=False, force_position=first)
+            self.link.poll(None)
+            return not st.over
+        if st.over:
+            self.link.telemetry(self.snapshot(k), flying=True, force_position=True)
+            return False
+        # Phase 1: sense, from state k.
+        self.x[:] = st.x_m
+        self.y[:] = st.y_m
+        self.x[i], self.y[i] = self.my_x, self.my_y
+        np.equal(st.reason, FLYING, out=self.flying)
+        ranges = sonar_ranges_cm(self.grid, i, self.x, self.y, self.sin_h, self.cos_h, self.flying, st.tx_m, st.ty_m)
+        snap = self.snapshot(k, ranges)
+        t_state = time.monotonic()
+        self.link.telemetry(snap, flying=True)
+        # Decide: the autopilot's command for step k.
+        yaw_rate, tag, flags = self._await_command(k, snap, t_state)
+        if self.failsafe:
+            turn, tag = MAX_TURN_RAD, False
+            flags |= MOVE_FAILSAFE
+        else:
+            turn = float(yaw_rate_to_turn(yaw_rate))
+        # Phases 2-3.
+        fly_own(self.grid, k, i, self.x, self.y, self.heading, self.sin_h, self.cos_h, self.energy, self.reason,
+                self.end_step, turn, self.x0, self.y0)
+        self.my_x, self.my_y = self.x[i], self.y[i]
+        self.last_turn = turn
+        if tag:
+            flags |= MOVE_TAG
+        lat, lon = metres_to_e7(self.x[i], self.y[i], self.lat0, self.lon0)
+        mv = MoveMsg(k, i, float(self.x[i]), float(self.y[i]), float(self.heading[i]), float(self.energy[i]),
+                     int(self.reason[i]), int(self.end_step[i]), flags, int(lat), int(lon),
+                     (int(ranges[0]), int(ranges[1]), int(ranges[2])), turn)
+        self.bus.publish(self.bus.keys.move(i), mv.pack())
+        return True
+
+    def _announce_end(self) -> None:
+        i = self.i
+        self.ended_reported = True
+        name = END_REASON_NAMES[int(self.reason[i])]
+        sev = mavdef.MAV_SEVERITY_NOTICE if self.reason[i] == TAG else mavdef.MAV_SEVERITY_CRITICAL
+        self.link.statustext(sev, f"MAV {i}: flight ended ({name}) at step {int(self.end_step[i])}")
+
+    def _await_command(self, k: int, snap: Snapshot, t_state: float):
+        """(yaw_rate, tag, flags) for step k, by the rules of the clock and the failsafe."""
+        want_ms = step_time_ms(k)
+        tag = self.tag_step == k
+        timeout = self.args.command_timeout
+        if self.realtime:
+            deadline = t_state + REALTIME_COMMAND_FRACTION * self.period_s
+        elif self.failsafe:
+            deadline = t_state  # look once: a command already there clears the failsafe
+        else:
+            deadline = t_state + timeout
+        while True:
+            for name, f, fr in self.link.poll(snap):
+                if name == "COMMAND_LONG":
+                    step = int(f["param2"])
+                    if f["param1"] > 0.5 and step == k:
+                        self.tag_step = k
+                        tag = True
+                        self.link.ack(self.autopilot_peer, fr, f["command"], mavdef.MAV_RESULT_ACCEPTED, k)
+                    elif step == self.tag_step:
+                        self.link.ack(self.autopilot_peer, fr, f["command"], mavdef.MAV_RESULT_ACCEPTED, step)
+                    else:
+                        self.link.counters.stale_commands += 1
+                        self.link.ack(self.autopilot_peer, fr, f["command"],
+                                      mavdef.MAV_RESULT_TEMPORARILY_REJECTED, step)
+                    continue
+                if f["time_boot_ms"] != want_ms or step_of_time_ms(f["time_boot_ms"]) != k:
+                    self.link.counters.stale_commands += 1
+                    continue
+                self.last_command_wall = time.monotonic()
+                self.last_yaw_rate = f["body_yaw_rate"]
+                if self.failsafe:
+                    self.failsafe = False
+                    self.link.statustext(mavdef.MAV_SEVERITY_NOTICE, f"MAV {self.i}: failsafe cleared at step {k}")
+                return self.last_yaw_rate, tag, 0
+            now = time.monotonic()
+            if now >= deadline:
+                break
+            try:
+                select.select([self.link.sock], [], [], deadline - now)
+            except InterruptedError:
+                pass
+        # No command in time.
+        if self.realtime:
+            if not self.failsafe and time.monotonic() - self.last_command_wall >= timeout:
+                self._engage_failsafe(k)
+            self.late_steps += 1
+            return self.last_yaw_rate, False, MOVE_LATE
+        if not self.failsafe:
+            self._engage_failsafe(k)
+        return self.last_yaw_rate, False, 0
+
+    def _engage_failsafe(self, k: int) -> None:
+        self.failsafe = True
+        self.failsafe_step = k
+        self.link.statustext(mavdef.MAV_SEVERITY_WARNING, f"MAV {self.i}: failsafe at step {k}: autopilot silent")
+        print(f"mav-sitl {self.i}: failsafe at step {k}: no command from the autopilot, loitering",
+              file=sys.stderr)
+
+    def _report(self) -> None:
+        stats = {"instance": self.i, "steps": self.k, "late_steps": self.late_steps,
+                 "failsafe_step": self.failsafe_step, **self.link.stats()}
+        print("mav-sitl stats " + json.dumps(stats), file=sys.stderr)
+
+    def close(self) -> None:
+        self.bus.close()
+        self.link.sock.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    def go() -> int:
+        die_with_parent()
+        args = build_parser().parse_args(argv)
+        v = Vehicle(args)
+        try:
+            return v.run()
+        finally:
+            v.close()
+
+    return run_main("mav-sitl", go)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

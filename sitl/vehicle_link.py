@@ -1,0 +1,423 @@
+"""The vehicle's MAVLink endpoint: its peers, per-link message rates, telemetry frames and the
+answers a ground station expects (COMMAND_ACK, parameters, AUTOPILOT_VERSION, an empty mission).
+
+One UDP socket on 127.0.0.1 receives every link's traffic. Telemetry goes only to the configured
+peers (the autopilot, the ground station, optional external tools), never to whoever sends
+something; a datagram from an address that is no configured peer is counted and ignored.
+Each peer is a link of its own: its own sequence numbers, signing link id and message
+intervals, so a ground station's SET_MESSAGE_INTERVAL or REQUEST_DATA_STREAM changes only its
+own link. Steering and the tag are accepted only from the vehicle's own autopilot: its link's
+address, system id I + 1, component MAV_COMP_ID_ONBOARD_COMPUTER and, with signing on, a good
+signature (``sitl.vehicle`` applies them).
+
+Message rates are counted in simulated steps (``sitl.mavlink_io.steps_for_interval_us``): a
+message with interval n is sent with state k when k % n == 0; nothing is sent faster than once
+a step, because the world has one state per step.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+from dataclasses import dataclass, field
+
+import pymavlink.dialects.v20.common as mavdef
+
+from sitl.mavlink_io import (
+    AUTOPILOT_COMPID,
+    MSGS,
+    MSGS_BY_ID,
+    STEPS_PER_SECOND,
+    VEHICLE_COMPID,
+    Encoder,
+    Frame,
+    ParseCounters,
+    SignatureChecker,
+    Signer,
+    pack_datagrams,
+    pack_payload,
+    parse_datagram,
+    steps_for_interval_us,
+    unpack_payload,
+)
+from sitl.params import (
+    ENERGY_PER_STEP,
+    ENERGY_START,
+    MAX_TURN_RAD,
+    SONAR_OFFSETS_RAD,
+    SONAR_RANGE_CM,
+    SPEED_M_S,
+    STEP_LENGTH_M,
+    STEP_S,
+)
+
+ALTITUDE_M = 20.0  # flight altitude above the (flat, 0 m MSL) ground: the world is 2-D
+GRAVITY_M_S2 = 9.80665
+SIM_EPOCH_UNIX_US = 1230768000 * 1_000_000  # simulated wall clock: 2009-01-01T00:00:00Z + sim time
+FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255  # 0.1.0 release
+
+# Default intervals in steps. The autopilot link carries what the network reads, every step.
+AUTOPILOT_RATES = {"HEARTBEAT": STEPS_PER_SECOND, "GLOBAL_POSITION_INT": 1, "DISTANCE_SENSOR": 1}
+STATUS_MSGS = ("HEARTBEAT", "SYS_STATUS", "BATTERY_STATUS", "SYSTEM_TIME")
+GS_RATES = {"HEARTBEAT": STEPS_PER_SECOND, "SYS_STATUS": STEPS_PER_SECOND, "BATTERY_STATUS": STEPS_PER_SECOND,
+            "SYSTEM_TIME": STEPS_PER_SECOND, "GPS_RAW_INT": 1, "GLOBAL_POSITION_INT": 1, "ATTITUDE": 1,
+            "VFR_HUD": 1, "DISTANCE_SENSOR": 1}
+TELEMETRY_MSGS = ("HEARTBEAT", "SYS_STATUS", "BATTERY_STATUS", "SYSTEM_TIME", "GPS_RAW_INT",
+                  "GLOBAL_POSITION_INT", "ATTITUDE", "VFR_HUD", "DISTANCE_SENSOR")
+# REQUEST_DATA_STREAM groups (ArduPilot's grouping).
+DATA_STREAMS = {
+    mavdef.MAV_DATA_STREAM_RAW_SENSORS: (),
+    mavdef.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT"),
+    mavdef.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT",),
+    mavdef.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
+    mavdef.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
+    mavdef.MAV_DATA_STREAM_EXTRA3: ("BATTERY_STATUS", "SYSTEM_TIME", "DISTANCE_SENSOR"),
+}
+
+
+def sensor_orientation(offset_rad: float) -> tuple[int, list[float]]:
+    """DISTANCE_SENSOR orientation of a ray ``offset_rad`` clockwise of the nose: a
+    MAV_SENSOR_ROTATION_YAW_* value where the angle is a multiple of 45°, else
+    MAV_SENSOR_ROTATION_CUSTOM with the yaw quaternion (w, x, y, z)."""
+    deg = math.degrees(offset_rad) % 360.0
+    step = round(deg / 45.0)
+    if abs(deg - 45.0 * step) < 1e-9:
+        return step % 8, [0.0, 0.0, 0.0, 0.0]  # YAW_0 .. YAW_315 are 0..7
+    half = math.radians(deg) / 2.0
+    return mavdef.MAV_SENSOR_ROTATION_CUSTOM, [math.cos(half), 0.0, 0.0, math.sin(half)]
+
+
+SONAR_ORIENTATIONS = tuple(sensor_orientation(o) for o in SONAR_OFFSETS_RAD)
+
+# Parameters (read-only): what the vehicle is, for ground stations that ask.
+def vehicle_params(instance: int, command_timeout_s: float) -> list[tuple[str, float]]:
+    return [("SYSID_THISMAV", float(instance + 1)), ("SIM_STEP_S", STEP_S), ("SIM_STEP_LEN_M", STEP_LENGTH_M),
+            ("SIM_SPEED_MS", SPEED_M_S), ("SIM_MAX_TURN_DEG", math.degrees(MAX_TURN_RAD)),
+            ("SIM_ENERGY_START", ENERGY_START), ("SIM_ENERGY_STEP", ENERGY_PER_STEP),
+            ("SONAR_RANGE_CM", float(SONAR_RANGE_CM)), ("FS_CMD_TIMEOUT", float(command_timeout_s))]
+
+
+@dataclass
+class Snapshot:
+    """What telemetry at state k reports (wire units computed by the vehicle with maps.wire)."""
+
+    k: int
+    time_boot_ms: int
+    time_usec: int
+    lat_e7: int
+    lon_e7: int
+    hdg_cdeg: int
+    heading_rad: float
+    yaw_rate_rad_s: float  # of the turn that led into this state
+    energy: float
+    ranges_cm: tuple[int, int, int]
+    system_status: int
+    errors_comm: int
+
+
+@dataclass
+class Peer:
+    name: str
+    addr: tuple[str, int]
+    encoder: Encoder
+    rates: dict  # message name -> interval in steps (0 = off)
+    defaults: dict
+    last_heartbeat_s: float = field(default=-1.0)
+
+    def set_rate(self, msg: str, steps: int) -> None:
+        self.rates[msg] = steps
+
+
+@dataclass
+class LinkCounters:
+    unknown_peer: int = 0  # datagrams from addresses that are no configured peer
+    unsigned: int = 0  # refused: unsigned frame while signing is on
+    bad_signature: int = 0  # refused: wrong signature
+    replay: int = 0  # refused: timestamp not newer than the stream's last
+    foreign_commands: int = 0  # steering/tag frames not from the own autopilot (ignored)
+    stale_commands: int = 0  # commands for a step that is not the one awaited (repeats)
+    acks_sent: int = 0
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+class VehicleLink:
+    """The vehicle's socket and links. ``poll`` reads what has arrived and answers requests
+    itself; steering and tag frames of the own autopilot are returned to the caller."""
+
+    def __init__(self, instance: int, bind_port: int, peers: list[tuple[str, tuple[str, int]]],
+                 signing_key: bytes | None, command_timeout_s: float):
+        self.instance = instance
+        self.sysid = instance + 1
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        self.sock.bind(("127.0.0.1", bind_port))
+        self.sock.setblocking(False)
+        self.parse = ParseCounters()
+        self.counters = LinkCounters()
+        self.checker = SignatureChecker(signing_key) if signing_key else None
+        self.peers: list[Peer] = []
+        self.by_addr: dict[tuple[str, int], Peer] = {}
+        for link_id, (name, addr) in enumerate(peers):
+            addr = (socket.gethostbyname(addr[0]), int(addr[1]))
+            signer = Signer(signing_key, link_id) if signing_key else None
+            defaults = AUTOPILOT_RATES if name == "autopilot" else GS_RATES
+            p = Peer(name, addr, Encoder(self.sysid, VEHICLE_COMPID, signer), dict(defaults), defaults)
+            self.peers.append(p)
+            self.by_addr[addr] = p
+        self.params = vehicle_params(instance, command_timeout_s)
+
+    # ------------------------------------------------------------ sending
+    def send(self, peer: Peer, frames: list[bytes]) -> None:
+        for dg in pack_datagrams(frames):
+            try:
+                self.sock.sendto(dg, peer.addr)
+            except OSError:  # a peer that is gone (ICMP unreachable) must not stop the vehicle
+                pass
+
+    def telemetry(self, snap: Snapshot, *, flying: bool, force_position: bool = False,
+                  prestart: bool = False) -> None:
+        """State k's telemetry to every peer, by that peer's rates. Ended flights send only the
+        status messages; ``force_position`` sends the position set once regardless of rates.
+        ``prestart``: the once-a-second telemetry before step 0, for tools only (the autopilot
+        must see state 0 only when step 0 has begun)."""
+        payloads = {}
+        for peer in self.peers:
+            if prestart and peer.name == "autopilot":
+                continue
+            frames = []
+            for name in TELEMETRY_MSGS:
+                n = peer.rates.get(name, 0)
+                due = n > 0 and snap.k % n == 0
+                if name not in STATUS_MSGS:
+                    if not flying and not force_position:
+                        continue
+                    if force_position and name in peer.defaults:
+                        due = True
+                if not due:
+                    continue
+                if name not in payloads:
+                    payloads[name] = self._payloads(name, snap)
+                d = MSGS[name]
+                frames.extend(peer.encoder.frame_payload(d, pl) for pl in payloads[name])
+            if frames:
+                self.send(peer, frames)
+
+    def _payloads(self, name: str, s: Snapshot) -> list[bytes]:
+        d = MSGS[name]
+        v_cm = SPEED_M_S * 100.0
+        frac = max(0.0, s.energy) / ENERGY_START
+        if name == "HEARTBEAT":
+            return [pack_payload(d, {"type": mavdef.MAV_TYPE_FIXED_WING, "autopilot": mavdef.MAV_AUTOPILOT_GENERIC,
+                                     "base_mode": mavdef.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                                     | mavdef.MAV_MODE_FLAG_GUIDED_ENABLED | mavdef.MAV_MODE_FLAG_SAFETY_ARMED,
+                                     "custom_mode": 0, "system_status": s.system_status, "mavlink_version": 3})]
+        if name == "SYS_STATUS":
+            sensors = (mavdef.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavdef.MAV_SYS_STATUS_SENSOR_3D_MAG
+                       | mavdef.MAV_SYS_STATUS_SENSOR_GPS | mavdef.MAV_SYS_STATUS_SENSOR_LASER_POSITION
+                       | mavdef.MAV_SYS_STATUS_SENSOR_BATTERY)
+            return [pack_payload(d, {"onboard_control_sensors_present": sensors,
+                                     "onboard_control_sensors_enabled": sensors,
+                                     "onboard_control_sensors_health": sensors, "load": 0,
+                                     "voltage_battery": _battery_mv(frac), "current_battery": -1,
+                                     "battery_remaining": int(100 * frac), "drop_rate_comm": 0,
+                                     "errors_comm": min(s.errors_comm, 65535)})]
+        if name == "BATTERY_STATUS":
+            return [pack_payload(d, {"id": 0, "battery_function": mavdef.MAV_BATTERY_FUNCTION_ALL,
+                                     "type": mavdef.MAV_BATTERY_TYPE_LIPO, "temperature": 32767,
+                                     "voltages": [_battery_mv(frac)] + [65535] * 9, "current_battery": -1,
+                                     "current_consumed": -1,
+                                     "energy_consumed": int(ENERGY_START - s.energy),  # 1 energy unit = 1 hJ
+                                     "battery_remaining": int(100 * frac),
+                                     "time_remaining": int(max(0.0, s.energy) / ENERGY_PER_STEP * STEP_S),
+                                     "charge_state": mavdef.MAV_BATTERY_CHARGE_STATE_OK if frac > 0.2
+                                     else mavdef.MAV_BATTERY_CHARGE_STATE_LOW})]
+        if name == "SYSTEM_TIME":
+            return [pack_payload(d, {"time_unix_usec": SIM_EPOCH_UNIX_US + s.time_usec,
+                                     "time_boot_ms": s.time_boot_ms})]
+        if name == "GPS_RAW_INT":
+            return [pack_payload(d, {"time_usec": s.time_usec, "fix_type": mavdef.GPS_FIX_TYPE_3D_FIX,
+                                     "lat": s.lat_e7, "lon": s.lon_e7, "alt": int(ALTITUDE_M * 1000),
+                                     "eph": 100, "epv": 100, "vel": int(v_cm + 0.5), "cog": s.hdg_cdeg,
+                                     "satellites_visible": 12})]
+        if name == "GLOBAL_POSITION_INT":
+            return [pack_payload(d, {"time_boot_ms": s.time_boot_ms, "lat": s.lat_e7, "lon": s.lon_e7,
+                                     "alt": int(ALTITUDE_M * 1000), "relative_alt": int(ALTITUDE_M * 1000),
+                                     "vx": int(round(v_cm * math.cos(s.heading_rad))),
+                                     "vy": int(round(v_cm * math.sin(s.heading_rad))), "vz": 0,
+                                     "hdg": s.hdg_cdeg})]
+        if name == "ATTITUDE":
+            yaw = s.heading_rad if s.heading_rad <= math.pi else s.heading_rad - 2.0 * math.pi
+            bank = math.atan(SPEED_M_S * s.yaw_rate_rad_s / GRAVITY_M_S2)  # coordinated turn
+            return [pack_payload(d, {"time_boot_ms": s.time_boot_ms, "roll": bank, "pitch": 0.0, "yaw": yaw,
+                                     "rollspeed": 0.0, "pitchspeed": 0.0, "yawspeed": s.yaw_rate_rad_s})]
+        if name == "VFR_HUD":
+            return [pack_payload(d, {"airspeed": SPEED_M_S, "groundspeed": SPEED_M_S,
+                                     "heading": int(s.hdg_cdeg // 100), "throttle": 50, "alt": ALTITUDE_M,
+                                     "climb": 0.0})]
+        if name == "DISTANCE_SENSOR":
+            out = []
+            for sid, ((orient, quat), r) in enumerate(zip(SONAR_ORIENTATIONS, s.ranges_cm)):
+                out.append(pack_payload(d, {"time_boot_ms": s.time_boot_ms, "min_distance": 0,
+                                            "max_distance": SONAR_RANGE_CM, "current_distance": r,
+                                            "type": mavdef.MAV_DISTANCE_SENSOR_ULTRASOUND, "id": sid,
+                                            "orientation": orient, "covariance": 255, "quaternion": quat,
+                                            "signal_quality": 0}))
+            return out
+        raise KeyError(name)
+
+    def statustext(self, severity: int, text: str) -> None:
+        d = MSGS["STATUSTEXT"]
+        pl = pack_payload(d, {"severity": severity, "text": text[:50]})
+        for peer in self.peers:
+            self.send(peer, [peer.encoder.frame_payload(d, pl)])
+
+    # ------------------------------------------------------------ receiving
+    def poll(self, snap: Snapshot | None) -> list[tuple[str, dict, Frame]]:
+        """Read every waiting datagram; answer requests; return the own autopilot's
+        SET_ATTITUDE_TARGET and DO_FLIGHTTERMINATION frames as (name, fields, frame)."""
+        out = []
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except OSError:
+                continue  # e.g. ECONNREFUSED left over from an ICMP error: nothing was lost
+            peer = self.by_addr.get(addr)
+            if peer is None:
+                self.counters.unknown_peer += 1
+                continue
+            for fr in parse_datagram(data, self.parse):
+                if self.checker is not None:
+                    verdict = self.checker.check(fr.raw, fr.sysid, fr.compid)
+                    if verdict != "ok":
+                        setattr(self.counters, verdict, getattr(self.counters, verdict) + 1)
+                        continue
+                r = self._handle(peer, fr, snap)
+                if r is not None:
+                    out.append(r)
+
+    def is_own_autopilot(self, peer: Peer, fr: Frame) -> bool:
+        return peer.name == "autopilot" and fr.sysid == self.sysid and fr.compid == AUTOPILOT_COMPID
+
+    def _handle(self, peer: Peer, fr: Frame, snap: Snapshot | None):
+        d = MSGS_BY_ID[fr.msgid]
+        name = d.name
+        if name == "HEARTBEAT":
+            return None
+        f = unpack_payload(d, fr.payload)
+        if name == "SET_ATTITUDE_TARGET":
+            if self.is_own_autopilot(peer, fr) and f["target_system"] == self.sysid:
+                return name, f, fr
+            self.counters.foreign_commands += 1
+            return None
+        if name == "COMMAND_LONG":
+            if f["target_system"] not in (0, self.sysid):
+                return None
+            cmd = f["command"]
+            if cmd == mavdef.MAV_CMD_DO_FLIGHTTERMINATION:
+                if self.is_own_autopilot(peer, fr):
+                    return name, f, fr  # the vehicle acks it (it knows the step)
+                self.counters.foreign_commands += 1
+                self.ack(peer, fr, cmd, mavdef.MAV_RESULT_DENIED)
+                return None
+            self.ack(peer, fr, cmd, self._command(peer, cmd, f, snap))
+            return None
+        if name == "REQUEST_DATA_STREAM":
+            if f["target_system"] in (0, self.sysid):
+                self._data_stream(peer, f["req_stream_id"], f["req_message_rate"], f["start_stop"])
+            return None
+        if name == "PARAM_REQUEST_LIST":
+            if f["target_system"] in (0, self.sysid):
+                self.send(peer, [self._param_value(peer, i) for i in range(len(self.params))])
+            return None
+        if name in ("PARAM_REQUEST_READ", "PARAM_SET"):
+            if f["target_system"] not in (0, self.sysid):
+                return None
+            pid = f["param_id"].decode("ascii", "replace")
+            idx = next((i for i, (n, _) in enumerate(self.params) if n == pid), -1)
+            if name == "PARAM_REQUEST_READ" and idx < 0 and 0 <= f["param_index"] < len(self.params):
+                idx = f["param_index"]
+            if idx >= 0:  # PARAM_SET: the parameters are read-only; the answer gives the value kept
+                self.send(peer, [self._param_value(peer, idx)])
+            return None
+        if name == "MISSION_REQUEST_LIST":
+            if f["target_system"] in (0, self.sysid):
+                self.send(peer, [peer.encoder.encode("MISSION_COUNT", count=0, target_system=fr.sysid,
+                                                     target_component=fr.compid,
+                                                     mission_type=f["mission_type"])])
+            return None
+        return None
+
+    def ack(self, peer: Peer, fr: Frame, command: int, result: int, result_param2: int = 0) -> None:
+        self.counters.acks_sent += 1
+        self.send(peer, [peer.encoder.encode("COMMAND_ACK", command=command, result=result, progress=0,
+                                             result_param2=result_param2, target_system=fr.sysid,
+                                             target_component=fr.compid)])
+
+    def _command(self, peer: Peer, cmd: int, f: dict, snap: Snapshot | None) -> int:
+        if cmd == mavdef.MAV_CMD_SET_MESSAGE_INTERVAL:
+            d = MSGS_BY_ID.get(int(f["param1"]))
+            if d is None or d.name not in TELEMETRY_MSGS:
+                return mavdef.MAV_RESULT_DENIED
+            interval = f["param2"]
+            if interval == 0:
+                peer.rates[d.name] = peer.defaults.get(d.name, 0)
+            elif interval < 0:
+                peer.rates[d.name] = 0
+            else:
+                peer.rates[d.name] = steps_for_interval_us(interval)
+            return mavdef.MAV_RESULT_ACCEPTED
+        if cmd == mavdef.MAV_CMD_GET_MESSAGE_INTERVAL:
+            d = MSGS_BY_ID.get(int(f["param1"]))
+            if d is None:
+                return mavdef.MAV_RESULT_DENIED
+            n = peer.rates.get(d.name, 0)
+            us = int(n * STEP_S * 1e6) if n else -1
+            self.send(peer, [peer.encoder.encode("MESSAGE_INTERVAL", message_id=d.id, interval_us=us)])
+            return mavdef.MAV_RESULT_ACCEPTED
+        if cmd == mavdef.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self.send(peer, [self._autopilot_version(peer)])
+            return mavdef.MAV_RESULT_ACCEPTED
+        if cmd == mavdef.MAV_CMD_REQUEST_MESSAGE:
+            d = MSGS_BY_ID.get(int(f["param1"]))
+            if d is None:
+                return mavdef.MAV_RESULT_DENIED
+            if d.name == "AUTOPILOT_VERSION":
+                self.send(peer, [self._autopilot_version(peer)])
+                return mavdef.MAV_RESULT_ACCEPTED
+            if d.name in TELEMETRY_MSGS and snap is not None:
+                self.send(peer, [peer.encoder.frame_payload(d, pl) for pl in self._payloads(d.name, snap)])
+                return mavdef.MAV_RESULT_ACCEPTED
+            return mavdef.MAV_RESULT_DENIED
+        return mavdef.MAV_RESULT_UNSUPPORTED
+
+    def _data_stream(self, peer: Peer, stream_id: int, rate_hz: int, start: int) -> None:
+        groups = list(DATA_STREAMS) if stream_id == mavdef.MAV_DATA_STREAM_ALL else [stream_id]
+        for g in groups:
+            for msg in DATA_STREAMS.get(g, ()):
+                if not start or rate_hz <= 0:
+                    peer.rates[msg] = 0 if not start else peer.defaults.get(msg, 0)
+                else:
+                    peer.rates[msg] = steps_for_interval_us(1e6 / rate_hz)
+
+    def _param_value(self, peer: Peer, idx: int) -> bytes:
+        name, value = self.params[idx]
+        return peer.encoder.encode("PARAM_VALUE", param_id=name, param_value=value,
+                                   param_type=mavdef.MAV_PARAM_TYPE_REAL32, param_count=len(self.params),
+                                   param_index=idx)
+
+    def _autopilot_version(self, peer: Peer) -> bytes:
+        caps = (mavdef.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavdef.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | mavdef.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)
+        return peer.encoder.encode("AUTOPILOT_VERSION", capabilities=caps, flight_sw_version=FLIGHT_SW_VERSION,
+                                   vendor_id=0, product_id=0, uid=self.sysid)
+
+    def stats(self) -> dict:
+        return {**self.parse.as_dict(), **self.counters.as_dict()}
+
+
+def _battery_mv(frac: float) -> int:
+    return int(10500 + 2100 * frac)

@@ -1,0 +1,92 @@
+"""Parity: a genome flown by the lockstep swarm of separate processes ends exactly as in the batch
+evaluator (every end reason and end step, and bit-identical end positions, energies and tag
+distances in outcome.json), and the positions and headings read back from each vehicle's .tlog
+equal the batch trajectory at wire precision (degE7, cdeg) for every state the MAV flew.
+
+Scenarios (plain map, hand-built homing genomes; see ``test_swarm_support.homing_genome``):
+fixed target with two tags and a capture; the evader with fleeing, a collision pair and a
+capture; cooperative mode with a first tag, then a capture by a second tag in the window."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from maps.loader import load_map
+from maps.wire import heading_to_cdeg, metres_to_e7
+from sitl.mavlink_io import step_of_time_ms
+from sitl.params import FLYING
+from tests.test_swarm_support import (
+    SwarmRun,
+    batch_reference,
+    homing_genome,
+    read_outcome,
+    save_test_genome,
+    strip_swarm_extras,
+    tlog_messages,
+    wait_no_processes,
+)
+
+PLAIN = load_map("plain")
+W, H = PLAIN.width_m, PLAIN.height_m
+CASES = {
+    # name: (cooperative, evader divisor, noise, genome seed, episode seed, target_at)
+    "fixed": (False, None, 0.5, 1, 1, None),
+    "evader": (False, 3.0, 0.5, 1, 1, None),
+    "cooperative": (True, None, 0.0, 0, 0, (W / 2 - 30.0, H / 2 + 15.0)),
+}
+
+
+def _scenario_args(coop, divisor, seed, target_at):
+    a = ["--map", "plain", "--seed", str(seed)]
+    if divisor is not None:
+        a += ["--target", "evader", "--evader-speed-divisor", repr(divisor)]
+    if coop:
+        a.append("--cooperative")
+    if target_at is not None:
+        a += ["--target-at", f"{target_at[0]!r},{target_at[1]!r}"]
+    return a
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_lockstep_swarm_equals_batch(case, tmp_path):
+    coop, divisor, noise, gseed, seed, target_at = CASES[case]
+    genome = homing_genome(coop, noise=noise, seed=gseed, diagonal_m=PLAIN.diagonal_m)
+    ref, trace = batch_reference(PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor,
+                                 target_xy=target_at)
+    gpath = save_test_genome(tmp_path / "g.npz", genome, coop)
+    rec = tmp_path / "rec"
+    run = SwarmRun(["--count", "4", "--genome", str(gpath), *_scenario_args(coop, divisor, seed, target_at),
+                    "--base-port", "0", "--record", str(rec), "--json"], tmp_path / "swarm.log")
+    try:
+        rc, out = run.wait(timeout=150)
+    finally:
+        run.kill()
+    assert rc == 0, run.stderr()
+    got = read_outcome(rec / "outcome.json")
+    assert got["lost"] == [] and got["failsafe"] == [], run.stderr()
+    assert got["late_steps"] == 0
+    assert strip_swarm_extras(got) == ref, run.stderr()
+    assert wait_no_processes(str(rec)) == []
+
+    # Positions and headings from the .tlog files, at wire precision, for every state flown.
+    lat0, lon0 = PLAIN.origin_lat_deg, PLAIN.origin_lon_deg
+    for i, m in enumerate(ref["mavs"]):
+        seen = {}
+        for msg in tlog_messages(rec / f"mav{i}.tlog", ["GLOBAL_POSITION_INT"]):
+            seen[step_of_time_ms(msg.time_boot_ms)] = (msg.lat, msg.lon, msg.hdg)
+        for k in range(m["end_step"] + 1):
+            x, y = trace.pos_m[0, k, i]
+            lat, lon = metres_to_e7(x, y, lat0, lon0)
+            want = (int(lat), int(lon), int(heading_to_cdeg(trace.heading_rad[0, k, i])))
+            assert seen.get(k) == want, f"MAV {i} state {k}: tlog {seen.get(k)} != batch {want}"
+        assert max(seen) == m["end_step"]
+        # What the vehicle sensed is what the batch sensed.
+        ds = {}
+        for msg in tlog_messages(rec / f"mav{i}.tlog", ["DISTANCE_SENSOR"]):
+            ds[(step_of_time_ms(msg.time_boot_ms), msg.id)] = msg.current_distance
+        for k in range(m["end_step"]):
+            if trace.reason[0, k, i] == FLYING:
+                assert tuple(ds[(k, s)] for s in range(3)) == tuple(trace.ranges_cm[0, k, i]), f"MAV {i} step {k}"
+    assert (rec / "flight.rrd").stat().st_size > 0
+    assert np.isfinite(got["target"]["position_m"]).all()

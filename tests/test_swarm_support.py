@@ -1,0 +1,159 @@
+"""Shared pieces of the swarm tests (no tests here): genomes that fly for a while, running
+``mav-swarm`` in its own process group with a hard timeout, the batch reference, and reading
+positions back from .tlog files. Every process a test starts is killed on teardown."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from autopilot.genome_file import GenomeFile, save_genome
+from autopilot.network import layout_for
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def homing_genome(cooperative: bool, *, noise: float = 0.0, seed: int = 0, tag_within_m: float = 2.5,
+                  diagonal_m: float = 1.0) -> np.ndarray:
+    """A hand-built network that turns toward the target's bearing sector, away from close sonar
+    returns, and tags when the target is within ``tag_within_m`` (the distance input is
+    round(d) / diagonal). Hidden neurons: h0 target right, h1 target left, h2..h4 obstacle
+    left/front/right, h5 close enough to tag; the rest unused. ``noise`` adds N(0, noise) to
+    every gene (other behaviours from the same idea)."""
+    lay = layout_for(cooperative)
+    n_in, n_h = lay.n_in, lay.n_hidden
+    g = np.zeros(lay.genome_length)
+    W = 10.0
+
+    def hidden(j, bias, weights):
+        at = j * (n_in + 1)
+        g[at] = bias
+        for idx, w in weights.items():
+            g[at + 1 + idx] = w
+
+    hidden(0, -0.5 * W, {1: -2 * W, 2: W, 3: W})  # b2 = 0 and (b1 or b0): sectors 1-3, right
+    hidden(1, -0.5 * W, {1: W})  # b2 = 1: sectors 4-7, left
+    hidden(2, -0.4 * W, {4: W})  # sonar left closer than ~18 m
+    hidden(3, -0.3 * W, {5: W})  # sonar front closer than ~21 m
+    hidden(4, -0.4 * W, {6: W})  # sonar right
+    thr = (tag_within_m) / diagonal_m
+    k = 40.0 / max(1.0 / diagonal_m, 1e-9) / 10.0
+    hidden(5, k * thr, {0: -k})  # distance level below the threshold
+    out0 = n_h * (n_in + 1)
+    g[out0] = 0.0
+    g[out0 + 1 + 0] = 20.0
+    g[out0 + 1 + 1] = -20.0
+    g[out0 + 1 + 2] = 12.0
+    g[out0 + 1 + 3] = 14.0
+    g[out0 + 1 + 4] = -12.0
+    out1 = out0 + n_h + 1
+    g[out1] = -10.0
+    g[out1 + 1 + 5] = 20.0
+    if noise:
+        g = g + np.random.default_rng(seed).normal(0.0, noise, g.shape)
+    return g
+
+
+def save_test_genome(path: Path, genome: np.ndarray, cooperative: bool) -> Path:
+    return save_genome(path, GenomeFile(genome=genome, layout=layout_for(cooperative), experiment="swarm-test"))
+
+
+def batch_reference(map_data, genome: np.ndarray, *, seed: int, cooperative: bool, evader_divisor: float | None,
+                    team_size: int = 4, target_xy=None):
+    """(outcome dict, Trace) of one episode in the batch evaluator: the parity reference."""
+    from evolve.evaluator import BatchEvaluator
+    from sitl.outcome import outcome_from_stats
+    from sitl.scenario import place_target
+
+    be = BatchEvaluator(map_data, cooperative=cooperative, evader_divisor=evader_divisor, team_size=team_size)
+    tgt = np.array([place_target(map_data, seed) if target_xy is None else target_xy], dtype=np.float64)
+    stats, trace = be.evaluate(genome[None, :], [seed], targets=tgt, trace_episodes=[0])
+    return outcome_from_stats(stats, 0, map_name=map_data.name, seed=seed, cooperative=cooperative), trace
+
+
+class SwarmRun:
+    """``mav-swarm up ...`` in a new session; ``kill()`` ends the whole process group."""
+
+    def __init__(self, args: list[str], log_path: Path):
+        self.log_path = log_path
+        self.log = open(log_path, "wb")
+        self.proc = subprocess.Popen([sys.executable, "-m", "sitl.swarm", "up", *args], cwd=REPO,
+                                     stdout=subprocess.PIPE, stderr=self.log, start_new_session=True)
+        self.pgid = self.proc.pid
+
+    def wait(self, timeout: float) -> tuple[int, str]:
+        try:
+            out, _ = self.proc.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise AssertionError(f"mav-swarm did not finish in {timeout} s; log:\n{self.stderr()}") from None
+        return self.proc.returncode, out.decode()
+
+    def stderr(self) -> str:
+        self.log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def kill(self) -> None:
+        try:
+            os.killpg(self.pgid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        try:
+            self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            pass
+        self.log.close()
+
+
+def processes_with(text: str) -> list[int]:
+    """PIDs whose command line contains ``text`` (this test run's swarm marker)."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmd:
+            pids.append(int(d.name))
+    return pids
+
+
+def wait_no_processes(text: str, timeout: float = 10.0) -> list[int]:
+    deadline = time.monotonic() + timeout
+    left = processes_with(text)
+    while left and time.monotonic() < deadline:
+        time.sleep(0.1)
+        left = processes_with(text)
+    return left
+
+
+def tlog_messages(path: Path, types: list[str]) -> list:
+    """Messages of the given types, decoded by pymavlink's own tlog reader."""
+    from pymavlink import mavutil
+
+    mlog = mavutil.mavlink_connection(str(path), dialect="common")
+    out = []
+    while True:
+        m = mlog.recv_match(type=types)
+        if m is None:
+            break
+        out.append(m)
+    return out
+
+
+def strip_swarm_extras(outcome: dict) -> dict:
+    extra = ("late_steps", "clock", "lost", "failsafe", "wall_s")
+    return {k: v for k, v in outcome.items() if k not in extra}
+
+
+def read_outcome(path: Path) -> dict:
+    return json.loads(Path(path).read_text())
