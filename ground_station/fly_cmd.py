@@ -192,4 +192,7 @@ def _write_records(rec: Path, outcome: dict, trace_npz: bytes) -> None:
         fields = {f: z[f][None] for f in ("pos_m", "heading_rad", "reason", "ranges_cm", "turn_rad", "tag",
                                           "target_m", "target_state")}
         map_spec = str(z["map"])
-    write_flight_rrd(rec / "flight.rrd", load_map(map_spec), Trace(**fields), 0, outcome)
+    try:
+        write_flight_rrd(rec / "flight.rrd", load_map(map_spec), Trace(**fields), 0, outcome)
+    except (ValueError, OSError) as exc:  # the .tlog files and outcome.json stand without it
+        print(f"mav-gs fly: flight.rrd not written: {exc}", file=sys.stderr)

@@ -200,6 +200,7 @@ class Arbiter:
             self.reason[i] = LOST
             self.end_step[i] = k
             self.lost[i] = k
+            self.tr["reason"][k, i] = LOST  # last heard of at state k: its flight ends there (end_step k)
             print(f"arbiter: vehicle {i} silent for {self.args.lost_timeout:g} s in step {k}: lost", flush=True)
         return moves, False
 

@@ -71,11 +71,13 @@ def sysid_for(instance: int) -> int:
     return int(instance) + 1
 
 
-def swarm_port_span(base_port: int, count: int) -> list[int]:
-    """Every port a swarm of ``count`` vehicles at ``base_port`` may bind."""
+def swarm_port_span(base_port: int, count: int, *, gs: bool = True) -> list[int]:
+    """The ports a swarm of ``count`` vehicles at ``base_port`` binds (the external-tool port is
+    the tool's to bind, so it is not among them)."""
     ports = [zenoh_port_for(base_port)]
     for i in range(count):
-        ports.extend(ports_for(base_port, i))
+        p = ports_for(base_port, i)
+        ports.extend((p.vehicle, p.autopilot, p.gs) if gs else (p.vehicle, p.autopilot))
     return ports
 
 

@@ -23,6 +23,7 @@ from tests.test_swarm_support import (
     read_outcome,
     save_test_genome,
     strip_swarm_extras,
+    swarm_marker,
     tlog_messages,
     wait_no_processes,
 )
@@ -67,7 +68,7 @@ def test_lockstep_swarm_equals_batch(case, tmp_path):
     assert got["lost"] == [] and got["failsafe"] == [], run.stderr()
     assert got["late_steps"] == 0
     assert strip_swarm_extras(got) == ref, run.stderr()
-    assert wait_no_processes(str(rec)) == []
+    assert wait_no_processes(swarm_marker(run.proc.pid)) == []
 
     # Positions and headings from the .tlog files, at wire precision, for every state flown.
     lat0, lon0 = PLAIN.origin_lat_deg, PLAIN.origin_lon_deg

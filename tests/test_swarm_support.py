@@ -157,3 +157,55 @@ def strip_swarm_extras(outcome: dict) -> dict:
 
 def read_outcome(path: Path) -> dict:
     return json.loads(Path(path).read_text())
+
+
+def long_flight_genome(map_data, *, min_steps: int = 1500, seed: int = 1) -> np.ndarray:
+    """A random individual-mode genome whose 4-MAV team flies at least ``min_steps`` (most MAVs
+    to the end of their energy) on ``map_data`` with episode seed 0: the best of a fixed random
+    batch, so always the same genome."""
+    from evolve.evaluator import BatchEvaluator
+
+    be = BatchEvaluator(map_data)
+    rng = np.random.default_rng(seed)
+    genomes = rng.normal(0.0, 2.0, size=(3000, be.layout.genome_length))
+    stats, _ = be.evaluate(genomes, [0])
+    score = stats.end_step.min(axis=1) + stats.end_step.mean(axis=1)
+    best = int(np.argmax(score))
+    assert stats.end_step[best].min() >= min_steps, stats.end_step[best]
+    return genomes[best]
+
+
+def wait_for_line(path: Path, text: str, timeout: float, proc=None) -> str:
+    """The first line of the log at ``path`` containing ``text`` (polls the file)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            for line in path.read_text(errors="replace").splitlines():
+                if text in line:
+                    return line
+        except OSError:
+            pass
+        if proc is not None and proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    raise AssertionError(f"no line with {text!r} in {path} after {timeout} s:\n"
+                         f"{path.read_text(errors='replace') if path.exists() else ''}")
+
+
+def ready_pids(log_text_line: str) -> dict:
+    """{'vehicle0': pid, 'autopilot0': pid, ...} from the arbiter's 'all ready' line."""
+    return json.loads(log_text_line.split("all ready", 1)[1])
+
+
+def process_stats(log_dir: Path, name: str, marker: str) -> dict:
+    """The JSON stats line a vehicle ('mav-sitl stats') or autopilot prints when it stops."""
+    for line in (log_dir / f"{name}.log").read_text(errors="replace").splitlines():
+        if line.startswith(marker):
+            return json.loads(line[len(marker):])
+    raise AssertionError(f"no {marker!r} line in {name}.log")
+
+
+def swarm_marker(swarm_pid: int) -> str:
+    """Text in the command line of every child of the mav-swarm process ``swarm_pid``: its zenoh
+    key prefix is mavswarm/<base port>-<launcher pid>."""
+    return f"-{swarm_pid} "

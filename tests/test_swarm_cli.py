@@ -1,0 +1,81 @@
+"""Bad input on the command line of the swarm's programs: a clear one-line error, exit status 2,
+no traceback, and no process left running. And the autopilot's isolation from the world model."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from tests.test_swarm_support import REPO, homing_genome, save_test_genome
+
+
+def _run(module: str, args: list[str], timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout, start_new_session=True)
+
+
+@pytest.fixture(scope="module")
+def genomes(tmp_path_factory):
+    d = tmp_path_factory.mktemp("genomes")
+    return {"ind": save_test_genome(d / "ind.npz", homing_genome(False), False),
+            "coop": save_test_genome(d / "coop.npz", homing_genome(True), True),
+            "junk": _junk(d / "junk.npz")}
+
+
+def _junk(path):
+    path.write_bytes(b"not a zip file at all")
+    return path
+
+
+def _assert_clean_error(r: subprocess.CompletedProcess, *needles: str) -> None:
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert "Traceback" not in r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, r.stderr
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("case", ["unknown map", "missing genome", "not a genome", "wrong layout individual",
+                                  "wrong layout cooperative", "bad count", "bad seed"])
+def test_mav_swarm_up_refuses_bad_input(case, genomes, tmp_path):
+    base = ["up", "--base-port", "0", "--record", str(tmp_path / "rec")]
+    args = {
+        "unknown map": ["--genome", str(genomes["ind"]), "--map", "atlantis"],
+        "missing genome": ["--genome", str(tmp_path / "nope.npz")],
+        "not a genome": ["--genome", str(genomes["junk"])],
+        "wrong layout individual": ["--genome", str(genomes["coop"])],
+        "wrong layout cooperative": ["--genome", str(genomes["ind"]), "--cooperative"],
+        "bad count": ["--genome", str(genomes["ind"]), "--count", "0"],
+        "bad seed": ["--genome", str(genomes["ind"]), "--seed", "-3"],
+    }[case]
+    needle = {"unknown map": "atlantis", "missing genome": "nope.npz", "not a genome": "junk.npz",
+              "wrong layout individual": "layout", "wrong layout cooperative": "layout", "bad count": "--count",
+              "bad seed": "--seed"}[case]
+    r = _run("sitl.swarm", base + args)
+    _assert_clean_error(r, "mav-swarm: error:", needle)
+    assert not (tmp_path / "rec" / "outcome.json").exists()
+
+
+def test_mav_sitl_and_autopilot_refuse_bad_input(genomes, tmp_path):
+    _assert_clean_error(_run("sitl.vehicle", ["--instance", "0", "--map", "atlantis", "--base-port", "0"]),
+                        "mav-sitl: error:", "atlantis")
+    _assert_clean_error(_run("sitl.vehicle", ["--instance", "5", "--count", "4"]), "--instance")
+    _assert_clean_error(_run("sitl.vehicle", ["--instance", "0", "--peer", "10.1.2.3:5000"]), "127.0.0.1")
+    _assert_clean_error(_run("autopilot.main", ["--instance", "0", "--genome", str(tmp_path / "x.npz")]),
+                        "mav-autopilot: error:", "x.npz")
+    _assert_clean_error(_run("autopilot.main", ["--instance", "0", "--genome", str(genomes["coop"])]), "layout")
+    _assert_clean_error(_run("ground_station.cli", ["fly", "--count", "0", "--record", str(tmp_path / "r")]),
+                        "mav-gs: error:", "--count")
+
+
+def test_autopilot_never_imports_the_world_model():
+    code = ("import sys, autopilot.main, autopilot.link; "
+            "bad = sorted(m for m in sys.modules if m in ('sitl.world', 'sitl.geometry', 'sitl.scenario', "
+            "'sitl.rng', 'sitl.arbiter', 'sitl.vehicle') or m == 'evolve' or m.startswith('evolve.')); "
+            "print(','.join(bad))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "", f"autopilot imports the world model or evolve: {r.stdout}"

@@ -1,0 +1,117 @@
+"""Faults in a running swarm, and the launcher's promise to leave nothing behind.
+
+One lockstep flight (downtown, a genome whose team flies ~2,000 steps): mid-flight the test
+kills vehicle 1's process (SIGKILL) and vehicle 2's autopilot. Vehicle 1 must be reported
+``lost`` at a definite step while the others fly on; vehicle 2's documented failsafe must engage
+(STATUSTEXT, HEARTBEAT MAV_STATE_CRITICAL, a loiter at the maximum turn rate) and it must keep
+flying; the records must stay valid. Timeouts are configured short and only ever asserted with
+slack. Then: SIGINT to a running ``mav-swarm`` leaves no process of it behind."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pymavlink.dialects.v20.common as mavdef
+import pytest
+
+from maps.loader import load_map
+from sitl.mavlink_io import step_of_time_ms
+from sitl.params import MAX_TURN_RAD
+from tests.test_swarm_support import (
+    SwarmRun,
+    long_flight_genome,
+    processes_with,
+    read_outcome,
+    ready_pids,
+    save_test_genome,
+    swarm_marker,
+    tlog_messages,
+    wait_for_line,
+    wait_no_processes,
+)
+
+DOWNTOWN = load_map("downtown")
+
+
+@pytest.fixture(scope="module")
+def long_genome(tmp_path_factory):
+    path = tmp_path_factory.mktemp("genome") / "long.npz"
+    return save_test_genome(path, long_flight_genome(DOWNTOWN), False)
+
+
+def test_killed_vehicle_is_lost_and_dead_autopilot_engages_failsafe(long_genome, tmp_path):
+    rec = tmp_path / "rec"
+    log = tmp_path / "swarm.log"
+    run = SwarmRun(["--count", "4", "--genome", str(long_genome), "--map", "downtown", "--seed", "0",
+                    "--base-port", "0", "--record", str(rec), "--lost-timeout", "1.0",
+                    "--command-timeout", "0.5"], log)
+    try:
+        line = wait_for_line(log, "all ready", timeout=90, proc=run.proc)
+        pids = ready_pids(line)
+        # Really separate: one OS process per vehicle and per autopilot, none of them the launcher.
+        assert len(set(pids.values())) == 8 and run.proc.pid not in pids.values()
+        time.sleep(0.8)  # mid-flight (the flight takes several seconds)
+        os.kill(pids["vehicle1"], signal.SIGKILL)
+        os.kill(pids["autopilot2"], signal.SIGKILL)
+        rc, _ = run.wait(timeout=150)
+    finally:
+        run.kill()
+    assert rc == 0, run.stderr()
+    assert wait_no_processes(swarm_marker(run.proc.pid)) == []
+    out = read_outcome(rec / "outcome.json")
+    by_id = {m["id"]: m for m in out["mavs"]}
+    assert by_id[1]["end_reason"] == "lost"
+    lost_step = by_id[1]["end_step"]
+    assert out["lost"] == [{"id": 1, "step": lost_step}] and 0 < lost_step < out["steps"]
+    assert all(by_id[i]["end_reason"] != "lost" for i in (0, 2, 3))
+    assert max(by_id[i]["end_step"] for i in (0, 2, 3)) > lost_step  # the others flew on
+    fs = {f["id"]: f["step"] for f in out["failsafe"]}
+    assert set(fs) == {2}
+    assert by_id[2]["end_step"] > fs[2]
+
+    # Records stay valid: pymavlink reads every .tlog; the lost vehicle's stops where it was lost.
+    pos1 = tlog_messages(rec / "mav1.tlog", ["GLOBAL_POSITION_INT"])
+    assert pos1 and max(step_of_time_ms(m.time_boot_ms) for m in pos1) <= lost_step
+    texts = [m.text for m in tlog_messages(rec / "mav2.tlog", ["STATUSTEXT"])]
+    assert any("failsafe" in t for t in texts), texts
+    hb = [m for m in tlog_messages(rec / "mav2.tlog", ["HEARTBEAT"]) if m.system_status == mavdef.MAV_STATE_CRITICAL]
+    assert hb, "no HEARTBEAT with MAV_STATE_CRITICAL after the failsafe"
+    att = [m for m in tlog_messages(rec / "mav2.tlog", ["ATTITUDE"]) if step_of_time_ms(m.time_boot_ms) > fs[2] + 1]
+    assert att and all(abs(m.yawspeed * 0.14661818 - MAX_TURN_RAD) < 1e-3 for m in att[:50])  # the loiter
+    assert (rec / "flight.rrd").is_file()
+
+
+def test_ctrl_c_leaves_no_process(long_genome, tmp_path):
+    log = tmp_path / "swarm.log"
+    run = SwarmRun(["--count", "2", "--genome", str(long_genome), "--map", "downtown", "--base-port", "0",
+                    "--realtime"], log)
+    marker = swarm_marker(run.proc.pid)
+    try:
+        wait_for_line(log, "all ready", timeout=90, proc=run.proc)
+        assert len(processes_with(marker)) >= 5  # arbiter, 2 vehicles, 2 autopilots
+        time.sleep(0.5)
+        os.killpg(run.pgid, signal.SIGINT)  # what a terminal's Ctrl-C does
+        rc, _ = run.wait(timeout=30)
+        assert rc == 130, run.stderr()
+        assert "Traceback" not in run.stderr()
+        assert wait_no_processes(marker, timeout=10) == []
+    finally:
+        run.kill()
+
+
+def test_launcher_killed_takes_its_children(long_genome, tmp_path):
+    """SIGKILL of mav-swarm itself (no chance to clean up): the kernel's parent-death signal
+    stops every child."""
+    log = tmp_path / "swarm.log"
+    run = SwarmRun(["--count", "1", "--genome", str(long_genome), "--map", "downtown", "--base-port", "0",
+                    "--realtime"], log)
+    marker = swarm_marker(run.proc.pid)
+    try:
+        wait_for_line(log, "all ready", timeout=90, proc=run.proc)
+        os.kill(run.proc.pid, signal.SIGKILL)
+        run.proc.wait(timeout=10)
+        assert wait_no_processes(marker, timeout=15) == []
+    finally:
+        run.kill()
