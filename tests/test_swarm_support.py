@@ -97,7 +97,8 @@ class SwarmRun:
         return self.proc.returncode, out.decode()
 
     def stderr(self) -> str:
-        self.log.flush()
+        if not self.log.closed:
+            self.log.flush()
         return self.log_path.read_text(errors="replace")
 
     def kill(self) -> None:

@@ -1,0 +1,114 @@
+"""Really separate: the autopilot steers from what arrives on the wire, nothing else. A UDP proxy
+(in this test) sits between vehicle 0 and its autopilot, the two started by hand with each
+other's address pointing at the proxy. For the first steps it passes frames through unchanged
+and the autopilot's commands equal the batch evaluator's turns; from step SWITCH on it rewrites
+every DISTANCE_SENSOR to an obstacle 5 m away (re-framed with a good CRC), and the autopilot's
+steering changes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+
+from maps.loader import load_map
+from maps.wire import yaw_rate_to_turn
+from sitl.mavlink_io import MSGS, Encoder, parse_datagram, ports_for, step_of_time_ms, unpack_payload
+from sitl.swarm import pick_base_port
+from tests.test_swarm_support import REPO, batch_reference, homing_genome, save_test_genome
+
+PLAIN = load_map("plain")
+SWITCH = 15
+_DS = MSGS["DISTANCE_SENSOR"]
+_SAT = MSGS["SET_ATTITUDE_TARGET"]
+
+
+class Proxy(threading.Thread):
+    def __init__(self, vehicle_port: int, autopilot_port: int):
+        super().__init__(daemon=True)
+        self.to_vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the vehicle's "autopilot"
+        self.to_vehicle.bind(("127.0.0.1", 0))
+        self.to_autopilot = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the autopilot's "vehicle"
+        self.to_autopilot.bind(("127.0.0.1", 0))
+        for s in (self.to_vehicle, self.to_autopilot):
+            s.settimeout(0.2)
+        self.vehicle = ("127.0.0.1", vehicle_port)
+        self.autopilot = ("127.0.0.1", autopilot_port)
+        self.reframe = Encoder(1, 1)
+        self.yaw_rates: dict[int, float] = {}
+        self.altered = 0
+        self.stop = False
+
+    def run(self):
+        import select
+
+        while not self.stop:
+            ready, _, _ = select.select([self.to_vehicle, self.to_autopilot], [], [], 0.2)
+            for s in ready:
+                try:
+                    data, addr = s.recvfrom(65535)
+                except OSError:
+                    continue
+                if s is self.to_vehicle:  # telemetry from the vehicle
+                    out = []
+                    for fr in parse_datagram(data):
+                        if fr.msgid == _DS.id:
+                            f = unpack_payload(_DS, fr.payload)
+                            if step_of_time_ms(f["time_boot_ms"]) >= SWITCH:
+                                f["current_distance"] = 500
+                                self.reframe.seq = fr.seq
+                                out.append(self.reframe.encode("DISTANCE_SENSOR", **f))
+                                self.altered += 1
+                                continue
+                        out.append(fr.raw)
+                    self.to_autopilot.sendto(b"".join(out), self.autopilot)
+                else:  # commands from the autopilot
+                    for fr in parse_datagram(data):
+                        if fr.msgid == _SAT.id:
+                            f = unpack_payload(_SAT, fr.payload)
+                            self.yaw_rates[step_of_time_ms(f["time_boot_ms"])] = f["body_yaw_rate"]
+                    self.to_vehicle.sendto(data, self.vehicle)
+
+
+def test_altered_distance_sensor_changes_the_steering(tmp_path):
+    genome = homing_genome(False, noise=0.5, seed=1, diagonal_m=PLAIN.diagonal_m)
+    _, trace = batch_reference(PLAIN, genome, seed=1, cooperative=False, evader_divisor=None, team_size=1)
+    gpath = save_test_genome(tmp_path / "g.npz", genome, False)
+    base = pick_base_port(1)
+    pt = ports_for(base, 0)
+    proxy = Proxy(pt.vehicle, pt.autopilot)
+    proxy.start()
+    common = ["--count", "1", "--base-port", str(base), "--prefix", f"mavswarm/proxytest-{os.getpid()}"]
+    argvs = {
+        "arbiter": ["-m", "sitl.arbiter", "--map", "plain", "--seed", "1", *common, "--outcome",
+                    str(tmp_path / "outcome.json")],
+        "vehicle": ["-m", "sitl.vehicle", "--instance", "0", "--map", "plain", "--gs", "none", *common,
+                    "--autopilot", f"127.0.0.1:{proxy.to_vehicle.getsockname()[1]}"],
+        "autopilot": ["-m", "autopilot.main", "--instance", "0", "--map", "plain", "--genome", str(gpath), *common,
+                      "--vehicle", f"127.0.0.1:{proxy.to_autopilot.getsockname()[1]}"],
+    }
+    procs = {}
+    try:
+        for name, argv in argvs.items():
+            procs[name] = subprocess.Popen([sys.executable, *argv], cwd=REPO, start_new_session=True,
+                                           stdout=open(tmp_path / f"{name}.log", "wb"), stderr=subprocess.STDOUT)
+        assert procs["arbiter"].wait(timeout=120) == 0, (tmp_path / "arbiter.log").read_text()
+        for name in ("vehicle", "autopilot"):
+            procs[name].wait(timeout=20)
+    finally:
+        proxy.stop = True
+        for p in procs.values():
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait(timeout=10)
+    assert proxy.altered > 0
+    turns = {k: yaw_rate_to_turn(v) for k, v in proxy.yaw_rates.items()}
+    # Passed through unchanged: the commands are the batch world's turns.
+    assert all(turns[k] == trace.turn_rad[0, k, 0] for k in range(SWITCH)), turns
+    # Altered sonar from SWITCH on: the autopilot steers differently.
+    assert turns[SWITCH] != trace.turn_rad[0, SWITCH, 0]
