@@ -75,6 +75,12 @@ DATA_STREAMS = {
 }
 
 
+FTP_NAK = 129
+FTP_ERR_UNKNOWN_COMMAND = 7
+FTP_ERR_FILE_NOT_FOUND = 10
+FTP_OPEN_OPCODES = (4, 6, 11)  # OpenFileRO, CreateFile, OpenFileWO
+
+
 def sensor_orientation(offset_rad: float) -> tuple[int, list[float]]:
     """DISTANCE_SENSOR orientation of a ray ``offset_rad`` clockwise of the nose: a
     MAV_SENSOR_ROTATION_YAW_* value where the angle is a multiple of 45°, else
@@ -217,9 +223,12 @@ class VehicleLink:
             sensors = (mavdef.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavdef.MAV_SYS_STATUS_SENSOR_3D_MAG
                        | mavdef.MAV_SYS_STATUS_SENSOR_GPS | mavdef.MAV_SYS_STATUS_SENSOR_LASER_POSITION
                        | mavdef.MAV_SYS_STATUS_SENSOR_BATTERY)
+            # As ArduPilot does: the pre-arm checks pass, and the geofence (none here) is not breached.
+            sensors |= mavdef.MAV_SYS_STATUS_PREARM_CHECK
+            health = sensors | mavdef.MAV_SYS_STATUS_GEOFENCE
             return [pack_payload(d, {"onboard_control_sensors_present": sensors,
                                      "onboard_control_sensors_enabled": sensors,
-                                     "onboard_control_sensors_health": sensors, "load": 0,
+                                     "onboard_control_sensors_health": health, "load": 0,
                                      "voltage_battery": _battery_mv(frac), "current_battery": -1,
                                      "battery_remaining": int(100 * frac), "drop_rate_comm": 0,
                                      "errors_comm": min(s.errors_comm, 65535)})]
@@ -343,6 +352,10 @@ class VehicleLink:
             if idx >= 0:  # PARAM_SET: the parameters are read-only; the answer gives the value kept
                 self.send(peer, [self._param_value(peer, idx)])
             return None
+        if name == "FILE_TRANSFER_PROTOCOL":
+            if f["target_system"] in (0, self.sysid):
+                self.send(peer, [self._ftp_nak(peer, fr, bytes(f["payload"]))])
+            return None
         if name == "MISSION_REQUEST_LIST":
             if f["target_system"] in (0, self.sysid):
                 self.send(peer, [peer.encoder.encode("MISSION_COUNT", count=0, target_system=fr.sysid,
@@ -402,6 +415,22 @@ class VehicleLink:
                     peer.rates[msg] = 0 if not start else peer.defaults.get(msg, 0)
                 else:
                     peer.rates[msg] = steps_for_interval_us(1e6 / rate_hz)
+
+    def _ftp_nak(self, peer: Peer, fr: Frame, req: bytes) -> bytes:
+        """MAVFTP is not offered: every request gets a NAK at once (FileNotFound for an open,
+        UnknownCommand otherwise), so a ground station falls back to PARAM_REQUEST_LIST at once
+        instead of waiting for its FTP timeout."""
+        seq = int.from_bytes(req[0:2], "little")
+        opcode = req[3]
+        resp = bytearray(251)
+        resp[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
+        resp[2] = req[2]  # session
+        resp[3] = FTP_NAK
+        resp[4] = 1  # data size
+        resp[5] = opcode  # req_opcode
+        resp[12] = FTP_ERR_FILE_NOT_FOUND if opcode in FTP_OPEN_OPCODES else FTP_ERR_UNKNOWN_COMMAND
+        return peer.encoder.encode("FILE_TRANSFER_PROTOCOL", target_network=0, target_system=fr.sysid,
+                                   target_component=fr.compid, payload=list(resp))
 
     def _param_value(self, peer: Peer, idx: int) -> bytes:
         name, value = self.params[idx]

@@ -4,7 +4,9 @@ by a valid PARAM_REQUEST_READ (alone, or in the same datagram behind the junk), 
 steering and flight-termination frames for the current step with a foreign system id, with the
 right ids from the wrong address, and from an unconfigured address. Every valid request must be
 answered, the vehicle must not crash, and since no foreign frame may steer it the flight must
-still equal the batch evaluator's exactly."""
+still equal the batch evaluator's exactly. Before the flood, the same link checks what a ground
+station expects: parameters, AUTOPILOT_VERSION, an empty mission, COMMAND_ACK, and message
+rates set per link (the autopilot's link keeps its own: the flight stays the batch's)."""
 
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ from sitl.mavlink_io import (
     GCS_SYSID,
     MSGS,
     Encoder,
+    decode,
     parse_datagram,
     ports_for,
     step_of_time_ms,
@@ -86,6 +89,50 @@ def test_garbage_and_foreign_frames_neither_crash_nor_steer_nor_cost_valid_frame
                     elif fr.msgid == _PV.id and unpack_payload(_PV, fr.payload)["param_index"] == index:
                         return True
             return False
+
+        def ask(frame: bytes, want, timeout: float = 3.0) -> list:
+            """Send one request; the decoded messages (name, fields) that arrive until ``want``
+            (a predicate on them) is met, or AssertionError."""
+            tool.sendto(frame, vehicle)
+            got = []
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                try:
+                    data, _ = tool.recvfrom(65535)
+                except TimeoutError:
+                    continue
+                got.extend(decode(fr) for fr in parse_datagram(data))
+                if want(got):
+                    return got
+            raise AssertionError(f"no answer to {frame.hex()}: {[n for n, _ in got][-20:]}")
+
+        def acked(cmd, result):
+            return lambda got: any(n == "COMMAND_ACK" and f["command"] == cmd and f["result"] == result
+                                   for n, f in got)
+
+        # The answers a ground station expects, on this (external) link only.
+        ask(gcs.encode("PARAM_REQUEST_LIST", target_system=1, target_component=1),
+            lambda got: sum(n == "PARAM_VALUE" for n, _ in got) == 9)
+        got = ask(gcs.encode("COMMAND_LONG", target_system=1, target_component=1,
+                             command=mavdef.MAV_CMD_REQUEST_MESSAGE, param1=float(MSGS["AUTOPILOT_VERSION"].id)),
+                  lambda got: any(n == "AUTOPILOT_VERSION" for n, _ in got))
+        assert any(n == "AUTOPILOT_VERSION" and f["capabilities"] & mavdef.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                   for n, f in got)
+        ask(gcs.encode("MISSION_REQUEST_LIST", target_system=1, target_component=1),
+            lambda got: any(n == "MISSION_COUNT" and f["count"] == 0 for n, f in got))
+        ask(gcs.encode("COMMAND_LONG", target_system=1, target_component=1, command=31999),
+            acked(31999, mavdef.MAV_RESULT_UNSUPPORTED))
+        # Rates per link: GLOBAL_POSITION_INT once a (simulated) second, ATTITUDE off, on this link.
+        ask(gcs.encode("COMMAND_LONG", target_system=1, target_component=1, command=mavdef.MAV_CMD_SET_MESSAGE_INTERVAL,
+                       param1=float(_GPI.id), param2=1e6), acked(mavdef.MAV_CMD_SET_MESSAGE_INTERVAL, 0))
+        tool.sendto(gcs.encode("REQUEST_DATA_STREAM", target_system=1, target_component=1,
+                               req_stream_id=mavdef.MAV_DATA_STREAM_EXTRA1, req_message_rate=0, start_stop=0), vehicle)
+        got = ask(gcs.encode("HEARTBEAT", type=6, autopilot=8), lambda got: sum(n == "GLOBAL_POSITION_INT"
+                                                                               for n, _ in got) >= 4, timeout=20)
+        gpi_steps = [step_of_time_ms(f["time_boot_ms"]) for n, f in got if n == "GLOBAL_POSITION_INT"]
+        assert all(b - a == 7 for a, b in zip(gpi_steps[1:], gpi_steps[2:])), gpi_steps
+        tail = got[[i for i, (n, _) in enumerate(got) if n == "GLOBAL_POSITION_INT"][1]:]
+        assert not any(n == "ATTITUDE" for n, _ in tail)
 
         while run.proc.poll() is None and rounds < 400:
             valid = gcs.encode("PARAM_REQUEST_READ", target_system=1, target_component=1, param_id=b"",
