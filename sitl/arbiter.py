@@ -74,6 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ready-timeout", type=float, default=120.0, metavar="S")
     p.add_argument("--expect-gs", type=int, default=0, help="ground stations that join the ready barrier")
     p.add_argument("--no-autopilots", action="store_true", help="do not wait for autopilots at the barrier")
+    p.add_argument("--max-steps", type=int, default=None, metavar="S",
+                   help="end the episode after S steps (benchmarks; MAVs still flying end as 'flying')")
     p.add_argument("--outcome", metavar="FILE", default=None, help="write outcome.json here")
     p.add_argument("--trace", metavar="FILE", default=None, help="write the per-step trace (.npz) here")
     p.add_argument("--final-wait", type=float, default=5.0, metavar="S",
@@ -88,6 +90,9 @@ class Arbiter:
         if args.realtime and not args.speedup > 0:
             raise UsageError(f"--speedup must be > 0, got {args.speedup}")
         self.args = args
+        if args.max_steps is not None and args.max_steps < 1:
+            raise UsageError(f"--max-steps must be >= 1, got {args.max_steps}")
+        self.max_steps = min(MAX_STEPS, args.max_steps or MAX_STEPS)
         self.sc = scenario_from_args(args)
         self.n = n = args.count
         self.grid = load_grid(args.grid, self.sc.map_data) if args.grid else build_grid(self.sc.map_data)
@@ -126,6 +131,8 @@ class Arbiter:
         keys = self.bus.keys
         for key in (keys.ready, keys.move_all, keys.final_ack):
             self.bus.subscribe(key)
+        for key in (keys.state, keys.broadcast, keys.final):
+            self.bus.declare(key)
         print(f"arbiter: zenoh router on tcp/127.0.0.1:{port}, prefix {args.prefix}", flush=True)
 
     # ------------------------------------------------------------ barrier
@@ -238,7 +245,11 @@ class Arbiter:
             late = True
         if late:
             self.late_steps += 1
-        if over or self.k >= MAX_STEPS:
+            if self.late_steps <= 10:
+                who = sorted(i for i, mv in moves.items() if mv.flags & MOVE_LATE)
+                print(f"arbiter: step {k} late (commands held by {who or 'none'}; "
+                      f"{time.monotonic() - self.t0 - self.k * self.period_s:+.3f} s against the clock)", flush=True)
+        if over or self.k >= self.max_steps:
             self.end_step[self.reason == FLYING] = self.k
             return True
         return False

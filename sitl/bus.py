@@ -67,6 +67,16 @@ def _base_config() -> zenoh.Config:
     return c
 
 
+class BusError(ValueError):
+    """The zenoh bus could not be opened: one line for the user."""
+
+    user_facing = True
+
+
+def _first_line(exc: Exception) -> str:
+    return str(exc).splitlines()[0].split(" at /")[0] if str(exc) else type(exc).__name__
+
+
 class Keys:
     def __init__(self, prefix: str):
         p = prefix.rstrip("/")
@@ -96,11 +106,18 @@ class Bus:
 
     @classmethod
     def open_router(cls, port: int, prefix: str) -> Bus:
-        return cls(zenoh.open(router_config(port)), prefix)
+        try:
+            return cls(zenoh.open(router_config(port)), prefix)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot open the zenoh router on tcp/127.0.0.1:{port}: {_first_line(exc)}") from None
 
     @classmethod
     def open_client(cls, port: int, prefix: str) -> Bus:
-        return cls(zenoh.open(client_config(port)), prefix)
+        try:
+            return cls(zenoh.open(client_config(port)), prefix)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot reach the swarm's zenoh router on tcp/127.0.0.1:{port}: "
+                           f"{_first_line(exc)}") from None
 
     def subscribe(self, key: str) -> None:
         put = self.inbox.put
@@ -115,12 +132,17 @@ class Bus:
         if sub is not None:
             sub.undeclare()
 
-    def publish(self, key: str, payload: bytes) -> None:
+    def declare(self, key: str) -> zenoh.Publisher:
+        """The (reliable, blocking) publisher of ``key``; declare before the barrier so that the
+        first step does not pay for it."""
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
-        pub.put(payload)
+        return pub
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self.declare(key).put(payload)
 
     def get(self, timeout: float | None) -> tuple[str, bytes] | None:
         try:

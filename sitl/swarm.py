@@ -69,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a vehicle silent this long in a step is lost (default %(default)s)")
     up.add_argument("--command-timeout", type=float, default=2.0, metavar="S",
                     help="autopilot silence that engages a vehicle's failsafe (default %(default)s)")
+    up.add_argument("--max-steps", type=int, default=None, metavar="S",
+                    help="end the episode after S steps (benchmarks)")
     up.add_argument("--log-dir", metavar="DIR", default=None,
                     help="keep every process's log here (default: DIR/logs with --record, else discarded)")
     up.set_defaults(func=cmd_up)
@@ -203,7 +205,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         arb = kids.start("arbiter", _py("sitl.arbiter") + ["--count", str(args.count)] + _scenario_argv(args)
                          + common + grid + clock + ["--lost-timeout", repr(args.lost_timeout),
                                              "--outcome", str(outcome_path), "--trace", str(log_dir / "trace.npz"),
-                                             "--expect-gs", "1" if record else "0"], stdout=subprocess.PIPE)
+                                             "--expect-gs", "1" if record else "0"]
+                         + (["--max-steps", str(args.max_steps)] if args.max_steps else []), stdout=subprocess.PIPE)
         lines = _LineReader(arb.stdout)
         for i in range(args.count):  # the clients connect as soon as the router listens
             vargv = (_py("sitl.vehicle") + ["--instance", str(i), "--count", str(args.count), "--map", args.map]

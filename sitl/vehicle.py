@@ -145,6 +145,7 @@ class Vehicle:
         self.autopilot_peer = self.link.peers[0]
         self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix)
         self.bus.subscribe(self.bus.keys.state)
+        self.bus.declare(self.bus.keys.move(i))
         self.realtime = bool(args.realtime)
         self.period_s = STEP_S / max(args.speedup, 1e-9)
         self.last_yaw_rate = 0.0
@@ -157,6 +158,7 @@ class Vehicle:
         self.k = 0
         self.next_k = 0
         self.ended_reported = False
+        self.phase_s = {"wait_state": 0.0, "sense_send": 0.0, "wait_command": 0.0, "fly_publish": 0.0}
 
     @staticmethod
     def _addr(text, default_port, args):
@@ -226,7 +228,9 @@ class Vehicle:
             silent_since = time.monotonic()
             if not self.step(state):
                 break
+            t0 = time.perf_counter()
             state = self._next_state(0.005)
+            self.phase_s["wait_state"] += time.perf_counter() - t0
         self._report()
         return 0
 
@@ -258,6 +262,7 @@ class Vehicle:
             self.link.telemetry(self.snapshot(k), flying=True, force_position=True)
             return False
         # Phase 1: sense, from state k.
+        t0 = time.perf_counter()
         self.x[:] = st.x_m
         self.y[:] = st.y_m
         self.x[i], self.y[i] = self.my_x, self.my_y
@@ -266,8 +271,10 @@ class Vehicle:
         snap = self.snapshot(k, ranges)
         t_state = time.monotonic()
         self.link.telemetry(snap, flying=True)
+        t1 = time.perf_counter()
         # Decide: the autopilot's command for step k.
         yaw_rate, tag, flags = self._await_command(k, snap, t_state)
+        t2 = time.perf_counter()
         if self.failsafe:
             turn, tag = MAX_TURN_RAD, False
             flags |= MOVE_FAILSAFE
@@ -285,6 +292,11 @@ class Vehicle:
                      int(self.reason[i]), int(self.end_step[i]), flags, int(lat), int(lon),
                      (int(ranges[0]), int(ranges[1]), int(ranges[2])), turn)
         self.bus.publish(self.bus.keys.move(i), mv.pack())
+        t3 = time.perf_counter()
+        ph = self.phase_s
+        ph["sense_send"] += t1 - t0
+        ph["wait_command"] += t2 - t1
+        ph["fly_publish"] += t3 - t2
         return True
 
     def _announce_end(self) -> None:
@@ -355,7 +367,8 @@ class Vehicle:
 
     def _report(self) -> None:
         stats = {"instance": self.i, "steps": self.k, "late_steps": self.late_steps,
-                 "failsafe_step": self.failsafe_step, **self.link.stats()}
+                 "failsafe_step": self.failsafe_step, **self.link.stats(),
+                 "phase_s": {k: round(v, 3) for k, v in self.phase_s.items()}}
         print("mav-sitl stats " + json.dumps(stats), file=sys.stderr)
 
     def close(self) -> None:

@@ -1,0 +1,191 @@
+"""Benchmarks of the SITL swarm (never a timed test; figures go to the README and the notes).
+
+  python bench/swarm.py lockstep [--record]      a 4-MAV lockstep episode of >= 2,000 steps:
+                                                  wall time of the flight (the arbiter's clock,
+                                                  barrier to last step), speed-up over real time,
+                                                  and the launcher's total wall time
+  python bench/swarm.py realtime --sizes 8,16,32  real-time swarms (speed-up 1) of each size for
+                                                  --steps steps: late steps (%) and memory per
+                                                  vehicle and per autopilot process (RSS and PSS)
+
+Each run is a real ``mav-swarm up`` (separate processes, MAVLink over UDP, zenoh), on
+127.0.0.1 with a free base port. Genomes: the best of a fixed random batch for that team size
+(most MAV-steps flown in the batch world), so every run flies the same team.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from autopilot.genome_file import GenomeFile, save_genome  # noqa: E402
+from evolve.evaluator import BatchEvaluator  # noqa: E402
+from maps.loader import load_map  # noqa: E402
+from sitl.params import STEP_S  # noqa: E402
+
+
+def busy_genome(map_name: str, team: int, horizon: int, seed: int = 1) -> np.ndarray:
+    m = load_map(map_name)
+    be = BatchEvaluator(m, team_size=team)
+    rng = np.random.default_rng(seed)
+    g = rng.normal(0.0, 2.0, size=(2000, be.layout.genome_length))
+    stats, _ = be.evaluate(g, [0])
+    flown = np.minimum(stats.end_step, horizon).sum(axis=1)
+    best = int(np.argmax(flown))
+    return g[best], int(stats.steps[best]), float(flown[best]) / team
+
+
+def _mem_kib(pid: int) -> tuple[int, int]:
+    rss = pss = 0
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                rss = int(line.split()[1])
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
+                pss = int(line.split()[1])
+    except OSError:
+        pass
+    return rss, pss
+
+
+def _children_by_role(marker: str) -> dict[str, list[int]]:
+    roles: dict[str, list[int]] = {"vehicle": [], "autopilot": [], "arbiter": []}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if marker not in cmd:
+            continue
+        for role, mod in (("vehicle", "sitl.vehicle"), ("autopilot", "autopilot.main"), ("arbiter", "sitl.arbiter")):
+            if f"-m {mod} " in cmd:
+                roles[role].append(int(d.name))
+    return roles
+
+
+def run_swarm(args: list[str], sample_memory: bool = False) -> dict:
+    with tempfile.TemporaryDirectory(prefix="bench-swarm-") as tmp:
+        out = Path(tmp) / "outcome.json"
+        t0 = time.perf_counter()
+        p = subprocess.Popen([sys.executable, "-m", "sitl.swarm", "up", *args, "--base-port", "0", "--outcome",
+                              str(out)], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        mem: dict[str, list[tuple[int, int]]] = {"vehicle": [], "autopilot": []}
+        err = []
+
+        def read():
+            for line in p.stderr:
+                err.append(line.decode(errors="replace"))
+
+        threading.Thread(target=read, daemon=True).start()
+        marker = f"-{p.pid} "
+        while p.poll() is None:
+            time.sleep(0.5)
+            if sample_memory and any("all ready" in e for e in err):
+                roles = _children_by_role(marker)
+                for role in ("vehicle", "autopilot"):
+                    mem[role].extend(_mem_kib(pid) for pid in roles[role])
+        total = time.perf_counter() - t0
+        if p.returncode != 0 or not out.exists():
+            raise RuntimeError(f"mav-swarm failed ({p.returncode}):\n{''.join(err[-20:])}")
+        o = json.loads(out.read_text())
+    res = {"steps": o["steps"], "flight_wall_s": o["wall_s"], "launcher_wall_s": round(total, 2),
+           "late_steps": o["late_steps"], "speedup": round(o["steps"] * STEP_S / o["wall_s"], 1)}
+    for role, vals in mem.items():
+        if vals:
+            res[f"{role}_rss_mib"] = round(float(np.median([v[0] for v in vals])) / 1024, 1)
+            res[f"{role}_pss_mib"] = round(float(np.median([v[1] for v in vals])) / 1024, 1)
+    return res
+
+
+def bench_lockstep(a) -> None:
+    genome, steps, _ = busy_genome("downtown", 4, 2336)
+    assert steps >= 2000, steps
+    with tempfile.TemporaryDirectory() as tmp:
+        g = save_genome(Path(tmp) / "g.npz", GenomeFile(genome=genome, layout=BatchEvaluator(load_map("downtown")).layout))
+        extra = ["--record", str(Path(tmp) / "rec")] if a.record else []
+        for rep in range(a.repeat):
+            r = run_swarm(["--count", "4", "--genome", str(g), "--map", "downtown", "--seed", "0", *extra])
+            r.update(kind="lockstep", mavs=4, record=bool(a.record), rep=rep)
+            print(json.dumps(r), flush=True)
+
+
+def bench_realtime(a) -> None:
+    for n in [int(v) for v in a.sizes.split(",")]:
+        genome, _, flown = busy_genome("downtown", n, a.steps)
+        with tempfile.TemporaryDirectory() as tmp:
+            g = save_genome(Path(tmp) / "g.npz",
+                            GenomeFile(genome=genome, layout=BatchEvaluator(load_map("downtown")).layout))
+            r = run_swarm(["--count", str(n), "--genome", str(g), "--map", "downtown", "--seed", "0", "--realtime",
+                           "--speedup", str(a.speedup), "--max-steps", str(a.steps), "--lost-timeout", "10",
+                           "--command-timeout", "5"], sample_memory=True)
+        r.update(kind="realtime", mavs=n, speedup_asked=a.speedup, mean_steps_flown_per_mav=round(flown, 1),
+                 late_pct=round(100.0 * r["late_steps"] / max(1, r["steps"]), 2))
+        print(json.dumps(r), flush=True)
+
+
+def bench_startup(a) -> None:
+    """Start-up of one vehicle process (warm numba cache) beside a running target process:
+    the vehicle's own 'ready N s after start' line (process start to ready for step 0)."""
+    from sitl.grid_file import save_grid
+    from sitl.swarm import pick_base_port
+
+    base = pick_base_port(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        grid = Path(tmp) / "grid.npz"
+        save_grid(grid, load_map("downtown"))
+        common = ["--count", "1", "--base-port", str(base), "--prefix", f"mavswarm/bench-{os.getpid()}"]
+        times = []
+        for _ in range(a.repeat):
+            arb = subprocess.Popen([sys.executable, "-m", "sitl.arbiter", *common, "--no-autopilots",
+                                    "--max-steps", "1", "--grid", str(grid)], cwd=REPO, stdout=subprocess.PIPE,
+                                   stderr=subprocess.DEVNULL)
+            arb.stdout.readline()  # the router listens: the vehicle's start-up is its own from here
+            try:
+                v = subprocess.run([sys.executable, "-m", "sitl.vehicle", "--instance", "0", "--gs", "none",
+                                    "--grid", str(grid), *common, "--arbiter-timeout", "0.5"], cwd=REPO,
+                                   capture_output=True, text=True, timeout=120)
+                line = next((ln for ln in v.stderr.splitlines() if "ready" in ln), None)
+                if line is None:
+                    raise RuntimeError(f"vehicle did not start: {v.stderr[-2000:]}")
+                times.append(float(line.split("ready")[1].split()[0]))
+            finally:
+                arb.kill()
+                arb.wait()
+    print(json.dumps({"kind": "startup", "vehicle_ready_s": times, "median_s": float(np.median(times))}), flush=True)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="what", required=True)
+    lk = sub.add_parser("lockstep")
+    lk.add_argument("--record", action="store_true", help="with the ground station recording .tlog files")
+    lk.add_argument("--repeat", type=int, default=1)
+    rt = sub.add_parser("realtime")
+    rt.add_argument("--sizes", default="8,16,32")
+    rt.add_argument("--steps", type=int, default=200)
+    rt.add_argument("--speedup", type=float, default=1.0)
+    st = sub.add_parser("startup")
+    st.add_argument("--repeat", type=int, default=5)
+    a = p.parse_args()
+    print(f"# {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}", flush=True)
+    {"lockstep": bench_lockstep, "realtime": bench_realtime, "startup": bench_startup}[a.what](a)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
