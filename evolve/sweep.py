@@ -415,12 +415,15 @@ def run_local(specs: Sequence[RunSpec], *, processes: int = 1, record: bool = Tr
             stop = _poll_during(spec, progress)
             try:
                 res = execute_run(spec, record=record, fresh_episodes=fresh_episodes)
+            except Exception as exc:  # noqa: BLE001 - one failed run is reported; the others go on
+                res = {"label": spec.label, "status": "failed",
+                       "error": "".join(traceback.format_exception_only(type(exc), exc)).strip()}
             finally:
                 stop()
             results.append(res)
             if progress is not None:
                 progress.run_finished()
-            if res["status"] != "finished":
+            if res["status"] == "interrupted":
                 interrupted = True
                 break
         return SweepResult(results, interrupted, time.perf_counter() - t0)

@@ -24,6 +24,7 @@ importable here.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import time
 from collections.abc import Iterator, Sequence
@@ -112,6 +113,8 @@ def run_ray(specs: Sequence[RunSpec], *, address: str | None = None, num_cpus: i
             poll_s: float = 0.5) -> SweepResult:
     """Run ``specs`` as Ray tasks (finished runs are skipped here, without a task)."""
     t0 = time.perf_counter()
+    # Absolute run directories: a task's working directory is not the driver's.
+    specs = [dataclasses.replace(s, run_dir=s.run_dir.resolve()) for s in specs]
     results: list[dict[str, Any]] = []
     todo = []
     for spec in specs:
