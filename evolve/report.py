@@ -620,24 +620,7 @@ def render_markdown(root: Path, budget: str, runs: Mapping[str, list[RunRecord]]
                 flagged.append(r)
         lines.append("")
     lines += _discussion(runs, flagged, budget)
-    lines += ["## Runs", "",
-              "| experiment | finished | unfinished (generations done) | budget | wall s per run (mean) | "
-              "agent-steps per run (mean) | M agent-steps/s | projected paper-budget run (h) |",
-              "|---|---|---|---|---|---|---|---|"]
-    for exp, recs in runs.items():
-        done = [r for r in recs if r.finished]
-        unf = [f"s{r.seed} ({len(r.rows)}/{r.cfg.budget.generations})" for r in recs if not r.finished]
-        wall = np.mean([r.wall_s for r in done]) if done else math.nan
-        steps = np.mean([r.agent_steps for r in done]) if done else math.nan
-        rate = (sum(r.agent_steps for r in done) / sum(r.wall_s for r in done) / 1e6) if done and \
-            sum(r.wall_s for r in done) > 0 else math.nan
-        proj = _projection_h(done, exp)
-        lines.append(f"| {exp} | {len(done)} | {', '.join(unf) or '–'} | {budget_text(recs[0].cfg)} | {_f(wall, 1)} | "
-                     f"{_f(steps / 1e6, 1) + ' M' if math.isfinite(steps) else '–'} | {_f(rate, 2)} | {_f(proj, 2)} |")
-    lines += ["", "Projected paper-budget run: this budget's wall seconds per agent-step times the agent-steps "
-              "of its last 10% of generations per generation, times the paper's generations and the paper's "
-              "population × tests over this budget's: later generations may fly longer or shorter episodes, "
-              "so it is a rough figure.", ""]
+    lines += _runs_table(runs)
     if plots:
         lines += ["## Plots", ""]
         for p in plots:
@@ -682,24 +665,75 @@ def _code_lines(root: Path) -> list[str]:
     return [f"- **Code:** the sweep sessions ran commit {', '.join(parts)} (`sweeps.jsonl`)."] if parts else []
 
 
-def _projection_h(done: Sequence[RunRecord], exp: str) -> float:
-    if not done:
-        return math.nan
+def _projection(done: Sequence[RunRecord], exp: str, overall_per_step: float) -> tuple[float, float, float]:
+    """(projected hours, ceiling hours, projected agent-steps) of one paper-budget run of ``exp``
+    at this budget's measured wall seconds per agent-step: projected = the agent-steps per
+    generation of this budget's last 10% of generations (scaled to the paper's population x
+    tests) for every paper generation; ceiling = every MAV of every episode flying its whole
+    energy, at the sweep's overall seconds per agent-step (a run of tiny episodes has a poor rate)."""
+    nan = (math.nan, math.nan, math.nan)
     pg = paper_generations(exp)
-    if pg is None:
-        return math.nan
+    if not done or pg is None:
+        return nan
     from evolve.config import load_experiment
+    from sitl.params import ENERGY_PER_STEP, ENERGY_START
 
+    full_flight = int((ENERGY_START - ENERGY_PER_STEP) // ENERGY_PER_STEP) + 1
     paper_cfg = load_experiment(exp)
-    vals = []
+    episodes_per_gen = paper_cfg.ga.population * paper_cfg.budget.tests
+    proj, ceil, steps = [], [], []
     for r in done:
         if r.wall_s <= 0 or r.agent_steps <= 0:
             continue
+        per_step = r.wall_s / r.agent_steps
         k = max(1, len(r.rows) // 10)
         late = float(np.mean([row["agent_steps"] for row in r.rows[-k:]]))
-        scale = (paper_cfg.ga.population * paper_cfg.budget.tests) / (r.cfg.ga.population * r.cfg.budget.tests)
-        vals.append(r.wall_s / r.agent_steps * late * scale * pg / 3600.0)
-    return float(np.mean(vals)) if vals else math.nan
+        late *= episodes_per_gen / (r.cfg.ga.population * r.cfg.budget.tests)
+        n_mavs = 4
+        steps.append(late * pg)
+        proj.append(per_step * late * pg / 3600.0)
+        ceil.append(overall_per_step * episodes_per_gen * n_mavs * full_flight * pg / 3600.0)
+    if not proj:
+        return nan
+    return float(np.mean(proj)), float(np.mean(ceil)), float(np.mean(steps))
+
+
+def _runs_table(runs: Mapping[str, list[RunRecord]]) -> list[str]:
+    from evolve.sweep import format_steps
+
+    lines = ["## Runs and projected paper-budget cost", "",
+             "| experiment | finished | unfinished (generations done) | budget | wall s per run (mean) | "
+             "agent-steps per run (mean) | M agent-steps/s | paper-budget run: projected h (agent-steps) | "
+             "paper-budget run: ceiling h |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    tot_p = tot_c = tot_s = 0.0
+    all_done = [r for recs in runs.values() for r in recs if r.finished and r.wall_s > 0]
+    overall = (sum(r.wall_s for r in all_done) / max(1, sum(r.agent_steps for r in all_done))) if all_done else math.nan
+    for exp, recs in runs.items():
+        done = [r for r in recs if r.finished]
+        unf = [f"s{r.seed} ({len(r.rows)}/{r.cfg.budget.generations})" for r in recs if not r.finished]
+        wall = float(np.mean([r.wall_s for r in done])) if done else math.nan
+        steps = float(np.mean([r.agent_steps for r in done])) if done else math.nan
+        wall_sum = sum(r.wall_s for r in done)
+        rate = sum(r.agent_steps for r in done) / wall_sum / 1e6 if wall_sum > 0 else math.nan
+        proj, ceil, psteps = _projection(done, exp, overall)
+        runs_paper = 10
+        if math.isfinite(proj):
+            tot_p += runs_paper * proj
+            tot_c += runs_paper * ceil
+            tot_s += runs_paper * psteps
+        lines.append(f"| {exp} | {len(done)} | {', '.join(unf) or '–'} | {budget_text(recs[0].cfg)} | {_f(wall, 1)} | "
+                     f"{format_steps(int(steps)) if math.isfinite(steps) else '–'} | {_f(rate, 2)} | "
+                     f"{_f(proj, 2)} ({format_steps(int(psteps)) if math.isfinite(psteps) else '–'}) | {_f(ceil, 1)} |")
+    lines += ["", f"**Whole paper-budget sweep (10 runs of each experiment above), on this machine:** projected "
+              f"{tot_p:.1f} h ({format_steps(int(tot_s))} agent-steps); ceiling {tot_c:.0f} h.", "",
+              "Projected: this budget's measured wall seconds per agent-step (1 process, numba on every core) "
+              "times the agent-steps per generation of its last 10% of generations, for every generation of "
+              "the paper's budget; later generations may fly longer episodes (surviving teams) or shorter ones "
+              "(quick captures, or a population that tags at once), so the truth lies between it and the "
+              "ceiling, where every MAV of every episode flies its whole energy (2,336 steps), at the sweep's "
+              f"overall rate ({1 / overall / 1e6 if all_done else math.nan:.2f} M agent-steps/s).", ""]
+    return lines
 
 
 def _note_ids(kinds: set[str], cfg: ExperimentConfig | None) -> list[str]:
@@ -744,7 +778,8 @@ def _discussion(runs: Mapping[str, list[RunRecord]], flagged: Sequence[Compariso
                             " (for fitness and success, > 0 means still improving when the budget ended)." if rising else ""))
         if recs:
             steps = float(np.mean([r.last["steps_mean"] for r in recs]))
-            ev = f"- Last generation (mean over runs): episodes of {steps:.0f} steps"
+            per_run = ", ".join(f"{r.last['steps_mean']:.0f}" for r in recs)
+            ev = f"- Last generation (mean over runs): episodes of {steps:.0f} steps (per run: {per_run})"
             if cfg is not None and cfg.world.cooperative:
                 ap = np.mean([r.last.get("approach_pct", math.nan) for r in recs])
                 hi = np.mean([r.last.get("hit_pct", math.nan) for r in recs])
