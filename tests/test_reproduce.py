@@ -155,20 +155,41 @@ def test_changed_config_is_refused(smoke: Path) -> None:
         sweep.plan_sweep(["A2"], 1, "smoke", smoke.parent, generations=5)
 
 
-def test_local_and_ray_give_identical_history(tmp_path: Path) -> None:
+NAMES = ["prelim-downtown", "B-evader"]
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory: pytest.TempPathFactory) -> list[sweep.RunSpec]:
+    """The reference: in this process, numba on every thread."""
+    specs = sweep.plan_sweep(NAMES, 2, "smoke", tmp_path_factory.mktemp("local"), generations=4)
+    res = sweep.run_local(specs, record=False, fresh_episodes=8)
+    assert not res.failed, res.results
+    return specs
+
+
+def _same_files(a_specs: list[sweep.RunSpec], b_specs: list[sweep.RunSpec]) -> None:
+    for a, b in zip(a_specs, b_specs):
+        for name in (rd.HISTORY_FILE, rd.BEST_FILE, report.SUMMARY_FILE):
+            assert (a.run_dir / name).read_bytes() == (b.run_dir / name).read_bytes(), (a.label, name)
+
+
+def test_process_pool_gives_identical_history(local_sweep: list[sweep.RunSpec], tmp_path: Path) -> None:
+    specs = sweep.plan_sweep(NAMES, 2, "smoke", tmp_path, generations=4)
+    res = sweep.run_local(specs, processes=2, record=False, fresh_episodes=8)
+    assert not res.failed, res.results
+    _same_files(local_sweep, specs)
+
+
+def test_local_and_ray_give_identical_history(local_sweep: list[sweep.RunSpec], tmp_path: Path) -> None:
     from evolve import sweep_ray
 
     if not sweep_ray.ray_available():
         pytest.skip("Ray is not installed here (optional extra: pip install -e '.[ray]')")
-    names = ["prelim-downtown", "B-evader"]
-    local = sweep.plan_sweep(names, 2, "smoke", tmp_path / "local", generations=4)
-    ray_specs = sweep.plan_sweep(names, 2, "smoke", tmp_path / "ray", generations=4)
-    res_local = sweep.run_local(local, record=False, fresh_episodes=8)
-    res_ray = sweep_ray.run_ray(ray_specs, record=False, fresh_episodes=8)
-    assert not res_local.failed and not res_ray.failed, (res_local.results, res_ray.results)
-    for a, b in zip(local, ray_specs):
-        for name in (rd.HISTORY_FILE, rd.BEST_FILE, report.SUMMARY_FILE):
-            assert (a.run_dir / name).read_bytes() == (b.run_dir / name).read_bytes(), (a.label, name)
+    specs = sweep.plan_sweep(NAMES, 2, "smoke", tmp_path, generations=4)
+    res = sweep_ray.run_ray(specs, record=False, fresh_episodes=8)  # a local 2-CPU loopback instance
+    assert not res.failed, res.results
+    assert {r["status"] for r in res.results} == {"finished"}
+    _same_files(local_sweep, specs)
 
 
 def _files(d: Path) -> dict[str, tuple[int, bytes]]:
