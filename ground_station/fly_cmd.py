@@ -104,9 +104,7 @@ def run(args: argparse.Namespace) -> int:
         drain_until = None
         while True:
             now = time.monotonic()
-            if announcer is not None:
-                announcer.tick()
-            if now >= next_hb:
+            if now >= next_hb:  # before the first ready: a vehicle sends to us once it has heard us
                 for i, s in enumerate(socks):
                     hb = encs[i].encode("HEARTBEAT", type=mavdef.MAV_TYPE_GCS, autopilot=mavdef.MAV_AUTOPILOT_INVALID,
                                         base_mode=0, custom_mode=0, system_status=mavdef.MAV_STATE_ACTIVE,
@@ -116,6 +114,8 @@ def run(args: argparse.Namespace) -> int:
                     except OSError:
                         pass
                 next_hb = now + HEARTBEAT_S
+            if announcer is not None:
+                announcer.tick()
             ready, _, _ = select.select(socks, [], [], 0.05)
             for s in ready:
                 i = index_of[s.fileno()]

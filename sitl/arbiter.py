@@ -56,6 +56,7 @@ from sitl.scenario_args import add_scenario_args, scenario_from_args
 from sitl.world import any_flying, move_target, resolve_collisions, resolve_tags
 
 TWO_PI = 2.0 * np.pi
+FINAL_LINGER_S = 0.3
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -308,8 +309,9 @@ class Arbiter:
             _write_atomic(self.args.trace, trace_npz)
         self.bus.publish(self.bus.keys.final, pack_final(outcome, trace_npz))
         acks = 0
-        deadline = time.monotonic() + (self.args.final_wait if self.args.expect_gs else 0.0)
-        while acks < self.args.expect_gs and time.monotonic() < deadline:
+        # Ground stations of the barrier acknowledge; one that attached on its own gets a moment.
+        deadline = time.monotonic() + (self.args.final_wait if self.args.expect_gs else FINAL_LINGER_S)
+        while (acks < self.args.expect_gs or not self.args.expect_gs) and time.monotonic() < deadline:
             item = self.bus.get(deadline - time.monotonic())
             if item is not None and item[0] == self.bus.keys.final_ack:
                 acks += 1

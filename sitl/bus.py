@@ -50,7 +50,7 @@ def client_config(port: int) -> zenoh.Config:
     c = _base_config()
     c.insert_json5("mode", '"client"')
     c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{int(port)}"]))
-    c.insert_json5("connect/timeout_ms", "15000")
+    c.insert_json5("connect/timeout_ms", "60000")  # a big swarm starts slowly on two cores
     c.insert_json5("connect/exit_on_failure", "true")
     c.insert_json5("connect/retry", '{"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}')
     c.insert_json5("listen/endpoints", "[]")

@@ -211,8 +211,6 @@ def cmd_up(args: argparse.Namespace) -> int:
         for i in range(args.count):  # the clients connect as soon as the router listens
             vargv = (_py("sitl.vehicle") + ["--instance", str(i), "--count", str(args.count), "--map", args.map]
                      + common + grid + clock + signing + ["--command-timeout", repr(args.command_timeout)])
-            if not record:
-                vargv += ["--gs", "none"]
             if args.external:
                 vargv += ["--peer", f"127.0.0.1:{ports_for(base, i).external}"]
             kids.start(f"vehicle{i}", vargv)

@@ -263,6 +263,7 @@ class Vehicle:
             return False
         # Phase 1: sense, from state k.
         t0 = time.perf_counter()
+        self.link.poll(None)  # a peer heard from before state k gets state k's telemetry
         self.x[:] = st.x_m
         self.y[:] = st.y_m
         self.x[i], self.y[i] = self.my_x, self.my_y

@@ -3,7 +3,11 @@ answers a ground station expects (COMMAND_ACK, parameters, AUTOPILOT_VERSION, an
 
 One UDP socket on 127.0.0.1 receives every link's traffic. Telemetry goes only to the configured
 peers (the autopilot, the ground station, optional external tools), never to whoever sends
-something; a datagram from an address that is no configured peer is counted and ignored.
+something; a datagram from an address that is no configured peer is counted and ignored. The
+ground-station peer (P + 10·I + 2) is configured on every vehicle but gets telemetry only from
+the first valid frame it sends (``mav-gs fly`` sends a HEARTBEAT at once), so a ground station
+can attach to a running swarm and none costs nothing; the autopilot and explicit ``--peer``
+addresses get it from the start (MAVProxy's ``udpin`` waits to be spoken to first).
 Each peer is a link of its own: its own sequence numbers, signing link id and message
 intervals, so a ground station's SET_MESSAGE_INTERVAL or REQUEST_DATA_STREAM changes only its
 own link. Steering and the tag are accepted only from the vehicle's own autopilot: its link's
@@ -19,7 +23,7 @@ from __future__ import annotations
 
 import math
 import socket
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import pymavlink.dialects.v20.common as mavdef
 
@@ -128,10 +132,7 @@ class Peer:
     encoder: Encoder
     rates: dict  # message name -> interval in steps (0 = off)
     defaults: dict
-    last_heartbeat_s: float = field(default=-1.0)
-
-    def set_rate(self, msg: str, steps: int) -> None:
-        self.rates[msg] = steps
+    active: bool = True  # telemetry flows; the ground-station peer waits until it is heard from
 
 
 @dataclass
@@ -169,7 +170,8 @@ class VehicleLink:
             addr = (socket.gethostbyname(addr[0]), int(addr[1]))
             signer = Signer(signing_key, link_id) if signing_key else None
             defaults = AUTOPILOT_RATES if name == "autopilot" else GS_RATES
-            p = Peer(name, addr, Encoder(self.sysid, VEHICLE_COMPID, signer), dict(defaults), defaults)
+            p = Peer(name, addr, Encoder(self.sysid, VEHICLE_COMPID, signer), dict(defaults), defaults,
+                     active=name != "gs")
             self.peers.append(p)
             self.by_addr[addr] = p
         self.params = vehicle_params(instance, command_timeout_s)
@@ -190,7 +192,7 @@ class VehicleLink:
         must see state 0 only when step 0 has begun)."""
         payloads = {}
         for peer in self.peers:
-            if prestart and peer.name == "autopilot":
+            if not peer.active or (prestart and peer.name == "autopilot"):
                 continue
             frames = []
             for name in TELEMETRY_MSGS:
@@ -304,6 +306,7 @@ class VehicleLink:
                     if verdict != "ok":
                         setattr(self.counters, verdict, getattr(self.counters, verdict) + 1)
                         continue
+                peer.active = True
                 r = self._handle(peer, fr, snap)
                 if r is not None:
                     out.append(r)

@@ -21,11 +21,13 @@ from sitl.mavlink_io import step_of_time_ms
 from sitl.params import MAX_TURN_RAD
 from tests.test_swarm_support import (
     SwarmRun,
+    is_loopback_address,
     long_flight_genome,
     processes_with,
     read_outcome,
     ready_pids,
     save_test_genome,
+    socket_addresses,
     swarm_marker,
     tlog_messages,
     wait_for_line,
@@ -90,7 +92,13 @@ def test_ctrl_c_leaves_no_process(long_genome, tmp_path):
     marker = swarm_marker(run.proc.pid)
     try:
         wait_for_line(log, "all ready", timeout=90, proc=run.proc)
-        assert len(processes_with(marker)) >= 5  # arbiter, 2 vehicles, 2 autopilots
+        children = processes_with(marker)
+        assert len(children) >= 5  # arbiter, 2 vehicles, 2 autopilots
+        # Loopback only: every socket of every swarm process, listening or connected.
+        for pid in children:
+            for proto, local, remote in socket_addresses(pid):
+                assert is_loopback_address(local) and is_loopback_address(remote), (pid, proto, local, remote)
+            assert any(p == "tcp" for p, _, _ in socket_addresses(pid))  # zenoh over tcp/127.0.0.1
         time.sleep(0.5)
         os.killpg(run.pgid, signal.SIGINT)  # what a terminal's Ctrl-C does
         rc, _ = run.wait(timeout=30)

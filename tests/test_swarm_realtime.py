@@ -1,19 +1,28 @@
 """Real-time mode: steps are paced by the wall clock (STEP_S / speedup each), late commands are
 held and counted, and the outcome says so. Only lower bounds on time are asserted (pacing can
 make a flight slower than the clock, never faster); when no step was late, the flight is the
-lockstep one, so it must equal the batch evaluator's."""
+lockstep one, so it must equal the batch evaluator's. A ground station (``mav-gs fly``) attached
+to the swarm mid-flight records the rest of it and the outcome."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 from maps.loader import load_map
+from sitl.mavlink_io import step_of_time_ms
 from sitl.params import STEP_S
+from sitl.swarm import pick_base_port
 from tests.test_swarm_support import (
+    REPO,
     SwarmRun,
     batch_reference,
     homing_genome,
     read_outcome,
     save_test_genome,
     strip_swarm_extras,
+    tlog_messages,
+    wait_for_line,
 )
 
 PLAIN = load_map("plain")
@@ -23,14 +32,24 @@ def test_realtime_paces_steps_and_counts_late_ones(tmp_path):
     genome = homing_genome(False, noise=0.5, seed=1, diagonal_m=PLAIN.diagonal_m)
     ref, _ = batch_reference(PLAIN, genome, seed=1, cooperative=False, evader_divisor=None)
     gpath = save_test_genome(tmp_path / "g.npz", genome, False)
-    speedup = 20.0
+    speedup = 5.0
     out_path = tmp_path / "outcome.json"
-    run = SwarmRun(["--count", "4", "--genome", str(gpath), "--map", "plain", "--seed", "1", "--base-port", "0",
+    base = pick_base_port(4)
+    run = SwarmRun(["--count", "4", "--genome", str(gpath), "--map", "plain", "--seed", "1", "--base-port", str(base),
                     "--realtime", "--speedup", str(speedup), "--outcome", str(out_path)], tmp_path / "swarm.log")
+    rec = tmp_path / "attached"
     try:
+        wait_for_line(tmp_path / "swarm.log", "all ready", timeout=90, proc=run.proc)
+        gs = subprocess.run([sys.executable, "-m", "ground_station.cli", "fly", "--count", "4", "--base-port", str(base),
+                             "--record", str(rec), "--idle-timeout", "20"], cwd=REPO, capture_output=True, text=True,
+                            timeout=120, start_new_session=True)
         rc, _ = run.wait(timeout=150)
     finally:
         run.kill()
+    assert gs.returncode == 0, gs.stderr
+    assert read_outcome(rec / "outcome.json") == read_outcome(out_path)
+    steps = sorted(step_of_time_ms(m.time_boot_ms) for m in tlog_messages(rec / "mav0.tlog", ["GLOBAL_POSITION_INT"]))
+    assert steps and steps[-1] >= 1  # it joined a flight in progress and recorded it
     assert rc == 0, run.stderr()
     got = read_outcome(out_path)
     assert got["clock"] == "realtime"

@@ -210,3 +210,42 @@ def swarm_marker(swarm_pid: int) -> str:
     """Text in the command line of every child of the mav-swarm process ``swarm_pid``: its zenoh
     key prefix is mavswarm/<base port>-<launcher pid>."""
     return f"-{swarm_pid} "
+
+
+def socket_addresses(pid: int) -> list[tuple[str, str, str]]:
+    """(protocol, local address, remote address) of every inet socket process ``pid`` holds,
+    from /proc (addresses as dotted quads or IPv6 hex, ports dropped)."""
+    inodes = set()
+    fd_dir = Path(f"/proc/{pid}/fd")
+    for fd in fd_dir.iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    out = []
+    for proto in ("tcp", "udp", "tcp6", "udp6"):
+        try:
+            lines = Path(f"/proc/{pid}/net/{proto}").read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            if f[9] in inodes:
+                out.append((proto, _addr(f[1]), _addr(f[2])))
+    return out
+
+
+def _addr(hexaddr: str) -> str:
+    h = hexaddr.split(":")[0]
+    if len(h) == 8:
+        return ".".join(str(int(h[i:i + 2], 16)) for i in (6, 4, 2, 0))
+    return h.upper()
+
+
+def is_loopback_address(a: str) -> bool:
+    # IPv4 127.x; IPv6 ::1 or ::ffff:127.x in /proc's byte order; an unconnected remote is 0.0.0.0.
+    return a.startswith("127.") or a == "0.0.0.0" or a in ("00000000000000000000000001000000",
+                                                           "00000000000000000000000000000000") \
+        or a.startswith("0000000000000000FFFF0000") and a.endswith("7F")
