@@ -35,11 +35,10 @@ from sitl.mavlink_io import (
     load_signing_key,
     parse_hostport,
     ports_for,
-    process_start_s,
     zenoh_port_for,
 )
 from sitl.params import TAGGED
-from sitl.proc import UsageError, die_with_parent, run_main
+from sitl.proc import UsageError, die_with_parent, process_start_s, run_main
 
 SILENCE_EXIT_S = 60.0  # nothing from the swarm for this long: stop
 

@@ -184,8 +184,8 @@ class Arbiter:
         self.tr["target_m"][k] = (self.tx, self.ty)
         self.tr["target_state"][k] = self.tstate
 
-    def collect_moves(self, k: int) -> tuple[dict[int, MoveMsg], bool]:
-        """Moves of step k from every vehicle flying at state k; (moves, late)."""
+    def collect_moves(self, k: int) -> dict[int, MoveMsg]:
+        """Moves of step k from every vehicle flying at state k; the silent ones are lost."""
         waiting = {i for i in range(self.n) if self.reason[i] == FLYING}
         moves: dict[int, MoveMsg] = {}
         deadline = time.monotonic() + self.args.lost_timeout
@@ -210,12 +210,12 @@ class Arbiter:
             self.lost[i] = k
             self.tr["reason"][k, i] = LOST  # last heard of at state k: its flight ends there (end_step k)
             print(f"arbiter: vehicle {i} silent for {self.args.lost_timeout:g} s in step {k}: lost", flush=True)
-        return moves, False
+        return moves
 
     def step(self) -> bool:
         """Run step k (phases 4-6 here, 2-3 in the vehicles); True when the episode is over."""
         k = self.k
-        moves, _ = self.collect_moves(k)
+        moves = self.collect_moves(k)
         late = any(mv.flags & MOVE_LATE for mv in moves.values())
         self.moved[:] = False
         self.fired[:] = False

@@ -31,8 +31,6 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from sitl.mavlink_io import zenoh_port_for
-
 VERSION = 1
 DEFAULT_PREFIX = "mavswarm/default"
 
@@ -159,10 +157,6 @@ class Bus:
             self.session.close()
         except Exception:  # noqa: BLE001 - closing after the peer went away must not fail the exit
             pass
-
-
-def default_zenoh_port(base_port: int) -> int:
-    return zenoh_port_for(base_port)
 
 
 # ---------------------------------------------------------------- ready barrier

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import binascii
 import hashlib
-import os
 import re
 import struct
 import time
@@ -270,6 +269,11 @@ class SignatureChecker:
 
 
 # ---------------------------------------------------------------- encoding
+_HDR2 = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_EXTRA_BYTE = [bytes((b,)) for b in range(256)]
+
+
 class Encoder:
     """Outgoing frames of one link: own system/component id, sequence number, optional signing."""
 
@@ -280,17 +284,12 @@ class Encoder:
         self.seq = 0
 
     def frame_payload(self, d: MsgDef, payload: bytes) -> bytes:
-        plen = len(payload)
-        while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 payload truncation
-            plen -= 1
-        payload = payload[:plen]
+        payload = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2 truncation keeps at least one byte
         flags = 0x01 if self.signer is not None else 0
-        hdr = struct.pack("<BBBBBBBHB", 0xFD, plen, flags, 0, self.seq, self.sysid, self.compid,
-                          d.id & 0xFFFF, d.id >> 16)
+        body = _HDR2.pack(0xFD, len(payload), flags, 0, self.seq, self.sysid, self.compid, d.id & 0xFFFF,
+                          d.id >> 16) + payload
         self.seq = (self.seq + 1) & 0xFF
-        body = hdr + payload
-        crc = x25crc(bytes((d.crc_extra,)), x25crc(body[1:]))
-        frame = body + struct.pack("<H", crc)
+        frame = body + _CRC.pack(x25crc(body[1:] + _EXTRA_BYTE[d.crc_extra]))
         if self.signer is not None:
             frame = self.signer.sign(frame)
         return frame
@@ -365,7 +364,7 @@ def _frame_at(data: bytes, j: int, n: int, c: ParseCounters) -> Frame | None:
             return None
         end = j + 10 + plen
         crc = data[end] | (data[end + 1] << 8)
-        if x25crc(bytes((extra,)), x25crc(data[j + 1:end])) != crc:
+        if x25crc(data[j + 1:end] + _EXTRA_BYTE[extra]) != crc:
             c.bad_crc += 1
             return None
         return Frame(msgid, data[j + 5], data[j + 6], data[j + 4], bytes(data[j + 10:end]),
@@ -384,7 +383,7 @@ def _frame_at(data: bytes, j: int, n: int, c: ParseCounters) -> Frame | None:
         return None
     end = j + 6 + plen
     crc = data[end] | (data[end + 1] << 8)
-    if x25crc(bytes((extra,)), x25crc(data[j + 1:end])) != crc:
+    if x25crc(data[j + 1:end] + _EXTRA_BYTE[extra]) != crc:
         c.bad_crc += 1
         return None
     return Frame(msgid, data[j + 3], data[j + 4], data[j + 2], bytes(data[j + 6:end]),
@@ -421,15 +420,3 @@ def parse_hostport(text: str) -> tuple[str, int]:
 
 def is_loopback(host: str) -> bool:
     return host == "localhost" or host.startswith("127.")
-
-
-def process_start_s() -> float:
-    """Seconds since this process started (for start-up measurements)."""
-    try:
-        with open(f"/proc/{os.getpid()}/stat") as fh:
-            start_ticks = int(fh.read().rsplit(")", 1)[1].split()[19])
-        with open("/proc/uptime") as fh:
-            uptime = float(fh.read().split()[0])
-        return uptime - start_ticks / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
-        return float("nan")

@@ -4,6 +4,7 @@ children that do not outlive the launcher."""
 from __future__ import annotations
 
 import ctypes
+import os
 import signal
 import sys
 from collections.abc import Callable
@@ -57,3 +58,15 @@ def run_main(prog: str, fn: Callable[[], int]) -> int:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             return 2
         raise
+
+
+def process_start_s() -> float:
+    """Seconds since this process started (for start-up measurements)."""
+    try:
+        with open(f"/proc/{os.getpid()}/stat") as fh:
+            start_ticks = int(fh.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as fh:
+            uptime = float(fh.read().split()[0])
+        return uptime - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return float("nan")

@@ -36,7 +36,6 @@ from pathlib import Path
 from autopilot.genome_file import GenomeError, load_genome
 from sitl.grid_file import save_grid
 from sitl.mavlink_io import DEFAULT_BASE_PORT, ports_for, swarm_port_span, zenoh_port_for
-from sitl.params import END_REASON_NAMES
 from sitl.proc import Stopped, UsageError, run_main
 from sitl.scenario_args import add_scenario_args, scenario_from_args
 
@@ -313,7 +312,6 @@ def _summary(o: dict) -> None:
     for m in o["mavs"]:
         td = f", tag distance {m['tag_distance_m']:.2f} m" if m.get("tag_distance_m") is not None else ""
         print(f"mav-swarm:   MAV {m['id']}: {m['end_reason']} at step {m['end_step']}{td}", file=sys.stderr)
-    assert all(m["end_reason"] in END_REASON_NAMES for m in o["mavs"])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -55,14 +55,12 @@ from sitl.mavlink_io import (
     load_signing_key,
     parse_hostport,
     ports_for,
-    process_start_s,
-    step_of_time_ms,
     step_time_ms,
     step_time_us,
     zenoh_port_for,
 )
 from sitl.params import END_REASON_NAMES, ENERGY_START, FLYING, MAX_TURN_RAD, STEP_S, TAG
-from sitl.proc import UsageError, die_with_parent, run_main
+from sitl.proc import UsageError, die_with_parent, process_start_s, run_main
 from sitl.scenario import default_starts
 from sitl.vehicle_link import Snapshot, VehicleLink
 from sitl.world import fly_own, sonar_ranges_cm
@@ -333,7 +331,7 @@ class Vehicle:
                         self.link.ack(self.autopilot_peer, fr, f["command"],
                                       mavdef.MAV_RESULT_TEMPORARILY_REJECTED, step)
                     continue
-                if f["time_boot_ms"] != want_ms or step_of_time_ms(f["time_boot_ms"]) != k:
+                if f["time_boot_ms"] != want_ms:  # a repeat for an earlier step, or not for this one
                     self.link.counters.stale_commands += 1
                     continue
                 self.last_command_wall = time.monotonic()
