@@ -47,7 +47,7 @@ DEFAULT_FRESH_EPISODES = 200
 FRESH_SEED_BASE = 1 << 62
 SUMMARY_FILE = "summary.json"
 SUMMARY_FORMAT = "mavswarm-run-summary"
-SUMMARY_VERSION = 1
+SUMMARY_VERSION = 2
 REPORT_FILE = "REPRODUCTION.md"
 PLOTS_DIR = "plots"
 
@@ -252,6 +252,7 @@ def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, epi
     which some MAV tagged)."""
     from evolve.fitness import episode_measures, team_summary
     from evolve.trainer import build_parts
+    from sitl.params import END_REASON_NAMES
 
     parts = build_parts(cfg, run_seed)
     tests = cfg.budget.tests
@@ -271,6 +272,8 @@ def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, epi
         "tag_distance_mean_m": _num(tag_d.mean()) if tag_d.size else None,
         "tag_distance_min_m": _num(tag_d.min()) if tag_d.size else None,
         "agent_steps": int(np.sum(stats.end_step, dtype=np.int64)),
+        "steps_mean": float(np.mean(stats.steps)),
+        "end_pct": {name: float(np.mean(summ[f"end_{name}_pct"])) for name in END_REASON_NAMES},
     }
 
 
@@ -787,6 +790,14 @@ def _discussion(runs: Mapping[str, list[RunRecord]], flagged: Sequence[Compariso
                 if steps < 50:
                     ev += ": the population tags at once, the beta/50 optimum of [cooperative-2]"
             lines.append(ev + ".")
+            ends = [r.summary["fresh"].get("end_pct") for r in recs if r.summary]
+            if ends and all(ends):
+                mean_end = {k: float(np.mean([e.get(k, 0.0) for e in ends])) for k in ends[0]}
+                parts = ", ".join(f"{k} {v:.0f}%" for k, v in sorted(mean_end.items(), key=lambda kv: -kv[1])
+                                  if v >= 0.5)
+                fsteps = float(np.mean([r.summary["fresh"]["steps_mean"] for r in recs]))
+                lines.append(f"- Best teams on fresh placements (mean over runs): episodes of {fsteps:.0f} steps; "
+                             f"MAV flights end by {parts} ('flying': still flying when the episode ended).")
         if any(r.ours.n == 1 for r in frs):
             lines.append("- n = 1: one run, so the spread between runs is unknown and no difference can be "
                          "called significant.")
