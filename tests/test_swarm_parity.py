@@ -1,6 +1,6 @@
 """Parity: a genome flown by the lockstep swarm of separate processes ends exactly as in the batch
 evaluator (every end reason and end step, and bit-identical end positions, energies and tag
-distances in outcome.json), and the positions and headings read back from each vehicle's .tlog
+distances in outcome.json, which equals ``mav-gs replay --json`` apart from the swarm's own keys), and the positions and headings read back from each vehicle's .tlog
 equal the batch trajectory at wire precision (degE7, cdeg) for every state the MAV flew.
 
 Scenarios (plain map, hand-built homing genomes; see ``test_swarm_support.homing_genome``):
@@ -8,6 +8,10 @@ fixed target with two tags and a capture; the evader with fleeing, a collision p
 capture; cooperative mode with a first tag, then a capture by a second tag in the window."""
 
 from __future__ import annotations
+
+import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -17,6 +21,7 @@ from maps.wire import heading_to_cdeg, metres_to_e7
 from sitl.mavlink_io import step_of_time_ms
 from sitl.params import FLYING
 from tests.test_swarm_support import (
+    REPO,
     SwarmRun,
     batch_reference,
     homing_genome,
@@ -68,6 +73,11 @@ def test_lockstep_swarm_equals_batch(case, tmp_path):
     assert got["lost"] == [] and got["failsafe"] == [], run.stderr()
     assert got["late_steps"] == 0
     assert strip_swarm_extras(got) == ref, run.stderr()
+    replay = subprocess.run([sys.executable, "-m", "ground_station.cli", "replay", str(gpath),
+                             *_scenario_args(coop, divisor, seed, target_at), "--json"], cwd=REPO,
+                            capture_output=True, text=True, timeout=120)
+    assert replay.returncode == 0, replay.stderr
+    assert strip_swarm_extras(got) == json.loads(replay.stdout)  # exactly what mav-gs replay --json says
     assert wait_no_processes(swarm_marker(run.proc.pid)) == []
 
     # Positions and headings from the .tlog files, at wire precision, for every state flown.
