@@ -3,7 +3,8 @@
 By default a LOCAL Ray instance is started for the sweep and stopped after it, loopback only:
 ``ray.init(address="local", num_cpus=..., include_dashboard=False, object_store_memory=100 MB,
 _node_ip_address="127.0.0.1")`` with ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0`` in the environment
-while it starts (without it Ray binds the machine's outside address even when told 127.0.0.1;
+(without it Ray binds every interface and the machine's outside address even when told
+127.0.0.1; Ray reads it at import, so it is set before Ray is imported, see ``_loopback_only``;
 it is set for the local instance only and restored afterwards) and ``RAY_USAGE_STATS_ENABLED=0``
 (no usage report). With ``address`` the sweep joins an existing cluster instead
 (``ray.init(address=ADDR)``); the project must be installed on its nodes.
@@ -39,11 +40,10 @@ RETURNED_FILES = (rd.CONFIG_FILE, rd.HISTORY_FILE, rd.BEST_FILE, rd.RUN_FILE, "s
 
 
 def ray_available() -> bool:
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """Whether Ray is installed (without importing it: see ``ray_session``)."""
+    import importlib.util
+
+    return importlib.util.find_spec("ray") is not None
 
 
 @contextlib.contextmanager
@@ -61,27 +61,56 @@ def _env(values: dict[str, str]) -> Iterator[None]:
 
 
 @contextlib.contextmanager
+def _loopback_only() -> Iterator[None]:
+    """Ray reads RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER once, when it is first imported
+    (``ray._private.ray_constants.ENABLE_RAY_CLUSTER``); set after that import, the variable has
+    no effect and the local instance listens on every interface ("::") and its runtime-env agent
+    on the machine's outside address, although told 127.0.0.1 (the test checks the sockets). So
+    the variable is set before the import, and the constant is forced for a Ray that this
+    process imported earlier; both are restored when the local instance is shut down."""
+    with _env({"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}):
+        import ray._private.ray_constants as ray_constants
+
+        old = ray_constants.ENABLE_RAY_CLUSTER
+        ray_constants.ENABLE_RAY_CLUSTER = False
+        try:
+            yield
+        finally:
+            ray_constants.ENABLE_RAY_CLUSTER = old
+
+
+@contextlib.contextmanager
 def ray_session(address: str | None = None, *, num_cpus: int = LOCAL_NUM_CPUS) -> Iterator[Any]:
-    """A Ray connection for the sweep: a loopback-only local instance (default) or ``address``."""
-    try:
-        import ray
-    except ImportError:
-        raise SweepError("--backend ray needs Ray: pip install -e \".[ray]\" (or use --backend local)") from None
+    """A Ray connection for the sweep: a loopback-only local instance (default) or ``address``.
+    A session already open in this process (``ray.is_initialized()``) is used as it is."""
+    if not ray_available():
+        raise SweepError("--backend ray needs Ray: pip install -e \".[ray]\" (or use --backend local)")
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    if ray.is_initialized():  # a caller's own session (tests, notebooks): use it as it is
-        yield ray
-        return
-    if address is None:
-        with _env({"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0", "RAY_USAGE_STATS_ENABLED": "0"}):
-            ray.init(address="local", num_cpus=num_cpus, include_dashboard=False,
-                     object_store_memory=OBJECT_STORE_BYTES, _node_ip_address="127.0.0.1",
-                     logging_level="WARNING", log_to_driver=True, configure_logging=True)
-    else:
+    if address is not None:
+        import ray
+
+        if ray.is_initialized():
+            yield ray
+            return
         ray.init(address=address, logging_level="WARNING")
-    try:
-        yield ray
-    finally:
-        ray.shutdown()
+        try:
+            yield ray
+        finally:
+            ray.shutdown()
+        return
+    with _loopback_only():
+        import ray
+
+        if ray.is_initialized():
+            yield ray
+            return
+        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False,
+                 object_store_memory=OBJECT_STORE_BYTES, _node_ip_address="127.0.0.1",
+                 logging_level="WARNING", log_to_driver=True, configure_logging=True)
+        try:
+            yield ray
+        finally:
+            ray.shutdown()
 
 
 def _task(spec: RunSpec, record: bool, fresh_episodes: int | None) -> dict[str, Any]:

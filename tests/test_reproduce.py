@@ -185,11 +185,65 @@ def test_local_and_ray_give_identical_history(local_sweep: list[sweep.RunSpec], 
 
     if not sweep_ray.ray_available():
         pytest.skip("Ray is not installed here (optional extra: pip install -e '.[ray]')")
+    import ray  # noqa: F401 - imported before the session on purpose: Ray reads its cluster switch at import
+
     specs = sweep.plan_sweep(NAMES, 2, "smoke", tmp_path, generations=4)
-    res = sweep_ray.run_ray(specs, record=False, fresh_episodes=8)  # a local 2-CPU loopback instance
+    with sweep_ray.ray_session():  # the sweep's own default: a local 2-CPU loopback-only instance
+        res = sweep_ray.run_ray(specs, record=False, fresh_episodes=8)
+        bound = _bound_addresses(_descendants(os.getpid())) if Path("/proc/net/tcp").exists() else None
     assert not res.failed, res.results
+    if bound is not None:  # every socket Ray's processes listen on or bind is on the loopback interface
+        assert bound, "found no Ray sockets to check"
+        assert all(ip.is_loopback for ip in bound), sorted(map(str, bound))
     assert {r["status"] for r in res.results} == {"finished"}
     _same_files(local_sweep, specs)
+
+
+def _descendants(pid: int) -> set[int]:
+    """``pid``'s child processes, their children, ... (Linux /proc)."""
+    parent: dict[int, int] = {}
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                stat = (p / "stat").read_text()
+            except OSError:
+                continue
+            parent[int(p.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+    out, frontier = set(), {pid}
+    while frontier:
+        frontier = {c for c, pp in parent.items() if pp in frontier} - out
+        out |= frontier
+    return out
+
+
+def _bound_addresses(pids: set[int]) -> list:
+    """Local addresses of the TCP listening and UDP sockets that ``pids`` hold (/proc/net)."""
+    import ipaddress
+
+    inodes = set()
+    for pid in pids:
+        try:
+            for fd in Path(f"/proc/{pid}/fd").iterdir():
+                target = os.readlink(fd)
+                if target.startswith("socket:["):
+                    inodes.add(target[8:-1])
+        except OSError:
+            continue
+    out = []
+    for name, wanted in (("tcp", "0A"), ("tcp6", "0A"), ("udp", None), ("udp6", None)):
+        try:
+            lines = Path(f"/proc/net/{name}").read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            if f[9] not in inodes or (wanted is not None and f[3] != wanted):
+                continue
+            hexaddr = f[1].split(":")[0]
+            raw = b"".join(bytes.fromhex(hexaddr[i:i + 8])[::-1] for i in range(0, len(hexaddr), 8))
+            ip = ipaddress.ip_address(raw)
+            out.append(ip.ipv4_mapped or ip if ip.version == 6 else ip)
+    return out
 
 
 def _files(d: Path) -> dict[str, tuple[int, bytes]]:
