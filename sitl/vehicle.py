@@ -361,6 +361,7 @@ class Vehicle:
         self.failsafe = True
         self.failsafe_step = k
         self.link.statustext(mavdef.MAV_SEVERITY_WARNING, f"MAV {self.i}: failsafe at step {k}: autopilot silent")
+        self.link.heartbeat(self.snapshot(k))  # the status change at once, not at the next 1 Hz beat
         print(f"mav-sitl {self.i}: failsafe at step {k}: no command from the autopilot, loitering",
               file=sys.stderr)
 

@@ -278,6 +278,14 @@ class VehicleLink:
             return out
         raise KeyError(name)
 
+    def heartbeat(self, snap: Snapshot) -> None:
+        """A HEARTBEAT to every active peer now (on a change of system status)."""
+        d = MSGS["HEARTBEAT"]
+        (pl,) = self._payloads("HEARTBEAT", snap)
+        for peer in self.peers:
+            if peer.active:
+                self.send(peer, [peer.encoder.frame_payload(d, pl)])
+
     def statustext(self, severity: int, text: str) -> None:
         d = MSGS["STATUSTEXT"]
         pl = pack_payload(d, {"severity": severity, "text": text[:50]})

@@ -18,7 +18,7 @@ import pytest
 
 from maps.loader import load_map
 from sitl.mavlink_io import step_of_time_ms
-from sitl.params import MAX_TURN_RAD
+from sitl.params import MAX_TURN_RAD, STEP_S
 from tests.test_swarm_support import (
     SwarmRun,
     is_loopback_address,
@@ -80,8 +80,9 @@ def test_killed_vehicle_is_lost_and_dead_autopilot_engages_failsafe(long_genome,
     assert any("failsafe" in t for t in texts), texts
     hb = [m for m in tlog_messages(rec / "mav2.tlog", ["HEARTBEAT"]) if m.system_status == mavdef.MAV_STATE_CRITICAL]
     assert hb, "no HEARTBEAT with MAV_STATE_CRITICAL after the failsafe"
-    att = [m for m in tlog_messages(rec / "mav2.tlog", ["ATTITUDE"]) if step_of_time_ms(m.time_boot_ms) > fs[2] + 1]
-    assert att and all(abs(m.yawspeed * 0.14661818 - MAX_TURN_RAD) < 1e-3 for m in att[:50])  # the loiter
+    # The loiter: every state after the failsafe step was reached by a turn of MAX_TURN_RAD.
+    att = [m for m in tlog_messages(rec / "mav2.tlog", ["ATTITUDE"]) if step_of_time_ms(m.time_boot_ms) > fs[2]]
+    assert att and all(abs(m.yawspeed * STEP_S - MAX_TURN_RAD) < 1e-4 for m in att[:50])
     assert (rec / "flight.rrd").is_file()
 
 

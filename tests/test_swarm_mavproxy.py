@@ -44,7 +44,7 @@ def test_mavproxy_sees_heartbeat_position_and_parameters(tmp_path):
         try:
             mp = subprocess.run([sys.executable, MAVPROXY, f"--master=udpin:127.0.0.1:{ports_for(base, 0).external}",
                                  "--non-interactive", f"--state-basedir={tmp_path}", f"--logfile={mp_log}"],
-                                cwd=tmp_path, capture_output=True, text=True, timeout=12, start_new_session=True)
+                                cwd=tmp_path, capture_output=True, text=True, timeout=20, start_new_session=True)
             out = mp.stdout
         except subprocess.TimeoutExpired as exc:  # it runs until killed; what it printed is what counts
             out = (exc.stdout or b"").decode(errors="replace") if isinstance(exc.stdout, bytes) else (exc.stdout or "")

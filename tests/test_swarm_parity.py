@@ -63,7 +63,9 @@ def test_lockstep_swarm_equals_batch(case, tmp_path):
     gpath = save_test_genome(tmp_path / "g.npz", genome, coop)
     rec = tmp_path / "rec"
     run = SwarmRun(["--count", "4", "--genome", str(gpath), *_scenario_args(coop, divisor, seed, target_at),
-                    "--base-port", "0", "--record", str(rec), "--json"], tmp_path / "swarm.log")
+                    "--base-port", "0", "--record", str(rec), "--json",
+                    # Generous: lockstep never needs these, but a stalled machine must not look like a fault.
+                    "--command-timeout", "20", "--lost-timeout", "40"], tmp_path / "swarm.log")
     try:
         rc, out = run.wait(timeout=150)
     finally:

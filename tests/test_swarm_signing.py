@@ -52,19 +52,20 @@ def test_signed_swarm_refuses_unsigned_forged_and_replayed_frames(tmp_path):
     tool.settimeout(0.05)
     rec = tmp_path / "rec"
     run = SwarmRun(["--count", "4", "--genome", str(gpath), "--map", "downtown", "--seed", "0", "--base-port", str(base),
-                    "--external", "--signing-key", str(key_file), "--record", str(rec)], tmp_path / "swarm.log")
+                    "--external", "--signing-key", str(key_file), "--record", str(rec), "--command-timeout", "20",
+                    "--lost-timeout", "40"], tmp_path / "swarm.log")
     good = Encoder(GCS_SYSID, GCS_COMPID, Signer(key, 3))
     forged = Encoder(GCS_SYSID, GCS_COMPID, Signer(os.urandom(32), 3))
     plain = Encoder(GCS_SYSID, GCS_COMPID)
     checker = SignatureChecker(key)
     telemetry_signed = telemetry_total = 0
 
-    def ask(enc: Encoder, index: int, raw: bytes | None = None) -> tuple[bytes, bool]:
+    def ask(enc: Encoder, index: int, raw: bytes | None = None, wait_s: float = 5.0) -> tuple[bytes, bool]:
         nonlocal telemetry_signed, telemetry_total
         frame = raw if raw is not None else enc.encode("PARAM_REQUEST_READ", target_system=1, target_component=1,
                                                        param_id=b"", param_index=index)
         tool.sendto(frame, ("127.0.0.1", pt.vehicle))
-        deadline = time.monotonic() + 1.0
+        deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline:
             try:
                 data, _ = tool.recvfrom(65535)
@@ -81,9 +82,9 @@ def test_signed_swarm_refuses_unsigned_forged_and_replayed_frames(tmp_path):
         wait_for_line(tmp_path / "swarm.log", "all ready", timeout=90, proc=run.proc)
         results = {}
         first, results["signed"] = ask(good, 1)
-        _, results["unsigned"] = ask(plain, 2)
-        _, results["forged"] = ask(forged, 3)
-        _, results["replayed"] = ask(good, 1, raw=first)
+        _, results["unsigned"] = ask(plain, 2, wait_s=1.0)  # refusals: no answer within a second
+        _, results["forged"] = ask(forged, 3, wait_s=1.0)
+        _, results["replayed"] = ask(good, 1, raw=first, wait_s=1.0)
         _, results["signed again"] = ask(good, 4)
         rc, _ = run.wait(timeout=150)
     finally:

@@ -63,7 +63,8 @@ def test_garbage_and_foreign_frames_neither_crash_nor_steer_nor_cost_valid_frame
     logs = tmp_path / "logs"
     out_path = tmp_path / "outcome.json"
     run = SwarmRun(["--count", "4", "--genome", str(gpath), "--map", "downtown", "--seed", "0",
-                    "--base-port", str(base), "--external", "--log-dir", str(logs), "--outcome", str(out_path)],
+                    "--base-port", str(base), "--external", "--log-dir", str(logs), "--outcome", str(out_path),
+                    "--command-timeout", "20", "--lost-timeout", "40"],
                    tmp_path / "swarm.log")
     rng = random.Random(3)
     gcs = Encoder(GCS_SYSID, GCS_COMPID)
