@@ -61,6 +61,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def warm_kernels(net: Network, n: int, cooperative: bool, lat0: float, lon0: float, diagonal_m: float) -> None:
+    """Load (or compile and cache) every kernel a decision calls, with the argument types
+    ``decide`` uses: before the barrier, and from ``mav-swarm warm``."""
+    x, y = e7_to_metres(0, 0, lat0, lon0)
+    teammate_nearby(0, np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.bool_))
+    inp = np.zeros(net.layout.n_in)
+    encode_inputs(x, y, cdeg_to_heading(0), x, y, 3001, 3001, 3001, diagonal_m, bool(cooperative), False, False, inp)
+    turn, _ = net.decide(inp)
+    turn_to_yaw_rate(turn)
+
+
 class Autopilot:
     def __init__(self, args: argparse.Namespace):
         self.i = i = args.instance
@@ -115,14 +126,7 @@ class Autopilot:
         return got
 
     def warm_up(self) -> None:
-        """Load (or compile) every kernel a decision calls before the barrier."""
-        x, y = e7_to_metres(0, 0, self.lat0, self.lon0)
-        teammate_nearby(self.i, self.xw.copy(), self.yw.copy(), self.fly.copy())
-        inp = self.inp.copy()
-        encode_inputs(x, y, cdeg_to_heading(0), x, y, 3001, 3001, 3001, self.diagonal_m, self.cooperative, False,
-                      False, inp)
-        turn, _ = self.net.decide(inp)
-        turn_to_yaw_rate(turn)
+        warm_kernels(self.net, self.xw.shape[0], self.cooperative, self.lat0, self.lon0, self.diagonal_m)
 
     def run(self) -> int:
         self.warm_up()

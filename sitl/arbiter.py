@@ -84,6 +84,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def warm_kernels(grid, n: int, cooperative: bool) -> None:
+    """Load (or compile and cache) the kernels of phases 4-6 with the argument types the
+    arbiter uses, on scratch arrays: before the barrier, and from ``mav-swarm warm``."""
+    x = np.zeros(n)
+    r = np.zeros(n, dtype=np.int8)
+    e = np.zeros(n, dtype=np.int32)
+    b = np.zeros(n, dtype=np.bool_)
+    resolve_collisions(0, x, x.copy(), x.copy(), x.copy(), r, e, b, b.copy())
+    resolve_tags(0, bool(cooperative), x, x.copy(), r, e, np.full(n, np.nan), b.copy(), 1.0, 1.0, UNTAGGED, -1)
+    move_target(grid, 0, np.uint64(0), 1.0, 1.0, 1.0, -1, x, x.copy(), r)
+    any_flying(r)
+    metres_to_e7(x[0], x[0], grid.origin_lat_deg, grid.origin_lon_deg)
+
+
 class Arbiter:
     def __init__(self, args: argparse.Namespace):
         if args.count < 1:
@@ -256,13 +270,7 @@ class Arbiter:
         return False
 
     def warm_up(self) -> None:
-        """Load (or compile) the kernels of phases 4-6 on scratch copies before the barrier."""
-        x, y, r, e = self.x.copy(), self.y.copy(), self.reason.copy(), self.end_step.copy()
-        resolve_collisions(0, x, y, x.copy(), y.copy(), r, e, self.moved.copy(), self.hit.copy())
-        resolve_tags(0, self.sc.cooperative, x, y, r, e, self.tag_distance.copy(), self.fired.copy(), self.tx,
-                     self.ty, self.tstate, self.tagged_step)
-        move_target(self.grid, 0, self.seed, 1.0, self.tx, self.ty, self.fleeing, x, y, r)
-        any_flying(r)
+        warm_kernels(self.grid, self.n, self.sc.cooperative)
 
     def run(self) -> int:
         self.warm_up()

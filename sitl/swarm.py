@@ -73,7 +73,33 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--log-dir", metavar="DIR", default=None,
                     help="keep every process's log here (default: DIR/logs with --record, else discarded)")
     up.set_defaults(func=cmd_up)
+    warm = sub.add_parser("warm", help="compile and cache the numba kernels of vehicles, autopilots and the "
+                          "target process (so that a first swarm starts in seconds)")
+    warm.set_defaults(func=cmd_warm)
     return p
+
+
+def cmd_warm(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from autopilot.main import warm_kernels as warm_autopilot
+    from autopilot.network import Network, layout_for
+    from maps.loader import load_map
+    from sitl.arbiter import warm_kernels as warm_arbiter
+    from sitl.geometry import build_grid
+    from sitl.vehicle import warm_kernels as warm_vehicle
+
+    t0 = time.perf_counter()
+    m = load_map("plain")
+    grid = build_grid(m)
+    warm_vehicle(grid, 4)
+    for coop in (False, True):
+        warm_arbiter(grid, 4, coop)
+        lay = layout_for(coop)
+        warm_autopilot(Network(np.zeros(lay.genome_length), lay), 4, coop, grid.origin_lat_deg, grid.origin_lon_deg,
+                       grid.diagonal_m)
+    print(f"mav-swarm: kernels compiled and cached in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return 0
 
 
 # ---------------------------------------------------------------- ports

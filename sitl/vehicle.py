@@ -99,6 +99,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def warm_kernels(grid, n: int, i: int = 0) -> None:
+    """Load (or compile and cache) every kernel a vehicle's step calls, with the argument types
+    the step uses, on scratch arrays: before the barrier, and from ``mav-swarm warm``."""
+    x = np.zeros(n)
+    sonar_ranges_cm(grid, i, x, x.copy(), x.copy(), x.copy(), np.ones(n, dtype=np.bool_), 0.0, 0.0)
+    fly_own(grid, 0, i, x.copy(), x.copy(), x.copy(), x.copy(), x.copy(), np.full(n, ENERGY_START),
+            np.zeros(n, dtype=np.int8), np.zeros(n, dtype=np.int32), 0.0, x.copy(), x.copy())
+    yaw_rate_to_turn(0.0)
+    metres_to_e7(x[0], x[0], grid.origin_lat_deg, grid.origin_lon_deg)
+    heading_to_cdeg(x[0])
+
+
 class Vehicle:
     def __init__(self, args: argparse.Namespace):
         if args.count < 1 or not 0 <= args.instance < args.count:
@@ -187,15 +199,7 @@ class Vehicle:
                         system_status=status, errors_comm=self.link.parse.bad_crc)
 
     def warm_up(self) -> None:
-        """Load (or compile) every kernel the step calls, on scratch copies, before the barrier."""
-        i = self.i
-        sonar_ranges_cm(self.grid, i, self.x.copy(), self.y.copy(), self.sin_h.copy(), self.cos_h.copy(),
-                        np.ones(self.n, dtype=np.bool_), 0.0, 0.0)
-        fly_own(self.grid, 0, i, self.x.copy(), self.y.copy(), self.heading.copy(), self.sin_h.copy(),
-                self.cos_h.copy(), self.energy.copy(), self.reason.copy(), self.end_step.copy(), 0.0,
-                self.x0.copy(), self.y0.copy())
-        yaw_rate_to_turn(0.0)
-        self.snapshot(0)
+        warm_kernels(self.grid, self.n, self.i)
 
     # ------------------------------------------------------------ the run
     def run(self) -> int:

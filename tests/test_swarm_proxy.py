@@ -18,7 +18,7 @@ from maps.loader import load_map
 from maps.wire import yaw_rate_to_turn
 from sitl.mavlink_io import MSGS, Encoder, parse_datagram, ports_for, step_of_time_ms, unpack_payload
 from sitl.swarm import pick_base_port
-from tests.test_swarm_support import REPO, batch_reference, homing_genome, save_test_genome
+from tests.test_swarm_support import REPO, batch_reference, ensure_warm, homing_genome, save_test_genome
 
 PLAIN = load_map("plain")
 SWITCH = 15
@@ -77,6 +77,7 @@ def test_altered_distance_sensor_changes_the_steering(tmp_path):
     genome = homing_genome(False, noise=0.5, seed=1, diagonal_m=PLAIN.diagonal_m)
     _, trace = batch_reference(PLAIN, genome, seed=1, cooperative=False, evader_divisor=None, team_size=1)
     gpath = save_test_genome(tmp_path / "g.npz", genome, False)
+    ensure_warm()
     base = pick_base_port(1)
     pt = ports_for(base, 0)
     proxy = Proxy(pt.vehicle, pt.autopilot)

@@ -4,6 +4,7 @@ positions back from .tlog files. Every process a test starts is killed on teardo
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import signal
@@ -78,10 +79,20 @@ def batch_reference(map_data, genome: np.ndarray, *, seed: int, cooperative: boo
     return outcome_from_stats(stats, 0, map_name=map_data.name, seed=seed, cooperative=cooperative), trace
 
 
+@functools.lru_cache(maxsize=1)
+def ensure_warm() -> None:
+    """Compile and cache the swarm's kernels once per test session (``mav-swarm warm``), so that
+    on a cold cache the processes of the first swarm do not all compile them at once."""
+    from sitl.swarm import cmd_warm
+
+    cmd_warm(None)
+
+
 class SwarmRun:
     """``mav-swarm up ...`` in a new session; ``kill()`` ends the whole process group."""
 
     def __init__(self, args: list[str], log_path: Path):
+        ensure_warm()
         self.log_path = log_path
         self.log = open(log_path, "wb")
         self.proc = subprocess.Popen([sys.executable, "-m", "sitl.swarm", "up", *args], cwd=REPO,
