@@ -35,7 +35,7 @@ from pathlib import Path
 
 from autopilot.genome_file import GenomeError, load_genome
 from sitl.grid_file import save_grid
-from sitl.mavlink_io import DEFAULT_BASE_PORT, ports_for, swarm_port_span, zenoh_port_for
+from sitl.mavlink_io import DEFAULT_BASE_PORT, load_signing_key, ports_for, swarm_port_span, zenoh_port_for
 from sitl.proc import Stopped, UsageError, run_main
 from sitl.scenario_args import add_scenario_args, scenario_from_args
 
@@ -114,11 +114,11 @@ def _port_free(port: int, kind: int) -> bool:
         s.close()
 
 
-def ports_free(base: int, count: int) -> list[int]:
-    """Ports of the span that are taken (empty: all free)."""
+def ports_taken(base: int, count: int, *, gs: bool = True) -> list[int]:
+    """The ports of the swarm's span that are already taken (empty: all free)."""
     zp = zenoh_port_for(base)
     busy = []
-    for p in swarm_port_span(base, count):
+    for p in swarm_port_span(base, count, gs=gs):
         kind = socket.SOCK_STREAM if p == zp else socket.SOCK_DGRAM
         if not _port_free(p, kind):
             busy.append(p)
@@ -130,7 +130,7 @@ def pick_base_port(count: int, tries: int = 200) -> int:
     hi = 60000 - 10 * count - 10
     for _ in range(tries):
         base = rng.randrange(20000, hi) // 10 * 10
-        if not ports_free(base, count):
+        if not ports_taken(base, count):
             return base
     raise UsageError("no free range of ports found on 127.0.0.1")
 
@@ -198,10 +198,17 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise GenomeError(f"{args.genome}: layout {gf.layout.describe()} does not fit this scenario, which needs "
                           f"{want} inputs ({'cooperative' if sc.cooperative else 'individual'}: "
                           f"{'drop' if want == 7 else 'add'} --cooperative or use another genome)")
-    if args.signing_key and not Path(args.signing_key).is_file():
-        raise UsageError(f"--signing-key {args.signing_key}: no such file")
+    if not args.lost_timeout > args.command_timeout > 0:
+        raise UsageError(f"need --lost-timeout > --command-timeout > 0 (a vehicle whose autopilot is silent must "
+                         f"engage its failsafe before it is taken for lost), got {args.lost_timeout:g} and "
+                         f"{args.command_timeout:g}")
+    if args.signing_key:
+        try:
+            load_signing_key(args.signing_key)
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"--signing-key: {exc}") from None
     base = args.base_port if args.base_port else pick_base_port(args.count)
-    busy = ports_free(base, args.count)
+    busy = ports_taken(base, args.count, gs=bool(args.record))
     if busy:
         raise UsageError(f"ports already in use on 127.0.0.1: {', '.join(map(str, busy[:8]))} "
                          f"(choose another --base-port, or 0 for a free one)")
@@ -265,7 +272,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     finally:
         kids.stop_all()
     if rc != 0 or not outcome_path.is_file():
-        print(f"mav-swarm: the target process failed (exit {rc}); logs in {log_dir}", file=sys.stderr)
+        print(f"mav-swarm: the swarm failed (target process exit {rc}); logs in {log_dir}", file=sys.stderr)
         _tail(log_dir / "arbiter.log")
         return 1
     outcome = json.loads(outcome_path.read_text())
@@ -299,28 +306,31 @@ class _LineReader:
                 self.cv.notify_all()
             print(f"mav-swarm: {line}", file=sys.stderr, flush=True)
 
-    def wait_for(self, text: str, timeout: float, proc) -> bool:
-        deadline = time.monotonic() + timeout
+    def seen(self, text: str) -> bool:
         with self.cv:
-            while not any(text in ln for ln in self.lines):
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    return False
-                self.cv.wait(0.1)
-        return True
+            return any(text in ln for ln in self.lines)
 
 
 def _watch(kids: Children, arb: subprocess.Popen, lines: _LineReader) -> int:
+    """The arbiter's exit status. A child that fails before the barrier stops the launch (the
+    swarm could never start); after it, a crashed vehicle or autopilot is a fault the swarm
+    flies through (lost, failsafe)."""
     reported = set()
     while True:
         rc = arb.poll()
         if rc is not None:
             return rc
+        started = lines.seen("all ready")
         for name, p in kids.procs.items():
             code = p.poll()
             if code is not None and name not in reported and name != "arbiter":
                 reported.add(name)
                 if code != 0:
                     print(f"mav-swarm: {name} exited with status {code}", file=sys.stderr, flush=True)
+                    _tail(kids.log_dir / f"{name}.log", 2)
+                    if not started:
+                        print("mav-swarm: stopping: the swarm cannot start without it", file=sys.stderr)
+                        return 1
         time.sleep(0.05)
 
 

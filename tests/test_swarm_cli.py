@@ -59,6 +59,28 @@ def test_mav_swarm_up_refuses_bad_input(case, genomes, tmp_path):
     assert not (tmp_path / "rec" / "outcome.json").exists()
 
 
+def test_mav_swarm_refuses_taken_ports_and_bad_key(genomes, tmp_path):
+    import socket
+
+    from sitl.mavlink_io import ports_for
+    from sitl.swarm import pick_base_port
+
+    base = pick_base_port(4)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", ports_for(base, 2).gs))  # the ground station's port of vehicle 2
+    try:
+        r = _run("sitl.swarm", ["up", "--genome", str(genomes["ind"]), "--base-port", str(base), "--record",
+                                str(tmp_path / "rec")])
+    finally:
+        s.close()
+    _assert_clean_error(r, "mav-swarm: error:", str(ports_for(base, 2).gs))
+    (tmp_path / "empty.key").write_bytes(b"")
+    _assert_clean_error(_run("sitl.swarm", ["up", "--genome", str(genomes["ind"]), "--base-port", "0",
+                                            "--signing-key", str(tmp_path / "empty.key")]), "--signing-key")
+    _assert_clean_error(_run("sitl.swarm", ["up", "--genome", str(genomes["ind"]), "--base-port", "0",
+                                            "--lost-timeout", "1", "--command-timeout", "2"]), "--lost-timeout")
+
+
 def test_mav_sitl_and_autopilot_refuse_bad_input(genomes, tmp_path):
     _assert_clean_error(_run("sitl.vehicle", ["--instance", "0", "--map", "atlantis", "--base-port", "0"]),
                         "mav-sitl: error:", "atlantis")
