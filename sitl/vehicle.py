@@ -42,7 +42,7 @@ import sys
 import time
 
 import numpy as np
-import pymavlink.dialects.v20.common as mavdef  # noqa: E402  (after numpy: import order only)
+import pymavlink.dialects.v20.common as mavdef
 
 from maps.loader import load_map
 from maps.wire import heading_to_cdeg, metres_to_e7, yaw_rate_to_turn
@@ -87,7 +87,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the ground station's address (default 127.0.0.1:P + 10·I + 2; 'none' for none)")
     p.add_argument("--peer", metavar="HOST:PORT", action="append", default=[],
                    help="another telemetry peer (an external tool such as MAVProxy); repeatable")
-    p.add_argument("--allow-remote", action="store_true", help="allow peers off 127.0.0.1 (off by default)")
     p.add_argument("--signing-key", metavar="FILE", default=None, help="MAVLink 2 signing key: sign everything, "
                    "refuse unsigned, wrongly signed and replayed frames")
     p.add_argument("--command-timeout", type=float, default=2.0, metavar="S",
@@ -178,8 +177,8 @@ class Vehicle:
             host, port = parse_hostport(text)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
-        if not is_loopback(host) and not args.allow_remote:
-            raise UsageError(f"peer {text} is not on 127.0.0.1 (pass --allow-remote to allow it)")
+        if not is_loopback(host):  # the socket is bound to 127.0.0.1: only loopback peers can be reached
+            raise UsageError(f"peer {text} is not on 127.0.0.1 (the swarm runs on loopback only)")
         return (host, port)
 
     # ------------------------------------------------------------ telemetry

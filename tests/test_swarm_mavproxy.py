@@ -10,6 +10,8 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
+import time
 
 import pytest
 
@@ -17,7 +19,6 @@ from maps.loader import load_map
 from sitl.mavlink_io import ports_for
 from sitl.swarm import pick_base_port
 from tests.test_swarm_support import (
-    REPO,
     SwarmRun,
     homing_genome,
     save_test_genome,
@@ -41,13 +42,25 @@ def test_mavproxy_sees_heartbeat_position_and_parameters(tmp_path):
     mp_log = tmp_path / "mavproxy.tlog"
     try:
         wait_for_line(tmp_path / "swarm.log", "all ready", timeout=90, proc=run.proc)
+        mp = subprocess.Popen([sys.executable, MAVPROXY, f"--master=udpin:127.0.0.1:{ports_for(base, 0).external}",
+                               "--non-interactive", f"--state-basedir={tmp_path}", f"--logfile={mp_log}"],
+                              cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                              start_new_session=True)
+        lines: list[str] = []
+        reader = threading.Thread(target=lambda: lines.extend(mp.stdout), daemon=True)
+        reader.start()
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and not any("Received 9 parameters" in ln for ln in list(lines)):
+            time.sleep(0.2)
+        time.sleep(1.0)  # a little more telemetry into its log
+        os.killpg(mp.pid, signal.SIGINT)
         try:
-            mp = subprocess.run([sys.executable, MAVPROXY, f"--master=udpin:127.0.0.1:{ports_for(base, 0).external}",
-                                 "--non-interactive", f"--state-basedir={tmp_path}", f"--logfile={mp_log}"],
-                                cwd=tmp_path, capture_output=True, text=True, timeout=20, start_new_session=True)
-            out = mp.stdout
-        except subprocess.TimeoutExpired as exc:  # it runs until killed; what it printed is what counts
-            out = (exc.stdout or b"").decode(errors="replace") if isinstance(exc.stdout, bytes) else (exc.stdout or "")
+            mp.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(mp.pid, signal.SIGKILL)
+            mp.wait()
+        reader.join(timeout=5)
+        out = "".join(lines)
         os.killpg(run.pgid, signal.SIGINT)
         run.wait(timeout=30)
     finally:
@@ -58,4 +71,3 @@ def test_mavproxy_sees_heartbeat_position_and_parameters(tmp_path):
     hb = tlog_messages(mp_log, ["HEARTBEAT"])
     pos = tlog_messages(mp_log, ["GLOBAL_POSITION_INT"])
     assert any(m.get_srcSystem() == 1 for m in hb) and len(pos) >= 5
-    assert REPO.is_dir()
