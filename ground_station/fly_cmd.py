@@ -2,9 +2,10 @@
 ``--record``). One MAVLink link per vehicle, system id 255: it binds 127.0.0.1:P + 10·I + 2
 (the ground-station peer every vehicle sends to, ``sitl.mavlink_io.ports_for``), sends a GCS
 HEARTBEAT to each vehicle once a second, and records every valid frame it receives from that
-vehicle into DIR/mav{I}.tlog (with ``--signing-key``, only frames with a good signature). When
-the swarm's target process publishes the end of the episode on zenoh it writes
-DIR/outcome.json and DIR/flight.rrd (``ground_station.recording``) and stops."""
+vehicle into DIR/mav{I}.tlog (with ``--signing-key``, only frames with a good signature), and
+prints the vehicles' STATUSTEXT events. When the swarm's target process publishes the end of the
+episode on zenoh it writes DIR/outcome.json and DIR/flight.rrd (``ground_station.recording``),
+prints the outcome and stops. Started after the swarm, it records the rest of the flight."""
 
 from __future__ import annotations
 
@@ -31,7 +32,8 @@ def register(subparsers) -> None:
     p.add_argument("--base-port", type=int, default=None, help="the swarm's base port P (default 14560)")
     p.add_argument("--zenoh-port", type=int, default=None, help="the swarm's zenoh router (default P + 9)")
     p.add_argument("--prefix", default=None, help="the swarm's zenoh key prefix (default: any swarm on the router)")
-    p.add_argument("--record", metavar="DIR", required=True, help="write mav{I}.tlog, outcome.json, flight.rrd here")
+    p.add_argument("--record", metavar="DIR", default=None,
+                   help="write mav{I}.tlog, outcome.json and flight.rrd here (without it: events and outcome only)")
     p.add_argument("--signing-key", metavar="FILE", default=None)
     p.add_argument("--join-barrier", action="store_true", help="take part in the swarm's ready barrier "
                    "(mav-swarm does this, so that nothing is flown before the recorder listens)")
@@ -47,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
         DEFAULT_BASE_PORT,
         GCS_COMPID,
         GCS_SYSID,
+        MSGS,
         VEHICLE_COMPID,
         Encoder,
         ParseCounters,
@@ -55,9 +58,11 @@ def run(args: argparse.Namespace) -> int:
         load_signing_key,
         parse_datagram,
         ports_for,
+        unpack_payload,
         zenoh_port_for,
     )
 
+    statustext = MSGS["STATUSTEXT"]
     if args.count < 1:
         raise UserError(f"--count must be >= 1, got {args.count}")
     if args.join_barrier and not args.prefix:
@@ -69,8 +74,9 @@ def run(args: argparse.Namespace) -> int:
             key = load_signing_key(args.signing_key)
         except (OSError, ValueError) as exc:
             raise UserError(f"--signing-key: {exc}") from None
-    rec = Path(args.record)
-    rec.mkdir(parents=True, exist_ok=True)
+    rec = Path(args.record) if args.record else None
+    if rec is not None:
+        rec.mkdir(parents=True, exist_ok=True)
     import pymavlink.dialects.v20.common as mavdef
 
     socks, vehicles, encs, tlogs = [], [], [], []
@@ -87,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
             socks.append(s)
             vehicles.append(("127.0.0.1", pt.vehicle))
             encs.append(Encoder(GCS_SYSID, GCS_COMPID, Signer(key, i) if key else None))
-            tlogs.append(TlogWriter(rec / f"mav{i}.tlog"))
+            if rec is not None:
+                tlogs.append(TlogWriter(rec / f"mav{i}.tlog"))
         checker = SignatureChecker(key) if key else None
         counters = ParseCounters()
         refused = 0
@@ -136,8 +143,12 @@ def run(args: argparse.Namespace) -> int:
                             refused += 1
                             continue
                         frames.append(fr.raw)
+                        if fr.msgid == statustext.id:
+                            text = unpack_payload(statustext, fr.payload)["text"].decode(errors="replace")
+                            print(f"mav-gs fly: {text}", file=sys.stderr, flush=True)
                     if frames:
-                        tlogs[i].write_frames(frames)
+                        if tlogs:
+                            tlogs[i].write_frames(frames)
                         last_rx = time.monotonic()
             item = bus.get(0)
             while item is not None:
@@ -159,13 +170,18 @@ def run(args: argparse.Namespace) -> int:
             t.close()
         if final is not None:
             outcome, trace_npz = final
-            _write_records(rec, outcome, trace_npz)
+            if rec is not None:
+                _write_records(rec, outcome, trace_npz)
+            print(f"mav-gs fly: {outcome['steps']} steps, target {outcome['target']['state']}; "
+                  + ", ".join(f"MAV {m['id']} {m['end_reason']} at {m['end_step']}" for m in outcome["mavs"]),
+                  file=sys.stderr)
             if args.prefix:
                 bus.publish(f"{args.prefix}/final_ack", b"ok")
         bus.close()
-        print(f"mav-gs fly: recorded {', '.join(f'mav{i}.tlog {t.records} frames' for i, t in enumerate(tlogs))}"
-              f"{'' if final else ' (no end of episode seen)'}; refused {refused}; {counters.bad_crc} bad CRC",
-              file=sys.stderr)
+        if tlogs:
+            print(f"mav-gs fly: recorded {', '.join(f'mav{i}.tlog {t.records} frames' for i, t in enumerate(tlogs))}"
+                  f"{'' if final else ' (no end of episode seen)'}; refused {refused}; {counters.bad_crc} bad CRC",
+                  file=sys.stderr)
         return 0 if final is not None else 1
     finally:
         for t in tlogs:
