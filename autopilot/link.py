@@ -51,6 +51,7 @@ class StepTelemetry:
     lon_e7: int | None = None
     hdg_cdeg: int | None = None
     ranges_cm: dict = field(default_factory=dict)  # sensor id (0 left, 1 front, 2 right) -> cm
+    copies: int = 0  # GLOBAL_POSITION_INT frames received for this step (> 1: the vehicle repeated it)
 
     def complete(self) -> bool:
         return self.lat_e7 is not None and len(self.ranges_cm) == 3
@@ -63,6 +64,7 @@ class AutopilotCounters:
     bad_signature: int = 0
     replay: int = 0
     tag_retries: int = 0
+    repeats: int = 0  # commands sent again because the vehicle repeated a step's telemetry
 
 
 class AutopilotLink:
@@ -80,7 +82,7 @@ class AutopilotLink:
         self.steps: dict[int, StepTelemetry] = {}
         self.acks: dict[int, int] = {}  # step -> MAV_RESULT of the DO_FLIGHTTERMINATION ack
         self.newest_step = -1
-        self.confirmation = 0
+        self.commands: dict[int, tuple[float, bool]] = {}  # step -> (yaw rate sent, tag sent)
 
     def poll(self) -> None:
         while True:
@@ -106,6 +108,7 @@ class AutopilotLink:
                     f = unpack_payload(_GPI, fr.payload)
                     t = self._step(step_of_time_ms(f["time_boot_ms"]))
                     t.lat_e7, t.lon_e7, t.hdg_cdeg = f["lat"], f["lon"], f["hdg"]
+                    t.copies += 1
                 elif fr.msgid == _DS.id:
                     f = unpack_payload(_DS, fr.payload)
                     if 0 <= f["id"] <= 2:
@@ -141,6 +144,7 @@ class AutopilotLink:
 
     def steer(self, k: int, yaw_rate_rad_s: float) -> None:
         """SET_ATTITUDE_TARGET for step k (time_boot_ms names the step): only the body yaw rate."""
+        self.commands[k] = (yaw_rate_rad_s, self.commands.get(k, (0.0, False))[1])
         frames = [self.enc.encode("SET_ATTITUDE_TARGET", time_boot_ms=step_time_ms(k), target_system=self.sysid,
                                   target_component=VEHICLE_COMPID, type_mask=STEER_TYPE_MASK, q=[1.0, 0.0, 0.0, 0.0],
                                   body_roll_rate=0.0, body_pitch_rate=0.0, body_yaw_rate=yaw_rate_rad_s,
@@ -153,6 +157,7 @@ class AutopilotLink:
 
     def tag(self, k: int) -> bool:
         """MAV_CMD_DO_FLIGHTTERMINATION for step k (param2 = k), repeated until acknowledged."""
+        self.commands[k] = (0.0, True)
         for attempt in range(TAG_RETRIES):
             self._send([self.enc.encode("COMMAND_LONG", target_system=self.sysid, target_component=VEHICLE_COMPID,
                                         command=mavdef.MAV_CMD_DO_FLIGHTTERMINATION, confirmation=attempt,
@@ -164,6 +169,17 @@ class AutopilotLink:
                     return self.acks[k] == mavdef.MAV_RESULT_ACCEPTED
             self.counters.tag_retries += 1
         return False
+
+    def repeat(self, k: int) -> None:
+        """Send step k's commands again (freshly framed, so that a signed repeat is no replay)."""
+        yaw_rate, tagged = self.commands[k]
+        if tagged:
+            self._send([self.enc.encode("COMMAND_LONG", target_system=self.sysid, target_component=VEHICLE_COMPID,
+                                        command=mavdef.MAV_CMD_DO_FLIGHTTERMINATION, param1=1.0, param2=float(k))])
+        self.steer(k, yaw_rate)
+        self.counters.repeats += 1
+        for old in [s for s in self.commands if s < k - 8]:
+            del self.commands[old]
 
     def stats(self) -> dict:
         return {**self.parse.as_dict(), **self.counters.__dict__}

@@ -137,15 +137,22 @@ class Autopilot:
             self.link.poll()
             self._drain_bus(0.02)
         done_k = -1
+        served = 0  # copies of step done_k's telemetry already answered
         last_news = time.monotonic()
         while True:
             b = self.broadcast
             if b.over or not b.flying[self.i]:
                 break
             if b.k <= done_k:
-                if self._drain_bus(0.5):
+                if self._drain_bus(0.05):
                     last_news = time.monotonic()
-                elif time.monotonic() - last_news > SILENCE_EXIT_S:
+                    continue
+                self.link.poll()
+                t = self.link.steps.get(done_k)
+                if t is not None and t.copies > served:  # the vehicle repeated it: our command was lost
+                    served = t.copies
+                    self.link.repeat(done_k)
+                if time.monotonic() - last_news > SILENCE_EXIT_S:
                     print(f"mav-autopilot {self.i}: the swarm is silent; stopping", file=sys.stderr)
                     return 3
                 continue
@@ -156,6 +163,7 @@ class Autopilot:
                 continue
             self.decide(b, t)
             done_k = b.k
+            served = t.copies
             last_news = time.monotonic()
         print("mav-autopilot stats " + json.dumps({"instance": self.i, "steps": self.steps, "tags": self.tags,
                                                    **self.link.stats()}), file=sys.stderr)

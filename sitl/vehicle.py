@@ -16,6 +16,8 @@ One step k, lockstep (the default):
     ``maps.wire.yaw_rate_to_turn``), preceded when the tag fires by COMMAND_LONG
     MAV_CMD_DO_FLIGHTTERMINATION (param1 = 1, param2 = k), which it acknowledges with
     COMMAND_ACK (result_param2 = k). A repeat of either for a step already taken changes nothing;
+    with no command 0.25 s after its telemetry the vehicle sends that telemetry again (a lost
+    datagram), and the autopilot answers a repeat with its command for that step again;
  4. it applies phases 2-3 and publishes its move for step k on zenoh; the arbiter resolves the
     step and publishes state k + 1.
 
@@ -68,6 +70,7 @@ from sitl.world import fly_own, sonar_ranges_cm
 TWO_PI = 2.0 * math.pi
 REALTIME_COMMAND_FRACTION = 0.6  # of a step period: the autopilot's budget in real time
 PRESTART_HEARTBEAT_S = 1.0
+RESEND_S = 0.25  # lockstep: no command this long after the telemetry: send the step's telemetry again
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -319,6 +322,7 @@ class Vehicle:
             deadline = t_state  # look once: a command already there clears the failsafe
         else:
             deadline = t_state + timeout
+        resend_at = t_state + RESEND_S if not (self.realtime or self.failsafe) else float("inf")
         while True:
             for name, f, fr in self.link.poll(snap):
                 if name == "COMMAND_LONG":
@@ -346,8 +350,12 @@ class Vehicle:
             now = time.monotonic()
             if now >= deadline:
                 break
+            if now >= resend_at:  # lockstep: the datagram may have been lost; a repeat is idempotent
+                self.link.telemetry(snap, flying=True, only=self.autopilot_peer)
+                self.link.counters.resent += 1
+                resend_at = now + RESEND_S
             try:
-                select.select([self.link.sock], [], [], deadline - now)
+                select.select([self.link.sock], [], [], min(deadline, resend_at) - now)
             except InterruptedError:
                 pass
         # No command in time.

@@ -143,6 +143,7 @@ class LinkCounters:
     replay: int = 0  # refused: timestamp not newer than the stream's last
     foreign_commands: int = 0  # steering/tag frames not from the own autopilot (ignored)
     stale_commands: int = 0  # commands for a step that is not the one awaited (repeats)
+    resent: int = 0  # lockstep telemetry sent again to the autopilot (no command yet)
     acks_sent: int = 0
 
     def as_dict(self) -> dict:
@@ -185,13 +186,13 @@ class VehicleLink:
                 pass
 
     def telemetry(self, snap: Snapshot, *, flying: bool, force_position: bool = False,
-                  prestart: bool = False) -> None:
+                  prestart: bool = False, only: Peer | None = None) -> None:
         """State k's telemetry to every peer, by that peer's rates. Ended flights send only the
         status messages; ``force_position`` sends the position set once regardless of rates.
         ``prestart``: the once-a-second telemetry before step 0, for tools only (the autopilot
         must see state 0 only when step 0 has begun)."""
         payloads = {}
-        for peer in self.peers:
+        for peer in self.peers if only is None else [only]:
             if not peer.active or (prestart and peer.name == "autopilot"):
                 continue
             frames = []

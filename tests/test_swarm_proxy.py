@@ -3,7 +3,9 @@
 other's address pointing at the proxy. For the first steps it passes frames through unchanged
 and the autopilot's commands equal the batch evaluator's turns; from step SWITCH on it rewrites
 every DISTANCE_SENSOR to an obstacle 5 m away (re-framed with a good CRC), and the autopilot's
-steering changes."""
+steering changes. On the way it drops the first telemetry datagram of step DROP_TELEMETRY and the
+first command datagram of step DROP_COMMAND: the lockstep's repeats recover both, with no
+failsafe and no change to the flight."""
 
 from __future__ import annotations
 
@@ -18,10 +20,19 @@ from maps.loader import load_map
 from maps.wire import yaw_rate_to_turn
 from sitl.mavlink_io import MSGS, Encoder, parse_datagram, ports_for, step_of_time_ms, unpack_payload
 from sitl.swarm import pick_base_port
-from tests.test_swarm_support import REPO, batch_reference, ensure_warm, homing_genome, save_test_genome
+from tests.test_swarm_support import (
+    REPO,
+    batch_reference,
+    ensure_warm,
+    homing_genome,
+    read_outcome,
+    save_test_genome,
+)
 
 PLAIN = load_map("plain")
 SWITCH = 15
+DROP_TELEMETRY = 3
+DROP_COMMAND = 6
 _DS = MSGS["DISTANCE_SENSOR"]
 _SAT = MSGS["SET_ATTITUDE_TARGET"]
 
@@ -40,6 +51,7 @@ class Proxy(threading.Thread):
         self.reframe = Encoder(1, 1)
         self.yaw_rates: dict[int, float] = {}
         self.altered = 0
+        self.dropped: list[str] = []
         self.stop = False
 
     def run(self):
@@ -54,7 +66,13 @@ class Proxy(threading.Thread):
                     continue
                 if s is self.to_vehicle:  # telemetry from the vehicle
                     out = []
-                    for fr in parse_datagram(data):
+                    frames = parse_datagram(data)
+                    if "telemetry" not in self.dropped and any(
+                            fr.msgid == _DS.id and step_of_time_ms(unpack_payload(_DS, fr.payload)["time_boot_ms"])
+                            == DROP_TELEMETRY for fr in frames):
+                        self.dropped.append("telemetry")
+                        continue
+                    for fr in frames:
                         if fr.msgid == _DS.id:
                             f = unpack_payload(_DS, fr.payload)
                             if step_of_time_ms(f["time_boot_ms"]) >= SWITCH:
@@ -66,11 +84,17 @@ class Proxy(threading.Thread):
                         out.append(fr.raw)
                     self.to_autopilot.sendto(b"".join(out), self.autopilot)
                 else:  # commands from the autopilot
+                    drop = False
                     for fr in parse_datagram(data):
                         if fr.msgid == _SAT.id:
                             f = unpack_payload(_SAT, fr.payload)
-                            self.yaw_rates[step_of_time_ms(f["time_boot_ms"])] = f["body_yaw_rate"]
-                    self.to_vehicle.sendto(data, self.vehicle)
+                            k = step_of_time_ms(f["time_boot_ms"])
+                            self.yaw_rates[k] = f["body_yaw_rate"]
+                            if k == DROP_COMMAND and "command" not in self.dropped:
+                                self.dropped.append("command")
+                                drop = True
+                    if not drop:
+                        self.to_vehicle.sendto(data, self.vehicle)
 
 
 def test_altered_distance_sensor_changes_the_steering(tmp_path):
@@ -108,6 +132,8 @@ def test_altered_distance_sensor_changes_the_steering(tmp_path):
                 pass
             p.wait(timeout=10)
     assert proxy.altered > 0
+    assert proxy.dropped == ["telemetry", "command"]
+    assert read_outcome(tmp_path / "outcome.json")["failsafe"] == []
     turns = {k: yaw_rate_to_turn(v) for k, v in proxy.yaw_rates.items()}
     # Passed through unchanged: the commands are the batch world's turns.
     assert all(turns[k] == trace.turn_rad[0, k, 0] for k in range(SWITCH)), turns
