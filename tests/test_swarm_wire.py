@@ -159,10 +159,16 @@ def test_garbage_and_foreign_frames_neither_crash_nor_steer_nor_cost_valid_frame
                 unanswered.append(rounds)
             rounds += 1
         rc, _ = run.wait(timeout=150)
+        stranger.settimeout(0.2)
+        try:  # telemetry only to configured peers: whoever else writes to the vehicle hears nothing
+            heard = stranger.recv(65535)
+        except TimeoutError:
+            heard = b""
     finally:
         run.kill()
         tool.close()
         stranger.close()
+    assert heard == b"", heard[:40]
     assert rc == 0, run.stderr()
     assert wait_no_processes(swarm_marker(run.proc.pid)) == []
     assert rounds >= 30 and answered >= 30, (rounds, answered)
