@@ -5,7 +5,10 @@ equal the batch trajectory at wire precision (degE7, cdeg) for every state the M
 
 Scenarios (plain map, hand-built homing genomes; see ``test_swarm_support.homing_genome``):
 fixed target with two tags and a capture; the evader with fleeing, a collision pair and a
-capture; cooperative mode with a first tag, then a capture by a second tag in the window."""
+capture; cooperative mode with a first tag, then a capture by a second tag in the window.
+Plus genomes from a short evolution (the committed ``results/short`` best teams) on the downtown
+map, where the sonar sees buildings: a capture with a fixed target, and an evader episode with a
+building death and tags."""
 
 from __future__ import annotations
 
@@ -43,8 +46,8 @@ CASES = {
 }
 
 
-def _scenario_args(coop, divisor, seed, target_at):
-    a = ["--map", "plain", "--seed", str(seed)]
+def _scenario_args(coop, divisor, seed, target_at, map_name="plain"):
+    a = ["--map", map_name, "--seed", str(seed)]
     if divisor is not None:
         a += ["--target", "evader", "--evader-speed-divisor", repr(divisor)]
     if coop:
@@ -58,11 +61,31 @@ def _scenario_args(coop, divisor, seed, target_at):
 def test_lockstep_swarm_equals_batch(case, tmp_path):
     coop, divisor, noise, gseed, seed, target_at = CASES[case]
     genome = homing_genome(coop, noise=noise, seed=gseed, diagonal_m=PLAIN.diagonal_m)
-    ref, trace = batch_reference(PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor,
+    _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path)
+
+
+EVOLVED = {
+    # name: (run directory of a short-budget evolution, evader divisor, episode seed)
+    "downtown-fixed": ("results/short/prelim-downtown/s0", None, 2),
+    "downtown-evader": ("results/short/A3/s0", 4.0, 3),
+}
+
+
+@pytest.mark.parametrize("case", list(EVOLVED))
+def test_lockstep_swarm_equals_batch_evolved_genomes(case, tmp_path):
+    from autopilot.genome_file import load_genome
+
+    run_dir, divisor, seed = EVOLVED[case]
+    gf = load_genome(REPO / run_dir / "best.npz")
+    _check_parity(load_map("downtown"), gf.genome, False, divisor, seed, None, tmp_path)
+
+
+def _check_parity(map_data, genome, coop, divisor, seed, target_at, tmp_path):
+    ref, trace = batch_reference(map_data, genome, seed=seed, cooperative=coop, evader_divisor=divisor,
                                  target_xy=target_at)
     gpath = save_test_genome(tmp_path / "g.npz", genome, coop)
     rec = tmp_path / "rec"
-    run = SwarmRun(["--count", "4", "--genome", str(gpath), *_scenario_args(coop, divisor, seed, target_at),
+    run = SwarmRun(["--count", "4", "--genome", str(gpath), *_scenario_args(coop, divisor, seed, target_at, map_data.name),
                     "--base-port", "0", "--record", str(rec), "--json",
                     # Generous: lockstep never needs these, but a stalled machine must not look like a fault.
                     "--command-timeout", "20", "--lost-timeout", "40"], tmp_path / "swarm.log")
@@ -76,14 +99,14 @@ def test_lockstep_swarm_equals_batch(case, tmp_path):
     assert got["late_steps"] == 0
     assert strip_swarm_extras(got) == ref, run.stderr()
     replay = subprocess.run([sys.executable, "-m", "ground_station.cli", "replay", str(gpath),
-                             *_scenario_args(coop, divisor, seed, target_at), "--json"], cwd=REPO,
+                             *_scenario_args(coop, divisor, seed, target_at, map_data.name), "--json"], cwd=REPO,
                             capture_output=True, text=True, timeout=120)
     assert replay.returncode == 0, replay.stderr
     assert strip_swarm_extras(got) == json.loads(replay.stdout)  # exactly what mav-gs replay --json says
     assert wait_no_processes(swarm_marker(run.proc.pid)) == []
 
     # Positions and headings from the .tlog files, at wire precision, for every state flown.
-    lat0, lon0 = PLAIN.origin_lat_deg, PLAIN.origin_lon_deg
+    lat0, lon0 = map_data.origin_lat_deg, map_data.origin_lon_deg
     for i, m in enumerate(ref["mavs"]):
         seen = {}
         for msg in tlog_messages(rec / f"mav{i}.tlog", ["GLOBAL_POSITION_INT"]):
