@@ -1,5 +1,6 @@
 """``mav-gs warm-cache``: compile every numba kernel once (fixed target, evader, cooperative;
-batch and single-episode paths) so later commands and vehicle processes start in well under a
+the batch evaluator, the single-episode driver, and the swarm's vehicle, autopilot and target
+processes via ``mav-swarm warm``) so later commands and vehicle processes start in well under a
 second. CI runs it once before the tests."""
 
 import time
@@ -22,8 +23,10 @@ def _warm(args) -> int:
     ep = Episode(build_grid(m), 0, (300.0, 300.0), default_starts(m), evader_divisor=3.0)
     ep.sonar_cm(0)
     ep.step([0.0] * 4, [False] * 4)
-    print(f"numba kernels compiled and cached in {time.perf_counter() - t0:.1f} s")
-    return 0
+    print(f"numba kernels of the batch world compiled and cached in {time.perf_counter() - t0:.1f} s")
+    from sitl.swarm import cmd_warm as warm_swarm  # vehicles, autopilots and the target process
+
+    return warm_swarm(args)
 
 
 def register(sub) -> None:
