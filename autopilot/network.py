@@ -106,9 +106,8 @@ def forward(w1t, b1, w2, b2, x, h):
         h[j] = 0.5 + 0.5 * a / (1.0 + abs(a))  # activation(), written out so that LLVM vectorizes it
     a0 = b2[0]
     a1 = b2[1]
-    for j in range(n_hidden):
+    for j in range(n_hidden):  # both sums in one loop: two independent add chains run side by side
         a0 += w2[0, j] * h[j]
-    for j in range(n_hidden):
         a1 += w2[1, j] * h[j]
     return activation(a0), activation(a1)
 
