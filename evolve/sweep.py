@@ -45,6 +45,7 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from datetime import UTC
 from pathlib import Path
 from typing import Any
 
@@ -198,10 +199,10 @@ def code_version() -> dict[str, Any]:
 def log_sweep(root: Path, entry: dict[str, Any]) -> None:
     """Append one line to ``root/sweeps.jsonl``: which code ran which part of the sweep, when."""
     import json
-    from datetime import datetime, timezone
+    from datetime import datetime
 
     root.mkdir(parents=True, exist_ok=True)
-    line = {"started_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"), **code_version(), **entry}
+    line = {"started_utc": datetime.now(UTC).isoformat(timespec="seconds"), **code_version(), **entry}
     with open(root / SWEEP_LOG, "a", encoding="utf-8") as fh:
         fh.write(json.dumps(line, sort_keys=True) + "\n")
 

@@ -41,7 +41,7 @@ import time
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Protocol
@@ -250,7 +250,7 @@ ProgressFn = Callable[[dict[str, float | int], Timings], None]
 
 
 def _utc_now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+    return datetime.now(UTC).isoformat(timespec="seconds")
 
 
 def _version(dist: str) -> str | None:
@@ -593,7 +593,7 @@ class Trainer:
             "status": status,
             "generations_done": int(generations_done),
             "generations": self.cfg.budget.generations,
-            "created_utc": (old or {}).get("created_utc", datetime.fromtimestamp(started, timezone.utc)
+            "created_utc": (old or {}).get("created_utc", datetime.fromtimestamp(started, UTC)
                                            .isoformat(timespec="seconds")),
             "updated_utc": _utc_now(),
             "command": sys.argv,
