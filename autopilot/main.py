@@ -67,7 +67,7 @@ def warm_kernels(net: Network, n: int, cooperative: bool, lat0: float, lon0: flo
     x, y = e7_to_metres(0, 0, lat0, lon0)
     teammate_nearby(0, np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.bool_))
     inp = np.zeros(net.layout.n_in)
-    encode_inputs(x, y, cdeg_to_heading(0), x, y, 3001, 3001, 3001, diagonal_m, bool(cooperative), False, False, inp)
+    encode_inputs(x, y, cdeg_to_heading(0), 0.0, 1.0, x, y, 3001, 3001, 3001, diagonal_m, bool(cooperative), False, False, inp)
     turn, _ = net.decide(inp)
     turn_to_yaw_rate(turn)
 
@@ -181,7 +181,8 @@ class Autopilot:
             self.xw[i], self.yw[i] = xw, yw
             self.fly[:] = b.flying != 0
             near = bool(teammate_nearby(i, self.xw, self.yw, self.fly))
-        encode_inputs(xw, yw, cdeg_to_heading(t.hdg_cdeg), txw, tyw, t.ranges_cm[0], t.ranges_cm[1], t.ranges_cm[2],
+        heading = cdeg_to_heading(t.hdg_cdeg)
+        encode_inputs(xw, yw, heading, math.sin(heading), math.cos(heading), txw, tyw, t.ranges_cm[0], t.ranges_cm[1], t.ranges_cm[2],
                       self.diagonal_m, self.cooperative, b.target_state == TAGGED, near, self.inp)
         turn, tag = self.net.decide(self.inp)
         if tag:

@@ -96,7 +96,7 @@ def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, 
             r1 = range_to_cm(m1)
             r2 = range_to_cm(m2)
             near = cooperative and teammate_nearby(i, xw, yw, flying)
-            encode_inputs(xw[i], yw[i], heading_roundtrip_rad(hd[i]), txw, tyw, r0, r1, r2, grid.diagonal_m,
+            encode_inputs(xw[i], yw[i], heading_roundtrip_rad(hd[i]), sh[i], ch[i], txw, tyw, r0, r1, r2, grid.diagonal_m,
                           cooperative, state == TAGGED, near, inp)
             o0, o1 = forward(w1t, b1, w2, b2, inp, hbuf)
             turn, tag = decide(o0, o1)
