@@ -93,23 +93,103 @@ def forward(w1t, b1, w2, b2, x, h):
     """Outputs (o0, o1) for inputs x; h is scratch of the padded hidden width. Each
     pre-activation is bias + w1*x1 + w2*x2 + ... summed in that order (the oracle sums the same
     way; the padding adds +0.0 terms at the end of each output sum, which change no bit)."""
-    n_in = w1t.shape[0]
+    hidden_layer(w1t, b1, x, h)
     n_hidden = w1t.shape[1]
-    for j in range(n_hidden):
-        h[j] = b1[j]
-    for i in range(n_in):
-        xi = x[i]
-        for j in range(n_hidden):
-            h[j] += w1t[i, j] * xi
-    for j in range(n_hidden):
-        a = h[j]
-        h[j] = 0.5 + 0.5 * a / (1.0 + abs(a))  # activation(), written out so that LLVM vectorizes it
     a0 = b2[0]
     a1 = b2[1]
     for j in range(n_hidden):  # both sums in one loop: two independent add chains run side by side
         a0 += w2[0, j] * h[j]
         a1 += w2[1, j] * h[j]
     return activation(a0), activation(a1)
+
+
+TEAM_LANES = 4  # forward_team sums the outputs of this many teammates side by side
+
+
+def padded_team(n_mavs: int) -> int:
+    """Rows of the scratch arrays of ``forward_team``: the team size rounded up to TEAM_LANES."""
+    return -(-int(n_mavs) // TEAM_LANES) * TEAM_LANES
+
+
+@kernel(inline=True)
+def hidden_layer(w1t, b1, x, h):
+    """h[j] = s(b1[j] + w1t[0, j]·x[0] + w1t[1, j]·x[1] + ...), summed left to right, for every
+    (padded) hidden neuron j. For the paper's 7 and 9 inputs the sum is written out, so each
+    neuron's sum stays in a register and LLVM vectorizes across neurons; any other input count
+    takes the loop of ``forward``, whose sums run through memory (same bits, ~1.5x slower)."""
+    n_in = w1t.shape[0]
+    n_hidden = w1t.shape[1]
+    if n_in == 7:
+        x0, x1, x2, x3, x4, x5, x6 = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
+        for j in range(n_hidden):
+            a = (b1[j] + w1t[0, j] * x0 + w1t[1, j] * x1 + w1t[2, j] * x2 + w1t[3, j] * x3 + w1t[4, j] * x4
+                 + w1t[5, j] * x5 + w1t[6, j] * x6)
+            h[j] = 0.5 + 0.5 * a / (1.0 + abs(a))
+    elif n_in == 9:
+        x0, x1, x2, x3, x4, x5, x6, x7, x8 = x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8]
+        for j in range(n_hidden):
+            a = (b1[j] + w1t[0, j] * x0 + w1t[1, j] * x1 + w1t[2, j] * x2 + w1t[3, j] * x3 + w1t[4, j] * x4
+                 + w1t[5, j] * x5 + w1t[6, j] * x6 + w1t[7, j] * x7 + w1t[8, j] * x8)
+            h[j] = 0.5 + 0.5 * a / (1.0 + abs(a))
+    else:
+        for j in range(n_hidden):
+            h[j] = b1[j]
+        for i in range(n_in):
+            xi = x[i]
+            for j in range(n_hidden):
+                h[j] += w1t[i, j] * xi
+        for j in range(n_hidden):
+            a = h[j]
+            h[j] = 0.5 + 0.5 * a / (1.0 + abs(a))
+
+
+@kernel(inline=True)
+def forward_team(w1t, b1, w2, b2, n_hidden, inp, hm, out0, out1):
+    """``forward`` for every teammate at once: inp (M, n_in) holds one input row per MAV, M a
+    multiple of TEAM_LANES (rows beyond the team are ignored but must hold finite numbers);
+    outputs go to out0[m], out1[m]; hm (M, H) is scratch.
+
+    Each MAV's outputs are ``forward``'s bits: the hidden layer is the same sums, and each output
+    sum is bias + Σ_j w_j h_j in the same order. What differs is what runs side by side: in
+    ``forward`` each output sum is one chain of dependent adds; here the chains of four MAVs and
+    both outputs (eight) advance together. The output sums stop at the real ``n_hidden``: the
+    padded neurons only add +0.0 at the end, which changes no bit except -0.0 into +0.0, and
+    s(-0.0) = s(+0.0)."""
+    m_pad = inp.shape[0]
+    for m in range(m_pad):
+        hidden_layer(w1t, b1, inp[m], hm[m])
+    for mb in range(0, m_pad, TEAM_LANES):
+        p0 = b2[0]
+        p1 = p0
+        p2 = p0
+        p3 = p0
+        q0 = b2[1]
+        q1 = q0
+        q2 = q0
+        q3 = q0
+        for j in range(n_hidden):
+            v = w2[0, j]
+            u = w2[1, j]
+            h0 = hm[mb, j]
+            h1 = hm[mb + 1, j]
+            h2 = hm[mb + 2, j]
+            h3 = hm[mb + 3, j]
+            p0 += v * h0
+            p1 += v * h1
+            p2 += v * h2
+            p3 += v * h3
+            q0 += u * h0
+            q1 += u * h1
+            q2 += u * h2
+            q3 += u * h3
+        out0[mb] = activation(p0)
+        out0[mb + 1] = activation(p1)
+        out0[mb + 2] = activation(p2)
+        out0[mb + 3] = activation(p3)
+        out1[mb] = activation(q0)
+        out1[mb + 1] = activation(q1)
+        out1[mb + 2] = activation(q2)
+        out1[mb + 3] = activation(q3)
 
 
 @kernel(inline=True)

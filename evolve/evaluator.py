@@ -16,7 +16,7 @@ import numba as nb
 import numpy as np
 
 from autopilot.inputs import encode_inputs, teammate_nearby
-from autopilot.network import Layout, decide, forward, layout_for, padded_hidden, prepare
+from autopilot.network import Layout, decide, forward_team, layout_for, padded_hidden, padded_team, prepare
 from evolve.stats import EpisodeStats
 from maps.mapdata import MapData
 from maps.wire import heading_roundtrip_rad, position_roundtrip_m, range_to_cm, turn_roundtrip_rad
@@ -34,10 +34,11 @@ PARALLEL_CHUNK = 4  # episodes per work item of the parallel loop
 def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, evader_speed_m,
              out_reason, out_end_step, out_end_pos, out_energy, out_tagdist, tr_slot,
              tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
-             fs, flags, w1t, b1, w2, b2, hbuf, inp):
+             fs, flags, w1t, b1, w2, b2, inp, hm, o0s, o1s):
     """Run one episode to its end; returns (steps, target state, tx, ty). Trace arrays are
     written at index ``tr_slot`` when it is >= 0. Scratch (no allocation in a kernel):
-    fs float64 (11, N), flags bool (4, N), and the network's w1t, b1, w2, b2, hbuf, inp."""
+    fs float64 (11, N), flags bool (4, N), the network's w1t, b1, w2, b2, and for
+    ``forward_team`` inp (M, n_in) (zeros), hm (M, H), o0s, o1s (M,), with M = padded_team(N)."""
     n = starts.shape[0]
     lat0 = grid.origin_lat_deg
     lon0 = grid.origin_lon_deg
@@ -97,15 +98,20 @@ def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, 
             r2 = range_to_cm(m2)
             near = cooperative and teammate_nearby(i, xw, yw, flying)
             encode_inputs(xw[i], yw[i], heading_roundtrip_rad(hd[i]), sh[i], ch[i], txw, tyw, r0, r1, r2, grid.diagonal_m,
-                          cooperative, state == TAGGED, near, inp)
-            o0, o1 = forward(w1t, b1, w2, b2, inp, hbuf)
-            turn, tag = decide(o0, o1)
-            turns[i] = turn_roundtrip_rad(turn)
-            tags[i] = tag
+                          cooperative, state == TAGGED, near, inp[i])
             if tr_slot >= 0:
                 tr_ranges[tr_slot, k, i, 0] = r0
                 tr_ranges[tr_slot, k, i, 1] = r1
                 tr_ranges[tr_slot, k, i, 2] = r2
+        # Every MAV's network at once (a dead MAV's row holds its last inputs; its outputs are unused).
+        forward_team(w1t, b1, w2, b2, n_hidden, inp, hm, o0s, o1s)
+        for i in range(n):
+            if not flying[i]:
+                continue
+            turn, tag = decide(o0s[i], o1s[i])
+            turns[i] = turn_roundtrip_rad(turn)
+            tags[i] = tag
+            if tr_slot >= 0:
                 tr_turn[tr_slot, k, i] = turns[i]
                 tr_tag[tr_slot, k, i] = tag
         if tr_slot >= 0:
@@ -141,8 +147,8 @@ def _trace_state(s, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_r
 
 
 @parallel_kernel
-def _run_batch(grid, genomes, team_of, seeds, targets, starts, n_in, n_hidden, h_pad, cooperative, evader_speed_m,
-               o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos, o_steps, trace_slot,
+def _run_batch(grid, genomes, team_of, seeds, targets, starts, n_in, n_hidden, h_pad, m_pad, cooperative,
+               evader_speed_m, o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos, o_steps, trace_slot,
                tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate):
     n = starts.shape[0]
     for e in nb.prange(seeds.shape[0]):
@@ -152,13 +158,15 @@ def _run_batch(grid, genomes, team_of, seeds, targets, starts, n_in, n_hidden, h
         b1 = np.empty(h_pad)
         w2 = np.empty((2, h_pad))
         b2 = np.empty(2)
-        hbuf = np.empty(h_pad)
-        inp = np.zeros(n_in)
+        inp = np.zeros((m_pad, n_in))
+        hm = np.empty((m_pad, h_pad))
+        o0s = np.empty(m_pad)
+        o1s = np.empty(m_pad)
         k, state, tx, ty = _episode(
             grid, genomes[team_of[e]], seeds[e], targets[e, 0], targets[e, 1], starts, n_in, n_hidden,
             cooperative, evader_speed_m, o_reason[e], o_end_step[e], o_end_pos[e], o_energy[e], o_tagdist[e],
             trace_slot[e], tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
-            fs, flags, w1t, b1, w2, b2, hbuf, inp)
+            fs, flags, w1t, b1, w2, b2, inp, hm, o0s, o1s)
         o_steps[e] = k
         o_tstate[e] = state
         o_tpos[e, 0] = tx
@@ -245,7 +253,7 @@ class BatchEvaluator:
         previous = nb.set_parallel_chunksize(PARALLEL_CHUNK)
         try:
             _run_batch(self.grid, genomes, team_of, ep_seeds, ep_targets, self.starts, self.layout.n_in,
-                       self.layout.n_hidden, padded_hidden(self.layout.n_hidden), self.cooperative,
+                       self.layout.n_hidden, padded_hidden(self.layout.n_hidden), padded_team(n), self.cooperative,
                        self.evader_speed_m, o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos,
                        o_steps, trace_slot, trace.pos_m, trace.heading_rad, trace.reason, trace.ranges_cm,
                        trace.turn_rad, trace.tag, trace.target_m, trace.target_state)
