@@ -28,6 +28,10 @@ from sitl.outcome import outcome_from_stats  # noqa: E402
 from tests.reference_world import RefEpisode  # noqa: E402
 
 GENOMES = ROOT / "bench" / "genomes"
+# Repeats of each timed generation; the figure is their median. A generation takes ~0.15 s, and
+# single calls on this VM vary by up to 30 % (two vCPUs that are sometimes slower together).
+REPEATS_QUICK = 15
+REPEATS_FULL = 9
 
 
 def population(cooperative: bool) -> np.ndarray:
@@ -36,13 +40,14 @@ def population(cooperative: bool) -> np.ndarray:
 
 
 def time_batch(ev: BatchEvaluator, genomes: np.ndarray, seeds: np.ndarray, repeats: int):
-    """Best-of-``repeats`` wall time of one evaluate call, the live agent-steps it flew, and stats."""
-    best, stats = np.inf, None
+    """Wall times of ``repeats`` evaluate calls (the same generation each time), the live
+    agent-steps one call flies, and its stats."""
+    walls, stats = [], None
     for _ in range(repeats):
         t0 = time.perf_counter()
         stats, _ = ev.evaluate(genomes, seeds)
-        best = min(best, time.perf_counter() - t0)
-    return best, int(stats.end_step.sum()), stats
+        walls.append(time.perf_counter() - t0)
+    return np.asarray(walls), int(stats.end_step.sum()), stats
 
 
 def reference_sample(ev: BatchEvaluator, genomes, seeds, stats, episodes, budget_s: float):
@@ -97,12 +102,14 @@ def main() -> int:
     for label, coop, div, pop, tests in cases:
         ev = BatchEvaluator(m, cooperative=coop, evader_divisor=div)
         seeds = np.arange(1000, 1000 + tests, dtype=np.uint64)
-        wall, steps, stats = time_batch(ev, pop, seeds, repeats=2 if args.quick else 3)
+        walls, steps, stats = time_batch(ev, pop, seeds, repeats=REPEATS_QUICK if args.quick else REPEATS_FULL)
+        wall = float(np.median(walls))
         total_steps += steps
         total_s += wall
         rows.append((label, wall, steps, stats))
-        print(f"{label}: {wall:.3f} s per generation, {steps / 1e6:.2f} M live agent-steps, "
-              f"{steps / wall / 1e6:.2f} M agent-steps/s, mean episode {stats.steps.mean():.0f} steps")
+        print(f"{label}: {wall:.3f} s per generation (median of {walls.size}), {steps / 1e6:.2f} M live "
+              f"agent-steps, {steps / wall / 1e6:.2f} M agent-steps/s (range {steps / walls.max() / 1e6:.2f}-"
+              f"{steps / walls.min() / 1e6:.2f}), mean episode {stats.steps.mean():.0f} steps")
         # Reference: a sample that mixes short and long episodes (every 37th episode).
         sample = np.arange(0, stats.steps.size, 37)
         rs, rt, rc, bad = reference_sample(ev, pop, seeds, stats, sample, ref_budget / len(cases))
