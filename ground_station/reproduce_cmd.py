@@ -15,8 +15,8 @@ Afterwards (unless --no-report) OUT/<budget>/ gets, built from every run directo
 (``evolve.report``): REPRODUCTION.md (each figure of the paper beside ours, mean +- 95% CI over
 finished runs, n, budget, difference, and the best team on fresh placements), plots/*.png,
 reproduction.rrd (the same curves for rerun) and flights/<experiment>/flight.rrd +
-outcome.json (the best team of each experiment, flown). --report-only rebuilds these without
-running anything.
+outcome.json (the best team of each experiment, flown), and OUT/REPRODUCTION.md indexes the
+budgets' reports with their finished runs. --report-only rebuilds these without running anything.
 
 Local backend: --processes 1 (default) runs the replications one after another in this process
 with numba on every core; --processes N runs N at a time, one numba thread each. Ray backend:
@@ -111,7 +111,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             status = 1
     if not args.no_report and status != 130:
         report_path = write_report(root, args.budget, fresh_episodes=args.fresh_episodes)
-        print(f"report: {report_path}")
+        from evolve.report import write_index
+
+        print(f"report: {report_path} (index of every budget: {write_index(args.out)})")
     return status
 
 

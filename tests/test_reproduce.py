@@ -117,6 +117,14 @@ def test_report_artifacts(smoke: Path) -> None:
         assert (smoke / "flights" / exp / "outcome.json").is_file()
 
 
+def test_index_lists_each_budget_with_its_finished_runs(smoke: Path) -> None:
+    index = (smoke.parent / report.REPORT_FILE).read_text()
+    row = next(line for line in index.splitlines() if line.startswith("| smoke |"))
+    assert "[smoke/REPRODUCTION.md](smoke/REPRODUCTION.md)" in row
+    for exp in SMOKE_EXPERIMENTS:
+        assert f"{exp} 2" in row
+
+
 def test_curves_in_reproduction_rrd(smoke: Path) -> None:
     from rerun.chunk import RrdReader
 
