@@ -144,10 +144,11 @@ def hidden_layer(w1t, b1, x, h):
 
 
 @kernel(inline=True)
-def forward_team(w1t, b1, w2, b2, n_hidden, inp, hm, out0, out1):
-    """``forward`` for every teammate at once: inp (M, n_in) holds one input row per MAV, M a
-    multiple of TEAM_LANES (rows beyond the team are ignored but must hold finite numbers);
-    outputs go to out0[m], out1[m]; hm (M, H) is scratch.
+def forward_team(w1t, b1, w2, b2, n_hidden, n_rows, inp, hm, out0, out1):
+    """``forward`` for several MAVs at once: rows 0 .. n_rows-1 of inp (M, n_in) hold one MAV's
+    inputs each; their outputs go to out0[m], out1[m]. hm (M, H) is scratch whose rows must hold
+    finite numbers (zeros at first): M is a multiple of TEAM_LANES and the output sums run over
+    whole blocks of TEAM_LANES rows, the rows past n_rows included (their outputs are unused).
 
     Each MAV's outputs are ``forward``'s bits: the hidden layer is the same sums, and each output
     sum is bias + Σ_j w_j h_j in the same order. What differs is what runs side by side: in
@@ -155,10 +156,9 @@ def forward_team(w1t, b1, w2, b2, n_hidden, inp, hm, out0, out1):
     both outputs (eight) advance together. The output sums stop at the real ``n_hidden``: the
     padded neurons only add +0.0 at the end, which changes no bit except -0.0 into +0.0, and
     s(-0.0) = s(+0.0)."""
-    m_pad = inp.shape[0]
-    for m in range(m_pad):
+    for m in range(n_rows):
         hidden_layer(w1t, b1, inp[m], hm[m])
-    for mb in range(0, m_pad, TEAM_LANES):
+    for mb in range(0, n_rows, TEAM_LANES):
         p0 = b2[0]
         p1 = p0
         p2 = p0

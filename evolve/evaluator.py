@@ -34,11 +34,12 @@ PARALLEL_CHUNK = 4  # episodes per work item of the parallel loop
 def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, evader_speed_m,
              out_reason, out_end_step, out_end_pos, out_energy, out_tagdist, tr_slot,
              tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
-             fs, flags, w1t, b1, w2, b2, inp, hm, o0s, o1s):
+             fs, flags, w1t, b1, w2, b2, inp, hm, o0s, o1s, row_mav):
     """Run one episode to its end; returns (steps, target state, tx, ty). Trace arrays are
     written at index ``tr_slot`` when it is >= 0. Scratch (no allocation in a kernel):
     fs float64 (11, N), flags bool (4, N), the network's w1t, b1, w2, b2, and for
-    ``forward_team`` inp (M, n_in) (zeros), hm (M, H), o0s, o1s (M,), with M = padded_team(N)."""
+    ``forward_team`` inp (M, n_in) (zeros), hm (M, H) (zeros), o0s, o1s (M,) and row_mav
+    (M,) int64 (the MAV of each row: only flying MAVs get one), with M = padded_team(N)."""
     n = starts.shape[0]
     lat0 = grid.origin_lat_deg
     lon0 = grid.origin_lon_deg
@@ -88,6 +89,7 @@ def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, 
             if flying[i]:
                 xw[i], yw[i] = position_roundtrip_m(x[i], y[i], lat0, lon0)
         txw, tyw = position_roundtrip_m(tx, ty, lat0, lon0)
+        rows = 0
         for i in range(n):
             if not flying[i]:
                 tags[i] = False
@@ -98,17 +100,18 @@ def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, 
             r2 = range_to_cm(m2)
             near = cooperative and teammate_nearby(i, xw, yw, flying)
             encode_inputs(xw[i], yw[i], heading_roundtrip_rad(hd[i]), sh[i], ch[i], txw, tyw, r0, r1, r2, grid.diagonal_m,
-                          cooperative, state == TAGGED, near, inp[i])
+                          cooperative, state == TAGGED, near, inp[rows])
+            row_mav[rows] = i
+            rows += 1
             if tr_slot >= 0:
                 tr_ranges[tr_slot, k, i, 0] = r0
                 tr_ranges[tr_slot, k, i, 1] = r1
                 tr_ranges[tr_slot, k, i, 2] = r2
-        # Every MAV's network at once (a dead MAV's row holds its last inputs; its outputs are unused).
-        forward_team(w1t, b1, w2, b2, n_hidden, inp, hm, o0s, o1s)
-        for i in range(n):
-            if not flying[i]:
-                continue
-            turn, tag = decide(o0s[i], o1s[i])
+        # The flying MAVs' networks at once, one row each.
+        forward_team(w1t, b1, w2, b2, n_hidden, rows, inp, hm, o0s, o1s)
+        for r in range(rows):
+            i = row_mav[r]
+            turn, tag = decide(o0s[r], o1s[r])
             turns[i] = turn_roundtrip_rad(turn)
             tags[i] = tag
             if tr_slot >= 0:
@@ -159,14 +162,15 @@ def _run_batch(grid, genomes, team_of, seeds, targets, starts, n_in, n_hidden, h
         w2 = np.empty((2, h_pad))
         b2 = np.empty(2)
         inp = np.zeros((m_pad, n_in))
-        hm = np.empty((m_pad, h_pad))
+        hm = np.zeros((m_pad, h_pad))
+        row_mav = np.empty(m_pad, dtype=np.int64)
         o0s = np.empty(m_pad)
         o1s = np.empty(m_pad)
         k, state, tx, ty = _episode(
             grid, genomes[team_of[e]], seeds[e], targets[e, 0], targets[e, 1], starts, n_in, n_hidden,
             cooperative, evader_speed_m, o_reason[e], o_end_step[e], o_end_pos[e], o_energy[e], o_tagdist[e],
             trace_slot[e], tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
-            fs, flags, w1t, b1, w2, b2, inp, hm, o0s, o1s)
+            fs, flags, w1t, b1, w2, b2, inp, hm, o0s, o1s, row_mav)
         o_steps[e] = k
         o_tstate[e] = state
         o_tpos[e, 0] = tx

@@ -17,8 +17,8 @@ from tests.reference_world import forward as oracle_forward
 
 
 @nb.njit(cache=False)
-def _team(w1t, b1, w2, b2, n_hidden, inp, hm, o0, o1):
-    forward_team(w1t, b1, w2, b2, n_hidden, inp, hm, o0, o1)
+def _team(w1t, b1, w2, b2, n_hidden, n_rows, inp, hm, o0, o1):
+    forward_team(w1t, b1, w2, b2, n_hidden, n_rows, inp, hm, o0, o1)
 
 
 def _inputs(rng, n, n_in):
@@ -43,8 +43,8 @@ def test_forward_team_equals_forward_and_oracle_bit_for_bit(layout, team):
         prepare(genome, layout.n_in, layout.n_hidden, w1t, b1, w2, b2)
         inp = np.zeros((m, layout.n_in))
         inp[:team] = _inputs(rng, team, layout.n_in)
-        o0, o1, hm = np.full(m, np.nan), np.full(m, np.nan), np.empty((m, h))
-        _team(w1t, b1, w2, b2, layout.n_hidden, inp, hm, o0, o1)
+        o0, o1, hm = np.full(m, np.nan), np.full(m, np.nan), np.zeros((m, h))
+        _team(w1t, b1, w2, b2, layout.n_hidden, team, inp, hm, o0, o1)
         net = Network(genome, layout)
         for i in range(team):
             single = net.outputs(inp[i])
@@ -63,6 +63,6 @@ def test_outputs_are_distinct_per_mav():
     inp = np.zeros((4, 7))
     inp[:, 0] = [0.1, 0.4, 0.7, 1.0]
     o0, o1, hm = np.zeros(4), np.zeros(4), np.zeros((4, h))
-    _team(w1t, b1, w2, b2, 15, inp, hm, o0, o1)
+    _team(w1t, b1, w2, b2, 15, 4, inp, hm, o0, o1)
     assert len(set(o0.tolist())) == 4
     assert [Network(genome, layout).outputs(inp[i])[0] for i in range(4)] == o0.tolist()
