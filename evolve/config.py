@@ -10,6 +10,7 @@ Schema (every key has the default shown, except ``world.evader_speed_divisor``):
               cooperative = false
     [network] hidden = 15            # inputs (7, or 9 when cooperative) are derived, not a key
     [fitness] kind = "individual" | "cooperative" | "generalization"
+              beta_without_tag = "zero" | "team_energy"
     [ga]      algorithm = "paper" | "variant_c"  population = 100  parents = 20  copies = 5
               mutation_rate = 0.25  mutation_range = 0.5  sigma_scaling = false
               pairs = 94  immigrants = 5  mutated_neurons = 3
@@ -49,9 +50,11 @@ except ModuleNotFoundError:  # Python 3.10
 
 TARGET_MODES = ("fixed", "evader")
 FITNESS_KINDS = ("individual", "cooperative", "generalization")  # evolve.fitness.FITNESS keys
+BETA_WITHOUT_TAG = ("zero", "team_energy")  # evolve.fitness.BETA_WITHOUT_TAG
 ALGORITHMS = ("paper", "variant_c")
 VARIANT_C_ELITES = 1  # the paper's experiment C keeps exactly one elite
 N_OUTPUTS = 2  # steering and tag
+VARIANTS_DIR = "variants"  # evolve/experiments/variants/: shipped variants, not part of "all"
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
@@ -69,6 +72,10 @@ class _Spec:
     hi: float | None = None
     lo_open: bool = False  # lo itself is refused
     choices: tuple[str, ...] | None = None
+    # Keys added after run directories existed: to_toml writes them only when not at their
+    # default, so the config.toml (and the checkpoints' config digest) of every earlier run is
+    # unchanged and such runs resume and compare as before.
+    omit_default: bool = False
 
 
 def _key(default: Any, kind: type, doc: str, **limits: Any) -> Any:
@@ -97,6 +104,13 @@ class FitnessConfig:
         str,
         "formula (1) individual, (2) cooperative, (3) generalization",
         choices=FITNESS_KINDS,
+    )
+    beta_without_tag: str = _key(
+        "zero",
+        str,
+        "beta of a test in which no MAV tagged: zero, or team_energy (the team's mean energy left)",
+        choices=BETA_WITHOUT_TAG,
+        omit_default=True,
     )
 
 
@@ -326,9 +340,13 @@ def _packaged_dir() -> Any:
     return resources.files("evolve").joinpath("experiments")
 
 
-def _packaged_files() -> dict[str, Any]:
-    """Shipped experiment files by stem, sorted by stem."""
-    found = {e.name[: -len(".toml")]: e for e in _packaged_dir().iterdir() if e.name.endswith(".toml")}
+def _packaged_files(folder: str | None = None) -> dict[str, Any]:
+    """Shipped experiment files by stem, sorted by stem: the paper's (``experiments/``), or with
+    ``folder="variants"`` the variants kept to study where ours differ (``experiments/variants/``)."""
+    base = _packaged_dir() if folder is None else _packaged_dir().joinpath(folder)
+    if not base.is_dir():
+        return {}
+    found = {e.name[: -len(".toml")]: e for e in base.iterdir() if e.name.endswith(".toml")}
     return dict(sorted(found.items()))
 
 
@@ -345,7 +363,7 @@ def load_experiment(name_or_path: str | Path) -> ExperimentConfig:
         except (OSError, UnicodeDecodeError) as exc:
             raise ConfigError(f"{path}: cannot read: {exc}") from None
         return loads_experiment(text, source=str(path), default_name=path.stem)
-    shipped = _packaged_files()
+    shipped = {**_packaged_files(VARIANTS_DIR), **_packaged_files()}
     if text_name not in shipped:
         guess = _suggest(text_name, list(shipped))
         hint = f"did you mean '{guess}'? " if guess else ""
@@ -357,8 +375,14 @@ def load_experiment(name_or_path: str | Path) -> ExperimentConfig:
 
 
 def list_experiments() -> list[tuple[str, str]]:
-    """(name, description) of every shipped experiment, sorted by file name."""
+    """(name, description) of every shipped experiment of the paper, sorted by file name."""
     return [(cfg.name, cfg.description) for cfg in (load_experiment(stem) for stem in _packaged_files())]
+
+
+def list_variants() -> list[tuple[str, str]]:
+    """(name, description) of every shipped variant (``experiments/variants/``): an experiment of
+    the paper with one choice changed, named ``<experiment>-<what changed>``."""
+    return [(cfg.name, cfg.description) for cfg in (load_experiment(stem) for stem in _packaged_files(VARIANTS_DIR))]
 
 
 def to_dict(cfg: ExperimentConfig) -> dict[str, Any]:
@@ -384,7 +408,8 @@ def _toml_value(value: Any) -> str:
 
 
 def to_toml(cfg: ExperimentConfig) -> str:
-    """The resolved config as TOML with every key written (an unset evader divisor as a comment);
+    """The resolved config as TOML with every key written (an unset evader divisor as a comment;
+    a key marked ``omit_default`` only when it is not at its default);
     ``loads_experiment(to_toml(cfg)) == cfg``. This is what a run directory saves."""
     lines = [
         "# Resolved mavswarm experiment config: every key written, as the run used it.",
@@ -397,6 +422,8 @@ def to_toml(cfg: ExperimentConfig) -> str:
         for f in dataclasses.fields(cls):
             value = getattr(part, f.name)
             doc = f.metadata["spec"].doc
+            if f.metadata["spec"].omit_default and value == f.default:
+                continue
             if value is None:
                 lines.append(f"# {f.name} = (not set)  # {doc}")
             else:

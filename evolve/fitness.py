@@ -11,7 +11,10 @@ Per-episode measures (``docs/MODEL.md``, "Episode statistics"):
   hit        some MAV tagged within TAG_RADIUS_M (2.2 m; ``<=``)
   approached some MAV tagged within APPROACH_RADIUS_M (56 m; ``<=``)
   alpha      the smallest tag distance, m; the map diagonal when no MAV tagged
-  beta       energy left of the MAV that tagged closest; 0.0 when no MAV tagged
+  beta       energy left of the MAV that tagged closest; when no MAV tagged, 0.0 (default,
+             ``[fitness] beta_without_tag = "zero"``) or the team's mean energy left at the
+             end of its flights (``"team_energy"``, an alternative reading kept to study B and C:
+             see results/short/REPRODUCTION.md)
   phi        MAVs whose flight had not ended (end_reason FLYING) when the episode ended
   v          mean over the team's MAVs of (start distance - end distance), m
 
@@ -28,6 +31,7 @@ Choices where the paper is silent (listed in the README's "Model choices"):
   * v counts every MAV of the team, dead or flying, each with its own end position.
 """
 
+import functools
 from collections.abc import Callable
 
 import numpy as np
@@ -38,9 +42,10 @@ from sitl.params import APPROACH_RADIUS_M, CAPTURED, END_REASON_NAMES, FLYING, T
 OMEGA = 50.0  # the weight omega of formula (2)
 
 FitnessFn = Callable[[EpisodeStats, int], np.ndarray]
+BETA_WITHOUT_TAG = ("zero", "team_energy")  # [fitness] beta_without_tag choices (evolve.config)
 
 
-def episode_measures(stats: EpisodeStats) -> dict[str, np.ndarray]:
+def episode_measures(stats: EpisodeStats, beta_without_tag: str = "zero") -> dict[str, np.ndarray]:
     """The per-episode measures of the module docstring, each an [E] array:
     captured/hit/approached/tagged (bool), alpha (m), beta (energy units), phi (int64), v (m)."""
     tag_d = stats.tag_distance_m  # [E, N], NaN where the MAV did not tag
@@ -50,7 +55,13 @@ def episode_measures(stats: EpisodeStats) -> dict[str, np.ndarray]:
     closest = np.argmin(tag_d_or_inf, axis=1)  # lowest MAV id among ties; 0 when none tagged
     alpha = np.where(tagged, np.min(tag_d_or_inf, axis=1), stats.diagonal_m)
     beta_closest = np.take_along_axis(stats.energy_left, closest[:, None], axis=1)[:, 0]
-    beta = np.where(tagged, beta_closest, 0.0)
+    if beta_without_tag == "zero":
+        beta_none = np.zeros(tagged.shape)
+    elif beta_without_tag == "team_energy":
+        beta_none = stats.energy_left.mean(axis=1)
+    else:
+        raise ValueError(f"beta_without_tag must be one of {BETA_WITHOUT_TAG}, got {beta_without_tag!r}")
+    beta = np.where(tagged, beta_closest, beta_none)
     return {
         "captured": stats.target_state == CAPTURED,
         "hit": np.any(tag_d_or_inf <= TAG_RADIUS_M, axis=1),
@@ -71,15 +82,16 @@ def _per_team(values: np.ndarray, tests: int) -> np.ndarray:
     return values.reshape(values.shape[0] // tests, tests, *values.shape[1:])
 
 
-def _team_terms(stats: EpisodeStats, tests: int) -> dict[str, np.ndarray]:
+def _team_terms(stats: EpisodeStats, tests: int, beta_without_tag: str) -> dict[str, np.ndarray]:
     """Each episode measure as a [T, tests] float64 array."""
-    return {k: _per_team(v.astype(np.float64), tests) for k, v in episode_measures(stats).items()}
+    return {k: _per_team(v.astype(np.float64), tests)
+            for k, v in episode_measures(stats, beta_without_tag).items()}
 
 
-def fitness_individual(stats: EpisodeStats, tests: int) -> np.ndarray:
+def fitness_individual(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero") -> np.ndarray:
     """Formula (1), per team [T]: f = -mean(alpha) + mean(beta)/50 + 50*sigma + 10*phi,
     sigma = tests that captured the target, phi = flying MAVs summed over the tests."""
-    m = _team_terms(stats, tests)
+    m = _team_terms(stats, tests, beta_without_tag)
     return (
         -m["alpha"].mean(axis=1)
         + m["beta"].mean(axis=1) / 50.0
@@ -88,11 +100,11 @@ def fitness_individual(stats: EpisodeStats, tests: int) -> np.ndarray:
     )
 
 
-def fitness_cooperative(stats: EpisodeStats, tests: int) -> np.ndarray:
+def fitness_cooperative(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero") -> np.ndarray:
     """Formula (2), per team [T]: f = gamma*w/4 + eta*w/2 + lambda*w + 10*phi + mean(beta)/50, w = 50;
     gamma, eta, lambda = tests with the target approached, hit, captured; phi summed over tests;
     beta averaged over tests as in (1)."""
-    m = _team_terms(stats, tests)
+    m = _team_terms(stats, tests, beta_without_tag)
     return (
         m["approached"].sum(axis=1) * (OMEGA / 4.0)
         + m["hit"].sum(axis=1) * (OMEGA / 2.0)
@@ -102,10 +114,10 @@ def fitness_cooperative(stats: EpisodeStats, tests: int) -> np.ndarray:
     )
 
 
-def fitness_generalization(stats: EpisodeStats, tests: int) -> np.ndarray:
+def fitness_generalization(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero") -> np.ndarray:
     """Formula (3), per team [T]: f = mean(v)/8 - mean(alpha) + mean(beta)/10 + 50*sigma + 10*phi;
     v, alpha, beta averaged over tests, sigma (captures) and phi (flying MAVs) summed."""
-    m = _team_terms(stats, tests)
+    m = _team_terms(stats, tests, beta_without_tag)
     return (
         m["v"].mean(axis=1) / 8.0
         - m["alpha"].mean(axis=1)
@@ -120,6 +132,19 @@ FITNESS: dict[str, FitnessFn] = {
     "cooperative": fitness_cooperative,
     "generalization": fitness_generalization,
 }
+
+
+def fitness_for(kind: str, beta_without_tag: str = "zero") -> FitnessFn:
+    """The fitness function of an experiment's ``[fitness]`` section."""
+    try:
+        fn = FITNESS[kind]
+    except KeyError:
+        raise ValueError(f"unknown fitness kind {kind!r}; known: {', '.join(FITNESS)}") from None
+    if beta_without_tag == "zero":
+        return fn
+    if beta_without_tag not in BETA_WITHOUT_TAG:
+        raise ValueError(f"beta_without_tag must be one of {BETA_WITHOUT_TAG}, got {beta_without_tag!r}")
+    return functools.partial(fn, beta_without_tag=beta_without_tag)
 
 
 def fitness(kind: str, stats: EpisodeStats, tests: int) -> np.ndarray:
@@ -145,7 +170,7 @@ def team_summary(stats: EpisodeStats, tests: int) -> dict[str, np.ndarray]:
     end_<reason>_pct                                 % of the team's MAV flights that ended by each
                                                      reason of sitl.params (flying, tag, edge, ...)
     """
-    m = _team_terms(stats, tests)
+    m = _team_terms(stats, tests, "zero")  # the summary keeps the default beta (0 without a tag)
     tagged = m["tagged"] > 0.5
     n_tagged = tagged.sum(axis=1)
     some = n_tagged > 0

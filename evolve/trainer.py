@@ -53,7 +53,7 @@ from autopilot.network import Layout, layout_for
 from evolve import run_dir as rd
 from evolve.config import ExperimentConfig, to_toml
 from evolve.evaluator import BatchEvaluator, Trace
-from evolve.fitness import FITNESS, FitnessFn, team_summary
+from evolve.fitness import FitnessFn, fitness_for, team_summary
 from evolve.optimizers import (
     Optimizer,
     OptState,
@@ -112,8 +112,8 @@ def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
                                n_hidden=cfg.network.hidden)
     layout = layout_for(cfg.world.cooperative, cfg.network.hidden)
     return Parts(cfg=cfg, run_seed=int(run_seed), map_data=map_data, evaluator=evaluator,
-                 optimizer=make_optimizer(cfg, layout, run_seed), fitness_fn=FITNESS[cfg.fitness.kind],
-                 layout=layout)
+                 optimizer=make_optimizer(cfg, layout, run_seed),
+                 fitness_fn=fitness_for(cfg.fitness.kind, cfg.fitness.beta_without_tag), layout=layout)
 
 
 @dataclass(eq=False)
