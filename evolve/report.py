@@ -623,6 +623,7 @@ def render_markdown(root: Path, budget: str, runs: Mapping[str, list[RunRecord]]
                 flagged.append(r)
         lines.append("")
     lines += _discussion(runs, flagged, budget)
+    lines += _variants_section(runs)
     lines += _runs_table(runs)
     if plots:
         lines += ["## Plots", ""]
@@ -649,6 +650,48 @@ def render_markdown(root: Path, budget: str, runs: Mapping[str, list[RunRecord]]
             lines.append(f"| {exp} | {run} | `{rel}` | {state} |")
         lines.append("")
     return "\n".join(lines) + "\n"
+
+
+VARIANT_FIGURES = (("success_pct", "success (captured) %"), ("hit_pct", "hit %"), ("approach_pct", "approached %"),
+                   ("fitness_mean", "Av. fitness"), ("steps_mean", "episode length, steps"))
+
+
+def variant_base(name: str, known: Sequence[str]) -> str | None:
+    """The experiment a variant ``<experiment>-<what changed>`` was made from: the longest name in
+    ``known`` followed by '-' that starts ``name``; None for an experiment of the paper."""
+    bases = [k for k in known if k != name and name.startswith(k + "-")]
+    return max(bases, key=len) if bases else None
+
+
+def _variants_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
+    """Variants (shipped in evolve/experiments/variants/) beside the experiment they change, same
+    budget, last generation's population means over finished runs."""
+    from evolve.config import list_experiments
+
+    paper = [n for n, _ in list_experiments()]
+    pairs = [(v, b) for v in runs if (b := variant_base(v, paper)) is not None]
+    if not pairs:
+        return []
+    lines = ["## Variants (investigations, not the paper's setting)", "",
+             "An experiment with one model or fitness choice changed, run at the same budget to see whether "
+             "that choice explains a difference from the paper (`evolve/experiments/variants/`). Last "
+             "generation's population means over finished runs, ± the 95% interval.", "",
+             "| variant | of | what differs | figure | the experiment | n | the variant | n |",
+             "|---|---|---|---|---|---|---|---|"]
+    for v, b in sorted(pairs):
+        vdone = [r for r in runs[v] if r.finished]
+        bdone = [r for r in runs.get(b, []) if r.finished]
+        diff = "(needs finished runs of both)"
+        if vdone and bdone:
+            diffs = [d for d in rd.config_differences(bdone[0].cfg, vdone[0].cfg)
+                     if not d.startswith(("name ", "description "))]
+            diff = "; ".join(diffs) or "nothing"
+        for col, label in VARIANT_FIGURES:
+            be = Estimate.of([_num(r.last.get(col)) for r in bdone])
+            ve = Estimate.of([_num(r.last.get(col)) for r in vdone])
+            lines.append(f"| {v} | {b} | {diff} | {label} | {be.text()} | {be.n} | {ve.text()} | {ve.n} |")
+    lines.append("")
+    return lines
 
 
 def _code_lines(root: Path) -> list[str]:

@@ -1,6 +1,7 @@
 """Experiment configs: the shipped files match the paper's experiments and budgets; bad files are
 refused by the dotted key's name; to_toml -> load gives back the same config."""
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -9,6 +10,7 @@ from evolve.config import (
     ConfigError,
     ExperimentConfig,
     list_experiments,
+    list_variants,
     load_experiment,
     loads_experiment,
     to_toml,
@@ -134,6 +136,28 @@ def test_to_toml_writes_every_key():
     ):
         assert f"\n{key} = " in text
     assert "# evader_speed_divisor = (not set)" in text
+
+
+def test_keys_added_later_are_written_only_off_their_default():
+    """fitness.beta_without_tag came after runs existed: at its default it is not written, so an
+    earlier run's config.toml (and the checkpoints' digest of it) is what the code writes now."""
+    base = load_experiment("B-evader")
+    assert base.fitness.beta_without_tag == "zero" and "beta_without_tag" not in to_toml(base)
+    variant = load_experiment("B-evader-beta-team")
+    text = to_toml(variant)
+    assert '\nbeta_without_tag = "team_energy"' in text
+    assert loads_experiment(text, source="x") == variant
+
+
+def test_variants_are_shipped_apart_from_the_paper():
+    names = [n for n, _ in list_variants()]
+    assert names == ["B-evader-beta-team", "B-fixed-beta-team", "C-scaled-beta-team", "C-unscaled-beta-team"]
+    assert not set(names) & {n for n, _ in list_experiments()}
+    for name in names:
+        v, base = load_experiment(name), load_experiment(name.removesuffix("-beta-team"))
+        assert v.fitness.beta_without_tag == "team_energy"
+        assert dataclasses.replace(v, name=base.name, description=base.description,
+                                   fitness=base.fitness) == base  # nothing else differs
 
 
 def test_unknown_key_is_refused_by_name_with_suggestion(tmp_path):

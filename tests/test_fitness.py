@@ -10,6 +10,7 @@ from evolve.fitness import (
     episode_measures,
     fitness,
     fitness_cooperative,
+    fitness_for,
     fitness_generalization,
     fitness_individual,
     team_summary,
@@ -112,6 +113,48 @@ def test_no_tag_alpha_is_diagonal_beta_zero_and_phi_counts_only_flying():
     assert m["alpha"][0] == DIAG and m["beta"][0] == 0.0
     assert list(m["phi"]) == [2, 1]
     assert m["beta"][1] == 10.0  # energy of the tagging MAV, not of the others
+
+
+def test_beta_without_tag_team_energy_variant():
+    """The variant: a test without a tag scores beta = the team's mean energy left at the end of
+    its flights; tests with a tag are unchanged, and so is every other measure."""
+    stats = make_stats(
+        [
+            (UNTAGGED, [F, F, dead(EDGE, 4900.0), dead(BUILDING, 4000.0)]),
+            (CAPTURED, [tag(1.0, 10.0), dead(COLLISION, 3000.0), dead(ENERGY, 1.0), F]),
+        ]
+    )
+    flying_energy = stats.energy_left[0, 0]  # what the helper gives a MAV still flying
+    base, alt = episode_measures(stats), episode_measures(stats, "team_energy")
+    assert alt["beta"][0] == (2 * flying_energy + 4900.0 + 4000.0) / 4 and base["beta"][0] == 0.0
+    assert alt["beta"][1] == base["beta"][1] == 10.0
+    for k in base:
+        if k != "beta":
+            np.testing.assert_array_equal(alt[k], base[k])
+    with pytest.raises(ValueError, match="beta_without_tag"):
+        episode_measures(stats, "half")
+
+
+@pytest.mark.parametrize("kind", sorted(FITNESS))
+def test_fitness_for_applies_the_beta_choice(kind):
+    """Default: the plain formula. team_energy: the same formula plus (Δ mean beta) / divisor for
+    the tests without a tag (divisor 50 in (1) and (2), 10 in (3))."""
+    stats = make_stats(
+        [
+            (UNTAGGED, [F, F, dead(EDGE, 4900.0), dead(BUILDING, 4000.0)]),  # no tag
+            (CAPTURED, [tag(1.0, 10.0), dead(COLLISION, 3000.0), dead(ENERGY, 1.0), F]),
+        ]
+        * 2
+    )  # two teams of two tests
+    assert fitness_for(kind) is FITNESS[kind]
+    plain = FITNESS[kind](stats, 2)
+    alt = fitness_for(kind, "team_energy")(stats, 2)
+    db = (episode_measures(stats, "team_energy")["beta"] - episode_measures(stats)["beta"]).reshape(2, 2).mean(axis=1)
+    divisor = 10.0 if kind == "generalization" else 50.0
+    assert db[0] > 1000.0  # the test without a tag: beta 0 -> the team's mean energy
+    np.testing.assert_allclose(alt - plain, db / divisor, rtol=1e-12)
+    with pytest.raises(ValueError, match="beta_without_tag"):
+        fitness_for(kind, "half")
 
 
 def test_beta_is_the_closest_taggers_energy_ties_to_lower_id():

@@ -26,6 +26,7 @@ from evolve.seeds import episode_seeds
 
 TIMEOUT_S = 90.0
 SMOKE_EXPERIMENTS = ["prelim-plain", "A2", "B-fixed", "C-unscaled"]
+SMOKE_VARIANT = "B-fixed-beta-team"  # a shipped variant, reported beside B-fixed
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +35,8 @@ def smoke(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from ground_station.cli import main
 
     out = tmp_path_factory.mktemp("results")
-    rc = main(["reproduce", "--budget", "smoke", "--runs", "2", "--experiments", ",".join(SMOKE_EXPERIMENTS),
+    rc = main(["reproduce", "--budget", "smoke", "--runs", "2", "--experiments",
+               ",".join([*SMOKE_EXPERIMENTS, SMOKE_VARIANT]),
                "--out", str(out), "--quiet", "--fresh-episodes", "40"])
     assert rc == 0
     return out / "smoke"
@@ -115,6 +117,22 @@ def test_report_artifacts(smoke: Path) -> None:
     for exp in SMOKE_EXPERIMENTS:
         assert (smoke / "flights" / exp / "flight.rrd").stat().st_size > 1000
         assert (smoke / "flights" / exp / "outcome.json").is_file()
+
+
+def test_variant_is_reported_beside_its_experiment(smoke: Path) -> None:
+    md = (smoke / report.REPORT_FILE).read_text()
+    assert "## Variants (investigations, not the paper's setting)" in md
+    rows = [line.split(" | ") for line in md.splitlines() if line.startswith(f"| {SMOKE_VARIANT} | B-fixed |")]
+    assert [r[3] for r in rows] == [label for _, label in report.VARIANT_FIGURES]
+    for r in rows:
+        assert "fitness.beta_without_tag (run: 'zero', given: 'team_energy')" == r[2]
+        assert r[5] == "2" and r[7].rstrip(" |") == "2"
+    # The success row is the mean of each side's last-generation success_pct.
+    for name, col in (("B-fixed", 4), (SMOKE_VARIANT, 6)):
+        vals = [rd.read_history(smoke / name / f"s{s}" / rd.HISTORY_FILE)[-1]["success_pct"] for s in (0, 1)]
+        assert rows[0][col].startswith(f"{np.mean(vals):.2f}")
+    assert report.variant_base("C-unscaled-beta-team", ["C-unscaled", "C-scaled"]) == "C-unscaled"
+    assert report.variant_base("B-fixed", ["B-fixed"]) is None
 
 
 def test_index_lists_each_budget_with_its_finished_runs(smoke: Path) -> None:
