@@ -159,6 +159,11 @@ NOTES: dict[str, list[str]] = {
         "below capturing (87.5 per captured test plus phi and beta); which one a short run settles "
         "in shows in its mean episode length. The paper does not say how it avoided them (its beta "
         "may be counted only for tags that approached).",
+        "What deepens the tag-at-once trap is our beta = 0 for a test in which no MAV tagged (the "
+        "paper defines beta only through 'the MAV that tagged closest'): a mutant that flies instead "
+        "of tagging at once scores 0 instead of about 100 in every test where it does not tag. The "
+        "shipped variant '<experiment>-beta-team' (beta = the team's mean energy left when no MAV "
+        "tagged) tests this reading at the same budget; see the Variants section.",
     ],
     "generalization": [
         "D's target mode (fixed) and tests per generation (4) are not stated by the paper; map 2 is "
@@ -841,6 +846,14 @@ def _discussion(runs: Mapping[str, list[RunRecord]], flagged: Sequence[Compariso
                 fsteps = float(np.mean([r.summary["fresh"]["steps_mean"] for r in recs]))
                 lines.append(f"- Best teams on fresh placements (mean over runs): episodes of {fsteps:.0f} steps; "
                              f"MAV flights end by {parts} ('flying': still flying when the episode ended).")
+        for v in sorted(n for n in runs if variant_base(n, [exp]) == exp):
+            vrecs = [r for r in runs[v] if r.finished]
+            if vrecs:
+                vals = {c: float(np.mean([_num(r.last.get(c)) or 0.0 for r in vrecs]))
+                        for c in ("success_pct", "hit_pct", "approach_pct", "steps_mean")}
+                lines.append(f"- Variant {v} (n = {len(vrecs)}, budget {budget_text(vrecs[0].cfg)}; Variants section): "
+                             f"{vals['success_pct']:.1f}% captured, {vals['hit_pct']:.1f}% hit, "
+                             f"{vals['approach_pct']:.1f}% approached, episodes of {vals['steps_mean']:.0f} steps.")
         if any(r.ours.n == 1 for r in frs):
             lines.append("- n = 1: one run, so the spread between runs is unknown and no difference can be "
                          "called significant.")
