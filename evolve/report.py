@@ -33,6 +33,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -657,6 +658,7 @@ def render_markdown(root: Path, budget: str, runs: Mapping[str, list[RunRecord]]
     return "\n".join(lines) + "\n"
 
 
+TAG_AT_ONCE_STEPS = 50  # a last generation with shorter mean episodes still tags (almost) at once
 VARIANT_FIGURES = (("success_pct", "success (captured) %"), ("hit_pct", "hit %"), ("approach_pct", "approached %"),
                    ("fitness_mean", "Av. fitness"), ("steps_mean", "episode length, steps"))
 
@@ -688,14 +690,22 @@ def _variants_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
         bdone = [r for r in runs.get(b, []) if r.finished]
         diff = "(needs finished runs of both)"
         if vdone and bdone:
-            diffs = [d for d in rd.config_differences(bdone[0].cfg, vdone[0].cfg)
+            diffs = [re.sub(r" \(run: (.*), given: (.*)\)$", r": \1 → \2", d)
+                     for d in rd.config_differences(bdone[0].cfg, vdone[0].cfg)
                      if not d.startswith(("name ", "description "))]
             diff = "; ".join(diffs) or "nothing"
         for col, label in VARIANT_FIGURES:
             be = Estimate.of([_num(r.last.get(col)) for r in bdone])
             ve = Estimate.of([_num(r.last.get(col)) for r in vdone])
             lines.append(f"| {v} | {b} | {diff} | {label} | {be.text()} | {be.n} | {ve.text()} | {ve.n} |")
-    lines.append("")
+        out_b, out_v = (sum(1 for r in recs if (_num(r.last.get("steps_mean")) or 0.0) >= TAG_AT_ONCE_STEPS)
+                        for recs in (bdone, vdone))
+        lines.append(f"| {v} | {b} | {diff} | runs out of the tag-at-once optimum (episodes >= "
+                     f"{TAG_AT_ONCE_STEPS} steps) | {out_b} of {len(bdone)} | {len(bdone)} | {out_v} of {len(vdone)} | "
+                     f"{len(vdone)} |")
+    lines += ["", "Runs of fitness (2) are bimodal: a run leaves the tag-at-once optimum within a few hundred "
+              "generations or stays in it, so means over few runs have wide intervals; the count of runs "
+              "that left it is the clearer figure.", ""]
     return lines
 
 
@@ -835,7 +845,7 @@ def _discussion(runs: Mapping[str, list[RunRecord]], flagged: Sequence[Compariso
                 ap = np.mean([r.last.get("approach_pct", math.nan) for r in recs])
                 hi = np.mean([r.last.get("hit_pct", math.nan) for r in recs])
                 ev += f", {ap:.1f}% of tests approached, {hi:.1f}% hit"
-                if steps < 50:
+                if steps < TAG_AT_ONCE_STEPS:
                     ev += ": the population tags at once, the beta/50 optimum of [cooperative-2]"
             lines.append(ev + ".")
             ends = [r.summary["fresh"].get("end_pct") for r in recs if r.summary]

@@ -123,10 +123,14 @@ def test_variant_is_reported_beside_its_experiment(smoke: Path) -> None:
     md = (smoke / report.REPORT_FILE).read_text()
     assert "## Variants (investigations, not the paper's setting)" in md
     rows = [line.split(" | ") for line in md.splitlines() if line.startswith(f"| {SMOKE_VARIANT} | B-fixed |")]
-    assert [r[3] for r in rows] == [label for _, label in report.VARIANT_FIGURES]
+    assert [r[3] for r in rows[:-1]] == [label for _, label in report.VARIANT_FIGURES]
+    assert rows[-1][3].startswith("runs out of the tag-at-once optimum")
     for r in rows:
-        assert "fitness.beta_without_tag (run: 'zero', given: 'team_energy')" == r[2]
+        assert "fitness.beta_without_tag: 'zero' → 'team_energy'" == r[2]
         assert r[5] == "2" and r[7].rstrip(" |") == "2"
+    for name, col in (("B-fixed", 4), (SMOKE_VARIANT, 6)):
+        out = sum(rd.read_history(smoke / name / f"s{s}" / rd.HISTORY_FILE)[-1]["steps_mean"] >= 50 for s in (0, 1))
+        assert rows[-1][col] == f"{out} of 2"
     # The success row is the mean of each side's last-generation success_pct.
     for name, col in (("B-fixed", 4), (SMOKE_VARIANT, 6)):
         vals = [rd.read_history(smoke / name / f"s{s}" / rd.HISTORY_FILE)[-1]["success_pct"] for s in (0, 1)]
