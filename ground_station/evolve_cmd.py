@@ -20,7 +20,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from evolve.config import ExperimentConfig, list_experiments, load_experiment, with_overrides
+from evolve.config import ExperimentConfig, list_experiments, list_variants, load_experiment, with_overrides
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -47,10 +47,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def cmd_experiments(args: argparse.Namespace) -> int:
-    entries = list_experiments()
-    width = max(len(name) for name, _ in entries)
+    entries, variants = list_experiments(), list_variants()
+    width = max(len(name) for name, _ in entries + variants)
     for name, description in entries:
         print(f"{name:<{width}}  {description}")
+    if variants:
+        print("\nVariants (evolve/experiments/variants/; not part of `--experiments all`):")
+        for name, description in variants:
+            print(f"{name:<{width}}  {description}")
     return 0
 
 

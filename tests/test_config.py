@@ -287,3 +287,13 @@ def test_with_overrides():
 
 def test_config_error_is_user_facing_value_error():
     assert issubclass(ConfigError, ValueError) and ConfigError.user_facing is True
+
+
+def test_mav_gs_experiments_lists_the_paper_then_the_variants(capsys):
+    from ground_station.cli import main
+
+    assert main(["experiments"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    head = out.index("Variants (evolve/experiments/variants/; not part of `--experiments all`):")
+    assert [line.split()[0] for line in out[:head] if line.strip()] == [n for n, _ in list_experiments()]
+    assert [line.split()[0] for line in out[head + 1:]] == [n for n, _ in list_variants()]
