@@ -248,7 +248,7 @@ def test_unknown_experiment_name_and_missing_file(tmp_path):
 def test_experiments_lists_every_shipped_experiment():
     r = mav_gs("experiments")
     assert r.returncode == 0
-    names = [line.split()[0] for line in r.stdout.splitlines()]
+    names = [line.split()[0] for line in r.stdout.splitlines() if line.strip()]
     assert {"A1", "A5", "B-fixed", "prelim-plain", "D-defense"} <= set(names)
     assert "Paper:" in r.stdout
 
