@@ -50,7 +50,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 TARGET_MODES = ("fixed", "evader")
 FITNESS_KINDS = ("individual", "cooperative", "generalization")  # evolve.fitness.FITNESS keys
-BETA_WITHOUT_TAG = ("zero", "team_energy")  # evolve.fitness.BETA_WITHOUT_TAG
+BETA_WITHOUT_TAG = ("zero", "team_energy")  # beta of a test without a tag (evolve.fitness)
 ALGORITHMS = ("paper", "variant_c")
 VARIANT_C_ELITES = 1  # the paper's experiment C keeps exactly one elite
 N_OUTPUTS = 2  # steering and tag

@@ -36,13 +36,13 @@ from collections.abc import Callable
 
 import numpy as np
 
+from evolve.config import BETA_WITHOUT_TAG
 from evolve.stats import EpisodeStats
 from sitl.params import APPROACH_RADIUS_M, CAPTURED, END_REASON_NAMES, FLYING, TAG_RADIUS_M
 
 OMEGA = 50.0  # the weight omega of formula (2)
 
 FitnessFn = Callable[[EpisodeStats, int], np.ndarray]
-BETA_WITHOUT_TAG = ("zero", "team_energy")  # [fitness] beta_without_tag choices (evolve.config)
 
 
 def episode_measures(stats: EpisodeStats, beta_without_tag: str = "zero") -> dict[str, np.ndarray]:
@@ -149,11 +149,7 @@ def fitness_for(kind: str, beta_without_tag: str = "zero") -> FitnessFn:
 
 def fitness(kind: str, stats: EpisodeStats, tests: int) -> np.ndarray:
     """``FITNESS[kind](stats, tests)``, with a clear error for an unknown kind."""
-    try:
-        fn = FITNESS[kind]
-    except KeyError:
-        raise ValueError(f"unknown fitness kind {kind!r}; known: {', '.join(FITNESS)}") from None
-    return fn(stats, tests)
+    return fitness_for(kind)(stats, tests)
 
 
 def team_summary(stats: EpisodeStats, tests: int) -> dict[str, np.ndarray]:
