@@ -48,7 +48,7 @@ DEFAULT_FRESH_EPISODES = 200
 FRESH_SEED_BASE = 1 << 62
 SUMMARY_FILE = "summary.json"
 SUMMARY_FORMAT = "mavswarm-run-summary"
-SUMMARY_VERSION = 2
+SUMMARY_VERSION = 3  # 3: fresh.distance_readings
 REPORT_FILE = "REPRODUCTION.md"
 PLOTS_DIR = "plots"
 
@@ -143,8 +143,8 @@ NOTES: dict[str, list[str]] = {
     ],
     "distance": [
         "Distances are those of MAVs that tagged: the population mean depends on how many teams tag "
-        "at all (teams that never tag are left out of our mean, as the paper's 'distance from "
-        "target' implies).",
+        "at all (teams that never tag are left out of our mean). The paper does not define the column; "
+        "the section 'Readings of Table I's \"Av. dist from target\"' measures the other readings.",
     ],
     "evader": [
         "The evader's moves at walls (straight away, else the first free of +-22.5..90 deg, else "
@@ -252,6 +252,30 @@ def _num(v: Any) -> float | None:
     return f if math.isfinite(f) else None
 
 
+# Readings of Table I's "Av. dist from target" column, which the paper does not define. Each is a
+# mean in metres over the episodes given; the report shows them side by side for experiment A.
+DISTANCE_READINGS: tuple[tuple[str, str], ...] = (
+    ("closest_tag_tagged_tests_m", "closest tag, tests with a tag (our table's reading)"),
+    ("alpha_all_tests_m", "fitness (1)'s alpha over all tests (map diagonal when no MAV tagged)"),
+    ("every_tag_m", "every tag of every MAV"),
+    ("end_every_mav_m", "every MAV, from where its flight ended to the target's final position"),
+)
+
+
+def distance_readings(stats: Any) -> dict[str, float | None]:
+    """``DISTANCE_READINGS`` of these episodes (None where a reading has no episode: no tag at all)."""
+    td = np.asarray(stats.tag_distance_m, dtype=np.float64)  # [E, N], NaN where no tag
+    did = np.isfinite(td)
+    tagged = did.any(axis=1)
+    closest = np.where(did, td, np.inf).min(axis=1)
+    return {
+        "closest_tag_tagged_tests_m": _num(closest[tagged].mean()) if tagged.any() else None,
+        "alpha_all_tests_m": _num(np.where(tagged, closest, float(stats.diagonal_m)).mean()),
+        "every_tag_m": _num(td[did].mean()) if did.any() else None,
+        "end_every_mav_m": _num(np.asarray(stats.end_distance_m, dtype=np.float64).mean()),
+    }
+
+
 def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, episodes: int) -> dict[str, Any]:
     """The best team on fresh placements: mean fitness per block of ``tests`` episodes (training
     scale), success / hit / approach %, mean and min closest-tag distance (of the episodes in
@@ -277,6 +301,7 @@ def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, epi
         "approach_pct": float(np.mean(summ["approach_pct"])),
         "tag_distance_mean_m": _num(tag_d.mean()) if tag_d.size else None,
         "tag_distance_min_m": _num(tag_d.min()) if tag_d.size else None,
+        "distance_readings": distance_readings(stats),
         "agent_steps": int(np.sum(stats.end_step, dtype=np.int64)),
         "steps_mean": float(np.mean(stats.steps)),
         "end_pct": {name: float(np.mean(summ[f"end_{name}_pct"])) for name in END_REASON_NAMES},
@@ -629,6 +654,7 @@ def render_markdown(root: Path, budget: str, runs: Mapping[str, list[RunRecord]]
                 flagged.append(r)
         lines.append("")
     lines += _discussion(runs, flagged, budget)
+    lines += _distance_section(runs)
     lines += _variants_section(runs)
     lines += _runs_table(runs)
     if plots:
@@ -706,6 +732,45 @@ def _variants_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
     lines += ["", "Runs of fitness (2) are bimodal: a run leaves the tag-at-once optimum within a few hundred "
               "generations or stays in it, so means over few runs have wide intervals; the count of runs "
               "that left it is the clearer figure.", ""]
+    return lines
+
+
+def _distance_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
+    """Table I's "Av. dist from target" under each of ``DISTANCE_READINGS``, from the best teams on
+    fresh placements (summary.json), beside the paper's value; which reading lies nearest."""
+    figs = [f for f in PAPER_FIGURES if f.column == "tag_distance_mean_m" and f.paper is not None]
+    rows, gaps = [], {k: [] for k, _ in DISTANCE_READINGS}
+    for fig in figs:
+        done = [r for r in runs.get(fig.experiment, []) if r.finished and r.summary]
+        if not done:
+            continue
+        cells = []
+        for key, _ in DISTANCE_READINGS:
+            est = Estimate.of([_num(r.summary["fresh"].get("distance_readings", {}).get(key)) for r in done])
+            cells.append(est.text())
+            if est.n:
+                gaps[key].append(abs(est.mean - fig.paper))
+        rows.append(f"| {fig.experiment} | {fig.paper_text} | " + " | ".join(cells) + f" | {len(done)} |")
+    if not rows:
+        return []
+    lines = ["## Readings of Table I's \"Av. dist from target\"", "",
+             "The paper does not define this column; our table uses the first reading below. Each reading of "
+             "the best teams on fresh placements (summary.json; the population of the last generation is not "
+             "committed), mean over finished runs ± the 95% interval:", ""]
+    lines += ["".join(f"{i + 1}. {label}\n" for i, (_, label) in enumerate(DISTANCE_READINGS)).rstrip("\n"), ""]
+    lines += ["| Sim | paper | " + " | ".join(str(i + 1) for i in range(len(DISTANCE_READINGS))) + " | n |",
+              "|---|---|" + "---|" * len(DISTANCE_READINGS) + "---|", *rows, ""]
+    mean_gap = {k: float(np.mean(v)) for k, v in gaps.items() if v}
+    if mean_gap:
+        near = min(mean_gap, key=mean_gap.get)
+        idx = [k for k, _ in DISTANCE_READINGS].index(near) + 1
+        lines += [f"Nearest the paper's column on average: reading {idx} (mean |ours − paper| "
+                  f"{mean_gap[near]:.1f} m; the others: "
+                  + ", ".join(f"{[k for k, _ in DISTANCE_READINGS].index(k) + 1}: {g:.1f} m"
+                              for k, g in mean_gap.items() if k != near) + "). "
+                  "A mean of 70–107 m beside a minimum of about 1 m and 54–84% success suggests the paper "
+                  "averaged over tests without a tag too (reading 2 is fitness (1)'s own alpha); what alpha is "
+                  "when no MAV tagged is not given, and that value dominates reading 2.", ""]
     return lines
 
 

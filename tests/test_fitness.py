@@ -298,3 +298,23 @@ def test_stats_refuse_bad_shapes_and_inconsistent_tags():
         EpisodeStats(**{**fields, "tag_distance_m": np.full_like(fields["tag_distance_m"], np.nan)})
     with pytest.raises(ValueError, match="diagonal_m"):
         EpisodeStats(**{**fields, "diagonal_m": 0.0})
+
+
+def test_distance_readings_of_table1_by_hand() -> None:
+    """The report's readings of Table I's "Av. dist from target", worked out by hand."""
+    from evolve.report import DISTANCE_READINGS, distance_readings
+
+    stats = make_stats(
+        [(CAPTURED, [tag(1.5, 3000.0), F, F, F]),  # closest 1.5; tags: 1.5
+         (UNTAGGED, [dead(EDGE), tag(40.0, 2000.0), tag(10.0, 2500.0), dead(BUILDING)]),  # closest 10; 40, 10
+         (UNTAGGED, [dead(ENERGY), dead(COLLISION), dead(COLLISION), dead(LOST)])],  # no tag: alpha = DIAG
+        end_m=[[1.5, 100.0, 200.0, 300.0], [50.0, 40.0, 10.0, 70.0], [400.0, 500.0, 600.0, 700.0]])
+    r = distance_readings(stats)
+    assert list(r) == [k for k, _ in DISTANCE_READINGS]
+    assert r["closest_tag_tagged_tests_m"] == pytest.approx((1.5 + 10.0) / 2)
+    assert r["alpha_all_tests_m"] == pytest.approx((1.5 + 10.0 + DIAG) / 3)
+    assert r["every_tag_m"] == pytest.approx((1.5 + 40.0 + 10.0) / 3)
+    assert r["end_every_mav_m"] == pytest.approx((601.5 + 170.0 + 2200.0) / 12)
+    none = distance_readings(make_stats([(UNTAGGED, [dead(EDGE), F, F, F])]))
+    assert none["closest_tag_tagged_tests_m"] is None and none["every_tag_m"] is None
+    assert none["alpha_all_tests_m"] == DIAG

@@ -139,6 +139,24 @@ def test_variant_is_reported_beside_its_experiment(smoke: Path) -> None:
     assert report.variant_base("B-fixed", ["B-fixed"]) is None
 
 
+def test_distance_readings_section(smoke: Path) -> None:
+    """A2's row of the readings table: each cell the mean over runs of the best teams' readings."""
+    md = (smoke / report.REPORT_FILE).read_text()
+    assert "## Readings of Table I's \"Av. dist from target\"" in md
+    row = next(line for line in md.splitlines() if line.startswith("| A2 | 107 |"))
+    cells = [c.strip() for c in row.strip().strip("|").split("|")]
+    assert cells[-1] == "2"
+    summaries = [report.ensure_summary(smoke / "A2" / f"s{s}", 40) for s in (0, 1)]
+    for i, (key, _) in enumerate(report.DISTANCE_READINGS):
+        vals = [s["fresh"]["distance_readings"][key] for s in summaries]
+        if any(v is None for v in vals):
+            continue
+        assert cells[2 + i].startswith(f"{np.mean(vals):.2f}"), (key, cells)
+    assert "Nearest the paper's column on average: reading " in md
+    # Only Table I has the column: no row for the cooperative experiments.
+    assert not any(line.startswith("| B-fixed | 71.82") for line in md.splitlines())
+
+
 def test_index_lists_each_budget_with_its_finished_runs(smoke: Path) -> None:
     index = (smoke.parent / report.REPORT_FILE).read_text()
     row = next(line for line in index.splitlines() if line.startswith("| smoke |"))
