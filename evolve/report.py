@@ -779,15 +779,20 @@ def _code_lines(root: Path) -> list[str]:
     path = root / "sweeps.jsonl"
     if not path.is_file():
         return []
-    seen: dict[str, bool] = {}
+    # Per commit: "" (clean), "code" (its code differed from the commit) or "files" (entries written
+    # before sweep.CODE_PATHS existed, which counted every tracked file, the sweep's own results too).
+    seen: dict[str, str] = {}
     for line in path.read_text(encoding="utf-8").splitlines():
         try:
             e = json.loads(line)
         except ValueError:
             continue
         c = e.get("git_commit") or "unknown"
-        seen[c] = seen.get(c, False) or bool(e.get("tracked_changes"))
-    parts = [f"`{c[:12]}`" + (" (with uncommitted changes)" if d else "") for c, d in seen.items()]
+        mark = (e.get("changes_scope") or "files") if e.get("tracked_changes") else ""
+        seen[c] = "code" if "code" in (seen.get(c), mark) else (seen.get(c) or mark)
+    text = {"": "", "code": " (with uncommitted code changes)",
+            "files": " (tracked files differed: results or code, not recorded which)"}
+    parts = [f"`{c[:12]}`{text[d]}" for c, d in seen.items()]
     return [f"- **Code:** the sweep sessions ran commit {', '.join(parts)} (`sweeps.jsonl`)."] if parts else []
 
 

@@ -181,19 +181,25 @@ def check_existing(spec: RunSpec) -> None:
 SWEEP_LOG = "sweeps.jsonl"
 
 
-def code_version() -> dict[str, Any]:
-    """The git commit of this code and whether tracked files differ from it (None outside git)."""
+# What decides a run's numbers: the packages and the project file. Results (committed run
+# directories, sweeps.jsonl itself) change while a sweep runs and must not mark the code as changed.
+CODE_PATHS = ("autopilot", "evolve", "sitl", "ground_station", "maps", "pyproject.toml")
+
+
+def code_version(root: str | Path | None = None) -> dict[str, Any]:
+    """The git commit of this code (or of the checkout at ``root``) and whether tracked files of
+    ``CODE_PATHS`` differ from it (None outside git)."""
     import subprocess
 
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parent.parent if root is None else Path(root)
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
                                 timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", *CODE_PATHS],
+                               cwd=root, capture_output=True, text=True, timeout=10, check=True).stdout.strip()
     except (OSError, subprocess.SubprocessError):
-        return {"git_commit": None, "tracked_changes": None}
-    return {"git_commit": commit, "tracked_changes": bool(dirty)}
+        return {"git_commit": None, "tracked_changes": None, "changes_scope": "code"}
+    return {"git_commit": commit, "tracked_changes": bool(dirty), "changes_scope": "code"}
 
 
 def log_sweep(root: Path, entry: dict[str, Any]) -> None:

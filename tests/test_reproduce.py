@@ -361,3 +361,43 @@ def test_killed_sweep_resumes_without_redoing_finished_runs(tmp_path: Path) -> N
         assert _files(d) == before[d.name], f"{d.name}: a finished run was touched"
     for d in dirs:
         assert rd.is_finished(d) and rows(d) == 120
+
+
+def test_code_version_ignores_results_but_not_code(tmp_path: Path) -> None:
+    """sweeps.jsonl records whether the code differed from its commit; results written by the sweep
+    itself (tracked run files, sweeps.jsonl) must not count."""
+    root = Path(sweep.__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    clone = tmp_path / "clone"
+    subprocess.run(["git", "clone", "-q", "--shared", str(root), str(clone)], check=True, timeout=120)
+
+    def version() -> dict:
+        return sweep.code_version(clone)
+
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=clone, capture_output=True, text=True,
+                          check=True).stdout.strip()
+    assert version() == {"git_commit": head, "tracked_changes": False, "changes_scope": "code"}
+    tracked_results = subprocess.run(["git", "ls-files", "results"], cwd=clone, capture_output=True, text=True,
+                                     check=True).stdout.split()
+    if tracked_results:
+        with open(clone / tracked_results[0], "a") as f:
+            f.write("\n")
+        assert version()["tracked_changes"] is False
+    with open(clone / "evolve" / "fitness.py", "a") as f:
+        f.write("\n# changed\n")
+    assert version()["tracked_changes"] is True
+
+
+def test_code_line_tells_code_changes_from_old_dirty_entries(tmp_path: Path) -> None:
+    import json
+
+    entries = [{"git_commit": "a" * 40, "tracked_changes": False, "changes_scope": "code"},
+               {"git_commit": "b" * 40, "tracked_changes": True},  # before CODE_PATHS: any tracked file
+               {"git_commit": "c" * 40, "tracked_changes": False, "changes_scope": "code"},
+               {"git_commit": "c" * 40, "tracked_changes": True, "changes_scope": "code"}]
+    (tmp_path / "sweeps.jsonl").write_text("".join(json.dumps(e) + "\n" for e in entries))
+    [line] = report._code_lines(tmp_path)
+    assert f"`{'a' * 12}`, " in line
+    assert f"`{'b' * 12}` (tracked files differed: results or code, not recorded which)" in line
+    assert f"`{'c' * 12}` (with uncommitted code changes)" in line
