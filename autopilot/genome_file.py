@@ -1,5 +1,6 @@
-"""Genome files (.npz): the flat genome, its network layout, the model version, the experiment
-it came from and free-form provenance. Written by ``mav-gs genome`` and ``mav-gs evolve``, read
+"""Genome files (.npz): the flat genome, its network layout, the model version, the tag trigger
+(field ``tag_trigger``, written only when not "level", so files from before it existed and
+level-trigger files are byte-identical), the experiment it came from and free-form provenance. Written by ``mav-gs genome`` and ``mav-gs evolve``, read
 by ``mav-gs replay``, ``mav-autopilot`` and the swarm. A file that is not one, or whose layout or
 model version does not fit, is refused with a message naming the file and the field."""
 
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from autopilot.network import MODEL_VERSION, Layout
+from autopilot.network import MODEL_VERSION, TAG_TRIGGERS, Layout
 
 FORMAT = "mavswarm-genome"
 
@@ -29,6 +30,7 @@ class GenomeFile:
     experiment: str = ""
     fitness: float = float("nan")
     provenance: dict = field(default_factory=dict)
+    tag_trigger: str = "level"  # autopilot.network.TAG_TRIGGERS: how the network's tag output fires
 
     @property
     def cooperative(self) -> bool:
@@ -40,6 +42,9 @@ def save_genome(path, gf: GenomeFile) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     genome = np.ascontiguousarray(gf.genome, dtype=np.float64)
+    if gf.tag_trigger not in TAG_TRIGGERS:
+        raise GenomeError(f"{path}: tag_trigger {gf.tag_trigger!r} is not one of {TAG_TRIGGERS}")
+    extra = {} if gf.tag_trigger == "level" else {"tag_trigger": np.array(gf.tag_trigger)}
     if genome.shape != (gf.layout.genome_length,):
         raise GenomeError(f"{path}: genome has {genome.size} genes, layout {gf.layout.describe()} needs "
                           f"{gf.layout.genome_length}")
@@ -51,7 +56,7 @@ def save_genome(path, gf: GenomeFile) -> Path:
                      layout=np.array([gf.layout.n_in, gf.layout.n_hidden, gf.layout.n_out], dtype=np.int64),
                      model_version=np.array(gf.model_version, dtype=np.int64),
                      experiment=np.array(gf.experiment), fitness=np.array(gf.fitness, dtype=np.float64),
-                     provenance=np.array(json.dumps(gf.provenance, sort_keys=True)))
+                     provenance=np.array(json.dumps(gf.provenance, sort_keys=True)), **extra)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -90,6 +95,9 @@ def load_genome(path, expect_layout: Layout | None = None) -> GenomeFile:
     if expect_layout is not None and layout != expect_layout:
         raise GenomeError(f"{path}: layout {layout.describe()} does not fit this scenario, which needs "
                           f"{expect_layout.describe()} (cooperative genomes are 9-input)")
+    trigger = str(data["tag_trigger"]) if "tag_trigger" in data else "level"
+    if trigger not in TAG_TRIGGERS:
+        raise GenomeError(f"{path}: field 'tag_trigger' is {trigger!r}, expected one of {', '.join(TAG_TRIGGERS)}")
     prov = {}
     if "provenance" in data:
         try:
@@ -98,4 +106,4 @@ def load_genome(path, expect_layout: Layout | None = None) -> GenomeFile:
             raise GenomeError(f"{path}: field 'provenance' is not JSON") from None
     return GenomeFile(genome=genome, layout=layout, model_version=version,
                       experiment=str(data.get("experiment", "")),
-                      fitness=float(data.get("fitness", np.nan)), provenance=prov)
+                      fitness=float(data.get("fitness", np.nan)), provenance=prov, tag_trigger=trigger)

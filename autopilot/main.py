@@ -25,7 +25,7 @@ import numpy as np
 from autopilot.genome_file import GenomeError, load_genome
 from autopilot.inputs import N_INPUTS_COOPERATIVE, N_INPUTS_INDIVIDUAL, encode_inputs, teammate_nearby
 from autopilot.link import AutopilotLink
-from autopilot.network import Network
+from autopilot.network import Network, tag_fires
 from maps.loader import load_map
 from maps.wire import cdeg_to_heading, e7_to_metres, turn_to_yaw_rate
 from sitl.bus import BroadcastMsg, Bus, ReadyAnnouncer
@@ -68,7 +68,8 @@ def warm_kernels(net: Network, n: int, cooperative: bool, lat0: float, lon0: flo
     teammate_nearby(0, np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.bool_))
     inp = np.zeros(net.layout.n_in)
     encode_inputs(x, y, cdeg_to_heading(0), 0.0, 1.0, x, y, 3001, 3001, 3001, diagonal_m, bool(cooperative), False, False, inp)
-    turn, _ = net.decide(inp)
+    turn, high = net.decide(inp)
+    tag_fires(high, True, False)
     turn_to_yaw_rate(turn)
 
 
@@ -83,6 +84,8 @@ class Autopilot:
             raise GenomeError(f"{args.genome}: layout {gf.layout.describe()} does not fit this scenario, which needs "
                               f"{want} inputs ({'cooperative' if args.cooperative else 'individual'})")
         self.net = Network(gf.genome, gf.layout)
+        self.tag_rising = gf.tag_trigger == "rising"  # the genome file says how its tag output fires
+        self.prev_high = True  # tag output at this MAV's previous step; none yet counts as high
         self.cooperative = bool(args.cooperative)
         m = load_map(args.map)
         self.lat0, self.lon0 = float(m.origin_lat_deg), float(m.origin_lon_deg)
@@ -184,7 +187,9 @@ class Autopilot:
         heading = cdeg_to_heading(t.hdg_cdeg)
         encode_inputs(xw, yw, heading, math.sin(heading), math.cos(heading), txw, tyw, t.ranges_cm[0], t.ranges_cm[1], t.ranges_cm[2],
                       self.diagonal_m, self.cooperative, b.target_state == TAGGED, near, self.inp)
-        turn, tag = self.net.decide(self.inp)
+        turn, high = self.net.decide(self.inp)
+        tag = bool(tag_fires(high, self.prev_high, self.tag_rising))
+        self.prev_high = high
         if tag:
             self.tags += 1
             self.link.tag(b.k)

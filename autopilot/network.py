@@ -194,8 +194,23 @@ def forward_team(w1t, b1, w2, b2, n_hidden, n_rows, inp, hm, out0, out1):
 
 @kernel(inline=True)
 def decide(o0, o1):
-    """(turn_rad for this step, positive = clockwise; tag fired) from the two outputs."""
+    """(turn_rad for this step, positive = clockwise; tag output high) from the two outputs."""
     return (2.0 * o0 - 1.0) * MAX_TURN_RAD, o1 > 0.5
+
+
+# How the tag output fires (experiment key network.tag_trigger, stored in genome files):
+# "level", whenever it is high, is our reading of the paper; "rising" (it fires when it *turns*
+# to 1) is the other reading, shipped as variants of B and C.
+TAG_TRIGGERS = ("level", "rising")
+
+
+@kernel(inline=True)
+def tag_fires(high, prev_high, rising):
+    """Whether the tag fires this step. level: whenever the output is high. rising: only when it
+    turns high, high now and low at this MAV's previous step; a flight's first step counts its
+    previous output as high, so under rising no MAV can tag at step 0 (its output must first be
+    low)."""
+    return high and not (rising and prev_high)
 
 
 class Network:
@@ -218,6 +233,7 @@ class Network:
         return forward(self.w1t, self.b1, self.w2, self.b2, np.asarray(x, dtype=np.float64), self._h)
 
     def decide(self, x: np.ndarray) -> tuple[float, bool]:
+        """(turn_rad, tag output high); whether the tag fires also needs ``tag_fires``."""
         o0, o1 = self.outputs(x)
         turn, tag = decide(o0, o1)
         return float(turn), bool(tag)

@@ -9,6 +9,7 @@ Schema (every key has the default shown, except ``world.evader_speed_divisor``):
     [world]   map = "downtown"  target = "fixed" | "evader"  evader_speed_divisor (evader only, > 1)
               cooperative = false
     [network] hidden = 15            # inputs (7, or 9 when cooperative) are derived, not a key
+              tag_trigger = "level" | "rising"
     [fitness] kind = "individual" | "cooperative" | "generalization"
               beta_without_tag = "zero" | "team_energy"
     [ga]      algorithm = "paper" | "variant_c"  population = 100  parents = 20  copies = 5
@@ -51,6 +52,7 @@ except ModuleNotFoundError:  # Python 3.10
 TARGET_MODES = ("fixed", "evader")
 FITNESS_KINDS = ("individual", "cooperative", "generalization")  # evolve.fitness.FITNESS keys
 BETA_WITHOUT_TAG = ("zero", "team_energy")  # beta of a test without a tag (evolve.fitness)
+TAG_TRIGGERS = ("level", "rising")  # autopilot.network.TAG_TRIGGERS (a test checks they agree)
 ALGORITHMS = ("paper", "variant_c")
 VARIANT_C_ELITES = 1  # the paper's experiment C keeps exactly one elite
 N_OUTPUTS = 2  # steering and tag
@@ -95,6 +97,13 @@ class WorldConfig:
 @dataclass(frozen=True)
 class NetworkConfig:
     hidden: int = _key(15, int, "hidden neurons; inputs (7, or 9 if cooperative) are derived", lo=1)
+    tag_trigger: str = _key(
+        "level",
+        str,
+        "the tag fires: level (whenever its output is high) or rising (only when it turns high)",
+        choices=TAG_TRIGGERS,
+        omit_default=True,
+    )
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,17 @@ import numba as nb
 import numpy as np
 
 from autopilot.inputs import encode_inputs, teammate_nearby
-from autopilot.network import Layout, decide, forward_team, layout_for, padded_hidden, padded_team, prepare
+from autopilot.network import (
+    TAG_TRIGGERS,
+    Layout,
+    decide,
+    forward_team,
+    layout_for,
+    padded_hidden,
+    padded_team,
+    prepare,
+    tag_fires,
+)
 from evolve.stats import EpisodeStats
 from maps.mapdata import MapData
 from maps.wire import heading_roundtrip_rad, position_roundtrip_m, range_to_cm, turn_roundtrip_rad
@@ -31,13 +41,14 @@ PARALLEL_CHUNK = 4  # episodes per work item of the parallel loop
 
 
 @kernel
-def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, evader_speed_m,
+def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, evader_speed_m, tag_rising,
              out_reason, out_end_step, out_end_pos, out_energy, out_tagdist, tr_slot,
              tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
              fs, flags, w1t, b1, w2, b2, inp, hm, o0s, o1s, row_mav):
     """Run one episode to its end; returns (steps, target state, tx, ty). Trace arrays are
-    written at index ``tr_slot`` when it is >= 0. Scratch (no allocation in a kernel):
-    fs float64 (11, N), flags bool (4, N), the network's w1t, b1, w2, b2, and for
+    written at index ``tr_slot`` when it is >= 0. ``tag_rising``: the tag fires only when its
+    output turns high (``autopilot.network.tag_fires``). Scratch (no allocation in a kernel):
+    fs float64 (11, N), flags bool (5, N), the network's w1t, b1, w2, b2, and for
     ``forward_team`` inp (M, n_in) (zeros), hm (M, H) (zeros), o0s, o1s (M,) and row_mav
     (M,) int64 (the MAV of each row: only flying MAVs get one), with M = padded_team(N)."""
     n = starts.shape[0]
@@ -59,6 +70,7 @@ def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, 
     tags = flags[1]
     moved = flags[2]
     hit = flags[3]
+    prev_high = flags[4]  # each MAV's tag output at its previous step (rising trigger)
     reason = out_reason
     end_step = out_end_step
     tagdist = out_tagdist
@@ -76,6 +88,7 @@ def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, 
         tagdist[i] = np.nan
         turns[i] = 0.0
         tags[i] = False
+        prev_high[i] = True  # no previous output: counted as high, so rising cannot fire at step 0
     tx = tx0
     ty = ty0
     state = UNTAGGED
@@ -111,7 +124,9 @@ def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, 
         forward_team(w1t, b1, w2, b2, n_hidden, rows, inp, hm, o0s, o1s)
         for r in range(rows):
             i = row_mav[r]
-            turn, tag = decide(o0s[r], o1s[r])
+            turn, high = decide(o0s[r], o1s[r])
+            tag = tag_fires(high, prev_high[i], tag_rising)
+            prev_high[i] = high
             turns[i] = turn_roundtrip_rad(turn)
             tags[i] = tag
             if tr_slot >= 0:
@@ -151,12 +166,12 @@ def _trace_state(s, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_r
 
 @parallel_kernel
 def _run_batch(grid, genomes, team_of, seeds, targets, starts, n_in, n_hidden, h_pad, m_pad, cooperative,
-               evader_speed_m, o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos, o_steps, trace_slot,
+               evader_speed_m, tag_rising, o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos, o_steps, trace_slot,
                tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate):
     n = starts.shape[0]
     for e in nb.prange(seeds.shape[0]):
         fs = np.empty((11, n))
-        flags = np.empty((4, n), dtype=np.bool_)
+        flags = np.empty((5, n), dtype=np.bool_)
         w1t = np.empty((n_in, h_pad))
         b1 = np.empty(h_pad)
         w2 = np.empty((2, h_pad))
@@ -168,7 +183,7 @@ def _run_batch(grid, genomes, team_of, seeds, targets, starts, n_in, n_hidden, h
         o1s = np.empty(m_pad)
         k, state, tx, ty = _episode(
             grid, genomes[team_of[e]], seeds[e], targets[e, 0], targets[e, 1], starts, n_in, n_hidden,
-            cooperative, evader_speed_m, o_reason[e], o_end_step[e], o_end_pos[e], o_energy[e], o_tagdist[e],
+            cooperative, evader_speed_m, tag_rising, o_reason[e], o_end_step[e], o_end_pos[e], o_energy[e], o_tagdist[e],
             trace_slot[e], tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
             fs, flags, w1t, b1, w2, b2, inp, hm, o0s, o1s, row_mav)
         o_steps[e] = k
@@ -188,7 +203,7 @@ class Trace:
     reason: np.ndarray  # (S, T, N) int8, end reason as of that state (FLYING while flying)
     ranges_cm: np.ndarray  # (S, T, N, 3) int32: sonar left/front/right sensed at step k
     turn_rad: np.ndarray  # (S, T, N): applied turn (after the wire round trip)
-    tag: np.ndarray  # (S, T, N) bool: tag output at step k
+    tag: np.ndarray  # (S, T, N) bool: the tag fired at step k (after the tag trigger)
     target_m: np.ndarray  # (S, T, 2)
     target_state: np.ndarray  # (S, T) int8
 
@@ -204,7 +219,11 @@ class BatchEvaluator:
     """Evaluates genomes on one map and target mode. ``evaluate`` is the hot path."""
 
     def __init__(self, map_data: MapData, *, cooperative: bool = False, evader_divisor: float | None = None,
-                 n_hidden: int | None = None, team_size: int = 4, starts: np.ndarray | None = None):
+                 n_hidden: int | None = None, team_size: int = 4, starts: np.ndarray | None = None,
+                 tag_trigger: str = "level"):
+        if tag_trigger not in TAG_TRIGGERS:
+            raise ValueError(f"tag_trigger must be one of {TAG_TRIGGERS}, got {tag_trigger!r}")
+        self.tag_trigger = tag_trigger
         self.map_data = map_data
         self.grid: MapGrid = build_grid(map_data)
         self.cooperative = bool(cooperative)
@@ -258,7 +277,7 @@ class BatchEvaluator:
         try:
             _run_batch(self.grid, genomes, team_of, ep_seeds, ep_targets, self.starts, self.layout.n_in,
                        self.layout.n_hidden, padded_hidden(self.layout.n_hidden), padded_team(n), self.cooperative,
-                       self.evader_speed_m, o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos,
+                       self.evader_speed_m, self.tag_trigger == "rising", o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos,
                        o_steps, trace_slot, trace.pos_m, trace.heading_rad, trace.reason, trace.ranges_cm,
                        trace.turn_rad, trace.tag, trace.target_m, trace.target_state)
         finally:

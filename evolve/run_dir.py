@@ -429,6 +429,7 @@ class ReplaySource:
     evader_divisor  evader speed divisor; None for a fixed target
     seed            the episode seed of test ``test`` in ``generation``
     experiment      the experiment's name
+    tag_trigger     the config's network.tag_trigger
     """
 
     genome: np.ndarray
@@ -442,6 +443,7 @@ class ReplaySource:
     test: int = 0
     team: int = 0
     fitness: float = math.nan
+    tag_trigger: str = "level"
 
 
 def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySource:
@@ -489,5 +491,6 @@ def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySou
         test=int(test),
         team=team,
         fitness=float(result.fitness[team]),
+        tag_trigger=cfg.network.tag_trigger,
     )
 

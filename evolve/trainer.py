@@ -109,7 +109,7 @@ def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
     map_data = load_map(cfg.world.map)
     divisor = cfg.world.evader_speed_divisor if cfg.world.target == "evader" else None
     evaluator = BatchEvaluator(map_data, cooperative=cfg.world.cooperative, evader_divisor=divisor,
-                               n_hidden=cfg.network.hidden)
+                               n_hidden=cfg.network.hidden, tag_trigger=cfg.network.tag_trigger)
     layout = layout_for(cfg.world.cooperative, cfg.network.hidden)
     return Parts(cfg=cfg, run_seed=int(run_seed), map_data=map_data, evaluator=evaluator,
                  optimizer=make_optimizer(cfg, layout, run_seed),
@@ -573,7 +573,8 @@ class Trainer:
         }
         path = save_genome(self.run_dir / rd.BEST_FILE, GenomeFile(genome=genome, layout=parts.layout,
                                                             experiment=self.cfg.name, fitness=float(fitness),
-                                                            provenance=provenance))
+                                                            provenance=provenance,
+                                                            tag_trigger=self.cfg.network.tag_trigger))
         os.chmod(path, rd.FILE_MODE)
 
     def _write_run_json(self, status: str, generations_done: int, session: dict[str, Any] | None,

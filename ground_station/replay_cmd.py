@@ -21,12 +21,13 @@ from sitl.scenario_args import Scenario, add_scenario_args, scenario_from_args
 REPLAY_BATCH = 64
 
 
-def run_replay(genome: np.ndarray, n_hidden: int, scenario: Scenario, *, trace: bool = False):
+def run_replay(genome: np.ndarray, n_hidden: int, scenario: Scenario, *, trace: bool = False,
+               tag_trigger: str = "level"):
     """(outcome dict, evaluator, stats, trace or None) of the scenario's episode."""
     from evolve.evaluator import BatchEvaluator
 
     ev = BatchEvaluator(scenario.map_data, cooperative=scenario.cooperative,
-                        evader_divisor=scenario.evader_divisor, n_hidden=n_hidden)
+                        evader_divisor=scenario.evader_divisor, n_hidden=n_hidden, tag_trigger=tag_trigger)
     seeds = np.array([scenario.seed + i for i in range(REPLAY_BATCH)], dtype=np.uint64)
     targets = np.array([scenario.target_xy()] + [ev.target_for_seed(int(s)) for s in seeds[1:]])
     stats, tr = ev.evaluate(genome[None, :], seeds, targets=targets, trace_episodes=[0] if trace else ())
@@ -35,7 +36,8 @@ def run_replay(genome: np.ndarray, n_hidden: int, scenario: Scenario, *, trace: 
     return out, ev, stats, tr
 
 
-def _source(args) -> tuple[np.ndarray, int, Scenario, str]:
+def _source(args) -> tuple[np.ndarray, int, Scenario, str, str]:
+    """(genome, hidden neurons, scenario, label, tag trigger) of a genome file or a run's test."""
     src = Path(args.source)
     if src.is_dir():
         if args.generation is None or args.test is None:
@@ -48,7 +50,8 @@ def _source(args) -> tuple[np.ndarray, int, Scenario, str]:
         ns.target = "fixed" if rs.evader_divisor is None else "evader"
         ns.evader_speed_divisor = rs.evader_divisor
         scenario = scenario_from_args(ns, map_override=rs.map_name)
-        return np.asarray(rs.genome, dtype=np.float64), rs.layout.n_hidden, scenario, f"{src} gen {args.generation} test {args.test}"
+        return (np.asarray(rs.genome, dtype=np.float64), rs.layout.n_hidden, scenario,
+                f"{src} gen {args.generation} test {args.test}", rs.tag_trigger)
     if args.generation is not None or args.test is not None:
         raise UserError("--generation and --test need a run directory, not a genome file")
     gf = load_genome(src)
@@ -57,12 +60,12 @@ def _source(args) -> tuple[np.ndarray, int, Scenario, str]:
         need = "--cooperative" if gf.cooperative else "no --cooperative"
         raise UserError(f"{src}: a {gf.layout.describe()} genome needs {need} "
                         f"(layout {layout_for(scenario.cooperative).describe()} was asked for)")
-    return gf.genome, gf.layout.n_hidden, scenario, str(src)
+    return gf.genome, gf.layout.n_hidden, scenario, str(src), gf.tag_trigger
 
 
 def _replay(args: argparse.Namespace) -> int:
-    genome, n_hidden, scenario, label = _source(args)
-    out, ev, stats, tr = run_replay(genome, n_hidden, scenario, trace=args.record is not None)
+    genome, n_hidden, scenario, label, trigger = _source(args)
+    out, ev, stats, tr = run_replay(genome, n_hidden, scenario, trace=args.record is not None, tag_trigger=trigger)
     if args.record is not None:
         from ground_station.recording import write_flight_rrd
 

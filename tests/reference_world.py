@@ -325,6 +325,9 @@ class RefMAV:
         self.tag = False
         self.start_x = self.x
         self.start_y = self.y
+        # The tag output at the previous step, for the rising trigger; before the first step
+        # there is none, which counts as high (so a rising trigger cannot fire at step 0).
+        self.prev_tag_high = True
 
     def __repr__(self) -> str:
         return (f"RefMAV(x={self.x!r}, y={self.y!r}, heading={self.heading!r}, energy={self.energy!r}, "
@@ -336,7 +339,10 @@ class RefEpisode:
                  evader_divisor: float | None = None,
                  target_xy: tuple[float, float] | None = None,
                  starts: list[tuple[float, float, float]] | None = None,
-                 record: bool = False):
+                 record: bool = False, tag_trigger: str = "level"):
+        if tag_trigger not in ("level", "rising"):
+            raise ValueError(f"tag_trigger: level or rising, not {tag_trigger!r}")
+        self.tag_rising = tag_trigger == "rising"
         self.map = map_data
         self.seed = int(seed)
         self.cooperative = bool(cooperative)
@@ -427,7 +433,7 @@ class RefEpisode:
         return out
 
     def controller(self, genome, i: int) -> tuple[float, bool]:
-        """Phase 1 for one MAV: (turn before the wire round trip, tag)."""
+        """Phase 1 for one MAV: (turn before the wire round trip, tag output high)."""
         o0, o1 = forward(genome, self.n_in, self.n_hidden, self.inputs(i))
         return (2 * o0 - 1) * MAX_TURN_RAD, o1 > 0.5
 
@@ -594,7 +600,10 @@ class RefEpisode:
         tags = [False] * n
         for i, m in enumerate(self.mavs):
             if m.flying:
-                turns[i], tags[i] = self.controller(genome, i)
+                turns[i], high = self.controller(genome, i)
+                # level: fires whenever high; rising: only when it turns high.
+                tags[i] = high and not (self.tag_rising and m.prev_tag_high)
+                m.prev_tag_high = high
         self.step(turns, tags)
 
     def run(self, genome, max_steps: int = 10_000) -> dict:

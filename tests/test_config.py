@@ -151,13 +151,35 @@ def test_keys_added_later_are_written_only_off_their_default():
 
 def test_variants_are_shipped_apart_from_the_paper():
     names = [n for n, _ in list_variants()]
-    assert names == ["B-evader-beta-team", "B-fixed-beta-team", "C-scaled-beta-team", "C-unscaled-beta-team"]
+    bases = ["B-evader", "B-fixed", "C-scaled", "C-unscaled"]
+    assert names == sorted([f"{b}-beta-team" for b in bases] + [f"{b}-rising-tag" for b in bases])
     assert not set(names) & {n for n, _ in list_experiments()}
     for name in names:
-        v, base = load_experiment(name), load_experiment(name.removesuffix("-beta-team"))
-        assert v.fitness.beta_without_tag == "team_energy"
+        if name.endswith("-beta-team"):
+            v, base = load_experiment(name), load_experiment(name.removesuffix("-beta-team"))
+            assert v.fitness.beta_without_tag == "team_energy"
+            changed = {"fitness": base.fitness}
+        else:
+            v, base = load_experiment(name), load_experiment(name.removesuffix("-rising-tag"))
+            assert v.network.tag_trigger == "rising"
+            changed = {"network": base.network}
         assert dataclasses.replace(v, name=base.name, description=base.description,
-                                   fitness=base.fitness) == base  # nothing else differs
+                                   **changed) == base  # nothing else differs
+
+
+def test_tag_trigger_key():
+    """network.tag_trigger, added after runs existed: not written at its default; its choices are
+    the network module's."""
+    from autopilot.network import TAG_TRIGGERS
+    from evolve.config import TAG_TRIGGERS as CONFIG_TAG_TRIGGERS
+
+    assert CONFIG_TAG_TRIGGERS == TAG_TRIGGERS
+    base = load_experiment("B-fixed")
+    assert base.network.tag_trigger == "level" and "tag_trigger" not in to_toml(base)
+    v = load_experiment("B-fixed-rising-tag")
+    assert '\ntag_trigger = "rising"' in to_toml(v) and loads_experiment(to_toml(v), source="x") == v
+    with pytest.raises(ConfigError, match=r"x\.toml.*network\.tag_trigger"):
+        loads_experiment('name = "x"\n[network]\ntag_trigger = "edge"\n', source="x.toml")
 
 
 def test_unknown_key_is_refused_by_name_with_suggestion(tmp_path):

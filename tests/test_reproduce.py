@@ -27,6 +27,7 @@ from evolve.seeds import episode_seeds
 TIMEOUT_S = 90.0
 SMOKE_EXPERIMENTS = ["prelim-plain", "A2", "B-fixed", "C-unscaled"]
 SMOKE_VARIANT = "B-fixed-beta-team"  # a shipped variant, reported beside B-fixed
+SMOKE_RISING = "B-fixed-rising-tag"  # the variant whose controller differs (its genome files say so)
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +37,7 @@ def smoke(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     out = tmp_path_factory.mktemp("results")
     rc = main(["reproduce", "--budget", "smoke", "--runs", "2", "--experiments",
-               ",".join([*SMOKE_EXPERIMENTS, SMOKE_VARIANT]),
+               ",".join([*SMOKE_EXPERIMENTS, SMOKE_VARIANT, SMOKE_RISING]),
                "--out", str(out), "--quiet", "--fresh-episodes", "40"])
     assert rc == 0
     return out / "smoke"
@@ -155,6 +156,23 @@ def test_distance_readings_section(smoke: Path) -> None:
     assert "Nearest the paper's column on average: reading " in md
     # Only Table I has the column: no row for the cooperative experiments.
     assert not any(line.startswith("| B-fixed | 71.82") for line in md.splitlines())
+
+
+def test_rising_tag_variant_writes_its_trigger_into_best_npz(smoke: Path) -> None:
+    """best.npz of a rising-tag run says so, so that the swarm and mav-gs replay fly it as
+    evolution did; replaying a training test gives the fitness the run recorded."""
+    from autopilot.genome_file import load_genome
+
+    md = (smoke / report.REPORT_FILE).read_text()
+    assert any(line.startswith(f"| {SMOKE_RISING} | B-fixed | network.tag_trigger: 'level' → 'rising' |")
+               for line in md.splitlines())
+    for s in (0, 1):
+        assert load_genome(smoke / SMOKE_RISING / f"s{s}" / rd.BEST_FILE).tag_trigger == "rising"
+        assert load_genome(smoke / "B-fixed" / f"s{s}" / rd.BEST_FILE).tag_trigger == "level"
+    src = rd.resolve_replay(smoke / SMOKE_RISING / "s0", 2, 0)
+    assert src.tag_trigger == "rising"
+    last = rd.read_history(smoke / SMOKE_RISING / "s0" / rd.HISTORY_FILE)[-1]
+    assert src.fitness == last["fitness_max"]
 
 
 def test_index_lists_each_budget_with_its_finished_runs(smoke: Path) -> None:

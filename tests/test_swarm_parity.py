@@ -5,7 +5,9 @@ equal the batch trajectory at wire precision (degE7, cdeg) for every state the M
 
 Scenarios (plain map, hand-built homing genomes; see ``test_swarm_support.homing_genome``):
 fixed target with two tags and a capture; the evader with fleeing, a collision pair and a
-capture; cooperative mode with a first tag, then a capture by a second tag in the window.
+capture; cooperative mode with a first tag, then a capture by a second tag in the window; the
+rising tag trigger (from the genome file) with a tag output high from step 0, which fires only
+after it has been low.
 Plus genomes from a short evolution (the committed ``results/short`` best teams) on the downtown
 map, where the sonar sees buildings: a capture with a fixed target, and an evader episode with a
 building death and tags."""
@@ -80,10 +82,26 @@ def test_lockstep_swarm_equals_batch_evolved_genomes(case, tmp_path):
     _check_parity(load_map("downtown"), gf.genome, False, divisor, seed, None, tmp_path)
 
 
-def _check_parity(map_data, genome, coop, divisor, seed, target_at, tmp_path):
+def test_lockstep_swarm_equals_batch_rising_tag_trigger(tmp_path):
+    """The autopilot applies the genome file's tag trigger: here the tag output is high from step
+    0, so level would end every flight at step 0; rising fires each MAV's tag only after its output
+    has dipped, at steps 2 to 4, as in the batch world."""
+    from autopilot.network import layout_for
+
+    lay = layout_for(False)
+    genome = homing_genome(False, noise=0.5, seed=0, diagonal_m=PLAIN.diagonal_m)
+    genome[lay.n_hidden * (lay.n_in + 1) + lay.n_hidden + 1] += 10.0  # output 1's bias
+    level, _ = batch_reference(PLAIN, genome, seed=1, cooperative=False, evader_divisor=None)
+    rising, _ = batch_reference(PLAIN, genome, seed=1, cooperative=False, evader_divisor=None, tag_trigger="rising")
+    assert [m["end_step"] for m in level["mavs"]] == [1, 1, 1, 1]
+    assert all(m["end_reason"] == "tag" and m["end_step"] > 1 for m in rising["mavs"])
+    _check_parity(PLAIN, genome, False, None, 1, None, tmp_path, tag_trigger="rising")
+
+
+def _check_parity(map_data, genome, coop, divisor, seed, target_at, tmp_path, tag_trigger="level"):
     ref, trace = batch_reference(map_data, genome, seed=seed, cooperative=coop, evader_divisor=divisor,
-                                 target_xy=target_at)
-    gpath = save_test_genome(tmp_path / "g.npz", genome, coop)
+                                 target_xy=target_at, tag_trigger=tag_trigger)
+    gpath = save_test_genome(tmp_path / "g.npz", genome, coop, tag_trigger)
     rec = tmp_path / "rec"
     run = SwarmRun(["--count", "4", "--genome", str(gpath), *_scenario_args(coop, divisor, seed, target_at, map_data.name),
                     "--base-port", "0", "--record", str(rec), "--json",

@@ -62,18 +62,20 @@ def homing_genome(cooperative: bool, *, noise: float = 0.0, seed: int = 0, tag_w
     return g
 
 
-def save_test_genome(path: Path, genome: np.ndarray, cooperative: bool) -> Path:
-    return save_genome(path, GenomeFile(genome=genome, layout=layout_for(cooperative), experiment="swarm-test"))
+def save_test_genome(path: Path, genome: np.ndarray, cooperative: bool, tag_trigger: str = "level") -> Path:
+    return save_genome(path, GenomeFile(genome=genome, layout=layout_for(cooperative), experiment="swarm-test",
+                                        tag_trigger=tag_trigger))
 
 
 def batch_reference(map_data, genome: np.ndarray, *, seed: int, cooperative: bool, evader_divisor: float | None,
-                    team_size: int = 4, target_xy=None):
+                    team_size: int = 4, target_xy=None, tag_trigger: str = "level"):
     """(outcome dict, Trace) of one episode in the batch evaluator: the parity reference."""
     from evolve.evaluator import BatchEvaluator
     from sitl.outcome import outcome_from_stats
     from sitl.scenario import place_target
 
-    be = BatchEvaluator(map_data, cooperative=cooperative, evader_divisor=evader_divisor, team_size=team_size)
+    be = BatchEvaluator(map_data, cooperative=cooperative, evader_divisor=evader_divisor, team_size=team_size,
+                        tag_trigger=tag_trigger)
     tgt = np.array([place_target(map_data, seed) if target_xy is None else target_xy], dtype=np.float64)
     stats, trace = be.evaluate(genome[None, :], [seed], targets=tgt, trace_episodes=[0])
     return outcome_from_stats(stats, 0, map_name=map_data.name, seed=seed, cooperative=cooperative), trace

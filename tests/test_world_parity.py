@@ -111,6 +111,7 @@ class Case:
     divisor: float | None = None
     target: tuple[float, float] | None = None
     starts: tuple[tuple[float, float, float], ...] | None = None
+    trigger: str = "level"  # network.tag_trigger
 
 
 def get_map(name: str) -> MapData:
@@ -186,6 +187,18 @@ def build_cases() -> list[Case]:
     # four circles 18 m apart: the sonar sees teammates, the teammate-nearby input is on
     cases.append(_case("circles-plain-coop-teammates", "plain", circling_genome(True, 20), 13, cooperative=True,
                        starts=PLAIN_CLOSE))
+    # the rising tag trigger: random genomes (their tag output is high at step 0 about half the
+    # time, so a level trigger would end those flights at once) and hand-made captures
+    for j, (map_name, coop, div) in enumerate((("downtown", False, None), ("downtown", True, None),
+                                               ("plain", False, 2.0), ("defense", True, 3.0))):
+        for rep in range(2):
+            g = random_genome(coop, 2000 + 4 * j + rep)
+            cases.append(_case(f"rising-random-{map_name}-{j}-{rep}", map_name, g, 40 + 2 * j + rep,
+                               cooperative=coop, divisor=div, trigger="rising"))
+    g = hand_genome(False, tag_at_most_m=3, diag_m=diag["plain"])
+    cases.append(_case("rising-capture-plain", "plain", g, 3, target=ahead_of("plain", 0, 60.0), trigger="rising"))
+    cases.append(_case("rising-coop-capture", "plain", gc, 8, cooperative=True, target=(300.0, 400.0),
+                       starts=coop_pair_starts(300.0, 400.0, 27), trigger="rising"))
     return cases
 
 
@@ -216,13 +229,14 @@ class RecordingRefEpisode(RefEpisode):
 
 
 @lru_cache(maxsize=8)
-def evaluator(map_name: str, cooperative: bool, divisor: float | None, starts) -> BatchEvaluator:
+def evaluator(map_name: str, cooperative: bool, divisor: float | None, starts, trigger: str) -> BatchEvaluator:
     st = None if starts is None else np.array(starts, dtype=np.float64)
-    return BatchEvaluator(get_map(map_name), cooperative=cooperative, evader_divisor=divisor, starts=st)
+    return BatchEvaluator(get_map(map_name), cooperative=cooperative, evader_divisor=divisor, starts=st,
+                          tag_trigger=trigger)
 
 
 def run_fast(case: Case):
-    ev = evaluator(case.map_name, case.cooperative, case.divisor, case.starts)
+    ev = evaluator(case.map_name, case.cooperative, case.divisor, case.starts, case.trigger)
     targets = None if case.target is None else np.array([case.target], dtype=np.float64)
     return ev.evaluate(np.array([case.genome]), [case.seed], targets=targets, trace_episodes=[0])
 
@@ -230,7 +244,8 @@ def run_fast(case: Case):
 def run_ref(case: Case) -> RecordingRefEpisode:
     ep = RecordingRefEpisode(get_map(case.map_name), case.seed, cooperative=case.cooperative,
                              evader_divisor=case.divisor, target_xy=case.target,
-                             starts=None if case.starts is None else list(case.starts), record=True)
+                             starts=None if case.starts is None else list(case.starts), record=True,
+                             tag_trigger=case.trigger)
     ep.snap0 = ep.snapshot()
     ep.out = ep.run(list(case.genome))
     return ep

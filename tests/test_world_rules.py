@@ -520,3 +520,31 @@ def test_evaluator_tag_when_close_genome_captures_a_target_ahead():
     assert (stats.end_reason[0, 0], stats.end_step[0, 0]) == (TAG, 27)
     assert stats.tag_distance_m[0, 0] == pytest.approx(abs(60.0 - 27 * L), abs=1e-6)
     assert (stats.end_reason[0, 1:] == FLYING).all() and (stats.end_step[0, 1:] == 27).all()
+
+
+def test_rising_tag_trigger_fires_only_when_the_output_turns_high():
+    """network.tag_trigger = "rising": an output high from the start never fires (the MAVs fly
+    on, here straight into each other at the centre, as with the tag off); the tag-when-close
+    genome, whose output turns high at step 26, captures exactly as with the level trigger."""
+    plain = load_map("plain")
+    level, rising = BatchEvaluator(plain), BatchEvaluator(plain, tag_trigger="rising")
+    always = _genome(tag_bias=1e9)[None]
+    s_level, _ = level.evaluate(always, [0])
+    s_rising, _ = rising.evaluate(always, [0])
+    s_off, _ = level.evaluate(_genome()[None], [0])
+    assert (s_level.end_reason == TAG).all() and (s_level.end_step == 1).all()
+    assert (s_rising.end_reason == COLLISION).all() and np.isnan(s_rising.tag_distance_m).all()
+    assert (s_rising.end_step == s_off.end_step).all() and s_rising.steps[0] == s_off.steps[0] == 226
+    diag = math.hypot(plain.width_m, plain.height_m)
+    x, y, h = default_starts(plain)[0]
+    target = np.array([[x + 60.0 * math.sin(h), y + 60.0 * math.cos(h)]])
+    g = _genome(tag_bias=-500.0)
+    g[0], g[1] = 1e4 * 3.5 / diag, -1e4
+    g[15 * 8 + 16 + 1] = 1000.0
+    a, _ = level.evaluate(g[None], [0], targets=target)
+    b, _ = rising.evaluate(g[None], [0], targets=target)
+    assert b.target_state[0] == CAPTURED and (b.end_reason[0, 0], b.end_step[0, 0]) == (TAG, 27)
+    for f in ("end_reason", "end_step", "end_pos_m", "energy_left", "tag_distance_m", "steps"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+    with pytest.raises(ValueError, match="tag_trigger"):
+        BatchEvaluator(plain, tag_trigger="edge")
