@@ -151,20 +151,25 @@ NOTES: dict[str, list[str]] = {
         "stay) and its detection (first success in MAV id order) are our choices.",
     ],
     "cooperative": [
-        "The cooperative window (a second tag exactly 10 steps later captures), 'teammate nearby' "
+        "The cooperative window (a second tag in the same step or up to 10 steps after the first captures), 'teammate nearby' "
         "(30 m) and the levels of fitness (2) (a capture also counts as hit and approached) are our "
         "readings; B-evader's speed (MAV/3) is assumed.",
         "Fitness (2) has no distance term: with beta the energy of the closest tagger, a team whose "
-        "MAVs all tag at step 0, anywhere, scores beta/50 (about 100) without approaching, and a team "
-        "that only survives scores up to 10 phi = 480 (4 MAVs x 12 tests). Both are local optima "
-        "below capturing (87.5 per captured test plus phi and beta); which one a short run settles "
-        "in shows in its mean episode length. The paper does not say how it avoided them (its beta "
-        "may be counted only for tags that approached).",
+        "MAVs all tag at step 0, anywhere, scores beta/50 (about 100) without approaching, while a "
+        "team that flies without tagging scores 0 (its MAVs fly until their energy runs out, so phi, "
+        "the MAVs still flying when a test ends, is 0 as well). Tagging at once is a local optimum "
+        "below capturing (87.5 per captured test plus phi and beta); whether a run left it shows in "
+        "its mean episode length. The paper does not say how it avoided it (its beta may be counted "
+        "only for tags that approached).",
         "What deepens the tag-at-once trap is our beta = 0 for a test in which no MAV tagged (the "
         "paper defines beta only through 'the MAV that tagged closest'): a mutant that flies instead "
         "of tagging at once scores 0 instead of about 100 in every test where it does not tag. The "
         "shipped variant '<experiment>-beta-team' (beta = the team's mean energy left when no MAV "
         "tagged) tests this reading at the same budget; see the Variants section.",
+        "Our tag fires whenever its output is high, so a network whose tag output is high from the "
+        "start tags at step 0. The variant '<experiment>-rising-tag' fires only when the output turns "
+        "high (never at step 0), the other reading of the paper's wording; see the Variants section "
+        "(a population can still tag within a few steps, after one low output).",
     ],
     "generalization": [
         "D's target mode (fixed) and tests per generation (4) are not stated by the paper; map 2 is "
