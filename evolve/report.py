@@ -48,7 +48,7 @@ DEFAULT_FRESH_EPISODES = 200
 FRESH_SEED_BASE = 1 << 62
 SUMMARY_FILE = "summary.json"
 SUMMARY_FORMAT = "mavswarm-run-summary"
-SUMMARY_VERSION = 3  # 3: fresh.distance_readings
+SUMMARY_VERSION = 4  # 3: fresh.distance_readings; 4: the Min. dist readings too
 REPORT_FILE = "REPRODUCTION.md"
 PLOTS_DIR = "plots"
 
@@ -257,27 +257,42 @@ def _num(v: Any) -> float | None:
     return f if math.isfinite(f) else None
 
 
-# Readings of Table I's "Av. dist from target" column, which the paper does not define. Each is a
-# mean in metres over the episodes given; the report shows them side by side for experiment A.
-DISTANCE_READINGS: tuple[tuple[str, str], ...] = (
-    ("closest_tag_tagged_tests_m", "closest tag, tests with a tag (our table's reading)"),
-    ("alpha_all_tests_m", "fitness (1)'s alpha over all tests (map diagonal when no MAV tagged)"),
-    ("every_tag_m", "every tag of every MAV"),
-    ("end_every_mav_m", "every MAV, from where its flight ended to the target's final position"),
-)
+# Readings of Table I's two distance columns, which the paper does not define: per history
+# column, (summary key, what it is). Each is in metres over the best team's fresh episodes; the
+# report shows them side by side for experiment A, with our table's own reading first.
+DISTANCE_READINGS: dict[str, tuple[tuple[str, str], ...]] = {
+    "tag_distance_mean_m": (  # "Av. dist from target"
+        ("closest_tag_tagged_tests_m", "the closest tag of each test with a tag, averaged (our table's reading)"),
+        ("alpha_all_tests_m", "fitness (1)'s alpha over all tests (the map diagonal where no MAV tagged)"),
+        ("every_tag_m", "every tag of every MAV, averaged"),
+        ("end_every_mav_m", "every MAV, from where its flight ended to the target's final position, averaged"),
+    ),
+    "tag_distance_min_m": (  # "Min. dist from target"
+        ("closest_tag_min_m", "the smallest closest tag of all episodes (our table's reading, there the "
+                              "smallest of the last generation's population)"),
+        ("team_min_closest_tag_m", "a team's smallest closest tag over one generation's tests, averaged over "
+                                   "teams (here over the best team's blocks of tests; blocks without a tag "
+                                   "left out)"),
+    ),
+}
 
 
-def distance_readings(stats: Any) -> dict[str, float | None]:
-    """``DISTANCE_READINGS`` of these episodes (None where a reading has no episode: no tag at all)."""
+def distance_readings(stats: Any, tests: int) -> dict[str, float | None]:
+    """Every reading of ``DISTANCE_READINGS`` for these episodes, blocks of ``tests`` being one
+    team's evaluation (None where a reading has no episode: no tag at all)."""
     td = np.asarray(stats.tag_distance_m, dtype=np.float64)  # [E, N], NaN where no tag
     did = np.isfinite(td)
     tagged = did.any(axis=1)
     closest = np.where(did, td, np.inf).min(axis=1)
+    block_min = closest.reshape(-1, int(tests)).min(axis=1)
+    block_min = block_min[np.isfinite(block_min)]
     return {
         "closest_tag_tagged_tests_m": _num(closest[tagged].mean()) if tagged.any() else None,
         "alpha_all_tests_m": _num(np.where(tagged, closest, float(stats.diagonal_m)).mean()),
         "every_tag_m": _num(td[did].mean()) if did.any() else None,
         "end_every_mav_m": _num(np.asarray(stats.end_distance_m, dtype=np.float64).mean()),
+        "closest_tag_min_m": _num(closest[tagged].min()) if tagged.any() else None,
+        "team_min_closest_tag_m": _num(block_min.mean()) if block_min.size else None,
     }
 
 
@@ -306,7 +321,7 @@ def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, epi
         "approach_pct": float(np.mean(summ["approach_pct"])),
         "tag_distance_mean_m": _num(tag_d.mean()) if tag_d.size else None,
         "tag_distance_min_m": _num(tag_d.min()) if tag_d.size else None,
-        "distance_readings": distance_readings(stats),
+        "distance_readings": distance_readings(stats, tests),
         "agent_steps": int(np.sum(stats.end_step, dtype=np.int64)),
         "steps_mean": float(np.mean(stats.steps)),
         "end_pct": {name: float(np.mean(summ[f"end_{name}_pct"])) for name in END_REASON_NAMES},
@@ -740,43 +755,54 @@ def _variants_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
     return lines
 
 
+DISTANCE_PAPER_HINT = {
+    "tag_distance_mean_m": "A mean of 70–107 m beside a minimum of about 1 m and 54–84% success suggests the paper "
+                           "averaged over tests without a tag too (reading 2 is fitness (1)'s own alpha); what "
+                           "alpha is when no MAV tagged is not given, and that value dominates reading 2.",
+    "tag_distance_min_m": "The paper's minima of about 1 m are far above the smallest of hundreds of tags within "
+                          "2.2 m; a team's own minimum, averaged like the paper's other columns, is of that size.",
+}
+
+
 def _distance_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
-    """Table I's "Av. dist from target" under each of ``DISTANCE_READINGS``, from the best teams on
-    fresh placements (summary.json), beside the paper's value; which reading lies nearest."""
-    figs = [f for f in PAPER_FIGURES if f.column == "tag_distance_mean_m" and f.paper is not None]
-    rows, gaps = [], {k: [] for k, _ in DISTANCE_READINGS}
-    for fig in figs:
-        done = [r for r in runs.get(fig.experiment, []) if r.finished and r.summary]
-        if not done:
+    """Table I's distance columns under each of ``DISTANCE_READINGS``, from the best teams on fresh
+    placements (summary.json), beside the paper's value; which reading lies nearest."""
+    out: list[str] = []
+    for column, readings in DISTANCE_READINGS.items():
+        figs = [f for f in PAPER_FIGURES if f.column == column and f.paper is not None]
+        rows, gaps = [], {k: [] for k, _ in readings}
+        for fig in figs:
+            done = [r for r in runs.get(fig.experiment, []) if r.finished and r.summary]
+            if not done:
+                continue
+            cells = []
+            for key, _ in readings:
+                est = Estimate.of([_num(r.summary["fresh"].get("distance_readings", {}).get(key)) for r in done])
+                cells.append(est.text())
+                if est.n:
+                    gaps[key].append(abs(est.mean - fig.paper))
+            rows.append(f"| {fig.experiment} | {fig.paper_text} | " + " | ".join(cells) + f" | {len(done)} |")
+        if not rows:
             continue
-        cells = []
-        for key, _ in DISTANCE_READINGS:
-            est = Estimate.of([_num(r.summary["fresh"].get("distance_readings", {}).get(key)) for r in done])
-            cells.append(est.text())
-            if est.n:
-                gaps[key].append(abs(est.mean - fig.paper))
-        rows.append(f"| {fig.experiment} | {fig.paper_text} | " + " | ".join(cells) + f" | {len(done)} |")
-    if not rows:
+        metric = figs[0].metric.removesuffix(" (m)")
+        out += [f"### \"{metric}\"", "",
+                *(f"{i + 1}. {label}" for i, (_, label) in enumerate(readings)), "",
+                "| Sim | paper | " + " | ".join(str(i + 1) for i in range(len(readings))) + " | n |",
+                "|---|---|" + "---|" * len(readings) + "---|", *rows, ""]
+        mean_gap = {k: float(np.mean(v)) for k, v in gaps.items() if v}
+        if mean_gap:
+            keys = [k for k, _ in readings]
+            near = min(mean_gap, key=mean_gap.get)
+            others = ", ".join(f"{keys.index(k) + 1}: {g:.2f} m" for k, g in mean_gap.items() if k != near)
+            out += [f"Nearest the paper's column on average: reading {keys.index(near) + 1} (mean |ours − paper| "
+                    f"{mean_gap[near]:.2f} m; the others: {others}). {DISTANCE_PAPER_HINT[column]}", ""]
+    if not out:
         return []
-    lines = ["## Readings of Table I's \"Av. dist from target\"", "",
-             "The paper does not define this column; our table uses the first reading below. Each reading of "
-             "the best teams on fresh placements (summary.json; the population of the last generation is not "
-             "committed), mean over finished runs ± the 95% interval:", ""]
-    lines += ["".join(f"{i + 1}. {label}\n" for i, (_, label) in enumerate(DISTANCE_READINGS)).rstrip("\n"), ""]
-    lines += ["| Sim | paper | " + " | ".join(str(i + 1) for i in range(len(DISTANCE_READINGS))) + " | n |",
-              "|---|---|" + "---|" * len(DISTANCE_READINGS) + "---|", *rows, ""]
-    mean_gap = {k: float(np.mean(v)) for k, v in gaps.items() if v}
-    if mean_gap:
-        near = min(mean_gap, key=mean_gap.get)
-        idx = [k for k, _ in DISTANCE_READINGS].index(near) + 1
-        lines += [f"Nearest the paper's column on average: reading {idx} (mean |ours − paper| "
-                  f"{mean_gap[near]:.1f} m; the others: "
-                  + ", ".join(f"{[k for k, _ in DISTANCE_READINGS].index(k) + 1}: {g:.1f} m"
-                              for k, g in mean_gap.items() if k != near) + "). "
-                  "A mean of 70–107 m beside a minimum of about 1 m and 54–84% success suggests the paper "
-                  "averaged over tests without a tag too (reading 2 is fitness (1)'s own alpha); what alpha is "
-                  "when no MAV tagged is not given, and that value dominates reading 2.", ""]
-    return lines
+    return ["## Readings of Table I's distance columns", "",
+            "The paper does not define its two distance columns; our table uses the first reading of each "
+            "below. Each reading here is of the best teams on fresh placements (summary.json; the last "
+            "generation's population is not committed), mean over finished runs ± the 95% interval.", "",
+            *out]
 
 
 def _code_lines(root: Path) -> list[str]:

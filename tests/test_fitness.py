@@ -301,20 +301,25 @@ def test_stats_refuse_bad_shapes_and_inconsistent_tags():
 
 
 def test_distance_readings_of_table1_by_hand() -> None:
-    """The report's readings of Table I's "Av. dist from target", worked out by hand."""
+    """The report's readings of Table I's distance columns, worked out by hand."""
     from evolve.report import DISTANCE_READINGS, distance_readings
 
     stats = make_stats(
         [(CAPTURED, [tag(1.5, 3000.0), F, F, F]),  # closest 1.5; tags: 1.5
          (UNTAGGED, [dead(EDGE), tag(40.0, 2000.0), tag(10.0, 2500.0), dead(BUILDING)]),  # closest 10; 40, 10
-         (UNTAGGED, [dead(ENERGY), dead(COLLISION), dead(COLLISION), dead(LOST)])],  # no tag: alpha = DIAG
-        end_m=[[1.5, 100.0, 200.0, 300.0], [50.0, 40.0, 10.0, 70.0], [400.0, 500.0, 600.0, 700.0]])
-    r = distance_readings(stats)
-    assert list(r) == [k for k, _ in DISTANCE_READINGS]
-    assert r["closest_tag_tagged_tests_m"] == pytest.approx((1.5 + 10.0) / 2)
-    assert r["alpha_all_tests_m"] == pytest.approx((1.5 + 10.0 + DIAG) / 3)
-    assert r["every_tag_m"] == pytest.approx((1.5 + 40.0 + 10.0) / 3)
-    assert r["end_every_mav_m"] == pytest.approx((601.5 + 170.0 + 2200.0) / 12)
-    none = distance_readings(make_stats([(UNTAGGED, [dead(EDGE), F, F, F])]))
+         (UNTAGGED, [dead(ENERGY), dead(COLLISION), dead(COLLISION), dead(LOST)]),  # no tag: alpha = DIAG
+         (UNTAGGED, [tag(30.0, 100.0), F, F, F])],  # closest 30
+        end_m=[[1.5, 100.0, 200.0, 300.0], [50.0, 40.0, 10.0, 70.0], [400.0, 500.0, 600.0, 700.0],
+               [30.0, 10.0, 10.0, 10.0]])
+    r = distance_readings(stats, tests=2)  # blocks: episodes (0, 1) and (2, 3)
+    assert list(r) == [k for readings in DISTANCE_READINGS.values() for k, _ in readings]
+    assert r["closest_tag_tagged_tests_m"] == pytest.approx((1.5 + 10.0 + 30.0) / 3)
+    assert r["alpha_all_tests_m"] == pytest.approx((1.5 + 10.0 + DIAG + 30.0) / 4)
+    assert r["every_tag_m"] == pytest.approx((1.5 + 40.0 + 10.0 + 30.0) / 4)
+    assert r["end_every_mav_m"] == pytest.approx((601.5 + 170.0 + 2200.0 + 60.0) / 16)
+    assert r["closest_tag_min_m"] == 1.5
+    assert r["team_min_closest_tag_m"] == pytest.approx((1.5 + 30.0) / 2)
+    none = distance_readings(make_stats([(UNTAGGED, [dead(EDGE), F, F, F])]), tests=1)
     assert none["closest_tag_tagged_tests_m"] is None and none["every_tag_m"] is None
+    assert none["closest_tag_min_m"] is None and none["team_min_closest_tag_m"] is None
     assert none["alpha_all_tests_m"] == DIAG

@@ -141,20 +141,23 @@ def test_variant_is_reported_beside_its_experiment(smoke: Path) -> None:
 
 
 def test_distance_readings_section(smoke: Path) -> None:
-    """A2's row of the readings table: each cell the mean over runs of the best teams' readings."""
+    """A2's rows of the readings tables: each cell the mean over runs of the best teams' readings."""
     md = (smoke / report.REPORT_FILE).read_text()
-    assert "## Readings of Table I's \"Av. dist from target\"" in md
-    row = next(line for line in md.splitlines() if line.startswith("| A2 | 107 |"))
-    cells = [c.strip() for c in row.strip().strip("|").split("|")]
-    assert cells[-1] == "2"
+    assert "## Readings of Table I's distance columns" in md
     summaries = [report.ensure_summary(smoke / "A2" / f"s{s}", 40) for s in (0, 1)]
-    for i, (key, _) in enumerate(report.DISTANCE_READINGS):
-        vals = [s["fresh"]["distance_readings"][key] for s in summaries]
-        if any(v is None for v in vals):
-            continue
-        assert cells[2 + i].startswith(f"{np.mean(vals):.2f}"), (key, cells)
-    assert "Nearest the paper's column on average: reading " in md
-    # Only Table I has the column: no row for the cooperative experiments.
+    for paper, metric, readings in (("107", "Av. dist from target", report.DISTANCE_READINGS["tag_distance_mean_m"]),
+                                    ("1.09", "Min. dist from target", report.DISTANCE_READINGS["tag_distance_min_m"])):
+        part = md[md.index(f'### "{metric}"'):]
+        row = next(line for line in part.splitlines() if line.startswith(f"| A2 | {paper} |"))
+        cells = [c.strip() for c in row.strip().strip("|").split("|")]
+        assert len(cells) == 3 + len(readings) and cells[-1] == "2"
+        for i, (key, _) in enumerate(readings):
+            vals = [s["fresh"]["distance_readings"][key] for s in summaries]
+            if any(v is None for v in vals):
+                continue
+            assert cells[2 + i].startswith(f"{np.mean(vals):.2f}"), (key, cells)
+    assert md.count("Nearest the paper's column on average: reading ") == 2
+    # Only Table I has the columns: no row for the cooperative experiments.
     assert not any(line.startswith("| B-fixed | 71.82") for line in md.splitlines())
 
 
