@@ -161,6 +161,23 @@ def test_distance_readings_section(smoke: Path) -> None:
     assert not any(line.startswith("| B-fixed | 71.82") for line in md.splitlines())
 
 
+def test_population_readings_script(smoke: Path, capsys: pytest.CaptureFixture) -> None:
+    """scripts/population_readings.py: A2's line is the mean over its runs of the readings of each
+    run's last checkpointed population on fresh blocks."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("population_readings",
+                                                  Path(__file__).resolve().parents[1] / "scripts" / "population_readings.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main([str(smoke), "--blocks", "2"]) == 0
+    line = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("A2 "))
+    assert line.startswith("A2 (n = 2): [paper 107] mean-1 ")
+    per_run = [mod.run_readings(smoke / "A2" / f"s{s}", 2) for s in (0, 1)]
+    vals = [r["alpha_all_tests_m"] for r in per_run]
+    assert f"mean-2 {np.mean(vals):.2f}," in line
+
+
 def test_rising_tag_variant_writes_its_trigger_into_best_npz(smoke: Path) -> None:
     """best.npz of a rising-tag run says so, so that the swarm and mav-gs replay fly it as
     evolution did; replaying a training test gives the fitness the run recorded."""
