@@ -499,17 +499,24 @@ def test_evaluator_tag_always_genome_ends_every_mav_tag_at_step_1():
                                                                       ty - (y + L * math.cos(h))), abs=1e-9)
 
 
-def test_evaluator_tag_when_close_genome_captures_a_target_ahead():
-    """Output 1 fires when round_half_up(wire distance) <= 3 m (hidden 0 = a threshold on input 1).
-    With the target 60 m straight ahead of MAV 0, the state distances are 60 - k L: the first
-    below 3.5 m is k = 26 (1.76 m), so the tag is in step 26 (end_step 27), 0.48 m from the target."""
-    plain = load_map("plain")
+def _tag_when_close(plain) -> tuple[np.ndarray, np.ndarray]:
+    """(genome, target): output 1 high when round_half_up(wire distance) <= 3 m (hidden 0 = a
+    threshold on input 1), the target 60 m straight ahead of MAV 0's start."""
     diag = math.hypot(plain.width_m, plain.height_m)
     x, y, h = default_starts(plain)[0]
     target = np.array([[x + 60.0 * math.sin(h), y + 60.0 * math.cos(h)]])
     g = _genome(tag_bias=-500.0)
     g[0], g[1] = 1e4 * 3.5 / diag, -1e4
     g[15 * 8 + 16 + 1] = 1000.0
+    return g, target
+
+
+def test_evaluator_tag_when_close_genome_captures_a_target_ahead():
+    """Output 1 fires when round_half_up(wire distance) <= 3 m (hidden 0 = a threshold on input 1).
+    With the target 60 m straight ahead of MAV 0, the state distances are 60 - k L: the first
+    below 3.5 m is k = 26 (1.76 m), so the tag is in step 26 (end_step 27), 0.48 m from the target."""
+    plain = load_map("plain")
+    g, target = _tag_when_close(plain)
     ks = [k for k in range(40) if 60.0 - k * L < 3.5]
     assert ks[0] == 26 and 60.0 - 25 * L > 3.5 + 0.4
     # the wire round trip moves positions by < 1.2 cm, far from the 3.5 m level edge
@@ -535,12 +542,7 @@ def test_rising_tag_trigger_fires_only_when_the_output_turns_high():
     assert (s_level.end_reason == TAG).all() and (s_level.end_step == 1).all()
     assert (s_rising.end_reason == COLLISION).all() and np.isnan(s_rising.tag_distance_m).all()
     assert (s_rising.end_step == s_off.end_step).all() and s_rising.steps[0] == s_off.steps[0] == 226
-    diag = math.hypot(plain.width_m, plain.height_m)
-    x, y, h = default_starts(plain)[0]
-    target = np.array([[x + 60.0 * math.sin(h), y + 60.0 * math.cos(h)]])
-    g = _genome(tag_bias=-500.0)
-    g[0], g[1] = 1e4 * 3.5 / diag, -1e4
-    g[15 * 8 + 16 + 1] = 1000.0
+    g, target = _tag_when_close(plain)
     a, _ = level.evaluate(g[None], [0], targets=target)
     b, _ = rising.evaluate(g[None], [0], targets=target)
     assert b.target_state[0] == CAPTURED and (b.end_reason[0, 0], b.end_step[0, 0]) == (TAG, 27)
