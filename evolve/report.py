@@ -949,6 +949,16 @@ def _discussion(runs: Mapping[str, list[RunRecord]], flagged: Sequence[Compariso
                 if steps < TAG_AT_ONCE_STEPS:
                     ev += ": the population tags at once, the beta/50 optimum of [cooperative-2]"
             lines.append(ev + ".")
+            if cfg is not None and cfg.world.cooperative and all(r.rows for r in recs):
+                g0 = [r.rows[0] for r in recs]
+                s0 = float(np.mean([g["steps_mean"] for g in g0]))
+                a0 = float(np.mean([g.get("approach_pct", math.nan) for g in g0]))
+                f0 = float(np.mean([g["fitness_max"] for g in g0]))
+                lines.append(f"- Generation 0 (random teams, mean over runs): episodes of {s0:.1f} steps, "
+                             f"{a0:.1f}% of tests approached, best team's fitness {f0:.1f}. Fitness (2) pays "
+                             "nothing for flying longer or closer until a tag lands within 56 m, and in episodes "
+                             "this short (a MAV covers 2.24 m a step; targets start hundreds of metres away) the "
+                             "only score within reach is tagging at once.")
             ends = [r.summary["fresh"].get("end_pct") for r in recs if r.summary]
             if ends and all(ends):
                 mean_end = {k: float(np.mean([e.get(k, 0.0) for e in ends])) for k in ends[0]}

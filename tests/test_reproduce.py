@@ -161,6 +161,15 @@ def test_distance_readings_section(smoke: Path) -> None:
     assert not any(line.startswith("| B-fixed | 71.82") for line in md.splitlines())
 
 
+def test_discussion_reports_generation_0_of_cooperative_runs(smoke: Path) -> None:
+    md = (smoke / report.REPORT_FILE).read_text()
+    part = md[md.index("**B-fixed** ("):]
+    line = next(ln for ln in part.splitlines() if ln.startswith("- Generation 0 (random teams"))
+    g0 = [rd.read_history(smoke / "B-fixed" / f"s{s}" / rd.HISTORY_FILE)[0] for s in (0, 1)]
+    assert f"episodes of {np.mean([g['steps_mean'] for g in g0]):.1f} steps" in line
+    assert f"best team's fitness {np.mean([g['fitness_max'] for g in g0]):.1f}" in line
+
+
 def test_population_readings_script(smoke: Path, capsys: pytest.CaptureFixture) -> None:
     """scripts/population_readings.py: A2's line is the mean over its runs of the readings of each
     run's last checkpointed population on fresh blocks."""
