@@ -5,7 +5,8 @@ heading in cdeg) and three DISTANCE_SENSOR ranges over MAVLink (``autopilot.link
 zenoh the target broadcast (degE7 and tagged state) with every MAV's own broadcast position
 (for the cooperative "teammate nearby" input). It turns them into the network's inputs with the
 shared wire and encoding functions (``maps.wire``, ``autopilot.inputs``), runs the same network
-module as evolution and commands its vehicle every step: the tag (when it fires) as
+module as evolution and commands its vehicle every step: the tag (when it fires, by the genome
+file's tag trigger: whenever the output is high, or only when it turns high) as
 MAV_CMD_DO_FLIGHTTERMINATION, waited for until acknowledged, then the steering as
 SET_ATTITUDE_TARGET body_yaw_rate. It never imports the world model (``sitl.world``,
 ``sitl.geometry``) nor ``evolve``; a test checks ``sys.modules``.
