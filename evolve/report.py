@@ -945,7 +945,9 @@ def _discussion(runs: Mapping[str, list[RunRecord]], flagged: Sequence[Compariso
             if cfg is not None and cfg.world.cooperative:
                 ap = np.mean([r.last.get("approach_pct", math.nan) for r in recs])
                 hi = np.mean([r.last.get("hit_pct", math.nan) for r in recs])
-                ev += f", {ap:.1f}% of tests approached, {hi:.1f}% hit"
+                out = sum(1 for r in recs if r.last["steps_mean"] >= TAG_AT_ONCE_STEPS)
+                ev += (f", {ap:.1f}% of tests approached, {hi:.1f}% hit; {out} of {len(recs)} runs out of the "
+                       f"tag-at-once optimum (episodes >= {TAG_AT_ONCE_STEPS} steps)")
                 if steps < TAG_AT_ONCE_STEPS:
                     ev += ": the population tags at once, the beta/50 optimum of [cooperative-2]"
             lines.append(ev + ".")

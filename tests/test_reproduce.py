@@ -168,6 +168,9 @@ def test_discussion_reports_generation_0_of_cooperative_runs(smoke: Path) -> Non
     g0 = [rd.read_history(smoke / "B-fixed" / f"s{s}" / rd.HISTORY_FILE)[0] for s in (0, 1)]
     assert f"episodes of {np.mean([g['steps_mean'] for g in g0]):.1f} steps" in line
     assert f"best team's fitness {np.mean([g['fitness_max'] for g in g0]):.1f}" in line
+    last = [rd.read_history(smoke / "B-fixed" / f"s{s}" / rd.HISTORY_FILE)[-1] for s in (0, 1)]
+    out = sum(r["steps_mean"] >= report.TAG_AT_ONCE_STEPS for r in last)
+    assert f"; {out} of 2 runs out of the tag-at-once optimum" in part.split("\n\n")[0]
 
 
 def test_population_readings_script(smoke: Path, capsys: pytest.CaptureFixture) -> None:
