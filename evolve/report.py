@@ -48,7 +48,7 @@ DEFAULT_FRESH_EPISODES = 200
 FRESH_SEED_BASE = 1 << 62
 SUMMARY_FILE = "summary.json"
 SUMMARY_FORMAT = "mavswarm-run-summary"
-SUMMARY_VERSION = 4  # 3: fresh.distance_readings; 4: the Min. dist readings too
+SUMMARY_VERSION = 5  # 3: fresh.distance_readings; 4: the Min. dist readings too; 5: two_hits_pct
 REPORT_FILE = "REPRODUCTION.md"
 PLOTS_DIR = "plots"
 
@@ -296,6 +296,17 @@ def distance_readings(stats: Any, tests: int) -> dict[str, float | None]:
     }
 
 
+def two_hits_pct(stats: Any) -> float:
+    """% of episodes in which two or more MAVs tagged within TAG_RADIUS_M. In cooperative mode a
+    second counted tag while the target is tagged captures it (two in one step too), so such an
+    episode that did not capture had its counted tags more than TAG_WINDOW_STEPS apart."""
+    from sitl.params import TAG_RADIUS_M
+
+    td = np.asarray(stats.tag_distance_m, dtype=np.float64)
+    counted = np.isfinite(td) & (td <= TAG_RADIUS_M)
+    return float(100.0 * np.mean(counted.sum(axis=1) >= 2))
+
+
 def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, episodes: int) -> dict[str, Any]:
     """The best team on fresh placements: mean fitness per block of ``tests`` episodes (training
     scale), success / hit / approach %, mean and min closest-tag distance (of the episodes in
@@ -318,6 +329,7 @@ def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, epi
         "fitness_mean": float(fit.mean()),
         "success_pct": float(np.mean(summ["success_pct"])),
         "hit_pct": float(np.mean(summ["hit_pct"])),
+        "two_hits_pct": two_hits_pct(stats),
         "approach_pct": float(np.mean(summ["approach_pct"])),
         "tag_distance_mean_m": _num(tag_d.mean()) if tag_d.size else None,
         "tag_distance_min_m": _num(tag_d.min()) if tag_d.size else None,
@@ -969,6 +981,15 @@ def _discussion(runs: Mapping[str, list[RunRecord]], flagged: Sequence[Compariso
                 fsteps = float(np.mean([r.summary["fresh"]["steps_mean"] for r in recs]))
                 lines.append(f"- Best teams on fresh placements (mean over runs): episodes of {fsteps:.0f} steps; "
                              f"MAV flights end by {parts} ('flying': still flying when the episode ended).")
+                fr = [r.summary["fresh"] for r in recs
+                      if r.summary and r.last["steps_mean"] >= TAG_AT_ONCE_STEPS and "two_hits_pct" in r.summary["fresh"]]
+                if cfg is not None and cfg.world.cooperative and fr:
+                    hit, two, cap = (float(np.mean([f[k] for f in fr])) for k in ("hit_pct", "two_hits_pct",
+                                                                                  "success_pct"))
+                    lines.append(f"- Best teams of the {len(fr)} run(s) out of the tag-at-once optimum, on fresh "
+                                 f"placements: {hit:.1f}% of tests hit, {two:.1f}% hit by two or more MAVs, "
+                                 f"{cap:.1f}% captured: in the other {two - cap:.1f}% the second hit came more than "
+                                 "10 steps after the first, when the target was untagged again.")
         for v in sorted(n for n in runs if variant_base(n, [exp]) == exp):
             vrecs = [r for r in runs[v] if r.finished]
             if vrecs:

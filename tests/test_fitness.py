@@ -323,3 +323,13 @@ def test_distance_readings_of_table1_by_hand() -> None:
     assert none["closest_tag_tagged_tests_m"] is None and none["every_tag_m"] is None
     assert none["closest_tag_min_m"] is None and none["team_min_closest_tag_m"] is None
     assert none["alpha_all_tests_m"] == DIAG
+
+
+def test_two_hits_pct_by_hand() -> None:
+    from evolve.report import two_hits_pct
+
+    stats = make_stats([(CAPTURED, [tag(1.5, 1.0), tag(2.2, 1.0), F, F]),  # two counted tags (2.2 m counts)
+                        (TAGGED, [tag(1.0, 1.0), tag(2.3, 1.0), F, F]),  # one: 2.3 m misses
+                        (UNTAGGED, [tag(0.5, 1.0), tag(0.7, 1.0), tag(0.9, 1.0), F]),  # three, too far apart
+                        (UNTAGGED, [F, F, F, F])])
+    assert two_hits_pct(stats) == 50.0

@@ -171,6 +171,32 @@ def test_discussion_reports_generation_0_of_cooperative_runs(smoke: Path) -> Non
     last = [rd.read_history(smoke / "B-fixed" / f"s{s}" / rd.HISTORY_FILE)[-1] for s in (0, 1)]
     out = sum(r["steps_mean"] >= report.TAG_AT_ONCE_STEPS for r in last)
     assert f"; {out} of 2 runs out of the tag-at-once optimum" in part.split("\n\n")[0]
+    # The smoke sweep's B-fixed runs: which left the optimum decides whether the line is there.
+    fresh = [report.ensure_summary(smoke / "B-fixed" / f"s{s}", 40)["fresh"] for s in (0, 1)
+             if last[s]["steps_mean"] >= report.TAG_AT_ONCE_STEPS]
+    block = part.split("\n\n")[0]
+    if fresh:
+        two, cap = (np.mean([f[k] for f in fresh]) for k in ("two_hits_pct", "success_pct"))
+        assert f"{two:.1f}% hit by two or more MAVs, {cap:.1f}% captured" in block
+    else:
+        assert "hit by two or more MAVs" not in block
+
+
+def test_discussion_splits_hits_of_runs_out_of_the_optimum(smoke: Path) -> None:
+    """For cooperative runs out of the tag-at-once optimum, the discussion says how many fresh
+    tests two MAVs hit and how many of those captured. The smoke runs are too short to leave it,
+    so their last rows are marked as if they had (the line reads only steps_mean of the runs)."""
+    runs = report.collect_runs(smoke, fresh_episodes=40, experiments=["B-fixed"])
+    for r in runs["B-fixed"]:
+        r.rows[-1] = {**r.rows[-1], "steps_mean": float(report.TAG_AT_ONCE_STEPS)}
+    flagged = [row for row in report.comparison_rows(runs)
+               if row.figure.experiment == "B-fixed" and row.ours.n and row.figure.paper is not None]
+    text = "\n".join(report._discussion(runs, flagged, "smoke"))
+    fresh = [r.summary["fresh"] for r in runs["B-fixed"]]
+    hit, two, cap = (np.mean([f[k] for f in fresh]) for k in ("hit_pct", "two_hits_pct", "success_pct"))
+    assert (f"- Best teams of the 2 run(s) out of the tag-at-once optimum, on fresh placements: {hit:.1f}% of "
+            f"tests hit, {two:.1f}% hit by two or more MAVs, {cap:.1f}% captured: in the other "
+            f"{two - cap:.1f}%") in text
 
 
 def test_population_readings_script(smoke: Path, capsys: pytest.CaptureFixture) -> None:
