@@ -6,7 +6,7 @@ import json
 import numpy as np
 
 from autopilot.genome_file import GenomeFile, load_genome, save_genome
-from autopilot.network import layout_for
+from autopilot.network import TAG_TRIGGERS, layout_for
 
 
 def _random(args: argparse.Namespace) -> int:
@@ -14,8 +14,10 @@ def _random(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     genome = rng.uniform(-1.0, 1.0, layout.genome_length)
     path = save_genome(args.out, GenomeFile(genome=genome, layout=layout, experiment="random",
-                                             provenance={"source": "mav-gs genome random", "seed": args.seed}))
-    print(f"wrote {path}: random {layout.describe()} genome ({layout.genome_length} genes), seed {args.seed}")
+                                             provenance={"source": "mav-gs genome random", "seed": args.seed},
+                                             tag_trigger=args.tag_trigger))
+    print(f"wrote {path}: random {layout.describe()} genome ({layout.genome_length} genes), seed {args.seed}, "
+          f"tag trigger {args.tag_trigger}")
     return 0
 
 
@@ -23,7 +25,7 @@ def _show(args: argparse.Namespace) -> int:
     gf = load_genome(args.genome)
     info = {"layout": gf.layout.describe(), "genes": int(gf.genome.size), "model_version": gf.model_version,
             "experiment": gf.experiment, "fitness": None if np.isnan(gf.fitness) else gf.fitness,
-            "cooperative": gf.cooperative, "provenance": gf.provenance,
+            "cooperative": gf.cooperative, "tag_trigger": gf.tag_trigger, "provenance": gf.provenance,
             "min": float(gf.genome.min()), "max": float(gf.genome.max())}
     print(json.dumps(info, indent=2))
     return 0
@@ -37,6 +39,9 @@ def register(sub) -> None:
     r.add_argument("--seed", type=int, default=0, help="generator seed (default: %(default)s)")
     r.add_argument("--cooperative", action="store_true", help="9-18-2 layout of experiment B (default 7-15-2)")
     r.add_argument("--hidden", type=int, default=None, help="hidden neurons (default 15, or 18 cooperative)")
+    r.add_argument("--tag-trigger", choices=TAG_TRIGGERS, default="level",
+                   help="when the tag fires: level (whenever its output is high) or rising (only when it turns "
+                   "high) (default: %(default)s)")
     r.add_argument("--out", required=True, help="output .npz path")
     r.set_defaults(func=_random)
     s = gsub.add_parser("show", help="print a genome file's layout and provenance")

@@ -38,3 +38,21 @@ def test_unknown_tag_trigger_is_refused_naming_file_and_field(tmp_path):
         np.savez(fh, **data)
     with pytest.raises(GenomeError, match=r"edited\.npz: field 'tag_trigger' is 'edge', expected one of level, rising"):
         load_genome(tmp_path / "edited.npz")
+
+
+def test_mav_gs_genome_random_and_show(tmp_path, capsys):
+    import json
+
+    from ground_station.cli import main
+
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    assert main(["genome", "random", "--seed", "3", "--tag-trigger", "rising", "--out", str(a)]) == 0
+    assert main(["genome", "random", "--seed", "3", "--cooperative", "--out", str(b)]) == 0
+    ga, gb = load_genome(a), load_genome(b)
+    assert ga.tag_trigger == "rising" and gb.tag_trigger == "level"
+    assert ga.layout == layout_for(False) and gb.layout == layout_for(True)
+    assert np.array_equal(ga.genome, np.random.default_rng(3).uniform(-1.0, 1.0, ga.layout.genome_length))
+    capsys.readouterr()
+    assert main(["genome", "show", str(a)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["tag_trigger"] == "rising" and info["layout"] == ga.layout.describe() and info["genes"] == 152
