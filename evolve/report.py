@@ -280,18 +280,20 @@ DISTANCE_READINGS: dict[str, tuple[tuple[str, str], ...]] = {
 def distance_readings(stats: Any, tests: int) -> dict[str, float | None]:
     """Every reading of ``DISTANCE_READINGS`` for these episodes, blocks of ``tests`` being one
     team's evaluation (None where a reading has no episode: no tag at all)."""
+    from evolve.fitness import episode_measures
+
+    m = episode_measures(stats)  # alpha: the closest tag, or the map diagonal where nobody tagged
+    tagged, alpha = m["tagged"], m["alpha"]
     td = np.asarray(stats.tag_distance_m, dtype=np.float64)  # [E, N], NaN where no tag
     did = np.isfinite(td)
-    tagged = did.any(axis=1)
-    closest = np.where(did, td, np.inf).min(axis=1)
-    block_min = closest.reshape(-1, int(tests)).min(axis=1)
+    block_min = np.where(tagged, alpha, np.inf).reshape(-1, int(tests)).min(axis=1)
     block_min = block_min[np.isfinite(block_min)]
     return {
-        "closest_tag_tagged_tests_m": _num(closest[tagged].mean()) if tagged.any() else None,
-        "alpha_all_tests_m": _num(np.where(tagged, closest, float(stats.diagonal_m)).mean()),
+        "closest_tag_tagged_tests_m": _num(alpha[tagged].mean()) if tagged.any() else None,
+        "alpha_all_tests_m": _num(alpha.mean()),
         "every_tag_m": _num(td[did].mean()) if did.any() else None,
         "end_every_mav_m": _num(np.asarray(stats.end_distance_m, dtype=np.float64).mean()),
-        "closest_tag_min_m": _num(closest[tagged].min()) if tagged.any() else None,
+        "closest_tag_min_m": _num(alpha[tagged].min()) if tagged.any() else None,
         "team_min_closest_tag_m": _num(block_min.mean()) if block_min.size else None,
     }
 
