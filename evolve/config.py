@@ -7,7 +7,7 @@ Schema (every key has the default shown, except ``world.evader_speed_divisor``):
     name = "A1"                      # defaults to the file's stem; letters, digits, . _ -
     description = "..."
     [world]   map = "downtown"  target = "fixed" | "evader"  evader_speed_divisor (evader only, > 1)
-              cooperative = false
+              cooperative = false  sonar_beam_deg = 0.0 (0 = rays; up to 90)
     [network] hidden = 15            # inputs (7, or 9 when cooperative) are derived, not a key
               tag_trigger = "level" | "rising"
     [fitness] kind = "individual" | "cooperative" | "generalization"
@@ -92,6 +92,15 @@ class WorldConfig:
         None, float, "evader speed = MAV speed / divisor; required for an evader", lo=1.0, lo_open=True
     )
     cooperative: bool = _key(False, bool, "two tags capture (experiment B); adds 2 inputs")
+    sonar_beam_deg: float = _key(
+        0.0,
+        float,
+        "full width of each sonar's beam for discs (teammates, the target), degrees; 0 = a ray. "
+        "Buildings are always cast along the axis",
+        lo=0.0,
+        hi=90.0,
+        omit_default=True,
+    )
 
 
 @dataclass(frozen=True)

@@ -109,7 +109,8 @@ def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
     map_data = load_map(cfg.world.map)
     divisor = cfg.world.evader_speed_divisor if cfg.world.target == "evader" else None
     evaluator = BatchEvaluator(map_data, cooperative=cfg.world.cooperative, evader_divisor=divisor,
-                               n_hidden=cfg.network.hidden, tag_trigger=cfg.network.tag_trigger)
+                               n_hidden=cfg.network.hidden, tag_trigger=cfg.network.tag_trigger,
+                               sonar_beam_deg=cfg.world.sonar_beam_deg)
     layout = layout_for(cfg.world.cooperative, cfg.network.hidden)
     return Parts(cfg=cfg, run_seed=int(run_seed), map_data=map_data, evaluator=evaluator,
                  optimizer=make_optimizer(cfg, layout, run_seed),

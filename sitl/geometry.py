@@ -206,6 +206,29 @@ def ray_disc_t(px, py, dx, dy, cx, cy, radius):
 
 
 @kernel(inline=True)
+def beam_disc_t(px, py, dx, dy, cx, cy, radius, cos_half, sin_half):
+    """Distance from p to the nearest point of a disc that lies inside a beam: the wedge of
+    half-angle ``asin(sin_half)`` (< 90 degrees) around the unit axis d. 0 if p is inside the
+    disc, inf if the disc misses the wedge. When the disc's centre is inside the wedge that
+    point is the disc's nearest point (distance - radius); otherwise it lies on the wedge's
+    edge ray on the disc's side, where the ray first enters the disc."""
+    mx = cx - px
+    my = cy - py
+    d2 = mx * mx + my * my
+    if d2 <= radius * radius:
+        return 0.0
+    dist = math.sqrt(d2)
+    if mx * dx + my * dy >= dist * cos_half:
+        return dist - radius
+    # The edge ray toward the disc: the axis turned by the half-angle counter-clockwise (x east,
+    # y north) when the disc lies counter-clockwise of the axis, clockwise otherwise.
+    side = 1.0 if dx * my - dy * mx >= 0.0 else -1.0
+    ex = dx * cos_half - side * dy * sin_half
+    ey = side * dx * sin_half + dy * cos_half
+    return ray_disc_t(px, py, ex, ey, cx, cy, radius)
+
+
+@kernel(inline=True)
 def segments_cross(px, py, qx, qy, ax, ay, bx, by):
     """True if the segment p-q meets the segment a-b (touching counts)."""
     rx = qx - px

@@ -18,6 +18,7 @@ SONAR_RANGE_M = 30.0  # m, each of the three rays
 SONAR_RANGE_CM = 3000  # the same, in the wire unit of DISTANCE_SENSOR
 SONAR_NO_HIT_CM = SONAR_RANGE_CM + 1  # current_distance when nothing is in range (max + 1)
 SONAR_OFFSETS_RAD = (-math.pi / 4.0, 0.0, math.pi / 4.0)  # left, front, right of the heading
+SONAR_BEAM_MAX_DEG = 90.0  # widest sonar beam (full width): the three sonars' axes are 45 degrees apart
 BODY_RADIUS_M = 1.0  # m, a MAV's and the target's disc as the sonar sees it
 COLLISION_DISTANCE_M = 2.0  # m, teammates closer than this during a step collide
 

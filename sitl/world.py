@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from maps.wire import range_to_cm, turn_roundtrip_rad
-from sitl.geometry import MapGrid, build_grid, move_hits_building, ray_disc_t, sonar_buildings_t
+from sitl.geometry import MapGrid, beam_disc_t, build_grid, move_hits_building, ray_disc_t, sonar_buildings_t
 from sitl.jit import kernel
 from sitl.params import (
     BODY_RADIUS_M,
@@ -37,6 +37,7 @@ from sitl.params import (
     EVADER_DODGE_DEG,
     EVADER_RELEASE_M,
     FLYING,
+    SONAR_BEAM_MAX_DEG,
     SONAR_RANGE_M,
     STEP_LENGTH_M,
     STREAM_DETECT,
@@ -57,18 +58,25 @@ DISC_FAR_M2 = (SONAR_RANGE_M + BODY_RADIUS_M + 1.0) ** 2
 
 # ---------------------------------------------------------------- phase 1: sense (per MAV)
 @kernel(inline=True)
-def _nearer_disc(best, px, py, dx, dy, cx, cy):
-    t = ray_disc_t(px, py, dx, dy, cx, cy, BODY_RADIUS_M)
+def _nearer_disc(best, px, py, dx, dy, cx, cy, beam_cos, beam_sin):
+    if beam_sin > 0.0:
+        t = beam_disc_t(px, py, dx, dy, cx, cy, BODY_RADIUS_M, beam_cos, beam_sin)
+    else:
+        t = ray_disc_t(px, py, dx, dy, cx, cy, BODY_RADIUS_M)
     return t if t < best else best
 
 
 @kernel(inline=True)
-def sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, front_sector=-1):
-    """Ranges (m) of MAV i's (left, front, right) rays at the current state; inf = nothing in
+def sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, front_sector=-1, beam_cos=1.0,
+                   beam_sin=0.0):
+    """Ranges (m) of MAV i's (left, front, right) sonars at the current state; inf = nothing in
     range. ``flying`` is a bool mask of the MAVs whose discs the sonar sees (teammates).
     A disc whose centre is farther than SONAR_RANGE_M + BODY_RADIUS_M (+1 m of slack) cannot be
-    hit within range, so its three ray tests are skipped. ``front_sector``: see
-    ``sitl.geometry.sonar_buildings_t`` (an optimisation only; the ranges do not depend on it)."""
+    hit within range, so its three disc tests are skipped. ``front_sector``: see
+    ``sitl.geometry.sonar_buildings_t`` (an optimisation only; the ranges do not depend on it).
+    ``beam_cos``, ``beam_sin``: cos and sin of half the sonar beam (``beam_half``); with
+    beam_sin = 0 (the default) every sonar is a ray. A beam widens how discs (teammates, the
+    target) are perceived; buildings are always cast along the sonar's axis."""
     px = x_m[i]
     py = y_m[i]
     s = sin_h[i]
@@ -91,17 +99,29 @@ def sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, front_se
         my = cy - py
         if mx * mx + my * my > DISC_FAR_M2:
             continue
-        t0 = _nearer_disc(t0, px, py, lx, ly, cx, cy)
-        t1 = _nearer_disc(t1, px, py, s, c, cx, cy)
-        t2 = _nearer_disc(t2, px, py, rx, ry, cx, cy)
+        t0 = _nearer_disc(t0, px, py, lx, ly, cx, cy, beam_cos, beam_sin)
+        t1 = _nearer_disc(t1, px, py, s, c, cx, cy, beam_cos, beam_sin)
+        t2 = _nearer_disc(t2, px, py, rx, ry, cx, cy, beam_cos, beam_sin)
     return (t0 if t0 <= SONAR_RANGE_M else np.inf, t1 if t1 <= SONAR_RANGE_M else np.inf,
             t2 if t2 <= SONAR_RANGE_M else np.inf)
 
 
+def sonar_beam(beam_deg: float) -> tuple[float, float]:
+    """(cos, sin) of half a sonar beam of ``beam_deg`` degrees (full width), as the sonar
+    kernels take it; 0 degrees is a ray, (1.0, 0.0)."""
+    beam_deg = float(beam_deg)
+    if not 0.0 <= beam_deg <= SONAR_BEAM_MAX_DEG:
+        raise ValueError(f"sonar beam must be in [0, {SONAR_BEAM_MAX_DEG:g}] degrees, got {beam_deg!r}")
+    if beam_deg == 0.0:
+        return 1.0, 0.0
+    half = math.radians(beam_deg) / 2.0
+    return math.cos(half), math.sin(half)
+
+
 @kernel
-def sonar_ranges_cm(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m):
+def sonar_ranges_cm(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, beam_cos=1.0, beam_sin=0.0):
     """The three ranges as DISTANCE_SENSOR carries them (whole cm; 3001 = nothing in range)."""
-    t0, t1, t2 = sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m)
+    t0, t1, t2 = sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, -1, beam_cos, beam_sin)
     return range_to_cm(t0), range_to_cm(t1), range_to_cm(t2)
 
 
@@ -286,13 +306,14 @@ class Episode:
     evaluator; turns are taken *before* the steering wire round trip, as an autopilot computes them."""
 
     def __init__(self, grid: MapGrid, seed: int, target_xy, starts, *, cooperative: bool = False,
-                 evader_divisor: float | None = None):
+                 evader_divisor: float | None = None, sonar_beam_deg: float = 0.0):
         starts = np.asarray(starts, dtype=np.float64)
         n = starts.shape[0]
         self.grid = grid
         self.seed = np.uint64(seed)
         self.cooperative = bool(cooperative)
         self.evader_speed_m = STEP_LENGTH_M / evader_divisor if evader_divisor else 0.0
+        self.beam_cos, self.beam_sin = sonar_beam(sonar_beam_deg)
         self.x_m = starts[:, 0].copy()
         self.y_m = starts[:, 1].copy()
         self.heading_rad = starts[:, 2] - TWO_PI * np.floor(starts[:, 2] / TWO_PI)
@@ -326,7 +347,8 @@ class Episode:
 
     def sonar_cm(self, i: int) -> np.ndarray:
         return np.array(sonar_ranges_cm(self.grid, i, self.x_m, self.y_m, self.sin_h, self.cos_h,
-                                        self.flying, self.tx_m, self.ty_m), dtype=np.int64)
+                                        self.flying, self.tx_m, self.ty_m, self.beam_cos, self.beam_sin),
+                        dtype=np.int64)
 
     def step(self, turns_rad, tags) -> None:
         if self.over:

@@ -152,19 +152,38 @@ def test_keys_added_later_are_written_only_off_their_default():
 def test_variants_are_shipped_apart_from_the_paper():
     names = [n for n, _ in list_variants()]
     bases = ["B-evader", "B-fixed", "C-scaled", "C-unscaled"]
-    assert names == sorted([f"{b}-beta-team" for b in bases] + [f"{b}-rising-tag" for b in bases])
+    assert names == sorted([f"{b}-beta-team" for b in bases] + [f"{b}-rising-tag" for b in bases]
+                           + [f"{b}-sonar-beam" for b in ("A2", "A5", "prelim-downtown")])
     assert not set(names) & {n for n, _ in list_experiments()}
     for name in names:
         if name.endswith("-beta-team"):
             v, base = load_experiment(name), load_experiment(name.removesuffix("-beta-team"))
             assert v.fitness.beta_without_tag == "team_energy"
             changed = {"fitness": base.fitness}
-        else:
+        elif name.endswith("-rising-tag"):
             v, base = load_experiment(name), load_experiment(name.removesuffix("-rising-tag"))
             assert v.network.tag_trigger == "rising"
             changed = {"network": base.network}
+        else:
+            v, base = load_experiment(name), load_experiment(name.removesuffix("-sonar-beam"))
+            assert v.world.sonar_beam_deg == 30.0 and base.world.sonar_beam_deg == 0.0
+            changed = {"world": base.world}
         assert dataclasses.replace(v, name=base.name, description=base.description,
                                    **changed) == base  # nothing else differs
+
+
+def test_sonar_beam_key():
+    """world.sonar_beam_deg, added after runs existed: not written at its default (0, rays), read
+    back when set, and refused outside [0, 90] with the file and key named."""
+    base = load_experiment("A5")
+    assert "sonar_beam_deg" not in to_toml(base)
+    variant = load_experiment("A5-sonar-beam")
+    text = to_toml(variant)
+    assert "\nsonar_beam_deg = 30.0" in text
+    assert loads_experiment(text, source="x") == variant
+    for bad in ("-1.0", "91.0", '"wide"'):
+        with pytest.raises(ConfigError, match=r"exp\.toml: 'world\.sonar_beam_deg' must"):
+            loads_experiment(text.replace("sonar_beam_deg = 30.0", f"sonar_beam_deg = {bad}"), source="exp.toml")
 
 
 def test_tag_trigger_key():
