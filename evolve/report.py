@@ -48,7 +48,8 @@ DEFAULT_FRESH_EPISODES = 200
 FRESH_SEED_BASE = 1 << 62
 SUMMARY_FILE = "summary.json"
 SUMMARY_FORMAT = "mavswarm-run-summary"
-SUMMARY_VERSION = 5  # 3: fresh.distance_readings; 4: the Min. dist readings too; 5: two_hits_pct
+SUMMARY_VERSION = 6  # 3: fresh.distance_readings; 4: the Min. dist readings too; 5: two_hits_pct;
+# 6: hit_sensing_pct and success_pct_by_target (individual experiments)
 REPORT_FILE = "REPRODUCTION.md"
 PLOTS_DIR = "plots"
 
@@ -120,6 +121,8 @@ PAPER_FIGURES: tuple[PaperFigure, ...] = (
                 "85 (text, after 2,000 generations)", "%"),
 )
 
+SENSING_TITLE = "What the best teams sense at the tag, and what an evader costs them"
+
 # Why ours may differ, by experiment family: printed for rows outside the CI. Each names the
 # model choice (README "Model choices") or the paper's ambiguity that plausibly matters.
 NOTES: dict[str, list[str]] = {
@@ -140,6 +143,14 @@ NOTES: dict[str, list[str]] = {
         "Targets are placed by rejection sampling in free space >= 5 m from buildings, half of them "
         "inside the enclosure, which our map reaches only through entrances >= 6 m wide; the "
         "paper's Fig. 2 entrances may be wider.",
+        "Our sonar perceives the target (and teammates) as a 1 m disc only along each sonar's ray, and "
+        "evolved teams tag on that reading: nearly every counted tag fires while the front ray reads the "
+        "target (section '" + SENSING_TITLE + "'), that is when the MAV is lined up within 1 m of it. A "
+        "target that moves, even slowly, spoils that cue: teams evolved for a fixed target lose many points "
+        "against an evader at MAV speed / 6, while the paper's A5 is close to its fixed-target run. Real "
+        "ultrasonic sensors have a beam; the variants '<experiment>-sonar-beam' (teammates and the target "
+        "perceived anywhere in a 30-degree beam, buildings still along the axis) test this reading at the "
+        "same budget; see the Variants section.",
     ],
     "distance": [
         "Distances are those of MAVs that tagged: the population mean depends on how many teams tag "
@@ -309,6 +320,42 @@ def two_hits_pct(stats: Any) -> float:
     return float(100.0 * np.mean(counted.sum(axis=1) >= 2))
 
 
+# Target modes the best team of an individual (non-cooperative) experiment is also flown against,
+# on the same fresh placements: label -> evader speed divisor (None: fixed).
+OTHER_TARGETS: dict[str, float | None] = {"fixed": None, "evader /6": 6.0, "evader /3": 3.0, "evader /2": 2.0}
+HIT_SENSING = ("front", "side", "none")
+
+
+def hit_sensing_pct(stats: Any, trace: Any, sonar_beam_deg: float) -> dict[str, float] | None:
+    """Of the counted tags (within TAG_RADIUS_M) of traced episodes, the % fired while the front
+    sonar's reading was the target's disc, while a side sonar's was (and not the front's), and
+    while no sonar's was: what the network had of the target at the tag step besides the distance
+    and bearing inputs. None without a counted tag. A sonar "reads the target" when its range in
+    cm equals the target disc's (ray or beam, ``sitl.geometry``)."""
+    from maps.wire import range_to_cm
+    from sitl.geometry import beam_disc_t, ray_disc_t
+    from sitl.params import BODY_RADIUS_M, SONAR_OFFSETS_RAD, TAG, TAG_RADIUS_M
+    from sitl.world import sonar_beam
+
+    cb, sb = sonar_beam(sonar_beam_deg)
+    counts = dict.fromkeys(HIT_SENSING, 0)
+    td = np.asarray(stats.tag_distance_m)
+    for e, i in zip(*np.nonzero((np.asarray(stats.end_reason) == TAG) & (td <= TAG_RADIUS_M)), strict=True):
+        k = int(stats.end_step[e, i]) - 1  # the step whose decision fired the tag
+        px, py = trace.pos_m[e, k, i]
+        tx, ty = trace.target_m[e, k]
+        reads = []
+        for j, off in enumerate(SONAR_OFFSETS_RAD):
+            h = float(trace.heading_rad[e, k, i]) + off
+            dx, dy = math.sin(h), math.cos(h)
+            t = (beam_disc_t(px, py, dx, dy, tx, ty, BODY_RADIUS_M, cb, sb) if sb > 0.0
+                 else ray_disc_t(px, py, dx, dy, tx, ty, BODY_RADIUS_M))
+            reads.append(int(range_to_cm(t)) == int(trace.ranges_cm[e, k, i, j]) and math.isfinite(t))
+        counts["front" if reads[1] else "side" if reads[0] or reads[2] else "none"] += 1
+    total = sum(counts.values())
+    return {k: 100.0 * v / total for k, v in counts.items()} if total else None
+
+
 def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, episodes: int) -> dict[str, Any]:
     """The best team on fresh placements: mean fitness per block of ``tests`` episodes (training
     scale), success / hit / approach %, mean and min closest-tag distance (of the episodes in
@@ -320,12 +367,15 @@ def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, epi
     parts = build_parts(cfg, run_seed)
     tests = cfg.budget.tests
     seeds = fresh_seeds(run_seed, tests, episodes)
-    stats, _ = parts.evaluator.evaluate(np.asarray(genome, dtype=np.float64)[None, :], seeds.ravel())
+    individual = not cfg.world.cooperative
+    genome = np.asarray(genome, dtype=np.float64)[None, :]
+    stats, trace = parts.evaluator.evaluate(genome, seeds.ravel(),
+                                            trace_episodes=range(seeds.size) if individual else ())
     fit = np.asarray(parts.fitness_fn(stats, tests), dtype=np.float64)  # one value per block
     summ = team_summary(stats, tests)
     m = episode_measures(stats)
     tag_d = m["alpha"][m["tagged"]]
-    return {
+    out = {
         "episodes": int(seeds.size), "blocks": int(seeds.shape[0]), "tests": int(tests),
         "seed_base": FRESH_SEED_BASE + int(run_seed),
         "fitness_mean": float(fit.mean()),
@@ -340,6 +390,20 @@ def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, epi
         "steps_mean": float(np.mean(stats.steps)),
         "end_pct": {name: float(np.mean(summ[f"end_{name}_pct"])) for name in END_REASON_NAMES},
     }
+    if individual:
+        from evolve.evaluator import BatchEvaluator
+        from sitl.params import CAPTURED
+
+        out["hit_sensing_pct"] = hit_sensing_pct(stats, trace, cfg.world.sonar_beam_deg)
+        ev = parts.evaluator
+        by_target = {}
+        for label, div in OTHER_TARGETS.items():
+            other = BatchEvaluator(ev.map_data, evader_divisor=div, n_hidden=cfg.network.hidden,
+                                   tag_trigger=ev.tag_trigger, sonar_beam_deg=ev.sonar_beam_deg)
+            st, _ = other.evaluate(genome, seeds.ravel())
+            by_target[label] = float(100.0 * np.mean(st.target_state == CAPTURED))
+        out["success_pct_by_target"] = by_target
+    return out
 
 
 def ensure_summary(run_dir: str | Path, fresh_episodes: int = DEFAULT_FRESH_EPISODES) -> dict[str, Any]:
@@ -689,6 +753,7 @@ def render_markdown(root: Path, budget: str, runs: Mapping[str, list[RunRecord]]
         lines.append("")
     lines += _discussion(runs, flagged, budget)
     lines += _distance_section(runs)
+    lines += _sensing_section(runs)
     lines += _variants_section(runs)
     lines += _runs_table(runs)
     if plots:
@@ -745,6 +810,7 @@ def _variants_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
              "generation's population means over finished runs, ± the 95% interval.", "",
              "| variant | of | what differs | figure | the experiment | n | the variant | n |",
              "|---|---|---|---|---|---|---|---|"]
+    any_coop = False
     for v, b in sorted(pairs):
         vdone = [r for r in runs[v] if r.finished]
         bdone = [r for r in runs.get(b, []) if r.finished]
@@ -758,14 +824,24 @@ def _variants_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
             be = Estimate.of([_num(r.last.get(col)) for r in bdone])
             ve = Estimate.of([_num(r.last.get(col)) for r in vdone])
             lines.append(f"| {v} | {b} | {diff} | {label} | {be.text()} | {be.n} | {ve.text()} | {ve.n} |")
+        be, ve = (Estimate.of([_num(r.summary["fresh"].get("success_pct")) for r in recs if r.summary])
+                  for recs in (bdone, vdone))
+        lines.append(f"| {v} | {b} | {diff} | best team, fresh: success % | {be.text()} | {be.n} | {ve.text()} | "
+                     f"{ve.n} |")
+        cfg0 = (vdone or bdone)[0].cfg if (vdone or bdone) else None
+        if cfg0 is None or not cfg0.world.cooperative:
+            continue
+        any_coop = True
         out_b, out_v = (sum(1 for r in recs if (_num(r.last.get("steps_mean")) or 0.0) >= TAG_AT_ONCE_STEPS)
                         for recs in (bdone, vdone))
         lines.append(f"| {v} | {b} | {diff} | runs out of the tag-at-once optimum (episodes >= "
                      f"{TAG_AT_ONCE_STEPS} steps) | {out_b} of {len(bdone)} | {len(bdone)} | {out_v} of {len(vdone)} | "
                      f"{len(vdone)} |")
-    lines += ["", "Runs of fitness (2) are bimodal: a run leaves the tag-at-once optimum within a few hundred "
-              "generations or stays in it, so means over few runs have wide intervals; the count of runs "
-              "that left it is the clearer figure.", ""]
+    lines.append("")
+    if any_coop:
+        lines += ["Runs of fitness (2) are bimodal: a run leaves the tag-at-once optimum within a few hundred "
+                  "generations or stays in it, so means over few runs have wide intervals; the count of runs "
+                  "that left it is the clearer figure.", ""]
     return lines
 
 
@@ -817,6 +893,50 @@ def _distance_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
             "below. Each reading here is of the best teams on fresh placements (summary.json; the last "
             "generation's population is not committed), mean over finished runs ± the 95% interval.", "",
             *out]
+
+
+def _sensing_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
+    """For individual experiments: the best teams' success on fresh placements against each of
+    ``OTHER_TARGETS`` and what their sonars read of the target when a counted tag fired
+    (summary.json ``fresh.success_pct_by_target``, ``fresh.hit_sensing_pct``), mean over runs."""
+    rows, by_exp = [], {}
+    for exp, recs in runs.items():
+        fr = [r.summary["fresh"] for r in recs if r.finished and r.summary
+              and "success_pct_by_target" in r.summary.get("fresh", {})]
+        if not fr:
+            continue
+        cfg = next(r.cfg for r in recs if r.finished)
+        tgt = "fixed" if cfg.world.target == "fixed" else f"evader /{cfg.world.evader_speed_divisor:g}"
+        by = {k: float(np.mean([f["success_pct_by_target"][k] for f in fr])) for k in OTHER_TARGETS}
+        sens = [f["hit_sensing_pct"] for f in fr if f.get("hit_sensing_pct")]
+        sense = {k: float(np.mean([x[k] for x in sens])) for k in HIT_SENSING} if sens else None
+        by_exp[exp] = (by, sense)
+        beam = cfg.world.sonar_beam_deg
+        rows.append(f"| {exp} | {tgt}{f', beam {beam:g}°' if beam else ''} | {len(fr)} | "
+                    + " | ".join(f"{by[k]:.1f}" for k in OTHER_TARGETS) + " | "
+                    + (" | ".join(f"{sense[k]:.1f}" for k in HIT_SENSING) if sense else "– | – | –") + " |")
+    if not rows:
+        return []
+    lines = [f"## {SENSING_TITLE}", "",
+             "The last generation's best team of each run, flown on the same fresh placements as in the tables "
+             "against a fixed target and against evaders of three speeds (success = captured %), and, of its "
+             "counted tags (within 2.2 m) in its own setting, the share fired while the front sonar's reading was "
+             "the target's disc, while only a side sonar's was, and while no sonar's was. Means over runs.", "",
+             "| experiment | trained against | n | " + " | ".join(f"vs {k} %" for k in OTHER_TARGETS)
+             + " | tags: front sonar on target % | side only % | none % |",
+             "|---|---|---|" + "---|" * (len(OTHER_TARGETS) + 3)]
+    lines += rows
+    lines.append("")
+    if "prelim-downtown" in by_exp:
+        by, sense = by_exp["prelim-downtown"]
+        lines.append(f"- Teams evolved for a fixed target (prelim-downtown) capture {by['fixed']:.1f}% of fixed "
+                     f"targets and {by['evader /6']:.1f}% of evaders at MAV speed / 6 "
+                     f"({by['evader /6'] - by['fixed']:+.1f} points), {by['evader /3']:.1f}% at / 3. In the paper "
+                     "A5's success (84.06%) is 3.1 points below its preliminary downtown run (87.18%): there a "
+                     "slow evader costs little." + (f" {sense['front']:.0f}% of these teams' counted tags fire "
+                                                    "while the front sonar reads the target." if sense else ""))
+    lines += ["- Reading: [success-3].", ""]
+    return lines
 
 
 def _code_lines(root: Path) -> list[str]:

@@ -430,6 +430,7 @@ class ReplaySource:
     seed            the episode seed of test ``test`` in ``generation``
     experiment      the experiment's name
     tag_trigger     the config's network.tag_trigger
+    sonar_beam_deg  the config's world.sonar_beam_deg
     """
 
     genome: np.ndarray
@@ -444,6 +445,7 @@ class ReplaySource:
     team: int = 0
     fitness: float = math.nan
     tag_trigger: str = "level"
+    sonar_beam_deg: float = 0.0
 
 
 def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySource:
@@ -492,5 +494,6 @@ def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySou
         team=team,
         fitness=float(result.fitness[team]),
         tag_trigger=cfg.network.tag_trigger,
+        sonar_beam_deg=cfg.world.sonar_beam_deg,
     )
 

@@ -1,5 +1,5 @@
 """The scenario options shared by ``mav-gs replay``, ``mav-gs fly`` and ``mav-swarm up``:
---map, --target, --evader-speed-divisor, --cooperative, --seed, --target-at. One group, one
+--map, --target, --evader-speed-divisor, --cooperative, --sonar-beam-deg, --seed, --target-at. One group, one
 parser, one resolved ``Scenario``, so the three commands can never read a flag differently."""
 
 import argparse
@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 from maps.loader import load_map
 from maps.mapdata import MapData
+from sitl.params import SONAR_BEAM_MAX_DEG
 from sitl.scenario import place_target
 
 
@@ -21,6 +22,7 @@ class Scenario:
     cooperative: bool
     evader_divisor: float | None  # None: fixed target
     target_at: tuple[float, float] | None  # overrides the seed's placement only
+    sonar_beam_deg: float = 0.0  # world.sonar_beam_deg: 0 = rays
 
     @property
     def target_mode(self) -> str:
@@ -47,6 +49,9 @@ def add_scenario_args(parser: argparse.ArgumentParser, *, map_default: str | Non
     g.add_argument("--evader-speed-divisor", type=float, default=None, metavar="K",
                    help="evader speed = MAV speed / K (default 3 when --target evader)")
     g.add_argument("--cooperative", action="store_true", help="two tags are needed (experiment B)")
+    g.add_argument("--sonar-beam-deg", type=float, default=0.0, metavar="DEG",
+                   help="sonars perceive teammates and the target in a beam this wide (0 to 90; the "
+                   "experiment key world.sonar_beam_deg); 0 = along rays (default: %(default)s)")
     g.add_argument("--seed", type=int, default=0, help="episode seed: target placement and the world's random "
                    "draws (default: %(default)s)")
     g.add_argument("--target-at", type=_xy, default=None, metavar="X,Y", help="place the target here (m), "
@@ -67,10 +72,13 @@ def scenario_from_args(args: argparse.Namespace, map_override: str | None = None
             raise ScenarioError(f"--evader-speed-divisor must be > 1, got {divisor}")
     elif divisor is not None:
         raise ScenarioError("--evader-speed-divisor needs --target evader")
+    beam = float(getattr(args, "sonar_beam_deg", 0.0))
+    if not 0.0 <= beam <= SONAR_BEAM_MAX_DEG:
+        raise ScenarioError(f"--sonar-beam-deg must be in [0, {SONAR_BEAM_MAX_DEG:g}], got {beam:g}")
     if args.target_at is not None:
         x, y = args.target_at
         if not (0 <= x <= map_data.width_m and 0 <= y <= map_data.height_m):
             raise ScenarioError(f"--target-at {x},{y} is outside map {map_data.name!r} "
                                 f"({map_data.width_m:g} x {map_data.height_m:g} m)")
     return Scenario(map_data=map_data, seed=int(args.seed), cooperative=bool(args.cooperative),
-                    evader_divisor=divisor, target_at=args.target_at)
+                    evader_divisor=divisor, target_at=args.target_at, sonar_beam_deg=beam)

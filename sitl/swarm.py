@@ -181,6 +181,8 @@ def _scenario_argv(args: argparse.Namespace) -> list[str]:
         out += ["--evader-speed-divisor", repr(args.evader_speed_divisor)]
     if args.cooperative:
         out.append("--cooperative")
+    if args.sonar_beam_deg:
+        out += ["--sonar-beam-deg", repr(float(args.sonar_beam_deg))]
     if args.target_at is not None:
         out += ["--target-at", f"{args.target_at[0]!r},{args.target_at[1]!r}"]
     return out
@@ -242,7 +244,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         lines = _LineReader(arb.stdout)
         for i in range(args.count):  # the clients connect as soon as the router listens
             vargv = (_py("sitl.vehicle") + ["--instance", str(i), "--count", str(args.count), "--map", args.map]
-                     + common + grid + clock + signing + ["--command-timeout", repr(args.command_timeout)])
+                     + common + grid + clock + signing + ["--command-timeout", repr(args.command_timeout)]
+                     + (["--sonar-beam-deg", repr(sc.sonar_beam_deg)] if sc.sonar_beam_deg else []))
             if args.external:
                 vargv += ["--peer", f"127.0.0.1:{ports_for(base, i).external}"]
             kids.start(f"vehicle{i}", vargv)

@@ -65,7 +65,7 @@ from sitl.params import END_REASON_NAMES, ENERGY_START, FLYING, MAX_TURN_RAD, ST
 from sitl.proc import UsageError, die_with_parent, process_start_s, run_main
 from sitl.scenario import default_starts
 from sitl.vehicle_link import Snapshot, VehicleLink
-from sitl.world import fly_own, sonar_ranges_cm
+from sitl.world import fly_own, sonar_beam, sonar_ranges_cm
 
 TWO_PI = 2.0 * math.pi
 REALTIME_COMMAND_FRACTION = 0.6  # of a step period: the autopilot's budget in real time
@@ -97,6 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arbiter-timeout", type=float, default=30.0, metavar="S",
                    help="give up when the target process is silent this long (default %(default)s)")
     p.add_argument("--realtime", action="store_true", help="real-time steps (the arbiter paces them)")
+    p.add_argument("--sonar-beam-deg", type=float, default=0.0, metavar="DEG",
+                   help="the sonars perceive teammates and the target in a beam this wide, 0 to 90 "
+                   "(default %(default)s: rays)")
     p.add_argument("--speedup", type=float, default=1.0, help="real-time speed-up (default %(default)s)")
     return p
 
@@ -105,7 +108,7 @@ def warm_kernels(grid, n: int, i: int = 0) -> None:
     """Load (or compile and cache) every kernel a vehicle's step calls, with the argument types
     the step uses, on scratch arrays: before the barrier, and from ``mav-swarm warm``."""
     x = np.zeros(n)
-    sonar_ranges_cm(grid, i, x, x.copy(), x.copy(), x.copy(), np.ones(n, dtype=np.bool_), 0.0, 0.0)
+    sonar_ranges_cm(grid, i, x, x.copy(), x.copy(), x.copy(), np.ones(n, dtype=np.bool_), 0.0, 0.0, 1.0, 0.0)
     fly_own(grid, 0, i, x.copy(), x.copy(), x.copy(), x.copy(), x.copy(), np.full(n, ENERGY_START),
             np.zeros(n, dtype=np.int8), np.zeros(n, dtype=np.int32), 0.0, x.copy(), x.copy())
     yaw_rate_to_turn(0.0)
@@ -123,6 +126,10 @@ class Vehicle:
         map_data = load_map(args.map)
         self.grid = load_grid(args.grid, map_data) if args.grid else build_grid(map_data)
         self.lat0, self.lon0 = self.grid.origin_lat_deg, self.grid.origin_lon_deg
+        try:
+            self.beam_cos, self.beam_sin = sonar_beam(args.sonar_beam_deg)
+        except ValueError as exc:
+            raise UsageError(f"--sonar-beam-deg: {exc}") from None
         starts = default_starts(map_data, n)
         self.x = np.zeros(n)
         self.y = np.zeros(n)
@@ -272,7 +279,8 @@ class Vehicle:
         self.y[:] = st.y_m
         self.x[i], self.y[i] = self.my_x, self.my_y
         np.equal(st.reason, FLYING, out=self.flying)
-        ranges = sonar_ranges_cm(self.grid, i, self.x, self.y, self.sin_h, self.cos_h, self.flying, st.tx_m, st.ty_m)
+        ranges = sonar_ranges_cm(self.grid, i, self.x, self.y, self.sin_h, self.cos_h, self.flying, st.tx_m, st.ty_m,
+                                 self.beam_cos, self.beam_sin)
         snap = self.snapshot(k, ranges)
         t_state = time.monotonic()
         self.link.telemetry(snap, flying=True)

@@ -11,7 +11,8 @@ numpy or numba in anything that steps):
 - ``uniform01``: the counter-based splitmix64 generator, on Python ints masked to 64 bits;
 - the geodesy / wire round trips (lat_e7/lon_e7, centidegree heading, centimetre ranges) and the
   float32 steering round trip (via ``struct``);
-- the sonar: three rays cast against every building edge (no spatial grid) and every disc;
+- the sonar: three rays cast against every building edge (no spatial grid) and every disc, or
+  with a sonar beam, every disc tested against each sonar's wedge;
 - the input encoding and the network forward pass (rational sigmoid, bias first);
 - the episode: target placement by rejection sampling, default starts, and the seven phases of
   MODEL.md "One step", one MAV at a time, in Python floats.
@@ -242,6 +243,30 @@ def _ray_range(px: float, py: float, dx: float, dy: float, edges, discs) -> floa
     return best
 
 
+def _beam_disc_range(px: float, py: float, dx: float, dy: float, cx: float, cy: float, cb: float,
+                     sb: float) -> float | None:
+    """MODEL.md "Sonar beam": the nearest point of the disc at c inside the wedge of half-angle
+    beta (cos cb, sin sb) around d, or None when the disc misses the wedge (no range cap here)."""
+    rho = BODY_RADIUS_M
+    mx = cx - px
+    my = cy - py
+    d2 = mx * mx + my * my
+    if d2 <= rho * rho:
+        return 0.0
+    dist = math.sqrt(d2)
+    if mx * dx + my * dy >= dist * cb:
+        return dist - rho
+    sigma = 1.0 if dx * my - dy * mx >= 0 else -1.0
+    ex = dx * cb - sigma * dy * sb
+    ey = sigma * dx * sb + dy * cb
+    b = mx * ex + my * ey
+    disc = b * b - (d2 - rho * rho)
+    if disc < 0:
+        return None
+    t = b - math.sqrt(disc)
+    return t if t >= 0 else None
+
+
 def _dist(ax: float, ay: float, bx: float, by: float) -> float:
     dx = ax - bx
     dy = ay - by
@@ -339,10 +364,14 @@ class RefEpisode:
                  evader_divisor: float | None = None,
                  target_xy: tuple[float, float] | None = None,
                  starts: list[tuple[float, float, float]] | None = None,
-                 record: bool = False, tag_trigger: str = "level"):
+                 record: bool = False, tag_trigger: str = "level", sonar_beam_deg: float = 0.0):
         if tag_trigger not in ("level", "rising"):
             raise ValueError(f"tag_trigger: level or rising, not {tag_trigger!r}")
         self.tag_rising = tag_trigger == "rising"
+        if not 0.0 <= sonar_beam_deg <= 90.0:
+            raise ValueError(f"sonar_beam_deg: 0 to 90, not {sonar_beam_deg!r}")
+        half = (float(sonar_beam_deg) * (math.pi / 180.0)) / 2.0
+        self.beam = None if sonar_beam_deg == 0.0 else (math.cos(half), math.sin(half))
         self.map = map_data
         self.seed = int(seed)
         self.cooperative = bool(cooperative)
@@ -387,7 +416,18 @@ class RefEpisode:
         dirs = [((s - c) * h, (c + s) * h), (s, c), ((s + c) * h, (c - s) * h)]
         discs = [(o.x, o.y) for j, o in enumerate(self.mavs) if j != i and o.flying]
         discs.append((self.target_x, self.target_y))
-        return [_ray_range(m.x, m.y, dx, dy, self.edges, discs) for dx, dy in dirs]
+        if self.beam is None:
+            return [_ray_range(m.x, m.y, dx, dy, self.edges, discs) for dx, dy in dirs]
+        cb, sb = self.beam
+        out = []
+        for dx, dy in dirs:
+            best = _ray_range(m.x, m.y, dx, dy, self.edges, [])
+            for cx, cy in discs:
+                t = _beam_disc_range(m.x, m.y, dx, dy, cx, cy, cb, sb)
+                if t is not None and t <= SONAR_RANGE_M and (best is None or t < best):
+                    best = t
+            out.append(best)
+        return out
 
     def observe(self, i: int) -> dict:
         """The wire values MAV i's autopilot receives at state k."""

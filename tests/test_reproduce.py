@@ -28,6 +28,7 @@ TIMEOUT_S = 90.0
 SMOKE_EXPERIMENTS = ["prelim-plain", "A2", "B-fixed", "C-unscaled"]
 SMOKE_VARIANT = "B-fixed-beta-team"  # a shipped variant, reported beside B-fixed
 SMOKE_RISING = "B-fixed-rising-tag"  # the variant whose controller differs (its genome files say so)
+SMOKE_BEAM = "A2-sonar-beam"  # a variant of the world's sensing, of an individual experiment
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +38,7 @@ def smoke(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     out = tmp_path_factory.mktemp("results")
     rc = main(["reproduce", "--budget", "smoke", "--runs", "2", "--experiments",
-               ",".join([*SMOKE_EXPERIMENTS, SMOKE_VARIANT, SMOKE_RISING]),
+               ",".join([*SMOKE_EXPERIMENTS, SMOKE_VARIANT, SMOKE_RISING, SMOKE_BEAM]),
                "--out", str(out), "--quiet", "--fresh-episodes", "40"])
     assert rc == 0
     return out / "smoke"
@@ -124,7 +125,8 @@ def test_variant_is_reported_beside_its_experiment(smoke: Path) -> None:
     md = (smoke / report.REPORT_FILE).read_text()
     assert "## Variants (investigations, not the paper's setting)" in md
     rows = [line.split(" | ") for line in md.splitlines() if line.startswith(f"| {SMOKE_VARIANT} | B-fixed |")]
-    assert [r[3] for r in rows[:-1]] == [label for _, label in report.VARIANT_FIGURES]
+    assert [r[3] for r in rows[:-2]] == [label for _, label in report.VARIANT_FIGURES]
+    assert rows[-2][3] == "best team, fresh: success %"
     assert rows[-1][3].startswith("runs out of the tag-at-once optimum")
     for r in rows:
         assert "fitness.beta_without_tag: 'zero' → 'team_energy'" == r[2]
@@ -136,8 +138,71 @@ def test_variant_is_reported_beside_its_experiment(smoke: Path) -> None:
     for name, col in (("B-fixed", 4), (SMOKE_VARIANT, 6)):
         vals = [rd.read_history(smoke / name / f"s{s}" / rd.HISTORY_FILE)[-1]["success_pct"] for s in (0, 1)]
         assert rows[0][col].startswith(f"{np.mean(vals):.2f}")
+    for name, col in (("B-fixed", 4), (SMOKE_VARIANT, 6)):
+        vals = [report.ensure_summary(smoke / name / f"s{s}", 40)["fresh"]["success_pct"] for s in (0, 1)]
+        assert rows[-2][col].startswith(f"{np.mean(vals):.2f}")
     assert report.variant_base("C-unscaled-beta-team", ["C-unscaled", "C-scaled"]) == "C-unscaled"
     assert report.variant_base("B-fixed", ["B-fixed"]) is None
+
+
+def test_sonar_beam_variant_rows_and_replay(smoke: Path) -> None:
+    """An individual experiment's variant: its rows say what differs and carry no tag-at-once
+    count (a fitness (2) matter); replaying one of its training tests flies it with the beam and
+    gives the fitness the run recorded."""
+    md = (smoke / report.REPORT_FILE).read_text()
+    rows = [line.split(" | ") for line in md.splitlines() if line.startswith(f"| {SMOKE_BEAM} | A2 |")]
+    assert [r[3] for r in rows] == [label for _, label in report.VARIANT_FIGURES] + ["best team, fresh: success %"]
+    assert all(r[2] == "world.sonar_beam_deg: 0.0 → 30.0" for r in rows)
+    src = rd.resolve_replay(smoke / SMOKE_BEAM / "s0", 2, 0)
+    assert src.sonar_beam_deg == 30.0
+    last = rd.read_history(smoke / SMOKE_BEAM / "s0" / rd.HISTORY_FILE)[-1]
+    assert src.fitness == last["fitness_max"]
+
+
+def test_sensing_section(smoke: Path) -> None:
+    """Each row of the sensing section is the mean over runs of the best teams' summary figures,
+    for individual experiments only; a team's success against its own target equals its fresh
+    success, and the tag shares add up to 100."""
+    md = (smoke / report.REPORT_FILE).read_text()
+    part = md[md.index(f"## {report.SENSING_TITLE}"):]
+    part = part[:part.index("\n## ")]
+    table = {line.split(" | ")[0][2:]: line.split(" | ") for line in part.splitlines() if line.startswith("| ")}
+    assert set(table) == {"experiment", "prelim-plain", "A2", SMOKE_BEAM}  # no cooperative rows
+    assert table["A2"][1] == "evader /3" and table[SMOKE_BEAM][1] == "evader /3, beam 30°"
+    for exp in ("prelim-plain", "A2", SMOKE_BEAM):
+        fr = [report.ensure_summary(smoke / exp / f"s{s}", 40)["fresh"] for s in (0, 1)]
+        for j, label in enumerate(report.OTHER_TARGETS):
+            assert table[exp][3 + j] == f"{np.mean([f['success_pct_by_target'][label] for f in fr]):.1f}"
+        own = "fixed" if exp == "prelim-plain" else "evader /3"
+        for f in fr:
+            assert f["success_pct_by_target"][own] == f["success_pct"]
+            if f["hit_sensing_pct"] is not None:
+                assert sum(f["hit_sensing_pct"].values()) == pytest.approx(100.0)
+    assert "success_pct_by_target" not in report.ensure_summary(smoke / "B-fixed" / "s0", 40)["fresh"]
+
+
+def test_hit_sensing_by_hand() -> None:
+    """A MAV heading north tags a fixed target 1.5 m ahead with the target on its front ray; with
+    the target 1.2 m to the side the ray misses it (none), and only a beam sees it from the front."""
+    from types import SimpleNamespace
+
+    from sitl.params import TAG
+
+    def one(tx, beam, reading_m):
+        trace = SimpleNamespace(pos_m=np.zeros((1, 3, 1, 2)), heading_rad=np.zeros((1, 3, 1)),
+                                target_m=np.zeros((1, 3, 2)), ranges_cm=np.full((1, 3, 1, 3), 3001))
+        trace.target_m[0, 1] = (tx, 1.5)
+        if reading_m is not None:  # what the world's front sonar read at the tag step
+            trace.ranges_cm[0, 1, 0, 1] = round(reading_m * 100)
+        stats = SimpleNamespace(end_reason=np.array([[TAG]]), end_step=np.array([[2]]),
+                                tag_distance_m=np.array([[math.hypot(tx, 1.5)]]))
+        return report.hit_sensing_pct(stats, trace, beam)
+
+    assert one(0.0, 0.0, 0.5) == {"front": 100.0, "side": 0.0, "none": 0.0}
+    assert one(1.2, 0.0, None) == {"front": 0.0, "side": 0.0, "none": 100.0}
+    assert one(1.2, 90.0, math.hypot(1.2, 1.5) - 1.0) == {"front": 100.0, "side": 0.0, "none": 0.0}
+    assert one(0.0, 0.0, 0.7) == {"front": 0.0, "side": 0.0, "none": 100.0}  # the front read something else
+    assert one(3.0, 0.0, None) is None  # 3.4 m away: not a counted tag
 
 
 def test_distance_readings_section(smoke: Path) -> None:

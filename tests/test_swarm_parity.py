@@ -7,7 +7,8 @@ Scenarios (plain map, hand-built homing genomes; see ``test_swarm_support.homing
 fixed target with two tags and a capture; the evader with fleeing, a collision pair and a
 capture; cooperative mode with a first tag, then a capture by a second tag in the window; the
 rising tag trigger (from the genome file) with a tag output high from step 0, which fires only
-after it has been low.
+after it has been low; a sonar beam (``--sonar-beam-deg``), which the vehicles apply to what
+they sense.
 Plus genomes from a short evolution (the committed ``results/short`` best teams) on the downtown
 map, where the sonar sees buildings: a capture with a fixed target, and an evader episode with a
 building death and tags."""
@@ -48,8 +49,10 @@ CASES = {
 }
 
 
-def _scenario_args(coop, divisor, seed, target_at, map_name="plain"):
+def _scenario_args(coop, divisor, seed, target_at, map_name="plain", beam=0.0):
     a = ["--map", map_name, "--seed", str(seed)]
+    if beam:
+        a += ["--sonar-beam-deg", repr(beam)]
     if divisor is not None:
         a += ["--target", "evader", "--evader-speed-divisor", repr(divisor)]
     if coop:
@@ -98,12 +101,29 @@ def test_lockstep_swarm_equals_batch_rising_tag_trigger(tmp_path):
     _check_parity(PLAIN, genome, False, None, 1, None, tmp_path, tag_trigger="rising")
 
 
-def _check_parity(map_data, genome, coop, divisor, seed, target_at, tmp_path, tag_trigger="level"):
+def test_lockstep_swarm_equals_batch_sonar_beam(tmp_path):
+    """--sonar-beam-deg reaches the vehicles: with a 30-degree beam the cooperative homing team
+    senses its teammates and the target off the sonars' axes (other ranges than the rays', and
+    another flight), and every DISTANCE_SENSOR reading equals the batch world's with the beam."""
+    coop, divisor, noise, gseed, seed, target_at = CASES["cooperative"]
+    genome = homing_genome(coop, noise=noise, seed=gseed, diagonal_m=PLAIN.diagonal_m)
+    ray, ray_tr = batch_reference(PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor,
+                                  target_xy=target_at)
+    beam, beam_tr = batch_reference(PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor,
+                                    target_xy=target_at, sonar_beam_deg=30.0)
+    steps = min(ray["steps"], beam["steps"])
+    assert (ray_tr.ranges_cm[0, :steps] != beam_tr.ranges_cm[0, :steps]).any()
+    assert ray != beam
+    _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path, beam=30.0)
+
+
+def _check_parity(map_data, genome, coop, divisor, seed, target_at, tmp_path, tag_trigger="level", beam=0.0):
     ref, trace = batch_reference(map_data, genome, seed=seed, cooperative=coop, evader_divisor=divisor,
-                                 target_xy=target_at, tag_trigger=tag_trigger)
+                                 target_xy=target_at, tag_trigger=tag_trigger, sonar_beam_deg=beam)
     gpath = save_test_genome(tmp_path / "g.npz", genome, coop, tag_trigger)
     rec = tmp_path / "rec"
-    run = SwarmRun(["--count", "4", "--genome", str(gpath), *_scenario_args(coop, divisor, seed, target_at, map_data.name),
+    run = SwarmRun(["--count", "4", "--genome", str(gpath),
+                    *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam),
                     "--base-port", "0", "--record", str(rec), "--json",
                     # Generous: lockstep never needs these, but a stalled machine must not look like a fault.
                     "--command-timeout", "20", "--lost-timeout", "40"], tmp_path / "swarm.log")
@@ -117,7 +137,8 @@ def _check_parity(map_data, genome, coop, divisor, seed, target_at, tmp_path, ta
     assert got["late_steps"] == 0
     assert strip_swarm_extras(got) == ref, run.stderr()
     replay = subprocess.run([sys.executable, "-m", "ground_station.cli", "replay", str(gpath),
-                             *_scenario_args(coop, divisor, seed, target_at, map_data.name), "--json"], cwd=REPO,
+                             *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam), "--json"],
+                            cwd=REPO,
                             capture_output=True, text=True, timeout=120)
     assert replay.returncode == 0, replay.stderr
     assert strip_swarm_extras(got) == json.loads(replay.stdout)  # exactly what mav-gs replay --json says

@@ -112,6 +112,7 @@ class Case:
     target: tuple[float, float] | None = None
     starts: tuple[tuple[float, float, float], ...] | None = None
     trigger: str = "level"  # network.tag_trigger
+    beam: float = 0.0  # world.sonar_beam_deg
 
 
 def get_map(name: str) -> MapData:
@@ -199,6 +200,22 @@ def build_cases() -> list[Case]:
     cases.append(_case("rising-capture-plain", "plain", g, 3, target=ahead_of("plain", 0, 60.0), trigger="rising"))
     cases.append(_case("rising-coop-capture", "plain", gc, 8, cooperative=True, target=(300.0, 400.0),
                        starts=coop_pair_starts(300.0, 400.0, 27), trigger="rising"))
+    # sonar beams: teammates and the target perceived off the sonars' axes (circles 18 m apart,
+    # random flights, captures with a fixed and a fleeing target), beside walls still cast on the axis
+    for beam in (30.0, 90.0):
+        b = int(beam)
+        cases.append(_case(f"beam{b}-circles-plain-coop-teammates", "plain", circling_genome(True, 20), 13,
+                           cooperative=True, starts=PLAIN_CLOSE, beam=beam))
+        cases.append(_case(f"beam{b}-circles-defense-walls", "defense", circling_genome(False, 9), 12,
+                           starts=DEFENSE_WALLS, beam=beam))
+        for j, (map_name, coop, div) in enumerate((("downtown", False, 3.0), ("lat53", True, None))):
+            g = random_genome(coop, 3000 + 4 * j + b)
+            g[out_index(coop)[1]] -= 3.0
+            cases.append(_case(f"beam{b}-random-{map_name}-{j}", map_name, g, 60 + j + b, cooperative=coop,
+                               divisor=div, beam=beam))
+        g = hand_genome(False, tag_at_most_m=3, diag_m=diag["plain"])
+        cases.append(_case(f"beam{b}-capture-evader-plain", "plain", g, 4, divisor=3.0,
+                           target=ahead_of("plain", 0, 60.0), beam=beam))
     return cases
 
 
@@ -229,14 +246,15 @@ class RecordingRefEpisode(RefEpisode):
 
 
 @lru_cache(maxsize=8)
-def evaluator(map_name: str, cooperative: bool, divisor: float | None, starts, trigger: str) -> BatchEvaluator:
+def evaluator(map_name: str, cooperative: bool, divisor: float | None, starts, trigger: str,
+              beam: float) -> BatchEvaluator:
     st = None if starts is None else np.array(starts, dtype=np.float64)
     return BatchEvaluator(get_map(map_name), cooperative=cooperative, evader_divisor=divisor, starts=st,
-                          tag_trigger=trigger)
+                          tag_trigger=trigger, sonar_beam_deg=beam)
 
 
 def run_fast(case: Case):
-    ev = evaluator(case.map_name, case.cooperative, case.divisor, case.starts, case.trigger)
+    ev = evaluator(case.map_name, case.cooperative, case.divisor, case.starts, case.trigger, case.beam)
     targets = None if case.target is None else np.array([case.target], dtype=np.float64)
     return ev.evaluate(np.array([case.genome]), [case.seed], targets=targets, trace_episodes=[0])
 
@@ -245,7 +263,7 @@ def run_ref(case: Case) -> RecordingRefEpisode:
     ep = RecordingRefEpisode(get_map(case.map_name), case.seed, cooperative=case.cooperative,
                              evader_divisor=case.divisor, target_xy=case.target,
                              starts=None if case.starts is None else list(case.starts), record=True,
-                             tag_trigger=case.trigger)
+                             tag_trigger=case.trigger, sonar_beam_deg=case.beam)
     ep.snap0 = ep.snapshot()
     ep.out = ep.run(list(case.genome))
     return ep
@@ -334,6 +352,31 @@ def test_parity_set_coverage():
     assert expired >= 1
     assert longest > 1000
     assert seen["buildings map"] >= 1000 and seen["plain"] >= 1000  # walls; teammates and targets
+
+
+def test_parity_set_exercises_the_sonar_beam():
+    """In the beam cases the oracle's beam sees discs that its rays would miss (so the beam's
+    off-axis branch is what parity compares), in both widths."""
+    from tests.reference_world import _ray_range
+
+    for beam in (30.0, 90.0):
+        off_axis = 0
+        for case in (c for c in PARITY_CASES if c.beam == beam):
+            ep = RefEpisode(get_map(case.map_name), case.seed, cooperative=case.cooperative,
+                            evader_divisor=case.divisor, target_xy=case.target,
+                            starts=None if case.starts is None else list(case.starts), sonar_beam_deg=beam)
+            for _ in range(60):
+                if ep.done:
+                    break
+                for i, m in enumerate(ep.mavs):
+                    if not m.flying:
+                        continue
+                    s, c = math.sin(m.heading), math.cos(m.heading)
+                    front = _ray_range(m.x, m.y, s, c, ep.edges, [(o.x, o.y) for j, o in enumerate(ep.mavs)
+                                                                  if j != i and o.flying] + [(ep.target_x, ep.target_y)])
+                    off_axis += front != ep.sonar_ranges_m(i)[1]
+                ep.step_with_genome(list(case.genome))
+        assert off_axis >= 20, f"beam {beam}: only {off_axis} front readings differ from the ray's"
 
 
 def test_wire_position_matches_oracle_at_an_order_sensitive_latitude():

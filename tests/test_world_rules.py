@@ -550,3 +550,61 @@ def test_rising_tag_trigger_fires_only_when_the_output_turns_high():
         np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
     with pytest.raises(ValueError, match="tag_trigger"):
         BatchEvaluator(plain, tag_trigger="edge")
+
+
+# ---------------------------------------------------------------- sonar beam (world.sonar_beam_deg)
+def test_sonar_beam_perceives_discs_off_the_axis_and_leaves_walls_to_the_axis():
+    """A MAV at (50, 50) heading north; the target 10 m away at 10 degrees off the front axis
+    (1.74 m off the line, so the ray misses its 1 m disc). A 30-degree beam (half 15) reads the
+    disc's nearest point, 9 m; at 20 degrees off the centre is outside the beam but the disc still
+    reaches into it (its angular radius is 5.7 degrees), read along the beam's edge ray; at 25
+    degrees nothing. A wall ahead reads the same with or without a beam."""
+    m = make_map(200, 200, buildings=[box(0, 80, 200, 90)])
+    grid = build_grid(m)
+
+    def front_cm(off_deg, beam):
+        a = math.radians(off_deg)
+        ep = Episode(grid, 0, (50 + 10 * math.sin(a), 50 + 10 * math.cos(a)), [(50.0, 50.0, NORTH)],
+                     sonar_beam_deg=beam)
+        return int(ep.sonar_cm(0)[1])
+
+    assert front_cm(0, 0.0) == 900 and front_cm(0, 30.0) == 900
+    assert front_cm(10, 0.0) == 3000  # the wall, 30 m ahead: the ray passes the disc
+    assert front_cm(10, 30.0) == 900
+    edge = front_cm(20, 30.0)
+    assert 900 < edge < 1000  # along the edge ray at 15 degrees, a little beyond the nearest point
+    half = math.radians(15.0)
+    mx, my = 10 * math.sin(math.radians(20)), 10 * math.cos(math.radians(20))
+    ex, ey = math.sin(half), math.cos(half)  # the edge ray toward the disc (clockwise of north)
+    b = mx * ex + my * ey
+    assert edge == round((b - math.sqrt(b * b - (mx * mx + my * my - 1.0))) * 100)
+    assert front_cm(25, 30.0) == 3000 and front_cm(-25, 30.0) == 3000
+    assert front_cm(-10, 30.0) == 900  # the other side alike
+    with pytest.raises(ValueError, match="sonar beam"):
+        Episode(grid, 0, (1.0, 1.0), [(50.0, 50.0, NORTH)], sonar_beam_deg=91.0)
+
+
+def test_sonar_beam_reaches_the_batch_world_and_only_adds_disc_readings():
+    """A team whose network ignores its inputs (circles, never tags) flies the same with and
+    without a 45-degree beam, so the readings compare step by step: with the beam no reading is
+    farther (it perceives a superset of each disc), some are nearer (teammates and the target seen
+    off the axis), and a MAV far from every disc reads exactly what the rays read (walls alike)."""
+    dt = load_map("downtown")
+    lay = BatchEvaluator(dt).layout
+    g = np.zeros(lay.genome_length)
+    g[lay.n_hidden * (lay.n_in + 1)] = 0.3  # output 0's bias: a steady turn of 4.6 deg a step
+    g[lay.n_hidden * (lay.n_in + 1) + lay.n_hidden + 1] = -5.0  # output 1's bias: never tag
+    starts = np.array([(300.0, 420.0, NORTH), (318.0, 420.0, NORTH), (309.0, 432.0, EAST), (560.0, 650.0, NORTH)])
+    tgt = np.array([(306.0, 426.0)])
+    sr, tr = BatchEvaluator(dt, starts=starts).evaluate(g[None], [0], targets=tgt, trace_episodes=[0])
+    sb, tb = BatchEvaluator(dt, starts=starts, sonar_beam_deg=45.0).evaluate(g[None], [0], targets=tgt,
+                                                                            trace_episodes=[0])
+    assert sr.steps[0] == sb.steps[0] and (tr.pos_m == tb.pos_m).all()
+    k = int(sr.steps[0])
+    flying = tr.reason[0, :k] == FLYING
+    ray_cm, beam_cm = tr.ranges_cm[0, :k][flying], tb.ranges_cm[0, :k][flying]
+    assert (beam_cm <= ray_cm).all()
+    assert (beam_cm < ray_cm).sum() >= 10
+    far = np.hypot(*(tr.pos_m[0, :k, 3] - tr.pos_m[0, :k, 0]).T).min()
+    assert far > 100.0
+    assert (tr.ranges_cm[0, :k, 3] == tb.ranges_cm[0, :k, 3]).all()
