@@ -11,7 +11,7 @@ Schema (every key has the default shown, except ``world.evader_speed_divisor``):
     [network] hidden = 15            # inputs (7, or 9 when cooperative) are derived, not a key
               tag_trigger = "level" | "rising"
     [fitness] kind = "individual" | "cooperative" | "generalization"
-              beta_without_tag = "zero" | "team_energy"
+              beta_without_tag = "zero" | "team_energy"  beta_approached_only = false
     [ga]      algorithm = "paper" | "variant_c"  population = 100  parents = 20  copies = 5
               mutation_rate = 0.25  mutation_range = 0.5  sigma_scaling = false
               pairs = 94  immigrants = 5  mutated_neurons = 3
@@ -128,6 +128,12 @@ class FitnessConfig:
         str,
         "beta of a test in which no MAV tagged: zero, or team_energy (the team's mean energy left)",
         choices=BETA_WITHOUT_TAG,
+        omit_default=True,
+    )
+    beta_approached_only: bool = _key(
+        False,
+        bool,
+        "beta counts the closest tag only when it approached (within 56 m); a farther one counts as no tag",
         omit_default=True,
     )
 

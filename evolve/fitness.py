@@ -14,7 +14,9 @@ Per-episode measures (``docs/MODEL.md``, "Episode statistics"):
   beta       energy left of the MAV that tagged closest; when no MAV tagged, 0.0 (default,
              ``[fitness] beta_without_tag = "zero"``) or the team's mean energy left at the
              end of its flights (``"team_energy"``, an alternative reading kept to study B and C:
-             see results/short/REPRODUCTION.md)
+             see results/short/REPRODUCTION.md); with ``[fitness] beta_approached_only = true``
+             a closest tag farther than APPROACH_RADIUS_M counts for beta as no tag (another
+             reading kept to study B and C: the paper's beta may be meant for tags that approached)
   phi        MAVs whose flight had not ended (end_reason FLYING) when the episode ended
   v          mean over the team's MAVs of (start distance - end distance), m
 
@@ -45,7 +47,8 @@ OMEGA = 50.0  # the weight omega of formula (2)
 FitnessFn = Callable[[EpisodeStats, int], np.ndarray]
 
 
-def episode_measures(stats: EpisodeStats, beta_without_tag: str = "zero") -> dict[str, np.ndarray]:
+def episode_measures(stats: EpisodeStats, beta_without_tag: str = "zero",
+                     beta_approached_only: bool = False) -> dict[str, np.ndarray]:
     """The per-episode measures of the module docstring, each an [E] array:
     captured/hit/approached/tagged (bool), alpha (m), beta (energy units), phi (int64), v (m)."""
     tag_d = stats.tag_distance_m  # [E, N], NaN where the MAV did not tag
@@ -61,7 +64,8 @@ def episode_measures(stats: EpisodeStats, beta_without_tag: str = "zero") -> dic
         beta_none = stats.energy_left.mean(axis=1)
     else:
         raise ValueError(f"beta_without_tag must be one of {BETA_WITHOUT_TAG}, got {beta_without_tag!r}")
-    beta = np.where(tagged, beta_closest, beta_none)
+    beta_tagged = tagged & (alpha <= APPROACH_RADIUS_M) if beta_approached_only else tagged
+    beta = np.where(beta_tagged, beta_closest, beta_none)
     return {
         "captured": stats.target_state == CAPTURED,
         "hit": np.any(tag_d_or_inf <= TAG_RADIUS_M, axis=1),
@@ -82,16 +86,18 @@ def _per_team(values: np.ndarray, tests: int) -> np.ndarray:
     return values.reshape(values.shape[0] // tests, tests, *values.shape[1:])
 
 
-def _team_terms(stats: EpisodeStats, tests: int, beta_without_tag: str) -> dict[str, np.ndarray]:
+def _team_terms(stats: EpisodeStats, tests: int, beta_without_tag: str,
+                beta_approached_only: bool = False) -> dict[str, np.ndarray]:
     """Each episode measure as a [T, tests] float64 array."""
     return {k: _per_team(v.astype(np.float64), tests)
-            for k, v in episode_measures(stats, beta_without_tag).items()}
+            for k, v in episode_measures(stats, beta_without_tag, beta_approached_only).items()}
 
 
-def fitness_individual(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero") -> np.ndarray:
+def fitness_individual(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero",
+                       beta_approached_only: bool = False) -> np.ndarray:
     """Formula (1), per team [T]: f = -mean(alpha) + mean(beta)/50 + 50*sigma + 10*phi,
     sigma = tests that captured the target, phi = flying MAVs summed over the tests."""
-    m = _team_terms(stats, tests, beta_without_tag)
+    m = _team_terms(stats, tests, beta_without_tag, beta_approached_only)
     return (
         -m["alpha"].mean(axis=1)
         + m["beta"].mean(axis=1) / 50.0
@@ -100,11 +106,12 @@ def fitness_individual(stats: EpisodeStats, tests: int, *, beta_without_tag: str
     )
 
 
-def fitness_cooperative(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero") -> np.ndarray:
+def fitness_cooperative(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero",
+                        beta_approached_only: bool = False) -> np.ndarray:
     """Formula (2), per team [T]: f = gamma*w/4 + eta*w/2 + lambda*w + 10*phi + mean(beta)/50, w = 50;
     gamma, eta, lambda = tests with the target approached, hit, captured; phi summed over tests;
     beta averaged over tests as in (1)."""
-    m = _team_terms(stats, tests, beta_without_tag)
+    m = _team_terms(stats, tests, beta_without_tag, beta_approached_only)
     return (
         m["approached"].sum(axis=1) * (OMEGA / 4.0)
         + m["hit"].sum(axis=1) * (OMEGA / 2.0)
@@ -114,10 +121,11 @@ def fitness_cooperative(stats: EpisodeStats, tests: int, *, beta_without_tag: st
     )
 
 
-def fitness_generalization(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero") -> np.ndarray:
+def fitness_generalization(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero",
+                           beta_approached_only: bool = False) -> np.ndarray:
     """Formula (3), per team [T]: f = mean(v)/8 - mean(alpha) + mean(beta)/10 + 50*sigma + 10*phi;
     v, alpha, beta averaged over tests, sigma (captures) and phi (flying MAVs) summed."""
-    m = _team_terms(stats, tests, beta_without_tag)
+    m = _team_terms(stats, tests, beta_without_tag, beta_approached_only)
     return (
         m["v"].mean(axis=1) / 8.0
         - m["alpha"].mean(axis=1)
@@ -134,17 +142,17 @@ FITNESS: dict[str, FitnessFn] = {
 }
 
 
-def fitness_for(kind: str, beta_without_tag: str = "zero") -> FitnessFn:
+def fitness_for(kind: str, beta_without_tag: str = "zero", beta_approached_only: bool = False) -> FitnessFn:
     """The fitness function of an experiment's ``[fitness]`` section."""
     try:
         fn = FITNESS[kind]
     except KeyError:
         raise ValueError(f"unknown fitness kind {kind!r}; known: {', '.join(FITNESS)}") from None
-    if beta_without_tag == "zero":
+    if beta_without_tag == "zero" and not beta_approached_only:
         return fn
     if beta_without_tag not in BETA_WITHOUT_TAG:
         raise ValueError(f"beta_without_tag must be one of {BETA_WITHOUT_TAG}, got {beta_without_tag!r}")
-    return functools.partial(fn, beta_without_tag=beta_without_tag)
+    return functools.partial(fn, beta_without_tag=beta_without_tag, beta_approached_only=bool(beta_approached_only))
 
 
 def fitness(kind: str, stats: EpisodeStats, tests: int) -> np.ndarray:

@@ -114,7 +114,8 @@ def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
     layout = layout_for(cfg.world.cooperative, cfg.network.hidden)
     return Parts(cfg=cfg, run_seed=int(run_seed), map_data=map_data, evaluator=evaluator,
                  optimizer=make_optimizer(cfg, layout, run_seed),
-                 fitness_fn=fitness_for(cfg.fitness.kind, cfg.fitness.beta_without_tag), layout=layout)
+                 fitness_fn=fitness_for(cfg.fitness.kind, cfg.fitness.beta_without_tag,
+                                                   cfg.fitness.beta_approached_only), layout=layout)
 
 
 @dataclass(eq=False)

@@ -153,12 +153,17 @@ def test_variants_are_shipped_apart_from_the_paper():
     names = [n for n, _ in list_variants()]
     bases = ["B-evader", "B-fixed", "C-scaled", "C-unscaled"]
     assert names == sorted([f"{b}-beta-team" for b in bases] + [f"{b}-rising-tag" for b in bases]
-                           + [f"{b}-sonar-beam" for b in ("A2", "A5", "prelim-downtown")])
+                           + [f"{b}-sonar-beam" for b in ("A2", "A5", "prelim-downtown")]
+                           + [f"{b}-beta-approached" for b in bases])
     assert not set(names) & {n for n, _ in list_experiments()}
     for name in names:
         if name.endswith("-beta-team"):
             v, base = load_experiment(name), load_experiment(name.removesuffix("-beta-team"))
             assert v.fitness.beta_without_tag == "team_energy"
+            changed = {"fitness": base.fitness}
+        elif name.endswith("-beta-approached"):
+            v, base = load_experiment(name), load_experiment(name.removesuffix("-beta-approached"))
+            assert v.fitness.beta_approached_only and not base.fitness.beta_approached_only
             changed = {"fitness": base.fitness}
         elif name.endswith("-rising-tag"):
             v, base = load_experiment(name), load_experiment(name.removesuffix("-rising-tag"))

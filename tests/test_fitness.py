@@ -135,6 +135,36 @@ def test_beta_without_tag_team_energy_variant():
         episode_measures(stats, "half")
 
 
+def test_beta_approached_only_variant():
+    """beta_approached_only: the closest tag counts for beta only within 56 m (approached); a
+    test whose closest tag is farther scores beta as a test without a tag (0, or the team's
+    energy with team_energy). Alpha and every other measure are unchanged; fitness (2) of a team
+    that tags at once, far from the target, loses its beta/50."""
+    stats = make_stats(
+        [
+            (UNTAGGED, [tag(300.0, 4997.86), tag(420.0, 4997.86), tag(500.0, 4997.86), tag(610.0, 4997.86)]),
+            (UNTAGGED, [tag(56.0, 4000.0), tag(70.0, 3000.0), F, F]),  # closest at 56 m: approached
+            (CAPTURED, [tag(1.0, 10.0), tag(2.0, 20.0), F, F]),
+            (UNTAGGED, [tag(57.0, 4100.0), F, F, dead(BUILDING, 2000.0)]),  # closest just beyond 56 m
+        ]
+    )
+    base = episode_measures(stats)
+    alt = episode_measures(stats, beta_approached_only=True)
+    np.testing.assert_array_equal(base["beta"], [4997.86, 4000.0, 10.0, 4100.0])
+    np.testing.assert_array_equal(alt["beta"], [0.0, 4000.0, 10.0, 0.0])
+    team = episode_measures(stats, "team_energy", beta_approached_only=True)
+    assert team["beta"][0] == 4997.86 and team["beta"][3] == np.mean(stats.energy_left[3])
+    for k in base:
+        if k != "beta":
+            np.testing.assert_array_equal(alt[k], base[k])
+    at_once = make_stats([(UNTAGGED, [tag(300.0 + 10 * i, 4997.86) for i in range(4)])] * 12)
+    assert fitness_for("cooperative")(at_once, 12)[0] == pytest.approx(4997.86 / 50.0)
+    assert fitness_for("cooperative", beta_approached_only=True)(at_once, 12)[0] == 0.0
+    plain = fitness_for("cooperative")(stats, 4)[0]
+    assert fitness_for("cooperative", beta_approached_only=True)(stats, 4)[0] == pytest.approx(
+        plain - (4997.86 + 4100.0) / 4 / 50.0)
+
+
 @pytest.mark.parametrize("kind", sorted(FITNESS))
 def test_fitness_for_applies_the_beta_choice(kind):
     """Default: the plain formula. team_energy: the same formula plus (Δ mean beta) / divisor for
