@@ -181,6 +181,10 @@ NOTES: dict[str, list[str]] = {
         "start tags at step 0. The variant '<experiment>-rising-tag' fires only when the output turns "
         "high (never at step 0), the other reading of the paper's wording; see the Variants section "
         "(a population can still tag within a few steps, after one low output).",
+        "The variant '<experiment>-beta-approached' counts beta (the closest tagger's energy) only when "
+        "that tag approached the target (within 56 m) and scores a farther one as no tag, the reading "
+        "in which beta rewards energy saved on a tag worth making: tagging at once, hundreds of metres "
+        "away, then earns nothing and the tag-at-once optimum is gone; see the Variants section.",
     ],
     "generalization": [
         "D's target mode (fixed) and tests per generation (4) are not stated by the paper; map 2 is "
@@ -784,6 +788,7 @@ def render_markdown(root: Path, budget: str, runs: Mapping[str, list[RunRecord]]
 
 
 TAG_AT_ONCE_STEPS = 50  # a last generation with shorter mean episodes still tags (almost) at once
+COOPERATIVE_ONLY = ("hit_pct", "approach_pct")  # history columns of cooperative runs only
 VARIANT_FIGURES = (("success_pct", "success (captured) %"), ("hit_pct", "hit %"), ("approach_pct", "approached %"),
                    ("fitness_mean", "Av. fitness"), ("steps_mean", "episode length, steps"))
 
@@ -820,7 +825,10 @@ def _variants_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
                      for d in rd.config_differences(bdone[0].cfg, vdone[0].cfg)
                      if not d.startswith(("name ", "description "))]
             diff = "; ".join(diffs) or "nothing"
+        coop = bool((vdone or bdone) and (vdone or bdone)[0].cfg.world.cooperative)
         for col, label in VARIANT_FIGURES:
+            if not coop and col in COOPERATIVE_ONLY:
+                continue  # fitness (1) and (3) runs record no approach or hit
             be = Estimate.of([_num(r.last.get(col)) for r in bdone])
             ve = Estimate.of([_num(r.last.get(col)) for r in vdone])
             lines.append(f"| {v} | {b} | {diff} | {label} | {be.text()} | {be.n} | {ve.text()} | {ve.n} |")
@@ -828,8 +836,7 @@ def _variants_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
                   for recs in (bdone, vdone))
         lines.append(f"| {v} | {b} | {diff} | best team, fresh: success % | {be.text()} | {be.n} | {ve.text()} | "
                      f"{ve.n} |")
-        cfg0 = (vdone or bdone)[0].cfg if (vdone or bdone) else None
-        if cfg0 is None or not cfg0.world.cooperative:
+        if not coop:
             continue
         any_coop = True
         out_b, out_v = (sum(1 for r in recs if (_num(r.last.get("steps_mean")) or 0.0) >= TAG_AT_ONCE_STEPS)
@@ -1117,9 +1124,14 @@ def _discussion(runs: Mapping[str, list[RunRecord]], flagged: Sequence[Compariso
             if vrecs:
                 vals = {c: float(np.mean([_num(r.last.get(c)) or 0.0 for r in vrecs]))
                         for c in ("success_pct", "hit_pct", "approach_pct", "steps_mean")}
+                coop_part = (f", {vals['hit_pct']:.1f}% hit, {vals['approach_pct']:.1f}% approached"
+                             if vrecs[0].cfg.world.cooperative else "")
+                fresh = [_num(r.summary["fresh"].get("success_pct")) for r in vrecs if r.summary]
+                fresh_part = (f"; best teams on fresh placements {np.mean(fresh):.1f}% captured"
+                              if fresh and None not in fresh else "")
                 lines.append(f"- Variant {v} (n = {len(vrecs)}, budget {budget_text(vrecs[0].cfg)}; Variants section): "
-                             f"{vals['success_pct']:.1f}% captured, {vals['hit_pct']:.1f}% hit, "
-                             f"{vals['approach_pct']:.1f}% approached, episodes of {vals['steps_mean']:.0f} steps.")
+                             f"{vals['success_pct']:.1f}% captured{coop_part}, episodes of "
+                             f"{vals['steps_mean']:.0f} steps (last generation){fresh_part}.")
         if any(r.ours.n == 1 for r in frs):
             lines.append("- n = 1: one run, so the spread between runs is unknown and no difference can be "
                          "called significant.")

@@ -151,7 +151,8 @@ def test_sonar_beam_variant_rows_and_replay(smoke: Path) -> None:
     gives the fitness the run recorded."""
     md = (smoke / report.REPORT_FILE).read_text()
     rows = [line.split(" | ") for line in md.splitlines() if line.startswith(f"| {SMOKE_BEAM} | A2 |")]
-    assert [r[3] for r in rows] == [label for _, label in report.VARIANT_FIGURES] + ["best team, fresh: success %"]
+    assert [r[3] for r in rows] == [label for col, label in report.VARIANT_FIGURES
+                                    if col not in report.COOPERATIVE_ONLY] + ["best team, fresh: success %"]
     assert all(r[2] == "world.sonar_beam_deg: 0.0 → 30.0" for r in rows)
     src = rd.resolve_replay(smoke / SMOKE_BEAM / "s0", 2, 0)
     assert src.sonar_beam_deg == 30.0
