@@ -170,8 +170,8 @@ NOTES: dict[str, list[str]] = {
         "team that flies without tagging scores 0 (its MAVs fly until their energy runs out, so phi, "
         "the MAVs still flying when a test ends, is 0 as well). Tagging at once is a local optimum "
         "below capturing (87.5 per captured test plus phi and beta); whether a run left it shows in "
-        "its mean episode length. The paper does not say how it avoided it (its beta may be counted "
-        "only for tags that approached).",
+        "its mean episode length. The paper does not say how it avoided it; counting beta only for "
+        "tags that approached removes it (the '-beta-approached' variants below).",
         "What deepens the tag-at-once trap is our beta = 0 for a test in which no MAV tagged (the "
         "paper defines beta only through 'the MAV that tagged closest'): a mutant that flies instead "
         "of tagging at once scores 0 instead of about 100 in every test where it does not tag. The "
