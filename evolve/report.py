@@ -145,12 +145,13 @@ NOTES: dict[str, list[str]] = {
         "paper's Fig. 2 entrances may be wider.",
         "Our sonar perceives the target (and teammates) as a 1 m disc only along each sonar's ray, and "
         "evolved teams tag on that reading: nearly every counted tag fires while the front ray reads the "
-        "target (section '" + SENSING_TITLE + "'), that is when the MAV is lined up within 1 m of it. A "
-        "target that moves, even slowly, spoils that cue: teams evolved for a fixed target lose many points "
-        "against an evader at MAV speed / 6, while the paper's A5 is close to its fixed-target run. Real "
-        "ultrasonic sensors have a beam; the variants '<experiment>-sonar-beam' (teammates and the target "
-        "perceived anywhere in a 30-degree beam, buildings still along the axis) test this reading at the "
-        "same budget; see the Variants section.",
+        "target (section '" + SENSING_TITLE + "'), that is when the MAV is lined up within 1 m of it, "
+        "and teams evolved for a fixed target lose many points against even a slow evader, while the "
+        "paper's A5 is close to its fixed-target run. Real ultrasonic sensors have a beam; the variants "
+        "'<experiment>-sonar-beam' (teammates and the target perceived anywhere in a 30-degree beam, "
+        "buildings still along the axis) test this reading at the same budget: the section's lines compare "
+        "their best teams with the rays', the Variants section their populations. The evader's own rules "
+        "(straight away, the dodges at walls, detection in MAV id order) are the other suspects, untested.",
     ],
     "distance": [
         "Distances are those of MAVs that tagged: the population mean depends on how many teams tag "
@@ -942,6 +943,13 @@ def _sensing_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
                      "A5's success (84.06%) is 3.1 points below its preliminary downtown run (87.18%): there a "
                      "slow evader costs little." + (f" {sense['front']:.0f}% of these teams' counted tags fire "
                                                     "while the front sonar reads the target." if sense else ""))
+    for v in sorted(by_exp):
+        b = variant_base(v, list(by_exp))
+        if b is None or not v.endswith("-sonar-beam"):
+            continue
+        (bb, _), (vb, _) = by_exp[b], by_exp[v]
+        cmp = ", ".join(f"vs {k} {bb[k]:.1f} → {vb[k]:.1f}% ({vb[k] - bb[k]:+.1f})" for k in OTHER_TARGETS)
+        lines.append(f"- {v} against {b} (best teams, same placements; rays → beam): {cmp}.")
     lines += ["- Reading: [success-3].", ""]
     return lines
 

@@ -180,6 +180,9 @@ def test_sensing_section(smoke: Path) -> None:
             if f["hit_sensing_pct"] is not None:
                 assert sum(f["hit_sensing_pct"].values()) == pytest.approx(100.0)
     assert "success_pct_by_target" not in report.ensure_summary(smoke / "B-fixed" / "s0", 40)["fresh"]
+    line = next(ln for ln in part.splitlines() if ln.startswith(f"- {SMOKE_BEAM} against A2 "))
+    for j, label in enumerate(report.OTHER_TARGETS):
+        assert f"vs {label} {table['A2'][3 + j]} → {table[SMOKE_BEAM][3 + j]}% (" in line
 
 
 def test_hit_sensing_by_hand() -> None:
