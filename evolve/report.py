@@ -48,8 +48,8 @@ DEFAULT_FRESH_EPISODES = 200
 FRESH_SEED_BASE = 1 << 62
 SUMMARY_FILE = "summary.json"
 SUMMARY_FORMAT = "mavswarm-run-summary"
-SUMMARY_VERSION = 6  # 3: fresh.distance_readings; 4: the Min. dist readings too; 5: two_hits_pct;
-# 6: hit_sensing_pct and success_pct_by_target (individual experiments)
+SUMMARY_VERSION = 7  # 3: fresh.distance_readings; 4: the Min. dist readings too; 5: two_hits_pct;
+# 6: hit_sensing_pct and success_pct_by_target (individual experiments); 7: evaders /12 and /24 too
 REPORT_FILE = "REPRODUCTION.md"
 PLOTS_DIR = "plots"
 
@@ -327,7 +327,8 @@ def two_hits_pct(stats: Any) -> float:
 
 # Target modes the best team of an individual (non-cooperative) experiment is also flown against,
 # on the same fresh placements: label -> evader speed divisor (None: fixed).
-OTHER_TARGETS: dict[str, float | None] = {"fixed": None, "evader /6": 6.0, "evader /3": 3.0, "evader /2": 2.0}
+OTHER_TARGETS: dict[str, float | None] = {"fixed": None, "evader /24": 24.0, "evader /12": 12.0, "evader /6": 6.0,
+                                          "evader /3": 3.0, "evader /2": 2.0}
 HIT_SENSING = ("front", "side", "none")
 
 
@@ -927,7 +928,7 @@ def _sensing_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
         return []
     lines = [f"## {SENSING_TITLE}", "",
              "The last generation's best team of each run, flown on the same fresh placements as in the tables "
-             "against a fixed target and against evaders of three speeds (success = captured %), and, of its "
+             "against a fixed target and against evaders of five speeds (success = captured %), and, of its "
              "counted tags (within 2.2 m) in its own setting, the share fired while the front sonar's reading was "
              "the target's disc, while only a side sonar's was, and while no sonar's was. Means over runs.", "",
              "| experiment | trained against | n | " + " | ".join(f"vs {k} %" for k in OTHER_TARGETS)
@@ -939,7 +940,13 @@ def _sensing_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
         by, sense = by_exp["prelim-downtown"]
         lines.append(f"- Teams evolved for a fixed target (prelim-downtown) capture {by['fixed']:.1f}% of fixed "
                      f"targets and {by['evader /6']:.1f}% of evaders at MAV speed / 6 "
-                     f"({by['evader /6'] - by['fixed']:+.1f} points), {by['evader /3']:.1f}% at / 3. In the paper "
+                     f"({by['evader /6'] - by['fixed']:+.1f} points), {by['evader /3']:.1f}% at / 3; even an evader at "
+                     f"/ 12 (0.19 m a step) costs them {by['fixed'] - by['evader /12']:.1f} points and one at / 24 "
+                     f"{by['fixed'] - by['evader /24']:.1f}: their last metres are tuned to a target that does not "
+                     "move." + (f" On the map without buildings (prelim-plain) a / 6 evader costs "
+                                f"{by_exp['prelim-plain'][0]['fixed'] - by_exp['prelim-plain'][0]['evader /6']:.1f} points: "
+                                "the cost comes with the buildings." if "prelim-plain" in by_exp else "")
+                     + " In the paper "
                      "A5's success (84.06%) is 3.1 points below its preliminary downtown run (87.18%): there a "
                      "slow evader costs little." + (f" {sense['front']:.0f}% of these teams' counted tags fire "
                                                     "while the front sonar reads the target." if sense else ""))
