@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 from maps.loader import load_map
 from maps.mapdata import MapData
-from sitl.params import SONAR_BEAM_MAX_DEG
 from sitl.scenario import place_target
+from sitl.world import sonar_beam
 
 
 class ScenarioError(ValueError):
@@ -73,8 +73,10 @@ def scenario_from_args(args: argparse.Namespace, map_override: str | None = None
     elif divisor is not None:
         raise ScenarioError("--evader-speed-divisor needs --target evader")
     beam = float(getattr(args, "sonar_beam_deg", 0.0))
-    if not 0.0 <= beam <= SONAR_BEAM_MAX_DEG:
-        raise ScenarioError(f"--sonar-beam-deg must be in [0, {SONAR_BEAM_MAX_DEG:g}], got {beam:g}")
+    try:
+        sonar_beam(beam)  # the world's own check of the width
+    except ValueError as exc:
+        raise ScenarioError(f"--sonar-beam-deg: {exc}") from None
     if args.target_at is not None:
         x, y = args.target_at
         if not (0 <= x <= map_data.width_m and 0 <= y <= map_data.height_m):
