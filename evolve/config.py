@@ -8,6 +8,7 @@ Schema (every key has the default shown, except ``world.evader_speed_divisor``):
     description = "..."
     [world]   map = "downtown"  target = "fixed" | "evader"  evader_speed_divisor (evader only, > 1)
               cooperative = false  sonar_beam_deg = 0.0 (0 = rays; up to 90)
+              evader_clearance_m = 0.0 (evader only; up to 10)
     [network] hidden = 15            # inputs (7, or 9 when cooperative) are derived, not a key
               tag_trigger = "level" | "rising"
     [fitness] kind = "individual" | "cooperative" | "generalization"
@@ -43,6 +44,8 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+from sitl.params import EVADER_CLEARANCE_MAX_M
 
 try:
     import tomllib
@@ -99,6 +102,15 @@ class WorldConfig:
         "Buildings are always cast along the axis",
         lo=0.0,
         hi=90.0,
+        omit_default=True,
+    )
+    evader_clearance_m: float = _key(
+        0.0,
+        float,
+        "the evader never moves nearer than this to a building edge or the map edge, m; 0 = right up "
+        "to them (random targets are placed 5 m clear)",
+        lo=0.0,
+        hi=EVADER_CLEARANCE_MAX_M,
         omit_default=True,
     )
 
@@ -296,6 +308,8 @@ def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
         )
     if w.target == "fixed" and w.evader_speed_divisor is not None:
         raise ConfigError(f"{source}: 'world.evader_speed_divisor' applies only to world.target = 'evader'")
+    if w.target == "fixed" and w.evader_clearance_m != 0.0:
+        raise ConfigError(f"{source}: 'world.evader_clearance_m' applies only to world.target = 'evader'")
     if ga.algorithm == "paper":
         if ga.parents > ga.population:
             raise ConfigError(
@@ -483,4 +497,6 @@ def with_overrides(cfg: ExperimentConfig, **overrides: Any) -> ExperimentConfig:
         and not given.keys() & divisor_keys
     ):
         data["world"].pop("evader_speed_divisor", None)
+        if not given.keys() & {"evader_clearance_m", "world.evader_clearance_m"}:
+            data["world"].pop("evader_clearance_m", None)
     return experiment_from_dict(data, source=source)

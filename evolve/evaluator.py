@@ -34,7 +34,7 @@ from sitl.geometry import MapGrid, build_grid, heading_sector
 from sitl.jit import kernel, parallel_kernel
 from sitl.params import ENERGY_START, FLYING, MAX_STEPS, STEP_LENGTH_M, TAGGED, UNTAGGED
 from sitl.scenario import default_starts, place_target
-from sitl.world import sonar_beam, sonar_ranges_m, world_step
+from sitl.world import evader_clearance, sonar_beam, sonar_ranges_m, world_step
 
 TWO_PI = 2.0 * math.pi
 PARALLEL_CHUNK = 4  # episodes per work item of the parallel loop
@@ -42,14 +42,15 @@ PARALLEL_CHUNK = 4  # episodes per work item of the parallel loop
 
 @kernel
 def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, evader_speed_m, tag_rising,
-             beam_cos, beam_sin,
+             beam_cos, beam_sin, evader_clearance_m,
              out_reason, out_end_step, out_end_pos, out_energy, out_tagdist, tr_slot,
              tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
              fs, flags, w1t, b1, w2, b2, inp, hm, o0s, o1s, row_mav):
     """Run one episode to its end; returns (steps, target state, tx, ty). Trace arrays are
     written at index ``tr_slot`` when it is >= 0. ``tag_rising``: the tag fires only when its
     output turns high (``autopilot.network.tag_fires``). ``beam_cos``, ``beam_sin``: the sonar beam
-    (``sitl.world.sonar_beam``; (1, 0) is a ray). Scratch (no allocation in a kernel):
+    (``sitl.world.sonar_beam``; (1, 0) is a ray). ``evader_clearance_m``: how near walls the evader
+    may move (``sitl.world.move_target``). Scratch (no allocation in a kernel):
     fs float64 (11, N), flags bool (5, N), the network's w1t, b1, w2, b2, and for
     ``forward_team`` inp (M, n_in) (zeros), hm (M, H) (zeros), o0s, o1s (M,) and row_mav
     (M,) int64 (the MAV of each row: only flying MAVs get one), with M = padded_team(N)."""
@@ -139,7 +140,7 @@ def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, 
             _trace_state(tr_slot, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate)
         # Phases 2-6.
         tx, ty, state, tagged_step, fleeing, over = world_step(
-            grid, k, seed, cooperative, evader_speed_m, x, y, hd, sh, ch, energy, reason, end_step, tagdist,
+            grid, k, seed, cooperative, evader_speed_m, evader_clearance_m, x, y, hd, sh, ch, energy, reason, end_step, tagdist,
             turns, tags, x0, y0, moved, hit, tx, ty, state, tagged_step, fleeing)
         k += 1
         if over or k >= MAX_STEPS:
@@ -169,7 +170,7 @@ def _trace_state(s, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_r
 
 @parallel_kernel
 def _run_batch(grid, genomes, team_of, seeds, targets, starts, n_in, n_hidden, h_pad, m_pad, cooperative,
-               evader_speed_m, tag_rising, beam_cos, beam_sin, o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos, o_steps, trace_slot,
+               evader_speed_m, tag_rising, beam_cos, beam_sin, evader_clearance_m, o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos, o_steps, trace_slot,
                tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate):
     n = starts.shape[0]
     for e in nb.prange(seeds.shape[0]):
@@ -186,7 +187,7 @@ def _run_batch(grid, genomes, team_of, seeds, targets, starts, n_in, n_hidden, h
         o1s = np.empty(m_pad)
         k, state, tx, ty = _episode(
             grid, genomes[team_of[e]], seeds[e], targets[e, 0], targets[e, 1], starts, n_in, n_hidden,
-            cooperative, evader_speed_m, tag_rising, beam_cos, beam_sin, o_reason[e], o_end_step[e], o_end_pos[e], o_energy[e], o_tagdist[e],
+            cooperative, evader_speed_m, tag_rising, beam_cos, beam_sin, evader_clearance_m, o_reason[e], o_end_step[e], o_end_pos[e], o_energy[e], o_tagdist[e],
             trace_slot[e], tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
             fs, flags, w1t, b1, w2, b2, inp, hm, o0s, o1s, row_mav)
         o_steps[e] = k
@@ -223,12 +224,13 @@ class BatchEvaluator:
 
     def __init__(self, map_data: MapData, *, cooperative: bool = False, evader_divisor: float | None = None,
                  n_hidden: int | None = None, team_size: int = 4, starts: np.ndarray | None = None,
-                 tag_trigger: str = "level", sonar_beam_deg: float = 0.0):
+                 tag_trigger: str = "level", sonar_beam_deg: float = 0.0, evader_clearance_m: float = 0.0):
         if tag_trigger not in TAG_TRIGGERS:
             raise ValueError(f"tag_trigger must be one of {TAG_TRIGGERS}, got {tag_trigger!r}")
         self.tag_trigger = tag_trigger
         self.sonar_beam_deg = float(sonar_beam_deg)
         self.beam_cos, self.beam_sin = sonar_beam(self.sonar_beam_deg)
+        self.evader_clearance_m = evader_clearance(evader_clearance_m)
         self.map_data = map_data
         self.grid: MapGrid = build_grid(map_data)
         self.cooperative = bool(cooperative)
@@ -282,7 +284,8 @@ class BatchEvaluator:
         try:
             _run_batch(self.grid, genomes, team_of, ep_seeds, ep_targets, self.starts, self.layout.n_in,
                        self.layout.n_hidden, padded_hidden(self.layout.n_hidden), padded_team(n), self.cooperative,
-                       self.evader_speed_m, self.tag_trigger == "rising", self.beam_cos, self.beam_sin, o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos,
+                       self.evader_speed_m, self.tag_trigger == "rising", self.beam_cos, self.beam_sin,
+                       self.evader_clearance_m, o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos,
                        o_steps, trace_slot, trace.pos_m, trace.heading_rad, trace.reason, trace.ranges_cm,
                        trace.turn_rad, trace.tag, trace.target_m, trace.target_state)
         finally:

@@ -405,7 +405,8 @@ def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, epi
         by_target = {}
         for label, div in OTHER_TARGETS.items():
             other = BatchEvaluator(ev.map_data, evader_divisor=div, n_hidden=cfg.network.hidden,
-                                   tag_trigger=ev.tag_trigger, sonar_beam_deg=ev.sonar_beam_deg)
+                                   tag_trigger=ev.tag_trigger, sonar_beam_deg=ev.sonar_beam_deg,
+                                   evader_clearance_m=ev.evader_clearance_m)
             st, _ = other.evaluate(genome, seeds.ravel())
             by_target[label] = float(100.0 * np.mean(st.target_state == CAPTURED))
         out["success_pct_by_target"] = by_target

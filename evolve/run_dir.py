@@ -431,6 +431,7 @@ class ReplaySource:
     experiment      the experiment's name
     tag_trigger     the config's network.tag_trigger
     sonar_beam_deg  the config's world.sonar_beam_deg
+    evader_clearance_m  the config's world.evader_clearance_m
     """
 
     genome: np.ndarray
@@ -446,6 +447,7 @@ class ReplaySource:
     fitness: float = math.nan
     tag_trigger: str = "level"
     sonar_beam_deg: float = 0.0
+    evader_clearance_m: float = 0.0
 
 
 def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySource:
@@ -495,5 +497,6 @@ def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySou
         fitness=float(result.fitness[team]),
         tag_trigger=cfg.network.tag_trigger,
         sonar_beam_deg=cfg.world.sonar_beam_deg,
+        evader_clearance_m=cfg.world.evader_clearance_m,
     )
 

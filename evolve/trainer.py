@@ -110,7 +110,8 @@ def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
     divisor = cfg.world.evader_speed_divisor if cfg.world.target == "evader" else None
     evaluator = BatchEvaluator(map_data, cooperative=cfg.world.cooperative, evader_divisor=divisor,
                                n_hidden=cfg.network.hidden, tag_trigger=cfg.network.tag_trigger,
-                               sonar_beam_deg=cfg.world.sonar_beam_deg)
+                               sonar_beam_deg=cfg.world.sonar_beam_deg,
+                               evader_clearance_m=cfg.world.evader_clearance_m)
     layout = layout_for(cfg.world.cooperative, cfg.network.hidden)
     return Parts(cfg=cfg, run_seed=int(run_seed), map_data=map_data, evaluator=evaluator,
                  optimizer=make_optimizer(cfg, layout, run_seed),

@@ -28,7 +28,7 @@ def run_replay(genome: np.ndarray, n_hidden: int, scenario: Scenario, *, trace: 
 
     ev = BatchEvaluator(scenario.map_data, cooperative=scenario.cooperative,
                         evader_divisor=scenario.evader_divisor, n_hidden=n_hidden, tag_trigger=tag_trigger,
-                        sonar_beam_deg=scenario.sonar_beam_deg)
+                        sonar_beam_deg=scenario.sonar_beam_deg, evader_clearance_m=scenario.evader_clearance_m)
     seeds = np.array([scenario.seed + i for i in range(REPLAY_BATCH)], dtype=np.uint64)
     targets = np.array([scenario.target_xy()] + [ev.target_for_seed(int(s)) for s in seeds[1:]])
     stats, tr = ev.evaluate(genome[None, :], seeds, targets=targets, trace_episodes=[0] if trace else ())
@@ -51,6 +51,7 @@ def _source(args) -> tuple[np.ndarray, int, Scenario, str, str]:
         ns.target = "fixed" if rs.evader_divisor is None else "evader"
         ns.evader_speed_divisor = rs.evader_divisor
         ns.sonar_beam_deg = rs.sonar_beam_deg
+        ns.evader_clearance_m = rs.evader_clearance_m
         scenario = scenario_from_args(ns, map_override=rs.map_name)
         return (np.asarray(rs.genome, dtype=np.float64), rs.layout.n_hidden, scenario,
                 f"{src} gen {args.generation} test {args.test}", rs.tag_trigger)

@@ -93,7 +93,7 @@ def warm_kernels(grid, n: int, cooperative: bool) -> None:
     b = np.zeros(n, dtype=np.bool_)
     resolve_collisions(0, x, x.copy(), x.copy(), x.copy(), r, e, b, b.copy())
     resolve_tags(0, bool(cooperative), x, x.copy(), r, e, np.full(n, np.nan), b.copy(), 1.0, 1.0, UNTAGGED, -1)
-    move_target(grid, 0, np.uint64(0), 1.0, 1.0, 1.0, -1, x, x.copy(), r)
+    move_target(grid, 0, np.uint64(0), 1.0, 0.0, 1.0, 1.0, -1, x, x.copy(), r)
     any_flying(r)
     metres_to_e7(x[0], x[0], grid.origin_lat_deg, grid.origin_lon_deg)
 
@@ -251,7 +251,8 @@ class Arbiter:
                                      self.tag_distance, self.fired, self.tx, self.ty, self.tstate, self.tagged_step)
         self.tstate, self.tagged_step = int(state), int(tagged)
         if self.evader_speed > 0.0 and self.tstate != CAPTURED:
-            tx, ty, fl = move_target(self.grid, k, self.seed, self.evader_speed, self.tx, self.ty, self.fleeing,
+            tx, ty, fl = move_target(self.grid, k, self.seed, self.evader_speed, self.sc.evader_clearance_m,
+                                     self.tx, self.ty, self.fleeing,
                                      self.x, self.y, self.reason)
             self.tx, self.ty, self.fleeing = float(tx), float(ty), int(fl)
         over = self.tstate == CAPTURED or not any_flying(self.reason)

@@ -8,7 +8,9 @@ test against all edges. Each cell keeps two candidate lists (CSR arrays):
   sector (widened by SECTOR_MARGIN_RAD, so the float rounding of a ray's sector never matters);
 - move: every edge within MOVE_REACH_M of the cell, so a step of a MAV (2.24 m) or of an
   evader no faster than a MAV that starts in the cell can only cross one of them (a longer
-  evader step is tested against every edge, see ``move_hits_building``).
+  evader step is tested against every edge, see ``move_hits_building``);
+- near: every edge within EVADER_CLEARANCE_MAX_M of the cell, so every edge nearer than an
+  evader's clearance to a point of the cell is in it (``point_near_building``).
 """
 
 import math
@@ -20,7 +22,7 @@ from shapely.strtree import STRtree
 
 from maps.mapdata import MapData
 from sitl.jit import kernel
-from sitl.params import SONAR_RANGE_M, STEP_LENGTH_M
+from sitl.params import EVADER_CLEARANCE_MAX_M, SONAR_RANGE_M, STEP_LENGTH_M
 
 CELL_M = 10.0  # grid cell side: small enough that a cell's sonar list stays short
 N_SECTORS = 16  # direction sectors of the sonar lists (a ray only scans its own sector's list)
@@ -47,6 +49,8 @@ class MapGrid(NamedTuple):
     sonar_idx: np.ndarray  # int32 edge indices
     move_start: np.ndarray  # (nx*ny + 1,) int64
     move_idx: np.ndarray  # int32
+    near_start: np.ndarray  # (nx*ny + 1,) int64
+    near_idx: np.ndarray  # int32
 
 
 def _csr_lists(tree: STRtree, n_cells: int, cells, distance_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -127,6 +131,7 @@ def build_grid(map_data: MapData, cell_m: float = CELL_M) -> MapGrid:
     # A small margin on each list so that rounding in the query can never drop an edge.
     sonar_start, sonar_idx = _csr_lists(tree, nx * ny * N_SECTORS, _sector_regions(ix, iy, cell_m), 0.01)
     move_start, move_idx = _csr_lists(tree, nx * ny, cells, MOVE_REACH_M + 0.01)
+    near_start, near_idx = _csr_lists(tree, nx * ny, cells, EVADER_CLEARANCE_MAX_M + 0.01)
     return MapGrid(
         width_m=w,
         height_m=h,
@@ -141,6 +146,8 @@ def build_grid(map_data: MapData, cell_m: float = CELL_M) -> MapGrid:
         sonar_idx=sonar_idx,
         move_start=move_start,
         move_idx=move_idx,
+        near_start=near_start,
+        near_idx=near_idx,
     )
 
 
@@ -263,6 +270,39 @@ def move_hits_building(grid, px, py, qx, qy):
     for n in range(grid.move_start[c], grid.move_start[c + 1]):
         j = grid.move_idx[n]
         if segments_cross(px, py, qx, qy, e[j, 0], e[j, 1], e[j, 2], e[j, 3]):
+            return True
+    return False
+
+
+@kernel(inline=True)
+def point_segment_d2(px, py, ax, ay, bx, by):
+    """Squared distance from p to the segment a-b (MODEL.md, "Evader clearance")."""
+    vx = bx - ax
+    vy = by - ay
+    vv = vx * vx + vy * vy
+    u = 0.0
+    if vv > 0.0:
+        u = ((px - ax) * vx + (py - ay) * vy) / vv
+        if u < 0.0:
+            u = 0.0
+        elif u > 1.0:
+            u = 1.0
+    qx = ax + u * vx - px
+    qy = ay + u * vy - py
+    return qx * qx + qy * qy
+
+
+@kernel(inline=True)
+def point_near_building(grid, px, py, clearance_m):
+    """True if p (inside the map) is strictly nearer than ``clearance_m`` (at most
+    EVADER_CLEARANCE_MAX_M) to a building edge. Tests the cell's near list, which holds every
+    edge within EVADER_CLEARANCE_MAX_M of the cell: the answer of the test against all edges."""
+    e = grid.edges
+    c2 = clearance_m * clearance_m
+    c = cell_index(grid, px, py)
+    for n in range(grid.near_start[c], grid.near_start[c + 1]):
+        j = grid.near_idx[n]
+        if point_segment_d2(px, py, e[j, 0], e[j, 1], e[j, 2], e[j, 3]) < c2:
             return True
     return False
 

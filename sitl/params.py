@@ -34,6 +34,7 @@ EVADER_DODGE_DEG = (0.0, 22.5, -22.5, 45.0, -45.0, 67.5, -67.5, 90.0, -90.0)  # 
 
 START_INSET_M = 10.0  # m, default start poses sit this far in from each corner
 TARGET_CLEARANCE_M = 5.0  # m, random targets keep this far from buildings and the map edge
+EVADER_CLEARANCE_MAX_M = 10.0  # m, the largest world.evader_clearance_m (the grid's near lists reach this far)
 EARTH_RADIUS_M = 6378137.0  # m, WGS-84 equatorial radius for the local projection
 
 TEAM_SIZE = 4

@@ -1,5 +1,6 @@
 """The scenario options shared by ``mav-gs replay``, ``mav-gs fly`` and ``mav-swarm up``:
---map, --target, --evader-speed-divisor, --cooperative, --sonar-beam-deg, --seed, --target-at. One group, one
+--map, --target, --evader-speed-divisor, --evader-clearance-m, --cooperative, --sonar-beam-deg, --seed,
+--target-at. One group, one
 parser, one resolved ``Scenario``, so the three commands can never read a flag differently."""
 
 import argparse
@@ -8,7 +9,7 @@ from dataclasses import dataclass
 from maps.loader import load_map
 from maps.mapdata import MapData
 from sitl.scenario import place_target
-from sitl.world import sonar_beam
+from sitl.world import evader_clearance, sonar_beam
 
 
 class ScenarioError(ValueError):
@@ -23,6 +24,7 @@ class Scenario:
     evader_divisor: float | None  # None: fixed target
     target_at: tuple[float, float] | None  # overrides the seed's placement only
     sonar_beam_deg: float = 0.0  # world.sonar_beam_deg: 0 = rays
+    evader_clearance_m: float = 0.0  # world.evader_clearance_m: 0 = right up to walls
 
     @property
     def target_mode(self) -> str:
@@ -48,6 +50,9 @@ def add_scenario_args(parser: argparse.ArgumentParser, *, map_default: str | Non
                    "(default: %(default)s)")
     g.add_argument("--evader-speed-divisor", type=float, default=None, metavar="K",
                    help="evader speed = MAV speed / K (default 3 when --target evader)")
+    g.add_argument("--evader-clearance-m", type=float, default=0.0, metavar="M",
+                   help="the evader never moves nearer than M to a building or the map edge (0 to 10; the "
+                   "experiment key world.evader_clearance_m; default: %(default)s, right up to them)")
     g.add_argument("--cooperative", action="store_true", help="two tags are needed (experiment B)")
     g.add_argument("--sonar-beam-deg", type=float, default=0.0, metavar="DEG",
                    help="sonars perceive teammates and the target in a beam this wide (0 to 90; the "
@@ -72,6 +77,13 @@ def scenario_from_args(args: argparse.Namespace, map_override: str | None = None
             raise ScenarioError(f"--evader-speed-divisor must be > 1, got {divisor}")
     elif divisor is not None:
         raise ScenarioError("--evader-speed-divisor needs --target evader")
+    clearance = float(getattr(args, "evader_clearance_m", 0.0))
+    if clearance and args.target != "evader":
+        raise ScenarioError("--evader-clearance-m needs --target evader")
+    try:
+        evader_clearance(clearance)  # the world's own check
+    except ValueError as exc:
+        raise ScenarioError(f"--evader-clearance-m: {exc}") from None
     beam = float(getattr(args, "sonar_beam_deg", 0.0))
     try:
         sonar_beam(beam)  # the world's own check of the width
@@ -83,4 +95,5 @@ def scenario_from_args(args: argparse.Namespace, map_override: str | None = None
             raise ScenarioError(f"--target-at {x},{y} is outside map {map_data.name!r} "
                                 f"({map_data.width_m:g} x {map_data.height_m:g} m)")
     return Scenario(map_data=map_data, seed=int(args.seed), cooperative=bool(args.cooperative),
-                    evader_divisor=divisor, target_at=args.target_at, sonar_beam_deg=beam)
+                    evader_divisor=divisor, target_at=args.target_at, sonar_beam_deg=beam,
+                    evader_clearance_m=clearance)

@@ -179,6 +179,8 @@ def _scenario_argv(args: argparse.Namespace) -> list[str]:
     out = ["--map", args.map, "--target", args.target, "--seed", str(args.seed)]
     if args.evader_speed_divisor is not None:
         out += ["--evader-speed-divisor", repr(args.evader_speed_divisor)]
+    if getattr(args, "evader_clearance_m", 0.0):
+        out += ["--evader-clearance-m", repr(float(args.evader_clearance_m))]
     if args.cooperative:
         out.append("--cooperative")
     if args.sonar_beam_deg:

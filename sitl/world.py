@@ -20,7 +20,15 @@ import math
 import numpy as np
 
 from maps.wire import range_to_cm, turn_roundtrip_rad
-from sitl.geometry import MapGrid, beam_disc_t, build_grid, move_hits_building, ray_disc_t, sonar_buildings_t
+from sitl.geometry import (
+    MapGrid,
+    beam_disc_t,
+    build_grid,
+    move_hits_building,
+    point_near_building,
+    ray_disc_t,
+    sonar_buildings_t,
+)
 from sitl.jit import kernel
 from sitl.params import (
     BODY_RADIUS_M,
@@ -32,6 +40,7 @@ from sitl.params import (
     ENERGY,
     ENERGY_PER_STEP,
     ENERGY_START,
+    EVADER_CLEARANCE_MAX_M,
     EVADER_DETECT_M,
     EVADER_DETECT_P,
     EVADER_DODGE_DEG,
@@ -116,6 +125,15 @@ def sonar_beam(beam_deg: float) -> tuple[float, float]:
         return 1.0, 0.0
     half = math.radians(beam_deg) / 2.0
     return math.cos(half), math.sin(half)
+
+
+def evader_clearance(clearance_m: float) -> float:
+    """``clearance_m`` checked as the evader kernels take it: metres in [0, EVADER_CLEARANCE_MAX_M]
+    (0: the evader may move right up to walls and the map edge)."""
+    clearance_m = float(clearance_m)
+    if not 0.0 <= clearance_m <= EVADER_CLEARANCE_MAX_M:
+        raise ValueError(f"evader clearance must be in [0, {EVADER_CLEARANCE_MAX_M:g}] m, got {clearance_m!r}")
+    return clearance_m
 
 
 @kernel
@@ -234,10 +252,12 @@ def resolve_tags(k, cooperative, x_m, y_m, reason, end_step, tag_distance_m, tag
 
 
 @kernel(inline=True)
-def move_target(grid, k, seed, speed_m, tx_m, ty_m, fleeing_from, x_m, y_m, reason):
+def move_target(grid, k, seed, speed_m, clearance_m, tx_m, ty_m, fleeing_from, x_m, y_m, reason):
     """Phase 6 (evader): stop fleeing a pursuer that ended or got farther than EVADER_RELEASE_M;
     otherwise maybe detect a MAV closer than EVADER_DETECT_M; flee the pursuer along the free
-    direction closest to straight away. Returns (tx, ty, fleeing_from)."""
+    direction closest to straight away. A direction is free if the step stays in the map, crosses
+    no building edge and, with ``clearance_m`` > 0, ends at least that far from every building
+    edge and the map edge. Returns (tx, ty, fleeing_from)."""
     if fleeing_from >= 0:
         j = fleeing_from
         dx = tx_m - x_m[j]
@@ -261,9 +281,11 @@ def move_target(grid, k, seed, speed_m, tx_m, ty_m, fleeing_from, x_m, y_m, reas
             a = away + DODGE_RAD[n]
             nx = tx_m + speed_m * math.sin(a)
             ny = ty_m + speed_m * math.cos(a)
-            if nx < 0.0 or nx > grid.width_m or ny < 0.0 or ny > grid.height_m:
+            if nx < clearance_m or nx > grid.width_m - clearance_m or ny < clearance_m or ny > grid.height_m - clearance_m:
                 continue
             if move_hits_building(grid, tx_m, ty_m, nx, ny):
+                continue
+            if clearance_m > 0.0 and point_near_building(grid, nx, ny, clearance_m):
                 continue
             return nx, ny, fleeing_from
     return tx_m, ty_m, fleeing_from
@@ -279,11 +301,12 @@ def any_flying(reason):
 
 # ---------------------------------------------------------------- one whole step
 @kernel(inline=True)
-def world_step(grid, k, seed, cooperative, evader_speed_m, x_m, y_m, heading_rad, sin_h, cos_h, energy,
+def world_step(grid, k, seed, cooperative, evader_speed_m, evader_clearance_m, x_m, y_m, heading_rad, sin_h, cos_h, energy,
                reason, end_step, tag_distance_m, turn_rad, tag_fired, x0_m, y0_m, moved, hit,
                tx_m, ty_m, state, tagged_step, fleeing_from):
     """Phases 2-6 of step k for one episode, given each MAV's turn (already at wire precision)
-    and tag output. ``evader_speed_m`` <= 0 means a fixed target. x0_m, y0_m, moved and hit are
+    and tag output. ``evader_speed_m`` <= 0 means a fixed target; ``evader_clearance_m``: see
+    ``move_target``. x0_m, y0_m, moved and hit are
     scratch arrays of length N. Returns the target's
     (tx, ty, state, tagged_step, fleeing_from, over)."""
     n = x_m.shape[0]
@@ -294,8 +317,8 @@ def world_step(grid, k, seed, cooperative, evader_speed_m, x_m, y_m, heading_rad
     state, tagged_step = resolve_tags(k, cooperative, x_m, y_m, reason, end_step, tag_distance_m, tag_fired,
                                       tx_m, ty_m, state, tagged_step)
     if evader_speed_m > 0.0 and state != CAPTURED:
-        tx_m, ty_m, fleeing_from = move_target(grid, k, seed, evader_speed_m, tx_m, ty_m, fleeing_from,
-                                               x_m, y_m, reason)
+        tx_m, ty_m, fleeing_from = move_target(grid, k, seed, evader_speed_m, evader_clearance_m, tx_m, ty_m,
+                                               fleeing_from, x_m, y_m, reason)
     over = state == CAPTURED or not any_flying(reason)
     return tx_m, ty_m, state, tagged_step, fleeing_from, over
 
@@ -306,7 +329,7 @@ class Episode:
     evaluator; turns are taken *before* the steering wire round trip, as an autopilot computes them."""
 
     def __init__(self, grid: MapGrid, seed: int, target_xy, starts, *, cooperative: bool = False,
-                 evader_divisor: float | None = None, sonar_beam_deg: float = 0.0):
+                 evader_divisor: float | None = None, sonar_beam_deg: float = 0.0, evader_clearance_m: float = 0.0):
         starts = np.asarray(starts, dtype=np.float64)
         n = starts.shape[0]
         self.grid = grid
@@ -314,6 +337,7 @@ class Episode:
         self.cooperative = bool(cooperative)
         self.evader_speed_m = STEP_LENGTH_M / evader_divisor if evader_divisor else 0.0
         self.beam_cos, self.beam_sin = sonar_beam(sonar_beam_deg)
+        self.evader_clearance_m = evader_clearance(evader_clearance_m)
         self.x_m = starts[:, 0].copy()
         self.y_m = starts[:, 1].copy()
         self.heading_rad = starts[:, 2] - TWO_PI * np.floor(starts[:, 2] / TWO_PI)
@@ -356,7 +380,8 @@ class Episode:
         turns = np.array([turn_roundtrip_rad(float(t)) for t in turns_rad], dtype=np.float64)
         fired = np.asarray(tags, dtype=np.bool_)
         (self.tx_m, self.ty_m, self.state, self.tagged_step, self.fleeing_from, self.over) = world_step(
-            self.grid, self.k, self.seed, self.cooperative, self.evader_speed_m, self.x_m, self.y_m,
+            self.grid, self.k, self.seed, self.cooperative, self.evader_speed_m, self.evader_clearance_m,
+            self.x_m, self.y_m,
             self.heading_rad, self.sin_h, self.cos_h, self.energy, self.reason, self.end_step,
             self.tag_distance_m, turns, fired, self._x0, self._y0, self._moved, self._hit,
             self.tx_m, self.ty_m, self.state, self.tagged_step, self.fleeing_from)

@@ -154,7 +154,8 @@ def test_variants_are_shipped_apart_from_the_paper():
     bases = ["B-evader", "B-fixed", "C-scaled", "C-unscaled"]
     assert names == sorted([f"{b}-beta-team" for b in bases] + [f"{b}-rising-tag" for b in bases]
                            + [f"{b}-sonar-beam" for b in ("A2", "A5", "prelim-downtown")]
-                           + [f"{b}-beta-approached" for b in bases])
+                           + [f"{b}-beta-approached" for b in bases]
+                           + [f"A{i}-evader-clearance" for i in range(1, 6)])
     assert not set(names) & {n for n, _ in list_experiments()}
     for name in names:
         if name.endswith("-beta-team"):
@@ -169,6 +170,10 @@ def test_variants_are_shipped_apart_from_the_paper():
             v, base = load_experiment(name), load_experiment(name.removesuffix("-rising-tag"))
             assert v.network.tag_trigger == "rising"
             changed = {"network": base.network}
+        elif name.endswith("-evader-clearance"):
+            v, base = load_experiment(name), load_experiment(name.removesuffix("-evader-clearance"))
+            assert v.world.evader_clearance_m == 5.0 and base.world.evader_clearance_m == 0.0
+            changed = {"world": base.world}
         else:
             v, base = load_experiment(name), load_experiment(name.removesuffix("-sonar-beam"))
             assert v.world.sonar_beam_deg == 30.0 and base.world.sonar_beam_deg == 0.0
@@ -189,6 +194,26 @@ def test_sonar_beam_key():
     for bad in ("-1.0", "91.0", '"wide"'):
         with pytest.raises(ConfigError, match=r"exp\.toml: 'world\.sonar_beam_deg' must"):
             loads_experiment(text.replace("sonar_beam_deg = 30.0", f"sonar_beam_deg = {bad}"), source="exp.toml")
+
+
+def test_evader_clearance_key():
+    """world.evader_clearance_m, added after runs existed: not written at its default (0), read
+    back when set, refused outside [0, 10] or with a fixed target, the file and key named; a
+    --set that makes the target fixed drops it with the divisor."""
+    base = load_experiment("A2")
+    assert "evader_clearance_m" not in to_toml(base)
+    variant = load_experiment("A2-evader-clearance")
+    text = to_toml(variant)
+    assert "\nevader_clearance_m = 5.0" in text
+    assert loads_experiment(text, source="x") == variant
+    for bad in ("-0.5", "10.5", '"far"'):
+        with pytest.raises(ConfigError, match=r"exp\.toml: 'world\.evader_clearance_m' must"):
+            loads_experiment(text.replace("evader_clearance_m = 5.0", f"evader_clearance_m = {bad}"),
+                             source="exp.toml")
+    with pytest.raises(ConfigError, match=r"fx\.toml: 'world\.evader_clearance_m' applies only to world\.target"):
+        loads_experiment('name = "fx"\n[world]\ntarget = "fixed"\nevader_clearance_m = 2.0\n', source="fx.toml")
+    fixed = with_overrides(variant, **{"world.target": "fixed"})
+    assert fixed.world.evader_clearance_m == 0.0 and fixed.world.evader_speed_divisor is None
 
 
 def test_tag_trigger_key():
