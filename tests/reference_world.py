@@ -208,6 +208,18 @@ def _segment_hits_edges(px: float, py: float, qx: float, qy: float, edges) -> bo
     return False
 
 
+def _point_segment_d2(x: float, y: float, edge) -> float:
+    """Evader clearance: squared distance from (x, y) to the edge a -> b (MODEL.md, phase 6c)."""
+    ax, ay, bx, by = edge
+    vx = bx - ax
+    vy = by - ay
+    vv = vx * vx + vy * vy
+    u = 0.0 if vv == 0 else min(1.0, max(0.0, ((x - ax) * vx + (y - ay) * vy) / vv))
+    qx = ax + u * vx - x
+    qy = ay + u * vy - y
+    return qx * qx + qy * qy
+
+
 def _ray_range(px: float, py: float, dx: float, dy: float, edges, discs) -> float | None:
     """Smallest t >= 0 (and <= SONAR_RANGE_M) along p + t*d over the edges and the discs."""
     best = None
@@ -364,7 +376,8 @@ class RefEpisode:
                  evader_divisor: float | None = None,
                  target_xy: tuple[float, float] | None = None,
                  starts: list[tuple[float, float, float]] | None = None,
-                 record: bool = False, tag_trigger: str = "level", sonar_beam_deg: float = 0.0):
+                 record: bool = False, tag_trigger: str = "level", sonar_beam_deg: float = 0.0,
+                 evader_clearance_m: float = 0.0):
         if tag_trigger not in ("level", "rising"):
             raise ValueError(f"tag_trigger: level or rising, not {tag_trigger!r}")
         self.tag_rising = tag_trigger == "rising"
@@ -372,6 +385,9 @@ class RefEpisode:
             raise ValueError(f"sonar_beam_deg: 0 to 90, not {sonar_beam_deg!r}")
         half = (float(sonar_beam_deg) * (math.pi / 180.0)) / 2.0
         self.beam = None if sonar_beam_deg == 0.0 else (math.cos(half), math.sin(half))
+        if not 0.0 <= evader_clearance_m <= 10.0:
+            raise ValueError(f"evader_clearance_m: 0 to 10, not {evader_clearance_m!r}")
+        self.clearance = float(evader_clearance_m)
         self.map = map_data
         self.seed = int(seed)
         self.cooperative = bool(cooperative)
@@ -624,9 +640,12 @@ class RefEpisode:
             theta = a + deg * math.pi / 180.0
             nx = tx + s * math.sin(theta)
             ny = ty + s * math.cos(theta)
-            if not (0 <= nx <= self.width and 0 <= ny <= self.height):
+            c = self.clearance
+            if not (c <= nx <= self.width - c and c <= ny <= self.height - c):
                 continue
             if _segment_hits_edges(tx, ty, nx, ny, self.edges):
+                continue
+            if c > 0 and any(_point_segment_d2(nx, ny, e) < c * c for e in self.edges):
                 continue
             self.target_x, self.target_y = nx, ny
             return

@@ -302,3 +302,24 @@ def test_mav_gs_replay_of_a_run_directory(tmp_path):
     want = outcome_from_stats(res.stats, res.best_team * 2 + 1, map_name="plain", seed=int(res.seeds[1]),
                               cooperative=False)
     assert {k: got[k] for k in want} == want
+
+
+def test_replay_of_a_run_directory_keeps_the_evader_clearance(tmp_path):
+    """A run of a clearance variant: resolve_replay carries world.evader_clearance_m, and
+    `mav-gs replay` of a training test gives the outcome the generation's evaluation gave. (That
+    the clearance changes a flight, through the same replay command, is shown with an evolved
+    team in test_swarm_parity.)"""
+    cfg = with_overrides(load_experiment("A2-evader-clearance"), name="tinyc", population=20, parents=4, copies=5,
+                         generations=4, tests=2, checkpoint_every=5, flights_every=5)
+    out = tmp_path / "run"
+    seen: dict[int, GenerationResult] = {}
+    run(cfg, 4, out, on_result=lambda r: seen.__setitem__(r.generation, r))
+    rs = rd.resolve_replay(out, 3, 1)
+    assert rs.evader_clearance_m == 5.0 and rs.evader_divisor == 3.0
+    r = mav_gs("replay", str(out), "--generation", "3", "--test", "1", "--json")
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout)
+    res = seen[3]
+    want = outcome_from_stats(res.stats, res.best_team * 2 + 1, map_name="downtown", seed=int(res.seeds[1]),
+                              cooperative=False)
+    assert {k: got[k] for k in want} == want

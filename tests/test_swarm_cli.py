@@ -39,7 +39,8 @@ def _assert_clean_error(r: subprocess.CompletedProcess, *needles: str) -> None:
 
 
 @pytest.mark.parametrize("case", ["unknown map", "missing genome", "not a genome", "wrong layout individual",
-                                  "wrong layout cooperative", "bad count", "bad seed"])
+                                  "wrong layout cooperative", "bad count", "bad seed", "clearance without evader",
+                                  "clearance out of range"])
 def test_mav_swarm_up_refuses_bad_input(case, genomes, tmp_path):
     base = ["up", "--base-port", "0", "--record", str(tmp_path / "rec")]
     args = {
@@ -50,10 +51,13 @@ def test_mav_swarm_up_refuses_bad_input(case, genomes, tmp_path):
         "wrong layout cooperative": ["--genome", str(genomes["ind"]), "--cooperative"],
         "bad count": ["--genome", str(genomes["ind"]), "--count", "0"],
         "bad seed": ["--genome", str(genomes["ind"]), "--seed", "-3"],
+        "clearance without evader": ["--genome", str(genomes["ind"]), "--evader-clearance-m", "5"],
+        "clearance out of range": ["--genome", str(genomes["ind"]), "--target", "evader", "--evader-clearance-m", "12"],
     }[case]
     needle = {"unknown map": "atlantis", "missing genome": "nope.npz", "not a genome": "junk.npz",
               "wrong layout individual": "layout", "wrong layout cooperative": "layout", "bad count": "--count",
-              "bad seed": "--seed"}[case]
+              "bad seed": "--seed", "clearance without evader": "--evader-clearance-m needs --target evader",
+              "clearance out of range": "--evader-clearance-m: evader clearance must be in [0, 10] m"}[case]
     r = _run("sitl.swarm", base + args)
     _assert_clean_error(r, "mav-swarm: error:", needle)
     assert not (tmp_path / "rec" / "outcome.json").exists()

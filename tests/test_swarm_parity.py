@@ -8,7 +8,8 @@ fixed target with two tags and a capture; the evader with fleeing, a collision p
 capture; cooperative mode with a first tag, then a capture by a second tag in the window; the
 rising tag trigger (from the genome file) with a tag output high from step 0, which fires only
 after it has been low; a sonar beam (``--sonar-beam-deg``), which the vehicles apply to what
-they sense.
+they sense; the evader's clearance from walls (``--evader-clearance-m``), which the arbiter
+applies when it moves the target.
 Plus genomes from a short evolution (the committed ``results/short`` best teams) on the downtown
 map, where the sonar sees buildings: a capture with a fixed target, and an evader episode with a
 building death and tags."""
@@ -49,10 +50,12 @@ CASES = {
 }
 
 
-def _scenario_args(coop, divisor, seed, target_at, map_name="plain", beam=0.0):
+def _scenario_args(coop, divisor, seed, target_at, map_name="plain", beam=0.0, clearance=0.0):
     a = ["--map", map_name, "--seed", str(seed)]
     if beam:
         a += ["--sonar-beam-deg", repr(beam)]
+    if clearance:
+        a += ["--evader-clearance-m", repr(clearance)]
     if divisor is not None:
         a += ["--target", "evader", "--evader-speed-divisor", repr(divisor)]
     if coop:
@@ -117,13 +120,31 @@ def test_lockstep_swarm_equals_batch_sonar_beam(tmp_path):
     _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path, beam=30.0)
 
 
-def _check_parity(map_data, genome, coop, divisor, seed, target_at, tmp_path, tag_trigger="level", beam=0.0):
+def test_lockstep_swarm_equals_batch_evader_clearance(tmp_path):
+    """--evader-clearance-m reaches the arbiter, which moves the target: an evolved team (short
+    budget, A2) against an evader at / 4 that may not come within 5 m of a wall captures it in
+    84 steps, where the same episode without the clearance runs 135 steps uncaptured; the swarm
+    flies the clearance episode exactly as the batch world does."""
+    from autopilot.genome_file import load_genome
+
+    downtown = load_map("downtown")
+    genome = load_genome(REPO / "results/short/A2/s0/best.npz").genome
+    free, _ = batch_reference(downtown, genome, seed=5, cooperative=False, evader_divisor=4.0)
+    kept, _ = batch_reference(downtown, genome, seed=5, cooperative=False, evader_divisor=4.0, evader_clearance_m=5.0)
+    assert (free["target"]["state"], free["steps"]) == ("untagged", 135)
+    assert (kept["target"]["state"], kept["steps"]) == ("captured", 84)
+    _check_parity(downtown, genome, False, 4.0, 5, None, tmp_path, clearance=5.0)
+
+
+def _check_parity(map_data, genome, coop, divisor, seed, target_at, tmp_path, tag_trigger="level", beam=0.0,
+                  clearance=0.0):
     ref, trace = batch_reference(map_data, genome, seed=seed, cooperative=coop, evader_divisor=divisor,
-                                 target_xy=target_at, tag_trigger=tag_trigger, sonar_beam_deg=beam)
+                                 target_xy=target_at, tag_trigger=tag_trigger, sonar_beam_deg=beam,
+                                 evader_clearance_m=clearance)
     gpath = save_test_genome(tmp_path / "g.npz", genome, coop, tag_trigger)
     rec = tmp_path / "rec"
     run = SwarmRun(["--count", "4", "--genome", str(gpath),
-                    *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam),
+                    *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam, clearance),
                     "--base-port", "0", "--record", str(rec), "--json",
                     # Generous: lockstep never needs these, but a stalled machine must not look like a fault.
                     "--command-timeout", "20", "--lost-timeout", "40"], tmp_path / "swarm.log")
@@ -137,7 +158,8 @@ def _check_parity(map_data, genome, coop, divisor, seed, target_at, tmp_path, ta
     assert got["late_steps"] == 0
     assert strip_swarm_extras(got) == ref, run.stderr()
     replay = subprocess.run([sys.executable, "-m", "ground_station.cli", "replay", str(gpath),
-                             *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam), "--json"],
+                             *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam, clearance),
+                             "--json"],
                             cwd=REPO,
                             capture_output=True, text=True, timeout=120)
     assert replay.returncode == 0, replay.stderr

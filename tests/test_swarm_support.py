@@ -68,14 +68,15 @@ def save_test_genome(path: Path, genome: np.ndarray, cooperative: bool, tag_trig
 
 
 def batch_reference(map_data, genome: np.ndarray, *, seed: int, cooperative: bool, evader_divisor: float | None,
-                    team_size: int = 4, target_xy=None, tag_trigger: str = "level", sonar_beam_deg: float = 0.0):
+                    team_size: int = 4, target_xy=None, tag_trigger: str = "level", sonar_beam_deg: float = 0.0,
+                    evader_clearance_m: float = 0.0):
     """(outcome dict, Trace) of one episode in the batch evaluator: the parity reference."""
     from evolve.evaluator import BatchEvaluator
     from sitl.outcome import outcome_from_stats
     from sitl.scenario import place_target
 
     be = BatchEvaluator(map_data, cooperative=cooperative, evader_divisor=evader_divisor, team_size=team_size,
-                        tag_trigger=tag_trigger, sonar_beam_deg=sonar_beam_deg)
+                        tag_trigger=tag_trigger, sonar_beam_deg=sonar_beam_deg, evader_clearance_m=evader_clearance_m)
     tgt = np.array([place_target(map_data, seed) if target_xy is None else target_xy], dtype=np.float64)
     stats, trace = be.evaluate(genome[None, :], [seed], targets=tgt, trace_episodes=[0])
     return outcome_from_stats(stats, 0, map_name=map_data.name, seed=seed, cooperative=cooperative), trace

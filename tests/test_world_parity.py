@@ -113,6 +113,7 @@ class Case:
     starts: tuple[tuple[float, float, float], ...] | None = None
     trigger: str = "level"  # network.tag_trigger
     beam: float = 0.0  # world.sonar_beam_deg
+    clearance: float = 0.0  # world.evader_clearance_m
 
 
 def get_map(name: str) -> MapData:
@@ -131,6 +132,8 @@ def _case(name, map_name, genome, seed, **kw) -> Case:
 
 PLAIN_INNER = ((100.0, 100.0, 0.0), (600.0, 100.0, 0.0), (600.0, 650.0, 0.0), (100.0, 650.0, 0.0))
 PLAIN_CLOSE = ((300.0, 300.0, 0.0), (318.0, 300.0, 3.0), (300.0, 318.0, 1.5), (318.0, 318.0, 4.5))
+# plain: MAV 0 flies west at y = 300 toward a target 12 m from the west edge, the others far off
+EDGE_RUN = ((60.0, 300.0, WEST), (600.0, 100.0, 0.0), (600.0, 650.0, 0.0), (400.0, 650.0, 0.0))
 # defense: each MAV circles a few metres off a building wall, so its sonar sees the wall
 DEFENSE_WALLS = ((133.0, 152.0, 0.0), (460.0, 130.0, 0.0), (152.0, 340.0, 0.0), (445.0, 503.0, 0.0))
 
@@ -216,6 +219,18 @@ def build_cases() -> list[Case]:
         g = hand_genome(False, tag_at_most_m=3, diag_m=diag["plain"])
         cases.append(_case(f"beam{b}-capture-evader-plain", "plain", g, 4, divisor=3.0,
                            target=ahead_of("plain", 0, 60.0), beam=beam))
+    # evader clearance: the evader flees from a MAV flying at it past buildings (slow and faster
+    # than a MAV) and toward the map edge; each is also run without the clearance in the test below
+    for c in (5.0, 2.0):
+        tag = f"clear{c:g}"
+        for mav, bias, div in ((1, 0.0, 2.0), (2, 0.0, 2.0), (1, 0.03, 2.0), (3, 0.0, 2.0), (1, 0.0, 3.0)):
+            cases.append(_case(f"{tag}-flee-downtown-mav{mav}-{bias:g}-{div:g}", "downtown",
+                               hand_genome(False, turn_bias=bias), 5, divisor=div,
+                               target=ahead_of("downtown", mav, 40.0), clearance=c))
+        cases.append(_case(f"{tag}-flee-fast-evader-downtown", "downtown", hand_genome(False, turn_bias=0.03), 14,
+                           divisor=0.5, target=ahead_of("downtown", 0, 30.0), clearance=c))
+        cases.append(_case(f"{tag}-flee-to-edge-plain", "plain", hand_genome(False), 15, divisor=2.0,
+                           target=(12.0, 300.0), starts=EDGE_RUN, clearance=c))
     return cases
 
 
@@ -247,14 +262,15 @@ class RecordingRefEpisode(RefEpisode):
 
 @lru_cache(maxsize=8)
 def evaluator(map_name: str, cooperative: bool, divisor: float | None, starts, trigger: str,
-              beam: float) -> BatchEvaluator:
+              beam: float, clearance: float = 0.0) -> BatchEvaluator:
     st = None if starts is None else np.array(starts, dtype=np.float64)
     return BatchEvaluator(get_map(map_name), cooperative=cooperative, evader_divisor=divisor, starts=st,
-                          tag_trigger=trigger, sonar_beam_deg=beam)
+                          tag_trigger=trigger, sonar_beam_deg=beam, evader_clearance_m=clearance)
 
 
 def run_fast(case: Case):
-    ev = evaluator(case.map_name, case.cooperative, case.divisor, case.starts, case.trigger, case.beam)
+    ev = evaluator(case.map_name, case.cooperative, case.divisor, case.starts, case.trigger, case.beam,
+                   case.clearance)
     targets = None if case.target is None else np.array([case.target], dtype=np.float64)
     return ev.evaluate(np.array([case.genome]), [case.seed], targets=targets, trace_episodes=[0])
 
@@ -263,7 +279,8 @@ def run_ref(case: Case) -> RecordingRefEpisode:
     ep = RecordingRefEpisode(get_map(case.map_name), case.seed, cooperative=case.cooperative,
                              evader_divisor=case.divisor, target_xy=case.target,
                              starts=None if case.starts is None else list(case.starts), record=True,
-                             tag_trigger=case.trigger, sonar_beam_deg=case.beam)
+                             tag_trigger=case.trigger, sonar_beam_deg=case.beam,
+                             evader_clearance_m=case.clearance)
     ep.snap0 = ep.snapshot()
     ep.out = ep.run(list(case.genome))
     return ep
@@ -377,6 +394,36 @@ def test_parity_set_exercises_the_sonar_beam():
                     off_axis += front != ep.sonar_ranges_m(i)[1]
                 ep.step_with_genome(list(case.genome))
         assert off_axis >= 20, f"beam {beam}: only {off_axis} front readings differ from the ray's"
+
+
+def test_parity_set_exercises_the_evader_clearance():
+    """In every clearance case the oracle's evader moves and keeps its clearance from the map edge
+    and every building edge at every position it moves to, and in most the clearance changes the
+    flight (the same case without it lets the evader nearer a wall), so parity compares the rule."""
+    from tests.reference_world import _point_segment_d2
+
+    changed = 0
+    cases = [c for c in PARITY_CASES if c.clearance > 0]
+    assert len(cases) >= 10
+    for case in cases:
+        runs = {}
+        for clear in (case.clearance, 0.0):
+            ep = RefEpisode(get_map(case.map_name), case.seed, evader_divisor=case.divisor, target_xy=case.target,
+                            starts=None if case.starts is None else list(case.starts), record=True,
+                            evader_clearance_m=clear)
+            ep.run(list(case.genome))
+            runs[clear] = [s["target"][:2] for s in ep.trace]
+        c = case.clearance
+        start = runs[c][0]
+        moved = [p for p in runs[c] if p != start]
+        assert moved, f"{case.name}: the evader never moved"
+        m = get_map(case.map_name)
+        edges = RefEpisode(m, 0).edges
+        for x, y in moved:
+            assert c <= x <= m.width_m - c and c <= y <= m.height_m - c, (case.name, x, y)
+            assert min((_point_segment_d2(x, y, e) for e in edges), default=math.inf) >= c * c, (case.name, x, y)
+        changed += runs[c] != runs[0.0]
+    assert changed >= len(cases) // 2, f"the clearance changed only {changed} of {len(cases)} flights"
 
 
 def test_wire_position_matches_oracle_at_an_order_sensitive_latitude():

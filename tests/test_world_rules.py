@@ -376,6 +376,36 @@ def test_evader_dodges_a_wall_by_the_first_free_direction():
     assert ep.ty_m == pytest.approx(100.0 + s * math.cos(a), abs=1e-12)
 
 
+def test_evader_clearance_keeps_it_off_walls_and_the_map_edge():
+    """[world] evader_clearance_m = c: a flee step must end at least c from every building edge
+    and the map edge. Wall 6 m north of the target, pursuer due south, s = L / 2 = 1.12: with
+    c = 5 north and +-22.5 degrees end nearer than 5 m (6 - s cos 22.5 = 4.97), +45 degrees is
+    the first that keeps 5 m (6 - s cos 45 = 5.21); with c = 0 it goes straight north. The same
+    against the map's north edge (no building), and c = 4.9 lets the +22.5 degree step through."""
+    seed = next(sd for sd in range(100) if ref_uniform01(sd, 0, 0, 0) < 0.5)
+    s = L / 2.0
+    for m in (make_map(200, 200, [box(0, 106.0, 200, 120)]), make_map(200, 106.0)):
+        for clearance, deg in ((0.0, 0.0), (5.0, 45.0), (4.9, 22.5)):
+            ep = episode(m, [(100.0, 90.0 - L, NORTH)], target=(100.0, 100.0), seed=seed, evader_divisor=2.0,
+                         evader_clearance_m=clearance)
+            ep.step([0.0], [False])
+            assert ep.fleeing_from == 0
+            a = math.radians(deg)
+            assert (ep.tx_m, ep.ty_m) == pytest.approx((100.0 + s * math.sin(a), 100.0 + s * math.cos(a)),
+                                                       abs=1e-12), (m.width_m, m.height_m, clearance)
+            assert 106.0 - ep.ty_m >= clearance
+    # nowhere 5 m clear within 90 degrees of straight away: it stays (a wall 5.5 m north and
+    # walls 5.5 m east and west of it)
+    pocket = make_map(200, 200, [box(0, 105.5, 200, 120), box(0, 0, 94.5, 105.5), box(105.5, 0, 200, 105.5)])
+    ep = episode(pocket, [(100.0, 90.0 - L, NORTH)], target=(100.0, 100.0), seed=seed, evader_divisor=2.0,
+                 evader_clearance_m=5.0)
+    ep.step([0.0], [False])
+    assert ep.fleeing_from == 0 and (ep.tx_m, ep.ty_m) == (100.0, 100.0)
+    for bad in (-0.1, 10.5):
+        with pytest.raises(ValueError, match="evader clearance must be in"):
+            episode(m, [(100.0, 90.0, NORTH)], target=(100.0, 100.0), evader_divisor=2.0, evader_clearance_m=bad)
+
+
 def test_an_evader_faster_than_the_mavs_does_not_pass_through_a_thin_wall():
     # divisor 0.5: s = 4.48 m, longer than a MAV step. Wall y in [103, 103.5], 3 m above the
     # target's grid cell (its move list only reaches MOVE_REACH_M = 2.25 m past the cell).
