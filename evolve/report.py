@@ -48,8 +48,9 @@ DEFAULT_FRESH_EPISODES = 200
 FRESH_SEED_BASE = 1 << 62
 SUMMARY_FILE = "summary.json"
 SUMMARY_FORMAT = "mavswarm-run-summary"
-SUMMARY_VERSION = 7  # 3: fresh.distance_readings; 4: the Min. dist readings too; 5: two_hits_pct;
-# 6: hit_sensing_pct and success_pct_by_target (individual experiments); 7: evaders /12 and /24 too
+SUMMARY_VERSION = 8  # 3: fresh.distance_readings; 4: the Min. dist readings too; 5: two_hits_pct;
+# 6: hit_sensing_pct and success_pct_by_target (individual experiments); 7: evaders /12 and /24 too;
+# 8: success against evaders kept clear of walls, and where the evader is when a team fails
 REPORT_FILE = "REPRODUCTION.md"
 PLOTS_DIR = "plots"
 
@@ -150,8 +151,16 @@ NOTES: dict[str, list[str]] = {
         "paper's A5 is close to its fixed-target run. Real ultrasonic sensors have a beam; the variants "
         "'<experiment>-sonar-beam' (teammates and the target perceived anywhere in a 30-degree beam, "
         "buildings still along the axis) test this reading at the same budget: the section's lines compare "
-        "their best teams with the rays', the Variants section their populations. The evader's own rules "
-        "(straight away, the dodges at walls, detection in MAV id order) are the other suspects, untested.",
+        "their best teams with the rays', the Variants section their populations. Their best teams gain "
+        "but their populations stay within the noise of ours, and an evader still costs fixed-target teams "
+        "with a beam most of what it costs them with rays: the ray is how our teams tag, not why A2-A5 differ.",
+        "Our evader may flee right up to a wall (the paper says only that it moves away, maximizing "
+        "distance): in most tests a fixed-target team loses to it, it ends within 1 m of a building or the "
+        "map edge, where a fixed-wing MAV cannot line up on it without hitting the wall (section '"
+        + SENSING_TITLE + "', 'The evader at the wall'). Kept 5 m clear of them, the clearance random "
+        "targets are placed with, the same evader costs those teams about the paper's 3 points. The "
+        "variants '<experiment>-evader-clearance' (world.evader_clearance_m = 5) evolve A1-A5 with that "
+        "evader; the Variants section compares their populations with ours.",
     ],
     "distance": [
         "Distances are those of MAVs that tagged: the population mean depends on how many teams tag "
@@ -160,7 +169,8 @@ NOTES: dict[str, list[str]] = {
     ],
     "evader": [
         "The evader's moves at walls (straight away, else the first free of +-22.5..90 deg, else "
-        "stay) and its detection (first success in MAV id order) are our choices.",
+        "stay), how near walls it may go (right up to them) and its detection (first success in MAV id "
+        "order) are our choices; the second matters most (note [success-4]).",
     ],
     "cooperative": [
         "The cooperative window (a second tag in the same step or up to 10 steps after the first captures), 'teammate nearby' "
@@ -330,6 +340,25 @@ def two_hits_pct(stats: Any) -> float:
 OTHER_TARGETS: dict[str, float | None] = {"fixed": None, "evader /24": 24.0, "evader /12": 12.0, "evader /6": 6.0,
                                           "evader /3": 3.0, "evader /2": 2.0}
 HIT_SENSING = ("front", "side", "none")
+AT_WALL_M = 1.0  # m: an evader this near a building or the map edge is "at a wall"
+EVADER_TARGETS = tuple(k for k, v in OTHER_TARGETS.items() if v is not None)
+
+
+def failed_at_wall_pct(stats: Any, map_data: Any) -> float | None:
+    """Of the episodes that did not capture, the % in which the target ended within AT_WALL_M of
+    a building or the map edge (random placements keep TARGET_CLEARANCE_M from both, so only an
+    evader can end there). None if every episode captured."""
+    import shapely
+
+    from maps.loader import buildings_union, map_rect
+    from sitl.params import CAPTURED
+
+    failed = np.asarray(stats.target_state) != CAPTURED
+    if not failed.any():
+        return None
+    pts = shapely.points(np.asarray(stats.target_pos_m)[failed])
+    d = np.minimum(shapely.distance(pts, buildings_union(map_data)), shapely.distance(pts, map_rect(map_data).exterior))
+    return float(100.0 * np.mean(d <= AT_WALL_M))
 
 
 def hit_sensing_pct(stats: Any, trace: Any, sonar_beam_deg: float) -> dict[str, float] | None:
@@ -402,14 +431,26 @@ def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, epi
 
         out["hit_sensing_pct"] = hit_sensing_pct(stats, trace, cfg.world.sonar_beam_deg)
         ev = parts.evaluator
-        by_target = {}
+        from sitl.params import TARGET_CLEARANCE_M
+
+        by_target, by_target_clear, at_wall = {}, {}, {}
         for label, div in OTHER_TARGETS.items():
-            other = BatchEvaluator(ev.map_data, evader_divisor=div, n_hidden=cfg.network.hidden,
-                                   tag_trigger=ev.tag_trigger, sonar_beam_deg=ev.sonar_beam_deg,
-                                   evader_clearance_m=ev.evader_clearance_m)
-            st, _ = other.evaluate(genome, seeds.ravel())
-            by_target[label] = float(100.0 * np.mean(st.target_state == CAPTURED))
+            clearances = (ev.evader_clearance_m,) if div is None else (ev.evader_clearance_m, TARGET_CLEARANCE_M)
+            for clear in clearances:
+                other = BatchEvaluator(ev.map_data, evader_divisor=div, n_hidden=cfg.network.hidden,
+                                       tag_trigger=ev.tag_trigger, sonar_beam_deg=ev.sonar_beam_deg,
+                                       evader_clearance_m=clear)
+                st, _ = other.evaluate(genome, seeds.ravel())
+                pct = float(100.0 * np.mean(st.target_state == CAPTURED))
+                if clear == ev.evader_clearance_m:
+                    by_target[label] = pct
+                    if div is not None:
+                        at_wall[label] = failed_at_wall_pct(st, ev.map_data)
+                if div is not None and clear == TARGET_CLEARANCE_M:
+                    by_target_clear[label] = pct
         out["success_pct_by_target"] = by_target
+        out["success_pct_by_target_clear"] = by_target_clear  # evaders kept TARGET_CLEARANCE_M off walls
+        out["failed_at_wall_pct_by_target"] = at_wall  # with the experiment's own clearance
     return out
 
 
@@ -959,6 +1000,78 @@ def _sensing_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
         cmp = ", ".join(f"vs {k} {bb[k]:.1f} → {vb[k]:.1f}% ({vb[k] - bb[k]:+.1f})" for k in OTHER_TARGETS)
         lines.append(f"- {v} against {b} (best teams, same placements; rays → beam): {cmp}.")
     lines += ["- Reading: [success-3].", ""]
+    return lines + _wall_lines(runs)
+
+
+def _wall_lines(runs: Mapping[str, list[RunRecord]]) -> list[str]:
+    """The sensing section's second table: each individual experiment's best teams against the
+    evaders of ``EVADER_TARGETS`` as the world moves them and kept TARGET_CLEARANCE_M off walls,
+    and where the evader is in the tests they fail (summary.json ``fresh.success_pct_by_target``,
+    ``success_pct_by_target_clear``, ``failed_at_wall_pct_by_target``), means over runs."""
+    from sitl.params import TARGET_CLEARANCE_M
+
+    rows, by_exp = [], {}
+    for exp, recs in runs.items():
+        fr = [r.summary["fresh"] for r in recs if r.finished and r.summary
+              and "success_pct_by_target_clear" in r.summary.get("fresh", {})]
+        if not fr:
+            continue
+        cfg = next(r.cfg for r in recs if r.finished)
+        tgt = "fixed" if cfg.world.target == "fixed" else f"evader /{cfg.world.evader_speed_divisor:g}"
+        if cfg.world.evader_clearance_m:
+            tgt += f", {cfg.world.evader_clearance_m:g} m clear"
+        if cfg.world.sonar_beam_deg:
+            tgt += f", beam {cfg.world.sonar_beam_deg:g}°"
+        mean = {}
+        for key in ("success_pct_by_target", "success_pct_by_target_clear", "failed_at_wall_pct_by_target"):
+            mean[key] = {}
+            for k in EVADER_TARGETS:
+                vals = [f[key][k] for f in fr if f[key].get(k) is not None]
+                mean[key][k] = float(np.mean(vals)) if vals else None
+        mean["fixed"] = float(np.mean([f["success_pct_by_target"]["fixed"] for f in fr]))
+        by_exp[exp] = mean
+        cells = []
+        for k in EVADER_TARGETS:
+            w = mean["failed_at_wall_pct_by_target"][k]
+            cells.append(f"{mean['success_pct_by_target'][k]:.1f} → {mean['success_pct_by_target_clear'][k]:.1f} "
+                         f"({'–' if w is None else f'{w:.0f}'})")
+        rows.append(f"| {exp} | {tgt} | {len(fr)} | " + " | ".join(cells) + " |")
+    if not rows:
+        return []
+    clear = f"{TARGET_CLEARANCE_M:g} m"
+    lines = ["### The evader at the wall", "",
+             f"The same best teams and placements against each evader as the experiment's world moves it → the same "
+             f"evader kept {clear} off buildings and the map edge (the clearance random targets are placed with; "
+             f"world.evader_clearance_m), success %; in brackets the share of the failed tests (first figure) in "
+             f"which the evader ended within {AT_WALL_M:g} m of a building or the map edge. Means over runs.", "",
+             "| experiment | trained against | n | " + " | ".join(f"vs {k} % ({clear} clear; failed at a wall %)"
+                                                          for k in EVADER_TARGETS) + " |",
+             "|---|---|---|" + "---|" * len(EVADER_TARGETS)]
+    lines += rows
+    lines.append("")
+    if "prelim-downtown" in by_exp:
+        m = by_exp["prelim-downtown"]
+        free, kept = m["success_pct_by_target"]["evader /6"], m["success_pct_by_target_clear"]["evader /6"]
+        w = m["failed_at_wall_pct_by_target"]["evader /6"]
+        lines.append(
+            f"- The fixed-target teams (prelim-downtown) fail {100 - free:.1f}% of tests against an evader at / 6, "
+            f"and in {w:.0f}% of those the evader ends within {AT_WALL_M:g} m of a wall or the map edge, where a "
+            f"fixed-wing MAV cannot line up on it without hitting the wall; no random placement is there. Kept "
+            f"{clear} clear, the same evader costs them {m['fixed'] - kept:.1f} points instead of "
+            f"{m['fixed'] - free:.1f} (the paper's A5 against its preliminary run: 3.1)."
+            + (f" On the map without buildings (prelim-plain) the / 6 evader costs "
+               f"{by_exp['prelim-plain']['fixed'] - by_exp['prelim-plain']['success_pct_by_target']['evader /6']:.1f}."
+               if "prelim-plain" in by_exp else ""))
+    for v in sorted(by_exp):
+        b = variant_base(v, list(by_exp))
+        if b is None or not v.endswith("-evader-clearance"):
+            continue
+        bv = [r.summary["fresh"]["success_pct"] for r in runs[b] if r.finished and r.summary]
+        vv = [r.summary["fresh"]["success_pct"] for r in runs[v] if r.finished and r.summary]
+        lines.append(f"- {v} against {b} (best teams, each against its own evader on the same placements): "
+                     f"{np.mean(bv):.1f} → {np.mean(vv):.1f}% (n = {len(bv)}, {len(vv)}); the populations are in "
+                     "the Variants section.")
+    lines += ["- Reading: [success-4].", ""]
     return lines
 
 

@@ -7,6 +7,7 @@ The subprocess test polls the run directories (never sleeps tuned to a machine's
 from __future__ import annotations
 
 import fcntl
+import json
 import math
 import os
 import re
@@ -166,7 +167,7 @@ def test_sensing_section(smoke: Path) -> None:
     success, and the tag shares add up to 100."""
     md = (smoke / report.REPORT_FILE).read_text()
     part = md[md.index(f"## {report.SENSING_TITLE}"):]
-    part = part[:part.index("\n## ")]
+    part = part[:part.index("\n### The evader at the wall")]
     table = {line.split(" | ")[0][2:]: line.split(" | ") for line in part.splitlines() if line.startswith("| ")}
     assert set(table) == {"experiment", "prelim-plain", "A2", SMOKE_BEAM}  # no cooperative rows
     assert table["A2"][1] == "evader /3" and table[SMOKE_BEAM][1] == "evader /3, beam 30°"
@@ -207,6 +208,47 @@ def test_hit_sensing_by_hand() -> None:
     assert one(1.2, 90.0, math.hypot(1.2, 1.5) - 1.0) == {"front": 100.0, "side": 0.0, "none": 0.0}
     assert one(0.0, 0.0, 0.7) == {"front": 0.0, "side": 0.0, "none": 100.0}  # the front read something else
     assert one(3.0, 0.0, None) is None  # 3.4 m away: not a counted tag
+
+
+def test_evader_at_the_wall_table(smoke: Path) -> None:
+    """Each cell of 'The evader at the wall' is the mean over runs of the best teams' success
+    against that evader, kept 5 m clear, and the share of failed tests at a wall; a fixed-target
+    team's success against a kept-clear evader is its own figure, not the free evader's."""
+    md = (smoke / report.REPORT_FILE).read_text()
+    part = md[md.index("### The evader at the wall"):]
+    part = part[:part.index("\n## ")]
+    table = {line.split(" | ")[0][2:]: line.split(" | ") for line in part.splitlines() if line.startswith("| ")}
+    assert set(table) == {"experiment", "prelim-plain", "A2", SMOKE_BEAM}
+    for exp in ("prelim-plain", "A2", SMOKE_BEAM):
+        fr = [report.ensure_summary(smoke / exp / f"s{s}", 40)["fresh"] for s in (0, 1)]
+        for j, label in enumerate(report.EVADER_TARGETS):
+            free = np.mean([f["success_pct_by_target"][label] for f in fr])
+            kept = np.mean([f["success_pct_by_target_clear"][label] for f in fr])
+            walls = [f["failed_at_wall_pct_by_target"][label] for f in fr
+                     if f["failed_at_wall_pct_by_target"][label] is not None]
+            want = f"{free:.1f} → {kept:.1f} ({f'{np.mean(walls):.0f}' if walls else '–'})"
+            assert table[exp][3 + j].strip(" |") == want, (exp, label)
+
+
+def test_failed_at_wall_by_hand() -> None:
+    """failed_at_wall_pct: of the tests not captured, those whose target ended within 1 m of a
+    building or the map edge; captured tests do not count."""
+    from types import SimpleNamespace
+
+    from maps.loader import parse_map
+    from sitl.params import CAPTURED, UNTAGGED
+
+    m = parse_map(json.dumps({"type": "FeatureCollection", "properties": {"name": "t", "size": [100, 100], "origin": [46.5, 6.5]},
+                              "features": [{"type": "Feature", "properties": {"kind": "building"},
+                                            "geometry": {"type": "Polygon", "coordinates": [
+                                                [[40, 40], [60, 40], [60, 60], [40, 60], [40, 40]]]}}]}))
+    pos = [(50.0, 39.5), (0.9, 70.0), (20.0, 20.0), (50.0, 38.9), (50.0, 39.2)]
+    st = [UNTAGGED, UNTAGGED, UNTAGGED, UNTAGGED, CAPTURED]
+    stats = SimpleNamespace(target_pos_m=np.array(pos), target_state=np.array(st))
+    # failed: 0.5 m from the building, 0.9 m from the west edge, 20 m from both, 1.1 m: 2 of 4
+    assert report.failed_at_wall_pct(stats, m) == 50.0
+    stats.target_state = np.full(5, CAPTURED)
+    assert report.failed_at_wall_pct(stats, m) is None
 
 
 def test_distance_readings_section(smoke: Path) -> None:
