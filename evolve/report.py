@@ -946,24 +946,40 @@ def _distance_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
             *out]
 
 
+def _fresh_with(runs: Mapping[str, list[RunRecord]], key: str) -> list[tuple[str, ExperimentConfig, list[dict]]]:
+    """(experiment, config, the finished runs' ``summary.json`` "fresh" dicts) of every experiment
+    whose summaries carry ``key`` (individual experiments, recent summary versions)."""
+    out = []
+    for exp, recs in runs.items():
+        fr = [r.summary["fresh"] for r in recs if r.finished and r.summary and key in r.summary.get("fresh", {})]
+        if fr:
+            out.append((exp, next(r.cfg for r in recs if r.finished), fr))
+    return out
+
+
+def _trained_against(cfg: ExperimentConfig) -> str:
+    """The target a run's teams were evolved against, with the world keys that change it."""
+    w = cfg.world
+    text = "fixed" if w.target == "fixed" else f"evader /{w.evader_speed_divisor:g}"
+    if w.evader_clearance_m:
+        text += f", {w.evader_clearance_m:g} m clear"
+    if w.sonar_beam_deg:
+        text += f", beam {w.sonar_beam_deg:g}°"
+    return text
+
+
 def _sensing_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
     """For individual experiments: the best teams' success on fresh placements against each of
     ``OTHER_TARGETS`` and what their sonars read of the target when a counted tag fired
     (summary.json ``fresh.success_pct_by_target``, ``fresh.hit_sensing_pct``), mean over runs."""
     rows, by_exp = [], {}
-    for exp, recs in runs.items():
-        fr = [r.summary["fresh"] for r in recs if r.finished and r.summary
-              and "success_pct_by_target" in r.summary.get("fresh", {})]
-        if not fr:
-            continue
-        cfg = next(r.cfg for r in recs if r.finished)
-        tgt = "fixed" if cfg.world.target == "fixed" else f"evader /{cfg.world.evader_speed_divisor:g}"
+    for exp, cfg, fr in _fresh_with(runs, "success_pct_by_target"):
+        tgt = _trained_against(cfg)
         by = {k: float(np.mean([f["success_pct_by_target"][k] for f in fr])) for k in OTHER_TARGETS}
         sens = [f["hit_sensing_pct"] for f in fr if f.get("hit_sensing_pct")]
         sense = {k: float(np.mean([x[k] for x in sens])) for k in HIT_SENSING} if sens else None
         by_exp[exp] = (by, sense)
-        beam = cfg.world.sonar_beam_deg
-        rows.append(f"| {exp} | {tgt}{f', beam {beam:g}°' if beam else ''} | {len(fr)} | "
+        rows.append(f"| {exp} | {tgt} | {len(fr)} | "
                     + " | ".join(f"{by[k]:.1f}" for k in OTHER_TARGETS) + " | "
                     + (" | ".join(f"{sense[k]:.1f}" for k in HIT_SENSING) if sense else "– | – | –") + " |")
     if not rows:
@@ -1011,17 +1027,8 @@ def _wall_lines(runs: Mapping[str, list[RunRecord]]) -> list[str]:
     from sitl.params import TARGET_CLEARANCE_M
 
     rows, by_exp = [], {}
-    for exp, recs in runs.items():
-        fr = [r.summary["fresh"] for r in recs if r.finished and r.summary
-              and "success_pct_by_target_clear" in r.summary.get("fresh", {})]
-        if not fr:
-            continue
-        cfg = next(r.cfg for r in recs if r.finished)
-        tgt = "fixed" if cfg.world.target == "fixed" else f"evader /{cfg.world.evader_speed_divisor:g}"
-        if cfg.world.evader_clearance_m:
-            tgt += f", {cfg.world.evader_clearance_m:g} m clear"
-        if cfg.world.sonar_beam_deg:
-            tgt += f", beam {cfg.world.sonar_beam_deg:g}°"
+    for exp, cfg, fr in _fresh_with(runs, "success_pct_by_target_clear"):
+        tgt = _trained_against(cfg)
         mean = {}
         for key in ("success_pct_by_target", "success_pct_by_target_clear", "failed_at_wall_pct_by_target"):
             mean[key] = {}
