@@ -160,7 +160,9 @@ NOTES: dict[str, list[str]] = {
         + SENSING_TITLE + "', 'The evader at the wall'). Kept 5 m clear of them, the clearance random "
         "targets are placed with, the same evader costs those teams about the paper's 3 points. The "
         "variants '<experiment>-evader-clearance' (world.evader_clearance_m = 5) evolve A1-A5 with that "
-        "evader; the Variants section compares their populations with ours.",
+        "evader (the section's last line and the Variants section): how near walls the evader may go is the "
+        "choice that moves A's success most. The paper does not say which it used; the section's last "
+        "line sets both readings beside its row.",
     ],
     "distance": [
         "Distances are those of MAVs that tagged: the population mean depends on how many teams tag "
@@ -1076,8 +1078,20 @@ def _wall_lines(runs: Mapping[str, list[RunRecord]]) -> list[str]:
         bv = [r.summary["fresh"]["success_pct"] for r in runs[b] if r.finished and r.summary]
         vv = [r.summary["fresh"]["success_pct"] for r in runs[v] if r.finished and r.summary]
         lines.append(f"- {v} against {b} (best teams, each against its own evader on the same placements): "
-                     f"{np.mean(bv):.1f} → {np.mean(vv):.1f}% (n = {len(bv)}, {len(vv)}); the populations are in "
-                     "the Variants section.")
+                     f"{np.mean(bv):.1f} → {np.mean(vv):.1f}% (n = {len(bv)}, {len(vv)}).")
+    pop = []
+    for v in sorted(runs):
+        b = variant_base(v, list(runs))
+        paper = next((f.paper for f in PAPER_FIGURES if f.experiment == b and f.column == "success_pct"), None)
+        if b is None or not v.endswith("-evader-clearance") or paper is None:
+            continue
+        bv = [_num(r.last.get("success_pct")) for r in runs[b] if r.finished]
+        vv = [_num(r.last.get("success_pct")) for r in runs[v] if r.finished]
+        if bv and vv and None not in bv + vv:
+            pop.append(f"{b} {np.mean(bv):.1f} → {np.mean(vv):.1f}% (paper {paper:g})")
+    if pop:
+        lines.append("- Evolved against the evader kept clear (population means of the last generation, the paper's "
+                     "figure; ours → the variant; Variants section for intervals and n): " + "; ".join(pop) + ".")
     lines += ["- Reading: [success-4].", ""]
     return lines
 

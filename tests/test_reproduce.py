@@ -30,6 +30,7 @@ SMOKE_EXPERIMENTS = ["prelim-plain", "A2", "B-fixed", "C-unscaled"]
 SMOKE_VARIANT = "B-fixed-beta-team"  # a shipped variant, reported beside B-fixed
 SMOKE_RISING = "B-fixed-rising-tag"  # the variant whose controller differs (its genome files say so)
 SMOKE_BEAM = "A2-sonar-beam"  # a variant of the world's sensing, of an individual experiment
+SMOKE_CLEAR = "A2-evader-clearance"  # a variant of how the evader moves
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +40,7 @@ def smoke(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     out = tmp_path_factory.mktemp("results")
     rc = main(["reproduce", "--budget", "smoke", "--runs", "2", "--experiments",
-               ",".join([*SMOKE_EXPERIMENTS, SMOKE_VARIANT, SMOKE_RISING, SMOKE_BEAM]),
+               ",".join([*SMOKE_EXPERIMENTS, SMOKE_VARIANT, SMOKE_RISING, SMOKE_BEAM, SMOKE_CLEAR]),
                "--out", str(out), "--quiet", "--fresh-episodes", "40"])
     assert rc == 0
     return out / "smoke"
@@ -169,8 +170,9 @@ def test_sensing_section(smoke: Path) -> None:
     part = md[md.index(f"## {report.SENSING_TITLE}"):]
     part = part[:part.index("\n### The evader at the wall")]
     table = {line.split(" | ")[0][2:]: line.split(" | ") for line in part.splitlines() if line.startswith("| ")}
-    assert set(table) == {"experiment", "prelim-plain", "A2", SMOKE_BEAM}  # no cooperative rows
+    assert set(table) == {"experiment", "prelim-plain", "A2", SMOKE_BEAM, SMOKE_CLEAR}  # no cooperative rows
     assert table["A2"][1] == "evader /3" and table[SMOKE_BEAM][1] == "evader /3, beam 30°"
+    assert table[SMOKE_CLEAR][1] == "evader /3, 5 m clear"
     for exp in ("prelim-plain", "A2", SMOKE_BEAM):
         fr = [report.ensure_summary(smoke / exp / f"s{s}", 40)["fresh"] for s in (0, 1)]
         for j, label in enumerate(report.OTHER_TARGETS):
@@ -218,8 +220,8 @@ def test_evader_at_the_wall_table(smoke: Path) -> None:
     part = md[md.index("### The evader at the wall"):]
     part = part[:part.index("\n## ")]
     table = {line.split(" | ")[0][2:]: line.split(" | ") for line in part.splitlines() if line.startswith("| ")}
-    assert set(table) == {"experiment", "prelim-plain", "A2", SMOKE_BEAM}
-    for exp in ("prelim-plain", "A2", SMOKE_BEAM):
+    assert set(table) == {"experiment", "prelim-plain", "A2", SMOKE_BEAM, SMOKE_CLEAR}
+    for exp in ("prelim-plain", "A2", SMOKE_BEAM, SMOKE_CLEAR):
         fr = [report.ensure_summary(smoke / exp / f"s{s}", 40)["fresh"] for s in (0, 1)]
         for j, label in enumerate(report.EVADER_TARGETS):
             free = np.mean([f["success_pct_by_target"][label] for f in fr])
@@ -228,6 +230,30 @@ def test_evader_at_the_wall_table(smoke: Path) -> None:
                      if f["failed_at_wall_pct_by_target"][label] is not None]
             want = f"{free:.1f} → {kept:.1f} ({f'{np.mean(walls):.0f}' if walls else '–'})"
             assert table[exp][3 + j].strip(" |") == want, (exp, label)
+
+
+def test_evader_clearance_variant_lines(smoke: Path) -> None:
+    """The clearance variant's lines in 'The evader at the wall': its best teams beside A2's (the
+    mean fresh success of each), and the populations beside the paper's A2 figure; its teams'
+    success against their own evader kept clear is the same figure as against it free, since the
+    variant's world already keeps it clear."""
+    md = (smoke / report.REPORT_FILE).read_text()
+    part = md[md.index("### The evader at the wall"):]
+    part = part[:part.index("\n## ")]
+
+    def fresh(exp):
+        return [report.ensure_summary(smoke / exp / f"s{s}", 40)["fresh"] for s in (0, 1)]
+
+    def last(exp):
+        return np.mean([rd.read_history(smoke / exp / f"s{s}" / rd.HISTORY_FILE)[-1]["success_pct"] for s in (0, 1)])
+
+    best = next(ln for ln in part.splitlines() if ln.startswith(f"- {SMOKE_CLEAR} against A2 "))
+    b, v = (np.mean([f["success_pct"] for f in fresh(e)]) for e in ("A2", SMOKE_CLEAR))
+    assert f": {b:.1f} → {v:.1f}% (n = 2, 2)." in best
+    pop = next(ln for ln in part.splitlines() if ln.startswith("- Evolved against the evader kept clear"))
+    assert f"A2 {last('A2'):.1f} → {last(SMOKE_CLEAR):.1f}% (paper 78.28)" in pop
+    for f in fresh(SMOKE_CLEAR):
+        assert f["success_pct_by_target_clear"] == {k: f["success_pct_by_target"][k] for k in report.EVADER_TARGETS}
 
 
 def test_failed_at_wall_by_hand() -> None:
