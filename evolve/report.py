@@ -201,7 +201,9 @@ NOTES: dict[str, list[str]] = {
     ],
     "generalization": [
         "D's target mode (fixed) and tests per generation (4) are not stated by the paper; map 2 is "
-        "drawn after its Fig. 8.",
+        "drawn after its Fig. 8. If D's target fled, our D teams would score less: section '"
+        + SENSING_TITLE + "' flies them against evaders (row D-defense); no D evolved against an "
+        "evader has been run.",
     ],
     "variant_c": [
         "With negative fitness the roulette shifts by the minimum; the paper's f / mean f is "
