@@ -182,34 +182,31 @@ def test_variants_are_shipped_apart_from_the_paper():
                                    **changed) == base  # nothing else differs
 
 
+def _check_world_key_added_later(base: str, variant: str, key: str, value: str, bad: tuple[str, ...]):
+    """A world key added after runs existed: not written at its default (so earlier configs and
+    their digests are unchanged), written and read back when set, refused out of range with the
+    file and key named. Returns the variant's config."""
+    assert key not in to_toml(load_experiment(base))
+    v = load_experiment(variant)
+    text = to_toml(v)
+    assert f"\n{key} = {value}" in text
+    assert loads_experiment(text, source="x") == v
+    for b in bad:
+        with pytest.raises(ConfigError, match=rf"exp\.toml: 'world\.{key}' must"):
+            loads_experiment(text.replace(f"{key} = {value}", f"{key} = {b}"), source="exp.toml")
+    return v
+
+
 def test_sonar_beam_key():
-    """world.sonar_beam_deg, added after runs existed: not written at its default (0, rays), read
-    back when set, and refused outside [0, 90] with the file and key named."""
-    base = load_experiment("A5")
-    assert "sonar_beam_deg" not in to_toml(base)
-    variant = load_experiment("A5-sonar-beam")
-    text = to_toml(variant)
-    assert "\nsonar_beam_deg = 30.0" in text
-    assert loads_experiment(text, source="x") == variant
-    for bad in ("-1.0", "91.0", '"wide"'):
-        with pytest.raises(ConfigError, match=r"exp\.toml: 'world\.sonar_beam_deg' must"):
-            loads_experiment(text.replace("sonar_beam_deg = 30.0", f"sonar_beam_deg = {bad}"), source="exp.toml")
+    """world.sonar_beam_deg: 0 (rays) by default, at most 90."""
+    _check_world_key_added_later("A5", "A5-sonar-beam", "sonar_beam_deg", "30.0", ("-1.0", "91.0", '"wide"'))
 
 
 def test_evader_clearance_key():
-    """world.evader_clearance_m, added after runs existed: not written at its default (0), read
-    back when set, refused outside [0, 10] or with a fixed target, the file and key named; a
-    --set that makes the target fixed drops it with the divisor."""
-    base = load_experiment("A2")
-    assert "evader_clearance_m" not in to_toml(base)
-    variant = load_experiment("A2-evader-clearance")
-    text = to_toml(variant)
-    assert "\nevader_clearance_m = 5.0" in text
-    assert loads_experiment(text, source="x") == variant
-    for bad in ("-0.5", "10.5", '"far"'):
-        with pytest.raises(ConfigError, match=r"exp\.toml: 'world\.evader_clearance_m' must"):
-            loads_experiment(text.replace("evader_clearance_m = 5.0", f"evader_clearance_m = {bad}"),
-                             source="exp.toml")
+    """world.evader_clearance_m: 0 by default, at most 10, refused with a fixed target; a --set
+    that makes the target fixed drops it with the divisor."""
+    variant = _check_world_key_added_later("A2", "A2-evader-clearance", "evader_clearance_m", "5.0",
+                                           ("-0.5", "10.5", '"far"'))
     with pytest.raises(ConfigError, match=r"fx\.toml: 'world\.evader_clearance_m' applies only to world\.target"):
         loads_experiment('name = "fx"\n[world]\ntarget = "fixed"\nevader_clearance_m = 2.0\n', source="fx.toml")
     fixed = with_overrides(variant, **{"world.target": "fixed"})

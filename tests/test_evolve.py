@@ -289,19 +289,25 @@ def test_resolve_replay_reproduces_the_generations_own_episode(tmp_path):
         rd.resolve_replay(out, 3, 4)
 
 
+def _assert_replay_is_the_generations_test(out: Path, res: GenerationResult, generation: int, test: int,
+                                           tests: int, map_name: str) -> None:
+    """`mav-gs replay RUN --generation G --test T --json` says what generation G's evaluation gave
+    its best team on test T."""
+    r = mav_gs("replay", str(out), "--generation", str(generation), "--test", str(test), "--json")
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout)
+    want = outcome_from_stats(res.stats, res.best_team * tests + test, map_name=map_name,
+                              seed=int(res.seeds[test]), cooperative=False)
+    assert {k: got[k] for k in want} == want
+
+
 def test_mav_gs_replay_of_a_run_directory(tmp_path):
     pytest.importorskip("ground_station.replay_cmd")
     cfg = tiny(generations=8, tests=2, checkpoint_every=5)
     out = tmp_path / "run"
     seen: dict[int, GenerationResult] = {}
     run(cfg, 3, out, on_result=lambda r: seen.__setitem__(r.generation, r))
-    r = mav_gs("replay", str(out), "--generation", "6", "--test", "1", "--json")
-    assert r.returncode == 0, r.stderr
-    got = json.loads(r.stdout)
-    res = seen[6]
-    want = outcome_from_stats(res.stats, res.best_team * 2 + 1, map_name="plain", seed=int(res.seeds[1]),
-                              cooperative=False)
-    assert {k: got[k] for k in want} == want
+    _assert_replay_is_the_generations_test(out, seen[6], 6, 1, 2, "plain")
 
 
 def test_replay_of_a_run_directory_keeps_the_evader_clearance(tmp_path):
@@ -316,10 +322,4 @@ def test_replay_of_a_run_directory_keeps_the_evader_clearance(tmp_path):
     run(cfg, 4, out, on_result=lambda r: seen.__setitem__(r.generation, r))
     rs = rd.resolve_replay(out, 3, 1)
     assert rs.evader_clearance_m == 5.0 and rs.evader_divisor == 3.0
-    r = mav_gs("replay", str(out), "--generation", "3", "--test", "1", "--json")
-    assert r.returncode == 0, r.stderr
-    got = json.loads(r.stdout)
-    res = seen[3]
-    want = outcome_from_stats(res.stats, res.best_team * 2 + 1, map_name="downtown", seed=int(res.seeds[1]),
-                              cooperative=False)
-    assert {k: got[k] for k in want} == want
+    _assert_replay_is_the_generations_test(out, seen[3], 3, 1, 2, "downtown")
