@@ -439,7 +439,9 @@ def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, epi
 
         by_target, by_target_clear, at_wall = {}, {}, {}
         for label, div in OTHER_TARGETS.items():
-            clearances = (ev.evader_clearance_m,) if div is None else (ev.evader_clearance_m, TARGET_CLEARANCE_M)
+            # A clearance variant's own world already keeps the evader TARGET_CLEARANCE_M clear: fly it once.
+            clearances = tuple(dict.fromkeys((ev.evader_clearance_m,) if div is None
+                                             else (ev.evader_clearance_m, TARGET_CLEARANCE_M)))
             for clear in clearances:
                 other = BatchEvaluator(ev.map_data, evader_divisor=div, n_hidden=cfg.network.hidden,
                                        tag_trigger=ev.tag_trigger, sonar_beam_deg=ev.sonar_beam_deg,
