@@ -12,6 +12,7 @@ Schema (every key has the default shown, except ``world.evader_speed_divisor``):
     [network] hidden = 15            # inputs (7, or 9 when cooperative) are derived, not a key
               tag_trigger = "level" | "rising"
     [fitness] kind = "individual" | "cooperative" | "generalization"
+              beta_of = "capturer" | "closest_tag" (default: capturer for cooperative, else closest_tag)
               beta_without_tag = "zero" | "team_energy"  beta_approached_only = false
     [ga]      algorithm = "paper" | "variant_c"  population = 100  parents = 20  copies = 5
               mutation_rate = 0.25  mutation_range = 0.5  sigma_scaling = false
@@ -31,6 +32,13 @@ sigma_scaling; it needs 1 + pairs + immigrants == population. The keys an algori
 keep their defaults harmlessly; ``sigma_scaling = true`` with "paper" is refused.
 ``record.checkpoint_every`` and ``record.flights_every`` are in generations; 0 means "only at the
 end of the run".
+
+Run records and experiment files: ``to_toml`` writes a run's resolved config (a *record*, first
+line ``RECORD_HEADER``) with every key except those added after runs existed, which it writes only
+off the value an absent key had before the key existed (``_Spec.legacy``, or the default where the
+key's default never changed). A record therefore reads back as the run used it, whatever a key's
+default is today: ``fitness.beta_of``, absent from every record written before the key existed,
+reads as "closest_tag" in a record and as the kind's default in an experiment file.
 
 Anything wrong is a ``ConfigError`` naming the file and the dotted key: an unknown key (with the
 closest known one, by difflib), a wrong type, a value out of range, a missing required key.
@@ -55,6 +63,11 @@ except ModuleNotFoundError:  # Python 3.10
 TARGET_MODES = ("fixed", "evader")
 FITNESS_KINDS = ("individual", "cooperative", "generalization")  # evolve.fitness.FITNESS keys
 BETA_WITHOUT_TAG = ("zero", "team_energy")  # beta of a test without a tag (evolve.fitness)
+# Whose energy beta reads (evolve.fitness): the MAV whose tag captured the target (fitness (2) as the
+# paper writes it), or the MAV that tagged closest (formula (1)'s beta; (2) as read before).
+BETA_OF = ("capturer", "closest_tag")
+DEFAULT_BETA_OF = {"individual": "closest_tag", "cooperative": "capturer", "generalization": "closest_tag"}
+RECORD_HEADER = "# Resolved mavswarm experiment config"  # first line of every run's config.toml
 TAG_TRIGGERS = ("level", "rising")  # autopilot.network.TAG_TRIGGERS (a test checks they agree)
 ALGORITHMS = ("paper", "variant_c")
 VARIANT_C_ELITES = 1  # the paper's experiment C keeps exactly one elite
@@ -81,6 +94,9 @@ class _Spec:
     # default, so the config.toml (and the checkpoints' config digest) of every earlier run is
     # unchanged and such runs resume and compare as before.
     omit_default: bool = False
+    # A key whose default changed after run directories existed: the value an absent key had
+    # before (a record without the key reads as this; to_toml leaves the key out at this value).
+    legacy: Any = None
 
 
 def _key(default: Any, kind: type, doc: str, **limits: Any) -> Any:
@@ -135,6 +151,16 @@ class FitnessConfig:
         "formula (1) individual, (2) cooperative, (3) generalization",
         choices=FITNESS_KINDS,
     )
+    # Not given (None): the kind's default (DEFAULT_BETA_OF), set on construction.
+    beta_of: str | None = _key(
+        None,
+        str,
+        "whose energy beta reads: capturer (the MAV whose tag captured the target; a test without a "
+        "capture adds 0) or closest_tag (the MAV that tagged closest); default capturer for "
+        "cooperative, else closest_tag",
+        choices=BETA_OF,
+        legacy="closest_tag",
+    )
     beta_without_tag: str = _key(
         "zero",
         str,
@@ -148,6 +174,10 @@ class FitnessConfig:
         "beta counts the closest tag only when it approached (within 56 m); a farther one counts as no tag",
         omit_default=True,
     )
+
+    def __post_init__(self) -> None:
+        if self.beta_of is None:
+            object.__setattr__(self, "beta_of", DEFAULT_BETA_OF.get(self.kind, "closest_tag"))
 
 
 @dataclass(frozen=True)
@@ -284,7 +314,7 @@ def _check_value(source: str, dotted: str, value: Any, spec: _Spec) -> Any:
     return value
 
 
-def _build_section(source: str, section: str, table: Any) -> Any:
+def _build_section(source: str, section: str, table: Any, record: bool = False) -> Any:
     cls = _SECTIONS[section]
     if not isinstance(table, dict):
         raise ConfigError(f"{source}: '{section}' must be a table ([{section}]), got {_describe(table)}")
@@ -294,8 +324,11 @@ def _build_section(source: str, section: str, table: Any) -> Any:
             raise _unknown(source, f"{section}.{key}", key, keys)
     values = {}
     for f in dataclasses.fields(cls):
+        spec = f.metadata["spec"]
         if f.name in table:
-            values[f.name] = _check_value(source, f"{section}.{f.name}", table[f.name], f.metadata["spec"])
+            values[f.name] = _check_value(source, f"{section}.{f.name}", table[f.name], spec)
+        elif record and spec.legacy is not None:
+            values[f.name] = spec.legacy
     return cls(**values)
 
 
@@ -310,6 +343,16 @@ def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
         raise ConfigError(f"{source}: 'world.evader_speed_divisor' applies only to world.target = 'evader'")
     if w.target == "fixed" and w.evader_clearance_m != 0.0:
         raise ConfigError(f"{source}: 'world.evader_clearance_m' applies only to world.target = 'evader'")
+    fit = cfg.fitness
+    if fit.beta_of == "capturer":
+        for key, value, default in (("beta_without_tag", fit.beta_without_tag, "zero"),
+                                    ("beta_approached_only", fit.beta_approached_only, False)):
+            if value != default:
+                raise ConfigError(
+                    f"{source}: 'fitness.{key}' is a reading of the closest tagger's beta; it needs "
+                    f"fitness.beta_of = 'closest_tag' (the {fit.kind} fitness defaults to "
+                    f"'{DEFAULT_BETA_OF[fit.kind]}')"
+                )
     if ga.algorithm == "paper":
         if ga.parents > ga.population:
             raise ConfigError(
@@ -340,10 +383,11 @@ def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
 
 
 def experiment_from_dict(
-    data: dict[str, Any], *, source: str, default_name: str | None = None
+    data: dict[str, Any], *, source: str, default_name: str | None = None, record: bool = False
 ) -> ExperimentConfig:
     """Check a parsed TOML document and resolve it; ``source`` names it in error messages and
-    ``default_name`` is the name when the document has none (a file's stem)."""
+    ``default_name`` is the name when the document has none (a file's stem). ``record``: the
+    document is a run's config.toml, whose absent keys keep their legacy meaning (module docstring)."""
     allowed = _TOP_KEYS + tuple(_SECTIONS)
     for key in data:
         if key not in allowed:
@@ -357,21 +401,25 @@ def experiment_from_dict(
             f"{source}: 'name' must be letters, digits, '.', '_' or '-' (a run folder's name), got {name!r}"
         )
     description = _check_value(source, "description", data.get("description", ""), _Spec(str, "description"))
-    sections = {sec: _build_section(source, sec, data.get(sec, {})) for sec in _SECTIONS}
+    sections = {sec: _build_section(source, sec, data.get(sec, {}), record) for sec in _SECTIONS}
     cfg = ExperimentConfig(name=name, description=description, **sections)
     _check_consistency(source, cfg)
     return cfg
 
 
 def loads_experiment(
-    text: str, *, source: str = "<string>", default_name: str | None = None
+    text: str, *, source: str = "<string>", default_name: str | None = None, record: bool | None = None
 ) -> ExperimentConfig:
-    """Parse and resolve experiment TOML text."""
+    """Parse and resolve experiment TOML text. ``record``: the text is a run's config.toml (absent
+    keys keep their legacy meaning); None: it is one if it starts with ``RECORD_HEADER``, as every
+    config.toml that ``to_toml`` wrote does."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: not valid TOML: {exc}") from None
-    return experiment_from_dict(data, source=source, default_name=default_name)
+    if record is None:
+        record = text.startswith(RECORD_HEADER)
+    return experiment_from_dict(data, source=source, default_name=default_name, record=record)
 
 
 def _packaged_dir() -> Any:
@@ -447,10 +495,11 @@ def _toml_value(value: Any) -> str:
 
 def to_toml(cfg: ExperimentConfig) -> str:
     """The resolved config as TOML with every key written (an unset evader divisor as a comment;
-    a key marked ``omit_default`` only when it is not at its default);
-    ``loads_experiment(to_toml(cfg)) == cfg``. This is what a run directory saves."""
+    a key marked ``omit_default`` only when it is not at its default, one with a ``legacy`` value
+    only when it is not at that value); ``loads_experiment(to_toml(cfg)) == cfg`` (the text is a
+    record). This is what a run directory saves."""
     lines = [
-        "# Resolved mavswarm experiment config: every key written, as the run used it.",
+        f"{RECORD_HEADER}: every key written, as the run used it.",
         f"name = {_toml_value(cfg.name)}",
         f"description = {_toml_value(cfg.description)}",
     ]
@@ -459,8 +508,9 @@ def to_toml(cfg: ExperimentConfig) -> str:
         part = getattr(cfg, sec)
         for f in dataclasses.fields(cls):
             value = getattr(part, f.name)
-            doc = f.metadata["spec"].doc
-            if f.metadata["spec"].omit_default and value == f.default:
+            spec = f.metadata["spec"]
+            doc = spec.doc
+            if (spec.omit_default and value == f.default) or (spec.legacy is not None and value == spec.legacy):
                 continue
             if value is None:
                 lines.append(f"# {f.name} = (not set)  # {doc}")
@@ -474,7 +524,8 @@ def with_overrides(cfg: ExperimentConfig, **overrides: Any) -> ExperimentConfig:
     (``generations=10``; every key name is unique across sections) or dotted ones passed as
     ``**{"budget.generations": 10}``. A value of None leaves the key as it is (so CLI flags that
     were not given can be passed straight through). Overriding ``target="fixed"`` also drops the
-    evader divisor, which a fixed target does not have."""
+    evader divisor, which a fixed target does not have; overriding the fitness ``kind`` without
+    ``beta_of`` gives the new kind's default beta."""
     data = to_dict(cfg)
     source = f"{cfg.name} (overrides)"
     given = {k: v for k, v in overrides.items() if v is not None}
@@ -499,4 +550,6 @@ def with_overrides(cfg: ExperimentConfig, **overrides: Any) -> ExperimentConfig:
         data["world"].pop("evader_speed_divisor", None)
         if not given.keys() & {"evader_clearance_m", "world.evader_clearance_m"}:
             data["world"].pop("evader_clearance_m", None)
+    if given.keys() & {"kind", "fitness.kind"} and not given.keys() & {"beta_of", "fitness.beta_of"}:
+        data["fitness"].pop("beta_of", None)
     return experiment_from_dict(data, source=source)

@@ -11,7 +11,12 @@ Per-episode measures (``docs/MODEL.md``, "Episode statistics"):
   hit        some MAV tagged within TAG_RADIUS_M (2.2 m; ``<=``)
   approached some MAV tagged within APPROACH_RADIUS_M (56 m; ``<=``)
   alpha      the smallest tag distance, m; the map diagonal when no MAV tagged
-  beta       energy left of the MAV that tagged closest; when no MAV tagged, 0.0 (default,
+  beta       with ``[fitness] beta_of = "capturer"`` (the default of fitness (2), the paper's words
+             "the energy retained by the MAV that had eventually neutralized the target"): energy
+             left of the MAV whose tag captured the target; 0.0 in a test without a capture.
+             With ``beta_of = "closest_tag"`` (the default of (1) and (3), and the reading of (2)
+             before the paper's text was quoted, kept as the '-beta-closest' variants):
+             energy left of the MAV that tagged closest; when no MAV tagged, 0.0 (default,
              ``[fitness] beta_without_tag = "zero"``) or the team's mean energy left at the
              end of its flights (``"team_energy"``, an alternative reading kept to study B and C:
              see results/short/REPRODUCTION.md); with ``[fitness] beta_approached_only = true``
@@ -20,10 +25,22 @@ Per-episode measures (``docs/MODEL.md``, "Episode statistics"):
   phi        MAVs whose flight had not ended (end_reason FLYING) when the episode ended
   v          mean over the team's MAVs of (start distance - end distance), m
 
+The capturing MAV: the episode ends in the step of the capture (docs/MODEL.md, phase 7), so the
+capturing tag is one of the hits (tags within TAG_RADIUS_M) of the episode's last step. Every MAV
+that tagged in that step flew the same number of steps and so has the same energy left (energy
+falls by ENERGY_PER_STEP a step from ENERGY_START, the same for every MAV), so beta does not depend
+on which of them the world counted as the capturing one; the first tagger of a capture made in two
+steps tagged earlier and has more energy left, and it is not the one beta reads.
+
 Choices where the paper is silent (listed in the README's "Model choices"):
   * No MAV tagged: alpha = map diagonal (the worst possible distance), beta = 0.0; such tests
     stay in the averages, so a team that never tags is penalized, not skipped.
   * Two MAVs tied for the closest tag: beta is the energy of the lower MAV id.
+  * Fitness (2)'s beta ("the average amount of energy retained by the MAV that had eventually
+    neutralized the target") is averaged over all the team's tests, a test without a capture
+    adding 0, not over the captured tests only: averaged over captures only, one fast capture
+    would outscore the same capture plus five slower ones, so capturing more could lower the
+    fitness; over all tests beta rewards both capturing and capturing early.
   * "Average" in alpha and beta is the mean over the team's tests; sigma and phi are sums over
     the tests (phi is "summed, at most 12 over 4 tests"). The paper's (1) averages beta, and (2)
     and (3) say "as in (1)", so beta is the mean over tests in all three; alpha and v are means
@@ -38,19 +55,39 @@ from collections.abc import Callable
 
 import numpy as np
 
-from evolve.config import BETA_WITHOUT_TAG
+from evolve.config import BETA_OF, BETA_WITHOUT_TAG, DEFAULT_BETA_OF
 from evolve.stats import EpisodeStats
-from sitl.params import APPROACH_RADIUS_M, CAPTURED, END_REASON_NAMES, FLYING, TAG_RADIUS_M
+from sitl.params import APPROACH_RADIUS_M, CAPTURED, END_REASON_NAMES, FLYING, TAG, TAG_RADIUS_M
 
 OMEGA = 50.0  # the weight omega of formula (2)
 
 FitnessFn = Callable[[EpisodeStats, int], np.ndarray]
 
 
+def capturer_energy(stats: EpisodeStats) -> np.ndarray:
+    """[E] energy left of the MAV whose tag captured the target; 0.0 where the target was not
+    captured (module docstring: the capturing tag is a hit of the episode's last step)."""
+    captured = stats.target_state == CAPTURED
+    last_hit = ((stats.end_reason == TAG) & (stats.end_step == stats.steps[:, None])
+                & (np.nan_to_num(stats.tag_distance_m, nan=np.inf) <= TAG_RADIUS_M))
+    if np.any(captured & ~last_hit.any(axis=1)):
+        raise ValueError("EpisodeStats: a captured episode without a hit in its last step")
+    first = np.argmax(last_hit, axis=1)  # the lowest MAV id among them (their energies are equal)
+    energy = np.take_along_axis(stats.energy_left, first[:, None], axis=1)[:, 0]
+    return np.where(captured, energy, 0.0)
+
+
 def episode_measures(stats: EpisodeStats, beta_without_tag: str = "zero",
-                     beta_approached_only: bool = False) -> dict[str, np.ndarray]:
+                     beta_approached_only: bool = False, beta_of: str = "closest_tag") -> dict[str, np.ndarray]:
     """The per-episode measures of the module docstring, each an [E] array:
-    captured/hit/approached/tagged (bool), alpha (m), beta (energy units), phi (int64), v (m)."""
+    captured/hit/approached/tagged (bool), alpha (m), beta (energy units), phi (int64), v (m).
+    ``beta_of``: "closest_tag" (with ``beta_without_tag`` and ``beta_approached_only``) or
+    "capturer" (which takes neither)."""
+    if beta_of not in BETA_OF:
+        raise ValueError(f"beta_of must be one of {BETA_OF}, got {beta_of!r}")
+    if beta_of == "capturer" and (beta_without_tag != "zero" or beta_approached_only):
+        raise ValueError("beta_without_tag and beta_approached_only read the closest tagger's beta; "
+                         "they need beta_of='closest_tag'")
     tag_d = stats.tag_distance_m  # [E, N], NaN where the MAV did not tag
     did_tag = np.isfinite(tag_d)
     tag_d_or_inf = np.where(did_tag, tag_d, np.inf)
@@ -65,7 +102,7 @@ def episode_measures(stats: EpisodeStats, beta_without_tag: str = "zero",
     else:
         raise ValueError(f"beta_without_tag must be one of {BETA_WITHOUT_TAG}, got {beta_without_tag!r}")
     beta_tagged = tagged & (alpha <= APPROACH_RADIUS_M) if beta_approached_only else tagged
-    beta = np.where(beta_tagged, beta_closest, beta_none)
+    beta = capturer_energy(stats) if beta_of == "capturer" else np.where(beta_tagged, beta_closest, beta_none)
     return {
         "captured": stats.target_state == CAPTURED,
         "hit": np.any(tag_d_or_inf <= TAG_RADIUS_M, axis=1),
@@ -87,17 +124,17 @@ def _per_team(values: np.ndarray, tests: int) -> np.ndarray:
 
 
 def _team_terms(stats: EpisodeStats, tests: int, beta_without_tag: str,
-                beta_approached_only: bool = False) -> dict[str, np.ndarray]:
+                beta_approached_only: bool = False, beta_of: str = "closest_tag") -> dict[str, np.ndarray]:
     """Each episode measure as a [T, tests] float64 array."""
     return {k: _per_team(v.astype(np.float64), tests)
-            for k, v in episode_measures(stats, beta_without_tag, beta_approached_only).items()}
+            for k, v in episode_measures(stats, beta_without_tag, beta_approached_only, beta_of).items()}
 
 
 def fitness_individual(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero",
-                       beta_approached_only: bool = False) -> np.ndarray:
+                       beta_approached_only: bool = False, beta_of: str = DEFAULT_BETA_OF["individual"]) -> np.ndarray:
     """Formula (1), per team [T]: f = -mean(alpha) + mean(beta)/50 + 50*sigma + 10*phi,
     sigma = tests that captured the target, phi = flying MAVs summed over the tests."""
-    m = _team_terms(stats, tests, beta_without_tag, beta_approached_only)
+    m = _team_terms(stats, tests, beta_without_tag, beta_approached_only, beta_of)
     return (
         -m["alpha"].mean(axis=1)
         + m["beta"].mean(axis=1) / 50.0
@@ -107,11 +144,13 @@ def fitness_individual(stats: EpisodeStats, tests: int, *, beta_without_tag: str
 
 
 def fitness_cooperative(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero",
-                        beta_approached_only: bool = False) -> np.ndarray:
+                        beta_approached_only: bool = False,
+                        beta_of: str = DEFAULT_BETA_OF["cooperative"]) -> np.ndarray:
     """Formula (2), per team [T]: f = gamma*w/4 + eta*w/2 + lambda*w + 10*phi + mean(beta)/50, w = 50;
     gamma, eta, lambda = tests with the target approached, hit, captured; phi summed over tests;
-    beta averaged over tests as in (1)."""
-    m = _team_terms(stats, tests, beta_without_tag, beta_approached_only)
+    beta (by default the capturing MAV's energy, 0 in a test without a capture) averaged over
+    all the tests."""
+    m = _team_terms(stats, tests, beta_without_tag, beta_approached_only, beta_of)
     return (
         m["approached"].sum(axis=1) * (OMEGA / 4.0)
         + m["hit"].sum(axis=1) * (OMEGA / 2.0)
@@ -122,10 +161,11 @@ def fitness_cooperative(stats: EpisodeStats, tests: int, *, beta_without_tag: st
 
 
 def fitness_generalization(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero",
-                           beta_approached_only: bool = False) -> np.ndarray:
+                           beta_approached_only: bool = False,
+                           beta_of: str = DEFAULT_BETA_OF["generalization"]) -> np.ndarray:
     """Formula (3), per team [T]: f = mean(v)/8 - mean(alpha) + mean(beta)/10 + 50*sigma + 10*phi;
     v, alpha, beta averaged over tests, sigma (captures) and phi (flying MAVs) summed."""
-    m = _team_terms(stats, tests, beta_without_tag, beta_approached_only)
+    m = _team_terms(stats, tests, beta_without_tag, beta_approached_only, beta_of)
     return (
         m["v"].mean(axis=1) / 8.0
         - m["alpha"].mean(axis=1)
@@ -142,17 +182,23 @@ FITNESS: dict[str, FitnessFn] = {
 }
 
 
-def fitness_for(kind: str, beta_without_tag: str = "zero", beta_approached_only: bool = False) -> FitnessFn:
-    """The fitness function of an experiment's ``[fitness]`` section."""
+def fitness_for(kind: str, beta_without_tag: str = "zero", beta_approached_only: bool = False,
+                beta_of: str | None = None) -> FitnessFn:
+    """The fitness function of an experiment's ``[fitness]`` section (``beta_of`` None: the
+    kind's default, ``evolve.config.DEFAULT_BETA_OF``)."""
     try:
         fn = FITNESS[kind]
     except KeyError:
         raise ValueError(f"unknown fitness kind {kind!r}; known: {', '.join(FITNESS)}") from None
-    if beta_without_tag == "zero" and not beta_approached_only:
+    beta_of = DEFAULT_BETA_OF[kind] if beta_of is None else beta_of
+    if beta_without_tag == "zero" and not beta_approached_only and beta_of == DEFAULT_BETA_OF[kind]:
         return fn
     if beta_without_tag not in BETA_WITHOUT_TAG:
         raise ValueError(f"beta_without_tag must be one of {BETA_WITHOUT_TAG}, got {beta_without_tag!r}")
-    return functools.partial(fn, beta_without_tag=beta_without_tag, beta_approached_only=bool(beta_approached_only))
+    if beta_of not in BETA_OF:
+        raise ValueError(f"beta_of must be one of {BETA_OF}, got {beta_of!r}")
+    return functools.partial(fn, beta_without_tag=beta_without_tag, beta_approached_only=bool(beta_approached_only),
+                             beta_of=beta_of)
 
 
 def fitness(kind: str, stats: EpisodeStats, tests: int) -> np.ndarray:

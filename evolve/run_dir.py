@@ -357,7 +357,7 @@ def read_run_config(run_dir: Path) -> ExperimentConfig:
     except OSError as exc:
         raise RunDirError(f"{run_dir}: no readable {CONFIG_FILE} ({exc.strerror or exc}); is this a run directory?") from None
     try:
-        return loads_experiment(text, source=str(path))
+        return loads_experiment(text, source=str(path), record=True)
     except ConfigError as exc:
         raise RunDirError(str(exc)) from None
 
@@ -500,3 +500,61 @@ def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySou
         evader_clearance_m=cfg.world.evader_clearance_m,
     )
 
+
+
+# ----------------------------------------------------------------------------------------------
+# Renaming a finished run's experiment
+# ----------------------------------------------------------------------------------------------
+def rename_experiment(run_dir: Path, dest: Path, cfg: ExperimentConfig) -> Path:
+    """Move the finished run ``run_dir`` to ``dest`` as a run of experiment ``cfg``, which may
+    differ from the run's config in name and description only (a reading that became a variant
+    keeps its runs under the variant's name). config.toml, run.json's "experiment", best.npz's
+    experiment and provenance (name, config digest) and summary.json's "experiment" and best.npz
+    digest are rewritten; history.csv and the genome are untouched. The new directory is built
+    beside ``dest`` and renamed into place, so a kill leaves either the old run or the new one."""
+    import shutil
+
+    from autopilot.genome_file import load_genome, save_genome
+
+    run_dir, dest = Path(run_dir), Path(dest)
+    old = read_run_config(run_dir)
+    diffs = [d for d in config_differences(old, cfg) if not d.startswith(("name ", "description "))]
+    if diffs:
+        raise RunDirError(f"{run_dir}: its config differs from {cfg.name}'s beyond the name ({'; '.join(diffs[:3])})")
+    if not is_finished(run_dir) or checkpoint_generations(run_dir):
+        raise RunDirError(f"{run_dir}: only a finished run without checkpoints can be renamed "
+                          "(a checkpoint's config digest would no longer match)")
+    if dest.exists():
+        raise RunDirError(f"{dest}: already exists")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(dir=dest.parent, prefix=f".{dest.name}.", suffix=".tmp"))
+    try:
+        for p in run_dir.iterdir():
+            if p.is_file():
+                shutil.copy2(p, work / p.name)
+        atomic_write_text(work / CONFIG_FILE, to_toml(cfg))
+        meta = read_run_json(work)
+        meta["experiment"] = cfg.name
+        atomic_write_json(work / RUN_FILE, meta)
+        best = work / BEST_FILE
+        if best.is_file():
+            gf = load_genome(best)
+            gf.experiment = cfg.name
+            if "experiment" in gf.provenance:
+                gf.provenance["experiment"] = cfg.name
+            if "config_sha256" in gf.provenance:
+                gf.provenance["config_sha256"] = config_sha256(cfg)
+            save_genome(best, gf)
+        summary = work / "summary.json"
+        if summary.is_file():
+            data = json.loads(summary.read_text(encoding="utf-8"))
+            data["experiment"] = cfg.name
+            if best.is_file():
+                data["best_sha256"] = hashlib.sha256(best.read_bytes()).hexdigest()
+            atomic_write_json(summary, data)
+        os.replace(work, dest)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    shutil.rmtree(run_dir)
+    return dest

@@ -116,7 +116,7 @@ def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
     return Parts(cfg=cfg, run_seed=int(run_seed), map_data=map_data, evaluator=evaluator,
                  optimizer=make_optimizer(cfg, layout, run_seed),
                  fitness_fn=fitness_for(cfg.fitness.kind, cfg.fitness.beta_without_tag,
-                                                   cfg.fitness.beta_approached_only), layout=layout)
+                                        cfg.fitness.beta_approached_only, cfg.fitness.beta_of), layout=layout)
 
 
 @dataclass(eq=False)

@@ -155,19 +155,25 @@ def test_variants_are_shipped_apart_from_the_paper():
     assert names == sorted([f"{b}-beta-team" for b in bases] + [f"{b}-rising-tag" for b in bases]
                            + [f"{b}-sonar-beam" for b in ("A2", "A5", "prelim-downtown")]
                            + [f"{b}-beta-approached" for b in bases]
+                           + [f"{b}-beta-closest" for b in bases]
                            + [f"A{i}-evader-clearance" for i in range(1, 6)])
     assert not set(names) & {n for n, _ in list_experiments()}
     for name in names:
+        # The studies of the tag-at-once optimum are variants of the earlier reading of beta.
         if name.endswith("-beta-team"):
-            v, base = load_experiment(name), load_experiment(name.removesuffix("-beta-team"))
+            v, base = load_experiment(name), load_experiment(name.replace("-beta-team", "-beta-closest"))
             assert v.fitness.beta_without_tag == "team_energy"
             changed = {"fitness": base.fitness}
         elif name.endswith("-beta-approached"):
-            v, base = load_experiment(name), load_experiment(name.removesuffix("-beta-approached"))
+            v, base = load_experiment(name), load_experiment(name.replace("-beta-approached", "-beta-closest"))
             assert v.fitness.beta_approached_only and not base.fitness.beta_approached_only
             changed = {"fitness": base.fitness}
+        elif name.endswith("-beta-closest"):
+            v, base = load_experiment(name), load_experiment(name.removesuffix("-beta-closest"))
+            assert (v.fitness.beta_of, base.fitness.beta_of) == ("closest_tag", "capturer")
+            changed = {"fitness": base.fitness}
         elif name.endswith("-rising-tag"):
-            v, base = load_experiment(name), load_experiment(name.removesuffix("-rising-tag"))
+            v, base = load_experiment(name), load_experiment(name.replace("-rising-tag", "-beta-closest"))
             assert v.network.tag_trigger == "rising"
             changed = {"network": base.network}
         elif name.endswith("-evader-clearance"):

@@ -42,16 +42,19 @@ def dead(reason: int, energy: float = 0.0) -> tuple:
     return (reason, None, energy)
 
 
-def make_stats(episodes: list[tuple[int, list[tuple]]], start_m=None, end_m=None) -> EpisodeStats:
+def make_stats(episodes: list[tuple[int, list[tuple]]], start_m=None, end_m=None, end_step=None) -> EpisodeStats:
     """episodes: (target_state, [(end_reason, tag_distance or None, energy_left)] * 4), team-major.
-    start_m / end_m: optional [E, 4] MAV-target distances at the start / end (default 400 / 400)."""
+    start_m / end_m: optional [E, 4] MAV-target distances at the start / end (default 400 / 400).
+    Episode e runs 10 * (e + 1) steps; end_step: optional [E, 4] steps flown (default: every MAV
+    flew to the episode's last step)."""
     e, n = len(episodes), len(episodes[0][1])
+    steps = np.arange(1, e + 1, dtype=np.int32) * 10
     reason = np.array([[m[0] for m in mavs] for _, mavs in episodes], dtype=np.int8)
     tag_d = np.array([[np.nan if m[1] is None else m[1] for m in mavs] for _, mavs in episodes])
     energy = np.array([[m[2] for m in mavs] for _, mavs in episodes], dtype=np.float64)
     return EpisodeStats(
         end_reason=reason,
-        end_step=np.full((e, n), 100, dtype=np.int32),
+        end_step=np.repeat(steps[:, None], n, axis=1) if end_step is None else np.asarray(end_step, np.int32),
         end_pos_m=np.zeros((e, n, 2)),
         energy_left=energy,
         tag_distance_m=tag_d,
@@ -59,7 +62,7 @@ def make_stats(episodes: list[tuple[int, list[tuple]]], start_m=None, end_m=None
         end_distance_m=np.full((e, n), 400.0) if end_m is None else np.asarray(end_m, dtype=np.float64),
         target_state=np.array([s for s, _ in episodes], dtype=np.int8),
         target_pos_m=np.zeros((e, 2)),
-        steps=np.arange(1, e + 1, dtype=np.int32) * 10,
+        steps=steps,
         diagonal_m=DIAG,
     )
 
@@ -158,11 +161,14 @@ def test_beta_approached_only_variant():
         if k != "beta":
             np.testing.assert_array_equal(alt[k], base[k])
     at_once = make_stats([(UNTAGGED, [tag(300.0 + 10 * i, 4997.86) for i in range(4)])] * 12)
-    assert fitness_for("cooperative")(at_once, 12)[0] == pytest.approx(4997.86 / 50.0)
-    assert fitness_for("cooperative", beta_approached_only=True)(at_once, 12)[0] == 0.0
-    plain = fitness_for("cooperative")(stats, 4)[0]
-    assert fitness_for("cooperative", beta_approached_only=True)(stats, 4)[0] == pytest.approx(
+    closest = fitness_for("cooperative", beta_of="closest_tag")
+    assert closest(at_once, 12)[0] == pytest.approx(4997.86 / 50.0)
+    assert fitness_for("cooperative", beta_approached_only=True, beta_of="closest_tag")(at_once, 12)[0] == 0.0
+    plain = closest(stats, 4)[0]
+    assert fitness_for("cooperative", beta_approached_only=True, beta_of="closest_tag")(stats, 4)[0] == pytest.approx(
         plain - (4997.86 + 4100.0) / 4 / 50.0)
+    with pytest.raises(ValueError, match="beta_of='closest_tag'"):
+        fitness_for("cooperative", beta_approached_only=True)(stats, 4)
 
 
 @pytest.mark.parametrize("kind", sorted(FITNESS))
@@ -177,8 +183,8 @@ def test_fitness_for_applies_the_beta_choice(kind):
         * 2
     )  # two teams of two tests
     assert fitness_for(kind) is FITNESS[kind]
-    plain = FITNESS[kind](stats, 2)
-    alt = fitness_for(kind, "team_energy")(stats, 2)
+    plain = fitness_for(kind, beta_of="closest_tag")(stats, 2)
+    alt = fitness_for(kind, "team_energy", beta_of="closest_tag")(stats, 2)
     db = (episode_measures(stats, "team_energy")["beta"] - episode_measures(stats)["beta"]).reshape(2, 2).mean(axis=1)
     divisor = 10.0 if kind == "generalization" else 50.0
     assert db[0] > 1000.0  # the test without a tag: beta 0 -> the team's mean energy
@@ -206,7 +212,8 @@ def test_fitness_individual_formula_1_by_hand():
 
 
 def test_fitness_cooperative_formula_2_by_hand_on_two_teams():
-    f = fitness_cooperative(make_stats(TWO_TEAMS), tests=4)
+    """The earlier reading (beta of the closest tagger); the paper's reading is tested below."""
+    f = fitness_cooperative(make_stats(TWO_TEAMS), tests=4, beta_of="closest_tag")
     # team 0: gamma 3 (t0, t1, t3 approached), eta 2, lambda 2, phi 4, mean beta 2375
     #         3*12.5 + 2*25 + 2*50 + 10*4 + 2375/50 = 37.5 + 50 + 100 + 40 + 47.5 = 275
     # team 1: gamma 4 (56 m is on the approach radius), eta 2 (3 m is not a hit), lambda 2, phi 5,
@@ -225,13 +232,13 @@ def test_fitness_cooperative_approach_hit_capture_combinations():
             (UNTAGGED, [tag(57.0, 5000.0), dead(EDGE), dead(EDGE), dead(EDGE)]),  # too far: nothing
         ]
     )
-    f = fitness_cooperative(stats, tests=5)
+    f = fitness_cooperative(stats, tests=5, beta_of="closest_tag")
     # gamma = 4 (30, 1, 1, 0.2 m), eta = 3 (1, 1, 0.2 m), lambda = 1, phi = 0 + 0 + 2 + 1 + 0 = 3
     # beta per test = 1000, 2000, 2500 (closest tagger of t2 is the 1.0 m one), 4000, 5000 -> mean 2900
     # f = 4*12.5 + 3*25 + 1*50 + 10*3 + 2900/50 = 50 + 75 + 50 + 30 + 58 = 263
     np.testing.assert_allclose(f, [263.0], rtol=1e-13)
     # one test per team: each row's own score
-    per_test = fitness_cooperative(stats, tests=1)
+    per_test = fitness_cooperative(stats, tests=1, beta_of="closest_tag")
     # t0: 12.5 + 1000/50 = 32.5; t1: 12.5 + 25 + 2000/50 = 77.5; t2: 12.5 + 25 + 50 + 20 + 2500/50 = 157.5
     # t3: 12.5 + 25 + 10 + 4000/50 = 127.5; t4: 5000/50 = 100
     np.testing.assert_allclose(per_test, [32.5, 77.5, 157.5, 127.5, 100.0], rtol=1e-13)
@@ -310,6 +317,13 @@ def test_vectorized_over_many_episodes_matches_per_team_slices():
         steps=rng.integers(1, 2337, size=e),
         diagonal_m=DIAG,
     )
+    # As in the world: a captured episode ends in the step of its capturing hit.
+    capture = rng.integers(0, n, size=e)
+    stats.end_step[stats.target_state == CAPTURED, :] = 0
+    for i in np.flatnonzero(stats.target_state == CAPTURED):
+        stats.end_reason[i, capture[i]] = TAG
+        stats.tag_distance_m[i, capture[i]] = 1.0
+        stats.end_step[i, capture[i]] = stats.steps[i]
     for fn in FITNESS.values():
         whole = fn(stats, tests)
         for t in (0, 137, teams - 1):

@@ -131,7 +131,8 @@ def test_variant_is_reported_beside_its_experiment(smoke: Path) -> None:
     assert rows[-2][3] == "best team, fresh: success %"
     assert rows[-1][3].startswith("runs out of the tag-at-once optimum")
     for r in rows:
-        assert "fitness.beta_without_tag: 'zero' → 'team_energy'" == r[2]
+        # a study of the earlier reading of beta: both of its beta keys differ from B-fixed's
+        assert "fitness.beta_of: 'capturer' → 'closest_tag'; fitness.beta_without_tag: 'zero' → 'team_energy'" == r[2]
         assert r[5] == "2" and r[7].rstrip(" |") == "2"
     for name, col in (("B-fixed", 4), (SMOKE_VARIANT, 6)):
         out = sum(rd.read_history(smoke / name / f"s{s}" / rd.HISTORY_FILE)[-1]["steps_mean"] >= 50 for s in (0, 1))
@@ -359,7 +360,8 @@ def test_rising_tag_variant_writes_its_trigger_into_best_npz(smoke: Path) -> Non
     from autopilot.genome_file import load_genome
 
     md = (smoke / report.REPORT_FILE).read_text()
-    assert any(line.startswith(f"| {SMOKE_RISING} | B-fixed | network.tag_trigger: 'level' → 'rising' |")
+    assert any(line.startswith(f"| {SMOKE_RISING} | B-fixed | fitness.beta_of: 'capturer' → 'closest_tag'; "
+                               "network.tag_trigger: 'level' → 'rising' |")
                for line in md.splitlines())
     for s in (0, 1):
         assert load_genome(smoke / SMOKE_RISING / f"s{s}" / rd.BEST_FILE).tag_trigger == "rising"
