@@ -178,26 +178,22 @@ NOTES: dict[str, list[str]] = {
         "The cooperative window (a second tag in the same step or up to 10 steps after the first captures), 'teammate nearby' "
         "(30 m) and the levels of fitness (2) (a capture also counts as hit and approached) are our "
         "readings; B-evader's speed (MAV/3) is assumed.",
-        "Fitness (2) has no distance term: with beta the energy of the closest tagger, a team whose "
-        "MAVs all tag at step 0, anywhere, scores beta/50 (about 100) without approaching, while a "
-        "team that flies without tagging scores 0 (its MAVs fly until their energy runs out, so phi, "
-        "the MAVs still flying when a test ends, is 0 as well). Tagging at once is a local optimum "
-        "below capturing (87.5 per captured test plus phi and beta); whether a run left it shows in "
-        "its mean episode length. The paper does not say how it avoided it; counting beta only for "
-        "tags that approached removes it (the '-beta-approached' variants below).",
-        "What deepens the tag-at-once trap is our beta = 0 for a test in which no MAV tagged (the "
-        "paper defines beta only through 'the MAV that tagged closest'): a mutant that flies instead "
-        "of tagging at once scores 0 instead of about 100 in every test where it does not tag. The "
-        "shipped variant '<experiment>-beta-team' (beta = the team's mean energy left when no MAV "
-        "tagged) tests this reading at the same budget; see the Variants section.",
-        "Our tag fires whenever its output is high, so a network whose tag output is high from the "
-        "start tags at step 0. The variant '<experiment>-rising-tag' fires only when the output turns "
-        "high (never at step 0), the other reading of the paper's wording; see the Variants section "
-        "(a population can still tag within a few steps, after one low output).",
-        "The variant '<experiment>-beta-approached' counts beta (the closest tagger's energy) only when "
-        "that tag approached the target (within 56 m) and scores a farther one as no tag, the reading "
-        "in which beta rewards energy saved on a tag worth making: tagging at once, hundreds of metres "
-        "away, then earns nothing and the tag-at-once optimum is gone; see the Variants section.",
+        "Fitness (2)'s beta is the energy left of the MAV whose tag captured the target, 0 in a test "
+        "without a capture (the paper's words: 'the MAV that had eventually neutralized the target'), "
+        "averaged over all the tests (docs/MODEL.md). Before this reading the runs of B and C took "
+        "beta as in (1), the energy of the MAV that tagged closest; those runs are the "
+        "'<experiment>-beta-closest' variants, reported beside B and C in the Variants section.",
+        "Under the closest-tag reading fitness (2) has no distance term: a team whose MAVs all tag "
+        "at step 0, anywhere, scores beta/50 without approaching, while a team that flies without "
+        "tagging scores 0 (its MAVs fly until their energy runs out, so phi is 0 as well). Tagging "
+        "at once is then a local optimum below capturing; whether a run left it shows in its mean "
+        "episode length (docs/MODEL.md, 'Readings of a run'). Under the paper's reading tagging at "
+        "once earns nothing from beta.",
+        "Three studies of the closest-tag reading are variants of '<experiment>-beta-closest': "
+        "'-beta-team' (beta = the team's mean energy left when no MAV tagged), '-rising-tag' (the tag "
+        "fires only when its output turns high, never at step 0, the other reading of the paper's "
+        "wording) and '-beta-approached' (beta counts the closest tag only when it approached the "
+        "target, within 56 m); see the Variants section.",
     ],
     "generalization": [
         "D's target mode (fixed) and tests per generation (4) are not stated by the paper; map 2 is "
@@ -843,11 +839,37 @@ VARIANT_FIGURES = (("success_pct", "success (captured) %"), ("hit_pct", "hit %")
                    ("fitness_mean", "Av. fitness"), ("steps_mean", "episode length, steps"))
 
 
-def variant_base(name: str, known: Sequence[str]) -> str | None:
+def variant_base(name: str, known: Sequence[str], runs_of: Sequence[str] | None = None) -> str | None:
     """The experiment a variant ``<experiment>-<what changed>`` was made from: the longest name in
-    ``known`` followed by '-' that starts ``name``; None for an experiment of the paper."""
+    ``known`` followed by '-' that starts ``name``; None for an experiment of the paper. With
+    ``runs_of`` (the names that have runs), a variant of a variant is set beside the nearer one:
+    among that experiment and its other shipped variants in ``runs_of``, the one whose shipped
+    world, network and fitness settings differ from the variant's in the fewest keys (the
+    experiment itself on a tie)."""
+    from evolve.config import ConfigError, load_experiment, to_dict
+
     bases = [k for k in known if k != name and name.startswith(k + "-")]
-    return max(bases, key=len) if bases else None
+    if not bases:
+        return None
+    base = max(bases, key=len)
+    if runs_of is None:
+        return base
+
+    def model(n: str) -> dict[str, Any]:
+        d = to_dict(load_experiment(n))
+        return {f"{sec}.{k}": v for sec in ("world", "network", "fitness") for k, v in d[sec].items()}
+
+    try:
+        mine = model(name)
+        cands = {c: model(c) for c in [base, *sorted(r for r in runs_of if r not in (name, base)
+                                                        and r.startswith(base + "-"))]}
+    except ConfigError:  # not shipped: by name only
+        return base
+
+    def distance(c: str) -> int:
+        return sum(1 for k in set(mine) | set(cands[c]) if mine.get(k) != cands[c].get(k))
+
+    return min(cands, key=lambda c: (distance(c), c != base))
 
 
 def _variants_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
@@ -856,7 +878,7 @@ def _variants_section(runs: Mapping[str, list[RunRecord]]) -> list[str]:
     from evolve.config import list_experiments
 
     paper = [n for n, _ in list_experiments()]
-    pairs = [(v, b) for v in runs if (b := variant_base(v, paper)) is not None]
+    pairs = [(v, b) for v in runs if (b := variant_base(v, paper, list(runs))) is not None]
     if not pairs:
         return []
     lines = ["## Variants (investigations, not the paper's setting)", "",
@@ -1244,18 +1266,19 @@ def _discussion(runs: Mapping[str, list[RunRecord]], flagged: Sequence[Compariso
                 ev += (f", {ap:.1f}% of tests approached, {hi:.1f}% hit; {out} of {len(recs)} runs out of the "
                        f"tag-at-once optimum (episodes >= {TAG_AT_ONCE_STEPS} steps)")
                 if steps < TAG_AT_ONCE_STEPS:
-                    ev += ": the population tags at once, the beta/50 optimum of [cooperative-2]"
+                    ev += ": the population tags at once, the beta/50 optimum of [cooperative-3]"
             lines.append(ev + ".")
             if cfg is not None and cfg.world.cooperative and all(r.rows for r in recs):
                 g0 = [r.rows[0] for r in recs]
                 s0 = float(np.mean([g["steps_mean"] for g in g0]))
                 a0 = float(np.mean([g.get("approach_pct", math.nan) for g in g0]))
                 f0 = float(np.mean([g["fitness_max"] for g in g0]))
+                at_once = (" and in episodes this short (a MAV covers 2.24 m a step; targets start hundreds of "
+                           "metres away) the only score within reach of the closest-tag reading is tagging at once"
+                           if cfg.fitness.beta_of == "closest_tag" else "")
                 lines.append(f"- Generation 0 (random teams, mean over runs): episodes of {s0:.1f} steps, "
                              f"{a0:.1f}% of tests approached, best team's fitness {f0:.1f}. Fitness (2) pays "
-                             "nothing for flying longer or closer until a tag lands within 56 m, and in episodes "
-                             "this short (a MAV covers 2.24 m a step; targets start hundreds of metres away) the "
-                             "only score within reach is tagging at once.")
+                             f"nothing for flying longer or closer until a tag lands within 56 m{at_once}.")
             ends = [r.summary["fresh"].get("end_pct") for r in recs if r.summary]
             if ends and all(ends):
                 mean_end = {k: float(np.mean([e.get(k, 0.0) for e in ends])) for k in ends[0]}

@@ -146,6 +146,12 @@ def test_variant_is_reported_beside_its_experiment(smoke: Path) -> None:
         assert rows[-2][col].startswith(f"{np.mean(vals):.2f}")
     assert report.variant_base("C-unscaled-beta-team", ["C-unscaled", "C-scaled"]) == "C-unscaled"
     assert report.variant_base("B-fixed", ["B-fixed"]) is None
+    # A study of the earlier beta reading sits beside that reading when its runs are there.
+    with_runs = ["B-fixed-beta-closest", "B-fixed-beta-approached", "B-fixed-rising-tag"]
+    assert report.variant_base("B-fixed-beta-approached", ["B-fixed"], with_runs) == "B-fixed-beta-closest"
+    assert report.variant_base("B-fixed-rising-tag", ["B-fixed"], with_runs) == "B-fixed-beta-closest"
+    assert report.variant_base("B-fixed-beta-closest", ["B-fixed"], with_runs) == "B-fixed"  # even without runs
+    assert report.variant_base("B-fixed-beta-approached", ["B-fixed"], with_runs[1:]) == "B-fixed"
 
 
 def test_sonar_beam_variant_rows_and_replay(smoke: Path) -> None:
