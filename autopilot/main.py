@@ -30,6 +30,7 @@ from autopilot.network import Network, tag_fires
 from maps.loader import load_map
 from maps.wire import cdeg_to_heading, e7_to_metres, turn_to_yaw_rate
 from sitl.bus import BroadcastMsg, Bus, ReadyAnnouncer
+from sitl.credentials import read_secrets_fd
 from sitl.mavlink_io import (
     DEFAULT_BASE_PORT,
     is_loopback,
@@ -59,6 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the vehicle's MAVLink address (default 127.0.0.1:P + 10·I)")
     p.add_argument("--bind-port", type=int, default=None, help="own UDP port (default P + 10·I + 1)")
     p.add_argument("--signing-key", metavar="FILE", default=None)
+    p.add_argument("--secrets-fd", type=int, default=None, metavar="N",
+                   help="read the swarm's credentials from this inherited pipe (mav-swarm up does this)")
+    p.add_argument("--start-timeout", type=float, default=600.0, metavar="S",
+                   help="give up when the episode has not begun after this long (default %(default)s)")
     return p
 
 
@@ -108,24 +113,35 @@ class Autopilot:
             except (OSError, ValueError) as exc:
                 raise UsageError(f"--signing-key: {exc}") from None
         self.link = AutopilotLink(i, args.bind_port or ports.autopilot, vehicle, key)
-        self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix)
+        self.creds = read_secrets_fd(args.secrets_fd) if args.secrets_fd is not None else None
+        self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix, self.creds)
+        self.refused = 0  # broadcasts dropped by BroadcastMsg.check
         self.bus.subscribe(self.bus.keys.broadcast)
         self.inp = np.zeros(self.net.layout.n_in)
         self.xw = np.zeros(args.count)
         self.yw = np.zeros(args.count)
         self.fly = np.zeros(args.count, dtype=np.bool_)
+        self.start_timeout_s = float(args.start_timeout)
         self.steps = 0
         self.tags = 0
         self.broadcast: BroadcastMsg | None = None
 
     def _drain_bus(self, timeout: float) -> bool:
+        """Take the broadcasts that have arrived, in sequence (0, 1, 2, ...), each checked;
+        anything else is dropped and counted."""
         item = self.bus.get(timeout)
         got = False
         while item is not None:
             b = BroadcastMsg.unpack(item[1])
-            if b is not None and (self.broadcast is None or b.k >= self.broadcast.k):
+            want = 0 if self.broadcast is None else self.broadcast.k + 1
+            problem = "not a broadcast" if b is None else b.check(self.xw.shape[0], want)
+            if problem is None:
                 self.broadcast = b
                 got = True
+            elif b is None or b.k >= want:
+                self.refused += 1
+                if self.refused <= 10:
+                    print(f"mav-autopilot {self.i}: refused a broadcast: {problem}", file=sys.stderr)
             item = self.bus.get(0)
         return got
 
@@ -136,7 +152,12 @@ class Autopilot:
         self.warm_up()
         print(f"mav-autopilot {self.i}: ready {process_start_s():.2f} s after start", file=sys.stderr, flush=True)
         announcer = ReadyAnnouncer(self.bus, "autopilot", self.i, os.getpid())
+        give_up = time.monotonic() + self.start_timeout_s
         while self.broadcast is None:
+            if time.monotonic() > give_up:
+                print(f"mav-autopilot {self.i}: the episode has not begun after {self.start_timeout_s:g} s; "
+                      "stopping", file=sys.stderr)
+                return 3
             announcer.tick()
             self.link.poll()
             self._drain_bus(0.02)
@@ -170,6 +191,7 @@ class Autopilot:
             served = t.copies
             last_news = time.monotonic()
         print("mav-autopilot stats " + json.dumps({"instance": self.i, "steps": self.steps, "tags": self.tags,
+                                                   "refused_bus": self.refused + self.bus.refused,
                                                    **self.link.stats()}), file=sys.stderr)
         return 0
 

@@ -2,15 +2,17 @@
 
 1. evolves a team briefly (experiment prelim-plain, a few dozen generations, run seed 0) into
    DIR/run (history.csv, best.npz, evolution.rrd, checkpoints);
-2. flies the best team as a swarm of SITL processes (``mav-swarm up --record``) when the swarm is
-   available, else in the batch world (``mav-gs replay --record``), into DIR/flight;
+2. flies the best team as a swarm of SITL processes (``mav-swarm up --record``) into DIR/flight;
+   with ``--batch``, in the batch world instead (``mav-gs replay --record``);
 3. prints where the recordings are and how to open them in rerun.
+
+If the swarm cannot fly, the demo says so and exits non-zero: the batch world is no silent
+stand-in for the main job (``--batch`` runs it when that is what is wanted).
 
 DIR (default runs/demo) is replaced on every run: it is a demonstration, not a result.
 """
 
 import argparse
-import importlib.util
 import shutil
 import subprocess
 import sys
@@ -31,22 +33,22 @@ def _demo(args: argparse.Namespace) -> int:
     if rc:
         return rc
     genome = run_dir / "best.npz"
-    fly = None
-    if importlib.util.find_spec("sitl.swarm") is not None and not args.batch:
-        fly = [sys.executable, "-m", "sitl.swarm", "up", "--count", "4", "--genome", str(genome), "--map", args.map,
-               "--seed", str(args.episode_seed), "--lockstep", "--record", str(flight_dir)]
-        print(f"[2/2] mav-swarm {' '.join(fly[3:])}", flush=True)
-        rc = subprocess.call(fly)
-        if rc:
-            print(f"mav-gs demo: the swarm failed (exit {rc}); flying the team in the batch world instead",
-                  file=sys.stderr)
-            fly = None
-    if fly is None:
+    if args.batch:
         replay = ["replay", str(genome), "--map", args.map, "--seed", str(args.episode_seed), "--record", str(flight_dir)]
         print(f"[2/2] mav-gs {' '.join(replay)}", flush=True)
         rc = gs_main(replay)
         if rc:
             return rc
+    else:
+        fly = [sys.executable, "-m", "sitl.swarm", "up", "--count", "4", "--genome", str(genome), "--map", args.map,
+               "--seed", str(args.episode_seed), "--lockstep", "--record", str(flight_dir)]
+        print(f"[2/2] mav-swarm {' '.join(fly[3:])}", flush=True)
+        rc = subprocess.call(fly)
+        if rc:
+            print(f"mav-gs demo: error: the swarm did not fly (mav-swarm exit {rc}); its logs are in "
+                  f"{flight_dir / 'logs'}. `mav-gs demo --batch` flies the team in the batch world instead.",
+                  file=sys.stderr)
+            return rc if rc > 0 else 1
     print("\nRecordings:")
     print(f"  evolution: {run_dir / 'evolution.rrd'}   (open: rerun {run_dir / 'evolution.rrd'})")
     print(f"  flight:    {flight_dir / 'flight.rrd'}   (open: rerun {flight_dir / 'flight.rrd'})")
@@ -63,5 +65,6 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="run seed (default: %(default)s)")
     p.add_argument("--map", default="plain", help="map to fly on (default: %(default)s)")
     p.add_argument("--episode-seed", type=int, default=1, help="episode seed of the flight (default: %(default)s)")
-    p.add_argument("--batch", action="store_true", help="fly in the batch world even if the swarm is available")
+    p.add_argument("--batch", action="store_true", help="fly the team in the batch world (mav-gs replay) instead of "
+                   "the swarm of processes")
     p.set_defaults(func=_demo)

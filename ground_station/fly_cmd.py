@@ -5,7 +5,12 @@ HEARTBEAT to each vehicle once a second, and records every valid frame it receiv
 vehicle into DIR/mav{I}.tlog (with ``--signing-key``, only frames with a good signature), and
 prints the vehicles' STATUSTEXT events. When the swarm's target process publishes the end of the
 episode on zenoh it writes DIR/outcome.json and DIR/flight.rrd (``ground_station.recording``),
-prints the outcome and stops. Started after the swarm, it records the rest of the flight."""
+prints the outcome and stops. Started after the swarm, it records the rest of the flight.
+
+Interrupted (Ctrl-C, SIGTERM, or its launcher gone) it still writes the record: the target
+process's own interrupted outcome if it comes within a moment, else one built from the per-step
+trace rows it has received (``sitl.bus.TraceRowMsg``), with ``"interrupted": {"step": k, "by":
+...}`` and flight.rrd up to that state; it exits 130 (SIGINT) or 143."""
 
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ import io
 import json
 import os
 import select
+import signal
 import socket
 import sys
 import time
@@ -23,28 +29,102 @@ from ground_station.cli import UserError
 
 HEARTBEAT_S = 1.0
 DRAIN_S = 0.3  # after the final message: telemetry of the last state still in flight
+FINAL_AFTER_SIGNAL_S = 1.0  # interrupted: how long the target process's own outcome is waited for
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("fly", help="attach the ground station to a running swarm and record it",
                               description=__doc__.split("\n\n")[0])
-    p.add_argument("--count", type=int, default=4, help="vehicles in the swarm (default %(default)s)")
+    p.add_argument("--count", type=int, default=None, help="vehicles in the swarm (default 4, or the credentials')")
     p.add_argument("--base-port", type=int, default=None, help="the swarm's base port P (default 14560)")
     p.add_argument("--zenoh-port", type=int, default=None, help="the swarm's zenoh router (default P + 9)")
     p.add_argument("--prefix", default=None, help="the swarm's zenoh key prefix (default: any swarm on the router)")
     p.add_argument("--record", metavar="DIR", default=None,
                    help="write mav{I}.tlog, outcome.json and flight.rrd here (without it: events and outcome only)")
     p.add_argument("--signing-key", metavar="FILE", default=None)
+    p.add_argument("--credentials", metavar="FILE", default=None,
+                   help="the swarm's ground-station credentials (mav-swarm up --export-credentials DIR writes "
+                   "DIR/gs.json); they also say where the swarm is (base port, zenoh port, prefix, count)")
+    p.add_argument("--secrets-fd", type=int, default=None, metavar="N", help=argparse.SUPPRESS)
     p.add_argument("--join-barrier", action="store_true", help="take part in the swarm's ready barrier "
                    "(mav-swarm does this, so that nothing is flown before the recorder listens)")
+    p.add_argument("--map", default="downtown", help="the swarm's map, for a record built from the trace rows "
+                   "when the flight is interrupted (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="the swarm's episode seed, for the same (default 0)")
+    p.add_argument("--cooperative", action="store_true", help="the swarm flies cooperatively, for the same")
     p.add_argument("--idle-timeout", type=float, default=30.0, metavar="S",
-                   help="stop when nothing arrives for this long (default %(default)s)")
+                   help="stop when nothing arrives for this long once the flight has begun (default %(default)s)")
+    p.add_argument("--start-timeout", type=float, default=300.0, metavar="S",
+                   help="stop when the flight has not begun after this long (default %(default)s)")
     p.set_defaults(func=run)
+
+
+class FlightRows:
+    """The trace rows of one flight as they arrive, for a record of an interrupted flight:
+    ``Trace`` arrays of one episode (``evolve.evaluator.Trace``) filled state by state, and the
+    latest row (what an outcome needs)."""
+
+    def __init__(self) -> None:
+        self.trace = None
+        self.last = None
+        self.first_k: int | None = None
+
+    def add(self, row) -> None:
+        from evolve.evaluator import Trace
+
+        n = row.x_m.shape[0]
+        if self.trace is None:
+            self.trace = Trace.empty(1, n)
+            self.first_k = row.k
+        t, k = self.trace, row.k
+        if not 0 <= k < t.pos_m.shape[1] or t.pos_m.shape[2] != n:
+            return
+        t.pos_m[0, k, :, 0] = row.x_m
+        t.pos_m[0, k, :, 1] = row.y_m
+        t.heading_rad[0, k] = row.heading_rad
+        t.reason[0, k] = row.reason
+        t.target_m[0, k] = (row.tx_m, row.ty_m)
+        t.target_state[0, k] = row.target_state
+        if k > 0:
+            t.ranges_cm[0, k - 1] = row.ranges_cm
+            t.turn_rad[0, k - 1] = row.turn_rad
+            t.tag[0, k - 1] = row.tag
+        if self.last is None or k >= self.last.k:
+            self.last = row
+
+    @property
+    def complete_from_start(self) -> bool:
+        return self.first_k == 0
+
+    def outcome(self, map_name: str, seed: int, cooperative: bool, interrupted_by: str) -> dict | None:
+        import numpy as np
+
+        from sitl.outcome import outcome_dict
+        from sitl.params import FLYING
+
+        r = self.last
+        if r is None:
+            return None
+        out = outcome_dict(map_name=map_name, seed=seed, cooperative=cooperative, steps=r.k,
+                           target_state=r.target_state, target_pos_m=(r.tx_m, r.ty_m), end_reason=r.reason,
+                           end_step=np.where(r.reason != FLYING, r.end_step, r.k), end_pos_m=np.stack([r.x_m, r.y_m], 1),
+                           energy_left=r.energy, tag_distance_m=r.tag_distance_m)
+        out["interrupted"] = {"step": int(r.k), "by": interrupted_by}
+        return out
+
+
+def _install_signal_handlers() -> None:
+    """Ctrl-C raises KeyboardInterrupt even if this process was started with SIGINT ignored;
+    SIGTERM (the launcher stopping it, or its parent-death signal) raises ``Stopped``."""
+    from sitl.proc import install_stop_handlers
+
+    install_stop_handlers()
 
 
 def run(args: argparse.Namespace) -> int:
     from ground_station.tlog import TlogWriter
-    from sitl.bus import Bus, ReadyAnnouncer, unpack_final
+    from sitl.bus import Bus, ReadyAnnouncer, TraceRowMsg, unpack_final
+    from sitl.credentials import read_credentials_file, read_secrets_fd
     from sitl.mavlink_io import (
         DEFAULT_BASE_PORT,
         GCS_COMPID,
@@ -61,8 +141,21 @@ def run(args: argparse.Namespace) -> int:
         unpack_payload,
         zenoh_port_for,
     )
+    from sitl.proc import Stopped, ignore_stop_signals
 
+    _install_signal_handlers()
     statustext = MSGS["STATUSTEXT"]
+    creds = None
+    if args.secrets_fd is not None:
+        creds = read_secrets_fd(args.secrets_fd)
+    elif args.credentials:
+        creds = read_credentials_file(args.credentials)
+    where = (creds.swarm or {}) if creds is not None else {}
+    for name in ("count", "base_port", "zenoh_port", "prefix"):  # flags given on the command line win
+        if name in where and getattr(args, name) is None:
+            setattr(args, name, where[name])
+    if args.count is None:
+        args.count = 4
     if args.count < 1:
         raise UserError(f"--count must be >= 1, got {args.count}")
     if args.join_barrier and not args.prefix:
@@ -80,6 +173,10 @@ def run(args: argparse.Namespace) -> int:
     import pymavlink.dialects.v20.common as mavdef
 
     socks, vehicles, encs, tlogs = [], [], [], []
+    bus = None
+    rows = FlightRows()
+    interrupted: str | None = None
+    final = None
     try:
         for i in range(args.count):
             pt = ports_for(base, i)
@@ -98,105 +195,145 @@ def run(args: argparse.Namespace) -> int:
         checker = SignatureChecker(key) if key else None
         counters = ParseCounters()
         refused = 0
-        bus = Bus.open_client(args.zenoh_port or zenoh_port_for(base), args.prefix or "mavswarm/*")
+        bus = Bus.open_client(args.zenoh_port or zenoh_port_for(base), args.prefix or "mavswarm/*", creds)
         bus.subscribe(bus.keys.final)
+        bus.subscribe(bus.keys.trace)
         announcer = None
         if args.join_barrier:
             announcer = ReadyAnnouncer(bus, "gs", 0, os.getpid())
-            bus.subscribe(bus.keys.broadcast)
         index_of = {s.fileno(): i for i, s in enumerate(socks)}
         next_hb = 0.0
-        last_rx = time.monotonic()
-        final = None
+        t_open = time.monotonic()
+        last_rx = None  # the flight has begun once the first trace row or vehicle frame is in
         drain_until = None
-        while True:
-            now = time.monotonic()
-            if now >= next_hb:  # before the first ready: a vehicle sends to us once it has heard us
-                for i, s in enumerate(socks):
-                    hb = encs[i].encode("HEARTBEAT", type=mavdef.MAV_TYPE_GCS, autopilot=mavdef.MAV_AUTOPILOT_INVALID,
-                                        base_mode=0, custom_mode=0, system_status=mavdef.MAV_STATE_ACTIVE,
-                                        mavlink_version=3)
-                    try:
-                        s.sendto(hb, vehicles[i])
-                    except OSError:
-                        pass
-                next_hb = now + HEARTBEAT_S
-            if announcer is not None:
-                announcer.tick()
-            ready, _, _ = select.select(socks, [], [], 0.05)
-            for s in ready:
-                i = index_of[s.fileno()]
-                while True:
-                    try:
-                        data, addr = s.recvfrom(65535)
-                    except (BlockingIOError, InterruptedError):
-                        break
-                    except OSError:
-                        continue
-                    if addr != vehicles[i]:
-                        continue
-                    frames = []
-                    for fr in parse_datagram(data, counters):
-                        if fr.sysid != i + 1 or fr.compid != VEHICLE_COMPID:
-                            continue
-                        if checker is not None and checker.check(fr.raw, fr.sysid, fr.compid) != "ok":
-                            refused += 1
-                            continue
-                        frames.append(fr.raw)
-                        if fr.msgid == statustext.id:
-                            text = unpack_payload(statustext, fr.payload)["text"].decode(errors="replace")
-                            print(f"mav-gs fly: {text}", file=sys.stderr, flush=True)
-                    if frames:
-                        if tlogs:
-                            tlogs[i].write_frames(frames)
-                        last_rx = time.monotonic()
-            item = bus.get(0)
+
+        def take_bus(timeout: float = 0.0) -> None:
+            nonlocal final, drain_until, announcer, last_rx
+            item = bus.get(timeout)
             while item is not None:
                 k, payload = item
-                if k.endswith("/broadcast"):
-                    if announcer is not None:  # the run has started
-                        announcer = None
-                        bus.unsubscribe(bus.keys.broadcast)
+                if k.endswith("/trace"):
+                    row = TraceRowMsg.unpack(payload)
+                    if row is not None and row.check(args.count) is None:
+                        rows.add(row)
+                        announcer = None  # the run has started
+                        last_rx = time.monotonic()
                 elif k.endswith("/final") and final is None:
                     final = unpack_final(payload)
                     drain_until = time.monotonic() + DRAIN_S
                 item = bus.get(0)
-            if drain_until is not None and time.monotonic() >= drain_until:
-                break
-            if time.monotonic() - last_rx > args.idle_timeout:
-                print(f"mav-gs fly: nothing from the swarm for {args.idle_timeout:g} s; stopping", file=sys.stderr)
-                break
+
+        try:
+            while True:
+                now = time.monotonic()
+                if now >= next_hb:  # before the first ready: a vehicle sends to us once it has heard us
+                    for i, s in enumerate(socks):
+                        hb = encs[i].encode("HEARTBEAT", type=mavdef.MAV_TYPE_GCS,
+                                            autopilot=mavdef.MAV_AUTOPILOT_INVALID, base_mode=0, custom_mode=0,
+                                            system_status=mavdef.MAV_STATE_ACTIVE, mavlink_version=3)
+                        try:
+                            s.sendto(hb, vehicles[i])
+                        except OSError:
+                            pass
+                    next_hb = now + HEARTBEAT_S
+                if announcer is not None:
+                    announcer.tick()
+                ready, _, _ = select.select(socks, [], [], 0.05)
+                for s in ready:
+                    i = index_of[s.fileno()]
+                    while True:
+                        try:
+                            data, addr = s.recvfrom(65535)
+                        except (BlockingIOError, InterruptedError):
+                            break
+                        except OSError:
+                            continue
+                        if addr != vehicles[i]:
+                            continue
+                        frames = []
+                        for fr in parse_datagram(data, counters):
+                            if fr.sysid != i + 1 or fr.compid != VEHICLE_COMPID:
+                                continue
+                            if checker is not None and checker.check(fr.raw, fr.sysid, fr.compid) != "ok":
+                                refused += 1
+                                continue
+                            frames.append(fr.raw)
+                            if fr.msgid == statustext.id:
+                                text = unpack_payload(statustext, fr.payload)["text"].decode(errors="replace")
+                                print(f"mav-gs fly: {text}", file=sys.stderr, flush=True)
+                        if frames:
+                            if tlogs:
+                                tlogs[i].write_frames(frames)
+                            if rows.last is not None:
+                                last_rx = time.monotonic()
+                take_bus()
+                if drain_until is not None and time.monotonic() >= drain_until:
+                    break
+                now = time.monotonic()
+                if last_rx is None and now - t_open > args.start_timeout:
+                    print(f"mav-gs fly: the flight has not begun after {args.start_timeout:g} s; stopping",
+                          file=sys.stderr)
+                    break
+                if last_rx is not None and now - last_rx > args.idle_timeout:
+                    print(f"mav-gs fly: nothing from the swarm for {args.idle_timeout:g} s; stopping",
+                          file=sys.stderr)
+                    break
+        except (KeyboardInterrupt, Stopped) as exc:
+            interrupted = "SIGINT" if isinstance(exc, KeyboardInterrupt) else str(exc) or "SIGTERM"
+            ignore_stop_signals()
+            # The target process got the same signal and publishes its interrupted outcome at once.
+            deadline = time.monotonic() + FINAL_AFTER_SIGNAL_S
+            while final is None and time.monotonic() < deadline:
+                take_bus(max(0.0, deadline - time.monotonic()))
         for t in tlogs:
             t.close()
+        outcome = trace_npz = None
         if final is not None:
             outcome, trace_npz = final
+        elif interrupted is not None:
+            outcome = rows.outcome(args.map, args.seed, args.cooperative, interrupted)
+        if outcome is not None:
             if rec is not None:
-                _write_records(rec, outcome, trace_npz)
-            print(f"mav-gs fly: {outcome['steps']} steps, target {outcome['target']['state']}; "
+                if trace_npz is not None:
+                    _write_records(rec, outcome, trace_npz)
+                else:
+                    _write_records_from_rows(rec, outcome, rows, args.map)
+            cut = outcome.get("interrupted")
+            state = f" (interrupted at step {cut['step']})" if cut else ""
+            print(f"mav-gs fly: {outcome['steps']} steps, target {outcome['target']['state']}{state}; "
                   + ", ".join(f"MAV {m['id']} {m['end_reason']} at {m['end_step']}" for m in outcome["mavs"]),
                   file=sys.stderr)
-            if args.prefix:
+            if final is not None and args.prefix:
                 bus.publish(f"{args.prefix}/final_ack", b"ok")
-        bus.close()
         if tlogs:
             print(f"mav-gs fly: recorded {', '.join(f'mav{i}.tlog {t.records} frames' for i, t in enumerate(tlogs))}"
-                  f"{'' if final else ' (no end of episode seen)'}; refused {refused}; {counters.bad_crc} bad CRC",
+                  f"{'' if outcome else ' (no end of episode seen)'}; refused {refused}; {counters.bad_crc} bad CRC",
                   file=sys.stderr)
+        if interrupted is not None:
+            return 130 if interrupted == "SIGINT" else 143
         return 0 if final is not None else 1
     finally:
+        if bus is not None:
+            bus.close()
         for t in tlogs:
             t.close()
         for s in socks:
             s.close()
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # from here a signal ends it quietly
+            signal.signal(sig, signal.SIG_DFL)
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
 
 
 def _write_records(rec: Path, outcome: dict, trace_npz: bytes) -> None:
     """outcome.json, and flight.rrd from the arbiter's per-step trace (one episode)."""
     import numpy as np
 
-    tmp = rec / f".outcome.json.{os.getpid()}"
-    tmp.write_text(json.dumps(outcome, indent=2) + "\n")
-    os.replace(tmp, rec / "outcome.json")
+    _write_json(rec / "outcome.json", outcome)
     try:
         from evolve.evaluator import Trace
         from ground_station.recording import write_flight_rrd
@@ -211,4 +348,20 @@ def _write_records(rec: Path, outcome: dict, trace_npz: bytes) -> None:
     try:
         write_flight_rrd(rec / "flight.rrd", load_map(map_spec), Trace(**fields), 0, outcome)
     except (ValueError, OSError) as exc:  # the .tlog files and outcome.json stand without it
+        print(f"mav-gs fly: flight.rrd not written: {exc}", file=sys.stderr)
+
+
+def _write_records_from_rows(rec: Path, outcome: dict, rows: FlightRows, map_spec: str) -> None:
+    """An interrupted flight's outcome.json and, when the rows cover it from state 0, its flight.rrd."""
+    _write_json(rec / "outcome.json", outcome)
+    if not rows.complete_from_start:
+        print("mav-gs fly: no flight.rrd (attached after the start: the trace rows do not cover state 0)",
+              file=sys.stderr)
+        return
+    try:
+        from ground_station.recording import write_flight_rrd
+        from maps.loader import load_map
+
+        write_flight_rrd(rec / "flight.rrd", load_map(map_spec), rows.trace, 0, outcome)
+    except (ImportError, ValueError, OSError) as exc:
         print(f"mav-gs fly: flight.rrd not written: {exc}", file=sys.stderr)

@@ -17,9 +17,12 @@ In real time (``--realtime``) state k is published at t0 + k·STEP_S/speedup; a 
 when a vehicle held its last command (its autopilot was late) or the step's moves came after
 the next step was due.
 
-At the end it writes the outcome (``sitl.outcome.outcome_dict`` with ``lost`` end reasons and
+After each step it publishes the step's trace row (``sitl.bus.TraceRowMsg``) for a recorder. At
+the end it writes the outcome (``sitl.outcome.outcome_dict`` with ``lost`` end reasons and
 ``late_steps``) and the per-step trace (.npz, the fields of ``evolve.evaluator.Trace`` for one
-episode) where asked, and publishes both on ``<prefix>/final`` for a ground station.
+episode) where asked, and publishes both on ``<prefix>/final`` for a ground station. Interrupted
+(SIGINT, SIGTERM) it does the same for the steps resolved so far, with ``"interrupted": {"step":
+k, "by": signal}`` in the outcome, and exits 130 / 143.
 """
 
 from __future__ import annotations
@@ -42,15 +45,17 @@ from sitl.bus import (
     Bus,
     MoveMsg,
     StateMsg,
+    TraceRowMsg,
     pack_final,
     parse_ready,
 )
+from sitl.credentials import read_secrets_fd
 from sitl.geometry import build_grid
 from sitl.grid_file import load_grid
 from sitl.mavlink_io import DEFAULT_BASE_PORT, zenoh_port_for
 from sitl.outcome import outcome_dict
 from sitl.params import CAPTURED, ENERGY_START, FLYING, LOST, MAX_STEPS, STEP_LENGTH_M, STEP_S, UNTAGGED
-from sitl.proc import UsageError, die_with_parent, run_main
+from sitl.proc import Stopped, UsageError, die_with_parent, ignore_stop_signals, run_main, signals_deferred
 from sitl.scenario import default_starts
 from sitl.scenario_args import add_scenario_args, scenario_from_args
 from sitl.world import any_flying, move_target, resolve_collisions, resolve_tags
@@ -72,7 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speedup", type=float, default=1.0)
     p.add_argument("--lost-timeout", type=float, default=5.0, metavar="S",
                    help="a vehicle silent this long (s of wall time) in a step is lost (default %(default)s)")
-    p.add_argument("--ready-timeout", type=float, default=120.0, metavar="S")
+    p.add_argument("--ready-timeout", type=float, default=120.0, metavar="S",
+                   help="give up when no participant has become ready for this long (default %(default)s)")
     p.add_argument("--expect-gs", type=int, default=0, help="ground stations that join the ready barrier")
     p.add_argument("--no-autopilots", action="store_true", help="do not wait for autopilots at the barrier")
     p.add_argument("--max-steps", type=int, default=None, metavar="S",
@@ -81,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trace", metavar="FILE", default=None, help="write the per-step trace (.npz) here")
     p.add_argument("--final-wait", type=float, default=5.0, metavar="S",
                    help="wait this long for ground stations to acknowledge the final message")
+    p.add_argument("--secrets-fd", type=int, default=None, metavar="N",
+                   help="read the swarm's credentials from this inherited pipe (mav-swarm up does this; "
+                   "without it the bus is open)")
     return p
 
 
@@ -141,14 +150,21 @@ class Arbiter:
         self.failsafe: dict[int, int] = {}
         self.lost: dict[int, int] = {}
         self.k = 0
+        self.refused = 0  # bus messages dropped by their checks (sitl.bus ... check)
         port = args.zenoh_port or zenoh_port_for(args.base_port)
-        self.bus = Bus.open_router(port, args.prefix)
+        creds = read_secrets_fd(args.secrets_fd) if args.secrets_fd is not None else None
+        self.bus = Bus.open_router(port, args.prefix, creds, n)
         keys = self.bus.keys
-        for key in (keys.ready, keys.move_all, keys.final_ack):
+        # Exact keys, not wildcards: under the closed bus's access control a client learns that
+        # its key has a subscriber only from a declaration on that very key.
+        ready = [keys.ready_of(role, i) for i in range(n) for role in ("vehicle", "autopilot")]
+        for key in (*ready, keys.ready_of("gs", 0), *(keys.move(i) for i in range(n)), keys.final_ack):
             self.bus.subscribe(key)
-        for key in (keys.state, keys.broadcast, keys.final):
+        for key in (keys.state, keys.broadcast, keys.trace, keys.final):
             self.bus.declare(key)
-        print(f"arbiter: zenoh router on tcp/127.0.0.1:{port}, prefix {args.prefix}", flush=True)
+        print(f"arbiter: zenoh router on tcp/127.0.0.1:{port}, prefix {args.prefix}, "
+              f"{'closed (members only, access control, HMAC)' if creds else 'open (no credentials given)'}",
+              flush=True)
 
     # ------------------------------------------------------------ barrier
     def barrier(self) -> None:
@@ -159,18 +175,25 @@ class Arbiter:
         seen: dict[tuple[str, int], int] = {}
         gs_seen = set()
         deadline = time.monotonic() + self.args.ready_timeout
+        progress = 0
         while not (want <= set(seen) and len(gs_seen) >= gs_want):
+            if len(seen) + len(gs_seen) > progress:  # the timeout follows readiness: a big swarm starts slowly
+                progress = len(seen) + len(gs_seen)
+                deadline = time.monotonic() + self.args.ready_timeout
             left = deadline - time.monotonic()
             if left <= 0:
                 missing = sorted(f"{r} {i}" for r, i in want - set(seen))
                 if len(gs_seen) < gs_want:
                     missing.append("ground station")
-                raise UsageError(f"not ready after {self.args.ready_timeout:g} s: {', '.join(missing)}")
+                raise UsageError(f"no participant became ready for {self.args.ready_timeout:g} s; missing: "
+                                 f"{', '.join(missing)}")
             item = self.bus.get(min(left, 0.5))
-            if item is None or item[0] != self.bus.keys.ready:
+            if item is None or not item[0].startswith(self.bus.keys.prefix + "/ready/"):
                 continue
             r = parse_ready(item[1])
-            if r is None:
+            if r is None or item[0] != self.bus.keys.ready_of(r[0], r[1]) or not (
+                    (r[0], r[1]) in want or (r[0], r[1]) == ("gs", 0)):
+                self.refused += 1  # garbage, or a member claiming to be another
                 continue
             if r[0] == "gs":
                 gs_seen.add(r[2])
@@ -188,6 +211,16 @@ class Arbiter:
         self.bus.publish(self.bus.keys.broadcast, BroadcastMsg(
             k, over, int(tla), int(tlo), self.tstate, self.lat_e7, self.lon_e7,
             (self.reason == FLYING).astype(np.uint8)).pack())
+
+    def publish_trace_row(self) -> None:
+        """What step k - 1 sensed and decided and state k, for a recorder (``TraceRowMsg``)."""
+        k, tr = self.k, self.tr
+        prev = max(k - 1, 0)
+        self.bus.publish(self.bus.keys.trace, TraceRowMsg(
+            k, self.tx, self.ty, self.tstate, self.x, self.y, self.heading, self.energy, self.tag_distance,
+            tr["turn_rad"][prev] if k else np.zeros(self.n), self.reason, self.end_step,
+            tr["ranges_cm"][prev] if k else np.zeros((self.n, 3), np.int32),
+            tr["tag"][prev] if k else np.zeros(self.n, np.bool_)).pack())
 
     def record_state(self) -> None:
         k = self.k
@@ -211,11 +244,21 @@ class Arbiter:
             if item is None:
                 continue
             key, payload = item
-            if key == self.bus.keys.final_ack or key == self.bus.keys.ready:
-                continue
+            if not key.startswith(self.bus.keys.prefix + "/move/"):
+                continue  # a late ready or final_ack
             mv = MoveMsg.unpack(payload)
-            if mv is None or mv.k != k or mv.i not in waiting:
-                continue  # another step's move (a repeat), or a vehicle already lost
+            if mv is None or key != self.bus.keys.move(mv.i):
+                self.refused += 1  # garbage, or a move on another vehicle's key
+                continue
+            if mv.i not in waiting:
+                continue  # a vehicle already lost, or a repeat of a move already taken
+            problem = mv.check(mv.i, k)
+            if problem is not None:
+                if mv.k != k - 1:  # a repeat of the last step's move is normal, anything else is not
+                    self.refused += 1
+                    if self.refused <= 10:
+                        print(f"arbiter: step {k}: refused a move of vehicle {mv.i}: {problem}", flush=True)
+                continue
             moves[mv.i] = mv
             waiting.discard(mv.i)
         for i in sorted(waiting):
@@ -227,9 +270,19 @@ class Arbiter:
         return moves
 
     def step(self) -> bool:
-        """Run step k (phases 4-6 here, 2-3 in the vehicles); True when the episode is over."""
+        """Run step k (phases 4-6 here, 2-3 in the vehicles), record state k + 1 and publish its
+        trace row; True when the episode is over. Only the wait for the moves can be interrupted:
+        once they are in, the step is resolved and recorded whole."""
+        moves = self.collect_moves(self.k)
+        with signals_deferred():
+            over = self.resolve(moves)
+            self.record_state()
+            self.publish_trace_row()
+        return over
+
+    def resolve(self, moves: dict[int, MoveMsg]) -> bool:
+        """Phases 4-6 of step k from the vehicles' moves; k becomes k + 1."""
         k = self.k
-        moves = self.collect_moves(k)
         late = any(mv.flags & MOVE_LATE for mv in moves.values())
         self.moved[:] = False
         self.fired[:] = False
@@ -279,26 +332,40 @@ class Arbiter:
         self.period_s = STEP_S / self.args.speedup
         self.t0 = time.monotonic()
         t_start = time.perf_counter()
-        while True:
-            if self.args.realtime:
-                wait = self.t0 + self.k * self.period_s - time.monotonic()
-                if wait > 0:
-                    time.sleep(wait)
-            self.record_state()
-            self.publish_state(over=False)
-            if self.step():
-                break
+        interrupted = None
+        try:
+            with signals_deferred():
+                self.record_state()
+                self.publish_trace_row()
+            while True:
+                if self.args.realtime:
+                    wait = self.t0 + self.k * self.period_s - time.monotonic()
+                    if wait > 0:
+                        time.sleep(wait)
+                self.publish_state(over=False)
+                if self.step():
+                    break
+        except (KeyboardInterrupt, Stopped) as exc:
+            interrupted = "SIGINT" if isinstance(exc, KeyboardInterrupt) else str(exc) or "SIGTERM"
+            ignore_stop_signals()
         wall = time.perf_counter() - t_start
-        self.record_state()
+        if interrupted is not None:  # flights still going end as 'flying' at the last state reached
+            self.end_step[self.reason == FLYING] = self.k
         self.publish_state(over=True)
         outcome = self.outcome(wall)
-        self.finish(outcome)
+        if interrupted is not None:
+            outcome["interrupted"] = {"step": int(self.k), "by": interrupted}
+        self.finish(outcome, linger=interrupted is None)
+        if interrupted is not None:
+            print(f"arbiter: interrupted ({interrupted}) at step {self.k}", flush=True)
+            return 130 if interrupted == "SIGINT" else 143
         print(f"arbiter: over after {self.k} steps in {wall:.2f} s "
               f"({self.k * STEP_S / max(wall, 1e-9):.1f}x real time)", flush=True)
         return 0
 
     def outcome(self, wall_s: float) -> dict:
         extra = {"late_steps": int(self.late_steps), "clock": "realtime" if self.args.realtime else "lockstep",
+                 "refused_bus_messages": int(self.refused + self.bus.refused),
                  "lost": [{"id": i, "step": s} for i, s in sorted(self.lost.items())],
                  "failsafe": [{"id": i, "step": s} for i, s in sorted(self.failsafe.items())],
                  "wall_s": round(wall_s, 3)}
@@ -308,7 +375,7 @@ class Arbiter:
                             end_pos_m=np.stack([self.x, self.y], axis=1), energy_left=self.energy,
                             tag_distance_m=self.tag_distance, extra=extra)
 
-    def finish(self, outcome: dict) -> None:
+    def finish(self, outcome: dict, linger: bool = True) -> None:
         buf = io.BytesIO()
         np.savez(buf, steps=np.int64(self.k), map=np.array(self.args.map), **self.tr)
         trace_npz = buf.getvalue()
@@ -319,7 +386,10 @@ class Arbiter:
         self.bus.publish(self.bus.keys.final, pack_final(outcome, trace_npz))
         acks = 0
         # Ground stations of the barrier acknowledge; one that attached on its own gets a moment.
-        deadline = time.monotonic() + (self.args.final_wait if self.args.expect_gs else FINAL_LINGER_S)
+        # Interrupted: the ground station got the signal too and is storing what it has, so a
+        # moment for its acknowledgement, not the full wait.
+        wait_s = self.args.final_wait if self.args.expect_gs else FINAL_LINGER_S
+        deadline = time.monotonic() + (wait_s if linger else min(wait_s, 1.0))
         while (acks < self.args.expect_gs or not self.args.expect_gs) and time.monotonic() < deadline:
             item = self.bus.get(deadline - time.monotonic())
             if item is not None and item[0] == self.bus.keys.final_ack:

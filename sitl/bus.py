@@ -1,4 +1,5 @@
-"""The swarm's zenoh bus: configuration, key names and the binary messages of the lockstep.
+"""The swarm's zenoh bus: configuration, access control, key names and the binary messages of the
+lockstep.
 
 Topology: the target process (``sitl.arbiter``) opens a zenoh *router* that listens on exactly
 one endpoint, ``tcp/127.0.0.1:PORT``; every other process (vehicles, autopilots, ground
@@ -7,52 +8,130 @@ gossip scouting are off, shared memory is off (everything goes over the TCP link
 admin space stays closed, so nothing is reachable or reached beyond loopback. Every
 publication the lockstep depends on is reliable with blocking congestion control.
 
+A closed bus (what ``mav-swarm up`` opens, with ``sitl.credentials``): the router admits only
+sessions that authenticate with a member's user and password, and its access control
+(``swarm_acl``, default deny) lets each member declare subscribers on and receive only its role's
+keys and publish only its own (vehicle i: state in, move/i and ready/vehicle/i out; autopilot i:
+broadcast in, ready/autopilot/i out; ground station: trace and final in, ready/gs/0 and final_ack
+out); the arbiter's own session is the router and publishes the rest. Every payload also carries
+an HMAC-SHA256 tag (``TAG_BYTES``) over its key and bytes under the swarm's bus key; a receiver
+drops a message whose tag does not verify and counts it (``Bus.refused``). Started by hand without
+credentials, the processes use an open bus (tests that take the swarm apart; never by default).
+
 Keys, under a per-swarm prefix (``mavswarm/<id>``), so two swarms can share a router:
-  <p>/ready          participant -> arbiter  "role/instance/pid", repeated until the start
+  <p>/ready/<role>/<i>  participant -> arbiter  "role/instance/pid", repeated until the start
   <p>/state          arbiter -> vehicles     state k: true positions (float64), end reasons
   <p>/broadcast      arbiter -> autopilots   target broadcast k (degE7, state) and every MAV's
                                              own broadcast position (degE7) and flying flag
   <p>/move/<i>       vehicle i -> arbiter    what vehicle i did in step k (phases 2-3)
-  <p>/final          arbiter -> anyone       outcome JSON + trace (.npz bytes) at the end
+  <p>/trace          arbiter -> ground station  each resolved step: what step k sensed and
+                                             decided and state k + 1 (``TraceRowMsg``), so that a
+                                             recorder keeps the flight if the arbiter dies
+  <p>/final          arbiter -> anyone       outcome JSON + trace (.npz bytes) at the end (also
+                                             when interrupted: the outcome then says so)
   <p>/final_ack      ground station -> arbiter, once it has stored the final message
 
-Messages are little-endian structs (``StateMsg``, ``BroadcastMsg``, ``MoveMsg``); a receiver
-ignores a message of another version or the wrong length.
+Messages are little-endian structs (``StateMsg``, ``BroadcastMsg``, ``MoveMsg``, ``TraceRowMsg``);
+a receiver ignores a message of another version or the wrong length, and ``check`` says what is
+wrong with one whose values cannot be (a step out of sequence, a non-finite number, an unknown
+code, the wrong number of MAVs), so that the receiver drops it and counts it.
 """
 
 from __future__ import annotations
 
+import hmac
 import json
+import math
+import os
 import queue
 import struct
+import tempfile
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import zenoh
 
+from sitl.params import LOST, MAX_STEPS, MAX_TURN_RAD, SONAR_RANGE_M, TARGET_STATE_NAMES
+
 VERSION = 1
 DEFAULT_PREFIX = "mavswarm/default"
+TAG_BYTES = 16  # truncated HMAC-SHA256 after every payload of a closed bus
+CONNECT_TIMEOUT_S = 60.0  # a big swarm starts slowly on two cores
+N_END_REASONS = LOST + 1
+N_TARGET_STATES = len(TARGET_STATE_NAMES)
+MAX_ABS_M = 1e7  # no position of any map is farther from its origin
+MOVE_FLAGS = 0x07  # MOVE_TAG | MOVE_LATE | MOVE_FAILSAFE
 
 
-def router_config(port: int) -> zenoh.Config:
+def _bad_positions(*arrays) -> bool:
+    return any(not np.all(np.isfinite(a)) or np.any(np.abs(a) > MAX_ABS_M) for a in arrays)
+
+
+def _bad_codes(reason, target_state) -> bool:
+    return bool(np.any((reason < 0) | (reason >= N_END_REASONS))) or not 0 <= int(target_state) < N_TARGET_STATES
+
+
+def router_config(port: int, *, dictionary_file: str | None = None, acl: dict | None = None,
+                  user: str = "arbiter", password: str | None = None) -> zenoh.Config:
     c = _base_config()
     c.insert_json5("mode", '"router"')
     c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{int(port)}"]))
     c.insert_json5("listen/exit_on_failure", "true")
     c.insert_json5("connect/endpoints", "[]")
+    if dictionary_file is not None:
+        c.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password or "",
+                                                            "dictionary_file": dictionary_file}))
+    if acl is not None:
+        c.insert_json5("access_control", json.dumps(acl))
     return c
 
 
-def client_config(port: int) -> zenoh.Config:
+def client_config(port: int, *, user: str | None = None, password: str | None = None,
+                  connect_timeout_s: float = CONNECT_TIMEOUT_S) -> zenoh.Config:
     c = _base_config()
     c.insert_json5("mode", '"client"')
     c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{int(port)}"]))
-    c.insert_json5("connect/timeout_ms", "60000")  # a big swarm starts slowly on two cores
+    c.insert_json5("connect/timeout_ms", str(int(connect_timeout_s * 1000)))
     c.insert_json5("connect/exit_on_failure", "true")
     c.insert_json5("connect/retry", '{"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}')
     c.insert_json5("listen/endpoints", "[]")
+    if user is not None:
+        c.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password or ""}))
     return c
+
+
+def swarm_acl(prefix: str, count: int) -> dict:
+    """The router's access control for a swarm of ``count`` under ``prefix`` (module docstring):
+    default deny; per member, the keys it may subscribe to (declare, and receive) and publish."""
+    k = Keys(prefix)
+    rules, subjects, policies = [], [], []
+
+    def grant(subject: str, users: list[str], subs: list[str], pubs: list[str]) -> None:
+        ids = []
+        for n, key in enumerate(subs):
+            ids += [f"{subject}-sub{n}-decl", f"{subject}-sub{n}-recv"]
+            rules.append({"id": ids[-2], "permission": "allow", "flows": ["ingress"],
+                          "messages": ["declare_subscriber"], "key_exprs": [key]})
+            rules.append({"id": ids[-1], "permission": "allow", "flows": ["egress"], "messages": ["put"],
+                          "key_exprs": [key]})
+        for n, key in enumerate(pubs):
+            # The put itself, and the router's subscriber declarations on that key: a client's
+            # publisher learns from them that someone listens, and drops its puts until it knows.
+            ids += [f"{subject}-pub{n}", f"{subject}-pub{n}-subs"]
+            rules.append({"id": ids[-2], "permission": "allow", "flows": ["ingress"], "messages": ["put"],
+                          "key_exprs": [key]})
+            rules.append({"id": ids[-1], "permission": "allow", "flows": ["egress"],
+                          "messages": ["declare_subscriber"], "key_exprs": [key]})
+        subjects.append({"id": subject, "usernames": users})
+        policies.append({"rules": ids, "subjects": [subject]})
+
+    for i in range(count):
+        grant(f"vehicle{i}", [f"vehicle{i}"], [k.state], [k.move(i), k.ready_of("vehicle", i)])
+        grant(f"autopilot{i}", [f"autopilot{i}"], [k.broadcast], [k.ready_of("autopilot", i)])
+    grant("gs", ["gs"], [k.trace, k.final], [k.ready_of("gs", 0), k.final_ack])
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
 
 
 def _base_config() -> zenoh.Config:
@@ -79,49 +158,80 @@ class Keys:
     def __init__(self, prefix: str):
         p = prefix.rstrip("/")
         self.prefix = p
-        self.ready = f"{p}/ready"
+        self.ready = f"{p}/ready/**"
         self.state = f"{p}/state"
         self.broadcast = f"{p}/broadcast"
         self.move_all = f"{p}/move/*"
+        self.trace = f"{p}/trace"
         self.final = f"{p}/final"
         self.final_ack = f"{p}/final_ack"
 
     def move(self, i: int) -> str:
         return f"{self.prefix}/move/{int(i)}"
 
+    def ready_of(self, role: str, i: int) -> str:
+        return f"{self.prefix}/ready/{role}/{int(i)}"
+
 
 class Bus:
     """One zenoh session; subscriptions deliver (key, payload bytes) into one thread-safe inbox
     (a zenoh callback puts, the process's main loop takes: the lowest-latency hand-over that
-    zenoh-python offers, measured)."""
+    zenoh-python offers, measured). With ``bus_key`` every publication is tagged and every
+    delivery checked (module docstring); ``refused`` counts the deliveries dropped."""
 
-    def __init__(self, session: zenoh.Session, prefix: str):
+    def __init__(self, session: zenoh.Session, prefix: str, bus_key: bytes | None = None):
         self.session = session
         self.keys = Keys(prefix)
+        self.bus_key = bus_key
+        self.refused = 0
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._subs: dict[str, zenoh.Subscriber] = {}
         self._pubs: dict[str, zenoh.Publisher] = {}
 
     @classmethod
-    def open_router(cls, port: int, prefix: str) -> Bus:
+    def open_router(cls, port: int, prefix: str, creds=None, count: int = 0) -> Bus:
+        """The swarm's router; with ``creds`` (the arbiter's ``sitl.credentials.Credentials``) a
+        closed one: the members' dictionary is written to a private file only for the open."""
         try:
-            return cls(zenoh.open(router_config(port)), prefix)
+            if creds is None:
+                return cls(zenoh.open(router_config(port)), prefix)
+            fd, path = tempfile.mkstemp(prefix="mavswarm-bus-", suffix=".txt")  # mode 0600
+            try:
+                with os.fdopen(fd, "w") as fh:
+                    fh.write(creds.dictionary or "")
+                cfg = router_config(port, dictionary_file=path, acl=swarm_acl(prefix, count), user=creds.user,
+                                    password=creds.password)
+                return cls(zenoh.open(cfg), prefix, creds.bus_key)
+            finally:
+                os.unlink(path)  # zenoh has read it: nothing of the swarm's credentials stays on disk
         except zenoh.ZError as exc:
             raise BusError(f"cannot open the zenoh router on tcp/127.0.0.1:{port}: {_first_line(exc)}") from None
 
     @classmethod
-    def open_client(cls, port: int, prefix: str) -> Bus:
+    def open_client(cls, port: int, prefix: str, creds=None, connect_timeout_s: float = CONNECT_TIMEOUT_S) -> Bus:
         try:
-            return cls(zenoh.open(client_config(port)), prefix)
+            user, password, key = (creds.user, creds.password, creds.bus_key) if creds is not None else (None, None, None)
+            return cls(zenoh.open(client_config(port, user=user, password=password,
+                                                connect_timeout_s=connect_timeout_s)), prefix, key)
         except zenoh.ZError as exc:
-            raise BusError(f"cannot reach the swarm's zenoh router on tcp/127.0.0.1:{port}: "
-                           f"{_first_line(exc)}") from None
+            raise BusError(f"cannot reach the swarm's zenoh router on tcp/127.0.0.1:{port}"
+                           f"{' as ' + creds.user if creds is not None else ''}: {_first_line(exc)}") from None
+
+    def _tag(self, key: str, payload: bytes) -> bytes:
+        return hmac.digest(self.bus_key, key.encode() + b"\0" + payload, "sha256")[:TAG_BYTES]
 
     def subscribe(self, key: str) -> None:
         put = self.inbox.put
-
-        def cb(sample, put=put):
-            put((str(sample.key_expr), sample.payload.to_bytes()))
+        if self.bus_key is None:
+            def cb(sample, put=put):
+                put((str(sample.key_expr), sample.payload.to_bytes()))
+        else:
+            def cb(sample, put=put):
+                k, b = str(sample.key_expr), sample.payload.to_bytes()
+                if len(b) < TAG_BYTES or not hmac.compare_digest(b[-TAG_BYTES:], self._tag(k, b[:-TAG_BYTES])):
+                    self.refused += 1
+                    return
+                put((k, b[:-TAG_BYTES]))
 
         self._subs[key] = self.session.declare_subscriber(key, cb)
 
@@ -140,6 +250,8 @@ class Bus:
         return pub
 
     def publish(self, key: str, payload: bytes) -> None:
+        if self.bus_key is not None:
+            payload = payload + self._tag(key, payload)
         self.declare(key).put(payload)
 
     def get(self, timeout: float | None) -> tuple[str, bytes] | None:
@@ -179,13 +291,14 @@ class ReadyAnnouncer:
 
     def __init__(self, bus: Bus, role: str, instance: int, pid: int):
         self.bus = bus
+        self.key = bus.keys.ready_of(role, instance)
         self.payload = ready_payload(role, instance, pid)
         self.next_t = 0.0
 
     def tick(self) -> None:
         now = time.monotonic()
         if now >= self.next_t:
-            self.bus.publish(self.bus.keys.ready, self.payload)
+            self.bus.publish(self.key, self.payload)
             self.next_t = now + self.PERIOD_S
 
 
@@ -234,6 +347,20 @@ class StateMsg:
         e = np.frombuffer(b, np.int32, n, o + 17 * n)
         return cls(k, bool(flags & FLAG_OVER), tx, ty, ts, x, y, r, e)
 
+    def check(self, n: int, k: int) -> str | None:
+        """What is wrong with this as state ``k`` of ``n`` MAVs, or None."""
+        if self.k != k:
+            return f"step {self.k}, expected {k}"
+        if self.x_m.shape[0] != n:
+            return f"{self.x_m.shape[0]} MAVs, expected {n}"
+        if _bad_positions(self.x_m, self.y_m, np.array([self.tx_m, self.ty_m])):
+            return "a position is not finite or out of range"
+        if _bad_codes(self.reason, self.target_state):
+            return "an unknown end reason or target state"
+        if np.any((self.end_step < 0) | (self.end_step > k)):
+            return "an end step out of range"
+        return None
+
 
 @dataclass
 class BroadcastMsg:
@@ -270,6 +397,16 @@ class BroadcastMsg:
         o = h.size
         return cls(k, bool(flags & FLAG_OVER), tla, tlo, ts, np.frombuffer(b, np.int32, n, o),
                    np.frombuffer(b, np.int32, n, o + 4 * n), np.frombuffer(b, np.uint8, n, o + 8 * n))
+
+    def check(self, n: int, k: int) -> str | None:
+        """What is wrong with this as broadcast ``k`` of ``n`` MAVs, or None."""
+        if self.k != k:
+            return f"step {self.k}, expected {k}"
+        if self.lat_e7.shape[0] != n:
+            return f"{self.lat_e7.shape[0]} MAVs, expected {n}"
+        if not 0 <= self.target_state < N_TARGET_STATES or np.any(self.flying > 1):
+            return "an unknown target state or flying flag"
+        return None
 
 
 MOVE_TAG = 0x01
@@ -312,6 +449,92 @@ class MoveMsg:
         if t[0] != VERSION:
             return None
         return cls(t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8], t[9], t[10], t[11], (t[12], t[13], t[14]), t[15])
+
+    def check(self, i: int, k: int) -> str | None:
+        """What is wrong with this as vehicle ``i``'s move of step ``k``, or None."""
+        if self.i != i:
+            return f"vehicle {self.i} on vehicle {i}'s key"
+        if self.k != k:
+            return f"step {self.k}, expected {k}"
+        vals = (self.x_m, self.y_m, self.heading_rad, self.energy, self.turn_rad)
+        if not all(math.isfinite(v) for v in vals) or max(abs(self.x_m), abs(self.y_m)) > MAX_ABS_M:
+            return "a value is not finite or out of range"
+        if not 0.0 <= self.heading_rad < 2.0 * math.pi or abs(self.turn_rad) > MAX_TURN_RAD * (1 + 1e-6):
+            return "a heading or turn out of range"
+        if not 0 <= self.reason < N_END_REASONS or not 0 <= self.end_step <= k + 1 or self.flags & ~MOVE_FLAGS:
+            return "an unknown end reason, end step or flag"
+        if max(self.range_cm) > round(SONAR_RANGE_M * 100) + 1:
+            return "a sonar range out of range"
+        return None
+
+
+@dataclass
+class TraceRowMsg:
+    """One resolved step for a recorder: what step ``k - 1`` sensed and decided (ranges in cm,
+    applied turn, tag fired; zeros for ``k = 0``) and state ``k`` (true pose, end reason, end step,
+    energy and tag distance of every MAV, the target's position and state): the per-step fields of
+    ``evolve.evaluator.Trace`` plus what an outcome needs, so that the ground station can write
+    outcome.json and flight.rrd up to the last step if the arbiter stops answering."""
+
+    k: int
+    tx_m: float
+    ty_m: float
+    target_state: int
+    x_m: np.ndarray  # (N,) float64
+    y_m: np.ndarray
+    heading_rad: np.ndarray
+    energy: np.ndarray
+    tag_distance_m: np.ndarray  # NaN where the MAV did not tag
+    turn_rad: np.ndarray  # step k - 1
+    reason: np.ndarray  # (N,) int8
+    end_step: np.ndarray  # (N,) int32
+    ranges_cm: np.ndarray  # (N, 3) int32, step k - 1
+    tag: np.ndarray  # (N,) bool, step k - 1
+
+    _HEAD = struct.Struct("<BIddBH")
+    _F64 = ("x_m", "y_m", "heading_rad", "energy", "tag_distance_m", "turn_rad")
+
+    def pack(self) -> bytes:
+        n = self.x_m.shape[0]
+        parts = [self._HEAD.pack(VERSION, self.k, self.tx_m, self.ty_m, self.target_state, n)]
+        parts += [np.ascontiguousarray(getattr(self, f), np.float64).tobytes() for f in self._F64]
+        parts += [np.ascontiguousarray(self.reason, np.int8).tobytes(),
+                  np.ascontiguousarray(self.end_step, np.int32).tobytes(),
+                  np.ascontiguousarray(self.ranges_cm, np.int32).reshape(n, 3).tobytes(),
+                  np.ascontiguousarray(self.tag, np.bool_).tobytes()]
+        return b"".join(parts)
+
+    @classmethod
+    def unpack(cls, b: bytes) -> TraceRowMsg | None:
+        h = cls._HEAD
+        if len(b) < h.size:
+            return None
+        ver, k, tx, ty, ts, n = h.unpack_from(b)
+        if ver != VERSION or len(b) != h.size + n * (8 * len(cls._F64) + 1 + 4 + 12 + 1):
+            return None
+        o = h.size
+        f64 = {}
+        for f in cls._F64:
+            f64[f] = np.frombuffer(b, np.float64, n, o)
+            o += 8 * n
+        reason = np.frombuffer(b, np.int8, n, o)
+        end_step = np.frombuffer(b, np.int32, n, o + n)
+        ranges = np.frombuffer(b, np.int32, 3 * n, o + 5 * n).reshape(n, 3)
+        tag = np.frombuffer(b, np.uint8, n, o + 17 * n).astype(np.bool_)
+        return cls(k, tx, ty, ts, reason=reason, end_step=end_step, ranges_cm=ranges, tag=tag, **f64)
+
+    def check(self, n: int) -> str | None:
+        """What is wrong with this as a trace row of ``n`` MAVs, or None."""
+        if self.x_m.shape[0] != n and n:
+            return f"{self.x_m.shape[0]} MAVs, expected {n}"
+        if not 0 <= self.k <= MAX_STEPS:
+            return f"step {self.k} out of range"
+        if _bad_positions(self.x_m, self.y_m, self.heading_rad, self.energy, self.turn_rad,
+                          np.array([self.tx_m, self.ty_m])):
+            return "a value is not finite or out of range"
+        if _bad_codes(self.reason, self.target_state):
+            return "an unknown end reason or target state"
+        return None
 
 
 def pack_final(outcome: dict, trace_npz: bytes) -> bytes:

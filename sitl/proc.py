@@ -1,15 +1,26 @@
 """Process plumbing shared by the swarm's programs: one-line errors, clean exits on signals, and
-children that do not outlive the launcher."""
+children that do not outlive the launcher.
+
+Signals: SIGINT (a terminal's Ctrl-C, sent to the whole process group) raises KeyboardInterrupt in
+every program, even one started with SIGINT ignored (a background job of a non-interactive shell
+inherits SIG_IGN, and Python then installs no handler of its own: ``restore_sigint``); SIGTERM and
+SIGHUP raise ``Stopped``. Children of the launcher get SIGTERM from the kernel when the launcher
+dies, from the moment they are forked (``child_preexec``), not only once their imports are done."""
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import signal
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 _PR_SET_PDEATHSIG = 1
+try:  # loaded here, in the parent, so that the forked child only makes the call
+    _LIBC = ctypes.CDLL(None, use_errno=True)
+except OSError:  # pragma: no cover - not Linux
+    _LIBC = None
 
 
 class Stopped(Exception):
@@ -24,10 +35,46 @@ def die_with_parent() -> None:
     """Ask the kernel to send SIGTERM to this process when its parent dies (Linux), so that a
     launcher killed with SIGKILL leaves no child behind."""
     try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
     except (OSError, AttributeError):
         pass
+
+
+def child_preexec() -> None:
+    """``preexec_fn`` of every child the launcher starts, run in the forked child before exec:
+    the parent-death signal (kept across exec) and SIGINT back to its default disposition (an
+    ignored SIGINT would be inherited across exec and leave the child deaf to Ctrl-C). Only safe
+    while the launcher has no other thread (it starts its threads after the children)."""
+    die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[None]:
+    """SIGINT, SIGTERM and SIGHUP held back inside the block and delivered at its end: a step
+    that has begun to change the state finishes, so what an interrupted run records is a state
+    it really reached."""
+    held = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def ignore_stop_signals() -> None:
+    """From now on SIGINT, SIGTERM and SIGHUP change nothing: an interrupted program is writing
+    its record of what it did and must not be cut off half-way by a second Ctrl-C or its
+    launcher's SIGTERM (the launcher's SIGKILL after its grace period still ends it)."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
+
+
+def restore_sigint() -> None:
+    """If SIGINT is ignored (inherited from a background job's shell), take it back: Ctrl-C and
+    ``kill -INT`` then raise KeyboardInterrupt as in a foreground program."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def _raise_stopped(signum, frame):
@@ -35,11 +82,23 @@ def _raise_stopped(signum, frame):
 
 
 def install_stop_handlers() -> None:
+    restore_sigint()
     signal.signal(signal.SIGTERM, _raise_stopped)
     signal.signal(signal.SIGHUP, _raise_stopped)
 
 
 def run_main(prog: str, fn: Callable[[], int]) -> int:
+    """``_run_main``, then the stop signals back at their defaults: a signal that comes while
+    the interpreter shuts down (a launcher's SIGTERM after a Ctrl-C the program already took)
+    ends it quietly instead of raising into its exit."""
+    try:
+        return _run_main(prog, fn)
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, signal.SIG_DFL)
+
+
+def _run_main(prog: str, fn: Callable[[], int]) -> int:
     """Run ``fn``; turn the errors a user can cause into one line and exit status 2, Ctrl-C into
     130 and SIGTERM into 143, never a traceback for those."""
     install_stop_handlers()

@@ -8,8 +8,16 @@ starts the target process (``sitl.arbiter``: zenoh router and step arbiter), N v
 (``mav-gs fly``), each as its own OS process under its own zenoh key prefix; prints every
 vehicle's MAVLink port; waits for the episode to end; reports the outcome and writes
 outcome.json (the schema of ``mav-gs replay --json`` with ``lost`` end reasons and
-``late_steps``). On exit, Ctrl-C, SIGTERM or a crashed arbiter it stops every child (SIGTERM,
-then SIGKILL); children also get SIGTERM from the kernel if the launcher itself is killed.
+``late_steps``). Before it starts any process it loads the swarm's numba kernels itself, compiling
+them into the shared cache on a first run, so that the processes only load them.
+
+Stopping: on Ctrl-C or SIGTERM the target process and the ground station record the steps
+resolved so far (outcome.json with ``"interrupted": {"step": k, ...}``, flight.rrd up to state
+k) and every child ends within seconds (SIGTERM, then SIGKILL), however the launcher was started
+(SIGINT is taken back from an inherited SIG_IGN, ``sitl.proc``); the exit status is 130 or 143. A
+target process that dies mid-flight leaves the ground station's record of the steps it had
+published, marked ``"by": "target process lost"``, and exit status 1. Every child gets SIGTERM
+from the kernel the moment the launcher dies, from its fork on (``sitl.proc.child_preexec``).
 A crashed vehicle is reported ``lost`` by the arbiter and the others fly on; a crashed
 autopilot makes its vehicle's failsafe engage (``sitl.vehicle``).
 
@@ -34,12 +42,14 @@ import time
 from pathlib import Path
 
 from autopilot.genome_file import GenomeError, load_genome
+from sitl.credentials import make_swarm_credentials, pipe_for_child, write_credentials_file
 from sitl.grid_file import save_grid
 from sitl.mavlink_io import DEFAULT_BASE_PORT, load_signing_key, ports_for, swarm_port_span, zenoh_port_for
-from sitl.proc import Stopped, UsageError, run_main
+from sitl.proc import Stopped, UsageError, child_preexec, run_main
 from sitl.scenario_args import add_scenario_args, scenario_from_args
 
 STOP_GRACE_S = 3.0
+RECORD_GRACE_S = 15.0  # the target process and the ground station store what they have
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -72,6 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="end the episode after S steps (benchmarks)")
     up.add_argument("--log-dir", metavar="DIR", default=None,
                     help="keep every process's log here (default: DIR/logs with --record, else discarded)")
+    up.add_argument("--export-credentials", metavar="DIR", default=None,
+                    help="write every member's bus credentials to DIR/<member>.json (mode 0600; deleted at exit), "
+                    "e.g. for `mav-gs fly --credentials DIR/gs.json`: whoever reads them joins the swarm")
     up.set_defaults(func=cmd_up)
     warm = sub.add_parser("warm", help="compile and cache the numba kernels of vehicles, autopilots and the "
                           "target process (so that a first swarm starts in seconds)")
@@ -79,7 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def cmd_warm(args: argparse.Namespace) -> int:
+def warm_swarm_kernels() -> float:
+    """Load every kernel the vehicles, autopilots and target process call, compiling and caching
+    the ones the cache lacks (``sitl.jit``: keyed by the sources' digest). Returns seconds taken."""
     import numpy as np
 
     from autopilot.main import warm_kernels as warm_autopilot
@@ -90,23 +105,33 @@ def cmd_warm(args: argparse.Namespace) -> int:
     from sitl.vehicle import warm_kernels as warm_vehicle
 
     t0 = time.perf_counter()
-    m = load_map("plain")
-    grid = build_grid(m)
+    grid = build_grid(load_map("plain"))  # the argument types are those of every map
     warm_vehicle(grid, 4)
     for coop in (False, True):
         warm_arbiter(grid, 4, coop)
         lay = layout_for(coop)
         warm_autopilot(Network(np.zeros(lay.genome_length), lay), 4, coop, grid.origin_lat_deg, grid.origin_lon_deg,
                        grid.diagonal_m)
-    print(f"mav-swarm: kernels compiled and cached in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    return time.perf_counter() - t0
+
+
+def cmd_warm(args: argparse.Namespace) -> int:
+    print(f"mav-swarm: kernels compiled and cached in {warm_swarm_kernels():.1f} s", file=sys.stderr)
     return 0
 
 
 # ---------------------------------------------------------------- ports
 def _port_free(port: int, kind: int) -> bool:
+    """Whether the swarm could bind ``port`` now. TCP: probed as a listener with SO_REUSEADDR,
+    as zenoh's router binds it, so that a connection of the last swarm in TIME-WAIT (about a
+    minute after it ended) is not a conflict, while another listener is."""
     s = socket.socket(socket.AF_INET, kind)
     try:
+        if kind == socket.SOCK_STREAM:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         s.bind(("127.0.0.1", port))
+        if kind == socket.SOCK_STREAM:
+            s.listen(1)
         return True
     except OSError:
         return False
@@ -144,21 +169,47 @@ class Children:
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs = {}
 
-    def start(self, name: str, argv: list[str], stdout=None) -> subprocess.Popen:
+    def start(self, name: str, argv: list[str], stdout=None, creds=None) -> subprocess.Popen:
+        """Start child ``name``; with ``creds`` it reads them from an inherited pipe (``--secrets-fd``)."""
         log = open(self.log_dir / f"{name}.log", "wb")
         self.logs[name] = log
-        p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=stdout if stdout is not None else log,
-                             stderr=log, close_fds=True)
+        fds = ()
+        if creds is not None:
+            fd = pipe_for_child(creds)
+            fds = (fd,)
+            argv = [*argv, "--secrets-fd", str(fd)]
+        try:
+            p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=stdout if stdout is not None else log,
+                                 stderr=log, close_fds=True, pass_fds=fds, preexec_fn=child_preexec)
+        finally:
+            for fd in fds:
+                os.close(fd)
         self.procs[name] = p
         return p
 
-    def stop_all(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
+    def signal(self, names, sig: int) -> None:
+        for name in names:
+            p = self.procs.get(name)
+            if p is not None and p.poll() is None:
                 try:
-                    p.send_signal(signal.SIGTERM)
+                    p.send_signal(sig)
                 except OSError:
                     pass
+
+    def wait(self, names, timeout_s: float) -> None:
+        """Wait for these children to exit on their own, at most ``timeout_s`` in all."""
+        deadline = time.monotonic() + timeout_s
+        for name in names:
+            p = self.procs.get(name)
+            if p is None:
+                continue
+            try:
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                return
+
+    def stop_all(self) -> None:
+        self.signal(list(self.procs), signal.SIGTERM)
         deadline = time.monotonic() + STOP_GRACE_S
         for p in self.procs.values():
             left = deadline - time.monotonic()
@@ -230,57 +281,89 @@ def cmd_up(args: argparse.Namespace) -> int:
         log_dir = tmp_logs = Path(tempfile.mkdtemp(prefix="mavswarm-"))
     log_dir.mkdir(parents=True, exist_ok=True)
     outcome_path = log_dir / "outcome.json"
+    for stale in (outcome_path, record / "outcome.json" if record else None):  # a DIR used before
+        if stale is not None:
+            stale.unlink(missing_ok=True)
     common = ["--base-port", str(base), "--zenoh-port", str(zport), "--prefix", prefix]
     clock = ["--realtime", "--speedup", repr(args.speedup)] if args.realtime else []
     signing = ["--signing-key", str(Path(args.signing_key).resolve())] if args.signing_key else []
     grid_path = log_dir / "grid.npz"
     save_grid(grid_path, sc.map_data)
     grid = ["--grid", str(grid_path)]
+    print("mav-swarm: loading the swarm's kernels (a first run compiles them into the cache, "
+          "about a minute on two cores)", file=sys.stderr, flush=True)
+    print(f"mav-swarm: kernels ready in {warm_swarm_kernels():.1f} s", file=sys.stderr, flush=True)
+    creds = make_swarm_credentials(args.count)
+    exported = _export_credentials(Path(args.export_credentials), creds, prefix, base, zport, args.count) \
+        if args.export_credentials else []
     kids = Children(log_dir)
+    rc = None
+    interrupted = None
     try:
-        arb = kids.start("arbiter", _py("sitl.arbiter") + ["--count", str(args.count)] + _scenario_argv(args)
-                         + common + grid + clock + ["--lost-timeout", repr(args.lost_timeout),
-                                             "--outcome", str(outcome_path), "--trace", str(log_dir / "trace.npz"),
-                                             "--expect-gs", "1" if record else "0"]
-                         + (["--max-steps", str(args.max_steps)] if args.max_steps else []), stdout=subprocess.PIPE)
-        lines = _LineReader(arb.stdout)
-        for i in range(args.count):  # the clients connect as soon as the router listens
-            vargv = (_py("sitl.vehicle") + ["--instance", str(i), "--count", str(args.count), "--map", args.map]
-                     + common + grid + clock + signing + ["--command-timeout", repr(args.command_timeout)]
-                     + (["--sonar-beam-deg", repr(sc.sonar_beam_deg)] if sc.sonar_beam_deg else []))
-            if args.external:
-                vargv += ["--peer", f"127.0.0.1:{ports_for(base, i).external}"]
-            kids.start(f"vehicle{i}", vargv)
-            aargv = (_py("autopilot.main") + ["--instance", str(i), "--count", str(args.count), "--genome",
-                                               str(Path(args.genome).resolve()), "--map", args.map] + common + signing)
-            if sc.cooperative:
-                aargv.append("--cooperative")
-            kids.start(f"autopilot{i}", aargv)
-        if record:
-            kids.start("gs", _py("ground_station.cli") + ["fly", "--count", str(args.count), "--record", str(record),
-                                                          "--join-barrier"] + common + signing)
-        print(f"mav-swarm: {args.count} MAVs on 127.0.0.1, zenoh tcp/127.0.0.1:{zport}, prefix {prefix}",
-              file=sys.stderr)
-        for i in range(args.count):
-            pt = ports_for(base, i)
-            extra = f", external tool {pt.external}" if args.external else ""
-            print(f"mav-swarm: MAV {i} (system id {i + 1}): MAVLink udp 127.0.0.1:{pt.vehicle}, autopilot "
-                  f"{pt.autopilot}, ground station {pt.gs}{extra}", file=sys.stderr)
-        sys.stderr.flush()
-        rc = _watch(kids, arb, lines)
-        gs = kids.procs.get("gs")
-        if gs is not None:
-            try:
-                gs.wait(timeout=15.0)
-            except subprocess.TimeoutExpired:
-                pass
+        try:
+            arb = kids.start("arbiter", _py("sitl.arbiter") + ["--count", str(args.count)] + _scenario_argv(args)
+                             + common + grid + clock + ["--lost-timeout", repr(args.lost_timeout),
+                                                        "--outcome", str(outcome_path),
+                                                        "--trace", str(log_dir / "trace.npz"),
+                                                        "--expect-gs", "1" if record else "0"]
+                             + (["--max-steps", str(args.max_steps)] if args.max_steps else []),
+                             stdout=subprocess.PIPE, creds=creds["arbiter"])
+            for i in range(args.count):  # the clients connect as soon as the router listens
+                vargv = (_py("sitl.vehicle") + ["--instance", str(i), "--count", str(args.count), "--map", args.map]
+                         + common + grid + clock + signing + ["--command-timeout", repr(args.command_timeout)]
+                         + (["--sonar-beam-deg", repr(sc.sonar_beam_deg)] if sc.sonar_beam_deg else []))
+                if args.external:
+                    vargv += ["--peer", f"127.0.0.1:{ports_for(base, i).external}"]
+                kids.start(f"vehicle{i}", vargv, creds=creds[f"vehicle{i}"])
+                aargv = (_py("autopilot.main") + ["--instance", str(i), "--count", str(args.count), "--genome",
+                                                   str(Path(args.genome).resolve()), "--map", args.map]
+                         + common + signing)
+                if sc.cooperative:
+                    aargv.append("--cooperative")
+                kids.start(f"autopilot{i}", aargv, creds=creds[f"autopilot{i}"])
+            if record:
+                kids.start("gs", _py("ground_station.cli") + ["fly", "--count", str(args.count), "--record",
+                                                              str(record), "--join-barrier", "--map", args.map,
+                                                              "--seed", str(sc.seed)]
+                           + (["--cooperative"] if sc.cooperative else []) + common + signing, creds=creds["gs"])
+            lines = _LineReader(arb.stdout)  # threads only now: child_preexec runs in a forked copy of this one
+            print(f"mav-swarm: {args.count} MAVs on 127.0.0.1, zenoh tcp/127.0.0.1:{zport}, prefix {prefix}",
+                  file=sys.stderr)
+            for i in range(args.count):
+                pt = ports_for(base, i)
+                extra = f", external tool {pt.external}" if args.external else ""
+                print(f"mav-swarm: MAV {i} (system id {i + 1}): MAVLink udp 127.0.0.1:{pt.vehicle}, autopilot "
+                      f"{pt.autopilot}, ground station {pt.gs}{extra}", file=sys.stderr)
+            sys.stderr.flush()
+            rc = _watch(kids, arb, lines)
+        except (KeyboardInterrupt, Stopped) as exc:
+            interrupted = "SIGINT" if isinstance(exc, KeyboardInterrupt) else str(exc) or "SIGTERM"
+            # The target process and the ground station store what they have (a terminal's Ctrl-C
+            # reached them already; a signal to the launcher alone is passed on).
+            kids.signal(["arbiter", "gs"], signal.SIGINT if interrupted == "SIGINT" else signal.SIGTERM)
+            kids.signal([n for n in kids.procs if n not in ("arbiter", "gs")], signal.SIGTERM)
+            kids.wait(["arbiter", "gs"], RECORD_GRACE_S)
+        else:
+            if rc != 0 and "gs" in kids.procs:  # the target process died: the recorder keeps the steps it had
+                kids.signal(["gs"], signal.SIGTERM)
+            kids.wait(["gs"], RECORD_GRACE_S)
     finally:
         kids.stop_all()
-    if rc != 0 or not outcome_path.is_file():
+        for path in exported:
+            path.unlink(missing_ok=True)
+    outcome = _read_outcome(record / "outcome.json" if record else None) or _read_outcome(outcome_path)
+    if interrupted is None and rc != 0:
         print(f"mav-swarm: the swarm failed (target process exit {rc}); logs in {log_dir}", file=sys.stderr)
         _tail(log_dir / "arbiter.log")
+        if outcome is None or "interrupted" not in outcome:
+            return 1
+        outcome["interrupted"]["by"] = f"target process lost (exit {rc})"
+    if outcome is None:
+        if interrupted is not None:
+            print(f"mav-swarm: interrupted ({interrupted}) before the flight began", file=sys.stderr)
+            return 130 if interrupted == "SIGINT" else 143
+        print(f"mav-swarm: the swarm failed (no outcome); logs in {log_dir}", file=sys.stderr)
         return 1
-    outcome = json.loads(outcome_path.read_text())
     text = json.dumps(outcome, indent=2) + "\n"
     for dest in [record / "outcome.json" if record else None, Path(args.outcome) if args.outcome else None]:
         if dest is not None:
@@ -290,9 +373,40 @@ def cmd_up(args: argparse.Namespace) -> int:
     _summary(outcome)
     if args.json:
         sys.stdout.write(text)
+    if interrupted is not None:
+        return 130 if interrupted == "SIGINT" else 143
+    if rc != 0:
+        return 1
     if tmp_logs is not None:
         shutil.rmtree(tmp_logs, ignore_errors=True)
     return 0
+
+
+def _export_credentials(folder: Path, creds: dict, prefix: str, base: int, zport: int, count: int) -> list[Path]:
+    """Every member's credentials as DIR/<member>.json (``--export-credentials``), with where the
+    swarm is; the files are removed when the swarm ends."""
+    import dataclasses
+
+    folder.mkdir(parents=True, exist_ok=True)
+    where = {"prefix": prefix, "base_port": base, "zenoh_port": zport, "count": count}
+    out = []
+    try:
+        for name, c in creds.items():
+            if name == "arbiter":
+                continue  # the router's own credentials and the dictionary stay with the router
+            out.append(write_credentials_file(folder / f"{name}.json", dataclasses.replace(c, swarm=where)))
+    except FileExistsError as exc:
+        for p in out:
+            p.unlink(missing_ok=True)
+        raise UsageError(f"--export-credentials: {exc.filename} exists (a folder of another swarm?)") from None
+    return out
+
+
+def _read_outcome(path: Path | None) -> dict | None:
+    try:
+        return json.loads(path.read_text()) if path is not None else None
+    except (OSError, ValueError):
+        return None
 
 
 class _LineReader:
@@ -348,7 +462,9 @@ def _tail(path: Path, n: int = 5) -> None:
 
 
 def _summary(o: dict) -> None:
-    print(f"mav-swarm: {o['steps']} steps, target {o['target']['state']}, late steps {o.get('late_steps', 0)}",
+    cut = o.get("interrupted")
+    how = f" (interrupted at step {cut['step']}: {cut['by']})" if cut else ""
+    print(f"mav-swarm: {o['steps']} steps{how}, target {o['target']['state']}, late steps {o.get('late_steps', 0)}",
           file=sys.stderr)
     for m in o["mavs"]:
         td = f", tag distance {m['tag_distance_m']:.2f} m" if m.get("tag_distance_m") is not None else ""

@@ -49,6 +49,7 @@ import pymavlink.dialects.v20.common as mavdef
 from maps.loader import load_map
 from maps.wire import heading_to_cdeg, metres_to_e7, yaw_rate_to_turn
 from sitl.bus import MOVE_FAILSAFE, MOVE_LATE, MOVE_TAG, Bus, MoveMsg, ReadyAnnouncer, StateMsg
+from sitl.credentials import read_secrets_fd
 from sitl.geometry import build_grid
 from sitl.grid_file import load_grid
 from sitl.mavlink_io import (
@@ -96,11 +97,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="autopilot silence (s of wall time) that engages the failsafe (default %(default)s)")
     p.add_argument("--arbiter-timeout", type=float, default=30.0, metavar="S",
                    help="give up when the target process is silent this long (default %(default)s)")
+    p.add_argument("--start-timeout", type=float, default=600.0, metavar="S",
+                   help="give up when the episode has not begun after this long (default %(default)s)")
     p.add_argument("--realtime", action="store_true", help="real-time steps (the arbiter paces them)")
     p.add_argument("--sonar-beam-deg", type=float, default=0.0, metavar="DEG",
                    help="the sonars perceive teammates and the target in a beam this wide, 0 to 90 "
                    "(default %(default)s: rays)")
     p.add_argument("--speedup", type=float, default=1.0, help="real-time speed-up (default %(default)s)")
+    p.add_argument("--secrets-fd", type=int, default=None, metavar="N",
+                   help="read the swarm's credentials from this inherited pipe (mav-swarm up does this)")
     return p
 
 
@@ -162,7 +167,9 @@ class Vehicle:
                 raise UsageError(f"--signing-key: {exc}") from None
         self.link = VehicleLink(i, ports.vehicle, peers, key, args.command_timeout)
         self.autopilot_peer = self.link.peers[0]
-        self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix)
+        self.creds = read_secrets_fd(args.secrets_fd) if args.secrets_fd is not None else None
+        self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix, self.creds)
+        self.refused = 0  # state messages dropped by StateMsg.check
         self.bus.subscribe(self.bus.keys.state)
         self.bus.declare(self.bus.keys.move(i))
         self.realtime = bool(args.realtime)
@@ -219,7 +226,12 @@ class Vehicle:
         snap0.system_status = mavdef.MAV_STATE_STANDBY
         next_hb = 0.0
         state = None
+        give_up = time.monotonic() + self.args.start_timeout
         while state is None:  # before step 0: answer tools, announce ready, wait for state 0
+            if time.monotonic() > give_up:
+                print(f"mav-sitl {self.i}: the episode has not begun after {self.args.start_timeout:g} s; stopping",
+                      file=sys.stderr)
+                return 3
             announcer.tick()
             now = time.monotonic()
             if now >= next_hb:
@@ -246,12 +258,19 @@ class Vehicle:
         return 0
 
     def _next_state(self, timeout: float) -> StateMsg | None:
+        """The next state (k = the one after the last), checked; anything else is dropped and
+        counted, a repeat of an earlier state silently."""
         item = self.bus.get(timeout)
         while item is not None:
             msg = StateMsg.unpack(item[1])
-            if msg is not None and msg.k >= self.next_k:
+            problem = "not a state message" if msg is None else msg.check(self.n, self.next_k)
+            if problem is None:
                 self.next_k = msg.k + 1
                 return msg
+            if msg is None or msg.k >= self.next_k:
+                self.refused += 1
+                if self.refused <= 10:
+                    print(f"mav-sitl {self.i}: refused a state message: {problem}", file=sys.stderr)
             item = self.bus.get(0)
         return None
 
@@ -386,7 +405,8 @@ class Vehicle:
 
     def _report(self) -> None:
         stats = {"instance": self.i, "steps": self.k, "late_steps": self.late_steps,
-                 "failsafe_step": self.failsafe_step, **self.link.stats(),
+                 "failsafe_step": self.failsafe_step, "refused_bus": self.refused + self.bus.refused,
+                 **self.link.stats(),
                  "phase_s": {k: round(v, 3) for k, v in self.phase_s.items()}}
         print("mav-sitl stats " + json.dumps(stats), file=sys.stderr)
 

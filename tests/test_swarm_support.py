@@ -91,15 +91,23 @@ def ensure_warm() -> None:
     cmd_warm(None)
 
 
-class SwarmRun:
-    """``mav-swarm up ...`` in a new session; ``kill()`` ends the whole process group."""
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
-    def __init__(self, args: list[str], log_path: Path):
-        ensure_warm()
+
+class SwarmRun:
+    """``mav-swarm up ...`` in a new session; ``kill()`` ends the whole process group.
+    ``sigint_ignored``: start it as a background job of a non-interactive shell would, with SIGINT
+    ignored (inherited across exec)."""
+
+    def __init__(self, args: list[str], log_path: Path, *, sigint_ignored: bool = False, warm: bool = True):
+        if warm:
+            ensure_warm()
         self.log_path = log_path
         self.log = open(log_path, "wb")
         self.proc = subprocess.Popen([sys.executable, "-m", "sitl.swarm", "up", *args], cwd=REPO,
-                                     stdout=subprocess.PIPE, stderr=self.log, start_new_session=True)
+                                     stdout=subprocess.PIPE, stderr=self.log, start_new_session=True,
+                                     preexec_fn=_ignore_sigint if sigint_ignored else None)
         self.pgid = self.proc.pid
 
     def wait(self, timeout: float) -> tuple[int, str]:
@@ -166,7 +174,7 @@ def tlog_messages(path: Path, types: list[str]) -> list:
 
 
 def strip_swarm_extras(outcome: dict) -> dict:
-    extra = ("late_steps", "clock", "lost", "failsafe", "wall_s")
+    extra = ("late_steps", "clock", "lost", "failsafe", "wall_s", "interrupted", "refused_bus_messages")
     return {k: v for k, v in outcome.items() if k not in extra}
 
 
@@ -188,6 +196,28 @@ def long_flight_genome(map_data, *, min_steps: int = 1500, seed: int = 1) -> np.
     best = int(np.argmax(score))
     assert stats.end_step[best].min() >= min_steps, stats.end_step[best]
     return genomes[best]
+
+
+def wait_until(cond, what: str, timeout: float, proc=None) -> None:
+    """Poll ``cond()`` until it holds (an event, never a fixed sleep); fail after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"the process exited ({proc.returncode}) before {what}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.02)
+
+
+def tlog_steps(path: Path) -> int:
+    """The highest step of a GLOBAL_POSITION_INT in a .tlog being written (0 if none yet)."""
+    from sitl.mavlink_io import step_of_time_ms
+
+    try:
+        msgs = tlog_messages(path, ["GLOBAL_POSITION_INT"])
+    except (OSError, ValueError, IndexError):  # a record still being written
+        return 0
+    return max((step_of_time_ms(m.time_boot_ms) for m in msgs), default=0)
 
 
 def wait_for_line(path: Path, text: str, timeout: float, proc=None) -> str:
