@@ -5,10 +5,17 @@ MAV_COMP_ID_ONBOARD_COMPUTER. It reads only frames that come from its vehicle's 
 the vehicle's system id and component (and, with signing on, a good signature), and keeps,
 per step (named by time_boot_ms), what the network needs: GLOBAL_POSITION_INT (lat, lon in
 degE7, hdg in cdeg) and the three DISTANCE_SENSOR ranges (cm). Nothing here knows the world.
+
+Its one link has one key: ``autopilot_key`` (the swarm's own key for this link) when given, else
+``signing_key``; with a key, unsigned, wrongly signed and replayed frames are refused and counted.
+A poll reads at most POLL_DATAGRAMS datagrams; datagrams over ``DATAGRAM_LIMIT`` are refused
+unparsed. The yaw rate it sends is always one the vehicle accepts: finite and within
+``MAX_BODY_YAW_RATE_RAD_S`` (``steer``).
 """
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 import time
@@ -18,6 +25,8 @@ import pymavlink.dialects.v20.common as mavdef
 
 from sitl.mavlink_io import (
     AUTOPILOT_COMPID,
+    DATAGRAM_LIMIT,
+    MAX_BODY_YAW_RATE_RAD_S,
     MSGS,
     STEPS_PER_SECOND,
     VEHICLE_COMPID,
@@ -41,6 +50,9 @@ STEER_TYPE_MASK = (mavdef.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
                    | mavdef.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)
 TAG_ACK_TIMEOUT_S = 0.25
 TAG_RETRIES = 20
+# The vehicle sends ~5 frames a step in one or two datagrams; the bound only keeps a flood from
+# holding a poll (datagrams from other addresses cost a recvfrom each and are not parsed).
+POLL_DATAGRAMS = 256
 
 
 @dataclass
@@ -65,18 +77,24 @@ class AutopilotCounters:
     replay: int = 0
     tag_retries: int = 0
     repeats: int = 0  # commands sent again because the vehicle repeated a step's telemetry
+    nonfinite_yaw_rate: int = 0  # steering the network made NaN (overflowing weights): sent as 0
+    clipped_yaw_rate: int = 0  # steering beyond the largest turn: sent as that turn's rate
 
 
 class AutopilotLink:
-    def __init__(self, instance: int, bind_port: int, vehicle_addr: tuple[str, int], signing_key: bytes | None):
+    """``vehicle_addr``: the vehicle's socket for this link (P + 10·I + 4)."""
+
+    def __init__(self, instance: int, bind_port: int, vehicle_addr: tuple[str, int], signing_key: bytes | None,
+                 *, autopilot_key: bytes | None = None):
         self.sysid = instance + 1
         self.vehicle_addr = (socket.gethostbyname(vehicle_addr[0]), int(vehicle_addr[1]))
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.sock.bind(("127.0.0.1", bind_port))
         self.sock.setblocking(False)
-        self.enc = Encoder(self.sysid, AUTOPILOT_COMPID, Signer(signing_key, 0) if signing_key else None)
-        self.checker = SignatureChecker(signing_key) if signing_key else None
+        key = autopilot_key or signing_key
+        self.enc = Encoder(self.sysid, AUTOPILOT_COMPID, Signer(key, 0) if key else None)
+        self.checker = SignatureChecker(key) if key else None
         self.parse = ParseCounters()
         self.counters = AutopilotCounters()
         self.steps: dict[int, StepTelemetry] = {}
@@ -85,9 +103,9 @@ class AutopilotLink:
         self.commands: dict[int, tuple[float, bool]] = {}  # step -> (yaw rate sent, tag sent)
 
     def poll(self) -> None:
-        while True:
+        for _ in range(POLL_DATAGRAMS):
             try:
-                data, addr = self.sock.recvfrom(65535)
+                data, addr = self.sock.recvfrom(DATAGRAM_LIMIT + 1)  # longer: refused by parse_datagram
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
@@ -143,7 +161,19 @@ class AutopilotLink:
                 pass
 
     def steer(self, k: int, yaw_rate_rad_s: float) -> None:
-        """SET_ATTITUDE_TARGET for step k (time_boot_ms names the step): only the body yaw rate."""
+        """SET_ATTITUDE_TARGET for step k (time_boot_ms names the step): only the body yaw rate.
+
+        A rate the vehicle would refuse is never sent. NaN comes from a network whose sums
+        overflow (weights ~1e308: inf / (1 + inf) in the activation); it is sent as 0 (straight
+        on, the middle of the turn rule's range), and a rate beyond the largest turn's is sent as
+        that rate (the vehicle's own clip). A finite network's rate is always within the bound
+        (``autopilot.network.decide`` keeps |turn| <= MAX_TURN_RAD), so nothing changes for it."""
+        if not math.isfinite(yaw_rate_rad_s):
+            self.counters.nonfinite_yaw_rate += 1
+            yaw_rate_rad_s = 0.0
+        elif abs(yaw_rate_rad_s) > MAX_BODY_YAW_RATE_RAD_S:
+            self.counters.clipped_yaw_rate += 1
+            yaw_rate_rad_s = math.copysign(MAX_BODY_YAW_RATE_RAD_S, yaw_rate_rad_s)
         self.commands[k] = (yaw_rate_rad_s, self.commands.get(k, (0.0, False))[1])
         frames = [self.enc.encode("SET_ATTITUDE_TARGET", time_boot_ms=step_time_ms(k), target_system=self.sysid,
                                   target_component=VEHICLE_COMPID, type_mask=STEER_TYPE_MASK, q=[1.0, 0.0, 0.0, 0.0],
@@ -180,6 +210,9 @@ class AutopilotLink:
         self.counters.repeats += 1
         for old in [s for s in self.commands if s < k - 8]:
             del self.commands[old]
+
+    def close(self) -> None:
+        self.sock.close()
 
     def stats(self) -> dict:
         return {**self.parse.as_dict(), **self.counters.__dict__}

@@ -56,7 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-port", type=int, default=None)
     p.add_argument("--prefix", default="mavswarm/default")
     p.add_argument("--vehicle", metavar="HOST:PORT", default=None,
-                   help="the vehicle's MAVLink address (default 127.0.0.1:P + 10·I)")
+                   help="the vehicle's MAVLink address for this link (default 127.0.0.1:P + 10·I + 4)")
     p.add_argument("--bind-port", type=int, default=None, help="own UDP port (default P + 10·I + 1)")
     p.add_argument("--signing-key", metavar="FILE", default=None)
     return p
@@ -93,7 +93,7 @@ class Autopilot:
         w, h = float(m.width_m), float(m.height_m)
         self.diagonal_m = math.sqrt(w * w + h * h)
         ports = ports_for(args.base_port, i)
-        vehicle = ("127.0.0.1", ports.vehicle)
+        vehicle = ("127.0.0.1", ports.vehicle_onboard)
         if args.vehicle:
             try:
                 vehicle = parse_hostport(args.vehicle)

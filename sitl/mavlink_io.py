@@ -13,12 +13,19 @@ resumes one byte after any magic byte that did not start a valid frame, so no da
 mangled, can cost a later valid frame. Encoded frames are byte-identical to pymavlink's
 (``tests/test_swarm_mavlink.py`` checks it).
 
+What one datagram can cost is bounded (``parse_datagram``): a datagram over ``DATAGRAM_LIMIT``
+bytes is refused unread, and the rest is parsed in one pass whose work is linear in its length,
+however many magic bytes it holds (each byte is CRC'd once; a candidate frame is checked in
+constant time from prefix CRCs, not by a CRC of the bytes it claims).
+
 Ports: instance I of a swarm with base port P uses ``ports_for(P, I)``:
-  P + 10·I      the vehicle's MAVLink socket (it receives every link's traffic here)
+  P + 10·I      the vehicle's socket for the ground station and external tools
   P + 10·I + 1  its autopilot's socket (telemetry to the autopilot, commands from it)
   P + 10·I + 2  the ground station's socket for this vehicle (``mav-gs fly``)
   P + 10·I + 3  an optional external tool (MAVProxy, QGroundControl) when configured as a peer
-and the swarm's zenoh router listens on P + 9 (no instance uses a port ending in 4..9 of its
+  P + 10·I + 4  the vehicle's socket for its own autopilot's link, and nothing else: the
+                autopilot's commands never queue behind a ground station's or a tool's traffic
+and the swarm's zenoh router listens on P + 9 (no instance uses a port ending in 5..9 of its
 decade, so P + 9 is free for every swarm size).
 
 Simulated time: state k of an episode is at ``step_time_us(k)`` µs after boot; every MAVLink
@@ -37,7 +44,7 @@ from typing import NamedTuple
 
 import pymavlink.dialects.v20.common as mavdef
 
-from sitl.params import STEP_S
+from sitl.params import MAX_TURN_RAD, STEP_S
 
 DEFAULT_BASE_PORT = 14560
 ZENOH_PORT_OFFSET = 9
@@ -47,19 +54,25 @@ VEHICLE_COMPID = mavdef.MAV_COMP_ID_AUTOPILOT1
 AUTOPILOT_COMPID = mavdef.MAV_COMP_ID_ONBOARD_COMPUTER
 MAX_DATAGRAM = 65535
 PACK_LIMIT = 1400  # bytes of frames packed into one datagram
+MAX_FRAME = 280  # bytes of the longest MAVLink 2 frame (255-byte payload, signed)
+# Datagrams longer than this are refused unparsed. This project packs at most PACK_LIMIT bytes;
+# pymavlink, MAVProxy and QGroundControl send one frame (<= MAX_FRAME) per datagram; the limit
+# leaves room for a packer that fills a 1,500-byte Ethernet MTU, and caps a datagram's parse cost.
+DATAGRAM_LIMIT = 2048
 
 
 class Ports(NamedTuple):
-    vehicle: int
-    autopilot: int
-    gs: int
-    external: int
+    vehicle: int  # the vehicle's socket for the ground station and external tools
+    autopilot: int  # the autopilot's own socket
+    gs: int  # the ground station's socket
+    external: int  # an external tool's socket (the tool binds it)
+    vehicle_onboard: int  # the vehicle's socket for its autopilot's link only
 
 
 def ports_for(base_port: int, instance: int) -> Ports:
-    """The one place that maps (base port, instance) to ports: P + 10·I (+1, +2, +3)."""
+    """The one place that maps (base port, instance) to ports: P + 10·I (+1, +2, +3, +4)."""
     p = int(base_port) + 10 * int(instance)
-    return Ports(p, p + 1, p + 2, p + 3)
+    return Ports(p, p + 1, p + 2, p + 3, p + 4)
 
 
 def zenoh_port_for(base_port: int) -> int:
@@ -76,7 +89,8 @@ def swarm_port_span(base_port: int, count: int, *, gs: bool = True) -> list[int]
     ports = [zenoh_port_for(base_port)]
     for i in range(count):
         p = ports_for(base_port, i)
-        ports.extend((p.vehicle, p.autopilot, p.gs) if gs else (p.vehicle, p.autopilot))
+        ports.extend((p.vehicle, p.autopilot, p.gs, p.vehicle_onboard) if gs
+                     else (p.vehicle, p.autopilot, p.vehicle_onboard))
     return ports
 
 
@@ -105,6 +119,12 @@ def steps_for_interval_us(interval_us: float) -> int:
 
 
 STEPS_PER_SECOND = steps_for_interval_us(1e6)  # 7: "1 Hz" in simulated time
+
+# The largest |SET_ATTITUDE_TARGET.body_yaw_rate| a valid autopilot sends (rad/s): the float32 of
+# MAX_TURN_RAD / STEP_S, exactly what ``maps.wire.turn_to_yaw_rate`` makes of the largest turn
+# (about 2.3808 rad/s, 136.4 deg/s). The vehicle refuses anything beyond it, and anything
+# non-finite; the autopilot never sends either (``autopilot.link``).
+MAX_BODY_YAW_RATE_RAD_S = float(struct.unpack("<f", struct.pack("<f", MAX_TURN_RAD / STEP_S))[0])
 
 
 # ---------------------------------------------------------------- CRC-16/MCRF4XX
@@ -316,78 +336,140 @@ class ParseCounters:
     junk_bytes: int = 0  # bytes that began no valid frame
     bad_crc: int = 0  # magic + length that fit but failed the CRC
     unknown_msgid: int = 0  # frame of a message this dialect does not define (cannot be checked)
+    bad_length: int = 0  # payload longer than its message's full length (no valid sender makes one)
+    oversize: int = 0  # datagrams over DATAGRAM_LIMIT bytes, refused unparsed
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
 
 
-def parse_datagram(data: bytes, counters: ParseCounters | None = None) -> list[Frame]:
+_MAGIC = re.compile(b"[\xfd\xfe]")
+_MAX_PAYLOAD = {d.id: d.unpacker.size for d in MSGS_BY_ID.values()}
+_REV_EXTRA_BYTE = [bytes((_REV8[b],)) for b in range(256)]
+_OK, _UNKNOWN, _TOO_LONG = 0, 1, 2
+
+
+def parse_datagram(data: bytes, counters: ParseCounters | None = None,
+                   limit: int | None = DATAGRAM_LIMIT) -> list[Frame]:
     """Every valid MAVLink 1 or 2 frame in one datagram, in order. Nothing carries over between
-    datagrams; after a magic byte that begins no valid frame the scan resumes at the next byte."""
+    datagrams; after a magic byte that begins no valid frame the scan resumes at the next byte.
+    A datagram over ``limit`` bytes is refused whole (counted in ``oversize``); ``limit=None``
+    parses any length (benchmarks, tests).
+
+    Work is linear in len(data) whatever it holds: the magic bytes are found in one C-speed scan,
+    each is checked in constant time (flags, known message, payload length, the frame fits), and
+    the CRCs of all candidates come from one CRC pass over the datagram (``_prefix_crcs``), so
+    a datagram of nothing but magic bytes costs one check per byte, never a CRC per byte."""
     c = counters if counters is not None else ParseCounters()
-    out = []
     n = len(data)
-    i = 0
-    while i < n:
-        j2 = data.find(b"\xfd", i)
-        j1 = data.find(b"\xfe", i)
-        if j2 < 0 and j1 < 0:
-            c.junk_bytes += n - i
-            break
-        j = j1 if j2 < 0 or (0 <= j1 < j2) else j2
-        c.junk_bytes += j - i
-        fr = _frame_at(data, j, n, c)
-        if fr is None:
-            c.junk_bytes += 1
-            i = j + 1
+    if limit is not None and n > limit:
+        c.oversize += 1
+        return []
+    # Pass 1: candidates and what each needs, independent of which frames end up accepted.
+    cands = []
+    need = []
+    for m in _MAGIC.finditer(data):
+        j = m.start()
+        if data[j] == 0xFD:
+            if j + 12 > n:
+                continue
+            plen, iflags = data[j + 1], data[j + 2]
+            if iflags & ~0x01:
+                continue  # an incompatibility flag we do not know: the frame must be dropped
+            total = 12 + plen + (13 if iflags & 0x01 else 0)
+            msgid = data[j + 7] | (data[j + 8] << 8) | (data[j + 9] << 16)
+            crc_at = j + 10 + plen
+        else:  # MAVLink 1
+            if j + 8 > n:
+                continue
+            plen = data[j + 1]
+            total = 8 + plen
+            msgid = data[j + 5]
+            crc_at = j + 6 + plen
+        if j + total > n:
             continue
+        extra = CRC_EXTRA.get(msgid)
+        if extra is None:
+            cands.append((j, _UNKNOWN))
+        elif plen > _MAX_PAYLOAD[msgid]:
+            cands.append((j, _TOO_LONG))
+        else:
+            cands.append((j, _OK, extra, crc_at, total))
+            need.append(j + 1)
+            need.append(crc_at)
+    if not cands:
+        c.junk_bytes += n
+        return []
+    prefix = _prefix_crcs(data, need)
+    # Pass 2: in order, skipping candidates inside an accepted frame.
+    out = []
+    at = 0  # the scan position: end of the last accepted frame
+    taken = 0
+    for cand in cands:
+        j = cand[0]
+        if j < at:
+            continue
+        if cand[1] == _UNKNOWN:
+            c.unknown_msgid += 1
+            continue
+        if cand[1] == _TOO_LONG:
+            c.bad_length += 1
+            continue
+        _, _, extra, crc_at, total = cand
+        # CRC of data[j+1:crc_at] + extra, in crc_hqx's (bit-reversed) domain, from the prefixes.
+        s = prefix[crc_at] ^ _zeros_crc(crc_at - j - 1, prefix[j + 1] ^ 0xFFFF)
+        if binascii.crc_hqx(_REV_EXTRA_BYTE[extra], s) != _rev16(data[crc_at] | (data[crc_at + 1] << 8)):
+            c.bad_crc += 1
+            continue
+        if data[j] == 0xFD:
+            fr = Frame(data[j + 7] | (data[j + 8] << 8) | (data[j + 9] << 16), data[j + 5], data[j + 6], data[j + 4],
+                       bytes(data[j + 10:crc_at]), bytes(data[j:j + total]), bool(data[j + 2] & 0x01))
+        else:
+            fr = Frame(data[j + 5], data[j + 3], data[j + 4], data[j + 2], bytes(data[j + 6:crc_at]),
+                       bytes(data[j:j + total]), False)
         out.append(fr)
         c.frames += 1
-        i = j + len(fr.raw)
+        taken += total
+        at = j + total
+    c.junk_bytes += n - taken
     return out
 
 
-def _frame_at(data: bytes, j: int, n: int, c: ParseCounters) -> Frame | None:
-    if data[j] == 0xFD:
-        if j + 12 > n:
-            return None
-        plen, iflags = data[j + 1], data[j + 2]
-        if iflags & ~0x01:
-            return None  # an incompatibility flag we do not know: the frame must be dropped
-        total = 12 + plen + (13 if iflags & 0x01 else 0)
-        if j + total > n:
-            return None
-        msgid = data[j + 7] | (data[j + 8] << 8) | (data[j + 9] << 16)
-        extra = CRC_EXTRA.get(msgid)
-        if extra is None:
-            c.unknown_msgid += 1
-            return None
-        end = j + 10 + plen
-        crc = data[end] | (data[end + 1] << 8)
-        if x25crc(data[j + 1:end] + _EXTRA_BYTE[extra]) != crc:
-            c.bad_crc += 1
-            return None
-        return Frame(msgid, data[j + 5], data[j + 6], data[j + 4], bytes(data[j + 10:end]),
-                     bytes(data[j:j + total]), bool(iflags & 0x01))
-    # MAVLink 1
-    if j + 8 > n:
-        return None
-    plen = data[j + 1]
-    total = 8 + plen
-    if j + total > n:
-        return None
-    msgid = data[j + 5]
-    extra = CRC_EXTRA.get(msgid)
-    if extra is None:
-        c.unknown_msgid += 1
-        return None
-    end = j + 6 + plen
-    crc = data[end] | (data[end + 1] << 8)
-    if x25crc(data[j + 1:end] + _EXTRA_BYTE[extra]) != crc:
-        c.bad_crc += 1
-        return None
-    return Frame(msgid, data[j + 3], data[j + 4], data[j + 2], bytes(data[j + 6:end]),
-                 bytes(data[j:j + total]), False)
+def _prefix_crcs(data: bytes, positions: list[int]) -> dict[int, int]:
+    """{x: crc_hqx(reversed bytes of data[:x], 0)} for each x in ``positions``: one CRC pass over
+    the datagram, split at the sorted positions (MAVLink's CRC is crc_hqx over bit-reversed bytes,
+    see ``x25crc``)."""
+    mv = memoryview(data.translate(_REV8))
+    out = {}
+    state = 0
+    at = 0
+    for x in sorted(set(positions)):
+        state = binascii.crc_hqx(mv[at:x], state)
+        out[x] = state
+        at = x
+    return out
+
+
+_ZEROS_TABLES: dict[int, tuple[list[int], list[int]]] = {}
+
+
+def _zeros_crc(k: int, v: int) -> int:
+    """crc_hqx(bytes(k), v) in constant time. CRCs are linear over GF(2), so the CRC of a span
+    starting from state I is the prefix difference plus this term: crc(T[a:b], I) =
+    P[b] ^ crc(zeros(b - a), P[a] ^ I) with P[x] = crc(T[:x], 0). Tables per span length k
+    (at most 265 lengths) are made on first use from 16 basis states."""
+    t = _ZEROS_TABLES.get(k)
+    if t is None:
+        zeros = bytes(k)
+        t = ([0] * 256, [0] * 256)
+        for half, shift in ((0, 0), (1, 8)):
+            basis = [binascii.crc_hqx(zeros, 1 << (b + shift)) for b in range(8)]
+            tab = t[half]
+            for x in range(1, 256):
+                low = x & -x
+                tab[x] = tab[x ^ low] ^ basis[low.bit_length() - 1]
+        _ZEROS_TABLES[k] = t
+    return t[0][v & 0xFF] ^ t[1][v >> 8]
 
 
 def decode(frame: Frame) -> tuple[str, dict]:

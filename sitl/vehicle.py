@@ -160,7 +160,8 @@ class Vehicle:
                 key = load_signing_key(args.signing_key)
             except (OSError, ValueError) as exc:
                 raise UsageError(f"--signing-key: {exc}") from None
-        self.link = VehicleLink(i, ports.vehicle, peers, key, args.command_timeout)
+        self.link = VehicleLink(i, ports.vehicle, peers, key, args.command_timeout,
+                                autopilot_bind_port=ports.vehicle_onboard)
         self.autopilot_peer = self.link.peers[0]
         self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix)
         self.bus.subscribe(self.bus.keys.state)
@@ -363,7 +364,7 @@ class Vehicle:
                 self.link.counters.resent += 1
                 resend_at = now + RESEND_S
             try:
-                select.select([self.link.sock], [], [], min(deadline, resend_at) - now)
+                select.select(self.link.sockets, [], [], min(deadline, resend_at) - now)
             except InterruptedError:
                 pass
         # No command in time.
@@ -392,7 +393,7 @@ class Vehicle:
 
     def close(self) -> None:
         self.bus.close()
-        self.link.sock.close()
+        self.link.close()
 
 
 def main(argv: list[str] | None = None) -> int:

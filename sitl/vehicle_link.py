@@ -1,18 +1,36 @@
 """The vehicle's MAVLink endpoint: its peers, per-link message rates, telemetry frames and the
 answers a ground station expects (COMMAND_ACK, parameters, AUTOPILOT_VERSION, an empty mission).
 
-One UDP socket on 127.0.0.1 receives every link's traffic. Telemetry goes only to the configured
-peers (the autopilot, the ground station, optional external tools), never to whoever sends
-something; a datagram from an address that is no configured peer is counted and ignored. The
-ground-station peer (P + 10·I + 2) is configured on every vehicle but gets telemetry only from
-the first valid frame it sends (``mav-gs fly`` sends a HEARTBEAT at once), so a ground station
-can attach to a running swarm and none costs nothing; the autopilot and explicit ``--peer``
-addresses get it from the start (MAVProxy's ``udpin`` waits to be spoken to first).
+Two UDP sockets on 127.0.0.1 (``sitl.mavlink_io.ports_for``): P + 10·I + 4 carries the link to
+the vehicle's own autopilot and nothing else; P + 10·I carries the ground station's and the
+external tools' links. Telemetry goes only to the configured peers (the autopilot, the ground
+station, optional external tools), never to whoever sends something; a datagram from an address
+that is no configured peer of that socket is counted and ignored. The ground-station peer
+(P + 10·I + 2) is configured on every vehicle but gets telemetry only from the first valid frame
+it sends (``mav-gs fly`` sends a HEARTBEAT at once), so a ground station can attach to a running
+swarm and none costs nothing; the autopilot and explicit ``--peer`` addresses get it from the
+start (MAVProxy's ``udpin`` waits to be spoken to first).
 Each peer is a link of its own: its own sequence numbers, signing link id and message
 intervals, so a ground station's SET_MESSAGE_INTERVAL or REQUEST_DATA_STREAM changes only its
 own link. Steering and the tag are accepted only from the vehicle's own autopilot: its link's
 address, system id I + 1, component MAV_COMP_ID_ONBOARD_COMPUTER and, with signing on, a good
 signature (``sitl.vehicle`` applies them).
+
+Signing: ``signing_key`` (the user's ``--signing-key``) covers the ground-station and external
+links, so MAVProxy or QGroundControl work with the user's key. ``autopilot_key``, when given,
+is the autopilot link's own key (made per swarm, never the user's): with it, a process that
+takes over the autopilot's port after the autopilot died cannot steer, since its unsigned,
+wrongly signed or replayed frames are refused and counted. Without it the autopilot link uses
+``signing_key`` (or nothing).
+
+Bounded work, whatever arrives (``poll``): datagrams over ``sitl.mavlink_io.DATAGRAM_LIMIT``
+bytes are refused unparsed and parsing is linear (``parse_datagram``); each poll reads the
+autopilot socket first, until it is empty (at most AUTOPILOT_POLL_DATAGRAMS), then the tools'
+socket for at most TOOLS_POLL_DATAGRAMS datagrams or TOOLS_POLL_S seconds, leaving the rest in
+the kernel's buffer for the next poll, so no ground station or tool traffic makes the
+autopilot's command wait for more than one such budget. Answers to requests are rate-limited
+per peer (``AnswerBudget``). Commands whose fields are non-finite or out of range are refused
+and counted (``bad_commands``), never applied.
 
 Message rates are counted in simulated steps (``sitl.mavlink_io.steps_for_interval_us``): a
 message with interval n is sent with state k when k % n == 0; nothing is sent faster than once
@@ -23,12 +41,15 @@ from __future__ import annotations
 
 import math
 import socket
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 
 import pymavlink.dialects.v20.common as mavdef
 
 from sitl.mavlink_io import (
     AUTOPILOT_COMPID,
+    DATAGRAM_LIMIT,
+    MAX_BODY_YAW_RATE_RAD_S,
     MSGS,
     MSGS_BY_ID,
     STEPS_PER_SECOND,
@@ -47,6 +68,7 @@ from sitl.mavlink_io import (
 from sitl.params import (
     ENERGY_PER_STEP,
     ENERGY_START,
+    MAX_STEPS,
     MAX_TURN_RAD,
     SONAR_OFFSETS_RAD,
     SONAR_RANGE_CM,
@@ -78,6 +100,39 @@ DATA_STREAMS = {
     mavdef.MAV_DATA_STREAM_EXTRA3: ("BATTERY_STATUS", "SYSTEM_TIME", "DISTANCE_SENSOR"),
 }
 
+
+# Poll budgets (see the module docstring). The autopilot sends one datagram a step (two with a
+# tag, a few more on repeats), so its budget only guards against a squatter on its port: 16
+# datagrams of at most DATAGRAM_LIMIT bytes parse in under 30 ms even when crafted (~1.7 ms
+# each). The tools' budget keeps a flood from holding a poll: a ground station sends a few
+# datagrams a step.
+AUTOPILOT_POLL_DATAGRAMS = 16
+TOOLS_POLL_DATAGRAMS = 32
+TOOLS_POLL_S = 0.002  # wall-clock s of tools' traffic per poll
+
+# Answers per peer: a token bucket of answer frames over wall time (it protects the process's CPU
+# and the loopback, not the simulation, so it runs on the wall clock even in lockstep). Answering
+# costs ~35 us for COMMAND_ACK + AUTOPILOT_VERSION against ~14 us to parse and drop a request, and
+# a ground station that waits for each answer asks as fast as the vehicle answers (hundreds a
+# second in lockstep; tests/test_swarm_wire.py's tool does). 1,000 frames at once and 500 a second
+# serve such a client and a connecting ground station (~40 frames: 9 PARAM_VALUE, the version,
+# mission counts, an FTP NAK, message-interval acks) in full, and hold a flood of requests
+# (the issue's 50,000 a second, 100,000 answer frames) to 500 frames a second per peer: under 1 %
+# of a core.
+ANSWER_BURST_FRAMES = 1000.0
+ANSWER_FRAMES_PER_S = 500.0
+
+# Messages that ask the vehicle for something (each passes the peer's answer budget).
+ANSWERED = ("COMMAND_LONG", "REQUEST_DATA_STREAM", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET",
+            "FILE_TRANSFER_PROTOCOL", "MISSION_REQUEST_LIST")
+
+COMMAND_PARAMS_READ = {
+    mavdef.MAV_CMD_DO_FLIGHTTERMINATION: ("param1", "param2"),
+    mavdef.MAV_CMD_SET_MESSAGE_INTERVAL: ("param1", "param2"),
+    mavdef.MAV_CMD_GET_MESSAGE_INTERVAL: ("param1",),
+    mavdef.MAV_CMD_REQUEST_MESSAGE: ("param1",),
+    mavdef.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: (),
+}
 
 FTP_NAK = 129
 FTP_ERR_UNKNOWN_COMMAND = 7
@@ -126,13 +181,31 @@ class Snapshot:
 
 
 @dataclass
+class AnswerBudget:
+    """One peer's token bucket of answer frames (wall clock). A request is answered while the
+    bucket holds at least one frame; its answer's frames are then taken, even if that leaves the
+    bucket below zero (an answer is never cut short), so over any interval T a peer gets at most
+    ANSWER_BURST_FRAMES + ANSWER_FRAMES_PER_S·T frames plus one answer (<= 9 frames)."""
+
+    tokens: float = ANSWER_BURST_FRAMES
+    stamp: float = field(default_factory=time.monotonic)
+
+    def allow(self, now: float) -> bool:
+        self.tokens = min(ANSWER_BURST_FRAMES, self.tokens + (now - self.stamp) * ANSWER_FRAMES_PER_S)
+        self.stamp = now
+        return self.tokens >= 1.0
+
+
+@dataclass
 class Peer:
     name: str
     addr: tuple[str, int]
     encoder: Encoder
     rates: dict  # message name -> interval in steps (0 = off)
     defaults: dict
+    sock: socket.socket  # the vehicle's socket this link uses
     active: bool = True  # telemetry flows; the ground-station peer waits until it is heard from
+    answers: AnswerBudget = field(default_factory=AnswerBudget)
 
 
 @dataclass
@@ -145,43 +218,59 @@ class LinkCounters:
     stale_commands: int = 0  # commands for a step that is not the one awaited (repeats)
     resent: int = 0  # lockstep telemetry sent again to the autopilot (no command yet)
     acks_sent: int = 0
+    bad_commands: int = 0  # refused: a command field non-finite or out of range
+    rate_limited: int = 0  # requests left unanswered: the peer's answer budget was spent
+    poll_budget_stops: int = 0  # polls that stopped on a budget, leaving datagrams for the next
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
 
 
 class VehicleLink:
-    """The vehicle's socket and links. ``poll`` reads what has arrived and answers requests
-    itself; steering and tag frames of the own autopilot are returned to the caller."""
+    """The vehicle's sockets and links. ``poll`` reads what has arrived and answers requests
+    itself; steering and tag frames of the own autopilot are returned to the caller.
+
+    ``bind_port``: the tools' socket (P + 10·I); ``autopilot_bind_port``: the autopilot link's
+    socket (P + 10·I + 4). ``peers``: (name, address) pairs; the one named "autopilot" is served
+    on the autopilot socket, the others on the tools' socket."""
 
     def __init__(self, instance: int, bind_port: int, peers: list[tuple[str, tuple[str, int]]],
-                 signing_key: bytes | None, command_timeout_s: float):
+                 signing_key: bytes | None, command_timeout_s: float, *, autopilot_bind_port: int,
+                 autopilot_key: bytes | None = None):
         self.instance = instance
         self.sysid = instance + 1
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-        self.sock.bind(("127.0.0.1", bind_port))
-        self.sock.setblocking(False)
+        self.sock = _udp_socket(bind_port)
+        self.autopilot_sock = _udp_socket(autopilot_bind_port)
+        self.sockets = [self.autopilot_sock, self.sock]  # for select(): a poll reads both
         self.parse = ParseCounters()
         self.counters = LinkCounters()
         self.checker = SignatureChecker(signing_key) if signing_key else None
+        ap_key = autopilot_key or signing_key
+        self.autopilot_checker = SignatureChecker(ap_key) if ap_key else None
         self.peers: list[Peer] = []
-        self.by_addr: dict[tuple[str, int], Peer] = {}
+        self.by_addr: dict[tuple[str, int], Peer] = {}  # tools' socket
+        self.autopilot_by_addr: dict[tuple[str, int], Peer] = {}  # autopilot socket
         for link_id, (name, addr) in enumerate(peers):
             addr = (socket.gethostbyname(addr[0]), int(addr[1]))
-            signer = Signer(signing_key, link_id) if signing_key else None
-            defaults = AUTOPILOT_RATES if name == "autopilot" else GS_RATES
+            own = name == "autopilot"
+            key = ap_key if own else signing_key
+            signer = Signer(key, link_id) if key else None
+            defaults = AUTOPILOT_RATES if own else GS_RATES
             p = Peer(name, addr, Encoder(self.sysid, VEHICLE_COMPID, signer), dict(defaults), defaults,
-                     active=name != "gs")
+                     self.autopilot_sock if own else self.sock, active=name != "gs")
             self.peers.append(p)
-            self.by_addr[addr] = p
+            (self.autopilot_by_addr if own else self.by_addr)[addr] = p
         self.params = vehicle_params(instance, command_timeout_s)
+
+    def close(self) -> None:
+        for s in self.sockets:
+            s.close()
 
     # ------------------------------------------------------------ sending
     def send(self, peer: Peer, frames: list[bytes]) -> None:
         for dg in pack_datagrams(frames):
             try:
-                self.sock.sendto(dg, peer.addr)
+                peer.sock.sendto(dg, peer.addr)
             except OSError:  # a peer that is gone (ICMP unreachable) must not stop the vehicle
                 pass
 
@@ -295,33 +384,61 @@ class VehicleLink:
 
     # ------------------------------------------------------------ receiving
     def poll(self, snap: Snapshot | None) -> list[tuple[str, dict, Frame]]:
-        """Read every waiting datagram; answer requests; return the own autopilot's
+        """Read what has arrived, within the budgets of the module docstring: the autopilot
+        socket first, then the tools' socket; answer requests; return the own autopilot's
         SET_ATTITUDE_TARGET and DO_FLIGHTTERMINATION frames as (name, fields, frame)."""
-        out = []
-        while True:
+        out: list[tuple[str, dict, Frame]] = []
+        self._read(self.autopilot_sock, self.autopilot_by_addr, self.autopilot_checker, AUTOPILOT_POLL_DATAGRAMS,
+                   None, snap, out)
+        self._read(self.sock, self.by_addr, self.checker, TOOLS_POLL_DATAGRAMS, TOOLS_POLL_S, snap, out)
+        return out
+
+    def _read(self, sock, peers: dict, checker: SignatureChecker | None, max_datagrams: int,
+              max_s: float | None, snap: Snapshot | None, out: list) -> None:
+        t_end = time.perf_counter() + max_s if max_s is not None else None
+        for _ in range(max_datagrams):
             try:
-                data, addr = self.sock.recvfrom(65535)
+                # One byte over the limit is enough to tell an oversize datagram (the kernel drops
+                # the rest of it), which parse_datagram then refuses unparsed.
+                data, addr = sock.recvfrom(DATAGRAM_LIMIT + 1)
             except (BlockingIOError, InterruptedError):
-                return out
+                return
             except OSError:
                 continue  # e.g. ECONNREFUSED left over from an ICMP error: nothing was lost
-            peer = self.by_addr.get(addr)
+            peer = peers.get(addr)
             if peer is None:
                 self.counters.unknown_peer += 1
-                continue
-            for fr in parse_datagram(data, self.parse):
-                if self.checker is not None:
-                    verdict = self.checker.check(fr.raw, fr.sysid, fr.compid)
-                    if verdict != "ok":
-                        setattr(self.counters, verdict, getattr(self.counters, verdict) + 1)
-                        continue
-                peer.active = True
-                r = self._handle(peer, fr, snap)
-                if r is not None:
-                    out.append(r)
+            else:
+                for fr in parse_datagram(data, self.parse):
+                    if checker is not None:
+                        verdict = checker.check(fr.raw, fr.sysid, fr.compid)
+                        if verdict != "ok":
+                            setattr(self.counters, verdict, getattr(self.counters, verdict) + 1)
+                            continue
+                    peer.active = True
+                    r = self._handle(peer, fr, snap)
+                    if r is not None:
+                        out.append(r)
+            if t_end is not None and time.perf_counter() >= t_end:
+                break
+        self.counters.poll_budget_stops += 1
 
     def is_own_autopilot(self, peer: Peer, fr: Frame) -> bool:
         return peer.name == "autopilot" and fr.sysid == self.sysid and fr.compid == AUTOPILOT_COMPID
+
+    def _refuse(self, peer: Peer, fr: Frame, cmd: int | None = None) -> None:
+        """A command with a non-finite or out-of-range field: counted, never applied; a
+        COMMAND_LONG is answered MAV_RESULT_DENIED ("invalid parameters, do not retry"), within
+        the peer's answer budget."""
+        self.counters.bad_commands += 1
+        if cmd is not None and self._may_answer(peer):
+            self._answer(peer, [self._ack_frame(peer, fr, cmd, mavdef.MAV_RESULT_DENIED)])
+
+    def _may_answer(self, peer: Peer) -> bool:
+        if peer.answers.allow(time.monotonic()):
+            return True
+        self.counters.rate_limited += 1
+        return False
 
     def _handle(self, peer: Peer, fr: Frame, snap: Snapshot | None):
         d = MSGS_BY_ID[fr.msgid]
@@ -330,59 +447,77 @@ class VehicleLink:
             return None
         f = unpack_payload(d, fr.payload)
         if name == "SET_ATTITUDE_TARGET":
-            if self.is_own_autopilot(peer, fr) and f["target_system"] == self.sysid:
-                return name, f, fr
-            self.counters.foreign_commands += 1
+            if not (self.is_own_autopilot(peer, fr) and f["target_system"] == self.sysid):
+                self.counters.foreign_commands += 1
+                return None
+            if not abs(f["body_yaw_rate"]) <= MAX_BODY_YAW_RATE_RAD_S:  # also False for NaN
+                self._refuse(peer, fr)
+                return None
+            return name, f, fr
+        if f.get("target_system", 0) not in (0, self.sysid) or name not in ANSWERED:
             return None
         if name == "COMMAND_LONG":
-            if f["target_system"] not in (0, self.sysid):
-                return None
             cmd = f["command"]
+            if not all(math.isfinite(f[p]) for p in COMMAND_PARAMS_READ.get(cmd, ())):
+                self._refuse(peer, fr, cmd)
+                return None
             if cmd == mavdef.MAV_CMD_DO_FLIGHTTERMINATION:
-                if self.is_own_autopilot(peer, fr):
+                if not self.is_own_autopilot(peer, fr):
+                    self.counters.foreign_commands += 1  # answered DENIED below
+                elif not 0.0 <= f["param2"] <= MAX_STEPS:  # param2 names the step
+                    self._refuse(peer, fr, cmd)
+                    return None
+                else:
                     return name, f, fr  # the vehicle acks it (it knows the step)
-                self.counters.foreign_commands += 1
-                self.ack(peer, fr, cmd, mavdef.MAV_RESULT_DENIED)
-                return None
-            self.ack(peer, fr, cmd, self._command(peer, cmd, f, snap))
-            return None
+        if self._may_answer(peer):
+            self._answer(peer, self._answer_frames(peer, fr, name, f, snap))
+        return None
+
+    def _answer_frames(self, peer: Peer, fr: Frame, name: str, f: dict, snap: Snapshot | None) -> list[bytes]:
+        """The frames that answer request ``name`` of ``peer`` (possibly none)."""
+        if name == "COMMAND_LONG":
+            cmd = f["command"]
+            if cmd == mavdef.MAV_CMD_DO_FLIGHTTERMINATION:  # not from the own autopilot
+                return [self._ack_frame(peer, fr, cmd, mavdef.MAV_RESULT_DENIED)]
+            extra: list[bytes] = []
+            result = self._command(peer, cmd, f, snap, extra)
+            return extra + [self._ack_frame(peer, fr, cmd, result)]
         if name == "REQUEST_DATA_STREAM":
-            if f["target_system"] in (0, self.sysid):
-                self._data_stream(peer, f["req_stream_id"], f["req_message_rate"], f["start_stop"])
-            return None
+            self._data_stream(peer, f["req_stream_id"], f["req_message_rate"], f["start_stop"])
+            return []
         if name == "PARAM_REQUEST_LIST":
-            if f["target_system"] in (0, self.sysid):
-                self.send(peer, [self._param_value(peer, i) for i in range(len(self.params))])
-            return None
+            return [self._param_value(peer, i) for i in range(len(self.params))]
         if name in ("PARAM_REQUEST_READ", "PARAM_SET"):
-            if f["target_system"] not in (0, self.sysid):
-                return None
             pid = f["param_id"].decode("ascii", "replace")
             idx = next((i for i, (n, _) in enumerate(self.params) if n == pid), -1)
             if name == "PARAM_REQUEST_READ" and idx < 0 and 0 <= f["param_index"] < len(self.params):
                 idx = f["param_index"]
-            if idx >= 0:  # PARAM_SET: the parameters are read-only; the answer gives the value kept
-                self.send(peer, [self._param_value(peer, idx)])
-            return None
+            # PARAM_SET: the parameters are read-only; the answer gives the value kept.
+            return [self._param_value(peer, idx)] if idx >= 0 else []
         if name == "FILE_TRANSFER_PROTOCOL":
-            if f["target_system"] in (0, self.sysid):
-                self.send(peer, [self._ftp_nak(peer, fr, bytes(f["payload"]))])
-            return None
+            return [self._ftp_nak(peer, fr, bytes(f["payload"]))]
         if name == "MISSION_REQUEST_LIST":
-            if f["target_system"] in (0, self.sysid):
-                self.send(peer, [peer.encoder.encode("MISSION_COUNT", count=0, target_system=fr.sysid,
-                                                     target_component=fr.compid,
-                                                     mission_type=f["mission_type"])])
-            return None
-        return None
+            return [peer.encoder.encode("MISSION_COUNT", count=0, target_system=fr.sysid, target_component=fr.compid,
+                                        mission_type=f["mission_type"])]
+        return []
+
+    def _answer(self, peer: Peer, frames: list[bytes]) -> None:
+        peer.answers.tokens -= len(frames)
+        self.send(peer, frames)
 
     def ack(self, peer: Peer, fr: Frame, command: int, result: int, result_param2: int = 0) -> None:
-        self.counters.acks_sent += 1
-        self.send(peer, [peer.encoder.encode("COMMAND_ACK", command=command, result=result, progress=0,
-                                             result_param2=result_param2, target_system=fr.sysid,
-                                             target_component=fr.compid)])
+        """COMMAND_ACK of the own autopilot's commands (``sitl.vehicle``): not rate-limited, since
+        the autopilot's link carries one command a step."""
+        self.send(peer, [self._ack_frame(peer, fr, command, result, result_param2)])
 
-    def _command(self, peer: Peer, cmd: int, f: dict, snap: Snapshot | None) -> int:
+    def _ack_frame(self, peer: Peer, fr: Frame, command: int, result: int, result_param2: int = 0) -> bytes:
+        self.counters.acks_sent += 1
+        return peer.encoder.encode("COMMAND_ACK", command=command, result=result, progress=0,
+                                   result_param2=result_param2, target_system=fr.sysid, target_component=fr.compid)
+
+    def _command(self, peer: Peer, cmd: int, f: dict, snap: Snapshot | None, extra: list[bytes]) -> int:
+        """MAV_RESULT of COMMAND_LONG ``cmd`` (its params read are finite); frames that answer
+        it besides the ack go to ``extra``."""
         if cmd == mavdef.MAV_CMD_SET_MESSAGE_INTERVAL:
             d = MSGS_BY_ID.get(int(f["param1"]))
             if d is None or d.name not in TELEMETRY_MSGS:
@@ -401,20 +536,20 @@ class VehicleLink:
                 return mavdef.MAV_RESULT_DENIED
             n = peer.rates.get(d.name, 0)
             us = int(n * STEP_S * 1e6) if n else -1
-            self.send(peer, [peer.encoder.encode("MESSAGE_INTERVAL", message_id=d.id, interval_us=us)])
+            extra.append(peer.encoder.encode("MESSAGE_INTERVAL", message_id=d.id, interval_us=us))
             return mavdef.MAV_RESULT_ACCEPTED
         if cmd == mavdef.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            self.send(peer, [self._autopilot_version(peer)])
+            extra.append(self._autopilot_version(peer))
             return mavdef.MAV_RESULT_ACCEPTED
         if cmd == mavdef.MAV_CMD_REQUEST_MESSAGE:
             d = MSGS_BY_ID.get(int(f["param1"]))
             if d is None:
                 return mavdef.MAV_RESULT_DENIED
             if d.name == "AUTOPILOT_VERSION":
-                self.send(peer, [self._autopilot_version(peer)])
+                extra.append(self._autopilot_version(peer))
                 return mavdef.MAV_RESULT_ACCEPTED
             if d.name in TELEMETRY_MSGS and snap is not None:
-                self.send(peer, [peer.encoder.frame_payload(d, pl) for pl in self._payloads(d.name, snap)])
+                extra.extend(peer.encoder.frame_payload(d, pl) for pl in self._payloads(d.name, snap))
                 return mavdef.MAV_RESULT_ACCEPTED
             return mavdef.MAV_RESULT_DENIED
         return mavdef.MAV_RESULT_UNSUPPORTED
@@ -458,6 +593,14 @@ class VehicleLink:
 
     def stats(self) -> dict:
         return {**self.parse.as_dict(), **self.counters.as_dict()}
+
+
+def _udp_socket(port: int) -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    s.bind(("127.0.0.1", port))
+    s.setblocking(False)
+    return s
 
 
 def _battery_mv(frac: float) -> int:

@@ -170,7 +170,7 @@ def test_several_frames_per_datagram():
 
 
 def test_ports_and_simulated_time():
-    assert ports_for(14560, 0) == (14560, 14561, 14562, 14563)
+    assert ports_for(14560, 0) == (14560, 14561, 14562, 14563, 14564)
     assert ports_for(14560, 3).vehicle == 14590
     assert zenoh_port_for(14560) == 14569
     for k in range(0, 2400):

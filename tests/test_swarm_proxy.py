@@ -104,7 +104,7 @@ def test_altered_distance_sensor_changes_the_steering(tmp_path):
     ensure_warm()
     base = pick_base_port(1)
     pt = ports_for(base, 0)
-    proxy = Proxy(pt.vehicle, pt.autopilot)
+    proxy = Proxy(pt.vehicle_onboard, pt.autopilot)
     proxy.start()
     common = ["--count", "1", "--base-port", str(base), "--prefix", f"mavswarm/proxytest-{os.getpid()}"]
     argvs = {
