@@ -15,8 +15,8 @@ mangled, can cost a later valid frame. Encoded frames are byte-identical to pyma
 
 What one datagram can cost is bounded (``parse_datagram``): a datagram over ``DATAGRAM_LIMIT``
 bytes is refused unread, and the rest is parsed in one pass whose work is linear in its length,
-however many magic bytes it holds (each byte is CRC'd once; a candidate frame is checked in
-constant time from prefix CRCs, not by a CRC of the bytes it claims).
+however many magic bytes it holds: a candidate frame after garbage is checked in constant time
+from prefix CRCs, never by a CRC of the bytes it claims, so no byte is CRC'd more than twice.
 
 Ports: instance I of a swarm with base port P uses ``ports_for(P, I)``:
   P + 10·I      the vehicle's socket for the ground station and external tools
@@ -39,6 +39,7 @@ import hashlib
 import re
 import struct
 import time
+from array import array
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -346,7 +347,6 @@ class ParseCounters:
 _MAGIC = re.compile(b"[\xfd\xfe]")
 _MAX_PAYLOAD = {d.id: d.unpacker.size for d in MSGS_BY_ID.values()}
 _REV_EXTRA_BYTE = [bytes((_REV8[b],)) for b in range(256)]
-_OK, _UNKNOWN, _TOO_LONG = 0, 1, 2
 
 
 def parse_datagram(data: bytes, counters: ParseCounters | None = None,
@@ -356,30 +356,104 @@ def parse_datagram(data: bytes, counters: ParseCounters | None = None,
     A datagram over ``limit`` bytes is refused whole (counted in ``oversize``); ``limit=None``
     parses any length (benchmarks, tests).
 
-    Work is linear in len(data) whatever it holds: the magic bytes are found in one C-speed scan,
-    each is checked in constant time (flags, known message, payload length, the frame fits), and
-    the CRCs of all candidates come from one CRC pass over the datagram (``_prefix_crcs``), so
-    a datagram of nothing but magic bytes costs one check per byte, never a CRC per byte."""
+    Work is linear in len(data) whatever it holds. What valid senders send, frames back to back
+    from the first byte, is read frame by frame with a direct CRC of each (disjoint spans). From
+    the first byte that begins no frame on, ``_scan`` takes over: the magic bytes are found in one
+    C-speed scan, each is checked in constant time (flags, known message, payload length, the
+    frame fits), and the CRCs of all candidates come from one CRC pass over the rest of the
+    datagram, so a datagram of nothing but magic bytes costs one check per byte, never a CRC of
+    the bytes each candidate claims. In all, at most 2·len(data) + MAX_FRAME bytes are CRC'd."""
     c = counters if counters is not None else ParseCounters()
     n = len(data)
     if limit is not None and n > limit:
         c.oversize += 1
         return []
-    # Pass 1: candidates and what each needs, independent of which frames end up accepted.
+    out: list[Frame] = []
+    at = taken = 0
+    while at < n:
+        cand = _candidate(data, at, n)
+        if cand is None or not _accept(data, cand, c):
+            break
+        fr = _frame(data, cand)
+        out.append(fr)
+        at += len(fr.raw)
+        taken += len(fr.raw)
+    if at < n:  # the candidate at ``at`` (if any) was just refused and counted
+        taken += _scan(data, at + 1, n, c, out)
+    c.frames += len(out)
+    c.junk_bytes += n - taken
+    return out
+
+
+def _candidate(data: bytes, j: int, n: int) -> tuple | None:
+    """(j, msgid, extra or None, crc_at, total, plen) for a magic byte at j whose frame fits in
+    the datagram and whose flags are known; None otherwise."""
+    m = data[j]
+    if m == 0xFD:
+        if j + 12 > n:
+            return None
+        plen, iflags = data[j + 1], data[j + 2]
+        if iflags & ~0x01:
+            return None  # an incompatibility flag we do not know: the frame must be dropped
+        total = 12 + plen + (13 if iflags & 0x01 else 0)
+        msgid = data[j + 7] | (data[j + 8] << 8) | (data[j + 9] << 16)
+        crc_at = j + 10 + plen
+    elif m == 0xFE:  # MAVLink 1
+        if j + 8 > n:
+            return None
+        plen = data[j + 1]
+        total = 8 + plen
+        msgid = data[j + 5]
+        crc_at = j + 6 + plen
+    else:
+        return None
+    if j + total > n:
+        return None
+    return j, msgid, CRC_EXTRA.get(msgid), crc_at, total, plen
+
+
+def _accept(data: bytes, cand: tuple, c: ParseCounters) -> bool:
+    """Whether candidate ``cand`` is a valid frame, by a direct CRC; a refusal is counted."""
+    j, msgid, extra, crc_at, _, plen = cand
+    if extra is None:
+        c.unknown_msgid += 1
+        return False
+    if plen > _MAX_PAYLOAD[msgid]:
+        c.bad_length += 1
+        return False
+    if x25crc(data[j + 1:crc_at] + _EXTRA_BYTE[extra]) != data[crc_at] | (data[crc_at + 1] << 8):
+        c.bad_crc += 1
+        return False
+    return True
+
+
+def _frame(data: bytes, cand: tuple) -> Frame:
+    j, msgid, _, crc_at, total, _ = cand
+    if data[j] == 0xFD:
+        return Frame(msgid, data[j + 5], data[j + 6], data[j + 4], bytes(data[j + 10:crc_at]),
+                     bytes(data[j:j + total]), bool(data[j + 2] & 0x01))
+    return Frame(msgid, data[j + 3], data[j + 4], data[j + 2], bytes(data[j + 6:crc_at]), bytes(data[j:j + total]),
+                 False)
+
+
+def _scan(data: bytes, start: int, n: int, c: ParseCounters, out: list[Frame]) -> int:
+    """Frames of data[start:] appended to ``out`` (bytes taken returned), in two passes: every
+    candidate first (independent of which frames end up accepted), then, in order and skipping
+    candidates inside an accepted frame, the checks of ``_accept`` with each CRC from
+    ``_prefix_crcs`` (both passes are written out: they run once per magic byte)."""
     cands = []
     need = []
-    for m in _MAGIC.finditer(data):
-        j = m.start()
+    max_payload = _MAX_PAYLOAD
+    for m in _MAGIC.finditer(data, start):
+        j = m.start()  # _candidate, inline
         if data[j] == 0xFD:
-            if j + 12 > n:
+            if j + 12 > n or data[j + 2] & ~0x01:
                 continue
-            plen, iflags = data[j + 1], data[j + 2]
-            if iflags & ~0x01:
-                continue  # an incompatibility flag we do not know: the frame must be dropped
-            total = 12 + plen + (13 if iflags & 0x01 else 0)
+            plen = data[j + 1]
+            total = 12 + plen + (13 if data[j + 2] & 0x01 else 0)
             msgid = data[j + 7] | (data[j + 8] << 8) | (data[j + 9] << 16)
             crc_at = j + 10 + plen
-        else:  # MAVLink 1
+        else:
             if j + 8 > n:
                 continue
             plen = data[j + 1]
@@ -388,69 +462,55 @@ def parse_datagram(data: bytes, counters: ParseCounters | None = None,
             crc_at = j + 6 + plen
         if j + total > n:
             continue
-        extra = CRC_EXTRA.get(msgid)
-        if extra is None:
-            cands.append((j, _UNKNOWN))
-        elif plen > _MAX_PAYLOAD[msgid]:
-            cands.append((j, _TOO_LONG))
-        else:
-            cands.append((j, _OK, extra, crc_at, total))
-            need.append(j + 1)
-            need.append(crc_at)
+        limit = max_payload.get(msgid)
+        if limit is None or plen > limit:
+            cands.append((j, msgid, None if limit is None else CRC_EXTRA[msgid], crc_at, total, plen))
+            continue  # refused and counted in the second pass, unless inside an accepted frame
+        cands.append((j, msgid, CRC_EXTRA[msgid], crc_at, total, plen))
+        need.append(j + 1)
+        need.append(crc_at)
     if not cands:
-        c.junk_bytes += n
-        return []
-    prefix = _prefix_crcs(data, need)
-    # Pass 2: in order, skipping candidates inside an accepted frame.
-    out = []
-    at = 0  # the scan position: end of the last accepted frame
-    taken = 0
+        return 0
+    prefix = _prefix_crcs(data, start, need)
+    at = taken = 0  # end of the last accepted frame; bytes in accepted frames
     for cand in cands:
-        j = cand[0]
+        j, msgid, extra, crc_at, total, plen = cand
         if j < at:
             continue
-        if cand[1] == _UNKNOWN:
+        if extra is None:
             c.unknown_msgid += 1
             continue
-        if cand[1] == _TOO_LONG:
+        if plen > _MAX_PAYLOAD[msgid]:
             c.bad_length += 1
             continue
-        _, _, extra, crc_at, total = cand
         # CRC of data[j+1:crc_at] + extra, in crc_hqx's (bit-reversed) domain, from the prefixes.
         s = prefix[crc_at] ^ _zeros_crc(crc_at - j - 1, prefix[j + 1] ^ 0xFFFF)
         if binascii.crc_hqx(_REV_EXTRA_BYTE[extra], s) != _rev16(data[crc_at] | (data[crc_at + 1] << 8)):
             c.bad_crc += 1
             continue
-        if data[j] == 0xFD:
-            fr = Frame(data[j + 7] | (data[j + 8] << 8) | (data[j + 9] << 16), data[j + 5], data[j + 6], data[j + 4],
-                       bytes(data[j + 10:crc_at]), bytes(data[j:j + total]), bool(data[j + 2] & 0x01))
-        else:
-            fr = Frame(data[j + 5], data[j + 3], data[j + 4], data[j + 2], bytes(data[j + 6:crc_at]),
-                       bytes(data[j:j + total]), False)
-        out.append(fr)
-        c.frames += 1
+        out.append(_frame(data, cand))
         taken += total
         at = j + total
-    c.junk_bytes += n - taken
-    return out
+    return taken
 
 
-def _prefix_crcs(data: bytes, positions: list[int]) -> dict[int, int]:
-    """{x: crc_hqx(reversed bytes of data[:x], 0)} for each x in ``positions``: one CRC pass over
-    the datagram, split at the sorted positions (MAVLink's CRC is crc_hqx over bit-reversed bytes,
-    see ``x25crc``)."""
-    mv = memoryview(data.translate(_REV8))
+def _prefix_crcs(data: bytes, start: int, positions: list[int]) -> dict[int, int]:
+    """{x: crc_hqx(bit-reversed data[start:x], 0)} for each x in ``positions`` (all >= start):
+    one CRC pass over data[start:], split at the sorted positions (MAVLink's CRC is crc_hqx over
+    bit-reversed bytes, see ``x25crc``). Only differences of these matter (``_zeros_crc``), so
+    the pass may begin anywhere before the first candidate."""
+    mv = memoryview(data[start:].translate(_REV8))
     out = {}
     state = 0
-    at = 0
+    at = start
     for x in sorted(set(positions)):
-        state = binascii.crc_hqx(mv[at:x], state)
+        state = binascii.crc_hqx(mv[at - start:x - start], state)
         out[x] = state
         at = x
     return out
 
 
-_ZEROS_TABLES: dict[int, tuple[list[int], list[int]]] = {}
+_ZEROS_TABLES: dict[int, tuple[array, array]] = {}  # <= 265 lengths x 1 KiB
 
 
 def _zeros_crc(k: int, v: int) -> int:
@@ -461,7 +521,7 @@ def _zeros_crc(k: int, v: int) -> int:
     t = _ZEROS_TABLES.get(k)
     if t is None:
         zeros = bytes(k)
-        t = ([0] * 256, [0] * 256)
+        t = (array("H", bytes(512)), array("H", bytes(512)))
         for half, shift in ((0, 0), (1, 8)):
             basis = [binascii.crc_hqx(zeros, 1 << (b + shift)) for b in range(8)]
             tab = t[half]

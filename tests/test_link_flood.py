@@ -2,9 +2,9 @@
 one poll, one peer and one command can cost the vehicle, and who may steer it.
 
 - ``parse_datagram``: a datagram over ``DATAGRAM_LIMIT`` is refused unparsed and counted; the
-  rest costs work linear in its length (each byte CRC'd once, however many magic bytes it
-  holds), and finds exactly the frames a byte-by-byte scan with a full CRC at every magic byte
-  finds.
+  rest costs work linear in its length (no byte CRC'd more than twice, however many magic bytes
+  it holds), and finds exactly the frames a byte-by-byte scan with a full CRC at every magic
+  byte finds.
 - ``VehicleLink.poll``: the autopilot's command is taken at the first poll whatever waits on the
   tools' socket; each poll reads a bounded number of the tools' datagrams in bounded time.
 - Answers are rate-limited per peer; another peer is still answered.
@@ -38,6 +38,7 @@ from sitl.mavlink_io import (
     GCS_COMPID,
     GCS_SYSID,
     MAX_BODY_YAW_RATE_RAD_S,
+    MAX_FRAME,
     MSGS_BY_ID,
     VEHICLE_COMPID,
     Encoder,
@@ -115,10 +116,10 @@ def test_oversize_datagram_is_refused_unparsed_and_counted():
     assert parse_datagram(b"\x00" + at_limit, c) == [] and c.oversize == 2
 
 
-def test_parse_crcs_each_byte_once_however_many_magic_bytes(monkeypatch):
+def test_parse_crc_work_is_linear_however_many_magic_bytes(monkeypatch):
     """The old parser CRC'd every candidate's claimed frame (65,507 candidates x ~260 bytes for
-    a datagram of 0xFE, 532 ms); now the CRC work is one pass over the datagram plus one byte per
-    candidate."""
+    a datagram of 0xFE, 532 ms); now the CRC work is one pass over the datagram, one byte per
+    candidate and at most one refused frame read directly (MAX_FRAME), also behind valid frames."""
     real = binascii.crc_hqx
     crc_bytes = 0
 
@@ -127,7 +128,10 @@ def test_parse_crcs_each_byte_once_however_many_magic_bytes(monkeypatch):
         crc_bytes += len(buf)
         return real(buf, value)
 
-    for name, data in _worst_cases(65507).items():
+    valid = Encoder(1, 1).encode("DISTANCE_SENSOR", current_distance=300, id=1) * 100  # 100 frames
+    cases = {**_worst_cases(65507), "valid, then FTP headers": valid + _worst_cases(65507 - len(valid))["FTP headers"]}
+    for name, data in cases.items():
+        valid_bytes = len(valid) if name.startswith("valid") else 0
         parse_datagram(data, limit=None)  # makes the per-length tables, once per process
         crc_bytes = 0
         monkeypatch.setattr(binascii, "crc_hqx", counting)
@@ -135,8 +139,8 @@ def test_parse_crcs_each_byte_once_however_many_magic_bytes(monkeypatch):
         frames = parse_datagram(data, c, limit=None)
         monkeypatch.setattr(binascii, "crc_hqx", real)
         candidates = data.count(0xFD) + data.count(0xFE)
-        assert frames == [] and c.junk_bytes == len(data), name
-        assert crc_bytes <= len(data) + candidates, (name, crc_bytes)
+        assert sum(len(f.raw) for f in frames) == valid_bytes == len(data) - c.junk_bytes, name
+        assert crc_bytes <= len(data) + candidates + MAX_FRAME, (name, crc_bytes)
 
 
 def test_worst_datagram_under_the_limit_parses_in_milliseconds():
@@ -290,12 +294,12 @@ def test_each_poll_is_bounded_in_datagrams_and_time_by_costly_datagrams(rig):
         if i % 12 == 0:
             rig.tool.sendto(b"\xfe" * 65507, rig.tools_addr)  # 9 in all
     rig.arrived(rig.link.sock)
-    durations = []
+    durations = []  # CPU s of each poll (wall time would also count this process being descheduled)
     while True:
         before = rig.link.parse.bad_crc + rig.link.parse.oversize
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         rig.link.poll(None)
-        durations.append(time.perf_counter() - t0)
+        durations.append(time.thread_time() - t0)
         if rig.link.parse.bad_crc + rig.link.parse.oversize == before:
             break
     assert rig.link.parse.oversize == 9
