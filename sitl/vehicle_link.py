@@ -220,7 +220,8 @@ class LinkCounters:
     acks_sent: int = 0
     bad_commands: int = 0  # refused: a command field non-finite or out of range
     rate_limited: int = 0  # requests left unanswered: the peer's answer budget was spent
-    poll_budget_stops: int = 0  # polls that stopped on a budget, leaving datagrams for the next
+    poll_budget_stops: int = 0  # socket reads that stopped on a poll budget (datagrams may be left)
+    autopilot_link_refused: int = 0  # of unsigned + bad_signature + replay: on the autopilot's link
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -414,6 +415,7 @@ class VehicleLink:
                         verdict = checker.check(fr.raw, fr.sysid, fr.compid)
                         if verdict != "ok":
                             setattr(self.counters, verdict, getattr(self.counters, verdict) + 1)
+                            self.counters.autopilot_link_refused += checker is self.autopilot_checker
                             continue
                     peer.active = True
                     r = self._handle(peer, fr, snap)

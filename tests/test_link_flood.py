@@ -448,7 +448,7 @@ def test_autopilot_key_refuses_a_squatter_on_the_dead_autopilots_port():
         rig.arrived(rig.link.autopilot_sock)
         assert rig.poll_until_idle(snap) == []
         c = rig.link.counters
-        assert (c.unsigned, c.bad_signature, c.replay) == (2, 2, 1)
+        assert (c.unsigned, c.bad_signature, c.replay, c.autopilot_link_refused) == (2, 2, 1, 5)
 
         # The user's key still covers the tools' links, and only it does.
         for enc, expect in ((Encoder(GCS_SYSID, GCS_COMPID, Signer(USER_KEY, 3)), [2]),
@@ -458,7 +458,7 @@ def test_autopilot_key_refuses_a_squatter_on_the_dead_autopilots_port():
             rig.arrived(rig.link.sock)
             rig.poll_until_idle(snap)
             assert [f["param_index"] for n, f in rig.received(rig.tool) if n == "PARAM_VALUE"] == expect
-        assert c.bad_signature == 3
+        assert c.bad_signature == 3 and c.autopilot_link_refused == 5
     finally:
         autopilot.close()
         rig.close()
