@@ -13,12 +13,19 @@ resumes one byte after any magic byte that did not start a valid frame, so no da
 mangled, can cost a later valid frame. Encoded frames are byte-identical to pymavlink's
 (``tests/test_swarm_mavlink.py`` checks it).
 
+What one datagram can cost is bounded (``parse_datagram``): a datagram over ``DATAGRAM_LIMIT``
+bytes is refused unread, and the rest is parsed in one pass whose work is linear in its length,
+however many magic bytes it holds: a candidate frame after garbage is checked in constant time
+from prefix CRCs, never by a CRC of the bytes it claims, so no byte is CRC'd more than twice.
+
 Ports: instance I of a swarm with base port P uses ``ports_for(P, I)``:
-  P + 10·I      the vehicle's MAVLink socket (it receives every link's traffic here)
+  P + 10·I      the vehicle's socket for the ground station and external tools
   P + 10·I + 1  its autopilot's socket (telemetry to the autopilot, commands from it)
   P + 10·I + 2  the ground station's socket for this vehicle (``mav-gs fly``)
   P + 10·I + 3  an optional external tool (MAVProxy, QGroundControl) when configured as a peer
-and the swarm's zenoh router listens on P + 9 (no instance uses a port ending in 4..9 of its
+  P + 10·I + 4  the vehicle's socket for its own autopilot's link, and nothing else: the
+                autopilot's commands never queue behind a ground station's or a tool's traffic
+and the swarm's zenoh router listens on P + 9 (no instance uses a port ending in 5..9 of its
 decade, so P + 9 is free for every swarm size).
 
 Simulated time: state k of an episode is at ``step_time_us(k)`` µs after boot; every MAVLink
@@ -32,12 +39,13 @@ import hashlib
 import re
 import struct
 import time
+from array import array
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import pymavlink.dialects.v20.common as mavdef
 
-from sitl.params import STEP_S
+from sitl.params import MAX_TURN_RAD, STEP_S
 
 DEFAULT_BASE_PORT = 14560
 ZENOH_PORT_OFFSET = 9
@@ -47,19 +55,25 @@ VEHICLE_COMPID = mavdef.MAV_COMP_ID_AUTOPILOT1
 AUTOPILOT_COMPID = mavdef.MAV_COMP_ID_ONBOARD_COMPUTER
 MAX_DATAGRAM = 65535
 PACK_LIMIT = 1400  # bytes of frames packed into one datagram
+MAX_FRAME = 280  # bytes of the longest MAVLink 2 frame (255-byte payload, signed)
+# Datagrams longer than this are refused unparsed. This project packs at most PACK_LIMIT bytes;
+# pymavlink, MAVProxy and QGroundControl send one frame (<= MAX_FRAME) per datagram; the limit
+# leaves room for a packer that fills a 1,500-byte Ethernet MTU, and caps a datagram's parse cost.
+DATAGRAM_LIMIT = 2048
 
 
 class Ports(NamedTuple):
-    vehicle: int
-    autopilot: int
-    gs: int
-    external: int
+    vehicle: int  # the vehicle's socket for the ground station and external tools
+    autopilot: int  # the autopilot's own socket
+    gs: int  # the ground station's socket
+    external: int  # an external tool's socket (the tool binds it)
+    vehicle_onboard: int  # the vehicle's socket for its autopilot's link only
 
 
 def ports_for(base_port: int, instance: int) -> Ports:
-    """The one place that maps (base port, instance) to ports: P + 10·I (+1, +2, +3)."""
+    """The one place that maps (base port, instance) to ports: P + 10·I (+1, +2, +3, +4)."""
     p = int(base_port) + 10 * int(instance)
-    return Ports(p, p + 1, p + 2, p + 3)
+    return Ports(p, p + 1, p + 2, p + 3, p + 4)
 
 
 def zenoh_port_for(base_port: int) -> int:
@@ -76,7 +90,8 @@ def swarm_port_span(base_port: int, count: int, *, gs: bool = True) -> list[int]
     ports = [zenoh_port_for(base_port)]
     for i in range(count):
         p = ports_for(base_port, i)
-        ports.extend((p.vehicle, p.autopilot, p.gs) if gs else (p.vehicle, p.autopilot))
+        ports.extend((p.vehicle, p.autopilot, p.gs, p.vehicle_onboard) if gs
+                     else (p.vehicle, p.autopilot, p.vehicle_onboard))
     return ports
 
 
@@ -105,6 +120,12 @@ def steps_for_interval_us(interval_us: float) -> int:
 
 
 STEPS_PER_SECOND = steps_for_interval_us(1e6)  # 7: "1 Hz" in simulated time
+
+# The largest |SET_ATTITUDE_TARGET.body_yaw_rate| a valid autopilot sends (rad/s): the float32 of
+# MAX_TURN_RAD / STEP_S, exactly what ``maps.wire.turn_to_yaw_rate`` makes of the largest turn
+# (about 2.3808 rad/s, 136.4 deg/s). The vehicle refuses anything beyond it, and anything
+# non-finite; the autopilot never sends either (``autopilot.link``).
+MAX_BODY_YAW_RATE_RAD_S = float(struct.unpack("<f", struct.pack("<f", MAX_TURN_RAD / STEP_S))[0])
 
 
 # ---------------------------------------------------------------- CRC-16/MCRF4XX
@@ -316,78 +337,199 @@ class ParseCounters:
     junk_bytes: int = 0  # bytes that began no valid frame
     bad_crc: int = 0  # magic + length that fit but failed the CRC
     unknown_msgid: int = 0  # frame of a message this dialect does not define (cannot be checked)
+    bad_length: int = 0  # payload longer than its message's full length (no valid sender makes one)
+    oversize: int = 0  # datagrams over DATAGRAM_LIMIT bytes, refused unparsed
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
 
 
-def parse_datagram(data: bytes, counters: ParseCounters | None = None) -> list[Frame]:
+_MAGIC = re.compile(b"[\xfd\xfe]")
+_MAX_PAYLOAD = {d.id: d.unpacker.size for d in MSGS_BY_ID.values()}
+_REV_EXTRA_BYTE = [bytes((_REV8[b],)) for b in range(256)]
+
+
+def parse_datagram(data: bytes, counters: ParseCounters | None = None,
+                   limit: int | None = DATAGRAM_LIMIT) -> list[Frame]:
     """Every valid MAVLink 1 or 2 frame in one datagram, in order. Nothing carries over between
-    datagrams; after a magic byte that begins no valid frame the scan resumes at the next byte."""
+    datagrams; after a magic byte that begins no valid frame the scan resumes at the next byte.
+    A datagram over ``limit`` bytes is refused whole (counted in ``oversize``); ``limit=None``
+    parses any length (benchmarks, tests).
+
+    Work is linear in len(data) whatever it holds. What valid senders send, frames back to back
+    from the first byte, is read frame by frame with a direct CRC of each (disjoint spans). From
+    the first byte that begins no frame on, ``_scan`` takes over: the magic bytes are found in one
+    C-speed scan, each is checked in constant time (flags, known message, payload length, the
+    frame fits), and the CRCs of all candidates come from one CRC pass over the rest of the
+    datagram, so a datagram of nothing but magic bytes costs one check per byte, never a CRC of
+    the bytes each candidate claims. In all, at most 2·len(data) + MAX_FRAME bytes are CRC'd."""
     c = counters if counters is not None else ParseCounters()
-    out = []
     n = len(data)
-    i = 0
-    while i < n:
-        j2 = data.find(b"\xfd", i)
-        j1 = data.find(b"\xfe", i)
-        if j2 < 0 and j1 < 0:
-            c.junk_bytes += n - i
+    if limit is not None and n > limit:
+        c.oversize += 1
+        return []
+    out: list[Frame] = []
+    at = taken = 0
+    while at < n:
+        cand = _candidate(data, at, n)
+        if cand is None or not _accept(data, cand, c):
             break
-        j = j1 if j2 < 0 or (0 <= j1 < j2) else j2
-        c.junk_bytes += j - i
-        fr = _frame_at(data, j, n, c)
-        if fr is None:
-            c.junk_bytes += 1
-            i = j + 1
-            continue
+        fr = _frame(data, cand)
         out.append(fr)
-        c.frames += 1
-        i = j + len(fr.raw)
+        at += len(fr.raw)
+        taken += len(fr.raw)
+    if at < n:  # the candidate at ``at`` (if any) was just refused and counted
+        taken += _scan(data, at + 1, n, c, out)
+    c.frames += len(out)
+    c.junk_bytes += n - taken
     return out
 
 
-def _frame_at(data: bytes, j: int, n: int, c: ParseCounters) -> Frame | None:
-    if data[j] == 0xFD:
+def _candidate(data: bytes, j: int, n: int) -> tuple | None:
+    """(j, msgid, extra or None, crc_at, total, plen) for a magic byte at j whose frame fits in
+    the datagram and whose flags are known; None otherwise."""
+    m = data[j]
+    if m == 0xFD:
         if j + 12 > n:
             return None
         plen, iflags = data[j + 1], data[j + 2]
         if iflags & ~0x01:
             return None  # an incompatibility flag we do not know: the frame must be dropped
         total = 12 + plen + (13 if iflags & 0x01 else 0)
-        if j + total > n:
-            return None
         msgid = data[j + 7] | (data[j + 8] << 8) | (data[j + 9] << 16)
-        extra = CRC_EXTRA.get(msgid)
-        if extra is None:
-            c.unknown_msgid += 1
+        crc_at = j + 10 + plen
+    elif m == 0xFE:  # MAVLink 1
+        if j + 8 > n:
             return None
-        end = j + 10 + plen
-        crc = data[end] | (data[end + 1] << 8)
-        if x25crc(data[j + 1:end] + _EXTRA_BYTE[extra]) != crc:
-            c.bad_crc += 1
-            return None
-        return Frame(msgid, data[j + 5], data[j + 6], data[j + 4], bytes(data[j + 10:end]),
-                     bytes(data[j:j + total]), bool(iflags & 0x01))
-    # MAVLink 1
-    if j + 8 > n:
+        plen = data[j + 1]
+        total = 8 + plen
+        msgid = data[j + 5]
+        crc_at = j + 6 + plen
+    else:
         return None
-    plen = data[j + 1]
-    total = 8 + plen
     if j + total > n:
         return None
-    msgid = data[j + 5]
-    extra = CRC_EXTRA.get(msgid)
+    return j, msgid, CRC_EXTRA.get(msgid), crc_at, total, plen
+
+
+def _accept(data: bytes, cand: tuple, c: ParseCounters) -> bool:
+    """Whether candidate ``cand`` is a valid frame, by a direct CRC; a refusal is counted."""
+    j, msgid, extra, crc_at, _, plen = cand
     if extra is None:
         c.unknown_msgid += 1
-        return None
-    end = j + 6 + plen
-    crc = data[end] | (data[end + 1] << 8)
-    if x25crc(data[j + 1:end] + _EXTRA_BYTE[extra]) != crc:
+        return False
+    if plen > _MAX_PAYLOAD[msgid]:
+        c.bad_length += 1
+        return False
+    if x25crc(data[j + 1:crc_at] + _EXTRA_BYTE[extra]) != data[crc_at] | (data[crc_at + 1] << 8):
         c.bad_crc += 1
-        return None
-    return Frame(msgid, data[j + 3], data[j + 4], data[j + 2], bytes(data[j + 6:end]),
-                 bytes(data[j:j + total]), False)
+        return False
+    return True
+
+
+def _frame(data: bytes, cand: tuple) -> Frame:
+    j, msgid, _, crc_at, total, _ = cand
+    if data[j] == 0xFD:
+        return Frame(msgid, data[j + 5], data[j + 6], data[j + 4], bytes(data[j + 10:crc_at]),
+                     bytes(data[j:j + total]), bool(data[j + 2] & 0x01))
+    return Frame(msgid, data[j + 3], data[j + 4], data[j + 2], bytes(data[j + 6:crc_at]), bytes(data[j:j + total]),
+                 False)
+
+
+def _scan(data: bytes, start: int, n: int, c: ParseCounters, out: list[Frame]) -> int:
+    """Frames of data[start:] appended to ``out`` (bytes taken returned), in two passes: every
+    candidate first (independent of which frames end up accepted), then, in order and skipping
+    candidates inside an accepted frame, the checks of ``_accept`` with each CRC from
+    ``_prefix_crcs`` (both passes are written out: they run once per magic byte)."""
+    cands = []
+    need = []
+    max_payload = _MAX_PAYLOAD
+    for m in _MAGIC.finditer(data, start):
+        j = m.start()  # _candidate, inline
+        if data[j] == 0xFD:
+            if j + 12 > n or data[j + 2] & ~0x01:
+                continue
+            plen = data[j + 1]
+            total = 12 + plen + (13 if data[j + 2] & 0x01 else 0)
+            msgid = data[j + 7] | (data[j + 8] << 8) | (data[j + 9] << 16)
+            crc_at = j + 10 + plen
+        else:
+            if j + 8 > n:
+                continue
+            plen = data[j + 1]
+            total = 8 + plen
+            msgid = data[j + 5]
+            crc_at = j + 6 + plen
+        if j + total > n:
+            continue
+        limit = max_payload.get(msgid)
+        if limit is None or plen > limit:
+            cands.append((j, msgid, None if limit is None else CRC_EXTRA[msgid], crc_at, total, plen))
+            continue  # refused and counted in the second pass, unless inside an accepted frame
+        cands.append((j, msgid, CRC_EXTRA[msgid], crc_at, total, plen))
+        need.append(j + 1)
+        need.append(crc_at)
+    if not cands:
+        return 0
+    prefix = _prefix_crcs(data, start, need)
+    at = taken = 0  # end of the last accepted frame; bytes in accepted frames
+    for cand in cands:
+        j, msgid, extra, crc_at, total, plen = cand
+        if j < at:
+            continue
+        if extra is None:
+            c.unknown_msgid += 1
+            continue
+        if plen > _MAX_PAYLOAD[msgid]:
+            c.bad_length += 1
+            continue
+        # CRC of data[j+1:crc_at] + extra, in crc_hqx's (bit-reversed) domain, from the prefixes.
+        s = prefix[crc_at] ^ _zeros_crc(crc_at - j - 1, prefix[j + 1] ^ 0xFFFF)
+        if binascii.crc_hqx(_REV_EXTRA_BYTE[extra], s) != _rev16(data[crc_at] | (data[crc_at + 1] << 8)):
+            c.bad_crc += 1
+            continue
+        out.append(_frame(data, cand))
+        taken += total
+        at = j + total
+    return taken
+
+
+def _prefix_crcs(data: bytes, start: int, positions: list[int]) -> dict[int, int]:
+    """{x: crc_hqx(bit-reversed data[start:x], 0)} for each x in ``positions`` (all >= start):
+    one CRC pass over data[start:], split at the sorted positions (MAVLink's CRC is crc_hqx over
+    bit-reversed bytes, see ``x25crc``). Only differences of these matter (``_zeros_crc``), so
+    the pass may begin anywhere before the first candidate."""
+    mv = memoryview(data[start:].translate(_REV8))
+    out = {}
+    state = 0
+    at = start
+    for x in sorted(set(positions)):
+        state = binascii.crc_hqx(mv[at - start:x - start], state)
+        out[x] = state
+        at = x
+    return out
+
+
+_ZEROS_TABLES: dict[int, tuple[array, array]] = {}  # <= 265 lengths x 1 KiB
+
+
+def _zeros_crc(k: int, v: int) -> int:
+    """crc_hqx(bytes(k), v) in constant time. CRCs are linear over GF(2), so the CRC of a span
+    starting from state I is the prefix difference plus this term: crc(T[a:b], I) =
+    P[b] ^ crc(zeros(b - a), P[a] ^ I) with P[x] = crc(T[:x], 0). Tables per span length k
+    (at most 265 lengths) are made on first use from 16 basis states."""
+    t = _ZEROS_TABLES.get(k)
+    if t is None:
+        zeros = bytes(k)
+        t = (array("H", bytes(512)), array("H", bytes(512)))
+        for half, shift in ((0, 0), (1, 8)):
+            basis = [binascii.crc_hqx(zeros, 1 << (b + shift)) for b in range(8)]
+            tab = t[half]
+            for x in range(1, 256):
+                low = x & -x
+                tab[x] = tab[x ^ low] ^ basis[low.bit_length() - 1]
+        _ZEROS_TABLES[k] = t
+    return t[0][v & 0xFF] ^ t[1][v >> 8]
 
 
 def decode(frame: Frame) -> tuple[str, dict]:
