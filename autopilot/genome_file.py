@@ -1,10 +1,30 @@
 """Genome files (.npz): the flat genome, its network layout, the model version, the tag trigger
 (field ``tag_trigger``, written only when not "level", so files from before it existed and
-level-trigger files are byte-identical), the experiment it came from and free-form provenance. Written by ``mav-gs genome`` and ``mav-gs evolve``, read
-by ``mav-gs replay``, ``mav-autopilot`` and the swarm. A file that is not one, or whose layout or
-model version does not fit, is refused with a message naming the file and the field."""
+level-trigger files are byte-identical), the experiment it came from and free-form provenance.
+Written by ``mav-gs genome`` and ``mav-gs evolve``, read by ``mav-gs replay``, ``mav-autopilot``
+and the swarm.
 
+Every field is checked on reading, and anything else is refused with a ``GenomeError`` naming
+the file and the field (``FIELDS`` lists them with the dtype and shape each must have):
+
+- ``format``, ``experiment``, ``provenance`` and ``tag_trigger`` are 0-d unicode strings;
+  ``provenance`` holds a JSON object with finite numbers only;
+- ``model_version`` is a 0-d integer equal to this mavswarm's ``MODEL_VERSION``;
+- ``layout`` is three integers [7 or 9, hidden >= 1, 2];
+- ``genome`` is float64 of shape (genome length of the layout,) with every gene finite. A NaN
+  or infinite gene is refused: the network's outputs would be NaN, and a NaN turn flies the MAV
+  to NaN positions. Large finite genes are accepted (the sigmoids saturate; bounding them is the
+  optimizer's business, not the file's);
+- ``fitness`` is a 0-d float64, finite or NaN ("not known": a random genome);
+- a field this version does not know is refused rather than ignored: it was written by a newer
+  mavswarm and may change what the genome means (as ``tag_trigger`` did).
+
+Written fields always have these dtypes, so every file ``save_genome`` wrote reads back.
+"""
+
+import errno
 import json
+import math
 import os
 import tempfile
 import zipfile
@@ -16,6 +36,18 @@ import numpy as np
 from autopilot.network import MODEL_VERSION, TAG_TRIGGERS, Layout
 
 FORMAT = "mavswarm-genome"
+REQUIRED_FIELDS = ("format", "genome", "layout", "model_version")
+# field -> what it must be (the error message's words); every field a file may hold.
+FIELDS = {
+    "format": f"the string {FORMAT!r}",
+    "genome": "a 1-D float64 array of finite genes",
+    "layout": "three integers [7 or 9, hidden >= 1, 2]",
+    "model_version": "an integer",
+    "experiment": "a string",
+    "fitness": "a finite float64 scalar or NaN (not known)",
+    "provenance": "a string holding a JSON object",
+    "tag_trigger": "a string",
+}
 
 
 class GenomeError(ValueError):
@@ -37,10 +69,16 @@ class GenomeFile:
         return self.layout.n_in == 9
 
 
+def _os_error(exc: OSError, path: Path) -> OSError:
+    """The same error, naming the genome file (a failed write of the temporary file or a full
+    disk mid-write would otherwise name a temporary path, or no path at all)."""
+    return type(exc)(exc.errno, exc.strerror or str(exc), str(path))
+
+
 def save_genome(path, gf: GenomeFile) -> Path:
-    """Write atomically (temp file + rename): a kill mid-write never leaves a half file."""
+    """Write atomically (temp file + rename): a kill or a full disk mid-write never leaves a half
+    file or a temporary one. An OSError (full disk, read-only, not a directory) names ``path``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     genome = np.ascontiguousarray(gf.genome, dtype=np.float64)
     if gf.tag_trigger not in TAG_TRIGGERS:
         raise GenomeError(f"{path}: tag_trigger {gf.tag_trigger!r} is not one of {TAG_TRIGGERS}")
@@ -48,23 +86,51 @@ def save_genome(path, gf: GenomeFile) -> Path:
     if genome.shape != (gf.layout.genome_length,):
         raise GenomeError(f"{path}: genome has {genome.size} genes, layout {gf.layout.describe()} needs "
                           f"{gf.layout.genome_length}")
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
     try:
-        with open(tmp, "wb") as fh:
+        provenance = json.dumps(gf.provenance, sort_keys=True, allow_nan=False)
+    except ValueError:
+        raise GenomeError(f"{path}: provenance holds a NaN or infinite number (JSON has none)") from None
+    tmp = None
+    try:
+        if path.parent.exists() and not path.parent.is_dir():
+            raise NotADirectoryError(errno.ENOTDIR, f"{path.parent} is not a directory", str(path))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        with os.fdopen(fd, "wb") as fh:
             np.savez(fh, format=np.array(FORMAT), genome=genome,
                      layout=np.array([gf.layout.n_in, gf.layout.n_hidden, gf.layout.n_out], dtype=np.int64),
                      model_version=np.array(gf.model_version, dtype=np.int64),
                      experiment=np.array(gf.experiment), fitness=np.array(gf.fitness, dtype=np.float64),
-                     provenance=np.array(json.dumps(gf.provenance, sort_keys=True)), **extra)
+                     provenance=np.array(provenance), **extra)
         os.replace(tmp, path)
+    except OSError as exc:
+        raise _os_error(exc, path) from exc
     finally:
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
     return path
 
 
+def _string(path: Path, data: dict, key: str) -> str:
+    """Field ``key``: a 0-d unicode string."""
+    value = data[key]
+    if value.shape != () or value.dtype.kind != "U":
+        raise GenomeError(f"{path}: field '{key}' must be {FIELDS[key]}, got {_what(value)}")
+    return str(value)
+
+
+def _what(value: np.ndarray) -> str:
+    """How a field looks, for an error message: dtype, shape and (when small) the value."""
+    shown = f" {value.tolist()!r}" if value.size <= 4 else ""
+    return f"{value.dtype} of shape {value.shape}{shown}"
+
+
+def _finite_json_constant(name: str):
+    raise ValueError(f"{name} is not a finite number")
+
+
 def load_genome(path, expect_layout: Layout | None = None) -> GenomeFile:
+    """Read and check a genome file (module docstring); a GenomeError names the file and field."""
     path = Path(path)
     if not path.is_file():
         raise GenomeError(f"{path}: no such genome file")
@@ -73,37 +139,58 @@ def load_genome(path, expect_layout: Layout | None = None) -> GenomeFile:
             data = {k: z[k] for k in z.files}
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
         raise GenomeError(f"{path}: not a genome file (.npz): {exc}") from None
-    for key in ("format", "genome", "layout", "model_version"):
+    for key in REQUIRED_FIELDS:
         if key not in data:
             raise GenomeError(f"{path}: field '{key}' is missing (is this a mavswarm genome file?)")
-    if str(data["format"]) != FORMAT:
+    if _string(path, data, "format") != FORMAT:
         raise GenomeError(f"{path}: field 'format' is {str(data['format'])!r}, expected {FORMAT!r}")
-    version = int(data["model_version"])
+    unknown = sorted(set(data) - set(FIELDS))
+    if unknown:
+        raise GenomeError(f"{path}: field '{unknown[0]}' is not one this mavswarm knows (known: "
+                          f"{', '.join(FIELDS)}); was the file written by a newer version?")
+    mv = data["model_version"]
+    if mv.shape != () or mv.dtype.kind not in "iu":
+        raise GenomeError(f"{path}: field 'model_version' must be {FIELDS['model_version']}, got {_what(mv)}")
+    version = int(mv)
     if version != MODEL_VERSION:
         raise GenomeError(f"{path}: field 'model_version' is {version}; this mavswarm flies model version "
                           f"{MODEL_VERSION}")
-    lay = np.asarray(data["layout"]).ravel()
-    if lay.shape != (3,) or lay[2] != 2 or lay[0] not in (7, 9) or lay[1] < 1:
-        raise GenomeError(f"{path}: field 'layout' is {lay.tolist()}, expected [7 or 9, hidden >= 1, 2]")
+    lay = data["layout"]
+    if lay.shape != (3,) or lay.dtype.kind not in "iu" or lay[2] != 2 or lay[0] not in (7, 9) or lay[1] < 1:
+        raise GenomeError(f"{path}: field 'layout' must be {FIELDS['layout']}, got {_what(lay)}")
     layout = Layout(int(lay[0]), int(lay[1]), int(lay[2]))
-    genome = np.asarray(data["genome"], dtype=np.float64)
+    genome = data["genome"]
+    if genome.dtype != np.float64:
+        raise GenomeError(f"{path}: field 'genome' must be float64, got {genome.dtype}")
     if genome.shape != (layout.genome_length,):
         raise GenomeError(f"{path}: field 'genome' has shape {genome.shape}, layout {layout.describe()} needs "
                           f"({layout.genome_length},)")
-    if not np.all(np.isfinite(genome)):
-        raise GenomeError(f"{path}: field 'genome' has non-finite values")
+    bad = np.flatnonzero(~np.isfinite(genome))
+    if bad.size:
+        raise GenomeError(f"{path}: field 'genome' has {bad.size} non-finite genes (the first, gene {bad[0]}, "
+                          f"is {float(genome[bad[0]])!r}); a genome must be finite")
     if expect_layout is not None and layout != expect_layout:
         raise GenomeError(f"{path}: layout {layout.describe()} does not fit this scenario, which needs "
                           f"{expect_layout.describe()} (cooperative genomes are 9-input)")
-    trigger = str(data["tag_trigger"]) if "tag_trigger" in data else "level"
+    trigger = _string(path, data, "tag_trigger") if "tag_trigger" in data else "level"
     if trigger not in TAG_TRIGGERS:
         raise GenomeError(f"{path}: field 'tag_trigger' is {trigger!r}, expected one of {', '.join(TAG_TRIGGERS)}")
+    experiment = _string(path, data, "experiment") if "experiment" in data else ""
+    fitness = math.nan
+    if "fitness" in data:
+        fit = data["fitness"]
+        if fit.shape != () or fit.dtype != np.float64 or np.isinf(fit):
+            raise GenomeError(f"{path}: field 'fitness' must be {FIELDS['fitness']}, got {_what(fit)}")
+        fitness = float(fit)
     prov = {}
     if "provenance" in data:
+        text = _string(path, data, "provenance")
         try:
-            prov = json.loads(str(data["provenance"]))
-        except json.JSONDecodeError:
-            raise GenomeError(f"{path}: field 'provenance' is not JSON") from None
-    return GenomeFile(genome=genome, layout=layout, model_version=version,
-                      experiment=str(data.get("experiment", "")),
-                      fitness=float(data.get("fitness", np.nan)), provenance=prov, tag_trigger=trigger)
+            prov = json.loads(text, parse_constant=_finite_json_constant)
+        except ValueError as exc:  # JSONDecodeError is a ValueError, and so is a NaN constant
+            raise GenomeError(f"{path}: field 'provenance' is not JSON with finite numbers ({exc})") from None
+        if not isinstance(prov, dict):
+            raise GenomeError(f"{path}: field 'provenance' must be {FIELDS['provenance']}, got JSON "
+                              f"{type(prov).__name__}")
+    return GenomeFile(genome=genome, layout=layout, model_version=version, experiment=experiment,
+                      fitness=fitness, provenance=prov, tag_trigger=trigger)

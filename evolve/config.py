@@ -33,6 +33,14 @@ keep their defaults harmlessly; ``sigma_scaling = true`` with "paper" is refused
 ``record.checkpoint_every`` and ``record.flights_every`` are in generations; 0 means "only at the
 end of the run".
 
+Upper bounds: the keys that size a run's memory have one (``_Spec.hi`` with its reason in
+``_Spec.hi_why``; see "Memory bounds" below): ga.population <= 10,000, budget.tests <= 1,000,
+network.hidden <= 1,000, budget.generations <= 100,000, budget.runs <= 1,000, at most 1,000
+recorded flights per run (generations / record.flights_every), ga.mutation_range <= 1,000. Each
+is at least 20 times the paper's value (population 100, tests 12, hidden 18, generations 5,000,
+21 flights); a value above one is refused, naming the file and the key, before anything is
+allocated.
+
 Run records and experiment files: ``to_toml`` writes a run's resolved config (a *record*, first
 line ``RECORD_HEADER``) with every key except those added after runs existed, which it writes only
 off the value an absent key had before the key existed (``_Spec.legacy``, or the default where the
@@ -76,6 +84,27 @@ VARIANTS_DIR = "variants"  # evolve/experiments/variants/: shipped variants, not
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
+# Memory bounds. Measured with tracemalloc over one generation (evaluate + fitness + history row +
+# tell): about 550 bytes per episode (population x tests: the evaluator's per-episode outputs,
+# the distances derived from them and the fitness's per-episode summaries) plus about 40 bytes per
+# gene of the population (five float64 copies of the genomes: the optimizer's state, ask's
+# output, tell's children). With every key at its bound, 10,000 teams x 1,000 tests x 550 B =
+# 5.5 GB plus 10,000 x 12,002 genes (a 9-1000-2 network) x 40 B = 4.8 GB: about 10 GB, which
+# fits this project's 24 GiB machine beside the OS and a second process.
+POPULATION_MAX = 10_000  # the paper's 100, x 100
+TESTS_MAX = 1_000  # the paper's 12 (B and C), x 83
+HIDDEN_MAX = 1_000  # the paper's 18 (B), x 55
+# history.csv is read whole on resume, by replay and by the report (about 0.7 KB per row in memory).
+GENERATIONS_MAX = 100_000  # the paper's 5,000 (B and C), x 20
+RUNS_MAX = 1_000  # the paper's 10, x 100: a report holds every run's history (1,000 x 5,000 rows = 3.5 GB)
+# Each recorded flight's genome is kept in memory and in every checkpoint, and every flight is
+# flown again when a run resumes; the paper's budget records 21 (5,000 generations, every 250).
+FLIGHTS_MAX = 1_000
+# Genes move by at most this per mutation; a huge range overflows genes to infinity, and a genome
+# with an infinite gene can be neither flown nor saved (autopilot.genome_file refuses it).
+MUTATION_RANGE_MAX = 1_000.0  # the paper's 0.5, x 2,000
+
+
 class ConfigError(ValueError):
     """A bad experiment file or override; the CLI prints it as one line, without a traceback."""
 
@@ -97,6 +126,7 @@ class _Spec:
     # A key whose default changed after run directories existed: the value an absent key had
     # before (a record without the key reads as this; to_toml leaves the key out at this value).
     legacy: Any = None
+    hi_why: str = ""  # why ``hi`` is the bound (the error message says it)
 
 
 def _key(default: Any, kind: type, doc: str, **limits: Any) -> Any:
@@ -133,7 +163,8 @@ class WorldConfig:
 
 @dataclass(frozen=True)
 class NetworkConfig:
-    hidden: int = _key(15, int, "hidden neurons; inputs (7, or 9 if cooperative) are derived", lo=1)
+    hidden: int = _key(15, int, "hidden neurons; inputs (7, or 9 if cooperative) are derived", lo=1,
+                       hi=HIDDEN_MAX, hi_why="the population's genomes must fit in memory")
     tag_trigger: str = _key(
         "level",
         str,
@@ -185,13 +216,15 @@ class GAConfig:
     algorithm: str = _key(
         "paper", str, "paper (truncation + copies) or variant_c (roulette + crossover)", choices=ALGORITHMS
     )
-    population: int = _key(100, int, "teams (genomes) per generation", lo=2)
+    population: int = _key(100, int, "teams (genomes) per generation", lo=2, hi=POPULATION_MAX,
+                           hi_why="a generation's episodes and genomes must fit in memory")
     parents: int = _key(20, int, "paper: best teams that reproduce", lo=1)
     copies: int = _key(5, int, "paper: copies per parent (parents * copies = population)", lo=1)
     mutation_rate: float = _key(
         0.25, float, "paper: probability that a gene of a copy mutates", lo=0.0, hi=1.0
     )
-    mutation_range: float = _key(0.5, float, "mutation adds uniform [-range, +range]", lo=0.0)
+    mutation_range: float = _key(0.5, float, "mutation adds uniform [-range, +range]", lo=0.0,
+                                 hi=MUTATION_RANGE_MAX, hi_why="genes must stay finite")
     sigma_scaling: bool = _key(False, bool, "variant_c: sigma-scale the roulette's expected values")
     pairs: int = _key(94, int, "variant_c: roulette parent pairs, one child each", lo=0)
     immigrants: int = _key(5, int, "variant_c: new random individuals per generation", lo=0)
@@ -200,9 +233,12 @@ class GAConfig:
 
 @dataclass(frozen=True)
 class BudgetConfig:
-    generations: int = _key(2500, int, "generations per run", lo=1)
-    tests: int = _key(4, int, "episodes per team per generation (half inside the enclosure)", lo=1)
-    runs: int = _key(10, int, "independent runs (replications) of the experiment", lo=1)
+    generations: int = _key(2500, int, "generations per run", lo=1, hi=GENERATIONS_MAX,
+                            hi_why="history.csv is read whole on resume, replay and report")
+    tests: int = _key(4, int, "episodes per team per generation (half inside the enclosure)", lo=1,
+                      hi=TESTS_MAX, hi_why="a generation's episodes must fit in memory")
+    runs: int = _key(10, int, "independent runs (replications) of the experiment", lo=1, hi=RUNS_MAX,
+                     hi_why="a report holds every run's history")
 
 
 @dataclass(frozen=True)
@@ -310,7 +346,8 @@ def _check_value(source: str, dotted: str, value: Any, spec: _Spec) -> Any:
         op = ">" if spec.lo_open else ">="
         raise ConfigError(f"{source}: '{dotted}' must be {op} {spec.lo:g}, got {value!r}")
     if spec.hi is not None and value > spec.hi:
-        raise ConfigError(f"{source}: '{dotted}' must be <= {spec.hi:g}, got {value!r}")
+        why = f" ({spec.hi_why})" if spec.hi_why else ""
+        raise ConfigError(f"{source}: '{dotted}' must be <= {spec.hi:g}{why}, got {value!r}")
     return value
 
 
@@ -332,6 +369,15 @@ def _build_section(source: str, section: str, table: Any, record: bool = False) 
     return cls(**values)
 
 
+def recorded_flights(generations: int, flights_every: int) -> int:
+    """How many best-team flights a run records: generations 0, every, 2 * every, ... and the last
+    one (``evolve.trainer``); only the last when ``flights_every`` is 0."""
+    if flights_every <= 0:
+        return 1
+    every_k = -(-generations // flights_every)  # generations g < generations with g % every == 0
+    return every_k + (0 if (generations - 1) % flights_every == 0 else 1)
+
+
 def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
     w, ga = cfg.world, cfg.ga
     if w.target == "evader" and w.evader_speed_divisor is None:
@@ -343,6 +389,13 @@ def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
         raise ConfigError(f"{source}: 'world.evader_speed_divisor' applies only to world.target = 'evader'")
     if w.target == "fixed" and w.evader_clearance_m != 0.0:
         raise ConfigError(f"{source}: 'world.evader_clearance_m' applies only to world.target = 'evader'")
+    flights = recorded_flights(cfg.budget.generations, cfg.record.flights_every)
+    if flights > FLIGHTS_MAX:
+        raise ConfigError(
+            f"{source}: 'record.flights_every' = {cfg.record.flights_every} records {flights} flights over "
+            f"budget.generations = {cfg.budget.generations}; at most {FLIGHTS_MAX} (each flight's genome is kept "
+            "in memory and in every checkpoint)"
+        )
     fit = cfg.fitness
     if fit.beta_of == "capturer":
         for key, value, default in (("beta_without_tag", fit.beta_without_tag, "zero"),

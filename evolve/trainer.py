@@ -25,6 +25,10 @@ SIGINT (Ctrl-C) while ``run`` is active in the main thread: the current generati
 a checkpoint written, and ``run`` returns with ``interrupted=True`` (the CLI exits 130). A second
 Ctrl-C raises KeyboardInterrupt at once; the files are still consistent (all writes are atomic
 or appends that a resume truncates).
+
+A write the system refuses (a full disk, a read-only file system) raises an OSError that names
+the file, and leaves the files as a kill would: consistent, and resumable once there is room
+(``--resume`` truncates a torn history line and recomputes from the last checkpoint).
 """
 
 from __future__ import annotations
@@ -343,6 +347,8 @@ class Trainer:
 
     # -- entry point ---------------------------------------------------------------------------
     def run(self) -> RunResult:
+        if self.run_dir.exists() and not self.run_dir.is_dir():
+            raise rd.RunDirError(f"{self.run_dir}: not a directory (give --out a directory for the run)")
         self.run_dir.mkdir(parents=True, exist_ok=True)
         with _dir_lock(self.run_dir), self._sigint_guard():
             return self._run_locked()
@@ -395,8 +401,9 @@ class Trainer:
         last_ckpt_gen = state.generation
         if self.on_start is not None:
             self.on_start(state.generation)
+        closed = False
         try:
-            with open(self.history_path, "a", encoding="utf-8") as hist:
+            with self._history_file() as hist:
                 while state.generation < n_gen:
                     gres = evaluate_generation(parts, state)
                     t0 = time.perf_counter()
@@ -404,8 +411,9 @@ class Trainer:
                     t1 = time.perf_counter()
                     g = gres.generation
                     row = history_row(parts, gres, state.best_fitness)
-                    hist.write(rd.history_line(self.columns, row))
-                    hist.flush()
+                    with self._history_errors():
+                        hist.write(rd.history_line(self.columns, row))
+                        hist.flush()
                     t2 = time.perf_counter()
                     team = gres.best_team
                     last_best = (gres.genomes[team].copy(), float(gres.fitness[team]))
@@ -433,8 +441,9 @@ class Trainer:
                            and state.generation % self.cfg.record.checkpoint_every == 0)
                     if due or state.generation == n_gen or self._stop_requested:
                         t4 = time.perf_counter()
-                        hist.flush()
-                        os.fsync(hist.fileno())
+                        with self._history_errors():
+                            hist.flush()
+                            os.fsync(hist.fileno())
                         self._checkpoint(parts, state, last_best, flight_gens, flight_genomes)
                         last_ckpt_gen = state.generation
                         session.update(ended_utc=_utc_now(), to_generation=int(state.generation),
@@ -457,9 +466,15 @@ class Trainer:
                            wall_s=round(time.perf_counter() - t_start, 3))
             status = rd.STATUS_INTERRUPTED if interrupted else rd.STATUS_FINISHED
             self._write_run_json(status, state.generation, session, timings, started)
-        finally:
+            closed = True
             if recorder is not None:
                 recorder.close()
+        finally:
+            if recorder is not None and not closed:
+                # Already failing (a full disk, Ctrl-C): closing the recording may fail the same
+                # way, and must not replace the error that names the first file that failed.
+                with contextlib.suppress(Exception):
+                    recorder.close()
         result.generations_done = state.generation
         result.finished = state.generation == n_gen
         result.interrupted = not result.finished
@@ -470,6 +485,31 @@ class Trainer:
         return result
 
     # -- pieces --------------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def _history_file(self) -> Iterator[Any]:
+        """history.csv open for appending. Closing it after a failed write (its buffer still
+        holds the line) fails again: that second error must not hide the first."""
+        hist = open(self.history_path, "a", encoding="utf-8")  # noqa: SIM115 - closed below
+        try:
+            yield hist
+        except BaseException:
+            with contextlib.suppress(OSError):
+                hist.close()
+            raise
+        with self._history_errors():
+            hist.close()
+
+    @contextlib.contextmanager
+    def _history_errors(self) -> Iterator[None]:
+        """An OSError while appending to history.csv (a full disk fails the write or the flush,
+        with no path) names history.csv."""
+        try:
+            yield
+        except OSError as exc:
+            if exc.filename is not None:
+                raise
+            raise rd.named_os_error(exc, self.history_path) from exc
+
     def _is_flight_generation(self, g: int) -> bool:
         every = self.cfg.record.flights_every
         return g == self.cfg.budget.generations - 1 or (every > 0 and g % every == 0)

@@ -1,10 +1,24 @@
 """``mav-gs``: the ground station's command line. Each sub-command lives in its own module with a
-``register(subparsers)`` function; this file only wires them and turns expected errors
-(``UserError`` and its subclasses) into one clear line on stderr and exit status 2."""
+``register(subparsers)`` function; this file only wires them and turns every error a user or the
+machine can cause into one clear line on stderr, with the exit statuses of ``sitl.cli_errors``:
+2 for bad input (``UserError`` and the ``user_facing`` ValueErrors, which name the flag, the file
+and its field or key), 1 when the system refused a read or write (the line names the path) or
+memory ran out, 130 for Ctrl-C. The command modules, and with them numpy, numba and rerun, are
+imported inside that net, so a Ctrl-C during the imports prints one line too."""
 
 import argparse
+import contextlib
+import errno
 import importlib
+import io
+import os
+import re
+import signal
 import sys
+import threading
+from pathlib import Path
+
+from sitl.cli_errors import EXIT_INTERRUPTED, EXIT_RUNTIME, EXIT_USAGE, memory_error_line, os_error_line
 
 # Sub-command modules, in the order --help lists them.
 _COMMAND_MODULES = (
@@ -16,11 +30,39 @@ _COMMAND_MODULES = (
     "ground_station.fly_cmd",
     "ground_station.warm_cmd",
     "ground_station.reproduce_cmd",
+    "ground_station.view_cmd",
 )
 
 
 class UserError(Exception):
     """An error in what the user gave us (a file, a flag, a value): printed without a traceback."""
+
+
+_OS_ERROR_RE = re.compile(r"os error (\d+)")
+
+
+@contextlib.contextmanager
+def recording_write(path: str | Path):
+    """Around the rerun SDK's writes of the recording ``path``: the SDK reports a failed write as
+    a RuntimeError ("Failed to create file: Read-only file system (os error 30)", or after a full
+    disk only "File-writer thread shut down prematurely"); turn it into an OSError naming the
+    file, so the CLI prints it as one line. A full disk is named when the folder has no space."""
+    try:
+        yield
+    except RuntimeError as exc:
+        code = _OS_ERROR_RE.search(str(exc))
+        err = int(code.group(1)) if code else None
+        if err is None and _no_space_left(Path(path).parent):
+            err = errno.ENOSPC
+        reason = os.strerror(err) if err is not None else f"cannot write the recording ({exc})"
+        raise OSError(err, reason, str(path)) from exc
+
+
+def _no_space_left(folder: Path) -> bool:
+    try:
+        return os.statvfs(folder).f_bavail == 0
+    except OSError:
+        return False
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,22 +83,68 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _SigintDuringImports:
+    """While the command modules are imported: note that a SIGINT arrived, then raise
+    KeyboardInterrupt as Python's own handler does. numpy's C initialisation turns a
+    KeyboardInterrupt raised inside it into ``ImportError: numpy._core.multiarray failed to
+    import`` (printing the KeyboardInterrupt's traceback on the way), and a half-imported module
+    can fail later in other ways; once a SIGINT is noted, whatever the imports raise (or their
+    finishing anyway) is that Ctrl-C, and what they printed to stderr is dropped (otherwise it is
+    passed on: import-time warnings). A SIGINT that is ignored (a background job) stays ignored."""
+
+    def __init__(self) -> None:
+        self.seen = False
+        self._previous = None
+        self._stderr = None
+
+    def _handler(self, signum, frame) -> None:  # noqa: ANN001
+        self.seen = True
+        raise KeyboardInterrupt
+
+    def __enter__(self) -> "_SigintDuringImports":
+        if (threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+            self._previous = signal.signal(signal.SIGINT, self._handler)
+            self._stderr, sys.stderr = sys.stderr, io.StringIO()
+        return self
+
+    def __exit__(self, kind, exc, tb) -> bool:  # noqa: ANN001
+        if self._previous is not None:
+            held, sys.stderr = sys.stderr, self._stderr
+            signal.signal(signal.SIGINT, self._previous)
+            if not self.seen:
+                sys.stderr.write(held.getvalue())
+        if self.seen:
+            raise KeyboardInterrupt from None
+        return False
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
     try:
+        with _SigintDuringImports():
+            parser = build_parser()  # imports every command module, numpy, numba, shapely, rerun
+        args = parser.parse_args(argv)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("mav-gs: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except UserError as exc:
         print(f"mav-gs: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
     except ValueError as exc:  # MapError, ConfigError, GenomeError subclass ValueError with clear text
         if getattr(exc, "user_facing", False):
             print(f"mav-gs: error: {exc}", file=sys.stderr)
-            return 2
+            return EXIT_USAGE
         raise
+    except BrokenPipeError:  # stdout went away (`mav-gs ... | head`): nothing to say, and nowhere to say it
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_RUNTIME
+    except OSError as exc:
+        print(f"mav-gs: error: {os_error_line(exc)}", file=sys.stderr)
+        return EXIT_RUNTIME
+    except MemoryError as exc:
+        print(f"mav-gs: error: {memory_error_line(exc)}", file=sys.stderr)
+        return EXIT_RUNTIME
 
 
 if __name__ == "__main__":

@@ -48,8 +48,8 @@ def _demo(args: argparse.Namespace) -> int:
         if rc:
             return rc
     print("\nRecordings:")
-    print(f"  evolution: {run_dir / 'evolution.rrd'}   (open: rerun {run_dir / 'evolution.rrd'})")
-    print(f"  flight:    {flight_dir / 'flight.rrd'}   (open: rerun {flight_dir / 'flight.rrd'})")
+    print(f"  evolution: {run_dir / 'evolution.rrd'}   (open: mav-gs view {run_dir / 'evolution.rrd'})")
+    print(f"  flight:    {flight_dir / 'flight.rrd'}   (open: mav-gs view {flight_dir / 'flight.rrd'})")
     print(f"  outcome:   {flight_dir / 'outcome.json'}")
     return 0
 

@@ -9,6 +9,8 @@ S is the run seed (default 0): with the same experiment and seed, history.csv an
 byte-identical, interrupted and resumed or not. DIR defaults to ``runs/<experiment>-s<seed>``; its
 files are described in ``evolve.run_dir``. A finished run is never overwritten without --force.
 Ctrl-C finishes the current generation, writes a checkpoint, prints how to resume and exits 130.
+A write the system refuses (a full disk, a read-only folder) ends the run with one line naming the
+file and how to resume, and exit status 1; the run's files stay consistent.
 The progress bar (stderr) shows the generation, best and mean fitness, the population's success %
 and the ETA; --quiet turns it off.
 """
@@ -108,17 +110,39 @@ class _Progress:
             self.bar.close()
 
 
+class _Recording:
+    """``ground_station.recording.EvolutionRecorder`` whose failed writes (the rerun SDK raises a
+    RuntimeError) are OSErrors naming evolution.rrd (``ground_station.cli.recording_write``)."""
+
+    def __init__(self, path: Path, map_data, name: str, recording_id: str) -> None:  # noqa: ANN001
+        from ground_station.cli import recording_write
+        from ground_station.recording import EvolutionRecorder
+
+        self.path, self._guard = path, recording_write
+        with recording_write(path):
+            self._rec = EvolutionRecorder(path, map_data, name, recording_id=recording_id)
+
+    def log_generation(self, generation: int, row: dict) -> None:
+        with self._guard(self.path):
+            self._rec.log_generation(generation, row)
+
+    def log_flight(self, generation: int, trace, slot: int, outcome: dict) -> None:  # noqa: ANN001
+        with self._guard(self.path):
+            self._rec.log_flight(generation, trace, slot, outcome)
+
+    def close(self) -> None:
+        with self._guard(self.path):
+            self._rec.close()
+
+
 def cmd_evolve(args: argparse.Namespace) -> int:
+    from evolve import run_dir as rd
     from evolve.trainer import Trainer
-    from ground_station.recording import EvolutionRecorder
+    from sitl.cli_errors import EXIT_RUNTIME, os_error_line
 
     cfg, seed, out = _resolve(args)
-
-    def recorder(path, map_data, name, recording_id):  # noqa: ANN001, ANN202 - RecorderFactory
-        return EvolutionRecorder(path, map_data, name, recording_id=recording_id)
-
     progress = _Progress(cfg.budget.generations, cfg.name, args.quiet)
-    trainer = Trainer(cfg, seed, out, resume=args.resume, force=args.force, recorder_factory=recorder,
+    trainer = Trainer(cfg, seed, out, resume=args.resume, force=args.force, recorder_factory=_Recording,
                       on_start=progress.start, on_generation=progress)
     resume_cmd = f"mav-gs evolve --resume --out {shlex.quote(str(out))}"
     try:
@@ -127,6 +151,15 @@ def cmd_evolve(args: argparse.Namespace) -> int:
         progress.close()
         print(f"mav-gs evolve: aborted; resume with: {resume_cmd}", file=sys.stderr)
         return 130
+    except OSError as exc:  # a full disk or a read-only folder: the files are as a kill leaves them
+        progress.close()
+        # --force redoes everything; otherwise a run that got as far as run.json resumes (even
+        # one killed before its config.toml: the trainer then starts it afresh).
+        then = (f"resume with: {resume_cmd}" if rd.is_run_dir(out) and not args.force
+                else "then run the same command again")
+        print(f"mav-gs evolve: error: {os_error_line(exc)}; the run's files are consistent: fix that, "
+              f"{then}", file=sys.stderr)
+        return EXIT_RUNTIME
     finally:
         progress.close()
     if result.already_finished:

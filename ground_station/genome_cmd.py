@@ -10,6 +10,11 @@ from autopilot.network import TAG_TRIGGERS, layout_for
 
 
 def _random(args: argparse.Namespace) -> int:
+    from evolve.config import HIDDEN_MAX
+    from ground_station.cli import UserError
+
+    if args.hidden is not None and not 1 <= args.hidden <= HIDDEN_MAX:
+        raise UserError(f"--hidden must be in 1..{HIDDEN_MAX} (the bound of network.hidden), got {args.hidden}")
     layout = layout_for(args.cooperative, args.hidden)
     rng = np.random.default_rng(args.seed)
     genome = rng.uniform(-1.0, 1.0, layout.genome_length)
@@ -27,7 +32,7 @@ def _show(args: argparse.Namespace) -> int:
             "experiment": gf.experiment, "fitness": None if np.isnan(gf.fitness) else gf.fitness,
             "cooperative": gf.cooperative, "tag_trigger": gf.tag_trigger, "provenance": gf.provenance,
             "min": float(gf.genome.min()), "max": float(gf.genome.max())}
-    print(json.dumps(info, indent=2))
+    print(json.dumps(info, indent=2, allow_nan=False))
     return 0
 
 

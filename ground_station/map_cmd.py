@@ -5,7 +5,8 @@
     mav-gs map show NAME|FILE --out FILE.png [--scale PX_PER_M]
 
 A map that breaks a rule raises ``maps.loader.MapError``, which ``ground_station.cli`` prints as
-one line with exit status 2. The drawing is north-up (y north = up in the image).
+one line with exit status 2; a PNG the system cannot write (full disk, read-only) is one line
+naming it, exit status 1, and no half-written file. The drawing is north-up (y north = up in the image).
 """
 
 from __future__ import annotations
@@ -110,11 +111,15 @@ def cmd_show(args: argparse.Namespace) -> int:
         raise UserError(
             f"--scale {scale:g} gives a {w_px} x {h_px} image; the limit is {MAX_IMAGE_PX} px a side"
         )
-    image = render(m, scale)
-    try:
-        image.save(args.out, format="PNG")
-    except OSError as exc:
-        raise UserError(f"{args.out}: cannot write PNG: {exc.strerror or exc}") from None
+    import io
+
+    from evolve.run_dir import atomic_write_bytes
+
+    png = io.BytesIO()
+    render(m, scale).save(png, format="PNG")
+    # Atomic: a full disk or a read-only folder is an OSError naming the file (exit 1) and leaves
+    # no truncated PNG, nor harms one that was there.
+    atomic_write_bytes(args.out, png.getvalue(), durable=False)
     print(f"wrote {args.out} ({w_px} x {h_px} px, {scale:g} px/m)")
     return 0
 

@@ -3,10 +3,12 @@
 The episode runs inside a batch of REPLAY_BATCH episodes (the others use the following seeds),
 so a replay is exactly what evolution saw: batching can never change an episode. The source is
 a genome file, or an evolution run directory with --generation and --test (the best team of
-that generation on that test, recomputed exactly)."""
+that generation on that test, recomputed exactly). The outcome (--json, --record DIR's
+outcome.json) holds no NaN: a value that is not finite is null (``sitl.outcome``)."""
 
 import argparse
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -66,28 +68,56 @@ def _source(args) -> tuple[np.ndarray, int, Scenario, str, str]:
     return gf.genome, gf.layout.n_hidden, scenario, str(src), gf.tag_trigger
 
 
+def outcome_text(out: dict) -> str:
+    """The outcome as JSON text: indented, and strict (no NaN: ``sitl.outcome`` writes null)."""
+    return json.dumps(out, indent=2, allow_nan=False) + "\n"
+
+
+def _f(value: float | None, spec: str) -> str:
+    """A number of the outcome for the text report; null (not finite) reads "nan"."""
+    return "nan" if value is None else format(value, spec)
+
+
+def write_record(rec: Path, scenario: Scenario, tr, out: dict) -> Path:  # noqa: ANN001 - a Trace
+    """DIR/flight.rrd, then DIR/outcome.json (its presence says the record is complete), each
+    written whole or not at all. An OSError (full disk, read-only) names the file, and a DIR this
+    call made is removed again. Returns the .rrd's path."""
+    from evolve.run_dir import atomic_write_text
+    from ground_station.cli import recording_write
+    from ground_station.recording import write_flight_rrd
+
+    if rec.exists() and not rec.is_dir():
+        raise UserError(f"--record {rec}: not a directory")
+    made = not rec.exists()
+    rec.mkdir(parents=True, exist_ok=True)
+    try:
+        with recording_write(rec / "flight.rrd"):
+            rrd = write_flight_rrd(rec / "flight.rrd", scenario.map_data, tr, 0, out)
+        atomic_write_text(rec / "outcome.json", outcome_text(out), durable=False)
+    except OSError:
+        if made and not any(rec.iterdir()):
+            rec.rmdir()
+        raise
+    return rrd
+
+
 def _replay(args: argparse.Namespace) -> int:
     genome, n_hidden, scenario, label, trigger = _source(args)
     out, ev, stats, tr = run_replay(genome, n_hidden, scenario, trace=args.record is not None, tag_trigger=trigger)
     if args.record is not None:
-        from ground_station.recording import write_flight_rrd
-
-        rec = Path(args.record)
-        rec.mkdir(parents=True, exist_ok=True)
-        (rec / "outcome.json").write_text(json.dumps(out, indent=2) + "\n")
-        write_flight_rrd(rec / "flight.rrd", scenario.map_data, tr, 0, out)
+        rrd = write_record(Path(args.record), scenario, tr, out)
     if args.json:
-        json.dump(out, sys.stdout, indent=2)
-        sys.stdout.write("\n")
+        sys.stdout.write(outcome_text(out))
     else:
         t = out["target"]
         print(f"{label} on {out['map']} seed {out['seed']}: {out['steps']} steps, target {t['state']} at "
-              f"({t['position_m'][0]:.1f}, {t['position_m'][1]:.1f})")
+              f"({_f(t['position_m'][0], '.1f')}, {_f(t['position_m'][1], '.1f')})")
         for m in out["mavs"]:
             extra = f", tagged at {m['tag_distance_m']:.2f} m" if m["tag_distance_m"] is not None else ""
-            print(f"  MAV {m['id']}: {m['end_reason']} at step {m['end_step']}, energy {m['energy_left']:.2f}{extra}")
+            print(f"  MAV {m['id']}: {m['end_reason']} at step {m['end_step']}, energy "
+                  f"{_f(m['energy_left'], '.2f')}{extra}")
         if args.record is not None:
-            print(f"recorded {Path(args.record) / 'flight.rrd'} (open with: rerun {Path(args.record) / 'flight.rrd'})")
+            print(f"recorded {rrd} (open with: mav-gs view {shlex.quote(str(rrd))})")
     return 0
 
 

@@ -31,9 +31,13 @@ import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from evolve.config import RUNS_MAX
 from evolve.sweep import BUDGET_HELP, BUDGETS
 
 DEFAULT_PROCESSES = 1
+# Fresh episodes are evaluated in one batch, about 550 bytes each (evolve.config's memory bounds):
+# a million is 0.55 GB, 5,000 times the default 200.
+FRESH_EPISODES_MAX = 1_000_000
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -73,8 +77,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         raise UserError(f"--processes must be >= 1, got {args.processes}")
     if args.ray_address is not None and args.backend != "ray":
         raise UserError("--ray-address needs --backend ray")
-    if args.fresh_episodes is not None and args.fresh_episodes < 1:
-        raise UserError(f"--fresh-episodes must be >= 1, got {args.fresh_episodes}")
+    if args.fresh_episodes is not None and not 1 <= args.fresh_episodes <= FRESH_EPISODES_MAX:
+        raise UserError(f"--fresh-episodes must be in 1..{FRESH_EPISODES_MAX}, got {args.fresh_episodes}")
+    if not 1 <= args.runs <= RUNS_MAX:
+        raise UserError(f"--runs must be in 1..{RUNS_MAX} (the bound of budget.runs), got {args.runs}")
     root = sweep.budget_root(args.out, args.budget)
     status = 0
     if not args.report_only:
@@ -125,17 +131,21 @@ def write_report(root: Path, budget: str, *, fresh_episodes: int | None = None) 
     runs = report.collect_runs(root, fresh_episodes=n_fresh)
     flights = write_flights(root, runs)
     if runs:
-        write_reproduction_rrd(root / "reproduction.rrd", runs)
+        from ground_station.cli import recording_write
+
+        with recording_write(root / "reproduction.rrd"):
+            write_reproduction_rrd(root / "reproduction.rrd", runs)
     rep = report.build_report(root, budget=budget, fresh_episodes=n_fresh, flights=flights)
     return rep.path
 
 
 def write_flights(root: Path, runs: Mapping[str, Sequence]) -> dict[str, Path]:
     """flights/<experiment>/flight.rrd and outcome.json for the best run of each experiment."""
-    import json
-
     from evolve import report
+    from evolve.run_dir import atomic_write_text
+    from ground_station.cli import recording_write
     from ground_station.recording import write_flight_rrd
+    from ground_station.replay_cmd import outcome_text
 
     out: dict[str, Path] = {}
     for exp, recs in runs.items():
@@ -145,10 +155,11 @@ def write_flights(root: Path, runs: Mapping[str, Sequence]) -> dict[str, Path]:
         map_data, trace, outcome = report.best_flight(best)
         d = root / "flights" / exp
         d.mkdir(parents=True, exist_ok=True)
-        (d / "outcome.json").write_text(json.dumps(outcome, indent=2) + "\n")
-        out[exp] = write_flight_rrd(d / "flight.rrd", map_data, trace, 0, outcome,
-                                    recording_name=f"{exp}: best team (run s{best.seed}), fresh placement",
-                                    recording_id=f"mavswarm-reproduce-flight-{exp}")
+        atomic_write_text(d / "outcome.json", outcome_text(outcome), durable=False)
+        with recording_write(d / "flight.rrd"):
+            out[exp] = write_flight_rrd(d / "flight.rrd", map_data, trace, 0, outcome,
+                                        recording_name=f"{exp}: best team (run s{best.seed}), fresh placement",
+                                        recording_id=f"mavswarm-reproduce-flight-{exp}")
     return out
 
 

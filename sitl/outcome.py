@@ -1,5 +1,10 @@
 """The outcome of one episode as JSON (schema_version 1): what ``mav-gs replay --json`` prints
-and what the swarm writes to outcome.json, built in this one place so the two cannot drift."""
+and what the swarm writes to outcome.json, built in this one place so the two cannot drift.
+
+JSON has no NaN or infinity (Python's ``json`` writes them as ``NaN``/``Infinity``, which strict
+readers refuse): a value that is not finite is written as ``null``. A MAV flown to a NaN position
+(a genome whose huge weights overflow its network) ends at ``[null, null]``. ``json_safe`` does
+the same for any JSON document the project writes."""
 
 import math
 
@@ -10,8 +15,26 @@ from sitl.params import END_REASON_NAMES, TAG, TARGET_STATE_NAMES
 SCHEMA_VERSION = 1
 
 
-def _num(v: float) -> float:
-    return float(v)
+def finite_or_none(v: float) -> float | None:
+    """``float(v)``, or None (JSON null) when it is NaN or infinite."""
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+def json_safe(obj):
+    """A copy of a JSON-shaped document (dicts, lists, tuples, scalars) with every float that is
+    not finite replaced by None, so ``json.dumps(..., allow_nan=False)`` always succeeds."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return finite_or_none(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
 
 
 def outcome_dict(*, map_name: str, seed: int, cooperative: bool, steps: int, target_state: int,
@@ -20,14 +43,14 @@ def outcome_dict(*, map_name: str, seed: int, cooperative: bool, steps: int, tar
     """Arrays are per MAV (N,), end_pos_m (N, 2); codes are sitl.params end reasons / target states."""
     mavs = []
     for i in range(len(end_reason)):
-        td = float(tag_distance_m[i])
+        td = tag_distance_m[i]
         mavs.append({
             "id": i,
             "end_reason": END_REASON_NAMES[int(end_reason[i])],
             "end_step": int(end_step[i]),
-            "end_position_m": [_num(end_pos_m[i][0]), _num(end_pos_m[i][1])],
-            "energy_left": _num(energy_left[i]),
-            "tag_distance_m": td if int(end_reason[i]) == TAG and not math.isnan(td) else None,
+            "end_position_m": [finite_or_none(end_pos_m[i][0]), finite_or_none(end_pos_m[i][1])],
+            "energy_left": finite_or_none(energy_left[i]),
+            "tag_distance_m": finite_or_none(td) if int(end_reason[i]) == TAG else None,
         })
     out = {
         "schema_version": SCHEMA_VERSION,
@@ -36,11 +59,11 @@ def outcome_dict(*, map_name: str, seed: int, cooperative: bool, steps: int, tar
         "cooperative": bool(cooperative),
         "steps": int(steps),
         "target": {"state": TARGET_STATE_NAMES[int(target_state)],
-                   "position_m": [_num(target_pos_m[0]), _num(target_pos_m[1])]},
+                   "position_m": [finite_or_none(target_pos_m[0]), finite_or_none(target_pos_m[1])]},
         "mavs": mavs,
     }
     if extra:
-        out.update(extra)
+        out.update(json_safe(extra))
     return out
 
 

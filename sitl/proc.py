@@ -58,6 +58,16 @@ def run_main(prog: str, fn: Callable[[], int]) -> int:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             return 2
         raise
+    except OSError as exc:  # full disk, read-only, permission: exit 1, the convention of sitl.cli_errors
+        from sitl.cli_errors import EXIT_RUNTIME, os_error_line
+
+        print(f"{prog}: error: {os_error_line(exc)}", file=sys.stderr)
+        return EXIT_RUNTIME
+    except MemoryError as exc:
+        from sitl.cli_errors import EXIT_RUNTIME, memory_error_line
+
+        print(f"{prog}: error: {memory_error_line(exc)}", file=sys.stderr)
+        return EXIT_RUNTIME
 
 
 def process_start_s() -> float:
