@@ -174,10 +174,14 @@ KNOWN_ELSEWHERE = [
 
 
 def rerun_commands_off_loopback(text: str) -> list[str]:
-    """Each ``rerun ...`` in ``text`` that opens or serves a recording without ``--bind 127.0.0.1``."""
+    """Each ``rerun ...`` in ``text`` that opens or serves a recording without ``--bind 127.0.0.1``:
+    a command, that is ``rerun`` whose first argument is an option or a file (prose such as "the
+    rerun viewer exited" is not one), with a file or a serving flag among its arguments."""
     bad = []
     for m in _RERUN.finditer(text):
         tokens = m.group("args").split()
+        if not tokens or not (tokens[0].startswith("-") or _FILE_LIKE.search(tokens[0])):
+            continue
         opens = any(_FILE_LIKE.search(t) for t in tokens) or any(t in SERVING_FLAGS for t in tokens)
         bound = any(tokens[i:i + 2] == ["--bind", "127.0.0.1"] for i in range(len(tokens)))
         if opens and not bound:
@@ -193,18 +197,19 @@ def test_the_scan_finds_what_it_must():
     assert rerun_commands_off_loopback("`rerun FILE`, `rerun --bind 127.0.0.1 FILE`") == ["rerun FILE"]
     for fine in ("`rerun --bind 127.0.0.1 runs/x.rrd`", "rerun the commands to get yours", "rerun (.rrd) writers",
                  "rerun analytics disable >/dev/null 2>&1", "import rerun as rr", "python -m rerun_cli --bind 127.0.0.1",
-                 "rerun recording: fitness curves", "`mav-gs view runs/demo/flight/flight.rrd`"):
+                 "rerun recording: fitness curves", "`mav-gs view runs/demo/flight/flight.rrd`",
+                 'print(f"the rerun viewer exited with status {status}")'):
         assert rerun_commands_off_loopback(fine) == [], fine
 
 
 def test_no_documented_or_printed_command_opens_a_recording_off_loopback():
     """README, docs, scripts and every message in the code (tests aside: they quote bad commands)."""
-    files = subprocess.run(["git", "ls-files", "*.md", "*.py", "*.sh"], cwd=REPO, capture_output=True, text=True,
-                           check=True).stdout.split()
+    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard", "*.md", "*.py", "*.sh"],
+                           cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
     assert "README.md" in files and "ground_station/demo_cmd.py" in files
     found = []
     for name in files:
-        if name.startswith("tests/"):
+        if name.startswith("tests/") or not (REPO / name).is_file():  # tests quote bad commands; deleted files
             continue
         for command in rerun_commands_off_loopback((REPO / name).read_text(encoding="utf-8")):
             found.append((name, command))
