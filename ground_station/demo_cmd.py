@@ -50,8 +50,8 @@ def _demo(args: argparse.Namespace) -> int:
                   file=sys.stderr)
             return rc if rc > 0 else 1
     print("\nRecordings:")
-    print(f"  evolution: {run_dir / 'evolution.rrd'}   (open: rerun {run_dir / 'evolution.rrd'})")
-    print(f"  flight:    {flight_dir / 'flight.rrd'}   (open: rerun {flight_dir / 'flight.rrd'})")
+    print(f"  evolution: {run_dir / 'evolution.rrd'}   (open: mav-gs view {run_dir / 'evolution.rrd'})")
+    print(f"  flight:    {flight_dir / 'flight.rrd'}   (open: mav-gs view {flight_dir / 'flight.rrd'})")
     print(f"  outcome:   {flight_dir / 'outcome.json'}")
     return 0
 
