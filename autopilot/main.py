@@ -112,8 +112,9 @@ class Autopilot:
                 key = load_signing_key(args.signing_key)
             except (OSError, ValueError) as exc:
                 raise UsageError(f"--signing-key: {exc}") from None
-        self.link = AutopilotLink(i, args.bind_port or ports.autopilot, vehicle, key)
         self.creds = read_secrets_fd(args.secrets_fd) if args.secrets_fd is not None else None
+        self.link = AutopilotLink(i, args.bind_port or ports.autopilot, vehicle, key,
+                                  autopilot_key=self.creds.link_key if self.creds else None)
         self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix, self.creds)
         self.refused = 0  # broadcasts dropped by BroadcastMsg.check
         self.bus.subscribe(self.bus.keys.broadcast)

@@ -165,10 +165,11 @@ class Vehicle:
                 key = load_signing_key(args.signing_key)
             except (OSError, ValueError) as exc:
                 raise UsageError(f"--signing-key: {exc}") from None
+        self.creds = read_secrets_fd(args.secrets_fd) if args.secrets_fd is not None else None
         self.link = VehicleLink(i, ports.vehicle, peers, key, args.command_timeout,
+                                autopilot_key=self.creds.link_key if self.creds else None,
                                 autopilot_bind_port=ports.vehicle_onboard)
         self.autopilot_peer = self.link.peers[0]
-        self.creds = read_secrets_fd(args.secrets_fd) if args.secrets_fd is not None else None
         self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix, self.creds)
         self.refused = 0  # state messages dropped by StateMsg.check
         self.bus.subscribe(self.bus.keys.state)
