@@ -31,6 +31,7 @@ _COMMAND_MODULES = (
     "ground_station.warm_cmd",
     "ground_station.reproduce_cmd",
     "ground_station.view_cmd",
+    "ground_station.keygen_cmd",
 )
 
 

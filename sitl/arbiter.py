@@ -145,7 +145,8 @@ class Arbiter:
         t = MAX_STEPS + 1
         self.tr = {"pos_m": np.zeros((t, n, 2)), "heading_rad": np.zeros((t, n)), "reason": np.zeros((t, n), np.int8),
                    "ranges_cm": np.zeros((t, n, 3), np.int32), "turn_rad": np.zeros((t, n)),
-                   "tag": np.zeros((t, n), np.bool_), "target_m": np.zeros((t, 2)), "target_state": np.zeros(t, np.int8)}
+                   "tag": np.zeros((t, n), np.bool_), "target_m": np.zeros((t, 2)), "target_state": np.zeros(t, np.int8),
+                   "late": np.zeros(t, np.bool_)}  # step k was late (real time): a command was held
         self.late_steps = 0
         self.failsafe: dict[int, int] = {}
         self.lost: dict[int, int] = {}
@@ -313,6 +314,7 @@ class Arbiter:
         if self.args.realtime and time.monotonic() > self.t0 + self.k * self.period_s:
             late = True
         if late:
+            self.tr["late"][k] = True
             self.late_steps += 1
             if self.late_steps <= 10:
                 who = sorted(i for i, mv in moves.items() if mv.flags & MOVE_LATE)

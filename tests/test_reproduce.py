@@ -550,24 +550,32 @@ def test_killed_sweep_resumes_without_redoing_finished_runs(tmp_path: Path) -> N
         except (OSError, ValueError, StopIteration):
             return 0
 
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # The sweep runs in slices of a few milliseconds (SIGCONT ... SIGSTOP to its process group)
+    # and is looked at between them, so it cannot get from "one run finished and one mid-way" to
+    # "all done" unseen, however fast the machine: a run takes 120 generations.
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.monotonic() + TIMEOUT_S
     try:
         while True:
+            os.killpg(proc.pid, signal.SIGSTOP)
             finished = [d for d in dirs if rd.is_finished(d) and (d / report.SUMMARY_FILE).is_file()]
             midway = [d for d in dirs if not rd.is_finished(d) and 1 <= rows(d) < 120]
             if finished and midway:
                 break
-            if proc.poll() is not None:
-                pytest.fail(f"the sweep ended before it could be killed mid-way: {proc.communicate()[1][-2000:]}")
-            if time.monotonic() > deadline:
-                pytest.fail("timed out waiting for a finished run and one mid-way")
-            time.sleep(0.005)
-        os.kill(proc.pid, signal.SIGKILL)
+            assert proc.poll() is None, f"the sweep ended before it was seen mid-way: {proc.communicate()[1][-2000:]}"
+            assert time.monotonic() < deadline, "timed out waiting for a finished run and one mid-way"
+            os.killpg(proc.pid, signal.SIGCONT)
+            time.sleep(0.003)
+        os.kill(proc.pid, signal.SIGKILL)  # the sweep itself dies in the state just seen
         proc.communicate(timeout=30)
+        try:
+            os.killpg(proc.pid, signal.SIGCONT)  # its stopped workers wake to their parent-death signal
+        except ProcessLookupError:
+            pass  # none left
     finally:
         if proc.poll() is None:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=30)
     # The workers die with the sweep (no orphan keeps writing or holding a run's lock).
     deadline = time.monotonic() + 20
     while any(_locked(d) for d in dirs if d.is_dir()):

@@ -10,6 +10,8 @@ import pytest
 
 from tests.test_swarm_support import REPO, homing_genome, save_test_genome
 
+pytestmark = pytest.mark.swarm
+
 
 def _run(module: str, args: list[str], timeout: float = 60) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, capture_output=True, text=True,

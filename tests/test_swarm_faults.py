@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import signal
-import time
 
 import pymavlink.dialects.v20.common as mavdef
 import pytest
@@ -30,9 +29,13 @@ from tests.test_swarm_support import (
     socket_addresses,
     swarm_marker,
     tlog_messages,
+    tlog_steps,
     wait_for_line,
     wait_no_processes,
+    wait_until,
 )
+
+pytestmark = pytest.mark.swarm
 
 DOWNTOWN = load_map("downtown")
 
@@ -54,8 +57,8 @@ def test_killed_vehicle_is_lost_and_dead_autopilot_engages_failsafe(long_genome,
         pids = ready_pids(line)
         # Really separate: one OS process per vehicle and per autopilot, none of them the launcher.
         assert len(set(pids.values())) == 8 and run.proc.pid not in pids.values()
-        time.sleep(0.8)  # mid-flight (the flight takes several seconds)
-        os.kill(pids["vehicle1"], signal.SIGKILL)
+        wait_until(lambda: tlog_steps(rec / "mav1.tlog") >= 20, "step 20 in mav1.tlog", timeout=60, proc=run.proc)
+        os.kill(pids["vehicle1"], signal.SIGKILL)  # mid-flight: the team flies ~2,000 steps
         os.kill(pids["autopilot2"], signal.SIGKILL)
         rc, _ = run.wait(timeout=150)
     finally:
@@ -100,7 +103,6 @@ def test_ctrl_c_leaves_no_process(long_genome, tmp_path):
             for proto, local, remote in socket_addresses(pid):
                 assert is_loopback_address(local) and is_loopback_address(remote), (pid, proto, local, remote)
             assert any(p == "tcp" for p, _, _ in socket_addresses(pid))  # zenoh over tcp/127.0.0.1
-        time.sleep(0.5)
         os.killpg(run.pgid, signal.SIGINT)  # what a terminal's Ctrl-C does
         rc, _ = run.wait(timeout=30)
         assert rc == 130, run.stderr()

@@ -18,6 +18,7 @@ import time
 
 import numpy as np
 import pymavlink.dialects.v20.common as mavdef
+import pytest
 
 from autopilot.network import layout_for
 from maps.loader import load_map
@@ -45,6 +46,8 @@ from tests.test_swarm_support import (
     strip_swarm_extras,
     wait_for_line,
 )
+
+pytestmark = pytest.mark.swarm
 
 PLAIN = load_map("plain")
 FLOOD_ROUNDS = 60

@@ -28,6 +28,8 @@ from tests.test_swarm_support import (
     wait_no_processes,
 )
 
+pytestmark = pytest.mark.swarm
+
 MAVPROXY = shutil.which("mavproxy.py")
 
 
@@ -52,7 +54,6 @@ def test_mavproxy_sees_heartbeat_position_and_parameters(tmp_path):
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline and not any("Received 9 parameters" in ln for ln in list(lines)):
             time.sleep(0.2)
-        time.sleep(1.0)  # a little more telemetry into its log
         os.killpg(mp.pid, signal.SIGINT)
         try:
             mp.wait(timeout=10)

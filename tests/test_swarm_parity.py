@@ -10,9 +10,8 @@ rising tag trigger (from the genome file) with a tag output high from step 0, wh
 after it has been low; a sonar beam (``--sonar-beam-deg``), which the vehicles apply to what
 they sense; the evader's clearance from walls (``--evader-clearance-m``), which the arbiter
 applies when it moves the target.
-Plus genomes from a short evolution (the committed ``results/short`` best teams) on the downtown
-map, where the sonar sees buildings: a capture with a fixed target, and an evader episode with a
-building death and tags."""
+Plus genomes of a small evolution made by the test on the downtown map, where the sonar sees
+buildings: a capture with a fixed target, and an evader episode with a building death and tags."""
 
 from __future__ import annotations
 
@@ -31,6 +30,8 @@ from tests.test_swarm_support import (
     REPO,
     SwarmRun,
     batch_reference,
+    episode_seed_where,
+    evolved_genome,
     homing_genome,
     read_outcome,
     save_test_genome,
@@ -39,6 +40,8 @@ from tests.test_swarm_support import (
     tlog_messages,
     wait_no_processes,
 )
+
+pytestmark = pytest.mark.swarm
 
 PLAIN = load_map("plain")
 W, H = PLAIN.width_m, PLAIN.height_m
@@ -72,20 +75,27 @@ def test_lockstep_swarm_equals_batch(case, tmp_path):
     _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path)
 
 
+def _reasons(out: dict) -> set[str]:
+    return {m["end_reason"] for m in out["mavs"]}
+
+
 EVOLVED = {
-    # name: (run directory of a short-budget evolution, evader divisor, episode seed)
-    "downtown-fixed": ("results/short/prelim-downtown/s0", None, 2),
-    "downtown-evader": ("results/short/A3/s0", 4.0, 3),
+    # name: (experiment evolved here, evader divisor, what the episode must show)
+    "downtown-fixed": ("prelim-downtown", None, lambda o: o["target"]["state"] == "captured"),
+    "downtown-evader": ("A3", 4.0, lambda o: {"building", "tag"} <= _reasons(o)),
 }
 
 
 @pytest.mark.parametrize("case", list(EVOLVED))
 def test_lockstep_swarm_equals_batch_evolved_genomes(case, tmp_path):
-    from autopilot.genome_file import load_genome
-
-    run_dir, divisor, seed = EVOLVED[case]
-    gf = load_genome(REPO / run_dir / "best.npz")
-    _check_parity(load_map("downtown"), gf.genome, False, divisor, seed, None, tmp_path)
+    """Genomes of a small evolution made here, on the downtown map where the sonar sees
+    buildings, flown on the first episode that shows what the case names (a capture; a building
+    death and tags against an evader)."""
+    experiment, divisor, want = EVOLVED[case]
+    downtown = load_map("downtown")
+    genome = evolved_genome(experiment)
+    seed = episode_seed_where(downtown, genome, want, evader_divisor=divisor)
+    _check_parity(downtown, genome, False, divisor, seed, None, tmp_path)
 
 
 def test_lockstep_swarm_equals_batch_rising_tag_trigger(tmp_path):
@@ -121,19 +131,20 @@ def test_lockstep_swarm_equals_batch_sonar_beam(tmp_path):
 
 
 def test_lockstep_swarm_equals_batch_evader_clearance(tmp_path):
-    """--evader-clearance-m reaches the arbiter, which moves the target: an evolved team (short
-    budget, A2) against an evader at / 4 that may not come within 5 m of a wall captures it in
-    84 steps, where the same episode without the clearance runs 135 steps uncaptured; the swarm
+    """--evader-clearance-m reaches the arbiter, which moves the target: a team evolved here (A2,
+    small budget) against an evader at / 4, on the first episode where keeping the evader 5 m off
+    the walls changes the flight (where the evader ends, or when the episode does); the swarm
     flies the clearance episode exactly as the batch world does."""
-    from autopilot.genome_file import load_genome
+    from evolve.evaluator import BatchEvaluator
 
     downtown = load_map("downtown")
-    genome = load_genome(REPO / "results/short/A2/s0/best.npz").genome
-    free, _ = batch_reference(downtown, genome, seed=5, cooperative=False, evader_divisor=4.0)
-    kept, _ = batch_reference(downtown, genome, seed=5, cooperative=False, evader_divisor=4.0, evader_clearance_m=5.0)
-    assert (free["target"]["state"], free["steps"]) == ("untagged", 135)
-    assert (kept["target"]["state"], kept["steps"]) == ("captured", 84)
-    _check_parity(downtown, genome, False, 4.0, 5, None, tmp_path, clearance=5.0)
+    genome = evolved_genome("A2", generations=60)
+    seeds = np.arange(300)
+    free, _ = BatchEvaluator(downtown, evader_divisor=4.0).evaluate(genome[None, :], seeds)
+    kept, _ = BatchEvaluator(downtown, evader_divisor=4.0, evader_clearance_m=5.0).evaluate(genome[None, :], seeds)
+    changed = np.flatnonzero(np.any(free.target_pos_m != kept.target_pos_m, axis=1) | (free.steps != kept.steps))
+    assert changed.size > 0
+    _check_parity(downtown, genome, False, 4.0, int(changed[0]), None, tmp_path, clearance=5.0)
 
 
 def _check_parity(map_data, genome, coop, divisor, seed, target_at, tmp_path, tag_trigger="level", beam=0.0,

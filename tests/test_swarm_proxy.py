@@ -16,6 +16,8 @@ import subprocess
 import sys
 import threading
 
+import pytest
+
 from maps.loader import load_map
 from maps.wire import yaw_rate_to_turn
 from sitl.mavlink_io import MSGS, Encoder, parse_datagram, ports_for, step_of_time_ms, unpack_payload
@@ -28,6 +30,8 @@ from tests.test_swarm_support import (
     read_outcome,
     save_test_genome,
 )
+
+pytestmark = pytest.mark.swarm
 
 PLAIN = load_map("plain")
 SWITCH = 15

@@ -9,6 +9,9 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import numpy as np
+import pytest
+
 from maps.loader import load_map
 from sitl.mavlink_io import step_of_time_ms
 from sitl.params import STEP_S
@@ -25,24 +28,28 @@ from tests.test_swarm_support import (
     wait_for_line,
 )
 
+pytestmark = pytest.mark.swarm
+
 PLAIN = load_map("plain")
 
 
 def test_realtime_paces_steps_and_counts_late_ones(tmp_path):
     genome = homing_genome(False, noise=0.5, seed=1, diagonal_m=PLAIN.diagonal_m)
-    ref, _ = batch_reference(PLAIN, genome, seed=1, cooperative=False, evader_divisor=None)
+    ref, trace = batch_reference(PLAIN, genome, seed=1, cooperative=False, evader_divisor=None)
     gpath = save_test_genome(tmp_path / "g.npz", genome, False)
     speedup = 5.0
     out_path = tmp_path / "outcome.json"
     base = pick_base_port(4)
     run = SwarmRun(["--count", "4", "--genome", str(gpath), "--map", "plain", "--seed", "1", "--base-port", str(base),
-                    "--realtime", "--speedup", str(speedup), "--outcome", str(out_path)], tmp_path / "swarm.log")
+                    "--realtime", "--speedup", str(speedup), "--outcome", str(out_path), "--log-dir",
+                    str(tmp_path / "logs"), "--export-credentials", str(tmp_path / "creds")], tmp_path / "swarm.log")
     rec = tmp_path / "attached"
     try:
         wait_for_line(tmp_path / "swarm.log", "all ready", timeout=90, proc=run.proc)
-        gs = subprocess.run([sys.executable, "-m", "ground_station.cli", "fly", "--count", "4", "--base-port", str(base),
-                             "--record", str(rec), "--idle-timeout", "20"], cwd=REPO, capture_output=True, text=True,
-                            timeout=120, start_new_session=True)
+        # A ground station attached by hand: the exported credentials say where the swarm is.
+        gs = subprocess.run([sys.executable, "-m", "ground_station.cli", "fly", "--credentials",
+                             str(tmp_path / "creds" / "gs.json"), "--record", str(rec), "--idle-timeout", "20"],
+                            cwd=REPO, capture_output=True, text=True, timeout=120, start_new_session=True)
         rc, _ = run.wait(timeout=150)
     finally:
         run.kill()
@@ -56,5 +63,13 @@ def test_realtime_paces_steps_and_counts_late_ones(tmp_path):
     assert isinstance(got["late_steps"], int) and 0 <= got["late_steps"] <= got["steps"]
     assert got["wall_s"] >= 0.95 * (got["steps"] - 1) * STEP_S / speedup  # never faster than the clock
     assert "late steps" in run.stderr()
-    if got["late_steps"] == 0:
-        assert strip_swarm_extras(got) == ref
+    # Parity up to the first late step (a late step holds the last command, as the real-time rule
+    # says, so the flight may part from the batch world's there), and over the whole episode
+    # unless a step was late.
+    with np.load(tmp_path / "logs" / "trace.npz") as z:
+        late = np.flatnonzero(z["late"][:got["steps"]])
+        pos = z["pos_m"][:got["steps"] + 1]
+    assert got["late_steps"] == late.size
+    k0 = int(late[0]) if late.size else got["steps"]
+    assert np.array_equal(pos[:k0 + 1], trace.pos_m[0, :k0 + 1])
+    assert late.size > 0 or strip_swarm_extras(got) == ref

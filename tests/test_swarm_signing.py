@@ -9,6 +9,8 @@ import os
 import socket
 import time
 
+import pytest
+
 from maps.loader import load_map
 from sitl.mavlink_io import (
     GCS_COMPID,
@@ -33,6 +35,8 @@ from tests.test_swarm_support import (
     tlog_messages,
     wait_for_line,
 )
+
+pytestmark = pytest.mark.swarm
 
 DOWNTOWN = load_map("downtown")
 _PV = MSGS["PARAM_VALUE"]

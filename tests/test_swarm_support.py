@@ -182,6 +182,39 @@ def read_outcome(path: Path) -> dict:
     return json.loads(Path(path).read_text())
 
 
+@functools.cache
+def evolved_genome(experiment: str, generations: int = 30, run_seed: int = 0) -> np.ndarray:
+    """The best team of a small evolution of ``experiment`` (population 20, 4 tests), run here in
+    a temporary directory: an evolved genome for the parity tests that needs no committed result.
+    The same arguments give the same genome (a run is a pure function of config and seed)."""
+    import tempfile
+
+    from autopilot.genome_file import load_genome
+    from evolve.config import load_experiment, with_overrides
+    from evolve.trainer import Trainer
+
+    cfg = with_overrides(load_experiment(experiment), name=f"{experiment}-small", population=20, parents=4,
+                         copies=5, generations=generations, tests=4, checkpoint_every=0, flights_every=0)
+    with tempfile.TemporaryDirectory(prefix="mavswarm-evolved-") as d:
+        Trainer(cfg, run_seed, Path(d) / "run", handle_sigint=False).run()
+        return load_genome(Path(d) / "run" / "best.npz").genome
+
+
+def episode_seed_where(map_data, genome: np.ndarray, want, *, evader_divisor: float | None = None,
+                       clearance_m: float = 0.0, seeds: int = 200) -> int:
+    """The first episode seed below ``seeds`` whose batch outcome satisfies ``want(outcome)``: an
+    episode with the properties a test needs, found from the genome itself (deterministic)."""
+    from evolve.evaluator import BatchEvaluator
+    from sitl.outcome import outcome_from_stats
+
+    be = BatchEvaluator(map_data, evader_divisor=evader_divisor, evader_clearance_m=clearance_m)
+    stats, _ = be.evaluate(genome[None, :], np.arange(seeds))
+    for seed in range(seeds):
+        if want(outcome_from_stats(stats, seed, map_name=map_data.name, seed=seed, cooperative=False)):
+            return seed
+    raise AssertionError(f"no episode seed below {seeds} has the wanted outcome")
+
+
 def long_flight_genome(map_data, *, min_steps: int = 1500, seed: int = 1) -> np.ndarray:
     """A random individual-mode genome whose 4-MAV team flies at least ``min_steps`` (most MAVs
     to the end of their energy) on ``map_data`` with episode seed 0: the best of a fixed random

@@ -15,6 +15,7 @@ import socket
 import time
 
 import pymavlink.dialects.v20.common as mavdef
+import pytest
 
 from maps.loader import load_map
 from sitl.mavlink_io import (
@@ -42,6 +43,8 @@ from tests.test_swarm_support import (
     wait_for_line,
     wait_no_processes,
 )
+
+pytestmark = pytest.mark.swarm
 
 DOWNTOWN = load_map("downtown")
 _PV = MSGS["PARAM_VALUE"]
