@@ -567,11 +567,11 @@ def test_killed_sweep_resumes_without_redoing_finished_runs(tmp_path: Path) -> N
             os.killpg(proc.pid, signal.SIGCONT)
             time.sleep(0.003)
         os.kill(proc.pid, signal.SIGKILL)  # the sweep itself dies in the state just seen
-        proc.communicate(timeout=30)
-        try:
-            os.killpg(proc.pid, signal.SIGCONT)  # its stopped workers wake to their parent-death signal
+        try:  # its stopped workers wake to their parent-death signal (and let go of its pipes)
+            os.killpg(proc.pid, signal.SIGCONT)
         except ProcessLookupError:
             pass  # none left
+        proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)

@@ -215,7 +215,9 @@ def test_a_message_without_the_bus_keys_tag_is_dropped_and_counted():
     try:
         deadline = time.monotonic() + 20
         got = []
-        while not got and time.monotonic() < deadline:  # until the subscription has propagated
+        # Both sessions publish until the router has had one of each (the subscription takes a
+        # moment to reach each publisher): the honest one delivered, the wrong-key one refused.
+        while not (got and router.refused) and time.monotonic() < deadline:
             wrong_key.publish(router.keys.move(0), b"forged")
             honest.publish(router.keys.move(0), b"honest")
             item = router.get(0.2)
