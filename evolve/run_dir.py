@@ -212,7 +212,10 @@ def read_history(path: Path) -> list[dict[str, float]]:
             break
         row: dict[str, float] = {}
         for name, v in zip(header, values):
-            row[name] = int(v) if name in ("generation", "best_team", "agent_steps") else float(v)
+            try:
+                row[name] = int(v) if name in ("generation", "best_team", "agent_steps") else float(v)
+            except ValueError:
+                raise RunDirError(f"{path}: row {len(rows) + 1}, column '{name}': not a number ({v!r})") from None
         rows.append(row)
     return rows
 

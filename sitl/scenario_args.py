@@ -68,8 +68,8 @@ def scenario_from_args(args: argparse.Namespace, map_override: str | None = None
     if name is None:
         raise ScenarioError("no map given (--map)")
     map_data = load_map(name)
-    if args.seed < 0:
-        raise ScenarioError(f"--seed must be >= 0, got {args.seed}")
+    if not 0 <= args.seed < 2**63:  # episode seeds are uint64 in the world and int64 on the wire of the outcome
+        raise ScenarioError(f"--seed must be in [0, 2**63), got {args.seed}")
     divisor = args.evader_speed_divisor
     if args.target == "evader":
         divisor = 3.0 if divisor is None else divisor

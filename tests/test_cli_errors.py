@@ -465,3 +465,19 @@ def test_no_temporary_files_after_failed_atomic_writes(tmp_path, monkeypatch):
         rd.atomic_write_text(target, "new\n")
     assert info.value.errno == errno.ENOSPC and info.value.filename == str(target)
     assert target.read_text() == "old\n" and [p.name for p in tmp_path.iterdir()] == ["history.csv"]
+
+
+def test_a_damaged_history_cell_and_a_huge_seed_are_one_line(tmp_path, capsys):
+    from evolve import run_dir as rd
+
+    h = tmp_path / "history.csv"
+    h.write_text("generation,fitness_max\n0,1.5\n1,abc\n")
+    with pytest.raises(rd.RunDirError, match=r"history\.csv: row 2, column 'fitness_max': not a number \('abc'\)"):
+        rd.read_history(h)
+    from ground_station.cli import main
+
+    g = tmp_path / "g.npz"
+    assert main(["genome", "random", "--seed", "1", "--out", str(g)]) == 0
+    capsys.readouterr()
+    assert main(["replay", str(g), "--map", "plain", "--seed", str(2**64)]) == 2
+    assert "--seed must be in [0, 2**63)" in capsys.readouterr().err

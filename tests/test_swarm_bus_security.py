@@ -125,7 +125,11 @@ def _forge_moves(bus: Bus, i: int, stop: threading.Event, sent: list[int]) -> No
                    MoveMsg(k, (i + 1) % 4, 1.0, 1.0, 1.0, 1.0, FLYING, 0, 0, 0, 0, (1, 1, 1), 0.0).pack()]
             for payload in own:
                 bus.publish(keys.move(i), payload)
-            n += 3 + len(own)
+            # the barrier: another member's ready key (refused by the router), garbage on its own
+            bus.publish(keys.ready_of("vehicle", 0), b"vehicle/0/1")
+            bus.publish(keys.ready_of("vehicle", i), b"\xff/not/a/ready")
+            bus.publish(keys.ready_of("vehicle", i), f"vehicle/{(i + 1) % 4}/1".encode())
+            n += 6 + len(own)
         sent[0] = n
         stop.wait(0.02)  # a steady stream, not a flood that would only slow the flight down
 
