@@ -1,17 +1,20 @@
 """Genome files (.npz): the flat genome, its network layout, the model version, the tag trigger
 (field ``tag_trigger``, written only when not "level", so files from before it existed and
-level-trigger files are byte-identical), the experiment it came from and free-form provenance.
+level-trigger files are byte-identical), the controller that reads the genome (field
+``controller``, written only when not "feedforward", the paper's network: see
+``autopilot.controller``), the experiment it came from and free-form provenance.
 Written by ``mav-gs genome`` and ``mav-gs evolve``, read by ``mav-gs replay``, ``mav-autopilot``
 and the swarm.
 
 Every field is checked on reading, and anything else is refused with a ``GenomeError`` naming
 the file and the field (``FIELDS`` lists them with the dtype and shape each must have):
 
-- ``format``, ``experiment``, ``provenance`` and ``tag_trigger`` are 0-d unicode strings;
+- ``format``, ``experiment``, ``provenance``, ``tag_trigger`` and ``controller`` are 0-d unicode
+  strings (``controller`` a built-in name or ``module:Class``);
   ``provenance`` holds a JSON object with finite numbers only;
 - ``model_version`` is a 0-d integer equal to this mavswarm's ``MODEL_VERSION``;
 - ``layout`` is three integers [7 or 9, hidden >= 1, 2];
-- ``genome`` is float64 of shape (genome length of the layout,) with every gene finite. A NaN
+- ``genome`` is float64 of shape (the controller's genome length for the layout,) with every gene finite. A NaN
   or infinite gene is refused: the network's outputs would be NaN, and a NaN turn flies the MAV
   to NaN positions. Large finite genes are accepted (the sigmoids saturate; bounding them is the
   optimizer's business, not the file's);
@@ -33,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from autopilot.controller import make_controller
 from autopilot.network import MODEL_VERSION, TAG_TRIGGERS, Layout
 
 FORMAT = "mavswarm-genome"
@@ -47,6 +51,7 @@ FIELDS = {
     "fitness": "a finite float64 scalar or NaN (not known)",
     "provenance": "a string holding a JSON object",
     "tag_trigger": "a string",
+    "controller": "a string naming a controller",
 }
 
 
@@ -63,10 +68,19 @@ class GenomeFile:
     fitness: float = float("nan")
     provenance: dict = field(default_factory=dict)
     tag_trigger: str = "level"  # autopilot.network.TAG_TRIGGERS: how the network's tag output fires
+    controller: str = "feedforward"  # autopilot.controller: the controller that reads the genome
 
     @property
     def cooperative(self) -> bool:
         return self.layout.n_in == 9
+
+    def make_controller(self):
+        """The ``autopilot.controller.Controller`` of this genome (its name and layout)."""
+        return make_controller(self.controller, self.layout.n_in, self.layout.n_hidden)
+
+    @property
+    def genome_length(self) -> int:
+        return self.make_controller().genome_length
 
 
 def _os_error(exc: OSError, path: Path) -> OSError:
@@ -83,9 +97,15 @@ def save_genome(path, gf: GenomeFile) -> Path:
     if gf.tag_trigger not in TAG_TRIGGERS:
         raise GenomeError(f"{path}: tag_trigger {gf.tag_trigger!r} is not one of {TAG_TRIGGERS}")
     extra = {} if gf.tag_trigger == "level" else {"tag_trigger": np.array(gf.tag_trigger)}
-    if genome.shape != (gf.layout.genome_length,):
-        raise GenomeError(f"{path}: genome has {genome.size} genes, layout {gf.layout.describe()} needs "
-                          f"{gf.layout.genome_length}")
+    if gf.controller != "feedforward":
+        extra["controller"] = np.array(gf.controller)
+    try:
+        length = gf.genome_length
+    except ValueError as exc:  # an unknown controller
+        raise GenomeError(f"{path}: {exc}") from None
+    if genome.shape != (length,):
+        raise GenomeError(f"{path}: genome has {genome.size} genes, {gf.controller} {gf.layout.describe()} needs "
+                          f"{length}")
     try:
         provenance = json.dumps(gf.provenance, sort_keys=True, allow_nan=False)
     except ValueError:
@@ -159,12 +179,17 @@ def load_genome(path, expect_layout: Layout | None = None) -> GenomeFile:
     if lay.shape != (3,) or lay.dtype.kind not in "iu" or lay[2] != 2 or lay[0] not in (7, 9) or lay[1] < 1:
         raise GenomeError(f"{path}: field 'layout' must be {FIELDS['layout']}, got {_what(lay)}")
     layout = Layout(int(lay[0]), int(lay[1]), int(lay[2]))
+    controller = _string(path, data, "controller") if "controller" in data else "feedforward"
+    try:
+        length = make_controller(controller, layout.n_in, layout.n_hidden).genome_length
+    except ValueError as exc:
+        raise GenomeError(f"{path}: field 'controller': {exc}") from None
     genome = data["genome"]
     if genome.dtype != np.float64:
         raise GenomeError(f"{path}: field 'genome' must be float64, got {genome.dtype}")
-    if genome.shape != (layout.genome_length,):
-        raise GenomeError(f"{path}: field 'genome' has shape {genome.shape}, layout {layout.describe()} needs "
-                          f"({layout.genome_length},)")
+    if genome.shape != (length,):
+        raise GenomeError(f"{path}: field 'genome' has shape {genome.shape}, {controller} {layout.describe()} "
+                          f"needs ({length},)")
     bad = np.flatnonzero(~np.isfinite(genome))
     if bad.size:
         raise GenomeError(f"{path}: field 'genome' has {bad.size} non-finite genes (the first, gene {bad[0]}, "
@@ -193,4 +218,4 @@ def load_genome(path, expect_layout: Layout | None = None) -> GenomeFile:
             raise GenomeError(f"{path}: field 'provenance' must be {FIELDS['provenance']}, got JSON "
                               f"{type(prov).__name__}")
     return GenomeFile(genome=genome, layout=layout, model_version=version, experiment=experiment,
-                      fitness=fitness, provenance=prov, tag_trigger=trigger)
+                      fitness=fitness, provenance=prov, tag_trigger=trigger, controller=controller)

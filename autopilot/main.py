@@ -23,10 +23,11 @@ import time
 
 import numpy as np
 
+from autopilot.controller import Policy
 from autopilot.genome_file import GenomeError, load_genome
 from autopilot.inputs import N_INPUTS_COOPERATIVE, N_INPUTS_INDIVIDUAL, encode_inputs, teammate_nearby
 from autopilot.link import AutopilotLink
-from autopilot.network import Network, tag_fires
+from autopilot.network import decide, tag_fires
 from maps.loader import load_map
 from maps.wire import cdeg_to_heading, e7_to_metres, turn_to_yaw_rate
 from sitl.bus import BroadcastMsg, Bus, ReadyAnnouncer
@@ -67,14 +68,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def warm_kernels(net: Network, n: int, cooperative: bool, lat0: float, lon0: float, diagonal_m: float) -> None:
+def warm_kernels(controller, n: int, cooperative: bool, lat0: float, lon0: float, diagonal_m: float) -> None:  # noqa: ANN001
     """Load (or compile and cache) every kernel a decision calls, with the argument types
-    ``decide`` uses: before the barrier, and from ``mav-swarm warm``."""
+    ``decide`` uses: before the barrier, and from ``mav-swarm warm``. It steps a throwaway policy
+    of ``controller`` (an ``autopilot.controller.Controller``), never the one that flies: a
+    recurrent controller's memory must start the flight empty."""
+    net = Policy(controller, np.zeros(controller.genome_length))
     x, y = e7_to_metres(0, 0, lat0, lon0)
     teammate_nearby(0, np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.bool_))
-    inp = np.zeros(net.layout.n_in)
+    inp = np.zeros(controller.n_in)
     encode_inputs(x, y, cdeg_to_heading(0), 0.0, 1.0, x, y, 3001, 3001, 3001, diagonal_m, bool(cooperative), False, False, inp)
-    turn, high = net.decide(inp)
+    turn, high = decide(*net.outputs(inp))
     tag_fires(high, True, False)
     turn_to_yaw_rate(turn)
 
@@ -89,7 +93,7 @@ class Autopilot:
         if gf.layout.n_in != want:
             raise GenomeError(f"{args.genome}: layout {gf.layout.describe()} does not fit this scenario, which needs "
                               f"{want} inputs ({'cooperative' if args.cooperative else 'individual'})")
-        self.net = Network(gf.genome, gf.layout)
+        self.net = Policy(gf.make_controller(), gf.genome)  # the genome file names its controller
         self.tag_rising = gf.tag_trigger == "rising"  # the genome file says how its tag output fires
         self.prev_high = True  # tag output at this MAV's previous step; none yet counts as high
         self.cooperative = bool(args.cooperative)
@@ -118,7 +122,7 @@ class Autopilot:
         self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix, self.creds)
         self.refused = 0  # broadcasts dropped by BroadcastMsg.check
         self.bus.subscribe(self.bus.keys.broadcast)
-        self.inp = np.zeros(self.net.layout.n_in)
+        self.inp = np.zeros(self.net.controller.n_in)
         self.xw = np.zeros(args.count)
         self.yw = np.zeros(args.count)
         self.fly = np.zeros(args.count, dtype=np.bool_)
@@ -147,7 +151,7 @@ class Autopilot:
         return got
 
     def warm_up(self) -> None:
-        warm_kernels(self.net, self.xw.shape[0], self.cooperative, self.lat0, self.lon0, self.diagonal_m)
+        warm_kernels(self.net.controller, self.xw.shape[0], self.cooperative, self.lat0, self.lon0, self.diagonal_m)
 
     def run(self) -> int:
         self.warm_up()
@@ -211,7 +215,7 @@ class Autopilot:
         heading = cdeg_to_heading(t.hdg_cdeg)
         encode_inputs(xw, yw, heading, math.sin(heading), math.cos(heading), txw, tyw, t.ranges_cm[0], t.ranges_cm[1], t.ranges_cm[2],
                       self.diagonal_m, self.cooperative, b.target_state == TAGGED, near, self.inp)
-        turn, high = self.net.decide(self.inp)
+        turn, high = decide(*self.net.outputs(self.inp))
         tag = bool(tag_fires(high, self.prev_high, self.tag_rising))
         self.prev_high = high
         if tag:

@@ -1,4 +1,5 @@
-"""The evolved controller: a feed-forward network with one hidden layer (``docs/MODEL.md``).
+"""The paper's controller: a feed-forward network with one hidden layer (``docs/MODEL.md``),
+registered as controller ``feedforward`` (``autopilot.controller``).
 
 Genome layout, neuron-major, so a neuron's bias and incoming weights are one contiguous slice:
   hidden neuron j (j = 0..H-1): [bias_j, w_j1 .. w_jI]          (I + 1 genes)
@@ -7,14 +8,18 @@ Genome layout, neuron-major, so a neuron's bias and incoming weights are one con
 Every non-input neuron uses the rational sigmoid s(a) = 0.5 + 0.5 a / (1 + |a|): no exp, so the
 result is the same bits on every machine and inside every SIMD width.
 
-The batch evaluator and the onboard autopilot both call ``prepare`` once per genome and
-``forward`` once per step: one network module for evolution and flight.
+The batch evaluator and the onboard autopilot both run it through the controller interface
+(``prepare`` once per genome, ``forward_team`` once per step): one network module for evolution
+and flight.
 """
 
 from dataclasses import dataclass
 
 import numpy as np
+from numba.extending import overload
 
+from autopilot import controller as ctl
+from autopilot.controller import TEAM_LANES
 from sitl.jit import kernel
 from sitl.params import MAX_TURN_RAD
 
@@ -103,12 +108,9 @@ def forward(w1t, b1, w2, b2, x, h):
     return activation(a0), activation(a1)
 
 
-TEAM_LANES = 4  # forward_team sums the outputs of this many teammates side by side
-
-
 def padded_team(n_mavs: int) -> int:
     """Rows of the scratch arrays of ``forward_team``: the team size rounded up to TEAM_LANES."""
-    return -(-int(n_mavs) // TEAM_LANES) * TEAM_LANES
+    return ctl.padded_rows(n_mavs)
 
 
 @kernel(inline=True)
@@ -237,3 +239,55 @@ class Network:
         o0, o1 = self.outputs(x)
         turn, tag = decide(o0, o1)
         return float(turn), bool(tag)
+
+
+# ---------------------------------------------------------------- the controller "feedforward"
+FeedForwardSpec = ctl.spec_type("FeedForwardSpec", ("n_in", "n_hidden", "h_pad"), __name__)
+
+
+@ctl.register
+class FeedForward(ctl.Controller):
+    """The paper's net (7-15-2, or 9-18-2 cooperative): no memory from step to step."""
+
+    name = "feedforward"
+
+    @property
+    def layout(self) -> Layout:
+        return Layout(self.n_in, self.n_hidden, self.n_out)
+
+    @property
+    def genome_length(self) -> int:
+        return self.layout.genome_length
+
+    def neuron_slices(self) -> np.ndarray:
+        return self.layout.neuron_slices()
+
+    @property
+    def spec(self):
+        return FeedForwardSpec(self.n_in, self.n_hidden, padded_hidden(self.n_hidden))
+
+
+@overload(ctl.alloc)
+def _ff_alloc(spec, n_mavs, n_rows):
+    if ctl.is_spec(spec, FeedForwardSpec):
+        def impl(spec, n_mavs, n_rows):
+            # w1t, b1, w2, b2 (see prepare) and forward_team's hidden scratch (zeros: finite)
+            return (np.zeros((spec.n_in, spec.h_pad)), np.zeros(spec.h_pad), np.zeros((2, spec.h_pad)), np.zeros(2),
+                    np.zeros((n_rows, spec.h_pad)))
+        return impl
+
+
+@overload(ctl.prepare, inline="always")
+def _ff_prepare(spec, genome, state):
+    if ctl.is_spec(spec, FeedForwardSpec):
+        def impl(spec, genome, state):
+            prepare(genome, spec.n_in, spec.n_hidden, state[0], state[1], state[2], state[3])
+        return impl
+
+
+@overload(ctl.step, inline="always")
+def _ff_step(spec, state, n_rows, row_mav, inp, out0, out1):
+    if ctl.is_spec(spec, FeedForwardSpec):
+        def impl(spec, state, n_rows, row_mav, inp, out0, out1):
+            forward_team(state[0], state[1], state[2], state[3], spec.n_hidden, n_rows, inp, state[4], out0, out1)
+        return impl

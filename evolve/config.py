@@ -11,6 +11,7 @@ Schema (every key has the default shown, except ``world.evader_speed_divisor``):
               evader_clearance_m = 0.0 (evader only; up to 10)
     [network] hidden = 15            # inputs (7, or 9 when cooperative) are derived, not a key
               tag_trigger = "level" | "rising"
+              controller = "feedforward" | "elman" | "module:Class" (autopilot.controller)
     [fitness] kind = "individual" | "cooperative" | "generalization"
               beta_of = "capturer" | "closest_tag" (default: capturer for cooperative, else closest_tag)
               beta_without_tag = "zero" | "team_energy"  beta_approached_only = false
@@ -77,6 +78,8 @@ BETA_OF = ("capturer", "closest_tag")
 DEFAULT_BETA_OF = {"individual": "closest_tag", "cooperative": "capturer", "generalization": "closest_tag"}
 RECORD_HEADER = "# Resolved mavswarm experiment config"  # first line of every run's config.toml
 TAG_TRIGGERS = ("level", "rising")  # autopilot.network.TAG_TRIGGERS (a test checks they agree)
+CONTROLLERS = ("feedforward", "elman")  # autopilot.controller.BUILT_IN (a test checks they agree)
+_PLUGIN_RE = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
 ALGORITHMS = ("paper", "variant_c")
 VARIANT_C_ELITES = 1  # the paper's experiment C keeps exactly one elite
 N_OUTPUTS = 2  # steering and tag
@@ -170,6 +173,13 @@ class NetworkConfig:
         str,
         "the tag fires: level (whenever its output is high) or rising (only when it turns high)",
         choices=TAG_TRIGGERS,
+        omit_default=True,
+    )
+    controller: str = _key(
+        "feedforward",
+        str,
+        "the controller: feedforward (the paper's network), elman (recurrent: the hidden layer also "
+        "sees its values of the last step), or module:Class of your own (autopilot.controller)",
         omit_default=True,
     )
 
@@ -387,6 +397,10 @@ def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
         )
     if w.target == "fixed" and w.evader_speed_divisor is not None:
         raise ConfigError(f"{source}: 'world.evader_speed_divisor' applies only to world.target = 'evader'")
+    ctrl = cfg.network.controller
+    if ctrl not in CONTROLLERS and not _PLUGIN_RE.match(ctrl):
+        raise ConfigError(f"{source}: 'network.controller' must be one of {', '.join(CONTROLLERS)} or "
+                          f"module:Class of your own, got {ctrl!r}")
     if w.target == "fixed" and w.evader_clearance_m != 0.0:
         raise ConfigError(f"{source}: 'world.evader_clearance_m' applies only to world.target = 'evader'")
     flights = recorded_flights(cfg.budget.generations, cfg.record.flights_every)

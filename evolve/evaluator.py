@@ -3,7 +3,10 @@
 One numba kernel runs each episode start to finish in a parallel loop over episodes (threads
 share nothing but read-only inputs), so an episode's result never depends on the batch it is in
 or on the thread count. Each step is the contract of ``docs/MODEL.md``: sense (wire round trip,
-sonar in cm) -> network -> steering wire round trip -> ``sitl.world.world_step``.
+sonar in cm) -> controller -> steering wire round trip -> ``sitl.world.world_step``. The
+controller is a part (``autopilot.controller``): the kernel calls only its generic ``alloc``,
+``prepare`` and ``step``, and numba compiles one kernel per controller (the paper's network,
+``feedforward``, by default).
 
 Episodes are team-major: with T teams and ``tests`` seeds, episode e = team * tests + test and
 every team sees the same seeds (the same target placements and random draws).
@@ -15,18 +18,10 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from autopilot import controller as ctl
+from autopilot.controller import Controller, make_controller
 from autopilot.inputs import encode_inputs, teammate_nearby
-from autopilot.network import (
-    TAG_TRIGGERS,
-    Layout,
-    decide,
-    forward_team,
-    layout_for,
-    padded_hidden,
-    padded_team,
-    prepare,
-    tag_fires,
-)
+from autopilot.network import TAG_TRIGGERS, decide, layout_for, padded_team, tag_fires
 from evolve.stats import EpisodeStats
 from maps.mapdata import MapData
 from maps.wire import heading_roundtrip_rad, position_roundtrip_m, range_to_cm, turn_roundtrip_rad
@@ -41,23 +36,24 @@ PARALLEL_CHUNK = 4  # episodes per work item of the parallel loop
 
 
 @kernel
-def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, evader_speed_m, tag_rising,
+def _episode(grid, genome, seed, tx0, ty0, starts, spec, cooperative, evader_speed_m, tag_rising,
              beam_cos, beam_sin, evader_clearance_m,
              out_reason, out_end_step, out_end_pos, out_energy, out_tagdist, tr_slot,
              tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
-             fs, flags, w1t, b1, w2, b2, inp, hm, o0s, o1s, row_mav):
+             fs, flags, cstate, inp, o0s, o1s, row_mav):
     """Run one episode to its end; returns (steps, target state, tx, ty). Trace arrays are
     written at index ``tr_slot`` when it is >= 0. ``tag_rising``: the tag fires only when its
     output turns high (``autopilot.network.tag_fires``). ``beam_cos``, ``beam_sin``: the sonar beam
     (``sitl.world.sonar_beam``; (1, 0) is a ray). ``evader_clearance_m``: how near walls the evader
-    may move (``sitl.world.move_target``). Scratch (no allocation in a kernel):
-    fs float64 (11, N), flags bool (5, N), the network's w1t, b1, w2, b2, and for
-    ``forward_team`` inp (M, n_in) (zeros), hm (M, H) (zeros), o0s, o1s (M,) and row_mav
-    (M,) int64 (the MAV of each row: only flying MAVs get one), with M = padded_team(N)."""
+    may move (``sitl.world.move_target``). ``spec`` and ``cstate``: the controller's constants
+    and its arrays (``autopilot.controller.alloc``). Scratch (no allocation in a kernel):
+    fs float64 (11, N), flags bool (5, N), and for the controller's step inp (M, n_in) (zeros),
+    o0s, o1s (M,) and row_mav (M,) int64 (the MAV of each row: only flying MAVs get one), with
+    M = padded_team(N)."""
     n = starts.shape[0]
     lat0 = grid.origin_lat_deg
     lon0 = grid.origin_lon_deg
-    prepare(genome, n_in, n_hidden, w1t, b1, w2, b2)
+    ctl.prepare(spec, genome, cstate)
     x = fs[0]
     y = fs[1]
     hd = fs[2]
@@ -124,8 +120,8 @@ def _episode(grid, genome, seed, tx0, ty0, starts, n_in, n_hidden, cooperative, 
                 tr_ranges[tr_slot, k, i, 0] = r0
                 tr_ranges[tr_slot, k, i, 1] = r1
                 tr_ranges[tr_slot, k, i, 2] = r2
-        # The flying MAVs' networks at once, one row each.
-        forward_team(w1t, b1, w2, b2, n_hidden, rows, inp, hm, o0s, o1s)
+        # The flying MAVs' controllers at once, one row each.
+        ctl.step(spec, cstate, rows, row_mav, inp, o0s, o1s)
         for r in range(rows):
             i = row_mav[r]
             turn, high = decide(o0s[r], o1s[r])
@@ -169,31 +165,41 @@ def _trace_state(s, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_r
 
 
 @parallel_kernel
-def _run_batch(grid, genomes, team_of, seeds, targets, starts, n_in, n_hidden, h_pad, m_pad, cooperative,
+def _run_batch(grid, genomes, team_of, seeds, targets, starts, spec, n_in, m_pad, cooperative,
                evader_speed_m, tag_rising, beam_cos, beam_sin, evader_clearance_m, o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos, o_steps, trace_slot,
                tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate):
     n = starts.shape[0]
     for e in nb.prange(seeds.shape[0]):
         fs = np.empty((11, n))
         flags = np.empty((5, n), dtype=np.bool_)
-        w1t = np.empty((n_in, h_pad))
-        b1 = np.empty(h_pad)
-        w2 = np.empty((2, h_pad))
-        b2 = np.empty(2)
+        cstate = ctl.alloc(spec, n, m_pad)
         inp = np.zeros((m_pad, n_in))
-        hm = np.zeros((m_pad, h_pad))
         row_mav = np.empty(m_pad, dtype=np.int64)
         o0s = np.empty(m_pad)
         o1s = np.empty(m_pad)
         k, state, tx, ty = _episode(
-            grid, genomes[team_of[e]], seeds[e], targets[e, 0], targets[e, 1], starts, n_in, n_hidden,
+            grid, genomes[team_of[e]], seeds[e], targets[e, 0], targets[e, 1], starts, spec,
             cooperative, evader_speed_m, tag_rising, beam_cos, beam_sin, evader_clearance_m, o_reason[e], o_end_step[e], o_end_pos[e], o_energy[e], o_tagdist[e],
             trace_slot[e], tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
-            fs, flags, w1t, b1, w2, b2, inp, hm, o0s, o1s, row_mav)
+            fs, flags, cstate, inp, o0s, o1s, row_mav)
         o_steps[e] = k
         o_tstate[e] = state
         o_tpos[e, 0] = tx
         o_tpos[e, 1] = ty
+
+
+_PLUGIN_BATCH = None
+
+
+def _batch_kernel(spec):
+    """``_run_batch`` for a built-in controller (cached); for a plugin, uncached copies of it and
+    of ``_episode`` (``autopilot.controller``, "Caching")."""
+    global _PLUGIN_BATCH
+    if ctl.is_built_in(spec):
+        return _run_batch
+    if _PLUGIN_BATCH is None:
+        _PLUGIN_BATCH = ctl.uncached(_run_batch, _episode=ctl.uncached(_episode))
+    return _PLUGIN_BATCH
 
 
 @dataclass
@@ -224,7 +230,8 @@ class BatchEvaluator:
 
     def __init__(self, map_data: MapData, *, cooperative: bool = False, evader_divisor: float | None = None,
                  n_hidden: int | None = None, team_size: int = 4, starts: np.ndarray | None = None,
-                 tag_trigger: str = "level", sonar_beam_deg: float = 0.0, evader_clearance_m: float = 0.0):
+                 tag_trigger: str = "level", sonar_beam_deg: float = 0.0, evader_clearance_m: float = 0.0,
+                 controller: Controller | str = "feedforward"):
         if tag_trigger not in TAG_TRIGGERS:
             raise ValueError(f"tag_trigger must be one of {TAG_TRIGGERS}, got {tag_trigger!r}")
         self.tag_trigger = tag_trigger
@@ -236,7 +243,13 @@ class BatchEvaluator:
         self.cooperative = bool(cooperative)
         self.evader_divisor = evader_divisor
         self.evader_speed_m = STEP_LENGTH_M / evader_divisor if evader_divisor else 0.0
-        self.layout: Layout = layout_for(self.cooperative, n_hidden)
+        lay = layout_for(self.cooperative, n_hidden)
+        self.controller: Controller = (make_controller(controller, lay.n_in, lay.n_hidden)
+                                       if isinstance(controller, str) else controller)
+        if self.controller.n_in != lay.n_in:
+            raise ValueError(f"{self.controller.describe()} takes {self.controller.n_in} inputs; "
+                             f"{'cooperative' if self.cooperative else 'individual'} mode gives {lay.n_in}")
+        self.layout = self.controller  # genome_length, neuron_slices, describe
         self.starts = np.ascontiguousarray(default_starts(map_data, team_size) if starts is None else starts,
                                            dtype=np.float64)
         self.team_size = self.starts.shape[0]
@@ -282,8 +295,8 @@ class BatchEvaluator:
         # default static split can leave one thread idle for a large part of a generation).
         previous = nb.set_parallel_chunksize(PARALLEL_CHUNK)
         try:
-            _run_batch(self.grid, genomes, team_of, ep_seeds, ep_targets, self.starts, self.layout.n_in,
-                       self.layout.n_hidden, padded_hidden(self.layout.n_hidden), padded_team(n), self.cooperative,
+            _batch_kernel(self.controller.spec)(self.grid, genomes, team_of, ep_seeds, ep_targets, self.starts, self.controller.spec,
+                       self.controller.n_in, padded_team(n), self.cooperative,
                        self.evader_speed_m, self.tag_trigger == "rising", self.beam_cos, self.beam_sin,
                        self.evader_clearance_m, o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos,
                        o_steps, trace_slot, trace.pos_m, trace.heading_rad, trace.reason, trace.ranges_cm,

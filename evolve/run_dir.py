@@ -43,7 +43,6 @@ from typing import Any
 
 import numpy as np
 
-from autopilot.network import Layout
 from evolve.config import ConfigError, ExperimentConfig, loads_experiment, to_dict, to_toml
 from evolve.optimizers import OptState, state_from_dict, state_to_dict
 from sitl.outcome import json_safe
@@ -440,7 +439,7 @@ class ReplaySource:
     """One test of one generation of a run, as ``mav-gs replay`` flies it.
 
     genome          (G,) float64, the best team of ``generation`` (first of ties), as evaluated
-    layout          its network layout
+    layout          its controller (autopilot.controller.Controller: name, sizes)
     map_name        the config's world.map (a packaged name or a .geojson path)
     cooperative     two tags capture
     evader_divisor  evader speed divisor; None for a fixed target
@@ -452,7 +451,7 @@ class ReplaySource:
     """
 
     genome: np.ndarray
-    layout: Layout
+    layout: Any  # autopilot.controller.Controller
     map_name: str
     cooperative: bool
     evader_divisor: float | None

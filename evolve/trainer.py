@@ -52,6 +52,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from autopilot.controller import Controller, make_controller
 from autopilot.genome_file import GenomeFile, save_genome
 from autopilot.network import Layout, layout_for
 from evolve import run_dir as rd
@@ -76,8 +77,8 @@ from sitl.outcome import outcome_from_stats
 # ----------------------------------------------------------------------------------------------
 # The parts and one generation
 # ----------------------------------------------------------------------------------------------
-def make_optimizer(cfg: ExperimentConfig, layout: Layout, run_seed: int) -> Optimizer:
-    """The optimizer that ``cfg.ga`` names, for genomes of ``layout``."""
+def make_optimizer(cfg: ExperimentConfig, layout: Controller, run_seed: int) -> Optimizer:
+    """The optimizer that ``cfg.ga`` names, for genomes of the controller ``layout``."""
     ga = cfg.ga
     slices = layout.neuron_slices()
     if ga.algorithm == "paper":
@@ -102,7 +103,7 @@ class Parts:
     evaluator: BatchEvaluator
     optimizer: Optimizer
     fitness_fn: FitnessFn
-    layout: Layout
+    layout: Controller  # the controller: genome length, neuron slices, spec
 
     @property
     def tests(self) -> int:
@@ -112,11 +113,12 @@ class Parts:
 def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
     map_data = load_map(cfg.world.map)
     divisor = cfg.world.evader_speed_divisor if cfg.world.target == "evader" else None
+    lay = layout_for(cfg.world.cooperative, cfg.network.hidden)
+    layout = make_controller(cfg.network.controller, lay.n_in, lay.n_hidden)
     evaluator = BatchEvaluator(map_data, cooperative=cfg.world.cooperative, evader_divisor=divisor,
                                n_hidden=cfg.network.hidden, tag_trigger=cfg.network.tag_trigger,
                                sonar_beam_deg=cfg.world.sonar_beam_deg,
-                               evader_clearance_m=cfg.world.evader_clearance_m)
-    layout = layout_for(cfg.world.cooperative, cfg.network.hidden)
+                               evader_clearance_m=cfg.world.evader_clearance_m, controller=layout)
     return Parts(cfg=cfg, run_seed=int(run_seed), map_data=map_data, evaluator=evaluator,
                  optimizer=make_optimizer(cfg, layout, run_seed),
                  fitness_fn=fitness_for(cfg.fitness.kind, cfg.fitness.beta_without_tag,
@@ -614,10 +616,12 @@ class Trainer:
             "config_sha256": rd.config_sha256(self.cfg),
             "mavswarm": _version("mavswarm"),
         }
-        path = save_genome(self.run_dir / rd.BEST_FILE, GenomeFile(genome=genome, layout=parts.layout,
+        c = parts.layout
+        path = save_genome(self.run_dir / rd.BEST_FILE, GenomeFile(genome=genome, layout=Layout(c.n_in, c.n_hidden),
                                                             experiment=self.cfg.name, fitness=float(fitness),
                                                             provenance=provenance,
-                                                            tag_trigger=self.cfg.network.tag_trigger))
+                                                            tag_trigger=self.cfg.network.tag_trigger,
+                                                            controller=c.name))
         os.chmod(path, rd.FILE_MODE)
 
     def _write_run_json(self, status: str, generations_done: int, session: dict[str, Any] | None,

@@ -36,6 +36,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="override budget.generations")
     p.add_argument("--seed", type=int, default=None, metavar="S",
                    help="run seed (default 0; with --resume, the run's own)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="change one key of the experiment, as in its file (repeatable): e.g. --set controller=elman, "
+                   "--set world.map=plain, --set population=40; the run's config.toml records it")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",
                    help="run directory (default runs/<experiment>-s<seed>)")
     p.add_argument("--resume", action="store_true",
@@ -60,6 +63,26 @@ def cmd_experiments(args: argparse.Namespace) -> int:
     return 0
 
 
+def parse_overrides(items: list[str]) -> dict:
+    """``KEY=VALUE`` strings as config overrides; VALUE is read as a TOML value (``40``, ``0.5``,
+    ``true``, ``"text"``) and, if it is not one, taken as a bare string (``elman``)."""
+    import tomllib
+
+    from ground_station.cli import UserError
+
+    out = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise UserError(f"--set {item!r}: expected KEY=VALUE (e.g. --set controller=elman)")
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw.strip()
+        out[key.strip()] = value
+    return out
+
+
 def _resolve(args: argparse.Namespace) -> tuple[ExperimentConfig, int, Path]:
     from evolve import run_dir as rd
     from ground_station.cli import UserError
@@ -78,7 +101,7 @@ def _resolve(args: argparse.Namespace) -> tuple[ExperimentConfig, int, Path]:
         seed = 0 if args.seed is None else args.seed
         if args.resume and args.seed is None and args.out is not None and rd.is_run_dir(args.out):
             seed = rd.run_seed_of(args.out)
-    cfg = with_overrides(cfg, generations=args.generations)
+    cfg = with_overrides(cfg, generations=args.generations, **parse_overrides(args.overrides))
     out = args.out if args.out is not None else rd.default_run_dir(cfg.name, seed)
     return cfg, seed, out
 

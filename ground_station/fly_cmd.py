@@ -170,6 +170,11 @@ def run(args: argparse.Namespace) -> int:
     rec = Path(args.record) if args.record else None
     if rec is not None:
         rec.mkdir(parents=True, exist_ok=True)
+        # The recorder's modules (rerun, the trace type, the map loader) now, not after a Ctrl-C:
+        # on a loaded machine their import alone can outlast the launcher's grace period.
+        import evolve.evaluator  # noqa: F401
+        import ground_station.recording  # noqa: F401
+        import maps.loader  # noqa: F401
     import pymavlink.dialects.v20.common as mavdef
 
     socks, vehicles, encs, tlogs = [], [], [], []

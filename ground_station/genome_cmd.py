@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 
+from autopilot.controller import make_controller
 from autopilot.genome_file import GenomeFile, load_genome, save_genome
 from autopilot.network import TAG_TRIGGERS, layout_for
 
@@ -16,13 +17,17 @@ def _random(args: argparse.Namespace) -> int:
     if args.hidden is not None and not 1 <= args.hidden <= HIDDEN_MAX:
         raise UserError(f"--hidden must be in 1..{HIDDEN_MAX} (the bound of network.hidden), got {args.hidden}")
     layout = layout_for(args.cooperative, args.hidden)
+    try:
+        controller = make_controller(args.controller, layout.n_in, layout.n_hidden)
+    except ValueError as exc:
+        raise UserError(f"--controller: {exc}") from None
     rng = np.random.default_rng(args.seed)
-    genome = rng.uniform(-1.0, 1.0, layout.genome_length)
+    genome = rng.uniform(-1.0, 1.0, controller.genome_length)
     path = save_genome(args.out, GenomeFile(genome=genome, layout=layout, experiment="random",
                                              provenance={"source": "mav-gs genome random", "seed": args.seed},
-                                             tag_trigger=args.tag_trigger))
-    print(f"wrote {path}: random {layout.describe()} genome ({layout.genome_length} genes), seed {args.seed}, "
-          f"tag trigger {args.tag_trigger}")
+                                             tag_trigger=args.tag_trigger, controller=controller.name))
+    print(f"wrote {path}: random {controller.describe()} genome ({controller.genome_length} genes), seed "
+          f"{args.seed}, tag trigger {args.tag_trigger}")
     return 0
 
 
@@ -30,7 +35,8 @@ def _show(args: argparse.Namespace) -> int:
     gf = load_genome(args.genome)
     info = {"layout": gf.layout.describe(), "genes": int(gf.genome.size), "model_version": gf.model_version,
             "experiment": gf.experiment, "fitness": None if np.isnan(gf.fitness) else gf.fitness,
-            "cooperative": gf.cooperative, "tag_trigger": gf.tag_trigger, "provenance": gf.provenance,
+            "cooperative": gf.cooperative, "tag_trigger": gf.tag_trigger, "controller": gf.controller,
+            "provenance": gf.provenance,
             "min": float(gf.genome.min()), "max": float(gf.genome.max())}
     print(json.dumps(info, indent=2, allow_nan=False))
     return 0
@@ -47,6 +53,8 @@ def register(sub) -> None:
     r.add_argument("--tag-trigger", choices=TAG_TRIGGERS, default="level",
                    help="when the tag fires: level (whenever its output is high) or rising (only when it turns "
                    "high) (default: %(default)s)")
+    r.add_argument("--controller", default="feedforward", help="feedforward (the paper's network), elman "
+                   "(recurrent), or module:Class of your own (default: %(default)s)")
     r.add_argument("--out", required=True, help="output .npz path")
     r.set_defaults(func=_random)
     s = gsub.add_parser("show", help="print a genome file's layout and provenance")

@@ -23,14 +23,16 @@ from sitl.scenario_args import Scenario, add_scenario_args, scenario_from_args
 REPLAY_BATCH = 64
 
 
-def run_replay(genome: np.ndarray, n_hidden: int, scenario: Scenario, *, trace: bool = False,
+def run_replay(genome: np.ndarray, controller, scenario: Scenario, *, trace: bool = False,  # noqa: ANN001
                tag_trigger: str = "level"):
-    """(outcome dict, evaluator, stats, trace or None) of the scenario's episode."""
+    """(outcome dict, evaluator, stats, trace or None) of the scenario's episode, flown by
+    ``controller`` (an ``autopilot.controller.Controller``)."""
     from evolve.evaluator import BatchEvaluator
 
     ev = BatchEvaluator(scenario.map_data, cooperative=scenario.cooperative,
-                        evader_divisor=scenario.evader_divisor, n_hidden=n_hidden, tag_trigger=tag_trigger,
-                        sonar_beam_deg=scenario.sonar_beam_deg, evader_clearance_m=scenario.evader_clearance_m)
+                        evader_divisor=scenario.evader_divisor, n_hidden=controller.n_hidden, tag_trigger=tag_trigger,
+                        sonar_beam_deg=scenario.sonar_beam_deg, evader_clearance_m=scenario.evader_clearance_m,
+                        controller=controller)
     seeds = np.array([scenario.seed + i for i in range(REPLAY_BATCH)], dtype=np.uint64)
     targets = np.array([scenario.target_xy()] + [ev.target_for_seed(int(s)) for s in seeds[1:]])
     stats, tr = ev.evaluate(genome[None, :], seeds, targets=targets, trace_episodes=[0] if trace else ())
@@ -39,8 +41,8 @@ def run_replay(genome: np.ndarray, n_hidden: int, scenario: Scenario, *, trace: 
     return out, ev, stats, tr
 
 
-def _source(args) -> tuple[np.ndarray, int, Scenario, str, str]:
-    """(genome, hidden neurons, scenario, label, tag trigger) of a genome file or a run's test."""
+def _source(args) -> tuple[np.ndarray, object, Scenario, str, str]:
+    """(genome, controller, scenario, label, tag trigger) of a genome file or a run's test."""
     src = Path(args.source)
     if src.is_dir():
         if args.generation is None or args.test is None:
@@ -55,7 +57,7 @@ def _source(args) -> tuple[np.ndarray, int, Scenario, str, str]:
         ns.sonar_beam_deg = rs.sonar_beam_deg
         ns.evader_clearance_m = rs.evader_clearance_m
         scenario = scenario_from_args(ns, map_override=rs.map_name)
-        return (np.asarray(rs.genome, dtype=np.float64), rs.layout.n_hidden, scenario,
+        return (np.asarray(rs.genome, dtype=np.float64), rs.layout, scenario,
                 f"{src} gen {args.generation} test {args.test}", rs.tag_trigger)
     if args.generation is not None or args.test is not None:
         raise UserError("--generation and --test need a run directory, not a genome file")
@@ -65,7 +67,7 @@ def _source(args) -> tuple[np.ndarray, int, Scenario, str, str]:
         need = "--cooperative" if gf.cooperative else "no --cooperative"
         raise UserError(f"{src}: a {gf.layout.describe()} genome needs {need} "
                         f"(layout {layout_for(scenario.cooperative).describe()} was asked for)")
-    return gf.genome, gf.layout.n_hidden, scenario, str(src), gf.tag_trigger
+    return gf.genome, gf.make_controller(), scenario, str(src), gf.tag_trigger
 
 
 def outcome_text(out: dict) -> str:
@@ -102,8 +104,9 @@ def write_record(rec: Path, scenario: Scenario, tr, out: dict) -> Path:  # noqa:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    genome, n_hidden, scenario, label, trigger = _source(args)
-    out, ev, stats, tr = run_replay(genome, n_hidden, scenario, trace=args.record is not None, tag_trigger=trigger)
+    genome, controller, scenario, label, trigger = _source(args)
+    out, ev, stats, tr = run_replay(genome, controller, scenario, trace=args.record is not None,
+                                    tag_trigger=trigger)
     if args.record is not None:
         rrd = write_record(Path(args.record), scenario, tr, out)
     if args.json:

@@ -1,4 +1,5 @@
-"""``mav-gs warm-cache``: compile every numba kernel once (fixed target, evader, cooperative;
+"""``mav-gs warm-cache``: compile every numba kernel once (each built-in controller; fixed target,
+evader, cooperative;
 the batch evaluator, the single-episode driver, and the swarm's vehicle, autopilot and target
 processes via ``mav-swarm warm``) so later commands and vehicle processes start in well under a
 second. CI runs it once before the tests."""
@@ -17,9 +18,12 @@ def _warm(args) -> int:
 
     t0 = time.perf_counter()
     m = load_map("plain")
-    for coop, div in ((False, None), (False, 3.0), (True, None), (True, 3.0)):
-        ev = BatchEvaluator(m, cooperative=coop, evader_divisor=div)
-        ev.evaluate(np.zeros((1, ev.layout.genome_length)), np.arange(2, dtype=np.uint64), trace_episodes=[0])
+    from autopilot.controller import BUILT_IN
+
+    for name in BUILT_IN:  # one episode kernel per controller
+        for coop, div in ((False, None), (False, 3.0), (True, None), (True, 3.0)):
+            ev = BatchEvaluator(m, cooperative=coop, evader_divisor=div, controller=name)
+            ev.evaluate(np.zeros((1, ev.layout.genome_length)), np.arange(2, dtype=np.uint64), trace_episodes=[0])
     ep = Episode(build_grid(m), 0, (300.0, 300.0), default_starts(m), evader_divisor=3.0)
     ep.sonar_cm(0)
     ep.step([0.0] * 4, [False] * 4)

@@ -27,7 +27,8 @@ import numba as nb
 
 _ROOT = Path(__file__).resolve().parent.parent
 KERNEL_SOURCES = ("sitl/jit.py", "sitl/params.py", "sitl/rng.py", "sitl/geometry.py", "sitl/world.py",
-                  "maps/wire.py", "autopilot/inputs.py", "autopilot/network.py", "evolve/evaluator.py")
+                  "maps/wire.py", "autopilot/inputs.py", "autopilot/controller.py", "autopilot/network.py",
+                  "autopilot/elman.py", "evolve/evaluator.py")
 
 
 def _cache_dir() -> str:

@@ -49,7 +49,7 @@ from sitl.proc import Stopped, UsageError, child_preexec, run_main
 from sitl.scenario_args import add_scenario_args, scenario_from_args
 
 STOP_GRACE_S = 3.0
-RECORD_GRACE_S = 15.0  # the target process and the ground station store what they have
+RECORD_GRACE_S = 30.0  # the target process and the ground station store what they have
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -94,11 +94,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def warm_swarm_kernels() -> float:
     """Load every kernel the vehicles, autopilots and target process call, compiling and caching
-    the ones the cache lacks (``sitl.jit``: keyed by the sources' digest). Returns seconds taken."""
-    import numpy as np
-
+    the ones the cache lacks (``sitl.jit``: keyed by the sources' digest), for every built-in
+    controller. Returns seconds taken."""
+    from autopilot.controller import BUILT_IN, make_controller
     from autopilot.main import warm_kernels as warm_autopilot
-    from autopilot.network import Network, layout_for
+    from autopilot.network import layout_for
     from maps.loader import load_map
     from sitl.arbiter import warm_kernels as warm_arbiter
     from sitl.geometry import build_grid
@@ -110,8 +110,9 @@ def warm_swarm_kernels() -> float:
     for coop in (False, True):
         warm_arbiter(grid, 4, coop)
         lay = layout_for(coop)
-        warm_autopilot(Network(np.zeros(lay.genome_length), lay), 4, coop, grid.origin_lat_deg, grid.origin_lon_deg,
-                       grid.diagonal_m)
+        for name in BUILT_IN:
+            warm_autopilot(make_controller(name, lay.n_in, lay.n_hidden), 4, coop, grid.origin_lat_deg,
+                           grid.origin_lon_deg, grid.diagonal_m)
     return time.perf_counter() - t0
 
 

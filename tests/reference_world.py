@@ -186,6 +186,42 @@ def forward(genome, n_in: int, n_hidden: int, inputs) -> tuple[float, float]:
     return outs[0], outs[1]
 
 
+def elman_genome_length(n_in: int, n_hidden: int, n_out: int = 2) -> int:
+    return n_hidden * (n_in + 1 + n_hidden) + n_out * (n_hidden + 1)
+
+
+def forward_elman(genome, n_in: int, n_hidden: int, inputs, memory) -> tuple[float, float, list[float]]:
+    """Outputs (o0, o1) of the Elman network and its new memory (MODEL.md, "Elman network"):
+    hidden neuron j sums its bias, then w_j1 x_1 .. w_jI x_I, then u_j1 h_1(t-1) .. u_jH h_H(t-1);
+    the outputs read the new hidden values. Genome neuron-major, bias first."""
+    g = [float(v) for v in genome]
+    if len(g) != elman_genome_length(n_in, n_hidden):
+        raise ValueError(f"genome has {len(g)} genes, expected {elman_genome_length(n_in, n_hidden)}")
+    x = [float(v) for v in inputs]
+    prev = [float(v) for v in memory]
+    pos = 0
+    hidden = []
+    for _j in range(n_hidden):
+        a = g[pos]
+        pos += 1
+        for i in range(n_in):
+            a = a + g[pos] * x[i]
+            pos += 1
+        for m in range(n_hidden):
+            a = a + g[pos] * prev[m]
+            pos += 1
+        hidden.append(_sigmoid(a))
+    outs = []
+    for _k in range(2):
+        a = g[pos]
+        pos += 1
+        for j in range(n_hidden):
+            a = a + g[pos] * hidden[j]
+            pos += 1
+        outs.append(_sigmoid(a))
+    return outs[0], outs[1], hidden
+
+
 # ---------------------------------------------------------------------------------------------
 # Geometry helpers (MODEL.md formulas, literally)
 # ---------------------------------------------------------------------------------------------
@@ -365,6 +401,7 @@ class RefMAV:
         # The tag output at the previous step, for the rising trigger; before the first step
         # there is none, which counts as high (so a rising trigger cannot fire at step 0).
         self.prev_tag_high = True
+        self.memory: list[float] | None = None  # a recurrent controller's hidden values of the last step
 
     def __repr__(self) -> str:
         return (f"RefMAV(x={self.x!r}, y={self.y!r}, heading={self.heading!r}, energy={self.energy!r}, "
@@ -377,7 +414,10 @@ class RefEpisode:
                  target_xy: tuple[float, float] | None = None,
                  starts: list[tuple[float, float, float]] | None = None,
                  record: bool = False, tag_trigger: str = "level", sonar_beam_deg: float = 0.0,
-                 evader_clearance_m: float = 0.0):
+                 evader_clearance_m: float = 0.0, controller: str = "feedforward"):
+        if controller not in ("feedforward", "elman"):
+            raise ValueError(f"controller: feedforward or elman, not {controller!r}")
+        self.elman = controller == "elman"
         if tag_trigger not in ("level", "rising"):
             raise ValueError(f"tag_trigger: level or rising, not {tag_trigger!r}")
         self.tag_rising = tag_trigger == "rising"
@@ -490,7 +530,13 @@ class RefEpisode:
 
     def controller(self, genome, i: int) -> tuple[float, bool]:
         """Phase 1 for one MAV: (turn before the wire round trip, tag output high)."""
-        o0, o1 = forward(genome, self.n_in, self.n_hidden, self.inputs(i))
+        if self.elman:
+            m = self.mavs[i]
+            if m.memory is None:
+                m.memory = [0.0] * self.n_hidden  # h(-1) = 0
+            o0, o1, m.memory = forward_elman(genome, self.n_in, self.n_hidden, self.inputs(i), m.memory)
+        else:
+            o0, o1 = forward(genome, self.n_in, self.n_hidden, self.inputs(i))
         return (2 * o0 - 1) * MAX_TURN_RAD, o1 > 0.5
 
     # --- phases 2..7 ------------------------------------------------------------------------
@@ -667,7 +713,8 @@ class RefEpisode:
 
     def run(self, genome, max_steps: int = 10_000) -> dict:
         genome = [float(v) for v in genome]
-        if len(genome) != genome_length(self.n_in, self.n_hidden):
+        want = (elman_genome_length if self.elman else genome_length)(self.n_in, self.n_hidden)
+        if len(genome) != want:
             raise ValueError("genome length does not match the mode")
         while not self.done and self.k < max_steps:
             self.step_with_genome(genome)

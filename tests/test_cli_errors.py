@@ -314,7 +314,7 @@ BAD_FIELDS = {
     "genome complex": ("genome", np.ones(152, complex), "must be float64, got complex128"),
     "genome float32": ("genome", np.ones(152, np.float32), "must be float64, got float32"),
     "genome int": ("genome", np.ones(152, np.int64), "must be float64, got int64"),
-    "genome 2-D": ("genome", np.ones((1, 152)), "has shape (1, 152), layout 7-15-2 needs (152,)"),
+    "genome 2-D": ("genome", np.ones((1, 152)), "has shape (1, 152), feedforward 7-15-2 needs (152,)"),
     "genome NaN": ("genome", np.r_[np.ones(151), np.nan], "has 1 non-finite genes (the first, gene 151, is nan)"),
     "genome inf": ("genome", np.r_[np.inf, np.ones(151)], "has 1 non-finite genes (the first, gene 0, is inf)"),
     "fitness string": ("fitness", np.array("high"), "must be a finite float64 scalar or NaN"),
@@ -327,7 +327,7 @@ BAD_FIELDS = {
     "provenance NaN": ("provenance", np.array('{"fitness": NaN}'), "is not JSON with finite numbers"),
     "provenance junk": ("provenance", np.array("{"), "is not JSON with finite numbers"),
     "tag_trigger int": ("tag_trigger", np.array(1), "must be a string, got int64"),
-    "unknown field": ("controller", np.array("elman"), "is not one this mavswarm knows"),
+    "unknown field": ("controller_v2", np.array("elman"), "is not one this mavswarm knows"),
 }
 
 

@@ -147,12 +147,35 @@ def test_lockstep_swarm_equals_batch_evader_clearance(tmp_path):
     _check_parity(downtown, genome, False, 4.0, int(changed[0]), None, tmp_path, clearance=5.0)
 
 
+@pytest.mark.parametrize("mode", ["fixed", "evader", "cooperative"])
+def test_lockstep_swarm_equals_batch_elman(mode, tmp_path):
+    """The recurrent controller in the swarm: each autopilot carries its hidden state from step to
+    step as the batch world does, on the longest of 100 episodes of a small evolved Elman
+    population (made here)."""
+    from tests.test_controllers import _evolved, longest_episode
+
+    coop, divisor = mode == "cooperative", (3.0 if mode == "evader" else None)
+    population = (_evolved("B-fixed", 20, map="plain", kind="individual") if coop
+                  else _evolved("prelim-plain", 40))[2]
+    genome, seed = longest_episode(population, PLAIN, coop, divisor)
+    _check_parity(PLAIN, genome, coop, divisor, seed, None, tmp_path, controller="elman")
+
+
+def test_lockstep_swarm_flies_a_controller_defined_only_in_tests(tmp_path):
+    """tests.plugin_controller: the genome file names it, mav-autopilot imports it, the swarm
+    flies it exactly as the batch world does (no edit of sitl/ or evolve/)."""
+    from tests.plugin_controller import Perceptron
+
+    genome = np.random.default_rng(2).normal(0.0, 1.5, Perceptron(7, 15).genome_length)
+    _check_parity(PLAIN, genome, False, None, 1, None, tmp_path, controller="tests.plugin_controller:Perceptron")
+
+
 def _check_parity(map_data, genome, coop, divisor, seed, target_at, tmp_path, tag_trigger="level", beam=0.0,
-                  clearance=0.0):
+                  clearance=0.0, controller="feedforward"):
     ref, trace = batch_reference(map_data, genome, seed=seed, cooperative=coop, evader_divisor=divisor,
                                  target_xy=target_at, tag_trigger=tag_trigger, sonar_beam_deg=beam,
-                                 evader_clearance_m=clearance)
-    gpath = save_test_genome(tmp_path / "g.npz", genome, coop, tag_trigger)
+                                 evader_clearance_m=clearance, controller=controller)
+    gpath = save_test_genome(tmp_path / "g.npz", genome, coop, tag_trigger, controller)
     rec = tmp_path / "rec"
     run = SwarmRun(["--count", "4", "--genome", str(gpath),
                     *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam, clearance),

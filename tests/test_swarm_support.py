@@ -62,21 +62,23 @@ def homing_genome(cooperative: bool, *, noise: float = 0.0, seed: int = 0, tag_w
     return g
 
 
-def save_test_genome(path: Path, genome: np.ndarray, cooperative: bool, tag_trigger: str = "level") -> Path:
+def save_test_genome(path: Path, genome: np.ndarray, cooperative: bool, tag_trigger: str = "level",
+                     controller: str = "feedforward") -> Path:
     return save_genome(path, GenomeFile(genome=genome, layout=layout_for(cooperative), experiment="swarm-test",
-                                        tag_trigger=tag_trigger))
+                                        tag_trigger=tag_trigger, controller=controller))
 
 
 def batch_reference(map_data, genome: np.ndarray, *, seed: int, cooperative: bool, evader_divisor: float | None,
                     team_size: int = 4, target_xy=None, tag_trigger: str = "level", sonar_beam_deg: float = 0.0,
-                    evader_clearance_m: float = 0.0):
+                    evader_clearance_m: float = 0.0, controller: str = "feedforward"):
     """(outcome dict, Trace) of one episode in the batch evaluator: the parity reference."""
     from evolve.evaluator import BatchEvaluator
     from sitl.outcome import outcome_from_stats
     from sitl.scenario import place_target
 
     be = BatchEvaluator(map_data, cooperative=cooperative, evader_divisor=evader_divisor, team_size=team_size,
-                        tag_trigger=tag_trigger, sonar_beam_deg=sonar_beam_deg, evader_clearance_m=evader_clearance_m)
+                        tag_trigger=tag_trigger, sonar_beam_deg=sonar_beam_deg, evader_clearance_m=evader_clearance_m,
+                        controller=controller)
     tgt = np.array([place_target(map_data, seed) if target_xy is None else target_xy], dtype=np.float64)
     stats, trace = be.evaluate(genome[None, :], [seed], targets=tgt, trace_episodes=[0])
     return outcome_from_stats(stats, 0, map_name=map_data.name, seed=seed, cooperative=cooperative), trace
