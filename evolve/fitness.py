@@ -60,6 +60,8 @@ from evolve.stats import EpisodeStats
 from sitl.params import APPROACH_RADIUS_M, CAPTURED, END_REASON_NAMES, FLYING, TAG, TAG_RADIUS_M
 
 OMEGA = 50.0  # the weight omega of formula (2)
+PHI_WEIGHT = 10.0  # the weight of phi (MAVs flying at the end) in formulas (1), (2) and (3)
+BETA_DIVISOR = 50.0  # beta/50 in formulas (1) and (2); (3) takes beta/10
 
 FitnessFn = Callable[[EpisodeStats, int], np.ndarray]
 
@@ -137,9 +139,9 @@ def fitness_individual(stats: EpisodeStats, tests: int, *, beta_without_tag: str
     m = _team_terms(stats, tests, beta_without_tag, beta_approached_only, beta_of)
     return (
         -m["alpha"].mean(axis=1)
-        + m["beta"].mean(axis=1) / 50.0
+        + m["beta"].mean(axis=1) / BETA_DIVISOR
         + 50.0 * m["captured"].sum(axis=1)
-        + 10.0 * m["phi"].sum(axis=1)
+        + PHI_WEIGHT * m["phi"].sum(axis=1)
     )
 
 
@@ -155,8 +157,8 @@ def fitness_cooperative(stats: EpisodeStats, tests: int, *, beta_without_tag: st
         m["approached"].sum(axis=1) * (OMEGA / 4.0)
         + m["hit"].sum(axis=1) * (OMEGA / 2.0)
         + m["captured"].sum(axis=1) * OMEGA
-        + 10.0 * m["phi"].sum(axis=1)
-        + m["beta"].mean(axis=1) / 50.0
+        + PHI_WEIGHT * m["phi"].sum(axis=1)
+        + m["beta"].mean(axis=1) / BETA_DIVISOR
     )
 
 
@@ -171,7 +173,7 @@ def fitness_generalization(stats: EpisodeStats, tests: int, *, beta_without_tag:
         - m["alpha"].mean(axis=1)
         + m["beta"].mean(axis=1) / 10.0
         + 50.0 * m["captured"].sum(axis=1)
-        + 10.0 * m["phi"].sum(axis=1)
+        + PHI_WEIGHT * m["phi"].sum(axis=1)
     )
 
 

@@ -6,13 +6,13 @@
                      [--no-record] [--report-only | --no-report] [--quiet]
 
 Each replication is an ordinary evolve run directory, OUT/<budget>/<experiment>/s<seed>/, with
-run seeds 0 .. runs-1 (``evolve.sweep``). Running the command again skips finished runs (their
+run seeds 0 .. runs-1 (``evolve.study.sweep``). Running the command again skips finished runs (their
 files are left untouched), resumes unfinished ones from their latest checkpoint and starts the
 rest; Ctrl-C lets every running run finish its generation and checkpoint. One progress bar covers
 the whole sweep: episodes evaluated, runs done, agent-steps done, ETA.
 
 Afterwards (unless --no-report) OUT/<budget>/ gets, built from every run directory there
-(``evolve.report``): REPRODUCTION.md (each figure of the paper beside ours, mean +- 95% CI over
+(``evolve.study.report``): REPRODUCTION.md (each figure of the paper beside ours, mean +- 95% CI over
 finished runs, n, budget, difference, and the best team on fresh placements), plots/*.png,
 reproduction.rrd (the same curves for rerun) and flights/<experiment>/flight.rrd +
 outcome.json (the best team of each experiment, flown), and OUT/REPRODUCTION.md indexes the
@@ -20,8 +20,10 @@ budgets' reports with their finished runs. --report-only rebuilds these without 
 
 Local backend: --processes 1 (default) runs the replications one after another in this process
 with numba on every core; --processes N runs N at a time, one numba thread each. Ray backend:
-a loopback-only local Ray instance with 2 CPUs (``evolve.sweep_ray``), or the cluster at
---ray-address. Results are identical across backends and process counts.
+a loopback-only local Ray instance with 2 CPUs (``evolve.study.sweep_ray``), or the cluster at
+--ray-address. Results are identical across backends and process counts. Each run records its
+evolution.rrd with ``evolution_recorder`` (the sweep is handed it: the study never imports
+ground_station), unless --no-record.
 """
 
 from __future__ import annotations
@@ -30,9 +32,10 @@ import argparse
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from evolve.config import RUNS_MAX
-from evolve.sweep import BUDGET_HELP, BUDGETS
+from evolve.study.sweep import BUDGET_HELP, BUDGETS
 
 DEFAULT_PROCESSES = 1
 # Fresh episodes are evaluated in one batch, about 550 bytes each (evolve.config's memory bounds):
@@ -69,8 +72,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_reproduce)
 
 
+def evolution_recorder(path: Path, map_data: Any, name: str, recording_id: str) -> Any:
+    """The sweep's recorder factory (``evolve.trainer.RecorderFactory``): a run's evolution.rrd.
+    Module-level, so that it pickles into the sweep's worker processes and Ray tasks."""
+    from ground_station.recording import EvolutionRecorder
+
+    return EvolutionRecorder(path, map_data, name, recording_id=recording_id)
+
+
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from evolve import sweep
+    from evolve.study import sweep
+    from evolve.study.fmt import format_steps
+    from evolve.study.progress import SweepProgress
     from ground_station.cli import UserError
 
     if args.processes < 1:
@@ -93,15 +106,16 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             sweep.log_sweep(root, {"backend": args.backend, "processes": args.processes, "runs": args.runs,
                                    "experiments": names, "to_run": [s.label for s in todo],
                                    "argv": sys.argv[1:]})
-        progress = sweep.SweepProgress(specs, quiet=args.quiet)
+        progress = SweepProgress(specs, quiet=args.quiet)
+        recorder = None if args.no_record else evolution_recorder
         try:
             if args.backend == "ray":
-                from evolve.sweep_ray import run_ray
+                from evolve.study.sweep_ray import run_ray
 
-                result = run_ray(specs, address=args.ray_address, record=not args.no_record,
+                result = run_ray(specs, address=args.ray_address, recorder_factory=recorder,
                                  fresh_episodes=args.fresh_episodes, progress=progress)
             else:
-                result = sweep.run_local(specs, processes=args.processes, record=not args.no_record,
+                result = sweep.run_local(specs, processes=args.processes, recorder_factory=recorder,
                                          fresh_episodes=args.fresh_episodes, progress=progress)
         finally:
             progress.close()
@@ -109,7 +123,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             print(f"mav-gs reproduce: {r['label']} failed: {r.get('error')}", file=sys.stderr)
         done = sum(1 for s in specs if sweep.run_state(s) == "finished")
         print(f"mav-gs reproduce: {done}/{len(specs)} runs finished ({result.wall_s:.1f} s this session, "
-              f"{sweep.format_steps(progress.agent_steps)} agent-steps in the run directories)", file=sys.stderr)
+              f"{format_steps(progress.agent_steps)} agent-steps in the run directories)", file=sys.stderr)
         if result.interrupted:
             print("mav-gs reproduce: stopped; run the same command again to continue", file=sys.stderr)
             status = 130
@@ -117,7 +131,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             status = 1
     if not args.no_report and status != 130:
         report_path = write_report(root, args.budget, fresh_episodes=args.fresh_episodes)
-        from evolve.report import write_index
+        from evolve.study.report import write_index
 
         print(f"report: {report_path} (index of every budget: {write_index(args.out)})")
     return status
@@ -125,10 +139,12 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 def write_report(root: Path, budget: str, *, fresh_episodes: int | None = None) -> Path:
     """REPRODUCTION.md, plots, reproduction.rrd and the best flights of ``root`` = OUT/<budget>."""
-    from evolve import report
+    from evolve.study import report
+    from evolve.study.runs import collect_runs
+    from evolve.study.summary import DEFAULT_FRESH_EPISODES
 
-    n_fresh = report.DEFAULT_FRESH_EPISODES if fresh_episodes is None else fresh_episodes
-    runs = report.collect_runs(root, fresh_episodes=n_fresh)
+    n_fresh = DEFAULT_FRESH_EPISODES if fresh_episodes is None else fresh_episodes
+    runs = collect_runs(root, fresh_episodes=n_fresh)
     flights = write_flights(root, runs)
     if runs:
         from ground_station.cli import recording_write
@@ -141,18 +157,18 @@ def write_report(root: Path, budget: str, *, fresh_episodes: int | None = None) 
 
 def write_flights(root: Path, runs: Mapping[str, Sequence]) -> dict[str, Path]:
     """flights/<experiment>/flight.rrd and outcome.json for the best run of each experiment."""
-    from evolve import report
     from evolve.run_dir import atomic_write_text
+    from evolve.study.flights import best_flight, best_run
     from ground_station.cli import recording_write
     from ground_station.recording import write_flight_rrd
     from ground_station.replay_cmd import outcome_text
 
     out: dict[str, Path] = {}
     for exp, recs in runs.items():
-        best = report.best_run(recs)
+        best = best_run(recs)
         if best is None:
             continue
-        map_data, trace, outcome = report.best_flight(best)
+        map_data, trace, outcome = best_flight(best)
         d = root / "flights" / exp
         d.mkdir(parents=True, exist_ok=True)
         atomic_write_text(d / "outcome.json", outcome_text(outcome), durable=False)
@@ -173,7 +189,8 @@ def write_reproduction_rrd(path: Path, runs: Mapping[str, Sequence]) -> Path:
     import rerun as rr
     import rerun.blueprint as rrb
 
-    from evolve import report
+    from evolve.study.paper import PAPER_FIGURES
+    from evolve.study.readings import curves
 
     columns = ("fitness_mean", "fitness_max", "success_pct", "hit_pct", "approach_pct")
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
@@ -200,12 +217,12 @@ def write_reproduction_rrd(path: Path, runs: Mapping[str, Sequence]) -> Path:
             for col in columns:
                 if col not in done[0].rows[0]:
                     continue
-                x, m, _, _ = report.curves(done, col)
+                x, m, _, _ = curves(done, col)
                 send(f"reproduction/{exp}/mean/{col}", x, m, f"{col} (mean of {len(done)})")
                 for r in done:
                     y = np.array([row[col] for row in r.rows], dtype=np.float64)
                     send(f"reproduction/{exp}/runs/s{r.seed}/{col}", np.arange(y.size), y, f"{col} s{r.seed}")
-                for fig in report.PAPER_FIGURES:
+                for fig in PAPER_FIGURES:
                     if fig.experiment == exp and fig.column == col and fig.paper is not None and x.size:
                         send(f"reproduction/{exp}/paper/{col}", np.array([0, x[-1]]),
                              np.array([fig.paper, fig.paper], dtype=np.float64), f"paper {col}")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from evolve import run_dir as rd
 from evolve.config import load_experiment
-from evolve.sweep import budget_config
+from evolve.study.sweep import budget_config
 
 BASES = ("B-fixed", "B-evader", "C-unscaled", "C-scaled")
 

@@ -1,10 +1,10 @@
-"""Table I's distance readings (``evolve.report.DISTANCE_READINGS``) of the last generation's
+"""Table I's distance readings (``evolve.study.measures.DISTANCE_READINGS``) of the last generation's
 *population*, the paper's own basis, where a sweep's checkpoints are still on disk (they are not
 committed, so the report shows the best teams' readings instead).
 
 For every finished run of the A experiments under ``ROOT`` (e.g. ``results/paper``) it evaluates
 the population of the run's last checkpoint on ``--blocks`` fresh blocks of the experiment's tests
-(seeds evolution never used, ``evolve.report.fresh_seeds``) and prints, per experiment, the mean
+(seeds evolution never used, ``evolve.study.summary.fresh_seeds``) and prints, per experiment, the mean
 over runs of each reading beside the paper's value.
 
     python scripts/population_readings.py results/paper [--blocks 10]
@@ -17,8 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from evolve import report
 from evolve import run_dir as rd
+from evolve.study.measures import DISTANCE_READINGS, distance_readings
+from evolve.study.paper import PAPER_FIGURES
+from evolve.study.summary import fresh_seeds
 from evolve.trainer import build_parts
 
 
@@ -30,9 +32,9 @@ def run_readings(run: Path, blocks: int) -> dict[str, float | None] | None:
     seed = rd.run_seed_of(run)
     pop = rd.read_checkpoint(rd.checkpoint_path(run, gens[-1])).state.population
     parts = build_parts(cfg, seed)
-    seeds = report.fresh_seeds(seed, cfg.budget.tests, blocks * cfg.budget.tests).ravel()
+    seeds = fresh_seeds(seed, cfg.budget.tests, blocks * cfg.budget.tests).ravel()
     stats, _ = parts.evaluator.evaluate(pop, seeds)  # team-major: each team's blocks are contiguous
-    return report.distance_readings(stats, cfg.budget.tests)
+    return distance_readings(stats, cfg.budget.tests)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("root", type=Path, help="a budget's results folder, e.g. results/paper")
     p.add_argument("--blocks", type=int, default=10, help="fresh blocks of tests per team (default %(default)s)")
     args = p.parse_args(argv)
-    papers = {(f.experiment, f.column): f.paper for f in report.PAPER_FIGURES}
+    papers = {(f.experiment, f.column): f.paper for f in PAPER_FIGURES}
     for exp in ("A1", "A2", "A3", "A4", "A5"):
         got = []
         for run in sorted((args.root / exp).glob("s*")):
@@ -53,14 +55,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{exp}: no finished run with checkpoints")
             continue
         parts = []
-        for column, readings in report.DISTANCE_READINGS.items():
+        for column, readings in DISTANCE_READINGS.items():
             for i, (key, _) in enumerate(readings):
                 vals = [g[key] for g in got if g[key] is not None]
                 parts.append(f"{column.removeprefix('tag_distance_').removesuffix('_m')}-{i + 1} "
                              f"{np.mean(vals):.2f}" if vals else "-")
             parts[-len(readings)] = f"[paper {papers[(exp, column)]:g}] " + parts[-len(readings)]
         print(f"{exp} (n = {len(got)}): " + ", ".join(parts))
-    for column, readings in report.DISTANCE_READINGS.items():
+    for column, readings in DISTANCE_READINGS.items():
         for i, (_, label) in enumerate(readings):
             print(f"  {column.removeprefix('tag_distance_').removesuffix('_m')}-{i + 1}: {label}")
     return 0

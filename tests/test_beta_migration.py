@@ -13,7 +13,7 @@ from autopilot.genome_file import load_genome
 from evolve import run_dir as rd
 from evolve.config import load_experiment, to_toml, with_overrides
 from evolve.seeds import episode_seeds
-from evolve.sweep import budget_config
+from evolve.study.sweep import budget_config
 from evolve.trainer import Trainer, build_parts
 
 RESULTS = Path(__file__).resolve().parent.parent / "results"

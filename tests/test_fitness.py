@@ -346,7 +346,7 @@ def test_stats_refuse_bad_shapes_and_inconsistent_tags():
 
 def test_distance_readings_of_table1_by_hand() -> None:
     """The report's readings of Table I's distance columns, worked out by hand."""
-    from evolve.report import DISTANCE_READINGS, distance_readings
+    from evolve.study.measures import DISTANCE_READINGS, distance_readings
 
     stats = make_stats(
         [(CAPTURED, [tag(1.5, 3000.0), F, F, F]),  # closest 1.5; tags: 1.5
@@ -370,7 +370,7 @@ def test_distance_readings_of_table1_by_hand() -> None:
 
 
 def test_two_hits_pct_by_hand() -> None:
-    from evolve.report import two_hits_pct
+    from evolve.study.measures import two_hits_pct
 
     stats = make_stats([(CAPTURED, [tag(1.5, 1.0), tag(2.2, 1.0), F, F]),  # two counted tags (2.2 m counts)
                         (TAGGED, [tag(1.0, 1.0), tag(2.3, 1.0), F, F]),  # one: 2.3 m misses

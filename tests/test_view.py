@@ -165,12 +165,8 @@ def test_the_viewer_listens_on_loopback_only(recording):
 # operator (a redirection's /dev/null is not a file to open) or line end.
 _RERUN = re.compile(r"(?<![\w./+-])rerun\s+(?P<args>[^`'\"()<>|;&\n]*)")
 _FILE_LIKE = re.compile(r"\.rrd|/|\{|^FILES?$|^PATH$")
-# Known and left to their owner: the generated report (evolve/report.py and the reports it wrote).
-KNOWN_ELSEWHERE = [
-    ("evolve/report.py", "rerun reproduction.rrd"),
-    ("results/paper/REPRODUCTION.md", "rerun reproduction.rrd"),
-    ("results/short/REPRODUCTION.md", "rerun reproduction.rrd"),
-]
+# Known and left to their owner: none (the generated reports say `mav-gs view reproduction.rrd`).
+KNOWN_ELSEWHERE: list[tuple[str, str]] = []
 
 
 def rerun_commands_off_loopback(text: str) -> list[str]:
@@ -203,8 +199,10 @@ def test_the_scan_finds_what_it_must():
 
 
 def test_no_documented_or_printed_command_opens_a_recording_off_loopback():
-    """README, docs, scripts and every message in the code (tests aside: they quote bad commands)."""
-    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard", "*.md", "*.py", "*.sh"],
+    """README, docs, scripts, every message in the code and the report's sentence templates (*.toml)
+    (tests aside: they quote bad commands)."""
+    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard", "*.md", "*.py", "*.sh",
+                            "*.toml"],
                            cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
     assert "README.md" in files and "ground_station/demo_cmd.py" in files
     found = []

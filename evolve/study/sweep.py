@@ -22,16 +22,17 @@ covers every experiment before it adds replications.
 
 Backends: ``run_local`` (this module: in this process when ``processes == 1``, with numba using
 every thread; else a pool of ``processes`` spawned processes with one numba thread each) and
-``evolve.sweep_ray.run_ray``. Results never depend on the backend or the thread count: an
+``evolve.study.sweep_ray.run_ray``. Results never depend on the backend or the thread count: an
 episode's result does not depend on its batch or thread, and a run is a pure function of
 (config, run seed). After each run finishes, the worker writes the run's ``summary.json``
-(``evolve.report.ensure_summary``: the last generation and the best team re-flown on fresh
+(``evolve.study.summary.ensure_summary``: the last generation and the best team re-flown on fresh
 placements).
 
-Progress (``SweepProgress``): one bar for the whole sweep, fed by polling every run's
-history.csv (so it is the same for every backend that shares the file system): episodes
-evaluated (units of population x tests per generation), runs done, agent-steps done, and an
-ETA from this session's episode rate (it assumes later episodes as long as the ones so far).
+Recording: a run records evolution.rrd only when the caller hands the sweep a
+``recorder_factory`` (``evolve.trainer.RecorderFactory``; ``mav-gs reproduce`` hands it
+``ground_station``'s recorder): the study never imports ``ground_station`` or rerun. The factory
+travels to spawned workers and Ray tasks by pickling, so it must be a module-level callable.
+Progress is reported to any ``Progress`` (``evolve.study.progress.SweepProgress``).
 """
 
 from __future__ import annotations
@@ -47,10 +48,14 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from evolve import run_dir as rd
 from evolve.config import ExperimentConfig, list_experiments, load_experiment, with_overrides
+from evolve.study.summary import DEFAULT_FRESH_EPISODES, ensure_summary
+
+if TYPE_CHECKING:  # the trainer (numba kernels) is imported only where a run starts
+    from evolve.trainer import RecorderFactory
 
 BUDGETS = ("paper", "short", "smoke")
 SHORT_FRACTION = 0.10
@@ -191,7 +196,7 @@ def code_version(root: str | Path | None = None) -> dict[str, Any]:
     ``CODE_PATHS`` differ from it (None outside git)."""
     import subprocess
 
-    root = Path(__file__).resolve().parent.parent if root is None else Path(root)
+    root = Path(__file__).resolve().parents[2] if root is None else Path(root)  # the checkout: evolve/study/..
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
                                 timeout=10, check=True).stdout.strip()
@@ -221,32 +226,26 @@ def run_state(spec: RunSpec) -> str:
     return "unfinished" if rd.is_run_dir(d) else "new"
 
 
+class Progress(Protocol):
+    """What a backend tells a progress display (``evolve.study.progress.SweepProgress``)."""
+
+    def poll(self) -> None: ...
+
+    def run_finished(self) -> None: ...
+
+
 # ----------------------------------------------------------------------------------------------
 # One run (what every backend executes)
 # ----------------------------------------------------------------------------------------------
-def _recorder_factory(record: bool) -> Callable[..., Any] | None:
-    if not record:
-        return None
-    try:  # evolve never imports ground_station at module level; the recorder is optional
-        from ground_station.recording import EvolutionRecorder
-    except ImportError:
-        return None
-
-    def make(path: Path, map_data: Any, name: str, recording_id: str) -> Any:
-        return EvolutionRecorder(path, map_data, name, recording_id=recording_id)
-
-    return make
-
-
-def execute_run(spec: RunSpec, *, threads: int | None = None, record: bool = True,
+def execute_run(spec: RunSpec, *, threads: int | None = None, recorder_factory: RecorderFactory | None = None,
                 handle_sigint: bool = True, fresh_episodes: int | None = None) -> dict[str, Any]:
     """Run (or resume, or skip) one replication and write its summary.json; returns
-    {label, status: finished|interrupted|skipped, generations_done, wall_s}."""
+    {label, status: finished|interrupted|skipped, generations_done, wall_s}. ``recorder_factory``
+    None: no evolution.rrd."""
     if threads is not None:
         import numba
 
         numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
-    from evolve.report import DEFAULT_FRESH_EPISODES, ensure_summary
     from evolve.trainer import Trainer
 
     n_fresh = DEFAULT_FRESH_EPISODES if fresh_episodes is None else fresh_episodes
@@ -258,114 +257,13 @@ def execute_run(spec: RunSpec, *, threads: int | None = None, record: bool = Tru
                 "wall_s": 0.0}
     spec.run_dir.mkdir(parents=True, exist_ok=True)
     trainer = Trainer(spec.cfg, spec.seed, spec.run_dir, resume=state == "unfinished",
-                      recorder_factory=_recorder_factory(record), handle_sigint=handle_sigint)
+                      recorder_factory=recorder_factory, handle_sigint=handle_sigint)
     result = trainer.run()
     status = "finished" if result.finished else "interrupted"
     if result.finished:
         ensure_summary(spec.run_dir, n_fresh)
     return {"label": spec.label, "status": status, "generations_done": result.generations_done,
             "wall_s": time.perf_counter() - t0}
-
-
-# ----------------------------------------------------------------------------------------------
-# Progress
-# ----------------------------------------------------------------------------------------------
-class _HistoryTail:
-    """Incremental reader of one history.csv: rows and agent-steps so far (copes with truncation)."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.offset = 0
-        self.rows = 0
-        self.agent_steps = 0
-        self._col: int | None = None
-
-    def poll(self) -> None:
-        try:
-            size = self.path.stat().st_size
-        except OSError:
-            return
-        if size < self.offset:  # a resume truncated it
-            self.offset, self.rows, self.agent_steps, self._col = 0, 0, 0, None
-        if size == self.offset:
-            return
-        with open(self.path, "rb") as fh:
-            fh.seek(self.offset)
-            data = fh.read(size - self.offset)
-        end = data.rfind(b"\n")
-        if end < 0:
-            return
-        for line in data[: end + 1].decode("utf-8", "replace").splitlines():
-            cells = line.split(",")
-            if self._col is None:
-                self._col = cells.index("agent_steps") if "agent_steps" in cells else -1
-                continue
-            if self._col >= 0 and len(cells) > self._col:
-                try:
-                    self.agent_steps += int(cells[self._col])
-                except ValueError:
-                    continue
-                self.rows += 1
-        self.offset += end + 1
-
-
-def format_steps(n: int) -> str:
-    """1234567 -> '1.23 M'."""
-    for div, unit in ((1e12, "T"), (1e9, "G"), (1e6, "M"), (1e3, "k")):
-        if n >= div:
-            return f"{n / div:.3g} {unit}"
-    return str(int(n))
-
-
-class SweepProgress:
-    """One progress bar for the sweep (stderr, tqdm); ``poll()`` refreshes it from the files."""
-
-    def __init__(self, specs: Sequence[RunSpec], *, quiet: bool = False) -> None:
-        from tqdm import tqdm
-
-        self.specs = list(specs)
-        self.tails = {s.label: _HistoryTail(s.run_dir / rd.HISTORY_FILE) for s in self.specs}
-        self.unit = {s.label: s.cfg.ga.population * s.cfg.budget.tests for s in self.specs}
-        self.total = sum(s.episodes for s in self.specs)
-        self.runs_done = 0
-        self._poll_tails()
-        self.initial = self._episodes()
-        self.bar = tqdm(total=self.total, initial=self.initial, unit="ep", unit_scale=True, desc="sweep",
-                        file=sys.stderr, disable=quiet, dynamic_ncols=True, smoothing=0.05)
-        self._shown = self.initial
-        self.refresh_done()
-
-    def _poll_tails(self) -> None:
-        for t in self.tails.values():
-            t.poll()
-
-    def _episodes(self) -> int:
-        return sum(min(t.rows, s.cfg.budget.generations) * self.unit[s.label]
-                   for s, t in zip(self.specs, self.tails.values()))
-
-    @property
-    def agent_steps(self) -> int:
-        return sum(t.agent_steps for t in self.tails.values())
-
-    def refresh_done(self) -> None:
-        self.runs_done = sum(1 for s in self.specs if run_state(s) == "finished")
-
-    def poll(self) -> None:
-        self._poll_tails()
-        now = self._episodes()
-        if now > self._shown:
-            self.bar.update(now - self._shown)
-            self._shown = now
-        self.bar.set_postfix_str(f"runs {self.runs_done}/{len(self.specs)} done, "
-                                 f"{format_steps(self.agent_steps)} agent-steps", refresh=True)
-
-    def run_finished(self) -> None:
-        self.refresh_done()
-        self.poll()
-
-    def close(self) -> None:
-        self.poll()
-        self.bar.close()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -392,12 +290,14 @@ def _die_with_parent() -> None:
         pass
 
 
-def _worker(spec: RunSpec, record: bool, fresh_episodes: int | None, queue: Any, parent: int) -> None:
+def _worker(spec: RunSpec, recorder_factory: RecorderFactory | None, fresh_episodes: int | None, queue: Any,
+            parent: int) -> None:
     _die_with_parent()
     if os.getppid() != parent:  # the parent died before prctl
         os._exit(1)
     try:
-        res = execute_run(spec, threads=1, record=record, handle_sigint=True, fresh_episodes=fresh_episodes)
+        res = execute_run(spec, threads=1, recorder_factory=recorder_factory, handle_sigint=True,
+                          fresh_episodes=fresh_episodes)
     except BaseException as exc:  # noqa: BLE001 - reported to the parent
         res = {"label": spec.label, "status": "failed",
                "error": "".join(traceback.format_exception_only(type(exc), exc)).strip(),
@@ -405,8 +305,8 @@ def _worker(spec: RunSpec, record: bool, fresh_episodes: int | None, queue: Any,
     queue.put(res)
 
 
-def run_local(specs: Sequence[RunSpec], *, processes: int = 1, record: bool = True,
-              fresh_episodes: int | None = None, progress: SweepProgress | None = None,
+def run_local(specs: Sequence[RunSpec], *, processes: int = 1, recorder_factory: RecorderFactory | None = None,
+              fresh_episodes: int | None = None, progress: Progress | None = None,
               poll_s: float = 0.5) -> SweepResult:
     """Run ``specs`` here: in this process one after another (``processes == 1``; numba uses
     every thread), or ``processes`` at a time in spawned processes with one numba thread each.
@@ -417,11 +317,11 @@ def run_local(specs: Sequence[RunSpec], *, processes: int = 1, record: bool = Tr
     if processes <= 1:
         for spec in specs:
             if run_state(spec) == "finished":
-                results.append(execute_run(spec, record=record, fresh_episodes=fresh_episodes))
+                results.append(execute_run(spec, recorder_factory=recorder_factory, fresh_episodes=fresh_episodes))
                 continue
             stop = _poll_during(spec, progress)
             try:
-                res = execute_run(spec, record=record, fresh_episodes=fresh_episodes)
+                res = execute_run(spec, recorder_factory=recorder_factory, fresh_episodes=fresh_episodes)
             except Exception as exc:  # noqa: BLE001 - one failed run is reported; the others go on
                 res = {"label": spec.label, "status": "failed",
                        "error": "".join(traceback.format_exception_only(type(exc), exc)).strip()}
@@ -455,9 +355,9 @@ def run_local(specs: Sequence[RunSpec], *, processes: int = 1, record: bool = Tr
             while pending and len(running) < processes and not stopping:
                 spec = pending.pop(0)
                 if run_state(spec) == "finished":
-                    results.append(execute_run(spec, record=record, fresh_episodes=fresh_episodes))
+                    results.append(execute_run(spec, recorder_factory=recorder_factory, fresh_episodes=fresh_episodes))
                     continue
-                p = ctx.Process(target=_worker, args=(spec, record, fresh_episodes, queue, os.getpid()),
+                p = ctx.Process(target=_worker, args=(spec, recorder_factory, fresh_episodes, queue, os.getpid()),
                                 name=f"sweep-{spec.label}", daemon=True)
                 p.start()
                 running[spec.label] = p
@@ -496,7 +396,7 @@ def _main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
 
 
-def _poll_during(spec: RunSpec, progress: SweepProgress | None) -> Callable[[], None]:
+def _poll_during(spec: RunSpec, progress: Progress | None) -> Callable[[], None]:
     """In-process runs: a thread that refreshes the bar between generations (the kernels hold
     the GIL, so it wakes when a generation ends)."""
     if progress is None:

@@ -1,4 +1,4 @@
-"""The Ray backend of a sweep: each replication is one Ray task running ``evolve.sweep.execute_run``.
+"""The Ray backend of a sweep: each replication is one Ray task running ``evolve.study.sweep.execute_run``.
 
 By default a LOCAL Ray instance is started for the sweep and stopped after it, loopback only:
 ``ray.init(address="local", num_cpus=..., include_dashboard=False, object_store_memory=100 MB,
@@ -29,14 +29,18 @@ import dataclasses
 import os
 import time
 from collections.abc import Iterator, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from evolve import run_dir as rd
-from evolve.sweep import RunSpec, SweepError, SweepProgress, SweepResult, execute_run, run_state
+from evolve.study.summary import SUMMARY_FILE
+from evolve.study.sweep import Progress, RunSpec, SweepError, SweepResult, execute_run, run_state
+
+if TYPE_CHECKING:
+    from evolve.trainer import RecorderFactory
 
 LOCAL_NUM_CPUS = 2
 OBJECT_STORE_BYTES = 100 * 1024 * 1024
-RETURNED_FILES = (rd.CONFIG_FILE, rd.HISTORY_FILE, rd.BEST_FILE, rd.RUN_FILE, "summary.json")
+RETURNED_FILES = (rd.CONFIG_FILE, rd.HISTORY_FILE, rd.BEST_FILE, rd.RUN_FILE, SUMMARY_FILE)
 
 
 def ray_available() -> bool:
@@ -113,8 +117,9 @@ def ray_session(address: str | None = None, *, num_cpus: int = LOCAL_NUM_CPUS) -
             ray.shutdown()
 
 
-def _task(spec: RunSpec, record: bool, fresh_episodes: int | None) -> dict[str, Any]:
-    res = execute_run(spec, threads=1, record=record, handle_sigint=False, fresh_episodes=fresh_episodes)
+def _task(spec: RunSpec, recorder_factory: RecorderFactory | None, fresh_episodes: int | None) -> dict[str, Any]:
+    res = execute_run(spec, threads=1, recorder_factory=recorder_factory, handle_sigint=False,
+                      fresh_episodes=fresh_episodes)
     files = {}
     for name in RETURNED_FILES:
         p = spec.run_dir / name
@@ -138,9 +143,10 @@ def _land(spec: RunSpec, files: dict[str, bytes]) -> None:
 
 
 def run_ray(specs: Sequence[RunSpec], *, address: str | None = None, num_cpus: int = LOCAL_NUM_CPUS,
-            record: bool = True, fresh_episodes: int | None = None, progress: SweepProgress | None = None,
-            poll_s: float = 0.5) -> SweepResult:
-    """Run ``specs`` as Ray tasks (finished runs are skipped here, without a task)."""
+            recorder_factory: RecorderFactory | None = None, fresh_episodes: int | None = None,
+            progress: Progress | None = None, poll_s: float = 0.5) -> SweepResult:
+    """Run ``specs`` as Ray tasks (finished runs are skipped here, without a task); each task
+    records evolution.rrd with ``recorder_factory`` (None: no recording)."""
     t0 = time.perf_counter()
     # Absolute run directories: a task's working directory is not the driver's.
     specs = [dataclasses.replace(s, run_dir=s.run_dir.resolve()) for s in specs]
@@ -148,7 +154,7 @@ def run_ray(specs: Sequence[RunSpec], *, address: str | None = None, num_cpus: i
     todo = []
     for spec in specs:
         if run_state(spec) == "finished":
-            results.append(execute_run(spec, record=record, fresh_episodes=fresh_episodes))
+            results.append(execute_run(spec, recorder_factory=recorder_factory, fresh_episodes=fresh_episodes))
         else:
             todo.append(spec)
     if not todo:
@@ -156,7 +162,7 @@ def run_ray(specs: Sequence[RunSpec], *, address: str | None = None, num_cpus: i
     interrupted = False
     with ray_session(address, num_cpus=num_cpus) as ray:
         task = ray.remote(num_cpus=1, max_retries=0)(_task)
-        refs = {task.remote(spec, record, fresh_episodes): spec for spec in todo}
+        refs = {task.remote(spec, recorder_factory, fresh_episodes): spec for spec in todo}
         try:
             while refs:
                 ready, _ = ray.wait(list(refs), num_returns=1, timeout=poll_s)

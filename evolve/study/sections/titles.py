@@ -1,0 +1,10 @@
+"""The titles of the report's sections, which the notes and other sections refer to by name."""
+
+DISCUSSION_TITLE = "Where ours differ from the paper"
+DISTANCE_TITLE = "Readings of Table I's distance columns"
+SENSING_TITLE = "What the best teams sense at the tag, and what an evader costs them"
+WALL_TITLE = "The evader at the wall"
+VARIANTS_TITLE = "Variants (investigations, not the paper's setting)"
+COST_TITLE = "Runs and projected paper-budget cost"
+PLOTS_TITLE = "Plots"
+FLIGHTS_TITLE = "Best team of each experiment, flown"
