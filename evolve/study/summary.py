@@ -103,7 +103,7 @@ def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, epi
             for clear in clearances:
                 other = BatchEvaluator(ev.map_data, evader_divisor=div, n_hidden=cfg.network.hidden,
                                        tag_trigger=ev.tag_trigger, sonar_beam_deg=ev.sonar_beam_deg,
-                                       evader_clearance_m=clear)
+                                       evader_clearance_m=clear, controller=ev.controller)
                 st, _ = other.evaluate(genome, seeds.ravel())
                 pct = float(100.0 * np.mean(st.target_state == CAPTURED))
                 if clear == ev.evader_clearance_m:
