@@ -80,7 +80,7 @@ def uncached(dispatcher, **replace):
     glb = dict(f.__globals__)
     glb.update(replace)
     copy = types.FunctionType(f.__code__, glb, f.__name__, f.__defaults__, f.__closure__)
-    opts = {k: v for k, v in dispatcher.targetoptions.items() if k != "cache"}
+    opts = {k: v for k, v in dispatcher.targetoptions.items() if k not in ("cache", "nopython")}  # njit sets nopython
     return nb.njit(**opts)(copy)
 
 

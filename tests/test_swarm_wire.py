@@ -31,6 +31,7 @@ from sitl.mavlink_io import (
     unpack_payload,
 )
 from sitl.swarm import pick_base_port
+from sitl.vehicle_link import ANSWER_BURST_FRAMES
 from tests.test_swarm_support import (
     SwarmRun,
     batch_reference,
@@ -49,6 +50,8 @@ pytestmark = pytest.mark.swarm
 DOWNTOWN = load_map("downtown")
 _PV = MSGS["PARAM_VALUE"]
 _GPI = MSGS["GLOBAL_POSITION_INT"]
+ROUNDS = 280  # 3 answer frames a round, plus ~15 for the connection's requests: inside the burst
+assert 3 * ROUNDS + 40 < ANSWER_BURST_FRAMES
 
 
 def test_garbage_and_foreign_frames_neither_crash_nor_steer_nor_cost_valid_frames(tmp_path):
@@ -138,7 +141,9 @@ def test_garbage_and_foreign_frames_neither_crash_nor_steer_nor_cost_valid_frame
         tail = got[[i for i, (n, _) in enumerate(got) if n == "GLOBAL_POSITION_INT"][1]:]
         assert not any(n == "ATTITUDE" for n, _ in tail)
 
-        while run.proc.poll() is None and rounds < 400:
+        # ROUNDS stays inside the vehicle's answer burst (3 answer frames a round: the PARAM_VALUE
+        # and two COMMAND_ACK DENIED), so no request is rate-limited however fast the rounds go.
+        while run.proc.poll() is None and rounds < ROUNDS:
             valid = gcs.encode("PARAM_REQUEST_READ", target_system=1, target_component=1, param_id=b"",
                                param_index=rounds % 9)
             junk = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 90)))
@@ -178,6 +183,7 @@ def test_garbage_and_foreign_frames_neither_crash_nor_steer_nor_cost_valid_frame
     assert unanswered == [] or unanswered == [rounds - 1], unanswered  # the last may race the end
     stats = process_stats(logs, "vehicle0", "mav-sitl stats ")
     assert stats["bad_crc"] > 0 and stats["junk_bytes"] > 0
+    assert stats["rate_limited"] == 0, stats
     assert stats["foreign_commands"] >= 2 * answered and stats["unknown_peer"] >= answered
     got = read_outcome(out_path)
     assert strip_swarm_extras(got) == ref  # nothing foreign steered or terminated any vehicle
