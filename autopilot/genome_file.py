@@ -26,10 +26,9 @@ Written fields always have these dtypes, so every file ``save_genome`` wrote rea
 """
 
 import errno
+import io
 import json
 import math
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +37,7 @@ import numpy as np
 
 from autopilot.controller import make_controller
 from autopilot.network import MODEL_VERSION, TAG_TRIGGERS, Layout
+from sitl.files import atomic_write_bytes, named_os_error
 
 FORMAT = "mavswarm-genome"
 REQUIRED_FIELDS = ("format", "genome", "layout", "model_version")
@@ -83,12 +83,6 @@ class GenomeFile:
         return self.make_controller().genome_length
 
 
-def _os_error(exc: OSError, path: Path) -> OSError:
-    """The same error, naming the genome file (a failed write of the temporary file or a full
-    disk mid-write would otherwise name a temporary path, or no path at all)."""
-    return type(exc)(exc.errno, exc.strerror or str(exc), str(path))
-
-
 def save_genome(path, gf: GenomeFile) -> Path:
     """Write atomically (temp file + rename): a kill or a full disk mid-write never leaves a half
     file or a temporary one. An OSError (full disk, read-only, not a directory) names ``path``."""
@@ -110,24 +104,19 @@ def save_genome(path, gf: GenomeFile) -> Path:
         provenance = json.dumps(gf.provenance, sort_keys=True, allow_nan=False)
     except ValueError:
         raise GenomeError(f"{path}: provenance holds a NaN or infinite number (JSON has none)") from None
-    tmp = None
     try:
         if path.parent.exists() and not path.parent.is_dir():
             raise NotADirectoryError(errno.ENOTDIR, f"{path.parent} is not a directory", str(path))
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, format=np.array(FORMAT), genome=genome,
-                     layout=np.array([gf.layout.n_in, gf.layout.n_hidden, gf.layout.n_out], dtype=np.int64),
-                     model_version=np.array(gf.model_version, dtype=np.int64),
-                     experiment=np.array(gf.experiment), fitness=np.array(gf.fitness, dtype=np.float64),
-                     provenance=np.array(provenance), **extra)
-        os.replace(tmp, path)
     except OSError as exc:
-        raise _os_error(exc, path) from exc
-    finally:
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
+        raise named_os_error(exc, path) from exc
+    buf = io.BytesIO()  # the same bytes np.savez writes into a file
+    np.savez(buf, format=np.array(FORMAT), genome=genome,
+             layout=np.array([gf.layout.n_in, gf.layout.n_hidden, gf.layout.n_out], dtype=np.int64),
+             model_version=np.array(gf.model_version, dtype=np.int64),
+             experiment=np.array(gf.experiment), fitness=np.array(gf.fitness, dtype=np.float64),
+             provenance=np.array(provenance), **extra)
+    atomic_write_bytes(path, buf.getvalue(), durable=False)
     return path
 
 

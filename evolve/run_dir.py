@@ -45,7 +45,7 @@ import numpy as np
 
 from evolve.config import ConfigError, ExperimentConfig, loads_experiment, to_dict, to_toml
 from evolve.optimizers import OptState, state_from_dict, state_to_dict
-from sitl.outcome import json_safe
+from sitl.files import atomic_write_bytes, atomic_write_json, atomic_write_text
 
 CONFIG_FILE = "config.toml"
 HISTORY_FILE = "history.csv"
@@ -78,72 +78,7 @@ def default_run_dir(experiment: str, run_seed: int) -> Path:
     return Path("runs") / f"{experiment}-s{int(run_seed)}"
 
 
-# ----------------------------------------------------------------------------------------------
-# Atomic writes
-# ----------------------------------------------------------------------------------------------
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _file_mode() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-FILE_MODE = _file_mode()  # what open() would give; mkstemp's files are 0600
-
-
-def named_os_error(exc: OSError, path: Path) -> OSError:
-    """``exc`` again, naming ``path``: a write that fails mid-file (a full disk) names no path, and
-    one that fails on the temporary file names the temporary path, not the file the user knows."""
-    return type(exc)(exc.errno, exc.strerror or str(exc), str(path))
-
-
-def atomic_write_bytes(path: Path, data: bytes, *, durable: bool = True) -> None:
-    """Write ``data`` to a temporary file beside ``path``, fsync it, then rename it over ``path``:
-    a reader (or a resume after ``kill -9``) sees the old file or the new one, never half of one.
-    When the write fails (full disk, read-only file system) the old file is untouched, the
-    temporary file is removed and the OSError names ``path``."""
-    path = Path(path)
-    tmp = None
-    try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        with os.fdopen(fd, "wb") as fh:
-            os.fchmod(fh.fileno(), FILE_MODE)
-            fh.write(data)
-            if durable:
-                fh.flush()
-                os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise named_os_error(exc, path) from exc
-    finally:
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
-    if durable:
-        _fsync_dir(path.parent)
-
-
-def atomic_write_text(path: Path, text: str, *, durable: bool = True) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"), durable=durable)
-
-
-def atomic_write_json(path: Path, obj: Any, *, durable: bool = True) -> None:
-    """``obj`` as JSON, with every value that is not finite written as null (``sitl.outcome.json_safe``)."""
-    text = json.dumps(json_safe(obj), indent=2, sort_keys=True, allow_nan=False)
-    atomic_write_text(path, text + "\n", durable=durable)
-
-
+# Atomic writes: sitl.files (re-exported here for the run directory's callers).
 def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
     """``np.savez`` into memory (entries dated 1980-01-01 by zipfile: the bytes depend only on the arrays)."""
     buf = io.BytesIO()

@@ -71,6 +71,7 @@ from evolve.seeds import episode_seeds
 from evolve.stats import EpisodeStats
 from maps.loader import load_map
 from maps.mapdata import MapData
+from sitl.files import FILE_MODE, atomic_write_bytes, atomic_write_json, atomic_write_text, named_os_error
 from sitl.outcome import outcome_from_stats
 
 
@@ -510,7 +511,7 @@ class Trainer:
         except OSError as exc:
             if exc.filename is not None:
                 raise
-            raise rd.named_os_error(exc, self.history_path) from exc
+            raise named_os_error(exc, self.history_path) from exc
 
     def _is_flight_generation(self, g: int) -> bool:
         every = self.cfg.record.flights_every
@@ -557,15 +558,15 @@ class Trainer:
                                  "or --force to start over")
         rd.clear_run_files(d)  # stray checkpoints of nothing
         self._write_run_json(rd.STATUS_RUNNING, 0, None, Timings(), time.time())
-        rd.atomic_write_text(d / rd.CONFIG_FILE, to_toml(self.cfg))
-        rd.atomic_write_text(self.history_path, rd.history_header(self.columns))
+        atomic_write_text(d / rd.CONFIG_FILE, to_toml(self.cfg))
+        atomic_write_text(self.history_path, rd.history_header(self.columns))
         return None
 
     def _truncate_history(self, n_bytes: int) -> None:
         header = rd.history_header(self.columns).encode()
         path = self.history_path
         if n_bytes == len(header) and rd.sha256_prefix(path, n_bytes) is None:
-            rd.atomic_write_bytes(path, header)
+            atomic_write_bytes(path, header)
             return
         with open(path, "r+b") as fh:
             if fh.read(len(header)) != header:
@@ -622,7 +623,7 @@ class Trainer:
                                                             provenance=provenance,
                                                             tag_trigger=self.cfg.network.tag_trigger,
                                                             controller=c.name))
-        os.chmod(path, rd.FILE_MODE)
+        os.chmod(path, FILE_MODE)
 
     def _write_run_json(self, status: str, generations_done: int, session: dict[str, Any] | None,
                         timings: Timings, started: float) -> None:
@@ -656,4 +657,4 @@ class Trainer:
                 "agent_steps_per_s": timings.agent_steps / timings.evaluate_s if timings.evaluate_s else None,
             },
         }
-        rd.atomic_write_json(self.run_dir / rd.RUN_FILE, data)
+        atomic_write_json(self.run_dir / rd.RUN_FILE, data)

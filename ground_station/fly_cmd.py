@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 from ground_station.cli import UserError
+from sitl.files import atomic_write_text
 
 HEARTBEAT_S = 1.0
 DRAIN_S = 0.3  # after the final message: telemetry of the last state still in flight
@@ -329,9 +330,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=2) + "\n", durable=False)
 
 
 def _write_records(rec: Path, outcome: dict, trace_npz: bytes) -> None:

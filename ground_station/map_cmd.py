@@ -113,7 +113,7 @@ def cmd_show(args: argparse.Namespace) -> int:
         )
     import io
 
-    from evolve.run_dir import atomic_write_bytes
+    from sitl.files import atomic_write_bytes
 
     png = io.BytesIO()
     render(m, scale).save(png, format="PNG")

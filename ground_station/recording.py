@@ -47,7 +47,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 import uuid
 from collections.abc import Mapping, Sequence
@@ -60,6 +59,7 @@ import rerun.blueprint as rrb
 
 from evolve.evaluator import Trace
 from maps.mapdata import MapData
+from sitl.files import atomic_path
 from sitl.params import (
     BODY_RADIUS_M,
     CAPTURED,
@@ -131,21 +131,17 @@ def write_flight_rrd(path: str | Path, map_data: MapData, trace: Trace, slot: in
     _check_dir(path)
     flight = _Flight.from_trace(trace, slot, outcome, mav_ids)
     rid = recording_id if recording_id is not None else _flight_recording_id(map_data, flight, outcome)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     rec = _new_stream(rid)
     try:
-        rec.save(tmp, default_blueprint=rrb.Blueprint(_flight_container("", flight.mav_ids, map_data),
-                                                      collapse_panels=False))
-        rec.send_recording_name(recording_name)
-        _log_flight(rec, "", map_data, flight, outcome)
-        _finish(rec)
-        os.replace(tmp, path)
+        with atomic_path(path, suffix=".rrd") as tmp:
+            rec.save(tmp, default_blueprint=rrb.Blueprint(_flight_container("", flight.mav_ids, map_data),
+                                                          collapse_panels=False))
+            rec.send_recording_name(recording_name)
+            _log_flight(rec, "", map_data, flight, outcome)
+            _finish(rec)
     except BaseException:
         rec.disconnect()
         raise
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path
 
 

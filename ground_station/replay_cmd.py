@@ -84,9 +84,9 @@ def write_record(rec: Path, scenario: Scenario, tr, out: dict) -> Path:  # noqa:
     """DIR/flight.rrd, then DIR/outcome.json (its presence says the record is complete), each
     written whole or not at all. An OSError (full disk, read-only) names the file, and a DIR this
     call made is removed again. Returns the .rrd's path."""
-    from evolve.run_dir import atomic_write_text
     from ground_station.cli import recording_write
     from ground_station.recording import write_flight_rrd
+    from sitl.files import atomic_write_text
 
     if rec.exists() and not rec.is_dir():
         raise UserError(f"--record {rec}: not a directory")

@@ -36,6 +36,7 @@ from typing import Any
 
 from evolve.config import RUNS_MAX
 from evolve.study.sweep import BUDGET_HELP, BUDGETS
+from sitl.files import atomic_path
 
 DEFAULT_PROCESSES = 1
 # Fresh episodes are evaluated in one batch, about 550 bytes each (evolve.config's memory bounds):
@@ -157,11 +158,11 @@ def write_report(root: Path, budget: str, *, fresh_episodes: int | None = None) 
 
 def write_flights(root: Path, runs: Mapping[str, Sequence]) -> dict[str, Path]:
     """flights/<experiment>/flight.rrd and outcome.json for the best run of each experiment."""
-    from evolve.run_dir import atomic_write_text
     from evolve.study.flights import best_flight, best_run
     from ground_station.cli import recording_write
     from ground_station.recording import write_flight_rrd
     from ground_station.replay_cmd import outcome_text
+    from sitl.files import atomic_write_text
 
     out: dict[str, Path] = {}
     for exp, recs in runs.items():
@@ -183,7 +184,6 @@ def write_reproduction_rrd(path: Path, runs: Mapping[str, Sequence]) -> Path:
     """Rerun recording of the sweep's curves on a ``generation`` timeline:
     ``reproduction/<exp>/mean/<column>`` (mean over finished runs), ``reproduction/<exp>/runs/s<seed>/<column>``
     and ``reproduction/<exp>/paper/<column>`` (the paper's value, flat). File only; nothing served."""
-    import os
 
     import numpy as np
     import rerun as rr
@@ -193,55 +193,51 @@ def write_reproduction_rrd(path: Path, runs: Mapping[str, Sequence]) -> Path:
     from evolve.study.readings import curves
 
     columns = ("fitness_mean", "fitness_max", "success_pct", "hit_pct", "approach_pct")
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     rec = rr.RecordingStream("mavswarm", recording_id=f"mavswarm-reproduce-{path.parent.name}", send_properties=False)
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
     views = []
     try:
-        rec.save(tmp)
-        rec.send_recording_name(f"reproduction ({path.parent.name})")
+        with atomic_path(path, suffix=".rrd") as tmp:
+            rec.save(tmp)
+            rec.send_recording_name(f"reproduction ({path.parent.name})")
 
-        def send(entity: str, x: np.ndarray, y: np.ndarray, name: str) -> None:
-            ok = np.isfinite(y)
-            if not ok.any():
-                return
-            rec.log(entity, rr.SeriesLines(names=name), static=True)
-            rec.send_columns(entity, indexes=[rr.TimeColumn("generation", sequence=x[ok].astype(np.int64))],
-                             columns=rr.Scalars.columns(scalars=y[ok]))
+            def send(entity: str, x: np.ndarray, y: np.ndarray, name: str) -> None:
+                ok = np.isfinite(y)
+                if not ok.any():
+                    return
+                rec.log(entity, rr.SeriesLines(names=name), static=True)
+                rec.send_columns(entity, indexes=[rr.TimeColumn("generation", sequence=x[ok].astype(np.int64))],
+                                 columns=rr.Scalars.columns(scalars=y[ok]))
 
-        for exp, recs in runs.items():
-            done = [r for r in recs if r.finished]
-            if not done:
-                continue
-            for col in columns:
-                if col not in done[0].rows[0]:
+            for exp, recs in runs.items():
+                done = [r for r in recs if r.finished]
+                if not done:
                     continue
-                x, m, _, _ = curves(done, col)
-                send(f"reproduction/{exp}/mean/{col}", x, m, f"{col} (mean of {len(done)})")
-                for r in done:
-                    y = np.array([row[col] for row in r.rows], dtype=np.float64)
-                    send(f"reproduction/{exp}/runs/s{r.seed}/{col}", np.arange(y.size), y, f"{col} s{r.seed}")
-                for fig in PAPER_FIGURES:
-                    if fig.experiment == exp and fig.column == col and fig.paper is not None and x.size:
-                        send(f"reproduction/{exp}/paper/{col}", np.array([0, x[-1]]),
-                             np.array([fig.paper, fig.paper], dtype=np.float64), f"paper {col}")
-            views.append(rrb.Vertical(
-                rrb.TimeSeriesView(origin=f"reproduction/{exp}", name=f"{exp}: fitness",
-                                   contents=[f"+ reproduction/{exp}/**/fitness_mean", f"+ reproduction/{exp}/**/fitness_max"]),
-                rrb.TimeSeriesView(origin=f"reproduction/{exp}", name=f"{exp}: % of tests",
-                                   contents=[f"+ reproduction/{exp}/**/success_pct", f"+ reproduction/{exp}/**/hit_pct",
-                                             f"+ reproduction/{exp}/**/approach_pct"]),
-                name=exp))
-        if views:
-            rec.send_blueprint(rrb.Blueprint(rrb.Tabs(*views), collapse_panels=False))
-        rec.flush()
-        rec.disconnect()
-        os.replace(tmp, path)
+                for col in columns:
+                    if col not in done[0].rows[0]:
+                        continue
+                    x, m, _, _ = curves(done, col)
+                    send(f"reproduction/{exp}/mean/{col}", x, m, f"{col} (mean of {len(done)})")
+                    for r in done:
+                        y = np.array([row[col] for row in r.rows], dtype=np.float64)
+                        send(f"reproduction/{exp}/runs/s{r.seed}/{col}", np.arange(y.size), y, f"{col} s{r.seed}")
+                    for fig in PAPER_FIGURES:
+                        if fig.experiment == exp and fig.column == col and fig.paper is not None and x.size:
+                            send(f"reproduction/{exp}/paper/{col}", np.array([0, x[-1]]),
+                                 np.array([fig.paper, fig.paper], dtype=np.float64), f"paper {col}")
+                views.append(rrb.Vertical(
+                    rrb.TimeSeriesView(origin=f"reproduction/{exp}", name=f"{exp}: fitness",
+                                       contents=[f"+ reproduction/{exp}/**/fitness_mean", f"+ reproduction/{exp}/**/fitness_max"]),
+                    rrb.TimeSeriesView(origin=f"reproduction/{exp}", name=f"{exp}: % of tests",
+                                       contents=[f"+ reproduction/{exp}/**/success_pct", f"+ reproduction/{exp}/**/hit_pct",
+                                                 f"+ reproduction/{exp}/**/approach_pct"]),
+                    name=exp))
+            if views:
+                rec.send_blueprint(rrb.Blueprint(rrb.Tabs(*views), collapse_panels=False))
+            rec.flush()
+            rec.disconnect()
     except BaseException:
         rec.disconnect()
         raise
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path

@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import os
 import sys
 import time
 
@@ -50,6 +49,7 @@ from sitl.bus import (
     parse_ready,
 )
 from sitl.credentials import read_secrets_fd
+from sitl.files import atomic_write_bytes
 from sitl.geometry import build_grid
 from sitl.grid_file import load_grid
 from sitl.mavlink_io import DEFAULT_BASE_PORT, zenoh_port_for
@@ -382,9 +382,9 @@ class Arbiter:
         np.savez(buf, steps=np.int64(self.k), map=np.array(self.args.map), **self.tr)
         trace_npz = buf.getvalue()
         if self.args.outcome:
-            _write_atomic(self.args.outcome, (json.dumps(outcome, indent=2) + "\n").encode())
+            atomic_write_bytes(self.args.outcome, (json.dumps(outcome, indent=2) + "\n").encode(), durable=False)
         if self.args.trace:
-            _write_atomic(self.args.trace, trace_npz)
+            atomic_write_bytes(self.args.trace, trace_npz, durable=False)
         self.bus.publish(self.bus.keys.final, pack_final(outcome, trace_npz))
         acks = 0
         # Ground stations of the barrier acknowledge; one that attached on its own gets a moment.
@@ -399,13 +399,6 @@ class Arbiter:
 
     def close(self) -> None:
         self.bus.close()
-
-
-def _write_atomic(path: str, data: bytes) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from maps.mapdata import MapData
+from sitl.files import atomic_path
 from sitl.geometry import MapGrid, build_grid
 
 
@@ -25,9 +26,8 @@ def _stamp(map_data: MapData) -> str:
 
 def save_grid(path, map_data: MapData, grid: MapGrid | None = None) -> MapGrid:
     grid = grid if grid is not None else build_grid(map_data)
-    tmp = f"{path}.tmp{os.getpid()}.npz"
-    np.savez(tmp, stamp=np.array(_stamp(map_data)), **{k: np.asarray(v) for k, v in grid._asdict().items()})
-    os.replace(tmp, path)
+    with atomic_path(path, suffix=".npz") as tmp:  # np.savez appends .npz to other names
+        np.savez(tmp, stamp=np.array(_stamp(map_data)), **{k: np.asarray(v) for k, v in grid._asdict().items()})
     return grid
 
 

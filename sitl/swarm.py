@@ -43,6 +43,7 @@ from pathlib import Path
 
 from autopilot.genome_file import GenomeError, load_genome
 from sitl.credentials import make_swarm_credentials, pipe_for_child, write_credentials_file
+from sitl.files import atomic_write_text
 from sitl.grid_file import save_grid
 from sitl.mavlink_io import DEFAULT_BASE_PORT, load_signing_key, ports_for, swarm_port_span, zenoh_port_for
 from sitl.proc import Stopped, UsageError, child_preexec, run_main
@@ -368,9 +369,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     text = json.dumps(outcome, indent=2) + "\n"
     for dest in [record / "outcome.json" if record else None, Path(args.outcome) if args.outcome else None]:
         if dest is not None:
-            tmp = dest.with_name(dest.name + f".tmp{os.getpid()}")
-            tmp.write_text(text)
-            os.replace(tmp, dest)
+            atomic_write_text(dest, text, durable=False)
     _summary(outcome)
     if args.json:
         sys.stdout.write(text)

@@ -41,6 +41,7 @@ from evolve.config import (
     with_overrides,
 )
 from evolve.trainer import Trainer
+from sitl.files import atomic_write_json, atomic_write_text
 from sitl.outcome import json_safe, outcome_dict
 
 REPO = Path(__file__).resolve().parents[1]
@@ -185,7 +186,7 @@ def test_permission_denied_and_out_of_memory_name_the_file_and_exit_1(tmp_path, 
     def denied(*a, **kw):
         raise PermissionError(errno.EACCES, "Permission denied", str(tmp_path / ".g.npz.abc.tmp"))
 
-    monkeypatch.setattr("autopilot.genome_file.tempfile.mkstemp", denied)
+    monkeypatch.setattr("sitl.files.tempfile.mkstemp", denied)  # the one atomic-write helper
     assert main(["genome", "random", "--out", str(tmp_path / "g.npz")]) == 1
     assert capsys.readouterr().err == f"mav-gs: error: {tmp_path / 'g.npz'}: Permission denied (EACCES)\n"
     assert list(tmp_path.iterdir()) == []
@@ -411,7 +412,7 @@ def test_mav_gs_replay_of_an_overflowing_genome_writes_null_positions(tmp_path):
 
 
 def test_run_json_holds_no_nan(tmp_path):
-    rd.atomic_write_json(tmp_path / "x.json", {"per_generation": float("nan"), "n": [1, float("inf")]})
+    atomic_write_json(tmp_path / "x.json", {"per_generation": float("nan"), "n": [1, float("inf")]})
     assert _strict_json((tmp_path / "x.json").read_text()) == {"n": [1, None], "per_generation": None}
 
 
@@ -462,7 +463,7 @@ def test_no_temporary_files_after_failed_atomic_writes(tmp_path, monkeypatch):
 
     monkeypatch.setattr(rd.os, "fsync", full)
     with pytest.raises(OSError) as info:
-        rd.atomic_write_text(target, "new\n")
+        atomic_write_text(target, "new\n")
     assert info.value.errno == errno.ENOSPC and info.value.filename == str(target)
     assert target.read_text() == "old\n" and [p.name for p in tmp_path.iterdir()] == ["history.csv"]
 

@@ -22,6 +22,7 @@ import pytest
 from evolve import run_dir as rd
 from evolve.config import load_experiment, to_toml, with_overrides
 from evolve.trainer import Trainer
+from sitl.files import atomic_write_json
 
 TIMEOUT_S = 60.0
 
@@ -235,7 +236,7 @@ def test_resume_at_the_very_end_completes_the_run(tmp_path):
     run(cfg, 1, out)
     meta = rd.read_run_json(out)
     meta["status"] = "running"
-    rd.atomic_write_json(out / rd.RUN_FILE, meta)
+    atomic_write_json(out / rd.RUN_FILE, meta)
     (out / rd.BEST_FILE).unlink()
     res = run(cfg, 1, out, resume=True)
     assert res.finished and res.resumed_from == 10

@@ -24,6 +24,7 @@ from evolve.study.render import render_markdown
 from evolve.study.runs import RunRecord, collect_runs
 from evolve.study.summary import DEFAULT_FRESH_EPISODES
 from evolve.study.templates import say
+from sitl.files import atomic_write_text
 
 REPORT_FILE = "REPRODUCTION.md"
 
@@ -53,7 +54,7 @@ def build_report(root: str | Path, *, budget: str | None = None, fresh_episodes:
     md = render_markdown(root, budget, runs, rows, pngs, flights, fresh_episodes)
     path = root / REPORT_FILE
     root.mkdir(parents=True, exist_ok=True)
-    rd.atomic_write_text(path, md)
+    atomic_write_text(path, md)
     return Report(root, path, runs, rows, pngs, md)
 
 
@@ -79,5 +80,5 @@ def write_index(out: str | Path) -> Path:
                      f"{', '.join(counts) or 'none yet'} |")
     path = out / REPORT_FILE
     out.mkdir(parents=True, exist_ok=True)
-    rd.atomic_write_text(path, "\n".join(lines) + "\n")
+    atomic_write_text(path, "\n".join(lines) + "\n")
     return path

@@ -30,6 +30,7 @@ from evolve.study.measures import (
     two_hits_pct,
 )
 from evolve.study.stats import num
+from sitl.files import atomic_write_text
 
 DEFAULT_FRESH_EPISODES = 200
 FRESH_SEED_BASE = 1 << 62
@@ -145,5 +146,5 @@ def ensure_summary(run_dir: str | Path, fresh_episodes: int = DEFAULT_FRESH_EPIS
         "last_generation": {k: (num(v) if isinstance(v, float) else v) for k, v in rows[-1].items()},
         "fresh": fresh,
     }
-    rd.atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
     return data

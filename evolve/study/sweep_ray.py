@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, Any
 from evolve import run_dir as rd
 from evolve.study.summary import SUMMARY_FILE
 from evolve.study.sweep import Progress, RunSpec, SweepError, SweepResult, execute_run, run_state
+from sitl.files import atomic_write_bytes
 
 if TYPE_CHECKING:
     from evolve.trainer import RecorderFactory
@@ -139,7 +140,7 @@ def _land(spec: RunSpec, files: dict[str, bytes]) -> None:
                 continue
         except OSError:
             pass
-        rd.atomic_write_bytes(p, data)
+        atomic_write_bytes(p, data)
 
 
 def run_ray(specs: Sequence[RunSpec], *, address: str | None = None, num_cpus: int = LOCAL_NUM_CPUS,
