@@ -31,7 +31,7 @@ from sitl.bus import (
 from sitl.credentials import Credentials, make_swarm_credentials, read_credentials_file
 from sitl.params import FLYING, MAX_TURN_RAD
 from sitl.swarm import pick_base_port
-from tests.test_swarm_support import (
+from tests.conftest import (
     SwarmRun,
     batch_reference,
     homing_genome,

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from tests.test_swarm_support import REPO, homing_genome, save_test_genome
+from tests.conftest import REPO, homing_genome, save_test_genome
 
 pytestmark = pytest.mark.swarm
 

@@ -18,7 +18,7 @@ import pytest
 from maps.loader import load_map
 from sitl.mavlink_io import step_of_time_ms
 from sitl.params import MAX_TURN_RAD, STEP_S
-from tests.test_swarm_support import (
+from tests.conftest import (
     SwarmRun,
     is_loopback_address,
     long_flight_genome,

@@ -36,7 +36,7 @@ from sitl.mavlink_io import (
 )
 from sitl.swarm import pick_base_port
 from sitl.vehicle_link import ANSWER_BURST_FRAMES, ANSWER_FRAMES_PER_S
-from tests.test_swarm_support import (
+from tests.conftest import (
     SwarmRun,
     batch_reference,
     homing_genome,

@@ -15,7 +15,7 @@ import pytest
 
 from maps.loader import load_map
 from sitl.swarm import _port_free, pick_base_port
-from tests.test_swarm_support import (
+from tests.conftest import (
     SwarmRun,
     long_flight_genome,
     processes_with,

@@ -18,7 +18,7 @@ import pytest
 from maps.loader import load_map
 from sitl.mavlink_io import ports_for
 from sitl.swarm import pick_base_port
-from tests.test_swarm_support import (
+from tests.conftest import (
     SwarmRun,
     homing_genome,
     save_test_genome,

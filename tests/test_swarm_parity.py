@@ -3,7 +3,7 @@ evaluator (every end reason and end step, and bit-identical end positions, energ
 distances in outcome.json, which equals ``mav-gs replay --json`` apart from the swarm's own keys), and the positions and headings read back from each vehicle's .tlog
 equal the batch trajectory at wire precision (degE7, cdeg) for every state the MAV flew.
 
-Scenarios (plain map, hand-built homing genomes; see ``test_swarm_support.homing_genome``):
+Scenarios (plain map, hand-built homing genomes; see ``conftest.homing_genome``):
 fixed target with two tags and a capture; the evader with fleeing, a collision pair and a
 capture; cooperative mode with a first tag, then a capture by a second tag in the window; the
 rising tag trigger (from the genome file) with a tag output high from step 0, which fires only
@@ -26,7 +26,7 @@ from maps.loader import load_map
 from maps.wire import heading_to_cdeg, metres_to_e7
 from sitl.mavlink_io import step_of_time_ms
 from sitl.params import FLYING
-from tests.test_swarm_support import (
+from tests.conftest import (
     REPO,
     SwarmRun,
     batch_reference,

@@ -22,7 +22,7 @@ from maps.loader import load_map
 from maps.wire import yaw_rate_to_turn
 from sitl.mavlink_io import MSGS, Encoder, parse_datagram, ports_for, step_of_time_ms, unpack_payload
 from sitl.swarm import pick_base_port
-from tests.test_swarm_support import (
+from tests.conftest import (
     REPO,
     batch_reference,
     ensure_warm,

@@ -16,7 +16,7 @@ from maps.loader import load_map
 from sitl.mavlink_io import step_of_time_ms
 from sitl.params import STEP_S
 from sitl.swarm import pick_base_port
-from tests.test_swarm_support import (
+from tests.conftest import (
     REPO,
     SwarmRun,
     batch_reference,

@@ -24,7 +24,7 @@ from sitl.mavlink_io import (
     unpack_payload,
 )
 from sitl.swarm import pick_base_port
-from tests.test_swarm_support import (
+from tests.conftest import (
     SwarmRun,
     batch_reference,
     long_flight_genome,

@@ -32,7 +32,7 @@ from sitl.mavlink_io import (
 )
 from sitl.swarm import pick_base_port
 from sitl.vehicle_link import ANSWER_BURST_FRAMES
-from tests.test_swarm_support import (
+from tests.conftest import (
     SwarmRun,
     batch_reference,
     long_flight_genome,

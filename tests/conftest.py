@@ -1,4 +1,5 @@
-"""Shared pieces of the swarm tests (no tests here): genomes that fly for a while, running
+"""Shared pieces of the swarm tests, as the suite's conftest.py (pytest loads it once; the swarm
+tests import its helpers as ``tests.conftest``): genomes that fly for a while, running
 ``mav-swarm`` in its own process group with a hard timeout, the batch reference, and reading
 positions back from .tlog files. Every process a test starts is killed on teardown."""
 
