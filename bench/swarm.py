@@ -1,4 +1,4 @@
-"""Benchmarks of the SITL swarm (never a timed test; figures go to the README and the notes).
+"""Benchmarks of the SITL swarm (never a timed test; reference figures are in docs/benchmarks.md).
 
   python bench/swarm.py lockstep [--record]      a 4-MAV lockstep episode of >= 2,000 steps:
                                                   wall time of the flight (the arbiter's clock,

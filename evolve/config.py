@@ -1,6 +1,6 @@
 """Experiment configs: the schema, loading and checking of experiment TOML files, and writing back.
 
-An experiment is a small TOML file (DESIGN.md, "Evolution and records"); the paper's experiments
+An experiment is a small TOML file (docs/file-formats.md, "Experiment files"); the paper's experiments
 ship as ``evolve/experiments/NAME.toml`` and a user may copy and edit one, or pass any path.
 Schema (every key has the default shown, except ``world.evader_speed_divisor``)::
 

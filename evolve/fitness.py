@@ -32,7 +32,7 @@ falls by ENERGY_PER_STEP a step from ENERGY_START, the same for every MAV), so b
 on which of them the world counted as the capturing one; the first tagger of a capture made in two
 steps tagged earlier and has more energy left, and it is not the one beta reads.
 
-Choices where the paper is silent (listed in the README's "Model choices"):
+Choices where the paper is silent (listed in docs/model-choices.md):
   * No MAV tagged: alpha = map diagonal (the worst possible distance), beta = 0.0; such tests
     stay in the averages, so a team that never tags is penalized, not skipped.
   * Two MAVs tied for the closest tag: beta is the energy of the lower MAV id.

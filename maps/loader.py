@@ -1,6 +1,6 @@
 """Map files: finding, parsing, validating and caching them (``maps/*.geojson`` → ``MapData``).
 
-This module owns the map file format of ``DESIGN.md`` ("Files users touch") and every rule a map
+This module owns the map file format (``docs/file-formats.md``, "Maps") and every rule a map
 must meet before the world model may fly on it. A file that breaks a rule is refused with a
 ``MapError`` whose one-line message names the file, the feature (index in ``features`` and its
 id, if it has one) and the problem.

@@ -1,6 +1,6 @@
 """The paper's own figures: every number of the 2009 study that the report sets ours beside.
 
-These are the only numbers typed into the study (``../paper-spec.md``, Tables I and II and the
+These are the only numbers typed into the study (``docs/paper.md``, Tables I and II and the
 text); everything of ours is computed from run directories. A ``PaperFigure`` names the
 history.csv column (last generation) that is its like-for-like counterpart and the summary.json
 key of the best team on fresh placements. ``PAPER_MAP_FIGURES`` are the paper's figure numbers of
