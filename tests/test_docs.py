@@ -64,7 +64,9 @@ def _anchors(path: Path) -> set[str]:
 
 def test_readme_is_a_front_door_of_150_to_200_lines():
     n = len(README.read_text(encoding="utf-8").splitlines())
-    assert README_LINES[0] <= n <= README_LINES[1], f"README.md has {n} lines, not {README_LINES[0]}-{README_LINES[1]}"
+    assert README_LINES[0] <= n <= README_LINES[1], (
+        f"README.md has {n} lines, not {README_LINES[0]}-{README_LINES[1]}"
+    )
 
 
 @pytest.mark.parametrize("page", PAGES, ids=_rel)
@@ -89,15 +91,21 @@ def test_every_relative_link_resolves_inside_the_repository(page: Path):
 def test_no_link_or_path_points_outside_the_repository(page: Path):
     text = page.read_text(encoding="utf-8")
     bad = [m.group(0) for m in re.finditer(r"https?://\S*", text)]
-    bad += [m.group(0) for m in re.finditer(r"(?<![\w.])/work/\S*|\S*\bshared/(?:paper-spec|DESIGN|STYLE|ISSUE)\S*", text)]
-    for m in re.finditer(r"(?<![\w./-])((?:\.\./)+[\w./-]*)", text):  # ../ paths must stay inside the repository
+    bad += [
+        m.group(0)
+        for m in re.finditer(r"(?<![\w.])/work/\S*|\S*\bshared/(?:paper-spec|DESIGN|STYLE|ISSUE)\S*", text)
+    ]
+    # ../ paths must stay inside the repository
+    for m in re.finditer(r"(?<![\w./-])((?:\.\./)+[\w./-]*)", text):
         if not (page.parent / m.group(1)).resolve().is_relative_to(REPO):
             bad.append(m.group(1))
     assert not bad, f"{_rel(page)} points outside the repository: {sorted(set(bad))}"
 
 
 def test_every_docs_page_is_linked_from_the_readme():
-    linked = {(README.parent / t.partition("#")[0]).resolve() for t in LINK_RE.findall(README.read_text("utf-8"))}
+    linked = {
+        (README.parent / t.partition("#")[0]).resolve() for t in LINK_RE.findall(README.read_text("utf-8"))
+    }
     missing = [_rel(p) for p in DOCS if p.resolve() not in linked]
     assert not missing, f"docs pages the README does not link: {missing}"
 
@@ -108,8 +116,14 @@ def parsers() -> dict[str, argparse.ArgumentParser]:
     from sitl.swarm import build_parser as swarm_parser
 
     gs, swarm = gs_parser(), swarm_parser()
-    return {"mav-gs": gs, "python -m ground_station.cli": gs, "python3 -m ground_station.cli": gs,
-            "mav-swarm": swarm, "python -m sitl.swarm": swarm, "python3 -m sitl.swarm": swarm}
+    return {
+        "mav-gs": gs,
+        "python -m ground_station.cli": gs,
+        "python3 -m ground_station.cli": gs,
+        "mav-swarm": swarm,
+        "python -m sitl.swarm": swarm,
+        "python3 -m sitl.swarm": swarm,
+    }
 
 
 def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
@@ -131,7 +145,7 @@ def _documented_commands():
             found = list(COMMAND_RE.finditer(line))
             for i, m in enumerate(found):
                 end = found[i + 1].start() if i + 1 < len(found) else len(line)
-                yield page, n, lang, m.group("prog"), line[m.start():end]
+                yield page, n, lang, m.group("prog"), line[m.start() : end]
 
 
 def test_the_docs_name_commands_at_all():
@@ -155,7 +169,7 @@ def _resolve(parsers, prog: str, words: list[str]) -> tuple[argparse.ArgumentPar
 def test_documented_commands_are_real_and_their_flags_are_accepted(parsers):
     bad = []
     for page, n, lang, prog, segment in _documented_commands():
-        words = segment[len(prog):].split()
+        words = segment[len(prog) :].split()
         parser, path = _resolve(parsers, prog, words)
         where = f"{_rel(page)}:{n}"
         if parser is None:
@@ -167,7 +181,7 @@ def test_documented_commands_are_real_and_their_flags_are_accepted(parsers):
                 bad.append(f"{where}: {path} has no flag {flag}")
         if lang in ("bash", "sh", "console"):  # a command to copy: it must parse as written
             command = SHELL_END_RE.split(segment.split("  #")[0].split(" # ")[0])[0].strip()
-            argv = shlex.split(command)[len(prog.split()):]
+            argv = shlex.split(command)[len(prog.split()) :]
             err = io.StringIO()
             try:
                 with contextlib.redirect_stderr(err):
