@@ -272,7 +272,7 @@ def _version(dist: str) -> str | None:
 
 def _versions() -> dict[str, str | None]:
     return {"python": platform.python_version(), "mavswarm": _version("mavswarm"), "numpy": np.__version__,
-            "numba": _version("numba"), "rerun-sdk": _version("rerun-sdk")}
+            "numba": _version("numba"), "llvmlite": _version("llvmlite"), "rerun-sdk": _version("rerun-sdk")}
 
 
 def _host() -> dict[str, Any]:

@@ -138,7 +138,7 @@ def test_run_directory_contents(tmp_path):
     assert gf.provenance["episode_seeds"] == [int(s) for s in episode_seeds(4, 11, 2)]
     meta = json.loads((out / rd.RUN_FILE).read_text())
     assert meta["status"] == "finished" and meta["run_seed"] == 4 and meta["generations_done"] == 12
-    assert "numpy" in meta["versions"] and "hostname" in meta["host"] and meta["sessions"][0]["wall_s"] >= 0
+    assert {"numpy", "numba", "llvmlite"} <= meta["versions"].keys() and "hostname" in meta["host"] and meta["sessions"][0]["wall_s"] >= 0
     # No wall-clock value anywhere but run.json: history.csv and best.npz are pure functions of (cfg, seed).
     ck = rd.read_checkpoint(rd.checkpoint_path(out, 12))
     assert ck.generation == 12 and list(ck.flight_generations) == [0, 5, 10, 11]
