@@ -21,7 +21,7 @@ registered with ``numba.extending.overload`` for its own spec type:
                                          ``inp`` and the outputs have ``padded_rows(n_mavs)`` rows.
 
 ``prepare`` and ``step`` run inside the evaluator's kernels, which numba compiles without
-reference counting (``sitl.jit``): they must not allocate (no new arrays, no array-to-array slice
+reference counting (``maps.jit``): they must not allocate (no new arrays, no array-to-array slice
 copies: write loops); ``alloc`` may.
 
 ``spec`` is a NamedTuple of the controller's constants (sizes). Its *type* selects the
@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import importlib.util
 import sys
 import types
 from collections import namedtuple
@@ -52,6 +53,8 @@ from typing import ClassVar
 
 import numba as nb
 import numpy as np
+
+from maps.jit import allocating_kernel
 
 TEAM_LANES = 4  # rows a step may take side by side (the feed-forward net sums four MAVs at once)
 
@@ -169,30 +172,39 @@ def controller_class(name: str) -> type[Controller]:
         module = name.split(":", 1)[0]
     if module is None:
         raise ValueError(f"unknown controller {name!r} (built in: {', '.join(BUILT_IN)}; or module:Class)")
-    try:
-        importlib.import_module(module)
-    except ImportError as exc:
-        raise ValueError(f"controller {name!r}: cannot import {module}: {exc}") from None
+    if not _module_exists(module):
+        raise ValueError(f"controller {name!r}: there is no module {module} to import")
+    # The one dynamic import of the project (tests/test_layers.py allows it here only): the
+    # controller's module is named by a genome or experiment file. An error raised while importing
+    # a module that exists is the module's own and propagates as it is.
+    importlib.import_module(module)
     if name not in _REGISTRY:
         raise ValueError(f"controller {name!r}: {module} registers no controller of that name")
     return _REGISTRY[name]
+
+
+def _module_exists(module: str) -> bool:
+    """Whether ``module`` can be found on sys.path, checked package by package (``find_spec`` of
+    ``a.b`` imports ``a`` and raises if ``a`` is missing)."""
+    parts = module.split(".")
+    return all(importlib.util.find_spec(".".join(parts[:i])) is not None for i in range(1, len(parts) + 1))
 
 
 def make_controller(name: str, n_in: int, n_hidden: int) -> Controller:
     return controller_class(name)(n_in, n_hidden)
 
 
-@nb.njit(cache=True)
+@allocating_kernel
 def _alloc_one(spec, n_rows):
     return alloc(spec, 1, n_rows)
 
 
-@nb.njit(cache=True)
+@allocating_kernel
 def _prepare_one(spec, genome, state):
     prepare(spec, genome, state)
 
 
-@nb.njit(cache=True)
+@allocating_kernel
 def _step_one(spec, state, row_mav, inp, out0, out1):
     step(spec, state, 1, row_mav, inp, out0, out1)
 

@@ -15,7 +15,7 @@ import numpy as np
 from numba.extending import overload
 
 from autopilot import controller as ctl
-from sitl.jit import kernel
+from maps.jit import kernel
 
 ElmanSpec = ctl.spec_type("ElmanSpec", ("n_in", "n_hidden"), __name__)
 

@@ -7,8 +7,8 @@ bits. Nothing here imports the world model.
 
 import math
 
-from sitl.jit import kernel
-from sitl.params import SONAR_RANGE_CM, TEAMMATE_NEARBY_M
+from maps.constants import SONAR_RANGE_CM, TEAMMATE_NEARBY_M
+from maps.jit import kernel
 
 TWO_PI = 2.0 * math.pi
 SECTOR_RAD = math.pi / 4.0

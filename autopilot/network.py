@@ -20,8 +20,8 @@ from numba.extending import overload
 
 from autopilot import controller as ctl
 from autopilot.controller import TEAM_LANES
-from sitl.jit import kernel
-from sitl.params import MAX_TURN_RAD
+from maps.constants import MAX_TURN_RAD
+from maps.jit import kernel
 
 MODEL_VERSION = 1  # bump when the meaning of a genome changes (layout, activation, inputs)
 

@@ -23,10 +23,10 @@ from autopilot.controller import Controller, make_controller
 from autopilot.inputs import encode_inputs, teammate_nearby
 from autopilot.network import TAG_TRIGGERS, decide, layout_for, padded_team, tag_fires
 from evolve.stats import EpisodeStats
+from maps.jit import kernel, parallel_kernel
 from maps.mapdata import MapData
 from maps.wire import heading_roundtrip_rad, position_roundtrip_m, range_to_cm, turn_roundtrip_rad
 from sitl.geometry import MapGrid, build_grid, heading_sector
-from sitl.jit import kernel, parallel_kernel
 from sitl.params import ENERGY_START, FLYING, MAX_STEPS, STEP_LENGTH_M, TAGGED, UNTAGGED
 from sitl.scenario import default_starts, place_target
 from sitl.world import evader_clearance, sonar_beam, sonar_ranges_m, world_step

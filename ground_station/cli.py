@@ -7,63 +7,33 @@ memory ran out, 130 for Ctrl-C. The command modules, and with them numpy, numba 
 imported inside that net, so a Ctrl-C during the imports prints one line too."""
 
 import argparse
-import contextlib
-import errno
-import importlib
 import io
 import os
-import re
 import signal
 import sys
 import threading
-from pathlib import Path
 
+from ground_station.errors import UserError
 from sitl.cli_errors import EXIT_INTERRUPTED, EXIT_RUNTIME, EXIT_USAGE, memory_error_line, os_error_line
 
-# Sub-command modules, in the order --help lists them.
-_COMMAND_MODULES = (
-    "ground_station.demo_cmd",
-    "ground_station.map_cmd",
-    "ground_station.genome_cmd",
-    "ground_station.replay_cmd",
-    "ground_station.evolve_cmd",
-    "ground_station.fly_cmd",
-    "ground_station.warm_cmd",
-    "ground_station.reproduce_cmd",
-    "ground_station.view_cmd",
-    "ground_station.keygen_cmd",
-)
 
+def _command_modules() -> tuple:
+    """The sub-command modules, in the order --help lists them. Imported here, not at the top, so
+    that ``main`` imports them (and numpy, numba and rerun with them) inside its Ctrl-C net."""
+    from ground_station import (
+        demo_cmd,
+        evolve_cmd,
+        fly_cmd,
+        genome_cmd,
+        keygen_cmd,
+        map_cmd,
+        replay_cmd,
+        reproduce_cmd,
+        view_cmd,
+        warm_cmd,
+    )
 
-class UserError(Exception):
-    """An error in what the user gave us (a file, a flag, a value): printed without a traceback."""
-
-
-_OS_ERROR_RE = re.compile(r"os error (\d+)")
-
-
-@contextlib.contextmanager
-def recording_write(path: str | Path):
-    """Around the rerun SDK's writes of the recording ``path``: the SDK reports a failed write as
-    a RuntimeError ("Failed to create file: Read-only file system (os error 30)", or after a full
-    disk only "File-writer thread shut down prematurely"); turn it into an OSError naming the
-    file, so the CLI prints it as one line. A full disk is named when the folder has no space."""
-    try:
-        yield
-    except RuntimeError as exc:
-        code = _OS_ERROR_RE.search(str(exc))
-        err = int(code.group(1)) if code else None
-        if err is None and _no_space_left(Path(path).parent):
-            err = errno.ENOSPC
-        reason = os.strerror(err) if err is not None else f"cannot write the recording ({exc})"
-        raise OSError(err, reason, str(path)) from exc
-
-
-def _no_space_left(folder: Path) -> bool:
-    try:
-        return os.statvfs(folder).f_bavail == 0
-    except OSError:
-        return False
+    return (demo_cmd, map_cmd, genome_cmd, replay_cmd, evolve_cmd, fly_cmd, warm_cmd, reproduce_cmd, view_cmd, keygen_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -73,13 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in _COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:  # a command still being built must not break the others
-            if exc.name != name:
-                raise
-            continue
+    for module in _command_modules():
         module.register(sub)
     return parser
 
@@ -149,8 +113,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # Run through the imported module, not __main__, so that the command modules' imports of
-    # UserError name the same class that main() catches.
-    from ground_station.cli import main as _main
-
-    sys.exit(_main())
+    sys.exit(main())

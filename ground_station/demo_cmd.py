@@ -19,9 +19,14 @@ import sys
 from pathlib import Path
 
 
-def _demo(args: argparse.Namespace) -> int:
-    from ground_station.cli import main as gs_main
+def _gs(argv: list[str]) -> int:
+    """``mav-gs ARGV`` in a child process, as the swarm step runs ``mav-swarm`` (the CLI imports
+    this module, so this module does not import the CLI); a signal's death reads as exit 1."""
+    rc = subprocess.call([sys.executable, "-m", "ground_station.cli", *argv])
+    return rc if rc >= 0 else 1
 
+
+def _demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists():
         shutil.rmtree(out)
@@ -29,14 +34,14 @@ def _demo(args: argparse.Namespace) -> int:
     evolve = ["evolve", "--experiment", args.experiment, "--generations", str(args.generations), "--seed",
               str(args.seed), "--out", str(run_dir)]
     print(f"[1/2] mav-gs {' '.join(evolve)}", flush=True)
-    rc = gs_main(evolve)
+    rc = _gs(evolve)
     if rc:
         return rc
     genome = run_dir / "best.npz"
     if args.batch:
         replay = ["replay", str(genome), "--map", args.map, "--seed", str(args.episode_seed), "--record", str(flight_dir)]
         print(f"[2/2] mav-gs {' '.join(replay)}", flush=True)
-        rc = gs_main(replay)
+        rc = _gs(replay)
         if rc:
             return rc
     else:

@@ -68,7 +68,7 @@ def parse_overrides(items: list[str]) -> dict:
     ``true``, ``"text"``) and, if it is not one, taken as a bare string (``elman``)."""
     import tomllib
 
-    from ground_station.cli import UserError
+    from ground_station.errors import UserError
 
     out = {}
     for item in items:
@@ -85,7 +85,7 @@ def parse_overrides(items: list[str]) -> dict:
 
 def _resolve(args: argparse.Namespace) -> tuple[ExperimentConfig, int, Path]:
     from evolve import run_dir as rd
-    from ground_station.cli import UserError
+    from ground_station.errors import UserError
 
     if args.generations is not None and args.generations < 1:
         raise UserError(f"--generations must be >= 1, got {args.generations}")
@@ -135,10 +135,10 @@ class _Progress:
 
 class _Recording:
     """``ground_station.recording.EvolutionRecorder`` whose failed writes (the rerun SDK raises a
-    RuntimeError) are OSErrors naming evolution.rrd (``ground_station.cli.recording_write``)."""
+    RuntimeError) are OSErrors naming evolution.rrd (``ground_station.errors.recording_write``)."""
 
     def __init__(self, path: Path, map_data, name: str, recording_id: str) -> None:  # noqa: ANN001
-        from ground_station.cli import recording_write
+        from ground_station.errors import recording_write
         from ground_station.recording import EvolutionRecorder
 
         self.path, self._guard = path, recording_write

@@ -25,7 +25,7 @@ import sys
 import time
 from pathlib import Path
 
-from ground_station.cli import UserError
+from ground_station.errors import UserError
 
 HEARTBEAT_S = 1.0
 DRAIN_S = 0.3  # after the final message: telemetry of the last state still in flight
@@ -339,13 +339,10 @@ def _write_records(rec: Path, outcome: dict, trace_npz: bytes) -> None:
     import numpy as np
 
     _write_json(rec / "outcome.json", outcome)
-    try:
-        from evolve.evaluator import Trace
-        from ground_station.recording import write_flight_rrd
-        from maps.loader import load_map
-    except ImportError as exc:  # the recorder is optional: the .tlog files and outcome.json are the record
-        print(f"mav-gs fly: no flight.rrd ({exc})", file=sys.stderr)
-        return
+    from evolve.evaluator import Trace
+    from ground_station.recording import write_flight_rrd
+    from maps.loader import load_map
+
     with np.load(io.BytesIO(trace_npz), allow_pickle=False) as z:
         fields = {f: z[f][None] for f in ("pos_m", "heading_rad", "reason", "ranges_cm", "turn_rad", "tag",
                                           "target_m", "target_state")}

@@ -12,7 +12,7 @@ from autopilot.network import TAG_TRIGGERS, layout_for
 
 def _random(args: argparse.Namespace) -> int:
     from evolve.config import HIDDEN_MAX
-    from ground_station.cli import UserError
+    from ground_station.errors import UserError
 
     if args.hidden is not None and not 1 <= args.hidden <= HIDDEN_MAX:
         raise UserError(f"--hidden must be in 1..{HIDDEN_MAX} (the bound of network.hidden), got {args.hidden}")

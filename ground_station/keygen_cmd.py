@@ -10,7 +10,7 @@ import os
 import secrets
 import sys
 
-from ground_station.cli import UserError
+from ground_station.errors import UserError
 
 
 def _keygen(args: argparse.Namespace) -> int:

@@ -100,7 +100,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    from ground_station.cli import UserError
+    from ground_station.errors import UserError
 
     m = load_map(args.map)
     scale = float(args.scale)

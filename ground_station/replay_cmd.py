@@ -16,7 +16,7 @@ import numpy as np
 
 from autopilot.genome_file import load_genome
 from autopilot.network import layout_for
-from ground_station.cli import UserError
+from ground_station.errors import UserError
 from sitl.outcome import outcome_from_stats
 from sitl.scenario_args import Scenario, add_scenario_args, scenario_from_args
 
@@ -85,7 +85,7 @@ def write_record(rec: Path, scenario: Scenario, tr, out: dict) -> Path:  # noqa:
     written whole or not at all. An OSError (full disk, read-only) names the file, and a DIR this
     call made is removed again. Returns the .rrd's path."""
     from evolve.run_dir import atomic_write_text
-    from ground_station.cli import recording_write
+    from ground_station.errors import recording_write
     from ground_station.recording import write_flight_rrd
 
     if rec.exists() and not rec.is_dir():

@@ -84,7 +84,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from evolve.study import sweep
     from evolve.study.fmt import format_steps
     from evolve.study.progress import SweepProgress
-    from ground_station.cli import UserError
+    from ground_station.errors import UserError
 
     if args.processes < 1:
         raise UserError(f"--processes must be >= 1, got {args.processes}")
@@ -147,7 +147,7 @@ def write_report(root: Path, budget: str, *, fresh_episodes: int | None = None) 
     runs = collect_runs(root, fresh_episodes=n_fresh)
     flights = write_flights(root, runs)
     if runs:
-        from ground_station.cli import recording_write
+        from ground_station.errors import recording_write
 
         with recording_write(root / "reproduction.rrd"):
             write_reproduction_rrd(root / "reproduction.rrd", runs)
@@ -159,7 +159,7 @@ def write_flights(root: Path, runs: Mapping[str, Sequence]) -> dict[str, Path]:
     """flights/<experiment>/flight.rrd and outcome.json for the best run of each experiment."""
     from evolve.run_dir import atomic_write_text
     from evolve.study.flights import best_flight, best_run
-    from ground_station.cli import recording_write
+    from ground_station.errors import recording_write
     from ground_station.recording import write_flight_rrd
     from ground_station.replay_cmd import outcome_text
 

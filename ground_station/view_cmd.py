@@ -33,7 +33,7 @@ def viewer_argv(files: Sequence[str | Path], *, port: int = DEFAULT_PORT) -> lis
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from ground_station.cli import UserError
+    from ground_station.errors import UserError
     from sitl.cli_errors import EXIT_RUNTIME
 
     for f in args.files:

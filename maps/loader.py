@@ -53,8 +53,8 @@ from shapely.geometry.base import BaseGeometry
 from shapely.ops import linemerge, unary_union
 from shapely.validation import explain_validity
 
+from maps.constants import COLLISION_DISTANCE_M, START_INSET_M, TARGET_CLEARANCE_M, TEAM_SIZE
 from maps.mapdata import MapData, StartPose
-from sitl.params import COLLISION_DISTANCE_M, START_INSET_M, TARGET_CLEARANCE_M, TEAM_SIZE
 
 MAPS_DIR = Path(__file__).resolve().parent  # where the packaged maps live
 MAP_SUFFIX = ".geojson"

@@ -10,8 +10,8 @@ import math
 
 import numpy as np
 
-from sitl.jit import kernel
-from sitl.params import EARTH_RADIUS_M, MAX_TURN_RAD, SONAR_NO_HIT_CM, SONAR_RANGE_M, STEP_S
+from maps.constants import EARTH_RADIUS_M, MAX_TURN_RAD, SONAR_NO_HIT_CM, SONAR_RANGE_M, STEP_S
+from maps.jit import kernel
 
 _DEG_PER_RAD = 180.0 / math.pi
 _RAD_PER_DEG = math.pi / 180.0

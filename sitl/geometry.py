@@ -20,8 +20,8 @@ import numpy as np
 import shapely
 from shapely.strtree import STRtree
 
+from maps.jit import kernel
 from maps.mapdata import MapData
-from sitl.jit import kernel
 from sitl.params import EVADER_CLEARANCE_MAX_M, SONAR_RANGE_M, STEP_LENGTH_M
 
 CELL_M = 10.0  # grid cell side: small enough that a cell's sonar list stays short

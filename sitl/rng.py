@@ -6,7 +6,7 @@ numbers in a batch of 10,000, alone in a SITL process, and on any number of thre
 
 import numpy as np
 
-from sitl.jit import kernel
+from maps.jit import kernel
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _K_STEP = np.uint64(0x632BE59BD9B4E019)

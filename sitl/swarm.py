@@ -94,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def warm_swarm_kernels() -> float:
     """Load every kernel the vehicles, autopilots and target process call, compiling and caching
-    the ones the cache lacks (``sitl.jit``: keyed by the sources' digest), for every built-in
+    the ones the cache lacks (``maps.jit``: keyed by the sources' digest), for every built-in
     controller. Returns seconds taken."""
     from autopilot.controller import BUILT_IN, make_controller
     from autopilot.main import warm_kernels as warm_autopilot

@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 
+from maps.jit import kernel
 from maps.wire import range_to_cm, turn_roundtrip_rad
 from sitl.geometry import (
     MapGrid,
@@ -29,7 +30,6 @@ from sitl.geometry import (
     ray_disc_t,
     sonar_buildings_t,
 )
-from sitl.jit import kernel
 from sitl.params import (
     BODY_RADIUS_M,
     BUILDING,
