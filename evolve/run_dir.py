@@ -20,9 +20,8 @@ truncate the file to it and recompute the generations after it bit for bit; a ch
 prefix does not match is skipped for an earlier one (generation 0 needs no checkpoint: the
 initial population is a pure function of the run seed).
 
-``resolve_replay(run_dir, generation, test)`` recomputes generation G from the nearest checkpoint
-at or below it and returns the best team of G with the episode seed of test T: what ``mav-gs
-replay DIR --generation G --test T`` flies.
+Replaying a generation of a run (``resolve_replay``) lives in ``evolve/replay.py``: it needs the
+trainer, which imports this module.
 """
 
 from __future__ import annotations
@@ -31,7 +30,6 @@ import csv
 import hashlib
 import io
 import json
-import math
 import os
 import re
 import tempfile
@@ -429,93 +427,6 @@ def clear_run_files(run_dir: Path) -> None:
             folder.rmdir()
         except OSError:
             pass
-
-
-# ----------------------------------------------------------------------------------------------
-# Replay
-# ----------------------------------------------------------------------------------------------
-@dataclass(frozen=True, eq=False)
-class ReplaySource:
-    """One test of one generation of a run, as ``mav-gs replay`` flies it.
-
-    genome          (G,) float64, the best team of ``generation`` (first of ties), as evaluated
-    layout          its controller (autopilot.controller.Controller: name, sizes)
-    map_name        the config's world.map (a packaged name or a .geojson path)
-    cooperative     two tags capture
-    evader_divisor  evader speed divisor; None for a fixed target
-    seed            the episode seed of test ``test`` in ``generation``
-    experiment      the experiment's name
-    tag_trigger     the config's network.tag_trigger
-    sonar_beam_deg  the config's world.sonar_beam_deg
-    evader_clearance_m  the config's world.evader_clearance_m
-    """
-
-    genome: np.ndarray
-    layout: Any  # autopilot.controller.Controller
-    map_name: str
-    cooperative: bool
-    evader_divisor: float | None
-    seed: int
-    experiment: str
-    generation: int = 0
-    test: int = 0
-    team: int = 0
-    fitness: float = math.nan
-    tag_trigger: str = "level"
-    sonar_beam_deg: float = 0.0
-    evader_clearance_m: float = 0.0
-
-
-def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySource:
-    """The best team of generation ``generation`` on test ``test`` of the run in ``run_dir``,
-    recomputed exactly: the population is rebuilt from the nearest valid checkpoint at or below
-    the generation (or from the run seed), then the generation is evaluated as evolution did."""
-    from evolve import trainer  # trainer imports this module; import here to keep one direction
-
-    run_dir = Path(run_dir)
-    cfg = read_run_config(run_dir)
-    run_seed = run_seed_of(run_dir)
-    rows = read_history(run_dir / HISTORY_FILE) if (run_dir / HISTORY_FILE).is_file() else []
-    done = len(rows)
-    if int(generation) != generation or not 0 <= generation < max(done, 1) or done == 0:
-        have = f"generations 0..{done - 1}" if done else "no generations yet"
-        raise RunDirError(f"{run_dir}: --generation {generation} is not in this run ({have})")
-    if int(test) != test or not 0 <= test < cfg.budget.tests:
-        raise RunDirError(f"{run_dir}: --test {test} is not in 0..{cfg.budget.tests - 1} ({cfg.budget.tests} tests)")
-    parts = trainer.build_parts(cfg, run_seed)
-    state = None
-    for _, path in iter_checkpoints_desc(run_dir, at_most=int(generation)):
-        try:
-            ckpt = read_checkpoint(path)
-        except RunDirError:
-            continue
-        if ckpt.run_seed == run_seed and ckpt.config_sha256 == config_sha256(cfg):
-            state = ckpt.state
-            break
-    if state is None:
-        state = parts.optimizer.init()
-    while state.generation < generation:
-        result = trainer.evaluate_generation(parts, state)
-        state = parts.optimizer.tell(state, result.fitness)
-    result = trainer.evaluate_generation(parts, state)
-    team = result.best_team
-    return ReplaySource(
-        genome=result.genomes[team].copy(),
-        layout=parts.layout,
-        map_name=cfg.world.map,
-        cooperative=cfg.world.cooperative,
-        evader_divisor=cfg.world.evader_speed_divisor if cfg.world.target == "evader" else None,
-        seed=int(result.seeds[int(test)]),
-        experiment=cfg.name,
-        generation=int(generation),
-        test=int(test),
-        team=team,
-        fitness=float(result.fitness[team]),
-        tag_trigger=cfg.network.tag_trigger,
-        sonar_beam_deg=cfg.world.sonar_beam_deg,
-        evader_clearance_m=cfg.world.evader_clearance_m,
-    )
-
 
 
 # ----------------------------------------------------------------------------------------------

@@ -47,7 +47,7 @@ def _source(args) -> tuple[np.ndarray, object, Scenario, str, str]:
     if src.is_dir():
         if args.generation is None or args.test is None:
             raise UserError(f"{src} is a run directory: give --generation G and --test T")
-        from evolve.run_dir import resolve_replay
+        from evolve.replay import resolve_replay
 
         rs = resolve_replay(src, args.generation, args.test)
         ns = argparse.Namespace(**vars(args))

@@ -17,6 +17,7 @@ import pytest
 from evolve import run_dir as rd
 from evolve.config import load_experiment, to_toml, with_overrides
 from evolve.evaluator import BatchEvaluator
+from evolve.replay import resolve_replay
 from evolve.seeds import episode_seeds
 from evolve.trainer import GenerationResult, Trainer
 from maps.loader import load_map
@@ -273,7 +274,7 @@ def test_resolve_replay_reproduces_the_generations_own_episode(tmp_path):
     map_data = load_map("plain")
     ev = BatchEvaluator(map_data)
     for g, t in [(0, 0), (7, 3), (10, 1), (11, 2)]:  # from the seed, between checkpoints, at one, last
-        rs = rd.resolve_replay(out, g, t)
+        rs = resolve_replay(out, g, t)
         res = seen[g]
         team = res.best_team
         assert rs.team == team and rs.fitness == res.fitness[team]
@@ -284,9 +285,9 @@ def test_resolve_replay_reproduces_the_generations_own_episode(tmp_path):
         kw = dict(map_name="plain", seed=rs.seed, cooperative=False)
         assert outcome_from_stats(stats, 0, **kw) == outcome_from_stats(res.stats, team * 4 + t, **kw)
     with pytest.raises(rd.RunDirError, match="generation 12"):
-        rd.resolve_replay(out, 12, 0)
+        resolve_replay(out, 12, 0)
     with pytest.raises(rd.RunDirError, match="--test 4"):
-        rd.resolve_replay(out, 3, 4)
+        resolve_replay(out, 3, 4)
 
 
 def _assert_replay_is_the_generations_test(out: Path, res: GenerationResult, generation: int, test: int,
@@ -320,6 +321,6 @@ def test_replay_of_a_run_directory_keeps_the_evader_clearance(tmp_path):
     out = tmp_path / "run"
     seen: dict[int, GenerationResult] = {}
     run(cfg, 4, out, on_result=lambda r: seen.__setitem__(r.generation, r))
-    rs = rd.resolve_replay(out, 3, 1)
+    rs = resolve_replay(out, 3, 1)
     assert rs.evader_clearance_m == 5.0 and rs.evader_divisor == 3.0
     _assert_replay_is_the_generations_test(out, seen[3], 3, 1, 2, "downtown")

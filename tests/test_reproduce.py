@@ -22,6 +22,7 @@ import pytest
 from PIL import Image
 
 from evolve import run_dir as rd
+from evolve.replay import resolve_replay
 from evolve.seeds import episode_seeds
 from evolve.study import (
     comparison,
@@ -237,7 +238,7 @@ def test_sonar_beam_variant_rows_and_replay(smoke: Path) -> None:
     assert [r[3] for r in rows] == [label for col, label in variants_section.VARIANT_FIGURES
                                     if col not in variants_section.COOPERATIVE_ONLY] + ["best team, fresh: success %"]
     assert all(r[2] == "world.sonar_beam_deg: 0.0 → 30.0" for r in rows)
-    src = rd.resolve_replay(smoke / SMOKE_BEAM / "s0", 2, 0)
+    src = resolve_replay(smoke / SMOKE_BEAM / "s0", 2, 0)
     assert src.sonar_beam_deg == 30.0
     last = rd.read_history(smoke / SMOKE_BEAM / "s0" / rd.HISTORY_FILE)[-1]
     assert src.fitness == last["fitness_max"]
@@ -504,7 +505,7 @@ def test_rising_tag_variant_writes_its_trigger_into_best_npz(smoke: Path) -> Non
     for s in (0, 1):
         assert load_genome(smoke / SMOKE_RISING / f"s{s}" / rd.BEST_FILE).tag_trigger == "rising"
         assert load_genome(smoke / "B-fixed" / f"s{s}" / rd.BEST_FILE).tag_trigger == "level"
-    src = rd.resolve_replay(smoke / SMOKE_RISING / "s0", 2, 0)
+    src = resolve_replay(smoke / SMOKE_RISING / "s0", 2, 0)
     assert src.tag_trigger == "rising"
     last = rd.read_history(smoke / SMOKE_RISING / "s0" / rd.HISTORY_FILE)[-1]
     assert src.fitness == last["fitness_max"]
