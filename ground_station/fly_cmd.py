@@ -360,10 +360,10 @@ def _write_records_from_rows(rec: Path, outcome: dict, rows: FlightRows, map_spe
         print("mav-gs fly: no flight.rrd (attached after the start: the trace rows do not cover state 0)",
               file=sys.stderr)
         return
-    try:
-        from ground_station.recording import write_flight_rrd
-        from maps.loader import load_map
+    from ground_station.recording import write_flight_rrd
+    from maps.loader import load_map
 
+    try:
         write_flight_rrd(rec / "flight.rrd", load_map(map_spec), rows.trace, 0, outcome)
-    except (ImportError, ValueError, OSError) as exc:
+    except (ValueError, OSError) as exc:  # the .tlog files and outcome.json stand without it
         print(f"mav-gs fly: flight.rrd not written: {exc}", file=sys.stderr)
