@@ -36,6 +36,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+import numba  # noqa: E402
+
 from evolve import run_dir as rd  # noqa: E402
 from evolve.config import list_experiments, load_experiment, with_overrides  # noqa: E402
 from evolve.optimizers import OptState  # noqa: E402
@@ -47,10 +49,7 @@ FULL_FLIGHT_STEPS = int((ENERGY_START - ENERGY_PER_STEP) // ENERGY_PER_STEP) + 1
 
 
 def _recorder_factory():
-    try:
-        from ground_station.recording import EvolutionRecorder
-    except ImportError:
-        return None
+    from ground_station.recording import EvolutionRecorder
 
     def make(path, map_data, name, recording_id):
         return EvolutionRecorder(path, map_data, name, recording_id=recording_id)
@@ -120,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     n_trainer = 4 if args.quick else 8
     n_loop = 2 if args.quick else 3
-    print(f"host: {os.cpu_count()} CPUs; numba threads: {__import__('numba').get_num_threads()}")
+    print(f"host: {os.cpu_count()} CPUs; numba threads: {numba.get_num_threads()}")
 
     print("\n== Trainer, first generations (population 100, rerun recorder on, checkpoint every generation;")
     print("   'rec ms' includes re-flying and logging the best team at generation 0 and at the last one)")
