@@ -37,7 +37,7 @@ import numpy as np
 
 from autopilot.controller import make_controller
 from autopilot.network import MODEL_VERSION, TAG_TRIGGERS, Layout
-from sitl.files import atomic_write_bytes, named_os_error
+from maps.files import atomic_write_bytes, named_os_error
 
 FORMAT = "mavswarm-genome"
 REQUIRED_FIELDS = ("format", "genome", "layout", "model_version")

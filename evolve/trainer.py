@@ -69,9 +69,9 @@ from evolve.optimizers import (
 )
 from evolve.seeds import episode_seeds
 from evolve.stats import EpisodeStats
+from maps.files import FILE_MODE, atomic_write_bytes, atomic_write_json, atomic_write_text, named_os_error
 from maps.loader import load_map
 from maps.mapdata import MapData
-from sitl.files import FILE_MODE, atomic_write_bytes, atomic_write_json, atomic_write_text, named_os_error
 from sitl.outcome import outcome_from_stats
 
 

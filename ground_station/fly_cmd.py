@@ -25,8 +25,8 @@ import sys
 import time
 from pathlib import Path
 
-from ground_station.cli import UserError
-from sitl.files import atomic_write_text
+from ground_station.errors import UserError
+from maps.files import atomic_write_text
 
 HEARTBEAT_S = 1.0
 DRAIN_S = 0.3  # after the final message: telemetry of the last state still in flight
@@ -338,13 +338,10 @@ def _write_records(rec: Path, outcome: dict, trace_npz: bytes) -> None:
     import numpy as np
 
     _write_json(rec / "outcome.json", outcome)
-    try:
-        from evolve.evaluator import Trace
-        from ground_station.recording import write_flight_rrd
-        from maps.loader import load_map
-    except ImportError as exc:  # the recorder is optional: the .tlog files and outcome.json are the record
-        print(f"mav-gs fly: no flight.rrd ({exc})", file=sys.stderr)
-        return
+    from evolve.evaluator import Trace
+    from ground_station.recording import write_flight_rrd
+    from maps.loader import load_map
+
     with np.load(io.BytesIO(trace_npz), allow_pickle=False) as z:
         fields = {f: z[f][None] for f in ("pos_m", "heading_rad", "reason", "ranges_cm", "turn_rad", "tag",
                                           "target_m", "target_state")}
@@ -362,10 +359,10 @@ def _write_records_from_rows(rec: Path, outcome: dict, rows: FlightRows, map_spe
         print("mav-gs fly: no flight.rrd (attached after the start: the trace rows do not cover state 0)",
               file=sys.stderr)
         return
-    try:
-        from ground_station.recording import write_flight_rrd
-        from maps.loader import load_map
+    from ground_station.recording import write_flight_rrd
+    from maps.loader import load_map
 
+    try:
         write_flight_rrd(rec / "flight.rrd", load_map(map_spec), rows.trace, 0, outcome)
-    except (ImportError, ValueError, OSError) as exc:
+    except (ValueError, OSError) as exc:  # the .tlog files and outcome.json stand without it
         print(f"mav-gs fly: flight.rrd not written: {exc}", file=sys.stderr)

@@ -58,8 +58,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from evolve.evaluator import Trace
+from maps.files import atomic_path
 from maps.mapdata import MapData
-from sitl.files import atomic_path
 from sitl.params import (
     BODY_RADIUS_M,
     CAPTURED,

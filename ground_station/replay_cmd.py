@@ -16,7 +16,7 @@ import numpy as np
 
 from autopilot.genome_file import load_genome
 from autopilot.network import layout_for
-from ground_station.cli import UserError
+from ground_station.errors import UserError
 from sitl.outcome import outcome_from_stats
 from sitl.scenario_args import Scenario, add_scenario_args, scenario_from_args
 
@@ -47,7 +47,7 @@ def _source(args) -> tuple[np.ndarray, object, Scenario, str, str]:
     if src.is_dir():
         if args.generation is None or args.test is None:
             raise UserError(f"{src} is a run directory: give --generation G and --test T")
-        from evolve.run_dir import resolve_replay
+        from evolve.replay import resolve_replay
 
         rs = resolve_replay(src, args.generation, args.test)
         ns = argparse.Namespace(**vars(args))
@@ -84,9 +84,9 @@ def write_record(rec: Path, scenario: Scenario, tr, out: dict) -> Path:  # noqa:
     """DIR/flight.rrd, then DIR/outcome.json (its presence says the record is complete), each
     written whole or not at all. An OSError (full disk, read-only) names the file, and a DIR this
     call made is removed again. Returns the .rrd's path."""
-    from ground_station.cli import recording_write
+    from ground_station.errors import recording_write
     from ground_station.recording import write_flight_rrd
-    from sitl.files import atomic_write_text
+    from maps.files import atomic_write_text
 
     if rec.exists() and not rec.is_dir():
         raise UserError(f"--record {rec}: not a directory")

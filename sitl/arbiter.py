@@ -35,6 +35,7 @@ import time
 
 import numpy as np
 
+from maps.files import atomic_write_bytes
 from maps.wire import metres_to_e7
 from sitl.bus import (
     MOVE_FAILSAFE,
@@ -49,7 +50,6 @@ from sitl.bus import (
     parse_ready,
 )
 from sitl.credentials import read_secrets_fd
-from sitl.files import atomic_write_bytes
 from sitl.geometry import build_grid
 from sitl.grid_file import load_grid
 from sitl.mavlink_io import DEFAULT_BASE_PORT, zenoh_port_for

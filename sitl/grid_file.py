@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from maps.files import atomic_path
 from maps.mapdata import MapData
-from sitl.files import atomic_path
 from sitl.geometry import MapGrid, build_grid
 
 

@@ -4,37 +4,16 @@ and what the swarm writes to outcome.json, built in this one place so the two ca
 JSON has no NaN or infinity (Python's ``json`` writes them as ``NaN``/``Infinity``, which strict
 readers refuse): a value that is not finite is written as ``null``. A MAV flown to a NaN position
 (a genome whose huge weights overflow its network) ends at ``[null, null]``. ``json_safe`` does
-the same for any JSON document the project writes."""
+the same for any JSON document the project writes (it lives in ``maps.files``, the bottom layer,
+beside the atomic writes that use it)."""
 
-import math
 
 import numpy as np
 
+from maps.files import finite_or_none, json_safe  # noqa: F401  (json_safe: part of this module's API)
 from sitl.params import END_REASON_NAMES, TAG, TARGET_STATE_NAMES
 
 SCHEMA_VERSION = 1
-
-
-def finite_or_none(v: float) -> float | None:
-    """``float(v)``, or None (JSON null) when it is NaN or infinite."""
-    f = float(v)
-    return f if math.isfinite(f) else None
-
-
-def json_safe(obj):
-    """A copy of a JSON-shaped document (dicts, lists, tuples, scalars) with every float that is
-    not finite replaced by None, so ``json.dumps(..., allow_nan=False)`` always succeeds."""
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return finite_or_none(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
 
 
 def outcome_dict(*, map_name: str, seed: int, cooperative: bool, steps: int, target_state: int,

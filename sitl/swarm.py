@@ -42,8 +42,8 @@ import time
 from pathlib import Path
 
 from autopilot.genome_file import GenomeError, load_genome
+from maps.files import atomic_write_text
 from sitl.credentials import make_swarm_credentials, pipe_for_child, write_credentials_file
-from sitl.files import atomic_write_text
 from sitl.grid_file import save_grid
 from sitl.mavlink_io import DEFAULT_BASE_PORT, load_signing_key, ports_for, swarm_port_span, zenoh_port_for
 from sitl.proc import Stopped, UsageError, child_preexec, run_main
@@ -95,7 +95,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def warm_swarm_kernels() -> float:
     """Load every kernel the vehicles, autopilots and target process call, compiling and caching
-    the ones the cache lacks (``sitl.jit``: keyed by the sources' digest), for every built-in
+    the ones the cache lacks (``maps.jit``: keyed by the sources' digest), for every built-in
     controller. Returns seconds taken."""
     from autopilot.controller import BUILT_IN, make_controller
     from autopilot.main import warm_kernels as warm_autopilot

@@ -41,7 +41,7 @@ from evolve.config import (
     with_overrides,
 )
 from evolve.trainer import Trainer
-from sitl.files import atomic_write_json, atomic_write_text
+from maps.files import atomic_write_json, atomic_write_text
 from sitl.outcome import json_safe, outcome_dict
 
 REPO = Path(__file__).resolve().parents[1]
@@ -186,7 +186,7 @@ def test_permission_denied_and_out_of_memory_name_the_file_and_exit_1(tmp_path, 
     def denied(*a, **kw):
         raise PermissionError(errno.EACCES, "Permission denied", str(tmp_path / ".g.npz.abc.tmp"))
 
-    monkeypatch.setattr("sitl.files.tempfile.mkstemp", denied)  # the one atomic-write helper
+    monkeypatch.setattr("maps.files.tempfile.mkstemp", denied)  # the one atomic-write helper
     assert main(["genome", "random", "--out", str(tmp_path / "g.npz")]) == 1
     assert capsys.readouterr().err == f"mav-gs: error: {tmp_path / 'g.npz'}: Permission denied (EACCES)\n"
     assert list(tmp_path.iterdir()) == []

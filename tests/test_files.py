@@ -1,4 +1,4 @@
-"""sitl.files: the one atomic-write helper (a failed write keeps the old file, leaves no temporary
+"""maps.files: the one atomic-write helper (a failed write keeps the old file, leaves no temporary
 file and names the real path), and no other module renames files into place by itself."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sitl import files
+from maps import files
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("sitl", "autopilot", "evolve", "ground_station", "maps")
@@ -71,6 +71,6 @@ def test_no_module_but_sitl_files_renames_a_file_into_place():
                         and node.func.attr in ("replace", "rename") and isinstance(node.func.value, ast.Name)
                         and node.func.value.id == "os"):
                     found.append(f"{rel}:{node.lineno}")
-    allowed = {"sitl/files.py"}
+    allowed = {"maps/files.py"}
     rest = [f for f in found if f.split(":")[0] not in allowed]
     assert len(rest) == 1 and rest[0].startswith("evolve/run_dir.py:"), rest

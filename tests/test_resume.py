@@ -22,7 +22,7 @@ import pytest
 from evolve import run_dir as rd
 from evolve.config import load_experiment, to_toml, with_overrides
 from evolve.trainer import Trainer
-from sitl.files import atomic_write_json
+from maps.files import atomic_write_json
 
 TIMEOUT_S = 60.0
 

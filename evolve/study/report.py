@@ -24,7 +24,7 @@ from evolve.study.render import render_markdown
 from evolve.study.runs import RunRecord, collect_runs
 from evolve.study.summary import DEFAULT_FRESH_EPISODES
 from evolve.study.templates import say
-from sitl.files import atomic_write_text
+from maps.files import atomic_write_text
 
 REPORT_FILE = "REPRODUCTION.md"
 

@@ -30,7 +30,7 @@ from evolve.study.measures import (
     two_hits_pct,
 )
 from evolve.study.stats import num
-from sitl.files import atomic_write_text
+from maps.files import atomic_write_text
 
 DEFAULT_FRESH_EPISODES = 200
 FRESH_SEED_BASE = 1 << 62

@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 from evolve import run_dir as rd
 from evolve.study.summary import SUMMARY_FILE
 from evolve.study.sweep import Progress, RunSpec, SweepError, SweepResult, execute_run, run_state
-from sitl.files import atomic_write_bytes
+from maps.files import atomic_write_bytes
 
 if TYPE_CHECKING:
     from evolve.trainer import RecorderFactory

@@ -9,13 +9,14 @@ rename (run files a resume relies on); recordings and reports skip it.
 ``atomic_path`` serves writers that want a file name instead of bytes (``np.savez`` into a path,
 rerun's ``RecordingStream.save``): it yields the temporary path and renames it on a clean exit.
 
-Of the project it imports only ``sitl.outcome.json_safe`` (which needs only constants): no world
-rule, no transport, no process, so every layer above maps may use it.
+It imports nothing of the project and sits in the bottom layer (beside ``maps.jit``), so every
+layer may use it: the autopilot's genome files as much as the run directory and the processes.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from collections.abc import Iterator
@@ -23,7 +24,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from sitl.outcome import json_safe
+import numpy as np
 
 
 def _file_mode() -> int:
@@ -53,6 +54,28 @@ def fsync_dir(path: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def finite_or_none(v: float) -> float | None:
+    """``float(v)``, or None (JSON null) when it is NaN or infinite."""
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+def json_safe(obj):
+    """A copy of a JSON-shaped document (dicts, lists, tuples, scalars) with every float that is
+    not finite replaced by None, so ``json.dumps(..., allow_nan=False)`` always succeeds."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return finite_or_none(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
 
 
 @contextmanager
@@ -113,6 +136,6 @@ def atomic_write_text(path: Path | str, text: str, *, durable: bool = True) -> N
 
 def atomic_write_json(path: Path | str, obj: Any, *, durable: bool = True, sort_keys: bool = True) -> None:
     """``obj`` as indented JSON, every value that is not finite written as null
-    (``sitl.outcome.json_safe``)."""
+    (``json_safe``)."""
     text = json.dumps(json_safe(obj), indent=2, sort_keys=sort_keys, allow_nan=False)
     atomic_write_text(path, text + "\n", durable=durable)
