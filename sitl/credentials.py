@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -131,11 +132,17 @@ def read_secrets_fd(fd: int) -> Credentials:
 def write_credentials_file(path: Path, creds: Credentials) -> Path:
     """A member's credentials in a file (``mav-swarm up --export-credentials DIR``; the ground
     station's is what ``mav-gs fly --credentials FILE`` reads): created with mode 0600, refusing to
-    replace an existing file. Whoever can read it can join the swarm as that member."""
+    replace an existing file, and never seen half-written. Whoever can read it can join the swarm as that member."""
     path = Path(path)
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(creds.to_json())
+    # Written whole beside it (mkstemp: mode 0600), then hard-linked into place, which fails if
+    # the name exists: a reader never sees half a file, and nothing is replaced.
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(creds.to_json())
+        os.link(tmp, path)
+    finally:
+        os.unlink(tmp)
     return path
 
 

@@ -384,14 +384,15 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 def _export_credentials(folder: Path, creds: dict, prefix: str, base: int, zport: int, count: int) -> list[Path]:
     """Every member's credentials as DIR/<member>.json (``--export-credentials``), with where the
-    swarm is; the files are removed when the swarm ends."""
+    swarm is; the files are removed when the swarm ends. Each file appears whole, and gs.json is
+    written last: once it exists, so do all the others."""
     import dataclasses
 
     folder.mkdir(parents=True, exist_ok=True)
     where = {"prefix": prefix, "base_port": base, "zenoh_port": zport, "count": count}
     out = []
     try:
-        for name, c in creds.items():
+        for name, c in sorted(creds.items(), key=lambda item: item[0] == "gs"):
             if name == "arbiter":
                 continue  # the router's own credentials and the dictionary stay with the router
             out.append(write_credentials_file(folder / f"{name}.json", dataclasses.replace(c, swarm=where)))

@@ -140,7 +140,8 @@ def test_an_insider_can_neither_forge_others_keys_nor_get_garbage_through(tmp_pa
     sent = [0]
     buses = []
     try:
-        wait_until(lambda: (creds / "vehicle1.json").is_file(), "the exported credentials", 60, run.proc)
+        wait_until(lambda: (creds / "gs.json").is_file(), "the exported credentials (gs.json is the last)", 60,
+                   run.proc)
         forger = _session(creds, "vehicle1")
         buses.append(forger)
         snoop = _session(creds, "autopilot0")  # an autopilot must not read the vehicles' state

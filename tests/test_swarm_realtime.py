@@ -2,10 +2,12 @@
 held and counted, and the outcome says so. Only lower bounds on time are asserted (pacing can
 make a flight slower than the clock, never faster); when no step was late, the flight is the
 lockstep one, so it must equal the batch evaluator's. A ground station (``mav-gs fly``) attached
-to the swarm mid-flight records the rest of it and the outcome."""
+by hand to the running swarm records the flight and the outcome."""
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
 
@@ -25,7 +27,7 @@ from tests.conftest import (
     save_test_genome,
     strip_swarm_extras,
     tlog_messages,
-    wait_for_line,
+    wait_until,
 )
 
 pytestmark = pytest.mark.swarm
@@ -44,16 +46,25 @@ def test_realtime_paces_steps_and_counts_late_ones(tmp_path):
                     "--realtime", "--speedup", str(speedup), "--outcome", str(out_path), "--log-dir",
                     str(tmp_path / "logs"), "--export-credentials", str(tmp_path / "creds")], tmp_path / "swarm.log")
     rec = tmp_path / "attached"
+    gs = None
     try:
-        wait_for_line(tmp_path / "swarm.log", "all ready", timeout=90, proc=run.proc)
-        # A ground station attached by hand: the exported credentials say where the swarm is.
-        gs = subprocess.run([sys.executable, "-m", "ground_station.cli", "fly", "--credentials",
-                             str(tmp_path / "creds" / "gs.json"), "--record", str(rec), "--idle-timeout", "20"],
-                            cwd=REPO, capture_output=True, text=True, timeout=120, start_new_session=True)
+        # A ground station attached by hand: the exported credentials say where the swarm is. It
+        # starts as soon as they exist (before the swarm is ready), so that its own start-up on a
+        # loaded machine cannot outlast the flight; it joins no barrier, so the swarm does not
+        # wait for it, and it records from whatever step its first message is.
+        wait_until(lambda: (tmp_path / "creds" / "gs.json").is_file(), "the exported credentials", 90, run.proc)
+        gs = subprocess.Popen([sys.executable, "-m", "ground_station.cli", "fly", "--credentials",
+                               str(tmp_path / "creds" / "gs.json"), "--record", str(rec), "--idle-timeout", "20"],
+                              cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              start_new_session=True)
         rc, _ = run.wait(timeout=150)
+        _, gs_err = gs.communicate(timeout=120)
     finally:
         run.kill()
-    assert gs.returncode == 0, gs.stderr
+        if gs is not None and gs.poll() is None:
+            os.killpg(gs.pid, signal.SIGKILL)
+            gs.wait()
+    assert gs.returncode == 0, gs_err
     assert read_outcome(rec / "outcome.json") == read_outcome(out_path)
     steps = sorted(step_of_time_ms(m.time_boot_ms) for m in tlog_messages(rec / "mav0.tlog", ["GLOBAL_POSITION_INT"]))
     assert steps and steps[-1] >= 1  # it joined a flight in progress and recorded it
