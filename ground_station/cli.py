@@ -18,7 +18,15 @@ import sys
 import threading
 from pathlib import Path
 
-from sitl.cli_errors import EXIT_INTERRUPTED, EXIT_RUNTIME, EXIT_USAGE, memory_error_line, os_error_line
+from sitl.cli_errors import (
+    EXIT_BROKEN_PIPE,
+    EXIT_INTERRUPTED,
+    EXIT_RUNTIME,
+    EXIT_USAGE,
+    memory_error_line,
+    os_error_line,
+)
+from sitl.cli_help import FORMATTER, add_version, examples
 
 # Sub-command modules, in the order --help lists them.
 _COMMAND_MODULES = (
@@ -69,8 +77,17 @@ def _no_space_left(folder: Path) -> bool:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mav-gs",
-        description="mavswarm ground station: maps, genomes, evolution, replays and swarm flights.",
+        description="mavswarm ground station: maps, genomes, evolution, replays and swarm flights.\n"
+        "`mav-gs COMMAND --help` describes each command.",
+        epilog=examples(
+            "mav-gs demo                                   # evolve briefly, fly the team, write recordings",
+            "mav-gs evolve --experiment A3 --seed 0        # one evolution run into runs/A3-s0",
+            "mav-gs replay runs/A3-s0/best.npz --seed 7    # fly one episode of the best team",
+            "mav-gs map show downtown --out downtown.png",
+        ),
+        formatter_class=FORMATTER,
     )
+    add_version(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in _COMMAND_MODULES:
@@ -82,6 +99,16 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         module.register(sub)
     return parser
+
+
+def quiet_closed_stdout() -> None:
+    """After a BrokenPipeError on stdout: point stdout at /dev/null, so that the interpreter's
+    final flush of what is still buffered fails no more (Python's own advice in the signal
+    module's docs)."""
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError):  # no file descriptor behind sys.stdout (captured in-process)
+        pass
 
 
 class _SigintDuringImports:
@@ -125,7 +152,9 @@ def main(argv: list[str] | None = None) -> int:
         with _SigintDuringImports():
             parser = build_parser()  # imports every command module, numpy, numba, shapely, rerun
         args = parser.parse_args(argv)
-        return int(args.func(args) or 0)
+        rc = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, inside the net, not at the interpreter's exit
+        return rc
     except KeyboardInterrupt:
         print("mav-gs: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -138,8 +167,8 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_USAGE
         raise
     except BrokenPipeError:  # stdout went away (`mav-gs ... | head`): nothing to say, and nowhere to say it
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return EXIT_RUNTIME
+        quiet_closed_stdout()
+        return EXIT_BROKEN_PIPE
     except OSError as exc:
         print(f"mav-gs: error: {os_error_line(exc)}", file=sys.stderr)
         return EXIT_RUNTIME

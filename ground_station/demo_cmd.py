@@ -18,6 +18,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from sitl.cli_help import FORMATTER, examples
+
 
 def _demo(args: argparse.Namespace) -> int:
     from ground_station.cli import main as gs_main
@@ -58,7 +60,10 @@ def _demo(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="evolve a team briefly, fly it, write the recordings (the main job)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=FORMATTER,
+                       epilog=examples("mav-gs demo                     # runs/demo: the run and the swarm's flight",
+                                       "mav-gs demo --batch             # the flight in the batch world instead",
+                                       "mav-gs demo --generations 20 --out runs/quick-demo"))
     p.add_argument("--out", default="runs/demo", help="output directory, replaced (default: %(default)s)")
     p.add_argument("--experiment", default="prelim-plain", help="experiment to evolve (default: %(default)s)")
     p.add_argument("--generations", type=int, default=60, help="generations (default: %(default)s)")

@@ -23,12 +23,18 @@ import sys
 from pathlib import Path
 
 from evolve.config import ExperimentConfig, list_experiments, list_variants, load_experiment, with_overrides
+from sitl.cli_help import FORMATTER, examples
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``evolve`` and ``experiments`` to the ``mav-gs`` parser."""
     p = subparsers.add_parser("evolve", help="evolve a team controller (one run of an experiment)",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=__doc__, formatter_class=FORMATTER,
+                              epilog=examples(
+                                  "mav-gs evolve --experiment A3 --seed 0         # into runs/A3-s0",
+                                  "mav-gs evolve --resume --out runs/A3-s0        # continue where it stopped",
+                                  "mav-gs evolve --experiment prelim-plain --set controller=elman --generations 50",
+                                  "mav-gs evolve --experiment my_experiment.toml --out runs/mine --force"))
     p.add_argument("--experiment", "-e", metavar="NAME|FILE.toml", default=None,
                    help="a shipped experiment (see `mav-gs experiments`) or an experiment TOML file; "
                         "optional with --resume (DIR's config.toml is used)")
@@ -47,7 +53,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_evolve)
 
-    e = subparsers.add_parser("experiments", help="list the shipped experiments")
+    e = subparsers.add_parser("experiments", help="list the shipped experiments",
+                              description="List the shipped experiments (evolve/experiments/*.toml: the paper's) and "
+                              "their variants\n(evolve/experiments/variants/*.toml), one line each: the name to give "
+                              "`mav-gs evolve --experiment`\nand what it is.", formatter_class=FORMATTER,
+                              epilog=examples("mav-gs experiments           # then: mav-gs evolve --experiment NAME"))
     e.set_defaults(func=cmd_experiments)
 
 

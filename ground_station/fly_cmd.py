@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 from ground_station.cli import UserError
+from sitl.cli_help import FORMATTER, examples
 from sitl.files import atomic_write_text
 
 HEARTBEAT_S = 1.0
@@ -35,14 +36,19 @@ FINAL_AFTER_SIGNAL_S = 1.0  # interrupted: how long the target process's own out
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("fly", help="attach the ground station to a running swarm and record it",
-                              description=__doc__.split("\n\n")[0])
+                              description=__doc__, formatter_class=FORMATTER,
+                              epilog=examples(
+                                  "mav-gs fly --credentials creds/gs.json --record flights/attached",
+                                  "mav-gs fly --base-port 14560 --count 4 --record flights/open-bus",
+                                  "mav-gs fly --credentials creds/gs.json --signing-key key.txt --idle-timeout 10"))
     p.add_argument("--count", type=int, default=None, help="vehicles in the swarm (default 4, or the credentials')")
     p.add_argument("--base-port", type=int, default=None, help="the swarm's base port P (default 14560)")
     p.add_argument("--zenoh-port", type=int, default=None, help="the swarm's zenoh router (default P + 9)")
     p.add_argument("--prefix", default=None, help="the swarm's zenoh key prefix (default: any swarm on the router)")
     p.add_argument("--record", metavar="DIR", default=None,
                    help="write mav{I}.tlog, outcome.json and flight.rrd here (without it: events and outcome only)")
-    p.add_argument("--signing-key", metavar="FILE", default=None)
+    p.add_argument("--signing-key", metavar="FILE", default=None,
+                   help="the swarm's MAVLink 2 signing key file (mav-gs keygen): keep only well-signed frames")
     p.add_argument("--credentials", metavar="FILE", default=None,
                    help="the swarm's ground-station credentials (mav-swarm up --export-credentials DIR writes "
                    "DIR/gs.json); they also say where the swarm is (base port, zenoh port, prefix, count)")

@@ -8,6 +8,7 @@ import numpy as np
 from autopilot.controller import make_controller
 from autopilot.genome_file import GenomeFile, load_genome, save_genome
 from autopilot.network import TAG_TRIGGERS, layout_for
+from sitl.cli_help import FORMATTER, examples
 
 
 def _random(args: argparse.Namespace) -> int:
@@ -43,10 +44,17 @@ def _show(args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("genome", help="make or inspect genome files", description=__doc__)
+    p = sub.add_parser("genome", help="make or inspect genome files", description=__doc__, formatter_class=FORMATTER,
+                       epilog=examples("mav-gs genome random --seed 1 --out g.npz", "mav-gs genome show g.npz"))
     gsub = p.add_subparsers(dest="genome_command", metavar="ACTION")
     gsub.required = True
-    r = gsub.add_parser("random", help="write a random U[-1, 1] genome")
+    r = gsub.add_parser("random", help="write a random U[-1, 1] genome",
+                        description="Write a genome file of genes drawn uniformly from [-1, 1] (numpy's default "
+                        "generator, --seed),\nto replay (mav-gs replay) or fly (mav-swarm up --genome).",
+                        formatter_class=FORMATTER,
+                        epilog=examples("mav-gs genome random --seed 1 --out g.npz",
+                                        "mav-gs genome random --cooperative --out coop.npz   # for --cooperative",
+                                        "mav-gs genome random --controller elman --tag-trigger rising --out elman.npz"))
     r.add_argument("--seed", type=int, default=0, help="generator seed (default: %(default)s)")
     r.add_argument("--cooperative", action="store_true", help="9-18-2 layout of experiment B (default 7-15-2)")
     r.add_argument("--hidden", type=int, default=None, help="hidden neurons (default 15, or 18 cooperative)")
@@ -55,8 +63,11 @@ def register(sub) -> None:
                    "high) (default: %(default)s)")
     r.add_argument("--controller", default="feedforward", help="feedforward (the paper's network), elman "
                    "(recurrent), or module:Class of your own (default: %(default)s)")
-    r.add_argument("--out", required=True, help="output .npz path")
+    r.add_argument("--out", required=True, metavar="FILE.npz", help="output .npz path")
     r.set_defaults(func=_random)
-    s = gsub.add_parser("show", help="print a genome file's layout and provenance")
+    s = gsub.add_parser("show", help="print a genome file's layout and provenance",
+                        description="Print a genome file's layout, controller, tag trigger, experiment, fitness, "
+                        "provenance\nand gene range as JSON.", formatter_class=FORMATTER,
+                        epilog=examples("mav-gs genome show g.npz", "mav-gs genome show runs/A3-s0/best.npz"))
     s.add_argument("genome", help="genome .npz")
     s.set_defaults(func=_show)

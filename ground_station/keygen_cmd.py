@@ -11,6 +11,7 @@ import secrets
 import sys
 
 from ground_station.cli import UserError
+from sitl.cli_help import FORMATTER, examples
 
 
 def _keygen(args: argparse.Namespace) -> int:
@@ -29,6 +30,8 @@ def _keygen(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     p = sub.add_parser("keygen", help="make a MAVLink 2 signing key file (for --signing-key and MAVProxy)",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=__doc__, formatter_class=FORMATTER,
+                       epilog=examples("mav-gs keygen --out key.txt",
+                                       "mav-gs keygen --out creds/key.txt     # then mav-swarm up ... --signing-key creds/key.txt"))
     p.add_argument("--out", required=True, metavar="FILE", help="the key file to create (never overwritten)")
     p.set_defaults(func=_keygen)

@@ -17,6 +17,7 @@ import numpy as np
 from autopilot.genome_file import load_genome
 from autopilot.network import layout_for
 from ground_station.cli import UserError
+from sitl.cli_help import FORMATTER, examples
 from sitl.outcome import outcome_from_stats
 from sitl.scenario_args import Scenario, add_scenario_args, scenario_from_args
 
@@ -126,7 +127,13 @@ def _replay(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     p = sub.add_parser("replay", help="fly one episode of a genome in the batch world", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+                       formatter_class=FORMATTER,
+                       epilog=examples(
+                           "mav-gs replay g.npz --map plain --seed 1",
+                           "mav-gs replay runs/A3-s0/best.npz --target evader --evader-speed-divisor 4 --seed 7 "
+                           "--record flights/a3",
+                           "mav-gs replay runs/A3-s0 --generation 120 --test 2 --json",
+                           "mav-gs replay g.npz --map plain --target-at 300,200 --json"))
     p.add_argument("source", help="genome .npz, or an evolution run directory (with --generation and --test)")
     p.add_argument("--generation", type=int, default=None, help="run directory: generation to replay")
     p.add_argument("--test", type=int, default=None, help="run directory: test index within the generation")

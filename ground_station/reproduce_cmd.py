@@ -36,6 +36,7 @@ from typing import Any
 
 from evolve.config import RUNS_MAX
 from evolve.study.sweep import BUDGET_HELP, BUDGETS
+from sitl.cli_help import FORMATTER, examples
 from sitl.files import atomic_path
 
 DEFAULT_PROCESSES = 1
@@ -46,7 +47,11 @@ FRESH_EPISODES_MAX = 1_000_000
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("reproduce", help="reproduce the paper: sweep experiments x replications, report",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=__doc__, formatter_class=FORMATTER,
+                              epilog=examples(
+                                  "mav-gs reproduce --budget smoke --runs 2 --experiments prelim-plain,A2",
+                                  "mav-gs reproduce --budget short --runs 5 --processes 2",
+                                  "mav-gs reproduce --budget paper --report-only   # rebuild results/paper/REPRODUCTION.md"))
     p.add_argument("--experiments", default="all", metavar="LIST|all",
                    help="comma-separated experiment names or .toml files (default: every shipped one)")
     p.add_argument("--runs", type=int, default=10, metavar="N", help="replications per experiment, run seeds 0..N-1 "

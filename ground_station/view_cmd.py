@@ -22,6 +22,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from sitl.cli_help import FORMATTER, examples
+
 LOOPBACK = "127.0.0.1"
 DEFAULT_PORT = 9876  # rerun's own default for the viewer's gRPC server
 
@@ -56,7 +58,10 @@ def cmd_view(args: argparse.Namespace) -> int:
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``view`` to the ``mav-gs`` parser."""
     p = subparsers.add_parser("view", help="open recordings in the rerun viewer (served on 127.0.0.1 only)",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=__doc__, formatter_class=FORMATTER,
+                              epilog=examples("mav-gs view runs/A3-s0/evolution.rrd",
+                                              "mav-gs view flights/a3/flight.rrd runs/A3-s0/evolution.rrd --port 9877",
+                                              "mav-gs view runs/demo/flight/flight.rrd --print-command"))
     p.add_argument("files", nargs="+", metavar="FILE", help="rerun recordings (.rrd)")
     p.add_argument("--port", type=int, default=DEFAULT_PORT,
                    help="port of the viewer's gRPC server on 127.0.0.1 (default: %(default)s)")

@@ -6,6 +6,8 @@ second. CI runs it once before the tests."""
 
 import time
 
+from sitl.cli_help import FORMATTER, examples
+
 
 def _warm(args) -> int:
     import numpy as np
@@ -34,5 +36,6 @@ def _warm(args) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("warm-cache", help="compile and cache the numba kernels", description=__doc__)
+    p = sub.add_parser("warm-cache", help="compile and cache the numba kernels", description=__doc__,
+                       formatter_class=FORMATTER, epilog=examples("mav-gs warm-cache      # once after installing"))
     p.set_defaults(func=_warm)

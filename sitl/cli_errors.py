@@ -12,6 +12,10 @@ the swarm's programs (``mav-sitl``, ``mav-autopilot``, ``mav-swarm``, through
          and its field or key (``UserError``, ``UsageError`` and the ``user_facing`` ValueErrors:
          ConfigError, GenomeError, MapError, ScenarioError, RunDirError)
     130  interrupted by Ctrl-C (SIGINT), also while the program is still importing its modules
+    141  its output was cut off: stdout is a pipe whose reader closed it (``mav-gs genome show
+         g.npz | head -1``). Nothing is printed, no traceback: the status a program killed by
+         SIGPIPE has (128 + 13), as ``cat`` or ``yes`` have in the same pipe, so a script under
+         ``set -o pipefail`` sees the cut-off output as it would theirs
     143  stopped by SIGTERM
 
 Any other exception is a bug and keeps its traceback. This module imports nothing heavy: it runs
@@ -26,6 +30,7 @@ import os
 EXIT_RUNTIME = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
+EXIT_BROKEN_PIPE = 141
 EXIT_STOPPED = 143
 
 

@@ -103,7 +103,9 @@ def _run_main(prog: str, fn: Callable[[], int]) -> int:
     130 and SIGTERM into 143, never a traceback for those."""
     install_stop_handlers()
     try:
-        return int(fn() or 0)
+        rc = int(fn() or 0)
+        sys.stdout.flush()  # a closed pipe (`mav-swarm up --json | head`) shows here, not at exit
+        return rc
     except UsageError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
@@ -117,6 +119,14 @@ def _run_main(prog: str, fn: Callable[[], int]) -> int:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             return 2
         raise
+    except BrokenPipeError:  # stdout's reader went away: nothing to say (sitl.cli_errors: 141)
+        from sitl.cli_errors import EXIT_BROKEN_PIPE
+
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return EXIT_BROKEN_PIPE
     except OSError as exc:  # full disk, read-only, permission: exit 1, the convention of sitl.cli_errors
         from sitl.cli_errors import EXIT_RUNTIME, os_error_line
 
