@@ -47,20 +47,33 @@ SILENCE_EXIT_S = 60.0  # nothing from the swarm for this long: stop
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from sitl.cli_help import FORMATTER, add_version, examples
+
     p = argparse.ArgumentParser(prog="mav-autopilot", description="Onboard controller of one MAV: an evolved "
-                                "network fed only by MAVLink telemetry and zenoh broadcasts.")
-    p.add_argument("--instance", type=int, required=True)
-    p.add_argument("--genome", required=True, metavar="G.npz")
+                                "network fed only by MAVLink telemetry and zenoh broadcasts.\n"
+                                "mav-swarm up starts one per vehicle; by hand, give it the flags of its vehicle.",
+                                formatter_class=FORMATTER, epilog=examples(
+                                    "mav-autopilot --instance 0 --genome g.npz --map plain",
+                                    "mav-autopilot --instance 1 --genome coop.npz --cooperative --base-port 15000",
+                                    "mav-autopilot --instance 0 --genome g.npz --vehicle 127.0.0.1:14564"))
+    add_version(p)
+    p.add_argument("--instance", type=int, required=True, metavar="I",
+                   help="instance I: drives vehicle I (system id I + 1), ports P + 10·I")
+    p.add_argument("--genome", required=True, metavar="G.npz", help="the genome file to fly (its controller and "
+                   "tag trigger)")
     p.add_argument("--map", default="downtown", help="map name or file (geodetic origin and size)")
     p.add_argument("--cooperative", action="store_true", help="cooperative inputs (9-input genomes)")
-    p.add_argument("--count", type=int, default=4)
-    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT)
-    p.add_argument("--zenoh-port", type=int, default=None)
-    p.add_argument("--prefix", default="mavswarm/default")
+    p.add_argument("--count", type=int, default=4, help="MAVs in the swarm (teammates' broadcasts; default "
+                   "%(default)s)")
+    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT, help="base port P (default %(default)s)")
+    p.add_argument("--zenoh-port", type=int, default=None, help="the target process's zenoh router port "
+                   "(default P + 9)")
+    p.add_argument("--prefix", default="mavswarm/default", help="zenoh key prefix of the swarm (default %(default)s)")
     p.add_argument("--vehicle", metavar="HOST:PORT", default=None,
                    help="the vehicle's MAVLink address for this link (default 127.0.0.1:P + 10·I + 4)")
     p.add_argument("--bind-port", type=int, default=None, help="own UDP port (default P + 10·I + 1)")
-    p.add_argument("--signing-key", metavar="FILE", default=None)
+    p.add_argument("--signing-key", metavar="FILE", default=None,
+                   help="MAVLink 2 signing key of the vehicle link (mav-gs keygen): sign, refuse unsigned frames")
     p.add_argument("--secrets-fd", type=int, default=None, metavar="N",
                    help="read the swarm's credentials from this inherited pipe (mav-swarm up does this)")
     p.add_argument("--start-timeout", type=float, default=600.0, metavar="S",

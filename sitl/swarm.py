@@ -54,13 +54,25 @@ RECORD_GRACE_S = 30.0  # the target process and the ground station store what th
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from sitl.cli_help import FORMATTER, add_version, examples
+
     p = argparse.ArgumentParser(prog="mav-swarm", description="Fly an evolved genome as a swarm of MAVLink "
-                                "processes on 127.0.0.1.")
+                                "processes on 127.0.0.1.\n`mav-swarm COMMAND --help` describes each command.",
+                                formatter_class=FORMATTER,
+                                epilog=examples("mav-swarm warm",
+                                                "mav-swarm up --count 4 --genome g.npz --map plain --seed 1"))
+    add_version(p)
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    up = sub.add_parser("up", help="start a swarm, fly one episode, report the outcome")
+    up = sub.add_parser("up", help="start a swarm, fly one episode, report the outcome", description=__doc__,
+                        formatter_class=FORMATTER, epilog=examples(
+                            "mav-swarm up --count 4 --genome g.npz --map plain --seed 1 --record flights/s1",
+                            "mav-swarm up --count 4 --genome g.npz --target evader --evader-speed-divisor 4 --json",
+                            "mav-swarm up --count 8 --genome g.npz --map plain --realtime --speedup 2 --external",
+                            "mav-swarm up --count 4 --genome g.npz --signing-key key.txt --export-credentials creds"))
     up.add_argument("--count", type=int, default=4, help="MAVs (default %(default)s)")
-    up.add_argument("--genome", required=True, metavar="G.npz")
+    up.add_argument("--genome", required=True, metavar="G.npz",
+                    help="the genome file the autopilots fly (mav-gs evolve's best.npz, mav-gs genome random)")
     add_scenario_args(up)
     clock = up.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", action="store_true", help="lockstep steps (the default)")
@@ -79,8 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a vehicle silent this long in a step is lost (default %(default)s)")
     up.add_argument("--command-timeout", type=float, default=2.0, metavar="S",
                     help="autopilot silence that engages a vehicle's failsafe (default %(default)s)")
-    up.add_argument("--max-steps", type=int, default=None, metavar="S",
-                    help="end the episode after S steps (benchmarks)")
+    up.add_argument("--max-steps", type=int, default=None, metavar="STEPS",
+                    help="end the episode after STEPS steps (benchmarks)")
     up.add_argument("--log-dir", metavar="DIR", default=None,
                     help="keep every process's log here (default: DIR/logs with --record, else discarded)")
     up.add_argument("--export-credentials", metavar="DIR", default=None,
@@ -88,7 +100,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "e.g. for `mav-gs fly --credentials DIR/gs.json`: whoever reads them joins the swarm")
     up.set_defaults(func=cmd_up)
     warm = sub.add_parser("warm", help="compile and cache the numba kernels of vehicles, autopilots and the "
-                          "target process (so that a first swarm starts in seconds)")
+                          "target process (so that a first swarm starts in seconds)",
+                          description="Compile and cache the numba kernels that the vehicles, the autopilots and "
+                          "the target process\ncall, for every built-in controller, so that a first swarm starts "
+                          "in seconds\n(mav-swarm up does this itself when the cache lacks them).",
+                          formatter_class=FORMATTER, epilog=examples("mav-swarm warm"))
     warm.set_defaults(func=cmd_warm)
     return p
 

@@ -75,8 +75,17 @@ RESEND_S = 0.25  # lockstep: no command this long after the telemetry: send the 
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from sitl.cli_help import FORMATTER, add_version, examples
+
     p = argparse.ArgumentParser(prog="mav-sitl", description="One simulated MAV (MAVLink 2 over UDP on "
-                                "127.0.0.1), stepped in lockstep or real time by the swarm's target process.")
+                                "127.0.0.1), stepped in lockstep or real time by the swarm's target process.\n"
+                                "mav-swarm up starts one per vehicle; by hand, start the target process "
+                                "(python -m sitl.arbiter)\nand the autopilots with the same flags.",
+                                formatter_class=FORMATTER, epilog=examples(
+                                    "mav-sitl --instance 0 --count 4 --map plain",
+                                    "mav-sitl --instance 1 --count 4 --map plain --base-port 15000 --gs none",
+                                    "mav-sitl --instance 0 --map plain --peer 127.0.0.1:14550   # also to MAVProxy"))
+    add_version(p)
     p.add_argument("--instance", type=int, required=True, help="instance I: system id I + 1, ports P + 10·I")
     p.add_argument("--count", type=int, default=4, help="MAVs in the swarm (start poses; default %(default)s)")
     p.add_argument("--map", default="downtown", help="map name or .geojson file (default %(default)s)")
