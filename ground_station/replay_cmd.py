@@ -81,6 +81,16 @@ def _f(value: float | None, spec: str) -> str:
     return "nan" if value is None else format(value, spec)
 
 
+def tag_words(distance_m: float) -> str:
+    """A fired tag, worded by its outcome: within TAG_RADIUS_M of the target it hit (the world's
+    rule, ``sitl.world.resolve_tags``), farther it missed."""
+    from sitl.params import TAG_RADIUS_M
+
+    if distance_m <= TAG_RADIUS_M:
+        return f"hit the target: tag {distance_m:.2f} m from it (tag radius {TAG_RADIUS_M:g} m)"
+    return f"missed: tag {distance_m:.2f} m from the target (tag radius {TAG_RADIUS_M:g} m)"
+
+
 def write_record(rec: Path, scenario: Scenario, tr, out: dict) -> Path:  # noqa: ANN001 - a Trace
     """DIR/flight.rrd, then DIR/outcome.json (its presence says the record is complete), each
     written whole or not at all. An OSError (full disk, read-only) names the file, and a DIR this
@@ -114,10 +124,10 @@ def _replay(args: argparse.Namespace) -> int:
         sys.stdout.write(outcome_text(out))
     else:
         t = out["target"]
-        print(f"{label} on {out['map']} seed {out['seed']}: {out['steps']} steps, target {t['state']} at "
-              f"({_f(t['position_m'][0], '.1f')}, {_f(t['position_m'][1], '.1f')})")
+        print(f"{label} on {out['map']} seed {out['seed']}: {out['steps']} steps, target {t['state']}, "
+              f"ending at ({_f(t['position_m'][0], '.1f')}, {_f(t['position_m'][1], '.1f')})")
         for m in out["mavs"]:
-            extra = f", tagged at {m['tag_distance_m']:.2f} m" if m["tag_distance_m"] is not None else ""
+            extra = f"; {tag_words(m['tag_distance_m'])}" if m["tag_distance_m"] is not None else ""
             print(f"  MAV {m['id']}: {m['end_reason']} at step {m['end_step']}, energy "
                   f"{_f(m['energy_left'], '.2f')}{extra}")
         if args.record is not None:

@@ -1,12 +1,14 @@
-"""The scenario options shared by ``mav-gs replay``, ``mav-gs fly`` and ``mav-swarm up``:
+"""The scenario options shared by ``mav-gs replay``, ``mav-swarm up`` and the target process:
 --map, --target, --evader-speed-divisor, --evader-clearance-m, --cooperative, --sonar-beam-deg, --seed,
 --target-at. One group, one
-parser, one resolved ``Scenario``, so the three commands can never read a flag differently."""
+parser, one resolved ``Scenario``, so the commands can never read a flag differently."""
 
 import argparse
 from dataclasses import dataclass
 
-from maps.loader import load_map
+from shapely.geometry import Point
+
+from maps.loader import free_space, load_map
 from maps.mapdata import MapData
 from sitl.scenario import place_target
 from sitl.world import evader_clearance, sonar_beam
@@ -94,6 +96,8 @@ def scenario_from_args(args: argparse.Namespace, map_override: str | None = None
         if not (0 <= x <= map_data.width_m and 0 <= y <= map_data.height_m):
             raise ScenarioError(f"--target-at {x},{y} is outside map {map_data.name!r} "
                                 f"({map_data.width_m:g} x {map_data.height_m:g} m)")
+        if not free_space(map_data).covers(Point(x, y)):  # where a MAV can be: the map minus its buildings
+            raise ScenarioError(f"--target-at {x},{y} is inside a building of map {map_data.name!r}")
     return Scenario(map_data=map_data, seed=int(args.seed), cooperative=bool(args.cooperative),
                     evader_divisor=divisor, target_at=args.target_at, sonar_beam_deg=beam,
                     evader_clearance_m=clearance)
