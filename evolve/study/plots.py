@@ -3,7 +3,8 @@
 ``Panel`` is one set of axes: a title, axis labels and ``Series`` (x, y, colour, optional band
 lo/hi drawn as a translucent fill, optional dashed style for reference lines). ``save_figure``
 stacks panels vertically into one PNG. Axis ranges come from the data with "nice" ticks
-(1, 2, 5 x 10^k); NaN points break a line.
+(1, 2, 5 x 10^k; whole numbers only on an axis of counts such as generations, ``Panel.integer_x``);
+NaN points break a line. Every series is one legend entry.
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ class Panel:
     xlabel: str
     ylabel: str
     series: list[Series] = field(default_factory=list)
+    integer_x: bool = False  # x counts something (generations): ticks at whole numbers only
 
 
 def _font(size: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
@@ -50,15 +52,20 @@ def _font(size: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
         return ImageFont.load_default()
 
 
-def nice_ticks(lo: float, hi: float, target: int = 6) -> list[float]:
-    """About ``target`` round tick values covering [lo, hi]."""
+def nice_ticks(lo: float, hi: float, target: int = 6, *, integer: bool = False) -> list[float]:
+    """About ``target`` round tick values covering [lo, hi]; with ``integer``, whole numbers only
+    (a step of at least 1, never 2.5)."""
     if not (math.isfinite(lo) and math.isfinite(hi)):
         return [0.0, 1.0]
     if hi <= lo:
         hi = lo + (abs(lo) if lo else 1.0)
     raw = (hi - lo) / max(1, target)
     mag = 10.0 ** math.floor(math.log10(raw))
-    step = next(m * mag for m in (1, 2, 2.5, 5, 10) if m * mag >= raw)
+    steps = (1, 2, 2.5, 5, 10)
+    if integer:
+        mag = max(mag, 1.0)
+        steps = (1, 2, 5, 10) if mag == 1.0 else steps
+    step = next(m * mag for m in steps if m * mag >= raw)
     start = math.floor(lo / step) * step
     ticks = []
     v = start
@@ -92,12 +99,8 @@ def _segments(xs: np.ndarray, ys: np.ndarray) -> list[list[tuple[float, float]]]
     return out
 
 
-def _draw_panel(img: Image.Image, box: tuple[int, int, int, int], panel: Panel) -> None:
-    draw = ImageDraw.Draw(img, "RGBA")
-    x0, y0, x1, y1 = box
-    ax0, ay0, ax1, ay1 = x0 + MARGIN_L, y0 + MARGIN_T, x1 - MARGIN_R, y1 - MARGIN_B
-    f_title, f_tick, f_label = _font(15), _font(12), _font(13)
-    draw.text((ax0, y0 + 8), panel.title, fill=(0, 0, 0), font=f_title)
+def axis_ticks(panel: Panel) -> tuple[list[float], list[float]]:
+    """(x ticks, y ticks) of a panel, from its data; the first and last tick bound each axis."""
     xs_all, ys_all = [], []
     for s in panel.series:
         xs_all.append(np.asarray(s.x, float))
@@ -109,7 +112,16 @@ def _draw_panel(img: Image.Image, box: tuple[int, int, int, int], panel: Panel) 
     xcat, ycat = xcat[np.isfinite(xcat)], ycat[np.isfinite(ycat)]
     xlo, xhi = (float(xcat.min()), float(xcat.max())) if xcat.size else (0.0, 1.0)
     ylo, yhi = (float(ycat.min()), float(ycat.max())) if ycat.size else (0.0, 1.0)
-    xt, yt = nice_ticks(xlo, xhi), nice_ticks(ylo, yhi, 5)
+    return nice_ticks(xlo, xhi, integer=panel.integer_x), nice_ticks(ylo, yhi, 5)
+
+
+def _draw_panel(img: Image.Image, box: tuple[int, int, int, int], panel: Panel) -> None:
+    draw = ImageDraw.Draw(img, "RGBA")
+    x0, y0, x1, y1 = box
+    ax0, ay0, ax1, ay1 = x0 + MARGIN_L, y0 + MARGIN_T, x1 - MARGIN_R, y1 - MARGIN_B
+    f_title, f_tick, f_label = _font(15), _font(12), _font(13)
+    draw.text((ax0, y0 + 8), panel.title, fill=(0, 0, 0), font=f_title)
+    xt, yt = axis_ticks(panel)
     xlo, xhi, ylo, yhi = xt[0], xt[-1], yt[0], yt[-1]
 
     def px(x: float, y: float) -> tuple[float, float]:
