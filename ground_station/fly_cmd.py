@@ -39,7 +39,7 @@ def register(subparsers) -> None:
                               description=__doc__, formatter_class=FORMATTER,
                               epilog=examples(
                                   "mav-gs fly --credentials creds/gs.json --record flights/attached",
-                                  "mav-gs fly --base-port 14560 --count 4 --record flights/open-bus",
+                                  "mav-gs fly --credentials creds/gs.json                  # events and outcome only, no files",
                                   "mav-gs fly --credentials creds/gs.json --signing-key key.txt --idle-timeout 10"))
     p.add_argument("--count", type=int, default=None, help="vehicles in the swarm (default 4, or the credentials')")
     p.add_argument("--base-port", type=int, default=None, help="the swarm's base port P (default 14560)")
