@@ -17,6 +17,7 @@ import numpy as np
 from autopilot.genome_file import load_genome
 from autopilot.network import layout_for
 from ground_station.errors import UserError
+from sitl.cli_help import FORMATTER, examples
 from sitl.outcome import outcome_from_stats
 from sitl.scenario_args import Scenario, add_scenario_args, scenario_from_args
 
@@ -80,6 +81,16 @@ def _f(value: float | None, spec: str) -> str:
     return "nan" if value is None else format(value, spec)
 
 
+def tag_words(distance_m: float) -> str:
+    """A fired tag, worded by its outcome: within TAG_RADIUS_M of the target it hit (the world's
+    rule, ``sitl.world.resolve_tags``), farther it missed."""
+    from sitl.params import TAG_RADIUS_M
+
+    if distance_m <= TAG_RADIUS_M:
+        return f"hit the target: tag {distance_m:.2f} m from it (tag radius {TAG_RADIUS_M:g} m)"
+    return f"missed: tag {distance_m:.2f} m from the target (tag radius {TAG_RADIUS_M:g} m)"
+
+
 def write_record(rec: Path, scenario: Scenario, tr, out: dict) -> Path:  # noqa: ANN001 - a Trace
     """DIR/flight.rrd, then DIR/outcome.json (its presence says the record is complete), each
     written whole or not at all. An OSError (full disk, read-only) names the file, and a DIR this
@@ -113,10 +124,10 @@ def _replay(args: argparse.Namespace) -> int:
         sys.stdout.write(outcome_text(out))
     else:
         t = out["target"]
-        print(f"{label} on {out['map']} seed {out['seed']}: {out['steps']} steps, target {t['state']} at "
-              f"({_f(t['position_m'][0], '.1f')}, {_f(t['position_m'][1], '.1f')})")
+        print(f"{label} on {out['map']} seed {out['seed']}: {out['steps']} steps, target {t['state']}, "
+              f"ending at ({_f(t['position_m'][0], '.1f')}, {_f(t['position_m'][1], '.1f')})")
         for m in out["mavs"]:
-            extra = f", tagged at {m['tag_distance_m']:.2f} m" if m["tag_distance_m"] is not None else ""
+            extra = f"; {tag_words(m['tag_distance_m'])}" if m["tag_distance_m"] is not None else ""
             print(f"  MAV {m['id']}: {m['end_reason']} at step {m['end_step']}, energy "
                   f"{_f(m['energy_left'], '.2f')}{extra}")
         if args.record is not None:
@@ -126,7 +137,13 @@ def _replay(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     p = sub.add_parser("replay", help="fly one episode of a genome in the batch world", description=__doc__,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+                       formatter_class=FORMATTER,
+                       epilog=examples(
+                           "mav-gs replay g.npz --map plain --seed 1",
+                           "mav-gs replay runs/A3-s0/best.npz --target evader --evader-speed-divisor 4 --seed 7 "
+                           "--record flights/a3",
+                           "mav-gs replay runs/A3-s0 --generation 120 --test 2 --json",
+                           "mav-gs replay g.npz --map plain --target-at 300,200 --json"))
     p.add_argument("source", help="genome .npz, or an evolution run directory (with --generation and --test)")
     p.add_argument("--generation", type=int, default=None, help="run directory: generation to replay")
     p.add_argument("--test", type=int, default=None, help="run directory: test index within the generation")

@@ -59,7 +59,7 @@ def test_written_files_get_the_mode_open_would_give(tmp_path):
     assert (tmp_path / "a.json").read_text() == '{\n  "x": null\n}\n'
 
 
-def test_no_module_but_sitl_files_renames_a_file_into_place():
+def test_no_module_but_maps_files_renames_a_file_into_place():
     """One atomic-write helper: every other ``os.replace`` in project code is a finding, except the
     run directory's rename of a whole directory (``evolve.run_dir.rename_experiment``)."""
     found = []
