@@ -58,7 +58,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from evolve.evaluator import Trace
-from maps.files import atomic_path
+from maps.files import atomic_write_bytes
 from maps.mapdata import MapData
 from sitl.params import (
     BODY_RADIUS_M,
@@ -133,16 +133,26 @@ def write_flight_rrd(path: str | Path, map_data: MapData, trace: Trace, slot: in
     rid = recording_id if recording_id is not None else _flight_recording_id(map_data, flight, outcome)
     rec = _new_stream(rid)
     try:
-        with atomic_path(path, suffix=".rrd") as tmp:
-            rec.save(tmp, default_blueprint=rrb.Blueprint(_flight_container("", flight.mav_ids, map_data),
-                                                          collapse_panels=False))
-            rec.send_recording_name(recording_name)
-            _log_flight(rec, "", map_data, flight, outcome)
-            _finish(rec)
-    except BaseException:
+        mem = _memory_sink(rec, rrb.Blueprint(_flight_container("", flight.mav_ids, map_data), collapse_panels=False))
+        rec.send_recording_name(recording_name)
+        _log_flight(rec, "", map_data, flight, outcome)
+        rec.flush()
+        data = mem.drain_as_bytes()
+    finally:
         rec.disconnect()
-        raise
+    atomic_write_bytes(path, data, durable=False)
     return path
+
+
+def _memory_sink(rec: rr.RecordingStream, blueprint: rrb.Blueprint):
+    """Send ``rec`` into memory, ``blueprint`` as its default blueprint; the caller drains the
+    .rrd bytes and writes them with ``maps.files``. Why not the SDK's file sink: on a full disk it
+    can leave ``RecordingStream.save`` waiting forever for its writer thread (rerun-sdk 0.41, about
+    one write in ten into a 16 KiB tmpfs), where our own write fails at once with an OSError
+    naming the file. A flight's recording is a few hundred KiB."""
+    mem = rec.memory_recording()
+    rec.send_blueprint(blueprint, make_active=False, make_default=True)
+    return mem
 
 
 class EvolutionRecorder:
