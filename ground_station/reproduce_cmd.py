@@ -36,7 +36,7 @@ from typing import Any
 
 from evolve.config import RUNS_MAX
 from evolve.study.sweep import BUDGET_HELP, BUDGETS
-from maps.files import atomic_path
+from maps.files import atomic_write_bytes
 from sitl.cli_help import FORMATTER, examples
 
 DEFAULT_PROCESSES = 1
@@ -203,46 +203,47 @@ def write_reproduction_rrd(path: Path, runs: Mapping[str, Sequence]) -> Path:
     rec.set_log_tick_enabled(False)
     views = []
     try:
-        with atomic_path(path, suffix=".rrd") as tmp:
-            rec.save(tmp)
-            rec.send_recording_name(f"reproduction ({path.parent.name})")
+        # In memory, then written by maps.files: the SDK's file sink can hang on a full disk
+        # (ground_station.recording._memory_sink says more).
+        mem = rec.memory_recording()
+        rec.send_recording_name(f"reproduction ({path.parent.name})")
 
-            def send(entity: str, x: np.ndarray, y: np.ndarray, name: str) -> None:
-                ok = np.isfinite(y)
-                if not ok.any():
-                    return
-                rec.log(entity, rr.SeriesLines(names=name), static=True)
-                rec.send_columns(entity, indexes=[rr.TimeColumn("generation", sequence=x[ok].astype(np.int64))],
-                                 columns=rr.Scalars.columns(scalars=y[ok]))
+        def send(entity: str, x: np.ndarray, y: np.ndarray, name: str) -> None:
+            ok = np.isfinite(y)
+            if not ok.any():
+                return
+            rec.log(entity, rr.SeriesLines(names=name), static=True)
+            rec.send_columns(entity, indexes=[rr.TimeColumn("generation", sequence=x[ok].astype(np.int64))],
+                             columns=rr.Scalars.columns(scalars=y[ok]))
 
-            for exp, recs in runs.items():
-                done = [r for r in recs if r.finished]
-                if not done:
+        for exp, recs in runs.items():
+            done = [r for r in recs if r.finished]
+            if not done:
+                continue
+            for col in columns:
+                if col not in done[0].rows[0]:
                     continue
-                for col in columns:
-                    if col not in done[0].rows[0]:
-                        continue
-                    x, m, _, _ = curves(done, col)
-                    send(f"reproduction/{exp}/mean/{col}", x, m, f"{col} (mean of {len(done)})")
-                    for r in done:
-                        y = np.array([row[col] for row in r.rows], dtype=np.float64)
-                        send(f"reproduction/{exp}/runs/s{r.seed}/{col}", np.arange(y.size), y, f"{col} s{r.seed}")
-                    for fig in PAPER_FIGURES:
-                        if fig.experiment == exp and fig.column == col and fig.paper is not None and x.size:
-                            send(f"reproduction/{exp}/paper/{col}", np.array([0, x[-1]]),
-                                 np.array([fig.paper, fig.paper], dtype=np.float64), f"paper {col}")
-                views.append(rrb.Vertical(
-                    rrb.TimeSeriesView(origin=f"reproduction/{exp}", name=f"{exp}: fitness",
-                                       contents=[f"+ reproduction/{exp}/**/fitness_mean", f"+ reproduction/{exp}/**/fitness_max"]),
-                    rrb.TimeSeriesView(origin=f"reproduction/{exp}", name=f"{exp}: % of tests",
-                                       contents=[f"+ reproduction/{exp}/**/success_pct", f"+ reproduction/{exp}/**/hit_pct",
-                                                 f"+ reproduction/{exp}/**/approach_pct"]),
-                    name=exp))
-            if views:
-                rec.send_blueprint(rrb.Blueprint(rrb.Tabs(*views), collapse_panels=False))
-            rec.flush()
-            rec.disconnect()
-    except BaseException:
+                x, m, _, _ = curves(done, col)
+                send(f"reproduction/{exp}/mean/{col}", x, m, f"{col} (mean of {len(done)})")
+                for r in done:
+                    y = np.array([row[col] for row in r.rows], dtype=np.float64)
+                    send(f"reproduction/{exp}/runs/s{r.seed}/{col}", np.arange(y.size), y, f"{col} s{r.seed}")
+                for fig in PAPER_FIGURES:
+                    if fig.experiment == exp and fig.column == col and fig.paper is not None and x.size:
+                        send(f"reproduction/{exp}/paper/{col}", np.array([0, x[-1]]),
+                             np.array([fig.paper, fig.paper], dtype=np.float64), f"paper {col}")
+            views.append(rrb.Vertical(
+                rrb.TimeSeriesView(origin=f"reproduction/{exp}", name=f"{exp}: fitness",
+                                   contents=[f"+ reproduction/{exp}/**/fitness_mean", f"+ reproduction/{exp}/**/fitness_max"]),
+                rrb.TimeSeriesView(origin=f"reproduction/{exp}", name=f"{exp}: % of tests",
+                                   contents=[f"+ reproduction/{exp}/**/success_pct", f"+ reproduction/{exp}/**/hit_pct",
+                                             f"+ reproduction/{exp}/**/approach_pct"]),
+                name=exp))
+        if views:
+            rec.send_blueprint(rrb.Blueprint(rrb.Tabs(*views), collapse_panels=False))
+        rec.flush()
+        data = mem.drain_as_bytes()
+    finally:
         rec.disconnect()
-        raise
+    atomic_write_bytes(path, data, durable=False)
     return path
