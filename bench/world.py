@@ -65,7 +65,7 @@ def reference_sample(ev: BatchEvaluator, genomes, seeds, stats, episodes, budget
         team, test = divmod(int(e), tests)
         seed = int(seeds[test])
         t0 = time.perf_counter()
-        ref = RefEpisode(m, seed, cooperative=ev.cooperative, evader_divisor=ev.evader_divisor,
+        ref = RefEpisode(m, seed, cooperative=ev.cooperative, evader_divisor=ev.world.evader_divisor,
                          target_xy=ev.target_for_seed(seed))
         out = ref.run([float(v) for v in genomes[team]])
         t_used += time.perf_counter() - t0

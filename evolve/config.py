@@ -62,7 +62,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from sitl.params import EVADER_CLEARANCE_MAX_M
+from sitl.settings import WorldSettings, world_keys
 
 try:
     import tomllib
@@ -136,32 +136,18 @@ def _key(default: Any, kind: type, doc: str, **limits: Any) -> Any:
     return field(default=default, metadata={"spec": _Spec(kind, doc, **limits)})
 
 
-@dataclass(frozen=True)
-class WorldConfig:
-    map: str = _key("downtown", str, "map name (maps/NAME.geojson) or path to a .geojson file")
-    target: str = _key("fixed", str, "fixed, or evader (flees MAVs it detects)", choices=TARGET_MODES)
-    evader_speed_divisor: float | None = _key(
-        None, float, "evader speed = MAV speed / divisor; required for an evader", lo=1.0, lo_open=True
-    )
-    cooperative: bool = _key(False, bool, "two tags capture (experiment B); adds 2 inputs")
-    sonar_beam_deg: float = _key(
-        0.0,
-        float,
-        "full width of each sonar's beam for discs (teammates, the target), degrees; 0 = a ray. "
-        "Buildings are always cast along the axis",
-        lo=0.0,
-        hi=90.0,
-        omit_default=True,
-    )
-    evader_clearance_m: float = _key(
-        0.0,
-        float,
-        "the evader never moves nearer than this to a building edge or the map edge, m; 0 = right up "
-        "to them (random targets are placed 5 m clear)",
-        lo=0.0,
-        hi=EVADER_CLEARANCE_MAX_M,
-        omit_default=True,
-    )
+def _world_config() -> type:
+    """The [world] table: one key per world key that ``sitl.settings.WorldSettings`` gives a
+    ``toml`` entry (its kind, doc and limits), in the settings' order."""
+    fields = [(f.name, f.type, _key(f.default, **f.metadata["toml"]))
+              for f in world_keys() if f.metadata["toml"] is not None]
+    cls = dataclasses.make_dataclass("WorldConfig", fields, frozen=True)
+    cls.__module__ = __name__
+    cls.__doc__ = "The [world] table of an experiment file (the keys of ``sitl.settings.WorldSettings``)."
+    return cls
+
+
+WorldConfig = _world_config()
 
 
 @dataclass(frozen=True)
@@ -292,6 +278,13 @@ class ExperimentConfig:
     def network_layout(self) -> tuple[int, int, int]:
         """(inputs, hidden, outputs) of the team's feed-forward network."""
         return (self.n_inputs, self.network.hidden, N_OUTPUTS)
+
+
+def world_settings(cfg: ExperimentConfig) -> WorldSettings:
+    """The experiment's world keys as the one settings value every consumer takes: the [world]
+    section key for key (same names), and the network's tag trigger."""
+    keys = {f.name: getattr(cfg.world, f.name) for f in dataclasses.fields(WorldConfig)}
+    return WorldSettings(**keys, tag_trigger=cfg.network.tag_trigger)
 
 
 def _section_keys(section: str) -> tuple[str, ...]:

@@ -21,38 +21,38 @@ import numpy as np
 from autopilot import controller as ctl
 from autopilot.controller import Controller, make_controller
 from autopilot.inputs import encode_inputs, teammate_nearby
-from autopilot.network import TAG_TRIGGERS, decide, layout_for, padded_team, tag_fires
+from autopilot.network import decide, layout_for, padded_team, tag_fires
 from evolve.stats import EpisodeStats
 from maps.mapdata import MapData
 from maps.wire import heading_roundtrip_rad, position_roundtrip_m, range_to_cm, turn_roundtrip_rad
 from sitl.geometry import MapGrid, build_grid, heading_sector
 from sitl.jit import kernel, parallel_kernel
-from sitl.params import ENERGY_START, FLYING, MAX_STEPS, STEP_LENGTH_M, TAGGED, UNTAGGED
+from sitl.params import FLYING, MAX_STEPS, TAGGED, UNTAGGED
 from sitl.scenario import default_starts, place_target
-from sitl.world import evader_clearance, sonar_beam, sonar_ranges_m, world_step
+from sitl.settings import WorldSettings
+from sitl.world import end_flights, initial_state, sonar_ranges_m, trace_arrays, trace_state, world_step
 
 TWO_PI = 2.0 * math.pi
 PARALLEL_CHUNK = 4  # episodes per work item of the parallel loop
 
 
 @kernel
-def _episode(grid, genome, seed, tx0, ty0, starts, spec, cooperative, evader_speed_m, tag_rising,
-             beam_cos, beam_sin, evader_clearance_m,
+def _episode(grid, rules, genome, seed, tx0, ty0, starts, spec,
              out_reason, out_end_step, out_end_pos, out_energy, out_tagdist, tr_slot,
              tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
              fs, flags, cstate, inp, o0s, o1s, row_mav):
-    """Run one episode to its end; returns (steps, target state, tx, ty). Trace arrays are
-    written at index ``tr_slot`` when it is >= 0. ``tag_rising``: the tag fires only when its
-    output turns high (``autopilot.network.tag_fires``). ``beam_cos``, ``beam_sin``: the sonar beam
-    (``sitl.world.sonar_beam``; (1, 0) is a ray). ``evader_clearance_m``: how near walls the evader
-    may move (``sitl.world.move_target``). ``spec`` and ``cstate``: the controller's constants
-    and its arrays (``autopilot.controller.alloc``). Scratch (no allocation in a kernel):
+    """Run one episode to its end; returns (steps, target state, tx, ty). ``rules``: the world
+    settings as the kernels read them (``sitl.settings.WorldRules``: cooperative, the evader's
+    speed and clearance, the sonar beam, the tag trigger). Trace arrays are written at index
+    ``tr_slot`` when it is >= 0. ``spec`` and ``cstate``: the controller's constants and its
+    arrays (``autopilot.controller.alloc``). Scratch (no allocation in a kernel):
     fs float64 (11, N), flags bool (5, N), and for the controller's step inp (M, n_in) (zeros),
     o0s, o1s (M,) and row_mav (M,) int64 (the MAV of each row: only flying MAVs get one), with
     M = padded_team(N)."""
     n = starts.shape[0]
     lat0 = grid.origin_lat_deg
     lon0 = grid.origin_lon_deg
+    cooperative = rules.cooperative
     ctl.prepare(spec, genome, cstate)
     x = fs[0]
     y = fs[1]
@@ -73,18 +73,8 @@ def _episode(grid, genome, seed, tx0, ty0, starts, spec, cooperative, evader_spe
     reason = out_reason
     end_step = out_end_step
     tagdist = out_tagdist
+    initial_state(starts, x, y, hd, sh, ch, energy, reason, end_step, tagdist)
     for i in range(n):
-        x[i] = starts[i, 0]
-        y[i] = starts[i, 1]
-        h = starts[i, 2]
-        h = h - TWO_PI * math.floor(h / TWO_PI)
-        hd[i] = h
-        sh[i] = math.sin(h)
-        ch[i] = math.cos(h)
-        energy[i] = ENERGY_START
-        reason[i] = FLYING
-        end_step[i] = 0
-        tagdist[i] = np.nan
         turns[i] = 0.0
         tags[i] = False
         prev_high[i] = True  # no previous output: counted as high, so rising cannot fire at step 0
@@ -106,8 +96,8 @@ def _episode(grid, genome, seed, tx0, ty0, starts, spec, cooperative, evader_spe
             if not flying[i]:
                 tags[i] = False
                 continue
-            m0, m1, m2 = sonar_ranges_m(grid, i, x, y, sh, ch, flying, tx, ty, heading_sector(hd[i]), beam_cos,
-                                        beam_sin)
+            m0, m1, m2 = sonar_ranges_m(grid, i, x, y, sh, ch, flying, tx, ty, heading_sector(hd[i]), rules.beam_cos,
+                                        rules.beam_sin)
             r0 = range_to_cm(m0)
             r1 = range_to_cm(m1)
             r2 = range_to_cm(m2)
@@ -125,7 +115,7 @@ def _episode(grid, genome, seed, tx0, ty0, starts, spec, cooperative, evader_spe
         for r in range(rows):
             i = row_mav[r]
             turn, high = decide(o0s[r], o1s[r])
-            tag = tag_fires(high, prev_high[i], tag_rising)
+            tag = tag_fires(high, prev_high[i], rules.tag_rising)
             prev_high[i] = high
             turns[i] = turn_roundtrip_rad(turn)
             tags[i] = tag
@@ -133,40 +123,27 @@ def _episode(grid, genome, seed, tx0, ty0, starts, spec, cooperative, evader_spe
                 tr_turn[tr_slot, k, i] = turns[i]
                 tr_tag[tr_slot, k, i] = tag
         if tr_slot >= 0:
-            _trace_state(tr_slot, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate)
+            trace_state(tr_slot, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate)
         # Phases 2-6.
         tx, ty, state, tagged_step, fleeing, over = world_step(
-            grid, k, seed, cooperative, evader_speed_m, evader_clearance_m, x, y, hd, sh, ch, energy, reason, end_step, tagdist,
+            grid, rules, k, seed, x, y, hd, sh, ch, energy, reason, end_step, tagdist,
             turns, tags, x0, y0, moved, hit, tx, ty, state, tagged_step, fleeing)
         k += 1
         if over or k >= MAX_STEPS:
             break
+    end_flights(k, reason, end_step)
     for i in range(n):
-        if reason[i] == FLYING:
-            end_step[i] = k
         out_end_pos[i, 0] = x[i]
         out_end_pos[i, 1] = y[i]
         out_energy[i] = energy[i]
     if tr_slot >= 0:
-        _trace_state(tr_slot, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate)
+        trace_state(tr_slot, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate)
     return k, state, tx, ty
 
 
-@kernel
-def _trace_state(s, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate):
-    for i in range(x.shape[0]):
-        tr_pos[s, k, i, 0] = x[i]
-        tr_pos[s, k, i, 1] = y[i]
-        tr_heading[s, k, i] = hd[i]
-        tr_reason[s, k, i] = reason[i]
-    tr_target[s, k, 0] = tx
-    tr_target[s, k, 1] = ty
-    tr_tstate[s, k] = state
-
-
 @parallel_kernel
-def _run_batch(grid, genomes, team_of, seeds, targets, starts, spec, n_in, m_pad, cooperative,
-               evader_speed_m, tag_rising, beam_cos, beam_sin, evader_clearance_m, o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos, o_steps, trace_slot,
+def _run_batch(grid, rules, genomes, team_of, seeds, targets, starts, spec, n_in, m_pad, o_reason, o_end_step,
+               o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos, o_steps, trace_slot,
                tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate):
     n = starts.shape[0]
     for e in nb.prange(seeds.shape[0]):
@@ -178,8 +155,8 @@ def _run_batch(grid, genomes, team_of, seeds, targets, starts, spec, n_in, m_pad
         o0s = np.empty(m_pad)
         o1s = np.empty(m_pad)
         k, state, tx, ty = _episode(
-            grid, genomes[team_of[e]], seeds[e], targets[e, 0], targets[e, 1], starts, spec,
-            cooperative, evader_speed_m, tag_rising, beam_cos, beam_sin, evader_clearance_m, o_reason[e], o_end_step[e], o_end_pos[e], o_energy[e], o_tagdist[e],
+            grid, rules, genomes[team_of[e]], seeds[e], targets[e, 0], targets[e, 1], starts, spec,
+            o_reason[e], o_end_step[e], o_end_pos[e], o_energy[e], o_tagdist[e],
             trace_slot[e], tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
             fs, flags, cstate, inp, o0s, o1s, row_mav)
         o_steps[e] = k
@@ -204,9 +181,10 @@ def _batch_kernel(spec):
 
 @dataclass
 class Trace:
-    """Per-step record of traced episodes (S of them), T = MAX_STEPS + 1 state slots.
-    State slots k = 0..steps hold state k; step slots k = 0..steps-1 hold what was sensed and
-    decided at step k. Beyond an episode's ``steps`` the arrays hold zeros."""
+    """Per-step record of traced episodes (S of them), T = MAX_STEPS + 1 state slots: the fields
+    of ``sitl.world.trace_arrays`` (the one trace schema). State slots k = 0..steps hold state k;
+    step slots k = 0..steps-1 hold what was sensed and decided at step k. Beyond an episode's
+    ``steps`` the arrays hold zeros."""
 
     pos_m: np.ndarray  # (S, T, N, 2) float64
     heading_rad: np.ndarray  # (S, T, N)
@@ -219,41 +197,41 @@ class Trace:
 
     @classmethod
     def empty(cls, s: int, n: int) -> "Trace":
-        t = MAX_STEPS + 1
-        return cls(np.zeros((s, t, n, 2)), np.zeros((s, t, n)), np.zeros((s, t, n), np.int8),
-                   np.zeros((s, t, n, 3), np.int32), np.zeros((s, t, n)), np.zeros((s, t, n), np.bool_),
-                   np.zeros((s, t, 2)), np.zeros((s, t), np.int8))
+        return cls(**trace_arrays(s, n))
 
 
 class BatchEvaluator:
-    """Evaluates genomes on one map and target mode. ``evaluate`` is the hot path."""
+    """Evaluates genomes in one world (``sitl.settings.WorldSettings``). ``evaluate`` is the hot path.
 
-    def __init__(self, map_data: MapData, *, cooperative: bool = False, evader_divisor: float | None = None,
-                 n_hidden: int | None = None, team_size: int = 4, starts: np.ndarray | None = None,
-                 tag_trigger: str = "level", sonar_beam_deg: float = 0.0, evader_clearance_m: float = 0.0,
-                 controller: Controller | str = "feedforward"):
-        if tag_trigger not in TAG_TRIGGERS:
-            raise ValueError(f"tag_trigger must be one of {TAG_TRIGGERS}, got {tag_trigger!r}")
-        self.tag_trigger = tag_trigger
-        self.sonar_beam_deg = float(sonar_beam_deg)
-        self.beam_cos, self.beam_sin = sonar_beam(self.sonar_beam_deg)
-        self.evader_clearance_m = evader_clearance(evader_clearance_m)
-        self.map_data = map_data
-        self.grid: MapGrid = build_grid(map_data)
-        self.cooperative = bool(cooperative)
-        self.evader_divisor = evader_divisor
-        self.evader_speed_m = STEP_LENGTH_M / evader_divisor if evader_divisor else 0.0
-        lay = layout_for(self.cooperative, n_hidden)
+    ``world``: the settings, or a loaded map with the world keys as keywords
+    (``WorldSettings.of``: ``cooperative=True``, ``evader_divisor=3.0``, ...)."""
+
+    def __init__(self, world: WorldSettings | MapData, *, n_hidden: int | None = None, team_size: int = 4,
+                 starts: np.ndarray | None = None, controller: Controller | str = "feedforward", **keys):
+        if isinstance(world, WorldSettings):
+            if keys:
+                raise TypeError(f"BatchEvaluator: give the world keys in the settings, not as {sorted(keys)}")
+        else:
+            world = WorldSettings.of(world, **keys)
+        self.world = world
+        self.rules = world.rules()
+        self.map_data = world.load_map()
+        self.grid: MapGrid = build_grid(self.map_data)
+        lay = layout_for(world.cooperative, n_hidden)
         self.controller: Controller = (make_controller(controller, lay.n_in, lay.n_hidden)
                                        if isinstance(controller, str) else controller)
         if self.controller.n_in != lay.n_in:
             raise ValueError(f"{self.controller.describe()} takes {self.controller.n_in} inputs; "
-                             f"{'cooperative' if self.cooperative else 'individual'} mode gives {lay.n_in}")
+                             f"{'cooperative' if world.cooperative else 'individual'} mode gives {lay.n_in}")
         self.layout = self.controller  # genome_length, neuron_slices, describe
-        self.starts = np.ascontiguousarray(default_starts(map_data, team_size) if starts is None else starts,
+        self.starts = np.ascontiguousarray(default_starts(self.map_data, team_size) if starts is None else starts,
                                            dtype=np.float64)
         self.team_size = self.starts.shape[0]
         self._targets: dict[int, tuple[float, float]] = {}
+
+    @property
+    def cooperative(self) -> bool:
+        return self.world.cooperative
 
     def target_for_seed(self, seed: int) -> tuple[float, float]:
         t = self._targets.get(int(seed))
@@ -295,12 +273,11 @@ class BatchEvaluator:
         # default static split can leave one thread idle for a large part of a generation).
         previous = nb.set_parallel_chunksize(PARALLEL_CHUNK)
         try:
-            _batch_kernel(self.controller.spec)(self.grid, genomes, team_of, ep_seeds, ep_targets, self.starts, self.controller.spec,
-                       self.controller.n_in, padded_team(n), self.cooperative,
-                       self.evader_speed_m, self.tag_trigger == "rising", self.beam_cos, self.beam_sin,
-                       self.evader_clearance_m, o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos,
-                       o_steps, trace_slot, trace.pos_m, trace.heading_rad, trace.reason, trace.ranges_cm,
-                       trace.turn_rad, trace.tag, trace.target_m, trace.target_state)
+            _batch_kernel(self.controller.spec)(
+                self.grid, self.rules, genomes, team_of, ep_seeds, ep_targets, self.starts, self.controller.spec,
+                self.controller.n_in, padded_team(n), o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate,
+                o_tpos, o_steps, trace_slot, trace.pos_m, trace.heading_rad, trace.reason, trace.ranges_cm,
+                trace.turn_rad, trace.tag, trace.target_m, trace.target_state)
         finally:
             nb.set_parallel_chunksize(previous)
         start_d = np.hypot(self.starts[None, :, 0] - ep_targets[:, None, 0],

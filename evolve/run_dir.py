@@ -46,6 +46,7 @@ import numpy as np
 from evolve.config import ConfigError, ExperimentConfig, loads_experiment, to_dict, to_toml
 from evolve.optimizers import OptState, state_from_dict, state_to_dict
 from sitl.outcome import json_safe
+from sitl.settings import WorldSettings
 
 CONFIG_FILE = "config.toml"
 HISTORY_FILE = "history.csv"
@@ -440,30 +441,45 @@ class ReplaySource:
 
     genome          (G,) float64, the best team of ``generation`` (first of ties), as evaluated
     layout          its controller (autopilot.controller.Controller: name, sizes)
-    map_name        the config's world.map (a packaged name or a .geojson path)
-    cooperative     two tags capture
-    evader_divisor  evader speed divisor; None for a fixed target
+    world           the run's world settings (``evolve.config.world_settings`` of its config)
     seed            the episode seed of test ``test`` in ``generation``
     experiment      the experiment's name
-    tag_trigger     the config's network.tag_trigger
-    sonar_beam_deg  the config's world.sonar_beam_deg
-    evader_clearance_m  the config's world.evader_clearance_m
     """
 
     genome: np.ndarray
     layout: Any  # autopilot.controller.Controller
-    map_name: str
-    cooperative: bool
-    evader_divisor: float | None
+    world: WorldSettings
     seed: int
     experiment: str
     generation: int = 0
     test: int = 0
     team: int = 0
     fitness: float = math.nan
-    tag_trigger: str = "level"
-    sonar_beam_deg: float = 0.0
-    evader_clearance_m: float = 0.0
+
+    # The world keys by the names replay's callers have always read.
+    @property
+    def map_name(self) -> str:
+        return self.world.map
+
+    @property
+    def cooperative(self) -> bool:
+        return self.world.cooperative
+
+    @property
+    def evader_divisor(self) -> float | None:
+        return self.world.evader_divisor
+
+    @property
+    def tag_trigger(self) -> str:
+        return self.world.tag_trigger
+
+    @property
+    def sonar_beam_deg(self) -> float:
+        return self.world.sonar_beam_deg
+
+    @property
+    def evader_clearance_m(self) -> float:
+        return self.world.evader_clearance_m
 
 
 def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySource:
@@ -502,18 +518,13 @@ def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySou
     return ReplaySource(
         genome=result.genomes[team].copy(),
         layout=parts.layout,
-        map_name=cfg.world.map,
-        cooperative=cfg.world.cooperative,
-        evader_divisor=cfg.world.evader_speed_divisor if cfg.world.target == "evader" else None,
+        world=parts.evaluator.world,
         seed=int(result.seeds[int(test)]),
         experiment=cfg.name,
         generation=int(generation),
         test=int(test),
         team=team,
         fitness=float(result.fitness[team]),
-        tag_trigger=cfg.network.tag_trigger,
-        sonar_beam_deg=cfg.world.sonar_beam_deg,
-        evader_clearance_m=cfg.world.evader_clearance_m,
     )
 
 

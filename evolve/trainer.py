@@ -56,7 +56,7 @@ from autopilot.controller import Controller, make_controller
 from autopilot.genome_file import GenomeFile, save_genome
 from autopilot.network import Layout, layout_for
 from evolve import run_dir as rd
-from evolve.config import ExperimentConfig, to_toml
+from evolve.config import ExperimentConfig, to_toml, world_settings
 from evolve.evaluator import BatchEvaluator, Trace
 from evolve.fitness import FitnessFn, fitness_for, team_summary
 from evolve.optimizers import (
@@ -69,7 +69,6 @@ from evolve.optimizers import (
 )
 from evolve.seeds import episode_seeds
 from evolve.stats import EpisodeStats
-from maps.loader import load_map
 from maps.mapdata import MapData
 from sitl.outcome import outcome_from_stats
 
@@ -111,15 +110,11 @@ class Parts:
 
 
 def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
-    map_data = load_map(cfg.world.map)
-    divisor = cfg.world.evader_speed_divisor if cfg.world.target == "evader" else None
-    lay = layout_for(cfg.world.cooperative, cfg.network.hidden)
+    world = world_settings(cfg)
+    lay = layout_for(world.cooperative, cfg.network.hidden)
     layout = make_controller(cfg.network.controller, lay.n_in, lay.n_hidden)
-    evaluator = BatchEvaluator(map_data, cooperative=cfg.world.cooperative, evader_divisor=divisor,
-                               n_hidden=cfg.network.hidden, tag_trigger=cfg.network.tag_trigger,
-                               sonar_beam_deg=cfg.world.sonar_beam_deg,
-                               evader_clearance_m=cfg.world.evader_clearance_m, controller=layout)
-    return Parts(cfg=cfg, run_seed=int(run_seed), map_data=map_data, evaluator=evaluator,
+    evaluator = BatchEvaluator(world, n_hidden=cfg.network.hidden, controller=layout)
+    return Parts(cfg=cfg, run_seed=int(run_seed), map_data=evaluator.map_data, evaluator=evaluator,
                  optimizer=make_optimizer(cfg, layout, run_seed),
                  fitness_fn=fitness_for(cfg.fitness.kind, cfg.fitness.beta_without_tag,
                                         cfg.fitness.beta_approached_only, cfg.fitness.beta_of), layout=layout)

@@ -343,12 +343,12 @@ def _write_records(rec: Path, outcome: dict, trace_npz: bytes) -> None:
         from evolve.evaluator import Trace
         from ground_station.recording import write_flight_rrd
         from maps.loader import load_map
+        from sitl.world import TRACE_FIELDS
     except ImportError as exc:  # the recorder is optional: the .tlog files and outcome.json are the record
         print(f"mav-gs fly: no flight.rrd ({exc})", file=sys.stderr)
         return
     with np.load(io.BytesIO(trace_npz), allow_pickle=False) as z:
-        fields = {f: z[f][None] for f in ("pos_m", "heading_rad", "reason", "ranges_cm", "turn_rad", "tag",
-                                          "target_m", "target_state")}
+        fields = {f: z[f][None] for f in TRACE_FIELDS}
         map_spec = str(z["map"])
     try:
         write_flight_rrd(rec / "flight.rrd", load_map(map_spec), Trace(**fields), 0, outcome)

@@ -18,21 +18,17 @@ from autopilot.genome_file import load_genome
 from autopilot.network import layout_for
 from ground_station.cli import UserError
 from sitl.outcome import outcome_from_stats
-from sitl.scenario_args import Scenario, add_scenario_args, scenario_from_args
+from sitl.scenario_args import Scenario, add_scenario_args, scenario_for, scenario_from_args
 
 REPLAY_BATCH = 64
 
 
-def run_replay(genome: np.ndarray, controller, scenario: Scenario, *, trace: bool = False,  # noqa: ANN001
-               tag_trigger: str = "level"):
+def run_replay(genome: np.ndarray, controller, scenario: Scenario, *, trace: bool = False):  # noqa: ANN001
     """(outcome dict, evaluator, stats, trace or None) of the scenario's episode, flown by
-    ``controller`` (an ``autopilot.controller.Controller``)."""
+    ``controller`` (an ``autopilot.controller.Controller``) in the scenario's world settings."""
     from evolve.evaluator import BatchEvaluator
 
-    ev = BatchEvaluator(scenario.map_data, cooperative=scenario.cooperative,
-                        evader_divisor=scenario.evader_divisor, n_hidden=controller.n_hidden, tag_trigger=tag_trigger,
-                        sonar_beam_deg=scenario.sonar_beam_deg, evader_clearance_m=scenario.evader_clearance_m,
-                        controller=controller)
+    ev = BatchEvaluator(scenario.world, n_hidden=controller.n_hidden, controller=controller)
     seeds = np.array([scenario.seed + i for i in range(REPLAY_BATCH)], dtype=np.uint64)
     targets = np.array([scenario.target_xy()] + [ev.target_for_seed(int(s)) for s in seeds[1:]])
     stats, tr = ev.evaluate(genome[None, :], seeds, targets=targets, trace_episodes=[0] if trace else ())
@@ -41,8 +37,8 @@ def run_replay(genome: np.ndarray, controller, scenario: Scenario, *, trace: boo
     return out, ev, stats, tr
 
 
-def _source(args) -> tuple[np.ndarray, object, Scenario, str, str]:
-    """(genome, controller, scenario, label, tag trigger) of a genome file or a run's test."""
+def _source(args) -> tuple[np.ndarray, object, Scenario, str]:
+    """(genome, controller, scenario, label) of a genome file or a run's test."""
     src = Path(args.source)
     if src.is_dir():
         if args.generation is None or args.test is None:
@@ -50,15 +46,9 @@ def _source(args) -> tuple[np.ndarray, object, Scenario, str, str]:
         from evolve.run_dir import resolve_replay
 
         rs = resolve_replay(src, args.generation, args.test)
-        ns = argparse.Namespace(**vars(args))
-        ns.cooperative, ns.seed, ns.target_at = rs.cooperative, int(rs.seed), args.target_at
-        ns.target = "fixed" if rs.evader_divisor is None else "evader"
-        ns.evader_speed_divisor = rs.evader_divisor
-        ns.sonar_beam_deg = rs.sonar_beam_deg
-        ns.evader_clearance_m = rs.evader_clearance_m
-        scenario = scenario_from_args(ns, map_override=rs.map_name)
+        scenario = scenario_for(rs.world, int(rs.seed), args.target_at)  # of the flags only --target-at applies
         return (np.asarray(rs.genome, dtype=np.float64), rs.layout, scenario,
-                f"{src} gen {args.generation} test {args.test}", rs.tag_trigger)
+                f"{src} gen {args.generation} test {args.test}")
     if args.generation is not None or args.test is not None:
         raise UserError("--generation and --test need a run directory, not a genome file")
     gf = load_genome(src)
@@ -67,7 +57,8 @@ def _source(args) -> tuple[np.ndarray, object, Scenario, str, str]:
         need = "--cooperative" if gf.cooperative else "no --cooperative"
         raise UserError(f"{src}: a {gf.layout.describe()} genome needs {need} "
                         f"(layout {layout_for(scenario.cooperative).describe()} was asked for)")
-    return gf.genome, gf.make_controller(), scenario, str(src), gf.tag_trigger
+    scenario = Scenario(world=scenario.world.with_genome(gf), seed=scenario.seed, target_at=scenario.target_at)
+    return gf.genome, gf.make_controller(), scenario, str(src)
 
 
 def outcome_text(out: dict) -> str:
@@ -104,9 +95,8 @@ def write_record(rec: Path, scenario: Scenario, tr, out: dict) -> Path:  # noqa:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    genome, controller, scenario, label, trigger = _source(args)
-    out, ev, stats, tr = run_replay(genome, controller, scenario, trace=args.record is not None,
-                                    tag_trigger=trigger)
+    genome, controller, scenario, label = _source(args)
+    out, ev, stats, tr = run_replay(genome, controller, scenario, trace=args.record is not None)
     if args.record is not None:
         rrd = write_record(Path(args.record), scenario, tr, out)
     if args.json:

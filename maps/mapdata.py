@@ -4,10 +4,13 @@ Geometry is in local metres (x east, y north, origin at the south-west corner); 
 the geodetic point of (0, 0) used by ``maps.wire``. Headings are compass radians.
 """
 
+import functools
+import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import shapely
 from shapely.geometry import Polygon
 
 
@@ -30,6 +33,21 @@ class MapData:
     enclosure: Polygon | None = None
     # Optional start poses per team size, from the file: {team size: (pose, ...)}.
     start_poses: dict[int, tuple[StartPose, ...]] = field(default_factory=dict)
+
+    @functools.cached_property
+    def content_sha256(self) -> str:
+        """SHA-256 of everything the world reads of the map (size, origin, buildings, enclosure,
+        start poses; not its name or path): a key for caches of what is built from a map, which
+        an ``id()`` is not (a freed map's id is reused by the next one)."""
+        h = hashlib.sha256(np.array([self.width_m, self.height_m, self.origin_lat_deg, self.origin_lon_deg],
+                                    dtype=np.float64).tobytes())
+        for poly in self.buildings:
+            h.update(b"building" + shapely.to_wkb(poly))
+        if self.enclosure is not None:
+            h.update(b"enclosure" + shapely.to_wkb(self.enclosure))
+        for n in sorted(self.start_poses):
+            h.update(repr((n, self.start_poses[n])).encode())
+        return h.hexdigest()
 
     @property
     def diagonal_m(self) -> float:

@@ -3,9 +3,12 @@
 
 It hosts the swarm's zenoh router (``sitl.bus``), simulates the fixed target or the evader,
 runs the lockstep barrier and resolves what spans vehicles with the world model's own
-functions: teammate collisions (``resolve_collisions``), tags and capture (``resolve_tags``)
-and the evader's move (``move_target``), in the phase order of ``docs/MODEL.md``. Each vehicle
-process has already run phases 2-3 for itself (``fly_own``) and reports the result.
+function for phases 4-6 (``sitl.world.resolve_step``: teammate collisions, tags and capture,
+the evader's move), the one the batch world calls, in the phase order of ``docs/MODEL.md``.
+Each vehicle process has already run phases 2-3 for itself (``fly_own``) and reports the
+result. State 0, the end of flights still going and the trace are the world model's too
+(``initial_state``, ``end_flights``, ``trace_arrays``/``trace_state``); the world keys come
+whole as ``sitl.settings.WorldSettings`` from the scenario flags.
 
 Step k:
   publish state k (true poses for the vehicles' sonar) and broadcast k (the target broadcast
@@ -54,13 +57,13 @@ from sitl.geometry import build_grid
 from sitl.grid_file import load_grid
 from sitl.mavlink_io import DEFAULT_BASE_PORT, zenoh_port_for
 from sitl.outcome import outcome_dict
-from sitl.params import CAPTURED, ENERGY_START, FLYING, LOST, MAX_STEPS, STEP_LENGTH_M, STEP_S, UNTAGGED
+from sitl.params import FLYING, LOST, MAX_STEPS, STEP_S, UNTAGGED
 from sitl.proc import Stopped, UsageError, die_with_parent, ignore_stop_signals, run_main, signals_deferred
 from sitl.scenario import default_starts
 from sitl.scenario_args import add_scenario_args, scenario_from_args
-from sitl.world import any_flying, move_target, resolve_collisions, resolve_tags
+from sitl.settings import WorldSettings
+from sitl.world import end_flights, initial_state, resolve_step, trace_arrays, trace_state
 
-TWO_PI = 2.0 * np.pi
 FINAL_LINGER_S = 0.3
 
 
@@ -94,16 +97,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def warm_kernels(grid, n: int, cooperative: bool) -> None:
-    """Load (or compile and cache) the kernels of phases 4-6 with the argument types the
-    arbiter uses, on scratch arrays: before the barrier, and from ``mav-swarm warm``."""
+    """Load (or compile and cache) the kernels the arbiter calls (state 0, phases 4-6, the end,
+    the trace) with the argument types it uses, on scratch arrays: before the barrier, and from
+    ``mav-swarm warm``."""
+    rules = WorldSettings(cooperative=cooperative).rules()
     x = np.zeros(n)
     r = np.zeros(n, dtype=np.int8)
     e = np.zeros(n, dtype=np.int32)
     b = np.zeros(n, dtype=np.bool_)
-    resolve_collisions(0, x, x.copy(), x.copy(), x.copy(), r, e, b, b.copy())
-    resolve_tags(0, bool(cooperative), x, x.copy(), r, e, np.full(n, np.nan), b.copy(), 1.0, 1.0, UNTAGGED, -1)
-    move_target(grid, 0, np.uint64(0), 1.0, 0.0, 1.0, 1.0, -1, x, x.copy(), r)
-    any_flying(r)
+    initial_state(np.zeros((n, 3)), x, x.copy(), x.copy(), x.copy(), x.copy(), x.copy(), r, e, x.copy())
+    resolve_step(grid, rules, 0, np.uint64(0), x, x.copy(), x.copy(), x.copy(), r, e, np.full(n, np.nan), b,
+                 b.copy(), b.copy(), 1.0, 1.0, UNTAGGED, -1, -1)
+    end_flights(0, r, e)
+    tr = trace_arrays(1, n)
+    trace_state(0, 0, x, x, x, r, 1.0, 1.0, UNTAGGED, tr["pos_m"], tr["heading_rad"], tr["reason"], tr["target_m"],
+                tr["target_state"])
     metres_to_e7(x[0], x[0], grid.origin_lat_deg, grid.origin_lon_deg)
 
 
@@ -118,17 +126,16 @@ class Arbiter:
             raise UsageError(f"--max-steps must be >= 1, got {args.max_steps}")
         self.max_steps = min(MAX_STEPS, args.max_steps or MAX_STEPS)
         self.sc = scenario_from_args(args)
+        self.world = self.sc.world
+        self.rules = self.world.rules()
         self.n = n = args.count
         self.grid = load_grid(args.grid, self.sc.map_data) if args.grid else build_grid(self.sc.map_data)
         self.lat0, self.lon0 = self.grid.origin_lat_deg, self.grid.origin_lon_deg
-        starts = default_starts(self.sc.map_data, n)
-        self.x = starts[:, 0].copy()
-        self.y = starts[:, 1].copy()
-        self.heading = starts[:, 2] - TWO_PI * np.floor(starts[:, 2] / TWO_PI)
-        self.energy = np.full(n, ENERGY_START)
-        self.reason = np.full(n, FLYING, dtype=np.int8)
+        self.x, self.y, self.heading, self.energy, self.tag_distance = (np.zeros(n) for _ in range(5))
+        self.reason = np.zeros(n, dtype=np.int8)
         self.end_step = np.zeros(n, dtype=np.int32)
-        self.tag_distance = np.full(n, np.nan)
+        initial_state(default_starts(self.sc.map_data, n), self.x, self.y, self.heading, np.zeros(n), np.zeros(n),
+                      self.energy, self.reason, self.end_step, self.tag_distance)
         self.x0 = np.zeros(n)
         self.y0 = np.zeros(n)
         self.moved = np.zeros(n, dtype=np.bool_)
@@ -141,12 +148,9 @@ class Arbiter:
         self.tx, self.ty = (float(v) for v in self.sc.target_xy())
         self.tstate, self.tagged_step, self.fleeing = UNTAGGED, -1, -1
         self.seed = np.uint64(self.sc.seed)
-        self.evader_speed = STEP_LENGTH_M / self.sc.evader_divisor if self.sc.evader_divisor else 0.0
-        t = MAX_STEPS + 1
-        self.tr = {"pos_m": np.zeros((t, n, 2)), "heading_rad": np.zeros((t, n)), "reason": np.zeros((t, n), np.int8),
-                   "ranges_cm": np.zeros((t, n, 3), np.int32), "turn_rad": np.zeros((t, n)),
-                   "tag": np.zeros((t, n), np.bool_), "target_m": np.zeros((t, 2)), "target_state": np.zeros(t, np.int8),
-                   "late": np.zeros(t, np.bool_)}  # step k was late (real time): a command was held
+        self._tr1 = trace_arrays(1, n)  # the one trace schema, as the evaluator's Trace of one episode
+        self.tr = {name: a[0] for name, a in self._tr1.items()}
+        self.tr["late"] = np.zeros(MAX_STEPS + 1, np.bool_)  # step k was late (real time): a command was held
         self.late_steps = 0
         self.failsafe: dict[int, int] = {}
         self.lost: dict[int, int] = {}
@@ -224,13 +228,9 @@ class Arbiter:
             tr["tag"][prev] if k else np.zeros(self.n, np.bool_)).pack())
 
     def record_state(self) -> None:
-        k = self.k
-        self.tr["pos_m"][k, :, 0] = self.x
-        self.tr["pos_m"][k, :, 1] = self.y
-        self.tr["heading_rad"][k] = self.heading
-        self.tr["reason"][k] = self.reason
-        self.tr["target_m"][k] = (self.tx, self.ty)
-        self.tr["target_state"][k] = self.tstate
+        t = self._tr1
+        trace_state(0, self.k, self.x, self.y, self.heading, self.reason, self.tx, self.ty, self.tstate, t["pos_m"],
+                    t["heading_rad"], t["reason"], t["target_m"], t["target_state"])
 
     def collect_moves(self, k: int) -> dict[int, MoveMsg]:
         """Moves of step k from every vehicle flying at state k; the silent ones are lost."""
@@ -300,16 +300,12 @@ class Arbiter:
             self.tr["tag"][k, i] = self.fired[i]
             if mv.flags & MOVE_FAILSAFE and i not in self.failsafe:
                 self.failsafe[i] = k
-        resolve_collisions(k, self.x0, self.y0, self.x, self.y, self.reason, self.end_step, self.moved, self.hit)
-        state, tagged = resolve_tags(k, self.sc.cooperative, self.x, self.y, self.reason, self.end_step,
-                                     self.tag_distance, self.fired, self.tx, self.ty, self.tstate, self.tagged_step)
-        self.tstate, self.tagged_step = int(state), int(tagged)
-        if self.evader_speed > 0.0 and self.tstate != CAPTURED:
-            tx, ty, fl = move_target(self.grid, k, self.seed, self.evader_speed, self.sc.evader_clearance_m,
-                                     self.tx, self.ty, self.fleeing,
-                                     self.x, self.y, self.reason)
-            self.tx, self.ty, self.fleeing = float(tx), float(ty), int(fl)
-        over = self.tstate == CAPTURED or not any_flying(self.reason)
+        tx, ty, state, tagged, fl, over = resolve_step(
+            self.grid, self.rules, k, self.seed, self.x0, self.y0, self.x, self.y, self.reason, self.end_step,
+            self.tag_distance, self.fired, self.moved, self.hit, self.tx, self.ty, self.tstate, self.tagged_step,
+            self.fleeing)
+        self.tx, self.ty, self.tstate, self.tagged_step, self.fleeing = float(tx), float(ty), int(state), int(tagged), int(fl)
+        over = bool(over)
         self.k = k + 1
         if self.args.realtime and time.monotonic() > self.t0 + self.k * self.period_s:
             late = True
@@ -321,12 +317,12 @@ class Arbiter:
                 print(f"arbiter: step {k} late (commands held by {who or 'none'}; "
                       f"{time.monotonic() - self.t0 - self.k * self.period_s:+.3f} s against the clock)", flush=True)
         if over or self.k >= self.max_steps:
-            self.end_step[self.reason == FLYING] = self.k
+            end_flights(self.k, self.reason, self.end_step)
             return True
         return False
 
     def warm_up(self) -> None:
-        warm_kernels(self.grid, self.n, self.sc.cooperative)
+        warm_kernels(self.grid, self.n, self.world.cooperative)
 
     def run(self) -> int:
         self.warm_up()
@@ -352,7 +348,7 @@ class Arbiter:
             ignore_stop_signals()
         wall = time.perf_counter() - t_start
         if interrupted is not None:  # flights still going end as 'flying' at the last state reached
-            self.end_step[self.reason == FLYING] = self.k
+            end_flights(self.k, self.reason, self.end_step)
         self.publish_state(over=True)
         outcome = self.outcome(wall)
         if interrupted is not None:
@@ -379,7 +375,7 @@ class Arbiter:
 
     def finish(self, outcome: dict, linger: bool = True) -> None:
         buf = io.BytesIO()
-        np.savez(buf, steps=np.int64(self.k), map=np.array(self.args.map), **self.tr)
+        np.savez(buf, steps=np.int64(self.k), map=np.array(self.world.map), **self.tr)
         trace_npz = buf.getvalue()
         if self.args.outcome:
             _write_atomic(self.args.outcome, (json.dumps(outcome, indent=2) + "\n").encode())

@@ -13,6 +13,7 @@ from maps.loader import default_start_poses, start_poses_for
 from maps.mapdata import MapData
 from sitl.params import STREAM_PLACE, TARGET_CLEARANCE_M
 from sitl.rng import uniform01
+from sitl.world import outside_rect
 
 MAX_PLACEMENT_ATTEMPTS = 1_000_000  # a validated map accepts a point long before this
 CORNER_SPACING_M = 15.0  # extra MAVs at a corner line up this far apart toward the centre
@@ -41,7 +42,7 @@ class _Placer:
 
     def accepts(self, x: float, y: float, region: str) -> bool:
         c = TARGET_CLEARANCE_M
-        if x < c or x > self.w - c or y < c or y > self.h - c:
+        if outside_rect(x, y, self.w, self.h, c):
             return False
         p = Point(x, y)
         if region == "inside" and not self.enclosure.contains(p):
@@ -53,14 +54,20 @@ class _Placer:
         return True
 
 
-_PLACERS: dict[int, _Placer] = {}
+_PLACERS: dict[str, _Placer] = {}  # by MapData.content_sha256
+
+
+def _placer(map_data: MapData) -> _Placer:
+    key = map_data.content_sha256
+    placer = _PLACERS.get(key)
+    if placer is None:
+        placer = _PLACERS[key] = _Placer(map_data)
+    return placer
 
 
 def place_target(map_data: MapData, seed: int) -> tuple[float, float]:
     """The target's start for episode ``seed``: rejection sampling keyed by (seed, attempt)."""
-    placer = _PLACERS.get(id(map_data))
-    if placer is None:
-        placer = _PLACERS[id(map_data)] = _Placer(map_data)
+    placer = _placer(map_data)
     region = region_of_seed(map_data, seed)
     s = np.uint64(seed)
     for a in range(MAX_PLACEMENT_ATTEMPTS):

@@ -227,21 +227,6 @@ def _py(module: str) -> list[str]:
     return [sys.executable, "-m", module]
 
 
-def _scenario_argv(args: argparse.Namespace) -> list[str]:
-    out = ["--map", args.map, "--target", args.target, "--seed", str(args.seed)]
-    if args.evader_speed_divisor is not None:
-        out += ["--evader-speed-divisor", repr(args.evader_speed_divisor)]
-    if getattr(args, "evader_clearance_m", 0.0):
-        out += ["--evader-clearance-m", repr(float(args.evader_clearance_m))]
-    if args.cooperative:
-        out.append("--cooperative")
-    if args.sonar_beam_deg:
-        out += ["--sonar-beam-deg", repr(float(args.sonar_beam_deg))]
-    if args.target_at is not None:
-        out += ["--target-at", f"{args.target_at[0]!r},{args.target_at[1]!r}"]
-    return out
-
-
 def cmd_up(args: argparse.Namespace) -> int:
     if args.count < 1:
         raise UsageError(f"--count must be >= 1, got {args.count}")
@@ -302,7 +287,7 @@ def cmd_up(args: argparse.Namespace) -> int:
     interrupted = None
     try:
         try:
-            arb = kids.start("arbiter", _py("sitl.arbiter") + ["--count", str(args.count)] + _scenario_argv(args)
+            arb = kids.start("arbiter", _py("sitl.arbiter") + ["--count", str(args.count)] + sc.to_argv()
                              + common + grid + clock + ["--lost-timeout", repr(args.lost_timeout),
                                                         "--outcome", str(outcome_path),
                                                         "--trace", str(log_dir / "trace.npz"),
@@ -310,9 +295,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                              + (["--max-steps", str(args.max_steps)] if args.max_steps else []),
                              stdout=subprocess.PIPE, creds=creds["arbiter"])
             for i in range(args.count):  # the clients connect as soon as the router listens
-                vargv = (_py("sitl.vehicle") + ["--instance", str(i), "--count", str(args.count), "--map", args.map]
-                         + common + grid + clock + signing + ["--command-timeout", repr(args.command_timeout)]
-                         + (["--sonar-beam-deg", repr(sc.sonar_beam_deg)] if sc.sonar_beam_deg else []))
+                vargv = (_py("sitl.vehicle") + ["--instance", str(i), "--count", str(args.count)] + sc.world.to_argv()
+                         + common + grid + clock + signing + ["--command-timeout", repr(args.command_timeout)])
                 if args.external:
                     vargv += ["--peer", f"127.0.0.1:{ports_for(base, i).external}"]
                 kids.start(f"vehicle{i}", vargv, creds=creds[f"vehicle{i}"])

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import select
 import sys
@@ -46,7 +45,6 @@ import time
 import numpy as np
 import pymavlink.dialects.v20.common as mavdef
 
-from maps.loader import load_map
 from maps.wire import heading_to_cdeg, metres_to_e7, yaw_rate_to_turn
 from sitl.bus import MOVE_FAILSAFE, MOVE_LATE, MOVE_TAG, Bus, MoveMsg, ReadyAnnouncer, StateMsg
 from sitl.credentials import read_secrets_fd
@@ -65,10 +63,11 @@ from sitl.mavlink_io import (
 from sitl.params import END_REASON_NAMES, ENERGY_START, FLYING, MAX_TURN_RAD, STEP_S, TAG
 from sitl.proc import UsageError, die_with_parent, process_start_s, run_main
 from sitl.scenario import default_starts
+from sitl.scenario_args import world_from_args
+from sitl.settings import add_world_args
 from sitl.vehicle_link import Snapshot, VehicleLink
-from sitl.world import fly_own, sonar_beam, sonar_ranges_cm
+from sitl.world import fly_own, initial_state, sonar_ranges_cm
 
-TWO_PI = 2.0 * math.pi
 REALTIME_COMMAND_FRACTION = 0.6  # of a step period: the autopilot's budget in real time
 PRESTART_HEARTBEAT_S = 1.0
 RESEND_S = 0.25  # lockstep: no command this long after the telemetry: send the step's telemetry again
@@ -79,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 "127.0.0.1), stepped in lockstep or real time by the swarm's target process.")
     p.add_argument("--instance", type=int, required=True, help="instance I: system id I + 1, ports P + 10·I")
     p.add_argument("--count", type=int, default=4, help="MAVs in the swarm (start poses; default %(default)s)")
-    p.add_argument("--map", default="downtown", help="map name or .geojson file (default %(default)s)")
+    add_world_args(p.add_argument_group("world (the arbiter's: mav-swarm up passes both the same)"))
     p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT, help="base port P (default %(default)s)")
     p.add_argument("--grid", metavar="FILE", default=None, help="the map's grid saved by the launcher "
                    "(sitl.grid_file; built from the map when absent)")
@@ -100,9 +99,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-timeout", type=float, default=600.0, metavar="S",
                    help="give up when the episode has not begun after this long (default %(default)s)")
     p.add_argument("--realtime", action="store_true", help="real-time steps (the arbiter paces them)")
-    p.add_argument("--sonar-beam-deg", type=float, default=0.0, metavar="DEG",
-                   help="the sonars perceive teammates and the target in a beam this wide, 0 to 90 "
-                   "(default %(default)s: rays)")
     p.add_argument("--speedup", type=float, default=1.0, help="real-time speed-up (default %(default)s)")
     p.add_argument("--secrets-fd", type=int, default=None, metavar="N",
                    help="read the swarm's credentials from this inherited pipe (mav-swarm up does this)")
@@ -113,6 +109,8 @@ def warm_kernels(grid, n: int, i: int = 0) -> None:
     """Load (or compile and cache) every kernel a vehicle's step calls, with the argument types
     the step uses, on scratch arrays: before the barrier, and from ``mav-swarm warm``."""
     x = np.zeros(n)
+    initial_state(np.zeros((n, 3)), x, x.copy(), x.copy(), x.copy(), x.copy(), x.copy(), np.zeros(n, dtype=np.int8),
+                  np.zeros(n, dtype=np.int32), x.copy())
     sonar_ranges_cm(grid, i, x, x.copy(), x.copy(), x.copy(), np.ones(n, dtype=np.bool_), 0.0, 0.0, 1.0, 0.0)
     fly_own(grid, 0, i, x.copy(), x.copy(), x.copy(), x.copy(), x.copy(), np.full(n, ENERGY_START),
             np.zeros(n, dtype=np.int8), np.zeros(n, dtype=np.int32), 0.0, x.copy(), x.copy())
@@ -128,29 +126,20 @@ class Vehicle:
         self.args = args
         self.i = i = args.instance
         self.n = n = args.count
-        map_data = load_map(args.map)
+        self.world = world_from_args(args)
+        self.rules = self.world.rules()
+        map_data = self.world.map_data
         self.grid = load_grid(args.grid, map_data) if args.grid else build_grid(map_data)
         self.lat0, self.lon0 = self.grid.origin_lat_deg, self.grid.origin_lon_deg
-        try:
-            self.beam_cos, self.beam_sin = sonar_beam(args.sonar_beam_deg)
-        except ValueError as exc:
-            raise UsageError(f"--sonar-beam-deg: {exc}") from None
-        starts = default_starts(map_data, n)
-        self.x = np.zeros(n)
-        self.y = np.zeros(n)
-        self.heading = np.zeros(n)
-        self.sin_h = np.zeros(n)
-        self.cos_h = np.zeros(n)
-        self.energy = np.full(n, ENERGY_START)
-        self.reason = np.full(n, FLYING, dtype=np.int8)
+        self.x, self.y, self.heading, self.sin_h, self.cos_h, self.energy = (np.zeros(n) for _ in range(6))
+        self.reason = np.zeros(n, dtype=np.int8)
         self.end_step = np.zeros(n, dtype=np.int32)
+        # State 0 of every MAV; only this vehicle's own row is used (the others come with each state).
+        initial_state(default_starts(map_data, n), self.x, self.y, self.heading, self.sin_h, self.cos_h,
+                      self.energy, self.reason, self.end_step, np.zeros(n))
         self.x0 = np.zeros(n)
         self.y0 = np.zeros(n)
         self.flying = np.zeros(n, dtype=np.bool_)
-        h = starts[i, 2]
-        h = h - TWO_PI * math.floor(h / TWO_PI)
-        self.x[i], self.y[i], self.heading[i] = starts[i, 0], starts[i, 1], h
-        self.sin_h[i], self.cos_h[i] = math.sin(h), math.cos(h)
         self.my_x, self.my_y = self.x[i], self.y[i]
 
         ports = ports_for(args.base_port, i)
@@ -301,7 +290,7 @@ class Vehicle:
         self.x[i], self.y[i] = self.my_x, self.my_y
         np.equal(st.reason, FLYING, out=self.flying)
         ranges = sonar_ranges_cm(self.grid, i, self.x, self.y, self.sin_h, self.cos_h, self.flying, st.tx_m, st.ty_m,
-                                 self.beam_cos, self.beam_sin)
+                                 self.rules.beam_cos, self.rules.beam_sin)
         snap = self.snapshot(k, ranges)
         t_state = time.monotonic()
         self.link.telemetry(snap, flying=True)

@@ -40,13 +40,12 @@ from sitl.params import (
     ENERGY,
     ENERGY_PER_STEP,
     ENERGY_START,
-    EVADER_CLEARANCE_MAX_M,
+    MAX_STEPS,
     EVADER_DETECT_M,
     EVADER_DETECT_P,
     EVADER_DODGE_DEG,
     EVADER_RELEASE_M,
     FLYING,
-    SONAR_BEAM_MAX_DEG,
     SONAR_RANGE_M,
     STEP_LENGTH_M,
     STREAM_DETECT,
@@ -57,6 +56,7 @@ from sitl.params import (
     UNTAGGED,
 )
 from sitl.rng import uniform01
+from sitl.settings import WorldRules, WorldSettings, evader_clearance, sonar_beam  # noqa: F401 - re-exported
 
 TWO_PI = 2.0 * math.pi
 SQRT_HALF = math.sqrt(0.5)
@@ -115,27 +115,6 @@ def sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, front_se
             t2 if t2 <= SONAR_RANGE_M else np.inf)
 
 
-def sonar_beam(beam_deg: float) -> tuple[float, float]:
-    """(cos, sin) of half a sonar beam of ``beam_deg`` degrees (full width), as the sonar
-    kernels take it; 0 degrees is a ray, (1.0, 0.0)."""
-    beam_deg = float(beam_deg)
-    if not 0.0 <= beam_deg <= SONAR_BEAM_MAX_DEG:
-        raise ValueError(f"sonar beam must be in [0, {SONAR_BEAM_MAX_DEG:g}] degrees, got {beam_deg!r}")
-    if beam_deg == 0.0:
-        return 1.0, 0.0
-    half = math.radians(beam_deg) / 2.0
-    return math.cos(half), math.sin(half)
-
-
-def evader_clearance(clearance_m: float) -> float:
-    """``clearance_m`` checked as the evader kernels take it: metres in [0, EVADER_CLEARANCE_MAX_M]
-    (0: the evader may move right up to walls and the map edge)."""
-    clearance_m = float(clearance_m)
-    if not 0.0 <= clearance_m <= EVADER_CLEARANCE_MAX_M:
-        raise ValueError(f"evader clearance must be in [0, {EVADER_CLEARANCE_MAX_M:g}] m, got {clearance_m!r}")
-    return clearance_m
-
-
 @kernel
 def sonar_ranges_cm(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, beam_cos=1.0, beam_sin=0.0):
     """The three ranges as DISTANCE_SENSOR carries them (whole cm; 3001 = nothing in range)."""
@@ -156,9 +135,17 @@ def move_mav(x_m, y_m, heading_rad, energy, turn_rad):
 
 
 @kernel(inline=True)
+def outside_rect(x_m, y_m, width_m, height_m, margin_m):
+    """The one rule of where a point may be: False when (x, y) is at least ``margin_m`` inside the
+    map's rectangle (on the line counts as inside). A MAV's own death at the edge (margin 0), the
+    evader's free directions (its clearance) and target placement (``sitl.scenario``) use it."""
+    return x_m < margin_m or x_m > width_m - margin_m or y_m < margin_m or y_m > height_m - margin_m
+
+
+@kernel(inline=True)
 def own_death(grid, x0_m, y0_m, x1_m, y1_m, energy):
     """Phase 3 for one MAV that moved p0 -> p1: its end reason code, or FLYING."""
-    if x1_m < 0.0 or x1_m > grid.width_m or y1_m < 0.0 or y1_m > grid.height_m:
+    if outside_rect(x1_m, y1_m, grid.width_m, grid.height_m, 0.0):
         return EDGE
     if move_hits_building(grid, x0_m, y0_m, x1_m, y1_m):
         return BUILDING
@@ -281,7 +268,7 @@ def move_target(grid, k, seed, speed_m, clearance_m, tx_m, ty_m, fleeing_from, x
             a = away + DODGE_RAD[n]
             nx = tx_m + speed_m * math.sin(a)
             ny = ty_m + speed_m * math.cos(a)
-            if nx < clearance_m or nx > grid.width_m - clearance_m or ny < clearance_m or ny > grid.height_m - clearance_m:
+            if outside_rect(nx, ny, grid.width_m, grid.height_m, clearance_m):
                 continue
             if move_hits_building(grid, tx_m, ty_m, nx, ny):
                 continue
@@ -299,54 +286,124 @@ def any_flying(reason):
     return False
 
 
+# ---------------------------------------------------------------- state 0, phases 4-6, the end
+@kernel(inline=True)
+def initial_state(starts, x_m, y_m, heading_rad, sin_h, cos_h, energy, reason, end_step, tag_distance_m):
+    """State 0 of every MAV from its start pose (``starts`` (N, 3): x_m, y_m, heading_rad): the
+    heading brought into [0, 2π), full energy, flying. The batch evaluator, ``Episode``, the
+    vehicle and the arbiter all start here."""
+    for i in range(starts.shape[0]):
+        x_m[i] = starts[i, 0]
+        y_m[i] = starts[i, 1]
+        h = starts[i, 2]
+        h = h - TWO_PI * math.floor(h / TWO_PI)
+        heading_rad[i] = h
+        sin_h[i] = math.sin(h)
+        cos_h[i] = math.cos(h)
+        energy[i] = ENERGY_START
+        reason[i] = FLYING
+        end_step[i] = 0
+        tag_distance_m[i] = np.nan
+
+
+@kernel(inline=True)
+def resolve_step(grid, rules, k, seed, x0_m, y0_m, x_m, y_m, reason, end_step, tag_distance_m, tag_fired, moved,
+                 hit, tx_m, ty_m, state, tagged_step, fleeing_from):
+    """Phases 4-6 of step k, once every MAV has run phases 2-3 (``fly_own``): teammate
+    collisions, tags and capture, the evader's move (``rules.evader_speed_m`` > 0 and not
+    captured). The batch world (``world_step``) and the swarm's arbiter both call this.
+    ``moved``: the MAVs flying at the start of the step; ``hit``: bool scratch of length N.
+    Returns the target's (tx, ty, state, tagged_step, fleeing_from, over)."""
+    resolve_collisions(k, x0_m, y0_m, x_m, y_m, reason, end_step, moved, hit)
+    state, tagged_step = resolve_tags(k, rules.cooperative, x_m, y_m, reason, end_step, tag_distance_m, tag_fired,
+                                      tx_m, ty_m, state, tagged_step)
+    if rules.evader_speed_m > 0.0 and state != CAPTURED:
+        tx_m, ty_m, fleeing_from = move_target(grid, k, seed, rules.evader_speed_m, rules.evader_clearance_m, tx_m,
+                                               ty_m, fleeing_from, x_m, y_m, reason)
+    over = state == CAPTURED or not any_flying(reason)
+    return tx_m, ty_m, state, tagged_step, fleeing_from, over
+
+
+@kernel(inline=True)
+def end_flights(k, reason, end_step):
+    """The episode ended at state k (captured, nobody flying, the step limit, or stopped): a
+    flight still going ends there, having flown k steps (its reason stays FLYING)."""
+    for i in range(reason.shape[0]):
+        if reason[i] == FLYING:
+            end_step[i] = k
+
+
 # ---------------------------------------------------------------- one whole step
 @kernel(inline=True)
-def world_step(grid, k, seed, cooperative, evader_speed_m, evader_clearance_m, x_m, y_m, heading_rad, sin_h, cos_h, energy,
-               reason, end_step, tag_distance_m, turn_rad, tag_fired, x0_m, y0_m, moved, hit,
-               tx_m, ty_m, state, tagged_step, fleeing_from):
+def world_step(grid, rules, k, seed, x_m, y_m, heading_rad, sin_h, cos_h, energy, reason, end_step, tag_distance_m,
+               turn_rad, tag_fired, x0_m, y0_m, moved, hit, tx_m, ty_m, state, tagged_step, fleeing_from):
     """Phases 2-6 of step k for one episode, given each MAV's turn (already at wire precision)
-    and tag output. ``evader_speed_m`` <= 0 means a fixed target; ``evader_clearance_m``: see
-    ``move_target``. x0_m, y0_m, moved and hit are
-    scratch arrays of length N. Returns the target's
-    (tx, ty, state, tagged_step, fleeing_from, over)."""
+    and tag output; ``rules``: ``sitl.settings.WorldRules``. x0_m, y0_m, moved and hit are
+    scratch arrays of length N. Returns the target's (tx, ty, state, tagged_step, fleeing_from, over)."""
     n = x_m.shape[0]
     for i in range(n):
         moved[i] = reason[i] == FLYING
         fly_own(grid, k, i, x_m, y_m, heading_rad, sin_h, cos_h, energy, reason, end_step, turn_rad[i], x0_m, y0_m)
-    resolve_collisions(k, x0_m, y0_m, x_m, y_m, reason, end_step, moved, hit)
-    state, tagged_step = resolve_tags(k, cooperative, x_m, y_m, reason, end_step, tag_distance_m, tag_fired,
-                                      tx_m, ty_m, state, tagged_step)
-    if evader_speed_m > 0.0 and state != CAPTURED:
-        tx_m, ty_m, fleeing_from = move_target(grid, k, seed, evader_speed_m, evader_clearance_m, tx_m, ty_m,
-                                               fleeing_from, x_m, y_m, reason)
-    over = state == CAPTURED or not any_flying(reason)
-    return tx_m, ty_m, state, tagged_step, fleeing_from, over
+    return resolve_step(grid, rules, k, seed, x0_m, y0_m, x_m, y_m, reason, end_step, tag_distance_m, tag_fired,
+                        moved, hit, tx_m, ty_m, state, tagged_step, fleeing_from)
+
+
+# ---------------------------------------------------------------- the trace schema
+def trace_arrays(episodes: int, n: int) -> dict[str, np.ndarray]:
+    """Zeroed per-step record of ``episodes`` episodes of N MAVs, T = MAX_STEPS + 1 slots: the
+    one trace schema (the evaluator's ``Trace``, the arbiter's trace.npz, the ground station's
+    record). State slots k = 0..steps hold state k (``trace_state``); step slots k = 0..steps-1
+    hold what was sensed and decided at step k."""
+    s, t = episodes, MAX_STEPS + 1
+    return {
+        "pos_m": np.zeros((s, t, n, 2)),  # float64 m
+        "heading_rad": np.zeros((s, t, n)),
+        "reason": np.zeros((s, t, n), np.int8),  # end reason as of that state (FLYING while flying)
+        "ranges_cm": np.zeros((s, t, n, 3), np.int32),  # sonar left/front/right sensed at step k
+        "turn_rad": np.zeros((s, t, n)),  # applied turn (after the wire round trip)
+        "tag": np.zeros((s, t, n), np.bool_),  # the tag fired at step k (after the tag trigger)
+        "target_m": np.zeros((s, t, 2)),
+        "target_state": np.zeros((s, t), np.int8),
+    }
+
+
+TRACE_FIELDS = tuple(trace_arrays(0, 0))
+
+
+@kernel
+def trace_state(s, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate):
+    """State k of episode slot ``s`` into the trace's state fields."""
+    for i in range(x.shape[0]):
+        tr_pos[s, k, i, 0] = x[i]
+        tr_pos[s, k, i, 1] = y[i]
+        tr_heading[s, k, i] = hd[i]
+        tr_reason[s, k, i] = reason[i]
+    tr_target[s, k, 0] = tx
+    tr_target[s, k, 1] = ty
+    tr_tstate[s, k] = state
 
 
 # ---------------------------------------------------------------- plain-Python driver
 class Episode:
     """One episode for Python callers (tests, scripted steering). Same functions as the batch
-    evaluator; turns are taken *before* the steering wire round trip, as an autopilot computes them."""
+    evaluator; turns are taken *before* the steering wire round trip, as an autopilot computes them.
+    The world keys come as ``world`` (``sitl.settings.WorldSettings``; its map is ``grid``'s) or as
+    keywords of ``WorldSettings.of``."""
 
-    def __init__(self, grid: MapGrid, seed: int, target_xy, starts, *, cooperative: bool = False,
-                 evader_divisor: float | None = None, sonar_beam_deg: float = 0.0, evader_clearance_m: float = 0.0):
-        starts = np.asarray(starts, dtype=np.float64)
+    def __init__(self, grid: MapGrid, seed: int, target_xy, starts, *, world: WorldSettings | None = None,
+                 **keys):
+        starts = np.ascontiguousarray(starts, dtype=np.float64)
         n = starts.shape[0]
         self.grid = grid
         self.seed = np.uint64(seed)
-        self.cooperative = bool(cooperative)
-        self.evader_speed_m = STEP_LENGTH_M / evader_divisor if evader_divisor else 0.0
-        self.beam_cos, self.beam_sin = sonar_beam(sonar_beam_deg)
-        self.evader_clearance_m = evader_clearance(evader_clearance_m)
-        self.x_m = starts[:, 0].copy()
-        self.y_m = starts[:, 1].copy()
-        self.heading_rad = starts[:, 2] - TWO_PI * np.floor(starts[:, 2] / TWO_PI)
-        self.sin_h = np.array([math.sin(h) for h in self.heading_rad])
-        self.cos_h = np.array([math.cos(h) for h in self.heading_rad])
-        self.energy = np.full(n, ENERGY_START)
-        self.reason = np.full(n, FLYING, dtype=np.int8)
+        self.world = world if world is not None else WorldSettings.of(**keys)
+        self.rules = self.world.rules()
+        self.x_m, self.y_m, self.heading_rad, self.sin_h, self.cos_h, self.energy = (np.zeros(n) for _ in range(6))
+        self.reason = np.zeros(n, dtype=np.int8)
         self.end_step = np.zeros(n, dtype=np.int32)
-        self.tag_distance_m = np.full(n, np.nan)
+        self.tag_distance_m = np.zeros(n)
+        initial_state(starts, self.x_m, self.y_m, self.heading_rad, self.sin_h, self.cos_h, self.energy,
+                      self.reason, self.end_step, self.tag_distance_m)
         self.tx_m, self.ty_m = float(target_xy[0]), float(target_xy[1])
         self.state, self.tagged_step, self.fleeing_from = UNTAGGED, -1, -1
         self.k = 0
@@ -366,12 +423,17 @@ class Episode:
         return cls(build_grid(m), seed, tgt, st, **kw)
 
     @property
+    def cooperative(self) -> bool:
+        return self.world.cooperative
+
+    @property
     def flying(self) -> np.ndarray:
         return self.reason == FLYING
 
     def sonar_cm(self, i: int) -> np.ndarray:
+        r = self.rules
         return np.array(sonar_ranges_cm(self.grid, i, self.x_m, self.y_m, self.sin_h, self.cos_h,
-                                        self.flying, self.tx_m, self.ty_m, self.beam_cos, self.beam_sin),
+                                        self.flying, self.tx_m, self.ty_m, r.beam_cos, r.beam_sin),
                         dtype=np.int64)
 
     def step(self, turns_rad, tags) -> None:
@@ -380,11 +442,10 @@ class Episode:
         turns = np.array([turn_roundtrip_rad(float(t)) for t in turns_rad], dtype=np.float64)
         fired = np.asarray(tags, dtype=np.bool_)
         (self.tx_m, self.ty_m, self.state, self.tagged_step, self.fleeing_from, self.over) = world_step(
-            self.grid, self.k, self.seed, self.cooperative, self.evader_speed_m, self.evader_clearance_m,
-            self.x_m, self.y_m,
+            self.grid, self.rules, self.k, self.seed, self.x_m, self.y_m,
             self.heading_rad, self.sin_h, self.cos_h, self.energy, self.reason, self.end_step,
             self.tag_distance_m, turns, fired, self._x0, self._y0, self._moved, self._hit,
             self.tx_m, self.ty_m, self.state, self.tagged_step, self.fleeing_from)
         self.k += 1
         if self.over:
-            self.end_step[self.reason == FLYING] = self.k
+            end_flights(self.k, self.reason, self.end_step)

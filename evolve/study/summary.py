@@ -98,15 +98,15 @@ def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, epi
         by_target, by_target_clear, at_wall = {}, {}, {}
         for label, div in OTHER_TARGETS.items():
             # A clearance variant's own world already keeps the evader TARGET_CLEARANCE_M clear: fly it once.
-            clearances = tuple(dict.fromkeys((ev.evader_clearance_m,) if div is None
-                                             else (ev.evader_clearance_m, TARGET_CLEARANCE_M)))
+            own_clear = ev.world.evader_clearance_m
+            clearances = tuple(dict.fromkeys((own_clear,) if div is None else (own_clear, TARGET_CLEARANCE_M)))
             for clear in clearances:
-                other = BatchEvaluator(ev.map_data, evader_divisor=div, n_hidden=cfg.network.hidden,
-                                       tag_trigger=ev.tag_trigger, sonar_beam_deg=ev.sonar_beam_deg,
-                                       evader_clearance_m=clear, controller=ev.controller)
+                world = ev.world.replace(target="fixed" if div is None else "evader", evader_speed_divisor=div,
+                                         evader_clearance_m=clear)
+                other = BatchEvaluator(world, n_hidden=cfg.network.hidden, controller=ev.controller)
                 st, _ = other.evaluate(genome, seeds.ravel())
                 pct = float(100.0 * np.mean(st.target_state == CAPTURED))
-                if clear == ev.evader_clearance_m:
+                if clear == own_clear:
                     by_target[label] = pct
                     if div is not None:
                         at_wall[label] = failed_at_wall_pct(st, ev.map_data)

@@ -1,0 +1,232 @@
+"""The world settings: one frozen value holding every world key, and the record the kernels read.
+
+``WorldSettings`` is built once -- from an experiment file (``evolve.config.world_settings``),
+from the scenario flags (``sitl.scenario_args``) or from a genome file's metadata
+(``with_genome``) -- and handed whole to the batch evaluator, replay, the vehicle and arbiter
+processes, the launcher and the report. ``rules()`` turns it into ``WorldRules``, the plain
+NamedTuple of numbers that the numba kernels take as one argument (numba passes it as a tuple).
+
+Adding a world key: a field here (its default is the rule's old behaviour; its flag in the
+field's metadata, if the swarm's processes need it), its value in ``WorldRules`` if a kernel
+reads it, the rule that reads it, and its tests. The CLI flags (``add_world_args``,
+``world_from_args``, ``to_argv``) and the evaluator, replay, vehicle, arbiter and launcher pass
+the settings through without naming keys. The experiment file's schema (``evolve.config``,
+``[world]``) keeps its own copy of the key's documentation, since that text is part of every
+run's config.toml and its digest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+from sitl.params import EVADER_CLEARANCE_MAX_M, SONAR_BEAM_MAX_DEG, STEP_LENGTH_M
+
+TARGET_MODES = ("fixed", "evader")
+TAG_TRIGGERS = ("level", "rising")  # autopilot.network.TAG_TRIGGERS (a test checks they agree)
+
+
+class WorldRules(NamedTuple):
+    """The world settings as the kernels read them (numbers only; one kernel argument)."""
+
+    cooperative: bool  # two tags capture; the inputs gain the tagged flag and "teammate near"
+    evader_speed_m: float  # m per step of the evader; 0.0: a fixed target
+    evader_clearance_m: float  # m the evader keeps from buildings and the map edge
+    beam_cos: float  # cos of half the sonar beam (1.0: rays)
+    beam_sin: float  # sin of half the sonar beam (0.0: rays)
+    tag_rising: bool  # the tag fires only when its output turns high
+
+
+def sonar_beam(beam_deg: float) -> tuple[float, float]:
+    """(cos, sin) of half a sonar beam of ``beam_deg`` degrees (full width), as the sonar
+    kernels take it; 0 degrees is a ray, (1.0, 0.0)."""
+    beam_deg = float(beam_deg)
+    if not 0.0 <= beam_deg <= SONAR_BEAM_MAX_DEG:
+        raise ValueError(f"sonar beam must be in [0, {SONAR_BEAM_MAX_DEG:g}] degrees, got {beam_deg!r}")
+    if beam_deg == 0.0:
+        return 1.0, 0.0
+    half = math.radians(beam_deg) / 2.0
+    return math.cos(half), math.sin(half)
+
+
+def evader_clearance(clearance_m: float) -> float:
+    """``clearance_m`` checked as the evader kernels take it: metres in [0, EVADER_CLEARANCE_MAX_M]
+    (0: the evader may move right up to walls and the map edge)."""
+    clearance_m = float(clearance_m)
+    if not 0.0 <= clearance_m <= EVADER_CLEARANCE_MAX_M:
+        raise ValueError(f"evader clearance must be in [0, {EVADER_CLEARANCE_MAX_M:g}] m, got {clearance_m!r}")
+    return clearance_m
+
+
+def _tag_trigger(value: str) -> str:
+    if value not in TAG_TRIGGERS:
+        raise ValueError(f"tag_trigger must be one of {TAG_TRIGGERS}, got {value!r}")
+    return value
+
+
+def _target(value: str) -> str:
+    if value not in TARGET_MODES:
+        raise ValueError(f"target must be one of {TARGET_MODES}, got {value!r}")
+    return value
+
+
+def _key(default: Any, *, check=None, toml: dict | None = None, flag: str | None = None, help: str = "",  # noqa: A002
+         **cli: Any) -> Any:
+    """A world key: its default; its check (value -> value, or ValueError); ``toml``: its entry in
+    the experiment file's [world] table (``evolve.config._Spec`` fields: kind, doc, limits; the
+    doc is written into every run's config.toml, so it never changes); and, for the keys the
+    swarm's processes take on their command line, its flag (``cli``: argparse options)."""
+    return field(default=default, metadata={"check": check, "toml": toml, "flag": flag, "help": help, "cli": cli})
+
+
+@dataclass(frozen=True)
+class WorldSettings:
+    """Every world key of one experiment or flight (``docs/MODEL.md``); compare two with ``==``.
+
+    ``map`` is the map as the experiment names it (a packaged name or a .geojson path);
+    ``map_data`` is that map loaded (given at construction, or loaded on first use)."""
+
+    map: str = _key("downtown", toml=dict(kind=str, doc="map name (maps/NAME.geojson) or path to a .geojson file"),
+                    flag="--map", help="map name (plain, downtown, defense) or .geojson file")
+    target: str = _key("fixed", check=_target, toml=dict(kind=str, doc="fixed, or evader (flees MAVs it detects)",
+                                                         choices=TARGET_MODES),
+                       flag="--target", help="fixed target or evader", choices=TARGET_MODES)
+    evader_speed_divisor: float | None = _key(
+        None, toml=dict(kind=float, doc="evader speed = MAV speed / divisor; required for an evader", lo=1.0,
+                        lo_open=True),
+        flag="--evader-speed-divisor", help="evader speed = MAV speed / K (default 3 when --target evader)",
+        type=float, metavar="K")
+    cooperative: bool = _key(False, toml=dict(kind=bool, doc="two tags capture (experiment B); adds 2 inputs"),
+                             flag="--cooperative", help="two tags are needed (experiment B)")
+    sonar_beam_deg: float = _key(
+        0.0, check=lambda v: (sonar_beam(v), float(v))[1],
+        toml=dict(kind=float, doc="full width of each sonar's beam for discs (teammates, the target), degrees; "
+                  "0 = a ray. Buildings are always cast along the axis", lo=0.0, hi=SONAR_BEAM_MAX_DEG,
+                  omit_default=True),
+        flag="--sonar-beam-deg",
+        help="sonars perceive teammates and the target in a beam this wide (0 to 90; the experiment key "
+        "world.sonar_beam_deg); 0 = along rays", type=float, metavar="DEG")
+    evader_clearance_m: float = _key(
+        0.0, check=evader_clearance,
+        toml=dict(kind=float, doc="the evader never moves nearer than this to a building edge or the map edge, m; "
+                  "0 = right up to them (random targets are placed 5 m clear)", lo=0.0, hi=EVADER_CLEARANCE_MAX_M,
+                  omit_default=True),
+        flag="--evader-clearance-m",
+        help="the evader never moves nearer than M to a building or the map edge (0 to 10; the experiment key "
+        "world.evader_clearance_m; default: right up to them)", type=float, metavar="M")
+    # The experiment file's network.tag_trigger (a key of the genome too: the swarm's autopilots
+    # read it from the genome file).
+    tag_trigger: str = _key("level", check=_tag_trigger)
+    map_data: Any = field(default=None, compare=False, repr=False)  # maps.mapdata.MapData
+
+    def __post_init__(self) -> None:
+        for f in world_keys():
+            check = f.metadata["check"]
+            if check is not None:
+                object.__setattr__(self, f.name, check(getattr(self, f.name)))
+        object.__setattr__(self, "cooperative", bool(self.cooperative))
+        # The world takes any evader speed (tests fly evaders faster than the MAVs); the experiment
+        # file and the flags hold the paper's divisor > 1 and refuse a clearance without an evader.
+        if self.target == "evader":
+            d = self.evader_speed_divisor
+            if d is None or not 0.0 < float(d) < math.inf:
+                raise ValueError(f"an evader needs an evader_speed_divisor > 0, got {d!r}")
+            object.__setattr__(self, "evader_speed_divisor", float(d))
+        elif self.evader_speed_divisor is not None:
+            raise ValueError("evader_speed_divisor applies only to target = 'evader'")
+
+    # ------------------------------------------------------------ construction
+    @classmethod
+    def of(cls, map_data=None, *, evader_divisor: float | None = None, **keys: Any) -> WorldSettings:  # noqa: ANN001
+        """Settings for ``map_data`` (a loaded map, or None) from keyword keys. ``evader_divisor``
+        (the evaluator's and ``Episode``'s older word for ``evader_speed_divisor``) given and not
+        None or 0 makes the target an evader."""
+        if evader_divisor:  # None or 0: a fixed target, as the evaluator always read it
+            keys.setdefault("evader_speed_divisor", evader_divisor)
+        if keys.get("evader_speed_divisor") is not None:
+            keys.setdefault("target", "evader")
+        if map_data is not None:
+            keys.setdefault("map", map_data.name)
+        return cls(map_data=map_data, **keys)
+
+    def replace(self, **keys: Any) -> WorldSettings:
+        """A copy with some keys changed (the loaded map goes along when ``map`` is unchanged)."""
+        if "map" in keys and keys["map"] != self.map and "map_data" not in keys:
+            keys["map_data"] = None
+        return dataclasses.replace(self, **keys)
+
+    def with_genome(self, genome_file) -> WorldSettings:  # noqa: ANN001 - autopilot.genome_file.GenomeFile
+        """The keys a genome file fixes (its tag trigger), taken from its metadata."""
+        return self.replace(tag_trigger=genome_file.tag_trigger)
+
+    # ------------------------------------------------------------ use
+    def load_map(self):  # noqa: ANN201 - maps.mapdata.MapData
+        """The map, loaded once (``maps.loader.load_map``) unless it was given."""
+        if self.map_data is None:
+            from maps.loader import load_map
+
+            object.__setattr__(self, "map_data", load_map(self.map))
+        return self.map_data
+
+    @property
+    def evader_speed_m(self) -> float:
+        """m per step of the target: MAV step / divisor for an evader, 0.0 for a fixed target."""
+        return STEP_LENGTH_M / self.evader_speed_divisor if self.target == "evader" else 0.0
+
+    @property
+    def evader_divisor(self) -> float | None:
+        """The divisor of an evader, None for a fixed target."""
+        return self.evader_speed_divisor if self.target == "evader" else None
+
+    def rules(self) -> WorldRules:
+        beam_cos, beam_sin = sonar_beam(self.sonar_beam_deg)
+        return WorldRules(cooperative=bool(self.cooperative), evader_speed_m=float(self.evader_speed_m),
+                          evader_clearance_m=float(self.evader_clearance_m), beam_cos=float(beam_cos),
+                          beam_sin=float(beam_sin), tag_rising=self.tag_trigger == "rising")
+
+    def to_argv(self) -> list[str]:
+        """The flags that give these settings to a swarm process (``world_from_args`` reads them)."""
+        out = []
+        for f in world_keys():
+            flag, value = f.metadata["flag"], getattr(self, f.name)
+            if flag is None or (value == f.default and f.name != "map"):
+                continue
+            if isinstance(value, bool):
+                out.append(flag)
+            else:
+                out += [flag, value if isinstance(value, str) else repr(value)]
+        return out
+
+
+def world_keys() -> tuple[dataclasses.Field, ...]:
+    """The world keys (every field of ``WorldSettings`` but the loaded map), in order."""
+    return tuple(f for f in dataclasses.fields(WorldSettings) if f.name != "map_data")
+
+
+def add_world_args(group, *, map_default: str | None = "downtown") -> None:  # noqa: ANN001 - an argparse group
+    """Every world key that has a flag, as an option of ``group`` (a parser or argument group)."""
+    for f in world_keys():
+        flag = f.metadata["flag"]
+        if flag is None:
+            continue
+        default = map_default if f.name == "map" else f.default
+        opts = dict(f.metadata["cli"])
+        if isinstance(f.default, bool):
+            opts["action"] = "store_true"
+        help_text = f.metadata["help"]
+        if f.default is not None or f.name == "map":
+            help_text += " (default: %(default)s)"
+        group.add_argument(flag, default=default, help=help_text, **opts)
+
+
+def world_flag_values(args: argparse.Namespace) -> dict[str, Any]:
+    """{key: value} of the world flags in ``args`` (``add_world_args``)."""
+    return {f.name: getattr(args, f.name) for f in world_keys()
+            if f.metadata["flag"] is not None and hasattr(args, f.name)}
+
+
+def flag_of(key: str) -> str | None:
+    return next(f.metadata["flag"] for f in world_keys() if f.name == key)
