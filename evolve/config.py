@@ -62,7 +62,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from sitl.settings import WorldSettings, world_keys
+from sitl.settings import WorldSettings, dependents, unmet_needs, world_keys
 
 try:
     import tomllib
@@ -388,14 +388,12 @@ def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
             f"{source}: 'world.evader_speed_divisor' is required when world.target = 'evader' "
             "(the evader moves at MAV speed / divisor; the paper's A1..A5 use 2..6)"
         )
-    if w.target == "fixed" and w.evader_speed_divisor is not None:
-        raise ConfigError(f"{source}: 'world.evader_speed_divisor' applies only to world.target = 'evader'")
+    for key, other, value in unmet_needs({f.name: getattr(w, f.name) for f in dataclasses.fields(WorldConfig)}):
+        raise ConfigError(f"{source}: 'world.{key}' applies only to world.{other} = '{value}'")
     ctrl = cfg.network.controller
     if ctrl not in CONTROLLERS and not _PLUGIN_RE.match(ctrl):
         raise ConfigError(f"{source}: 'network.controller' must be one of {', '.join(CONTROLLERS)} or "
                           f"module:Class of your own, got {ctrl!r}")
-    if w.target == "fixed" and w.evader_clearance_m != 0.0:
-        raise ConfigError(f"{source}: 'world.evader_clearance_m' applies only to world.target = 'evader'")
     flights = recorded_flights(cfg.budget.generations, cfg.record.flights_every)
     if flights > FLIGHTS_MAX:
         raise ConfigError(
@@ -600,16 +598,10 @@ def with_overrides(cfg: ExperimentConfig, **overrides: Any) -> ExperimentConfig:
             data[sec][k] = value
         else:
             data[dotted] = value
-    target_keys = {"target", "world.target"}
-    divisor_keys = {"evader_speed_divisor", "world.evader_speed_divisor"}
-    if (
-        data["world"].get("target") == "fixed"
-        and given.keys() & target_keys
-        and not given.keys() & divisor_keys
-    ):
-        data["world"].pop("evader_speed_divisor", None)
-        if not given.keys() & {"evader_clearance_m", "world.evader_clearance_m"}:
-            data["world"].pop("evader_clearance_m", None)
+    if data["world"].get("target") == "fixed" and given.keys() & {"target", "world.target"}:
+        for key in dependents("target"):  # the evader's keys, unless given with the fixed target
+            if not given.keys() & {key, f"world.{key}"}:
+                data["world"].pop(key, None)
     if given.keys() & {"kind", "fitness.kind"} and not given.keys() & {"beta_of", "fitness.beta_of"}:
         data["fitness"].pop("beta_of", None)
     return experiment_from_dict(data, source=source)

@@ -46,7 +46,7 @@ import numpy as np
 from evolve.config import ConfigError, ExperimentConfig, loads_experiment, to_dict, to_toml
 from evolve.optimizers import OptState, state_from_dict, state_to_dict
 from sitl.outcome import json_safe
-from sitl.settings import WorldSettings
+from sitl.settings import WorldSettings, world_keys
 
 CONFIG_FILE = "config.toml"
 HISTORY_FILE = "history.csv"
@@ -456,30 +456,23 @@ class ReplaySource:
     team: int = 0
     fitness: float = math.nan
 
-    # The world keys by the names replay's callers have always read.
+    # The world keys read off the source (``rs.sonar_beam_deg``, ``rs.tag_trigger``, ...), and two
+    # by the names replay's callers have always used.
+    def __getattr__(self, name: str) -> Any:
+        if name in _WORLD_KEYS:
+            return getattr(self.world, name)
+        raise AttributeError(name)
+
     @property
     def map_name(self) -> str:
         return self.world.map
 
     @property
-    def cooperative(self) -> bool:
-        return self.world.cooperative
-
-    @property
     def evader_divisor(self) -> float | None:
         return self.world.evader_divisor
 
-    @property
-    def tag_trigger(self) -> str:
-        return self.world.tag_trigger
 
-    @property
-    def sonar_beam_deg(self) -> float:
-        return self.world.sonar_beam_deg
-
-    @property
-    def evader_clearance_m(self) -> float:
-        return self.world.evader_clearance_m
+_WORLD_KEYS = frozenset(f.name for f in world_keys())
 
 
 def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySource:

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 from maps.mapdata import MapData
 from sitl.scenario import place_target
-from sitl.settings import WorldSettings, add_world_args, flag_of, world_flag_values, world_keys
+from sitl.settings import WorldSettings, add_world_args, flag_of, unmet_needs, world_flag_values, world_keys
 
 
 class ScenarioError(ValueError):
@@ -73,10 +73,8 @@ def world_from_args(args: argparse.Namespace, map_override: str | None = None) -
         divisor = keys["evader_speed_divisor"] = 3.0 if divisor is None else divisor
         if not divisor > 1.0:
             raise ScenarioError(f"--evader-speed-divisor must be > 1, got {divisor}")
-    elif divisor is not None:
-        raise ScenarioError("--evader-speed-divisor needs --target evader")
-    if keys.get("evader_clearance_m") and keys.get("target") != "evader":
-        raise ScenarioError("--evader-clearance-m needs --target evader")
+    for key, other, value in unmet_needs(keys):
+        raise ScenarioError(f"{flag_of(key)} needs {flag_of(other)} {value}")
     for f in world_keys():  # each key's own check, named by its flag
         check = f.metadata["check"]
         if f.name in keys and check is not None:

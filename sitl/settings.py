@@ -73,13 +73,16 @@ def _target(value: str) -> str:
     return value
 
 
-def _key(default: Any, *, check=None, toml: dict | None = None, flag: str | None = None, help: str = "",  # noqa: A002
-         **cli: Any) -> Any:
-    """A world key: its default; its check (value -> value, or ValueError); ``toml``: its entry in
-    the experiment file's [world] table (``evolve.config._Spec`` fields: kind, doc, limits; the
-    doc is written into every run's config.toml, so it never changes); and, for the keys the
-    swarm's processes take on their command line, its flag (``cli``: argparse options)."""
-    return field(default=default, metadata={"check": check, "toml": toml, "flag": flag, "help": help, "cli": cli})
+def _key(default: Any, *, check=None, needs: tuple[str, Any] | None = None, toml: dict | None = None,
+         flag: str | None = None, help: str = "", **cli: Any) -> Any:  # noqa: A002
+    """A world key: its default; its check (value -> value, or ValueError); ``needs``: (key,
+    value) that an experiment file or the flags must also give when this key is off its default
+    (the world itself takes any combination); ``toml``: its entry in the experiment file's
+    [world] table (``evolve.config._Spec`` fields: kind, doc, limits; the doc is written into
+    every run's config.toml, so it never changes); and, for the keys the swarm's processes take
+    on their command line, its flag (``cli``: argparse options)."""
+    return field(default=default, metadata={"check": check, "needs": needs, "toml": toml, "flag": flag,
+                                            "help": help, "cli": cli})
 
 
 @dataclass(frozen=True)
@@ -95,7 +98,7 @@ class WorldSettings:
                                                          choices=TARGET_MODES),
                        flag="--target", help="fixed target or evader", choices=TARGET_MODES)
     evader_speed_divisor: float | None = _key(
-        None, toml=dict(kind=float, doc="evader speed = MAV speed / divisor; required for an evader", lo=1.0,
+        None, needs=("target", "evader"), toml=dict(kind=float, doc="evader speed = MAV speed / divisor; required for an evader", lo=1.0,
                         lo_open=True),
         flag="--evader-speed-divisor", help="evader speed = MAV speed / K (default 3 when --target evader)",
         type=float, metavar="K")
@@ -110,7 +113,7 @@ class WorldSettings:
         help="sonars perceive teammates and the target in a beam this wide (0 to 90; the experiment key "
         "world.sonar_beam_deg); 0 = along rays", type=float, metavar="DEG")
     evader_clearance_m: float = _key(
-        0.0, check=evader_clearance,
+        0.0, check=evader_clearance, needs=("target", "evader"),
         toml=dict(kind=float, doc="the evader never moves nearer than this to a building edge or the map edge, m; "
                   "0 = right up to them (random targets are placed 5 m clear)", lo=0.0, hi=EVADER_CLEARANCE_MAX_M,
                   omit_default=True),
@@ -226,6 +229,22 @@ def world_flag_values(args: argparse.Namespace) -> dict[str, Any]:
     """{key: value} of the world flags in ``args`` (``add_world_args``)."""
     return {f.name: getattr(args, f.name) for f in world_keys()
             if f.metadata["flag"] is not None and hasattr(args, f.name)}
+
+
+def unmet_needs(keys: dict[str, Any]) -> list[tuple[str, str, Any]]:
+    """(key, needed key, needed value) of every key in ``keys`` that is off its default while the
+    key it needs (its ``needs``) does not have the needed value."""
+    out = []
+    for f in world_keys():
+        need = f.metadata["needs"]
+        if need is not None and f.name in keys and keys[f.name] != f.default and keys.get(need[0]) != need[1]:
+            out.append((f.name, need[0], need[1]))
+    return out
+
+
+def dependents(key: str) -> tuple[str, ...]:
+    """The keys that need ``key`` (to have some value)."""
+    return tuple(f.name for f in world_keys() if (f.metadata["needs"] or (None,))[0] == key)
 
 
 def flag_of(key: str) -> str | None:
