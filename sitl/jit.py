@@ -26,8 +26,9 @@ from pathlib import Path
 import numba as nb
 
 _ROOT = Path(__file__).resolve().parent.parent
-KERNEL_SOURCES = ("sitl/jit.py", "sitl/params.py", "sitl/rng.py", "sitl/geometry.py", "sitl/world.py",
-                  "maps/wire.py", "autopilot/inputs.py", "autopilot/controller.py", "autopilot/network.py",
+# sitl/settings.py defines WorldRules, the record the kernels read by field position.
+KERNEL_SOURCES = ("sitl/jit.py", "sitl/params.py", "sitl/rng.py", "sitl/geometry.py", "sitl/settings.py",
+                  "sitl/world.py", "maps/wire.py", "autopilot/inputs.py", "autopilot/controller.py", "autopilot/network.py",
                   "autopilot/elman.py", "evolve/evaluator.py")
 
 
