@@ -63,7 +63,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from sitl.params import EVADER_CLEARANCE_MAX_M
+from sitl.settings import WorldSettings, dependents, unmet_needs, world_keys
 
 TARGET_MODES = ("fixed", "evader")
 FITNESS_KINDS = ("individual", "cooperative", "generalization")  # evolve.fitness.FITNESS keys
@@ -132,32 +132,18 @@ def _key(default: Any, kind: type, doc: str, **limits: Any) -> Any:
     return field(default=default, metadata={"spec": _Spec(kind, doc, **limits)})
 
 
-@dataclass(frozen=True)
-class WorldConfig:
-    map: str = _key("downtown", str, "map name (maps/NAME.geojson) or path to a .geojson file")
-    target: str = _key("fixed", str, "fixed, or evader (flees MAVs it detects)", choices=TARGET_MODES)
-    evader_speed_divisor: float | None = _key(
-        None, float, "evader speed = MAV speed / divisor; required for an evader", lo=1.0, lo_open=True
-    )
-    cooperative: bool = _key(False, bool, "two tags capture (experiment B); adds 2 inputs")
-    sonar_beam_deg: float = _key(
-        0.0,
-        float,
-        "full width of each sonar's beam for discs (teammates, the target), degrees; 0 = a ray. "
-        "Buildings are always cast along the axis",
-        lo=0.0,
-        hi=90.0,
-        omit_default=True,
-    )
-    evader_clearance_m: float = _key(
-        0.0,
-        float,
-        "the evader never moves nearer than this to a building edge or the map edge, m; 0 = right up "
-        "to them (random targets are placed 5 m clear)",
-        lo=0.0,
-        hi=EVADER_CLEARANCE_MAX_M,
-        omit_default=True,
-    )
+def _world_config() -> type:
+    """The [world] table: one key per world key that ``sitl.settings.WorldSettings`` gives a
+    ``toml`` entry (its kind, doc and limits), in the settings' order."""
+    fields = [(f.name, f.type, _key(f.default, **f.metadata["toml"]))
+              for f in world_keys() if f.metadata["toml"] is not None]
+    cls = dataclasses.make_dataclass("WorldConfig", fields, frozen=True)
+    cls.__module__ = __name__
+    cls.__doc__ = "The [world] table of an experiment file (the keys of ``sitl.settings.WorldSettings``)."
+    return cls
+
+
+WorldConfig = _world_config()
 
 
 @dataclass(frozen=True)
@@ -290,6 +276,13 @@ class ExperimentConfig:
         return (self.n_inputs, self.network.hidden, N_OUTPUTS)
 
 
+def world_settings(cfg: ExperimentConfig) -> WorldSettings:
+    """The experiment's world keys as the one settings value every consumer takes: the [world]
+    section key for key (same names), and the network's tag trigger."""
+    keys = {f.name: getattr(cfg.world, f.name) for f in dataclasses.fields(WorldConfig)}
+    return WorldSettings(**keys, tag_trigger=cfg.network.tag_trigger)
+
+
 def _section_keys(section: str) -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(_SECTIONS[section]))
 
@@ -391,14 +384,12 @@ def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
             f"{source}: 'world.evader_speed_divisor' is required when world.target = 'evader' "
             "(the evader moves at MAV speed / divisor; the paper's A1..A5 use 2..6)"
         )
-    if w.target == "fixed" and w.evader_speed_divisor is not None:
-        raise ConfigError(f"{source}: 'world.evader_speed_divisor' applies only to world.target = 'evader'")
+    for key, other, value in unmet_needs({f.name: getattr(w, f.name) for f in dataclasses.fields(WorldConfig)}):
+        raise ConfigError(f"{source}: 'world.{key}' applies only to world.{other} = '{value}'")
     ctrl = cfg.network.controller
     if ctrl not in CONTROLLERS and not _PLUGIN_RE.match(ctrl):
         raise ConfigError(f"{source}: 'network.controller' must be one of {', '.join(CONTROLLERS)} or "
                           f"module:Class of your own, got {ctrl!r}")
-    if w.target == "fixed" and w.evader_clearance_m != 0.0:
-        raise ConfigError(f"{source}: 'world.evader_clearance_m' applies only to world.target = 'evader'")
     flights = recorded_flights(cfg.budget.generations, cfg.record.flights_every)
     if flights > FLIGHTS_MAX:
         raise ConfigError(
@@ -603,16 +594,10 @@ def with_overrides(cfg: ExperimentConfig, **overrides: Any) -> ExperimentConfig:
             data[sec][k] = value
         else:
             data[dotted] = value
-    target_keys = {"target", "world.target"}
-    divisor_keys = {"evader_speed_divisor", "world.evader_speed_divisor"}
-    if (
-        data["world"].get("target") == "fixed"
-        and given.keys() & target_keys
-        and not given.keys() & divisor_keys
-    ):
-        data["world"].pop("evader_speed_divisor", None)
-        if not given.keys() & {"evader_clearance_m", "world.evader_clearance_m"}:
-            data["world"].pop("evader_clearance_m", None)
+    if data["world"].get("target") == "fixed" and given.keys() & {"target", "world.target"}:
+        for key in dependents("target"):  # the evader's keys, unless given with the fixed target
+            if not given.keys() & {key, f"world.{key}"}:
+                data["world"].pop(key, None)
     if given.keys() & {"kind", "fitness.kind"} and not given.keys() & {"beta_of", "fitness.beta_of"}:
         data["fitness"].pop("beta_of", None)
     return experiment_from_dict(data, source=source)

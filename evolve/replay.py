@@ -25,6 +25,7 @@ from evolve.run_dir import (
     read_run_config,
     run_seed_of,
 )
+from sitl.settings import WorldSettings, world_keys
 
 
 @dataclass(frozen=True, eq=False)
@@ -33,30 +34,38 @@ class ReplaySource:
 
     genome          (G,) float64, the best team of ``generation`` (first of ties), as evaluated
     layout          its controller (autopilot.controller.Controller: name, sizes)
-    map_name        the config's world.map (a packaged name or a .geojson path)
-    cooperative     two tags capture
-    evader_divisor  evader speed divisor; None for a fixed target
+    world           the run's world settings (``evolve.config.world_settings`` of its config)
     seed            the episode seed of test ``test`` in ``generation``
     experiment      the experiment's name
-    tag_trigger     the config's network.tag_trigger
-    sonar_beam_deg  the config's world.sonar_beam_deg
-    evader_clearance_m  the config's world.evader_clearance_m
     """
 
     genome: np.ndarray
     layout: Any  # autopilot.controller.Controller
-    map_name: str
-    cooperative: bool
-    evader_divisor: float | None
+    world: WorldSettings
     seed: int
     experiment: str
     generation: int = 0
     test: int = 0
     team: int = 0
     fitness: float = math.nan
-    tag_trigger: str = "level"
-    sonar_beam_deg: float = 0.0
-    evader_clearance_m: float = 0.0
+
+    # The world keys read off the source (``rs.sonar_beam_deg``, ``rs.tag_trigger``, ...), and two
+    # by the names replay's callers have always used.
+    def __getattr__(self, name: str) -> Any:
+        if name in _WORLD_KEYS:
+            return getattr(self.world, name)
+        raise AttributeError(name)
+
+    @property
+    def map_name(self) -> str:
+        return self.world.map
+
+    @property
+    def evader_divisor(self) -> float | None:
+        return self.world.evader_divisor
+
+
+_WORLD_KEYS = frozenset(f.name for f in world_keys())
 
 
 def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySource:
@@ -93,16 +102,11 @@ def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySou
     return ReplaySource(
         genome=result.genomes[team].copy(),
         layout=parts.layout,
-        map_name=cfg.world.map,
-        cooperative=cfg.world.cooperative,
-        evader_divisor=cfg.world.evader_speed_divisor if cfg.world.target == "evader" else None,
+        world=parts.evaluator.world,
         seed=int(result.seeds[int(test)]),
         experiment=cfg.name,
         generation=int(generation),
         test=int(test),
         team=team,
         fitness=float(result.fitness[team]),
-        tag_trigger=cfg.network.tag_trigger,
-        sonar_beam_deg=cfg.world.sonar_beam_deg,
-        evader_clearance_m=cfg.world.evader_clearance_m,
     )

@@ -349,3 +349,11 @@ def sonar_buildings_t(grid, px, py, s, c, h, front_sector=-1):
         t1 = _ray_buildings_t(grid, cell, front_sector, px, py, s, c)
         t2 = _ray_buildings_t(grid, cell, (front_sector + 2) % N_SECTORS, px, py, rx, ry)
     return t0, t1, t2
+
+
+@kernel(inline=True)
+def outside_rect(x_m, y_m, width_m, height_m, margin_m):
+    """The one rule of where a point may be: False when (x, y) is at least ``margin_m`` inside the
+    map's rectangle (on the line counts as inside). A MAV's own death at the edge (margin 0), the
+    evader's free directions (its clearance) and target placement (``sitl.scenario``) use it."""
+    return x_m < margin_m or x_m > width_m - margin_m or y_m < margin_m or y_m > height_m - margin_m
