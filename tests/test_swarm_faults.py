@@ -11,15 +11,20 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 
+import numpy as np
 import pymavlink.dialects.v20.common as mavdef
 import pytest
 
+from autopilot.genome_file import load_genome
 from maps.loader import load_map
-from sitl.mavlink_io import step_of_time_ms
+from sitl.mavlink_io import MSGS, parse_datagram, ports_for, step_of_time_ms, unpack_payload
 from sitl.params import MAX_TURN_RAD, STEP_S
+from sitl.swarm import pick_base_port
 from tests.conftest import (
     SwarmRun,
+    batch_reference,
     is_loopback_address,
     long_flight_genome,
     processes_with,
@@ -29,7 +34,6 @@ from tests.conftest import (
     socket_addresses,
     swarm_marker,
     tlog_messages,
-    tlog_steps,
     wait_for_line,
     wait_no_processes,
     wait_until,
@@ -38,6 +42,7 @@ from tests.conftest import (
 pytestmark = pytest.mark.swarm
 
 DOWNTOWN = load_map("downtown")
+_GPI = MSGS["GLOBAL_POSITION_INT"]
 
 
 @pytest.fixture(scope="module")
@@ -46,23 +51,56 @@ def long_genome(tmp_path_factory):
     return save_test_genome(path, long_flight_genome(DOWNTOWN), False)
 
 
+def _long(path) -> np.ndarray:
+    return load_genome(path).genome
+
+
+def _live_step(tool: socket.socket, seen: list[int]) -> int:
+    """The latest step vehicle 1 has reported on its external link (its GLOBAL_POSITION_INT):
+    reads what is queued now (non-blocking, so a stream of one datagram a step cannot hold it)."""
+    for _ in range(100_000):
+        try:
+            data = tool.recv(65535)
+        except BlockingIOError:
+            break
+        for fr in parse_datagram(data):
+            if fr.msgid == _GPI.id:
+                seen[0] = max(seen[0], step_of_time_ms(unpack_payload(_GPI, fr.payload)["time_boot_ms"]))
+    return seen[0]
+
+
 def test_killed_vehicle_is_lost_and_dead_autopilot_engages_failsafe(long_genome, tmp_path):
     rec = tmp_path / "rec"
     log = tmp_path / "swarm.log"
+    # Vehicle 1 must be killed before it ends on its own (step 1,754 in the batch world): the
+    # step it is killed after is read live from vehicle 1's own telemetry, whatever is queued at
+    # each poll (the ground station's .tlog is written in buffered chunks and lagged the flight
+    # by over 1,700 steps on a loaded machine).
+    ref, _ = batch_reference(DOWNTOWN, _long(long_genome), seed=0, cooperative=False, evader_divisor=None)
+    own_end = {m["id"]: m["end_step"] for m in ref["mavs"]}[1]
+    assert own_end >= 1000, own_end
+    base = pick_base_port(4)
+    tool = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tool.bind(("127.0.0.1", ports_for(base, 1).external))
+    tool.setblocking(False)
     run = SwarmRun(["--count", "4", "--genome", str(long_genome), "--map", "downtown", "--seed", "0",
-                    "--base-port", "0", "--record", str(rec), "--lost-timeout", "1.0",
+                    "--base-port", str(base), "--external", "--record", str(rec), "--lost-timeout", "1.0",
                     "--command-timeout", "0.5"], log)
     try:
         line = wait_for_line(log, "all ready", timeout=90, proc=run.proc)
         pids = ready_pids(line)
         # Really separate: one OS process per vehicle and per autopilot, none of them the launcher.
         assert len(set(pids.values())) == 8 and run.proc.pid not in pids.values()
-        wait_until(lambda: tlog_steps(rec / "mav1.tlog") >= 20, "step 20 in mav1.tlog", timeout=60, proc=run.proc)
-        os.kill(pids["vehicle1"], signal.SIGKILL)  # mid-flight: the team flies ~2,000 steps
+        seen = [0]
+        wait_until(lambda: _live_step(tool, seen) >= 20, "step 20 from vehicle 1", timeout=60, proc=run.proc)
+        os.kill(pids["vehicle1"], signal.SIGKILL)  # mid-flight
         os.kill(pids["autopilot2"], signal.SIGKILL)
+        killed_after = seen[0]
         rc, _ = run.wait(timeout=150)
     finally:
         run.kill()
+        tool.close()
+    assert killed_after < own_end
     assert rc == 0, run.stderr()
     assert wait_no_processes(swarm_marker(run.proc.pid)) == []
     out = read_outcome(rec / "outcome.json")
