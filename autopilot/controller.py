@@ -64,7 +64,9 @@ def alloc(spec, n_mavs, n_rows):
 
 
 def prepare(spec, genome, state):
-    raise NotImplementedError("a controller implements prepare with numba.extending.overload for its spec type")
+    raise NotImplementedError(
+        "a controller implements prepare with numba.extending.overload for its spec type"
+    )
 
 
 def step(spec, state, n_rows, row_mav, inp, out0, out1):
@@ -83,7 +85,9 @@ def uncached(dispatcher, **replace):
     glb = dict(f.__globals__)
     glb.update(replace)
     copy = types.FunctionType(f.__code__, glb, f.__name__, f.__defaults__, f.__closure__)
-    opts = {k: v for k, v in dispatcher.targetoptions.items() if k not in ("cache", "nopython")}  # njit sets nopython
+    opts = {
+        k: v for k, v in dispatcher.targetoptions.items() if k not in ("cache", "nopython")
+    }  # njit sets nopython
     return nb.njit(**opts)(copy)
 
 
@@ -143,8 +147,11 @@ class Controller:
         return f"{self.name} {self.n_in}-{self.n_hidden}-{self.n_out}"
 
     def __eq__(self, other: object) -> bool:
-        return (type(other) is type(self) and (self.n_in, self.n_hidden, self.n_out)
-                == (other.n_in, other.n_hidden, other.n_out))
+        return type(other) is type(self) and (self.n_in, self.n_hidden, self.n_out) == (
+            other.n_in,
+            other.n_hidden,
+            other.n_out,
+        )
 
     def __hash__(self) -> int:
         return hash((type(self).__name__, self.n_in, self.n_hidden, self.n_out))
@@ -229,8 +236,9 @@ class Policy:
     def __init__(self, controller: Controller, genome: np.ndarray):
         genome = np.ascontiguousarray(genome, dtype=np.float64)
         if genome.shape != (controller.genome_length,):
-            raise ValueError(f"genome has {genome.size} genes; {controller.describe()} needs "
-                             f"{controller.genome_length}")
+            raise ValueError(
+                f"genome has {genome.size} genes; {controller.describe()} needs {controller.genome_length}"
+            )
         self.controller = controller
         self.spec = controller.spec
         rows = padded_rows(1)

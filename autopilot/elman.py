@@ -88,26 +88,51 @@ def elman_rows(w, u, b1, v, b2, mem, h, n_rows, row_mav, inp, out0, out1):
 @overload(ctl.alloc)
 def _alloc(spec, n_mavs, n_rows):
     if ctl.is_spec(spec, ElmanSpec):
+
         def impl(spec, n_mavs, n_rows):
             h = spec.n_hidden
-            return (np.zeros((h, spec.n_in)), np.zeros((h, h)), np.zeros(h), np.zeros((2, h)), np.zeros(2),
-                    np.zeros((n_mavs, h)), np.zeros(h))
+            return (
+                np.zeros((h, spec.n_in)),
+                np.zeros((h, h)),
+                np.zeros(h),
+                np.zeros((2, h)),
+                np.zeros(2),
+                np.zeros((n_mavs, h)),
+                np.zeros(h),
+            )
+
         return impl
 
 
 @overload(ctl.prepare, inline="always")
 def _prepare(spec, genome, state):
     if ctl.is_spec(spec, ElmanSpec):
+
         def impl(spec, genome, state):
             unpack(genome, spec.n_in, spec.n_hidden, state[0], state[1], state[2], state[3], state[4])
             state[5][:, :] = 0.0  # h(-1) = 0 for every MAV
+
         return impl
 
 
 @overload(ctl.step, inline="always")
 def _step(spec, state, n_rows, row_mav, inp, out0, out1):
     if ctl.is_spec(spec, ElmanSpec):
+
         def impl(spec, state, n_rows, row_mav, inp, out0, out1):
-            elman_rows(state[0], state[1], state[2], state[3], state[4], state[5], state[6], n_rows, row_mav, inp,
-                       out0, out1)
+            elman_rows(
+                state[0],
+                state[1],
+                state[2],
+                state[3],
+                state[4],
+                state[5],
+                state[6],
+                n_rows,
+                row_mav,
+                inp,
+                out0,
+                out1,
+            )
+
         return impl

@@ -98,8 +98,9 @@ def save_genome(path, gf: GenomeFile) -> Path:
     except ValueError as exc:  # an unknown controller
         raise GenomeError(f"{path}: {exc}") from None
     if genome.shape != (length,):
-        raise GenomeError(f"{path}: genome has {genome.size} genes, {gf.controller} {gf.layout.describe()} needs "
-                          f"{length}")
+        raise GenomeError(
+            f"{path}: genome has {genome.size} genes, {gf.controller} {gf.layout.describe()} needs {length}"
+        )
     try:
         provenance = json.dumps(gf.provenance, sort_keys=True, allow_nan=False)
     except ValueError:
@@ -111,11 +112,17 @@ def save_genome(path, gf: GenomeFile) -> Path:
     except OSError as exc:
         raise named_os_error(exc, path) from exc
     buf = io.BytesIO()  # the same bytes np.savez writes into a file
-    np.savez(buf, format=np.array(FORMAT), genome=genome,
-             layout=np.array([gf.layout.n_in, gf.layout.n_hidden, gf.layout.n_out], dtype=np.int64),
-             model_version=np.array(gf.model_version, dtype=np.int64),
-             experiment=np.array(gf.experiment), fitness=np.array(gf.fitness, dtype=np.float64),
-             provenance=np.array(provenance), **extra)
+    np.savez(
+        buf,
+        format=np.array(FORMAT),
+        genome=genome,
+        layout=np.array([gf.layout.n_in, gf.layout.n_hidden, gf.layout.n_out], dtype=np.int64),
+        model_version=np.array(gf.model_version, dtype=np.int64),
+        experiment=np.array(gf.experiment),
+        fitness=np.array(gf.fitness, dtype=np.float64),
+        provenance=np.array(provenance),
+        **extra,
+    )
     atomic_write_bytes(path, buf.getvalue(), durable=False)
     return path
 
@@ -155,15 +162,18 @@ def load_genome(path, expect_layout: Layout | None = None) -> GenomeFile:
         raise GenomeError(f"{path}: field 'format' is {str(data['format'])!r}, expected {FORMAT!r}")
     unknown = sorted(set(data) - set(FIELDS))
     if unknown:
-        raise GenomeError(f"{path}: field '{unknown[0]}' is not one this mavswarm knows (known: "
-                          f"{', '.join(FIELDS)}); was the file written by a newer version?")
+        raise GenomeError(
+            f"{path}: field '{unknown[0]}' is not one this mavswarm knows (known: "
+            f"{', '.join(FIELDS)}); was the file written by a newer version?"
+        )
     mv = data["model_version"]
     if mv.shape != () or mv.dtype.kind not in "iu":
         raise GenomeError(f"{path}: field 'model_version' must be {FIELDS['model_version']}, got {_what(mv)}")
     version = int(mv)
     if version != MODEL_VERSION:
-        raise GenomeError(f"{path}: field 'model_version' is {version}; this mavswarm flies model version "
-                          f"{MODEL_VERSION}")
+        raise GenomeError(
+            f"{path}: field 'model_version' is {version}; this mavswarm flies model version {MODEL_VERSION}"
+        )
     lay = data["layout"]
     if lay.shape != (3,) or lay.dtype.kind not in "iu" or lay[2] != 2 or lay[0] not in (7, 9) or lay[1] < 1:
         raise GenomeError(f"{path}: field 'layout' must be {FIELDS['layout']}, got {_what(lay)}")
@@ -177,18 +187,26 @@ def load_genome(path, expect_layout: Layout | None = None) -> GenomeFile:
     if genome.dtype != np.float64:
         raise GenomeError(f"{path}: field 'genome' must be float64, got {genome.dtype}")
     if genome.shape != (length,):
-        raise GenomeError(f"{path}: field 'genome' has shape {genome.shape}, {controller} {layout.describe()} "
-                          f"needs ({length},)")
+        raise GenomeError(
+            f"{path}: field 'genome' has shape {genome.shape}, {controller} {layout.describe()} "
+            f"needs ({length},)"
+        )
     bad = np.flatnonzero(~np.isfinite(genome))
     if bad.size:
-        raise GenomeError(f"{path}: field 'genome' has {bad.size} non-finite genes (the first, gene {bad[0]}, "
-                          f"is {float(genome[bad[0]])!r}); a genome must be finite")
+        raise GenomeError(
+            f"{path}: field 'genome' has {bad.size} non-finite genes (the first, gene {bad[0]}, "
+            f"is {float(genome[bad[0]])!r}); a genome must be finite"
+        )
     if expect_layout is not None and layout != expect_layout:
-        raise GenomeError(f"{path}: layout {layout.describe()} does not fit this scenario, which needs "
-                          f"{expect_layout.describe()} (cooperative genomes are 9-input)")
+        raise GenomeError(
+            f"{path}: layout {layout.describe()} does not fit this scenario, which needs "
+            f"{expect_layout.describe()} (cooperative genomes are 9-input)"
+        )
     trigger = _string(path, data, "tag_trigger") if "tag_trigger" in data else "level"
     if trigger not in TAG_TRIGGERS:
-        raise GenomeError(f"{path}: field 'tag_trigger' is {trigger!r}, expected one of {', '.join(TAG_TRIGGERS)}")
+        raise GenomeError(
+            f"{path}: field 'tag_trigger' is {trigger!r}, expected one of {', '.join(TAG_TRIGGERS)}"
+        )
     experiment = _string(path, data, "experiment") if "experiment" in data else ""
     fitness = math.nan
     if "fitness" in data:
@@ -204,7 +222,16 @@ def load_genome(path, expect_layout: Layout | None = None) -> GenomeFile:
         except ValueError as exc:  # JSONDecodeError is a ValueError, and so is a NaN constant
             raise GenomeError(f"{path}: field 'provenance' is not JSON with finite numbers ({exc})") from None
         if not isinstance(prov, dict):
-            raise GenomeError(f"{path}: field 'provenance' must be {FIELDS['provenance']}, got JSON "
-                              f"{type(prov).__name__}")
-    return GenomeFile(genome=genome, layout=layout, model_version=version, experiment=experiment,
-                      fitness=fitness, provenance=prov, tag_trigger=trigger, controller=controller)
+            raise GenomeError(
+                f"{path}: field 'provenance' must be {FIELDS['provenance']}, got JSON {type(prov).__name__}"
+            )
+    return GenomeFile(
+        genome=genome,
+        layout=layout,
+        model_version=version,
+        experiment=experiment,
+        fitness=fitness,
+        provenance=prov,
+        tag_trigger=trigger,
+        controller=controller,
+    )

@@ -72,8 +72,23 @@ def bearing_sector(dx_m, dy_m, heading_rad, sin_hint, cos_hint):
 
 
 @kernel(inline=True)
-def encode_inputs(own_x_m, own_y_m, heading_rad, sin_hint, cos_hint, target_x_m, target_y_m, range_cm_left,
-                  range_cm_front, range_cm_right, diagonal_m, cooperative, target_tagged, teammate_near, out):
+def encode_inputs(
+    own_x_m,
+    own_y_m,
+    heading_rad,
+    sin_hint,
+    cos_hint,
+    target_x_m,
+    target_y_m,
+    range_cm_left,
+    range_cm_front,
+    range_cm_right,
+    diagonal_m,
+    cooperative,
+    target_tagged,
+    teammate_near,
+    out,
+):
     """Fill ``out`` (7 or 9 floats) from wire values: distance level, Gray-coded bearing sector
     (3 bits, most significant first), three sonar inputs, and in cooperative mode the target's
     tagged flag and the teammate-nearby flag. ``heading_rad`` is the wire heading; (sin_hint,

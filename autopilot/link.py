@@ -44,10 +44,12 @@ from sitl.mavlink_io import (
 _GPI = MSGS["GLOBAL_POSITION_INT"]
 _DS = MSGS["DISTANCE_SENSOR"]
 _ACK = MSGS["COMMAND_ACK"]
-STEER_TYPE_MASK = (mavdef.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
-                   | mavdef.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
-                   | mavdef.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
-                   | mavdef.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)
+STEER_TYPE_MASK = (
+    mavdef.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+    | mavdef.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+    | mavdef.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+    | mavdef.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+)
 TAG_ACK_TIMEOUT_S = 0.25
 TAG_RETRIES = 20
 # The vehicle sends ~5 frames a step in one or two datagrams; the bound only keeps a flood from
@@ -84,8 +86,15 @@ class AutopilotCounters:
 class AutopilotLink:
     """``vehicle_addr``: the vehicle's socket for this link (P + 10·I + 4)."""
 
-    def __init__(self, instance: int, bind_port: int, vehicle_addr: tuple[str, int], signing_key: bytes | None,
-                 *, autopilot_key: bytes | None = None):
+    def __init__(
+        self,
+        instance: int,
+        bind_port: int,
+        vehicle_addr: tuple[str, int],
+        signing_key: bytes | None,
+        *,
+        autopilot_key: bytes | None = None,
+    ):
         self.sysid = instance + 1
         self.vehicle_addr = (socket.gethostbyname(vehicle_addr[0]), int(vehicle_addr[1]))
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -130,10 +139,15 @@ class AutopilotLink:
                 elif fr.msgid == _DS.id:
                     f = unpack_payload(_DS, fr.payload)
                     if 0 <= f["id"] <= 2:
-                        self._step(step_of_time_ms(f["time_boot_ms"])).ranges_cm[f["id"]] = f["current_distance"]
+                        self._step(step_of_time_ms(f["time_boot_ms"])).ranges_cm[f["id"]] = f[
+                            "current_distance"
+                        ]
                 elif fr.msgid == _ACK.id:
                     f = unpack_payload(_ACK, fr.payload)
-                    if f["command"] == mavdef.MAV_CMD_DO_FLIGHTTERMINATION and f["target_system"] == self.sysid:
+                    if (
+                        f["command"] == mavdef.MAV_CMD_DO_FLIGHTTERMINATION
+                        and f["target_system"] == self.sysid
+                    ):
                         self.acks[f["result_param2"]] = f["result"]
 
     def _step(self, k: int) -> StepTelemetry:
@@ -175,23 +189,51 @@ class AutopilotLink:
             self.counters.clipped_yaw_rate += 1
             yaw_rate_rad_s = math.copysign(MAX_BODY_YAW_RATE_RAD_S, yaw_rate_rad_s)
         self.commands[k] = (yaw_rate_rad_s, self.commands.get(k, (0.0, False))[1])
-        frames = [self.enc.encode("SET_ATTITUDE_TARGET", time_boot_ms=step_time_ms(k), target_system=self.sysid,
-                                  target_component=VEHICLE_COMPID, type_mask=STEER_TYPE_MASK, q=[1.0, 0.0, 0.0, 0.0],
-                                  body_roll_rate=0.0, body_pitch_rate=0.0, body_yaw_rate=yaw_rate_rad_s,
-                                  thrust=0.0)]
+        frames = [
+            self.enc.encode(
+                "SET_ATTITUDE_TARGET",
+                time_boot_ms=step_time_ms(k),
+                target_system=self.sysid,
+                target_component=VEHICLE_COMPID,
+                type_mask=STEER_TYPE_MASK,
+                q=[1.0, 0.0, 0.0, 0.0],
+                body_roll_rate=0.0,
+                body_pitch_rate=0.0,
+                body_yaw_rate=yaw_rate_rad_s,
+                thrust=0.0,
+            )
+        ]
         if k % STEPS_PER_SECOND == 0:
-            frames.append(self.enc.encode("HEARTBEAT", type=mavdef.MAV_TYPE_ONBOARD_CONTROLLER,
-                                          autopilot=mavdef.MAV_AUTOPILOT_INVALID, base_mode=0, custom_mode=0,
-                                          system_status=mavdef.MAV_STATE_ACTIVE, mavlink_version=3))
+            frames.append(
+                self.enc.encode(
+                    "HEARTBEAT",
+                    type=mavdef.MAV_TYPE_ONBOARD_CONTROLLER,
+                    autopilot=mavdef.MAV_AUTOPILOT_INVALID,
+                    base_mode=0,
+                    custom_mode=0,
+                    system_status=mavdef.MAV_STATE_ACTIVE,
+                    mavlink_version=3,
+                )
+            )
         self._send(frames)
 
     def tag(self, k: int) -> bool:
         """MAV_CMD_DO_FLIGHTTERMINATION for step k (param2 = k), repeated until acknowledged."""
         self.commands[k] = (0.0, True)
         for attempt in range(TAG_RETRIES):
-            self._send([self.enc.encode("COMMAND_LONG", target_system=self.sysid, target_component=VEHICLE_COMPID,
-                                        command=mavdef.MAV_CMD_DO_FLIGHTTERMINATION, confirmation=attempt,
-                                        param1=1.0, param2=float(k))])
+            self._send(
+                [
+                    self.enc.encode(
+                        "COMMAND_LONG",
+                        target_system=self.sysid,
+                        target_component=VEHICLE_COMPID,
+                        command=mavdef.MAV_CMD_DO_FLIGHTTERMINATION,
+                        confirmation=attempt,
+                        param1=1.0,
+                        param2=float(k),
+                    )
+                ]
+            )
             deadline = time.monotonic() + TAG_ACK_TIMEOUT_S
             while time.monotonic() < deadline:
                 self.wait(deadline - time.monotonic())
@@ -204,8 +246,18 @@ class AutopilotLink:
         """Send step k's commands again (freshly framed, so that a signed repeat is no replay)."""
         yaw_rate, tagged = self.commands[k]
         if tagged:
-            self._send([self.enc.encode("COMMAND_LONG", target_system=self.sysid, target_component=VEHICLE_COMPID,
-                                        command=mavdef.MAV_CMD_DO_FLIGHTTERMINATION, param1=1.0, param2=float(k))])
+            self._send(
+                [
+                    self.enc.encode(
+                        "COMMAND_LONG",
+                        target_system=self.sysid,
+                        target_component=VEHICLE_COMPID,
+                        command=mavdef.MAV_CMD_DO_FLIGHTTERMINATION,
+                        param1=1.0,
+                        param2=float(k),
+                    )
+                ]
+            )
         self.steer(k, yaw_rate)
         self.counters.repeats += 1
         for old in [s for s in self.commands if s < k - 8]:

@@ -49,35 +49,73 @@ SILENCE_EXIT_S = 60.0  # nothing from the swarm for this long: stop
 def build_parser() -> argparse.ArgumentParser:
     from sitl.cli_help import FORMATTER, add_version, examples
 
-    p = argparse.ArgumentParser(prog="mav-autopilot", description="Onboard controller of one MAV: an evolved "
-                                "network fed only by MAVLink telemetry and zenoh broadcasts.\n"
-                                "mav-swarm up starts one per vehicle; by hand, give it the flags of its vehicle.",
-                                formatter_class=FORMATTER, epilog=examples(
-                                    "mav-autopilot --instance 0 --genome g.npz --map plain",
-                                    "mav-autopilot --instance 1 --genome coop.npz --cooperative --base-port 15000",
-                                    "mav-autopilot --instance 0 --genome g.npz --vehicle 127.0.0.1:14564"))
+    p = argparse.ArgumentParser(
+        prog="mav-autopilot",
+        description="Onboard controller of one MAV: an evolved "
+        "network fed only by MAVLink telemetry and zenoh broadcasts.\n"
+        "mav-swarm up starts one per vehicle; by hand, give it the flags of its vehicle.",
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-autopilot --instance 0 --genome g.npz --map plain",
+            "mav-autopilot --instance 1 --genome coop.npz --cooperative --base-port 15000",
+            "mav-autopilot --instance 0 --genome g.npz --vehicle 127.0.0.1:14564",
+        ),
+    )
     add_version(p)
-    p.add_argument("--instance", type=int, required=True, metavar="I",
-                   help="instance I: drives vehicle I (system id I + 1), ports P + 10·I")
-    p.add_argument("--genome", required=True, metavar="G.npz", help="the genome file to fly (its controller and "
-                   "tag trigger)")
+    p.add_argument(
+        "--instance",
+        type=int,
+        required=True,
+        metavar="I",
+        help="instance I: drives vehicle I (system id I + 1), ports P + 10·I",
+    )
+    p.add_argument(
+        "--genome",
+        required=True,
+        metavar="G.npz",
+        help="the genome file to fly (its controller and tag trigger)",
+    )
     p.add_argument("--map", default="downtown", help="map name or file (geodetic origin and size)")
     p.add_argument("--cooperative", action="store_true", help="cooperative inputs (9-input genomes)")
-    p.add_argument("--count", type=int, default=4, help="MAVs in the swarm (teammates' broadcasts; default "
-                   "%(default)s)")
-    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT, help="base port P (default %(default)s)")
-    p.add_argument("--zenoh-port", type=int, default=None, help="the target process's zenoh router port "
-                   "(default P + 9)")
-    p.add_argument("--prefix", default="mavswarm/default", help="zenoh key prefix of the swarm (default %(default)s)")
-    p.add_argument("--vehicle", metavar="HOST:PORT", default=None,
-                   help="the vehicle's MAVLink address for this link (default 127.0.0.1:P + 10·I + 4)")
+    p.add_argument(
+        "--count", type=int, default=4, help="MAVs in the swarm (teammates' broadcasts; default %(default)s)"
+    )
+    p.add_argument(
+        "--base-port", type=int, default=DEFAULT_BASE_PORT, help="base port P (default %(default)s)"
+    )
+    p.add_argument(
+        "--zenoh-port", type=int, default=None, help="the target process's zenoh router port (default P + 9)"
+    )
+    p.add_argument(
+        "--prefix", default="mavswarm/default", help="zenoh key prefix of the swarm (default %(default)s)"
+    )
+    p.add_argument(
+        "--vehicle",
+        metavar="HOST:PORT",
+        default=None,
+        help="the vehicle's MAVLink address for this link (default 127.0.0.1:P + 10·I + 4)",
+    )
     p.add_argument("--bind-port", type=int, default=None, help="own UDP port (default P + 10·I + 1)")
-    p.add_argument("--signing-key", metavar="FILE", default=None,
-                   help="MAVLink 2 signing key of the vehicle link (mav-gs keygen): sign, refuse unsigned frames")
-    p.add_argument("--secrets-fd", type=int, default=None, metavar="N",
-                   help="read the swarm's credentials from this inherited pipe (mav-swarm up does this)")
-    p.add_argument("--start-timeout", type=float, default=600.0, metavar="S",
-                   help="give up when the episode has not begun after this long (default %(default)s)")
+    p.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        default=None,
+        help="MAVLink 2 signing key of the vehicle link (mav-gs keygen): sign, refuse unsigned frames",
+    )
+    p.add_argument(
+        "--secrets-fd",
+        type=int,
+        default=None,
+        metavar="N",
+        help="read the swarm's credentials from this inherited pipe (mav-swarm up does this)",
+    )
+    p.add_argument(
+        "--start-timeout",
+        type=float,
+        default=600.0,
+        metavar="S",
+        help="give up when the episode has not begun after this long (default %(default)s)",
+    )
     return p
 
 
@@ -90,7 +128,23 @@ def warm_kernels(controller, n: int, cooperative: bool, lat0: float, lon0: float
     x, y = e7_to_metres(0, 0, lat0, lon0)
     teammate_nearby(0, np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.bool_))
     inp = np.zeros(controller.n_in)
-    encode_inputs(x, y, cdeg_to_heading(0), 0.0, 1.0, x, y, 3001, 3001, 3001, diagonal_m, bool(cooperative), False, False, inp)
+    encode_inputs(
+        x,
+        y,
+        cdeg_to_heading(0),
+        0.0,
+        1.0,
+        x,
+        y,
+        3001,
+        3001,
+        3001,
+        diagonal_m,
+        bool(cooperative),
+        False,
+        False,
+        inp,
+    )
     turn, high = decide(*net.outputs(inp))
     tag_fires(high, True, False)
     turn_to_yaw_rate(turn)
@@ -104,8 +158,10 @@ class Autopilot:
         gf = load_genome(args.genome)
         want = N_INPUTS_COOPERATIVE if args.cooperative else N_INPUTS_INDIVIDUAL
         if gf.layout.n_in != want:
-            raise GenomeError(f"{args.genome}: layout {gf.layout.describe()} does not fit this scenario, which needs "
-                              f"{want} inputs ({'cooperative' if args.cooperative else 'individual'})")
+            raise GenomeError(
+                f"{args.genome}: layout {gf.layout.describe()} does not fit this scenario, which needs "
+                f"{want} inputs ({'cooperative' if args.cooperative else 'individual'})"
+            )
         self.net = Policy(gf.make_controller(), gf.genome)  # the genome file names its controller
         self.tag_rising = gf.tag_trigger == "rising"  # the genome file says how its tag output fires
         self.prev_high = True  # tag output at this MAV's previous step; none yet counts as high
@@ -130,8 +186,13 @@ class Autopilot:
             except (OSError, ValueError) as exc:
                 raise UsageError(f"--signing-key: {exc}") from None
         self.creds = read_secrets_fd(args.secrets_fd) if args.secrets_fd is not None else None
-        self.link = AutopilotLink(i, args.bind_port or ports.autopilot, vehicle, key,
-                                  autopilot_key=self.creds.link_key if self.creds else None)
+        self.link = AutopilotLink(
+            i,
+            args.bind_port or ports.autopilot,
+            vehicle,
+            key,
+            autopilot_key=self.creds.link_key if self.creds else None,
+        )
         self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix, self.creds)
         self.refused = 0  # broadcasts dropped by BroadcastMsg.check
         self.bus.subscribe(self.bus.keys.broadcast)
@@ -164,17 +225,26 @@ class Autopilot:
         return got
 
     def warm_up(self) -> None:
-        warm_kernels(self.net.controller, self.xw.shape[0], self.cooperative, self.lat0, self.lon0, self.diagonal_m)
+        warm_kernels(
+            self.net.controller, self.xw.shape[0], self.cooperative, self.lat0, self.lon0, self.diagonal_m
+        )
 
     def run(self) -> int:
         self.warm_up()
-        print(f"mav-autopilot {self.i}: ready {process_start_s():.2f} s after start", file=sys.stderr, flush=True)
+        print(
+            f"mav-autopilot {self.i}: ready {process_start_s():.2f} s after start",
+            file=sys.stderr,
+            flush=True,
+        )
         announcer = ReadyAnnouncer(self.bus, "autopilot", self.i, os.getpid())
         give_up = time.monotonic() + self.start_timeout_s
         while self.broadcast is None:
             if time.monotonic() > give_up:
-                print(f"mav-autopilot {self.i}: the episode has not begun after {self.start_timeout_s:g} s; "
-                      "stopping", file=sys.stderr)
+                print(
+                    f"mav-autopilot {self.i}: the episode has not begun after {self.start_timeout_s:g} s; "
+                    "stopping",
+                    file=sys.stderr,
+                )
                 return 3
             announcer.tick()
             self.link.poll()
@@ -208,9 +278,19 @@ class Autopilot:
             done_k = b.k
             served = t.copies
             last_news = time.monotonic()
-        print("mav-autopilot stats " + json.dumps({"instance": self.i, "steps": self.steps, "tags": self.tags,
-                                                   "refused_bus": self.refused + self.bus.refused,
-                                                   **self.link.stats()}), file=sys.stderr)
+        print(
+            "mav-autopilot stats "
+            + json.dumps(
+                {
+                    "instance": self.i,
+                    "steps": self.steps,
+                    "tags": self.tags,
+                    "refused_bus": self.refused + self.bus.refused,
+                    **self.link.stats(),
+                }
+            ),
+            file=sys.stderr,
+        )
         return 0
 
     def decide(self, b: BroadcastMsg, t) -> None:
@@ -221,13 +301,30 @@ class Autopilot:
         near = False
         if self.cooperative:
             for m in range(self.xw.shape[0]):
-                self.xw[m], self.yw[m] = e7_to_metres(int(b.lat_e7[m]), int(b.lon_e7[m]), self.lat0, self.lon0)
+                self.xw[m], self.yw[m] = e7_to_metres(
+                    int(b.lat_e7[m]), int(b.lon_e7[m]), self.lat0, self.lon0
+                )
             self.xw[i], self.yw[i] = xw, yw
             self.fly[:] = b.flying != 0
             near = bool(teammate_nearby(i, self.xw, self.yw, self.fly))
         heading = cdeg_to_heading(t.hdg_cdeg)
-        encode_inputs(xw, yw, heading, math.sin(heading), math.cos(heading), txw, tyw, t.ranges_cm[0], t.ranges_cm[1], t.ranges_cm[2],
-                      self.diagonal_m, self.cooperative, b.target_state == TAGGED, near, self.inp)
+        encode_inputs(
+            xw,
+            yw,
+            heading,
+            math.sin(heading),
+            math.cos(heading),
+            txw,
+            tyw,
+            t.ranges_cm[0],
+            t.ranges_cm[1],
+            t.ranges_cm[2],
+            self.diagonal_m,
+            self.cooperative,
+            b.target_state == TAGGED,
+            near,
+            self.inp,
+        )
         turn, high = decide(*self.net.outputs(self.inp))
         tag = bool(tag_fires(high, self.prev_high, self.tag_rising))
         self.prev_high = high

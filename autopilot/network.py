@@ -124,14 +124,32 @@ def hidden_layer(w1t, b1, x, h):
     if n_in == 7:
         x0, x1, x2, x3, x4, x5, x6 = x[0], x[1], x[2], x[3], x[4], x[5], x[6]
         for j in range(n_hidden):
-            a = (b1[j] + w1t[0, j] * x0 + w1t[1, j] * x1 + w1t[2, j] * x2 + w1t[3, j] * x3 + w1t[4, j] * x4
-                 + w1t[5, j] * x5 + w1t[6, j] * x6)
+            a = (
+                b1[j]
+                + w1t[0, j] * x0
+                + w1t[1, j] * x1
+                + w1t[2, j] * x2
+                + w1t[3, j] * x3
+                + w1t[4, j] * x4
+                + w1t[5, j] * x5
+                + w1t[6, j] * x6
+            )
             h[j] = 0.5 + 0.5 * a / (1.0 + abs(a))
     elif n_in == 9:
         x0, x1, x2, x3, x4, x5, x6, x7, x8 = x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8]
         for j in range(n_hidden):
-            a = (b1[j] + w1t[0, j] * x0 + w1t[1, j] * x1 + w1t[2, j] * x2 + w1t[3, j] * x3 + w1t[4, j] * x4
-                 + w1t[5, j] * x5 + w1t[6, j] * x6 + w1t[7, j] * x7 + w1t[8, j] * x8)
+            a = (
+                b1[j]
+                + w1t[0, j] * x0
+                + w1t[1, j] * x1
+                + w1t[2, j] * x2
+                + w1t[3, j] * x3
+                + w1t[4, j] * x4
+                + w1t[5, j] * x5
+                + w1t[6, j] * x6
+                + w1t[7, j] * x7
+                + w1t[8, j] * x8
+            )
             h[j] = 0.5 + 0.5 * a / (1.0 + abs(a))
     else:
         for j in range(n_hidden):
@@ -221,7 +239,9 @@ class Network:
     def __init__(self, genome: np.ndarray, layout: Layout):
         genome = np.ascontiguousarray(genome, dtype=np.float64)
         if genome.shape != (layout.genome_length,):
-            raise ValueError(f"genome has {genome.size} genes; layout {layout.describe()} needs {layout.genome_length}")
+            raise ValueError(
+                f"genome has {genome.size} genes; layout {layout.describe()} needs {layout.genome_length}"
+            )
         self.layout = layout
         hp = padded_hidden(layout.n_hidden)
         self.w1t = np.zeros((layout.n_in, hp))
@@ -270,24 +290,37 @@ class FeedForward(ctl.Controller):
 @overload(ctl.alloc)
 def _ff_alloc(spec, n_mavs, n_rows):
     if ctl.is_spec(spec, FeedForwardSpec):
+
         def impl(spec, n_mavs, n_rows):
             # w1t, b1, w2, b2 (see prepare) and forward_team's hidden scratch (zeros: finite)
-            return (np.zeros((spec.n_in, spec.h_pad)), np.zeros(spec.h_pad), np.zeros((2, spec.h_pad)), np.zeros(2),
-                    np.zeros((n_rows, spec.h_pad)))
+            return (
+                np.zeros((spec.n_in, spec.h_pad)),
+                np.zeros(spec.h_pad),
+                np.zeros((2, spec.h_pad)),
+                np.zeros(2),
+                np.zeros((n_rows, spec.h_pad)),
+            )
+
         return impl
 
 
 @overload(ctl.prepare, inline="always")
 def _ff_prepare(spec, genome, state):
     if ctl.is_spec(spec, FeedForwardSpec):
+
         def impl(spec, genome, state):
             prepare(genome, spec.n_in, spec.n_hidden, state[0], state[1], state[2], state[3])
+
         return impl
 
 
 @overload(ctl.step, inline="always")
 def _ff_step(spec, state, n_rows, row_mav, inp, out0, out1):
     if ctl.is_spec(spec, FeedForwardSpec):
+
         def impl(spec, state, n_rows, row_mav, inp, out0, out1):
-            forward_team(state[0], state[1], state[2], state[3], spec.n_hidden, n_rows, inp, state[4], out0, out1)
+            forward_team(
+                state[0], state[1], state[2], state[3], spec.n_hidden, n_rows, inp, state[4], out0, out1
+            )
+
         return impl

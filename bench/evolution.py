@@ -62,13 +62,22 @@ def trainer_generations(name: str, generations: int) -> dict:
     after every generation. Returns per-generation means (s) of each part."""
     cfg = with_overrides(load_experiment(name), generations=generations, checkpoint_every=1)
     with tempfile.TemporaryDirectory() as tmp:
-        res = Trainer(cfg, 0, Path(tmp) / "run", recorder_factory=_recorder_factory(), handle_sigint=False).run()
+        res = Trainer(
+            cfg, 0, Path(tmp) / "run", recorder_factory=_recorder_factory(), handle_sigint=False
+        ).run()
         ckpt_bytes = rd.checkpoint_path(Path(tmp) / "run", generations).stat().st_size
     t = res.timings
     n = t.generations
-    return {"gen_s": (t.total_s - t.checkpoint_s) / n, "ga_s": t.ga_s / n, "eval_s": t.evaluate_s / n,
-            "history_s": t.history_s / n, "record_s": t.record_s / n, "checkpoint_s": t.checkpoint_s / n,
-            "agent_steps": t.agent_steps / n, "ckpt_bytes": ckpt_bytes}
+    return {
+        "gen_s": (t.total_s - t.checkpoint_s) / n,
+        "ga_s": t.ga_s / n,
+        "eval_s": t.evaluate_s / n,
+        "history_s": t.history_s / n,
+        "record_s": t.record_s / n,
+        "checkpoint_s": t.checkpoint_s / n,
+        "agent_steps": t.agent_steps / n,
+        "ckpt_bytes": ckpt_bytes,
+    }
 
 
 def evolved_population(cooperative: bool, hidden: int) -> np.ndarray | None:
@@ -90,8 +99,14 @@ def loop_generations(name: str, generations: int, population: np.ndarray | None)
     if population is not None:
         if population.shape != state.population.shape:
             return None
-        state = OptState(population=population.copy(), fitness=state.fitness, generation=0,
-                         best_genome=state.best_genome, best_fitness=state.best_fitness, nan_count=0)
+        state = OptState(
+            population=population.copy(),
+            fitness=state.fitness,
+            generation=0,
+            best_genome=state.best_genome,
+            best_fitness=state.best_fitness,
+            nan_count=0,
+        )
     evaluate_generation(parts, state)  # numba's cache load and first-call costs stay out
     tot = {"gen_s": 0.0, "ga_s": 0.0, "eval_s": 0.0, "agent_steps": 0.0}
     for _ in range(generations):
@@ -123,8 +138,10 @@ def main(argv: list[str] | None = None) -> int:
 
     print("\n== Trainer, first generations (population 100, rerun recorder on, checkpoint every generation;")
     print("   'rec ms' includes re-flying and logging the best team at generation 0 and at the last one)")
-    print(f"{'experiment':<10} {'s/gen':>8} {'GA %':>6} {'eval %':>7} {'hist ms':>8} {'rec ms':>7} {'ckpt ms':>8} "
-          f"{'ckpt KiB':>8} {'ckpt % at K':>12} {'agent-steps/gen':>16}")
+    print(
+        f"{'experiment':<10} {'s/gen':>8} {'GA %':>6} {'eval %':>7} {'hist ms':>8} {'rec ms':>7} {'ckpt ms':>8} "
+        f"{'ckpt KiB':>8} {'ckpt % at K':>12} {'agent-steps/gen':>16}"
+    )
     detail = {}
     for name in ("A5", "B-fixed"):
         trainer_generations(name, 1)  # warm-up (JIT cache, map, recorder)
@@ -132,13 +149,17 @@ def main(argv: list[str] | None = None) -> int:
         k = load_experiment(name).record.checkpoint_every
         ckpt_pct = 100.0 * m["checkpoint_s"] / (k * m["gen_s"]) if k else 0.0
         detail[name] = m
-        print(f"{name:<10} {m['gen_s']:8.4f} {100 * m['ga_s'] / m['gen_s']:6.2f} {100 * m['eval_s'] / m['gen_s']:7.1f} "
-              f"{1000 * m['history_s']:8.2f} {1000 * m['record_s']:7.2f} {1000 * m['checkpoint_s']:8.2f} {m['ckpt_bytes'] / 1024:8.1f} {ckpt_pct:9.3f} K={k:<2} "
-              f"{m['agent_steps']:16,.0f}")
+        print(
+            f"{name:<10} {m['gen_s']:8.4f} {100 * m['ga_s'] / m['gen_s']:6.2f} {100 * m['eval_s'] / m['gen_s']:7.1f} "
+            f"{1000 * m['history_s']:8.2f} {1000 * m['record_s']:7.2f} {1000 * m['checkpoint_s']:8.2f} {m['ckpt_bytes'] / 1024:8.1f} {ckpt_pct:9.3f} K={k:<2} "
+            f"{m['agent_steps']:16,.0f}"
+        )
 
     print("\n== Per-generation loop on evolved-looking populations (bench/genomes: teams that fly long)")
-    print(f"{'experiment':<10} {'s/gen':>8} {'GA %':>6} {'agent-steps/gen':>16} {'agent-steps/s':>14} "
-          f"{'ckpt % at K':>12}")
+    print(
+        f"{'experiment':<10} {'s/gen':>8} {'GA %':>6} {'agent-steps/gen':>16} {'agent-steps/s':>14} "
+        f"{'ckpt % at K':>12}"
+    )
     for name in ("A5", "B-fixed"):
         cfg = load_experiment(name)
         m = loop_generations(name, n_loop, evolved_population(cfg.world.cooperative, cfg.network.hidden))
@@ -147,24 +168,34 @@ def main(argv: list[str] | None = None) -> int:
             continue
         k = cfg.record.checkpoint_every
         ckpt_pct = 100.0 * detail[name]["checkpoint_s"] / (k * m["gen_s"]) if k else 0.0
-        print(f"{name:<10} {m['gen_s']:8.4f} {100 * m['ga_s'] / m['gen_s']:6.3f} {m['agent_steps']:16,.0f} "
-              f"{m['agent_steps'] / m['eval_s']:14,.0f} {ckpt_pct:9.3f} K={k}")
+        print(
+            f"{name:<10} {m['gen_s']:8.4f} {100 * m['ga_s'] / m['gen_s']:6.3f} {m['agent_steps']:16,.0f} "
+            f"{m['agent_steps'] / m['eval_s']:14,.0f} {ckpt_pct:9.3f} K={k}"
+        )
 
-    print("\n== Projected wall time of ONE paper-budget run (projection from early generations; see docstring)")
-    print(f"{'experiment':<16} {'gens':>5} {'pop x tests':>11} {'early s/gen':>11} {'early':>11} "
-          f"{'evolved':>11} {'ceiling':>11}   (x runs for the whole experiment)")
+    print(
+        "\n== Projected wall time of ONE paper-budget run (projection from early generations; see docstring)"
+    )
+    print(
+        f"{'experiment':<16} {'gens':>5} {'pop x tests':>11} {'early s/gen':>11} {'early':>11} "
+        f"{'evolved':>11} {'ceiling':>11}   (x runs for the whole experiment)"
+    )
     for name, _ in list_experiments():
         cfg = load_experiment(name)
         gens, pop, tests = cfg.budget.generations, cfg.ga.population, cfg.budget.tests
         early = loop_generations(name, n_loop, None)
-        evolved = loop_generations(name, n_loop, evolved_population(cfg.world.cooperative, cfg.network.hidden))
+        evolved = loop_generations(
+            name, n_loop, evolved_population(cfg.world.cooperative, cfg.network.hidden)
+        )
         s_per_step = (evolved or early)["eval_s"] / max((evolved or early)["agent_steps"], 1.0)
         overhead = (evolved or early)["gen_s"] - (evolved or early)["eval_s"]
         ceiling_steps = pop * tests * 4 * FULL_FLIGHT_STEPS
         evolved_s = gens * evolved["gen_s"] if evolved else float("nan")
         ceiling_s = gens * (ceiling_steps * s_per_step + overhead)
-        print(f"{name:<16} {gens:5d} {pop:5d} x {tests:<3d} {early['gen_s']:11.4f} {fmt_h(gens * early['gen_s']):>11} "
-              f"{fmt_h(evolved_s):>11} {fmt_h(ceiling_s):>11}   runs={cfg.budget.runs}")
+        print(
+            f"{name:<16} {gens:5d} {pop:5d} x {tests:<3d} {early['gen_s']:11.4f} {fmt_h(gens * early['gen_s']):>11} "
+            f"{fmt_h(evolved_s):>11} {fmt_h(ceiling_s):>11}   runs={cfg.budget.runs}"
+        )
     return 0
 
 

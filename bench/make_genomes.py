@@ -44,7 +44,9 @@ def evolve_survivors(cooperative: bool, generations: int, run_seed: int) -> np.n
         stats, _ = ev.evaluate(pop, seeds)
         f = survival_score(stats, len(seeds))
         state = opt.tell(state, f)
-        print(f"  {layout.describe()} generation {g}: best {f.max():.0f} mean {f.mean():.0f} steps", flush=True)
+        print(
+            f"  {layout.describe()} generation {g}: best {f.max():.0f} mean {f.mean():.0f} steps", flush=True
+        )
     return opt.ask(state)
 
 

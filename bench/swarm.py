@@ -72,7 +72,11 @@ def _children_by_role(marker: str) -> dict[str, list[int]]:
             continue
         if marker not in cmd:
             continue
-        for role, mod in (("vehicle", "sitl.vehicle"), ("autopilot", "autopilot.main"), ("arbiter", "sitl.arbiter")):
+        for role, mod in (
+            ("vehicle", "sitl.vehicle"),
+            ("autopilot", "autopilot.main"),
+            ("arbiter", "sitl.arbiter"),
+        ):
             if f"-m {mod} " in cmd:
                 roles[role].append(int(d.name))
     return roles
@@ -82,8 +86,12 @@ def run_swarm(args: list[str], sample_memory: bool = False) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench-swarm-") as tmp:
         out = Path(tmp) / "outcome.json"
         t0 = time.perf_counter()
-        p = subprocess.Popen([sys.executable, "-m", "sitl.swarm", "up", *args, "--base-port", "0", "--outcome",
-                              str(out)], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        p = subprocess.Popen(
+            [sys.executable, "-m", "sitl.swarm", "up", *args, "--base-port", "0", "--outcome", str(out)],
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
         mem: dict[str, list[tuple[int, int]]] = {"vehicle": [], "autopilot": []}
         err = []
 
@@ -103,8 +111,13 @@ def run_swarm(args: list[str], sample_memory: bool = False) -> dict:
         if p.returncode != 0 or not out.exists():
             raise RuntimeError(f"mav-swarm failed ({p.returncode}):\n{''.join(err[-20:])}")
         o = json.loads(out.read_text())
-    res = {"steps": o["steps"], "flight_wall_s": o["wall_s"], "launcher_wall_s": round(total, 2),
-           "late_steps": o["late_steps"], "speedup": round(o["steps"] * STEP_S / o["wall_s"], 1)}
+    res = {
+        "steps": o["steps"],
+        "flight_wall_s": o["wall_s"],
+        "launcher_wall_s": round(total, 2),
+        "late_steps": o["late_steps"],
+        "speedup": round(o["steps"] * STEP_S / o["wall_s"], 1),
+    }
     for role, vals in mem.items():
         if vals:
             res[f"{role}_rss_mib"] = round(float(np.median([v[0] for v in vals])) / 1024, 1)
@@ -116,7 +129,9 @@ def bench_lockstep(a) -> None:
     genome, steps, _ = busy_genome("downtown", 4, 2336)
     assert steps >= 2000, steps
     with tempfile.TemporaryDirectory() as tmp:
-        g = save_genome(Path(tmp) / "g.npz", GenomeFile(genome=genome, layout=BatchEvaluator(load_map("downtown")).layout))
+        g = save_genome(
+            Path(tmp) / "g.npz", GenomeFile(genome=genome, layout=BatchEvaluator(load_map("downtown")).layout)
+        )
         extra = ["--record", str(Path(tmp) / "rec")] if a.record else []
         for rep in range(a.repeat):
             r = run_swarm(["--count", "4", "--genome", str(g), "--map", "downtown", "--seed", "0", *extra])
@@ -128,13 +143,39 @@ def bench_realtime(a) -> None:
     for n in [int(v) for v in a.sizes.split(",")]:
         genome, _, flown = busy_genome("downtown", n, a.steps)
         with tempfile.TemporaryDirectory() as tmp:
-            g = save_genome(Path(tmp) / "g.npz",
-                            GenomeFile(genome=genome, layout=BatchEvaluator(load_map("downtown")).layout))
-            r = run_swarm(["--count", str(n), "--genome", str(g), "--map", "downtown", "--seed", "0", "--realtime",
-                           "--speedup", str(a.speedup), "--max-steps", str(a.steps), "--lost-timeout", "10",
-                           "--command-timeout", "5"], sample_memory=True)
-        r.update(kind="realtime", mavs=n, speedup_asked=a.speedup, mean_steps_flown_per_mav=round(flown, 1),
-                 late_pct=round(100.0 * r["late_steps"] / max(1, r["steps"]), 2))
+            g = save_genome(
+                Path(tmp) / "g.npz",
+                GenomeFile(genome=genome, layout=BatchEvaluator(load_map("downtown")).layout),
+            )
+            r = run_swarm(
+                [
+                    "--count",
+                    str(n),
+                    "--genome",
+                    str(g),
+                    "--map",
+                    "downtown",
+                    "--seed",
+                    "0",
+                    "--realtime",
+                    "--speedup",
+                    str(a.speedup),
+                    "--max-steps",
+                    str(a.steps),
+                    "--lost-timeout",
+                    "10",
+                    "--command-timeout",
+                    "5",
+                ],
+                sample_memory=True,
+            )
+        r.update(
+            kind="realtime",
+            mavs=n,
+            speedup_asked=a.speedup,
+            mean_steps_flown_per_mav=round(flown, 1),
+            late_pct=round(100.0 * r["late_steps"] / max(1, r["steps"]), 2),
+        )
         print(json.dumps(r), flush=True)
 
 
@@ -151,14 +192,44 @@ def bench_startup(a) -> None:
         common = ["--count", "1", "--base-port", str(base), "--prefix", f"mavswarm/bench-{os.getpid()}"]
         times = []
         for _ in range(a.repeat):
-            arb = subprocess.Popen([sys.executable, "-m", "sitl.arbiter", *common, "--no-autopilots",
-                                    "--max-steps", "1", "--grid", str(grid)], cwd=REPO, stdout=subprocess.PIPE,
-                                   stderr=subprocess.DEVNULL)
+            arb = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "sitl.arbiter",
+                    *common,
+                    "--no-autopilots",
+                    "--max-steps",
+                    "1",
+                    "--grid",
+                    str(grid),
+                ],
+                cwd=REPO,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.DEVNULL,
+            )
             arb.stdout.readline()  # the router listens: the vehicle's start-up is its own from here
             try:
-                v = subprocess.run([sys.executable, "-m", "sitl.vehicle", "--instance", "0", "--gs", "none",
-                                    "--grid", str(grid), *common, "--arbiter-timeout", "0.5"], cwd=REPO,
-                                   capture_output=True, text=True, timeout=120)
+                v = subprocess.run(
+                    [
+                        sys.executable,
+                        "-m",
+                        "sitl.vehicle",
+                        "--instance",
+                        "0",
+                        "--gs",
+                        "none",
+                        "--grid",
+                        str(grid),
+                        *common,
+                        "--arbiter-timeout",
+                        "0.5",
+                    ],
+                    cwd=REPO,
+                    capture_output=True,
+                    text=True,
+                    timeout=120,
+                )
                 line = next((ln for ln in v.stderr.splitlines() if "ready" in ln), None)
                 if line is None:
                     raise RuntimeError(f"vehicle did not start: {v.stderr[-2000:]}")
@@ -166,7 +237,10 @@ def bench_startup(a) -> None:
             finally:
                 arb.kill()
                 arb.wait()
-    print(json.dumps({"kind": "startup", "vehicle_ready_s": times, "median_s": float(np.median(times))}), flush=True)
+    print(
+        json.dumps({"kind": "startup", "vehicle_ready_s": times, "median_s": float(np.median(times))}),
+        flush=True,
+    )
 
 
 def main() -> int:

@@ -30,9 +30,26 @@ def _ignore_sigint() -> None:
 
 def one_round(tests: list[str], xml: Path, sigint_ignored: bool) -> tuple[int, list[str], float]:
     t0 = time.perf_counter()
-    cmd = [sys.executable, "-m", "pytest", "-q", "-m", "swarm", "-p", "no:cacheprovider", f"--junitxml={xml}", *tests]
-    subprocess.run(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                   preexec_fn=_ignore_sigint if sigint_ignored else None, start_new_session=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "pytest",
+        "-q",
+        "-m",
+        "swarm",
+        "-p",
+        "no:cacheprovider",
+        f"--junitxml={xml}",
+        *tests,
+    ]
+    subprocess.run(
+        cmd,
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        preexec_fn=_ignore_sigint if sigint_ignored else None,
+        start_new_session=True,
+    )
     passed, failed = 0, []
     for case in ET.parse(xml).getroot().iter("testcase"):
         name = f"{case.get('classname')}::{case.get('name')}"
@@ -47,12 +64,16 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--times", type=int, default=20)
     ap.add_argument("--tests", nargs="*", default=["tests"], help="test files or folders (default: tests)")
-    ap.add_argument("--no-sigint-ignored", action="store_true", help="start pytest with SIGINT at its default")
+    ap.add_argument(
+        "--no-sigint-ignored", action="store_true", help="start pytest with SIGINT at its default"
+    )
     args = ap.parse_args()
     failures: dict[str, list[int]] = defaultdict(list)
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(1, args.times + 1):
-            passed, failed, wall = one_round(args.tests, Path(tmp) / f"round{r}.xml", not args.no_sigint_ignored)
+            passed, failed, wall = one_round(
+                args.tests, Path(tmp) / f"round{r}.xml", not args.no_sigint_ignored
+            )
             for name in failed:
                 failures[name].append(r)
             print(f"round {r}/{args.times}: {passed} passed, {len(failed)} failed, {wall:.0f} s", flush=True)

@@ -65,8 +65,13 @@ def reference_sample(ev: BatchEvaluator, genomes, seeds, stats, episodes, budget
         team, test = divmod(int(e), tests)
         seed = int(seeds[test])
         t0 = time.perf_counter()
-        ref = RefEpisode(m, seed, cooperative=ev.cooperative, evader_divisor=ev.world.evader_divisor,
-                         target_xy=ev.target_for_seed(seed))
+        ref = RefEpisode(
+            m,
+            seed,
+            cooperative=ev.cooperative,
+            evader_divisor=ev.world.evader_divisor,
+            target_xy=ev.target_for_seed(seed),
+        )
         out = ref.run([float(v) for v in genomes[team]])
         t_used += time.perf_counter() - t0
         steps += sum(mv["end_step"] for mv in out["mavs"])
@@ -89,27 +94,34 @@ def main() -> int:
     # Compile once (cached on disk after the first run) outside the timed calls.
     for coop, div in ((False, None), (False, 5.0), (True, None)):
         BatchEvaluator(m, cooperative=coop, evader_divisor=div).evaluate(
-            (pop_b if coop else pop_a)[:1], np.arange(2, dtype=np.uint64))
+            (pop_b if coop else pop_a)[:1], np.arange(2, dtype=np.uint64)
+        )
 
     rows = []
     total_steps, total_s = 0, 0.0
     ref_steps, ref_s, ref_compared, ref_bad = 0, 0.0, 0, []
-    cases = [("fixed target, 100 teams x 4 tests", False, None, pop_a, 4),
-             ("evader /5 (A5), 100 teams x 4 tests", False, 5.0, pop_a, 4)]
+    cases = [
+        ("fixed target, 100 teams x 4 tests", False, None, pop_a, 4),
+        ("evader /5 (A5), 100 teams x 4 tests", False, 5.0, pop_a, 4),
+    ]
     if not args.quick:
         cases.append(("cooperative fixed (B), 100 teams x 12 tests", True, None, pop_b, 12))
     ref_budget = 8.0 if args.quick else 30.0
     for label, coop, div, pop, tests in cases:
         ev = BatchEvaluator(m, cooperative=coop, evader_divisor=div)
         seeds = np.arange(1000, 1000 + tests, dtype=np.uint64)
-        walls, steps, stats = time_batch(ev, pop, seeds, repeats=REPEATS_QUICK if args.quick else REPEATS_FULL)
+        walls, steps, stats = time_batch(
+            ev, pop, seeds, repeats=REPEATS_QUICK if args.quick else REPEATS_FULL
+        )
         wall = float(np.median(walls))
         total_steps += steps
         total_s += wall
         rows.append((label, wall, steps, stats))
-        print(f"{label}: {wall:.3f} s per generation (median of {walls.size}), {steps / 1e6:.2f} M live "
-              f"agent-steps, {steps / wall / 1e6:.2f} M agent-steps/s (range {steps / walls.max() / 1e6:.2f}-"
-              f"{steps / walls.min() / 1e6:.2f}), mean episode {stats.steps.mean():.0f} steps")
+        print(
+            f"{label}: {wall:.3f} s per generation (median of {walls.size}), {steps / 1e6:.2f} M live "
+            f"agent-steps, {steps / wall / 1e6:.2f} M agent-steps/s (range {steps / walls.max() / 1e6:.2f}-"
+            f"{steps / walls.min() / 1e6:.2f}), mean episode {stats.steps.mean():.0f} steps"
+        )
         # Reference: a sample that mixes short and long episodes (every 37th episode).
         sample = np.arange(0, stats.steps.size, 37)
         rs, rt, rc, bad = reference_sample(ev, pop, seeds, stats, sample, ref_budget / len(cases))
@@ -118,8 +130,10 @@ def main() -> int:
         ref_compared += rc
         ref_bad += [(label, e) for e in bad]
     ref_rate = ref_steps / ref_s if ref_s else float("nan")
-    print(f"reference: {ref_compared} episodes, {ref_steps} agent-steps in {ref_s:.1f} s; outcomes equal to the "
-          f"batch evaluator's: {ref_compared - len(ref_bad)}/{ref_compared}")
+    print(
+        f"reference: {ref_compared} episodes, {ref_steps} agent-steps in {ref_s:.1f} s; outcomes equal to the "
+        f"batch evaluator's: {ref_compared - len(ref_bad)}/{ref_compared}"
+    )
     if ref_bad:
         print(f"MISMATCH in episodes: {ref_bad}")
     if not args.quick:

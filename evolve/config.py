@@ -135,8 +135,11 @@ def _key(default: Any, kind: type, doc: str, **limits: Any) -> Any:
 def _world_config() -> type:
     """The [world] table: one key per world key that ``sitl.settings.WorldSettings`` gives a
     ``toml`` entry (its kind, doc and limits), in the settings' order."""
-    fields = [(f.name, f.type, _key(f.default, **f.metadata["toml"]))
-              for f in world_keys() if f.metadata["toml"] is not None]
+    fields = [
+        (f.name, f.type, _key(f.default, **f.metadata["toml"]))
+        for f in world_keys()
+        if f.metadata["toml"] is not None
+    ]
     cls = dataclasses.make_dataclass("WorldConfig", fields, frozen=True)
     cls.__module__ = __name__
     cls.__doc__ = "The [world] table of an experiment file (the keys of ``sitl.settings.WorldSettings``)."
@@ -148,8 +151,14 @@ WorldConfig = _world_config()
 
 @dataclass(frozen=True)
 class NetworkConfig:
-    hidden: int = _key(15, int, "hidden neurons; inputs (7, or 9 if cooperative) are derived", lo=1,
-                       hi=HIDDEN_MAX, hi_why="the population's genomes must fit in memory")
+    hidden: int = _key(
+        15,
+        int,
+        "hidden neurons; inputs (7, or 9 if cooperative) are derived",
+        lo=1,
+        hi=HIDDEN_MAX,
+        hi_why="the population's genomes must fit in memory",
+    )
     tag_trigger: str = _key(
         "level",
         str,
@@ -208,15 +217,27 @@ class GAConfig:
     algorithm: str = _key(
         "paper", str, "paper (truncation + copies) or variant_c (roulette + crossover)", choices=ALGORITHMS
     )
-    population: int = _key(100, int, "teams (genomes) per generation", lo=2, hi=POPULATION_MAX,
-                           hi_why="a generation's episodes and genomes must fit in memory")
+    population: int = _key(
+        100,
+        int,
+        "teams (genomes) per generation",
+        lo=2,
+        hi=POPULATION_MAX,
+        hi_why="a generation's episodes and genomes must fit in memory",
+    )
     parents: int = _key(20, int, "paper: best teams that reproduce", lo=1)
     copies: int = _key(5, int, "paper: copies per parent (parents * copies = population)", lo=1)
     mutation_rate: float = _key(
         0.25, float, "paper: probability that a gene of a copy mutates", lo=0.0, hi=1.0
     )
-    mutation_range: float = _key(0.5, float, "mutation adds uniform [-range, +range]", lo=0.0,
-                                 hi=MUTATION_RANGE_MAX, hi_why="genes must stay finite")
+    mutation_range: float = _key(
+        0.5,
+        float,
+        "mutation adds uniform [-range, +range]",
+        lo=0.0,
+        hi=MUTATION_RANGE_MAX,
+        hi_why="genes must stay finite",
+    )
     sigma_scaling: bool = _key(False, bool, "variant_c: sigma-scale the roulette's expected values")
     pairs: int = _key(94, int, "variant_c: roulette parent pairs, one child each", lo=0)
     immigrants: int = _key(5, int, "variant_c: new random individuals per generation", lo=0)
@@ -225,12 +246,30 @@ class GAConfig:
 
 @dataclass(frozen=True)
 class BudgetConfig:
-    generations: int = _key(2500, int, "generations per run", lo=1, hi=GENERATIONS_MAX,
-                            hi_why="history.csv is read whole on resume, replay and report")
-    tests: int = _key(4, int, "episodes per team per generation (half inside the enclosure)", lo=1,
-                      hi=TESTS_MAX, hi_why="a generation's episodes must fit in memory")
-    runs: int = _key(10, int, "independent runs (replications) of the experiment", lo=1, hi=RUNS_MAX,
-                     hi_why="a report holds every run's history")
+    generations: int = _key(
+        2500,
+        int,
+        "generations per run",
+        lo=1,
+        hi=GENERATIONS_MAX,
+        hi_why="history.csv is read whole on resume, replay and report",
+    )
+    tests: int = _key(
+        4,
+        int,
+        "episodes per team per generation (half inside the enclosure)",
+        lo=1,
+        hi=TESTS_MAX,
+        hi_why="a generation's episodes must fit in memory",
+    )
+    runs: int = _key(
+        10,
+        int,
+        "independent runs (replications) of the experiment",
+        lo=1,
+        hi=RUNS_MAX,
+        hi_why="a report holds every run's history",
+    )
 
 
 @dataclass(frozen=True)
@@ -384,12 +423,16 @@ def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
             f"{source}: 'world.evader_speed_divisor' is required when world.target = 'evader' "
             "(the evader moves at MAV speed / divisor; the paper's A1..A5 use 2..6)"
         )
-    for key, other, value in unmet_needs({f.name: getattr(w, f.name) for f in dataclasses.fields(WorldConfig)}):
+    for key, other, value in unmet_needs(
+        {f.name: getattr(w, f.name) for f in dataclasses.fields(WorldConfig)}
+    ):
         raise ConfigError(f"{source}: 'world.{key}' applies only to world.{other} = '{value}'")
     ctrl = cfg.network.controller
     if ctrl not in CONTROLLERS and not _PLUGIN_RE.match(ctrl):
-        raise ConfigError(f"{source}: 'network.controller' must be one of {', '.join(CONTROLLERS)} or "
-                          f"module:Class of your own, got {ctrl!r}")
+        raise ConfigError(
+            f"{source}: 'network.controller' must be one of {', '.join(CONTROLLERS)} or "
+            f"module:Class of your own, got {ctrl!r}"
+        )
     flights = recorded_flights(cfg.budget.generations, cfg.record.flights_every)
     if flights > FLIGHTS_MAX:
         raise ConfigError(
@@ -399,8 +442,10 @@ def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
         )
     fit = cfg.fitness
     if fit.beta_of == "capturer":
-        for key, value, default in (("beta_without_tag", fit.beta_without_tag, "zero"),
-                                    ("beta_approached_only", fit.beta_approached_only, False)):
+        for key, value, default in (
+            ("beta_without_tag", fit.beta_without_tag, "zero"),
+            ("beta_approached_only", fit.beta_approached_only, False),
+        ):
             if value != default:
                 raise ConfigError(
                     f"{source}: 'fitness.{key}' is a reading of the closest tagger's beta; it needs "
@@ -522,7 +567,10 @@ def list_experiments() -> list[tuple[str, str]]:
 def list_variants() -> list[tuple[str, str]]:
     """(name, description) of every shipped variant (``experiments/variants/``): an experiment of
     the paper with one choice changed, named ``<experiment>-<what changed>``."""
-    return [(cfg.name, cfg.description) for cfg in (load_experiment(stem) for stem in _packaged_files(VARIANTS_DIR))]
+    return [
+        (cfg.name, cfg.description)
+        for cfg in (load_experiment(stem) for stem in _packaged_files(VARIANTS_DIR))
+    ]
 
 
 def to_dict(cfg: ExperimentConfig) -> dict[str, Any]:
@@ -564,7 +612,9 @@ def to_toml(cfg: ExperimentConfig) -> str:
             value = getattr(part, f.name)
             spec = f.metadata["spec"]
             doc = spec.doc
-            if (spec.omit_default and value == f.default) or (spec.legacy is not None and value == spec.legacy):
+            if (spec.omit_default and value == f.default) or (
+                spec.legacy is not None and value == spec.legacy
+            ):
                 continue
             if value is None:
                 lines.append(f"# {f.name} = (not set)  # {doc}")

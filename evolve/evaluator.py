@@ -37,10 +37,37 @@ PARALLEL_CHUNK = 4  # episodes per work item of the parallel loop
 
 
 @kernel
-def _episode(grid, rules, genome, seed, tx0, ty0, starts, spec,
-             out_reason, out_end_step, out_end_pos, out_energy, out_tagdist, tr_slot,
-             tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
-             fs, flags, cstate, inp, o0s, o1s, row_mav):
+def _episode(
+    grid,
+    rules,
+    genome,
+    seed,
+    tx0,
+    ty0,
+    starts,
+    spec,
+    out_reason,
+    out_end_step,
+    out_end_pos,
+    out_energy,
+    out_tagdist,
+    tr_slot,
+    tr_pos,
+    tr_heading,
+    tr_reason,
+    tr_ranges,
+    tr_turn,
+    tr_tag,
+    tr_target,
+    tr_tstate,
+    fs,
+    flags,
+    cstate,
+    inp,
+    o0s,
+    o1s,
+    row_mav,
+):
     """Run one episode to its end; returns (steps, target state, tx, ty). ``rules``: the world
     settings as the kernels read them (``sitl.settings.WorldRules``: cooperative, the evader's
     speed and clearance, the sonar beam, the tag trigger). Trace arrays are written at index
@@ -96,14 +123,30 @@ def _episode(grid, rules, genome, seed, tx0, ty0, starts, spec,
             if not flying[i]:
                 tags[i] = False
                 continue
-            m0, m1, m2 = sonar_ranges_m(grid, i, x, y, sh, ch, flying, tx, ty, heading_sector(hd[i]), rules.beam_cos,
-                                        rules.beam_sin)
+            m0, m1, m2 = sonar_ranges_m(
+                grid, i, x, y, sh, ch, flying, tx, ty, heading_sector(hd[i]), rules.beam_cos, rules.beam_sin
+            )
             r0 = range_to_cm(m0)
             r1 = range_to_cm(m1)
             r2 = range_to_cm(m2)
             near = cooperative and teammate_nearby(i, xw, yw, flying)
-            encode_inputs(xw[i], yw[i], heading_roundtrip_rad(hd[i]), sh[i], ch[i], txw, tyw, r0, r1, r2, grid.diagonal_m,
-                          cooperative, state == TAGGED, near, inp[rows])
+            encode_inputs(
+                xw[i],
+                yw[i],
+                heading_roundtrip_rad(hd[i]),
+                sh[i],
+                ch[i],
+                txw,
+                tyw,
+                r0,
+                r1,
+                r2,
+                grid.diagonal_m,
+                cooperative,
+                state == TAGGED,
+                near,
+                inp[rows],
+            )
             row_mav[rows] = i
             rows += 1
             if tr_slot >= 0:
@@ -123,11 +166,49 @@ def _episode(grid, rules, genome, seed, tx0, ty0, starts, spec,
                 tr_turn[tr_slot, k, i] = turns[i]
                 tr_tag[tr_slot, k, i] = tag
         if tr_slot >= 0:
-            trace_state(tr_slot, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate)
+            trace_state(
+                tr_slot,
+                k,
+                x,
+                y,
+                hd,
+                reason,
+                tx,
+                ty,
+                state,
+                tr_pos,
+                tr_heading,
+                tr_reason,
+                tr_target,
+                tr_tstate,
+            )
         # Phases 2-6.
         tx, ty, state, tagged_step, fleeing, over = world_step(
-            grid, rules, k, seed, x, y, hd, sh, ch, energy, reason, end_step, tagdist,
-            turns, tags, x0, y0, moved, hit, tx, ty, state, tagged_step, fleeing)
+            grid,
+            rules,
+            k,
+            seed,
+            x,
+            y,
+            hd,
+            sh,
+            ch,
+            energy,
+            reason,
+            end_step,
+            tagdist,
+            turns,
+            tags,
+            x0,
+            y0,
+            moved,
+            hit,
+            tx,
+            ty,
+            state,
+            tagged_step,
+            fleeing,
+        )
         k += 1
         if over or k >= MAX_STEPS:
             break
@@ -137,14 +218,42 @@ def _episode(grid, rules, genome, seed, tx0, ty0, starts, spec,
         out_end_pos[i, 1] = y[i]
         out_energy[i] = energy[i]
     if tr_slot >= 0:
-        trace_state(tr_slot, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate)
+        trace_state(
+            tr_slot, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate
+        )
     return k, state, tx, ty
 
 
 @parallel_kernel
-def _run_batch(grid, rules, genomes, team_of, seeds, targets, starts, spec, n_in, m_pad, o_reason, o_end_step,
-               o_end_pos, o_energy, o_tagdist, o_tstate, o_tpos, o_steps, trace_slot,
-               tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate):
+def _run_batch(
+    grid,
+    rules,
+    genomes,
+    team_of,
+    seeds,
+    targets,
+    starts,
+    spec,
+    n_in,
+    m_pad,
+    o_reason,
+    o_end_step,
+    o_end_pos,
+    o_energy,
+    o_tagdist,
+    o_tstate,
+    o_tpos,
+    o_steps,
+    trace_slot,
+    tr_pos,
+    tr_heading,
+    tr_reason,
+    tr_ranges,
+    tr_turn,
+    tr_tag,
+    tr_target,
+    tr_tstate,
+):
     n = starts.shape[0]
     for e in nb.prange(seeds.shape[0]):
         fs = np.empty((11, n))
@@ -155,10 +264,36 @@ def _run_batch(grid, rules, genomes, team_of, seeds, targets, starts, spec, n_in
         o0s = np.empty(m_pad)
         o1s = np.empty(m_pad)
         k, state, tx, ty = _episode(
-            grid, rules, genomes[team_of[e]], seeds[e], targets[e, 0], targets[e, 1], starts, spec,
-            o_reason[e], o_end_step[e], o_end_pos[e], o_energy[e], o_tagdist[e],
-            trace_slot[e], tr_pos, tr_heading, tr_reason, tr_ranges, tr_turn, tr_tag, tr_target, tr_tstate,
-            fs, flags, cstate, inp, o0s, o1s, row_mav)
+            grid,
+            rules,
+            genomes[team_of[e]],
+            seeds[e],
+            targets[e, 0],
+            targets[e, 1],
+            starts,
+            spec,
+            o_reason[e],
+            o_end_step[e],
+            o_end_pos[e],
+            o_energy[e],
+            o_tagdist[e],
+            trace_slot[e],
+            tr_pos,
+            tr_heading,
+            tr_reason,
+            tr_ranges,
+            tr_turn,
+            tr_tag,
+            tr_target,
+            tr_tstate,
+            fs,
+            flags,
+            cstate,
+            inp,
+            o0s,
+            o1s,
+            row_mav,
+        )
         o_steps[e] = k
         o_tstate[e] = state
         o_tpos[e, 0] = tx
@@ -206,8 +341,16 @@ class BatchEvaluator:
     ``world``: the settings, or a loaded map with the world keys as keywords
     (``WorldSettings.of``: ``cooperative=True``, ``evader_divisor=3.0``, ...)."""
 
-    def __init__(self, world: WorldSettings | MapData, *, n_hidden: int | None = None, team_size: int = 4,
-                 starts: np.ndarray | None = None, controller: Controller | str = "feedforward", **keys):
+    def __init__(
+        self,
+        world: WorldSettings | MapData,
+        *,
+        n_hidden: int | None = None,
+        team_size: int = 4,
+        starts: np.ndarray | None = None,
+        controller: Controller | str = "feedforward",
+        **keys,
+    ):
         if isinstance(world, WorldSettings):
             if keys:
                 raise TypeError(f"BatchEvaluator: give the world keys in the settings, not as {sorted(keys)}")
@@ -218,14 +361,18 @@ class BatchEvaluator:
         self.map_data = world.load_map()
         self.grid: MapGrid = build_grid(self.map_data)
         lay = layout_for(world.cooperative, n_hidden)
-        self.controller: Controller = (make_controller(controller, lay.n_in, lay.n_hidden)
-                                       if isinstance(controller, str) else controller)
+        self.controller: Controller = (
+            make_controller(controller, lay.n_in, lay.n_hidden) if isinstance(controller, str) else controller
+        )
         if self.controller.n_in != lay.n_in:
-            raise ValueError(f"{self.controller.describe()} takes {self.controller.n_in} inputs; "
-                             f"{'cooperative' if world.cooperative else 'individual'} mode gives {lay.n_in}")
+            raise ValueError(
+                f"{self.controller.describe()} takes {self.controller.n_in} inputs; "
+                f"{'cooperative' if world.cooperative else 'individual'} mode gives {lay.n_in}"
+            )
         self.layout = self.controller  # genome_length, neuron_slices, describe
-        self.starts = np.ascontiguousarray(default_starts(self.map_data, team_size) if starts is None else starts,
-                                           dtype=np.float64)
+        self.starts = np.ascontiguousarray(
+            default_starts(self.map_data, team_size) if starts is None else starts, dtype=np.float64
+        )
         self.team_size = self.starts.shape[0]
         self._targets: dict[int, tuple[float, float]] = {}
 
@@ -239,20 +386,25 @@ class BatchEvaluator:
             t = self._targets[int(seed)] = place_target(self.map_data, int(seed))
         return t
 
-    def evaluate(self, genomes: np.ndarray, seeds, *, targets: np.ndarray | None = None,
-                 trace_episodes=()) -> tuple[EpisodeStats, Trace | None]:
+    def evaluate(
+        self, genomes: np.ndarray, seeds, *, targets: np.ndarray | None = None, trace_episodes=()
+    ) -> tuple[EpisodeStats, Trace | None]:
         """Run every team of ``genomes`` (T, G) on every seed of ``seeds`` (tests,): E = T * tests
         episodes, team-major. ``targets`` (tests, 2) overrides the seeds' placements.
         ``trace_episodes``: episode indices to record step by step (returned Trace, in that order)."""
         genomes = np.ascontiguousarray(np.atleast_2d(genomes), dtype=np.float64)
         if genomes.shape[1] != self.layout.genome_length:
-            raise ValueError(f"genomes have {genomes.shape[1]} genes; layout {self.layout.describe()} "
-                             f"needs {self.layout.genome_length}")
+            raise ValueError(
+                f"genomes have {genomes.shape[1]} genes; layout {self.layout.describe()} "
+                f"needs {self.layout.genome_length}"
+            )
         seeds = np.asarray(seeds, dtype=np.uint64).ravel()
         n_teams, tests, n = genomes.shape[0], seeds.shape[0], self.team_size
         e_count = n_teams * tests
         if targets is None:
-            targets = np.array([self.target_for_seed(int(s)) for s in seeds], dtype=np.float64).reshape(tests, 2)
+            targets = np.array([self.target_for_seed(int(s)) for s in seeds], dtype=np.float64).reshape(
+                tests, 2
+            )
         targets = np.asarray(targets, dtype=np.float64).reshape(tests, 2)
         team_of = np.repeat(np.arange(n_teams, dtype=np.int64), tests)
         ep_seeds = np.tile(seeds, n_teams)
@@ -274,17 +426,51 @@ class BatchEvaluator:
         previous = nb.set_parallel_chunksize(PARALLEL_CHUNK)
         try:
             _batch_kernel(self.controller.spec)(
-                self.grid, self.rules, genomes, team_of, ep_seeds, ep_targets, self.starts, self.controller.spec,
-                self.controller.n_in, padded_team(n), o_reason, o_end_step, o_end_pos, o_energy, o_tagdist, o_tstate,
-                o_tpos, o_steps, trace_slot, trace.pos_m, trace.heading_rad, trace.reason, trace.ranges_cm,
-                trace.turn_rad, trace.tag, trace.target_m, trace.target_state)
+                self.grid,
+                self.rules,
+                genomes,
+                team_of,
+                ep_seeds,
+                ep_targets,
+                self.starts,
+                self.controller.spec,
+                self.controller.n_in,
+                padded_team(n),
+                o_reason,
+                o_end_step,
+                o_end_pos,
+                o_energy,
+                o_tagdist,
+                o_tstate,
+                o_tpos,
+                o_steps,
+                trace_slot,
+                trace.pos_m,
+                trace.heading_rad,
+                trace.reason,
+                trace.ranges_cm,
+                trace.turn_rad,
+                trace.tag,
+                trace.target_m,
+                trace.target_state,
+            )
         finally:
             nb.set_parallel_chunksize(previous)
-        start_d = np.hypot(self.starts[None, :, 0] - ep_targets[:, None, 0],
-                           self.starts[None, :, 1] - ep_targets[:, None, 1])
+        start_d = np.hypot(
+            self.starts[None, :, 0] - ep_targets[:, None, 0], self.starts[None, :, 1] - ep_targets[:, None, 1]
+        )
         end_d = np.hypot(o_end_pos[..., 0] - o_tpos[:, None, 0], o_end_pos[..., 1] - o_tpos[:, None, 1])
-        stats = EpisodeStats(end_reason=o_reason, end_step=o_end_step, end_pos_m=o_end_pos, energy_left=o_energy,
-                             tag_distance_m=o_tagdist, start_distance_m=start_d, end_distance_m=end_d,
-                             target_state=o_tstate, target_pos_m=o_tpos, steps=o_steps,
-                             diagonal_m=self.grid.diagonal_m)
+        stats = EpisodeStats(
+            end_reason=o_reason,
+            end_step=o_end_step,
+            end_pos_m=o_end_pos,
+            energy_left=o_energy,
+            tag_distance_m=o_tagdist,
+            start_distance_m=start_d,
+            end_distance_m=end_d,
+            target_state=o_tstate,
+            target_pos_m=o_tpos,
+            steps=o_steps,
+            diagonal_m=self.grid.diagonal_m,
+        )
         return stats, (trace if len(trace_episodes) else None)

@@ -70,8 +70,11 @@ def capturer_energy(stats: EpisodeStats) -> np.ndarray:
     """[E] energy left of the MAV whose tag captured the target; 0.0 where the target was not
     captured (module docstring: the capturing tag is a hit of the episode's last step)."""
     captured = stats.target_state == CAPTURED
-    last_hit = ((stats.end_reason == TAG) & (stats.end_step == stats.steps[:, None])
-                & (np.nan_to_num(stats.tag_distance_m, nan=np.inf) <= TAG_RADIUS_M))
+    last_hit = (
+        (stats.end_reason == TAG)
+        & (stats.end_step == stats.steps[:, None])
+        & (np.nan_to_num(stats.tag_distance_m, nan=np.inf) <= TAG_RADIUS_M)
+    )
     if np.any(captured & ~last_hit.any(axis=1)):
         raise ValueError("EpisodeStats: a captured episode without a hit in its last step")
     first = np.argmax(last_hit, axis=1)  # the lowest MAV id among them (their energies are equal)
@@ -79,8 +82,12 @@ def capturer_energy(stats: EpisodeStats) -> np.ndarray:
     return np.where(captured, energy, 0.0)
 
 
-def episode_measures(stats: EpisodeStats, beta_without_tag: str = "zero",
-                     beta_approached_only: bool = False, beta_of: str = "closest_tag") -> dict[str, np.ndarray]:
+def episode_measures(
+    stats: EpisodeStats,
+    beta_without_tag: str = "zero",
+    beta_approached_only: bool = False,
+    beta_of: str = "closest_tag",
+) -> dict[str, np.ndarray]:
     """The per-episode measures of the module docstring, each an [E] array:
     captured/hit/approached/tagged (bool), alpha (m), beta (energy units), phi (int64), v (m).
     ``beta_of``: "closest_tag" (with ``beta_without_tag`` and ``beta_approached_only``) or
@@ -88,8 +95,10 @@ def episode_measures(stats: EpisodeStats, beta_without_tag: str = "zero",
     if beta_of not in BETA_OF:
         raise ValueError(f"beta_of must be one of {BETA_OF}, got {beta_of!r}")
     if beta_of == "capturer" and (beta_without_tag != "zero" or beta_approached_only):
-        raise ValueError("beta_without_tag and beta_approached_only read the closest tagger's beta; "
-                         "they need beta_of='closest_tag'")
+        raise ValueError(
+            "beta_without_tag and beta_approached_only read the closest tagger's beta; "
+            "they need beta_of='closest_tag'"
+        )
     tag_d = stats.tag_distance_m  # [E, N], NaN where the MAV did not tag
     did_tag = np.isfinite(tag_d)
     tag_d_or_inf = np.where(did_tag, tag_d, np.inf)
@@ -125,15 +134,28 @@ def _per_team(values: np.ndarray, tests: int) -> np.ndarray:
     return values.reshape(values.shape[0] // tests, tests, *values.shape[1:])
 
 
-def _team_terms(stats: EpisodeStats, tests: int, beta_without_tag: str,
-                beta_approached_only: bool = False, beta_of: str = "closest_tag") -> dict[str, np.ndarray]:
+def _team_terms(
+    stats: EpisodeStats,
+    tests: int,
+    beta_without_tag: str,
+    beta_approached_only: bool = False,
+    beta_of: str = "closest_tag",
+) -> dict[str, np.ndarray]:
     """Each episode measure as a [T, tests] float64 array."""
-    return {k: _per_team(v.astype(np.float64), tests)
-            for k, v in episode_measures(stats, beta_without_tag, beta_approached_only, beta_of).items()}
+    return {
+        k: _per_team(v.astype(np.float64), tests)
+        for k, v in episode_measures(stats, beta_without_tag, beta_approached_only, beta_of).items()
+    }
 
 
-def fitness_individual(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero",
-                       beta_approached_only: bool = False, beta_of: str = DEFAULT_BETA_OF["individual"]) -> np.ndarray:
+def fitness_individual(
+    stats: EpisodeStats,
+    tests: int,
+    *,
+    beta_without_tag: str = "zero",
+    beta_approached_only: bool = False,
+    beta_of: str = DEFAULT_BETA_OF["individual"],
+) -> np.ndarray:
     """Formula (1), per team [T]: f = -mean(alpha) + mean(beta)/50 + 50*sigma + 10*phi,
     sigma = tests that captured the target, phi = flying MAVs summed over the tests."""
     m = _team_terms(stats, tests, beta_without_tag, beta_approached_only, beta_of)
@@ -145,9 +167,14 @@ def fitness_individual(stats: EpisodeStats, tests: int, *, beta_without_tag: str
     )
 
 
-def fitness_cooperative(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero",
-                        beta_approached_only: bool = False,
-                        beta_of: str = DEFAULT_BETA_OF["cooperative"]) -> np.ndarray:
+def fitness_cooperative(
+    stats: EpisodeStats,
+    tests: int,
+    *,
+    beta_without_tag: str = "zero",
+    beta_approached_only: bool = False,
+    beta_of: str = DEFAULT_BETA_OF["cooperative"],
+) -> np.ndarray:
     """Formula (2), per team [T]: f = gamma*w/4 + eta*w/2 + lambda*w + 10*phi + mean(beta)/50, w = 50;
     gamma, eta, lambda = tests with the target approached, hit, captured; phi summed over tests;
     beta (by default the capturing MAV's energy, 0 in a test without a capture) averaged over
@@ -162,9 +189,14 @@ def fitness_cooperative(stats: EpisodeStats, tests: int, *, beta_without_tag: st
     )
 
 
-def fitness_generalization(stats: EpisodeStats, tests: int, *, beta_without_tag: str = "zero",
-                           beta_approached_only: bool = False,
-                           beta_of: str = DEFAULT_BETA_OF["generalization"]) -> np.ndarray:
+def fitness_generalization(
+    stats: EpisodeStats,
+    tests: int,
+    *,
+    beta_without_tag: str = "zero",
+    beta_approached_only: bool = False,
+    beta_of: str = DEFAULT_BETA_OF["generalization"],
+) -> np.ndarray:
     """Formula (3), per team [T]: f = mean(v)/8 - mean(alpha) + mean(beta)/10 + 50*sigma + 10*phi;
     v, alpha, beta averaged over tests, sigma (captures) and phi (flying MAVs) summed."""
     m = _team_terms(stats, tests, beta_without_tag, beta_approached_only, beta_of)
@@ -184,8 +216,9 @@ FITNESS: dict[str, FitnessFn] = {
 }
 
 
-def fitness_for(kind: str, beta_without_tag: str = "zero", beta_approached_only: bool = False,
-                beta_of: str | None = None) -> FitnessFn:
+def fitness_for(
+    kind: str, beta_without_tag: str = "zero", beta_approached_only: bool = False, beta_of: str | None = None
+) -> FitnessFn:
     """The fitness function of an experiment's ``[fitness]`` section (``beta_of`` None: the
     kind's default, ``evolve.config.DEFAULT_BETA_OF``)."""
     try:
@@ -199,8 +232,12 @@ def fitness_for(kind: str, beta_without_tag: str = "zero", beta_approached_only:
         raise ValueError(f"beta_without_tag must be one of {BETA_WITHOUT_TAG}, got {beta_without_tag!r}")
     if beta_of not in BETA_OF:
         raise ValueError(f"beta_of must be one of {BETA_OF}, got {beta_of!r}")
-    return functools.partial(fn, beta_without_tag=beta_without_tag, beta_approached_only=bool(beta_approached_only),
-                             beta_of=beta_of)
+    return functools.partial(
+        fn,
+        beta_without_tag=beta_without_tag,
+        beta_approached_only=bool(beta_approached_only),
+        beta_of=beta_of,
+    )
 
 
 def fitness(kind: str, stats: EpisodeStats, tests: int) -> np.ndarray:

@@ -81,7 +81,9 @@ def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySou
         have = f"generations 0..{done - 1}" if done else "no generations yet"
         raise RunDirError(f"{run_dir}: --generation {generation} is not in this run ({have})")
     if int(test) != test or not 0 <= test < cfg.budget.tests:
-        raise RunDirError(f"{run_dir}: --test {test} is not in 0..{cfg.budget.tests - 1} ({cfg.budget.tests} tests)")
+        raise RunDirError(
+            f"{run_dir}: --test {test} is not in 0..{cfg.budget.tests - 1} ({cfg.budget.tests} tests)"
+        )
     parts = trainer.build_parts(cfg, run_seed)
     state = None
     for _, path in iter_checkpoints_desc(run_dir, at_most=int(generation)):

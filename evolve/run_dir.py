@@ -108,8 +108,14 @@ def history_columns(cooperative: bool) -> tuple[str, ...]:
     cols = ["generation", "fitness_max", "fitness_mean", "fitness_best_so_far", "success_pct"]
     if cooperative:
         cols += ["hit_pct", "approach_pct"]
-    cols += ["tag_distance_mean_m", "tag_distance_min_m", "best_team", "best_team_success_pct",
-             "steps_mean", "agent_steps"]
+    cols += [
+        "tag_distance_mean_m",
+        "tag_distance_min_m",
+        "best_team",
+        "best_team_success_pct",
+        "steps_mean",
+        "agent_steps",
+    ]
     return tuple(cols)
 
 
@@ -147,7 +153,9 @@ def read_history(path: Path) -> list[dict[str, float]]:
             try:
                 row[name] = int(v) if name in ("generation", "best_team", "agent_steps") else float(v)
             except ValueError:
-                raise RunDirError(f"{path}: row {len(rows) + 1}, column '{name}': not a number ({v!r})") from None
+                raise RunDirError(
+                    f"{path}: row {len(rows) + 1}, column '{name}': not a number ({v!r})"
+                ) from None
         rows.append(row)
     return rows
 
@@ -304,7 +312,9 @@ def read_run_config(run_dir: Path) -> ExperimentConfig:
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise RunDirError(f"{run_dir}: no readable {CONFIG_FILE} ({exc.strerror or exc}); is this a run directory?") from None
+        raise RunDirError(
+            f"{run_dir}: no readable {CONFIG_FILE} ({exc.strerror or exc}); is this a run directory?"
+        ) from None
     try:
         return loads_experiment(text, source=str(path), record=True)
     except ConfigError as exc:
@@ -382,10 +392,14 @@ def rename_experiment(run_dir: Path, dest: Path, cfg: ExperimentConfig) -> Path:
     old = read_run_config(run_dir)
     diffs = [d for d in config_differences(old, cfg) if not d.startswith(("name ", "description "))]
     if diffs:
-        raise RunDirError(f"{run_dir}: its config differs from {cfg.name}'s beyond the name ({'; '.join(diffs[:3])})")
+        raise RunDirError(
+            f"{run_dir}: its config differs from {cfg.name}'s beyond the name ({'; '.join(diffs[:3])})"
+        )
     if not is_finished(run_dir) or checkpoint_generations(run_dir):
-        raise RunDirError(f"{run_dir}: only a finished run without checkpoints can be renamed "
-                          "(a checkpoint's config digest would no longer match)")
+        raise RunDirError(
+            f"{run_dir}: only a finished run without checkpoints can be renamed "
+            "(a checkpoint's config digest would no longer match)"
+        )
     if dest.exists():
         raise RunDirError(f"{dest}: already exists")
     dest.parent.mkdir(parents=True, exist_ok=True)

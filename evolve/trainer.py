@@ -82,13 +82,23 @@ def make_optimizer(cfg: ExperimentConfig, layout: Controller, run_seed: int) -> 
     ga = cfg.ga
     slices = layout.neuron_slices()
     if ga.algorithm == "paper":
-        params = PaperGAParams(pop_size=ga.population, n_parents=ga.parents, copies=ga.copies,
-                               p_mutation=ga.mutation_rate, mutation_range=ga.mutation_range)
+        params = PaperGAParams(
+            pop_size=ga.population,
+            n_parents=ga.parents,
+            copies=ga.copies,
+            p_mutation=ga.mutation_rate,
+            mutation_range=ga.mutation_range,
+        )
         return PaperGA(params, layout.genome_length, slices, run_seed)
     if ga.algorithm == "variant_c":
-        params_c = VariantCParams(pop_size=ga.population, n_pairs=ga.pairs, n_immigrants=ga.immigrants,
-                                  n_mutated_neurons=ga.mutated_neurons, mutation_range=ga.mutation_range,
-                                  sigma_scaling=ga.sigma_scaling)
+        params_c = VariantCParams(
+            pop_size=ga.population,
+            n_pairs=ga.pairs,
+            n_immigrants=ga.immigrants,
+            n_mutated_neurons=ga.mutated_neurons,
+            mutation_range=ga.mutation_range,
+            sigma_scaling=ga.sigma_scaling,
+        )
         return VariantC(params_c, layout.genome_length, slices, run_seed)
     raise ValueError(f"unknown ga.algorithm {ga.algorithm!r}")
 
@@ -115,10 +125,20 @@ def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
     lay = layout_for(world.cooperative, cfg.network.hidden)
     layout = make_controller(cfg.network.controller, lay.n_in, lay.n_hidden)
     evaluator = BatchEvaluator(world, n_hidden=cfg.network.hidden, controller=layout)
-    return Parts(cfg=cfg, run_seed=int(run_seed), map_data=evaluator.map_data, evaluator=evaluator,
-                 optimizer=make_optimizer(cfg, layout, run_seed),
-                 fitness_fn=fitness_for(cfg.fitness.kind, cfg.fitness.beta_without_tag,
-                                        cfg.fitness.beta_approached_only, cfg.fitness.beta_of), layout=layout)
+    return Parts(
+        cfg=cfg,
+        run_seed=int(run_seed),
+        map_data=evaluator.map_data,
+        evaluator=evaluator,
+        optimizer=make_optimizer(cfg, layout, run_seed),
+        fitness_fn=fitness_for(
+            cfg.fitness.kind,
+            cfg.fitness.beta_without_tag,
+            cfg.fitness.beta_approached_only,
+            cfg.fitness.beta_of,
+        ),
+        layout=layout,
+    )
 
 
 @dataclass(eq=False)
@@ -149,7 +169,9 @@ def evaluate_generation(parts: Parts, state: OptState) -> GenerationResult:
     stats, _ = parts.evaluator.evaluate(genomes, seeds)
     fitness = np.asarray(parts.fitness_fn(stats, parts.tests), dtype=np.float64)
     t2 = time.perf_counter()
-    return GenerationResult(state.generation, genomes, seeds, stats, fitness, ask_s=t1 - t0, evaluate_s=t2 - t1)
+    return GenerationResult(
+        state.generation, genomes, seeds, stats, fitness, ask_s=t1 - t0, evaluate_s=t2 - t1
+    )
 
 
 def _nanmean(x: np.ndarray) -> float:
@@ -182,14 +204,19 @@ def history_row(parts: Parts, result: GenerationResult, best_so_far: float) -> d
     return row
 
 
-def fly_best(parts: Parts, genome: np.ndarray, generation: int, test: int = 0) -> tuple[Trace, dict[str, Any]]:
+def fly_best(
+    parts: Parts, genome: np.ndarray, generation: int, test: int = 0
+) -> tuple[Trace, dict[str, Any]]:
     """Re-fly ``genome`` on test ``test`` of ``generation`` with a step trace: (trace, outcome dict).
     The episode is the one evolution scored (an episode never depends on its batch)."""
     seed = int(episode_seeds(parts.run_seed, generation, parts.tests)[test])
-    stats, trace = parts.evaluator.evaluate(genome[None, :], np.array([seed], dtype=np.uint64), trace_episodes=[0])
+    stats, trace = parts.evaluator.evaluate(
+        genome[None, :], np.array([seed], dtype=np.uint64), trace_episodes=[0]
+    )
     assert trace is not None
-    outcome = outcome_from_stats(stats, 0, map_name=parts.map_data.name, seed=seed,
-                                 cooperative=parts.cfg.world.cooperative)
+    outcome = outcome_from_stats(
+        stats, 0, map_name=parts.map_data.name, seed=seed, cooperative=parts.cfg.world.cooperative
+    )
     outcome["generation"] = int(generation)
     outcome["test"] = int(test)
     return trace, outcome
@@ -266,13 +293,24 @@ def _version(dist: str) -> str | None:
 
 
 def _versions() -> dict[str, str | None]:
-    return {"python": platform.python_version(), "mavswarm": _version("mavswarm"), "numpy": np.__version__,
-            "numba": _version("numba"), "llvmlite": _version("llvmlite"), "rerun-sdk": _version("rerun-sdk")}
+    return {
+        "python": platform.python_version(),
+        "mavswarm": _version("mavswarm"),
+        "numpy": np.__version__,
+        "numba": _version("numba"),
+        "llvmlite": _version("llvmlite"),
+        "rerun-sdk": _version("rerun-sdk"),
+    }
 
 
 def _host() -> dict[str, Any]:
-    return {"hostname": platform.node(), "platform": platform.platform(), "machine": platform.machine(),
-            "cpu_count": os.cpu_count(), "numba_threads": _numba_threads()}
+    return {
+        "hostname": platform.node(),
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "numba_threads": _numba_threads(),
+    }
 
 
 def _numba_threads() -> int | None:
@@ -310,12 +348,21 @@ class Trainer:
     stop_after: stop as if interrupted once this many generations are done (tests).
     """
 
-    def __init__(self, cfg: ExperimentConfig, run_seed: int, run_dir: str | Path, *, resume: bool = False,
-                 force: bool = False, recorder_factory: RecorderFactory | None = None,
-                 on_start: Callable[[int], None] | None = None,
-                 on_generation: ProgressFn | None = None,
-                 on_result: Callable[[GenerationResult], None] | None = None,
-                 handle_sigint: bool = True, stop_after: int | None = None) -> None:
+    def __init__(
+        self,
+        cfg: ExperimentConfig,
+        run_seed: int,
+        run_dir: str | Path,
+        *,
+        resume: bool = False,
+        force: bool = False,
+        recorder_factory: RecorderFactory | None = None,
+        on_start: Callable[[int], None] | None = None,
+        on_generation: ProgressFn | None = None,
+        on_result: Callable[[GenerationResult], None] | None = None,
+        handle_sigint: bool = True,
+        stop_after: int | None = None,
+    ) -> None:
         if int(run_seed) != run_seed or run_seed < 0 or run_seed >= 1 << 63:
             raise rd.RunDirError(f"--seed must be an integer in [0, 2**63), got {run_seed!r}")
         if resume and force:
@@ -362,8 +409,11 @@ class Trainer:
             if self._sigint_count > 1:
                 raise KeyboardInterrupt
             self._stop_requested = True
-            print("\nmav-gs evolve: finishing this generation, then stopping (Ctrl-C again to abort)",
-                  file=sys.stderr, flush=True)
+            print(
+                "\nmav-gs evolve: finishing this generation, then stopping (Ctrl-C again to abort)",
+                file=sys.stderr,
+                flush=True,
+            )
 
         old = signal.signal(signal.SIGINT, handler)
         try:
@@ -377,7 +427,9 @@ class Trainer:
         n_gen = self.cfg.budget.generations
         ckpt = self._open()
         if ckpt == "finished":
-            return RunResult(self.run_dir, n_gen, n_gen, finished=True, interrupted=False, already_finished=True)
+            return RunResult(
+                self.run_dir, n_gen, n_gen, finished=True, interrupted=False, already_finished=True
+            )
         parts = build_parts(self.cfg, self.run_seed)
         if isinstance(ckpt, rd.Checkpoint):
             state = ckpt.state
@@ -392,10 +444,20 @@ class Trainer:
             resumed_from = 0 if self.resume else None
         timings = Timings()
         recorder = self._make_recorder(parts, flight_gens, flight_genomes)
-        result = RunResult(self.run_dir, state.generation, n_gen, finished=False, interrupted=False,
-                           resumed_from=resumed_from, timings=timings)
-        session = {"started_utc": _utc_now(), "from_generation": int(state.generation),
-                   "resumed": resumed_from is not None}
+        result = RunResult(
+            self.run_dir,
+            state.generation,
+            n_gen,
+            finished=False,
+            interrupted=False,
+            resumed_from=resumed_from,
+            timings=timings,
+        )
+        session = {
+            "started_utc": _utc_now(),
+            "from_generation": int(state.generation),
+            "resumed": resumed_from is not None,
+        }
         last_ckpt_gen = state.generation
         if self.on_start is not None:
             self.on_start(state.generation)
@@ -435,8 +497,10 @@ class Trainer:
                     result.last_row = row
                     if self.stop_after is not None and state.generation >= self.stop_after:
                         self._stop_requested = True
-                    due = (self.cfg.record.checkpoint_every > 0
-                           and state.generation % self.cfg.record.checkpoint_every == 0)
+                    due = (
+                        self.cfg.record.checkpoint_every > 0
+                        and state.generation % self.cfg.record.checkpoint_every == 0
+                    )
                     if due or state.generation == n_gen or self._stop_requested:
                         t4 = time.perf_counter()
                         with self._history_errors():
@@ -444,8 +508,11 @@ class Trainer:
                             os.fsync(hist.fileno())
                         self._checkpoint(parts, state, last_best, flight_gens, flight_genomes)
                         last_ckpt_gen = state.generation
-                        session.update(ended_utc=_utc_now(), to_generation=int(state.generation),
-                                       wall_s=round(time.perf_counter() - t_start, 3))
+                        session.update(
+                            ended_utc=_utc_now(),
+                            to_generation=int(state.generation),
+                            wall_s=round(time.perf_counter() - t_start, 3),
+                        )
                         status = rd.STATUS_FINISHED if state.generation == n_gen else rd.STATUS_RUNNING
                         self._write_run_json(status, state.generation, session, timings, started)
                         timings.checkpoint_s += time.perf_counter() - t4
@@ -460,8 +527,11 @@ class Trainer:
             elif state.generation == n_gen and last_best is not None:  # resumed at the end: same bytes again
                 self._write_best(parts, state.generation - 1, *last_best)
             interrupted = state.generation < n_gen
-            session.update(ended_utc=_utc_now(), to_generation=int(state.generation),
-                           wall_s=round(time.perf_counter() - t_start, 3))
+            session.update(
+                ended_utc=_utc_now(),
+                to_generation=int(state.generation),
+                wall_s=round(time.perf_counter() - t_start, 3),
+            )
             status = rd.STATUS_INTERRUPTED if interrupted else rd.STATUS_FINISHED
             self._write_run_json(status, state.generation, session, timings, started)
             closed = True
@@ -534,7 +604,9 @@ class Trainer:
                 raise rd.RunDirError(f"{d}: --resume with a different experiment config: " + "; ".join(diffs))
             seed = rd.run_seed_of(d)
             if seed != self.run_seed:
-                raise rd.RunDirError(f"{d}: --resume with --seed {self.run_seed}, but the run's seed is {seed}")
+                raise rd.RunDirError(
+                    f"{d}: --resume with --seed {self.run_seed}, but the run's seed is {seed}"
+                )
             if rd.is_finished(d):
                 return "finished"
             ckpt = rd.latest_resumable(d, self.cfg, self.run_seed)
@@ -545,12 +617,16 @@ class Trainer:
             raise rd.RunDirError(f"{d}: nothing to resume (no run there); start it without --resume")
         if exists:
             if rd.is_finished(d):
-                raise rd.RunDirError(f"{d} holds a finished run; it is never overwritten: add --force to "
-                                     "replace it, or choose another --out")
+                raise rd.RunDirError(
+                    f"{d} holds a finished run; it is never overwritten: add --force to "
+                    "replace it, or choose another --out"
+                )
             gens = rd.checkpoint_generations(d)
             where = f"generation {gens[-1]} checkpointed" if gens else "no checkpoint yet"
-            raise rd.RunDirError(f"{d} holds an unfinished run ({where}): add --resume to continue it, "
-                                 "or --force to start over")
+            raise rd.RunDirError(
+                f"{d} holds an unfinished run ({where}): add --resume to continue it, "
+                "or --force to start over"
+            )
         rd.clear_run_files(d)  # stray checkpoints of nothing
         self._write_run_json(rd.STATUS_RUNNING, 0, None, Timings(), time.time())
         atomic_write_text(d / rd.CONFIG_FILE, to_toml(self.cfg))
@@ -570,11 +646,14 @@ class Trainer:
                 n_bytes = len(header)
             fh.truncate(n_bytes)
 
-    def _make_recorder(self, parts: Parts, flight_gens: list[int], flight_genomes: list[np.ndarray]) -> Recorder | None:
+    def _make_recorder(
+        self, parts: Parts, flight_gens: list[int], flight_genomes: list[np.ndarray]
+    ) -> Recorder | None:
         if self.recorder_factory is None:
             return None
-        recorder = self.recorder_factory(self.run_dir / rd.RECORDING_FILE, parts.map_data, self.cfg.name,
-                                         self.recording_id())
+        recorder = self.recorder_factory(
+            self.run_dir / rd.RECORDING_FILE, parts.map_data, self.cfg.name, self.recording_id()
+        )
         flights = dict(zip(flight_gens, flight_genomes))
         for row in rd.read_history(self.history_path):  # a resume: rebuild what was recorded
             g = int(row["generation"])
@@ -585,17 +664,27 @@ class Trainer:
                 recorder.log_flight(g, trace, 0, outcome)
         return recorder
 
-    def _checkpoint(self, parts: Parts, state: OptState, last_best: tuple[np.ndarray, float] | None,
-                    flight_gens: list[int], flight_genomes: list[np.ndarray]) -> None:
+    def _checkpoint(
+        self,
+        parts: Parts,
+        state: OptState,
+        last_best: tuple[np.ndarray, float] | None,
+        flight_gens: list[int],
+        flight_genomes: list[np.ndarray],
+    ) -> None:
         g_len = parts.layout.genome_length
         size = self.history_path.stat().st_size
         ckpt = rd.Checkpoint(
-            state=state, run_seed=self.run_seed, config_sha256=rd.config_sha256(self.cfg), history_bytes=size,
+            state=state,
+            run_seed=self.run_seed,
+            config_sha256=rd.config_sha256(self.cfg),
+            history_bytes=size,
             history_sha256=rd.sha256_prefix(self.history_path, size) or "",
             last_best_genome=last_best[0] if last_best is not None else np.zeros(0),
             last_best_fitness=last_best[1] if last_best is not None else math.nan,
             flight_generations=np.array(flight_gens, dtype=np.int64),
-            flight_genomes=np.array(flight_genomes, dtype=np.float64).reshape(len(flight_gens), g_len))
+            flight_genomes=np.array(flight_genomes, dtype=np.float64).reshape(len(flight_gens), g_len),
+        )
         if last_best is not None:  # best.npz first: a checkpoint at the end implies best.npz is there
             self._write_best(parts, state.generation - 1, *last_best)
         rd.write_checkpoint(self.run_dir, ckpt)
@@ -613,15 +702,28 @@ class Trainer:
             "mavswarm": _version("mavswarm"),
         }
         c = parts.layout
-        path = save_genome(self.run_dir / rd.BEST_FILE, GenomeFile(genome=genome, layout=Layout(c.n_in, c.n_hidden),
-                                                            experiment=self.cfg.name, fitness=float(fitness),
-                                                            provenance=provenance,
-                                                            tag_trigger=self.cfg.network.tag_trigger,
-                                                            controller=c.name))
+        path = save_genome(
+            self.run_dir / rd.BEST_FILE,
+            GenomeFile(
+                genome=genome,
+                layout=Layout(c.n_in, c.n_hidden),
+                experiment=self.cfg.name,
+                fitness=float(fitness),
+                provenance=provenance,
+                tag_trigger=self.cfg.network.tag_trigger,
+                controller=c.name,
+            ),
+        )
         os.chmod(path, FILE_MODE)
 
-    def _write_run_json(self, status: str, generations_done: int, session: dict[str, Any] | None,
-                        timings: Timings, started: float) -> None:
+    def _write_run_json(
+        self,
+        status: str,
+        generations_done: int,
+        session: dict[str, Any] | None,
+        timings: Timings,
+        started: float,
+    ) -> None:
         old = rd.read_run_json(self.run_dir) if (self.resume or session is not None) else None
         sessions = list(old.get("sessions", [])) if old else []
         if session is not None:
@@ -637,17 +739,23 @@ class Trainer:
             "status": status,
             "generations_done": int(generations_done),
             "generations": self.cfg.budget.generations,
-            "created_utc": (old or {}).get("created_utc", datetime.fromtimestamp(started, UTC)
-                                           .isoformat(timespec="seconds")),
+            "created_utc": (old or {}).get(
+                "created_utc", datetime.fromtimestamp(started, UTC).isoformat(timespec="seconds")
+            ),
             "updated_utc": _utc_now(),
             "command": sys.argv,
             "versions": _versions(),
             "host": _host(),
             "sessions": sessions,
             "last_session_timing_s": {
-                "generations": timings.generations, "per_generation": per_gen, "ask": timings.ask_s,
-                "evaluate": timings.evaluate_s, "tell": timings.tell_s, "history": timings.history_s,
-                "record": timings.record_s, "checkpoint": timings.checkpoint_s,
+                "generations": timings.generations,
+                "per_generation": per_gen,
+                "ask": timings.ask_s,
+                "evaluate": timings.evaluate_s,
+                "tell": timings.tell_s,
+                "history": timings.history_s,
+                "record": timings.record_s,
+                "checkpoint": timings.checkpoint_s,
                 "agent_steps": timings.agent_steps,
                 "agent_steps_per_s": timings.agent_steps / timings.evaluate_s if timings.evaluate_s else None,
             },

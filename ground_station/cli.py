@@ -41,7 +41,18 @@ def _command_modules() -> tuple:
         warm_cmd,
     )
 
-    return (demo_cmd, map_cmd, genome_cmd, replay_cmd, evolve_cmd, fly_cmd, warm_cmd, reproduce_cmd, view_cmd, keygen_cmd)
+    return (
+        demo_cmd,
+        map_cmd,
+        genome_cmd,
+        replay_cmd,
+        evolve_cmd,
+        fly_cmd,
+        warm_cmd,
+        reproduce_cmd,
+        view_cmd,
+        keygen_cmd,
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -94,8 +105,10 @@ class _SigintDuringImports:
         raise KeyboardInterrupt
 
     def __enter__(self) -> "_SigintDuringImports":
-        if (threading.current_thread() is threading.main_thread()
-                and signal.getsignal(signal.SIGINT) is signal.default_int_handler):
+        if (
+            threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        ):
             self._previous = signal.signal(signal.SIGINT, self._handler)
             self._stderr, sys.stderr = sys.stderr, io.StringIO()
         return self

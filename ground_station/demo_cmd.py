@@ -33,28 +33,63 @@ def _demo(args: argparse.Namespace) -> int:
     if out.exists():
         shutil.rmtree(out)
     run_dir, flight_dir = out / "run", out / "flight"
-    evolve = ["evolve", "--experiment", args.experiment, "--generations", str(args.generations), "--seed",
-              str(args.seed), "--out", str(run_dir)]
+    evolve = [
+        "evolve",
+        "--experiment",
+        args.experiment,
+        "--generations",
+        str(args.generations),
+        "--seed",
+        str(args.seed),
+        "--out",
+        str(run_dir),
+    ]
     print(f"[1/2] mav-gs {' '.join(evolve)}", flush=True)
     rc = _gs(evolve)
     if rc:
         return rc
     genome = run_dir / "best.npz"
     if args.batch:
-        replay = ["replay", str(genome), "--map", args.map, "--seed", str(args.episode_seed), "--record", str(flight_dir)]
+        replay = [
+            "replay",
+            str(genome),
+            "--map",
+            args.map,
+            "--seed",
+            str(args.episode_seed),
+            "--record",
+            str(flight_dir),
+        ]
         print(f"[2/2] mav-gs {' '.join(replay)}", flush=True)
         rc = _gs(replay)
         if rc:
             return rc
     else:
-        fly = [sys.executable, "-m", "sitl.swarm", "up", "--count", "4", "--genome", str(genome), "--map", args.map,
-               "--seed", str(args.episode_seed), "--lockstep", "--record", str(flight_dir)]
+        fly = [
+            sys.executable,
+            "-m",
+            "sitl.swarm",
+            "up",
+            "--count",
+            "4",
+            "--genome",
+            str(genome),
+            "--map",
+            args.map,
+            "--seed",
+            str(args.episode_seed),
+            "--lockstep",
+            "--record",
+            str(flight_dir),
+        ]
         print(f"[2/2] mav-swarm {' '.join(fly[3:])}", flush=True)
         rc = subprocess.call(fly)
         if rc:
-            print(f"mav-gs demo: error: the swarm did not fly (mav-swarm exit {rc}); its logs are in "
-                  f"{flight_dir / 'logs'}. `mav-gs demo --batch` flies the team in the batch world instead.",
-                  file=sys.stderr)
+            print(
+                f"mav-gs demo: error: the swarm did not fly (mav-swarm exit {rc}); its logs are in "
+                f"{flight_dir / 'logs'}. `mav-gs demo --batch` flies the team in the batch world instead.",
+                file=sys.stderr,
+            )
             return rc if rc > 0 else 1
     print("\nRecordings:")
     print(f"  evolution: {run_dir / 'evolution.rrd'}   (open: mav-gs view {run_dir / 'evolution.rrd'})")
@@ -64,17 +99,28 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("demo", help="evolve a team briefly, fly it, write the recordings (the main job)",
-                       description=__doc__, formatter_class=FORMATTER,
-                       epilog=examples("mav-gs demo                     # runs/demo: the run and the swarm's flight",
-                                       "mav-gs demo --batch             # the flight in the batch world instead",
-                                       "mav-gs demo --generations 20 --out runs/quick-demo"))
+    p = sub.add_parser(
+        "demo",
+        help="evolve a team briefly, fly it, write the recordings (the main job)",
+        description=__doc__,
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-gs demo                     # runs/demo: the run and the swarm's flight",
+            "mav-gs demo --batch             # the flight in the batch world instead",
+            "mav-gs demo --generations 20 --out runs/quick-demo",
+        ),
+    )
     p.add_argument("--out", default="runs/demo", help="output directory, replaced (default: %(default)s)")
     p.add_argument("--experiment", default="prelim-plain", help="experiment to evolve (default: %(default)s)")
     p.add_argument("--generations", type=int, default=60, help="generations (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="run seed (default: %(default)s)")
     p.add_argument("--map", default="plain", help="map to fly on (default: %(default)s)")
-    p.add_argument("--episode-seed", type=int, default=1, help="episode seed of the flight (default: %(default)s)")
-    p.add_argument("--batch", action="store_true", help="fly the team in the batch world (mav-gs replay) instead of "
-                   "the swarm of processes")
+    p.add_argument(
+        "--episode-seed", type=int, default=1, help="episode seed of the flight (default: %(default)s)"
+    )
+    p.add_argument(
+        "--batch",
+        action="store_true",
+        help="fly the team in the batch world (mav-gs replay) instead of the swarm of processes",
+    )
     p.set_defaults(func=_demo)

@@ -28,36 +28,68 @@ from sitl.cli_help import FORMATTER, examples
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``evolve`` and ``experiments`` to the ``mav-gs`` parser."""
-    p = subparsers.add_parser("evolve", help="evolve a team controller (one run of an experiment)",
-                              description=__doc__, formatter_class=FORMATTER,
-                              epilog=examples(
-                                  "mav-gs evolve --experiment A3 --seed 0         # into runs/A3-s0",
-                                  "mav-gs evolve --resume --out runs/A3-s0        # continue where it stopped",
-                                  "mav-gs evolve --experiment prelim-plain --set controller=elman --generations 50",
-                                  "mav-gs evolve --experiment my_experiment.toml --out runs/mine --force"))
-    p.add_argument("--experiment", "-e", metavar="NAME|FILE.toml", default=None,
-                   help="a shipped experiment (see `mav-gs experiments`) or an experiment TOML file; "
-                        "optional with --resume (DIR's config.toml is used)")
-    p.add_argument("--generations", type=int, default=None, metavar="N",
-                   help="override budget.generations")
-    p.add_argument("--seed", type=int, default=None, metavar="S",
-                   help="run seed (default 0; with --resume, the run's own)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
-                   help="change one key of the experiment, as in its file (repeatable): e.g. --set controller=elman, "
-                   "--set world.map=plain, --set population=40; the run's config.toml records it")
-    p.add_argument("--out", type=Path, default=None, metavar="DIR",
-                   help="run directory (default runs/<experiment>-s<seed>)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the run in DIR from its latest checkpoint (exactly as if never stopped)")
+    p = subparsers.add_parser(
+        "evolve",
+        help="evolve a team controller (one run of an experiment)",
+        description=__doc__,
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-gs evolve --experiment A3 --seed 0         # into runs/A3-s0",
+            "mav-gs evolve --resume --out runs/A3-s0        # continue where it stopped",
+            "mav-gs evolve --experiment prelim-plain --set controller=elman --generations 50",
+            "mav-gs evolve --experiment my_experiment.toml --out runs/mine --force",
+        ),
+    )
+    p.add_argument(
+        "--experiment",
+        "-e",
+        metavar="NAME|FILE.toml",
+        default=None,
+        help="a shipped experiment (see `mav-gs experiments`) or an experiment TOML file; "
+        "optional with --resume (DIR's config.toml is used)",
+    )
+    p.add_argument("--generations", type=int, default=None, metavar="N", help="override budget.generations")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        metavar="S",
+        help="run seed (default 0; with --resume, the run's own)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="change one key of the experiment, as in its file (repeatable): e.g. --set controller=elman, "
+        "--set world.map=plain, --set population=40; the run's config.toml records it",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="run directory (default runs/<experiment>-s<seed>)",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in DIR from its latest checkpoint (exactly as if never stopped)",
+    )
     p.add_argument("--force", action="store_true", help="replace a run already in DIR, finished or not")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_evolve)
 
-    e = subparsers.add_parser("experiments", help="list the shipped experiments",
-                              description="List the shipped experiments (evolve/experiments/*.toml: the paper's) and "
-                              "their variants\n(evolve/experiments/variants/*.toml), one line each: the name to give "
-                              "`mav-gs evolve --experiment`\nand what it is.", formatter_class=FORMATTER,
-                              epilog=examples("mav-gs experiments           # then: mav-gs evolve --experiment NAME"))
+    e = subparsers.add_parser(
+        "experiments",
+        help="list the shipped experiments",
+        description="List the shipped experiments (evolve/experiments/*.toml: the paper's) and "
+        "their variants\n(evolve/experiments/variants/*.toml), one line each: the name to give "
+        "`mav-gs evolve --experiment`\nand what it is.",
+        formatter_class=FORMATTER,
+        epilog=examples("mav-gs experiments           # then: mav-gs evolve --experiment NAME"),
+    )
     e.set_defaults(func=cmd_experiments)
 
 
@@ -127,15 +159,25 @@ class _Progress:
     def start(self, generation: int) -> None:
         from tqdm import tqdm
 
-        self.bar = tqdm(total=self.total, initial=generation, desc=self.name, unit="gen", file=sys.stderr,
-                        disable=self.quiet, dynamic_ncols=True, smoothing=0.1)
+        self.bar = tqdm(
+            total=self.total,
+            initial=generation,
+            desc=self.name,
+            unit="gen",
+            file=sys.stderr,
+            disable=self.quiet,
+            dynamic_ncols=True,
+            smoothing=0.1,
+        )
 
     def __call__(self, row: dict, timings: object) -> None:
         if self.bar is None:
             self.start(int(row["generation"]))
-        self.bar.set_postfix_str(f"gen {int(row['generation'])} best {row['fitness_max']:.1f} "
-                                 f"mean {row['fitness_mean']:.1f} success {row['success_pct']:.1f}%",
-                                 refresh=False)
+        self.bar.set_postfix_str(
+            f"gen {int(row['generation'])} best {row['fitness_max']:.1f} "
+            f"mean {row['fitness_mean']:.1f} success {row['success_pct']:.1f}%",
+            refresh=False,
+        )
         self.bar.update(1)
 
     def close(self) -> None:
@@ -175,8 +217,16 @@ def cmd_evolve(args: argparse.Namespace) -> int:
 
     cfg, seed, out = _resolve(args)
     progress = _Progress(cfg.budget.generations, cfg.name, args.quiet)
-    trainer = Trainer(cfg, seed, out, resume=args.resume, force=args.force, recorder_factory=_Recording,
-                      on_start=progress.start, on_generation=progress)
+    trainer = Trainer(
+        cfg,
+        seed,
+        out,
+        resume=args.resume,
+        force=args.force,
+        recorder_factory=_Recording,
+        on_start=progress.start,
+        on_generation=progress,
+    )
     resume_cmd = f"mav-gs evolve --resume --out {shlex.quote(str(out))}"
     try:
         result = trainer.run()
@@ -188,23 +238,35 @@ def cmd_evolve(args: argparse.Namespace) -> int:
         progress.close()
         # --force redoes everything; otherwise a run that got as far as run.json resumes (even
         # one killed before its config.toml: the trainer then starts it afresh).
-        then = (f"resume with: {resume_cmd}" if rd.is_run_dir(out) and not args.force
-                else "then run the same command again")
-        print(f"mav-gs evolve: error: {os_error_line(exc)}; the run's files are consistent: fix that, "
-              f"{then}", file=sys.stderr)
+        then = (
+            f"resume with: {resume_cmd}"
+            if rd.is_run_dir(out) and not args.force
+            else "then run the same command again"
+        )
+        print(
+            f"mav-gs evolve: error: {os_error_line(exc)}; the run's files are consistent: fix that, {then}",
+            file=sys.stderr,
+        )
         return EXIT_RUNTIME
     finally:
         progress.close()
     if result.already_finished:
-        print(f"{out}: the run of {cfg.name} (seed {seed}) is already finished ({result.generations} "
-              "generations); nothing to do (--force starts it over)")
+        print(
+            f"{out}: the run of {cfg.name} (seed {seed}) is already finished ({result.generations} "
+            "generations); nothing to do (--force starts it over)"
+        )
         return 0
     if result.interrupted:
-        print(f"mav-gs evolve: stopped after generation {result.generations_done - 1} of {result.generations} "
-              f"(checkpoint written); resume with: {resume_cmd}", file=sys.stderr)
+        print(
+            f"mav-gs evolve: stopped after generation {result.generations_done - 1} of {result.generations} "
+            f"(checkpoint written); resume with: {resume_cmd}",
+            file=sys.stderr,
+        )
         return 130
     row = result.last_row or {}
     success = f", success {row['success_pct']:.1f}%" if "success_pct" in row else ""
-    print(f"{cfg.name} seed {seed}: {result.generations} generations done in {result.wall_s:.1f} s; "
-          f"best fitness {result.best_fitness:.2f} (generation {result.best_generation}){success}; {out}")
+    print(
+        f"{cfg.name} seed {seed}: {result.generations} generations done in {result.wall_s:.1f} s; "
+        f"best fitness {result.best_fitness:.2f} (generation {result.best_generation}){success}; {out}"
+    )
     return 0

@@ -35,34 +35,73 @@ FINAL_AFTER_SIGNAL_S = 1.0  # interrupted: how long the target process's own out
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("fly", help="attach the ground station to a running swarm and record it",
-                              description=__doc__, formatter_class=FORMATTER,
-                              epilog=examples(
-                                  "mav-gs fly --credentials creds/gs.json --record flights/attached",
-                                  "mav-gs fly --credentials creds/gs.json                  # events and outcome only, no files",
-                                  "mav-gs fly --credentials creds/gs.json --signing-key key.txt --idle-timeout 10"))
-    p.add_argument("--count", type=int, default=None, help="vehicles in the swarm (default 4, or the credentials')")
+    p = subparsers.add_parser(
+        "fly",
+        help="attach the ground station to a running swarm and record it",
+        description=__doc__,
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-gs fly --credentials creds/gs.json --record flights/attached",
+            "mav-gs fly --credentials creds/gs.json                  # events and outcome only, no files",
+            "mav-gs fly --credentials creds/gs.json --signing-key key.txt --idle-timeout 10",
+        ),
+    )
+    p.add_argument(
+        "--count", type=int, default=None, help="vehicles in the swarm (default 4, or the credentials')"
+    )
     p.add_argument("--base-port", type=int, default=None, help="the swarm's base port P (default 14560)")
     p.add_argument("--zenoh-port", type=int, default=None, help="the swarm's zenoh router (default P + 9)")
-    p.add_argument("--prefix", default=None, help="the swarm's zenoh key prefix (default: any swarm on the router)")
-    p.add_argument("--record", metavar="DIR", default=None,
-                   help="write mav{I}.tlog, outcome.json and flight.rrd here (without it: events and outcome only)")
-    p.add_argument("--signing-key", metavar="FILE", default=None,
-                   help="the swarm's MAVLink 2 signing key file (mav-gs keygen): keep only well-signed frames")
-    p.add_argument("--credentials", metavar="FILE", default=None,
-                   help="the swarm's ground-station credentials (mav-swarm up --export-credentials DIR writes "
-                   "DIR/gs.json); they also say where the swarm is (base port, zenoh port, prefix, count)")
+    p.add_argument(
+        "--prefix", default=None, help="the swarm's zenoh key prefix (default: any swarm on the router)"
+    )
+    p.add_argument(
+        "--record",
+        metavar="DIR",
+        default=None,
+        help="write mav{I}.tlog, outcome.json and flight.rrd here (without it: events and outcome only)",
+    )
+    p.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        default=None,
+        help="the swarm's MAVLink 2 signing key file (mav-gs keygen): keep only well-signed frames",
+    )
+    p.add_argument(
+        "--credentials",
+        metavar="FILE",
+        default=None,
+        help="the swarm's ground-station credentials (mav-swarm up --export-credentials DIR writes "
+        "DIR/gs.json); they also say where the swarm is (base port, zenoh port, prefix, count)",
+    )
     p.add_argument("--secrets-fd", type=int, default=None, metavar="N", help=argparse.SUPPRESS)
-    p.add_argument("--join-barrier", action="store_true", help="take part in the swarm's ready barrier "
-                   "(mav-swarm does this, so that nothing is flown before the recorder listens)")
-    p.add_argument("--map", default="downtown", help="the swarm's map, for a record built from the trace rows "
-                   "when the flight is interrupted (default %(default)s)")
+    p.add_argument(
+        "--join-barrier",
+        action="store_true",
+        help="take part in the swarm's ready barrier "
+        "(mav-swarm does this, so that nothing is flown before the recorder listens)",
+    )
+    p.add_argument(
+        "--map",
+        default="downtown",
+        help="the swarm's map, for a record built from the trace rows "
+        "when the flight is interrupted (default %(default)s)",
+    )
     p.add_argument("--seed", type=int, default=0, help="the swarm's episode seed, for the same (default 0)")
     p.add_argument("--cooperative", action="store_true", help="the swarm flies cooperatively, for the same")
-    p.add_argument("--idle-timeout", type=float, default=30.0, metavar="S",
-                   help="stop when nothing arrives for this long once the flight has begun (default %(default)s)")
-    p.add_argument("--start-timeout", type=float, default=300.0, metavar="S",
-                   help="stop when the flight has not begun after this long (default %(default)s)")
+    p.add_argument(
+        "--idle-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="stop when nothing arrives for this long once the flight has begun (default %(default)s)",
+    )
+    p.add_argument(
+        "--start-timeout",
+        type=float,
+        default=300.0,
+        metavar="S",
+        help="stop when the flight has not begun after this long (default %(default)s)",
+    )
     p.set_defaults(func=run)
 
 
@@ -112,10 +151,19 @@ class FlightRows:
         r = self.last
         if r is None:
             return None
-        out = outcome_dict(map_name=map_name, seed=seed, cooperative=cooperative, steps=r.k,
-                           target_state=r.target_state, target_pos_m=(r.tx_m, r.ty_m), end_reason=r.reason,
-                           end_step=np.where(r.reason != FLYING, r.end_step, r.k), end_pos_m=np.stack([r.x_m, r.y_m], 1),
-                           energy_left=r.energy, tag_distance_m=r.tag_distance_m)
+        out = outcome_dict(
+            map_name=map_name,
+            seed=seed,
+            cooperative=cooperative,
+            steps=r.k,
+            target_state=r.target_state,
+            target_pos_m=(r.tx_m, r.ty_m),
+            end_reason=r.reason,
+            end_step=np.where(r.reason != FLYING, r.end_step, r.k),
+            end_pos_m=np.stack([r.x_m, r.y_m], 1),
+            energy_left=r.energy,
+            tag_distance_m=r.tag_distance_m,
+        )
         out["interrupted"] = {"step": int(r.k), "by": interrupted_by}
         return out
 
@@ -197,7 +245,9 @@ def run(args: argparse.Namespace) -> int:
             try:
                 s.bind(("127.0.0.1", pt.gs))
             except OSError as exc:
-                raise UserError(f"cannot listen on 127.0.0.1:{pt.gs} for vehicle {i}: {exc.strerror}") from None
+                raise UserError(
+                    f"cannot listen on 127.0.0.1:{pt.gs} for vehicle {i}: {exc.strerror}"
+                ) from None
             s.setblocking(False)
             socks.append(s)
             vehicles.append(("127.0.0.1", pt.vehicle))
@@ -240,9 +290,15 @@ def run(args: argparse.Namespace) -> int:
                 now = time.monotonic()
                 if now >= next_hb:  # before the first ready: a vehicle sends to us once it has heard us
                     for i, s in enumerate(socks):
-                        hb = encs[i].encode("HEARTBEAT", type=mavdef.MAV_TYPE_GCS,
-                                            autopilot=mavdef.MAV_AUTOPILOT_INVALID, base_mode=0, custom_mode=0,
-                                            system_status=mavdef.MAV_STATE_ACTIVE, mavlink_version=3)
+                        hb = encs[i].encode(
+                            "HEARTBEAT",
+                            type=mavdef.MAV_TYPE_GCS,
+                            autopilot=mavdef.MAV_AUTOPILOT_INVALID,
+                            base_mode=0,
+                            custom_mode=0,
+                            system_status=mavdef.MAV_STATE_ACTIVE,
+                            mavlink_version=3,
+                        )
                         try:
                             s.sendto(hb, vehicles[i])
                         except OSError:
@@ -283,12 +339,16 @@ def run(args: argparse.Namespace) -> int:
                     break
                 now = time.monotonic()
                 if last_rx is None and now - t_open > args.start_timeout:
-                    print(f"mav-gs fly: the flight has not begun after {args.start_timeout:g} s; stopping",
-                          file=sys.stderr)
+                    print(
+                        f"mav-gs fly: the flight has not begun after {args.start_timeout:g} s; stopping",
+                        file=sys.stderr,
+                    )
                     break
                 if last_rx is not None and now - last_rx > args.idle_timeout:
-                    print(f"mav-gs fly: nothing from the swarm for {args.idle_timeout:g} s; stopping",
-                          file=sys.stderr)
+                    print(
+                        f"mav-gs fly: nothing from the swarm for {args.idle_timeout:g} s; stopping",
+                        file=sys.stderr,
+                    )
                     break
         except (KeyboardInterrupt, Stopped) as exc:
             interrupted = "SIGINT" if isinstance(exc, KeyboardInterrupt) else str(exc) or "SIGTERM"
@@ -312,15 +372,19 @@ def run(args: argparse.Namespace) -> int:
                     _write_records_from_rows(rec, outcome, rows, args.map)
             cut = outcome.get("interrupted")
             state = f" (interrupted at step {cut['step']})" if cut else ""
-            print(f"mav-gs fly: {outcome['steps']} steps, target {outcome['target']['state']}{state}; "
-                  + ", ".join(f"MAV {m['id']} {m['end_reason']} at {m['end_step']}" for m in outcome["mavs"]),
-                  file=sys.stderr)
+            print(
+                f"mav-gs fly: {outcome['steps']} steps, target {outcome['target']['state']}{state}; "
+                + ", ".join(f"MAV {m['id']} {m['end_reason']} at {m['end_step']}" for m in outcome["mavs"]),
+                file=sys.stderr,
+            )
             if final is not None and args.prefix:
                 bus.publish(f"{args.prefix}/final_ack", b"ok")
         if tlogs:
-            print(f"mav-gs fly: recorded {', '.join(f'mav{i}.tlog {t.records} frames' for i, t in enumerate(tlogs))}"
-                  f"{'' if outcome else ' (no end of episode seen)'}; refused {refused}; {counters.bad_crc} bad CRC",
-                  file=sys.stderr)
+            print(
+                f"mav-gs fly: recorded {', '.join(f'mav{i}.tlog {t.records} frames' for i, t in enumerate(tlogs))}"
+                f"{'' if outcome else ' (no end of episode seen)'}; refused {refused}; {counters.bad_crc} bad CRC",
+                file=sys.stderr,
+            )
         if interrupted is not None:
             return 130 if interrupted == "SIGINT" else 143
         return 0 if final is not None else 1
@@ -362,8 +426,10 @@ def _write_records_from_rows(rec: Path, outcome: dict, rows: FlightRows, map_spe
     """An interrupted flight's outcome.json and, when the rows cover it from state 0, its flight.rrd."""
     _write_json(rec / "outcome.json", outcome)
     if not rows.complete_from_start:
-        print("mav-gs fly: no flight.rrd (attached after the start: the trace rows do not cover state 0)",
-              file=sys.stderr)
+        print(
+            "mav-gs fly: no flight.rrd (attached after the start: the trace rows do not cover state 0)",
+            file=sys.stderr,
+        )
         return
     from ground_station.recording import write_flight_rrd
     from maps.loader import load_map

@@ -22,16 +22,25 @@ def _keygen(args: argparse.Namespace) -> int:
         raise UserError(f"{args.out}: exists (a key is never overwritten; remove it first)") from None
     with os.fdopen(fd, "w") as fh:
         fh.write(passphrase + "\n")
-    print(f"mav-gs keygen: wrote {args.out} (mode 0600). Use it with mav-swarm up --signing-key {args.out} and "
-          f"mav-gs fly --signing-key {args.out}; in MAVProxy: module load signing, then signing setup "
-          f"$(cat {args.out})", file=sys.stderr)
+    print(
+        f"mav-gs keygen: wrote {args.out} (mode 0600). Use it with mav-swarm up --signing-key {args.out} and "
+        f"mav-gs fly --signing-key {args.out}; in MAVProxy: module load signing, then signing setup "
+        f"$(cat {args.out})",
+        file=sys.stderr,
+    )
     return 0
 
 
 def register(sub) -> None:
-    p = sub.add_parser("keygen", help="make a MAVLink 2 signing key file (for --signing-key and MAVProxy)",
-                       description=__doc__, formatter_class=FORMATTER,
-                       epilog=examples("mav-gs keygen --out key.txt",
-                                       "mav-gs keygen --out creds/key.txt     # then mav-swarm up ... --signing-key creds/key.txt"))
+    p = sub.add_parser(
+        "keygen",
+        help="make a MAVLink 2 signing key file (for --signing-key and MAVProxy)",
+        description=__doc__,
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-gs keygen --out key.txt",
+            "mav-gs keygen --out creds/key.txt     # then mav-swarm up ... --signing-key creds/key.txt",
+        ),
+    )
     p.add_argument("--out", required=True, metavar="FILE", help="the key file to create (never overwritten)")
     p.set_defaults(func=_keygen)

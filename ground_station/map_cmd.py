@@ -40,32 +40,52 @@ _POSE_COLOURS = ((214, 39, 40), (31, 119, 180), (255, 127, 14), (148, 103, 189))
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``map`` and its actions to the ``mav-gs`` parser."""
-    p = subparsers.add_parser("map", help="list, check and draw maps", description=__doc__, formatter_class=FORMATTER,
-                              epilog=examples("mav-gs map list", "mav-gs map check my_city.geojson",
-                                              "mav-gs map show downtown --out downtown.png --scale 2"))
+    p = subparsers.add_parser(
+        "map",
+        help="list, check and draw maps",
+        description=__doc__,
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-gs map list",
+            "mav-gs map check my_city.geojson",
+            "mav-gs map show downtown --out downtown.png --scale 2",
+        ),
+    )
     actions = p.add_subparsers(dest="map_action", metavar="ACTION")
     actions.required = True
 
-    a = actions.add_parser("list", help="list the packaged maps",
-                           description="List the packaged maps (maps/*.geojson): name, size, buildings, enclosure.",
-                           formatter_class=FORMATTER, epilog=examples("mav-gs map list"))
+    a = actions.add_parser(
+        "list",
+        help="list the packaged maps",
+        description="List the packaged maps (maps/*.geojson): name, size, buildings, enclosure.",
+        formatter_class=FORMATTER,
+        epilog=examples("mav-gs map list"),
+    )
     a.set_defaults(func=cmd_list)
 
-    a = actions.add_parser("check", help="validate a map and print a one-line summary",
-                           description="Validate a map against the rules of docs/file-formats.md and print a "
-                           "one-line summary;\nexit 0 when it is valid, else one line naming the problem and exit 2.",
-                           formatter_class=FORMATTER,
-                           epilog=examples("mav-gs map check downtown", "mav-gs map check my_city.geojson"))
+    a = actions.add_parser(
+        "check",
+        help="validate a map and print a one-line summary",
+        description="Validate a map against the rules of docs/file-formats.md and print a "
+        "one-line summary;\nexit 0 when it is valid, else one line naming the problem and exit 2.",
+        formatter_class=FORMATTER,
+        epilog=examples("mav-gs map check downtown", "mav-gs map check my_city.geojson"),
+    )
     a.add_argument(
         "map", metavar="NAME|FILE", help="a packaged map name (see `mav-gs map list`) or a .geojson file"
     )
     a.set_defaults(func=cmd_check)
 
-    a = actions.add_parser("show", help="draw a map (buildings, enclosure, start poses) to a PNG",
-                           description="Draw a map north-up to a PNG: buildings, the enclosure and the start poses.",
-                           formatter_class=FORMATTER,
-                           epilog=examples("mav-gs map show downtown --out downtown.png",
-                                           "mav-gs map show my_city.geojson --out my_city.png --scale 0.5"))
+    a = actions.add_parser(
+        "show",
+        help="draw a map (buildings, enclosure, start poses) to a PNG",
+        description="Draw a map north-up to a PNG: buildings, the enclosure and the start poses.",
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-gs map show downtown --out downtown.png",
+            "mav-gs map show my_city.geojson --out my_city.png --scale 0.5",
+        ),
+    )
     a.add_argument("map", metavar="NAME|FILE", help="a packaged map name or a .geojson file")
     a.add_argument("--out", required=True, type=Path, metavar="FILE.png", help="PNG file to write")
     a.add_argument(

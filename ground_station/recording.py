@@ -118,9 +118,17 @@ def mav_color(index: int) -> tuple[int, int, int, int]:
 # Public API
 
 
-def write_flight_rrd(path: str | Path, map_data: MapData, trace: Trace, slot: int, outcome: Mapping[str, Any],
-                     *, recording_name: str = "flight", mav_ids: Sequence[int] | None = None,
-                     recording_id: str | None = None) -> Path:
+def write_flight_rrd(
+    path: str | Path,
+    map_data: MapData,
+    trace: Trace,
+    slot: int,
+    outcome: Mapping[str, Any],
+    *,
+    recording_name: str = "flight",
+    mav_ids: Sequence[int] | None = None,
+    recording_id: str | None = None,
+) -> Path:
     """Write episode ``slot`` of ``trace`` (with its ``outcome`` dict, sitl.outcome schema) as an .rrd.
 
     ``mav_ids`` name the vehicles (default 0..N-1) in entity paths and labels. ``recording_id``
@@ -133,7 +141,9 @@ def write_flight_rrd(path: str | Path, map_data: MapData, trace: Trace, slot: in
     rid = recording_id if recording_id is not None else _flight_recording_id(map_data, flight, outcome)
     rec = _new_stream(rid)
     try:
-        mem = _memory_sink(rec, rrb.Blueprint(_flight_container("", flight.mav_ids, map_data), collapse_panels=False))
+        mem = _memory_sink(
+            rec, rrb.Blueprint(_flight_container("", flight.mav_ids, map_data), collapse_panels=False)
+        )
         rec.send_recording_name(recording_name)
         _log_flight(rec, "", map_data, flight, outcome)
         rec.flush()
@@ -166,14 +176,24 @@ class EvolutionRecorder:
     run. The file is readable while being written; ``close()`` flushes it, adds the blueprint
     (one tab per logged flight) and writes rerun's footer."""
 
-    def __init__(self, path: str | Path, map_data: MapData, experiment_name: str, *,
-                 recording_id: str | None = None, mav_ids: Sequence[int] | None = None) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        map_data: MapData,
+        experiment_name: str,
+        *,
+        recording_id: str | None = None,
+        mav_ids: Sequence[int] | None = None,
+    ) -> None:
         self.path = Path(path)
         self.map_data = map_data
         self.experiment_name = experiment_name
         self.mav_ids = None if mav_ids is None else list(mav_ids)
-        self.recording_id = recording_id if recording_id is not None else str(
-            uuid.uuid5(_ID_NAMESPACE, f"evolution:{experiment_name}:{self.path.resolve()}"))
+        self.recording_id = (
+            recording_id
+            if recording_id is not None
+            else str(uuid.uuid5(_ID_NAMESPACE, f"evolution:{experiment_name}:{self.path.resolve()}"))
+        )
         _check_dir(self.path)
         self._rec: rr.RecordingStream | None = _new_stream(self.recording_id)
         self._rec.save(self.path)
@@ -233,8 +253,10 @@ class EvolutionRecorder:
         curves = rrb.TimeSeriesView(origin="evolution", name=f"{self.experiment_name}: evolution")
         if not self._flights:
             return rrb.Horizontal(curves)
-        tabs = [_flight_container(_flight_prefix(g), ids, self.map_data, name=f"gen {g}", side_panel="compact")
-                for g, ids in sorted(self._flights.items())]
+        tabs = [
+            _flight_container(_flight_prefix(g), ids, self.map_data, name=f"gen {g}", side_panel="compact")
+            for g, ids in sorted(self._flights.items())
+        ]
         return rrb.Horizontal(curves, rrb.Tabs(*tabs, active_tab=len(tabs) - 1), column_shares=[1, 2])
 
 
@@ -245,8 +267,16 @@ class EvolutionRecorder:
 class _Flight:
     """The parts of one traced episode the recording needs, checked against its outcome."""
 
-    def __init__(self, trace: Trace, slot: int, steps: int, mav_ids: list[int], end_step: np.ndarray,
-                 end_reason: np.ndarray, tag_distance: list[float | None]) -> None:
+    def __init__(
+        self,
+        trace: Trace,
+        slot: int,
+        steps: int,
+        mav_ids: list[int],
+        end_step: np.ndarray,
+        end_reason: np.ndarray,
+        tag_distance: list[float | None],
+    ) -> None:
         self.trace = trace
         self.slot = slot
         self.steps = steps
@@ -256,8 +286,9 @@ class _Flight:
         self.tag_distance = tag_distance
 
     @classmethod
-    def from_trace(cls, trace: Trace, slot: int, outcome: Mapping[str, Any],
-                   mav_ids: Sequence[int] | None) -> _Flight:
+    def from_trace(
+        cls, trace: Trace, slot: int, outcome: Mapping[str, Any], mav_ids: Sequence[int] | None
+    ) -> _Flight:
         n_slots, n_states, n = trace.reason.shape
         slot = int(slot)
         if not 0 <= slot < n_slots:
@@ -271,7 +302,7 @@ class _Flight:
         mavs = outcome.get("mavs")
         if mavs is not None and len(mavs) != n:
             raise ValueError(f"the outcome lists {len(mavs)} MAVs, the trace {n}")
-        reason = trace.reason[slot, :steps + 1]
+        reason = trace.reason[slot, : steps + 1]
         end_step = np.full(n, steps, dtype=np.int64)
         end_reason = np.full(n, FLYING, dtype=np.int64)
         tag_distance: list[float | None] = [None] * n
@@ -286,14 +317,16 @@ class _Flight:
                     raise ValueError(
                         f"trace slot {slot} and the outcome disagree on MAV {ids[i]}: trace says "
                         f"{END_REASON_NAMES[end_reason[i]]} at step {end_step[i]}, outcome "
-                        f"{m['end_reason']} at step {m['end_step']}")
+                        f"{m['end_reason']} at step {m['end_step']}"
+                    )
                 td = m.get("tag_distance_m")
                 tag_distance[i] = None if td is None else float(td)
         return cls(trace, slot, steps, ids, end_step, end_reason, tag_distance)
 
 
-def _log_flight(rec: rr.RecordingStream, prefix: str, map_data: MapData, flight: _Flight,
-                outcome: Mapping[str, Any]) -> None:
+def _log_flight(
+    rec: rr.RecordingStream, prefix: str, map_data: MapData, flight: _Flight, outcome: Mapping[str, Any]
+) -> None:
     _log_map(rec, prefix, map_data)
     tr, s = flight.trace, flight.slot
     for i, mid in enumerate(flight.mav_ids):
@@ -302,7 +335,7 @@ def _log_flight(rec: rr.RecordingStream, prefix: str, map_data: MapData, flight:
         ks = np.arange(end + 1)
         idx = _indexes(ks)
         base = f"{prefix}world/mav/{mid}"
-        pos = tr.pos_m[s, :end + 1, i]
+        pos = tr.pos_m[s, : end + 1, i]
 
         colors = np.tile(color, (end + 1, 1))
         labels = [f"MAV {mid}"] * (end + 1)
@@ -310,38 +343,57 @@ def _log_flight(rec: rr.RecordingStream, prefix: str, map_data: MapData, flight:
             colors[-1] = _dim(color)
             labels[-1] = f"MAV {mid}: {END_REASON_NAMES[flight.end_reason[i]]}"
         rec.log(base, rr.Points2D.from_fields(radii=BODY_RADIUS_M, show_labels=True), static=True)
-        rec.send_columns(base, indexes=idx,
-                         columns=rr.Points2D.columns(positions=pos, colors=colors, labels=labels))
+        rec.send_columns(
+            base, indexes=idx, columns=rr.Points2D.columns(positions=pos, colors=colors, labels=labels)
+        )
 
         segments = np.stack([pos[:-1], pos[1:]], axis=1)  # row k (1..end): state k-1 -> k
         rec.log(f"{base}/trail", rr.LineStrips2D.from_fields(radii=TRAIL_RADIUS, colors=color), static=True)
-        rec.send_columns(f"{base}/trail", indexes=_indexes(ks[1:]),
-                         columns=rr.LineStrips2D.columns(strips=segments))
+        rec.send_columns(
+            f"{base}/trail", indexes=_indexes(ks[1:]), columns=rr.LineStrips2D.columns(strips=segments)
+        )
 
-        rays, ray_colors = _sonar_rays(tr.pos_m[s, :end, i], tr.heading_rad[s, :end, i],
-                                       tr.ranges_cm[s, :end, i], color)
+        rays, ray_colors = _sonar_rays(
+            tr.pos_m[s, :end, i], tr.heading_rad[s, :end, i], tr.ranges_cm[s, :end, i], color
+        )
         rec.log(f"{base}/sonar", rr.LineStrips2D.from_fields(radii=RAY_RADIUS), static=True)
-        rec.send_columns(f"{base}/sonar", indexes=idx,
-                         columns=rr.LineStrips2D.columns(strips=rays, colors=ray_colors).partition(
-                             np.r_[np.full(end, 3), 0]))
+        rec.send_columns(
+            f"{base}/sonar",
+            indexes=idx,
+            columns=rr.LineStrips2D.columns(strips=rays, colors=ray_colors).partition(
+                np.r_[np.full(end, 3), 0]
+            ),
+        )
 
         energy = np.subtract.accumulate(np.r_[ENERGY_START, np.full(end, ENERGY_PER_STEP)])
         rec.log(f"{prefix}mav/{mid}/energy", rr.SeriesLines(colors=color, names=f"MAV {mid}"), static=True)
         rec.send_columns(f"{prefix}mav/{mid}/energy", indexes=idx, columns=rr.Scalars.columns(scalars=energy))
 
-    states = tr.target_state[s, :flight.steps + 1].astype(np.int64)
-    tcolors = np.array([TARGET_COLORS[v] for v in (UNTAGGED, TAGGED, CAPTURED)], np.uint8)[np.clip(states, 0, 2)]
+    states = tr.target_state[s, : flight.steps + 1].astype(np.int64)
+    tcolors = np.array([TARGET_COLORS[v] for v in (UNTAGGED, TAGGED, CAPTURED)], np.uint8)[
+        np.clip(states, 0, 2)
+    ]
     tlabels = [f"target: {TARGET_STATE_NAMES[int(v)]}" for v in states]
-    rec.log(f"{prefix}world/target", rr.Points2D.from_fields(radii=BODY_RADIUS_M, show_labels=True), static=True)
-    rec.send_columns(f"{prefix}world/target", indexes=_indexes(np.arange(flight.steps + 1)),
-                     columns=rr.Points2D.columns(positions=tr.target_m[s, :flight.steps + 1], colors=tcolors,
-                                                 labels=tlabels))
+    rec.log(
+        f"{prefix}world/target", rr.Points2D.from_fields(radii=BODY_RADIUS_M, show_labels=True), static=True
+    )
+    rec.send_columns(
+        f"{prefix}world/target",
+        indexes=_indexes(np.arange(flight.steps + 1)),
+        columns=rr.Points2D.columns(
+            positions=tr.target_m[s, : flight.steps + 1], colors=tcolors, labels=tlabels
+        ),
+    )
 
     ev_steps, ev_text, ev_level = flight_events(flight, states)
-    rec.send_columns(f"{prefix}events", indexes=_indexes(np.asarray(ev_steps, dtype=np.int64)),
-                     columns=rr.TextLog.columns(text=ev_text, level=ev_level))
-    rec.log(f"{prefix}outcome", rr.TextDocument(_outcome_json(outcome), media_type=rr.MediaType.TEXT),
-            static=True)
+    rec.send_columns(
+        f"{prefix}events",
+        indexes=_indexes(np.asarray(ev_steps, dtype=np.int64)),
+        columns=rr.TextLog.columns(text=ev_text, level=ev_level),
+    )
+    rec.log(
+        f"{prefix}outcome", rr.TextDocument(_outcome_json(outcome), media_type=rr.MediaType.TEXT), static=True
+    )
 
 
 def flight_events(flight: _Flight, states: np.ndarray) -> tuple[list[int], list[str], list[str]]:
@@ -368,9 +420,14 @@ def flight_events(flight: _Flight, states: np.ndarray) -> tuple[list[int], list[
             rows.append((k, 0, f"MAV {mid} ended at {when}: {reason}", level))
     for k in np.flatnonzero(states[1:] != states[:-1]) + 1:
         old, new = int(states[k - 1]), int(states[k])
-        by = [str(mid) for i, mid in enumerate(flight.mav_ids)
-              if flight.end_reason[i] == TAG and flight.end_step[i] == k
-              and flight.tag_distance[i] is not None and flight.tag_distance[i] <= TAG_RADIUS_M]
+        by = [
+            str(mid)
+            for i, mid in enumerate(flight.mav_ids)
+            if flight.end_reason[i] == TAG
+            and flight.end_step[i] == k
+            and flight.tag_distance[i] is not None
+            and flight.tag_distance[i] <= TAG_RADIUS_M
+        ]
         who = f" by MAV {', '.join(by)}" if by and new != UNTAGGED else ""
         if new == UNTAGGED:
             text = f"target untagged again at step {k} (tag window expired)"
@@ -381,8 +438,9 @@ def flight_events(flight: _Flight, states: np.ndarray) -> tuple[list[int], list[
     return [r[0] for r in rows], [r[2] for r in rows], [r[3] for r in rows]
 
 
-def _sonar_rays(pos: np.ndarray, heading: np.ndarray, ranges_cm: np.ndarray,
-                color: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _sonar_rays(
+    pos: np.ndarray, heading: np.ndarray, ranges_cm: np.ndarray, color: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(K*3, 2, 2) ray segments and (K*3, 4) colours for K sensing steps (left, front, right)."""
     k = pos.shape[0]
     ang = heading[:, None] + np.asarray(SONAR_OFFSETS_RAD)[None, :]  # (K, 3)
@@ -399,38 +457,59 @@ def _sonar_rays(pos: np.ndarray, heading: np.ndarray, ranges_cm: np.ndarray,
 def _log_map(rec: rr.RecordingStream, prefix: str, m: MapData) -> None:
     w, h = m.width_m, m.height_m
     rec.log(f"{prefix}world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)  # y-up on screen
-    rec.log(f"{prefix}world/map/boundary",
-            rr.LineStrips2D([[[0, 0], [w, 0], [w, h], [0, h], [0, 0]]], colors=BOUNDARY_COLOR, radii=LINE_RADIUS),
-            static=True)
+    rec.log(
+        f"{prefix}world/map/boundary",
+        rr.LineStrips2D([[[0, 0], [w, 0], [w, h], [0, h], [0, 0]]], colors=BOUNDARY_COLOR, radii=LINE_RADIUS),
+        static=True,
+    )
     for i, poly in enumerate(m.buildings):
         rings = [np.asarray(r.coords, dtype=np.float64)[:, :2] for r in (poly.exterior, *poly.interiors)]
-        rec.log(f"{prefix}world/map/buildings/{i}",
-                rr.LineStrips2D(rings, colors=BUILDING_COLOR, radii=LINE_RADIUS), static=True)
+        rec.log(
+            f"{prefix}world/map/buildings/{i}",
+            rr.LineStrips2D(rings, colors=BUILDING_COLOR, radii=LINE_RADIUS),
+            static=True,
+        )
     if m.enclosure is not None:
         ring = np.asarray(m.enclosure.exterior.coords, dtype=np.float64)[:, :2]
-        rec.log(f"{prefix}world/map/enclosure", rr.LineStrips2D([ring], colors=ENCLOSURE_COLOR, radii=LINE_RADIUS),
-                static=True)
+        rec.log(
+            f"{prefix}world/map/enclosure",
+            rr.LineStrips2D([ring], colors=ENCLOSURE_COLOR, radii=LINE_RADIUS),
+            static=True,
+        )
 
 
-def _flight_container(prefix: str, mav_ids: Sequence[int], m: MapData, *, name: str = "flight",
-                      side_panel: str = "full") -> rrb.Container:
+def _flight_container(
+    prefix: str, mav_ids: Sequence[int], m: MapData, *, name: str = "flight", side_panel: str = "full"
+) -> rrb.Container:
     """The layout of one flight: the map view (y-up via the world transform, trails revealed
     up to the time cursor), and beside it energy, events and the outcome."""
     origin = prefix.rstrip("/") or "/"
-    reveal = rrb.VisibleTimeRanges([
-        rrb.VisibleTimeRange("step", start=rrb.TimeRangeBoundary.infinite(),
-                             end=rrb.TimeRangeBoundary.cursor_relative()),
-        rrb.VisibleTimeRange("sim_time", start=rrb.TimeRangeBoundary.infinite(),
-                             end=rrb.TimeRangeBoundary.cursor_relative()),
-    ])
+    reveal = rrb.VisibleTimeRanges(
+        [
+            rrb.VisibleTimeRange(
+                "step", start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative()
+            ),
+            rrb.VisibleTimeRange(
+                "sim_time",
+                start=rrb.TimeRangeBoundary.infinite(),
+                end=rrb.TimeRangeBoundary.cursor_relative(),
+            ),
+        ]
+    )
     margin = 0.03 * max(m.width_m, m.height_m)
     view = rrb.Spatial2DView(
-        origin=origin, contents="$origin/world/**", name=name,
-        visual_bounds=rrb.VisualBounds2D(x_range=[-margin, m.width_m + margin],
-                                         y_range=[-m.height_m - margin, margin]),
-        overrides={f"/{prefix}world/mav/{mid}/trail": reveal for mid in mav_ids})
-    side: list[rrb.View] = [rrb.TextLogView(origin=f"{prefix}events", name="events"),
-                            rrb.TextDocumentView(origin=f"{prefix}outcome", name="outcome")]
+        origin=origin,
+        contents="$origin/world/**",
+        name=name,
+        visual_bounds=rrb.VisualBounds2D(
+            x_range=[-margin, m.width_m + margin], y_range=[-m.height_m - margin, margin]
+        ),
+        overrides={f"/{prefix}world/mav/{mid}/trail": reveal for mid in mav_ids},
+    )
+    side: list[rrb.View] = [
+        rrb.TextLogView(origin=f"{prefix}events", name="events"),
+        rrb.TextDocumentView(origin=f"{prefix}outcome", name="outcome"),
+    ]
     if side_panel == "full":
         side.insert(0, rrb.TimeSeriesView(origin=f"{prefix}mav", name="energy"))
     return rrb.Horizontal(view, rrb.Vertical(*side), column_shares=[3, 1], name=name)

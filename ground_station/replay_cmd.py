@@ -33,8 +33,9 @@ def run_replay(genome: np.ndarray, controller, scenario: Scenario, *, trace: boo
     seeds = np.array([scenario.seed + i for i in range(REPLAY_BATCH)], dtype=np.uint64)
     targets = np.array([scenario.target_xy()] + [ev.target_for_seed(int(s)) for s in seeds[1:]])
     stats, tr = ev.evaluate(genome[None, :], seeds, targets=targets, trace_episodes=[0] if trace else ())
-    out = outcome_from_stats(stats, 0, map_name=scenario.map_data.name, seed=scenario.seed,
-                             cooperative=scenario.cooperative)
+    out = outcome_from_stats(
+        stats, 0, map_name=scenario.map_data.name, seed=scenario.seed, cooperative=scenario.cooperative
+    )
     return out, ev, stats, tr
 
 
@@ -47,18 +48,28 @@ def _source(args) -> tuple[np.ndarray, object, Scenario, str]:
         from evolve.replay import resolve_replay
 
         rs = resolve_replay(src, args.generation, args.test)
-        scenario = scenario_for(rs.world, int(rs.seed), args.target_at)  # of the flags only --target-at applies
-        return (np.asarray(rs.genome, dtype=np.float64), rs.layout, scenario,
-                f"{src} gen {args.generation} test {args.test}")
+        scenario = scenario_for(
+            rs.world, int(rs.seed), args.target_at
+        )  # of the flags only --target-at applies
+        return (
+            np.asarray(rs.genome, dtype=np.float64),
+            rs.layout,
+            scenario,
+            f"{src} gen {args.generation} test {args.test}",
+        )
     if args.generation is not None or args.test is not None:
         raise UserError("--generation and --test need a run directory, not a genome file")
     gf = load_genome(src)
     scenario = scenario_from_args(args)
     if gf.cooperative != scenario.cooperative:
         need = "--cooperative" if gf.cooperative else "no --cooperative"
-        raise UserError(f"{src}: a {gf.layout.describe()} genome needs {need} "
-                        f"(layout {layout_for(scenario.cooperative).describe()} was asked for)")
-    scenario = Scenario(world=scenario.world.with_genome(gf), seed=scenario.seed, target_at=scenario.target_at)
+        raise UserError(
+            f"{src}: a {gf.layout.describe()} genome needs {need} "
+            f"(layout {layout_for(scenario.cooperative).describe()} was asked for)"
+        )
+    scenario = Scenario(
+        world=scenario.world.with_genome(gf), seed=scenario.seed, target_at=scenario.target_at
+    )
     return gf.genome, gf.make_controller(), scenario, str(src)
 
 
@@ -114,26 +125,35 @@ def _replay(args: argparse.Namespace) -> int:
         sys.stdout.write(outcome_text(out))
     else:
         t = out["target"]
-        print(f"{label} on {out['map']} seed {out['seed']}: {out['steps']} steps, target {t['state']}, "
-              f"ending at ({_f(t['position_m'][0], '.1f')}, {_f(t['position_m'][1], '.1f')})")
+        print(
+            f"{label} on {out['map']} seed {out['seed']}: {out['steps']} steps, target {t['state']}, "
+            f"ending at ({_f(t['position_m'][0], '.1f')}, {_f(t['position_m'][1], '.1f')})"
+        )
         for m in out["mavs"]:
             extra = f"; {tag_words(m['tag_distance_m'])}" if m["tag_distance_m"] is not None else ""
-            print(f"  MAV {m['id']}: {m['end_reason']} at step {m['end_step']}, energy "
-                  f"{_f(m['energy_left'], '.2f')}{extra}")
+            print(
+                f"  MAV {m['id']}: {m['end_reason']} at step {m['end_step']}, energy "
+                f"{_f(m['energy_left'], '.2f')}{extra}"
+            )
         if args.record is not None:
             print(f"recorded {rrd} (open with: mav-gs view {shlex.quote(str(rrd))})")
     return 0
 
 
 def register(sub) -> None:
-    p = sub.add_parser("replay", help="fly one episode of a genome in the batch world", description=__doc__,
-                       formatter_class=FORMATTER,
-                       epilog=examples(
-                           "mav-gs replay g.npz --map plain --seed 1",
-                           "mav-gs replay runs/A3-s0/best.npz --target evader --evader-speed-divisor 4 --seed 7 "
-                           "--record flights/a3",
-                           "mav-gs replay runs/A3-s0 --generation 120 --test 2 --json",
-                           "mav-gs replay g.npz --map plain --target-at 300,200 --json"))
+    p = sub.add_parser(
+        "replay",
+        help="fly one episode of a genome in the batch world",
+        description=__doc__,
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-gs replay g.npz --map plain --seed 1",
+            "mav-gs replay runs/A3-s0/best.npz --target evader --evader-speed-divisor 4 --seed 7 "
+            "--record flights/a3",
+            "mav-gs replay runs/A3-s0 --generation 120 --test 2 --json",
+            "mav-gs replay g.npz --map plain --target-at 300,200 --json",
+        ),
+    )
     p.add_argument("source", help="genome .npz, or an evolution run directory (with --generation and --test)")
     p.add_argument("--generation", type=int, default=None, help="run directory: generation to replay")
     p.add_argument("--test", type=int, default=None, help="run directory: test index within the generation")

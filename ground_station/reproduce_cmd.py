@@ -46,33 +46,74 @@ FRESH_EPISODES_MAX = 1_000_000
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("reproduce", help="reproduce the paper: sweep experiments x replications, report",
-                              description=__doc__, formatter_class=FORMATTER,
-                              epilog=examples(
-                                  "mav-gs reproduce --budget smoke --runs 2 --experiments prelim-plain,A2",
-                                  "mav-gs reproduce --budget short --runs 5 --processes 2",
-                                  "mav-gs reproduce --budget paper --report-only   # rebuild results/paper/REPRODUCTION.md"))
-    p.add_argument("--experiments", default="all", metavar="LIST|all",
-                   help="comma-separated experiment names or .toml files (default: every shipped one)")
-    p.add_argument("--runs", type=int, default=10, metavar="N", help="replications per experiment, run seeds 0..N-1 "
-                   "(default 10, the paper's)")
+    p = subparsers.add_parser(
+        "reproduce",
+        help="reproduce the paper: sweep experiments x replications, report",
+        description=__doc__,
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-gs reproduce --budget smoke --runs 2 --experiments prelim-plain,A2",
+            "mav-gs reproduce --budget short --runs 5 --processes 2",
+            "mav-gs reproduce --budget paper --report-only   # rebuild results/paper/REPRODUCTION.md",
+        ),
+    )
+    p.add_argument(
+        "--experiments",
+        default="all",
+        metavar="LIST|all",
+        help="comma-separated experiment names or .toml files (default: every shipped one)",
+    )
+    p.add_argument(
+        "--runs",
+        type=int,
+        default=10,
+        metavar="N",
+        help="replications per experiment, run seeds 0..N-1 (default 10, the paper's)",
+    )
     p.add_argument("--budget", choices=BUDGETS, default="paper", help=BUDGET_HELP + " Default: paper.")
-    p.add_argument("--backend", choices=("local", "ray"), default="local",
-                   help="local processes (default) or Ray tasks")
-    p.add_argument("--ray-address", default=None, metavar="ADDR",
-                   help="join this Ray cluster instead of starting a local loopback-only instance")
-    p.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
-                   help="results folder (default results/); runs go to DIR/<budget>/<experiment>/s<seed>/")
-    p.add_argument("--processes", type=int, default=DEFAULT_PROCESSES, metavar="N",
-                   help="local backend: replications at a time (1: in this process, numba on every core; "
-                        f"N > 1: N processes with one numba thread each; default {DEFAULT_PROCESSES})")
-    p.add_argument("--generations", type=int, default=None, metavar="N",
-                   help="override the budget's generations (quick checks; the runs' config records it)")
-    p.add_argument("--fresh-episodes", type=int, default=None, metavar="N",
-                   help="episodes on fresh placements for each run's best team (default 200)")
+    p.add_argument(
+        "--backend", choices=("local", "ray"), default="local", help="local processes (default) or Ray tasks"
+    )
+    p.add_argument(
+        "--ray-address",
+        default=None,
+        metavar="ADDR",
+        help="join this Ray cluster instead of starting a local loopback-only instance",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results"),
+        metavar="DIR",
+        help="results folder (default results/); runs go to DIR/<budget>/<experiment>/s<seed>/",
+    )
+    p.add_argument(
+        "--processes",
+        type=int,
+        default=DEFAULT_PROCESSES,
+        metavar="N",
+        help="local backend: replications at a time (1: in this process, numba on every core; "
+        f"N > 1: N processes with one numba thread each; default {DEFAULT_PROCESSES})",
+    )
+    p.add_argument(
+        "--generations",
+        type=int,
+        default=None,
+        metavar="N",
+        help="override the budget's generations (quick checks; the runs' config records it)",
+    )
+    p.add_argument(
+        "--fresh-episodes",
+        type=int,
+        default=None,
+        metavar="N",
+        help="episodes on fresh placements for each run's best team (default 200)",
+    )
     p.add_argument("--no-record", action="store_true", help="no evolution.rrd in the run directories")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--report-only", action="store_true", help="only rebuild the report from the run directories")
+    g.add_argument(
+        "--report-only", action="store_true", help="only rebuild the report from the run directories"
+    )
     g.add_argument("--no-report", action="store_true", help="run the sweep, write no report")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_reproduce)
@@ -106,30 +147,54 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         names = sweep.experiment_names(args.experiments)
         specs = sweep.plan_sweep(names, args.runs, args.budget, args.out, generations=args.generations)
         todo = [s for s in specs if sweep.run_state(s) != "finished"]
-        print(f"mav-gs reproduce: budget {args.budget}, {len(names)} experiments x {args.runs} runs = {len(specs)} "
-              f"runs ({len(specs) - len(todo)} already finished) into {root}/", file=sys.stderr)
+        print(
+            f"mav-gs reproduce: budget {args.budget}, {len(names)} experiments x {args.runs} runs = {len(specs)} "
+            f"runs ({len(specs) - len(todo)} already finished) into {root}/",
+            file=sys.stderr,
+        )
         if todo:
-            sweep.log_sweep(root, {"backend": args.backend, "processes": args.processes, "runs": args.runs,
-                                   "experiments": names, "to_run": [s.label for s in todo],
-                                   "argv": sys.argv[1:]})
+            sweep.log_sweep(
+                root,
+                {
+                    "backend": args.backend,
+                    "processes": args.processes,
+                    "runs": args.runs,
+                    "experiments": names,
+                    "to_run": [s.label for s in todo],
+                    "argv": sys.argv[1:],
+                },
+            )
         progress = SweepProgress(specs, quiet=args.quiet)
         recorder = None if args.no_record else evolution_recorder
         try:
             if args.backend == "ray":
                 from evolve.study.sweep_ray import run_ray
 
-                result = run_ray(specs, address=args.ray_address, recorder_factory=recorder,
-                                 fresh_episodes=args.fresh_episodes, progress=progress)
+                result = run_ray(
+                    specs,
+                    address=args.ray_address,
+                    recorder_factory=recorder,
+                    fresh_episodes=args.fresh_episodes,
+                    progress=progress,
+                )
             else:
-                result = sweep.run_local(specs, processes=args.processes, recorder_factory=recorder,
-                                         fresh_episodes=args.fresh_episodes, progress=progress)
+                result = sweep.run_local(
+                    specs,
+                    processes=args.processes,
+                    recorder_factory=recorder,
+                    fresh_episodes=args.fresh_episodes,
+                    progress=progress,
+                )
         finally:
             progress.close()
         for r in result.failed:
             print(f"mav-gs reproduce: {r['label']} failed: {r.get('error')}", file=sys.stderr)
         done = sum(1 for s in specs if sweep.run_state(s) == "finished")
-        print(f"mav-gs reproduce: {done}/{len(specs)} runs finished ({result.wall_s:.1f} s this session, "
-              f"{format_steps(progress.agent_steps)} agent-steps in the run directories)", file=sys.stderr)
+        print(
+            f"mav-gs reproduce: {done}/{len(specs)} runs finished ({result.wall_s:.1f} s this session, "
+            f"{format_steps(progress.agent_steps)} agent-steps in the run directories)",
+            file=sys.stderr,
+        )
         if result.interrupted:
             print("mav-gs reproduce: stopped; run the same command again to continue", file=sys.stderr)
             status = 130
@@ -179,9 +244,15 @@ def write_flights(root: Path, runs: Mapping[str, Sequence]) -> dict[str, Path]:
         d.mkdir(parents=True, exist_ok=True)
         atomic_write_text(d / "outcome.json", outcome_text(outcome), durable=False)
         with recording_write(d / "flight.rrd"):
-            out[exp] = write_flight_rrd(d / "flight.rrd", map_data, trace, 0, outcome,
-                                        recording_name=f"{exp}: best team (run s{best.seed}), fresh placement",
-                                        recording_id=f"mavswarm-reproduce-flight-{exp}")
+            out[exp] = write_flight_rrd(
+                d / "flight.rrd",
+                map_data,
+                trace,
+                0,
+                outcome,
+                recording_name=f"{exp}: best team (run s{best.seed}), fresh placement",
+                recording_id=f"mavswarm-reproduce-flight-{exp}",
+            )
     return out
 
 
@@ -198,7 +269,9 @@ def write_reproduction_rrd(path: Path, runs: Mapping[str, Sequence]) -> Path:
     from evolve.study.readings import curves
 
     columns = ("fitness_mean", "fitness_max", "success_pct", "hit_pct", "approach_pct")
-    rec = rr.RecordingStream("mavswarm", recording_id=f"mavswarm-reproduce-{path.parent.name}", send_properties=False)
+    rec = rr.RecordingStream(
+        "mavswarm", recording_id=f"mavswarm-reproduce-{path.parent.name}", send_properties=False
+    )
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
     views = []
@@ -213,8 +286,11 @@ def write_reproduction_rrd(path: Path, runs: Mapping[str, Sequence]) -> Path:
             if not ok.any():
                 return
             rec.log(entity, rr.SeriesLines(names=name), static=True)
-            rec.send_columns(entity, indexes=[rr.TimeColumn("generation", sequence=x[ok].astype(np.int64))],
-                             columns=rr.Scalars.columns(scalars=y[ok]))
+            rec.send_columns(
+                entity,
+                indexes=[rr.TimeColumn("generation", sequence=x[ok].astype(np.int64))],
+                columns=rr.Scalars.columns(scalars=y[ok]),
+            )
 
         for exp, recs in runs.items():
             done = [r for r in recs if r.finished]
@@ -230,15 +306,34 @@ def write_reproduction_rrd(path: Path, runs: Mapping[str, Sequence]) -> Path:
                     send(f"reproduction/{exp}/runs/s{r.seed}/{col}", np.arange(y.size), y, f"{col} s{r.seed}")
                 for fig in PAPER_FIGURES:
                     if fig.experiment == exp and fig.column == col and fig.paper is not None and x.size:
-                        send(f"reproduction/{exp}/paper/{col}", np.array([0, x[-1]]),
-                             np.array([fig.paper, fig.paper], dtype=np.float64), f"paper {col}")
-            views.append(rrb.Vertical(
-                rrb.TimeSeriesView(origin=f"reproduction/{exp}", name=f"{exp}: fitness",
-                                   contents=[f"+ reproduction/{exp}/**/fitness_mean", f"+ reproduction/{exp}/**/fitness_max"]),
-                rrb.TimeSeriesView(origin=f"reproduction/{exp}", name=f"{exp}: % of tests",
-                                   contents=[f"+ reproduction/{exp}/**/success_pct", f"+ reproduction/{exp}/**/hit_pct",
-                                             f"+ reproduction/{exp}/**/approach_pct"]),
-                name=exp))
+                        send(
+                            f"reproduction/{exp}/paper/{col}",
+                            np.array([0, x[-1]]),
+                            np.array([fig.paper, fig.paper], dtype=np.float64),
+                            f"paper {col}",
+                        )
+            views.append(
+                rrb.Vertical(
+                    rrb.TimeSeriesView(
+                        origin=f"reproduction/{exp}",
+                        name=f"{exp}: fitness",
+                        contents=[
+                            f"+ reproduction/{exp}/**/fitness_mean",
+                            f"+ reproduction/{exp}/**/fitness_max",
+                        ],
+                    ),
+                    rrb.TimeSeriesView(
+                        origin=f"reproduction/{exp}",
+                        name=f"{exp}: % of tests",
+                        contents=[
+                            f"+ reproduction/{exp}/**/success_pct",
+                            f"+ reproduction/{exp}/**/hit_pct",
+                            f"+ reproduction/{exp}/**/approach_pct",
+                        ],
+                    ),
+                    name=exp,
+                )
+            )
         if views:
             rec.send_blueprint(rrb.Blueprint(rrb.Tabs(*views), collapse_panels=False))
         rec.flush()

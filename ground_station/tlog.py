@@ -54,6 +54,6 @@ def read_tlog(path) -> list[tuple[int, bytes]]:
             break
         if j + size > n:
             break
-        out.append((ts, data[j:j + size]))
+        out.append((ts, data[j : j + size]))
         i = j + size
     return out

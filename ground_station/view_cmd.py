@@ -49,22 +49,36 @@ def cmd_view(args: argparse.Namespace) -> int:
         return 0
     status = subprocess.call(argv)
     if status != 0:
-        print(f"mav-gs view: the rerun viewer exited with status {status} (a viewer needs a display; "
-              "--print-command shows the command to run elsewhere)", file=sys.stderr)
+        print(
+            f"mav-gs view: the rerun viewer exited with status {status} (a viewer needs a display; "
+            "--print-command shows the command to run elsewhere)",
+            file=sys.stderr,
+        )
         return EXIT_RUNTIME
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``view`` to the ``mav-gs`` parser."""
-    p = subparsers.add_parser("view", help="open recordings in the rerun viewer (served on 127.0.0.1 only)",
-                              description=__doc__, formatter_class=FORMATTER,
-                              epilog=examples("mav-gs view runs/A3-s0/evolution.rrd",
-                                              "mav-gs view flights/a3/flight.rrd runs/A3-s0/evolution.rrd --port 9877",
-                                              "mav-gs view runs/demo/flight/flight.rrd --print-command"))
+    p = subparsers.add_parser(
+        "view",
+        help="open recordings in the rerun viewer (served on 127.0.0.1 only)",
+        description=__doc__,
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-gs view runs/A3-s0/evolution.rrd",
+            "mav-gs view flights/a3/flight.rrd runs/A3-s0/evolution.rrd --port 9877",
+            "mav-gs view runs/demo/flight/flight.rrd --print-command",
+        ),
+    )
     p.add_argument("files", nargs="+", metavar="FILE", help="rerun recordings (.rrd)")
-    p.add_argument("--port", type=int, default=DEFAULT_PORT,
-                   help="port of the viewer's gRPC server on 127.0.0.1 (default: %(default)s)")
-    p.add_argument("--print-command", action="store_true",
-                   help="print the viewer's command line instead of starting it")
+    p.add_argument(
+        "--port",
+        type=int,
+        default=DEFAULT_PORT,
+        help="port of the viewer's gRPC server on 127.0.0.1 (default: %(default)s)",
+    )
+    p.add_argument(
+        "--print-command", action="store_true", help="print the viewer's command line instead of starting it"
+    )
     p.set_defaults(func=cmd_view)

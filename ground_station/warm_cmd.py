@@ -25,7 +25,9 @@ def _warm(args) -> int:
     for name in BUILT_IN:  # one episode kernel per controller
         for coop, div in ((False, None), (False, 3.0), (True, None), (True, 3.0)):
             ev = BatchEvaluator(m, cooperative=coop, evader_divisor=div, controller=name)
-            ev.evaluate(np.zeros((1, ev.layout.genome_length)), np.arange(2, dtype=np.uint64), trace_episodes=[0])
+            ev.evaluate(
+                np.zeros((1, ev.layout.genome_length)), np.arange(2, dtype=np.uint64), trace_episodes=[0]
+            )
     ep = Episode(build_grid(m), 0, (300.0, 300.0), default_starts(m), evader_divisor=3.0)
     ep.sonar_cm(0)
     ep.step([0.0] * 4, [False] * 4)
@@ -36,6 +38,11 @@ def _warm(args) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("warm-cache", help="compile and cache the numba kernels", description=__doc__,
-                       formatter_class=FORMATTER, epilog=examples("mav-gs warm-cache      # once after installing"))
+    p = sub.add_parser(
+        "warm-cache",
+        help="compile and cache the numba kernels",
+        description=__doc__,
+        formatter_class=FORMATTER,
+        epilog=examples("mav-gs warm-cache      # once after installing"),
+    )
     p.set_defaults(func=_warm)

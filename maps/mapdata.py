@@ -39,8 +39,11 @@ class MapData:
         """SHA-256 of everything the world reads of the map (size, origin, buildings, enclosure,
         start poses; not its name or path): a key for caches of what is built from a map, which
         an ``id()`` is not (a freed map's id is reused by the next one)."""
-        h = hashlib.sha256(np.array([self.width_m, self.height_m, self.origin_lat_deg, self.origin_lon_deg],
-                                    dtype=np.float64).tobytes())
+        h = hashlib.sha256(
+            np.array(
+                [self.width_m, self.height_m, self.origin_lat_deg, self.origin_lon_deg], dtype=np.float64
+            ).tobytes()
+        )
         for poly in self.buildings:
             h.update(b"building" + shapely.to_wkb(poly))
         if self.enclosure is not None:

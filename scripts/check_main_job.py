@@ -21,8 +21,10 @@ def check(out: Path) -> list[str]:
     except (OSError, ValueError) as exc:
         return [f"{flight / 'outcome.json'}: {exc}"]
     if outcome.get("clock") != "lockstep" or "interrupted" in outcome:
-        problems.append(f"outcome.json is not a finished lockstep swarm flight: clock {outcome.get('clock')!r}, "
-                        f"interrupted {outcome.get('interrupted')!r}")
+        problems.append(
+            f"outcome.json is not a finished lockstep swarm flight: clock {outcome.get('clock')!r}, "
+            f"interrupted {outcome.get('interrupted')!r}"
+        )
     for m in outcome.get("mavs", []):
         tlog = flight / f"mav{m['id']}.tlog"
         log = mavutil.mavlink_connection(str(tlog), dialect="common") if tlog.is_file() else None

@@ -40,7 +40,9 @@ def run_readings(run: Path, blocks: int) -> dict[str, float | None] | None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("root", type=Path, help="a budget's results folder, e.g. results/paper")
-    p.add_argument("--blocks", type=int, default=10, help="fresh blocks of tests per team (default %(default)s)")
+    p.add_argument(
+        "--blocks", type=int, default=10, help="fresh blocks of tests per team (default %(default)s)"
+    )
     args = p.parse_args(argv)
     papers = {(f.experiment, f.column): f.paper for f in PAPER_FIGURES}
     for exp in ("A1", "A2", "A3", "A4", "A5"):
@@ -58,8 +60,11 @@ def main(argv: list[str] | None = None) -> int:
         for column, readings in DISTANCE_READINGS.items():
             for i, (key, _) in enumerate(readings):
                 vals = [g[key] for g in got if g[key] is not None]
-                parts.append(f"{column.removeprefix('tag_distance_').removesuffix('_m')}-{i + 1} "
-                             f"{np.mean(vals):.2f}" if vals else "-")
+                parts.append(
+                    f"{column.removeprefix('tag_distance_').removesuffix('_m')}-{i + 1} {np.mean(vals):.2f}"
+                    if vals
+                    else "-"
+                )
             parts[-len(readings)] = f"[paper {papers[(exp, column)]:g}] " + parts[-len(readings)]
         print(f"{exp} (n = {len(got)}): " + ", ".join(parts))
     for column, readings in DISTANCE_READINGS.items():

@@ -50,10 +50,14 @@ def _runs(root: Path, budget: str, experiments: list[str]):
     for exp in experiments:
         d = root / "results" / budget / exp
         if d.is_dir():
-            yield from sorted((p for p in d.iterdir() if p.is_dir() and p.name[:1] == "s"), key=lambda p: p.name)
+            yield from sorted(
+                (p for p in d.iterdir() if p.is_dir() and p.name[:1] == "s"), key=lambda p: p.name
+            )
 
 
-def sync_once(worktree: Path, checkout: Path, budget: str, experiments: list[str], checkpoints: bool) -> list[str]:
+def sync_once(
+    worktree: Path, checkout: Path, budget: str, experiments: list[str], checkpoints: bool
+) -> list[str]:
     """Copy what changed; returns the repository paths written or removed."""
     changed: list[str] = []
     for run in _runs(worktree, budget, experiments):
@@ -102,11 +106,15 @@ def commit(checkout: Path, paths: list[str], budget: str) -> None:
     runs = sorted({"/".join(Path(p).parts[2:4]) for p in paths})
     msg = f"results/{budget}: sweep files of {', '.join(runs)} (scripts/sweep_sync.py)"
     for attempt in range(20):  # another git command may hold the index lock for a moment
-        add = subprocess.run(["git", "-C", str(checkout), "add", "-A", "-f", "--", *paths],
-                             capture_output=True, text=True)
+        add = subprocess.run(
+            ["git", "-C", str(checkout), "add", "-A", "-f", "--", *paths], capture_output=True, text=True
+        )
         if add.returncode == 0:
-            done = subprocess.run(["git", "-C", str(checkout), "commit", "-q", "-m", msg, "--", *paths],
-                                  capture_output=True, text=True)
+            done = subprocess.run(
+                ["git", "-C", str(checkout), "commit", "-q", "-m", msg, "--", *paths],
+                capture_output=True,
+                text=True,
+            )
             if done.returncode == 0:
                 print(msg, flush=True)
                 return
@@ -125,7 +133,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--checkout", type=Path, default=HERE, help="where to commit (default: this checkout)")
     ap.add_argument("--budget", default="paper")
     ap.add_argument("--experiments", required=True, help="comma-separated experiment names")
-    ap.add_argument("--checkpoints", action="store_true", help="also carry unfinished runs' latest checkpoint")
+    ap.add_argument(
+        "--checkpoints", action="store_true", help="also carry unfinished runs' latest checkpoint"
+    )
     ap.add_argument("--every-s", type=float, default=0.0, help="repeat every this many seconds (0: once)")
     ap.add_argument("--restore", action="store_true", help="copy committed runs into the worktree and exit")
     args = ap.parse_args(argv)
@@ -134,8 +144,11 @@ def main(argv: list[str] | None = None) -> int:
         restore(args.worktree, args.checkout, args.budget, exps)
         return 0
     while True:
-        commit(args.checkout, sync_once(args.worktree, args.checkout, args.budget, exps, args.checkpoints),
-               args.budget)
+        commit(
+            args.checkout,
+            sync_once(args.worktree, args.checkout, args.budget, exps, args.checkpoints),
+            args.budget,
+        )
         if args.every_s <= 0:
             return 0
         time.sleep(args.every_s)

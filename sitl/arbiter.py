@@ -70,37 +70,75 @@ FINAL_LINGER_S = 0.3
 def build_parser() -> argparse.ArgumentParser:
     from sitl.cli_help import FORMATTER, examples
 
-    p = argparse.ArgumentParser(prog="mav-sitl-arbiter", description="The swarm's target process: zenoh "
-                                "router, lockstep barrier, collisions, tags, capture and the evader.\n"
-                                "mav-swarm up starts it as python -m sitl.arbiter; by hand, start it first, then "
-                                "the vehicles\nand autopilots with the same flags.",
-                                formatter_class=FORMATTER, epilog=examples(
-                                    "python -m sitl.arbiter --count 4 --map plain --seed 1 --outcome outcome.json",
-                                    "python -m sitl.arbiter --count 4 --target evader --max-steps 200 --no-autopilots"))
+    p = argparse.ArgumentParser(
+        prog="mav-sitl-arbiter",
+        description="The swarm's target process: zenoh "
+        "router, lockstep barrier, collisions, tags, capture and the evader.\n"
+        "mav-swarm up starts it as python -m sitl.arbiter; by hand, start it first, then "
+        "the vehicles\nand autopilots with the same flags.",
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "python -m sitl.arbiter --count 4 --map plain --seed 1 --outcome outcome.json",
+            "python -m sitl.arbiter --count 4 --target evader --max-steps 200 --no-autopilots",
+        ),
+    )
     p.add_argument("--count", type=int, default=4, help="MAVs in the swarm (default %(default)s)")
     add_scenario_args(p)
-    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT,
-                   help="base port P: the zenoh router listens on P + 9 (default %(default)s)")
+    p.add_argument(
+        "--base-port",
+        type=int,
+        default=DEFAULT_BASE_PORT,
+        help="base port P: the zenoh router listens on P + 9 (default %(default)s)",
+    )
     p.add_argument("--grid", metavar="FILE", default=None, help="the map's grid saved by the launcher")
     p.add_argument("--zenoh-port", type=int, default=None, help="router port (default base port + 9)")
-    p.add_argument("--prefix", default="mavswarm/default", help="zenoh key prefix of the swarm (default %(default)s)")
-    p.add_argument("--realtime", action="store_true", help="pace the steps by the wall clock (default: lockstep)")
+    p.add_argument(
+        "--prefix", default="mavswarm/default", help="zenoh key prefix of the swarm (default %(default)s)"
+    )
+    p.add_argument(
+        "--realtime", action="store_true", help="pace the steps by the wall clock (default: lockstep)"
+    )
     p.add_argument("--speedup", type=float, default=1.0, help="real-time speed-up (default %(default)s)")
-    p.add_argument("--lost-timeout", type=float, default=5.0, metavar="S",
-                   help="a vehicle silent this long (s of wall time) in a step is lost (default %(default)s)")
-    p.add_argument("--ready-timeout", type=float, default=120.0, metavar="S",
-                   help="give up when no participant has become ready for this long (default %(default)s)")
+    p.add_argument(
+        "--lost-timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="a vehicle silent this long (s of wall time) in a step is lost (default %(default)s)",
+    )
+    p.add_argument(
+        "--ready-timeout",
+        type=float,
+        default=120.0,
+        metavar="S",
+        help="give up when no participant has become ready for this long (default %(default)s)",
+    )
     p.add_argument("--expect-gs", type=int, default=0, help="ground stations that join the ready barrier")
     p.add_argument("--no-autopilots", action="store_true", help="do not wait for autopilots at the barrier")
-    p.add_argument("--max-steps", type=int, default=None, metavar="STEPS",
-                   help="end the episode after STEPS steps (benchmarks; MAVs still flying end as 'flying')")
+    p.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="end the episode after STEPS steps (benchmarks; MAVs still flying end as 'flying')",
+    )
     p.add_argument("--outcome", metavar="FILE", default=None, help="write outcome.json here")
     p.add_argument("--trace", metavar="FILE", default=None, help="write the per-step trace (.npz) here")
-    p.add_argument("--final-wait", type=float, default=5.0, metavar="S",
-                   help="wait this long for ground stations to acknowledge the final message (default %(default)s)")
-    p.add_argument("--secrets-fd", type=int, default=None, metavar="N",
-                   help="read the swarm's credentials from this inherited pipe (mav-swarm up does this; "
-                   "without it the bus is open)")
+    p.add_argument(
+        "--final-wait",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="wait this long for ground stations to acknowledge the final message (default %(default)s)",
+    )
+    p.add_argument(
+        "--secrets-fd",
+        type=int,
+        default=None,
+        metavar="N",
+        help="read the swarm's credentials from this inherited pipe (mav-swarm up does this; "
+        "without it the bus is open)",
+    )
     return p
 
 
@@ -114,12 +152,45 @@ def warm_kernels(grid, n: int, cooperative: bool) -> None:
     e = np.zeros(n, dtype=np.int32)
     b = np.zeros(n, dtype=np.bool_)
     initial_state(np.zeros((n, 3)), x, x.copy(), x.copy(), x.copy(), x.copy(), x.copy(), r, e, x.copy())
-    resolve_step(grid, rules, 0, np.uint64(0), x, x.copy(), x.copy(), x.copy(), r, e, np.full(n, np.nan), b,
-                 b.copy(), b.copy(), 1.0, 1.0, UNTAGGED, -1, -1)
+    resolve_step(
+        grid,
+        rules,
+        0,
+        np.uint64(0),
+        x,
+        x.copy(),
+        x.copy(),
+        x.copy(),
+        r,
+        e,
+        np.full(n, np.nan),
+        b,
+        b.copy(),
+        b.copy(),
+        1.0,
+        1.0,
+        UNTAGGED,
+        -1,
+        -1,
+    )
     end_flights(0, r, e)
     tr = trace_arrays(1, n)
-    trace_state(0, 0, x, x, x, r, 1.0, 1.0, UNTAGGED, tr["pos_m"], tr["heading_rad"], tr["reason"], tr["target_m"],
-                tr["target_state"])
+    trace_state(
+        0,
+        0,
+        x,
+        x,
+        x,
+        r,
+        1.0,
+        1.0,
+        UNTAGGED,
+        tr["pos_m"],
+        tr["heading_rad"],
+        tr["reason"],
+        tr["target_m"],
+        tr["target_state"],
+    )
     metres_to_e7(x[0], x[0], grid.origin_lat_deg, grid.origin_lon_deg)
 
 
@@ -142,8 +213,18 @@ class Arbiter:
         self.x, self.y, self.heading, self.energy, self.tag_distance = (np.zeros(n) for _ in range(5))
         self.reason = np.zeros(n, dtype=np.int8)
         self.end_step = np.zeros(n, dtype=np.int32)
-        initial_state(default_starts(self.sc.map_data, n), self.x, self.y, self.heading, np.zeros(n), np.zeros(n),
-                      self.energy, self.reason, self.end_step, self.tag_distance)
+        initial_state(
+            default_starts(self.sc.map_data, n),
+            self.x,
+            self.y,
+            self.heading,
+            np.zeros(n),
+            np.zeros(n),
+            self.energy,
+            self.reason,
+            self.end_step,
+            self.tag_distance,
+        )
         self.x0 = np.zeros(n)
         self.y0 = np.zeros(n)
         self.moved = np.zeros(n, dtype=np.bool_)
@@ -175,9 +256,11 @@ class Arbiter:
             self.bus.subscribe(key)
         for key in (keys.state, keys.broadcast, keys.trace, keys.final):
             self.bus.declare(key)
-        print(f"arbiter: zenoh router on tcp/127.0.0.1:{port}, prefix {args.prefix}, "
-              f"{'closed (members only, access control, HMAC)' if creds else 'open (no credentials given)'}",
-              flush=True)
+        print(
+            f"arbiter: zenoh router on tcp/127.0.0.1:{port}, prefix {args.prefix}, "
+            f"{'closed (members only, access control, HMAC)' if creds else 'open (no credentials given)'}",
+            flush=True,
+        )
 
     # ------------------------------------------------------------ barrier
     def barrier(self) -> None:
@@ -190,7 +273,9 @@ class Arbiter:
         deadline = time.monotonic() + self.args.ready_timeout
         progress = 0
         while not (want <= set(seen) and len(gs_seen) >= gs_want):
-            if len(seen) + len(gs_seen) > progress:  # the timeout follows readiness: a big swarm starts slowly
+            if (
+                len(seen) + len(gs_seen) > progress
+            ):  # the timeout follows readiness: a big swarm starts slowly
                 progress = len(seen) + len(gs_seen)
                 deadline = time.monotonic() + self.args.ready_timeout
             left = deadline - time.monotonic()
@@ -198,14 +283,19 @@ class Arbiter:
                 missing = sorted(f"{r} {i}" for r, i in want - set(seen))
                 if len(gs_seen) < gs_want:
                     missing.append("ground station")
-                raise UsageError(f"no participant became ready for {self.args.ready_timeout:g} s; missing: "
-                                 f"{', '.join(missing)}")
+                raise UsageError(
+                    f"no participant became ready for {self.args.ready_timeout:g} s; missing: "
+                    f"{', '.join(missing)}"
+                )
             item = self.bus.get(min(left, 0.5))
             if item is None or not item[0].startswith(self.bus.keys.prefix + "/ready/"):
                 continue
             r = parse_ready(item[1])
-            if r is None or item[0] != self.bus.keys.ready_of(r[0], r[1]) or not (
-                    (r[0], r[1]) in want or (r[0], r[1]) == ("gs", 0)):
+            if (
+                r is None
+                or item[0] != self.bus.keys.ready_of(r[0], r[1])
+                or not ((r[0], r[1]) in want or (r[0], r[1]) == ("gs", 0))
+            ):
                 self.refused += 1  # garbage, or a member claiming to be another
                 continue
             if r[0] == "gs":
@@ -218,27 +308,69 @@ class Arbiter:
     # ------------------------------------------------------------ steps
     def publish_state(self, over: bool) -> None:
         k = self.k
-        self.bus.publish(self.bus.keys.state, StateMsg(k, over, self.tx, self.ty, self.tstate, self.x, self.y,
-                                                       self.reason, self.end_step).pack())
+        self.bus.publish(
+            self.bus.keys.state,
+            StateMsg(
+                k, over, self.tx, self.ty, self.tstate, self.x, self.y, self.reason, self.end_step
+            ).pack(),
+        )
         tla, tlo = metres_to_e7(self.tx, self.ty, self.lat0, self.lon0)
-        self.bus.publish(self.bus.keys.broadcast, BroadcastMsg(
-            k, over, int(tla), int(tlo), self.tstate, self.lat_e7, self.lon_e7,
-            (self.reason == FLYING).astype(np.uint8)).pack())
+        self.bus.publish(
+            self.bus.keys.broadcast,
+            BroadcastMsg(
+                k,
+                over,
+                int(tla),
+                int(tlo),
+                self.tstate,
+                self.lat_e7,
+                self.lon_e7,
+                (self.reason == FLYING).astype(np.uint8),
+            ).pack(),
+        )
 
     def publish_trace_row(self) -> None:
         """What step k - 1 sensed and decided and state k, for a recorder (``TraceRowMsg``)."""
         k, tr = self.k, self.tr
         prev = max(k - 1, 0)
-        self.bus.publish(self.bus.keys.trace, TraceRowMsg(
-            k, self.tx, self.ty, self.tstate, self.x, self.y, self.heading, self.energy, self.tag_distance,
-            tr["turn_rad"][prev] if k else np.zeros(self.n), self.reason, self.end_step,
-            tr["ranges_cm"][prev] if k else np.zeros((self.n, 3), np.int32),
-            tr["tag"][prev] if k else np.zeros(self.n, np.bool_)).pack())
+        self.bus.publish(
+            self.bus.keys.trace,
+            TraceRowMsg(
+                k,
+                self.tx,
+                self.ty,
+                self.tstate,
+                self.x,
+                self.y,
+                self.heading,
+                self.energy,
+                self.tag_distance,
+                tr["turn_rad"][prev] if k else np.zeros(self.n),
+                self.reason,
+                self.end_step,
+                tr["ranges_cm"][prev] if k else np.zeros((self.n, 3), np.int32),
+                tr["tag"][prev] if k else np.zeros(self.n, np.bool_),
+            ).pack(),
+        )
 
     def record_state(self) -> None:
         t = self._tr1
-        trace_state(0, self.k, self.x, self.y, self.heading, self.reason, self.tx, self.ty, self.tstate, t["pos_m"],
-                    t["heading_rad"], t["reason"], t["target_m"], t["target_state"])
+        trace_state(
+            0,
+            self.k,
+            self.x,
+            self.y,
+            self.heading,
+            self.reason,
+            self.tx,
+            self.ty,
+            self.tstate,
+            t["pos_m"],
+            t["heading_rad"],
+            t["reason"],
+            t["target_m"],
+            t["target_state"],
+        )
 
     def collect_moves(self, k: int) -> dict[int, MoveMsg]:
         """Moves of step k from every vehicle flying at state k; the silent ones are lost."""
@@ -275,7 +407,9 @@ class Arbiter:
             self.end_step[i] = k
             self.lost[i] = k
             self.tr["reason"][k, i] = LOST  # last heard of at state k: its flight ends there (end_step k)
-            print(f"arbiter: vehicle {i} silent for {self.args.lost_timeout:g} s in step {k}: lost", flush=True)
+            print(
+                f"arbiter: vehicle {i} silent for {self.args.lost_timeout:g} s in step {k}: lost", flush=True
+            )
         return moves
 
     def step(self) -> bool:
@@ -309,10 +443,33 @@ class Arbiter:
             if mv.flags & MOVE_FAILSAFE and i not in self.failsafe:
                 self.failsafe[i] = k
         tx, ty, state, tagged, fl, over = resolve_step(
-            self.grid, self.rules, k, self.seed, self.x0, self.y0, self.x, self.y, self.reason, self.end_step,
-            self.tag_distance, self.fired, self.moved, self.hit, self.tx, self.ty, self.tstate, self.tagged_step,
-            self.fleeing)
-        self.tx, self.ty, self.tstate, self.tagged_step, self.fleeing = float(tx), float(ty), int(state), int(tagged), int(fl)
+            self.grid,
+            self.rules,
+            k,
+            self.seed,
+            self.x0,
+            self.y0,
+            self.x,
+            self.y,
+            self.reason,
+            self.end_step,
+            self.tag_distance,
+            self.fired,
+            self.moved,
+            self.hit,
+            self.tx,
+            self.ty,
+            self.tstate,
+            self.tagged_step,
+            self.fleeing,
+        )
+        self.tx, self.ty, self.tstate, self.tagged_step, self.fleeing = (
+            float(tx),
+            float(ty),
+            int(state),
+            int(tagged),
+            int(fl),
+        )
         over = bool(over)
         self.k = k + 1
         if self.args.realtime and time.monotonic() > self.t0 + self.k * self.period_s:
@@ -322,8 +479,11 @@ class Arbiter:
             self.late_steps += 1
             if self.late_steps <= 10:
                 who = sorted(i for i, mv in moves.items() if mv.flags & MOVE_LATE)
-                print(f"arbiter: step {k} late (commands held by {who or 'none'}; "
-                      f"{time.monotonic() - self.t0 - self.k * self.period_s:+.3f} s against the clock)", flush=True)
+                print(
+                    f"arbiter: step {k} late (commands held by {who or 'none'}; "
+                    f"{time.monotonic() - self.t0 - self.k * self.period_s:+.3f} s against the clock)",
+                    flush=True,
+                )
         if over or self.k >= self.max_steps:
             end_flights(self.k, self.reason, self.end_step)
             return True
@@ -365,28 +525,45 @@ class Arbiter:
         if interrupted is not None:
             print(f"arbiter: interrupted ({interrupted}) at step {self.k}", flush=True)
             return 130 if interrupted == "SIGINT" else 143
-        print(f"arbiter: over after {self.k} steps in {wall:.2f} s "
-              f"({self.k * STEP_S / max(wall, 1e-9):.1f}x real time)", flush=True)
+        print(
+            f"arbiter: over after {self.k} steps in {wall:.2f} s "
+            f"({self.k * STEP_S / max(wall, 1e-9):.1f}x real time)",
+            flush=True,
+        )
         return 0
 
     def outcome(self, wall_s: float) -> dict:
-        extra = {"late_steps": int(self.late_steps), "clock": "realtime" if self.args.realtime else "lockstep",
-                 "refused_bus_messages": int(self.refused + self.bus.refused),
-                 "lost": [{"id": i, "step": s} for i, s in sorted(self.lost.items())],
-                 "failsafe": [{"id": i, "step": s} for i, s in sorted(self.failsafe.items())],
-                 "wall_s": round(wall_s, 3)}
-        return outcome_dict(map_name=self.sc.map_data.name, seed=self.sc.seed, cooperative=self.sc.cooperative,
-                            steps=self.k, target_state=self.tstate, target_pos_m=(self.tx, self.ty),
-                            end_reason=self.reason, end_step=self.end_step,
-                            end_pos_m=np.stack([self.x, self.y], axis=1), energy_left=self.energy,
-                            tag_distance_m=self.tag_distance, extra=extra)
+        extra = {
+            "late_steps": int(self.late_steps),
+            "clock": "realtime" if self.args.realtime else "lockstep",
+            "refused_bus_messages": int(self.refused + self.bus.refused),
+            "lost": [{"id": i, "step": s} for i, s in sorted(self.lost.items())],
+            "failsafe": [{"id": i, "step": s} for i, s in sorted(self.failsafe.items())],
+            "wall_s": round(wall_s, 3),
+        }
+        return outcome_dict(
+            map_name=self.sc.map_data.name,
+            seed=self.sc.seed,
+            cooperative=self.sc.cooperative,
+            steps=self.k,
+            target_state=self.tstate,
+            target_pos_m=(self.tx, self.ty),
+            end_reason=self.reason,
+            end_step=self.end_step,
+            end_pos_m=np.stack([self.x, self.y], axis=1),
+            energy_left=self.energy,
+            tag_distance_m=self.tag_distance,
+            extra=extra,
+        )
 
     def finish(self, outcome: dict, linger: bool = True) -> None:
         buf = io.BytesIO()
         np.savez(buf, steps=np.int64(self.k), map=np.array(self.world.map), **self.tr)
         trace_npz = buf.getvalue()
         if self.args.outcome:
-            atomic_write_bytes(self.args.outcome, (json.dumps(outcome, indent=2) + "\n").encode(), durable=False)
+            atomic_write_bytes(
+                self.args.outcome, (json.dumps(outcome, indent=2) + "\n").encode(), durable=False
+            )
         if self.args.trace:
             atomic_write_bytes(self.args.trace, trace_npz, durable=False)
         self.bus.publish(self.bus.keys.final, pack_final(outcome, trace_npz))

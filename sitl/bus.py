@@ -69,32 +69,49 @@ def _bad_positions(*arrays) -> bool:
 
 
 def _bad_codes(reason, target_state) -> bool:
-    return bool(np.any((reason < 0) | (reason >= N_END_REASONS))) or not 0 <= int(target_state) < N_TARGET_STATES
+    return (
+        bool(np.any((reason < 0) | (reason >= N_END_REASONS))) or not 0 <= int(target_state) < N_TARGET_STATES
+    )
 
 
-def router_config(port: int, *, dictionary_file: str | None = None, acl: dict | None = None,
-                  user: str = "arbiter", password: str | None = None) -> zenoh.Config:
+def router_config(
+    port: int,
+    *,
+    dictionary_file: str | None = None,
+    acl: dict | None = None,
+    user: str = "arbiter",
+    password: str | None = None,
+) -> zenoh.Config:
     c = _base_config()
     c.insert_json5("mode", '"router"')
     c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{int(port)}"]))
     c.insert_json5("listen/exit_on_failure", "true")
     c.insert_json5("connect/endpoints", "[]")
     if dictionary_file is not None:
-        c.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password or "",
-                                                            "dictionary_file": dictionary_file}))
+        c.insert_json5(
+            "transport/auth/usrpwd",
+            json.dumps({"user": user, "password": password or "", "dictionary_file": dictionary_file}),
+        )
     if acl is not None:
         c.insert_json5("access_control", json.dumps(acl))
     return c
 
 
-def client_config(port: int, *, user: str | None = None, password: str | None = None,
-                  connect_timeout_s: float = CONNECT_TIMEOUT_S) -> zenoh.Config:
+def client_config(
+    port: int,
+    *,
+    user: str | None = None,
+    password: str | None = None,
+    connect_timeout_s: float = CONNECT_TIMEOUT_S,
+) -> zenoh.Config:
     c = _base_config()
     c.insert_json5("mode", '"client"')
     c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{int(port)}"]))
     c.insert_json5("connect/timeout_ms", str(int(connect_timeout_s * 1000)))
     c.insert_json5("connect/exit_on_failure", "true")
-    c.insert_json5("connect/retry", '{"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}')
+    c.insert_json5(
+        "connect/retry", '{"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}'
+    )
     c.insert_json5("listen/endpoints", "[]")
     if user is not None:
         c.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password or ""}))
@@ -111,18 +128,46 @@ def swarm_acl(prefix: str, count: int) -> dict:
         ids = []
         for n, key in enumerate(subs):
             ids += [f"{subject}-sub{n}-decl", f"{subject}-sub{n}-recv"]
-            rules.append({"id": ids[-2], "permission": "allow", "flows": ["ingress"],
-                          "messages": ["declare_subscriber"], "key_exprs": [key]})
-            rules.append({"id": ids[-1], "permission": "allow", "flows": ["egress"], "messages": ["put"],
-                          "key_exprs": [key]})
+            rules.append(
+                {
+                    "id": ids[-2],
+                    "permission": "allow",
+                    "flows": ["ingress"],
+                    "messages": ["declare_subscriber"],
+                    "key_exprs": [key],
+                }
+            )
+            rules.append(
+                {
+                    "id": ids[-1],
+                    "permission": "allow",
+                    "flows": ["egress"],
+                    "messages": ["put"],
+                    "key_exprs": [key],
+                }
+            )
         for n, key in enumerate(pubs):
             # The put itself, and the router's subscriber declarations on that key: a client's
             # publisher learns from them that someone listens, and drops its puts until it knows.
             ids += [f"{subject}-pub{n}", f"{subject}-pub{n}-subs"]
-            rules.append({"id": ids[-2], "permission": "allow", "flows": ["ingress"], "messages": ["put"],
-                          "key_exprs": [key]})
-            rules.append({"id": ids[-1], "permission": "allow", "flows": ["egress"],
-                          "messages": ["declare_subscriber"], "key_exprs": [key]})
+            rules.append(
+                {
+                    "id": ids[-2],
+                    "permission": "allow",
+                    "flows": ["ingress"],
+                    "messages": ["put"],
+                    "key_exprs": [key],
+                }
+            )
+            rules.append(
+                {
+                    "id": ids[-1],
+                    "permission": "allow",
+                    "flows": ["egress"],
+                    "messages": ["declare_subscriber"],
+                    "key_exprs": [key],
+                }
+            )
         subjects.append({"id": subject, "usernames": users})
         policies.append({"rules": ids, "subjects": [subject]})
 
@@ -130,8 +175,13 @@ def swarm_acl(prefix: str, count: int) -> dict:
         grant(f"vehicle{i}", [f"vehicle{i}"], [k.state], [k.move(i), k.ready_of("vehicle", i)])
         grant(f"autopilot{i}", [f"autopilot{i}"], [k.broadcast], [k.ready_of("autopilot", i)])
     grant("gs", ["gs"], [k.trace, k.final], [k.ready_of("gs", 0), k.final_ack])
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
 
 
 def _base_config() -> zenoh.Config:
@@ -199,23 +249,41 @@ class Bus:
             try:
                 with os.fdopen(fd, "w") as fh:
                     fh.write(creds.dictionary or "")
-                cfg = router_config(port, dictionary_file=path, acl=swarm_acl(prefix, count), user=creds.user,
-                                    password=creds.password)
+                cfg = router_config(
+                    port,
+                    dictionary_file=path,
+                    acl=swarm_acl(prefix, count),
+                    user=creds.user,
+                    password=creds.password,
+                )
                 return cls(zenoh.open(cfg), prefix, creds.bus_key)
             finally:
                 os.unlink(path)  # zenoh has read it: nothing of the swarm's credentials stays on disk
         except zenoh.ZError as exc:
-            raise BusError(f"cannot open the zenoh router on tcp/127.0.0.1:{port}: {_first_line(exc)}") from None
+            raise BusError(
+                f"cannot open the zenoh router on tcp/127.0.0.1:{port}: {_first_line(exc)}"
+            ) from None
 
     @classmethod
-    def open_client(cls, port: int, prefix: str, creds=None, connect_timeout_s: float = CONNECT_TIMEOUT_S) -> Bus:
+    def open_client(
+        cls, port: int, prefix: str, creds=None, connect_timeout_s: float = CONNECT_TIMEOUT_S
+    ) -> Bus:
         try:
-            user, password, key = (creds.user, creds.password, creds.bus_key) if creds is not None else (None, None, None)
-            return cls(zenoh.open(client_config(port, user=user, password=password,
-                                                connect_timeout_s=connect_timeout_s)), prefix, key)
+            user, password, key = (
+                (creds.user, creds.password, creds.bus_key) if creds is not None else (None, None, None)
+            )
+            return cls(
+                zenoh.open(
+                    client_config(port, user=user, password=password, connect_timeout_s=connect_timeout_s)
+                ),
+                prefix,
+                key,
+            )
         except zenoh.ZError as exc:
-            raise BusError(f"cannot reach the swarm's zenoh router on tcp/127.0.0.1:{port}"
-                           f"{' as ' + creds.user if creds is not None else ''}: {_first_line(exc)}") from None
+            raise BusError(
+                f"cannot reach the swarm's zenoh router on tcp/127.0.0.1:{port}"
+                f"{' as ' + creds.user if creds is not None else ''}: {_first_line(exc)}"
+            ) from None
 
     def _tag(self, key: str, payload: bytes) -> bytes:
         return hmac.digest(self.bus_key, key.encode() + b"\0" + payload, "sha256")[:TAG_BYTES]
@@ -223,12 +291,16 @@ class Bus:
     def subscribe(self, key: str) -> None:
         put = self.inbox.put
         if self.bus_key is None:
+
             def cb(sample, put=put):
                 put((str(sample.key_expr), sample.payload.to_bytes()))
         else:
+
             def cb(sample, put=put):
                 k, b = str(sample.key_expr), sample.payload.to_bytes()
-                if len(b) < TAG_BYTES or not hmac.compare_digest(b[-TAG_BYTES:], self._tag(k, b[:-TAG_BYTES])):
+                if len(b) < TAG_BYTES or not hmac.compare_digest(
+                    b[-TAG_BYTES:], self._tag(k, b[:-TAG_BYTES])
+                ):
                     self.refused += 1
                     return
                 put((k, b[:-TAG_BYTES]))
@@ -246,7 +318,8 @@ class Bus:
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE)
+                key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+            )
         return pub
 
     def publish(self, key: str, payload: bytes) -> None:
@@ -256,7 +329,9 @@ class Bus:
 
     def get(self, timeout: float | None) -> tuple[str, bytes] | None:
         try:
-            return self.inbox.get(timeout=timeout) if timeout is None or timeout > 0 else self.inbox.get_nowait()
+            return (
+                self.inbox.get(timeout=timeout) if timeout is None or timeout > 0 else self.inbox.get_nowait()
+            )
         except queue.Empty:
             return None
 
@@ -325,12 +400,15 @@ class StateMsg:
 
     def pack(self) -> bytes:
         n = self.x_m.shape[0]
-        return (self._HEAD.pack(VERSION, self.k, FLAG_OVER if self.over else 0, self.tx_m, self.ty_m,
-                                self.target_state, n)
-                + np.ascontiguousarray(self.x_m, np.float64).tobytes()
-                + np.ascontiguousarray(self.y_m, np.float64).tobytes()
-                + np.ascontiguousarray(self.reason, np.int8).tobytes()
-                + np.ascontiguousarray(self.end_step, np.int32).tobytes())
+        return (
+            self._HEAD.pack(
+                VERSION, self.k, FLAG_OVER if self.over else 0, self.tx_m, self.ty_m, self.target_state, n
+            )
+            + np.ascontiguousarray(self.x_m, np.float64).tobytes()
+            + np.ascontiguousarray(self.y_m, np.float64).tobytes()
+            + np.ascontiguousarray(self.reason, np.int8).tobytes()
+            + np.ascontiguousarray(self.end_step, np.int32).tobytes()
+        )
 
     @classmethod
     def unpack(cls, b: bytes) -> StateMsg | None:
@@ -380,11 +458,20 @@ class BroadcastMsg:
 
     def pack(self) -> bytes:
         n = self.lat_e7.shape[0]
-        return (self._HEAD.pack(VERSION, self.k, FLAG_OVER if self.over else 0, self.target_lat_e7,
-                                self.target_lon_e7, self.target_state, n)
-                + np.ascontiguousarray(self.lat_e7, np.int32).tobytes()
-                + np.ascontiguousarray(self.lon_e7, np.int32).tobytes()
-                + np.ascontiguousarray(self.flying, np.uint8).tobytes())
+        return (
+            self._HEAD.pack(
+                VERSION,
+                self.k,
+                FLAG_OVER if self.over else 0,
+                self.target_lat_e7,
+                self.target_lon_e7,
+                self.target_state,
+                n,
+            )
+            + np.ascontiguousarray(self.lat_e7, np.int32).tobytes()
+            + np.ascontiguousarray(self.lon_e7, np.int32).tobytes()
+            + np.ascontiguousarray(self.flying, np.uint8).tobytes()
+        )
 
     @classmethod
     def unpack(cls, b: bytes) -> BroadcastMsg | None:
@@ -395,8 +482,16 @@ class BroadcastMsg:
         if ver != VERSION or len(b) != h.size + n * 9:
             return None
         o = h.size
-        return cls(k, bool(flags & FLAG_OVER), tla, tlo, ts, np.frombuffer(b, np.int32, n, o),
-                   np.frombuffer(b, np.int32, n, o + 4 * n), np.frombuffer(b, np.uint8, n, o + 8 * n))
+        return cls(
+            k,
+            bool(flags & FLAG_OVER),
+            tla,
+            tlo,
+            ts,
+            np.frombuffer(b, np.int32, n, o),
+            np.frombuffer(b, np.int32, n, o + 4 * n),
+            np.frombuffer(b, np.uint8, n, o + 8 * n),
+        )
 
     def check(self, n: int, k: int) -> str | None:
         """What is wrong with this as broadcast ``k`` of ``n`` MAVs, or None."""
@@ -437,9 +532,22 @@ class MoveMsg:
     _S = struct.Struct("<BIHddddbiBiiHHHd")
 
     def pack(self) -> bytes:
-        return self._S.pack(VERSION, self.k, self.i, self.x_m, self.y_m, self.heading_rad, self.energy,
-                            self.reason, self.end_step, self.flags, self.lat_e7, self.lon_e7, *self.range_cm,
-                            self.turn_rad)
+        return self._S.pack(
+            VERSION,
+            self.k,
+            self.i,
+            self.x_m,
+            self.y_m,
+            self.heading_rad,
+            self.energy,
+            self.reason,
+            self.end_step,
+            self.flags,
+            self.lat_e7,
+            self.lon_e7,
+            *self.range_cm,
+            self.turn_rad,
+        )
 
     @classmethod
     def unpack(cls, b: bytes) -> MoveMsg | None:
@@ -448,7 +556,9 @@ class MoveMsg:
         t = cls._S.unpack(b)
         if t[0] != VERSION:
             return None
-        return cls(t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8], t[9], t[10], t[11], (t[12], t[13], t[14]), t[15])
+        return cls(
+            t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8], t[9], t[10], t[11], (t[12], t[13], t[14]), t[15]
+        )
 
     def check(self, i: int, k: int) -> str | None:
         """What is wrong with this as vehicle ``i``'s move of step ``k``, or None."""
@@ -461,7 +571,11 @@ class MoveMsg:
             return "a value is not finite or out of range"
         if not 0.0 <= self.heading_rad < 2.0 * math.pi or abs(self.turn_rad) > MAX_TURN_RAD * (1 + 1e-6):
             return "a heading or turn out of range"
-        if not 0 <= self.reason < N_END_REASONS or not 0 <= self.end_step <= k + 1 or self.flags & ~MOVE_FLAGS:
+        if (
+            not 0 <= self.reason < N_END_REASONS
+            or not 0 <= self.end_step <= k + 1
+            or self.flags & ~MOVE_FLAGS
+        ):
             return "an unknown end reason, end step or flag"
         if max(self.range_cm) > round(SONAR_RANGE_M * 100) + 1:
             return "a sonar range out of range"
@@ -498,10 +612,12 @@ class TraceRowMsg:
         n = self.x_m.shape[0]
         parts = [self._HEAD.pack(VERSION, self.k, self.tx_m, self.ty_m, self.target_state, n)]
         parts += [np.ascontiguousarray(getattr(self, f), np.float64).tobytes() for f in self._F64]
-        parts += [np.ascontiguousarray(self.reason, np.int8).tobytes(),
-                  np.ascontiguousarray(self.end_step, np.int32).tobytes(),
-                  np.ascontiguousarray(self.ranges_cm, np.int32).reshape(n, 3).tobytes(),
-                  np.ascontiguousarray(self.tag, np.bool_).tobytes()]
+        parts += [
+            np.ascontiguousarray(self.reason, np.int8).tobytes(),
+            np.ascontiguousarray(self.end_step, np.int32).tobytes(),
+            np.ascontiguousarray(self.ranges_cm, np.int32).reshape(n, 3).tobytes(),
+            np.ascontiguousarray(self.tag, np.bool_).tobytes(),
+        ]
         return b"".join(parts)
 
     @classmethod
@@ -529,8 +645,9 @@ class TraceRowMsg:
             return f"{self.x_m.shape[0]} MAVs, expected {n}"
         if not 0 <= self.k <= MAX_STEPS:
             return f"step {self.k} out of range"
-        if _bad_positions(self.x_m, self.y_m, self.heading_rad, self.energy, self.turn_rad,
-                          np.array([self.tx_m, self.ty_m])):
+        if _bad_positions(
+            self.x_m, self.y_m, self.heading_rad, self.energy, self.turn_rad, np.array([self.tx_m, self.ty_m])
+        ):
             return "a value is not finite or out of range"
         if _bad_codes(self.reason, self.target_state):
             return "an unknown end reason or target state"
@@ -549,6 +666,6 @@ def unpack_final(b: bytes) -> tuple[dict, bytes] | None:
     if ver != VERSION or len(b) < 5 + n:
         return None
     try:
-        return json.loads(b[5:5 + n]), b[5 + n:]
+        return json.loads(b[5 : 5 + n]), b[5 + n :]
     except ValueError:
         return None

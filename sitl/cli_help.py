@@ -27,8 +27,12 @@ def package_version() -> str:
 
 def add_version(parser: argparse.ArgumentParser) -> None:
     """``--version``: print 'PROG VERSION' and exit 0."""
-    parser.add_argument("--version", action="version", version=f"%(prog)s {package_version()}",
-                        help="print the program's version and exit")
+    parser.add_argument(
+        "--version",
+        action="version",
+        version=f"%(prog)s {package_version()}",
+        help="print the program's version and exit",
+    )
 
 
 def examples(*lines: str) -> str:

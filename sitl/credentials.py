@@ -56,8 +56,13 @@ class Credentials:
     swarm: dict | None = None
 
     def to_json(self) -> str:
-        d = {"role": self.role, "instance": self.instance, "user": self.user, "password": self.password,
-             "bus_key": self.bus_key.hex()}
+        d = {
+            "role": self.role,
+            "instance": self.instance,
+            "user": self.user,
+            "password": self.password,
+            "bus_key": self.bus_key.hex(),
+        }
         if self.link_key is not None:
             d["link_key"] = self.link_key.hex()
         if self.dictionary is not None:
@@ -77,8 +82,16 @@ class Credentials:
             swarm = d.get("swarm")
             if swarm is not None and not isinstance(swarm, dict):
                 raise ValueError("'swarm' is not a table")
-            return cls(role, inst, str(d["user"]), str(d["password"]), bytes.fromhex(d["bus_key"]),
-                       bytes.fromhex(link) if link is not None else None, d.get("dictionary"), swarm)
+            return cls(
+                role,
+                inst,
+                str(d["user"]),
+                str(d["password"]),
+                bytes.fromhex(d["bus_key"]),
+                bytes.fromhex(link) if link is not None else None,
+                d.get("dictionary"),
+                swarm,
+            )
         except (ValueError, KeyError, TypeError) as exc:
             raise SecretsError(f"{source}: not the swarm's credentials ({exc})") from None
 
@@ -99,7 +112,13 @@ def make_swarm_credentials(count: int) -> dict[str, Credentials]:
     for role, i in members:
         name = user_of(role, i)
         out[f"{role}{i}" if role != "gs" else "gs"] = Credentials(
-            role, i, name, secrets.token_hex(24), bus_key, links[i] if role in ("vehicle", "autopilot") else None)
+            role,
+            i,
+            name,
+            secrets.token_hex(24),
+            bus_key,
+            links[i] if role in ("vehicle", "autopilot") else None,
+        )
     dictionary = "".join(f"{c.user}:{c.password}\n" for c in out.values())
     out["arbiter"] = Credentials("arbiter", 0, "arbiter", secrets.token_hex(24), bus_key, None, dictionary)
     return out

@@ -76,14 +76,18 @@ def _sector_regions(ix: np.ndarray, iy: np.ndarray, cell_m: float):
     wedges = []
     for sct in range(N_SECTORS):
         a0 = sct * width - SECTOR_MARGIN_RAD
-        pts = [(0.0, 0.0)] + [(radius * math.sin(a), radius * math.cos(a)) for a in (a0, a0 + span / 2, a0 + span)]
+        pts = [(0.0, 0.0)] + [
+            (radius * math.sin(a), radius * math.cos(a)) for a in (a0, a0 + span / 2, a0 + span)
+        ]
         wedges.append(pts)
     corners = [(0.0, 0.0), (cell_m, 0.0), (cell_m, cell_m), (0.0, cell_m)]
     # The swept region of a sector has the same shape in every cell: build it once per sector
     # for the cell at the origin, then translate it to every cell.
     shapes = []
     for pts in wedges:
-        hull = shapely.convex_hull(shapely.multipoints([(cx + px, cy + py) for cx, cy in corners for px, py in pts]))
+        hull = shapely.convex_hull(
+            shapely.multipoints([(cx + px, cy + py) for cx, cy in corners for px, py in pts])
+        )
         shapes.append(np.asarray(hull.exterior.coords))
     n_vertices = max(len(c) for c in shapes)
     # Pad each ring to the same length by repeating its closing vertex, so one array holds all.

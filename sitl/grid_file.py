@@ -27,7 +27,9 @@ def _stamp(map_data: MapData) -> str:
 def save_grid(path, map_data: MapData, grid: MapGrid | None = None) -> MapGrid:
     grid = grid if grid is not None else build_grid(map_data)
     with atomic_path(path, suffix=".npz") as tmp:  # np.savez appends .npz to other names
-        np.savez(tmp, stamp=np.array(_stamp(map_data)), **{k: np.asarray(v) for k, v in grid._asdict().items()})
+        np.savez(
+            tmp, stamp=np.array(_stamp(map_data)), **{k: np.asarray(v) for k, v in grid._asdict().items()}
+        )
     return grid
 
 

@@ -90,8 +90,11 @@ def swarm_port_span(base_port: int, count: int, *, gs: bool = True) -> list[int]
     ports = [zenoh_port_for(base_port)]
     for i in range(count):
         p = ports_for(base_port, i)
-        ports.extend((p.vehicle, p.autopilot, p.gs, p.vehicle_onboard) if gs
-                     else (p.vehicle, p.autopilot, p.vehicle_onboard))
+        ports.extend(
+            (p.vehicle, p.autopilot, p.gs, p.vehicle_onboard)
+            if gs
+            else (p.vehicle, p.autopilot, p.vehicle_onboard)
+        )
     return ports
 
 
@@ -207,7 +210,7 @@ def unpack_payload(d: MsgDef, payload: bytes) -> dict:
     at = 0
     for name, count, is_char in d.fields:
         if count:
-            out[name] = list(t[at:at + count])
+            out[name] = list(t[at : at + count])
             at += count
         else:
             v = t[at]
@@ -307,8 +310,12 @@ class Encoder:
     def frame_payload(self, d: MsgDef, payload: bytes) -> bytes:
         payload = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2 truncation keeps at least one byte
         flags = 0x01 if self.signer is not None else 0
-        body = _HDR2.pack(0xFD, len(payload), flags, 0, self.seq, self.sysid, self.compid, d.id & 0xFFFF,
-                          d.id >> 16) + payload
+        body = (
+            _HDR2.pack(
+                0xFD, len(payload), flags, 0, self.seq, self.sysid, self.compid, d.id & 0xFFFF, d.id >> 16
+            )
+            + payload
+        )
         self.seq = (self.seq + 1) & 0xFF
         frame = body + _CRC.pack(x25crc(body[1:] + _EXTRA_BYTE[d.crc_extra]))
         if self.signer is not None:
@@ -349,8 +356,9 @@ _MAX_PAYLOAD = {d.id: d.unpacker.size for d in MSGS_BY_ID.values()}
 _REV_EXTRA_BYTE = [bytes((_REV8[b],)) for b in range(256)]
 
 
-def parse_datagram(data: bytes, counters: ParseCounters | None = None,
-                   limit: int | None = DATAGRAM_LIMIT) -> list[Frame]:
+def parse_datagram(
+    data: bytes, counters: ParseCounters | None = None, limit: int | None = DATAGRAM_LIMIT
+) -> list[Frame]:
     """Every valid MAVLink 1 or 2 frame in one datagram, in order. Nothing carries over between
     datagrams; after a magic byte that begins no valid frame the scan resumes at the next byte.
     A datagram over ``limit`` bytes is refused whole (counted in ``oversize``); ``limit=None``
@@ -421,7 +429,7 @@ def _accept(data: bytes, cand: tuple, c: ParseCounters) -> bool:
     if plen > _MAX_PAYLOAD[msgid]:
         c.bad_length += 1
         return False
-    if x25crc(data[j + 1:crc_at] + _EXTRA_BYTE[extra]) != data[crc_at] | (data[crc_at + 1] << 8):
+    if x25crc(data[j + 1 : crc_at] + _EXTRA_BYTE[extra]) != data[crc_at] | (data[crc_at + 1] << 8):
         c.bad_crc += 1
         return False
     return True
@@ -430,10 +438,24 @@ def _accept(data: bytes, cand: tuple, c: ParseCounters) -> bool:
 def _frame(data: bytes, cand: tuple) -> Frame:
     j, msgid, _, crc_at, total, _ = cand
     if data[j] == 0xFD:
-        return Frame(msgid, data[j + 5], data[j + 6], data[j + 4], bytes(data[j + 10:crc_at]),
-                     bytes(data[j:j + total]), bool(data[j + 2] & 0x01))
-    return Frame(msgid, data[j + 3], data[j + 4], data[j + 2], bytes(data[j + 6:crc_at]), bytes(data[j:j + total]),
-                 False)
+        return Frame(
+            msgid,
+            data[j + 5],
+            data[j + 6],
+            data[j + 4],
+            bytes(data[j + 10 : crc_at]),
+            bytes(data[j : j + total]),
+            bool(data[j + 2] & 0x01),
+        )
+    return Frame(
+        msgid,
+        data[j + 3],
+        data[j + 4],
+        data[j + 2],
+        bytes(data[j + 6 : crc_at]),
+        bytes(data[j : j + total]),
+        False,
+    )
 
 
 def _scan(data: bytes, start: int, n: int, c: ParseCounters, out: list[Frame]) -> int:
@@ -504,7 +526,7 @@ def _prefix_crcs(data: bytes, start: int, positions: list[int]) -> dict[int, int
     state = 0
     at = start
     for x in sorted(set(positions)):
-        state = binascii.crc_hqx(mv[at - start:x - start], state)
+        state = binascii.crc_hqx(mv[at - start : x - start], state)
         out[x] = state
         at = x
     return out

@@ -42,7 +42,9 @@ EVADER_DETECT_P = 0.5  # probability per MAV per step
 EVADER_RELEASE_M = 38.0  # m, it stops fleeing once its pursuer is farther than this
 EVADER_DODGE_DEG = (0.0, 22.5, -22.5, 45.0, -45.0, 67.5, -67.5, 90.0, -90.0)  # tried in order
 
-EVADER_CLEARANCE_MAX_M = 10.0  # m, the largest world.evader_clearance_m (the grid's near lists reach this far)
+EVADER_CLEARANCE_MAX_M = (
+    10.0  # m, the largest world.evader_clearance_m (the grid's near lists reach this far)
+)
 
 # End reasons, as stored in the int8 arrays of the world state.
 FLYING, TAG, EDGE, BUILDING, COLLISION, ENERGY, LOST = 0, 1, 2, 3, 4, 5, 6

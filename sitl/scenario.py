@@ -84,7 +84,9 @@ def default_starts(map_data: MapData, n: int = 4) -> np.ndarray:
     starts at corner i mod 4 (SW, SE, NE, NW), moved CORNER_SPACING_M * (i // 4) along the
     diagonal toward the centre, heading to the centre."""
     if n in map_data.start_poses or n == 4:
-        return np.array([(p.x_m, p.y_m, p.heading_rad) for p in start_poses_for(map_data, n)], dtype=np.float64)
+        return np.array(
+            [(p.x_m, p.y_m, p.heading_rad) for p in start_poses_for(map_data, n)], dtype=np.float64
+        )
     corners = default_start_poses(map_data.width_m, map_data.height_m)
     w, h = map_data.width_m, map_data.height_m
     out = np.zeros((n, 3), dtype=np.float64)

@@ -57,10 +57,19 @@ def _xy(text: str) -> tuple[float, float]:
 def add_scenario_args(parser: argparse.ArgumentParser, *, map_default: str | None = "downtown") -> None:
     g = parser.add_argument_group("scenario")
     add_world_args(g, map_default=map_default)
-    g.add_argument("--seed", type=int, default=0, help="episode seed: target placement and the world's random "
-                   "draws (default: %(default)s)")
-    g.add_argument("--target-at", type=_xy, default=None, metavar="X,Y", help="place the target here (m), "
-                   "overriding only the seed's placement")
+    g.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="episode seed: target placement and the world's random draws (default: %(default)s)",
+    )
+    g.add_argument(
+        "--target-at",
+        type=_xy,
+        default=None,
+        metavar="X,Y",
+        help="place the target here (m), overriding only the seed's placement",
+    )
 
 
 def world_from_args(args: argparse.Namespace, map_override: str | None = None) -> WorldSettings:
@@ -98,8 +107,10 @@ def scenario_for(world: WorldSettings, seed: int, target_at: tuple[float, float]
     if target_at is not None:
         x, y = target_at
         if not (0 <= x <= map_data.width_m and 0 <= y <= map_data.height_m):
-            raise ScenarioError(f"--target-at {x},{y} is outside map {map_data.name!r} "
-                                f"({map_data.width_m:g} x {map_data.height_m:g} m)")
+            raise ScenarioError(
+                f"--target-at {x},{y} is outside map {map_data.name!r} "
+                f"({map_data.width_m:g} x {map_data.height_m:g} m)"
+            )
         if not free_space(map_data).covers(Point(x, y)):  # where a MAV can be: the map minus its buildings
             raise ScenarioError(f"--target-at {x},{y} is inside a building of map {map_data.name!r}")
     return Scenario(world=world, seed=int(seed), target_at=target_at)

@@ -57,7 +57,9 @@ def evader_clearance(clearance_m: float) -> float:
     (0: the evader may move right up to walls and the map edge)."""
     clearance_m = float(clearance_m)
     if not 0.0 <= clearance_m <= EVADER_CLEARANCE_MAX_M:
-        raise ValueError(f"evader clearance must be in [0, {EVADER_CLEARANCE_MAX_M:g}] m, got {clearance_m!r}")
+        raise ValueError(
+            f"evader clearance must be in [0, {EVADER_CLEARANCE_MAX_M:g}] m, got {clearance_m!r}"
+        )
     return clearance_m
 
 
@@ -73,16 +75,26 @@ def _target(value: str) -> str:
     return value
 
 
-def _key(default: Any, *, check=None, needs: tuple[str, Any] | None = None, toml: dict | None = None,
-         flag: str | None = None, help: str = "", **cli: Any) -> Any:  # noqa: A002
+def _key(
+    default: Any,
+    *,
+    check=None,
+    needs: tuple[str, Any] | None = None,
+    toml: dict | None = None,
+    flag: str | None = None,
+    help: str = "",
+    **cli: Any,
+) -> Any:  # noqa: A002
     """A world key: its default; its check (value -> value, or ValueError); ``needs``: (key,
     value) that an experiment file or the flags must also give when this key is off its default
     (the world itself takes any combination); ``toml``: its entry in the experiment file's
     [world] table (``evolve.config._Spec`` fields: kind, doc, limits; the doc is written into
     every run's config.toml, so it never changes); and, for the keys the swarm's processes take
     on their command line, its flag (``cli``: argparse options)."""
-    return field(default=default, metadata={"check": check, "needs": needs, "toml": toml, "flag": flag,
-                                            "help": help, "cli": cli})
+    return field(
+        default=default,
+        metadata={"check": check, "needs": needs, "toml": toml, "flag": flag, "help": help, "cli": cli},
+    )
 
 
 @dataclass(frozen=True)
@@ -92,34 +104,72 @@ class WorldSettings:
     ``map`` is the map as the experiment names it (a packaged name or a .geojson path);
     ``map_data`` is that map loaded (given at construction, or loaded on first use)."""
 
-    map: str = _key("downtown", toml=dict(kind=str, doc="map name (maps/NAME.geojson) or path to a .geojson file"),
-                    flag="--map", help="map name (plain, downtown, defense) or .geojson file")
-    target: str = _key("fixed", check=_target, toml=dict(kind=str, doc="fixed, or evader (flees MAVs it detects)",
-                                                         choices=TARGET_MODES),
-                       flag="--target", help="fixed target or evader", choices=TARGET_MODES)
+    map: str = _key(
+        "downtown",
+        toml=dict(kind=str, doc="map name (maps/NAME.geojson) or path to a .geojson file"),
+        flag="--map",
+        help="map name (plain, downtown, defense) or .geojson file",
+    )
+    target: str = _key(
+        "fixed",
+        check=_target,
+        toml=dict(kind=str, doc="fixed, or evader (flees MAVs it detects)", choices=TARGET_MODES),
+        flag="--target",
+        help="fixed target or evader",
+        choices=TARGET_MODES,
+    )
     evader_speed_divisor: float | None = _key(
-        None, needs=("target", "evader"), toml=dict(kind=float, doc="evader speed = MAV speed / divisor; required for an evader", lo=1.0,
-                        lo_open=True),
-        flag="--evader-speed-divisor", help="evader speed = MAV speed / K (default 3 when --target evader)",
-        type=float, metavar="K")
-    cooperative: bool = _key(False, toml=dict(kind=bool, doc="two tags capture (experiment B); adds 2 inputs"),
-                             flag="--cooperative", help="two tags are needed (experiment B)")
+        None,
+        needs=("target", "evader"),
+        toml=dict(
+            kind=float, doc="evader speed = MAV speed / divisor; required for an evader", lo=1.0, lo_open=True
+        ),
+        flag="--evader-speed-divisor",
+        help="evader speed = MAV speed / K (default 3 when --target evader)",
+        type=float,
+        metavar="K",
+    )
+    cooperative: bool = _key(
+        False,
+        toml=dict(kind=bool, doc="two tags capture (experiment B); adds 2 inputs"),
+        flag="--cooperative",
+        help="two tags are needed (experiment B)",
+    )
     sonar_beam_deg: float = _key(
-        0.0, check=lambda v: (sonar_beam(v), float(v))[1],
-        toml=dict(kind=float, doc="full width of each sonar's beam for discs (teammates, the target), degrees; "
-                  "0 = a ray. Buildings are always cast along the axis", lo=0.0, hi=SONAR_BEAM_MAX_DEG,
-                  omit_default=True),
+        0.0,
+        check=lambda v: (sonar_beam(v), float(v))[1],
+        toml=dict(
+            kind=float,
+            doc="full width of each sonar's beam for discs (teammates, the target), degrees; "
+            "0 = a ray. Buildings are always cast along the axis",
+            lo=0.0,
+            hi=SONAR_BEAM_MAX_DEG,
+            omit_default=True,
+        ),
         flag="--sonar-beam-deg",
         help="sonars perceive teammates and the target in a beam this wide (0 to 90; the experiment key "
-        "world.sonar_beam_deg); 0 = along rays", type=float, metavar="DEG")
+        "world.sonar_beam_deg); 0 = along rays",
+        type=float,
+        metavar="DEG",
+    )
     evader_clearance_m: float = _key(
-        0.0, check=evader_clearance, needs=("target", "evader"),
-        toml=dict(kind=float, doc="the evader never moves nearer than this to a building edge or the map edge, m; "
-                  "0 = right up to them (random targets are placed 5 m clear)", lo=0.0, hi=EVADER_CLEARANCE_MAX_M,
-                  omit_default=True),
+        0.0,
+        check=evader_clearance,
+        needs=("target", "evader"),
+        toml=dict(
+            kind=float,
+            doc="the evader never moves nearer than this to a building edge or the map edge, m; "
+            "0 = right up to them (random targets are placed 5 m clear)",
+            lo=0.0,
+            hi=EVADER_CLEARANCE_MAX_M,
+            omit_default=True,
+        ),
         flag="--evader-clearance-m",
         help="the evader never moves nearer than M to a building or the map edge (0 to 10; the experiment key "
-        "world.evader_clearance_m; default: right up to them)", type=float, metavar="M")
+        "world.evader_clearance_m; default: right up to them)",
+        type=float,
+        metavar="M",
+    )
     # The experiment file's network.tag_trigger (a key of the genome too: the swarm's autopilots
     # read it from the genome file).
     tag_trigger: str = _key("level", check=_tag_trigger)
@@ -186,9 +236,14 @@ class WorldSettings:
 
     def rules(self) -> WorldRules:
         beam_cos, beam_sin = sonar_beam(self.sonar_beam_deg)
-        return WorldRules(cooperative=bool(self.cooperative), evader_speed_m=float(self.evader_speed_m),
-                          evader_clearance_m=float(self.evader_clearance_m), beam_cos=float(beam_cos),
-                          beam_sin=float(beam_sin), tag_rising=self.tag_trigger == "rising")
+        return WorldRules(
+            cooperative=bool(self.cooperative),
+            evader_speed_m=float(self.evader_speed_m),
+            evader_clearance_m=float(self.evader_clearance_m),
+            beam_cos=float(beam_cos),
+            beam_sin=float(beam_sin),
+            tag_rising=self.tag_trigger == "rising",
+        )
 
     def to_argv(self) -> list[str]:
         """The flags that give these settings to a swarm process (``world_from_args`` reads them)."""
@@ -227,8 +282,11 @@ def add_world_args(group, *, map_default: str | None = "downtown") -> None:  # n
 
 def world_flag_values(args: argparse.Namespace) -> dict[str, Any]:
     """{key: value} of the world flags in ``args`` (``add_world_args``)."""
-    return {f.name: getattr(args, f.name) for f in world_keys()
-            if f.metadata["flag"] is not None and hasattr(args, f.name)}
+    return {
+        f.name: getattr(args, f.name)
+        for f in world_keys()
+        if f.metadata["flag"] is not None and hasattr(args, f.name)
+    }
 
 
 def unmet_needs(keys: dict[str, Any]) -> list[tuple[str, str, Any]]:

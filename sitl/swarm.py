@@ -56,55 +56,105 @@ RECORD_GRACE_S = 30.0  # the target process and the ground station store what th
 def build_parser() -> argparse.ArgumentParser:
     from sitl.cli_help import FORMATTER, add_version, examples
 
-    p = argparse.ArgumentParser(prog="mav-swarm", description="Fly an evolved genome as a swarm of MAVLink "
-                                "processes on 127.0.0.1.\n`mav-swarm COMMAND --help` describes each command.",
-                                formatter_class=FORMATTER,
-                                epilog=examples("mav-swarm warm",
-                                                "mav-swarm up --count 4 --genome g.npz --map plain --seed 1"))
+    p = argparse.ArgumentParser(
+        prog="mav-swarm",
+        description="Fly an evolved genome as a swarm of MAVLink "
+        "processes on 127.0.0.1.\n`mav-swarm COMMAND --help` describes each command.",
+        formatter_class=FORMATTER,
+        epilog=examples("mav-swarm warm", "mav-swarm up --count 4 --genome g.npz --map plain --seed 1"),
+    )
     add_version(p)
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    up = sub.add_parser("up", help="start a swarm, fly one episode, report the outcome", description=__doc__,
-                        formatter_class=FORMATTER, epilog=examples(
-                            "mav-swarm up --count 4 --genome g.npz --map plain --seed 1 --record flights/s1",
-                            "mav-swarm up --count 4 --genome g.npz --target evader --evader-speed-divisor 4 --json",
-                            "mav-swarm up --count 8 --genome g.npz --map plain --realtime --speedup 2 --external",
-                            "mav-swarm up --count 4 --genome g.npz --signing-key key.txt --export-credentials creds"))
+    up = sub.add_parser(
+        "up",
+        help="start a swarm, fly one episode, report the outcome",
+        description=__doc__,
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-swarm up --count 4 --genome g.npz --map plain --seed 1 --record flights/s1",
+            "mav-swarm up --count 4 --genome g.npz --target evader --evader-speed-divisor 4 --json",
+            "mav-swarm up --count 8 --genome g.npz --map plain --realtime --speedup 2 --external",
+            "mav-swarm up --count 4 --genome g.npz --signing-key key.txt --export-credentials creds",
+        ),
+    )
     up.add_argument("--count", type=int, default=4, help="MAVs (default %(default)s)")
-    up.add_argument("--genome", required=True, metavar="G.npz",
-                    help="the genome file the autopilots fly (mav-gs evolve's best.npz, mav-gs genome random)")
+    up.add_argument(
+        "--genome",
+        required=True,
+        metavar="G.npz",
+        help="the genome file the autopilots fly (mav-gs evolve's best.npz, mav-gs genome random)",
+    )
     add_scenario_args(up)
     clock = up.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", action="store_true", help="lockstep steps (the default)")
     clock.add_argument("--realtime", action="store_true", help="wall-clock steps")
     up.add_argument("--speedup", type=float, default=1.0, help="real-time speed-up K (default %(default)s)")
-    up.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT,
-                    help="base port P (default %(default)s; 0 picks a free one)")
-    up.add_argument("--record", metavar="DIR", default=None,
-                    help="run the ground station: one .tlog per vehicle, flight.rrd and outcome.json in DIR")
+    up.add_argument(
+        "--base-port",
+        type=int,
+        default=DEFAULT_BASE_PORT,
+        help="base port P (default %(default)s; 0 picks a free one)",
+    )
+    up.add_argument(
+        "--record",
+        metavar="DIR",
+        default=None,
+        help="run the ground station: one .tlog per vehicle, flight.rrd and outcome.json in DIR",
+    )
     up.add_argument("--outcome", metavar="FILE", default=None, help="also write outcome.json here")
     up.add_argument("--json", action="store_true", help="print the outcome JSON on stdout")
     up.add_argument("--signing-key", metavar="FILE", default=None, help="MAVLink 2 signing on every link")
-    up.add_argument("--external", action="store_true",
-                    help="also send each vehicle's telemetry to P + 10·I + 3, for an external tool")
-    up.add_argument("--lost-timeout", type=float, default=5.0, metavar="S",
-                    help="a vehicle silent this long in a step is lost (default %(default)s)")
-    up.add_argument("--command-timeout", type=float, default=2.0, metavar="S",
-                    help="autopilot silence that engages a vehicle's failsafe (default %(default)s)")
-    up.add_argument("--max-steps", type=int, default=None, metavar="STEPS",
-                    help="end the episode after STEPS steps (benchmarks)")
-    up.add_argument("--log-dir", metavar="DIR", default=None,
-                    help="keep every process's log here (default: DIR/logs with --record, else discarded)")
-    up.add_argument("--export-credentials", metavar="DIR", default=None,
-                    help="write every member's bus credentials to DIR/<member>.json (mode 0600; deleted at exit), "
-                    "e.g. for `mav-gs fly --credentials DIR/gs.json`: whoever reads them joins the swarm")
+    up.add_argument(
+        "--external",
+        action="store_true",
+        help="also send each vehicle's telemetry to P + 10·I + 3, for an external tool",
+    )
+    up.add_argument(
+        "--lost-timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="a vehicle silent this long in a step is lost (default %(default)s)",
+    )
+    up.add_argument(
+        "--command-timeout",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="autopilot silence that engages a vehicle's failsafe (default %(default)s)",
+    )
+    up.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="end the episode after STEPS steps (benchmarks)",
+    )
+    up.add_argument(
+        "--log-dir",
+        metavar="DIR",
+        default=None,
+        help="keep every process's log here (default: DIR/logs with --record, else discarded)",
+    )
+    up.add_argument(
+        "--export-credentials",
+        metavar="DIR",
+        default=None,
+        help="write every member's bus credentials to DIR/<member>.json (mode 0600; deleted at exit), "
+        "e.g. for `mav-gs fly --credentials DIR/gs.json`: whoever reads them joins the swarm",
+    )
     up.set_defaults(func=cmd_up)
-    warm = sub.add_parser("warm", help="compile and cache the numba kernels of vehicles, autopilots and the "
-                          "target process (so that a first swarm starts in seconds)",
-                          description="Compile and cache the numba kernels that the vehicles, the autopilots and "
-                          "the target process\ncall, for every built-in controller, so that a first swarm starts "
-                          "in seconds\n(mav-swarm up does this itself when the cache lacks them).",
-                          formatter_class=FORMATTER, epilog=examples("mav-swarm warm"))
+    warm = sub.add_parser(
+        "warm",
+        help="compile and cache the numba kernels of vehicles, autopilots and the "
+        "target process (so that a first swarm starts in seconds)",
+        description="Compile and cache the numba kernels that the vehicles, the autopilots and "
+        "the target process\ncall, for every built-in controller, so that a first swarm starts "
+        "in seconds\n(mav-swarm up does this itself when the cache lacks them).",
+        formatter_class=FORMATTER,
+        epilog=examples("mav-swarm warm"),
+    )
     warm.set_defaults(func=cmd_warm)
     return p
 
@@ -128,8 +178,14 @@ def warm_swarm_kernels() -> float:
         warm_arbiter(grid, 4, coop)
         lay = layout_for(coop)
         for name in BUILT_IN:
-            warm_autopilot(make_controller(name, lay.n_in, lay.n_hidden), 4, coop, grid.origin_lat_deg,
-                           grid.origin_lon_deg, grid.diagonal_m)
+            warm_autopilot(
+                make_controller(name, lay.n_in, lay.n_hidden),
+                4,
+                coop,
+                grid.origin_lat_deg,
+                grid.origin_lon_deg,
+                grid.diagonal_m,
+            )
     return time.perf_counter() - t0
 
 
@@ -197,8 +253,15 @@ class Children:
             fds = (fd,)
             argv = [*argv, "--secrets-fd", str(fd)]
         try:
-            p = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=stdout if stdout is not None else log,
-                                 stderr=log, close_fds=True, pass_fds=fds, preexec_fn=child_preexec)
+            p = subprocess.Popen(
+                argv,
+                stdin=subprocess.DEVNULL,
+                stdout=stdout if stdout is not None else log,
+                stderr=log,
+                close_fds=True,
+                pass_fds=fds,
+                preexec_fn=child_preexec,
+            )
         finally:
             for fd in fds:
                 os.close(fd)
@@ -253,13 +316,17 @@ def cmd_up(args: argparse.Namespace) -> int:
     gf = load_genome(args.genome)
     want = 9 if sc.cooperative else 7
     if gf.layout.n_in != want:
-        raise GenomeError(f"{args.genome}: layout {gf.layout.describe()} does not fit this scenario, which needs "
-                          f"{want} inputs ({'cooperative' if sc.cooperative else 'individual'}: "
-                          f"{'drop' if want == 7 else 'add'} --cooperative or use another genome)")
+        raise GenomeError(
+            f"{args.genome}: layout {gf.layout.describe()} does not fit this scenario, which needs "
+            f"{want} inputs ({'cooperative' if sc.cooperative else 'individual'}: "
+            f"{'drop' if want == 7 else 'add'} --cooperative or use another genome)"
+        )
     if not args.lost_timeout > args.command_timeout > 0:
-        raise UsageError(f"need --lost-timeout > --command-timeout > 0 (a vehicle whose autopilot is silent must "
-                         f"engage its failsafe before it is taken for lost), got {args.lost_timeout:g} and "
-                         f"{args.command_timeout:g}")
+        raise UsageError(
+            f"need --lost-timeout > --command-timeout > 0 (a vehicle whose autopilot is silent must "
+            f"engage its failsafe before it is taken for lost), got {args.lost_timeout:g} and "
+            f"{args.command_timeout:g}"
+        )
     if args.signing_key:
         try:
             load_signing_key(args.signing_key)
@@ -268,8 +335,10 @@ def cmd_up(args: argparse.Namespace) -> int:
     base = args.base_port if args.base_port else pick_base_port(args.count)
     busy = ports_taken(base, args.count, gs=bool(args.record))
     if busy:
-        raise UsageError(f"ports already in use on 127.0.0.1: {', '.join(map(str, busy[:8]))} "
-                         f"(choose another --base-port, or 0 for a free one)")
+        raise UsageError(
+            f"ports already in use on 127.0.0.1: {', '.join(map(str, busy[:8]))} "
+            f"(choose another --base-port, or 0 for a free one)"
+        )
     zport = zenoh_port_for(base)
     prefix = f"mavswarm/{base}-{os.getpid()}"
     record = Path(args.record).resolve() if args.record else None
@@ -293,49 +362,114 @@ def cmd_up(args: argparse.Namespace) -> int:
     grid_path = log_dir / "grid.npz"
     save_grid(grid_path, sc.map_data)
     grid = ["--grid", str(grid_path)]
-    print("mav-swarm: loading the swarm's kernels (a first run compiles them into the cache, "
-          "about a minute on two cores)", file=sys.stderr, flush=True)
+    print(
+        "mav-swarm: loading the swarm's kernels (a first run compiles them into the cache, "
+        "about a minute on two cores)",
+        file=sys.stderr,
+        flush=True,
+    )
     print(f"mav-swarm: kernels ready in {warm_swarm_kernels():.1f} s", file=sys.stderr, flush=True)
     creds = make_swarm_credentials(args.count)
-    exported = _export_credentials(Path(args.export_credentials), creds, prefix, base, zport, args.count) \
-        if args.export_credentials else []
+    exported = (
+        _export_credentials(Path(args.export_credentials), creds, prefix, base, zport, args.count)
+        if args.export_credentials
+        else []
+    )
     kids = Children(log_dir)
     rc = None
     interrupted = None
     try:
         try:
-            arb = kids.start("arbiter", _py("sitl.arbiter") + ["--count", str(args.count)] + sc.to_argv()
-                             + common + grid + clock + ["--lost-timeout", repr(args.lost_timeout),
-                                                        "--outcome", str(outcome_path),
-                                                        "--trace", str(log_dir / "trace.npz"),
-                                                        "--expect-gs", "1" if record else "0"]
-                             + (["--max-steps", str(args.max_steps)] if args.max_steps else []),
-                             stdout=subprocess.PIPE, creds=creds["arbiter"])
+            arb = kids.start(
+                "arbiter",
+                _py("sitl.arbiter")
+                + ["--count", str(args.count)]
+                + sc.to_argv()
+                + common
+                + grid
+                + clock
+                + [
+                    "--lost-timeout",
+                    repr(args.lost_timeout),
+                    "--outcome",
+                    str(outcome_path),
+                    "--trace",
+                    str(log_dir / "trace.npz"),
+                    "--expect-gs",
+                    "1" if record else "0",
+                ]
+                + (["--max-steps", str(args.max_steps)] if args.max_steps else []),
+                stdout=subprocess.PIPE,
+                creds=creds["arbiter"],
+            )
             for i in range(args.count):  # the clients connect as soon as the router listens
-                vargv = (_py("sitl.vehicle") + ["--instance", str(i), "--count", str(args.count)] + sc.world.to_argv()
-                         + common + grid + clock + signing + ["--command-timeout", repr(args.command_timeout)])
+                vargv = (
+                    _py("sitl.vehicle")
+                    + ["--instance", str(i), "--count", str(args.count)]
+                    + sc.world.to_argv()
+                    + common
+                    + grid
+                    + clock
+                    + signing
+                    + ["--command-timeout", repr(args.command_timeout)]
+                )
                 if args.external:
                     vargv += ["--peer", f"127.0.0.1:{ports_for(base, i).external}"]
                 kids.start(f"vehicle{i}", vargv, creds=creds[f"vehicle{i}"])
-                aargv = (_py("autopilot.main") + ["--instance", str(i), "--count", str(args.count), "--genome",
-                                                   str(Path(args.genome).resolve()), "--map", args.map]
-                         + common + signing)
+                aargv = (
+                    _py("autopilot.main")
+                    + [
+                        "--instance",
+                        str(i),
+                        "--count",
+                        str(args.count),
+                        "--genome",
+                        str(Path(args.genome).resolve()),
+                        "--map",
+                        args.map,
+                    ]
+                    + common
+                    + signing
+                )
                 if sc.cooperative:
                     aargv.append("--cooperative")
                 kids.start(f"autopilot{i}", aargv, creds=creds[f"autopilot{i}"])
             if record:
-                kids.start("gs", _py("ground_station.cli") + ["fly", "--count", str(args.count), "--record",
-                                                              str(record), "--join-barrier", "--map", args.map,
-                                                              "--seed", str(sc.seed)]
-                           + (["--cooperative"] if sc.cooperative else []) + common + signing, creds=creds["gs"])
-            lines = _LineReader(arb.stdout)  # threads only now: child_preexec runs in a forked copy of this one
-            print(f"mav-swarm: {args.count} MAVs on 127.0.0.1, zenoh tcp/127.0.0.1:{zport}, prefix {prefix}",
-                  file=sys.stderr)
+                kids.start(
+                    "gs",
+                    _py("ground_station.cli")
+                    + [
+                        "fly",
+                        "--count",
+                        str(args.count),
+                        "--record",
+                        str(record),
+                        "--join-barrier",
+                        "--map",
+                        args.map,
+                        "--seed",
+                        str(sc.seed),
+                    ]
+                    + (["--cooperative"] if sc.cooperative else [])
+                    + common
+                    + signing,
+                    creds=creds["gs"],
+                )
+            lines = _LineReader(
+                arb.stdout
+            )  # threads only now: child_preexec runs in a forked copy of this one
+            print(
+                f"mav-swarm: {args.count} MAVs on 127.0.0.1, zenoh tcp/127.0.0.1:{zport}, prefix {prefix}",
+                file=sys.stderr,
+            )
             for i in range(args.count):
                 pt = ports_for(base, i)
                 extra = f", external tool {pt.external}" if args.external else ""
-                print(f"mav-swarm: MAV {i} (system id {i + 1}): MAVLink udp 127.0.0.1:{pt.vehicle}, autopilot "
-                      f"{pt.autopilot}, ground station {pt.gs}{extra}", file=sys.stderr)
+                print(
+                    f"mav-swarm: MAV {i} (system id {i + 1}): MAVLink udp 127.0.0.1:{pt.vehicle}, autopilot "
+                    f"{pt.autopilot}, ground station {pt.gs}{extra}",
+                    file=sys.stderr,
+                )
             sys.stderr.flush()
             rc = _watch(kids, arb, lines)
         except (KeyboardInterrupt, Stopped) as exc:
@@ -382,7 +516,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     return 0
 
 
-def _export_credentials(folder: Path, creds: dict, prefix: str, base: int, zport: int, count: int) -> list[Path]:
+def _export_credentials(
+    folder: Path, creds: dict, prefix: str, base: int, zport: int, count: int
+) -> list[Path]:
     """Every member's credentials as DIR/<member>.json (``--export-credentials``), with where the
     swarm is; the files are removed when the swarm ends. Each file appears whole, and gs.json is
     written last: once it exists, so do all the others."""
@@ -399,7 +535,9 @@ def _export_credentials(folder: Path, creds: dict, prefix: str, base: int, zport
     except FileExistsError as exc:
         for p in out:
             p.unlink(missing_ok=True)
-        raise UsageError(f"--export-credentials: {exc.filename} exists (a folder of another swarm?)") from None
+        raise UsageError(
+            f"--export-credentials: {exc.filename} exists (a folder of another swarm?)"
+        ) from None
     return out
 
 
@@ -465,8 +603,10 @@ def _tail(path: Path, n: int = 5) -> None:
 def _summary(o: dict) -> None:
     cut = o.get("interrupted")
     how = f" (interrupted at step {cut['step']}: {cut['by']})" if cut else ""
-    print(f"mav-swarm: {o['steps']} steps{how}, target {o['target']['state']}, late steps {o.get('late_steps', 0)}",
-          file=sys.stderr)
+    print(
+        f"mav-swarm: {o['steps']} steps{how}, target {o['target']['state']}, late steps {o.get('late_steps', 0)}",
+        file=sys.stderr,
+    )
     for m in o["mavs"]:
         td = f", tag distance {m['tag_distance_m']:.2f} m" if m.get("tag_distance_m") is not None else ""
         print(f"mav-swarm:   MAV {m['id']}: {m['end_reason']} at step {m['end_step']}{td}", file=sys.stderr)

@@ -76,41 +76,93 @@ RESEND_S = 0.25  # lockstep: no command this long after the telemetry: send the 
 def build_parser() -> argparse.ArgumentParser:
     from sitl.cli_help import FORMATTER, add_version, examples
 
-    p = argparse.ArgumentParser(prog="mav-sitl", description="One simulated MAV (MAVLink 2 over UDP on "
-                                "127.0.0.1), stepped in lockstep or real time by the swarm's target process.\n"
-                                "mav-swarm up starts one per vehicle; by hand, start the target process "
-                                "(python -m sitl.arbiter)\nand the autopilots with the same flags.",
-                                formatter_class=FORMATTER, epilog=examples(
-                                    "mav-sitl --instance 0 --count 4 --map plain",
-                                    "mav-sitl --instance 1 --count 4 --map plain --base-port 15000 --gs none",
-                                    "mav-sitl --instance 0 --map plain --peer 127.0.0.1:14550   # also to MAVProxy"))
+    p = argparse.ArgumentParser(
+        prog="mav-sitl",
+        description="One simulated MAV (MAVLink 2 over UDP on "
+        "127.0.0.1), stepped in lockstep or real time by the swarm's target process.\n"
+        "mav-swarm up starts one per vehicle; by hand, start the target process "
+        "(python -m sitl.arbiter)\nand the autopilots with the same flags.",
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-sitl --instance 0 --count 4 --map plain",
+            "mav-sitl --instance 1 --count 4 --map plain --base-port 15000 --gs none",
+            "mav-sitl --instance 0 --map plain --peer 127.0.0.1:14550   # also to MAVProxy",
+        ),
+    )
     add_version(p)
     p.add_argument("--instance", type=int, required=True, help="instance I: system id I + 1, ports P + 10·I")
-    p.add_argument("--count", type=int, default=4, help="MAVs in the swarm (start poses; default %(default)s)")
+    p.add_argument(
+        "--count", type=int, default=4, help="MAVs in the swarm (start poses; default %(default)s)"
+    )
     add_world_args(p.add_argument_group("world (the arbiter's: mav-swarm up passes both the same)"))
-    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT, help="base port P (default %(default)s)")
-    p.add_argument("--grid", metavar="FILE", default=None, help="the map's grid saved by the launcher "
-                   "(sitl.grid_file; built from the map when absent)")
-    p.add_argument("--zenoh-port", type=int, default=None, help="the arbiter's zenoh router port (default P + 9)")
+    p.add_argument(
+        "--base-port", type=int, default=DEFAULT_BASE_PORT, help="base port P (default %(default)s)"
+    )
+    p.add_argument(
+        "--grid",
+        metavar="FILE",
+        default=None,
+        help="the map's grid saved by the launcher (sitl.grid_file; built from the map when absent)",
+    )
+    p.add_argument(
+        "--zenoh-port", type=int, default=None, help="the arbiter's zenoh router port (default P + 9)"
+    )
     p.add_argument("--prefix", default="mavswarm/default", help="zenoh key prefix of the swarm")
-    p.add_argument("--autopilot", metavar="HOST:PORT", default=None,
-                   help="the autopilot's address (default 127.0.0.1:P + 10·I + 1)")
-    p.add_argument("--gs", metavar="HOST:PORT", default=None,
-                   help="the ground station's address (default 127.0.0.1:P + 10·I + 2; 'none' for none)")
-    p.add_argument("--peer", metavar="HOST:PORT", action="append", default=[],
-                   help="another telemetry peer (an external tool such as MAVProxy); repeatable")
-    p.add_argument("--signing-key", metavar="FILE", default=None, help="MAVLink 2 signing key: sign everything, "
-                   "refuse unsigned, wrongly signed and replayed frames")
-    p.add_argument("--command-timeout", type=float, default=2.0, metavar="S",
-                   help="autopilot silence (s of wall time) that engages the failsafe (default %(default)s)")
-    p.add_argument("--arbiter-timeout", type=float, default=30.0, metavar="S",
-                   help="give up when the target process is silent this long (default %(default)s)")
-    p.add_argument("--start-timeout", type=float, default=600.0, metavar="S",
-                   help="give up when the episode has not begun after this long (default %(default)s)")
+    p.add_argument(
+        "--autopilot",
+        metavar="HOST:PORT",
+        default=None,
+        help="the autopilot's address (default 127.0.0.1:P + 10·I + 1)",
+    )
+    p.add_argument(
+        "--gs",
+        metavar="HOST:PORT",
+        default=None,
+        help="the ground station's address (default 127.0.0.1:P + 10·I + 2; 'none' for none)",
+    )
+    p.add_argument(
+        "--peer",
+        metavar="HOST:PORT",
+        action="append",
+        default=[],
+        help="another telemetry peer (an external tool such as MAVProxy); repeatable",
+    )
+    p.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        default=None,
+        help="MAVLink 2 signing key: sign everything, refuse unsigned, wrongly signed and replayed frames",
+    )
+    p.add_argument(
+        "--command-timeout",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="autopilot silence (s of wall time) that engages the failsafe (default %(default)s)",
+    )
+    p.add_argument(
+        "--arbiter-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="give up when the target process is silent this long (default %(default)s)",
+    )
+    p.add_argument(
+        "--start-timeout",
+        type=float,
+        default=600.0,
+        metavar="S",
+        help="give up when the episode has not begun after this long (default %(default)s)",
+    )
     p.add_argument("--realtime", action="store_true", help="real-time steps (the arbiter paces them)")
     p.add_argument("--speedup", type=float, default=1.0, help="real-time speed-up (default %(default)s)")
-    p.add_argument("--secrets-fd", type=int, default=None, metavar="N",
-                   help="read the swarm's credentials from this inherited pipe (mav-swarm up does this)")
+    p.add_argument(
+        "--secrets-fd",
+        type=int,
+        default=None,
+        metavar="N",
+        help="read the swarm's credentials from this inherited pipe (mav-swarm up does this)",
+    )
     return p
 
 
@@ -118,11 +170,35 @@ def warm_kernels(grid, n: int, i: int = 0) -> None:
     """Load (or compile and cache) every kernel a vehicle's step calls, with the argument types
     the step uses, on scratch arrays: before the barrier, and from ``mav-swarm warm``."""
     x = np.zeros(n)
-    initial_state(np.zeros((n, 3)), x, x.copy(), x.copy(), x.copy(), x.copy(), x.copy(), np.zeros(n, dtype=np.int8),
-                  np.zeros(n, dtype=np.int32), x.copy())
+    initial_state(
+        np.zeros((n, 3)),
+        x,
+        x.copy(),
+        x.copy(),
+        x.copy(),
+        x.copy(),
+        x.copy(),
+        np.zeros(n, dtype=np.int8),
+        np.zeros(n, dtype=np.int32),
+        x.copy(),
+    )
     sonar_ranges_cm(grid, i, x, x.copy(), x.copy(), x.copy(), np.ones(n, dtype=np.bool_), 0.0, 0.0, 1.0, 0.0)
-    fly_own(grid, 0, i, x.copy(), x.copy(), x.copy(), x.copy(), x.copy(), np.full(n, ENERGY_START),
-            np.zeros(n, dtype=np.int8), np.zeros(n, dtype=np.int32), 0.0, x.copy(), x.copy())
+    fly_own(
+        grid,
+        0,
+        i,
+        x.copy(),
+        x.copy(),
+        x.copy(),
+        x.copy(),
+        x.copy(),
+        np.full(n, ENERGY_START),
+        np.zeros(n, dtype=np.int8),
+        np.zeros(n, dtype=np.int32),
+        0.0,
+        x.copy(),
+        x.copy(),
+    )
     yaw_rate_to_turn(0.0)
     metres_to_e7(x[0], x[0], grid.origin_lat_deg, grid.origin_lon_deg)
     heading_to_cdeg(x[0])
@@ -144,8 +220,18 @@ class Vehicle:
         self.reason = np.zeros(n, dtype=np.int8)
         self.end_step = np.zeros(n, dtype=np.int32)
         # State 0 of every MAV; only this vehicle's own row is used (the others come with each state).
-        initial_state(default_starts(map_data, n), self.x, self.y, self.heading, self.sin_h, self.cos_h,
-                      self.energy, self.reason, self.end_step, np.zeros(n))
+        initial_state(
+            default_starts(map_data, n),
+            self.x,
+            self.y,
+            self.heading,
+            self.sin_h,
+            self.cos_h,
+            self.energy,
+            self.reason,
+            self.end_step,
+            np.zeros(n),
+        )
         self.x0 = np.zeros(n)
         self.y0 = np.zeros(n)
         self.flying = np.zeros(n, dtype=np.bool_)
@@ -164,9 +250,15 @@ class Vehicle:
             except (OSError, ValueError) as exc:
                 raise UsageError(f"--signing-key: {exc}") from None
         self.creds = read_secrets_fd(args.secrets_fd) if args.secrets_fd is not None else None
-        self.link = VehicleLink(i, ports.vehicle, peers, key, args.command_timeout,
-                                autopilot_key=self.creds.link_key if self.creds else None,
-                                autopilot_bind_port=ports.vehicle_onboard)
+        self.link = VehicleLink(
+            i,
+            ports.vehicle,
+            peers,
+            key,
+            args.command_timeout,
+            autopilot_key=self.creds.link_key if self.creds else None,
+            autopilot_bind_port=ports.vehicle_onboard,
+        )
         self.autopilot_peer = self.link.peers[0]
         self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix, self.creds)
         self.refused = 0  # state messages dropped by StateMsg.check
@@ -208,11 +300,20 @@ class Vehicle:
             status = mavdef.MAV_STATE_CRITICAL
         else:
             status = mavdef.MAV_STATE_ACTIVE
-        return Snapshot(k=k, time_boot_ms=step_time_ms(k), time_usec=step_time_us(k), lat_e7=int(lat),
-                        lon_e7=int(lon), hdg_cdeg=int(heading_to_cdeg(self.heading[i])),
-                        heading_rad=float(self.heading[i]), yaw_rate_rad_s=self.last_turn / STEP_S,
-                        energy=float(self.energy[i]), ranges_cm=tuple(int(r) for r in ranges),
-                        system_status=status, errors_comm=self.link.parse.bad_crc)
+        return Snapshot(
+            k=k,
+            time_boot_ms=step_time_ms(k),
+            time_usec=step_time_us(k),
+            lat_e7=int(lat),
+            lon_e7=int(lon),
+            hdg_cdeg=int(heading_to_cdeg(self.heading[i])),
+            heading_rad=float(self.heading[i]),
+            yaw_rate_rad_s=self.last_turn / STEP_S,
+            energy=float(self.energy[i]),
+            ranges_cm=tuple(int(r) for r in ranges),
+            system_status=status,
+            errors_comm=self.link.parse.bad_crc,
+        )
 
     def warm_up(self) -> None:
         warm_kernels(self.grid, self.n, self.i)
@@ -229,8 +330,10 @@ class Vehicle:
         give_up = time.monotonic() + self.args.start_timeout
         while state is None:  # before step 0: answer tools, announce ready, wait for state 0
             if time.monotonic() > give_up:
-                print(f"mav-sitl {self.i}: the episode has not begun after {self.args.start_timeout:g} s; stopping",
-                      file=sys.stderr)
+                print(
+                    f"mav-sitl {self.i}: the episode has not begun after {self.args.start_timeout:g} s; stopping",
+                    file=sys.stderr,
+                )
                 return 3
             announcer.tick()
             now = time.monotonic()
@@ -298,8 +401,19 @@ class Vehicle:
         self.y[:] = st.y_m
         self.x[i], self.y[i] = self.my_x, self.my_y
         np.equal(st.reason, FLYING, out=self.flying)
-        ranges = sonar_ranges_cm(self.grid, i, self.x, self.y, self.sin_h, self.cos_h, self.flying, st.tx_m, st.ty_m,
-                                 self.rules.beam_cos, self.rules.beam_sin)
+        ranges = sonar_ranges_cm(
+            self.grid,
+            i,
+            self.x,
+            self.y,
+            self.sin_h,
+            self.cos_h,
+            self.flying,
+            st.tx_m,
+            st.ty_m,
+            self.rules.beam_cos,
+            self.rules.beam_sin,
+        )
         snap = self.snapshot(k, ranges)
         t_state = time.monotonic()
         self.link.telemetry(snap, flying=True)
@@ -313,16 +427,42 @@ class Vehicle:
         else:
             turn = float(yaw_rate_to_turn(yaw_rate))
         # Phases 2-3.
-        fly_own(self.grid, k, i, self.x, self.y, self.heading, self.sin_h, self.cos_h, self.energy, self.reason,
-                self.end_step, turn, self.x0, self.y0)
+        fly_own(
+            self.grid,
+            k,
+            i,
+            self.x,
+            self.y,
+            self.heading,
+            self.sin_h,
+            self.cos_h,
+            self.energy,
+            self.reason,
+            self.end_step,
+            turn,
+            self.x0,
+            self.y0,
+        )
         self.my_x, self.my_y = self.x[i], self.y[i]
         self.last_turn = turn
         if tag:
             flags |= MOVE_TAG
         lat, lon = metres_to_e7(self.x[i], self.y[i], self.lat0, self.lon0)
-        mv = MoveMsg(k, i, float(self.x[i]), float(self.y[i]), float(self.heading[i]), float(self.energy[i]),
-                     int(self.reason[i]), int(self.end_step[i]), flags, int(lat), int(lon),
-                     (int(ranges[0]), int(ranges[1]), int(ranges[2])), turn)
+        mv = MoveMsg(
+            k,
+            i,
+            float(self.x[i]),
+            float(self.y[i]),
+            float(self.heading[i]),
+            float(self.energy[i]),
+            int(self.reason[i]),
+            int(self.end_step[i]),
+            flags,
+            int(lat),
+            int(lon),
+            (int(ranges[0]), int(ranges[1]), int(ranges[2])),
+            turn,
+        )
         self.bus.publish(self.bus.keys.move(i), mv.pack())
         t3 = time.perf_counter()
         ph = self.phase_s
@@ -362,8 +502,13 @@ class Vehicle:
                         self.link.ack(self.autopilot_peer, fr, f["command"], mavdef.MAV_RESULT_ACCEPTED, step)
                     else:
                         self.link.counters.stale_commands += 1
-                        self.link.ack(self.autopilot_peer, fr, f["command"],
-                                      mavdef.MAV_RESULT_TEMPORARILY_REJECTED, step)
+                        self.link.ack(
+                            self.autopilot_peer,
+                            fr,
+                            f["command"],
+                            mavdef.MAV_RESULT_TEMPORARILY_REJECTED,
+                            step,
+                        )
                     continue
                 if f["time_boot_ms"] != want_ms:  # a repeat for an earlier step, or not for this one
                     self.link.counters.stale_commands += 1
@@ -372,7 +517,9 @@ class Vehicle:
                 self.last_yaw_rate = f["body_yaw_rate"]
                 if self.failsafe:
                     self.failsafe = False
-                    self.link.statustext(mavdef.MAV_SEVERITY_NOTICE, f"MAV {self.i}: failsafe cleared at step {k}")
+                    self.link.statustext(
+                        mavdef.MAV_SEVERITY_NOTICE, f"MAV {self.i}: failsafe cleared at step {k}"
+                    )
                 return self.last_yaw_rate, tag, 0
             now = time.monotonic()
             if now >= deadline:
@@ -398,16 +545,25 @@ class Vehicle:
     def _engage_failsafe(self, k: int) -> None:
         self.failsafe = True
         self.failsafe_step = k
-        self.link.statustext(mavdef.MAV_SEVERITY_WARNING, f"MAV {self.i}: failsafe at step {k}: autopilot silent")
+        self.link.statustext(
+            mavdef.MAV_SEVERITY_WARNING, f"MAV {self.i}: failsafe at step {k}: autopilot silent"
+        )
         self.link.heartbeat(self.snapshot(k))  # the status change at once, not at the next 1 Hz beat
-        print(f"mav-sitl {self.i}: failsafe at step {k}: no command from the autopilot, loitering",
-              file=sys.stderr)
+        print(
+            f"mav-sitl {self.i}: failsafe at step {k}: no command from the autopilot, loitering",
+            file=sys.stderr,
+        )
 
     def _report(self) -> None:
-        stats = {"instance": self.i, "steps": self.k, "late_steps": self.late_steps,
-                 "failsafe_step": self.failsafe_step, "refused_bus": self.refused + self.bus.refused,
-                 **self.link.stats(),
-                 "phase_s": {k: round(v, 3) for k, v in self.phase_s.items()}}
+        stats = {
+            "instance": self.i,
+            "steps": self.k,
+            "late_steps": self.late_steps,
+            "failsafe_step": self.failsafe_step,
+            "refused_bus": self.refused + self.bus.refused,
+            **self.link.stats(),
+            "phase_s": {k: round(v, 3) for k, v in self.phase_s.items()},
+        }
         print("mav-sitl stats " + json.dumps(stats), file=sys.stderr)
 
     def close(self) -> None:

@@ -85,11 +85,28 @@ FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255  # 0.1.0 release
 # Default intervals in steps. The autopilot link carries what the network reads, every step.
 AUTOPILOT_RATES = {"HEARTBEAT": STEPS_PER_SECOND, "GLOBAL_POSITION_INT": 1, "DISTANCE_SENSOR": 1}
 STATUS_MSGS = ("HEARTBEAT", "SYS_STATUS", "BATTERY_STATUS", "SYSTEM_TIME")
-GS_RATES = {"HEARTBEAT": STEPS_PER_SECOND, "SYS_STATUS": STEPS_PER_SECOND, "BATTERY_STATUS": STEPS_PER_SECOND,
-            "SYSTEM_TIME": STEPS_PER_SECOND, "GPS_RAW_INT": 1, "GLOBAL_POSITION_INT": 1, "ATTITUDE": 1,
-            "VFR_HUD": 1, "DISTANCE_SENSOR": 1}
-TELEMETRY_MSGS = ("HEARTBEAT", "SYS_STATUS", "BATTERY_STATUS", "SYSTEM_TIME", "GPS_RAW_INT",
-                  "GLOBAL_POSITION_INT", "ATTITUDE", "VFR_HUD", "DISTANCE_SENSOR")
+GS_RATES = {
+    "HEARTBEAT": STEPS_PER_SECOND,
+    "SYS_STATUS": STEPS_PER_SECOND,
+    "BATTERY_STATUS": STEPS_PER_SECOND,
+    "SYSTEM_TIME": STEPS_PER_SECOND,
+    "GPS_RAW_INT": 1,
+    "GLOBAL_POSITION_INT": 1,
+    "ATTITUDE": 1,
+    "VFR_HUD": 1,
+    "DISTANCE_SENSOR": 1,
+}
+TELEMETRY_MSGS = (
+    "HEARTBEAT",
+    "SYS_STATUS",
+    "BATTERY_STATUS",
+    "SYSTEM_TIME",
+    "GPS_RAW_INT",
+    "GLOBAL_POSITION_INT",
+    "ATTITUDE",
+    "VFR_HUD",
+    "DISTANCE_SENSOR",
+)
 # REQUEST_DATA_STREAM groups (ArduPilot's grouping).
 DATA_STREAMS = {
     mavdef.MAV_DATA_STREAM_RAW_SENSORS: (),
@@ -123,8 +140,15 @@ ANSWER_BURST_FRAMES = 1000.0
 ANSWER_FRAMES_PER_S = 500.0
 
 # Messages that ask the vehicle for something (each passes the peer's answer budget).
-ANSWERED = ("COMMAND_LONG", "REQUEST_DATA_STREAM", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET",
-            "FILE_TRANSFER_PROTOCOL", "MISSION_REQUEST_LIST")
+ANSWERED = (
+    "COMMAND_LONG",
+    "REQUEST_DATA_STREAM",
+    "PARAM_REQUEST_LIST",
+    "PARAM_REQUEST_READ",
+    "PARAM_SET",
+    "FILE_TRANSFER_PROTOCOL",
+    "MISSION_REQUEST_LIST",
+)
 
 COMMAND_PARAMS_READ = {
     mavdef.MAV_CMD_DO_FLIGHTTERMINATION: ("param1", "param2"),
@@ -154,12 +178,20 @@ def sensor_orientation(offset_rad: float) -> tuple[int, list[float]]:
 
 SONAR_ORIENTATIONS = tuple(sensor_orientation(o) for o in SONAR_OFFSETS_RAD)
 
+
 # Parameters (read-only): what the vehicle is, for ground stations that ask.
 def vehicle_params(instance: int, command_timeout_s: float) -> list[tuple[str, float]]:
-    return [("SYSID_THISMAV", float(instance + 1)), ("SIM_STEP_S", STEP_S), ("SIM_STEP_LEN_M", STEP_LENGTH_M),
-            ("SIM_SPEED_MS", SPEED_M_S), ("SIM_MAX_TURN_DEG", math.degrees(MAX_TURN_RAD)),
-            ("SIM_ENERGY_START", ENERGY_START), ("SIM_ENERGY_STEP", ENERGY_PER_STEP),
-            ("SONAR_RANGE_CM", float(SONAR_RANGE_CM)), ("FS_CMD_TIMEOUT", float(command_timeout_s))]
+    return [
+        ("SYSID_THISMAV", float(instance + 1)),
+        ("SIM_STEP_S", STEP_S),
+        ("SIM_STEP_LEN_M", STEP_LENGTH_M),
+        ("SIM_SPEED_MS", SPEED_M_S),
+        ("SIM_MAX_TURN_DEG", math.degrees(MAX_TURN_RAD)),
+        ("SIM_ENERGY_START", ENERGY_START),
+        ("SIM_ENERGY_STEP", ENERGY_PER_STEP),
+        ("SONAR_RANGE_CM", float(SONAR_RANGE_CM)),
+        ("FS_CMD_TIMEOUT", float(command_timeout_s)),
+    ]
 
 
 @dataclass
@@ -235,9 +267,17 @@ class VehicleLink:
     socket (P + 10·I + 4). ``peers``: (name, address) pairs; the one named "autopilot" is served
     on the autopilot socket, the others on the tools' socket."""
 
-    def __init__(self, instance: int, bind_port: int, peers: list[tuple[str, tuple[str, int]]],
-                 signing_key: bytes | None, command_timeout_s: float, *, autopilot_bind_port: int,
-                 autopilot_key: bytes | None = None):
+    def __init__(
+        self,
+        instance: int,
+        bind_port: int,
+        peers: list[tuple[str, tuple[str, int]]],
+        signing_key: bytes | None,
+        command_timeout_s: float,
+        *,
+        autopilot_bind_port: int,
+        autopilot_key: bytes | None = None,
+    ):
         self.instance = instance
         self.sysid = instance + 1
         self.sock = _udp_socket(bind_port)
@@ -257,8 +297,15 @@ class VehicleLink:
             key = ap_key if own else signing_key
             signer = Signer(key, link_id) if key else None
             defaults = AUTOPILOT_RATES if own else GS_RATES
-            p = Peer(name, addr, Encoder(self.sysid, VEHICLE_COMPID, signer), dict(defaults), defaults,
-                     self.autopilot_sock if own else self.sock, active=name != "gs")
+            p = Peer(
+                name,
+                addr,
+                Encoder(self.sysid, VEHICLE_COMPID, signer),
+                dict(defaults),
+                defaults,
+                self.autopilot_sock if own else self.sock,
+                active=name != "gs",
+            )
             self.peers.append(p)
             (self.autopilot_by_addr if own else self.by_addr)[addr] = p
         self.params = vehicle_params(instance, command_timeout_s)
@@ -275,8 +322,15 @@ class VehicleLink:
             except OSError:  # a peer that is gone (ICMP unreachable) must not stop the vehicle
                 pass
 
-    def telemetry(self, snap: Snapshot, *, flying: bool, force_position: bool = False,
-                  prestart: bool = False, only: Peer | None = None) -> None:
+    def telemetry(
+        self,
+        snap: Snapshot,
+        *,
+        flying: bool,
+        force_position: bool = False,
+        prestart: bool = False,
+        only: Peer | None = None,
+    ) -> None:
         """State k's telemetry to every peer, by that peer's rates. Ended flights send only the
         status messages; ``force_position`` sends the position set once regardless of rates.
         ``prestart``: the once-a-second telemetry before step 0, for tools only (the autopilot
@@ -308,64 +362,161 @@ class VehicleLink:
         v_cm = SPEED_M_S * 100.0
         frac = max(0.0, s.energy) / ENERGY_START
         if name == "HEARTBEAT":
-            return [pack_payload(d, {"type": mavdef.MAV_TYPE_FIXED_WING, "autopilot": mavdef.MAV_AUTOPILOT_GENERIC,
-                                     "base_mode": mavdef.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-                                     | mavdef.MAV_MODE_FLAG_GUIDED_ENABLED | mavdef.MAV_MODE_FLAG_SAFETY_ARMED,
-                                     "custom_mode": 0, "system_status": s.system_status, "mavlink_version": 3})]
+            return [
+                pack_payload(
+                    d,
+                    {
+                        "type": mavdef.MAV_TYPE_FIXED_WING,
+                        "autopilot": mavdef.MAV_AUTOPILOT_GENERIC,
+                        "base_mode": mavdef.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                        | mavdef.MAV_MODE_FLAG_GUIDED_ENABLED
+                        | mavdef.MAV_MODE_FLAG_SAFETY_ARMED,
+                        "custom_mode": 0,
+                        "system_status": s.system_status,
+                        "mavlink_version": 3,
+                    },
+                )
+            ]
         if name == "SYS_STATUS":
-            sensors = (mavdef.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavdef.MAV_SYS_STATUS_SENSOR_3D_MAG
-                       | mavdef.MAV_SYS_STATUS_SENSOR_GPS | mavdef.MAV_SYS_STATUS_SENSOR_LASER_POSITION
-                       | mavdef.MAV_SYS_STATUS_SENSOR_BATTERY)
+            sensors = (
+                mavdef.MAV_SYS_STATUS_SENSOR_3D_GYRO
+                | mavdef.MAV_SYS_STATUS_SENSOR_3D_MAG
+                | mavdef.MAV_SYS_STATUS_SENSOR_GPS
+                | mavdef.MAV_SYS_STATUS_SENSOR_LASER_POSITION
+                | mavdef.MAV_SYS_STATUS_SENSOR_BATTERY
+            )
             # As ArduPilot does: the pre-arm checks pass, and the geofence (none here) is not breached.
             sensors |= mavdef.MAV_SYS_STATUS_PREARM_CHECK
             health = sensors | mavdef.MAV_SYS_STATUS_GEOFENCE
-            return [pack_payload(d, {"onboard_control_sensors_present": sensors,
-                                     "onboard_control_sensors_enabled": sensors,
-                                     "onboard_control_sensors_health": health, "load": 0,
-                                     "voltage_battery": _battery_mv(frac), "current_battery": -1,
-                                     "battery_remaining": int(100 * frac), "drop_rate_comm": 0,
-                                     "errors_comm": min(s.errors_comm, 65535)})]
+            return [
+                pack_payload(
+                    d,
+                    {
+                        "onboard_control_sensors_present": sensors,
+                        "onboard_control_sensors_enabled": sensors,
+                        "onboard_control_sensors_health": health,
+                        "load": 0,
+                        "voltage_battery": _battery_mv(frac),
+                        "current_battery": -1,
+                        "battery_remaining": int(100 * frac),
+                        "drop_rate_comm": 0,
+                        "errors_comm": min(s.errors_comm, 65535),
+                    },
+                )
+            ]
         if name == "BATTERY_STATUS":
-            return [pack_payload(d, {"id": 0, "battery_function": mavdef.MAV_BATTERY_FUNCTION_ALL,
-                                     "type": mavdef.MAV_BATTERY_TYPE_LIPO, "temperature": 32767,
-                                     "voltages": [_battery_mv(frac)] + [65535] * 9, "current_battery": -1,
-                                     "current_consumed": -1,
-                                     "energy_consumed": int(ENERGY_START - s.energy),  # 1 energy unit = 1 hJ
-                                     "battery_remaining": int(100 * frac),
-                                     "time_remaining": int(max(0.0, s.energy) / ENERGY_PER_STEP * STEP_S),
-                                     "charge_state": mavdef.MAV_BATTERY_CHARGE_STATE_OK if frac > 0.2
-                                     else mavdef.MAV_BATTERY_CHARGE_STATE_LOW})]
+            return [
+                pack_payload(
+                    d,
+                    {
+                        "id": 0,
+                        "battery_function": mavdef.MAV_BATTERY_FUNCTION_ALL,
+                        "type": mavdef.MAV_BATTERY_TYPE_LIPO,
+                        "temperature": 32767,
+                        "voltages": [_battery_mv(frac)] + [65535] * 9,
+                        "current_battery": -1,
+                        "current_consumed": -1,
+                        "energy_consumed": int(ENERGY_START - s.energy),  # 1 energy unit = 1 hJ
+                        "battery_remaining": int(100 * frac),
+                        "time_remaining": int(max(0.0, s.energy) / ENERGY_PER_STEP * STEP_S),
+                        "charge_state": mavdef.MAV_BATTERY_CHARGE_STATE_OK
+                        if frac > 0.2
+                        else mavdef.MAV_BATTERY_CHARGE_STATE_LOW,
+                    },
+                )
+            ]
         if name == "SYSTEM_TIME":
-            return [pack_payload(d, {"time_unix_usec": SIM_EPOCH_UNIX_US + s.time_usec,
-                                     "time_boot_ms": s.time_boot_ms})]
+            return [
+                pack_payload(
+                    d, {"time_unix_usec": SIM_EPOCH_UNIX_US + s.time_usec, "time_boot_ms": s.time_boot_ms}
+                )
+            ]
         if name == "GPS_RAW_INT":
-            return [pack_payload(d, {"time_usec": s.time_usec, "fix_type": mavdef.GPS_FIX_TYPE_3D_FIX,
-                                     "lat": s.lat_e7, "lon": s.lon_e7, "alt": int(ALTITUDE_M * 1000),
-                                     "eph": 100, "epv": 100, "vel": int(v_cm + 0.5), "cog": s.hdg_cdeg,
-                                     "satellites_visible": 12})]
+            return [
+                pack_payload(
+                    d,
+                    {
+                        "time_usec": s.time_usec,
+                        "fix_type": mavdef.GPS_FIX_TYPE_3D_FIX,
+                        "lat": s.lat_e7,
+                        "lon": s.lon_e7,
+                        "alt": int(ALTITUDE_M * 1000),
+                        "eph": 100,
+                        "epv": 100,
+                        "vel": int(v_cm + 0.5),
+                        "cog": s.hdg_cdeg,
+                        "satellites_visible": 12,
+                    },
+                )
+            ]
         if name == "GLOBAL_POSITION_INT":
-            return [pack_payload(d, {"time_boot_ms": s.time_boot_ms, "lat": s.lat_e7, "lon": s.lon_e7,
-                                     "alt": int(ALTITUDE_M * 1000), "relative_alt": int(ALTITUDE_M * 1000),
-                                     "vx": int(round(v_cm * math.cos(s.heading_rad))),
-                                     "vy": int(round(v_cm * math.sin(s.heading_rad))), "vz": 0,
-                                     "hdg": s.hdg_cdeg})]
+            return [
+                pack_payload(
+                    d,
+                    {
+                        "time_boot_ms": s.time_boot_ms,
+                        "lat": s.lat_e7,
+                        "lon": s.lon_e7,
+                        "alt": int(ALTITUDE_M * 1000),
+                        "relative_alt": int(ALTITUDE_M * 1000),
+                        "vx": int(round(v_cm * math.cos(s.heading_rad))),
+                        "vy": int(round(v_cm * math.sin(s.heading_rad))),
+                        "vz": 0,
+                        "hdg": s.hdg_cdeg,
+                    },
+                )
+            ]
         if name == "ATTITUDE":
             yaw = s.heading_rad if s.heading_rad <= math.pi else s.heading_rad - 2.0 * math.pi
             bank = math.atan(SPEED_M_S * s.yaw_rate_rad_s / GRAVITY_M_S2)  # coordinated turn
-            return [pack_payload(d, {"time_boot_ms": s.time_boot_ms, "roll": bank, "pitch": 0.0, "yaw": yaw,
-                                     "rollspeed": 0.0, "pitchspeed": 0.0, "yawspeed": s.yaw_rate_rad_s})]
+            return [
+                pack_payload(
+                    d,
+                    {
+                        "time_boot_ms": s.time_boot_ms,
+                        "roll": bank,
+                        "pitch": 0.0,
+                        "yaw": yaw,
+                        "rollspeed": 0.0,
+                        "pitchspeed": 0.0,
+                        "yawspeed": s.yaw_rate_rad_s,
+                    },
+                )
+            ]
         if name == "VFR_HUD":
-            return [pack_payload(d, {"airspeed": SPEED_M_S, "groundspeed": SPEED_M_S,
-                                     "heading": int(s.hdg_cdeg // 100), "throttle": 50, "alt": ALTITUDE_M,
-                                     "climb": 0.0})]
+            return [
+                pack_payload(
+                    d,
+                    {
+                        "airspeed": SPEED_M_S,
+                        "groundspeed": SPEED_M_S,
+                        "heading": int(s.hdg_cdeg // 100),
+                        "throttle": 50,
+                        "alt": ALTITUDE_M,
+                        "climb": 0.0,
+                    },
+                )
+            ]
         if name == "DISTANCE_SENSOR":
             out = []
             for sid, ((orient, quat), r) in enumerate(zip(SONAR_ORIENTATIONS, s.ranges_cm)):
-                out.append(pack_payload(d, {"time_boot_ms": s.time_boot_ms, "min_distance": 0,
-                                            "max_distance": SONAR_RANGE_CM, "current_distance": r,
-                                            "type": mavdef.MAV_DISTANCE_SENSOR_ULTRASOUND, "id": sid,
-                                            "orientation": orient, "covariance": 255, "quaternion": quat,
-                                            "signal_quality": 0}))
+                out.append(
+                    pack_payload(
+                        d,
+                        {
+                            "time_boot_ms": s.time_boot_ms,
+                            "min_distance": 0,
+                            "max_distance": SONAR_RANGE_CM,
+                            "current_distance": r,
+                            "type": mavdef.MAV_DISTANCE_SENSOR_ULTRASOUND,
+                            "id": sid,
+                            "orientation": orient,
+                            "covariance": 255,
+                            "quaternion": quat,
+                            "signal_quality": 0,
+                        },
+                    )
+                )
             return out
         raise KeyError(name)
 
@@ -389,13 +540,28 @@ class VehicleLink:
         socket first, then the tools' socket; answer requests; return the own autopilot's
         SET_ATTITUDE_TARGET and DO_FLIGHTTERMINATION frames as (name, fields, frame)."""
         out: list[tuple[str, dict, Frame]] = []
-        self._read(self.autopilot_sock, self.autopilot_by_addr, self.autopilot_checker, AUTOPILOT_POLL_DATAGRAMS,
-                   None, snap, out)
+        self._read(
+            self.autopilot_sock,
+            self.autopilot_by_addr,
+            self.autopilot_checker,
+            AUTOPILOT_POLL_DATAGRAMS,
+            None,
+            snap,
+            out,
+        )
         self._read(self.sock, self.by_addr, self.checker, TOOLS_POLL_DATAGRAMS, TOOLS_POLL_S, snap, out)
         return out
 
-    def _read(self, sock, peers: dict, checker: SignatureChecker | None, max_datagrams: int,
-              max_s: float | None, snap: Snapshot | None, out: list) -> None:
+    def _read(
+        self,
+        sock,
+        peers: dict,
+        checker: SignatureChecker | None,
+        max_datagrams: int,
+        max_s: float | None,
+        snap: Snapshot | None,
+        out: list,
+    ) -> None:
         t_end = time.perf_counter() + max_s if max_s is not None else None
         for _ in range(max_datagrams):
             try:
@@ -499,8 +665,15 @@ class VehicleLink:
         if name == "FILE_TRANSFER_PROTOCOL":
             return [self._ftp_nak(peer, fr, bytes(f["payload"]))]
         if name == "MISSION_REQUEST_LIST":
-            return [peer.encoder.encode("MISSION_COUNT", count=0, target_system=fr.sysid, target_component=fr.compid,
-                                        mission_type=f["mission_type"])]
+            return [
+                peer.encoder.encode(
+                    "MISSION_COUNT",
+                    count=0,
+                    target_system=fr.sysid,
+                    target_component=fr.compid,
+                    mission_type=f["mission_type"],
+                )
+            ]
         return []
 
     def _answer(self, peer: Peer, frames: list[bytes]) -> None:
@@ -514,8 +687,15 @@ class VehicleLink:
 
     def _ack_frame(self, peer: Peer, fr: Frame, command: int, result: int, result_param2: int = 0) -> bytes:
         self.counters.acks_sent += 1
-        return peer.encoder.encode("COMMAND_ACK", command=command, result=result, progress=0,
-                                   result_param2=result_param2, target_system=fr.sysid, target_component=fr.compid)
+        return peer.encoder.encode(
+            "COMMAND_ACK",
+            command=command,
+            result=result,
+            progress=0,
+            result_param2=result_param2,
+            target_system=fr.sysid,
+            target_component=fr.compid,
+        )
 
     def _command(self, peer: Peer, cmd: int, f: dict, snap: Snapshot | None, extra: list[bytes]) -> int:
         """MAV_RESULT of COMMAND_LONG ``cmd`` (its params read are finite); frames that answer
@@ -578,20 +758,39 @@ class VehicleLink:
         resp[4] = 1  # data size
         resp[5] = opcode  # req_opcode
         resp[12] = FTP_ERR_FILE_NOT_FOUND if opcode in FTP_OPEN_OPCODES else FTP_ERR_UNKNOWN_COMMAND
-        return peer.encoder.encode("FILE_TRANSFER_PROTOCOL", target_network=0, target_system=fr.sysid,
-                                   target_component=fr.compid, payload=list(resp))
+        return peer.encoder.encode(
+            "FILE_TRANSFER_PROTOCOL",
+            target_network=0,
+            target_system=fr.sysid,
+            target_component=fr.compid,
+            payload=list(resp),
+        )
 
     def _param_value(self, peer: Peer, idx: int) -> bytes:
         name, value = self.params[idx]
-        return peer.encoder.encode("PARAM_VALUE", param_id=name, param_value=value,
-                                   param_type=mavdef.MAV_PARAM_TYPE_REAL32, param_count=len(self.params),
-                                   param_index=idx)
+        return peer.encoder.encode(
+            "PARAM_VALUE",
+            param_id=name,
+            param_value=value,
+            param_type=mavdef.MAV_PARAM_TYPE_REAL32,
+            param_count=len(self.params),
+            param_index=idx,
+        )
 
     def _autopilot_version(self, peer: Peer) -> bytes:
-        caps = (mavdef.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavdef.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | mavdef.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET)
-        return peer.encoder.encode("AUTOPILOT_VERSION", capabilities=caps, flight_sw_version=FLIGHT_SW_VERSION,
-                                   vendor_id=0, product_id=0, uid=self.sysid)
+        caps = (
+            mavdef.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            | mavdef.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+            | mavdef.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+        )
+        return peer.encoder.encode(
+            "AUTOPILOT_VERSION",
+            capabilities=caps,
+            flight_sw_version=FLIGHT_SW_VERSION,
+            vendor_id=0,
+            product_id=0,
+            uid=self.sysid,
+        )
 
     def stats(self) -> dict:
         return {**self.parse.as_dict(), **self.counters.as_dict()}

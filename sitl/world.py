@@ -77,8 +77,9 @@ def _nearer_disc(best, px, py, dx, dy, cx, cy, beam_cos, beam_sin):
 
 
 @kernel(inline=True)
-def sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, front_sector=-1, beam_cos=1.0,
-                   beam_sin=0.0):
+def sonar_ranges_m(
+    grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, front_sector=-1, beam_cos=1.0, beam_sin=0.0
+):
     """Ranges (m) of MAV i's (left, front, right) sonars at the current state; inf = nothing in
     range. ``flying`` is a bool mask of the MAVs whose discs the sonar sees (teammates).
     A disc whose centre is farther than SONAR_RANGE_M + BODY_RADIUS_M (+1 m of slack) cannot be
@@ -112,8 +113,11 @@ def sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, front_se
         t0 = _nearer_disc(t0, px, py, lx, ly, cx, cy, beam_cos, beam_sin)
         t1 = _nearer_disc(t1, px, py, s, c, cx, cy, beam_cos, beam_sin)
         t2 = _nearer_disc(t2, px, py, rx, ry, cx, cy, beam_cos, beam_sin)
-    return (t0 if t0 <= SONAR_RANGE_M else np.inf, t1 if t1 <= SONAR_RANGE_M else np.inf,
-            t2 if t2 <= SONAR_RANGE_M else np.inf)
+    return (
+        t0 if t0 <= SONAR_RANGE_M else np.inf,
+        t1 if t1 <= SONAR_RANGE_M else np.inf,
+        t2 if t2 <= SONAR_RANGE_M else np.inf,
+    )
 
 
 @kernel
@@ -208,7 +212,9 @@ def resolve_collisions(k, x0_m, y0_m, x_m, y_m, reason, end_step, moved, hit):
 
 
 @kernel(inline=True)
-def resolve_tags(k, cooperative, x_m, y_m, reason, end_step, tag_distance_m, tag_fired, tx_m, ty_m, state, tagged_step):
+def resolve_tags(
+    k, cooperative, x_m, y_m, reason, end_step, tag_distance_m, tag_fired, tx_m, ty_m, state, tagged_step
+):
     """Phase 5: every flying MAV whose tag output fired ends its flight here; a tag within
     TAG_RADIUS_M of the target counts. Returns the target's (state, tagged_step)."""
     for i in range(x_m.shape[0]):
@@ -300,19 +306,61 @@ def initial_state(starts, x_m, y_m, heading_rad, sin_h, cos_h, energy, reason, e
 
 
 @kernel(inline=True)
-def resolve_step(grid, rules, k, seed, x0_m, y0_m, x_m, y_m, reason, end_step, tag_distance_m, tag_fired, moved,
-                 hit, tx_m, ty_m, state, tagged_step, fleeing_from):
+def resolve_step(
+    grid,
+    rules,
+    k,
+    seed,
+    x0_m,
+    y0_m,
+    x_m,
+    y_m,
+    reason,
+    end_step,
+    tag_distance_m,
+    tag_fired,
+    moved,
+    hit,
+    tx_m,
+    ty_m,
+    state,
+    tagged_step,
+    fleeing_from,
+):
     """Phases 4-6 of step k, once every MAV has run phases 2-3 (``fly_own``): teammate
     collisions, tags and capture, the evader's move (``rules.evader_speed_m`` > 0 and not
     captured). The batch world (``world_step``) and the swarm's arbiter both call this.
     ``moved``: the MAVs flying at the start of the step; ``hit``: bool scratch of length N.
     Returns the target's (tx, ty, state, tagged_step, fleeing_from, over)."""
     resolve_collisions(k, x0_m, y0_m, x_m, y_m, reason, end_step, moved, hit)
-    state, tagged_step = resolve_tags(k, rules.cooperative, x_m, y_m, reason, end_step, tag_distance_m, tag_fired,
-                                      tx_m, ty_m, state, tagged_step)
+    state, tagged_step = resolve_tags(
+        k,
+        rules.cooperative,
+        x_m,
+        y_m,
+        reason,
+        end_step,
+        tag_distance_m,
+        tag_fired,
+        tx_m,
+        ty_m,
+        state,
+        tagged_step,
+    )
     if rules.evader_speed_m > 0.0 and state != CAPTURED:
-        tx_m, ty_m, fleeing_from = move_target(grid, k, seed, rules.evader_speed_m, rules.evader_clearance_m, tx_m,
-                                               ty_m, fleeing_from, x_m, y_m, reason)
+        tx_m, ty_m, fleeing_from = move_target(
+            grid,
+            k,
+            seed,
+            rules.evader_speed_m,
+            rules.evader_clearance_m,
+            tx_m,
+            ty_m,
+            fleeing_from,
+            x_m,
+            y_m,
+            reason,
+        )
     over = state == CAPTURED or not any_flying(reason)
     return tx_m, ty_m, state, tagged_step, fleeing_from, over
 
@@ -328,17 +376,62 @@ def end_flights(k, reason, end_step):
 
 # ---------------------------------------------------------------- one whole step
 @kernel(inline=True)
-def world_step(grid, rules, k, seed, x_m, y_m, heading_rad, sin_h, cos_h, energy, reason, end_step, tag_distance_m,
-               turn_rad, tag_fired, x0_m, y0_m, moved, hit, tx_m, ty_m, state, tagged_step, fleeing_from):
+def world_step(
+    grid,
+    rules,
+    k,
+    seed,
+    x_m,
+    y_m,
+    heading_rad,
+    sin_h,
+    cos_h,
+    energy,
+    reason,
+    end_step,
+    tag_distance_m,
+    turn_rad,
+    tag_fired,
+    x0_m,
+    y0_m,
+    moved,
+    hit,
+    tx_m,
+    ty_m,
+    state,
+    tagged_step,
+    fleeing_from,
+):
     """Phases 2-6 of step k for one episode, given each MAV's turn (already at wire precision)
     and tag output; ``rules``: ``sitl.settings.WorldRules``. x0_m, y0_m, moved and hit are
     scratch arrays of length N. Returns the target's (tx, ty, state, tagged_step, fleeing_from, over)."""
     n = x_m.shape[0]
     for i in range(n):
         moved[i] = reason[i] == FLYING
-        fly_own(grid, k, i, x_m, y_m, heading_rad, sin_h, cos_h, energy, reason, end_step, turn_rad[i], x0_m, y0_m)
-    return resolve_step(grid, rules, k, seed, x0_m, y0_m, x_m, y_m, reason, end_step, tag_distance_m, tag_fired,
-                        moved, hit, tx_m, ty_m, state, tagged_step, fleeing_from)
+        fly_own(
+            grid, k, i, x_m, y_m, heading_rad, sin_h, cos_h, energy, reason, end_step, turn_rad[i], x0_m, y0_m
+        )
+    return resolve_step(
+        grid,
+        rules,
+        k,
+        seed,
+        x0_m,
+        y0_m,
+        x_m,
+        y_m,
+        reason,
+        end_step,
+        tag_distance_m,
+        tag_fired,
+        moved,
+        hit,
+        tx_m,
+        ty_m,
+        state,
+        tagged_step,
+        fleeing_from,
+    )
 
 
 # ---------------------------------------------------------------- the trace schema
@@ -383,20 +476,33 @@ class Episode:
     The world keys come as ``world`` (``sitl.settings.WorldSettings``; its map is ``grid``'s) or as
     keywords of ``WorldSettings.of``."""
 
-    def __init__(self, grid: MapGrid, seed: int, target_xy, starts, *, world: WorldSettings | None = None,
-                 **keys):
+    def __init__(
+        self, grid: MapGrid, seed: int, target_xy, starts, *, world: WorldSettings | None = None, **keys
+    ):
         starts = np.ascontiguousarray(starts, dtype=np.float64)
         n = starts.shape[0]
         self.grid = grid
         self.seed = np.uint64(seed)
         self.world = world if world is not None else WorldSettings.of(**keys)
         self.rules = self.world.rules()
-        self.x_m, self.y_m, self.heading_rad, self.sin_h, self.cos_h, self.energy = (np.zeros(n) for _ in range(6))
+        self.x_m, self.y_m, self.heading_rad, self.sin_h, self.cos_h, self.energy = (
+            np.zeros(n) for _ in range(6)
+        )
         self.reason = np.zeros(n, dtype=np.int8)
         self.end_step = np.zeros(n, dtype=np.int32)
         self.tag_distance_m = np.zeros(n)
-        initial_state(starts, self.x_m, self.y_m, self.heading_rad, self.sin_h, self.cos_h, self.energy,
-                      self.reason, self.end_step, self.tag_distance_m)
+        initial_state(
+            starts,
+            self.x_m,
+            self.y_m,
+            self.heading_rad,
+            self.sin_h,
+            self.cos_h,
+            self.energy,
+            self.reason,
+            self.end_step,
+            self.tag_distance_m,
+        )
         self.tx_m, self.ty_m = float(target_xy[0]), float(target_xy[1])
         self.state, self.tagged_step, self.fleeing_from = UNTAGGED, -1, -1
         self.k = 0
@@ -425,9 +531,22 @@ class Episode:
 
     def sonar_cm(self, i: int) -> np.ndarray:
         r = self.rules
-        return np.array(sonar_ranges_cm(self.grid, i, self.x_m, self.y_m, self.sin_h, self.cos_h,
-                                        self.flying, self.tx_m, self.ty_m, r.beam_cos, r.beam_sin),
-                        dtype=np.int64)
+        return np.array(
+            sonar_ranges_cm(
+                self.grid,
+                i,
+                self.x_m,
+                self.y_m,
+                self.sin_h,
+                self.cos_h,
+                self.flying,
+                self.tx_m,
+                self.ty_m,
+                r.beam_cos,
+                r.beam_sin,
+            ),
+            dtype=np.int64,
+        )
 
     def step(self, turns_rad, tags) -> None:
         if self.over:
@@ -435,10 +554,31 @@ class Episode:
         turns = np.array([turn_roundtrip_rad(float(t)) for t in turns_rad], dtype=np.float64)
         fired = np.asarray(tags, dtype=np.bool_)
         (self.tx_m, self.ty_m, self.state, self.tagged_step, self.fleeing_from, self.over) = world_step(
-            self.grid, self.rules, self.k, self.seed, self.x_m, self.y_m,
-            self.heading_rad, self.sin_h, self.cos_h, self.energy, self.reason, self.end_step,
-            self.tag_distance_m, turns, fired, self._x0, self._y0, self._moved, self._hit,
-            self.tx_m, self.ty_m, self.state, self.tagged_step, self.fleeing_from)
+            self.grid,
+            self.rules,
+            self.k,
+            self.seed,
+            self.x_m,
+            self.y_m,
+            self.heading_rad,
+            self.sin_h,
+            self.cos_h,
+            self.energy,
+            self.reason,
+            self.end_step,
+            self.tag_distance_m,
+            turns,
+            fired,
+            self._x0,
+            self._y0,
+            self._moved,
+            self._hit,
+            self.tx_m,
+            self.ty_m,
+            self.state,
+            self.tagged_step,
+            self.fleeing_from,
+        )
         self.k += 1
         if self.over:
             end_flights(self.k, self.reason, self.end_step)

@@ -22,8 +22,14 @@ from autopilot.network import layout_for
 REPO = Path(__file__).resolve().parents[1]
 
 
-def homing_genome(cooperative: bool, *, noise: float = 0.0, seed: int = 0, tag_within_m: float = 2.5,
-                  diagonal_m: float = 1.0) -> np.ndarray:
+def homing_genome(
+    cooperative: bool,
+    *,
+    noise: float = 0.0,
+    seed: int = 0,
+    tag_within_m: float = 2.5,
+    diagonal_m: float = 1.0,
+) -> np.ndarray:
     """A hand-built network that turns toward the target's bearing sector, away from close sonar
     returns, and tags when the target is within ``tag_within_m`` (the distance input is
     round(d) / diagonal). Hidden neurons: h0 target right, h1 target left, h2..h4 obstacle
@@ -63,23 +69,54 @@ def homing_genome(cooperative: bool, *, noise: float = 0.0, seed: int = 0, tag_w
     return g
 
 
-def save_test_genome(path: Path, genome: np.ndarray, cooperative: bool, tag_trigger: str = "level",
-                     controller: str = "feedforward") -> Path:
-    return save_genome(path, GenomeFile(genome=genome, layout=layout_for(cooperative), experiment="swarm-test",
-                                        tag_trigger=tag_trigger, controller=controller))
+def save_test_genome(
+    path: Path,
+    genome: np.ndarray,
+    cooperative: bool,
+    tag_trigger: str = "level",
+    controller: str = "feedforward",
+) -> Path:
+    return save_genome(
+        path,
+        GenomeFile(
+            genome=genome,
+            layout=layout_for(cooperative),
+            experiment="swarm-test",
+            tag_trigger=tag_trigger,
+            controller=controller,
+        ),
+    )
 
 
-def batch_reference(map_data, genome: np.ndarray, *, seed: int, cooperative: bool, evader_divisor: float | None,
-                    team_size: int = 4, target_xy=None, tag_trigger: str = "level", sonar_beam_deg: float = 0.0,
-                    evader_clearance_m: float = 0.0, controller: str = "feedforward"):
+def batch_reference(
+    map_data,
+    genome: np.ndarray,
+    *,
+    seed: int,
+    cooperative: bool,
+    evader_divisor: float | None,
+    team_size: int = 4,
+    target_xy=None,
+    tag_trigger: str = "level",
+    sonar_beam_deg: float = 0.0,
+    evader_clearance_m: float = 0.0,
+    controller: str = "feedforward",
+):
     """(outcome dict, Trace) of one episode in the batch evaluator: the parity reference."""
     from evolve.evaluator import BatchEvaluator
     from sitl.outcome import outcome_from_stats
     from sitl.scenario import place_target
 
-    be = BatchEvaluator(map_data, cooperative=cooperative, evader_divisor=evader_divisor, team_size=team_size,
-                        tag_trigger=tag_trigger, sonar_beam_deg=sonar_beam_deg, evader_clearance_m=evader_clearance_m,
-                        controller=controller)
+    be = BatchEvaluator(
+        map_data,
+        cooperative=cooperative,
+        evader_divisor=evader_divisor,
+        team_size=team_size,
+        tag_trigger=tag_trigger,
+        sonar_beam_deg=sonar_beam_deg,
+        evader_clearance_m=evader_clearance_m,
+        controller=controller,
+    )
     tgt = np.array([place_target(map_data, seed) if target_xy is None else target_xy], dtype=np.float64)
     stats, trace = be.evaluate(genome[None, :], [seed], targets=tgt, trace_episodes=[0])
     return outcome_from_stats(stats, 0, map_name=map_data.name, seed=seed, cooperative=cooperative), trace
@@ -108,9 +145,14 @@ class SwarmRun:
             ensure_warm()
         self.log_path = log_path
         self.log = open(log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "sitl.swarm", "up", *args], cwd=REPO,
-                                     stdout=subprocess.PIPE, stderr=self.log, start_new_session=True,
-                                     preexec_fn=_ignore_sigint if sigint_ignored else None)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "sitl.swarm", "up", *args],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=self.log,
+            start_new_session=True,
+            preexec_fn=_ignore_sigint if sigint_ignored else None,
+        )
         self.pgid = self.proc.pid
 
     def wait(self, timeout: float) -> tuple[int, str]:
@@ -196,15 +238,31 @@ def evolved_genome(experiment: str, generations: int = 30, run_seed: int = 0) ->
     from evolve.config import load_experiment, with_overrides
     from evolve.trainer import Trainer
 
-    cfg = with_overrides(load_experiment(experiment), name=f"{experiment}-small", population=20, parents=4,
-                         copies=5, generations=generations, tests=4, checkpoint_every=0, flights_every=0)
+    cfg = with_overrides(
+        load_experiment(experiment),
+        name=f"{experiment}-small",
+        population=20,
+        parents=4,
+        copies=5,
+        generations=generations,
+        tests=4,
+        checkpoint_every=0,
+        flights_every=0,
+    )
     with tempfile.TemporaryDirectory(prefix="mavswarm-evolved-") as d:
         Trainer(cfg, run_seed, Path(d) / "run", handle_sigint=False).run()
         return load_genome(Path(d) / "run" / "best.npz").genome
 
 
-def episode_seed_where(map_data, genome: np.ndarray, want, *, evader_divisor: float | None = None,
-                       clearance_m: float = 0.0, seeds: int = 200) -> int:
+def episode_seed_where(
+    map_data,
+    genome: np.ndarray,
+    want,
+    *,
+    evader_divisor: float | None = None,
+    clearance_m: float = 0.0,
+    seeds: int = 200,
+) -> int:
     """The first episode seed below ``seeds`` whose batch outcome satisfies ``want(outcome)``: an
     episode with the properties a test needs, found from the genome itself (deterministic)."""
     from evolve.evaluator import BatchEvaluator
@@ -269,8 +327,10 @@ def wait_for_line(path: Path, text: str, timeout: float, proc=None) -> str:
         if proc is not None and proc.poll() is not None:
             break
         time.sleep(0.05)
-    raise AssertionError(f"no line with {text!r} in {path} after {timeout} s:\n"
-                         f"{path.read_text(errors='replace') if path.exists() else ''}")
+    raise AssertionError(
+        f"no line with {text!r} in {path} after {timeout} s:\n"
+        f"{path.read_text(errors='replace') if path.exists() else ''}"
+    )
 
 
 def ready_pids(log_text_line: str) -> dict:
@@ -282,7 +342,7 @@ def process_stats(log_dir: Path, name: str, marker: str) -> dict:
     """The JSON stats line a vehicle ('mav-sitl stats') or autopilot prints when it stops."""
     for line in (log_dir / f"{name}.log").read_text(errors="replace").splitlines():
         if line.startswith(marker):
-            return json.loads(line[len(marker):])
+            return json.loads(line[len(marker) :])
     raise AssertionError(f"no {marker!r} line in {name}.log")
 
 
@@ -320,12 +380,16 @@ def socket_addresses(pid: int) -> list[tuple[str, str, str]]:
 def _addr(hexaddr: str) -> str:
     h = hexaddr.split(":")[0]
     if len(h) == 8:
-        return ".".join(str(int(h[i:i + 2], 16)) for i in (6, 4, 2, 0))
+        return ".".join(str(int(h[i : i + 2], 16)) for i in (6, 4, 2, 0))
     return h.upper()
 
 
 def is_loopback_address(a: str) -> bool:
     # IPv4 127.x; IPv6 ::1 or ::ffff:127.x in /proc's byte order; an unconnected remote is 0.0.0.0.
-    return a.startswith("127.") or a == "0.0.0.0" or a in ("00000000000000000000000001000000",
-                                                           "00000000000000000000000000000000") \
-        or a.startswith("0000000000000000FFFF0000") and a.endswith("7F")
+    return (
+        a.startswith("127.")
+        or a == "0.0.0.0"
+        or a in ("00000000000000000000000001000000", "00000000000000000000000000000000")
+        or a.startswith("0000000000000000FFFF0000")
+        and a.endswith("7F")
+    )

@@ -36,24 +36,29 @@ class Perceptron(ctl.Controller):
 @overload(ctl.alloc)
 def _alloc(spec, n_mavs, n_rows):
     if ctl.is_spec(spec, PerceptronSpec):
+
         def impl(spec, n_mavs, n_rows):
             return (np.zeros(2 * (spec.n_in + 1) + 1), np.zeros(n_mavs))  # the genome, o_1(t-1) per MAV
+
         return impl
 
 
 @overload(ctl.prepare)
 def _prepare(spec, genome, state):
     if ctl.is_spec(spec, PerceptronSpec):
+
         def impl(spec, genome, state):
             for q in range(genome.shape[0]):  # a loop: prepare and step may not allocate
                 state[0][q] = genome[q]
             state[1][:] = 0.0
+
         return impl
 
 
 @overload(ctl.step)
 def _step(spec, state, n_rows, row_mav, inp, out0, out1):
     if ctl.is_spec(spec, PerceptronSpec):
+
         def impl(spec, state, n_rows, row_mav, inp, out0, out1):
             g = state[0]
             n = spec.n_in
@@ -69,4 +74,5 @@ def _step(spec, state, n_rows, row_mav, inp, out0, out1):
                 o1 = 0.5 + 0.5 * a1 / (1.0 + abs(a1))
                 out1[r] = o1
                 state[1][i] = o1
+
         return impl

@@ -291,8 +291,9 @@ def _ray_range(px: float, py: float, dx: float, dy: float, edges, discs) -> floa
     return best
 
 
-def _beam_disc_range(px: float, py: float, dx: float, dy: float, cx: float, cy: float, cb: float,
-                     sb: float) -> float | None:
+def _beam_disc_range(
+    px: float, py: float, dx: float, dy: float, cx: float, cy: float, cb: float, sb: float
+) -> float | None:
     """MODEL.md "Sonar beam": the nearest point of the disc at c inside the wedge of half-angle
     beta (cos cb, sin sb) around d, or None when the disc misses the wedge (no range cap here)."""
     rho = BODY_RADIUS_M
@@ -404,17 +405,28 @@ class RefMAV:
         self.memory: list[float] | None = None  # a recurrent controller's hidden values of the last step
 
     def __repr__(self) -> str:
-        return (f"RefMAV(x={self.x!r}, y={self.y!r}, heading={self.heading!r}, energy={self.energy!r}, "
-                f"end_reason={self.end_reason!r}, end_step={self.end_step})")
+        return (
+            f"RefMAV(x={self.x!r}, y={self.y!r}, heading={self.heading!r}, energy={self.energy!r}, "
+            f"end_reason={self.end_reason!r}, end_step={self.end_step})"
+        )
 
 
 class RefEpisode:
-    def __init__(self, map_data, seed: int, *, cooperative: bool = False,
-                 evader_divisor: float | None = None,
-                 target_xy: tuple[float, float] | None = None,
-                 starts: list[tuple[float, float, float]] | None = None,
-                 record: bool = False, tag_trigger: str = "level", sonar_beam_deg: float = 0.0,
-                 evader_clearance_m: float = 0.0, controller: str = "feedforward"):
+    def __init__(
+        self,
+        map_data,
+        seed: int,
+        *,
+        cooperative: bool = False,
+        evader_divisor: float | None = None,
+        target_xy: tuple[float, float] | None = None,
+        starts: list[tuple[float, float, float]] | None = None,
+        record: bool = False,
+        tag_trigger: str = "level",
+        sonar_beam_deg: float = 0.0,
+        evader_clearance_m: float = 0.0,
+        controller: str = "feedforward",
+    ):
         if controller not in ("feedforward", "elman"):
             raise ValueError(f"controller: feedforward or elman, not {controller!r}")
         self.elman = controller == "elman"
@@ -490,8 +502,11 @@ class RefEpisode:
         m = self.mavs[i]
         xw, yw = position_wire(m.x, m.y, self.lat0, self.lon0)
         txw, tyw = position_wire(self.target_x, self.target_y, self.lat0, self.lon0)
-        mates = [position_wire(o.x, o.y, self.lat0, self.lon0)
-                 for j, o in enumerate(self.mavs) if j != i and o.flying]
+        mates = [
+            position_wire(o.x, o.y, self.lat0, self.lon0)
+            for j, o in enumerate(self.mavs)
+            if j != i and o.flying
+        ]
         return {
             "x_wire": xw,
             "y_wire": yw,

@@ -41,13 +41,25 @@ def test_a_committed_pre_change_b_run_reads_as_the_earlier_beta_and_reproduces_i
     assert f == pytest.approx(last["fitness_max"], rel=1e-12) and f == pytest.approx(gf.fitness, rel=1e-12)
     captured = 100.0 * np.mean(stats.target_state == 2)
     assert captured == pytest.approx(last["best_team_success_pct"], abs=1e-9)
-    paper = build_parts(budget_config(load_experiment("B-fixed"), "paper"), 0).fitness_fn(stats, cfg.budget.tests)[0]
+    paper = build_parts(budget_config(load_experiment("B-fixed"), "paper"), 0).fitness_fn(
+        stats, cfg.budget.tests
+    )[0]
     assert paper < f
 
 
 def _finished_run(tmp_path: Path, name: str, beta_of: str) -> tuple[Path, object]:
-    cfg = with_overrides(load_experiment("B-fixed"), name=name, beta_of=beta_of, population=10, parents=2,
-                         copies=5, generations=2, tests=2, checkpoint_every=0, flights_every=0)
+    cfg = with_overrides(
+        load_experiment("B-fixed"),
+        name=name,
+        beta_of=beta_of,
+        population=10,
+        parents=2,
+        copies=5,
+        generations=2,
+        tests=2,
+        checkpoint_every=0,
+        flights_every=0,
+    )
     out = tmp_path / name / "s0"
     Trainer(cfg, 0, out, handle_sigint=False, recorder_factory=None).run()
     for g in rd.checkpoint_generations(out):  # committed results keep no checkpoints

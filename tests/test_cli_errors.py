@@ -49,8 +49,14 @@ ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("P
 
 
 def mav_gs(*args: str, cwd: Path | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ground_station.cli", *args], capture_output=True, text=True,
-                          cwd=cwd, env=ENV, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "ground_station.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        env=ENV,
+        timeout=timeout,
+    )
 
 
 def one_error_line(stderr: str) -> str:
@@ -60,14 +66,25 @@ def one_error_line(stderr: str) -> str:
     ours = [ln for ln in stderr.splitlines() if ln.startswith("mav-gs")]
     others = [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith("mav-gs")]
     assert len(ours) == 1, stderr
-    assert all(re.search(r"re_\w+::", ln) for ln in others), others  # rerun's log lines name their re_* module
+    assert all(re.search(r"re_\w+::", ln) for ln in others), (
+        others
+    )  # rerun's log lines name their re_* module
     return ours[0]
 
 
 def tiny_config(generations: int = 40) -> object:
     """Population 20 on the plain map, a flight every 5 generations (the recording fills a disk fast)."""
-    return with_overrides(load_experiment("prelim-plain"), name="tiny", population=20, parents=4, copies=5,
-                          generations=generations, tests=2, checkpoint_every=5, flights_every=5)
+    return with_overrides(
+        load_experiment("prelim-plain"),
+        name="tiny",
+        population=20,
+        parents=4,
+        copies=5,
+        generations=generations,
+        tests=2,
+        checkpoint_every=5,
+        flights_every=5,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -76,11 +93,17 @@ def tiny_config(generations: int = 40) -> object:
 @pytest.fixture(scope="module")
 def can_mount(tmp_path_factory) -> None:
     probe = tmp_path_factory.mktemp("probe")
-    r = subprocess.run(["unshare", "-m", "sh", "-c", f"mount -t tmpfs -o size=64k tmpfs {probe} && umount {probe}"],
-                       capture_output=True, text=True, timeout=30)
+    r = subprocess.run(
+        ["unshare", "-m", "sh", "-c", f"mount -t tmpfs -o size=64k tmpfs {probe} && umount {probe}"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     if r.returncode != 0:
-        pytest.skip(f"unshare -m cannot mount a tmpfs here ({r.stderr.strip() or r.returncode}): "
-                    "the full-disk and read-only tests need it")
+        pytest.skip(
+            f"unshare -m cannot mount a tmpfs here ({r.stderr.strip() or r.returncode}): "
+            "the full-disk and read-only tests need it"
+        )
 
 
 def in_small_tmpfs(tmp_path: Path, size: str, script: str, *, read_only: bool = False) -> None:
@@ -91,9 +114,17 @@ def in_small_tmpfs(tmp_path: Path, size: str, script: str, *, read_only: bool = 
     mnt.mkdir()
     out.mkdir()
     opts = f"size={size}" + (",ro" if read_only else "")
-    body = f'set -u\nmount -t tmpfs -o {opts} tmpfs "$MNT" || exit 99\ntrap \'umount "$MNT"\' EXIT\n{script}\n'
-    r = subprocess.run(["unshare", "-m", "bash", "-c", body], capture_output=True, text=True, timeout=600,
-                       env={**ENV, "MNT": str(mnt), "OUT": str(out), "PY": sys.executable}, cwd=tmp_path)
+    body = (
+        f'set -u\nmount -t tmpfs -o {opts} tmpfs "$MNT" || exit 99\ntrap \'umount "$MNT"\' EXIT\n{script}\n'
+    )
+    r = subprocess.run(
+        ["unshare", "-m", "bash", "-c", body],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**ENV, "MNT": str(mnt), "OUT": str(out), "PY": sys.executable},
+        cwd=tmp_path,
+    )
     assert r.returncode == 0, (r.returncode, r.stdout, r.stderr)
 
 
@@ -112,14 +143,19 @@ def test_evolve_on_a_full_disk_names_the_file_and_resumes_exactly(tmp_path, can_
     cfg = tiny_config()
     toml = tmp_path / "tiny.toml"
     toml.write_text(to_toml(cfg))
-    in_small_tmpfs(tmp_path, "600k", _gs(f"evolve -e {toml} --out $MNT/run --quiet", "evolve")
-                   + '\ncp -a "$MNT/run" "$OUT/run"')
+    in_small_tmpfs(
+        tmp_path,
+        "600k",
+        _gs(f"evolve -e {toml} --out $MNT/run --quiet", "evolve") + '\ncp -a "$MNT/run" "$OUT/run"',
+    )
     out = tmp_path / "out"
     rc, stderr = _result(out, "evolve")
     line = one_error_line(stderr)
     assert rc == 1, stderr
     failed = line.split(": ")[2]  # "mav-gs evolve: error: PATH: No space left on device (ENOSPC); ..."
-    assert Path(failed).parent in (tmp_path / "mnt" / "run", tmp_path / "mnt" / "run" / rd.CHECKPOINT_DIR), line
+    assert Path(failed).parent in (tmp_path / "mnt" / "run", tmp_path / "mnt" / "run" / rd.CHECKPOINT_DIR), (
+        line
+    )
     assert "No space left on device (ENOSPC)" in line and f"--resume --out {tmp_path / 'mnt' / 'run'}" in line
     copied = out / "run"
     assert [p.name for p in copied.rglob("*.tmp")] == []
@@ -134,8 +170,11 @@ def test_evolve_on_a_full_disk_names_the_file_and_resumes_exactly(tmp_path, can_
 
 def test_replay_record_on_a_full_disk_leaves_no_half_recording(tmp_path, can_mount):
     genome = save_genome(tmp_path / "g.npz", _genome_file())
-    in_small_tmpfs(tmp_path, "16k", _gs(f"replay {genome} --map plain --record $MNT/rec", "replay")
-                   + '\nls -A "$MNT" > "$OUT/left"')
+    in_small_tmpfs(
+        tmp_path,
+        "16k",
+        _gs(f"replay {genome} --map plain --record $MNT/rec", "replay") + '\nls -A "$MNT" > "$OUT/left"',
+    )
     out = tmp_path / "out"
     rc, stderr = _result(out, "replay")
     line = one_error_line(stderr)
@@ -145,16 +184,22 @@ def test_replay_record_on_a_full_disk_leaves_no_half_recording(tmp_path, can_mou
 
 def test_read_only_folder_is_one_line_naming_the_path(tmp_path, can_mount):
     genome = save_genome(tmp_path / "g.npz", _genome_file())
-    script = "\n".join([
-        _gs("evolve -e prelim-plain --generations 2 --out $MNT/run --quiet", "evolve"),
-        _gs("genome random --out $MNT/g.npz", "genome"),
-        _gs(f"replay {genome} --map plain --record $MNT/rec", "replay"),
-        _gs("map show plain --out $MNT/plain.png", "map"),
-    ])
+    script = "\n".join(
+        [
+            _gs("evolve -e prelim-plain --generations 2 --out $MNT/run --quiet", "evolve"),
+            _gs("genome random --out $MNT/g.npz", "genome"),
+            _gs(f"replay {genome} --map plain --record $MNT/rec", "replay"),
+            _gs("map show plain --out $MNT/plain.png", "map"),
+        ]
+    )
     in_small_tmpfs(tmp_path, "1m", script, read_only=True)
     mnt, out = tmp_path / "mnt", tmp_path / "out"
-    for name, path in (("evolve", mnt / "run"), ("genome", mnt / "g.npz"), ("replay", mnt / "rec"),
-                       ("map", mnt / "plain.png")):
+    for name, path in (
+        ("evolve", mnt / "run"),
+        ("genome", mnt / "g.npz"),
+        ("replay", mnt / "rec"),
+        ("map", mnt / "plain.png"),
+    ):
         rc, stderr = _result(out, name)
         line = one_error_line(stderr)
         assert rc == 1, (name, stderr)
@@ -165,11 +210,22 @@ def test_missing_and_wrong_paths_are_one_line(tmp_path):
     not_dir = tmp_path / "file.txt"
     not_dir.write_text("x")
     cases = [
-        (["replay", str(tmp_path / "nope.npz"), "--map", "plain"], 2, f"{tmp_path / 'nope.npz'}: no such genome file"),
-        (["evolve", "-e", str(tmp_path / "nope.toml")], 2, f"{tmp_path / 'nope.toml'}: no such experiment file"),
+        (
+            ["replay", str(tmp_path / "nope.npz"), "--map", "plain"],
+            2,
+            f"{tmp_path / 'nope.npz'}: no such genome file",
+        ),
+        (
+            ["evolve", "-e", str(tmp_path / "nope.toml")],
+            2,
+            f"{tmp_path / 'nope.toml'}: no such experiment file",
+        ),
         (["evolve", "-e", "prelim-plain", "--out", str(not_dir)], 2, f"{not_dir}: not a directory"),
-        (["genome", "random", "--out", str(not_dir / "g.npz")], 1,
-         f"{not_dir / 'g.npz'}: {not_dir} is not a directory (ENOTDIR)"),
+        (
+            ["genome", "random", "--out", str(not_dir / "g.npz")],
+            1,
+            f"{not_dir / 'g.npz'}: {not_dir} is not a directory (ENOTDIR)",
+        ),
     ]
     for args, status, needle in cases:
         r = mav_gs(*args)
@@ -192,12 +248,16 @@ def test_permission_denied_and_out_of_memory_name_the_file_and_exit_1(tmp_path, 
     assert list(tmp_path.iterdir()) == []
 
     def huge(*a, **kw):
-        raise MemoryError("Unable to allocate 74.5 GiB for an array with shape (10000000000,) and data type float64")
+        raise MemoryError(
+            "Unable to allocate 74.5 GiB for an array with shape (10000000000,) and data type float64"
+        )
 
     monkeypatch.setattr(ground_station.genome_cmd, "save_genome", huge)
     assert main(["genome", "random", "--out", str(tmp_path / "g.npz")]) == 1
-    assert capsys.readouterr().err == ("mav-gs: error: out of memory: Unable to allocate 74.5 GiB for an array "
-                                       "with shape (10000000000,) and data type float64\n")
+    assert capsys.readouterr().err == (
+        "mav-gs: error: out of memory: Unable to allocate 74.5 GiB for an array "
+        "with shape (10000000000,) and data type float64\n"
+    )
 
 
 def test_swarm_programs_report_os_and_memory_errors_in_one_line(tmp_path, capsys):
@@ -208,11 +268,15 @@ def test_swarm_programs_report_os_and_memory_errors_in_one_line(tmp_path, capsys
 
     saved = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGHUP)}  # run_main sets them
     try:
+
         def full():
             raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "outcome.json"))
 
         assert run_main("mav-swarm", full) == 1
-        assert capsys.readouterr().err == f"mav-swarm: error: {tmp_path / 'outcome.json'}: No space left on device (ENOSPC)\n"
+        assert (
+            capsys.readouterr().err
+            == f"mav-swarm: error: {tmp_path / 'outcome.json'}: No space left on device (ENOSPC)\n"
+        )
 
         def big():
             raise MemoryError()
@@ -227,8 +291,13 @@ def test_swarm_programs_report_os_and_memory_errors_in_one_line(tmp_path, capsys
 # ----------------------------------------------------------------------------------------------
 # Config bounds
 # ----------------------------------------------------------------------------------------------
-BOUNDS = [("ga", "population", POPULATION_MAX), ("budget", "tests", TESTS_MAX), ("network", "hidden", HIDDEN_MAX),
-          ("budget", "generations", GENERATIONS_MAX), ("budget", "runs", RUNS_MAX)]
+BOUNDS = [
+    ("ga", "population", POPULATION_MAX),
+    ("budget", "tests", TESTS_MAX),
+    ("network", "hidden", HIDDEN_MAX),
+    ("budget", "generations", GENERATIONS_MAX),
+    ("budget", "runs", RUNS_MAX),
+]
 
 
 def _experiment_file(tmp_path: Path, **values: int) -> Path:
@@ -252,8 +321,11 @@ def test_memory_sizing_keys_are_bounded_by_name(tmp_path, section, key, bound):
     assert getattr(getattr(cfg, section), key) == bound
     for huge in (bound + 1, 10**9, 10**12):
         path = _experiment_file(tmp_path, **{key: huge})
-        with pytest.raises(ConfigError, match=rf"^{re.escape(str(path))}: '{section}\.{key}' must be <= {bound} "
-                                              rf"\(.+\), got {huge}$"):
+        with pytest.raises(
+            ConfigError,
+            match=rf"^{re.escape(str(path))}: '{section}\.{key}' must be <= {bound} "
+            rf"\(.+\), got {huge}$",
+        ):
             loads_experiment(path.read_text(), source=str(path))
 
 
@@ -270,8 +342,11 @@ def test_the_papers_values_are_well_inside_the_bounds():
 def test_recorded_flights_and_mutation_range_are_bounded():
     cfg = load_experiment("B-fixed")
     assert with_overrides(cfg, flights_every=6).record.flights_every == 6  # 0, 6, ..., 4998 and 4999: 835
-    with pytest.raises(ConfigError, match=r"'record\.flights_every' = 4 records 1251 flights over "
-                                          r"budget\.generations = 5000; at most 1000"):
+    with pytest.raises(
+        ConfigError,
+        match=r"'record\.flights_every' = 4 records 1251 flights over "
+        r"budget\.generations = 5000; at most 1000",
+    ):
         with_overrides(cfg, flights_every=4)
     with pytest.raises(ConfigError, match=r"'ga\.mutation_range' must be <= 1000 \(genes must stay finite\)"):
         with_overrides(cfg, mutation_range=1e308)
@@ -280,7 +355,9 @@ def test_recorded_flights_and_mutation_range_are_bounded():
 def test_mav_gs_refuses_huge_values_in_one_line(tmp_path):
     r = mav_gs("evolve", "-e", "prelim-plain", "--generations", str(10**12), "--out", str(tmp_path / "run"))
     line = one_error_line(r.stderr)
-    assert r.returncode == 2 and "'budget.generations' must be <= 100000" in line and "got 1000000000000" in line
+    assert (
+        r.returncode == 2 and "'budget.generations' must be <= 100000" in line and "got 1000000000000" in line
+    )
     path = _experiment_file(tmp_path, population=10**8)
     r = mav_gs("evolve", "-e", str(path), "--out", str(tmp_path / "run"))
     line = one_error_line(r.stderr)
@@ -300,7 +377,11 @@ def _genome_file(**kw) -> GenomeFile:
 
 BAD_FIELDS = {
     "format int": ("format", np.array(5), "must be the string 'mavswarm-genome', got int64"),
-    "format bytes": ("format", np.array(b"mavswarm-genome"), "must be the string 'mavswarm-genome', got |S15"),
+    "format bytes": (
+        "format",
+        np.array(b"mavswarm-genome"),
+        "must be the string 'mavswarm-genome', got |S15",
+    ),
     "format array": ("format", np.array(["mavswarm-genome"] * 2), "must be the string 'mavswarm-genome'"),
     "model_version string": ("model_version", np.array("one"), "must be an integer, got <U3"),
     "model_version float": ("model_version", np.array(1.5), "must be an integer, got float64"),
@@ -316,15 +397,27 @@ BAD_FIELDS = {
     "genome float32": ("genome", np.ones(152, np.float32), "must be float64, got float32"),
     "genome int": ("genome", np.ones(152, np.int64), "must be float64, got int64"),
     "genome 2-D": ("genome", np.ones((1, 152)), "has shape (1, 152), feedforward 7-15-2 needs (152,)"),
-    "genome NaN": ("genome", np.r_[np.ones(151), np.nan], "has 1 non-finite genes (the first, gene 151, is nan)"),
-    "genome inf": ("genome", np.r_[np.inf, np.ones(151)], "has 1 non-finite genes (the first, gene 0, is inf)"),
+    "genome NaN": (
+        "genome",
+        np.r_[np.ones(151), np.nan],
+        "has 1 non-finite genes (the first, gene 151, is nan)",
+    ),
+    "genome inf": (
+        "genome",
+        np.r_[np.inf, np.ones(151)],
+        "has 1 non-finite genes (the first, gene 0, is inf)",
+    ),
     "fitness string": ("fitness", np.array("high"), "must be a finite float64 scalar or NaN"),
     "fitness array": ("fitness", np.array([1.0, 2.0]), "must be a finite float64 scalar or NaN"),
     "fitness inf": ("fitness", np.array(np.inf), "must be a finite float64 scalar or NaN"),
     "experiment int": ("experiment", np.array(3), "must be a string, got int64"),
     "experiment array": ("experiment", np.array(["a", "b"]), "must be a string, got <U1 of shape (2,)"),
     "provenance int": ("provenance", np.array(3), "must be a string holding a JSON object, got int64"),
-    "provenance list": ("provenance", np.array("[1, 2]"), "must be a string holding a JSON object, got JSON list"),
+    "provenance list": (
+        "provenance",
+        np.array("[1, 2]"),
+        "must be a string holding a JSON object, got JSON list",
+    ),
     "provenance NaN": ("provenance", np.array('{"fitness": NaN}'), "is not JSON with finite numbers"),
     "provenance junk": ("provenance", np.array("{"), "is not JSON with finite numbers"),
     "tag_trigger int": ("tag_trigger", np.array(1), "must be a string, got int64"),
@@ -344,7 +437,9 @@ def test_every_wrong_field_is_refused_naming_file_and_field(tmp_path, case):
         np.savez(fh, **data)
     with pytest.raises(GenomeError) as info:
         load_genome(bad)
-    assert str(info.value).startswith(f"{bad}: field '{field}' ") and message in str(info.value), str(info.value)
+    assert str(info.value).startswith(f"{bad}: field '{field}' ") and message in str(info.value), str(
+        info.value
+    )
 
 
 def test_mav_gs_genome_show_of_a_bad_dtype_is_one_line(tmp_path):
@@ -355,8 +450,10 @@ def test_mav_gs_genome_show_of_a_bad_dtype_is_one_line(tmp_path):
     np.savez(tmp_path / "bad.npz", **data)
     r = mav_gs("genome", "show", str(tmp_path / "bad.npz"))
     assert r.returncode == 2
-    assert one_error_line(r.stderr) == (f"mav-gs: error: {tmp_path / 'bad.npz'}: field 'model_version' must be "
-                                        "an integer, got <U3 of shape () 'one'")
+    assert one_error_line(r.stderr) == (
+        f"mav-gs: error: {tmp_path / 'bad.npz'}: field 'model_version' must be "
+        "an integer, got <U3 of shape () 'one'"
+    )
 
 
 def test_every_committed_genome_file_still_loads():
@@ -387,22 +484,36 @@ def _strict_json(text: str):
 
 def test_nan_end_position_becomes_null():
     nan = float("nan")
-    out = outcome_dict(map_name="plain", seed=0, cooperative=False, steps=5, target_state=0,
-                       target_pos_m=[nan, 1.0], end_reason=np.array([0, 1]), end_step=np.array([5, 3]),
-                       end_pos_m=np.array([[nan, 2.0], [np.inf, -np.inf]]), energy_left=np.array([nan, 1.0]),
-                       tag_distance_m=np.array([nan, nan]), extra={"late_steps": 0, "fitness": np.float64(nan)})
+    out = outcome_dict(
+        map_name="plain",
+        seed=0,
+        cooperative=False,
+        steps=5,
+        target_state=0,
+        target_pos_m=[nan, 1.0],
+        end_reason=np.array([0, 1]),
+        end_step=np.array([5, 3]),
+        end_pos_m=np.array([[nan, 2.0], [np.inf, -np.inf]]),
+        energy_left=np.array([nan, 1.0]),
+        tag_distance_m=np.array([nan, nan]),
+        extra={"late_steps": 0, "fitness": np.float64(nan)},
+    )
     back = _strict_json(json.dumps(out, allow_nan=False))
     assert [m["end_position_m"] for m in back["mavs"]] == [[None, 2.0], [None, None]]
     assert back["mavs"][0]["energy_left"] is None and back["target"]["position_m"] == [None, 1.0]
     assert back["fitness"] is None and back["late_steps"] == 0
     assert json_safe({"a": [np.float32(np.inf), (1.5, np.int64(2))], "b": np.bool_(True)}) == {
-        "a": [None, [1.5, 2]], "b": True}
+        "a": [None, [1.5, 2]],
+        "b": True,
+    }
 
 
 def test_mav_gs_replay_of_an_overflowing_genome_writes_null_positions(tmp_path):
     """Genes of 1e308 are finite (accepted) but overflow the network: the MAVs fly to NaN."""
     lay = layout_for(False)
-    genome = save_genome(tmp_path / "huge.npz", GenomeFile(genome=np.full(lay.genome_length, 1e308), layout=lay))
+    genome = save_genome(
+        tmp_path / "huge.npz", GenomeFile(genome=np.full(lay.genome_length, 1e308), layout=lay)
+    )
     r = mav_gs("replay", str(genome), "--map", "plain", "--json", "--record", str(tmp_path / "rec"))
     assert r.returncode == 0, r.stderr
     printed = _strict_json(r.stdout)
@@ -447,8 +558,13 @@ def test_ctrl_c_during_the_imports_is_one_line_and_130(tmp_path, module):
     entry = tmp_path / "entry.py"
     entry.write_text(_INTERRUPTED_ENTRY)
     genome = save_genome(tmp_path / "g.npz", _genome_file())
-    r = subprocess.run([sys.executable, str(entry), module, "replay", str(genome), "--map", "plain"],
-                       capture_output=True, text=True, env=ENV, timeout=120)
+    r = subprocess.run(
+        [sys.executable, str(entry), module, "replay", str(genome), "--map", "plain"],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=120,
+    )
     assert (r.returncode, r.stderr, r.stdout) == (130, "mav-gs: interrupted\n", "")
 
 
@@ -473,7 +589,9 @@ def test_a_damaged_history_cell_and_a_huge_seed_are_one_line(tmp_path, capsys):
 
     h = tmp_path / "history.csv"
     h.write_text("generation,fitness_max\n0,1.5\n1,abc\n")
-    with pytest.raises(rd.RunDirError, match=r"history\.csv: row 2, column 'fitness_max': not a number \('abc'\)"):
+    with pytest.raises(
+        rd.RunDirError, match=r"history\.csv: row 2, column 'fitness_max': not a number \('abc'\)"
+    ):
         rd.read_history(h)
     from ground_station.cli import main
 

@@ -61,8 +61,9 @@ CONSOLE_COMMANDS = ("mav-gs", "mav-swarm", "mav-sitl", "mav-autopilot")
 NO_HELP_NEEDED = {"-h", "--help", "--version"}
 
 
-def walk(parser: argparse.ArgumentParser, words: tuple[str, ...] = ()) -> Iterator[tuple[tuple[str, ...],
-                                                                                       argparse.ArgumentParser]]:
+def walk(
+    parser: argparse.ArgumentParser, words: tuple[str, ...] = ()
+) -> Iterator[tuple[tuple[str, ...], argparse.ArgumentParser]]:
     """(the sub-command words below the program, parser) of ``parser`` and every sub-parser below it."""
     yield words, parser
     for action in parser._actions:
@@ -83,7 +84,7 @@ def example_lines(parser: argparse.ArgumentParser) -> list[str]:
     if "examples:" not in lines:
         return []
     out = []
-    for line in lines[lines.index("examples:") + 1:]:
+    for line in lines[lines.index("examples:") + 1 :]:
         if not line.startswith("  "):
             break
         out.append(line.strip())
@@ -92,10 +93,27 @@ def example_lines(parser: argparse.ArgumentParser) -> list[str]:
 
 def test_the_walk_sees_every_command() -> None:
     seen = {" ".join((key, *words)) for key, _, words, _ in all_parsers()}
-    for name in ("mav-gs experiments", "mav-gs evolve", "mav-gs replay", "mav-gs genome random",
-                 "mav-gs genome show", "mav-gs map check", "mav-gs map show", "mav-gs map list", "mav-gs fly",
-                 "mav-gs view", "mav-gs keygen", "mav-gs warm-cache", "mav-gs reproduce", "mav-gs demo",
-                 "mav-swarm up", "mav-swarm warm", "mav-sitl", "mav-autopilot", "arbiter"):
+    for name in (
+        "mav-gs experiments",
+        "mav-gs evolve",
+        "mav-gs replay",
+        "mav-gs genome random",
+        "mav-gs genome show",
+        "mav-gs map check",
+        "mav-gs map show",
+        "mav-gs map list",
+        "mav-gs fly",
+        "mav-gs view",
+        "mav-gs keygen",
+        "mav-gs warm-cache",
+        "mav-gs reproduce",
+        "mav-gs demo",
+        "mav-swarm up",
+        "mav-swarm warm",
+        "mav-sitl",
+        "mav-autopilot",
+        "arbiter",
+    ):
         assert name in seen, name
 
 
@@ -121,14 +139,18 @@ def test_every_command_has_a_description_and_examples() -> None:
         if not (parser.description or "").strip():
             bad.append(f"{name}: no description")
         if not isinstance(parser.formatter_class, type) or not issubclass(
-                parser.formatter_class, argparse.RawDescriptionHelpFormatter):
+            parser.formatter_class, argparse.RawDescriptionHelpFormatter
+        ):
             bad.append(f"{name}: examples would be reflowed (not RawDescriptionHelpFormatter)")
         lines = example_lines(parser)
         command = " ".join((invocation, *words))
         if not lines:
             bad.append(f"{name}: no examples in the epilog")
-        bad += [f"{name}: example {line!r} does not start with {command!r}" for line in lines
-                if not (line + " ").startswith(command + " ")]
+        bad += [
+            f"{name}: example {line!r} does not start with {command!r}"
+            for line in lines
+            if not (line + " ").startswith(command + " ")
+        ]
     assert not bad, "\n".join(bad)
 
 
@@ -140,7 +162,7 @@ def test_every_example_parses(key: str, tmp_path: Path, monkeypatch: pytest.Monk
     n = 0
     for _words, parser in walk(make()):
         for line in example_lines(parser):
-            argv = shlex.split(line, comments=True)[len(invocation.split()):]
+            argv = shlex.split(line, comments=True)[len(invocation.split()) :]
             try:
                 make().parse_args(argv)
             except SystemExit as exc:

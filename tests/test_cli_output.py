@@ -50,7 +50,10 @@ def test_target_at_inside_a_building_is_one_line(genome: Path, capsys: pytest.Ca
 def test_target_at_off_the_map_and_in_free_space(genome: Path, capsys: pytest.CaptureFixture[str]) -> None:
     capsys.readouterr()
     assert gs_main(["replay", str(genome), "--map", "downtown", "--target-at", "900,100"]) == 2
-    assert capsys.readouterr().err == "mav-gs: error: --target-at 900.0,100.0 is outside map 'downtown' (710 x 760 m)\n"
+    assert (
+        capsys.readouterr().err
+        == "mav-gs: error: --target-at 900.0,100.0 is outside map 'downtown' (710 x 760 m)\n"
+    )
     assert gs_main(["replay", str(genome), "--map", "plain", "--target-at", "300,200", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["target"]["state"] in ("untagged", "captured")
 
@@ -61,12 +64,16 @@ def test_swarm_refuses_a_target_inside_a_building_before_starting_anything() -> 
     from sitl.swarm import build_parser
 
     x, y = _inside_a_building("defense")
-    args = build_parser().parse_args(["up", "--genome", "g.npz", "--map", "defense", "--target-at", f"{x},{y}"])
+    args = build_parser().parse_args(
+        ["up", "--genome", "g.npz", "--map", "defense", "--target-at", f"{x},{y}"]
+    )
     with pytest.raises(ScenarioError, match=r"^--target-at .* is inside a building of map 'defense'$"):
         scenario_from_args(args)
 
 
-def test_replay_summary_words_each_tag_by_its_outcome(genome: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_replay_summary_words_each_tag_by_its_outcome(
+    genome: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """A tag within TAG_RADIUS_M reads 'hit the target', a farther one 'missed'; never 'tagged at'."""
     argv = ["replay", str(genome), "--map", "plain", "--seed", "3"]
     capsys.readouterr()
@@ -75,8 +82,10 @@ def test_replay_summary_words_each_tag_by_its_outcome(genome: Path, capsys: pyte
     assert gs_main(argv) == 0
     lines = capsys.readouterr().out.splitlines()
     assert "tagged at" not in "\n".join(lines)
-    assert lines[0].endswith(f"{out['steps']} steps, target {out['target']['state']}, ending at "
-                             f"({out['target']['position_m'][0]:.1f}, {out['target']['position_m'][1]:.1f})")
+    assert lines[0].endswith(
+        f"{out['steps']} steps, target {out['target']['state']}, ending at "
+        f"({out['target']['position_m'][0]:.1f}, {out['target']['position_m'][1]:.1f})"
+    )
     misses = 0
     for m in out["mavs"]:
         line = next(li for li in lines if li.startswith(f"  MAV {m['id']}: "))
@@ -103,10 +112,22 @@ def test_output_into_a_pipe_closed_early_ends_quietly(tmp_path: Path) -> None:
     writes (its output is far longer than a pipe holds); stderr stays empty, exit status 141."""
     path = tmp_path / "long.npz"
     lay = layout_for(False)
-    save_genome(path, GenomeFile(genome=np.zeros(lay.genome_length), layout=lay, experiment="long",
-                                 provenance={"notes": [f"line {i}" for i in range(20_000)]}))
-    writer = subprocess.Popen([sys.executable, "-m", "ground_station.cli", "genome", "show", str(path)],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, cwd=tmp_path)
+    save_genome(
+        path,
+        GenomeFile(
+            genome=np.zeros(lay.genome_length),
+            layout=lay,
+            experiment="long",
+            provenance={"notes": [f"line {i}" for i in range(20_000)]},
+        ),
+    )
+    writer = subprocess.Popen(
+        [sys.executable, "-m", "ground_station.cli", "genome", "show", str(path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=ENV,
+        cwd=tmp_path,
+    )
     first = writer.stdout.readline()
     writer.stdout.close()  # the reader is gone
     err = writer.stderr.read().decode()
@@ -119,8 +140,13 @@ def test_output_into_a_pipe_closed_early_ends_quietly(tmp_path: Path) -> None:
 def test_output_into_a_pipe_closed_at_once_ends_quietly(genome: Path, tmp_path: Path) -> None:
     """The short output of `genome show` is written when the command returns, after the reader
     has gone (`... | true`): the write fails inside mav-gs's net, not at the interpreter's exit."""
-    writer = subprocess.Popen([sys.executable, "-m", "ground_station.cli", "genome", "show", str(genome)],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, cwd=tmp_path)
+    writer = subprocess.Popen(
+        [sys.executable, "-m", "ground_station.cli", "genome", "show", str(genome)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=ENV,
+        cwd=tmp_path,
+    )
     writer.stdout.close()
     err = writer.stderr.read().decode()
     rc = writer.wait(timeout=120)
@@ -136,6 +162,7 @@ def test_swarm_programs_end_quietly_on_a_closed_pipe(capsys: pytest.CaptureFixtu
 
     saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
+
         def cut_off() -> int:
             raise BrokenPipeError(32, "Broken pipe")
 

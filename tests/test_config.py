@@ -152,11 +152,14 @@ def test_keys_added_later_are_written_only_off_their_default():
 def test_variants_are_shipped_apart_from_the_paper():
     names = [n for n, _ in list_variants()]
     bases = ["B-evader", "B-fixed", "C-scaled", "C-unscaled"]
-    assert names == sorted([f"{b}-beta-team" for b in bases] + [f"{b}-rising-tag" for b in bases]
-                           + [f"{b}-sonar-beam" for b in ("A2", "A5", "prelim-downtown")]
-                           + [f"{b}-beta-approached" for b in bases]
-                           + [f"{b}-beta-closest" for b in bases]
-                           + [f"A{i}-evader-clearance" for i in range(1, 6)])
+    assert names == sorted(
+        [f"{b}-beta-team" for b in bases]
+        + [f"{b}-rising-tag" for b in bases]
+        + [f"{b}-sonar-beam" for b in ("A2", "A5", "prelim-downtown")]
+        + [f"{b}-beta-approached" for b in bases]
+        + [f"{b}-beta-closest" for b in bases]
+        + [f"A{i}-evader-clearance" for i in range(1, 6)]
+    )
     assert not set(names) & {n for n, _ in list_experiments()}
     for name in names:
         # The studies of the tag-at-once optimum are variants of the earlier reading of beta.
@@ -165,7 +168,10 @@ def test_variants_are_shipped_apart_from_the_paper():
             assert v.fitness.beta_without_tag == "team_energy"
             changed = {"fitness": base.fitness}
         elif name.endswith("-beta-approached"):
-            v, base = load_experiment(name), load_experiment(name.replace("-beta-approached", "-beta-closest"))
+            v, base = (
+                load_experiment(name),
+                load_experiment(name.replace("-beta-approached", "-beta-closest")),
+            )
             assert v.fitness.beta_approached_only and not base.fitness.beta_approached_only
             changed = {"fitness": base.fitness}
         elif name.endswith("-beta-closest"):
@@ -184,8 +190,9 @@ def test_variants_are_shipped_apart_from_the_paper():
             v, base = load_experiment(name), load_experiment(name.removesuffix("-sonar-beam"))
             assert v.world.sonar_beam_deg == 30.0 and base.world.sonar_beam_deg == 0.0
             changed = {"world": base.world}
-        assert dataclasses.replace(v, name=base.name, description=base.description,
-                                   **changed) == base  # nothing else differs
+        assert (
+            dataclasses.replace(v, name=base.name, description=base.description, **changed) == base
+        )  # nothing else differs
 
 
 def _check_world_key_added_later(base: str, variant: str, key: str, value: str, bad: tuple[str, ...]):
@@ -211,10 +218,15 @@ def test_sonar_beam_key():
 def test_evader_clearance_key():
     """world.evader_clearance_m: 0 by default, at most 10, refused with a fixed target; a --set
     that makes the target fixed drops it with the divisor."""
-    variant = _check_world_key_added_later("A2", "A2-evader-clearance", "evader_clearance_m", "5.0",
-                                           ("-0.5", "10.5", '"far"'))
-    with pytest.raises(ConfigError, match=r"fx\.toml: 'world\.evader_clearance_m' applies only to world\.target"):
-        loads_experiment('name = "fx"\n[world]\ntarget = "fixed"\nevader_clearance_m = 2.0\n', source="fx.toml")
+    variant = _check_world_key_added_later(
+        "A2", "A2-evader-clearance", "evader_clearance_m", "5.0", ("-0.5", "10.5", '"far"')
+    )
+    with pytest.raises(
+        ConfigError, match=r"fx\.toml: 'world\.evader_clearance_m' applies only to world\.target"
+    ):
+        loads_experiment(
+            'name = "fx"\n[world]\ntarget = "fixed"\nevader_clearance_m = 2.0\n', source="fx.toml"
+        )
     fixed = with_overrides(variant, **{"world.target": "fixed"})
     assert fixed.world.evader_clearance_m == 0.0 and fixed.world.evader_speed_divisor is None
 
@@ -370,4 +382,4 @@ def test_mav_gs_experiments_lists_the_paper_then_the_variants(capsys):
     out = capsys.readouterr().out.splitlines()
     head = out.index("Variants (evolve/experiments/variants/; not part of `--experiments all`):")
     assert [line.split()[0] for line in out[:head] if line.strip()] == [n for n, _ in list_experiments()]
-    assert [line.split()[0] for line in out[head + 1:]] == [n for n, _ in list_variants()]
+    assert [line.split()[0] for line in out[head + 1 :]] == [n for n, _ in list_variants()]

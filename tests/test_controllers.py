@@ -69,8 +69,11 @@ def test_the_echo_genome_tags_one_step_after_its_input_in_the_batch_world():
         for i in range(4):
             if first[i] == 1.0:  # input at step 0 -> tag fires at step 1, its flight ends then
                 assert (out["mavs"][i]["end_reason"], out["mavs"][i]["end_step"]) == ("tag", 2)
-    assert any(ref_bit == 1.0 for e in range(4) for ref_bit in
-               [RefEpisode(plain, e, controller="elman").inputs(i)[1] for i in range(4)])
+    assert any(
+        ref_bit == 1.0
+        for e in range(4)
+        for ref_bit in [RefEpisode(plain, e, controller="elman").inputs(i)[1] for i in range(4)]
+    )
 
 
 def _evolved(experiment: str, generations: int, **over) -> tuple[np.ndarray, list[dict], np.ndarray]:
@@ -82,9 +85,19 @@ def _evolved(experiment: str, generations: int, **over) -> tuple[np.ndarray, lis
     from evolve import run_dir as rd
     from evolve.trainer import Trainer
 
-    cfg = with_overrides(load_experiment(experiment), name=f"{experiment}-elman", controller="elman",
-                         population=20, parents=4, copies=5, generations=generations, tests=4,
-                         checkpoint_every=0, flights_every=0, **over)
+    cfg = with_overrides(
+        load_experiment(experiment),
+        name=f"{experiment}-elman",
+        controller="elman",
+        population=20,
+        parents=4,
+        copies=5,
+        generations=generations,
+        tests=4,
+        checkpoint_every=0,
+        flights_every=0,
+        **over,
+    )
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "run"
         Trainer(cfg, 0, out, handle_sigint=False).run()
@@ -94,7 +107,9 @@ def _evolved(experiment: str, generations: int, **over) -> tuple[np.ndarray, lis
         return gf.genome, rd.read_history(out / rd.HISTORY_FILE), last.state.population
 
 
-def longest_episode(genomes: np.ndarray, plain, coop: bool, divisor, seeds: int = 100) -> tuple[np.ndarray, int]:
+def longest_episode(
+    genomes: np.ndarray, plain, coop: bool, divisor, seeds: int = 100
+) -> tuple[np.ndarray, int]:
     """(genome, episode seed) of the longest episode of any of ``genomes`` on seeds 0 .. seeds-1."""
     ev = BatchEvaluator(plain, cooperative=coop, evader_divisor=divisor, controller="elman")
     stats, _ = ev.evaluate(genomes, np.arange(seeds))
@@ -142,7 +157,9 @@ def test_genome_and_experiment_files_name_the_controller(tmp_path):
     gf = load_genome(p)
     assert gf.controller == "elman" and gf.make_controller() == Elman(9, 18)
     np.testing.assert_array_equal(gf.genome, g)
-    ff = save_genome(tmp_path / "f.npz", GenomeFile(genome=g[:FeedForward(9, 18).genome_length], layout=Layout(9, 18)))
+    ff = save_genome(
+        tmp_path / "f.npz", GenomeFile(genome=g[: FeedForward(9, 18).genome_length], layout=Layout(9, 18))
+    )
     with np.load(ff) as z:
         assert "controller" not in z.files  # the paper's net: files as before
     cfg = loads_experiment('[network]\ncontroller = "elman"\n', source="x.toml", default_name="x")

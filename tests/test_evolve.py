@@ -26,9 +26,17 @@ from sitl.outcome import outcome_from_stats
 
 def tiny(generations: int = 12, tests: int = 2, checkpoint_every: int = 5, flights_every: int = 5, **kw):
     """A small plain-map experiment: population 20 (best 4 make 5 copies each)."""
-    cfg = with_overrides(load_experiment("prelim-plain"), name="tiny", population=20, parents=4, copies=5,
-                         generations=generations, tests=tests, checkpoint_every=checkpoint_every,
-                         flights_every=flights_every)
+    cfg = with_overrides(
+        load_experiment("prelim-plain"),
+        name="tiny",
+        population=20,
+        parents=4,
+        copies=5,
+        generations=generations,
+        tests=tests,
+        checkpoint_every=checkpoint_every,
+        flights_every=flights_every,
+    )
     return with_overrides(cfg, **kw) if kw else cfg
 
 
@@ -38,8 +46,13 @@ def write_toml(path: Path, cfg) -> Path:
 
 
 def mav_gs(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ground_station.cli", *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "ground_station.cli", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=120,
+    )
 
 
 def run(cfg, seed: int, out: Path, **kw):
@@ -54,7 +67,9 @@ def test_episode_seeds_are_a_pure_function_of_run_seed_generation_and_test():
     assert a.dtype == np.uint64 and a.shape == (4,)
     assert np.array_equal(a, episode_seeds(7, 3, 4))
     # Test t's seed does not depend on how many tests there are (beyond its parity slot).
-    assert np.array_equal(episode_seeds(7, 3, 12)[:6] >> np.uint64(1), episode_seeds(7, 3, 12)[:6] >> np.uint64(1))
+    assert np.array_equal(
+        episode_seeds(7, 3, 12)[:6] >> np.uint64(1), episode_seeds(7, 3, 12)[:6] >> np.uint64(1)
+    )
     assert not np.array_equal(a, episode_seeds(7, 4, 4)), "different generations must differ"
     assert not np.array_equal(a, episode_seeds(8, 3, 4)), "different run seeds must differ"
     assert len(set(episode_seeds(7, 3, 12).tolist())) == 12
@@ -81,8 +96,10 @@ def test_episode_seeds_refuse_bad_arguments():
 def test_downtown_tests_are_twice_inside_twice_outside():
     m = load_map("downtown")
     ev = BatchEvaluator(m)
-    inside = [m.enclosure.contains(__import__("shapely").geometry.Point(*ev.target_for_seed(int(s))))
-              for s in episode_seeds(5, 2, 4)]
+    inside = [
+        m.enclosure.contains(__import__("shapely").geometry.Point(*ev.target_for_seed(int(s))))
+        for s in episode_seeds(5, 2, 4)
+    ]
     assert inside == [True, True, False, False]
 
 
@@ -116,7 +133,10 @@ def test_same_seed_gives_byte_identical_history_and_best(tmp_path):
     for name in (rd.HISTORY_FILE, rd.BEST_FILE, rd.CONFIG_FILE):
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
     for g in rd.checkpoint_generations(tmp_path / "a"):
-        assert rd.checkpoint_path(tmp_path / "a", g).read_bytes() == rd.checkpoint_path(tmp_path / "b", g).read_bytes()
+        assert (
+            rd.checkpoint_path(tmp_path / "a", g).read_bytes()
+            == rd.checkpoint_path(tmp_path / "b", g).read_bytes()
+        )
     run(cfg, 12, tmp_path / "c")
     assert (tmp_path / "a" / rd.HISTORY_FILE).read_bytes() != (tmp_path / "c" / rd.HISTORY_FILE).read_bytes()
 
@@ -139,15 +159,20 @@ def test_run_directory_contents(tmp_path):
     assert gf.provenance["episode_seeds"] == [int(s) for s in episode_seeds(4, 11, 2)]
     meta = json.loads((out / rd.RUN_FILE).read_text())
     assert meta["status"] == "finished" and meta["run_seed"] == 4 and meta["generations_done"] == 12
-    assert {"numpy", "numba", "llvmlite"} <= meta["versions"].keys() and "hostname" in meta["host"] and meta["sessions"][0]["wall_s"] >= 0
+    assert (
+        {"numpy", "numba", "llvmlite"} <= meta["versions"].keys()
+        and "hostname" in meta["host"]
+        and meta["sessions"][0]["wall_s"] >= 0
+    )
     # No wall-clock value anywhere but run.json: history.csv and best.npz are pure functions of (cfg, seed).
     ck = rd.read_checkpoint(rd.checkpoint_path(out, 12))
     assert ck.generation == 12 and list(ck.flight_generations) == [0, 5, 10, 11]
 
 
 def test_cooperative_history_has_hit_and_approach_rates(tmp_path):
-    cfg = with_overrides(load_experiment("B-fixed"), population=20, parents=4, generations=3, tests=2,
-                         checkpoint_every=0)
+    cfg = with_overrides(
+        load_experiment("B-fixed"), population=20, parents=4, generations=3, tests=2, checkpoint_every=0
+    )
     run(cfg, 0, tmp_path / "b")
     rows = rd.read_history(tmp_path / "b" / rd.HISTORY_FILE)
     assert "hit_pct" in rows[0] and "approach_pct" in rows[0] and len(rows) == 3
@@ -280,7 +305,12 @@ def test_resolve_replay_reproduces_the_generations_own_episode(tmp_path):
         assert rs.team == team and rs.fitness == res.fitness[team]
         assert np.array_equal(rs.genome, res.genomes[team])
         assert rs.seed == int(episode_seeds(21, g, 4)[t]) == int(res.seeds[t])
-        assert (rs.map_name, rs.cooperative, rs.evader_divisor, rs.experiment) == ("plain", False, None, "tiny")
+        assert (rs.map_name, rs.cooperative, rs.evader_divisor, rs.experiment) == (
+            "plain",
+            False,
+            None,
+            "tiny",
+        )
         stats, _ = ev.evaluate(rs.genome[None, :], np.array([rs.seed], dtype=np.uint64))
         kw = dict(map_name="plain", seed=rs.seed, cooperative=False)
         assert outcome_from_stats(stats, 0, **kw) == outcome_from_stats(res.stats, team * 4 + t, **kw)
@@ -290,15 +320,21 @@ def test_resolve_replay_reproduces_the_generations_own_episode(tmp_path):
         resolve_replay(out, 3, 4)
 
 
-def _assert_replay_is_the_generations_test(out: Path, res: GenerationResult, generation: int, test: int,
-                                           tests: int, map_name: str) -> None:
+def _assert_replay_is_the_generations_test(
+    out: Path, res: GenerationResult, generation: int, test: int, tests: int, map_name: str
+) -> None:
     """`mav-gs replay RUN --generation G --test T --json` says what generation G's evaluation gave
     its best team on test T."""
     r = mav_gs("replay", str(out), "--generation", str(generation), "--test", str(test), "--json")
     assert r.returncode == 0, r.stderr
     got = json.loads(r.stdout)
-    want = outcome_from_stats(res.stats, res.best_team * tests + test, map_name=map_name,
-                              seed=int(res.seeds[test]), cooperative=False)
+    want = outcome_from_stats(
+        res.stats,
+        res.best_team * tests + test,
+        map_name=map_name,
+        seed=int(res.seeds[test]),
+        cooperative=False,
+    )
     assert {k: got[k] for k in want} == want
 
 
@@ -316,8 +352,17 @@ def test_replay_of_a_run_directory_keeps_the_evader_clearance(tmp_path):
     `mav-gs replay` of a training test gives the outcome the generation's evaluation gave. (That
     the clearance changes a flight, through the same replay command, is shown with an evolved
     team in test_swarm_parity.)"""
-    cfg = with_overrides(load_experiment("A2-evader-clearance"), name="tinyc", population=20, parents=4, copies=5,
-                         generations=4, tests=2, checkpoint_every=5, flights_every=5)
+    cfg = with_overrides(
+        load_experiment("A2-evader-clearance"),
+        name="tinyc",
+        population=20,
+        parents=4,
+        copies=5,
+        generations=4,
+        tests=2,
+        checkpoint_every=5,
+        flights_every=5,
+    )
     out = tmp_path / "run"
     seen: dict[int, GenerationResult] = {}
     run(cfg, 4, out, on_result=lambda r: seen.__setitem__(r.generation, r))

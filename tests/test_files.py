@@ -67,9 +67,13 @@ def test_no_module_but_maps_files_renames_a_file_into_place():
         for path in sorted((ROOT / pkg).rglob("*.py")):
             rel = path.relative_to(ROOT).as_posix()
             for node in ast.walk(ast.parse(path.read_text(), rel)):
-                if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
-                        and node.func.attr in ("replace", "rename") and isinstance(node.func.value, ast.Name)
-                        and node.func.value.id == "os"):
+                if (
+                    isinstance(node, ast.Call)
+                    and isinstance(node.func, ast.Attribute)
+                    and node.func.attr in ("replace", "rename")
+                    and isinstance(node.func.value, ast.Name)
+                    and node.func.value.id == "os"
+                ):
                     found.append(f"{rel}:{node.lineno}")
     allowed = {"maps/files.py"}
     rest = [f for f in found if f.split(":")[0] not in allowed]

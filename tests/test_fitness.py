@@ -42,7 +42,9 @@ def dead(reason: int, energy: float = 0.0) -> tuple:
     return (reason, None, energy)
 
 
-def make_stats(episodes: list[tuple[int, list[tuple]]], start_m=None, end_m=None, end_step=None) -> EpisodeStats:
+def make_stats(
+    episodes: list[tuple[int, list[tuple]]], start_m=None, end_m=None, end_step=None
+) -> EpisodeStats:
     """episodes: (target_state, [(end_reason, tag_distance or None, energy_left)] * 4), team-major.
     start_m / end_m: optional [E, 4] MAV-target distances at the start / end (default 400 / 400).
     Episode e runs 10 * (e + 1) steps; end_step: optional [E, 4] steps flown (default: every MAV
@@ -165,8 +167,9 @@ def test_beta_approached_only_variant():
     assert closest(at_once, 12)[0] == pytest.approx(4997.86 / 50.0)
     assert fitness_for("cooperative", beta_approached_only=True, beta_of="closest_tag")(at_once, 12)[0] == 0.0
     plain = closest(stats, 4)[0]
-    assert fitness_for("cooperative", beta_approached_only=True, beta_of="closest_tag")(stats, 4)[0] == pytest.approx(
-        plain - (4997.86 + 4100.0) / 4 / 50.0)
+    assert fitness_for("cooperative", beta_approached_only=True, beta_of="closest_tag")(stats, 4)[
+        0
+    ] == pytest.approx(plain - (4997.86 + 4100.0) / 4 / 50.0)
     with pytest.raises(ValueError, match="beta_of='closest_tag'"):
         fitness_for("cooperative", beta_approached_only=True)(stats, 4)
 
@@ -185,7 +188,11 @@ def test_fitness_for_applies_the_beta_choice(kind):
     assert fitness_for(kind) is FITNESS[kind]
     plain = fitness_for(kind, beta_of="closest_tag")(stats, 2)
     alt = fitness_for(kind, "team_energy", beta_of="closest_tag")(stats, 2)
-    db = (episode_measures(stats, "team_energy")["beta"] - episode_measures(stats)["beta"]).reshape(2, 2).mean(axis=1)
+    db = (
+        (episode_measures(stats, "team_energy")["beta"] - episode_measures(stats)["beta"])
+        .reshape(2, 2)
+        .mean(axis=1)
+    )
     divisor = 10.0 if kind == "generalization" else 50.0
     assert db[0] > 1000.0  # the test without a tag: beta 0 -> the team's mean energy
     np.testing.assert_allclose(alt - plain, db / divisor, rtol=1e-12)
@@ -349,12 +356,22 @@ def test_distance_readings_of_table1_by_hand() -> None:
     from evolve.study.measures import DISTANCE_READINGS, distance_readings
 
     stats = make_stats(
-        [(CAPTURED, [tag(1.5, 3000.0), F, F, F]),  # closest 1.5; tags: 1.5
-         (UNTAGGED, [dead(EDGE), tag(40.0, 2000.0), tag(10.0, 2500.0), dead(BUILDING)]),  # closest 10; 40, 10
-         (UNTAGGED, [dead(ENERGY), dead(COLLISION), dead(COLLISION), dead(LOST)]),  # no tag: alpha = DIAG
-         (UNTAGGED, [tag(30.0, 100.0), F, F, F])],  # closest 30
-        end_m=[[1.5, 100.0, 200.0, 300.0], [50.0, 40.0, 10.0, 70.0], [400.0, 500.0, 600.0, 700.0],
-               [30.0, 10.0, 10.0, 10.0]])
+        [
+            (CAPTURED, [tag(1.5, 3000.0), F, F, F]),  # closest 1.5; tags: 1.5
+            (
+                UNTAGGED,
+                [dead(EDGE), tag(40.0, 2000.0), tag(10.0, 2500.0), dead(BUILDING)],
+            ),  # closest 10; 40, 10
+            (UNTAGGED, [dead(ENERGY), dead(COLLISION), dead(COLLISION), dead(LOST)]),  # no tag: alpha = DIAG
+            (UNTAGGED, [tag(30.0, 100.0), F, F, F]),
+        ],  # closest 30
+        end_m=[
+            [1.5, 100.0, 200.0, 300.0],
+            [50.0, 40.0, 10.0, 70.0],
+            [400.0, 500.0, 600.0, 700.0],
+            [30.0, 10.0, 10.0, 10.0],
+        ],
+    )
     r = distance_readings(stats, tests=2)  # blocks: episodes (0, 1) and (2, 3)
     assert list(r) == [k for readings in DISTANCE_READINGS.values() for k, _ in readings]
     assert r["closest_tag_tagged_tests_m"] == pytest.approx((1.5 + 10.0 + 30.0) / 3)
@@ -372,8 +389,12 @@ def test_distance_readings_of_table1_by_hand() -> None:
 def test_two_hits_pct_by_hand() -> None:
     from evolve.study.measures import two_hits_pct
 
-    stats = make_stats([(CAPTURED, [tag(1.5, 1.0), tag(2.2, 1.0), F, F]),  # two counted tags (2.2 m counts)
-                        (TAGGED, [tag(1.0, 1.0), tag(2.3, 1.0), F, F]),  # one: 2.3 m misses
-                        (UNTAGGED, [tag(0.5, 1.0), tag(0.7, 1.0), tag(0.9, 1.0), F]),  # three, too far apart
-                        (UNTAGGED, [F, F, F, F])])
+    stats = make_stats(
+        [
+            (CAPTURED, [tag(1.5, 1.0), tag(2.2, 1.0), F, F]),  # two counted tags (2.2 m counts)
+            (TAGGED, [tag(1.0, 1.0), tag(2.3, 1.0), F, F]),  # one: 2.3 m misses
+            (UNTAGGED, [tag(0.5, 1.0), tag(0.7, 1.0), tag(0.9, 1.0), F]),  # three, too far apart
+            (UNTAGGED, [F, F, F, F]),
+        ]
+    )
     assert two_hits_pct(stats) == 50.0

@@ -37,14 +37,18 @@ def stats_of(episodes, diagonal_m: float = 1000.0) -> EpisodeStats:
     """One EpisodeStats of finished ``Episode`` objects, in order (start distances unused: 0)."""
     n = episodes[0].x_m.shape[0]
     return EpisodeStats(
-        end_reason=np.stack([ep.reason for ep in episodes]), end_step=np.stack([ep.end_step for ep in episodes]),
+        end_reason=np.stack([ep.reason for ep in episodes]),
+        end_step=np.stack([ep.end_step for ep in episodes]),
         end_pos_m=np.stack([np.c_[ep.x_m, ep.y_m] for ep in episodes]),
         energy_left=np.stack([ep.energy for ep in episodes]),
         tag_distance_m=np.stack([ep.tag_distance_m for ep in episodes]),
-        start_distance_m=np.zeros((len(episodes), n)), end_distance_m=np.zeros((len(episodes), n)),
+        start_distance_m=np.zeros((len(episodes), n)),
+        end_distance_m=np.zeros((len(episodes), n)),
         target_state=np.array([ep.state for ep in episodes]),
         target_pos_m=np.array([(ep.tx_m, ep.ty_m) for ep in episodes]),
-        steps=np.array([ep.k for ep in episodes]), diagonal_m=diagonal_m)
+        steps=np.array([ep.k for ep in episodes]),
+        diagonal_m=diagonal_m,
+    )
 
 
 def two_step_capture(first_m: float = 0.5, second_m: float = 1.0, gap: int = 10):
@@ -65,7 +69,9 @@ def two_step_capture(first_m: float = 0.5, second_m: float = 1.0, gap: int = 10)
 def test_capture_beta_is_the_capturing_mavs_energy_not_the_first_taggers():
     ep = two_step_capture()
     stats = stats_of([ep])
-    assert ep.tag_distance_m[0] == pytest.approx(0.5, abs=1e-9) and ep.tag_distance_m[1] == pytest.approx(1.0, abs=1e-9)
+    assert ep.tag_distance_m[0] == pytest.approx(0.5, abs=1e-9) and ep.tag_distance_m[1] == pytest.approx(
+        1.0, abs=1e-9
+    )
     # the first tagger flew 1 step, the capturing one 11; the closest tag is the first (0.5 m)
     assert capturer_energy(stats)[0] == energy_after(11) == ep.energy[1]
     assert episode_measures(stats, beta_of="capturer")["beta"][0] == energy_after(11)
@@ -74,13 +80,18 @@ def test_capture_beta_is_the_capturing_mavs_energy_not_the_first_taggers():
     f = fitness_cooperative(stats, 1)[0]
     assert f == pytest.approx(OMEGA / 4 + OMEGA / 2 + OMEGA + 10.0 + energy_after(11) / 50.0, rel=1e-12)
     assert fitness_cooperative(stats, 1, beta_of="closest_tag")[0] - f == pytest.approx(
-        (energy_after(1) - energy_after(11)) / 50.0, rel=1e-9)
+        (energy_after(1) - energy_after(11)) / 50.0, rel=1e-9
+    )
 
 
 def test_two_tags_in_one_step_capture_beta_of_that_step():
     tx, ty = 100.0, 100.0
-    ep = episode(make_map(200, 200), [(tx - 1.05, ty - L, NORTH), (tx + 1.05, ty - L, NORTH), (20.0, 20.0, NORTH)],
-                 target=(tx, ty), cooperative=True)
+    ep = episode(
+        make_map(200, 200),
+        [(tx - 1.05, ty - L, NORTH), (tx + 1.05, ty - L, NORTH), (20.0, 20.0, NORTH)],
+        target=(tx, ty),
+        cooperative=True,
+    )
     ep.step([0.0] * 3, [True, True, False])
     assert ep.state == CAPTURED and list(ep.reason[:2]) == [TAG, TAG]
     assert capturer_energy(stats_of([ep]))[0] == energy_after(1)
@@ -90,8 +101,12 @@ def test_a_hit_that_does_not_capture_adds_nothing_to_beta():
     """A first tag whose window runs out, and then every MAV ends: no capture, beta 0 (the earlier
     reading gives the hitter's energy)."""
     tx, ty = 100.0, 100.0
-    ep = episode(make_map(200, 200), [(tx - 0.5, ty - L, NORTH), (150.0, 150.0, NORTH)], target=(tx, ty),
-                 cooperative=True)
+    ep = episode(
+        make_map(200, 200),
+        [(tx - 0.5, ty - L, NORTH), (150.0, 150.0, NORTH)],
+        target=(tx, ty),
+        cooperative=True,
+    )
     ep.step([0.0, 0.0], [True, False])
     ep.step([0.0, 0.0], [False, True])  # the other one tags far away
     assert ep.over and ep.state == TAGGED
@@ -123,8 +138,14 @@ def test_beta_is_averaged_over_all_the_tests():
     capture = two_step_capture()
     misses = []
     for x in (30.0, 60.0, 90.0):  # every MAV ends at the west edge of the map, no tag
-        misses.append(episode(make_map(200, 200), [(x, 50.0, 3 * math.pi / 2)] * 1 + [(x, 150.0, 3 * math.pi / 2)] * 2,
-                              target=(100.0, 100.0), cooperative=True))
+        misses.append(
+            episode(
+                make_map(200, 200),
+                [(x, 50.0, 3 * math.pi / 2)] * 1 + [(x, 150.0, 3 * math.pi / 2)] * 2,
+                target=(100.0, 100.0),
+                cooperative=True,
+            )
+        )
     for ep in misses:
         while not ep.over:
             ep.step([0.0] * 3, [False] * 3)
@@ -139,8 +160,9 @@ def test_beta_is_averaged_over_all_the_tests():
 def test_capturer_energy_refuses_a_capture_without_a_capturing_hit():
     ep = two_step_capture()
     stats = stats_of([ep])
-    bad = EpisodeStats(**{**{k: getattr(stats, k) for k in stats.__dataclass_fields__},
-                          "end_step": np.array([[1, 5, 11]])})
+    bad = EpisodeStats(
+        **{**{k: getattr(stats, k) for k in stats.__dataclass_fields__}, "end_step": np.array([[1, 5, 11]])}
+    )
     with pytest.raises(ValueError, match="captured episode without a hit in its last step"):
         capturer_energy(bad)
 
@@ -153,11 +175,17 @@ def test_fitness_2_experiments_default_to_the_papers_beta_and_the_variants_keep_
     for name in ("A1", "prelim-plain", "D-defense"):  # (1) and (3): the closest tagger
         assert load_experiment(name).fitness.beta_of == "closest_tag"
     # a user's own file with fitness (2) and no beta_of gets the paper's reading
-    mine = loads_experiment('[world]\ncooperative = true\n[network]\nhidden = 18\n[fitness]\nkind = "cooperative"\n',
-                            source="mine.toml", default_name="mine")
+    mine = loads_experiment(
+        '[world]\ncooperative = true\n[network]\nhidden = 18\n[fitness]\nkind = "cooperative"\n',
+        source="mine.toml",
+        default_name="mine",
+    )
     assert mine.fitness.beta_of == "capturer"
     # switching the kind by override follows the new kind's default
-    assert with_overrides(load_experiment("A1"), kind="cooperative", cooperative=True).fitness.beta_of == "capturer"
+    assert (
+        with_overrides(load_experiment("A1"), kind="cooperative", cooperative=True).fitness.beta_of
+        == "capturer"
+    )
     assert with_overrides(load_experiment("B-fixed"), kind="individual").fitness.beta_of == "closest_tag"
 
 
@@ -177,6 +205,8 @@ def test_a_record_without_the_key_reads_as_the_earlier_reading_and_digests_stay(
 @pytest.mark.parametrize("key", ['beta_without_tag = "team_energy"', "beta_approached_only = true"])
 def test_closest_tag_readings_are_refused_with_the_capturer(key):
     text = f'[world]\ncooperative = true\n[network]\nhidden = 18\n[fitness]\nkind = "cooperative"\n{key}\n'
-    with pytest.raises(ConfigError, match=r"mine\.toml: 'fitness\.beta_.*needs fitness\.beta_of = 'closest_tag'"):
+    with pytest.raises(
+        ConfigError, match=r"mine\.toml: 'fitness\.beta_.*needs fitness\.beta_of = 'closest_tag'"
+    ):
         loads_experiment(text, source="mine.toml", default_name="mine")
     assert loads_experiment(text + 'beta_of = "closest_tag"\n', source="mine.toml", default_name="mine")

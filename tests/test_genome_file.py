@@ -12,7 +12,9 @@ from autopilot.network import layout_for
 
 def _gf(trigger: str = "level") -> GenomeFile:
     lay = layout_for(True)
-    return GenomeFile(genome=np.linspace(-1, 1, lay.genome_length), layout=lay, experiment="t", tag_trigger=trigger)
+    return GenomeFile(
+        genome=np.linspace(-1, 1, lay.genome_length), layout=lay, experiment="t", tag_trigger=trigger
+    )
 
 
 def test_tag_trigger_round_trip_and_level_files_carry_no_field(tmp_path):
@@ -36,7 +38,9 @@ def test_unknown_tag_trigger_is_refused_naming_file_and_field(tmp_path):
     data["tag_trigger"] = np.array("edge")
     with open(tmp_path / "edited.npz", "wb") as fh:
         np.savez(fh, **data)
-    with pytest.raises(GenomeError, match=r"edited\.npz: field 'tag_trigger' is 'edge', expected one of level, rising"):
+    with pytest.raises(
+        GenomeError, match=r"edited\.npz: field 'tag_trigger' is 'edge', expected one of level, rising"
+    ):
         load_genome(tmp_path / "edited.npz")
 
 

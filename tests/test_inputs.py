@@ -59,7 +59,9 @@ def _edge_crowded(rng, n, heading):
 def test_fast_sector_equals_exact_near_every_edge_with_worst_hints():
     rng = np.random.default_rng(20091)
     n = 2_000_000
-    headings = np.round(rng.uniform(0.0, 2 * math.pi, n) * 18000.0 / math.pi) * math.pi / 18000.0  # wire values
+    headings = (
+        np.round(rng.uniform(0.0, 2 * math.pi, n) * 18000.0 / math.pi) * math.pi / 18000.0
+    )  # wire values
     offsets = rng.choice([-1.0, 1.0], n) * HEADING_HINT_RAD * rng.uniform(0.9, 1.0, n)
     angles = _edge_crowded(rng, n, headings)
     dists = rng.uniform(0.0, 1000.0, n)
@@ -85,8 +87,16 @@ def test_fast_sector_equals_exact_in_the_worlds_case():
 def test_sector_meaning_and_degenerate_cases():
     """0 ahead, 2 right, 4 behind, 6 left for a north-facing MAV; a target at the own position
     falls back to the formula (atan2(0, 0) = 0)."""
-    for (dx, dy), want in (((0.0, 10.0), 0), ((10.0, 10.0), 1), ((10.0, 0.0), 2), ((10.0, -10.0), 3),
-                           ((0.0, -10.0), 4), ((-10.0, -10.0), 5), ((-10.0, 0.0), 6), ((-10.0, 10.0), 7)):
+    for (dx, dy), want in (
+        ((0.0, 10.0), 0),
+        ((10.0, 10.0), 1),
+        ((10.0, 0.0), 2),
+        ((10.0, -10.0), 3),
+        ((0.0, -10.0), 4),
+        ((-10.0, -10.0), 5),
+        ((-10.0, 0.0), 6),
+        ((-10.0, 10.0), 7),
+    ):
         assert bearing_sector(dx, dy, 0.0, 0.0, 1.0) == want == bearing_sector_exact(dx, dy, 0.0)
     for h in (0.0, 1.0, 3.0, 5.5):
         assert bearing_sector(0.0, 0.0, h, math.sin(h), math.cos(h)) == bearing_sector_exact(0.0, 0.0, h)

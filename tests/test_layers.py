@@ -33,8 +33,14 @@ def _lint_imports_exe() -> str:
 
 def _lint_imports(cwd: Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(cwd)}  # grimp finds the packages under cwd, not another copy
-    return subprocess.run([_lint_imports_exe(), "--no-logo", "--no-cache"], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=180)
+    return subprocess.run(
+        [_lint_imports_exe(), "--no-logo", "--no-cache"],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
 
 
 def _copy_tree(dest: Path) -> Path:
@@ -159,15 +165,27 @@ def test_strongly_connected_finds_a_cycle():
 # The one dynamic import allowed: the controller plugin mechanism (``controller_class`` imports the
 # module a genome or experiment file names, ``module:Class``; documented in autopilot/controller.py).
 ALLOWED_DYNAMIC = {("autopilot/controller.py", "controller_class")}
-_DYNAMIC = {"import_module", "__import__", "spec_from_file_location", "module_from_spec", "SourceFileLoader",
-            "run_module", "run_path", "reload"}
+_DYNAMIC = {
+    "import_module",
+    "__import__",
+    "spec_from_file_location",
+    "module_from_spec",
+    "SourceFileLoader",
+    "run_module",
+    "run_path",
+    "reload",
+}
 _HIDING = {"ImportError", "ModuleNotFoundError"}
 
 
 def _names(node: ast.AST | None) -> set[str]:
     if node is None:
         return set()
-    return {n.id if isinstance(n, ast.Name) else n.attr for n in ast.walk(node) if isinstance(n, (ast.Name, ast.Attribute))}
+    return {
+        n.id if isinstance(n, ast.Name) else n.attr
+        for n in ast.walk(node)
+        if isinstance(n, (ast.Name, ast.Attribute))
+    }
 
 
 def _findings(path: Path, rel: str) -> list[str]:
@@ -201,7 +219,8 @@ def test_no_hidden_or_dynamic_imports():
 
 def test_the_checker_of_hidden_imports_can_fail(tmp_path):
     p = tmp_path / "x.py"
-    p.write_text(textwrap.dedent("""
+    p.write_text(
+        textwrap.dedent("""
         import importlib
         try:
             import foo
@@ -209,7 +228,8 @@ def test_the_checker_of_hidden_imports_can_fail(tmp_path):
             foo = None
         def f():
             return importlib.import_module("bar"), __import__("baz")
-    """))
+    """)
+    )
     assert len(_findings(p, "x.py")) == 3
 
 
@@ -236,7 +256,9 @@ print(json.dumps({{"root": str(jit._ROOT), "sources": jit.KERNEL_SOURCES, "cache
 
 def _run_py(code: str, cwd: Path, extra_env: dict[str, str] | None = None) -> dict:
     env = {**os.environ, "PYTHONPATH": str(cwd), **(extra_env or {})}
-    r = subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True, text=True, timeout=300
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     return json.loads(r.stdout.strip().splitlines()[-1])
 
@@ -246,16 +268,27 @@ def test_every_kernel_caches_into_the_digest_of_its_own_sources():
     its source file among the digested files and caches into the digest directory."""
     got = _run_py(_LIST_DISPATCHERS.format(packages=PACKAGES), ROOT)
     sources = set(got["sources"])
-    assert {"maps/jit.py", "maps/constants.py", "sitl/params.py", "sitl/world.py", "evolve/evaluator.py",
-            "autopilot/network.py", "autopilot/elman.py"} <= sources
+    assert {
+        "maps/jit.py",
+        "maps/constants.py",
+        "sitl/params.py",
+        "sitl/world.py",
+        "evolve/evaluator.py",
+        "autopilot/network.py",
+        "autopilot/elman.py",
+    } <= sources
     assert len(got["seen"]) > 20
     for module, attr, filename, cache in got["seen"]:
         rel = Path(filename).resolve().relative_to(got["root"]).as_posix()
         assert rel in sources, f"{module}.{attr}: {rel} is not digested"
-        assert cache is not None and cache.startswith(got["cache_dir"]), f"{module}.{attr} caches into {cache}"
+        assert cache is not None and cache.startswith(got["cache_dir"]), (
+            f"{module}.{attr} caches into {cache}"
+        )
 
 
-_DIGEST = 'import json, maps.jit as j; print(json.dumps({"sources": j.KERNEL_SOURCES, "cache_dir": j.CACHE_DIR}))'
+_DIGEST = (
+    'import json, maps.jit as j; print(json.dumps({"sources": j.KERNEL_SOURCES, "cache_dir": j.CACHE_DIR}))'
+)
 
 
 def test_a_new_kernel_module_changes_the_cache_key(tmp_path):
@@ -264,7 +297,9 @@ def test_a_new_kernel_module_changes_the_cache_key(tmp_path):
     here = _run_py(_DIGEST, ROOT, env)
     before = _run_py(_DIGEST, copy, env)
     assert before == here  # the key depends on the sources' content, not on where they lie
-    (copy / "evolve" / "planted.py").write_text("from maps.jit import kernel\n\n\n@kernel\ndef f(x):\n    return x\n")
+    (copy / "evolve" / "planted.py").write_text(
+        "from maps.jit import kernel\n\n\n@kernel\ndef f(x):\n    return x\n"
+    )
     after = _run_py(_DIGEST, copy, env)
     assert "evolve/planted.py" in after["sources"] and after["cache_dir"] != before["cache_dir"]
     with open(copy / "maps" / "constants.py", "a") as f:  # a constant a kernel reads is part of the key too

@@ -64,8 +64,9 @@ from sitl.vehicle_link import (
 USER_KEY = bytes(range(32))
 AUTOPILOT_KEY = bytes(range(100, 132))
 STEER = dict(target_system=1, target_component=VEHICLE_COMPID, type_mask=195, q=[1.0, 0.0, 0.0, 0.0])
-CAPABILITIES = dict(target_system=1, target_component=1, command=mavdef.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
-                    param1=1.0)
+CAPABILITIES = dict(
+    target_system=1, target_component=1, command=mavdef.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, param1=1.0
+)
 
 
 # ---------------------------------------------------------------- parsing
@@ -87,10 +88,15 @@ def _scan_reference(data: bytes) -> list[bytes]:
         elif data[i] == 0xFE and i + 8 <= n:
             plen = data[i + 1]
             total, msgid, crc_at = 8 + plen, data[i + 5], i + 6 + plen
-        if (total is not None and i + total <= n and msgid in CRC_EXTRA and plen <= MSGS_BY_ID[msgid].unpacker.size
-                and x25crc(data[i + 1:crc_at] + bytes((CRC_EXTRA[msgid],)))
-                == data[crc_at] | (data[crc_at + 1] << 8)):
-            out.append(data[i:i + total])
+        if (
+            total is not None
+            and i + total <= n
+            and msgid in CRC_EXTRA
+            and plen <= MSGS_BY_ID[msgid].unpacker.size
+            and x25crc(data[i + 1 : crc_at] + bytes((CRC_EXTRA[msgid],)))
+            == data[crc_at] | (data[crc_at + 1] << 8)
+        ):
+            out.append(data[i : i + total])
             i += total
         else:
             i += 1
@@ -102,8 +108,12 @@ def _worst_cases(n: int) -> dict[str, bytes]:
     candidate that passes every check but the CRC (MAVLink 1 HEARTBEAT headers with plen 0), or
     MAVLink 2 FILE_TRANSFER_PROTOCOL headers (250-byte payload claimed) every 10 bytes."""
     ftp_header = bytes((0xFD, 250, 0, 0, 0, 1, 1, 110, 0, 0))
-    return {"0xFE": b"\xfe" * n, "0xFD": b"\xfd" * n, "FE 00": (b"\xfe\x00" * n)[:n],
-            "FTP headers": (ftp_header * n)[:n]}
+    return {
+        "0xFE": b"\xfe" * n,
+        "0xFD": b"\xfd" * n,
+        "FE 00": (b"\xfe\x00" * n)[:n],
+        "FTP headers": (ftp_header * n)[:n],
+    }
 
 
 def test_oversize_datagram_is_refused_unparsed_and_counted():
@@ -129,7 +139,10 @@ def test_parse_crc_work_is_linear_however_many_magic_bytes(monkeypatch):
         return real(buf, value)
 
     valid = Encoder(1, 1).encode("DISTANCE_SENSOR", current_distance=300, id=1) * 100  # 100 frames
-    cases = {**_worst_cases(65507), "valid, then FTP headers": valid + _worst_cases(65507 - len(valid))["FTP headers"]}
+    cases = {
+        **_worst_cases(65507),
+        "valid, then FTP headers": valid + _worst_cases(65507 - len(valid))["FTP headers"],
+    }
     for name, data in cases.items():
         valid_bytes = len(valid) if name.startswith("valid") else 0
         parse_datagram(data, limit=None)  # makes the per-length tables, once per process
@@ -159,11 +172,15 @@ def test_linear_parser_finds_exactly_what_the_byte_by_byte_scan_finds():
     rng = random.Random(11)
     plain = Encoder(1, 191)
     signed = Encoder(2, 1, Signer(USER_KEY, 4))
-    valid = [plain.encode("SET_ATTITUDE_TARGET", time_boot_ms=147, body_yaw_rate=-1.25, **STEER),
-             plain.encode("HEARTBEAT", type=1), plain.encode("DISTANCE_SENSOR", current_distance=1234, id=2),
-             signed.encode("GLOBAL_POSITION_INT", lat=488566898, lon=-23617573, hdg=31700),
-             signed.encode("COMMAND_ACK", command=185, result=0), _v1_frame(0, bytes(range(9))),
-             _v1_frame(mavdef.MAVLINK_MSG_ID_DEBUG, bytes(9))]
+    valid = [
+        plain.encode("SET_ATTITUDE_TARGET", time_boot_ms=147, body_yaw_rate=-1.25, **STEER),
+        plain.encode("HEARTBEAT", type=1),
+        plain.encode("DISTANCE_SENSOR", current_distance=1234, id=2),
+        signed.encode("GLOBAL_POSITION_INT", lat=488566898, lon=-23617573, hdg=31700),
+        signed.encode("COMMAND_ACK", command=185, result=0),
+        _v1_frame(0, bytes(range(9))),
+        _v1_frame(mavdef.MAVLINK_MSG_ID_DEBUG, bytes(9)),
+    ]
     c = ParseCounters()
     found = 0
     for trial in range(4000):
@@ -180,9 +197,13 @@ def test_linear_parser_finds_exactly_what_the_byte_by_byte_scan_finds():
                 parts.append(bytes(m))
             elif kind == 3:
                 v = rng.choice(valid)
-                parts.append(v[:rng.randrange(1, len(v))])
+                parts.append(v[: rng.randrange(1, len(v))])
             else:
-                parts.append(bytes(rng.choice([0xFD, 0xFE, 0x00, 0x01, 0x09, 0xFF]) for _ in range(rng.randrange(1, 40))))
+                parts.append(
+                    bytes(
+                        rng.choice([0xFD, 0xFE, 0x00, 0x01, 0x09, 0xFF]) for _ in range(rng.randrange(1, 40))
+                    )
+                )
         data = b"".join(parts)
         got = [f.raw for f in parse_datagram(data, c)]
         assert got == _scan_reference(data), (trial, data.hex())
@@ -204,9 +225,19 @@ class Rig:
 
     def __init__(self, signing_key: bytes | None = None, autopilot_key: bytes | None = None):
         self.ap, self.tool, self.gs = _udp(), _udp(), _udp()
-        self.link = VehicleLink(0, 0, [("autopilot", self.ap.getsockname()), ("peer0", self.tool.getsockname()),
-                                       ("gs", self.gs.getsockname())], signing_key, 2.0, autopilot_bind_port=0,
-                                autopilot_key=autopilot_key)
+        self.link = VehicleLink(
+            0,
+            0,
+            [
+                ("autopilot", self.ap.getsockname()),
+                ("peer0", self.tool.getsockname()),
+                ("gs", self.gs.getsockname()),
+            ],
+            signing_key,
+            2.0,
+            autopilot_bind_port=0,
+            autopilot_key=autopilot_key,
+        )
         self.tools_addr = self.link.sock.getsockname()
         self.autopilot_addr = self.link.autopilot_sock.getsockname()
 
@@ -226,7 +257,10 @@ class Rig:
         while True:
             stops = self.link.counters.poll_budget_stops
             out.extend(self.link.poll(snap))
-            if self.link.counters.poll_budget_stops == stops and not select.select(self.link.sockets, [], [], 0)[0]:
+            if (
+                self.link.counters.poll_budget_stops == stops
+                and not select.select(self.link.sockets, [], [], 0)[0]
+            ):
                 return out
 
     @staticmethod
@@ -251,8 +285,20 @@ def rig():
 
 
 def _snap() -> Snapshot:
-    return Snapshot(k=3, time_boot_ms=step_time_ms(3), time_usec=0, lat_e7=0, lon_e7=0, hdg_cdeg=0, heading_rad=0.0,
-                    yaw_rate_rad_s=0.0, energy=5000.0, ranges_cm=(3001, 3001, 3001), system_status=4, errors_comm=0)
+    return Snapshot(
+        k=3,
+        time_boot_ms=step_time_ms(3),
+        time_usec=0,
+        lat_e7=0,
+        lon_e7=0,
+        hdg_cdeg=0,
+        heading_rad=0.0,
+        yaw_rate_rad_s=0.0,
+        energy=5000.0,
+        ranges_cm=(3001, 3001, 3001),
+        system_status=4,
+        errors_comm=0,
+    )
 
 
 def test_ports_give_the_autopilot_link_its_own_socket():
@@ -272,8 +318,12 @@ def test_autopilot_command_is_taken_first_whatever_waits_on_the_tools_socket(rig
     gcs = Encoder(GCS_SYSID, GCS_COMPID)
     for _ in range(1000):
         rig.tool.sendto(gcs.encode("COMMAND_LONG", **CAPABILITIES), rig.tools_addr)
-    rig.ap.sendto(Encoder(1, AUTOPILOT_COMPID).encode("SET_ATTITUDE_TARGET", time_boot_ms=step_time_ms(3),
-                                                      body_yaw_rate=0.5, **STEER), rig.autopilot_addr)
+    rig.ap.sendto(
+        Encoder(1, AUTOPILOT_COMPID).encode(
+            "SET_ATTITUDE_TARGET", time_boot_ms=step_time_ms(3), body_yaw_rate=0.5, **STEER
+        ),
+        rig.autopilot_addr,
+    )
     rig.arrived(rig.link.autopilot_sock)
     rig.arrived(rig.link.sock)
     got = rig.link.poll(_snap())
@@ -283,8 +333,11 @@ def test_autopilot_command_is_taken_first_whatever_waits_on_the_tools_socket(rig
     rig.poll_until_idle(_snap())
     handled = rig.link.parse.frames - 1
     assert handled > TOOLS_POLL_DATAGRAMS  # the rest was read by later polls
-    assert rig.link.counters.rate_limited + len(
-        [n for n, _ in rig.received(rig.tool) if n == "AUTOPILOT_VERSION"]) == handled
+    assert (
+        rig.link.counters.rate_limited
+        + len([n for n, _ in rig.received(rig.tool) if n == "AUTOPILOT_VERSION"])
+        == handled
+    )
 
 
 def test_each_poll_is_bounded_in_datagrams_and_time_by_costly_datagrams(rig):
@@ -305,7 +358,9 @@ def test_each_poll_is_bounded_in_datagrams_and_time_by_costly_datagrams(rig):
     assert rig.link.parse.oversize == 9
     alone = ParseCounters()
     parse_datagram(worst, alone)
-    assert alone.bad_crc > 1000 and rig.link.parse.bad_crc == 100 * alone.bad_crc  # every datagram parsed whole
+    assert (
+        alone.bad_crc > 1000 and rig.link.parse.bad_crc == 100 * alone.bad_crc
+    )  # every datagram parsed whole
     assert max(durations) < 0.05, durations  # 2 ms budget + one datagram (~2 ms)
 
 
@@ -328,8 +383,10 @@ def test_answers_are_rate_limited_per_peer_and_another_peer_is_still_answered(ri
     assert len(answers) <= allowed + 2  # (an answer is never cut short: one may overdraw by its 2 frames)
     assert rig.link.counters.rate_limited >= sent - allowed / 2
     # The ground station's link has its own budget.
-    rig.gs.sendto(gcs.encode("PARAM_REQUEST_READ", target_system=1, target_component=1, param_id=b"",
-                             param_index=4), rig.tools_addr)
+    rig.gs.sendto(
+        gcs.encode("PARAM_REQUEST_READ", target_system=1, target_component=1, param_id=b"", param_index=4),
+        rig.tools_addr,
+    )
     rig.arrived(rig.link.sock)
     rig.poll_until_idle(_snap())
     assert [f["param_index"] for n, f in rig.received(rig.gs) if n == "PARAM_VALUE"] == [4]
@@ -353,24 +410,40 @@ def test_nonfinite_and_out_of_range_commands_are_refused_and_counted(rig):
     bad_rates = [math.nan, math.inf, -math.inf, beyond, -beyond, 1e30]
     good_rates = [MAX_BODY_YAW_RATE_RAD_S, -MAX_BODY_YAW_RATE_RAD_S, 0.0]
     for k, rate in enumerate(bad_rates + good_rates):
-        rig.ap.sendto(ap.encode("SET_ATTITUDE_TARGET", time_boot_ms=step_time_ms(k), body_yaw_rate=rate, **STEER),
-                      rig.autopilot_addr)
+        rig.ap.sendto(
+            ap.encode("SET_ATTITUDE_TARGET", time_boot_ms=step_time_ms(k), body_yaw_rate=rate, **STEER),
+            rig.autopilot_addr,
+        )
     bad_steps = [math.nan, math.inf, -1.0, MAX_STEPS + 1.0]
     for step in bad_steps + [5.0]:
-        rig.ap.sendto(ap.encode("COMMAND_LONG", target_system=1, target_component=1,
-                                command=mavdef.MAV_CMD_DO_FLIGHTTERMINATION, param1=1.0, param2=step),
-                      rig.autopilot_addr)
+        rig.ap.sendto(
+            ap.encode(
+                "COMMAND_LONG",
+                target_system=1,
+                target_component=1,
+                command=mavdef.MAV_CMD_DO_FLIGHTTERMINATION,
+                param1=1.0,
+                param2=step,
+            ),
+            rig.autopilot_addr,
+        )
     nan = math.nan
-    bad_tool_commands = [(mavdef.MAV_CMD_SET_MESSAGE_INTERVAL, dict(param1=nan, param2=1e6)),
-                         (mavdef.MAV_CMD_SET_MESSAGE_INTERVAL, dict(param1=33.0, param2=math.inf)),
-                         (mavdef.MAV_CMD_GET_MESSAGE_INTERVAL, dict(param1=nan)),
-                         (mavdef.MAV_CMD_REQUEST_MESSAGE, dict(param1=-math.inf))]
+    bad_tool_commands = [
+        (mavdef.MAV_CMD_SET_MESSAGE_INTERVAL, dict(param1=nan, param2=1e6)),
+        (mavdef.MAV_CMD_SET_MESSAGE_INTERVAL, dict(param1=33.0, param2=math.inf)),
+        (mavdef.MAV_CMD_GET_MESSAGE_INTERVAL, dict(param1=nan)),
+        (mavdef.MAV_CMD_REQUEST_MESSAGE, dict(param1=-math.inf)),
+    ]
     for cmd, params in bad_tool_commands:
-        rig.tool.sendto(gcs.encode("COMMAND_LONG", target_system=1, target_component=1, command=cmd, **params),
-                        rig.tools_addr)
+        rig.tool.sendto(
+            gcs.encode("COMMAND_LONG", target_system=1, target_component=1, command=cmd, **params),
+            rig.tools_addr,
+        )
     # NaN in params the command does not read is MAVLink's "unset": answered as usual.
-    rig.tool.sendto(gcs.encode("COMMAND_LONG", **{**CAPABILITIES, **{f"param{i}": nan for i in range(2, 8)}}),
-                    rig.tools_addr)
+    rig.tool.sendto(
+        gcs.encode("COMMAND_LONG", **{**CAPABILITIES, **{f"param{i}": nan for i in range(2, 8)}}),
+        rig.tools_addr,
+    )
     rig.arrived(rig.link.sock)
     got = rig.poll_until_idle(_snap())
     steer = [f["body_yaw_rate"] for n, f, _ in got if n == "SET_ATTITUDE_TARGET"]
@@ -382,7 +455,8 @@ def test_nonfinite_and_out_of_range_commands_are_refused_and_counted(rig):
     answers = rig.received(rig.tool)
     assert [(f["command"], f["result"]) for n, f in answers if n == "COMMAND_ACK"] == (
         [(cmd, mavdef.MAV_RESULT_DENIED) for cmd, _ in bad_tool_commands]
-        + [(mavdef.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, mavdef.MAV_RESULT_ACCEPTED)])
+        + [(mavdef.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, mavdef.MAV_RESULT_ACCEPTED)]
+    )
     assert rig.link.stats()["bad_commands"] == rig.link.counters.bad_commands
 
 
@@ -392,7 +466,8 @@ def test_autopilot_never_sends_a_nonfinite_or_out_of_range_yaw_rate():
     try:
         # Where a non-finite turn comes from: sums that overflow (inf / (1 + inf) in the activation).
         turn, _ = Network(np.full(LAYOUT_INDIVIDUAL.genome_length, 1e308), LAYOUT_INDIVIDUAL).decide(
-            np.array([0.3, 1.0, 0.0, 1.0, 0.5, 0.0, 0.2]))
+            np.array([0.3, 1.0, 0.0, 1.0, 0.5, 0.0, 0.2])
+        )
         assert math.isnan(turn)
         finite = [float(turn_to_yaw_rate(t)) for t in np.linspace(-MAX_TURN_RAD, MAX_TURN_RAD, 41)]
         sent = [float(turn_to_yaw_rate(turn)), math.inf, -math.inf, 1e30, -3.0] + finite
@@ -427,7 +502,9 @@ def test_autopilot_key_refuses_a_squatter_on_the_dead_autopilots_port():
         assert [(n, f["body_yaw_rate"]) for n, f, _ in got] == [("SET_ATTITUDE_TARGET", 0.25)]
 
         legit = Encoder(1, AUTOPILOT_COMPID, Signer(AUTOPILOT_KEY, 1))
-        captured = legit.encode("SET_ATTITUDE_TARGET", time_boot_ms=step_time_ms(4), body_yaw_rate=2.0, **STEER)
+        captured = legit.encode(
+            "SET_ATTITUDE_TARGET", time_boot_ms=step_time_ms(4), body_yaw_rate=2.0, **STEER
+        )
         autopilot.sock.sendto(captured, rig.autopilot_addr)  # the autopilot's last command, seen by all
         rig.arrived(rig.link.autopilot_sock)
         assert [f["body_yaw_rate"] for n, f, _ in rig.link.poll(snap)] == [2.0]
@@ -437,24 +514,43 @@ def test_autopilot_key_refuses_a_squatter_on_the_dead_autopilots_port():
         squatter = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         squatter.bind(("127.0.0.1", ap_port))
         rig.ap = squatter
-        for enc in (Encoder(1, AUTOPILOT_COMPID), Encoder(1, AUTOPILOT_COMPID, Signer(USER_KEY, 0)),
-                    Encoder(1, AUTOPILOT_COMPID, Signer(os.urandom(32), 0))):
-            squatter.sendto(enc.encode("SET_ATTITUDE_TARGET", time_boot_ms=step_time_ms(4), body_yaw_rate=-2.0,
-                                       **STEER), rig.autopilot_addr)
+        for enc in (
+            Encoder(1, AUTOPILOT_COMPID),
+            Encoder(1, AUTOPILOT_COMPID, Signer(USER_KEY, 0)),
+            Encoder(1, AUTOPILOT_COMPID, Signer(os.urandom(32), 0)),
+        ):
+            squatter.sendto(
+                enc.encode("SET_ATTITUDE_TARGET", time_boot_ms=step_time_ms(4), body_yaw_rate=-2.0, **STEER),
+                rig.autopilot_addr,
+            )
         squatter.sendto(captured, rig.autopilot_addr)  # replayed
-        squatter.sendto(Encoder(1, AUTOPILOT_COMPID).encode("COMMAND_LONG", target_system=1, target_component=1,
-                                                            command=mavdef.MAV_CMD_DO_FLIGHTTERMINATION,
-                                                            param1=1.0, param2=4.0), rig.autopilot_addr)
+        squatter.sendto(
+            Encoder(1, AUTOPILOT_COMPID).encode(
+                "COMMAND_LONG",
+                target_system=1,
+                target_component=1,
+                command=mavdef.MAV_CMD_DO_FLIGHTTERMINATION,
+                param1=1.0,
+                param2=4.0,
+            ),
+            rig.autopilot_addr,
+        )
         rig.arrived(rig.link.autopilot_sock)
         assert rig.poll_until_idle(snap) == []
         c = rig.link.counters
         assert (c.unsigned, c.bad_signature, c.replay, c.autopilot_link_refused) == (2, 2, 1, 5)
 
         # The user's key still covers the tools' links, and only it does.
-        for enc, expect in ((Encoder(GCS_SYSID, GCS_COMPID, Signer(USER_KEY, 3)), [2]),
-                            (Encoder(GCS_SYSID, GCS_COMPID, Signer(AUTOPILOT_KEY, 3)), [])):
-            rig.tool.sendto(enc.encode("PARAM_REQUEST_READ", target_system=1, target_component=1, param_id=b"",
-                                       param_index=2), rig.tools_addr)
+        for enc, expect in (
+            (Encoder(GCS_SYSID, GCS_COMPID, Signer(USER_KEY, 3)), [2]),
+            (Encoder(GCS_SYSID, GCS_COMPID, Signer(AUTOPILOT_KEY, 3)), []),
+        ):
+            rig.tool.sendto(
+                enc.encode(
+                    "PARAM_REQUEST_READ", target_system=1, target_component=1, param_id=b"", param_index=2
+                ),
+                rig.tools_addr,
+            )
             rig.arrived(rig.link.sock)
             rig.poll_until_idle(snap)
             assert [f["param_index"] for n, f in rig.received(rig.tool) if n == "PARAM_VALUE"] == expect

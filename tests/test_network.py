@@ -29,8 +29,11 @@ def _inputs(rng, n, n_in):
     return x
 
 
-@pytest.mark.parametrize("layout", [Layout(7, 15), Layout(9, 18), Layout(7, 3), Layout(5, 20), Layout(9, 33)],
-                         ids=lambda lo: lo.describe())
+@pytest.mark.parametrize(
+    "layout",
+    [Layout(7, 15), Layout(9, 18), Layout(7, 3), Layout(5, 20), Layout(9, 33)],
+    ids=lambda lo: lo.describe(),
+)
 @pytest.mark.parametrize("team", [1, 3, 4, 5, 9])
 def test_forward_team_equals_forward_and_oracle_bit_for_bit(layout, team):
     rng = np.random.default_rng(layout.n_in * 100 + layout.n_hidden * 10 + team)
@@ -48,8 +51,9 @@ def test_forward_team_equals_forward_and_oracle_bit_for_bit(layout, team):
         net = Network(genome, layout)
         for i in range(team):
             single = net.outputs(inp[i])
-            oracle = oracle_forward([float(g) for g in genome], layout.n_in, layout.n_hidden,
-                                    [float(v) for v in inp[i]])
+            oracle = oracle_forward(
+                [float(g) for g in genome], layout.n_in, layout.n_hidden, [float(v) for v in inp[i]]
+            )
             assert (o0[i], o1[i]) == single == oracle, (trial, i)
 
 

@@ -56,8 +56,10 @@ def test_one_legend_entry_per_line(specs) -> None:
 
 def test_b_fixed_has_its_papers_success_hit_and_fitness(specs) -> None:
     fitness, pct = specs["B-fixed.png"][0]
-    assert _paper_lines(fitness) == {"paper average": paper_value("B-fixed", "fitness_mean"),
-                                     "paper max": paper_value("B-fixed", "fitness_max")}
+    assert _paper_lines(fitness) == {
+        "paper average": paper_value("B-fixed", "fitness_mean"),
+        "paper max": paper_value("B-fixed", "fitness_max"),
+    }
     assert _paper_lines(pct) == {"paper captured": 71.82, "paper hit": 90.0}  # the paper states no approach %
     colours = {s.label: s.color for s in pct.series}
     assert colours["paper hit"] == colours["hit"] and colours["paper captured"] == colours["captured"]
@@ -73,20 +75,32 @@ def test_every_experiment_plot_draws_the_papers_values(specs) -> None:
             assert paper_value(exp, f.column) in drawn.values(), (exp, f.metric)
 
 
-@pytest.mark.parametrize("name, members", [
-    ("fig3-A.png", {"A1 (/2)": "A1", "A2 (/3)": "A2", "A3 (/4)": "A3", "A4 (/5)": "A4", "A5 (/6)": "A5"}),
-    ("fig5-B.png", {"fixed": "B-fixed", "evader": "B-evader"}),
-    ("fig6-table2.png", {"B fixed": "B-fixed", "C unscaled": "C-unscaled", "C sigma-scaled": "C-scaled"}),
-])
+@pytest.mark.parametrize(
+    "name, members",
+    [
+        ("fig3-A.png", {"A1 (/2)": "A1", "A2 (/3)": "A2", "A3 (/4)": "A3", "A4 (/5)": "A4", "A5 (/6)": "A5"}),
+        ("fig5-B.png", {"fixed": "B-fixed", "evader": "B-evader"}),
+        ("fig6-table2.png", {"B fixed": "B-fixed", "C unscaled": "C-unscaled", "C sigma-scaled": "C-scaled"}),
+    ],
+)
 def test_the_group_figures_draw_the_papers_values(specs, name: str, members: dict[str, str]) -> None:
-    columns = {"average fitness": "fitness_mean", "max fitness": "fitness_max", "success % (population mean)":
-               "success_pct", "captured %": "success_pct", "hit %": "hit_pct", "approached %": "approach_pct"}
+    columns = {
+        "average fitness": "fitness_mean",
+        "max fitness": "fitness_max",
+        "success % (population mean)": "success_pct",
+        "captured %": "success_pct",
+        "hit %": "hit_pct",
+        "approached %": "approach_pct",
+    }
     panels, _ = specs[name]
     n_lines = 0
     for p in panels:
         col = columns[p.title]
-        want = {f"{label} paper": paper_value(exp, col) for label, exp in members.items()
-                if paper_value(exp, col) is not None}
+        want = {
+            f"{label} paper": paper_value(exp, col)
+            for label, exp in members.items()
+            if paper_value(exp, col) is not None
+        }
         assert _paper_lines(p) == want, (name, p.title)
         n_lines += len(want)
     assert n_lines >= len(members)

@@ -44,7 +44,9 @@ class Rrd:
         self.temporal: dict[str, list] = defaultdict(list)
         self.static: dict[str, list] = defaultdict(list)
         for chunk in reader.stream():
-            (self.static if chunk.is_static else self.temporal)[chunk.entity_path].append(chunk.to_record_batch())
+            (self.static if chunk.is_static else self.temporal)[chunk.entity_path].append(
+                chunk.to_record_batch()
+            )
         self.footer_ok = len(reader.store()) > 0  # LazyStore needs rerun's footer (manifest)
 
     def rows(self, entity: str) -> int:
@@ -66,11 +68,17 @@ class Rrd:
 
     def static_value(self, entity: str, name: str) -> list:
         """The rows (each a list of instances) of a static column."""
-        return [v for b in self.static["/" + entity] if name in b.schema.names for v in b.column(name).to_pylist()]
+        return [
+            v for b in self.static["/" + entity] if name in b.schema.names for v in b.column(name).to_pylist()
+        ]
 
     def timelines(self, entity: str) -> set[str]:
-        return {n for b in self.temporal["/" + entity] for n in b.schema.names
-                if n in ("step", "sim_time", "generation", "log_time", "log_tick")}
+        return {
+            n
+            for b in self.temporal["/" + entity]
+            for n in b.schema.names
+            if n in ("step", "sim_time", "generation", "log_time", "log_tick")
+        }
 
 
 def _events(rrd: Rrd, prefix: str = "") -> list[str]:
@@ -78,7 +86,7 @@ def _events(rrd: Rrd, prefix: str = "") -> list[str]:
 
 
 def _target_transitions(trace: Trace, slot: int, steps: int) -> int:
-    s = trace.target_state[slot, :steps + 1]
+    s = trace.target_state[slot, : steps + 1]
     return int(np.count_nonzero(s[1:] != s[:-1]))
 
 
@@ -129,16 +137,26 @@ def _full_length_trace() -> tuple[Trace, dict]:
         trace.pos_m[0, :, i, 0] = cx + 100.0 * np.cos(a)
         trace.pos_m[0, :, i, 1] = cy + 100.0 * np.sin(a)
         trace.heading_rad[0, :, i] = np.mod(-a, 2 * np.pi)
-        trace.ranges_cm[0, :FULL_STEPS, i] = np.where(rng.random((FULL_STEPS, 3)) < 0.5, SONAR_NO_HIT_CM,
-                                                      rng.integers(0, 3001, (FULL_STEPS, 3)))
+        trace.ranges_cm[0, :FULL_STEPS, i] = np.where(
+            rng.random((FULL_STEPS, 3)) < 0.5, SONAR_NO_HIT_CM, rng.integers(0, 3001, (FULL_STEPS, 3))
+        )
         trace.reason[0, FULL_STEPS:, i] = ENERGY
-    trace.reason[0, FULL_STEPS + 1:] = 0  # beyond the episode: zeros, as the evaluator leaves them
-    trace.target_m[0, :FULL_STEPS + 1] = (355.0, 380.0)
+    trace.reason[0, FULL_STEPS + 1 :] = 0  # beyond the episode: zeros, as the evaluator leaves them
+    trace.target_m[0, : FULL_STEPS + 1] = (355.0, 380.0)
     energy = np.subtract.accumulate(np.r_[ENERGY_START, np.full(FULL_STEPS, ENERGY_PER_STEP)])[-1]
-    outcome = outcome_dict(map_name="plain", seed=0, cooperative=False, steps=FULL_STEPS, target_state=0,
-                           target_pos_m=(355.0, 380.0), end_reason=[ENERGY] * 4, end_step=[FULL_STEPS] * 4,
-                           end_pos_m=trace.pos_m[0, FULL_STEPS], energy_left=[energy] * 4,
-                           tag_distance_m=[np.nan] * 4)
+    outcome = outcome_dict(
+        map_name="plain",
+        seed=0,
+        cooperative=False,
+        steps=FULL_STEPS,
+        target_state=0,
+        target_pos_m=(355.0, 380.0),
+        end_reason=[ENERGY] * 4,
+        end_step=[FULL_STEPS] * 4,
+        end_pos_m=trace.pos_m[0, FULL_STEPS],
+        energy_left=[energy] * 4,
+        tag_distance_m=[np.nan] * 4,
+    )
     return trace, outcome
 
 
@@ -173,7 +191,9 @@ def test_flight_rrd_reads_back(tmp_path, downtown, random_flight):
         sim = sorted(rrd.column(mav, "sim_time"))
         assert sim[-1] == pytest.approx(end * STEP_S * 1e9, abs=1.0)  # duration, ns
         positions = rrd.sorted_by_step(mav, "Points2D:positions")
-        np.testing.assert_allclose(np.array([p[0] for p in positions]), trace.pos_m[0, :end + 1, i], atol=1e-4)
+        np.testing.assert_allclose(
+            np.array([p[0] for p in positions]), trace.pos_m[0, : end + 1, i], atol=1e-4
+        )
         labels = rrd.sorted_by_step(mav, "Points2D:labels")
         assert labels[0] == [f"MAV {i}"]
         assert labels[-1] == [f"MAV {i}: {outcome['mavs'][i]['end_reason']}"]
@@ -228,13 +248,17 @@ def test_recording_ids_are_deterministic(tmp_path, downtown, random_flight):
     other = dict(outcome, seed=99)
     c = Rrd(write_flight_rrd(tmp_path / "c.rrd", downtown, trace, 0, other)).recordings[0].recording_id
     assert c != a
-    d = Rrd(write_flight_rrd(tmp_path / "d.rrd", downtown, trace, 0, outcome, recording_id="given")).recordings
+    d = Rrd(
+        write_flight_rrd(tmp_path / "d.rrd", downtown, trace, 0, outcome, recording_id="given")
+    ).recordings
     assert d[0].recording_id == "given"
 
 
 def test_mav_ids_name_the_entities(tmp_path, downtown, random_flight):
     trace, stats, outcome = random_flight
-    with_numpy = dict(outcome, generation=np.int64(3), best_fitness=np.float32(0.5))  # extra keys, numpy typed
+    with_numpy = dict(
+        outcome, generation=np.int64(3), best_fitness=np.float32(0.5)
+    )  # extra keys, numpy typed
     rrd = Rrd(write_flight_rrd(tmp_path / "f.rrd", downtown, trace, 0, with_numpy, mav_ids=[1, 2, 3, 4]))
     doc = json.loads(rrd.static_value("outcome", "TextDocument:text")[0][0])
     assert doc["generation"] == 3 and doc["best_fitness"] == 0.5
@@ -281,9 +305,18 @@ def test_evolution_recorder(tmp_path, downtown, random_flight):
     def run() -> Rrd:
         with EvolutionRecorder(path, downtown, "exp_a") as rec:
             for g in range(5):
-                rec.log_generation(g, {"generation": g, "best_fitness": 1.0 + g, "mean_fitness": np.float32(0.5 * g),
-                                       "evaluations": 40 * (g + 1), "improved": g % 2 == 0, "note": "text",
-                                       "missing": None})
+                rec.log_generation(
+                    g,
+                    {
+                        "generation": g,
+                        "best_fitness": 1.0 + g,
+                        "mean_fitness": np.float32(0.5 * g),
+                        "evaluations": 40 * (g + 1),
+                        "improved": g % 2 == 0,
+                        "note": "text",
+                        "missing": None,
+                    },
+                )
             rec.log_flight(0, trace, 0, outcome)
             rec.log_flight(3, trace, 0, outcome)
             with pytest.raises(ValueError, match="generation 3"):
@@ -297,11 +330,20 @@ def test_evolution_recorder(tmp_path, downtown, random_flight):
     assert rrd.timelines("evolution/best_fitness") == {"generation"}
     gens = sorted(rrd.column("evolution/best_fitness", "generation"))
     assert gens == [0, 1, 2, 3, 4]
-    best = [v for _, v in sorted(zip(rrd.column("evolution/best_fitness", "generation"),
-                                     rrd.column("evolution/best_fitness", "Scalars:scalars")))]
+    best = [
+        v
+        for _, v in sorted(
+            zip(
+                rrd.column("evolution/best_fitness", "generation"),
+                rrd.column("evolution/best_fitness", "Scalars:scalars"),
+            )
+        )
+    ]
     assert best == [[1.0], [2.0], [3.0], [4.0], [5.0]]
     assert rrd.rows("evolution/improved") == 5 and rrd.rows("evolution/evaluations") == 5
-    assert not any(e in rrd.temporal for e in ("/evolution/note", "/evolution/missing", "/evolution/generation"))
+    assert not any(
+        e in rrd.temporal for e in ("/evolution/note", "/evolution/missing", "/evolution/generation")
+    )
     for g in (0, 3):
         prefix = f"flights/gen_{g:05d}/"
         assert rrd.rows(prefix + "world/mav/0") == int(stats.end_step[0, 0]) + 1

@@ -36,8 +36,16 @@ H = math.sqrt(0.5)
 
 
 def make_map(w, h, buildings=(), enclosure=None, name="test"):
-    return MapData(name=name, path=None, width_m=float(w), height_m=float(h), origin_lat_deg=47.397742,
-                   origin_lon_deg=8.545594, buildings=tuple(buildings), enclosure=enclosure)
+    return MapData(
+        name=name,
+        path=None,
+        width_m=float(w),
+        height_m=float(h),
+        origin_lat_deg=47.397742,
+        origin_lon_deg=8.545594,
+        buildings=tuple(buildings),
+        enclosure=enclosure,
+    )
 
 
 def fly(ep, turns=None, tags=None, max_steps=10_000):
@@ -102,8 +110,9 @@ def test_edge_at_predicted_step():
 
 def test_building_at_predicted_step():
     x0, bx = 10.0, 50.0
-    ep = RefEpisode(make_map(100, 60, [box(bx, 20, 60, 40)]), 0, target_xy=(50.0, 5.0),
-                    starts=[(x0, 30.0, EAST)])
+    ep = RefEpisode(
+        make_map(100, 60, [box(bx, 20, 60, 40)]), 0, target_xy=(50.0, 5.0), starts=[(x0, 30.0, EAST)]
+    )
     fly(ep)
     expected = math.ceil((bx - x0) / L)  # first n with x0 + n L >= bx
     m = ep.mavs[0]
@@ -112,8 +121,9 @@ def test_building_at_predicted_step():
 
 def test_head_on_collision_same_step():
     gap = 80.0
-    ep = RefEpisode(make_map(100, 60), 0, target_xy=(50.0, 5.0),
-                    starts=[(10.0, 30.0, EAST), (10.0 + gap, 30.0, WEST)])
+    ep = RefEpisode(
+        make_map(100, 60), 0, target_xy=(50.0, 5.0), starts=[(10.0, 30.0, EAST), (10.0 + gap, 30.0, WEST)]
+    )
     fly(ep)
     expected = math.ceil((gap - 2.0) / (2 * L))  # first step ending within 2 m
     assert [m.end_reason for m in ep.mavs] == ["collision", "collision"]
@@ -122,8 +132,9 @@ def test_head_on_collision_same_step():
 
 
 def test_passing_at_2_5_m_does_not_collide():
-    ep = RefEpisode(make_map(100, 60), 0, target_xy=(50.0, 5.0),
-                    starts=[(10.0, 30.0, EAST), (90.0, 32.5, WEST)])
+    ep = RefEpisode(
+        make_map(100, 60), 0, target_xy=(50.0, 5.0), starts=[(10.0, 30.0, EAST), (90.0, 32.5, WEST)]
+    )
     fly(ep)
     assert [m.end_reason for m in ep.mavs] == ["edge", "edge"]
 
@@ -139,8 +150,13 @@ def test_circling_runs_out_of_energy_at_2336():
 
 
 def test_step_ignores_dead_mavs_and_refuses_after_done():
-    ep = RefEpisode(make_map(100, 60), 0, target_xy=(50.0, 5.0),
-                    starts=[(98.0, 30.0, EAST), (10.0, 30.0, EAST)], record=True)
+    ep = RefEpisode(
+        make_map(100, 60),
+        0,
+        target_xy=(50.0, 5.0),
+        starts=[(98.0, 30.0, EAST), (10.0, 30.0, EAST)],
+        record=True,
+    )
     ep.step([0.0, 0.0], [False, False])
     assert ep.mavs[0].end_reason == "edge" and ep.mavs[1].flying
     before = (ep.mavs[0].x, ep.mavs[0].y, ep.mavs[0].energy)
@@ -173,8 +189,13 @@ def test_individual_tag_radius(offset, state):
 def test_tag_distance_uses_target_before_it_moves():
     # an evader fleeing in the same step: the tag is measured to its position at state k
     seed = detect_seed()
-    ep = RefEpisode(make_map(200, 200), seed, evader_divisor=1.0, target_xy=(50.0, 50.0 + L + 2.0),
-                    starts=[(50.0, 50.0, 0.0), (150.0, 150.0, 0.0)])
+    ep = RefEpisode(
+        make_map(200, 200),
+        seed,
+        evader_divisor=1.0,
+        target_xy=(50.0, 50.0 + L + 2.0),
+        starts=[(50.0, 50.0, 0.0), (150.0, 150.0, 0.0)],
+    )
     ep.step([0.0, 0.0], [True, False])
     assert ep.target_state == "captured"
     assert ep.mavs[0].tag_distance == pytest.approx(2.0, abs=1e-9)
@@ -223,8 +244,13 @@ def test_cooperative_two_tags_in_one_step_capture():
 
 
 def test_tag_outside_radius_still_ends_flight():
-    ep = RefEpisode(make_map(200, 200), 0, cooperative=True, target_xy=(100.0, 100.0),
-                    starts=[(50.0, 50.0, 0.0), (150.0, 50.0, 0.0)])
+    ep = RefEpisode(
+        make_map(200, 200),
+        0,
+        cooperative=True,
+        target_xy=(100.0, 100.0),
+        starts=[(50.0, 50.0, 0.0), (150.0, 50.0, 0.0)],
+    )
     ep.step([0.0, 0.0], [True, False])
     assert ep.target_state == "untagged" and ep.mavs[0].end_reason == "tag" and not ep.done
 
@@ -234,8 +260,14 @@ def test_tag_outside_radius_still_ends_flight():
 # --------------------------------------------------------------------------------------------
 def _circling_episode(seed, divisor):
     # circle of radius ~6.45 m centred at ~(201.45, 200): always within 8 m of the target
-    return RefEpisode(make_map(400, 400), seed, evader_divisor=divisor, target_xy=(200.0, 200.0),
-                      starts=[(195.0, 200.0, 0.0)], record=True)
+    return RefEpisode(
+        make_map(400, 400),
+        seed,
+        evader_divisor=divisor,
+        target_xy=(200.0, 200.0),
+        starts=[(195.0, 200.0, 0.0)],
+        record=True,
+    )
 
 
 def test_evader_detection_rate_is_one_half():
@@ -287,16 +319,26 @@ def test_evader_flees_then_stops_beyond_38_m():
 
 def test_evader_pinned_in_a_corner_stays():
     seed = detect_seed()
-    ep = RefEpisode(make_map(100, 100), seed, evader_divisor=1.0, target_xy=(0.5, 0.5),
-                    starts=[(5.0, 5.0, 5 * math.pi / 4)])
+    ep = RefEpisode(
+        make_map(100, 100),
+        seed,
+        evader_divisor=1.0,
+        target_xy=(0.5, 0.5),
+        starts=[(5.0, 5.0, 5 * math.pi / 4)],
+    )
     ep.step([0.0], [False])
     assert ep.fleeing_from == 0 and (ep.target_x, ep.target_y) == (0.5, 0.5)
 
 
 def test_evader_dodges_a_wall_in_the_documented_order():
     seed = detect_seed()
-    ep = RefEpisode(make_map(300, 200, [box(100, 0, 110, 200)]), seed, evader_divisor=1.0,
-                    target_xy=(99.0, 100.0), starts=[(90.0, 100.0, EAST)])
+    ep = RefEpisode(
+        make_map(300, 200, [box(100, 0, 110, 200)]),
+        seed,
+        evader_divisor=1.0,
+        target_xy=(99.0, 100.0),
+        starts=[(90.0, 100.0, EAST)],
+    )
     ep.step([0.0], [False])
     # straight away is east (into the wall); +22.5, -22.5, +45, -45 also cross x = 100;
     # +67.5 (compass 157.5 deg) is the first that stays west of the wall
@@ -345,8 +387,9 @@ def test_evader_never_enters_a_building_or_leaves_the_map():
 # Sonar
 # --------------------------------------------------------------------------------------------
 def test_sonar_against_a_wall():
-    ep = RefEpisode(make_map(200, 100, [box(60, 0, 70, 100)]), 0, target_xy=(20.0, 10.0),
-                    starts=[(50.0, 50.0, EAST)])
+    ep = RefEpisode(
+        make_map(200, 100, [box(60, 0, 70, 100)]), 0, target_xy=(20.0, 10.0), starts=[(50.0, 50.0, EAST)]
+    )
     left, front, right = ep.sonar_ranges_m(0)
     assert front == pytest.approx(10.0, abs=1e-9)
     assert left == pytest.approx(10.0 * math.sqrt(2.0), abs=1e-9)
@@ -358,8 +401,12 @@ def test_sonar_against_a_wall():
 
 def test_sonar_range_limit():
     for wall_x, expected in [(79.5, 29.5), (81.0, None)]:
-        ep = RefEpisode(make_map(200, 100, [box(wall_x, 0, 100, 100)]), 0, target_xy=(20.0, 10.0),
-                        starts=[(50.0, 50.0, EAST)])
+        ep = RefEpisode(
+            make_map(200, 100, [box(wall_x, 0, 100, 100)]),
+            0,
+            target_xy=(20.0, 10.0),
+            starts=[(50.0, 50.0, EAST)],
+        )
         front = ep.sonar_ranges_m(0)[1]
         assert front == (None if expected is None else pytest.approx(expected, abs=1e-9))
     assert ep.observe(0)["ranges_cm"][1] == 3001 and ep.inputs(0)[5] == 0.0
@@ -381,8 +428,9 @@ def test_sonar_against_discs():
 
 
 def test_sonar_inside_a_disc_is_zero():
-    ep = RefEpisode(make_map(200, 200), 0, target_xy=(150.0, 150.0),
-                    starts=[(50.0, 50.0, 0.0), (50.5, 50.0, 0.0)])
+    ep = RefEpisode(
+        make_map(200, 200), 0, target_xy=(150.0, 150.0), starts=[(50.0, 50.0, 0.0), (50.5, 50.0, 0.0)]
+    )
     assert ep.sonar_ranges_m(0) == [0.0, 0.0, 0.0]
 
 
@@ -395,13 +443,16 @@ def test_map_edge_is_not_seen():
 # --------------------------------------------------------------------------------------------
 # Inputs and network
 # --------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("target,bits", [
-    ((100.0, 150.0), [0.0, 0.0, 0.0]),  # ahead: sector 0, Gray 000
-    ((150.0, 100.0), [0.0, 1.0, 1.0]),  # right: sector 2, Gray 011
-    ((100.0, 50.0), [1.0, 1.0, 0.0]),   # behind: sector 4, Gray 110
-    ((50.0, 100.0), [1.0, 0.0, 1.0]),   # left: sector 6, Gray 101
-    ((140.0, 140.0), [0.0, 0.0, 1.0]),  # ahead-right: sector 1, Gray 001
-])
+@pytest.mark.parametrize(
+    "target,bits",
+    [
+        ((100.0, 150.0), [0.0, 0.0, 0.0]),  # ahead: sector 0, Gray 000
+        ((150.0, 100.0), [0.0, 1.0, 1.0]),  # right: sector 2, Gray 011
+        ((100.0, 50.0), [1.0, 1.0, 0.0]),  # behind: sector 4, Gray 110
+        ((50.0, 100.0), [1.0, 0.0, 1.0]),  # left: sector 6, Gray 101
+        ((140.0, 140.0), [0.0, 0.0, 1.0]),  # ahead-right: sector 1, Gray 001
+    ],
+)
 def test_inputs_distance_and_bearing(target, bits):
     mp = make_map(300, 400)
     ep = RefEpisode(mp, 0, target_xy=target, starts=[(100.0, 100.0, 0.0)])
@@ -421,8 +472,13 @@ def test_distance_input_saturates_at_one():
 
 def test_cooperative_inputs():
     mp = make_map(300, 300)
-    ep = RefEpisode(mp, 0, cooperative=True, target_xy=(250.0, 250.0),
-                    starts=[(100.0, 100.0, 0.0), (129.0, 100.0, 0.0), (10.0, 290.0, 0.0)])
+    ep = RefEpisode(
+        mp,
+        0,
+        cooperative=True,
+        target_xy=(250.0, 250.0),
+        starts=[(100.0, 100.0, 0.0), (129.0, 100.0, 0.0), (10.0, 290.0, 0.0)],
+    )
     x = ep.inputs(0)
     assert len(x) == 9 and x[7] == 0.0 and x[8] == 1.0
     assert ep.inputs(2)[8] == 0.0
@@ -448,8 +504,8 @@ def test_controller_turn_and_tag_thresholds():
     # output biases only: o0 = s(b0), o1 = s(b1); turn = (2 o0 - 1) * MAX_TURN_RAD
     ep = RefEpisode(make_map(200, 200), 0, target_xy=(20.0, 20.0), starts=[(100.0, 100.0, 0.0)])
     g = [0.0] * 152
-    g[120] = 1.0            # bias of output 0 -> o0 = 0.75 -> turn = MAX/2
-    g[136] = 1e-9           # bias of output 1 -> o1 just above 0.5 -> tag
+    g[120] = 1.0  # bias of output 0 -> o0 = 0.75 -> turn = MAX/2
+    g[136] = 1e-9  # bias of output 1 -> o1 just above 0.5 -> tag
     turn, tag = ep.controller(g, 0)
     assert turn == pytest.approx(MAX_TURN_RAD / 2) and tag is True
     g[136] = 0.0
@@ -472,8 +528,10 @@ def test_placement_by_seed_parity_and_clearance():
         assert 5.0 <= x <= 195.0 and 5.0 <= y <= 195.0
         assert (RefEpisode(mp, seed).target_x, RefEpisode(mp, seed).target_y) == (x, y)
         # it is one of the seed's candidates on STREAM_PLACE
-        assert any(uniform01(seed, a, 0, 1) * 200.0 == x and uniform01(seed, a, 1, 1) * 200.0 == y
-                   for a in range(2000))
+        assert any(
+            uniform01(seed, a, 0, 1) * 200.0 == x and uniform01(seed, a, 1, 1) * 200.0 == y
+            for a in range(2000)
+        )
     assert len({RefEpisode(mp, s).target_x for s in range(40)}) == 40
 
 
@@ -491,8 +549,14 @@ def test_default_starts_and_outcome_schema():
     assert set(out) == {"schema_version", "map", "seed", "cooperative", "steps", "target", "mavs"}
     assert out["schema_version"] == 1 and out["map"] == "m1" and out["seed"] == 3
     assert out["steps"] == ep.k == len(ep.trace) <= 60
-    assert set(out["mavs"][0]) == {"id", "end_reason", "end_step", "end_position_m", "energy_left",
-                                   "tag_distance_m"}
+    assert set(out["mavs"][0]) == {
+        "id",
+        "end_reason",
+        "end_step",
+        "end_position_m",
+        "energy_left",
+        "tag_distance_m",
+    }
     json.dumps(out)
 
 

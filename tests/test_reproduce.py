@@ -54,9 +54,22 @@ def smoke(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from ground_station.cli import main
 
     out = tmp_path_factory.mktemp("results")
-    rc = main(["reproduce", "--budget", "smoke", "--runs", "2", "--experiments",
-               ",".join([*SMOKE_EXPERIMENTS, SMOKE_VARIANT, SMOKE_RISING, SMOKE_BEAM, SMOKE_CLEAR]),
-               "--out", str(out), "--quiet", "--fresh-episodes", "40"])
+    rc = main(
+        [
+            "reproduce",
+            "--budget",
+            "smoke",
+            "--runs",
+            "2",
+            "--experiments",
+            ",".join([*SMOKE_EXPERIMENTS, SMOKE_VARIANT, SMOKE_RISING, SMOKE_BEAM, SMOKE_CLEAR]),
+            "--out",
+            str(out),
+            "--quiet",
+            "--fresh-episodes",
+            "40",
+        ]
+    )
     assert rc == 0
     return out / "smoke"
 
@@ -69,7 +82,12 @@ def test_budgets_are_what_help_says() -> None:
     short = sweep.budget_config(a1, "short")
     assert (short.ga.population, short.budget.generations, short.budget.tests) == (100, 250, 4)
     smoke = sweep.budget_config(a1, "smoke")
-    assert (smoke.ga.population, smoke.ga.parents, smoke.budget.generations, smoke.budget.tests) == (20, 4, 3, 2)
+    assert (smoke.ga.population, smoke.ga.parents, smoke.budget.generations, smoke.budget.tests) == (
+        20,
+        4,
+        3,
+        2,
+    )
     c = sweep.budget_config(load_experiment("C-scaled"), "smoke")
     assert (c.ga.population, c.ga.pairs, c.ga.immigrants) == (20, 18, 1)
     b = sweep.budget_config(load_experiment("B-fixed"), "short")
@@ -104,9 +122,13 @@ def test_report_rows_match_the_run_dirs(smoke: Path) -> None:
         cells = _row(md, fig.experiment, fig.metric)
         assert cells[2] == fig.paper_text
     # Our numbers are the run directories' own: last history row, mean over runs, t-interval.
-    for exp, metric, col in (("prelim-plain", "tests succeeded %", "success_pct"),
-                             ("A2", "Av. fitness", "fitness_mean"), ("A2", "Max fitness", "fitness_max"),
-                             ("B-fixed", "hit %", "hit_pct"), ("C-unscaled", "Av. fitness", "fitness_mean")):
+    for exp, metric, col in (
+        ("prelim-plain", "tests succeeded %", "success_pct"),
+        ("A2", "Av. fitness", "fitness_mean"),
+        ("A2", "Max fitness", "fitness_max"),
+        ("B-fixed", "hit %", "hit_pct"),
+        ("C-unscaled", "Av. fitness", "fitness_mean"),
+    ):
         vals = [rd.read_history(smoke / exp / f"s{s}" / rd.HISTORY_FILE)[-1][col] for s in (0, 1)]
         mean = float(np.mean(vals))
         half = 12.706 * float(np.std(vals, ddof=1)) / math.sqrt(2)
@@ -135,8 +157,10 @@ def test_report_reads_max_and_av_both_ways(smoke: Path) -> None:
     LAST_GENERATIONS rows (a smoke run has fewer: all its rows), each with its diff from the paper;
     "Min. dist" has no second reading."""
     md = (smoke / report.REPORT_FILE).read_text()
-    hist = {exp: [rd.read_history(smoke / exp / f"s{s}" / rd.HISTORY_FILE) for s in (0, 1)]
-            for exp in ("prelim-plain", "A2", "B-fixed", "C-unscaled")}
+    hist = {
+        exp: [rd.read_history(smoke / exp / f"s{s}" / rd.HISTORY_FILE) for s in (0, 1)]
+        for exp in ("prelim-plain", "A2", "B-fixed", "C-unscaled")
+    }
     assert {len(h) for hs in hist.values() for h in hs} == {3} and readings.LAST_GENERATIONS > 3
     for exp in ("A2", "B-fixed", "C-unscaled"):
         best = [h[-1]["fitness_best_so_far"] for h in hist[exp]]
@@ -144,10 +168,14 @@ def test_report_reads_max_and_av_both_ways(smoke: Path) -> None:
         fig = next(f for f in paper.PAPER_FIGURES if f.experiment == exp and f.metric == "Max fitness")
         assert cells[7] == _estimate_text(best), (exp, cells)
         assert cells[8] == f"{np.mean(best) - fig.paper:+.2f}"
-    for exp, metric, col in (("prelim-plain", "tests succeeded %", "success_pct"), ("A2", "Av. fitness", "fitness_mean"),
-                             ("A2", "Av. success %", "success_pct"), ("B-fixed", "hit %", "hit_pct"),
-                             ("C-unscaled", "Av. succ. %", "success_pct")):
-        per_run = [float(np.mean([row[col] for row in h[-readings.LAST_GENERATIONS:]])) for h in hist[exp]]
+    for exp, metric, col in (
+        ("prelim-plain", "tests succeeded %", "success_pct"),
+        ("A2", "Av. fitness", "fitness_mean"),
+        ("A2", "Av. success %", "success_pct"),
+        ("B-fixed", "hit %", "hit_pct"),
+        ("C-unscaled", "Av. succ. %", "success_pct"),
+    ):
+        per_run = [float(np.mean([row[col] for row in h[-readings.LAST_GENERATIONS :]])) for h in hist[exp]]
         cells = _row(md, exp, metric)
         fig = next(f for f in paper.PAPER_FIGURES if f.experiment == exp and f.metric == metric)
         assert cells[7] == _estimate_text(per_run), (exp, metric, cells)
@@ -160,14 +188,23 @@ def test_last_mean_is_the_mean_of_the_last_generations() -> None:
     """``last_mean`` averages the last LAST_GENERATIONS rows of a longer run, rows without a
     value left out; ``best_so_far`` is the last row's fitness_best_so_far, not the last best."""
     n = readings.LAST_GENERATIONS + 10
-    rows = [{"generation": g, "fitness_mean": float(g), "fitness_max": float(g % 7),
-             "fitness_best_so_far": 100.0, "tag_distance_mean_m": math.nan if g % 2 else float(g)}
-            for g in range(n)]
+    rows = [
+        {
+            "generation": g,
+            "fitness_mean": float(g),
+            "fitness_max": float(g % 7),
+            "fitness_best_so_far": 100.0,
+            "tag_distance_mean_m": math.nan if g % 2 else float(g),
+        }
+        for g in range(n)
+    ]
     rec = runs.RunRecord("x", 0, Path("."), None, rows, True)
     assert readings.last_mean(rec, "fitness_mean") == float(np.mean(np.arange(10, n)))
     assert readings.last_mean(rec, "tag_distance_mean_m") == float(np.mean(np.arange(10, n, 2)))
     assert readings.last_mean(rec, "fitness_mean", 3) == float(n - 2)
-    assert readings.best_so_far(rec) == 100.0 and readings.last_value(rec, "fitness_max") == float((n - 1) % 7)
+    assert readings.best_so_far(rec) == 100.0 and readings.last_value(rec, "fitness_max") == float(
+        (n - 1) % 7
+    )
 
 
 def test_flying_mavs_only_in_captured_tests(smoke: Path) -> None:
@@ -182,7 +219,9 @@ def test_flying_mavs_only_in_captured_tests(smoke: Path) -> None:
     for d in dirs:
         fresh = summary.ensure_summary(d, 40)["fresh"]
         taggers = 2 if rd.read_run_config(d).world.cooperative else 1
-        assert fresh["end_pct"]["flying"] <= (TEAM_SIZE - taggers) / TEAM_SIZE * fresh["success_pct"] + 1e-9, d
+        assert (
+            fresh["end_pct"]["flying"] <= (TEAM_SIZE - taggers) / TEAM_SIZE * fresh["success_pct"] + 1e-9
+        ), d
 
 
 def test_report_artifacts(smoke: Path) -> None:
@@ -201,16 +240,23 @@ def test_report_artifacts(smoke: Path) -> None:
 def test_variant_is_reported_beside_its_experiment(smoke: Path) -> None:
     md = (smoke / report.REPORT_FILE).read_text()
     assert "## Variants (investigations, not the paper's setting)" in md
-    rows = [line.split(" | ") for line in md.splitlines() if line.startswith(f"| {SMOKE_VARIANT} | B-fixed |")]
+    rows = [
+        line.split(" | ") for line in md.splitlines() if line.startswith(f"| {SMOKE_VARIANT} | B-fixed |")
+    ]
     assert [r[3] for r in rows[:-2]] == [label for _, label in variants_section.VARIANT_FIGURES]
     assert rows[-2][3] == "best team, fresh: success %"
     assert rows[-1][3].startswith("runs out of the tag-at-once optimum")
     for r in rows:
         # a study of the earlier reading of beta: both of its beta keys differ from B-fixed's
-        assert "fitness.beta_of: 'capturer' → 'closest_tag'; fitness.beta_without_tag: 'zero' → 'team_energy'" == r[2]
+        assert (
+            "fitness.beta_of: 'capturer' → 'closest_tag'; fitness.beta_without_tag: 'zero' → 'team_energy'"
+            == r[2]
+        )
         assert r[5] == "2" and r[7].rstrip(" |") == "2"
     for name, col in (("B-fixed", 4), (SMOKE_VARIANT, 6)):
-        out = sum(rd.read_history(smoke / name / f"s{s}" / rd.HISTORY_FILE)[-1]["steps_mean"] >= 50 for s in (0, 1))
+        out = sum(
+            rd.read_history(smoke / name / f"s{s}" / rd.HISTORY_FILE)[-1]["steps_mean"] >= 50 for s in (0, 1)
+        )
         assert rows[-1][col] == f"{out} of 2"
     # The success row is the mean of each side's last-generation success_pct.
     for name, col in (("B-fixed", 4), (SMOKE_VARIANT, 6)):
@@ -225,7 +271,9 @@ def test_variant_is_reported_beside_its_experiment(smoke: Path) -> None:
     with_runs = ["B-fixed-beta-closest", "B-fixed-beta-approached", "B-fixed-rising-tag"]
     assert variants.variant_base("B-fixed-beta-approached", ["B-fixed"], with_runs) == "B-fixed-beta-closest"
     assert variants.variant_base("B-fixed-rising-tag", ["B-fixed"], with_runs) == "B-fixed-beta-closest"
-    assert variants.variant_base("B-fixed-beta-closest", ["B-fixed"], with_runs) == "B-fixed"  # even without runs
+    assert (
+        variants.variant_base("B-fixed-beta-closest", ["B-fixed"], with_runs) == "B-fixed"
+    )  # even without runs
     assert variants.variant_base("B-fixed-beta-approached", ["B-fixed"], with_runs[1:]) == "B-fixed"
 
 
@@ -235,8 +283,11 @@ def test_sonar_beam_variant_rows_and_replay(smoke: Path) -> None:
     gives the fitness the run recorded."""
     md = (smoke / report.REPORT_FILE).read_text()
     rows = [line.split(" | ") for line in md.splitlines() if line.startswith(f"| {SMOKE_BEAM} | A2 |")]
-    assert [r[3] for r in rows] == [label for col, label in variants_section.VARIANT_FIGURES
-                                    if col not in variants_section.COOPERATIVE_ONLY] + ["best team, fresh: success %"]
+    assert [r[3] for r in rows] == [
+        label
+        for col, label in variants_section.VARIANT_FIGURES
+        if col not in variants_section.COOPERATIVE_ONLY
+    ] + ["best team, fresh: success %"]
     assert all(r[2] == "world.sonar_beam_deg: 0.0 → 30.0" for r in rows)
     src = resolve_replay(smoke / SMOKE_BEAM / "s0", 2, 0)
     assert src.sonar_beam_deg == 30.0
@@ -249,9 +300,11 @@ def test_sensing_section(smoke: Path) -> None:
     for individual experiments only; a team's success against its own target equals its fresh
     success, and the tag shares add up to 100."""
     md = (smoke / report.REPORT_FILE).read_text()
-    part = md[md.index(f"## {titles.SENSING_TITLE}"):]
-    part = part[:part.index("\n### The evader at the wall")]
-    table = {line.split(" | ")[0][2:]: line.split(" | ") for line in part.splitlines() if line.startswith("| ")}
+    part = md[md.index(f"## {titles.SENSING_TITLE}") :]
+    part = part[: part.index("\n### The evader at the wall")]
+    table = {
+        line.split(" | ")[0][2:]: line.split(" | ") for line in part.splitlines() if line.startswith("| ")
+    }
     assert set(table) == {"experiment", "prelim-plain", "A2", SMOKE_BEAM, SMOKE_CLEAR}  # no cooperative rows
     assert table["A2"][1] == "evader /3" and table[SMOKE_BEAM][1] == "evader /3, beam 30°"
     assert table[SMOKE_CLEAR][1] == "evader /3, 5 m clear"
@@ -278,13 +331,20 @@ def test_hit_sensing_by_hand() -> None:
     from sitl.params import TAG
 
     def one(tx, beam, reading_m):
-        trace = SimpleNamespace(pos_m=np.zeros((1, 3, 1, 2)), heading_rad=np.zeros((1, 3, 1)),
-                                target_m=np.zeros((1, 3, 2)), ranges_cm=np.full((1, 3, 1, 3), 3001))
+        trace = SimpleNamespace(
+            pos_m=np.zeros((1, 3, 1, 2)),
+            heading_rad=np.zeros((1, 3, 1)),
+            target_m=np.zeros((1, 3, 2)),
+            ranges_cm=np.full((1, 3, 1, 3), 3001),
+        )
         trace.target_m[0, 1] = (tx, 1.5)
         if reading_m is not None:  # what the world's front sonar read at the tag step
             trace.ranges_cm[0, 1, 0, 1] = round(reading_m * 100)
-        stats = SimpleNamespace(end_reason=np.array([[TAG]]), end_step=np.array([[2]]),
-                                tag_distance_m=np.array([[math.hypot(tx, 1.5)]]))
+        stats = SimpleNamespace(
+            end_reason=np.array([[TAG]]),
+            end_step=np.array([[2]]),
+            tag_distance_m=np.array([[math.hypot(tx, 1.5)]]),
+        )
         return measures.hit_sensing_pct(stats, trace, beam)
 
     assert one(0.0, 0.0, 0.5) == {"front": 100.0, "side": 0.0, "none": 0.0}
@@ -299,17 +359,22 @@ def test_evader_at_the_wall_table(smoke: Path) -> None:
     against that evader, kept 5 m clear, and the share of failed tests at a wall; a fixed-target
     team's success against a kept-clear evader is its own figure, not the free evader's."""
     md = (smoke / report.REPORT_FILE).read_text()
-    part = md[md.index("### The evader at the wall"):]
-    part = part[:part.index("\n## ")]
-    table = {line.split(" | ")[0][2:]: line.split(" | ") for line in part.splitlines() if line.startswith("| ")}
+    part = md[md.index("### The evader at the wall") :]
+    part = part[: part.index("\n## ")]
+    table = {
+        line.split(" | ")[0][2:]: line.split(" | ") for line in part.splitlines() if line.startswith("| ")
+    }
     assert set(table) == {"experiment", "prelim-plain", "A2", SMOKE_BEAM, SMOKE_CLEAR}
     for exp in ("prelim-plain", "A2", SMOKE_BEAM, SMOKE_CLEAR):
         fr = [summary.ensure_summary(smoke / exp / f"s{s}", 40)["fresh"] for s in (0, 1)]
         for j, label in enumerate(measures.EVADER_TARGETS):
             free = np.mean([f["success_pct_by_target"][label] for f in fr])
             kept = np.mean([f["success_pct_by_target_clear"][label] for f in fr])
-            walls = [f["failed_at_wall_pct_by_target"][label] for f in fr
-                     if f["failed_at_wall_pct_by_target"][label] is not None]
+            walls = [
+                f["failed_at_wall_pct_by_target"][label]
+                for f in fr
+                if f["failed_at_wall_pct_by_target"][label] is not None
+            ]
             want = f"{free:.1f} → {kept:.1f} ({f'{np.mean(walls):.0f}' if walls else '–'})"
             assert table[exp][3 + j].strip(" |") == want, (exp, label)
 
@@ -320,14 +385,16 @@ def test_evader_clearance_variant_lines(smoke: Path) -> None:
     success against their own evader kept clear is the same figure as against it free, since the
     variant's world already keeps it clear."""
     md = (smoke / report.REPORT_FILE).read_text()
-    part = md[md.index("### The evader at the wall"):]
-    part = part[:part.index("\n## ")]
+    part = md[md.index("### The evader at the wall") :]
+    part = part[: part.index("\n## ")]
 
     def fresh(exp):
         return [summary.ensure_summary(smoke / exp / f"s{s}", 40)["fresh"] for s in (0, 1)]
 
     def last(exp):
-        return np.mean([rd.read_history(smoke / exp / f"s{s}" / rd.HISTORY_FILE)[-1]["success_pct"] for s in (0, 1)])
+        return np.mean(
+            [rd.read_history(smoke / exp / f"s{s}" / rd.HISTORY_FILE)[-1]["success_pct"] for s in (0, 1)]
+        )
 
     best = next(ln for ln in part.splitlines() if ln.startswith(f"- {SMOKE_CLEAR} against A2 "))
     b, v = (np.mean([f["success_pct"] for f in fresh(e)]) for e in ("A2", SMOKE_CLEAR))
@@ -335,7 +402,9 @@ def test_evader_clearance_variant_lines(smoke: Path) -> None:
     pop = next(ln for ln in part.splitlines() if ln.startswith("- Evolved against the evader kept clear"))
     assert f"A2 {last('A2'):.1f} → {last(SMOKE_CLEAR):.1f}% (paper 78.28)" in pop
     for f in fresh(SMOKE_CLEAR):
-        assert f["success_pct_by_target_clear"] == {k: f["success_pct_by_target"][k] for k in measures.EVADER_TARGETS}
+        assert f["success_pct_by_target_clear"] == {
+            k: f["success_pct_by_target"][k] for k in measures.EVADER_TARGETS
+        }
 
 
 def test_failed_at_wall_by_hand() -> None:
@@ -346,10 +415,24 @@ def test_failed_at_wall_by_hand() -> None:
     from maps.loader import parse_map
     from sitl.params import CAPTURED, UNTAGGED
 
-    m = parse_map(json.dumps({"type": "FeatureCollection", "properties": {"name": "t", "size": [100, 100], "origin": [46.5, 6.5]},
-                              "features": [{"type": "Feature", "properties": {"kind": "building"},
-                                            "geometry": {"type": "Polygon", "coordinates": [
-                                                [[40, 40], [60, 40], [60, 60], [40, 60], [40, 40]]]}}]}))
+    m = parse_map(
+        json.dumps(
+            {
+                "type": "FeatureCollection",
+                "properties": {"name": "t", "size": [100, 100], "origin": [46.5, 6.5]},
+                "features": [
+                    {
+                        "type": "Feature",
+                        "properties": {"kind": "building"},
+                        "geometry": {
+                            "type": "Polygon",
+                            "coordinates": [[[40, 40], [60, 40], [60, 60], [40, 60], [40, 40]]],
+                        },
+                    }
+                ],
+            }
+        )
+    )
     pos = [(50.0, 39.5), (0.9, 70.0), (20.0, 20.0), (50.0, 38.9), (50.0, 39.2)]
     st = [UNTAGGED, UNTAGGED, UNTAGGED, UNTAGGED, CAPTURED]
     stats = SimpleNamespace(target_pos_m=np.array(pos), target_state=np.array(st))
@@ -364,9 +447,11 @@ def test_distance_readings_section(smoke: Path) -> None:
     md = (smoke / report.REPORT_FILE).read_text()
     assert "## Readings of Table I's distance columns" in md
     summaries = [summary.ensure_summary(smoke / "A2" / f"s{s}", 40) for s in (0, 1)]
-    for value, metric, kinds in (("107", "Av. dist from target", measures.DISTANCE_READINGS["tag_distance_mean_m"]),
-                                 ("1.09", "Min. dist from target", measures.DISTANCE_READINGS["tag_distance_min_m"])):
-        part = md[md.index(f'### "{metric}"'):]
+    for value, metric, kinds in (
+        ("107", "Av. dist from target", measures.DISTANCE_READINGS["tag_distance_mean_m"]),
+        ("1.09", "Min. dist from target", measures.DISTANCE_READINGS["tag_distance_min_m"]),
+    ):
+        part = md[md.index(f'### "{metric}"') :]
         row = next(line for line in part.splitlines() if line.startswith(f"| A2 | {value} |"))
         cells = [c.strip() for c in row.strip().strip("|").split("|")]
         assert len(cells) == 3 + len(kinds) and cells[-1] == "2"
@@ -382,7 +467,7 @@ def test_distance_readings_section(smoke: Path) -> None:
 
 def test_discussion_reports_generation_0_of_cooperative_runs(smoke: Path) -> None:
     md = (smoke / report.REPORT_FILE).read_text()
-    part = md[md.index("**B-fixed** ("):]
+    part = md[md.index("**B-fixed** (") :]
     line = next(ln for ln in part.splitlines() if ln.startswith("- First generation (random teams"))
     g0 = [rd.read_history(smoke / "B-fixed" / f"s{s}" / rd.HISTORY_FILE)[0] for s in (0, 1)]
     assert f"episodes of {np.mean([g['steps_mean'] for g in g0]):.1f} steps (" in line
@@ -391,8 +476,11 @@ def test_discussion_reports_generation_0_of_cooperative_runs(smoke: Path) -> Non
     out = sum(r["steps_mean"] >= readings.TAG_AT_ONCE_STEPS for r in last)
     assert f"; {out} of 2 runs out of the tag-at-once optimum" in part.split("\n\n")[0]
     # The smoke sweep's B-fixed runs: which left the optimum decides whether the line is there.
-    fresh = [summary.ensure_summary(smoke / "B-fixed" / f"s{s}", 40)["fresh"] for s in (0, 1)
-             if last[s]["steps_mean"] >= readings.TAG_AT_ONCE_STEPS]
+    fresh = [
+        summary.ensure_summary(smoke / "B-fixed" / f"s{s}", 40)["fresh"]
+        for s in (0, 1)
+        if last[s]["steps_mean"] >= readings.TAG_AT_ONCE_STEPS
+    ]
     block = part.split("\n\n")[0]
     assert ("hit by two or more MAVs" in block) == bool(fresh)  # its figures: the next test
 
@@ -404,14 +492,19 @@ def test_discussion_splits_hits_of_runs_out_of_the_optimum(smoke: Path) -> None:
     got = runs.collect_runs(smoke, fresh_episodes=40, experiments=["B-fixed"])
     for r in got["B-fixed"]:
         r.rows[-1] = {**r.rows[-1], "steps_mean": float(readings.TAG_AT_ONCE_STEPS)}
-    flagged = [row for row in comparison.comparison_rows(got)
-               if row.figure.experiment == "B-fixed" and row.ours.n and row.figure.paper is not None]
+    flagged = [
+        row
+        for row in comparison.comparison_rows(got)
+        if row.figure.experiment == "B-fixed" and row.ours.n and row.figure.paper is not None
+    ]
     text = "\n".join(discussion.discussion_lines(got, flagged, "smoke"))
     fresh = [r.summary["fresh"] for r in got["B-fixed"]]
     hit, two, cap = (np.mean([f[k] for f in fresh]) for k in ("hit_pct", "two_hits_pct", "success_pct"))
-    assert (f"- Best teams of the 2 run(s) out of the tag-at-once optimum, on fresh placements: {hit:.1f}% of "
-            f"tests hit, {two:.1f}% hit by two or more MAVs, {cap:.1f}% captured: in the other "
-            f"{two - cap:.1f}%") in text
+    assert (
+        f"- Best teams of the 2 run(s) out of the tag-at-once optimum, on fresh placements: {hit:.1f}% of "
+        f"tests hit, {two:.1f}% hit by two or more MAVs, {cap:.1f}% captured: in the other "
+        f"{two - cap:.1f}%"
+    ) in text
 
 
 def _last(smoke: Path, exp: str, col: str) -> list[float]:
@@ -436,8 +529,10 @@ def test_beam_population_line_compares_the_intervals(smoke: Path) -> None:
     md = (smoke / report.REPORT_FILE).read_text()
     base, var = (stats.Estimate.of(_last(smoke, e, "success_pct")) for e in ("A2", SMOKE_BEAM))
     word = {True: "overlap", False: "do not overlap"}[base.overlaps(var)]
-    want = (f"- {SMOKE_BEAM} against A2 (populations: the last generation's success, Variants section): "
-            f"{base.mean:.1f} → {var.mean:.1f}%; the 95% intervals {word}.")
+    want = (
+        f"- {SMOKE_BEAM} against A2 (populations: the last generation's success, Variants section): "
+        f"{base.mean:.1f} → {var.mean:.1f}%; the 95% intervals {word}."
+    )
     assert want in md.splitlines()
 
 
@@ -446,8 +541,16 @@ def test_largest_shift_line_carries_each_kinds_shift(smoke: Path) -> None:
     success from A2's, from the histories (which kind it names: the next test, by hand)."""
     md = (smoke / report.REPORT_FILE).read_text()
     a2 = np.mean(_last(smoke, "A2", "success_pct"))
-    line = next(ln for ln in md.splitlines() if ln.startswith(("- Of the kinds of variant of A1, A2, A3, A4 and A5",
-                                                               "- The kinds of variant of A1, A2, A3, A4 and A5")))
+    line = next(
+        ln
+        for ln in md.splitlines()
+        if ln.startswith(
+            (
+                "- Of the kinds of variant of A1, A2, A3, A4 and A5",
+                "- The kinds of variant of A1, A2, A3, A4 and A5",
+            )
+        )
+    )
     for kind in ("-sonar-beam", "-evader-clearance"):
         assert f"{np.mean(_last(smoke, f'A2{kind}', 'success_pct')) - a2:+.1f}" in line, kind
 
@@ -461,17 +564,23 @@ def test_largest_shift_line_by_hand() -> None:
     def rec(name: str, success: float) -> runs.RunRecord:
         return runs.RunRecord(name, 0, Path("."), None, [{"success_pct": success}], True)
 
-    got = {"A2": [rec("A2", 50.0)], "A5": [rec("A5", 60.0)], "A2-sonar-beam": [rec("A2-sonar-beam", 55.0)],
-           "A2-evader-clearance": [rec("A2-evader-clearance", 70.0)],
-           "A5-evader-clearance": [rec("A5-evader-clearance", 90.0)]}
+    got = {
+        "A2": [rec("A2", 50.0)],
+        "A5": [rec("A5", 60.0)],
+        "A2-sonar-beam": [rec("A2-sonar-beam", 55.0)],
+        "A2-evader-clearance": [rec("A2-evader-clearance", 70.0)],
+        "A5-evader-clearance": [rec("A5-evader-clearance", 90.0)],
+    }
     assert wall._largest_shift_line(got) == (
         "- Of the kinds of variant of A1, A2, A3, A4 and A5 with runs here, '-evader-clearance' moves the last "
-        "generation's success most: +25.0 points on average over 2 experiment(s); '-sonar-beam' +5.0 over 1.")
+        "generation's success most: +25.0 points on average over 2 experiment(s); '-sonar-beam' +5.0 over 1."
+    )
     got["A2-sonar-beam"] = [rec("A2-sonar-beam", 25.0)]  # -25: as far, the other way
     assert wall._largest_shift_line(got) == (
         "- The kinds of variant of A1, A2, A3, A4 and A5 with runs here move the last generation's success by as "
         "much: '-evader-clearance' +25.0 over 2, '-sonar-beam' -25.0 over 1 (points on average over the "
-        "experiments).")
+        "experiments)."
+    )
     del got["A2-sonar-beam"]
     assert wall._largest_shift_line(got) is None
 
@@ -481,8 +590,9 @@ def test_population_readings_script(smoke: Path, capsys: pytest.CaptureFixture) 
     run's last checkpointed population on fresh blocks."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("population_readings",
-                                                  Path(__file__).resolve().parents[1] / "scripts" / "population_readings.py")
+    spec = importlib.util.spec_from_file_location(
+        "population_readings", Path(__file__).resolve().parents[1] / "scripts" / "population_readings.py"
+    )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     assert mod.main([str(smoke), "--blocks", "2"]) == 0
@@ -499,9 +609,13 @@ def test_rising_tag_variant_writes_its_trigger_into_best_npz(smoke: Path) -> Non
     from autopilot.genome_file import load_genome
 
     md = (smoke / report.REPORT_FILE).read_text()
-    assert any(line.startswith(f"| {SMOKE_RISING} | B-fixed | fitness.beta_of: 'capturer' → 'closest_tag'; "
-                               "network.tag_trigger: 'level' → 'rising' |")
-               for line in md.splitlines())
+    assert any(
+        line.startswith(
+            f"| {SMOKE_RISING} | B-fixed | fitness.beta_of: 'capturer' → 'closest_tag'; "
+            "network.tag_trigger: 'level' → 'rising' |"
+        )
+        for line in md.splitlines()
+    )
     for s in (0, 1):
         assert load_genome(smoke / SMOKE_RISING / f"s{s}" / rd.BEST_FILE).tag_trigger == "rising"
         assert load_genome(smoke / "B-fixed" / f"s{s}" / rd.BEST_FILE).tag_trigger == "level"
@@ -644,7 +758,7 @@ def _bound_addresses(pids: set[int]) -> list:
             if f[9] not in inodes or (wanted is not None and f[3] != wanted):
                 continue
             hexaddr = f[1].split(":")[0]
-            raw = b"".join(bytes.fromhex(hexaddr[i:i + 8])[::-1] for i in range(0, len(hexaddr), 8))
+            raw = b"".join(bytes.fromhex(hexaddr[i : i + 8])[::-1] for i in range(0, len(hexaddr), 8))
             ip = ipaddress.ip_address(raw)
             out.append(ip.ipv4_mapped or ip if ip.version == 6 else ip)
     return out
@@ -674,9 +788,28 @@ def _locked(d: Path) -> bool:
 
 def test_killed_sweep_resumes_without_redoing_finished_runs(tmp_path: Path) -> None:
     runs = 4
-    cmd = [sys.executable, "-m", "ground_station.cli", "reproduce", "--budget", "smoke", "--generations", "120",
-           "--runs", str(runs), "--experiments", "prelim-downtown", "--out", str(tmp_path), "--processes", "2",
-           "--quiet", "--no-report", "--fresh-episodes", "8"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "ground_station.cli",
+        "reproduce",
+        "--budget",
+        "smoke",
+        "--generations",
+        "120",
+        "--runs",
+        str(runs),
+        "--experiments",
+        "prelim-downtown",
+        "--out",
+        str(tmp_path),
+        "--processes",
+        "2",
+        "--quiet",
+        "--no-report",
+        "--fresh-episodes",
+        "8",
+    ]
     dirs = [tmp_path / "smoke" / "prelim-downtown" / f"s{s}" for s in range(runs)]
 
     def rows(d: Path) -> int:
@@ -688,7 +821,9 @@ def test_killed_sweep_resumes_without_redoing_finished_runs(tmp_path: Path) -> N
     # The sweep runs in slices of a few milliseconds (SIGCONT ... SIGSTOP to its process group)
     # and is looked at between them, so it cannot get from "one run finished and one mid-way" to
     # "all done" unseen, however fast the machine: a run takes 120 generations.
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
     deadline = time.monotonic() + TIMEOUT_S
     try:
         while True:
@@ -697,7 +832,9 @@ def test_killed_sweep_resumes_without_redoing_finished_runs(tmp_path: Path) -> N
             midway = [d for d in dirs if not rd.is_finished(d) and 1 <= rows(d) < 120]
             if finished and midway:
                 break
-            assert proc.poll() is None, f"the sweep ended before it was seen mid-way: {proc.communicate()[1][-2000:]}"
+            assert proc.poll() is None, (
+                f"the sweep ended before it was seen mid-way: {proc.communicate()[1][-2000:]}"
+            )
             assert time.monotonic() < deadline, "timed out waiting for a finished run and one mid-way"
             os.killpg(proc.pid, signal.SIGCONT)
             time.sleep(0.003)
@@ -739,11 +876,13 @@ def test_code_version_ignores_results_but_not_code(tmp_path: Path) -> None:
     def version() -> dict:
         return sweep.code_version(clone)
 
-    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=clone, capture_output=True, text=True,
-                          check=True).stdout.strip()
+    head = subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=clone, capture_output=True, text=True, check=True
+    ).stdout.strip()
     assert version() == {"git_commit": head, "tracked_changes": False, "changes_scope": "code"}
-    tracked_results = subprocess.run(["git", "ls-files", "results"], cwd=clone, capture_output=True, text=True,
-                                     check=True).stdout.split()
+    tracked_results = subprocess.run(
+        ["git", "ls-files", "results"], cwd=clone, capture_output=True, text=True, check=True
+    ).stdout.split()
     if tracked_results:
         with open(clone / tracked_results[0], "a") as f:
             f.write("\n")
@@ -756,10 +895,12 @@ def test_code_version_ignores_results_but_not_code(tmp_path: Path) -> None:
 def test_code_line_tells_code_changes_from_old_dirty_entries(tmp_path: Path) -> None:
     import json
 
-    entries = [{"git_commit": "a" * 40, "tracked_changes": False, "changes_scope": "code"},
-               {"git_commit": "b" * 40, "tracked_changes": True},  # before CODE_PATHS: any tracked file
-               {"git_commit": "c" * 40, "tracked_changes": False, "changes_scope": "code"},
-               {"git_commit": "c" * 40, "tracked_changes": True, "changes_scope": "code"}]
+    entries = [
+        {"git_commit": "a" * 40, "tracked_changes": False, "changes_scope": "code"},
+        {"git_commit": "b" * 40, "tracked_changes": True},  # before CODE_PATHS: any tracked file
+        {"git_commit": "c" * 40, "tracked_changes": False, "changes_scope": "code"},
+        {"git_commit": "c" * 40, "tracked_changes": True, "changes_scope": "code"},
+    ]
     (tmp_path / "sweeps.jsonl").write_text("".join(json.dumps(e) + "\n" for e in entries))
     [line] = header.code_lines(tmp_path)
     assert f"`{'a' * 12}`, " in line

@@ -28,9 +28,17 @@ TIMEOUT_S = 60.0
 
 
 def small(generations: int, checkpoint_every: int, flights_every: int, tests: int = 4):
-    return with_overrides(load_experiment("prelim-plain"), name="small", population=20, parents=4, copies=5,
-                          generations=generations, tests=tests, checkpoint_every=checkpoint_every,
-                          flights_every=flights_every)
+    return with_overrides(
+        load_experiment("prelim-plain"),
+        name="small",
+        population=20,
+        parents=4,
+        copies=5,
+        generations=generations,
+        tests=tests,
+        checkpoint_every=checkpoint_every,
+        flights_every=flights_every,
+    )
 
 
 def history_rows(out: Path) -> int:
@@ -41,9 +49,23 @@ def history_rows(out: Path) -> int:
 
 
 def start(toml: Path, out: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "ground_station.cli", "evolve", "-e", str(toml), "--out",
-                             str(out), "--quiet", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "ground_station.cli",
+            "evolve",
+            "-e",
+            str(toml),
+            "--out",
+            str(out),
+            "--quiet",
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def wait_until(proc: subprocess.Popen, cond, what: str) -> None:
@@ -266,7 +288,9 @@ def test_checkpoints_hold_the_exact_optimizer_state(tmp_path):
         ck = rd.read_checkpoint(rd.checkpoint_path(tmp_path / "run", g))
         assert np.array_equal(ck.state.population, seen[g])
         assert ck.history_bytes == len(rd.history_header(rd.history_columns(False)).encode()) + sum(
-            len(line) for line in (tmp_path / "run" / rd.HISTORY_FILE).read_bytes().splitlines(keepends=True)[1:g + 1])
+            len(line)
+            for line in (tmp_path / "run" / rd.HISTORY_FILE).read_bytes().splitlines(keepends=True)[1 : g + 1]
+        )
 
 
 def test_second_run_in_the_same_directory_is_refused_while_one_is_running(tmp_path):

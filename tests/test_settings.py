@@ -30,9 +30,15 @@ def test_the_world_table_is_the_settings_keys():
     assert {f.name: f.default for f in dataclasses.fields(WorldConfig)} == keys
 
 
-@pytest.mark.parametrize("argv", [[], ["--map", "plain", "--cooperative"],
-                                  ["--target", "evader", "--evader-speed-divisor", "4", "--evader-clearance-m", "5"],
-                                  ["--target", "evader", "--sonar-beam-deg", "30"]])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        [],
+        ["--map", "plain", "--cooperative"],
+        ["--target", "evader", "--evader-speed-divisor", "4", "--evader-clearance-m", "5"],
+        ["--target", "evader", "--sonar-beam-deg", "30"],
+    ],
+)
 def test_flags_round_trip_through_a_swarm_process_argv(argv):
     """What the launcher hands a vehicle or the arbiter (``to_argv``) reads back as the same settings."""
     sc = _parse(argv)
@@ -43,11 +49,29 @@ def test_flags_round_trip_through_a_swarm_process_argv(argv):
 def test_an_experiment_and_its_flags_give_the_same_settings():
     cfg = with_overrides(load_experiment("A2"), sonar_beam_deg=30.0, evader_clearance_m=5.0)
     w = world_settings(cfg)
-    flags = _parse(["--map", cfg.world.map, "--target", "evader", "--evader-speed-divisor",
-                    repr(cfg.world.evader_speed_divisor), "--sonar-beam-deg", "30", "--evader-clearance-m", "5"])
+    flags = _parse(
+        [
+            "--map",
+            cfg.world.map,
+            "--target",
+            "evader",
+            "--evader-speed-divisor",
+            repr(cfg.world.evader_speed_divisor),
+            "--sonar-beam-deg",
+            "30",
+            "--evader-clearance-m",
+            "5",
+        ]
+    )
     assert flags.world == w
-    assert w.rules() == WorldRules(cooperative=False, evader_speed_m=w.evader_speed_m, evader_clearance_m=5.0,
-                                   beam_cos=w.rules().beam_cos, beam_sin=w.rules().beam_sin, tag_rising=False)
+    assert w.rules() == WorldRules(
+        cooperative=False,
+        evader_speed_m=w.evader_speed_m,
+        evader_clearance_m=5.0,
+        beam_cos=w.rules().beam_cos,
+        beam_sin=w.rules().beam_sin,
+        tag_rising=False,
+    )
 
 
 def test_a_genome_fixes_the_tag_trigger():
@@ -59,8 +83,9 @@ def test_a_genome_fixes_the_tag_trigger():
 
 def test_keyword_construction_matches_the_evaluators_older_words():
     m = load_map("plain")
-    assert WorldSettings.of(m, evader_divisor=3.0) == WorldSettings(map=m.name, target="evader",
-                                                                    evader_speed_divisor=3.0)
+    assert WorldSettings.of(m, evader_divisor=3.0) == WorldSettings(
+        map=m.name, target="evader", evader_speed_divisor=3.0
+    )
     assert WorldSettings.of(m, evader_divisor=None).target == "fixed"
     with pytest.raises(ValueError, match="sonar beam"):
         WorldSettings(sonar_beam_deg=91.0)

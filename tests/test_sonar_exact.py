@@ -40,12 +40,23 @@ REACH = 40.0  # reference ray length: longer than the range, so projections are 
 def courtyard_map() -> MapData:
     outer = [(60, 60), (140, 60), (140, 140), (60, 140)]
     hole = [(80, 80), (80, 120), (120, 120), (120, 80)]
-    return MapData(name="courtyard", path=None, width_m=200.0, height_m=200.0, origin_lat_deg=47.4,
-                   origin_lon_deg=8.5, buildings=(Polygon(outer, [hole]), box(10, 150, 50, 190)))
+    return MapData(
+        name="courtyard",
+        path=None,
+        width_m=200.0,
+        height_m=200.0,
+        origin_lat_deg=47.4,
+        origin_lon_deg=8.5,
+        buildings=(Polygon(outer, [hole]), box(10, 150, 50, 190)),
+    )
 
 
-MAPS = {"plain": lambda: load_map("plain"), "downtown": lambda: load_map("downtown"),
-        "defense": lambda: load_map("defense"), "courtyard": courtyard_map}
+MAPS = {
+    "plain": lambda: load_map("plain"),
+    "downtown": lambda: load_map("downtown"),
+    "defense": lambda: load_map("defense"),
+    "courtyard": courtyard_map,
+}
 
 
 def ray_dirs(psi: float):
@@ -118,8 +129,11 @@ def sample_poses(m: MapData, rng: np.random.Generator, n: int):
 def test_sonar_equals_exact_shapely_ray_cast(map_name):
     m = MAPS[map_name]()
     grid = build_grid(m)
-    walls = MultiLineString([ring.coords for poly in m.buildings for ring in (poly.exterior, *poly.interiors)]) \
-        if m.buildings else None
+    walls = (
+        MultiLineString([ring.coords for poly in m.buildings for ring in (poly.exterior, *poly.interiors)])
+        if m.buildings
+        else None
+    )
     rng = np.random.default_rng(sum(map(ord, map_name)))
     rays = hits = wall_hits = disc_hits = near_tie = 0
     worst = 0.0
@@ -157,8 +171,10 @@ def test_sonar_equals_exact_shapely_ray_cast(map_name):
                 near_tie += 1
                 continue
             assert range_to_cm(fast[k]) == math.floor(cm_ref + 0.5), where
-    print(f"{map_name}: {rays} rays, {hits} hits ({wall_hits} walls, {disc_hits} discs), "
-          f"{near_tie} within 1e-6 m of a cm tie or the cut, worst |fast - exact| {worst:.2e} m")
+    print(
+        f"{map_name}: {rays} rays, {hits} hits ({wall_hits} walls, {disc_hits} discs), "
+        f"{near_tie} within 1e-6 m of a cm tie or the cut, worst |fast - exact| {worst:.2e} m"
+    )
     assert near_tie <= rays // 100
     # most rays hit something: walls on the building maps, discs everywhere (the bounds sit
     # well below what these fixed seeds give, so they only catch a sampler that stopped aiming)
@@ -173,7 +189,11 @@ def test_sonar_zero_inside_a_disc_and_blind_to_dead_teammates_and_the_map_edge()
     s, c = 0.0, 1.0  # north
     sin_h, cos_h = np.array([s, 0, 0.0]), np.array([c, 1, 1.0])
     # teammate 1 within 1 m: every ray starts inside its disc
-    assert sonar_ranges_m(grid, 0, xs, ys, sin_h, cos_h, np.array([True, True, True]), 190.0, 10.0) == (0.0, 0.0, 0.0)
+    assert sonar_ranges_m(grid, 0, xs, ys, sin_h, cos_h, np.array([True, True, True]), 190.0, 10.0) == (
+        0.0,
+        0.0,
+        0.0,
+    )
     # dead teammates are not seen; the map edge 5 m to the west is not seen either
     r = sonar_ranges_m(grid, 0, xs, ys, sin_h, cos_h, np.array([True, False, False]), 190.0, 10.0)
     assert r == (math.inf, math.inf, math.inf)

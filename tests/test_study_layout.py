@@ -32,7 +32,9 @@ def _imports(path: Path, name: str) -> set[str]:
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
             if node.level:
-                base = ".".join(pkg.split(".")[: len(pkg.split(".")) - node.level + 1] + ([base] if base else []))
+                base = ".".join(
+                    pkg.split(".")[: len(pkg.split(".")) - node.level + 1] + ([base] if base else [])
+                )
             out.add(base)
             out |= {f"{base}.{a.name}" for a in node.names}
     return out
@@ -52,7 +54,7 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
         state[n] = 1
         for m in sorted(graph.get(n, ())):
             if state.get(m) == 1:
-                return path[path.index(m):] + [m]
+                return path[path.index(m) :] + [m]
             if m not in state and (found := visit(m, [*path, m])) is not None:
                 return found
         state[n] = 2

@@ -17,14 +17,18 @@ STUDY = Path(templates.__file__).resolve().parent
 
 def _all_templates() -> dict[str, str]:
     out = {f"notes.{fam}.{key}": t for fam, keys in templates.notes().items() for key, t in keys.items()}
-    out |= {f"sentences.{sec}.{key}": t for sec, keys in templates.sentences().items() for key, t in keys.items()}
+    out |= {
+        f"sentences.{sec}.{key}": t for sec, keys in templates.sentences().items() for key, t in keys.items()
+    }
     return out
 
 
 def test_the_digit_check_can_fail() -> None:
     """The check reads only the text outside placeholders (format specs are inside them)."""
     assert re.search(r"\d", templates.literal_text("a tag within 2.2 m of {x}"))
-    assert not re.search(r"\d", templates.literal_text("a tag within {radius:.1f} m of {note_success_tag_radius}"))
+    assert not re.search(
+        r"\d", templates.literal_text("a tag within {radius:.1f} m of {note_success_tag_radius}")
+    )
 
 
 @pytest.mark.parametrize("name", sorted(_all_templates()))

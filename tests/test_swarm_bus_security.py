@@ -54,9 +54,30 @@ def _swarm(tmp_path: Path, name: str, *extra: str, seed: int = 1) -> tuple[Swarm
     ref, _ = batch_reference(PLAIN, genome, seed=seed, cooperative=False, evader_divisor=None)
     gpath = save_test_genome(tmp_path / f"{name}.npz", genome, False)
     creds = tmp_path / f"{name}-creds"
-    run = SwarmRun(["--count", "4", "--genome", str(gpath), "--map", "plain", "--seed", str(seed), "--base-port", "0",
-                    "--export-credentials", str(creds), "--outcome", str(tmp_path / f"{name}.json"),
-                    "--command-timeout", "20", "--lost-timeout", "40", *extra], tmp_path / f"{name}.log")
+    run = SwarmRun(
+        [
+            "--count",
+            "4",
+            "--genome",
+            str(gpath),
+            "--map",
+            "plain",
+            "--seed",
+            str(seed),
+            "--base-port",
+            "0",
+            "--export-credentials",
+            str(creds),
+            "--outcome",
+            str(tmp_path / f"{name}.json"),
+            "--command-timeout",
+            "20",
+            "--lost-timeout",
+            "40",
+            *extra,
+        ],
+        tmp_path / f"{name}.log",
+    )
     return run, creds, ref
 
 
@@ -64,13 +85,21 @@ def _where(creds_dir: Path) -> dict:
     return read_credentials_file(creds_dir / "gs.json").swarm
 
 
-def _session(creds_dir: Path, member: str | None, *, password: str | None = None, creds: Credentials | None = None,
-             timeout_s: float = 30.0) -> Bus:
+def _session(
+    creds_dir: Path,
+    member: str | None,
+    *,
+    password: str | None = None,
+    creds: Credentials | None = None,
+    timeout_s: float = 30.0,
+) -> Bus:
     where = _where(creds_dir)
     if creds is None and member is not None:
         creds = read_credentials_file(creds_dir / f"{member}.json")
         if password is not None:
-            creds = Credentials(creds.role, creds.instance, creds.user, password, creds.bus_key, creds.link_key)
+            creds = Credentials(
+                creds.role, creds.instance, creds.user, password, creds.bus_key, creds.link_key
+            )
     return Bus.open_client(where["zenoh_port"], where["prefix"], creds, connect_timeout_s=timeout_s)
 
 
@@ -86,10 +115,12 @@ def test_outsiders_and_the_previous_swarms_credentials_are_refused(tmp_path):
     second, creds2, _ = _swarm(tmp_path, "second", "--realtime", "--speedup", "2")
     try:
         wait_for_line(second.log_path, "all ready", timeout=120, proc=second.proc)
-        for label, kwargs in (("no credentials", {"member": None}),
-                              ("a wrong password", {"member": "gs", "password": "not-the-password"}),
-                              ("the previous swarm's ground station", {"member": None, "creds": old["gs"]}),
-                              ("the previous swarm's vehicle 0", {"member": None, "creds": old["vehicle0"]})):
+        for label, kwargs in (
+            ("no credentials", {"member": None}),
+            ("a wrong password", {"member": "gs", "password": "not-the-password"}),
+            ("the previous swarm's ground station", {"member": None, "creds": old["gs"]}),
+            ("the previous swarm's vehicle 0", {"member": None, "creds": old["vehicle0"]}),
+        ):
             t0 = time.monotonic()
             with pytest.raises(BusError, match="cannot reach the swarm's zenoh router"):
                 _session(creds2, timeout_s=REFUSED_S, **kwargs).close()
@@ -110,19 +141,43 @@ def _forge_moves(bus: Bus, i: int, stop: threading.Event, sent: list[int]) -> No
         for k in range(0, 400, 7):
             good = MoveMsg(k, 0, 100.0, 100.0, 1.0, 4000.0, 1, k + 1, 0x01, 0, 0, (10, 10, 10), 0.0)
             bus.publish(keys.move(0), good.pack())  # vehicle 0's key: the router refuses it
-            bus.publish(keys.state, StateMsg(k, True, 0.0, 0.0, 2, np.zeros(4), np.zeros(4), np.zeros(4, np.int8),
-                                             np.zeros(4, np.int32)).pack())
-            bus.publish(keys.broadcast, BroadcastMsg(k, True, 0, 0, 2, np.zeros(4, np.int32), np.zeros(4, np.int32),
-                                                     np.zeros(4, np.uint8)).pack())
-            own = [b"\xff" * 7, b"", good.pack()[:-1],  # garbage, empty, truncated
-                   MoveMsg(k, i, math.nan, 1.0, 1.0, 1.0, FLYING, 0, 0, 0, 0, (1, 1, 1), 0.0).pack(),
-                   MoveMsg(k, i, 1.0, 1.0, 7.0, 1.0, FLYING, 0, 0, 0, 0, (1, 1, 1), 0.0).pack(),  # heading > 2 pi
-                   MoveMsg(k, i, 1.0, 1.0, 1.0, 1.0, FLYING, 0, 0, 0, 0, (1, 1, 1), 2 * MAX_TURN_RAD).pack(),
-                   MoveMsg(k, i, 1.0, 1.0, 1.0, 1.0, 99, 0, 0, 0, 0, (1, 1, 1), 0.0).pack(),  # no such end reason
-                   # a step that never comes (a valid move for a step that does come is vehicle i's
-                   # own business: its credentials are the swarm's trust in it)
-                   MoveMsg(k + 100000, i, 1.0, 1.0, 1.0, 1.0, FLYING, 0, 0, 0, 0, (1, 1, 1), 0.0).pack(),
-                   MoveMsg(k, (i + 1) % 4, 1.0, 1.0, 1.0, 1.0, FLYING, 0, 0, 0, 0, (1, 1, 1), 0.0).pack()]
+            bus.publish(
+                keys.state,
+                StateMsg(
+                    k,
+                    True,
+                    0.0,
+                    0.0,
+                    2,
+                    np.zeros(4),
+                    np.zeros(4),
+                    np.zeros(4, np.int8),
+                    np.zeros(4, np.int32),
+                ).pack(),
+            )
+            bus.publish(
+                keys.broadcast,
+                BroadcastMsg(
+                    k, True, 0, 0, 2, np.zeros(4, np.int32), np.zeros(4, np.int32), np.zeros(4, np.uint8)
+                ).pack(),
+            )
+            own = [
+                b"\xff" * 7,
+                b"",
+                good.pack()[:-1],  # garbage, empty, truncated
+                MoveMsg(k, i, math.nan, 1.0, 1.0, 1.0, FLYING, 0, 0, 0, 0, (1, 1, 1), 0.0).pack(),
+                MoveMsg(
+                    k, i, 1.0, 1.0, 7.0, 1.0, FLYING, 0, 0, 0, 0, (1, 1, 1), 0.0
+                ).pack(),  # heading > 2 pi
+                MoveMsg(k, i, 1.0, 1.0, 1.0, 1.0, FLYING, 0, 0, 0, 0, (1, 1, 1), 2 * MAX_TURN_RAD).pack(),
+                MoveMsg(
+                    k, i, 1.0, 1.0, 1.0, 1.0, 99, 0, 0, 0, 0, (1, 1, 1), 0.0
+                ).pack(),  # no such end reason
+                # a step that never comes (a valid move for a step that does come is vehicle i's
+                # own business: its credentials are the swarm's trust in it)
+                MoveMsg(k + 100000, i, 1.0, 1.0, 1.0, 1.0, FLYING, 0, 0, 0, 0, (1, 1, 1), 0.0).pack(),
+                MoveMsg(k, (i + 1) % 4, 1.0, 1.0, 1.0, 1.0, FLYING, 0, 0, 0, 0, (1, 1, 1), 0.0).pack(),
+            ]
             for payload in own:
                 bus.publish(keys.move(i), payload)
             # the barrier: another member's ready key (refused by the router), garbage on its own
@@ -140,8 +195,12 @@ def test_an_insider_can_neither_forge_others_keys_nor_get_garbage_through(tmp_pa
     sent = [0]
     buses = []
     try:
-        wait_until(lambda: (creds / "gs.json").is_file(), "the exported credentials (gs.json is the last)", 60,
-                   run.proc)
+        wait_until(
+            lambda: (creds / "gs.json").is_file(),
+            "the exported credentials (gs.json is the last)",
+            60,
+            run.proc,
+        )
         forger = _session(creds, "vehicle1")
         buses.append(forger)
         snoop = _session(creds, "autopilot0")  # an autopilot must not read the vehicles' state
@@ -173,7 +232,9 @@ def test_an_insider_can_neither_forge_others_keys_nor_get_garbage_through(tmp_pa
 
 
 def test_credentials_are_never_on_a_command_line_in_an_environment_or_left_on_disk(tmp_path):
-    run, creds, _ = _swarm(tmp_path, "swarm", "--realtime", "--speedup", "2", "--record", str(tmp_path / "rec"))
+    run, creds, _ = _swarm(
+        tmp_path, "swarm", "--realtime", "--speedup", "2", "--record", str(tmp_path / "rec")
+    )
     marker = swarm_marker(run.proc.pid)
     try:
         wait_for_line(run.log_path, "all ready", timeout=120, proc=run.proc)
@@ -215,8 +276,12 @@ def test_a_message_without_the_bus_keys_tag_is_dropped_and_counted():
     router.subscribe(router.keys.move(0))
     honest = Bus.open_client(port, "mavswarm/hmac-test", creds["vehicle0"], connect_timeout_s=10)
     c = creds["vehicle0"]
-    wrong_key = Bus.open_client(port, "mavswarm/hmac-test",
-                                Credentials(c.role, c.instance, c.user, c.password, b"\x00" * 32), connect_timeout_s=10)
+    wrong_key = Bus.open_client(
+        port,
+        "mavswarm/hmac-test",
+        Credentials(c.role, c.instance, c.user, c.password, b"\x00" * 32),
+        connect_timeout_s=10,
+    )
     try:
         deadline = time.monotonic() + 20
         got = []
@@ -241,24 +306,41 @@ def test_message_checks_name_what_is_wrong():
     z, zi8, zi32 = np.zeros(n), np.zeros(n, np.int8), np.zeros(n, np.int32)
     assert StateMsg(3, False, 1.0, 1.0, 0, z, z, zi8, zi32).check(n, 3) is None
     assert "step 4, expected 3" in StateMsg(4, False, 1.0, 1.0, 0, z, z, zi8, zi32).check(n, 3)
-    assert "MAVs" in StateMsg(3, False, 1.0, 1.0, 0, np.zeros(3), np.zeros(3), np.zeros(3, np.int8),
-                              np.zeros(3, np.int32)).check(n, 3)
+    assert "MAVs" in StateMsg(
+        3, False, 1.0, 1.0, 0, np.zeros(3), np.zeros(3), np.zeros(3, np.int8), np.zeros(3, np.int32)
+    ).check(n, 3)
     assert "finite" in StateMsg(3, False, math.inf, 1.0, 0, z, z, zi8, zi32).check(n, 3)
     assert "code" not in (StateMsg(3, False, 1.0, 1.0, 0, z, z, zi8, zi32).check(n, 3) or "")
     assert "unknown" in StateMsg(3, False, 1.0, 1.0, 7, z, z, zi8, zi32).check(n, 3)
     ok = MoveMsg(5, 1, 1.0, 2.0, 0.5, 100.0, FLYING, 0, 0, 1, 2, (3001, 3001, 3001), MAX_TURN_RAD)
     assert ok.check(1, 5) is None
-    for bad, what in ((MoveMsg(5, 0, 1.0, 2.0, 0.5, 100.0, FLYING, 0, 0, 1, 2, (1, 1, 1), 0.0), "vehicle 0 on"),
-                      (MoveMsg(6, 1, 1.0, 2.0, 0.5, 100.0, FLYING, 0, 0, 1, 2, (1, 1, 1), 0.0), "step 6"),
-                      (MoveMsg(5, 1, math.nan, 2.0, 0.5, 100.0, FLYING, 0, 0, 1, 2, (1, 1, 1), 0.0), "finite"),
-                      (MoveMsg(5, 1, 1.0, 2.0, 0.5, 100.0, FLYING, 0, 0x80, 1, 2, (1, 1, 1), 0.0), "flag"),
-                      (MoveMsg(5, 1, 1.0, 2.0, 0.5, 100.0, FLYING, 0, 0, 1, 2, (1, 1, 4000), 0.0), "sonar")):
+    for bad, what in (
+        (MoveMsg(5, 0, 1.0, 2.0, 0.5, 100.0, FLYING, 0, 0, 1, 2, (1, 1, 1), 0.0), "vehicle 0 on"),
+        (MoveMsg(6, 1, 1.0, 2.0, 0.5, 100.0, FLYING, 0, 0, 1, 2, (1, 1, 1), 0.0), "step 6"),
+        (MoveMsg(5, 1, math.nan, 2.0, 0.5, 100.0, FLYING, 0, 0, 1, 2, (1, 1, 1), 0.0), "finite"),
+        (MoveMsg(5, 1, 1.0, 2.0, 0.5, 100.0, FLYING, 0, 0x80, 1, 2, (1, 1, 1), 0.0), "flag"),
+        (MoveMsg(5, 1, 1.0, 2.0, 0.5, 100.0, FLYING, 0, 0, 1, 2, (1, 1, 4000), 0.0), "sonar"),
+    ):
         assert what in bad.check(1, 5)
     b = BroadcastMsg(2, False, 0, 0, 1, zi32, zi32, np.zeros(n, np.uint8))
     assert b.check(n, 2) is None and "step" in b.check(n, 3)
     assert "flag" in BroadcastMsg(2, False, 0, 0, 1, zi32, zi32, np.full(n, 2, np.uint8)).check(n, 2)
-    row = TraceRowMsg(1, 1.0, 1.0, 0, z, z, z, z, np.full(n, np.nan), z, zi8, zi32, np.zeros((n, 3), np.int32),
-                      np.zeros(n, bool))
+    row = TraceRowMsg(
+        1,
+        1.0,
+        1.0,
+        0,
+        z,
+        z,
+        z,
+        z,
+        np.full(n, np.nan),
+        z,
+        zi8,
+        zi32,
+        np.zeros((n, 3), np.int32),
+        np.zeros(n, bool),
+    )
     assert row.check(n) is None  # a NaN tag distance means "did not tag"
     assert TraceRowMsg.unpack(row.pack()).check(n) is None
     assert StateMsg.unpack(b"\x01" + struct.pack("<I", 1)) is None  # too short: not a message at all

@@ -14,16 +14,24 @@ pytestmark = pytest.mark.swarm
 
 
 def _run(module: str, args: list[str], timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout, start_new_session=True)
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        start_new_session=True,
+    )
 
 
 @pytest.fixture(scope="module")
 def genomes(tmp_path_factory):
     d = tmp_path_factory.mktemp("genomes")
-    return {"ind": save_test_genome(d / "ind.npz", homing_genome(False), False),
-            "coop": save_test_genome(d / "coop.npz", homing_genome(True), True),
-            "junk": _junk(d / "junk.npz")}
+    return {
+        "ind": save_test_genome(d / "ind.npz", homing_genome(False), False),
+        "coop": save_test_genome(d / "coop.npz", homing_genome(True), True),
+        "junk": _junk(d / "junk.npz"),
+    }
 
 
 def _junk(path):
@@ -40,9 +48,20 @@ def _assert_clean_error(r: subprocess.CompletedProcess, *needles: str) -> None:
         assert n in lines[0], lines[0]
 
 
-@pytest.mark.parametrize("case", ["unknown map", "missing genome", "not a genome", "wrong layout individual",
-                                  "wrong layout cooperative", "bad count", "bad seed", "clearance without evader",
-                                  "clearance out of range"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "unknown map",
+        "missing genome",
+        "not a genome",
+        "wrong layout individual",
+        "wrong layout cooperative",
+        "bad count",
+        "bad seed",
+        "clearance without evader",
+        "clearance out of range",
+    ],
+)
 def test_mav_swarm_up_refuses_bad_input(case, genomes, tmp_path):
     base = ["up", "--base-port", "0", "--record", str(tmp_path / "rec")]
     args = {
@@ -54,12 +73,26 @@ def test_mav_swarm_up_refuses_bad_input(case, genomes, tmp_path):
         "bad count": ["--genome", str(genomes["ind"]), "--count", "0"],
         "bad seed": ["--genome", str(genomes["ind"]), "--seed", "-3"],
         "clearance without evader": ["--genome", str(genomes["ind"]), "--evader-clearance-m", "5"],
-        "clearance out of range": ["--genome", str(genomes["ind"]), "--target", "evader", "--evader-clearance-m", "12"],
+        "clearance out of range": [
+            "--genome",
+            str(genomes["ind"]),
+            "--target",
+            "evader",
+            "--evader-clearance-m",
+            "12",
+        ],
     }[case]
-    needle = {"unknown map": "atlantis", "missing genome": "nope.npz", "not a genome": "junk.npz",
-              "wrong layout individual": "layout", "wrong layout cooperative": "layout", "bad count": "--count",
-              "bad seed": "--seed", "clearance without evader": "--evader-clearance-m needs --target evader",
-              "clearance out of range": "--evader-clearance-m: evader clearance must be in [0, 10] m"}[case]
+    needle = {
+        "unknown map": "atlantis",
+        "missing genome": "nope.npz",
+        "not a genome": "junk.npz",
+        "wrong layout individual": "layout",
+        "wrong layout cooperative": "layout",
+        "bad count": "--count",
+        "bad seed": "--seed",
+        "clearance without evader": "--evader-clearance-m needs --target evader",
+        "clearance out of range": "--evader-clearance-m: evader clearance must be in [0, 10] m",
+    }[case]
     r = _run("sitl.swarm", base + args)
     _assert_clean_error(r, "mav-swarm: error:", needle)
     assert not (tmp_path / "rec" / "outcome.json").exists()
@@ -75,35 +108,86 @@ def test_mav_swarm_refuses_taken_ports_and_bad_key(genomes, tmp_path):
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", ports_for(base, 2).gs))  # the ground station's port of vehicle 2
     try:
-        r = _run("sitl.swarm", ["up", "--genome", str(genomes["ind"]), "--base-port", str(base), "--record",
-                                str(tmp_path / "rec")])
+        r = _run(
+            "sitl.swarm",
+            [
+                "up",
+                "--genome",
+                str(genomes["ind"]),
+                "--base-port",
+                str(base),
+                "--record",
+                str(tmp_path / "rec"),
+            ],
+        )
     finally:
         s.close()
     _assert_clean_error(r, "mav-swarm: error:", str(ports_for(base, 2).gs))
     (tmp_path / "empty.key").write_bytes(b"")
-    _assert_clean_error(_run("sitl.swarm", ["up", "--genome", str(genomes["ind"]), "--base-port", "0",
-                                            "--signing-key", str(tmp_path / "empty.key")]), "--signing-key")
-    _assert_clean_error(_run("sitl.swarm", ["up", "--genome", str(genomes["ind"]), "--base-port", "0",
-                                            "--lost-timeout", "1", "--command-timeout", "2"]), "--lost-timeout")
+    _assert_clean_error(
+        _run(
+            "sitl.swarm",
+            [
+                "up",
+                "--genome",
+                str(genomes["ind"]),
+                "--base-port",
+                "0",
+                "--signing-key",
+                str(tmp_path / "empty.key"),
+            ],
+        ),
+        "--signing-key",
+    )
+    _assert_clean_error(
+        _run(
+            "sitl.swarm",
+            [
+                "up",
+                "--genome",
+                str(genomes["ind"]),
+                "--base-port",
+                "0",
+                "--lost-timeout",
+                "1",
+                "--command-timeout",
+                "2",
+            ],
+        ),
+        "--lost-timeout",
+    )
 
 
 def test_mav_sitl_and_autopilot_refuse_bad_input(genomes, tmp_path):
-    _assert_clean_error(_run("sitl.vehicle", ["--instance", "0", "--map", "atlantis", "--base-port", "0"]),
-                        "mav-sitl: error:", "atlantis")
+    _assert_clean_error(
+        _run("sitl.vehicle", ["--instance", "0", "--map", "atlantis", "--base-port", "0"]),
+        "mav-sitl: error:",
+        "atlantis",
+    )
     _assert_clean_error(_run("sitl.vehicle", ["--instance", "5", "--count", "4"]), "--instance")
     _assert_clean_error(_run("sitl.vehicle", ["--instance", "0", "--peer", "10.1.2.3:5000"]), "127.0.0.1")
-    _assert_clean_error(_run("autopilot.main", ["--instance", "0", "--genome", str(tmp_path / "x.npz")]),
-                        "mav-autopilot: error:", "x.npz")
-    _assert_clean_error(_run("autopilot.main", ["--instance", "0", "--genome", str(genomes["coop"])]), "layout")
-    _assert_clean_error(_run("ground_station.cli", ["fly", "--count", "0", "--record", str(tmp_path / "r")]),
-                        "mav-gs: error:", "--count")
+    _assert_clean_error(
+        _run("autopilot.main", ["--instance", "0", "--genome", str(tmp_path / "x.npz")]),
+        "mav-autopilot: error:",
+        "x.npz",
+    )
+    _assert_clean_error(
+        _run("autopilot.main", ["--instance", "0", "--genome", str(genomes["coop"])]), "layout"
+    )
+    _assert_clean_error(
+        _run("ground_station.cli", ["fly", "--count", "0", "--record", str(tmp_path / "r")]),
+        "mav-gs: error:",
+        "--count",
+    )
 
 
 def test_autopilot_never_imports_the_world_model():
-    code = ("import sys, autopilot.main, autopilot.link; "
-            "bad = sorted(m for m in sys.modules if m in ('sitl.world', 'sitl.geometry', 'sitl.scenario', "
-            "'sitl.rng', 'sitl.arbiter', 'sitl.vehicle') or m == 'evolve' or m.startswith('evolve.')); "
-            "print(','.join(bad))")
+    code = (
+        "import sys, autopilot.main, autopilot.link; "
+        "bad = sorted(m for m in sys.modules if m in ('sitl.world', 'sitl.geometry', 'sitl.scenario', "
+        "'sitl.rng', 'sitl.arbiter', 'sitl.vehicle') or m == 'evolve' or m.startswith('evolve.')); "
+        "print(','.join(bad))"
+    )
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "", f"autopilot imports the world model or evolve: {r.stdout}"

@@ -83,9 +83,28 @@ def test_killed_vehicle_is_lost_and_dead_autopilot_engages_failsafe(long_genome,
     tool = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     tool.bind(("127.0.0.1", ports_for(base, 1).external))
     tool.setblocking(False)
-    run = SwarmRun(["--count", "4", "--genome", str(long_genome), "--map", "downtown", "--seed", "0",
-                    "--base-port", str(base), "--external", "--record", str(rec), "--lost-timeout", "1.0",
-                    "--command-timeout", "0.5"], log)
+    run = SwarmRun(
+        [
+            "--count",
+            "4",
+            "--genome",
+            str(long_genome),
+            "--map",
+            "downtown",
+            "--seed",
+            "0",
+            "--base-port",
+            str(base),
+            "--external",
+            "--record",
+            str(rec),
+            "--lost-timeout",
+            "1.0",
+            "--command-timeout",
+            "0.5",
+        ],
+        log,
+    )
     try:
         line = wait_for_line(log, "all ready", timeout=90, proc=run.proc)
         pids = ready_pids(line)
@@ -119,18 +138,26 @@ def test_killed_vehicle_is_lost_and_dead_autopilot_engages_failsafe(long_genome,
     assert pos1 and max(step_of_time_ms(m.time_boot_ms) for m in pos1) <= lost_step
     texts = [m.text for m in tlog_messages(rec / "mav2.tlog", ["STATUSTEXT"])]
     assert any("failsafe" in t for t in texts), texts
-    hb = [m for m in tlog_messages(rec / "mav2.tlog", ["HEARTBEAT"]) if m.system_status == mavdef.MAV_STATE_CRITICAL]
+    hb = [
+        m
+        for m in tlog_messages(rec / "mav2.tlog", ["HEARTBEAT"])
+        if m.system_status == mavdef.MAV_STATE_CRITICAL
+    ]
     assert hb, "no HEARTBEAT with MAV_STATE_CRITICAL after the failsafe"
     # The loiter: every state after the failsafe step was reached by a turn of MAX_TURN_RAD.
-    att = [m for m in tlog_messages(rec / "mav2.tlog", ["ATTITUDE"]) if step_of_time_ms(m.time_boot_ms) > fs[2]]
+    att = [
+        m for m in tlog_messages(rec / "mav2.tlog", ["ATTITUDE"]) if step_of_time_ms(m.time_boot_ms) > fs[2]
+    ]
     assert att and all(abs(m.yawspeed * STEP_S - MAX_TURN_RAD) < 1e-4 for m in att[:50])
     assert (rec / "flight.rrd").is_file()
 
 
 def test_ctrl_c_leaves_no_process(long_genome, tmp_path):
     log = tmp_path / "swarm.log"
-    run = SwarmRun(["--count", "2", "--genome", str(long_genome), "--map", "downtown", "--base-port", "0",
-                    "--realtime"], log)
+    run = SwarmRun(
+        ["--count", "2", "--genome", str(long_genome), "--map", "downtown", "--base-port", "0", "--realtime"],
+        log,
+    )
     marker = swarm_marker(run.proc.pid)
     try:
         wait_for_line(log, "all ready", timeout=90, proc=run.proc)
@@ -154,8 +181,10 @@ def test_launcher_killed_takes_its_children(long_genome, tmp_path):
     """SIGKILL of mav-swarm itself (no chance to clean up): the kernel's parent-death signal
     stops every child."""
     log = tmp_path / "swarm.log"
-    run = SwarmRun(["--count", "1", "--genome", str(long_genome), "--map", "downtown", "--base-port", "0",
-                    "--realtime"], log)
+    run = SwarmRun(
+        ["--count", "1", "--genome", str(long_genome), "--map", "downtown", "--base-port", "0", "--realtime"],
+        log,
+    )
     marker = swarm_marker(run.proc.pid)
     try:
         wait_for_line(log, "all ready", timeout=90, proc=run.proc)

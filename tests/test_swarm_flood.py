@@ -71,14 +71,40 @@ def test_costly_datagram_and_request_flood_costs_no_step(tmp_path):
     vehicle = ("127.0.0.1", pt.vehicle)
     logs = tmp_path / "logs"
     out_path = tmp_path / "outcome.json"
-    run = SwarmRun(["--count", "1", "--genome", str(gpath), "--map", "plain", "--seed", "1", "--base-port", str(base),
-                    "--external", "--log-dir", str(logs), "--outcome", str(out_path), "--command-timeout", "1",
-                    "--lost-timeout", "3"], tmp_path / "swarm.log")
+    run = SwarmRun(
+        [
+            "--count",
+            "1",
+            "--genome",
+            str(gpath),
+            "--map",
+            "plain",
+            "--seed",
+            "1",
+            "--base-port",
+            str(base),
+            "--external",
+            "--log-dir",
+            str(logs),
+            "--outcome",
+            str(out_path),
+            "--command-timeout",
+            "1",
+            "--lost-timeout",
+            "3",
+        ],
+        tmp_path / "swarm.log",
+    )
     gcs = Encoder(GCS_SYSID, GCS_COMPID)
     oversize = b"\xfe" * 65507
     costly = (b"\xfe\x00" * DATAGRAM_LIMIT)[:DATAGRAM_LIMIT]  # a MAVLink 1 candidate at every other byte
-    request = gcs.encode("COMMAND_LONG", target_system=1, target_component=1,
-                         command=mavdef.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, param1=1.0)
+    request = gcs.encode(
+        "COMMAND_LONG",
+        target_system=1,
+        target_component=1,
+        command=mavdef.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+        param1=1.0,
+    )
     rounds = acks = 0
     last_step = -1
     t_first = None
@@ -105,11 +131,20 @@ def test_costly_datagram_and_request_flood_costs_no_step(tmp_path):
                 t_first = t_first or time.monotonic()
                 for _ in range(REQUESTS_PER_ROUND):
                     tool.sendto(request, vehicle)
-                tool.sendto(gcs.encode("SET_ATTITUDE_TARGET", time_boot_ms=step_time_ms(last_step + 1),
-                                       target_system=1, body_yaw_rate=float("nan")), vehicle)
+                tool.sendto(
+                    gcs.encode(
+                        "SET_ATTITUDE_TARGET",
+                        time_boot_ms=step_time_ms(last_step + 1),
+                        target_system=1,
+                        body_yaw_rate=float("nan"),
+                    ),
+                    vehicle,
+                )
                 for _ in range(COSTLY_PER_ROUND):
                     tool.sendto(costly, vehicle)
-                for _ in range(OVERSIZE_PER_ROUND):  # last: once they fill its buffer, the kernel drops the rest
+                for _ in range(
+                    OVERSIZE_PER_ROUND
+                ):  # last: once they fill its buffer, the kernel drops the rest
                     tool.sendto(oversize, vehicle)
                 rounds += 1
         rc, _ = run.wait(timeout=60)
@@ -132,15 +167,36 @@ def test_costly_datagram_and_request_flood_costs_no_step(tmp_path):
 
 def test_genome_with_overflowing_weights_flies(tmp_path):
     lay = layout_for(False)
-    ref, _ = batch_reference(PLAIN, np.zeros(lay.genome_length), seed=1, cooperative=False, evader_divisor=None,
-                             team_size=1)
+    ref, _ = batch_reference(
+        PLAIN, np.zeros(lay.genome_length), seed=1, cooperative=False, evader_divisor=None, team_size=1
+    )
     assert ref["mavs"][0]["end_reason"] == "edge"  # straight on from its start pose, untagged
     gpath = save_test_genome(tmp_path / "g.npz", np.full(lay.genome_length, 1e308), False)
     logs = tmp_path / "logs"
     out_path = tmp_path / "outcome.json"
-    run = SwarmRun(["--count", "1", "--genome", str(gpath), "--map", "plain", "--seed", "1", "--base-port", "0",
-                    "--log-dir", str(logs), "--outcome", str(out_path), "--command-timeout", "1",
-                    "--lost-timeout", "3"], tmp_path / "swarm.log")
+    run = SwarmRun(
+        [
+            "--count",
+            "1",
+            "--genome",
+            str(gpath),
+            "--map",
+            "plain",
+            "--seed",
+            "1",
+            "--base-port",
+            "0",
+            "--log-dir",
+            str(logs),
+            "--outcome",
+            str(out_path),
+            "--command-timeout",
+            "1",
+            "--lost-timeout",
+            "3",
+        ],
+        tmp_path / "swarm.log",
+    )
     try:
         rc, _ = run.wait(timeout=120)
     finally:

@@ -76,8 +76,21 @@ def test_time_wait_is_not_in_use_but_a_listener_is():
 def test_two_swarms_back_to_back_on_the_same_ports(long_genome, tmp_path):
     base = pick_base_port(1)
     for n in range(2):
-        run = SwarmRun(["--count", "1", "--genome", str(long_genome), "--map", "downtown", "--base-port", str(base),
-                        "--max-steps", "5"], tmp_path / f"swarm{n}.log")
+        run = SwarmRun(
+            [
+                "--count",
+                "1",
+                "--genome",
+                str(long_genome),
+                "--map",
+                "downtown",
+                "--base-port",
+                str(base),
+                "--max-steps",
+                "5",
+            ],
+            tmp_path / f"swarm{n}.log",
+        )
         try:
             rc, _ = run.wait(timeout=120)
         finally:
@@ -115,8 +128,23 @@ def _check_interrupted_record(rec, by: str, min_step: int) -> dict:
 @pytest.mark.parametrize("group", [True, False], ids=["ctrl-c-to-the-group", "sigint-to-the-launcher"])
 def test_ctrl_c_with_sigint_ignored_ends_everything_and_keeps_the_record(long_genome, tmp_path, group):
     rec = tmp_path / "rec"
-    run = SwarmRun(["--count", "2", "--genome", str(long_genome), "--map", "downtown", "--base-port", "0",
-                    "--realtime", "--record", str(rec)], tmp_path / "swarm.log", sigint_ignored=True)
+    run = SwarmRun(
+        [
+            "--count",
+            "2",
+            "--genome",
+            str(long_genome),
+            "--map",
+            "downtown",
+            "--base-port",
+            "0",
+            "--realtime",
+            "--record",
+            str(rec),
+        ],
+        tmp_path / "swarm.log",
+        sigint_ignored=True,
+    )
     marker = swarm_marker(run.proc.pid)
     try:
         rc = _interrupt_mid_flight(run, rec, signal.SIGINT, group=group)
@@ -132,14 +160,33 @@ def test_ctrl_c_with_sigint_ignored_ends_everything_and_keeps_the_record(long_ge
 
 def test_dead_target_process_leaves_the_record_of_the_steps_it_published(long_genome, tmp_path):
     rec = tmp_path / "rec"
-    run = SwarmRun(["--count", "2", "--genome", str(long_genome), "--map", "downtown", "--base-port", "0",
-                    "--realtime", "--record", str(rec)], tmp_path / "swarm.log")
+    run = SwarmRun(
+        [
+            "--count",
+            "2",
+            "--genome",
+            str(long_genome),
+            "--map",
+            "downtown",
+            "--base-port",
+            "0",
+            "--realtime",
+            "--record",
+            str(rec),
+        ],
+        tmp_path / "swarm.log",
+    )
     marker = swarm_marker(run.proc.pid)
     try:
         pids = ready_pids(wait_for_line(run.log_path, "all ready", timeout=120, proc=run.proc))
-        wait_until(lambda: tlog_steps(rec / "mav0.tlog") >= 8, "step 8 in mav0.tlog", timeout=60, proc=run.proc)
-        arbiter = [p for p in processes_with(marker) if p not in pids.values() and b"sitl.arbiter" in
-                   open(f"/proc/{p}/cmdline", "rb").read()]
+        wait_until(
+            lambda: tlog_steps(rec / "mav0.tlog") >= 8, "step 8 in mav0.tlog", timeout=60, proc=run.proc
+        )
+        arbiter = [
+            p
+            for p in processes_with(marker)
+            if p not in pids.values() and b"sitl.arbiter" in open(f"/proc/{p}/cmdline", "rb").read()
+        ]
         assert len(arbiter) == 1
         os.kill(arbiter[0], signal.SIGKILL)
         rc, _ = run.wait(timeout=30)
@@ -154,8 +201,21 @@ def test_dead_target_process_leaves_the_record_of_the_steps_it_published(long_ge
 def test_launcher_killed_while_starting_takes_every_child(long_genome, tmp_path):
     """SIGKILL of mav-swarm as soon as its first child exists, long before any child has imported
     its libraries: the parent-death signal is set in the fork, so none survives."""
-    run = SwarmRun(["--count", "2", "--genome", str(long_genome), "--map", "downtown", "--base-port", "0",
-                    "--record", str(tmp_path / "rec")], tmp_path / "swarm.log")
+    run = SwarmRun(
+        [
+            "--count",
+            "2",
+            "--genome",
+            str(long_genome),
+            "--map",
+            "downtown",
+            "--base-port",
+            "0",
+            "--record",
+            str(tmp_path / "rec"),
+        ],
+        tmp_path / "swarm.log",
+    )
     marker = swarm_marker(run.proc.pid)
     try:
         wait_until(lambda: processes_with(marker), "the first child", timeout=60, proc=run.proc)
@@ -169,16 +229,22 @@ def test_launcher_killed_while_starting_takes_every_child(long_genome, tmp_path)
 def test_children_start_with_sigint_at_its_default(long_genome, tmp_path):
     """Every child of a launcher started with SIGINT ignored has SIGINT back at its default when it
     execs (its Python then installs the KeyboardInterrupt handler): read from /proc."""
-    run = SwarmRun(["--count", "1", "--genome", str(long_genome), "--map", "downtown", "--base-port", "0",
-                    "--realtime"], tmp_path / "swarm.log", sigint_ignored=True)
+    run = SwarmRun(
+        ["--count", "1", "--genome", str(long_genome), "--map", "downtown", "--base-port", "0", "--realtime"],
+        tmp_path / "swarm.log",
+        sigint_ignored=True,
+    )
     marker = swarm_marker(run.proc.pid)
     try:
         wait_for_line(run.log_path, "all ready", timeout=120, proc=run.proc)
         children = processes_with(marker)
         assert len(children) == 3
         for pid in children:
-            fields = dict(line.split(":\t", 1) for line in open(f"/proc/{pid}/status").read().splitlines()
-                          if ":\t" in line)
+            fields = dict(
+                line.split(":\t", 1)
+                for line in open(f"/proc/{pid}/status").read().splitlines()
+                if ":\t" in line
+            )
             assert not int(fields["SigIgn"], 16) & (1 << (signal.SIGINT - 1)), pid
         os.killpg(run.pgid, signal.SIGINT)
         assert run.wait(timeout=30)[0] == 130

@@ -33,21 +33,50 @@ pytestmark = pytest.mark.swarm
 MAVPROXY = shutil.which("mavproxy.py")
 
 
-@pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy is not installed (pip install --no-deps mavproxy pyserial)")
+@pytest.mark.skipif(
+    MAVPROXY is None, reason="MAVProxy is not installed (pip install --no-deps mavproxy pyserial)"
+)
 def test_mavproxy_sees_heartbeat_position_and_parameters(tmp_path):
     plain = load_map("plain")
-    gpath = save_test_genome(tmp_path / "g.npz", homing_genome(False, noise=0.5, seed=1,
-                                                               diagonal_m=plain.diagonal_m), False)
+    gpath = save_test_genome(
+        tmp_path / "g.npz", homing_genome(False, noise=0.5, seed=1, diagonal_m=plain.diagonal_m), False
+    )
     base = pick_base_port(1)
-    run = SwarmRun(["--count", "1", "--genome", str(gpath), "--map", "plain", "--seed", "1", "--base-port", str(base),
-                    "--external", "--realtime"], tmp_path / "swarm.log")
+    run = SwarmRun(
+        [
+            "--count",
+            "1",
+            "--genome",
+            str(gpath),
+            "--map",
+            "plain",
+            "--seed",
+            "1",
+            "--base-port",
+            str(base),
+            "--external",
+            "--realtime",
+        ],
+        tmp_path / "swarm.log",
+    )
     mp_log = tmp_path / "mavproxy.tlog"
     try:
         wait_for_line(tmp_path / "swarm.log", "all ready", timeout=90, proc=run.proc)
-        mp = subprocess.Popen([sys.executable, MAVPROXY, f"--master=udpin:127.0.0.1:{ports_for(base, 0).external}",
-                               "--non-interactive", f"--state-basedir={tmp_path}", f"--logfile={mp_log}"],
-                              cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                              start_new_session=True)
+        mp = subprocess.Popen(
+            [
+                sys.executable,
+                MAVPROXY,
+                f"--master=udpin:127.0.0.1:{ports_for(base, 0).external}",
+                "--non-interactive",
+                f"--state-basedir={tmp_path}",
+                f"--logfile={mp_log}",
+            ],
+            cwd=tmp_path,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+        )
         lines: list[str] = []
         reader = threading.Thread(target=lambda: lines.extend(mp.stdout), daemon=True)
         reader.start()

@@ -108,7 +108,9 @@ def test_lockstep_swarm_equals_batch_rising_tag_trigger(tmp_path):
     genome = homing_genome(False, noise=0.5, seed=0, diagonal_m=PLAIN.diagonal_m)
     genome[lay.n_hidden * (lay.n_in + 1) + lay.n_hidden + 1] += 10.0  # output 1's bias
     level, _ = batch_reference(PLAIN, genome, seed=1, cooperative=False, evader_divisor=None)
-    rising, _ = batch_reference(PLAIN, genome, seed=1, cooperative=False, evader_divisor=None, tag_trigger="rising")
+    rising, _ = batch_reference(
+        PLAIN, genome, seed=1, cooperative=False, evader_divisor=None, tag_trigger="rising"
+    )
     assert [m["end_step"] for m in level["mavs"]] == [1, 1, 1, 1]
     assert all(m["end_reason"] == "tag" and m["end_step"] > 1 for m in rising["mavs"])
     _check_parity(PLAIN, genome, False, None, 1, None, tmp_path, tag_trigger="rising")
@@ -120,10 +122,18 @@ def test_lockstep_swarm_equals_batch_sonar_beam(tmp_path):
     another flight), and every DISTANCE_SENSOR reading equals the batch world's with the beam."""
     coop, divisor, noise, gseed, seed, target_at = CASES["cooperative"]
     genome = homing_genome(coop, noise=noise, seed=gseed, diagonal_m=PLAIN.diagonal_m)
-    ray, ray_tr = batch_reference(PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor,
-                                  target_xy=target_at)
-    beam, beam_tr = batch_reference(PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor,
-                                    target_xy=target_at, sonar_beam_deg=30.0)
+    ray, ray_tr = batch_reference(
+        PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor, target_xy=target_at
+    )
+    beam, beam_tr = batch_reference(
+        PLAIN,
+        genome,
+        seed=seed,
+        cooperative=coop,
+        evader_divisor=divisor,
+        target_xy=target_at,
+        sonar_beam_deg=30.0,
+    )
     steps = min(ray["steps"], beam["steps"])
     assert (ray_tr.ranges_cm[0, :steps] != beam_tr.ranges_cm[0, :steps]).any()
     assert ray != beam
@@ -141,8 +151,12 @@ def test_lockstep_swarm_equals_batch_evader_clearance(tmp_path):
     genome = evolved_genome("A2", generations=60)
     seeds = np.arange(300)
     free, _ = BatchEvaluator(downtown, evader_divisor=4.0).evaluate(genome[None, :], seeds)
-    kept, _ = BatchEvaluator(downtown, evader_divisor=4.0, evader_clearance_m=5.0).evaluate(genome[None, :], seeds)
-    changed = np.flatnonzero(np.any(free.target_pos_m != kept.target_pos_m, axis=1) | (free.steps != kept.steps))
+    kept, _ = BatchEvaluator(downtown, evader_divisor=4.0, evader_clearance_m=5.0).evaluate(
+        genome[None, :], seeds
+    )
+    changed = np.flatnonzero(
+        np.any(free.target_pos_m != kept.target_pos_m, axis=1) | (free.steps != kept.steps)
+    )
     assert changed.size > 0
     _check_parity(downtown, genome, False, 4.0, int(changed[0]), None, tmp_path, clearance=5.0)
 
@@ -155,8 +169,9 @@ def test_lockstep_swarm_equals_batch_elman(mode, tmp_path):
     from tests.test_controllers import _evolved, longest_episode
 
     coop, divisor = mode == "cooperative", (3.0 if mode == "evader" else None)
-    population = (_evolved("B-fixed", 20, map="plain", kind="individual") if coop
-                  else _evolved("prelim-plain", 40))[2]
+    population = (
+        _evolved("B-fixed", 20, map="plain", kind="individual") if coop else _evolved("prelim-plain", 40)
+    )[2]
     genome, seed = longest_episode(population, PLAIN, coop, divisor)
     _check_parity(PLAIN, genome, coop, divisor, seed, None, tmp_path, controller="elman")
 
@@ -167,21 +182,58 @@ def test_lockstep_swarm_flies_a_controller_defined_only_in_tests(tmp_path):
     from tests.plugin_controller import Perceptron
 
     genome = np.random.default_rng(2).normal(0.0, 1.5, Perceptron(7, 15).genome_length)
-    _check_parity(PLAIN, genome, False, None, 1, None, tmp_path, controller="tests.plugin_controller:Perceptron")
+    _check_parity(
+        PLAIN, genome, False, None, 1, None, tmp_path, controller="tests.plugin_controller:Perceptron"
+    )
 
 
-def _check_parity(map_data, genome, coop, divisor, seed, target_at, tmp_path, tag_trigger="level", beam=0.0,
-                  clearance=0.0, controller="feedforward"):
-    ref, trace = batch_reference(map_data, genome, seed=seed, cooperative=coop, evader_divisor=divisor,
-                                 target_xy=target_at, tag_trigger=tag_trigger, sonar_beam_deg=beam,
-                                 evader_clearance_m=clearance, controller=controller)
+def _check_parity(
+    map_data,
+    genome,
+    coop,
+    divisor,
+    seed,
+    target_at,
+    tmp_path,
+    tag_trigger="level",
+    beam=0.0,
+    clearance=0.0,
+    controller="feedforward",
+):
+    ref, trace = batch_reference(
+        map_data,
+        genome,
+        seed=seed,
+        cooperative=coop,
+        evader_divisor=divisor,
+        target_xy=target_at,
+        tag_trigger=tag_trigger,
+        sonar_beam_deg=beam,
+        evader_clearance_m=clearance,
+        controller=controller,
+    )
     gpath = save_test_genome(tmp_path / "g.npz", genome, coop, tag_trigger, controller)
     rec = tmp_path / "rec"
-    run = SwarmRun(["--count", "4", "--genome", str(gpath),
-                    *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam, clearance),
-                    "--base-port", "0", "--record", str(rec), "--json",
-                    # Generous: lockstep never needs these, but a stalled machine must not look like a fault.
-                    "--command-timeout", "20", "--lost-timeout", "40"], tmp_path / "swarm.log")
+    run = SwarmRun(
+        [
+            "--count",
+            "4",
+            "--genome",
+            str(gpath),
+            *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam, clearance),
+            "--base-port",
+            "0",
+            "--record",
+            str(rec),
+            "--json",
+            # Generous: lockstep never needs these, but a stalled machine must not look like a fault.
+            "--command-timeout",
+            "20",
+            "--lost-timeout",
+            "40",
+        ],
+        tmp_path / "swarm.log",
+    )
     try:
         rc, out = run.wait(timeout=150)
     finally:
@@ -191,11 +243,21 @@ def _check_parity(map_data, genome, coop, divisor, seed, target_at, tmp_path, ta
     assert got["lost"] == [] and got["failsafe"] == [], run.stderr()
     assert got["late_steps"] == 0
     assert strip_swarm_extras(got) == ref, run.stderr()
-    replay = subprocess.run([sys.executable, "-m", "ground_station.cli", "replay", str(gpath),
-                             *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam, clearance),
-                             "--json"],
-                            cwd=REPO,
-                            capture_output=True, text=True, timeout=120)
+    replay = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ground_station.cli",
+            "replay",
+            str(gpath),
+            *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam, clearance),
+            "--json",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert replay.returncode == 0, replay.stderr
     assert strip_swarm_extras(got) == json.loads(replay.stdout)  # exactly what mav-gs replay --json says
     assert wait_no_processes(swarm_marker(run.proc.pid)) == []
@@ -218,6 +280,8 @@ def _check_parity(map_data, genome, coop, divisor, seed, target_at, tmp_path, ta
             ds[(step_of_time_ms(msg.time_boot_ms), msg.id)] = msg.current_distance
         for k in range(m["end_step"]):
             if trace.reason[0, k, i] == FLYING:
-                assert tuple(ds[(k, s)] for s in range(3)) == tuple(trace.ranges_cm[0, k, i]), f"MAV {i} step {k}"
+                assert tuple(ds[(k, s)] for s in range(3)) == tuple(trace.ranges_cm[0, k, i]), (
+                    f"MAV {i} step {k}"
+                )
     assert (rec / "flight.rrd").stat().st_size > 0
     assert np.isfinite(got["target"]["position_m"]).all()

@@ -72,8 +72,10 @@ class Proxy(threading.Thread):
                     out = []
                     frames = parse_datagram(data)
                     if "telemetry" not in self.dropped and any(
-                            fr.msgid == _DS.id and step_of_time_ms(unpack_payload(_DS, fr.payload)["time_boot_ms"])
-                            == DROP_TELEMETRY for fr in frames):
+                        fr.msgid == _DS.id
+                        and step_of_time_ms(unpack_payload(_DS, fr.payload)["time_boot_ms"]) == DROP_TELEMETRY
+                        for fr in frames
+                    ):
                         self.dropped.append("telemetry")
                         continue
                     for fr in frames:
@@ -112,18 +114,54 @@ def test_altered_distance_sensor_changes_the_steering(tmp_path):
     proxy.start()
     common = ["--count", "1", "--base-port", str(base), "--prefix", f"mavswarm/proxytest-{os.getpid()}"]
     argvs = {
-        "arbiter": ["-m", "sitl.arbiter", "--map", "plain", "--seed", "1", *common, "--outcome",
-                    str(tmp_path / "outcome.json")],
-        "vehicle": ["-m", "sitl.vehicle", "--instance", "0", "--map", "plain", "--gs", "none", *common,
-                    "--autopilot", f"127.0.0.1:{proxy.to_vehicle.getsockname()[1]}"],
-        "autopilot": ["-m", "autopilot.main", "--instance", "0", "--map", "plain", "--genome", str(gpath), *common,
-                      "--vehicle", f"127.0.0.1:{proxy.to_autopilot.getsockname()[1]}"],
+        "arbiter": [
+            "-m",
+            "sitl.arbiter",
+            "--map",
+            "plain",
+            "--seed",
+            "1",
+            *common,
+            "--outcome",
+            str(tmp_path / "outcome.json"),
+        ],
+        "vehicle": [
+            "-m",
+            "sitl.vehicle",
+            "--instance",
+            "0",
+            "--map",
+            "plain",
+            "--gs",
+            "none",
+            *common,
+            "--autopilot",
+            f"127.0.0.1:{proxy.to_vehicle.getsockname()[1]}",
+        ],
+        "autopilot": [
+            "-m",
+            "autopilot.main",
+            "--instance",
+            "0",
+            "--map",
+            "plain",
+            "--genome",
+            str(gpath),
+            *common,
+            "--vehicle",
+            f"127.0.0.1:{proxy.to_autopilot.getsockname()[1]}",
+        ],
     }
     procs = {}
     try:
         for name, argv in argvs.items():
-            procs[name] = subprocess.Popen([sys.executable, *argv], cwd=REPO, start_new_session=True,
-                                           stdout=open(tmp_path / f"{name}.log", "wb"), stderr=subprocess.STDOUT)
+            procs[name] = subprocess.Popen(
+                [sys.executable, *argv],
+                cwd=REPO,
+                start_new_session=True,
+                stdout=open(tmp_path / f"{name}.log", "wb"),
+                stderr=subprocess.STDOUT,
+            )
         assert procs["arbiter"].wait(timeout=120) == 0, (tmp_path / "arbiter.log").read_text()
         for name in ("vehicle", "autopilot"):
             procs[name].wait(timeout=20)

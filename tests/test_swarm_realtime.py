@@ -42,9 +42,30 @@ def test_realtime_paces_steps_and_counts_late_ones(tmp_path):
     speedup = 5.0
     out_path = tmp_path / "outcome.json"
     base = pick_base_port(4)
-    run = SwarmRun(["--count", "4", "--genome", str(gpath), "--map", "plain", "--seed", "1", "--base-port", str(base),
-                    "--realtime", "--speedup", str(speedup), "--outcome", str(out_path), "--log-dir",
-                    str(tmp_path / "logs"), "--export-credentials", str(tmp_path / "creds")], tmp_path / "swarm.log")
+    run = SwarmRun(
+        [
+            "--count",
+            "4",
+            "--genome",
+            str(gpath),
+            "--map",
+            "plain",
+            "--seed",
+            "1",
+            "--base-port",
+            str(base),
+            "--realtime",
+            "--speedup",
+            str(speedup),
+            "--outcome",
+            str(out_path),
+            "--log-dir",
+            str(tmp_path / "logs"),
+            "--export-credentials",
+            str(tmp_path / "creds"),
+        ],
+        tmp_path / "swarm.log",
+    )
     rec = tmp_path / "attached"
     gs = None
     try:
@@ -52,11 +73,28 @@ def test_realtime_paces_steps_and_counts_late_ones(tmp_path):
         # starts as soon as they exist (before the swarm is ready), so that its own start-up on a
         # loaded machine cannot outlast the flight; it joins no barrier, so the swarm does not
         # wait for it, and it records from whatever step its first message is.
-        wait_until(lambda: (tmp_path / "creds" / "gs.json").is_file(), "the exported credentials", 90, run.proc)
-        gs = subprocess.Popen([sys.executable, "-m", "ground_station.cli", "fly", "--credentials",
-                               str(tmp_path / "creds" / "gs.json"), "--record", str(rec), "--idle-timeout", "20"],
-                              cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                              start_new_session=True)
+        wait_until(
+            lambda: (tmp_path / "creds" / "gs.json").is_file(), "the exported credentials", 90, run.proc
+        )
+        gs = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "ground_station.cli",
+                "fly",
+                "--credentials",
+                str(tmp_path / "creds" / "gs.json"),
+                "--record",
+                str(rec),
+                "--idle-timeout",
+                "20",
+            ],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
         rc, _ = run.wait(timeout=150)
         _, gs_err = gs.communicate(timeout=120)
     finally:
@@ -66,7 +104,9 @@ def test_realtime_paces_steps_and_counts_late_ones(tmp_path):
             gs.wait()
     assert gs.returncode == 0, gs_err
     assert read_outcome(rec / "outcome.json") == read_outcome(out_path)
-    steps = sorted(step_of_time_ms(m.time_boot_ms) for m in tlog_messages(rec / "mav0.tlog", ["GLOBAL_POSITION_INT"]))
+    steps = sorted(
+        step_of_time_ms(m.time_boot_ms) for m in tlog_messages(rec / "mav0.tlog", ["GLOBAL_POSITION_INT"])
+    )
     assert steps and steps[-1] >= 1  # it joined a flight in progress and recorded it
     assert rc == 0, run.stderr()
     got = read_outcome(out_path)
@@ -78,9 +118,9 @@ def test_realtime_paces_steps_and_counts_late_ones(tmp_path):
     # says, so the flight may part from the batch world's there), and over the whole episode
     # unless a step was late.
     with np.load(tmp_path / "logs" / "trace.npz") as z:
-        late = np.flatnonzero(z["late"][:got["steps"]])
-        pos = z["pos_m"][:got["steps"] + 1]
+        late = np.flatnonzero(z["late"][: got["steps"]])
+        pos = z["pos_m"][: got["steps"] + 1]
     assert got["late_steps"] == late.size
     k0 = int(late[0]) if late.size else got["steps"]
-    assert np.array_equal(pos[:k0 + 1], trace.pos_m[0, :k0 + 1])
+    assert np.array_equal(pos[: k0 + 1], trace.pos_m[0, : k0 + 1])
     assert late.size > 0 or strip_swarm_extras(got) == ref

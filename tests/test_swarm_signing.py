@@ -55,9 +55,30 @@ def test_signed_swarm_refuses_unsigned_forged_and_replayed_frames(tmp_path):
     tool.bind(("127.0.0.1", pt.external))
     tool.settimeout(0.05)
     rec = tmp_path / "rec"
-    run = SwarmRun(["--count", "4", "--genome", str(gpath), "--map", "downtown", "--seed", "0", "--base-port", str(base),
-                    "--external", "--signing-key", str(key_file), "--record", str(rec), "--command-timeout", "20",
-                    "--lost-timeout", "40"], tmp_path / "swarm.log")
+    run = SwarmRun(
+        [
+            "--count",
+            "4",
+            "--genome",
+            str(gpath),
+            "--map",
+            "downtown",
+            "--seed",
+            "0",
+            "--base-port",
+            str(base),
+            "--external",
+            "--signing-key",
+            str(key_file),
+            "--record",
+            str(rec),
+            "--command-timeout",
+            "20",
+            "--lost-timeout",
+            "40",
+        ],
+        tmp_path / "swarm.log",
+    )
     good = Encoder(GCS_SYSID, GCS_COMPID, Signer(key, 3))
     forged = Encoder(GCS_SYSID, GCS_COMPID, Signer(os.urandom(32), 3))
     plain = Encoder(GCS_SYSID, GCS_COMPID)
@@ -66,8 +87,13 @@ def test_signed_swarm_refuses_unsigned_forged_and_replayed_frames(tmp_path):
 
     def ask(enc: Encoder, index: int, raw: bytes | None = None, wait_s: float = 5.0) -> tuple[bytes, bool]:
         nonlocal telemetry_signed, telemetry_total
-        frame = raw if raw is not None else enc.encode("PARAM_REQUEST_READ", target_system=1, target_component=1,
-                                                       param_id=b"", param_index=index)
+        frame = (
+            raw
+            if raw is not None
+            else enc.encode(
+                "PARAM_REQUEST_READ", target_system=1, target_component=1, param_id=b"", param_index=index
+            )
+        )
         tool.sendto(frame, ("127.0.0.1", pt.vehicle))
         deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline:
@@ -95,8 +121,16 @@ def test_signed_swarm_refuses_unsigned_forged_and_replayed_frames(tmp_path):
         run.kill()
         tool.close()
     assert rc == 0, run.stderr()
-    assert results == {"signed": True, "unsigned": False, "forged": False, "replayed": False, "signed again": True}
-    assert telemetry_total > 0 and telemetry_signed == telemetry_total  # every frame from the vehicle is signed
+    assert results == {
+        "signed": True,
+        "unsigned": False,
+        "forged": False,
+        "replayed": False,
+        "signed again": True,
+    }
+    assert (
+        telemetry_total > 0 and telemetry_signed == telemetry_total
+    )  # every frame from the vehicle is signed
     stats = process_stats(rec / "logs", "vehicle0", "mav-sitl stats ")
     assert stats["unsigned"] >= 1 and stats["bad_signature"] >= 1 and stats["replay"] >= 1
     assert strip_swarm_extras(read_outcome(rec / "outcome.json")) == ref

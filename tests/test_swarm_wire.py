@@ -68,10 +68,30 @@ def test_garbage_and_foreign_frames_neither_crash_nor_steer_nor_cost_valid_frame
     vehicle = ("127.0.0.1", pt.vehicle)
     logs = tmp_path / "logs"
     out_path = tmp_path / "outcome.json"
-    run = SwarmRun(["--count", "4", "--genome", str(gpath), "--map", "downtown", "--seed", "0",
-                    "--base-port", str(base), "--external", "--log-dir", str(logs), "--outcome", str(out_path),
-                    "--command-timeout", "20", "--lost-timeout", "40"],
-                   tmp_path / "swarm.log")
+    run = SwarmRun(
+        [
+            "--count",
+            "4",
+            "--genome",
+            str(gpath),
+            "--map",
+            "downtown",
+            "--seed",
+            "0",
+            "--base-port",
+            str(base),
+            "--external",
+            "--log-dir",
+            str(logs),
+            "--outcome",
+            str(out_path),
+            "--command-timeout",
+            "20",
+            "--lost-timeout",
+            "40",
+        ],
+        tmp_path / "swarm.log",
+    )
     rng = random.Random(3)
     gcs = Encoder(GCS_SYSID, GCS_COMPID)
     foreign = Encoder(42, mavdef.MAV_COMP_ID_ONBOARD_COMPUTER)
@@ -114,50 +134,110 @@ def test_garbage_and_foreign_frames_neither_crash_nor_steer_nor_cost_valid_frame
             raise AssertionError(f"no answer to {frame.hex()}: {[n for n, _ in got][-20:]}")
 
         def acked(cmd, result):
-            return lambda got: any(n == "COMMAND_ACK" and f["command"] == cmd and f["result"] == result
-                                   for n, f in got)
+            return lambda got: any(
+                n == "COMMAND_ACK" and f["command"] == cmd and f["result"] == result for n, f in got
+            )
 
         # The answers a ground station expects, on this (external) link only.
-        ask(gcs.encode("PARAM_REQUEST_LIST", target_system=1, target_component=1),
-            lambda got: sum(n == "PARAM_VALUE" for n, _ in got) == 9)
-        got = ask(gcs.encode("COMMAND_LONG", target_system=1, target_component=1,
-                             command=mavdef.MAV_CMD_REQUEST_MESSAGE, param1=float(MSGS["AUTOPILOT_VERSION"].id)),
-                  lambda got: any(n == "AUTOPILOT_VERSION" for n, _ in got))
-        assert any(n == "AUTOPILOT_VERSION" and f["capabilities"] & mavdef.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-                   for n, f in got)
-        ask(gcs.encode("MISSION_REQUEST_LIST", target_system=1, target_component=1),
-            lambda got: any(n == "MISSION_COUNT" and f["count"] == 0 for n, f in got))
-        ask(gcs.encode("COMMAND_LONG", target_system=1, target_component=1, command=31999),
-            acked(31999, mavdef.MAV_RESULT_UNSUPPORTED))
+        ask(
+            gcs.encode("PARAM_REQUEST_LIST", target_system=1, target_component=1),
+            lambda got: sum(n == "PARAM_VALUE" for n, _ in got) == 9,
+        )
+        got = ask(
+            gcs.encode(
+                "COMMAND_LONG",
+                target_system=1,
+                target_component=1,
+                command=mavdef.MAV_CMD_REQUEST_MESSAGE,
+                param1=float(MSGS["AUTOPILOT_VERSION"].id),
+            ),
+            lambda got: any(n == "AUTOPILOT_VERSION" for n, _ in got),
+        )
+        assert any(
+            n == "AUTOPILOT_VERSION" and f["capabilities"] & mavdef.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+            for n, f in got
+        )
+        ask(
+            gcs.encode("MISSION_REQUEST_LIST", target_system=1, target_component=1),
+            lambda got: any(n == "MISSION_COUNT" and f["count"] == 0 for n, f in got),
+        )
+        ask(
+            gcs.encode("COMMAND_LONG", target_system=1, target_component=1, command=31999),
+            acked(31999, mavdef.MAV_RESULT_UNSUPPORTED),
+        )
         # Rates per link: GLOBAL_POSITION_INT once a (simulated) second, ATTITUDE off, on this link.
-        ask(gcs.encode("COMMAND_LONG", target_system=1, target_component=1, command=mavdef.MAV_CMD_SET_MESSAGE_INTERVAL,
-                       param1=float(_GPI.id), param2=1e6), acked(mavdef.MAV_CMD_SET_MESSAGE_INTERVAL, 0))
-        tool.sendto(gcs.encode("REQUEST_DATA_STREAM", target_system=1, target_component=1,
-                               req_stream_id=mavdef.MAV_DATA_STREAM_EXTRA1, req_message_rate=0, start_stop=0), vehicle)
-        got = ask(gcs.encode("HEARTBEAT", type=6, autopilot=8), lambda got: sum(n == "GLOBAL_POSITION_INT"
-                                                                               for n, _ in got) >= 4, timeout=20)
+        ask(
+            gcs.encode(
+                "COMMAND_LONG",
+                target_system=1,
+                target_component=1,
+                command=mavdef.MAV_CMD_SET_MESSAGE_INTERVAL,
+                param1=float(_GPI.id),
+                param2=1e6,
+            ),
+            acked(mavdef.MAV_CMD_SET_MESSAGE_INTERVAL, 0),
+        )
+        tool.sendto(
+            gcs.encode(
+                "REQUEST_DATA_STREAM",
+                target_system=1,
+                target_component=1,
+                req_stream_id=mavdef.MAV_DATA_STREAM_EXTRA1,
+                req_message_rate=0,
+                start_stop=0,
+            ),
+            vehicle,
+        )
+        got = ask(
+            gcs.encode("HEARTBEAT", type=6, autopilot=8),
+            lambda got: sum(n == "GLOBAL_POSITION_INT" for n, _ in got) >= 4,
+            timeout=20,
+        )
         gpi_steps = [step_of_time_ms(f["time_boot_ms"]) for n, f in got if n == "GLOBAL_POSITION_INT"]
         assert all(b - a == 7 for a, b in zip(gpi_steps[1:], gpi_steps[2:])), gpi_steps
-        tail = got[[i for i, (n, _) in enumerate(got) if n == "GLOBAL_POSITION_INT"][1]:]
+        tail = got[[i for i, (n, _) in enumerate(got) if n == "GLOBAL_POSITION_INT"][1] :]
         assert not any(n == "ATTITUDE" for n, _ in tail)
 
         # ROUNDS stays inside the vehicle's answer burst (3 answer frames a round: the PARAM_VALUE
         # and two COMMAND_ACK DENIED), so no request is rate-limited however fast the rounds go.
         while run.proc.poll() is None and rounds < ROUNDS:
-            valid = gcs.encode("PARAM_REQUEST_READ", target_system=1, target_component=1, param_id=b"",
-                               param_index=rounds % 9)
+            valid = gcs.encode(
+                "PARAM_REQUEST_READ",
+                target_system=1,
+                target_component=1,
+                param_id=b"",
+                param_index=rounds % 9,
+            )
             junk = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 90)))
             mutated = bytearray(valid)
             mutated[rng.randrange(len(mutated))] ^= 1 << rng.randrange(8)
-            for dg in (junk, valid[: rng.randrange(1, len(valid))], bytes(mutated), b"\xfd" * rng.randrange(1, 30)):
+            for dg in (
+                junk,
+                valid[: rng.randrange(1, len(valid))],
+                bytes(mutated),
+                b"\xfd" * rng.randrange(1, 30),
+            ):
                 tool.sendto(dg, vehicle)
-            steer = dict(time_boot_ms=step_time_ms(step + 1), target_system=1, target_component=1, type_mask=195,
-                         q=[1.0, 0.0, 0.0, 0.0], body_yaw_rate=3.0)
-            terminate = dict(target_system=1, target_component=1, command=mavdef.MAV_CMD_DO_FLIGHTTERMINATION,
-                             param1=1.0, param2=float(step + 1))
+            steer = dict(
+                time_boot_ms=step_time_ms(step + 1),
+                target_system=1,
+                target_component=1,
+                type_mask=195,
+                q=[1.0, 0.0, 0.0, 0.0],
+                body_yaw_rate=3.0,
+            )
+            terminate = dict(
+                target_system=1,
+                target_component=1,
+                command=mavdef.MAV_CMD_DO_FLIGHTTERMINATION,
+                param1=1.0,
+                param2=float(step + 1),
+            )
             for enc in (foreign, spoof):
-                tool.sendto(enc.encode("SET_ATTITUDE_TARGET", **steer) + enc.encode("COMMAND_LONG", **terminate),
-                            vehicle)
+                tool.sendto(
+                    enc.encode("SET_ATTITUDE_TARGET", **steer) + enc.encode("COMMAND_LONG", **terminate),
+                    vehicle,
+                )
             stranger.sendto(spoof.encode("SET_ATTITUDE_TARGET", **steer), vehicle)
             # The valid request: alone after the junk datagrams, or inside one datagram behind junk.
             tool.sendto(junk + valid if rounds % 2 else valid, vehicle)

@@ -26,8 +26,13 @@ SERVING_FLAGS = ("--web-viewer", "--serve-web", "--serve-grpc", "--connect", "--
 
 
 def mav_gs(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ground_station.cli", *args], capture_output=True, text=True,
-                          env=ENV, timeout=60)
+    return subprocess.run(
+        [sys.executable, "-m", "ground_station.cli", *args],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=60,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -47,11 +52,11 @@ def recording(tmp_path_factory) -> Path:
 def test_viewer_command_binds_loopback_and_serves_nothing_else(tmp_path):
     argv = viewer_argv([tmp_path / "a.rrd", Path("-odd name.rrd")], port=19876)
     assert argv[:3] == [sys.executable, "-m", "rerun_cli"]  # the pinned SDK's own viewer binary
-    options = argv[3:argv.index("--")]
+    options = argv[3 : argv.index("--")]
     assert options == ["--bind", "127.0.0.1", "--port", "19876"]
     assert not set(argv) & set(SERVING_FLAGS)
     # Files come after "--" and absolute: none can be read as an option or a URL.
-    assert argv[argv.index("--") + 1:] == [str(tmp_path / "a.rrd"), str(Path.cwd() / "-odd name.rrd")]
+    assert argv[argv.index("--") + 1 :] == [str(tmp_path / "a.rrd"), str(Path.cwd() / "-odd name.rrd")]
 
 
 def test_mav_gs_view_help_and_print_command(recording):
@@ -65,17 +70,21 @@ def test_mav_gs_view_help_and_print_command(recording):
 def test_mav_gs_view_refuses_a_missing_file_and_a_bad_port(tmp_path, recording):
     r = mav_gs("view", str(recording), str(tmp_path / "nope.rrd"))
     assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert r.stderr.splitlines() == [f"mav-gs: error: {tmp_path / 'nope.rrd'}: no such recording (give .rrd files, "
-                                     "e.g. runs/demo/flight/flight.rrd)"]
+    assert r.stderr.splitlines() == [
+        f"mav-gs: error: {tmp_path / 'nope.rrd'}: no such recording (give .rrd files, "
+        "e.g. runs/demo/flight/flight.rrd)"
+    ]
     r = mav_gs("view", str(recording), "--port", "70000")
     assert r.returncode == 2 and r.stderr == "mav-gs: error: --port must be in 1..65535, got 70000\n"
 
 
 def test_installed_rerun_binds_every_interface_unless_told():
     """Why the flag is needed, and that the pinned rerun still spells it --bind."""
-    r = subprocess.run([sys.executable, "-m", "rerun_cli", "--help"], capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "rerun_cli", "--help"], capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 0, r.stderr
-    bind = r.stdout[r.stdout.index("--bind <BIND>"):].split("\n\n  ")[0]
+    bind = r.stdout[r.stdout.index("--bind <BIND>") :].split("\n\n  ")[0]
     assert "[default: 0.0.0.0]" in bind
 
 
@@ -118,7 +127,7 @@ def _address(hex_addr: str) -> str:
     if len(raw) == 4:
         host = socket.inet_ntop(socket.AF_INET, raw[::-1])
     else:  # /proc/net/tcp6: four little-endian 32-bit words
-        host = socket.inet_ntop(socket.AF_INET6, b"".join(raw[i:i + 4][::-1] for i in range(0, 16, 4)))
+        host = socket.inet_ntop(socket.AF_INET6, b"".join(raw[i : i + 4][::-1] for i in range(0, 16, 4)))
     return f"{host}:{int(port, 16)}"
 
 
@@ -143,7 +152,9 @@ def test_the_viewer_listens_on_loopback_only(recording):
     port = _free_port()
     argv = viewer_argv([recording], port=port)
     argv.insert(argv.index("--"), "--headless")
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     try:
         serving: list[str] = []
         deadline = time.monotonic() + 30
@@ -179,7 +190,7 @@ def rerun_commands_off_loopback(text: str) -> list[str]:
         if not tokens or not (tokens[0].startswith("-") or _FILE_LIKE.search(tokens[0])):
             continue
         opens = any(_FILE_LIKE.search(t) for t in tokens) or any(t in SERVING_FLAGS for t in tokens)
-        bound = any(tokens[i:i + 2] == ["--bind", "127.0.0.1"] for i in range(len(tokens)))
+        bound = any(tokens[i : i + 2] == ["--bind", "127.0.0.1"] for i in range(len(tokens)))
         if opens and not bound:
             bad.append(f"rerun {m.group('args').strip()}")
     return bad
@@ -187,27 +198,41 @@ def rerun_commands_off_loopback(text: str) -> list[str]:
 
 def test_the_scan_finds_what_it_must():
     assert rerun_commands_off_loopback("Open it with `rerun runs/demo/flight/flight.rrd`.") == [
-        "rerun runs/demo/flight/flight.rrd"]
+        "rerun runs/demo/flight/flight.rrd"
+    ]
     assert rerun_commands_off_loopback('print(f"(open with: rerun {path})")') == ["rerun {path}"]
     assert rerun_commands_off_loopback("`rerun --serve-web`") == ["rerun --serve-web"]
     assert rerun_commands_off_loopback("`rerun FILE`, `rerun --bind 127.0.0.1 FILE`") == ["rerun FILE"]
-    for fine in ("`rerun --bind 127.0.0.1 runs/x.rrd`", "rerun the commands to get yours", "rerun (.rrd) writers",
-                 "rerun analytics disable >/dev/null 2>&1", "import rerun as rr", "python -m rerun_cli --bind 127.0.0.1",
-                 "rerun recording: fitness curves", "`mav-gs view runs/demo/flight/flight.rrd`",
-                 'print(f"the rerun viewer exited with status {status}")'):
+    for fine in (
+        "`rerun --bind 127.0.0.1 runs/x.rrd`",
+        "rerun the commands to get yours",
+        "rerun (.rrd) writers",
+        "rerun analytics disable >/dev/null 2>&1",
+        "import rerun as rr",
+        "python -m rerun_cli --bind 127.0.0.1",
+        "rerun recording: fitness curves",
+        "`mav-gs view runs/demo/flight/flight.rrd`",
+        'print(f"the rerun viewer exited with status {status}")',
+    ):
         assert rerun_commands_off_loopback(fine) == [], fine
 
 
 def test_no_documented_or_printed_command_opens_a_recording_off_loopback():
     """README, docs, scripts, every message in the code and the report's sentence templates (*.toml)
     (tests aside: they quote bad commands)."""
-    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard", "*.md", "*.py", "*.sh",
-                            "*.toml"],
-                           cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
+    files = subprocess.run(
+        ["git", "ls-files", "--cached", "--others", "--exclude-standard", "*.md", "*.py", "*.sh", "*.toml"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
     assert "README.md" in files and "ground_station/demo_cmd.py" in files
     found = []
     for name in files:
-        if name.startswith("tests/") or not (REPO / name).is_file():  # tests quote bad commands; deleted files
+        if (
+            name.startswith("tests/") or not (REPO / name).is_file()
+        ):  # tests quote bad commands; deleted files
             continue
         for command in rerun_commands_off_loopback((REPO / name).read_text(encoding="utf-8")):
             found.append((name, command))

@@ -28,8 +28,18 @@ from sitl.scenario import place_target
 from tests.test_world_parity import DEFENSE_WALLS, circling_genome, hand_genome, random_genome
 
 REPO = Path(__file__).resolve().parents[1]
-FIELDS = ("end_reason", "end_step", "end_pos_m", "energy_left", "tag_distance_m", "start_distance_m",
-          "end_distance_m", "target_state", "target_pos_m", "steps")
+FIELDS = (
+    "end_reason",
+    "end_step",
+    "end_pos_m",
+    "energy_left",
+    "tag_distance_m",
+    "start_distance_m",
+    "end_distance_m",
+    "target_state",
+    "target_pos_m",
+    "steps",
+)
 SEEDS = np.array([0, 1, 2, 3], dtype=np.uint64)
 N_TEAMS = 125  # x 4 seeds = 500 episodes
 
@@ -61,7 +71,9 @@ def genomes() -> np.ndarray:
         if kind == 0:
             g = circling_genome(False, 500 + t)
         elif kind == 1:
-            g = hand_genome(False, turn_bias=0.02 * (t % 7 - 3), tag_at_most_m=3 if t % 2 else None, diag_m=diag)
+            g = hand_genome(
+                False, turn_bias=0.02 * (t % 7 - 3), tag_at_most_m=3 if t % 2 else None, diag_m=diag
+            )
         else:
             g = random_genome(False, 700 + t)
             g[136] -= (t % 3) * 1.5  # fewer early tags: longer flights
@@ -88,7 +100,9 @@ def assert_same(a: EpisodeStats, b: EpisodeStats, what: str) -> None:
     assert a.n_episodes == b.n_episodes
     for name in FIELDS:
         x, y = getattr(a, name), getattr(b, name)
-        assert x.dtype == y.dtype and np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), f"{what}: {name} differs"
+        assert x.dtype == y.dtype and np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), (
+            f"{what}: {name} differs"
+        )
 
 
 def dump_batch(path: str) -> None:
@@ -116,9 +130,11 @@ def test_the_batch_is_varied():
     assert moved.sum() >= 5
     assert (st.target_state == 2).sum() >= 1
     reasons = set(np.unique(st.end_reason).tolist())
-    print(f"batch of 500: longest {st.steps.max()} steps, {int((st.steps > 1000).sum())} longer than 1000, "
-          f"{int(moved.sum())} with a fleeing target, {int((st.target_state == 2).sum())} captured, "
-          f"end reasons {dict(zip(*(v.tolist() for v in np.unique(st.end_reason, return_counts=True)), strict=True))}")
+    print(
+        f"batch of 500: longest {st.steps.max()} steps, {int((st.steps > 1000).sum())} longer than 1000, "
+        f"{int(moved.sum())} with a fleeing target, {int((st.target_state == 2).sum())} captured, "
+        f"end reasons {dict(zip(*(v.tolist() for v in np.unique(st.end_reason, return_counts=True)), strict=True))}"
+    )
     assert {1, 2, 3, 4, 5} <= reasons, reasons  # tag, edge, building, collision, energy
 
 

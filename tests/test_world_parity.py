@@ -41,10 +41,16 @@ LAT_ORDER_SENSITIVE = 53.514
 
 
 def lat_order_map() -> MapData:
-    return MapData(name="lat53", path=None, width_m=300.0, height_m=260.0, origin_lat_deg=LAT_ORDER_SENSITIVE,
-                   origin_lon_deg=-2.2, buildings=(box(60, 50, 120, 90), box(170, 140, 230, 200),
-                                                   box(40, 160, 90, 230)),
-                   enclosure=box(120, 90, 170, 140))
+    return MapData(
+        name="lat53",
+        path=None,
+        width_m=300.0,
+        height_m=260.0,
+        origin_lat_deg=LAT_ORDER_SENSITIVE,
+        origin_lon_deg=-2.2,
+        buildings=(box(60, 50, 120, 90), box(170, 140, 230, 200), box(40, 160, 90, 230)),
+        enclosure=box(120, 90, 170, 140),
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -61,8 +67,9 @@ def out_index(cooperative: bool) -> tuple[int, int]:
     return o0, o0 + n_h + 1
 
 
-def hand_genome(cooperative: bool, *, turn_bias: float = 0.0, tag_at_most_m: int | None = None,
-                diag_m: float = 1.0) -> np.ndarray:
+def hand_genome(
+    cooperative: bool, *, turn_bias: float = 0.0, tag_at_most_m: int | None = None, diag_m: float = 1.0
+) -> np.ndarray:
     """Zero weights except: output 0's bias (constant turn (2 s(b) - 1) MAX_TURN_RAD; 0 flies
     straight: s(0) = 0.5 exactly) and, with ``tag_at_most_m``, a tag whenever the distance level
     round_half_up(d) is at most that many metres (hidden neuron 0 = level <= threshold, output 1
@@ -93,7 +100,7 @@ def circling_genome(cooperative: bool, seed: int) -> np.ndarray:
     g = random_genome(cooperative, seed)
     o0, o1 = out_index(cooperative)
     g[o0] = 6.0
-    g[o0 + 1:o1] *= 0.3
+    g[o0 + 1 : o1] *= 0.3
     g[o1] = -1e9
     return g
 
@@ -155,8 +162,16 @@ def build_cases() -> list[Case]:
                 g = random_genome(coop, 1000 + 16 * mi + 4 * j + rep)
                 if rep == 1:
                     g[out_index(coop)[1]] -= 3.0  # tags less often: longer flights
-                cases.append(_case(f"random-{map_name}-{j}-{rep}", map_name, g, 7 * mi + 2 * j + rep,
-                                   cooperative=coop, divisor=div))
+                cases.append(
+                    _case(
+                        f"random-{map_name}-{j}-{rep}",
+                        map_name,
+                        g,
+                        7 * mi + 2 * j + rep,
+                        cooperative=coop,
+                        divisor=div,
+                    )
+                )
     diag = {n: math.hypot(get_map(n).width_m, get_map(n).height_m) for n in ("plain", "downtown", "defense")}
     # straight flight: plain -> all four meet at the centre (collision), downtown -> buildings
     cases.append(_case("straight-plain", "plain", hand_genome(False), 0))
@@ -166,71 +181,221 @@ def build_cases() -> list[Case]:
     for map_name in ("plain", "defense"):
         g = hand_genome(False, tag_at_most_m=3, diag_m=diag[map_name])
         cases.append(_case(f"capture-{map_name}", map_name, g, 3, target=ahead_of(map_name, 0, 60.0)))
-        cases.append(_case(f"capture-evader-{map_name}", map_name, g, 4, divisor=3.0,
-                           target=ahead_of(map_name, 0, 60.0)))
+        cases.append(
+            _case(
+                f"capture-evader-{map_name}", map_name, g, 4, divisor=3.0, target=ahead_of(map_name, 0, 60.0)
+            )
+        )
     # MAV 0 flies through the evader's position without tagging: it flees, then is released
-    cases.append(_case("flee-through-downtown", "downtown", hand_genome(False), 5, divisor=2.0,
-                       target=ahead_of("downtown", 0, 40.0)))
+    cases.append(
+        _case(
+            "flee-through-downtown",
+            "downtown",
+            hand_genome(False),
+            5,
+            divisor=2.0,
+            target=ahead_of("downtown", 0, 40.0),
+        )
+    )
     # an evader faster than the MAVs (divisor < 1): its moves are longer than a MAV step
-    cases.append(_case("flee-fast-evader-downtown", "downtown", hand_genome(False, turn_bias=0.03), 14,
-                       divisor=0.5, target=ahead_of("downtown", 0, 30.0)))
-    cases.append(_case("flee-through-plain-coop", "plain", hand_genome(True, turn_bias=0.05), 6, cooperative=True,
-                       divisor=3.0, target=ahead_of("plain", 0, 30.0)))
+    cases.append(
+        _case(
+            "flee-fast-evader-downtown",
+            "downtown",
+            hand_genome(False, turn_bias=0.03),
+            14,
+            divisor=0.5,
+            target=ahead_of("downtown", 0, 30.0),
+        )
+    )
+    cases.append(
+        _case(
+            "flee-through-plain-coop",
+            "plain",
+            hand_genome(True, turn_bias=0.05),
+            6,
+            cooperative=True,
+            divisor=3.0,
+            target=ahead_of("plain", 0, 30.0),
+        )
+    )
     # cooperative: second tag 6 steps after the first (capture) and 12 steps after (expired)
     gc = hand_genome(True, tag_at_most_m=3, diag_m=diag["plain"])
     for second, tag in ((27, "capture"), (33, "expired")):
-        cases.append(_case(f"coop-{tag}", "plain", gc, 8, cooperative=True, target=(300.0, 400.0),
-                           starts=coop_pair_starts(300.0, 400.0, second)))
-    cases.append(_case("coop-two-tags-evader", "plain", gc, 9, cooperative=True, divisor=6.0,
-                       target=(300.0, 400.0), starts=coop_pair_starts(300.0, 400.0, 27)))
+        cases.append(
+            _case(
+                f"coop-{tag}",
+                "plain",
+                gc,
+                8,
+                cooperative=True,
+                target=(300.0, 400.0),
+                starts=coop_pair_starts(300.0, 400.0, second),
+            )
+        )
+    cases.append(
+        _case(
+            "coop-two-tags-evader",
+            "plain",
+            gc,
+            9,
+            cooperative=True,
+            divisor=6.0,
+            target=(300.0, 400.0),
+            starts=coop_pair_starts(300.0, 400.0, 27),
+        )
+    )
     # long episodes: input-dependent circles until the energy runs out (2336 steps)
     cases.append(_case("circles-plain", "plain", circling_genome(False, 7), 10, starts=PLAIN_INNER))
-    cases.append(_case("circles-plain-coop-evader", "plain", circling_genome(True, 8), 11, cooperative=True,
-                       divisor=3.0, starts=PLAIN_INNER))
-    cases.append(_case("circles-defense-walls", "defense", circling_genome(False, 9), 12, starts=DEFENSE_WALLS))
+    cases.append(
+        _case(
+            "circles-plain-coop-evader",
+            "plain",
+            circling_genome(True, 8),
+            11,
+            cooperative=True,
+            divisor=3.0,
+            starts=PLAIN_INNER,
+        )
+    )
+    cases.append(
+        _case("circles-defense-walls", "defense", circling_genome(False, 9), 12, starts=DEFENSE_WALLS)
+    )
     # four circles 18 m apart: the sonar sees teammates, the teammate-nearby input is on
-    cases.append(_case("circles-plain-coop-teammates", "plain", circling_genome(True, 20), 13, cooperative=True,
-                       starts=PLAIN_CLOSE))
+    cases.append(
+        _case(
+            "circles-plain-coop-teammates",
+            "plain",
+            circling_genome(True, 20),
+            13,
+            cooperative=True,
+            starts=PLAIN_CLOSE,
+        )
+    )
     # the rising tag trigger: random genomes (their tag output is high at step 0 about half the
     # time, so a level trigger would end those flights at once) and hand-made captures
-    for j, (map_name, coop, div) in enumerate((("downtown", False, None), ("downtown", True, None),
-                                               ("plain", False, 2.0), ("defense", True, 3.0))):
+    for j, (map_name, coop, div) in enumerate(
+        (("downtown", False, None), ("downtown", True, None), ("plain", False, 2.0), ("defense", True, 3.0))
+    ):
         for rep in range(2):
             g = random_genome(coop, 2000 + 4 * j + rep)
-            cases.append(_case(f"rising-random-{map_name}-{j}-{rep}", map_name, g, 40 + 2 * j + rep,
-                               cooperative=coop, divisor=div, trigger="rising"))
+            cases.append(
+                _case(
+                    f"rising-random-{map_name}-{j}-{rep}",
+                    map_name,
+                    g,
+                    40 + 2 * j + rep,
+                    cooperative=coop,
+                    divisor=div,
+                    trigger="rising",
+                )
+            )
     g = hand_genome(False, tag_at_most_m=3, diag_m=diag["plain"])
-    cases.append(_case("rising-capture-plain", "plain", g, 3, target=ahead_of("plain", 0, 60.0), trigger="rising"))
-    cases.append(_case("rising-coop-capture", "plain", gc, 8, cooperative=True, target=(300.0, 400.0),
-                       starts=coop_pair_starts(300.0, 400.0, 27), trigger="rising"))
+    cases.append(
+        _case("rising-capture-plain", "plain", g, 3, target=ahead_of("plain", 0, 60.0), trigger="rising")
+    )
+    cases.append(
+        _case(
+            "rising-coop-capture",
+            "plain",
+            gc,
+            8,
+            cooperative=True,
+            target=(300.0, 400.0),
+            starts=coop_pair_starts(300.0, 400.0, 27),
+            trigger="rising",
+        )
+    )
     # sonar beams: teammates and the target perceived off the sonars' axes (circles 18 m apart,
     # random flights, captures with a fixed and a fleeing target), beside walls still cast on the axis
     for beam in (30.0, 90.0):
         b = int(beam)
-        cases.append(_case(f"beam{b}-circles-plain-coop-teammates", "plain", circling_genome(True, 20), 13,
-                           cooperative=True, starts=PLAIN_CLOSE, beam=beam))
-        cases.append(_case(f"beam{b}-circles-defense-walls", "defense", circling_genome(False, 9), 12,
-                           starts=DEFENSE_WALLS, beam=beam))
+        cases.append(
+            _case(
+                f"beam{b}-circles-plain-coop-teammates",
+                "plain",
+                circling_genome(True, 20),
+                13,
+                cooperative=True,
+                starts=PLAIN_CLOSE,
+                beam=beam,
+            )
+        )
+        cases.append(
+            _case(
+                f"beam{b}-circles-defense-walls",
+                "defense",
+                circling_genome(False, 9),
+                12,
+                starts=DEFENSE_WALLS,
+                beam=beam,
+            )
+        )
         for j, (map_name, coop, div) in enumerate((("downtown", False, 3.0), ("lat53", True, None))):
             g = random_genome(coop, 3000 + 4 * j + b)
             g[out_index(coop)[1]] -= 3.0
-            cases.append(_case(f"beam{b}-random-{map_name}-{j}", map_name, g, 60 + j + b, cooperative=coop,
-                               divisor=div, beam=beam))
+            cases.append(
+                _case(
+                    f"beam{b}-random-{map_name}-{j}",
+                    map_name,
+                    g,
+                    60 + j + b,
+                    cooperative=coop,
+                    divisor=div,
+                    beam=beam,
+                )
+            )
         g = hand_genome(False, tag_at_most_m=3, diag_m=diag["plain"])
-        cases.append(_case(f"beam{b}-capture-evader-plain", "plain", g, 4, divisor=3.0,
-                           target=ahead_of("plain", 0, 60.0), beam=beam))
+        cases.append(
+            _case(
+                f"beam{b}-capture-evader-plain",
+                "plain",
+                g,
+                4,
+                divisor=3.0,
+                target=ahead_of("plain", 0, 60.0),
+                beam=beam,
+            )
+        )
     # evader clearance: the evader flees from a MAV flying at it past buildings (slow and faster
     # than a MAV) and toward the map edge; each is also run without the clearance in the test below
     for c in (5.0, 2.0):
         tag = f"clear{c:g}"
         for mav, bias, div in ((1, 0.0, 2.0), (2, 0.0, 2.0), (1, 0.03, 2.0), (3, 0.0, 2.0), (1, 0.0, 3.0)):
-            cases.append(_case(f"{tag}-flee-downtown-mav{mav}-{bias:g}-{div:g}", "downtown",
-                               hand_genome(False, turn_bias=bias), 5, divisor=div,
-                               target=ahead_of("downtown", mav, 40.0), clearance=c))
-        cases.append(_case(f"{tag}-flee-fast-evader-downtown", "downtown", hand_genome(False, turn_bias=0.03), 14,
-                           divisor=0.5, target=ahead_of("downtown", 0, 30.0), clearance=c))
-        cases.append(_case(f"{tag}-flee-to-edge-plain", "plain", hand_genome(False), 15, divisor=2.0,
-                           target=(12.0, 300.0), starts=EDGE_RUN, clearance=c))
+            cases.append(
+                _case(
+                    f"{tag}-flee-downtown-mav{mav}-{bias:g}-{div:g}",
+                    "downtown",
+                    hand_genome(False, turn_bias=bias),
+                    5,
+                    divisor=div,
+                    target=ahead_of("downtown", mav, 40.0),
+                    clearance=c,
+                )
+            )
+        cases.append(
+            _case(
+                f"{tag}-flee-fast-evader-downtown",
+                "downtown",
+                hand_genome(False, turn_bias=0.03),
+                14,
+                divisor=0.5,
+                target=ahead_of("downtown", 0, 30.0),
+                clearance=c,
+            )
+        )
+        cases.append(
+            _case(
+                f"{tag}-flee-to-edge-plain",
+                "plain",
+                hand_genome(False),
+                15,
+                divisor=2.0,
+                target=(12.0, 300.0),
+                starts=EDGE_RUN,
+                clearance=c,
+            )
+        )
     return cases
 
 
@@ -256,31 +421,54 @@ class RecordingRefEpisode(RefEpisode):
     def step_with_genome(self, genome) -> None:
         self._obs = {}
         super().step_with_genome(genome)
-        self.sensed.append({i: (tuple(ob["ranges_cm"]), self.mavs[i].turn, self.mavs[i].tag)
-                            for i, ob in self._obs.items()})
+        self.sensed.append(
+            {i: (tuple(ob["ranges_cm"]), self.mavs[i].turn, self.mavs[i].tag) for i, ob in self._obs.items()}
+        )
 
 
 @lru_cache(maxsize=8)
-def evaluator(map_name: str, cooperative: bool, divisor: float | None, starts, trigger: str,
-              beam: float, clearance: float = 0.0) -> BatchEvaluator:
+def evaluator(
+    map_name: str,
+    cooperative: bool,
+    divisor: float | None,
+    starts,
+    trigger: str,
+    beam: float,
+    clearance: float = 0.0,
+) -> BatchEvaluator:
     st = None if starts is None else np.array(starts, dtype=np.float64)
-    return BatchEvaluator(get_map(map_name), cooperative=cooperative, evader_divisor=divisor, starts=st,
-                          tag_trigger=trigger, sonar_beam_deg=beam, evader_clearance_m=clearance)
+    return BatchEvaluator(
+        get_map(map_name),
+        cooperative=cooperative,
+        evader_divisor=divisor,
+        starts=st,
+        tag_trigger=trigger,
+        sonar_beam_deg=beam,
+        evader_clearance_m=clearance,
+    )
 
 
 def run_fast(case: Case):
-    ev = evaluator(case.map_name, case.cooperative, case.divisor, case.starts, case.trigger, case.beam,
-                   case.clearance)
+    ev = evaluator(
+        case.map_name, case.cooperative, case.divisor, case.starts, case.trigger, case.beam, case.clearance
+    )
     targets = None if case.target is None else np.array([case.target], dtype=np.float64)
     return ev.evaluate(np.array([case.genome]), [case.seed], targets=targets, trace_episodes=[0])
 
 
 def run_ref(case: Case) -> RecordingRefEpisode:
-    ep = RecordingRefEpisode(get_map(case.map_name), case.seed, cooperative=case.cooperative,
-                             evader_divisor=case.divisor, target_xy=case.target,
-                             starts=None if case.starts is None else list(case.starts), record=True,
-                             tag_trigger=case.trigger, sonar_beam_deg=case.beam,
-                             evader_clearance_m=case.clearance)
+    ep = RecordingRefEpisode(
+        get_map(case.map_name),
+        case.seed,
+        cooperative=case.cooperative,
+        evader_divisor=case.divisor,
+        target_xy=case.target,
+        starts=None if case.starts is None else list(case.starts),
+        record=True,
+        tag_trigger=case.trigger,
+        sonar_beam_deg=case.beam,
+        evader_clearance_m=case.clearance,
+    )
     ep.snap0 = ep.snapshot()
     ep.out = ep.run(list(case.genome))
     return ep
@@ -302,7 +490,9 @@ def compare(case: Case, stats, trace, ref: RecordingRefEpisode) -> None:
             fx, fy = trace.pos_m[0, k, i]
             where = f"{case.name}: state {k}, MAV {i}"
             assert (fx, fy) == (x, y), f"{where}: position fast {(fx, fy)!r} oracle {(x, y)!r}"
-            assert trace.heading_rad[0, k, i] == h, f"{where}: heading {trace.heading_rad[0, k, i]!r} vs {h!r}"
+            assert trace.heading_rad[0, k, i] == h, (
+                f"{where}: heading {trace.heading_rad[0, k, i]!r} vs {h!r}"
+            )
             assert (trace.reason[0, k, i] == FLYING) == flying, f"{where}: flying flag"
         tx, ty, tstate, _ = snap["target"]
         assert tuple(trace.target_m[0, k]) == (tx, ty), f"{case.name}: state {k}: target position"
@@ -354,14 +544,18 @@ def test_parity_set_coverage():
         snaps = [ref.snap0, *ref.trace]
         fled = any(s["target"][3] is not None for s in snaps)
         moved = any(s["target"][:2] != snaps[0]["target"][:2] for s in snaps)
-        released = any(a["target"][3] is not None and b["target"][3] is None
-                       for a, b in zip(snaps, snaps[1:], strict=False))
+        released = any(
+            a["target"][3] is not None and b["target"][3] is None
+            for a, b in zip(snaps, snaps[1:], strict=False)
+        )
         flees += fled and moved and released
         states = [s["target"][2] for s in snaps]
         expired += any(a == "tagged" and b == "untagged" for a, b in zip(states, states[1:], strict=False))
-    print(f"parity set: {len(PARITY_CASES)} episodes, end reasons {reasons}, flees (with release) {flees}, "
-          f"captures individual {captures_individual} cooperative {captures_coop}, expired tags {expired}, "
-          f"longest {longest} steps, sonar readings in range {seen}")
+    print(
+        f"parity set: {len(PARITY_CASES)} episodes, end reasons {reasons}, flees (with release) {flees}, "
+        f"captures individual {captures_individual} cooperative {captures_coop}, expired tags {expired}, "
+        f"longest {longest} steps, sonar readings in range {seen}"
+    )
     for reason in ("tag", "edge", "building", "collision", "energy", "flying"):
         assert reasons.get(reason, 0) >= 1, f"no MAV in the parity set ends with {reason!r}"
     assert flees >= 1
@@ -379,9 +573,15 @@ def test_parity_set_exercises_the_sonar_beam():
     for beam in (30.0, 90.0):
         off_axis = 0
         for case in (c for c in PARITY_CASES if c.beam == beam):
-            ep = RefEpisode(get_map(case.map_name), case.seed, cooperative=case.cooperative,
-                            evader_divisor=case.divisor, target_xy=case.target,
-                            starts=None if case.starts is None else list(case.starts), sonar_beam_deg=beam)
+            ep = RefEpisode(
+                get_map(case.map_name),
+                case.seed,
+                cooperative=case.cooperative,
+                evader_divisor=case.divisor,
+                target_xy=case.target,
+                starts=None if case.starts is None else list(case.starts),
+                sonar_beam_deg=beam,
+            )
             for _ in range(60):
                 if ep.done:
                     break
@@ -389,8 +589,15 @@ def test_parity_set_exercises_the_sonar_beam():
                     if not m.flying:
                         continue
                     s, c = math.sin(m.heading), math.cos(m.heading)
-                    front = _ray_range(m.x, m.y, s, c, ep.edges, [(o.x, o.y) for j, o in enumerate(ep.mavs)
-                                                                  if j != i and o.flying] + [(ep.target_x, ep.target_y)])
+                    front = _ray_range(
+                        m.x,
+                        m.y,
+                        s,
+                        c,
+                        ep.edges,
+                        [(o.x, o.y) for j, o in enumerate(ep.mavs) if j != i and o.flying]
+                        + [(ep.target_x, ep.target_y)],
+                    )
                     off_axis += front != ep.sonar_ranges_m(i)[1]
                 ep.step_with_genome(list(case.genome))
         assert off_axis >= 20, f"beam {beam}: only {off_axis} front readings differ from the ray's"
@@ -408,9 +615,15 @@ def test_parity_set_exercises_the_evader_clearance():
     for case in cases:
         runs = {}
         for clear in (case.clearance, 0.0):
-            ep = RefEpisode(get_map(case.map_name), case.seed, evader_divisor=case.divisor, target_xy=case.target,
-                            starts=None if case.starts is None else list(case.starts), record=True,
-                            evader_clearance_m=clear)
+            ep = RefEpisode(
+                get_map(case.map_name),
+                case.seed,
+                evader_divisor=case.divisor,
+                target_xy=case.target,
+                starts=None if case.starts is None else list(case.starts),
+                record=True,
+                evader_clearance_m=clear,
+            )
             ep.run(list(case.genome))
             runs[clear] = [s["target"][:2] for s in ep.trace]
         c = case.clearance
@@ -421,7 +634,11 @@ def test_parity_set_exercises_the_evader_clearance():
         edges = RefEpisode(m, 0).edges
         for x, y in moved:
             assert c <= x <= m.width_m - c and c <= y <= m.height_m - c, (case.name, x, y)
-            assert min((_point_segment_d2(x, y, e) for e in edges), default=math.inf) >= c * c, (case.name, x, y)
+            assert min((_point_segment_d2(x, y, e) for e in edges), default=math.inf) >= c * c, (
+                case.name,
+                x,
+                y,
+            )
         changed += runs[c] != runs[0.0]
     assert changed >= len(cases) // 2, f"the clearance changed only {changed} of {len(cases)} flights"
 
@@ -435,7 +652,9 @@ def test_wire_position_matches_oracle_at_an_order_sensitive_latitude():
     assert r * math.cos(lat0 * math.pi / 180) != r * math.cos(lat0 * (math.pi / 180))
     rng = np.random.default_rng(53)
     for x, y in rng.uniform(0.0, 300.0, size=(2000, 2)):
-        assert position_roundtrip_m(float(x), float(y), lat0, lon0) == position_wire(float(x), float(y), lat0, lon0)
+        assert position_roundtrip_m(float(x), float(y), lat0, lon0) == position_wire(
+            float(x), float(y), lat0, lon0
+        )
 
 
 def test_start_headings_are_wrapped_on_both_sides():
@@ -457,6 +676,7 @@ def test_target_placement_matches_oracle(map_name):
     candidate for 150 seeds: even seeds inside the enclosure, odd ones outside."""
     from sitl.scenario import place_target as fast_place
     from tests.reference_world import place_target as ref_place
+
     m = get_map(map_name)
     for seed in range(150):
         assert fast_place(m, seed) == ref_place(m, seed), f"{map_name} seed {seed}"
@@ -465,5 +685,6 @@ def test_target_placement_matches_oracle(map_name):
 def test_turn_bias_of_zero_flies_straight():
     # hand_genome's premise: s(0) = 0.5 exactly, so the turn is exactly 0
     from tests.reference_world import forward
+
     o0, o1 = forward(hand_genome(False), 7, 15, [0.3] * 7)
     assert (2 * o0 - 1) * MAX_TURN_RAD == 0.0 and o1 < 0.5

@@ -46,8 +46,16 @@ STEPS_OF_ENERGY = 2336  # MODEL.md: 5000 / 2.14 -> the last step flown is the 23
 
 
 def make_map(w, h, buildings=(), enclosure=None, name="rules"):
-    return MapData(name=name, path=None, width_m=float(w), height_m=float(h), origin_lat_deg=47.397742,
-                   origin_lon_deg=8.545594, buildings=tuple(buildings), enclosure=enclosure)
+    return MapData(
+        name=name,
+        path=None,
+        width_m=float(w),
+        height_m=float(h),
+        origin_lat_deg=47.397742,
+        origin_lon_deg=8.545594,
+        buildings=tuple(buildings),
+        enclosure=enclosure,
+    )
 
 
 def episode(m, starts, target=(1.0, 1.0), seed=0, **kw) -> Episode:
@@ -83,15 +91,26 @@ def straight_positions(x, y, heading, n):
 # --------------------------------------------------------------------------------------------
 # Edge, building, energy
 # --------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("start", [(10.0, 30.0, EAST), (90.0, 30.0, WEST), (50.0, 5.0, NORTH), (50.0, 55.0, SOUTH),
-                                   (20.0, 10.0, math.radians(30.0)), (80.0, 50.0, math.radians(200.0))])
+@pytest.mark.parametrize(
+    "start",
+    [
+        (10.0, 30.0, EAST),
+        (90.0, 30.0, WEST),
+        (50.0, 5.0, NORTH),
+        (50.0, 55.0, SOUTH),
+        (20.0, 10.0, math.radians(30.0)),
+        (80.0, 50.0, math.radians(200.0)),
+    ],
+)
 def test_straight_off_the_map_ends_edge_at_the_predicted_step(start):
     w, h = 100.0, 60.0
     x0, y0, psi = start
     s, c = math.sin(psi), math.cos(psi)
     # geometry: distance along the heading to the map's boundary, first step beyond it
-    run = min(((w - x0) / s if s > 1e-12 else ((-x0) / s if s < -1e-12 else math.inf)),
-              ((h - y0) / c if c > 1e-12 else ((-y0) / c if c < -1e-12 else math.inf)))
+    run = min(
+        ((w - x0) / s if s > 1e-12 else ((-x0) / s if s < -1e-12 else math.inf)),
+        ((h - y0) / c if c > 1e-12 else ((-y0) / c if c < -1e-12 else math.inf)),
+    )
     expected = math.floor(run / L) + 1
     assert abs(run / L - round(run / L)) > 0.05  # not a near tie between two steps
     ep = episode(make_map(w, h), [start])
@@ -108,7 +127,7 @@ def test_straight_off_the_map_ends_edge_at_the_predicted_step(start):
 
 def test_landing_exactly_on_the_map_edge_is_not_off_it():
     # the map's width is where the MAV is after exactly 5 steps east: x' = W is inside
-    (x5, _), = straight_positions(10.0, 30.0, EAST, 5)[-1:]
+    ((x5, _),) = straight_positions(10.0, 30.0, EAST, 5)[-1:]
     ep = episode(make_map(x5, 60.0), [(10.0, 30.0, EAST)])
     fly(ep)
     assert ep.reason[0] == EDGE and ep.end_step[0] == 6
@@ -209,7 +228,9 @@ def test_all_pairs_are_tested_before_any_mav_is_removed():
 def test_tag_radius_individual(offset, state):
     # after one step north MAV 0 is at (50, 50 + L) = p'; the target sits `offset` beyond p'
     # (and L + offset > 2.2 beyond p: a capture proves the distance is taken from p')
-    ep = episode(make_map(200, 200), [(50.0, 50.0, NORTH), (150.0, 50.0, NORTH)], target=(50.0, 50.0 + L + offset))
+    ep = episode(
+        make_map(200, 200), [(50.0, 50.0, NORTH), (150.0, 50.0, NORTH)], target=(50.0, 50.0 + L + offset)
+    )
     ep.step([0.0, 0.0], [True, False])
     assert ep.state == state and ep.over == (state == CAPTURED)
     assert (ep.reason[0], ep.end_step[0]) == (TAG, 1) and ep.reason[1] == FLYING
@@ -219,11 +240,16 @@ def test_tag_radius_individual(offset, state):
 
 def test_tag_radius_is_inclusive():
     # find a p' where (p' + 2.2) - p' is exactly 2.2, then the tag distance is exactly TAG_RADIUS_M
-    y1 = next(v / 4 for v in range(20, 800) if (v / 4 + TAG_RADIUS_M) - v / 4 == TAG_RADIUS_M
-              and (v / 4 - L) + L == v / 4)
+    y1 = next(
+        v / 4
+        for v in range(20, 800)
+        if (v / 4 + TAG_RADIUS_M) - v / 4 == TAG_RADIUS_M and (v / 4 - L) + L == v / 4
+    )
     ty = y1 + TAG_RADIUS_M
     for target_y, state in ((ty, CAPTURED), (math.nextafter(ty, math.inf), UNTAGGED)):
-        ep = episode(make_map(200, 200), [(50.0, y1 - L, NORTH), (150.0, 50.0, NORTH)], target=(50.0, target_y))
+        ep = episode(
+            make_map(200, 200), [(50.0, y1 - L, NORTH), (150.0, 50.0, NORTH)], target=(50.0, target_y)
+        )
         ep.step([0.0, 0.0], [True, False])
         assert ep.state == state
         assert (ep.tag_distance_m[0] == TAG_RADIUS_M) == (state == CAPTURED)
@@ -274,8 +300,12 @@ def test_cooperative_second_tag_11_steps_after_the_first_is_a_new_first_tag():
 def test_cooperative_two_tags_in_one_step_capture():
     tx, ty = 100.0, 100.0
     # 2.1 m apart (no collision), each 1.05 m from the target after the step
-    ep = episode(make_map(200, 200), [(tx - 1.05, ty - L, NORTH), (tx + 1.05, ty - L, NORTH), (20.0, 20.0, NORTH)],
-                 target=(tx, ty), cooperative=True)
+    ep = episode(
+        make_map(200, 200),
+        [(tx - 1.05, ty - L, NORTH), (tx + 1.05, ty - L, NORTH), (20.0, 20.0, NORTH)],
+        target=(tx, ty),
+        cooperative=True,
+    )
     ep.step([0.0] * 3, [True, True, False])
     assert ep.state == CAPTURED and ep.over and list(ep.reason[:2]) == [TAG, TAG]
 
@@ -317,8 +347,13 @@ def test_evader_draws_in_mav_order_and_flees_the_first_success():
     grid = build_grid(make_map(200, 200))
     seen = set()
     for seed in range(64):
-        ep = Episode(grid, seed, (100.0, 100.0), [(100.0, 90.0 - L, NORTH), (110.0 - L, 100.0, EAST)],
-                     evader_divisor=3.0)
+        ep = Episode(
+            grid,
+            seed,
+            (100.0, 100.0),
+            [(100.0, 90.0 - L, NORTH), (110.0 - L, 100.0, EAST)],
+            evader_divisor=3.0,
+        )
         ep.step([0.0, 0.0], [False, False])
         u0, u1 = ref_uniform01(seed, 0, 0, 0), ref_uniform01(seed, 0, 1, 0)
         want = 0 if u0 < 0.5 else (1 if u1 < 0.5 else -1)
@@ -330,8 +365,15 @@ def test_evader_draws_in_mav_order_and_flees_the_first_success():
 def _pocket_map(tx, ty):
     """A pocket open to the south around (tx, ty): roof 0.2 m above, walls 0.5 m either side,
     so all nine flee directions (within 90 degrees of north) are blocked for a step of L / 2."""
-    return make_map(200, 200, [box(tx - 5, ty + 0.2, tx + 5, ty + 3), box(tx - 5, ty - 5, tx - 0.5, ty + 0.2),
-                               box(tx + 0.5, ty - 5, tx + 5, ty + 0.2)])
+    return make_map(
+        200,
+        200,
+        [
+            box(tx - 5, ty + 0.2, tx + 5, ty + 3),
+            box(tx - 5, ty - 5, tx - 0.5, ty + 0.2),
+            box(tx + 0.5, ty - 5, tx + 5, ty + 0.2),
+        ],
+    )
 
 
 def test_cornered_evader_stays_and_is_released_only_past_38_m():
@@ -386,24 +428,39 @@ def test_evader_clearance_keeps_it_off_walls_and_the_map_edge():
     s = L / 2.0
     for m in (make_map(200, 200, [box(0, 106.0, 200, 120)]), make_map(200, 106.0)):
         for clearance, deg in ((0.0, 0.0), (5.0, 45.0), (4.9, 22.5)):
-            ep = episode(m, [(100.0, 90.0 - L, NORTH)], target=(100.0, 100.0), seed=seed, evader_divisor=2.0,
-                         evader_clearance_m=clearance)
+            ep = episode(
+                m,
+                [(100.0, 90.0 - L, NORTH)],
+                target=(100.0, 100.0),
+                seed=seed,
+                evader_divisor=2.0,
+                evader_clearance_m=clearance,
+            )
             ep.step([0.0], [False])
             assert ep.fleeing_from == 0
             a = math.radians(deg)
-            assert (ep.tx_m, ep.ty_m) == pytest.approx((100.0 + s * math.sin(a), 100.0 + s * math.cos(a)),
-                                                       abs=1e-12), (m.width_m, m.height_m, clearance)
+            assert (ep.tx_m, ep.ty_m) == pytest.approx(
+                (100.0 + s * math.sin(a), 100.0 + s * math.cos(a)), abs=1e-12
+            ), (m.width_m, m.height_m, clearance)
             assert 106.0 - ep.ty_m >= clearance
     # nowhere 5 m clear within 90 degrees of straight away: it stays (a wall 5.5 m north and
     # walls 5.5 m east and west of it)
     pocket = make_map(200, 200, [box(0, 105.5, 200, 120), box(0, 0, 94.5, 105.5), box(105.5, 0, 200, 105.5)])
-    ep = episode(pocket, [(100.0, 90.0 - L, NORTH)], target=(100.0, 100.0), seed=seed, evader_divisor=2.0,
-                 evader_clearance_m=5.0)
+    ep = episode(
+        pocket,
+        [(100.0, 90.0 - L, NORTH)],
+        target=(100.0, 100.0),
+        seed=seed,
+        evader_divisor=2.0,
+        evader_clearance_m=5.0,
+    )
     ep.step([0.0], [False])
     assert ep.fleeing_from == 0 and (ep.tx_m, ep.ty_m) == (100.0, 100.0)
     for bad in (-0.1, 10.5):
         with pytest.raises(ValueError, match="evader clearance must be in"):
-            episode(m, [(100.0, 90.0, NORTH)], target=(100.0, 100.0), evader_divisor=2.0, evader_clearance_m=bad)
+            episode(
+                m, [(100.0, 90.0, NORTH)], target=(100.0, 100.0), evader_divisor=2.0, evader_clearance_m=bad
+            )
 
 
 def test_an_evader_faster_than_the_mavs_does_not_pass_through_a_thin_wall():
@@ -412,8 +469,13 @@ def test_an_evader_faster_than_the_mavs_does_not_pass_through_a_thin_wall():
     # North, +-22.5 degrees would end inside or beyond the wall; +45 degrees ends at 102.67.
     wall = box(50, 103.0, 200, 103.5)
     seed = next(sd for sd in range(100) if ref_uniform01(sd, 0, 0, 0) < 0.5)
-    ep = episode(make_map(200, 200, [wall]), [(100.0, 90.0 - L, NORTH)], target=(100.0, 99.5), seed=seed,
-                 evader_divisor=0.5)
+    ep = episode(
+        make_map(200, 200, [wall]),
+        [(100.0, 90.0 - L, NORTH)],
+        target=(100.0, 99.5),
+        seed=seed,
+        evader_divisor=0.5,
+    )
     ep.step([0.0], [False])
     assert ep.fleeing_from == 0
     s, a = 2 * L, math.radians(45.0)
@@ -425,7 +487,9 @@ def test_evader_released_when_its_pursuer_flies_away_past_38_m():
     # MAV 0 flies north along x = 100 through the target: the target flees north ahead of it,
     # is overtaken, flees south, and is released at the first step its pursuer is > 38 m away.
     seed = 1
-    ep = episode(make_map(200, 400), [(100.0, 100.0, NORTH)], target=(100.0, 150.0), seed=seed, evader_divisor=3.0)
+    ep = episode(
+        make_map(200, 400), [(100.0, 100.0, NORTH)], target=(100.0, 150.0), seed=seed, evader_divisor=3.0
+    )
     s = L / 3.0
     fled_steps = released_at = 0
     while not ep.over:
@@ -510,7 +574,9 @@ def test_evaluator_straight_genome_on_plain_all_four_collide_at_the_centre():
     # every MAV flies straight at the centre; opposite MAVs meet head-on: the first step that
     # ends with their gap 2 (r - k L) <= 2 m, r the (equal) distance of each start to the centre
     r = math.hypot(plain.width_m / 2 - starts[0, 0], plain.height_m / 2 - starts[0, 1])
-    assert all(math.hypot(plain.width_m / 2 - x, plain.height_m / 2 - y) == pytest.approx(r) for x, y, _ in starts)
+    assert all(
+        math.hypot(plain.width_m / 2 - x, plain.height_m / 2 - y) == pytest.approx(r) for x, y, _ in starts
+    )
     expected = math.ceil((r - 1.0) / L)
     assert abs((r - 1.0) / L - round((r - 1.0) / L)) > 0.05
     stats, _ = BatchEvaluator(plain).evaluate(_genome()[None], [0, 1])
@@ -525,8 +591,9 @@ def test_evaluator_tag_always_genome_ends_every_mav_tag_at_step_1():
     tx, ty = ev.target_for_seed(4)
     assert (stats.end_reason == TAG).all() and (stats.end_step == 1).all() and stats.steps[0] == 1
     for i, (x, y, h) in enumerate(starts):
-        assert stats.tag_distance_m[0, i] == pytest.approx(math.hypot(tx - (x + L * math.sin(h)),
-                                                                      ty - (y + L * math.cos(h))), abs=1e-9)
+        assert stats.tag_distance_m[0, i] == pytest.approx(
+            math.hypot(tx - (x + L * math.sin(h)), ty - (y + L * math.cos(h))), abs=1e-9
+        )
 
 
 def _tag_when_close(plain) -> tuple[np.ndarray, np.ndarray]:
@@ -550,7 +617,9 @@ def test_evaluator_tag_when_close_genome_captures_a_target_ahead():
     ks = [k for k in range(40) if 60.0 - k * L < 3.5]
     assert ks[0] == 26 and 60.0 - 25 * L > 3.5 + 0.4
     # the wire round trip moves positions by < 1.2 cm, far from the 3.5 m level edge
-    xw, yw = position_roundtrip_m(float(target[0, 0]), float(target[0, 1]), plain.origin_lat_deg, plain.origin_lon_deg)
+    xw, yw = position_roundtrip_m(
+        float(target[0, 0]), float(target[0, 1]), plain.origin_lat_deg, plain.origin_lon_deg
+    )
     assert math.hypot(xw - target[0, 0], yw - target[0, 1]) < 0.012
     stats, _ = BatchEvaluator(plain).evaluate(g[None], [0], targets=target)
     assert stats.target_state[0] == CAPTURED and stats.steps[0] == 27
@@ -594,8 +663,13 @@ def test_sonar_beam_perceives_discs_off_the_axis_and_leaves_walls_to_the_axis():
 
     def front_cm(off_deg, beam):
         a = math.radians(off_deg)
-        ep = Episode(grid, 0, (50 + 10 * math.sin(a), 50 + 10 * math.cos(a)), [(50.0, 50.0, NORTH)],
-                     sonar_beam_deg=beam)
+        ep = Episode(
+            grid,
+            0,
+            (50 + 10 * math.sin(a), 50 + 10 * math.cos(a)),
+            [(50.0, 50.0, NORTH)],
+            sonar_beam_deg=beam,
+        )
         return int(ep.sonar_cm(0)[1])
 
     assert front_cm(0, 0.0) == 900 and front_cm(0, 30.0) == 900
@@ -624,11 +698,14 @@ def test_sonar_beam_reaches_the_batch_world_and_only_adds_disc_readings():
     g = np.zeros(lay.genome_length)
     g[lay.n_hidden * (lay.n_in + 1)] = 0.3  # output 0's bias: a steady turn of 4.6 deg a step
     g[lay.n_hidden * (lay.n_in + 1) + lay.n_hidden + 1] = -5.0  # output 1's bias: never tag
-    starts = np.array([(300.0, 420.0, NORTH), (318.0, 420.0, NORTH), (309.0, 432.0, EAST), (560.0, 650.0, NORTH)])
+    starts = np.array(
+        [(300.0, 420.0, NORTH), (318.0, 420.0, NORTH), (309.0, 432.0, EAST), (560.0, 650.0, NORTH)]
+    )
     tgt = np.array([(306.0, 426.0)])
     sr, tr = BatchEvaluator(dt, starts=starts).evaluate(g[None], [0], targets=tgt, trace_episodes=[0])
-    sb, tb = BatchEvaluator(dt, starts=starts, sonar_beam_deg=45.0).evaluate(g[None], [0], targets=tgt,
-                                                                            trace_episodes=[0])
+    sb, tb = BatchEvaluator(dt, starts=starts, sonar_beam_deg=45.0).evaluate(
+        g[None], [0], targets=tgt, trace_episodes=[0]
+    )
     assert sr.steps[0] == sb.steps[0] and (tr.pos_m == tb.pos_m).all()
     k = int(sr.steps[0])
     flying = tr.reason[0, :k] == FLYING

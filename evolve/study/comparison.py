@@ -22,8 +22,10 @@ from evolve.study.stats import Estimate, num
 # (the Min. dist column is the last generation's smallest tag: no mean of it is the paper's).
 OTHER_READINGS: dict[str, tuple[str, Callable[[RunRecord, str], float | None]]] = {
     "fitness_max": ("best so far", lambda r, _c: best_so_far(r)),
-    **{c: (f"mean of last {LAST_GENERATIONS} gen.", last_mean)
-       for c in ("fitness_mean", "success_pct", "hit_pct", "approach_pct", "tag_distance_mean_m")},
+    **{
+        c: (f"mean of last {LAST_GENERATIONS} gen.", last_mean)
+        for c in ("fitness_mean", "success_pct", "hit_pct", "approach_pct", "tag_distance_mean_m")
+    },
 }
 
 

@@ -35,8 +35,9 @@ def plot_specs(runs: Mapping[str, list[RunRecord]]) -> list[tuple[str, list[Pane
     """(file name, panels, title) of every plot, in the report's order: what ``make_plots`` draws."""
     out: list[tuple[str, list[Panel], str | None]] = []
 
-    def series(exp: str, col: str, label: str, color: tuple[int, int, int] | None = None,
-               band: bool = True) -> Series | None:
+    def series(
+        exp: str, col: str, label: str, color: tuple[int, int, int] | None = None, band: bool = True
+    ) -> Series | None:
         x, m, lo, hi = curves(runs.get(exp, []), col)
         if x.size == 0:
             return None
@@ -50,21 +51,38 @@ def plot_specs(runs: Mapping[str, list[RunRecord]]) -> list[tuple[str, list[Pane
         for exp, col, s in drawn:
             value = paper_value(exp, col)
             if value is not None:
-                panel.series.append(Series(label.format(s.label), np.array([0.0, max(1.0, x_end)]),
-                                           np.array([value, value]), s.color, dashed=True))
+                panel.series.append(
+                    Series(
+                        label.format(s.label),
+                        np.array([0.0, max(1.0, x_end)]),
+                        np.array([value, value]),
+                        s.color,
+                        dashed=True,
+                    )
+                )
 
     for exp, recs in runs.items():
         if not any(r.finished for r in recs):
             continue
         n = sum(r.finished for r in recs)
-        fp = Panel(f"{exp}: fitness per generation (mean over {n} runs, band: min-max run)", "generation", "fitness",
-                   integer_x=True)
+        fp = Panel(
+            f"{exp}: fitness per generation (mean over {n} runs, band: min-max run)",
+            "generation",
+            "fitness",
+            integer_x=True,
+        )
         sp = Panel(f"{exp}: % of tests (population mean)", "generation", "%", integer_x=True)
         for panel, cols in (
             (fp, [("fitness_mean", "average", PALETTE[0]), ("fitness_max", "max", PALETTE[1])]),
-            (sp, [("success_pct", "captured" if recs[0].cfg.world.cooperative else "success", PALETTE[2])]
-             + ([("hit_pct", "hit", PALETTE[3]), ("approach_pct", "approached", PALETTE[4])]
-                if recs[0].cfg.world.cooperative else [])),
+            (
+                sp,
+                [("success_pct", "captured" if recs[0].cfg.world.cooperative else "success", PALETTE[2])]
+                + (
+                    [("hit_pct", "hit", PALETTE[3]), ("approach_pct", "approached", PALETTE[4])]
+                    if recs[0].cfg.world.cooperative
+                    else []
+                ),
+            ),
         ):
             drawn = []
             for col, label, c in cols:
@@ -92,16 +110,33 @@ def plot_specs(runs: Mapping[str, list[RunRecord]]) -> list[tuple[str, list[Pane
             out.append((name, panels, title))
 
     a = [(f"A{i}", f"A{i} (/{i + 1})") for i in range(1, 6)]
-    group("fig3-A.png", "Analogue of Fig. 3: experiment A (evader speed = MAV speed / k), mean over runs; "
-          "dashed: the paper",
-          [("average fitness", "fitness", "fitness_mean", a), ("max fitness", "fitness", "fitness_max", a),
-           ("success % (population mean)", "%", "success_pct", a)])
+    group(
+        "fig3-A.png",
+        "Analogue of Fig. 3: experiment A (evader speed = MAV speed / k), mean over runs; dashed: the paper",
+        [
+            ("average fitness", "fitness", "fitness_mean", a),
+            ("max fitness", "fitness", "fitness_max", a),
+            ("success % (population mean)", "%", "success_pct", a),
+        ],
+    )
     bm = [("B-fixed", "fixed"), ("B-evader", "evader")]
-    group("fig5-B.png", "Analogue of Fig. 5: experiment B, cooperative capture, mean over runs; dashed: the paper",
-          [("approached %", "%", "approach_pct", bm), ("hit %", "%", "hit_pct", bm),
-           ("captured %", "%", "success_pct", bm)])
+    group(
+        "fig5-B.png",
+        "Analogue of Fig. 5: experiment B, cooperative capture, mean over runs; dashed: the paper",
+        [
+            ("approached %", "%", "approach_pct", bm),
+            ("hit %", "%", "hit_pct", bm),
+            ("captured %", "%", "success_pct", bm),
+        ],
+    )
     c = [("B-fixed", "B fixed"), ("C-unscaled", "C unscaled"), ("C-scaled", "C sigma-scaled")]
-    group("fig6-table2.png", "Analogue of Fig. 6: B fixed vs the operators of C, mean over runs; dashed: the paper",
-          [("average fitness", "fitness", "fitness_mean", c), ("max fitness", "fitness", "fitness_max", c),
-           ("captured %", "%", "success_pct", c)])
+    group(
+        "fig6-table2.png",
+        "Analogue of Fig. 6: B fixed vs the operators of C, mean over runs; dashed: the paper",
+        [
+            ("average fitness", "fitness", "fitness_mean", c),
+            ("max fitness", "fitness", "fitness_max", c),
+            ("captured %", "%", "success_pct", c),
+        ],
+    )
     return out

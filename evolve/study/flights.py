@@ -34,9 +34,12 @@ def best_flight(rec: RunRecord) -> tuple[Any, Any, dict[str, Any]]:
     parts = build_parts(rec.cfg, rec.seed)
     seed = int(fresh_seeds(rec.seed, rec.cfg.budget.tests, 1)[0, 0])
     genome = load_genome(rec.run_dir / rd.BEST_FILE).genome
-    stats, trace = parts.evaluator.evaluate(genome[None, :], np.array([seed], dtype=np.uint64), trace_episodes=[0])
-    outcome = outcome_from_stats(stats, 0, map_name=parts.map_data.name, seed=seed,
-                                 cooperative=rec.cfg.world.cooperative)
+    stats, trace = parts.evaluator.evaluate(
+        genome[None, :], np.array([seed], dtype=np.uint64), trace_episodes=[0]
+    )
+    outcome = outcome_from_stats(
+        stats, 0, map_name=parts.map_data.name, seed=seed, cooperative=rec.cfg.world.cooperative
+    )
     outcome["experiment"] = rec.experiment
     outcome["run_seed"] = rec.seed
     outcome["source"] = str(rec.run_dir / rd.BEST_FILE)

@@ -21,17 +21,29 @@ from evolve.study.stats import num
 # report shows them side by side for experiment A, with our table's own reading first.
 DISTANCE_READINGS: dict[str, tuple[tuple[str, str], ...]] = {
     "tag_distance_mean_m": (  # "Av. dist from target"
-        ("closest_tag_tagged_tests_m", "the closest tag of each test with a tag, averaged (our table's reading)"),
+        (
+            "closest_tag_tagged_tests_m",
+            "the closest tag of each test with a tag, averaged (our table's reading)",
+        ),
         ("alpha_all_tests_m", "fitness (1)'s alpha over all tests (the map diagonal where no MAV tagged)"),
         ("every_tag_m", "every tag of every MAV, averaged"),
-        ("end_every_mav_m", "every MAV, from where its flight ended to the target's final position, averaged"),
+        (
+            "end_every_mav_m",
+            "every MAV, from where its flight ended to the target's final position, averaged",
+        ),
     ),
     "tag_distance_min_m": (  # "Min. dist from target"
-        ("closest_tag_min_m", "the smallest closest tag of all episodes (our table's reading, there the "
-                              "smallest of the last generation's population)"),
-        ("team_min_closest_tag_m", "a team's smallest closest tag over one generation's tests, averaged over "
-                                   "teams (here over the best team's blocks of tests; blocks without a tag "
-                                   "left out)"),
+        (
+            "closest_tag_min_m",
+            "the smallest closest tag of all episodes (our table's reading, there the "
+            "smallest of the last generation's population)",
+        ),
+        (
+            "team_min_closest_tag_m",
+            "a team's smallest closest tag over one generation's tests, averaged over "
+            "teams (here over the best team's blocks of tests; blocks without a tag "
+            "left out)",
+        ),
     ),
 }
 
@@ -70,8 +82,14 @@ def two_hits_pct(stats: Any) -> float:
 
 # Target modes the best team of an individual (non-cooperative) experiment is also flown against,
 # on the same fresh placements: label -> evader speed divisor (None: fixed).
-OTHER_TARGETS: dict[str, float | None] = {"fixed": None, "evader /24": 24.0, "evader /12": 12.0, "evader /6": 6.0,
-                                          "evader /3": 3.0, "evader /2": 2.0}
+OTHER_TARGETS: dict[str, float | None] = {
+    "fixed": None,
+    "evader /24": 24.0,
+    "evader /12": 12.0,
+    "evader /6": 6.0,
+    "evader /3": 3.0,
+    "evader /2": 2.0,
+}
 HIT_SENSING = ("front", "side", "none")
 AT_WALL_M = 1.0  # m: an evader this near a building or the map edge is "at a wall"
 EVADER_TARGETS = tuple(k for k, v in OTHER_TARGETS.items() if v is not None)
@@ -91,7 +109,9 @@ def failed_at_wall_pct(stats: Any, map_data: Any) -> float | None:
     if not failed.any():
         return None
     pts = shapely.points(np.asarray(stats.target_pos_m)[failed])
-    d = np.minimum(shapely.distance(pts, buildings_union(map_data)), shapely.distance(pts, map_rect(map_data).exterior))
+    d = np.minimum(
+        shapely.distance(pts, buildings_union(map_data)), shapely.distance(pts, map_rect(map_data).exterior)
+    )
     return float(100.0 * np.mean(d <= AT_WALL_M))
 
 
@@ -117,10 +137,12 @@ def hit_sensing_pct(stats: Any, trace: Any, sonar_beam_deg: float) -> dict[str, 
         for j, off in enumerate(SONAR_OFFSETS_RAD):
             h = float(trace.heading_rad[e, k, i]) + off
             dx, dy = math.sin(h), math.cos(h)
-            t = (beam_disc_t(px, py, dx, dy, tx, ty, BODY_RADIUS_M, cb, sb) if sb > 0.0
-                 else ray_disc_t(px, py, dx, dy, tx, ty, BODY_RADIUS_M))
+            t = (
+                beam_disc_t(px, py, dx, dy, tx, ty, BODY_RADIUS_M, cb, sb)
+                if sb > 0.0
+                else ray_disc_t(px, py, dx, dy, tx, ty, BODY_RADIUS_M)
+            )
             reads.append(int(range_to_cm(t)) == int(trace.ranges_cm[e, k, i, j]) and math.isfinite(t))
         counts["front" if reads[1] else "side" if reads[0] or reads[2] else "none"] += 1
     total = sum(counts.values())
     return {k: 100.0 * v / total for k, v in counts.items()} if total else None
-

@@ -35,13 +35,20 @@ TABLE_II = "Table II (B fixed and C)"
 
 
 def _table1() -> list[PaperFigure]:
-    rows = {"A1": (138.93, 395.18, 54.48, 92.94, 1.34), "A2": (198.08, 409.67, 78.28, 107.0, 1.09),
-            "A3": (250.68, 411.74, 81.89, 72.47, 0.95), "A4": (258.72, 409.9, 83.3, 70.03, 0.98),
-            "A5": (242.42, 413.05, 84.06, 95.53, 0.81)}
-    cols = (("Av. fitness", "fitness_mean", "fitness_mean", ""), ("Max fitness", "fitness_max", "fitness_mean", ""),
-            ("Av. success %", "success_pct", "success_pct", "%"),
-            ("Av. dist from target (m)", "tag_distance_mean_m", "tag_distance_mean_m", "m"),
-            ("Min. dist from target (m)", "tag_distance_min_m", "tag_distance_min_m", "m"))
+    rows = {
+        "A1": (138.93, 395.18, 54.48, 92.94, 1.34),
+        "A2": (198.08, 409.67, 78.28, 107.0, 1.09),
+        "A3": (250.68, 411.74, 81.89, 72.47, 0.95),
+        "A4": (258.72, 409.9, 83.3, 70.03, 0.98),
+        "A5": (242.42, 413.05, 84.06, 95.53, 0.81),
+    }
+    cols = (
+        ("Av. fitness", "fitness_mean", "fitness_mean", ""),
+        ("Max fitness", "fitness_max", "fitness_mean", ""),
+        ("Av. success %", "success_pct", "success_pct", "%"),
+        ("Av. dist from target (m)", "tag_distance_mean_m", "tag_distance_mean_m", "m"),
+        ("Min. dist from target (m)", "tag_distance_min_m", "tag_distance_min_m", "m"),
+    )
     out = []
     for exp, vals in rows.items():
         for (metric, col, fresh, unit), v in zip(cols, vals):
@@ -50,36 +57,107 @@ def _table1() -> list[PaperFigure]:
 
 
 def _table2() -> list[PaperFigure]:
-    rows = {"B-fixed": (1023.8, 1285.8, 71.82), "C-unscaled": (771.3, 1133.7, 47.47),
-            "C-scaled": (856.59, 1253.9, 56.69)}
+    rows = {
+        "B-fixed": (1023.8, 1285.8, 71.82),
+        "C-unscaled": (771.3, 1133.7, 47.47),
+        "C-scaled": (856.59, 1253.9, 56.69),
+    }
     out = []
     for exp, (av, mx, succ) in rows.items():
-        out += [PaperFigure(TABLE_II, exp, "Av. fitness", "fitness_mean", "fitness_mean", av, f"{av:g}"),
-                PaperFigure(TABLE_II, exp, "Max fitness", "fitness_max", "fitness_mean", mx, f"{mx:g}"),
-                PaperFigure(TABLE_II, exp, "Av. succ. %", "success_pct", "success_pct", succ, f"{succ:g}", "%")]
+        out += [
+            PaperFigure(TABLE_II, exp, "Av. fitness", "fitness_mean", "fitness_mean", av, f"{av:g}"),
+            PaperFigure(TABLE_II, exp, "Max fitness", "fitness_max", "fitness_mean", mx, f"{mx:g}"),
+            PaperFigure(TABLE_II, exp, "Av. succ. %", "success_pct", "success_pct", succ, f"{succ:g}", "%"),
+        ]
     return out
 
 
 PAPER_FIGURES: tuple[PaperFigure, ...] = (
-    PaperFigure("Preliminary (fixed target)", "prelim-plain", "tests succeeded %", "success_pct", "success_pct",
-                93.46, "93.46", "%"),
-    PaperFigure("Preliminary (fixed target)", "prelim-downtown", "tests succeeded %", "success_pct", "success_pct",
-                87.18, "87.18", "%"),
+    PaperFigure(
+        "Preliminary (fixed target)",
+        "prelim-plain",
+        "tests succeeded %",
+        "success_pct",
+        "success_pct",
+        93.46,
+        "93.46",
+        "%",
+    ),
+    PaperFigure(
+        "Preliminary (fixed target)",
+        "prelim-downtown",
+        "tests succeeded %",
+        "success_pct",
+        "success_pct",
+        87.18,
+        "87.18",
+        "%",
+    ),
     *_table1(),
-    PaperFigure("B (cooperative capture)", "B-fixed", "approached %", "approach_pct", "approach_pct", None,
-                "not stated", "%"),
-    PaperFigure("B (cooperative capture)", "B-fixed", "hit %", "hit_pct", "hit_pct", 90.0, "about 90 (text)", "%"),
-    PaperFigure("B (cooperative capture)", "B-fixed", "captured %", "success_pct", "success_pct", 71.82,
-                "71.82 (\"more than 70%\")", "%"),
-    PaperFigure("B (cooperative capture)", "B-evader", "approached %", "approach_pct", "approach_pct", None,
-                "not stated (\"comparable to the fixed target\")", "%"),
-    PaperFigure("B (cooperative capture)", "B-evader", "hit %", "hit_pct", "hit_pct", 90.0,
-                "comparable to fixed (about 90)", "%"),
-    PaperFigure("B (cooperative capture)", "B-evader", "captured %", "success_pct", "success_pct", 50.0,
-                "about 50 (text)", "%"),
+    PaperFigure(
+        "B (cooperative capture)",
+        "B-fixed",
+        "approached %",
+        "approach_pct",
+        "approach_pct",
+        None,
+        "not stated",
+        "%",
+    ),
+    PaperFigure(
+        "B (cooperative capture)", "B-fixed", "hit %", "hit_pct", "hit_pct", 90.0, "about 90 (text)", "%"
+    ),
+    PaperFigure(
+        "B (cooperative capture)",
+        "B-fixed",
+        "captured %",
+        "success_pct",
+        "success_pct",
+        71.82,
+        '71.82 ("more than 70%")',
+        "%",
+    ),
+    PaperFigure(
+        "B (cooperative capture)",
+        "B-evader",
+        "approached %",
+        "approach_pct",
+        "approach_pct",
+        None,
+        'not stated ("comparable to the fixed target")',
+        "%",
+    ),
+    PaperFigure(
+        "B (cooperative capture)",
+        "B-evader",
+        "hit %",
+        "hit_pct",
+        "hit_pct",
+        90.0,
+        "comparable to fixed (about 90)",
+        "%",
+    ),
+    PaperFigure(
+        "B (cooperative capture)",
+        "B-evader",
+        "captured %",
+        "success_pct",
+        "success_pct",
+        50.0,
+        "about 50 (text)",
+        "%",
+    ),
     *_table2(),
-    PaperFigure("D (generalization, map 2)", "D-defense", "tests succeeded %", "success_pct", "success_pct", 85.0,
-                "85 (text, after 2,000 generations)", "%"),
+    PaperFigure(
+        "D (generalization, map 2)",
+        "D-defense",
+        "tests succeeded %",
+        "success_pct",
+        "success_pct",
+        85.0,
+        "85 (text, after 2,000 generations)",
+        "%",
+    ),
 )
 
 # The paper's figure numbers of the maps ours are drawn after (maps/make_maps.py).

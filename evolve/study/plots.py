@@ -17,8 +17,18 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-           (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207))
+PALETTE = (
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+    (188, 189, 34),
+    (23, 190, 207),
+)
 WIDTH = 960
 PANEL_HEIGHT = 380
 MARGIN_L, MARGIN_R, MARGIN_T, MARGIN_B = 80, 200, 34, 46
@@ -145,7 +155,9 @@ def _draw_panel(img: Image.Image, box: tuple[int, int, int, int], panel: Panel) 
             lo, hi = np.asarray(s.lo, float), np.asarray(s.hi, float)
             ok = np.isfinite(lo) & np.isfinite(hi) & np.isfinite(x)
             if ok.sum() >= 2:
-                poly = [px(a, b) for a, b in zip(x[ok], hi[ok])] + [px(a, b) for a, b in zip(x[ok][::-1], lo[ok][::-1])]
+                poly = [px(a, b) for a, b in zip(x[ok], hi[ok])] + [
+                    px(a, b) for a, b in zip(x[ok][::-1], lo[ok][::-1])
+                ]
                 draw.polygon(poly, fill=(*color, 50))
         for seg in _segments(x, np.asarray(s.y, float)):
             pts = [px(a, b) for a, b in seg]
@@ -164,16 +176,28 @@ def _draw_panel(img: Image.Image, box: tuple[int, int, int, int], panel: Panel) 
         draw.text((ax1 + 42, ly), s.label[:24], fill=(0, 0, 0), font=f_tick)
 
 
-def _dash(draw: ImageDraw.ImageDraw, a: tuple[float, float], b: tuple[float, float],
-          color: tuple[int, int, int], width: int, dash: float = 6.0) -> None:
+def _dash(
+    draw: ImageDraw.ImageDraw,
+    a: tuple[float, float],
+    b: tuple[float, float],
+    color: tuple[int, int, int],
+    width: int,
+    dash: float = 6.0,
+) -> None:
     length = math.hypot(b[0] - a[0], b[1] - a[1])
     if length == 0:
         return
     n = int(length // dash)
     for k in range(0, n, 2):
         t0, t1 = k * dash / length, min(1.0, (k + 1) * dash / length)
-        draw.line([(a[0] + (b[0] - a[0]) * t0, a[1] + (b[1] - a[1]) * t0),
-                   (a[0] + (b[0] - a[0]) * t1, a[1] + (b[1] - a[1]) * t1)], fill=color, width=width)
+        draw.line(
+            [
+                (a[0] + (b[0] - a[0]) * t0, a[1] + (b[1] - a[1]) * t0),
+                (a[0] + (b[0] - a[0]) * t1, a[1] + (b[1] - a[1]) * t1),
+            ],
+            fill=color,
+            width=width,
+        )
 
 
 def save_figure(path: str | Path, panels: Sequence[Panel], *, title: str | None = None) -> Path:

@@ -68,8 +68,17 @@ class SweepProgress:
         self.runs_done = 0
         self._poll_tails()
         self.initial = self._episodes()
-        self.bar = tqdm(total=self.total, initial=self.initial, unit="ep", unit_scale=True, desc="sweep",
-                        file=sys.stderr, disable=quiet, dynamic_ncols=True, smoothing=0.05)
+        self.bar = tqdm(
+            total=self.total,
+            initial=self.initial,
+            unit="ep",
+            unit_scale=True,
+            desc="sweep",
+            file=sys.stderr,
+            disable=quiet,
+            dynamic_ncols=True,
+            smoothing=0.05,
+        )
         self._shown = self.initial
         self.refresh_done()
 
@@ -78,8 +87,10 @@ class SweepProgress:
             t.poll()
 
     def _episodes(self) -> int:
-        return sum(min(t.rows, s.cfg.budget.generations) * self.unit[s.label]
-                   for s, t in zip(self.specs, self.tails.values()))
+        return sum(
+            min(t.rows, s.cfg.budget.generations) * self.unit[s.label]
+            for s, t in zip(self.specs, self.tails.values())
+        )
 
     @property
     def agent_steps(self) -> int:
@@ -94,8 +105,10 @@ class SweepProgress:
         if now > self._shown:
             self.bar.update(now - self._shown)
             self._shown = now
-        self.bar.set_postfix_str(f"runs {self.runs_done}/{len(self.specs)} done, "
-                                 f"{format_steps(self.agent_steps)} agent-steps", refresh=True)
+        self.bar.set_postfix_str(
+            f"runs {self.runs_done}/{len(self.specs)} done, {format_steps(self.agent_steps)} agent-steps",
+            refresh=True,
+        )
 
     def run_finished(self) -> None:
         self.refresh_done()

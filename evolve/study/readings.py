@@ -69,7 +69,7 @@ def trend(recs: Sequence[RunRecord], column: str) -> float | None:
         k = max(1, len(y) // 10)
         if len(y) < 2 * k or len(y) < 4:
             continue
-        a, b = y[-k:], y[-2 * k:-k]
+        a, b = y[-k:], y[-2 * k : -k]
         if np.isfinite(a).any() and np.isfinite(b).any():
             vals.append(float(np.nanmean(a) - np.nanmean(b)))
     return float(np.mean(vals)) if vals else None

@@ -18,9 +18,15 @@ from evolve.study.sections.variants import variants_lines
 from evolve.study.summary import DEFAULT_FRESH_EPISODES
 
 
-def render_markdown(root: Path, budget: str, runs: Mapping[str, list[RunRecord]], rows: Sequence[ComparisonRow],
-                    plots: Sequence[Path], flights: Mapping[str, Path] | None = None,
-                    fresh_episodes: int = DEFAULT_FRESH_EPISODES) -> str:
+def render_markdown(
+    root: Path,
+    budget: str,
+    runs: Mapping[str, list[RunRecord]],
+    rows: Sequence[ComparisonRow],
+    plots: Sequence[Path],
+    flights: Mapping[str, Path] | None = None,
+    fresh_episodes: int = DEFAULT_FRESH_EPISODES,
+) -> str:
     """REPRODUCTION.md of the runs under ``root`` (= results/<budget>)."""
     lines = [
         *header_lines(root, budget, runs, fresh_episodes),

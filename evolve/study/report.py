@@ -41,9 +41,15 @@ class Report:
     markdown: str
 
 
-def build_report(root: str | Path, *, budget: str | None = None, fresh_episodes: int = DEFAULT_FRESH_EPISODES,
-                 flights: Mapping[str, Path] | None = None, plots: bool = True,
-                 experiments: Sequence[str] | None = None) -> Report:
+def build_report(
+    root: str | Path,
+    *,
+    budget: str | None = None,
+    fresh_episodes: int = DEFAULT_FRESH_EPISODES,
+    flights: Mapping[str, Path] | None = None,
+    plots: bool = True,
+    experiments: Sequence[str] | None = None,
+) -> Report:
     """Collect the runs under ``root`` (= results/<budget>), write the PNG plots and
     ``root/REPRODUCTION.md``; returns what it wrote."""
     root = Path(root)
@@ -64,20 +70,33 @@ def write_index(out: str | Path) -> Path:
     the reports; the ``paper`` budget is the reproduction, the others are reduced budgets."""
     out = Path(out)
     pops, _, runs = paper_budget()
-    lines = ["# Reproduction of the paper — index", "",
-             say("index.intro", populations=" or ".join(map(str, pops)), runs=" or ".join(map(str, runs))), "",
-             "| budget | report | finished runs per experiment |", "|---|---|---|"]
+    lines = [
+        "# Reproduction of the paper — index",
+        "",
+        say("index.intro", populations=" or ".join(map(str, pops)), runs=" or ".join(map(str, runs))),
+        "",
+        "| budget | report | finished runs per experiment |",
+        "|---|---|---|",
+    ]
     order = {b: i for i, b in enumerate(("paper", "short", "smoke"))}
-    budgets = sorted((d for d in out.iterdir() if (d / REPORT_FILE).is_file()),
-                     key=lambda d: (order.get(d.name, len(order)), d.name)) if out.is_dir() else []
+    budgets = (
+        sorted(
+            (d for d in out.iterdir() if (d / REPORT_FILE).is_file()),
+            key=lambda d: (order.get(d.name, len(order)), d.name),
+        )
+        if out.is_dir()
+        else []
+    )
     for d in budgets:
         counts = []
         for exp_dir in sorted(p for p in d.iterdir() if p.is_dir()):
             n = sum(1 for r in exp_dir.glob("s*") if rd.is_finished(r) and (r / rd.BEST_FILE).is_file())
             if n:
                 counts.append(f"{exp_dir.name} {n}")
-        lines.append(f"| {d.name} | [{d.name}/{REPORT_FILE}]({d.name}/{REPORT_FILE}) | "
-                     f"{', '.join(counts) or 'none yet'} |")
+        lines.append(
+            f"| {d.name} | [{d.name}/{REPORT_FILE}]({d.name}/{REPORT_FILE}) | "
+            f"{', '.join(counts) or 'none yet'} |"
+        )
     path = out / REPORT_FILE
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, "\n".join(lines) + "\n")

@@ -46,8 +46,12 @@ class RunRecord:
         return int(sum(int(r["agent_steps"]) for r in self.rows))
 
 
-def collect_runs(root: str | Path, *, fresh_episodes: int = DEFAULT_FRESH_EPISODES,
-                 experiments: Sequence[str] | None = None) -> dict[str, list[RunRecord]]:
+def collect_runs(
+    root: str | Path,
+    *,
+    fresh_episodes: int = DEFAULT_FRESH_EPISODES,
+    experiments: Sequence[str] | None = None,
+) -> dict[str, list[RunRecord]]:
     """Every run directory ``root/<experiment>/s<seed>/`` (summaries made for finished runs),
     by experiment, seeds ascending."""
     root = Path(root)
@@ -58,16 +62,23 @@ def collect_runs(root: str | Path, *, fresh_episodes: int = DEFAULT_FRESH_EPISOD
         if experiments is not None and exp_dir.name not in experiments:
             continue
         recs = []
-        for d in sorted((p for p in exp_dir.iterdir() if p.is_dir() and p.name[:1] == "s" and p.name[1:].isdigit()),
-                        key=lambda p: int(p.name[1:])):
+        for d in sorted(
+            (p for p in exp_dir.iterdir() if p.is_dir() and p.name[:1] == "s" and p.name[1:].isdigit()),
+            key=lambda p: int(p.name[1:]),
+        ):
             if not (d / rd.CONFIG_FILE).is_file() or not (d / rd.HISTORY_FILE).is_file():
                 continue
             meta = rd.read_run_json(d) or {}
             cfg = rd.read_run_config(d)
             rows = rd.read_history(d / rd.HISTORY_FILE)
-            finished = meta.get("status") == rd.STATUS_FINISHED and (d / rd.BEST_FILE).is_file() \
+            finished = (
+                meta.get("status") == rd.STATUS_FINISHED
+                and (d / rd.BEST_FILE).is_file()
                 and len(rows) == cfg.budget.generations
-            rec = RunRecord(cfg.name, int(meta.get("run_seed", d.name[1:])), d, cfg, rows, finished, meta=meta)
+            )
+            rec = RunRecord(
+                cfg.name, int(meta.get("run_seed", d.name[1:])), d, cfg, rows, finished, meta=meta
+            )
             if finished:
                 rec.summary = ensure_summary(d, fresh_episodes)
             recs.append(rec)
@@ -86,12 +97,16 @@ def budget_text(cfg: ExperimentConfig) -> str:
     return f"pop {cfg.ga.population}, {cfg.budget.generations} gen, {cfg.budget.tests} tests"
 
 
-def fresh_with(runs: Mapping[str, list[RunRecord]], key: str) -> list[tuple[str, ExperimentConfig, list[dict]]]:
+def fresh_with(
+    runs: Mapping[str, list[RunRecord]], key: str
+) -> list[tuple[str, ExperimentConfig, list[dict]]]:
     """(experiment, config, the finished runs' summary.json "fresh" dicts) of every experiment
     whose summaries carry ``key`` (individual experiments, recent summary versions)."""
     out = []
     for exp, recs in runs.items():
-        fr = [r.summary["fresh"] for r in recs if r.finished and r.summary and key in r.summary.get("fresh", {})]
+        fr = [
+            r.summary["fresh"] for r in recs if r.finished and r.summary and key in r.summary.get("fresh", {})
+        ]
         if fr:
             out.append((exp, next(r.cfg for r in recs if r.finished), fr))
     return out

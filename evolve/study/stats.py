@@ -17,9 +17,38 @@ import numpy as np
 
 CONFIDENCE_PCT = 95  # the intervals' level, as the report states it
 
-_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
-         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
-         2.045, 2.042)
+_T975 = (
+    12.706,
+    4.303,
+    3.182,
+    2.776,
+    2.571,
+    2.447,
+    2.365,
+    2.306,
+    2.262,
+    2.228,
+    2.201,
+    2.179,
+    2.160,
+    2.145,
+    2.131,
+    2.120,
+    2.110,
+    2.101,
+    2.093,
+    2.086,
+    2.080,
+    2.074,
+    2.069,
+    2.064,
+    2.060,
+    2.056,
+    2.052,
+    2.048,
+    2.045,
+    2.042,
+)
 
 
 def t975(df: int) -> float:
@@ -30,7 +59,7 @@ def t975(df: int) -> float:
     if df <= len(_T975):
         return _T975[df - 1]
     z = 1.959964
-    return z + (z ** 3 + z) / (4 * df) + (5 * z ** 5 + 16 * z ** 3 + 3 * z) / (96 * df ** 2)
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
 
 
 def num(v: Any) -> float | None:
@@ -70,7 +99,10 @@ class Estimate:
         """Whether the two 95% intervals share a point (None when either has none)."""
         if self.n < 2 or other.n < 2 or not (math.isfinite(self.half) and math.isfinite(other.half)):
             return None
-        return self.mean - self.half <= other.mean + other.half and other.mean - other.half <= self.mean + self.half
+        return (
+            self.mean - self.half <= other.mean + other.half
+            and other.mean - other.half <= self.mean + self.half
+        )
 
     def text(self, digits: int = 2) -> str:
         if self.n == 0:

@@ -67,14 +67,17 @@ def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, epi
     seeds = fresh_seeds(run_seed, tests, episodes)
     individual = not cfg.world.cooperative
     genome = np.asarray(genome, dtype=np.float64)[None, :]
-    stats, trace = parts.evaluator.evaluate(genome, seeds.ravel(),
-                                            trace_episodes=range(seeds.size) if individual else ())
+    stats, trace = parts.evaluator.evaluate(
+        genome, seeds.ravel(), trace_episodes=range(seeds.size) if individual else ()
+    )
     fit = np.asarray(parts.fitness_fn(stats, tests), dtype=np.float64)  # one value per block
     summ = team_summary(stats, tests)
     m = episode_measures(stats)
     tag_d = m["alpha"][m["tagged"]]
     out = {
-        "episodes": int(seeds.size), "blocks": int(seeds.shape[0]), "tests": int(tests),
+        "episodes": int(seeds.size),
+        "blocks": int(seeds.shape[0]),
+        "tests": int(tests),
         "seed_base": FRESH_SEED_BASE + int(run_seed),
         "fitness_mean": float(fit.mean()),
         "success_pct": float(np.mean(summ["success_pct"])),
@@ -100,10 +103,15 @@ def evaluate_fresh(cfg: ExperimentConfig, run_seed: int, genome: np.ndarray, epi
         for label, div in OTHER_TARGETS.items():
             # A clearance variant's own world already keeps the evader TARGET_CLEARANCE_M clear: fly it once.
             own_clear = ev.world.evader_clearance_m
-            clearances = tuple(dict.fromkeys((own_clear,) if div is None else (own_clear, TARGET_CLEARANCE_M)))
+            clearances = tuple(
+                dict.fromkeys((own_clear,) if div is None else (own_clear, TARGET_CLEARANCE_M))
+            )
             for clear in clearances:
-                world = ev.world.replace(target="fixed" if div is None else "evader", evader_speed_divisor=div,
-                                         evader_clearance_m=clear)
+                world = ev.world.replace(
+                    target="fixed" if div is None else "evader",
+                    evader_speed_divisor=div,
+                    evader_clearance_m=clear,
+                )
                 other = BatchEvaluator(world, n_hidden=cfg.network.hidden, controller=ev.controller)
                 st, _ = other.evaluate(genome, seeds.ravel())
                 pct = float(100.0 * np.mean(st.target_state == CAPTURED))
@@ -130,8 +138,12 @@ def ensure_summary(run_dir: str | Path, fresh_episodes: int = DEFAULT_FRESH_EPIS
     path = run_dir / SUMMARY_FILE
     try:
         old = json.loads(path.read_text(encoding="utf-8"))
-        if (old.get("format") == SUMMARY_FORMAT and old.get("version") == SUMMARY_VERSION
-                and old.get("best_sha256") == sha and old.get("fresh", {}).get("requested") == fresh_episodes):
+        if (
+            old.get("format") == SUMMARY_FORMAT
+            and old.get("version") == SUMMARY_VERSION
+            and old.get("best_sha256") == sha
+            and old.get("fresh", {}).get("requested") == fresh_episodes
+        ):
             return old
     except (OSError, ValueError, AttributeError):
         pass
@@ -141,8 +153,12 @@ def ensure_summary(run_dir: str | Path, fresh_episodes: int = DEFAULT_FRESH_EPIS
     fresh = evaluate_fresh(cfg, seed, load_genome(best).genome, fresh_episodes)
     fresh["requested"] = int(fresh_episodes)
     data = {
-        "format": SUMMARY_FORMAT, "version": SUMMARY_VERSION, "experiment": cfg.name, "run_seed": seed,
-        "generations": len(rows), "best_sha256": sha,
+        "format": SUMMARY_FORMAT,
+        "version": SUMMARY_VERSION,
+        "experiment": cfg.name,
+        "run_seed": seed,
+        "generations": len(rows),
+        "best_sha256": sha,
         "last_generation": {k: (num(v) if isinstance(v, float) else v) for k, v in rows[-1].items()},
         "fresh": fresh,
     }

@@ -103,9 +103,11 @@ def budget_config(cfg: ExperimentConfig, budget: str, *, generations: int | None
         over["generations"] = int(generations)
     if budget != "paper" or generations is not None:
         out = with_overrides(cfg, **over)
-        note = (f" [mav-gs reproduce budget '{budget}': population {out.ga.population}, "
-                f"{out.budget.generations} generations, {out.budget.tests} tests; the paper's: "
-                f"population {paper_pop}, {paper_gens} generations, {paper_tests} tests]")
+        note = (
+            f" [mav-gs reproduce budget '{budget}': population {out.ga.population}, "
+            f"{out.budget.generations} generations, {out.budget.tests} tests; the paper's: "
+            f"population {paper_pop}, {paper_gens} generations, {paper_tests} tests]"
+        )
         return with_overrides(out, description=cfg.description + note)
     return cfg
 
@@ -148,8 +150,9 @@ def budget_root(out: str | Path, budget: str) -> Path:
     return Path(out) / budget
 
 
-def plan_sweep(experiments: Sequence[str], runs: int, budget: str, out: str | Path, *,
-               generations: int | None = None) -> list[RunSpec]:
+def plan_sweep(
+    experiments: Sequence[str], runs: int, budget: str, out: str | Path, *, generations: int | None = None
+) -> list[RunSpec]:
     """The sweep's runs, seed-major, and a check that no existing run directory disagrees."""
     if runs < 1:
         raise SweepError(f"--runs must be >= 1, got {runs}")
@@ -158,8 +161,11 @@ def plan_sweep(experiments: Sequence[str], runs: int, budget: str, out: str | Pa
     for name in experiments:
         cfg = budget_config(load_experiment(name), budget, generations=generations)
         cfgs[cfg.name] = cfg
-    specs = [RunSpec(name, budget, seed, root / name / f"s{seed}", cfg)
-             for seed in range(runs) for name, cfg in cfgs.items()]
+    specs = [
+        RunSpec(name, budget, seed, root / name / f"s{seed}", cfg)
+        for seed in range(runs)
+        for name, cfg in cfgs.items()
+    ]
     for s in specs:
         check_existing(s)
     return specs
@@ -176,8 +182,10 @@ def check_existing(spec: RunSpec) -> None:
         raise SweepError(f"{d}: cannot read its config ({exc}); move it away or use another --out") from None
     diffs = rd.config_differences(saved, spec.cfg)
     if diffs:
-        raise SweepError(f"{d} was made with a different config than budget '{spec.budget}' gives "
-                         f"({'; '.join(diffs[:3])}); move it away or use another --out")
+        raise SweepError(
+            f"{d} was made with a different config than budget '{spec.budget}' gives "
+            f"({'; '.join(diffs[:3])}); move it away or use another --out"
+        )
     meta = rd.read_run_json(d)
     if meta is not None and meta.get("run_seed") not in (None, spec.seed):
         raise SweepError(f"{d} holds run seed {meta.get('run_seed')}, not {spec.seed}")
@@ -196,12 +204,21 @@ def code_version(root: str | Path | None = None) -> dict[str, Any]:
     ``CODE_PATHS`` differ from it (None outside git)."""
     import subprocess
 
-    root = Path(__file__).resolve().parents[2] if root is None else Path(root)  # the checkout: evolve/study/..
+    root = (
+        Path(__file__).resolve().parents[2] if root is None else Path(root)
+    )  # the checkout: evolve/study/..
     try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
-                                timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", *CODE_PATHS],
-                               cwd=root, capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", *CODE_PATHS],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return {"git_commit": None, "tracked_changes": None, "changes_scope": "code"}
     return {"git_commit": commit, "tracked_changes": bool(dirty), "changes_scope": "code"}
@@ -237,8 +254,14 @@ class Progress(Protocol):
 # ----------------------------------------------------------------------------------------------
 # One run (what every backend executes)
 # ----------------------------------------------------------------------------------------------
-def execute_run(spec: RunSpec, *, threads: int | None = None, recorder_factory: RecorderFactory | None = None,
-                handle_sigint: bool = True, fresh_episodes: int | None = None) -> dict[str, Any]:
+def execute_run(
+    spec: RunSpec,
+    *,
+    threads: int | None = None,
+    recorder_factory: RecorderFactory | None = None,
+    handle_sigint: bool = True,
+    fresh_episodes: int | None = None,
+) -> dict[str, Any]:
     """Run (or resume, or skip) one replication and write its summary.json; returns
     {label, status: finished|interrupted|skipped, generations_done, wall_s}. ``recorder_factory``
     None: no evolution.rrd."""
@@ -253,17 +276,31 @@ def execute_run(spec: RunSpec, *, threads: int | None = None, recorder_factory: 
     state = run_state(spec)
     if state == "finished":
         ensure_summary(spec.run_dir, n_fresh)  # writes only if missing or stale
-        return {"label": spec.label, "status": "skipped", "generations_done": spec.cfg.budget.generations,
-                "wall_s": 0.0}
+        return {
+            "label": spec.label,
+            "status": "skipped",
+            "generations_done": spec.cfg.budget.generations,
+            "wall_s": 0.0,
+        }
     spec.run_dir.mkdir(parents=True, exist_ok=True)
-    trainer = Trainer(spec.cfg, spec.seed, spec.run_dir, resume=state == "unfinished",
-                      recorder_factory=recorder_factory, handle_sigint=handle_sigint)
+    trainer = Trainer(
+        spec.cfg,
+        spec.seed,
+        spec.run_dir,
+        resume=state == "unfinished",
+        recorder_factory=recorder_factory,
+        handle_sigint=handle_sigint,
+    )
     result = trainer.run()
     status = "finished" if result.finished else "interrupted"
     if result.finished:
         ensure_summary(spec.run_dir, n_fresh)
-    return {"label": spec.label, "status": status, "generations_done": result.generations_done,
-            "wall_s": time.perf_counter() - t0}
+    return {
+        "label": spec.label,
+        "status": status,
+        "generations_done": result.generations_done,
+        "wall_s": time.perf_counter() - t0,
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -290,24 +327,43 @@ def _die_with_parent() -> None:
         pass
 
 
-def _worker(spec: RunSpec, recorder_factory: RecorderFactory | None, fresh_episodes: int | None, queue: Any,
-            parent: int) -> None:
+def _worker(
+    spec: RunSpec,
+    recorder_factory: RecorderFactory | None,
+    fresh_episodes: int | None,
+    queue: Any,
+    parent: int,
+) -> None:
     _die_with_parent()
     if os.getppid() != parent:  # the parent died before prctl
         os._exit(1)
     try:
-        res = execute_run(spec, threads=1, recorder_factory=recorder_factory, handle_sigint=True,
-                          fresh_episodes=fresh_episodes)
+        res = execute_run(
+            spec,
+            threads=1,
+            recorder_factory=recorder_factory,
+            handle_sigint=True,
+            fresh_episodes=fresh_episodes,
+        )
     except BaseException as exc:  # noqa: BLE001 - reported to the parent
-        res = {"label": spec.label, "status": "failed",
-               "error": "".join(traceback.format_exception_only(type(exc), exc)).strip(),
-               "traceback": traceback.format_exc()}
+        res = {
+            "label": spec.label,
+            "status": "failed",
+            "error": "".join(traceback.format_exception_only(type(exc), exc)).strip(),
+            "traceback": traceback.format_exc(),
+        }
     queue.put(res)
 
 
-def run_local(specs: Sequence[RunSpec], *, processes: int = 1, recorder_factory: RecorderFactory | None = None,
-              fresh_episodes: int | None = None, progress: Progress | None = None,
-              poll_s: float = 0.5) -> SweepResult:
+def run_local(
+    specs: Sequence[RunSpec],
+    *,
+    processes: int = 1,
+    recorder_factory: RecorderFactory | None = None,
+    fresh_episodes: int | None = None,
+    progress: Progress | None = None,
+    poll_s: float = 0.5,
+) -> SweepResult:
     """Run ``specs`` here: in this process one after another (``processes == 1``; numba uses
     every thread), or ``processes`` at a time in spawned processes with one numba thread each.
     Ctrl-C: every running run finishes its generation and checkpoints; no new run starts."""
@@ -317,14 +373,19 @@ def run_local(specs: Sequence[RunSpec], *, processes: int = 1, recorder_factory:
     if processes <= 1:
         for spec in specs:
             if run_state(spec) == "finished":
-                results.append(execute_run(spec, recorder_factory=recorder_factory, fresh_episodes=fresh_episodes))
+                results.append(
+                    execute_run(spec, recorder_factory=recorder_factory, fresh_episodes=fresh_episodes)
+                )
                 continue
             stop = _poll_during(spec, progress)
             try:
                 res = execute_run(spec, recorder_factory=recorder_factory, fresh_episodes=fresh_episodes)
             except Exception as exc:  # noqa: BLE001 - one failed run is reported; the others go on
-                res = {"label": spec.label, "status": "failed",
-                       "error": "".join(traceback.format_exception_only(type(exc), exc)).strip()}
+                res = {
+                    "label": spec.label,
+                    "status": "failed",
+                    "error": "".join(traceback.format_exception_only(type(exc), exc)).strip(),
+                }
             finally:
                 stop()
             results.append(res)
@@ -346,8 +407,11 @@ def run_local(specs: Sequence[RunSpec], *, processes: int = 1, recorder_factory:
         if stopping:
             raise KeyboardInterrupt
         stopping = True
-        print("\nmav-gs reproduce: finishing the running generations, then stopping (Ctrl-C again "
-              "to abort)", file=sys.stderr, flush=True)
+        print(
+            "\nmav-gs reproduce: finishing the running generations, then stopping (Ctrl-C again to abort)",
+            file=sys.stderr,
+            flush=True,
+        )
 
     old = signal.signal(signal.SIGINT, on_sigint) if _main_thread() else None
     try:
@@ -355,10 +419,16 @@ def run_local(specs: Sequence[RunSpec], *, processes: int = 1, recorder_factory:
             while pending and len(running) < processes and not stopping:
                 spec = pending.pop(0)
                 if run_state(spec) == "finished":
-                    results.append(execute_run(spec, recorder_factory=recorder_factory, fresh_episodes=fresh_episodes))
+                    results.append(
+                        execute_run(spec, recorder_factory=recorder_factory, fresh_episodes=fresh_episodes)
+                    )
                     continue
-                p = ctx.Process(target=_worker, args=(spec, recorder_factory, fresh_episodes, queue, os.getpid()),
-                                name=f"sweep-{spec.label}", daemon=True)
+                p = ctx.Process(
+                    target=_worker,
+                    args=(spec, recorder_factory, fresh_episodes, queue, os.getpid()),
+                    name=f"sweep-{spec.label}",
+                    daemon=True,
+                )
                 p.start()
                 running[spec.label] = p
             if stopping and not running:
@@ -379,8 +449,13 @@ def run_local(specs: Sequence[RunSpec], *, processes: int = 1, recorder_factory:
             for label, proc in list(running.items()):  # a worker that died without reporting
                 if not proc.is_alive() and proc.exitcode not in (0, None) and queue.empty():
                     running.pop(label)
-                    results.append({"label": label, "status": "failed",
-                                    "error": f"worker exited with status {proc.exitcode}"})
+                    results.append(
+                        {
+                            "label": label,
+                            "status": "failed",
+                            "error": f"worker exited with status {proc.exitcode}",
+                        }
+                    )
             if progress is not None:
                 progress.poll()
     finally:

@@ -89,7 +89,7 @@ def ray_session(address: str | None = None, *, num_cpus: int = LOCAL_NUM_CPUS) -
     """A Ray connection for the sweep: a loopback-only local instance (default) or ``address``.
     A session already open in this process (``ray.is_initialized()``) is used as it is."""
     if not ray_available():
-        raise SweepError("--backend ray needs Ray: pip install -e \".[ray]\" (or use --backend local)")
+        raise SweepError('--backend ray needs Ray: pip install -e ".[ray]" (or use --backend local)')
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     if address is not None:
         import ray
@@ -109,18 +109,28 @@ def ray_session(address: str | None = None, *, num_cpus: int = LOCAL_NUM_CPUS) -
         if ray.is_initialized():
             yield ray
             return
-        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False,
-                 object_store_memory=OBJECT_STORE_BYTES, _node_ip_address="127.0.0.1",
-                 logging_level="WARNING", log_to_driver=True, configure_logging=True)
+        ray.init(
+            address="local",
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            object_store_memory=OBJECT_STORE_BYTES,
+            _node_ip_address="127.0.0.1",
+            logging_level="WARNING",
+            log_to_driver=True,
+            configure_logging=True,
+        )
         try:
             yield ray
         finally:
             ray.shutdown()
 
 
-def _task(spec: RunSpec, recorder_factory: RecorderFactory | None, fresh_episodes: int | None) -> dict[str, Any]:
-    res = execute_run(spec, threads=1, recorder_factory=recorder_factory, handle_sigint=False,
-                      fresh_episodes=fresh_episodes)
+def _task(
+    spec: RunSpec, recorder_factory: RecorderFactory | None, fresh_episodes: int | None
+) -> dict[str, Any]:
+    res = execute_run(
+        spec, threads=1, recorder_factory=recorder_factory, handle_sigint=False, fresh_episodes=fresh_episodes
+    )
     files = {}
     for name in RETURNED_FILES:
         p = spec.run_dir / name
@@ -143,9 +153,16 @@ def _land(spec: RunSpec, files: dict[str, bytes]) -> None:
         atomic_write_bytes(p, data)
 
 
-def run_ray(specs: Sequence[RunSpec], *, address: str | None = None, num_cpus: int = LOCAL_NUM_CPUS,
-            recorder_factory: RecorderFactory | None = None, fresh_episodes: int | None = None,
-            progress: Progress | None = None, poll_s: float = 0.5) -> SweepResult:
+def run_ray(
+    specs: Sequence[RunSpec],
+    *,
+    address: str | None = None,
+    num_cpus: int = LOCAL_NUM_CPUS,
+    recorder_factory: RecorderFactory | None = None,
+    fresh_episodes: int | None = None,
+    progress: Progress | None = None,
+    poll_s: float = 0.5,
+) -> SweepResult:
     """Run ``specs`` as Ray tasks (finished runs are skipped here, without a task); each task
     records evolution.rrd with ``recorder_factory`` (None: no recording)."""
     t0 = time.perf_counter()
@@ -155,7 +172,9 @@ def run_ray(specs: Sequence[RunSpec], *, address: str | None = None, num_cpus: i
     todo = []
     for spec in specs:
         if run_state(spec) == "finished":
-            results.append(execute_run(spec, recorder_factory=recorder_factory, fresh_episodes=fresh_episodes))
+            results.append(
+                execute_run(spec, recorder_factory=recorder_factory, fresh_episodes=fresh_episodes)
+            )
         else:
             todo.append(spec)
     if not todo:
@@ -173,8 +192,13 @@ def run_ray(specs: Sequence[RunSpec], *, address: str | None = None, num_cpus: i
                         res = ray.get(ref)
                         _land(spec, res.pop("files", {}))
                     except Exception as exc:  # noqa: BLE001 - a failed task is reported, the rest go on
-                        res = {"label": spec.label, "status": "failed", "error": str(exc).strip().splitlines()[-1]
-                               if str(exc).strip() else type(exc).__name__}
+                        res = {
+                            "label": spec.label,
+                            "status": "failed",
+                            "error": str(exc).strip().splitlines()[-1]
+                            if str(exc).strip()
+                            else type(exc).__name__,
+                        }
                     results.append(res)
                     if progress is not None:
                         progress.run_finished()
@@ -185,4 +209,3 @@ def run_ray(specs: Sequence[RunSpec], *, address: str | None = None, num_cpus: i
             for ref in refs:
                 ray.cancel(ref, force=True)
     return SweepResult(results, interrupted, time.perf_counter() - t0)
-

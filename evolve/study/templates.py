@@ -41,7 +41,11 @@ def note_id(family: str, key: str) -> str:
 
 def note_refs() -> dict[str, str]:
     """{'note_<family>_<key>': '[family-N]'} for every note: the placeholders of cross references."""
-    return {f"note_{fam}_{key}".replace("-", "_"): note_id(fam, key) for fam, keys in notes().items() for key in keys}
+    return {
+        f"note_{fam}_{key}".replace("-", "_"): note_id(fam, key)
+        for fam, keys in notes().items()
+        for key in keys
+    }
 
 
 def literal_text(template: str) -> str:

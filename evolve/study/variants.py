@@ -47,8 +47,10 @@ def variant_base(name: str, known: Sequence[str], runs_of: Sequence[str] | None 
 
     try:
         mine = model(name)
-        cands = {c: model(c) for c in [base, *sorted(r for r in runs_of if r not in (name, base)
-                                                        and r.startswith(base + "-"))]}
+        cands = {
+            c: model(c)
+            for c in [base, *sorted(r for r in runs_of if r not in (name, base) and r.startswith(base + "-"))]
+        }
     except ConfigError:  # not shipped: by name only
         return base
 

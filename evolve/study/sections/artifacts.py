@@ -27,8 +27,14 @@ def plots_lines(root: Path, plots: Sequence[Path]) -> list[str]:
 def flights_lines(root: Path, flights: Mapping[str, Path] | None) -> list[str]:
     if not flights:
         return []
-    lines = [f"## {FLIGHTS_TITLE}", "", say("artifacts.flights"), "",
-             "| experiment | run | recording | outcome |", "|---|---|---|---|"]
+    lines = [
+        f"## {FLIGHTS_TITLE}",
+        "",
+        say("artifacts.flights"),
+        "",
+        "| experiment | run | recording | outcome |",
+        "|---|---|---|---|",
+    ]
     for exp, path in flights.items():
         rel = path.relative_to(root).as_posix()
         oc = path.parent / "outcome.json"

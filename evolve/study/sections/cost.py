@@ -28,7 +28,9 @@ def full_flight_steps() -> int:
     return int((ENERGY_START - ENERGY_PER_STEP) // ENERGY_PER_STEP) + 1
 
 
-def projection(done: Sequence[RunRecord], exp: str, overall_per_step: float) -> tuple[float, float, float, int]:
+def projection(
+    done: Sequence[RunRecord], exp: str, overall_per_step: float
+) -> tuple[float, float, float, int]:
     """(projected hours, ceiling hours, projected agent-steps, runs) of the paper-budget runs of
     ``exp`` at this budget's measured wall seconds per agent-step, per run: projected = the
     agent-steps per generation of this budget's last 10% of generations (scaled to the paper's
@@ -75,15 +77,22 @@ def _processes(root: Path) -> str:
 
 def cost_lines(root: Path, runs: Mapping[str, list[RunRecord]]) -> list[str]:
     """The runs table and the projection of the whole paper-budget sweep."""
-    lines = [f"## {COST_TITLE}", "",
-             "| experiment | finished | unfinished (generations done) | budget | wall s per run (mean) | "
-             "agent-steps per run (mean) | M agent-steps/s | paper-budget run: projected h (agent-steps) | "
-             "paper-budget run: ceiling h |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"## {COST_TITLE}",
+        "",
+        "| experiment | finished | unfinished (generations done) | budget | wall s per run (mean) | "
+        "agent-steps per run (mean) | M agent-steps/s | paper-budget run: projected h (agent-steps) | "
+        "paper-budget run: ceiling h |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     tot_p = tot_c = tot_s = 0.0
     runs_each: set[int] = set()
     all_done = [r for recs in runs.values() for r in recs if r.finished and r.wall_s > 0]
-    overall = (sum(r.wall_s for r in all_done) / max(1, sum(r.agent_steps for r in all_done))) if all_done else math.nan
+    overall = (
+        (sum(r.wall_s for r in all_done) / max(1, sum(r.agent_steps for r in all_done)))
+        if all_done
+        else math.nan
+    )
     for exp, recs in runs.items():
         done = finished(recs)
         unf = [f"s{r.seed} ({len(r.rows)}/{r.cfg.budget.generations})" for r in recs if not r.finished]
@@ -97,12 +106,28 @@ def cost_lines(root: Path, runs: Mapping[str, list[RunRecord]]) -> list[str]:
             tot_c += n_paper * ceil
             tot_s += n_paper * psteps
             runs_each.add(n_paper)
-        lines.append(f"| {exp} | {len(done)} | {', '.join(unf) or '–'} | {budget_text(recs[0].cfg)} | "
-                     f"{number(wall, 1)} | {format_steps(int(steps)) if math.isfinite(steps) else '–'} | "
-                     f"{number(rate, 2)} | {number(proj, 2)} "
-                     f"({format_steps(int(psteps)) if math.isfinite(psteps) else '–'}) | {number(ceil, 1)} |")
-    lines += ["", say("cost.total", runs=" or ".join(map(str, sorted(runs_each))) or "–", projected_h=tot_p,
-                      steps=format_steps(int(tot_s)), ceiling_h=tot_c), "",
-              say("cost.method", processes=_processes(root), full_flight=full_flight_steps(),
-                  rate=1 / overall / 1e6 if all_done else math.nan), ""]
+        lines.append(
+            f"| {exp} | {len(done)} | {', '.join(unf) or '–'} | {budget_text(recs[0].cfg)} | "
+            f"{number(wall, 1)} | {format_steps(int(steps)) if math.isfinite(steps) else '–'} | "
+            f"{number(rate, 2)} | {number(proj, 2)} "
+            f"({format_steps(int(psteps)) if math.isfinite(psteps) else '–'}) | {number(ceil, 1)} |"
+        )
+    lines += [
+        "",
+        say(
+            "cost.total",
+            runs=" or ".join(map(str, sorted(runs_each))) or "–",
+            projected_h=tot_p,
+            steps=format_steps(int(tot_s)),
+            ceiling_h=tot_c,
+        ),
+        "",
+        say(
+            "cost.method",
+            processes=_processes(root),
+            full_flight=full_flight_steps(),
+            rate=1 / overall / 1e6 if all_done else math.nan,
+        ),
+        "",
+    ]
     return lines

@@ -1,4 +1,4 @@
-""""Where ours differ from the paper": each experiment with flagged rows, what its runs show, and the notes.
+""" "Where ours differ from the paper": each experiment with flagged rows, what its runs show, and the notes.
 
 Per experiment: the budget against the paper's (and whether the figures still rose), the last and
 first generations (history.csv), the best teams on fresh placements (summary.json), its variants,
@@ -30,9 +30,15 @@ def _budget_line(recs: Sequence[RunRecord], frs: Sequence[ComparisonRow], budget
         t = trend(recs, col)
         if t is not None:
             rising.append(f"{col} {t:+.2f}")
-    return say("discussion.budget", generations=cfg.budget.generations, paper_generations=pg,
-               share=100 * cfg.budget.generations / pg, population=cfg.ga.population, tests=cfg.budget.tests,
-               budget=budget) + (" " + say("discussion.rising", changes=", ".join(rising)) if rising else "")
+    return say(
+        "discussion.budget",
+        generations=cfg.budget.generations,
+        paper_generations=pg,
+        share=100 * cfg.budget.generations / pg,
+        population=cfg.ga.population,
+        tests=cfg.budget.tests,
+        budget=budget,
+    ) + (" " + say("discussion.rising", changes=", ".join(rising)) if rising else "")
 
 
 def _last_generation_line(recs: Sequence[RunRecord]) -> str:
@@ -41,13 +47,21 @@ def _last_generation_line(recs: Sequence[RunRecord]) -> str:
     per_run = ", ".join(f"{r.last['steps_mean']:.0f}" for r in recs)
     coop = ""
     if cfg.world.cooperative:
-        coop = say("discussion.last_generation_cooperative",
-                   approached=np.mean([r.last.get("approach_pct", math.nan) for r in recs]),
-                   hit=np.mean([r.last.get("hit_pct", math.nan) for r in recs]),
-                   out=sum(left_tag_at_once(r) for r in recs), runs=len(recs), threshold=TAG_AT_ONCE_STEPS)
+        coop = say(
+            "discussion.last_generation_cooperative",
+            approached=np.mean([r.last.get("approach_pct", math.nan) for r in recs]),
+            hit=np.mean([r.last.get("hit_pct", math.nan) for r in recs]),
+            out=sum(left_tag_at_once(r) for r in recs),
+            runs=len(recs),
+            threshold=TAG_AT_ONCE_STEPS,
+        )
         if steps < TAG_AT_ONCE_STEPS:
-            coop += say("discussion.tags_at_once_closest" if cfg.fitness.beta_of == "closest_tag"
-                        else "discussion.tags_at_once_capturer", **note_values())
+            coop += say(
+                "discussion.tags_at_once_closest"
+                if cfg.fitness.beta_of == "closest_tag"
+                else "discussion.tags_at_once_capturer",
+                **note_values(),
+            )
     return say("discussion.last_generation", steps=steps, per_run=per_run, cooperative=coop)
 
 
@@ -56,11 +70,21 @@ def _first_generation_line(recs: Sequence[RunRecord]) -> str:
 
     g0 = [r.rows[0] for r in recs]
     s0 = float(np.mean([g["steps_mean"] for g in g0]))
-    at_once = say("discussion.closest_tag_at_once", **note_values()) if recs[0].cfg.fitness.beta_of == "closest_tag" \
+    at_once = (
+        say("discussion.closest_tag_at_once", **note_values())
+        if recs[0].cfg.fitness.beta_of == "closest_tag"
         else ""
-    return say("discussion.first_generation", steps=s0, reach_m=s0 * STEP_LENGTH_M, step_m=STEP_LENGTH_M,
-               approached=float(np.mean([g.get("approach_pct", math.nan) for g in g0])),
-               best=float(np.mean([g["fitness_max"] for g in g0])), at_once=at_once, **note_values())
+    )
+    return say(
+        "discussion.first_generation",
+        steps=s0,
+        reach_m=s0 * STEP_LENGTH_M,
+        step_m=STEP_LENGTH_M,
+        approached=float(np.mean([g.get("approach_pct", math.nan) for g in g0])),
+        best=float(np.mean([g["fitness_max"] for g in g0])),
+        at_once=at_once,
+        **note_values(),
+    )
 
 
 def _fresh_lines(recs: Sequence[RunRecord]) -> list[str]:
@@ -71,14 +95,33 @@ def _fresh_lines(recs: Sequence[RunRecord]) -> list[str]:
         return []
     mean_end = {k: float(np.mean([e.get(k, 0.0) for e in ends])) for k in ends[0]}
     parts = ", ".join(f"{k} {v:.0f}%" for k, v in sorted(mean_end.items(), key=lambda kv: -kv[1]) if v >= 0.5)
-    lines = [say("discussion.fresh_ends", steps=float(np.mean([r.summary["fresh"]["steps_mean"] for r in recs])),
-                 ends=parts)]
-    fr = [r.summary["fresh"] for r in recs
-          if r.summary and left_tag_at_once(r) and "two_hits_pct" in r.summary["fresh"]]
+    lines = [
+        say(
+            "discussion.fresh_ends",
+            steps=float(np.mean([r.summary["fresh"]["steps_mean"] for r in recs])),
+            ends=parts,
+        )
+    ]
+    fr = [
+        r.summary["fresh"]
+        for r in recs
+        if r.summary and left_tag_at_once(r) and "two_hits_pct" in r.summary["fresh"]
+    ]
     if recs[0].cfg.world.cooperative and fr:
-        hit, two, cap = (float(np.mean([f[k] for f in fr])) for k in ("hit_pct", "two_hits_pct", "success_pct"))
-        lines.append(say("discussion.two_hits", runs=len(fr), hit=hit, two=two, captured=cap, gap=two - cap,
-                         window=TAG_WINDOW_STEPS))
+        hit, two, cap = (
+            float(np.mean([f[k] for f in fr])) for k in ("hit_pct", "two_hits_pct", "success_pct")
+        )
+        lines.append(
+            say(
+                "discussion.two_hits",
+                runs=len(fr),
+                hit=hit,
+                two=two,
+                captured=cap,
+                gap=two - cap,
+                window=TAG_WINDOW_STEPS,
+            )
+        )
     return lines
 
 
@@ -88,18 +131,37 @@ def _variant_lines(runs: Mapping[str, list[RunRecord]], exp: str) -> list[str]:
         vrecs = finished(runs[v])
         if not vrecs:
             continue
-        vals = {c: float(np.mean([num(r.last.get(c)) or 0.0 for r in vrecs]))
-                for c in ("success_pct", "hit_pct", "approach_pct", "steps_mean")}
-        coop = (say("discussion.variant_cooperative", hit=vals["hit_pct"], approached=vals["approach_pct"])
-                if vrecs[0].cfg.world.cooperative else "")
+        vals = {
+            c: float(np.mean([num(r.last.get(c)) or 0.0 for r in vrecs]))
+            for c in ("success_pct", "hit_pct", "approach_pct", "steps_mean")
+        }
+        coop = (
+            say("discussion.variant_cooperative", hit=vals["hit_pct"], approached=vals["approach_pct"])
+            if vrecs[0].cfg.world.cooperative
+            else ""
+        )
         fresh = [num(r.summary["fresh"].get("success_pct")) for r in vrecs if r.summary]
-        fresh_part = say("discussion.variant_fresh", captured=np.mean(fresh)) if fresh and None not in fresh else ""
-        lines.append(say("discussion.variant", variant=v, runs=len(vrecs), budget=budget_text(vrecs[0].cfg),
-                         captured=vals["success_pct"], cooperative=coop, steps=vals["steps_mean"], fresh=fresh_part))
+        fresh_part = (
+            say("discussion.variant_fresh", captured=np.mean(fresh)) if fresh and None not in fresh else ""
+        )
+        lines.append(
+            say(
+                "discussion.variant",
+                variant=v,
+                runs=len(vrecs),
+                budget=budget_text(vrecs[0].cfg),
+                captured=vals["success_pct"],
+                cooperative=coop,
+                steps=vals["steps_mean"],
+                fresh=fresh_part,
+            )
+        )
     return lines
 
 
-def discussion_lines(runs: Mapping[str, list[RunRecord]], flagged: Sequence[ComparisonRow], budget: str) -> list[str]:
+def discussion_lines(
+    runs: Mapping[str, list[RunRecord]], flagged: Sequence[ComparisonRow], budget: str
+) -> list[str]:
     """The section: one block per experiment with flagged rows, then the notes they refer to."""
     lines = [f"## {DISCUSSION_TITLE}", ""]
     if not flagged:
@@ -131,4 +193,3 @@ def discussion_lines(runs: Mapping[str, list[RunRecord]], flagged: Sequence[Comp
             lines.append(say("discussion.choices", refs=", ".join(refs)))
         lines.append("")
     return lines + notes_lines(used)
-

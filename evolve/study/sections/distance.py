@@ -29,15 +29,24 @@ def _hint(column: str, ours: dict[str, list[float]]) -> str:
     """What the paper's own figures and ours say of the column's reading."""
     if column == "tag_distance_mean_m":
         keys = [k for k, _ in DISTANCE_READINGS[column]]
-        return say("distance.hint_mean", paper_mean=_paper_span("tag_distance_mean_m"),
-                   paper_min=_paper_span("tag_distance_min_m"), paper_success=_paper_span("success_pct"),
-                   alpha_reading=keys.index("alpha_all_tests_m") + 1, **note_values())
+        return say(
+            "distance.hint_mean",
+            paper_mean=_paper_span("tag_distance_mean_m"),
+            paper_min=_paper_span("tag_distance_min_m"),
+            paper_success=_paper_span("success_pct"),
+            alpha_reading=keys.index("alpha_all_tests_m") + 1,
+            **note_values(),
+        )
     keys = [k for k, _ in DISTANCE_READINGS[column]]
-    return say("distance.hint_min", paper_min=_paper_span(column),
-               single=span(ours["closest_tag_min_m"]) if ours["closest_tag_min_m"] else "–",
-               single_reading=keys.index("closest_tag_min_m") + 1,
-               team=span(ours["team_min_closest_tag_m"]) if ours["team_min_closest_tag_m"] else "–",
-               team_reading=keys.index("team_min_closest_tag_m") + 1, **note_values())
+    return say(
+        "distance.hint_min",
+        paper_min=_paper_span(column),
+        single=span(ours["closest_tag_min_m"]) if ours["closest_tag_min_m"] else "–",
+        single_reading=keys.index("closest_tag_min_m") + 1,
+        team=span(ours["team_min_closest_tag_m"]) if ours["team_min_closest_tag_m"] else "–",
+        team_reading=keys.index("team_min_closest_tag_m") + 1,
+        **note_values(),
+    )
 
 
 def distance_lines(runs: Mapping[str, list[RunRecord]]) -> list[str]:
@@ -54,7 +63,9 @@ def distance_lines(runs: Mapping[str, list[RunRecord]]) -> list[str]:
                 continue
             cells = []
             for key, _ in readings:
-                est = Estimate.of([num(r.summary["fresh"].get("distance_readings", {}).get(key)) for r in done])
+                est = Estimate.of(
+                    [num(r.summary["fresh"].get("distance_readings", {}).get(key)) for r in done]
+                )
                 cells.append(est.text())
                 if est.n:
                     gaps[key].append(abs(est.mean - fig.paper))
@@ -63,17 +74,27 @@ def distance_lines(runs: Mapping[str, list[RunRecord]]) -> list[str]:
         if not rows:
             continue
         metric = figs[0].metric.removesuffix(" (m)")
-        out += [f"### \"{metric}\"", "",
-                *(f"{i + 1}. {label}" for i, (_, label) in enumerate(readings)), "",
-                "| Sim | paper | " + " | ".join(str(i + 1) for i in range(len(readings))) + " | n |",
-                "|---|---|" + "---|" * len(readings) + "---|", *rows, ""]
+        out += [
+            f'### "{metric}"',
+            "",
+            *(f"{i + 1}. {label}" for i, (_, label) in enumerate(readings)),
+            "",
+            "| Sim | paper | " + " | ".join(str(i + 1) for i in range(len(readings))) + " | n |",
+            "|---|---|" + "---|" * len(readings) + "---|",
+            *rows,
+            "",
+        ]
         mean_gap = {k: float(np.mean(v)) for k, v in gaps.items() if v}
         if mean_gap:
             keys = [k for k, _ in readings]
             near = min(mean_gap, key=mean_gap.get)
             others = ", ".join(f"{keys.index(k) + 1}: {g:.2f} m" for k, g in mean_gap.items() if k != near)
-            out += [say("distance.nearest", reading=keys.index(near) + 1, gap=mean_gap[near], others=others)
-                    + " " + _hint(column, ours), ""]
+            out += [
+                say("distance.nearest", reading=keys.index(near) + 1, gap=mean_gap[near], others=others)
+                + " "
+                + _hint(column, ours),
+                "",
+            ]
     if not out:
         return []
     return [f"## {DISTANCE_TITLE}", "", say("distance.intro", confidence=CONFIDENCE_PCT), "", *out]

@@ -21,8 +21,12 @@ from evolve.study.templates import say
 def _paper_budget_text() -> str:
     pops, by_gen, runs = paper_budget()
     gens = [f"{g:,} generations for {', '.join(names)}" for g, names in by_gen.items()]
-    return say("header.paper_budget", populations=" or ".join(map(str, pops)), generations="; ".join(gens),
-               runs=" or ".join(map(str, runs)))
+    return say(
+        "header.paper_budget",
+        populations=" or ".join(map(str, pops)),
+        generations="; ".join(gens),
+        runs=" or ".join(map(str, runs)),
+    )
 
 
 def code_lines(root: Path) -> list[str]:
@@ -46,7 +50,9 @@ def code_lines(root: Path) -> list[str]:
     return [say("header.code", commits=", ".join(parts))] if parts else []
 
 
-def header_lines(root: Path, budget: str, runs: Mapping[str, list[RunRecord]], fresh_episodes: int) -> list[str]:
+def header_lines(
+    root: Path, budget: str, runs: Mapping[str, list[RunRecord]], fresh_episodes: int
+) -> list[str]:
     """The title and the bullets above the tables."""
     ns = sorted({len(finished(recs)) for recs in runs.values()})
     tests = sorted({r.cfg.budget.tests for recs in runs.values() for r in recs})
@@ -57,8 +63,12 @@ def header_lines(root: Path, budget: str, runs: Mapping[str, list[RunRecord]], f
         "",
         say("header.budget", budget=budget, paper_budget=_paper_budget_text()),
         say("header.runs", counts=", ".join(str(n) for n in ns) or "none", confidence=CONFIDENCE_PCT),
-        say("header.readings", last=LAST_GENERATIONS, tests=" or ".join(map(str, tests)) or "–",
-            fresh_episodes=fresh_episodes),
+        say(
+            "header.readings",
+            last=LAST_GENERATIONS,
+            tests=" or ".join(map(str, tests)) or "–",
+            fresh_episodes=fresh_episodes,
+        ),
         say("header.diff", confidence=CONFIDENCE_PCT, too_few=TOO_FEW),
         *code_lines(root),
         "",

@@ -27,9 +27,16 @@ def note_families(kinds: set[str], cfg: ExperimentConfig | None) -> list[str]:
     'distance') of an experiment run with ``cfg``."""
     keys = [k for k in NOTE_FAMILIES if k in kinds]
     if cfg is not None:
-        keys += [k for k, on in (("evader", cfg.world.target == "evader"), ("cooperative", cfg.world.cooperative),
-                                 ("generalization", cfg.fitness.kind == "generalization"),
-                                 ("variant_c", cfg.ga.algorithm == "variant_c")) if on]
+        keys += [
+            k
+            for k, on in (
+                ("evader", cfg.world.target == "evader"),
+                ("cooperative", cfg.world.cooperative),
+                ("generalization", cfg.fitness.kind == "generalization"),
+                ("variant_c", cfg.ga.algorithm == "variant_c"),
+            )
+            if on
+        ]
     return keys
 
 
@@ -55,8 +62,9 @@ def note_values() -> dict[str, Any]:
     by_diag: dict[str, list[str]] = {}
     for name, m in maps.items():
         by_diag.setdefault(f"{m.diagonal_m:,.0f} m", []).append(name)
-    diagonals = ", ".join(f"{d} on the {listing(names)} map{'s' if len(names) > 1 else ''}"
-                          for d, names in by_diag.items())
+    diagonals = ", ".join(
+        f"{d} on the {listing(names)} map{'s' if len(names) > 1 else ''}" for d, names in by_diag.items()
+    )
     d = next(c for c in cfgs if c.fitness.kind == "generalization")
     b_evader = next(c for c in cfgs if c.world.cooperative and c.world.target == "evader")
     beams = shipped_with_suffix("sonar-beam")

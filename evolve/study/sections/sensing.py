@@ -33,16 +33,34 @@ def _fixed_teams_line(by_exp: dict) -> str:
 
     by, sense = by_exp[FIXED_BASE]
     name, slow, fixed, gap = paper_evader_cost(OTHER_TARGETS[SLOW])
-    text = say("sensing.fixed_teams", base=FIXED_BASE, fixed=by["fixed"], slow=by[SLOW],
-               slow_div=OTHER_TARGETS[SLOW], slow_cost=by[SLOW] - by["fixed"], mid=by[MID], mid_div=OTHER_TARGETS[MID],
-               slower_div=OTHER_TARGETS[SLOWER], slower_step_m=STEP_LENGTH_M / OTHER_TARGETS[SLOWER],
-               slower_cost=by["fixed"] - by[SLOWER], slowest_div=OTHER_TARGETS[SLOWEST],
-               slowest_cost=by["fixed"] - by[SLOWEST])
+    text = say(
+        "sensing.fixed_teams",
+        base=FIXED_BASE,
+        fixed=by["fixed"],
+        slow=by[SLOW],
+        slow_div=OTHER_TARGETS[SLOW],
+        slow_cost=by[SLOW] - by["fixed"],
+        mid=by[MID],
+        mid_div=OTHER_TARGETS[MID],
+        slower_div=OTHER_TARGETS[SLOWER],
+        slower_step_m=STEP_LENGTH_M / OTHER_TARGETS[SLOWER],
+        slower_cost=by["fixed"] - by[SLOWER],
+        slowest_div=OTHER_TARGETS[SLOWEST],
+        slowest_cost=by["fixed"] - by[SLOWEST],
+    )
     if PLAIN_BASE in by_exp:
         plain, here = by_exp[PLAIN_BASE][0]["fixed"] - by_exp[PLAIN_BASE][0][SLOW], by["fixed"] - by[SLOW]
-        text += " " + say("sensing.fixed_teams_plain", plain=PLAIN_BASE, slow_div=OTHER_TARGETS[SLOW], cost=plain,
-                    compared="less" if plain < here else "more" if plain > here else "as much", base=FIXED_BASE)
-    text += " " + say("sensing.fixed_teams_paper", paper_exp=name, paper_slow=slow, paper_fixed=fixed, paper_gap=gap)
+        text += " " + say(
+            "sensing.fixed_teams_plain",
+            plain=PLAIN_BASE,
+            slow_div=OTHER_TARGETS[SLOW],
+            cost=plain,
+            compared="less" if plain < here else "more" if plain > here else "as much",
+            base=FIXED_BASE,
+        )
+    text += " " + say(
+        "sensing.fixed_teams_paper", paper_exp=name, paper_slow=slow, paper_fixed=fixed, paper_gap=gap
+    )
     if sense:
         text += " " + say("sensing.fixed_teams_front", front=sense["front"])
     return text
@@ -68,13 +86,32 @@ def _beam_lines(runs: Mapping[str, list[RunRecord]], by_exp: dict, cfgs: dict) -
         lines.append(say("sensing.beam_best", variant=v, base=b, comparison=cmp))
         be, ve = (Estimate.of([last_value(r, "success_pct") for r in finished(runs[e])]) for e in (b, v))
         overlap = be.overlaps(ve)
-        lines.append(say("sensing.beam_population", variant=v, base=b, ours=be.mean, theirs=ve.mean,
-                         confidence=CONFIDENCE_PCT,
-                         overlap="overlap" if overlap else "do not overlap" if overlap is False
-                         else "cannot be compared (fewer than two runs)"))
+        lines.append(
+            say(
+                "sensing.beam_population",
+                variant=v,
+                base=b,
+                ours=be.mean,
+                theirs=ve.mean,
+                confidence=CONFIDENCE_PCT,
+                overlap="overlap"
+                if overlap
+                else "do not overlap"
+                if overlap is False
+                else "cannot be compared (fewer than two runs)",
+            )
+        )
         if cfgs[b].world.target == "fixed":
-            lines.append(say("sensing.beam_cost", slow_div=OTHER_TARGETS[SLOW], base=b, variant=v,
-                             rays=bb["fixed"] - bb[SLOW], beam=vb["fixed"] - vb[SLOW]))
+            lines.append(
+                say(
+                    "sensing.beam_cost",
+                    slow_div=OTHER_TARGETS[SLOW],
+                    base=b,
+                    variant=v,
+                    rays=bb["fixed"] - bb[SLOW],
+                    beam=vb["fixed"] - vb[SLOW],
+                )
+            )
     return lines
 
 
@@ -88,16 +125,28 @@ def sensing_lines(runs: Mapping[str, list[RunRecord]]) -> list[str]:
         sens = [f["hit_sensing_pct"] for f in fr if f.get("hit_sensing_pct")]
         sense = {k: float(np.mean([x[k] for x in sens])) for k in HIT_SENSING} if sens else None
         by_exp[exp], cfgs[exp] = (by, sense), cfg
-        rows.append(f"| {exp} | {trained_against(cfg)} | {len(fr)} | "
-                    + " | ".join(f"{by[k]:.1f}" for k in OTHER_TARGETS) + " | "
-                    + (" | ".join(f"{sense[k]:.1f}" for k in HIT_SENSING) if sense else "– | – | –") + " |")
+        rows.append(
+            f"| {exp} | {trained_against(cfg)} | {len(fr)} | "
+            + " | ".join(f"{by[k]:.1f}" for k in OTHER_TARGETS)
+            + " | "
+            + (" | ".join(f"{sense[k]:.1f}" for k in HIT_SENSING) if sense else "– | – | –")
+            + " |"
+        )
     if not rows:
         return []
     evaders = [k for k, v in OTHER_TARGETS.items() if v is not None]
-    lines = [f"## {SENSING_TITLE}", "", say("sensing.intro", speeds=len(evaders), tag_radius_m=TAG_RADIUS_M), "",
-             "| experiment | trained against | n | " + " | ".join(f"vs {k} %" for k in OTHER_TARGETS)
-             + " | tags: front sonar on target % | side only % | none % |",
-             "|---|---|---|" + "---|" * (len(OTHER_TARGETS) + 3), *rows, ""]
+    lines = [
+        f"## {SENSING_TITLE}",
+        "",
+        say("sensing.intro", speeds=len(evaders), tag_radius_m=TAG_RADIUS_M),
+        "",
+        "| experiment | trained against | n | "
+        + " | ".join(f"vs {k} %" for k in OTHER_TARGETS)
+        + " | tags: front sonar on target % | side only % | none % |",
+        "|---|---|---|" + "---|" * (len(OTHER_TARGETS) + 3),
+        *rows,
+        "",
+    ]
     if FIXED_BASE in by_exp:
         lines.append(_fixed_teams_line(by_exp))
     front = _front_line(by_exp, cfgs)

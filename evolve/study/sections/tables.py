@@ -16,8 +16,10 @@ from evolve.study.fmt import number
 from evolve.study.readings import LAST_GENERATIONS
 
 TOO_FEW = "n<2"  # the in-CI cell of a reading with fewer than two runs
-HEADER = ("| Sim | figure | paper | ours, last gen. | n | diff | in CI | "
-          f"ours, best so far (Max) or last {LAST_GENERATIONS} gen. | diff | in CI | best team, fresh | budget |")
+HEADER = (
+    "| Sim | figure | paper | ours, last gen. | n | diff | in CI | "
+    f"ours, best so far (Max) or last {LAST_GENERATIONS} gen. | diff | in CI | best team, fresh | budget |"
+)
 
 
 def _within_text(within: bool | None, has_paper: bool, n: int) -> str:
@@ -32,10 +34,12 @@ def _row(r: ComparisonRow) -> str:
     fig = r.figure
     has = fig.paper is not None
     n_text = str(r.ours.n) + (f" (+{r.unfinished} unfinished)" if r.unfinished else "")
-    return (f"| {fig.experiment} | {fig.metric} | {fig.paper_text} | {r.ours.text()} | {n_text} | "
-            f"{number(r.diff, sign=True)} | {_within_text(r.within, has, r.ours.n)} | {r.other.text()} | "
-            f"{number(r.other_diff, sign=True)} | {_within_text(r.other_within, has, r.other.n)} | "
-            f"{r.fresh.text()} | {r.budget} |")
+    return (
+        f"| {fig.experiment} | {fig.metric} | {fig.paper_text} | {r.ours.text()} | {n_text} | "
+        f"{number(r.diff, sign=True)} | {_within_text(r.within, has, r.ours.n)} | {r.other.text()} | "
+        f"{number(r.other_diff, sign=True)} | {_within_text(r.other_within, has, r.other.n)} | "
+        f"{r.fresh.text()} | {r.budget} |"
+    )
 
 
 def flagged(rows: Sequence[ComparisonRow]) -> list[ComparisonRow]:

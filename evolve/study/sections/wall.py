@@ -1,4 +1,4 @@
-""""The evader at the wall": the best teams against evaders free to reach walls and kept clear of them.
+""" "The evader at the wall": the best teams against evaders free to reach walls and kept clear of them.
 
 From summary.json (``fresh.success_pct_by_target``, ``success_pct_by_target_clear``,
 ``failed_at_wall_pct_by_target``): each individual experiment's best teams against each evader of
@@ -40,13 +40,27 @@ def _fixed_teams_line(by_exp: dict) -> str:
     m = by_exp[FIXED_BASE]
     free, kept = m["success_pct_by_target"][SLOW], m["success_pct_by_target_clear"][SLOW]
     name, _, _, gap = paper_evader_cost(OTHER_TARGETS[SLOW])
-    text = say("wall.fixed_teams", base=FIXED_BASE, fail=100 - free, slow_div=OTHER_TARGETS[SLOW],
-               at_wall=m["failed_at_wall_pct_by_target"][SLOW], at_wall_m=AT_WALL_M, clear_m=TARGET_CLEARANCE_M,
-               kept_cost=m["fixed"] - kept, free_cost=m["fixed"] - free, paper_exp=name, paper_gap=gap)
+    text = say(
+        "wall.fixed_teams",
+        base=FIXED_BASE,
+        fail=100 - free,
+        slow_div=OTHER_TARGETS[SLOW],
+        at_wall=m["failed_at_wall_pct_by_target"][SLOW],
+        at_wall_m=AT_WALL_M,
+        clear_m=TARGET_CLEARANCE_M,
+        kept_cost=m["fixed"] - kept,
+        free_cost=m["fixed"] - free,
+        paper_exp=name,
+        paper_gap=gap,
+    )
     if PLAIN_BASE in by_exp:
         p = by_exp[PLAIN_BASE]
-        text += " " + say("wall.fixed_teams_plain", plain=PLAIN_BASE, slow_div=OTHER_TARGETS[SLOW],
-                    cost=p["fixed"] - p["success_pct_by_target"][SLOW])
+        text += " " + say(
+            "wall.fixed_teams_plain",
+            plain=PLAIN_BASE,
+            slow_div=OTHER_TARGETS[SLOW],
+            cost=p["fixed"] - p["success_pct_by_target"][SLOW],
+        )
     return text
 
 
@@ -73,11 +87,20 @@ def _largest_shift_line(runs: Mapping[str, list[RunRecord]]) -> str | None:
     mean = {k: round(float(np.mean(v)), 1) for k, v in shifts.items()}
     top = max(mean, key=lambda k: abs(mean[k]))
     if sum(abs(m) == abs(mean[top]) for m in mean.values()) > 1:
-        return say("wall.shifts_alike", experiments=listing(a), shifts=", ".join(
-            say("wall.shift", kind=k, shift=mean[k], n=len(shifts[k])) for k in mean))
+        return say(
+            "wall.shifts_alike",
+            experiments=listing(a),
+            shifts=", ".join(say("wall.shift", kind=k, shift=mean[k], n=len(shifts[k])) for k in mean),
+        )
     others = ", ".join(say("wall.shift", kind=k, shift=mean[k], n=len(shifts[k])) for k in mean if k != top)
-    return say("wall.largest_shift", kind=top, shift=mean[top], n=len(shifts[top]), others=others,
-               experiments=listing(a))
+    return say(
+        "wall.largest_shift",
+        kind=top,
+        shift=mean[top],
+        n=len(shifts[top]),
+        others=others,
+        experiments=listing(a),
+    )
 
 
 def wall_lines(runs: Mapping[str, list[RunRecord]]) -> list[str]:
@@ -97,16 +120,26 @@ def wall_lines(runs: Mapping[str, list[RunRecord]]) -> list[str]:
         cells = []
         for k in EVADER_TARGETS:
             w = mean["failed_at_wall_pct_by_target"][k]
-            cells.append(f"{mean['success_pct_by_target'][k]:.1f} → {mean['success_pct_by_target_clear'][k]:.1f} "
-                         f"({'–' if w is None else f'{w:.0f}'})")
+            cells.append(
+                f"{mean['success_pct_by_target'][k]:.1f} → {mean['success_pct_by_target_clear'][k]:.1f} "
+                f"({'–' if w is None else f'{w:.0f}'})"
+            )
         rows.append(f"| {exp} | {trained_against(cfg)} | {len(fr)} | " + " | ".join(cells) + " |")
     if not rows:
         return []
     clear = f"{TARGET_CLEARANCE_M:g} m"
-    lines = [f"### {WALL_TITLE}", "", say("wall.intro", clear_m=TARGET_CLEARANCE_M, at_wall_m=AT_WALL_M), "",
-             "| experiment | trained against | n | " + " | ".join(f"vs {k} % ({clear} clear; failed at a wall %)"
-                                                          for k in EVADER_TARGETS) + " |",
-             "|---|---|---|" + "---|" * len(EVADER_TARGETS), *rows, ""]
+    lines = [
+        f"### {WALL_TITLE}",
+        "",
+        say("wall.intro", clear_m=TARGET_CLEARANCE_M, at_wall_m=AT_WALL_M),
+        "",
+        "| experiment | trained against | n | "
+        + " | ".join(f"vs {k} % ({clear} clear; failed at a wall %)" for k in EVADER_TARGETS)
+        + " |",
+        "|---|---|---|" + "---|" * len(EVADER_TARGETS),
+        *rows,
+        "",
+    ]
     if FIXED_BASE in by_exp:
         lines.append(_fixed_teams_line(by_exp))
     for v in sorted(by_exp):
@@ -115,8 +148,17 @@ def wall_lines(runs: Mapping[str, list[RunRecord]]) -> list[str]:
             continue
         bv = [r.summary["fresh"]["success_pct"] for r in runs[b] if r.finished and r.summary]
         vv = [r.summary["fresh"]["success_pct"] for r in runs[v] if r.finished and r.summary]
-        lines.append(say("wall.clearance_best", variant=v, base=b, ours=np.mean(bv), theirs=np.mean(vv),
-                         n_ours=len(bv), n_theirs=len(vv)))
+        lines.append(
+            say(
+                "wall.clearance_best",
+                variant=v,
+                base=b,
+                ours=np.mean(bv),
+                theirs=np.mean(vv),
+                n_ours=len(bv),
+                n_theirs=len(vv),
+            )
+        )
     pop = []
     for v in sorted(runs):
         b = variant_base(v, list(runs))
