@@ -415,6 +415,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                 )
                 if args.external:
                     vargv += ["--peer", f"127.0.0.1:{ports_for(base, i).external}"]
+                if record:  # its recorder is a member of the barrier: telemetry from state 0
+                    vargv += ["--gs-from-start"]
                 kids.start(f"vehicle{i}", vargv, creds=creds[f"vehicle{i}"])
                 aargv = (
                     _py("autopilot.main")

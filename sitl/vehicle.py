@@ -121,6 +121,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="the ground station's address (default 127.0.0.1:P + 10·I + 2; 'none' for none)",
     )
     p.add_argument(
+        "--gs-from-start",
+        action="store_true",
+        help="send the ground station telemetry from the first step instead of from its first frame "
+        "(mav-swarm up --record, whose recorder is in the swarm's ready barrier: no state is then "
+        "missed because a heartbeat was sent before this vehicle listened)",
+    )
+    p.add_argument(
         "--peer",
         metavar="HOST:PORT",
         action="append",
@@ -258,6 +265,7 @@ class Vehicle:
             args.command_timeout,
             autopilot_key=self.creds.link_key if self.creds else None,
             autopilot_bind_port=ports.vehicle_onboard,
+            gs_from_start=args.gs_from_start,
         )
         self.autopilot_peer = self.link.peers[0]
         self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix, self.creds)

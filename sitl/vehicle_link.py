@@ -265,7 +265,8 @@ class VehicleLink:
 
     ``bind_port``: the tools' socket (P + 10·I); ``autopilot_bind_port``: the autopilot link's
     socket (P + 10·I + 4). ``peers``: (name, address) pairs; the one named "autopilot" is served
-    on the autopilot socket, the others on the tools' socket."""
+    on the autopilot socket, the others on the tools' socket. ``gs_from_start``: the "gs" peer
+    gets telemetry from the start, like the others (the swarm's own recorder)."""
 
     def __init__(
         self,
@@ -277,6 +278,7 @@ class VehicleLink:
         *,
         autopilot_bind_port: int,
         autopilot_key: bytes | None = None,
+        gs_from_start: bool = False,
     ):
         self.instance = instance
         self.sysid = instance + 1
@@ -304,7 +306,7 @@ class VehicleLink:
                 dict(defaults),
                 defaults,
                 self.autopilot_sock if own else self.sock,
-                active=name != "gs",
+                active=name != "gs" or gs_from_start,
             )
             self.peers.append(p)
             (self.autopilot_by_addr if own else self.by_addr)[addr] = p
