@@ -48,6 +48,7 @@ import pymavlink.dialects.v20.common as mavdef
 from sitl.params import MAX_TURN_RAD, STEP_S
 
 DEFAULT_BASE_PORT = 14560
+GCS_PORT = 14550  # the port ground-control stations listen on by default (mav-swarm up --gcs)
 ZENOH_PORT_OFFSET = 9
 GCS_SYSID = 255
 GCS_COMPID = mavdef.MAV_COMP_ID_MISSIONPLANNER

@@ -45,7 +45,15 @@ from autopilot.genome_file import GenomeError, load_genome
 from maps.files import atomic_write_text
 from sitl.credentials import make_swarm_credentials, pipe_for_child, write_credentials_file
 from sitl.grid_file import save_grid
-from sitl.mavlink_io import DEFAULT_BASE_PORT, load_signing_key, ports_for, swarm_port_span, zenoh_port_for
+from sitl.mavlink_io import (
+    DEFAULT_BASE_PORT,
+    GCS_PORT,
+    load_signing_key,
+    parse_hostport,
+    ports_for,
+    swarm_port_span,
+    zenoh_port_for,
+)
 from sitl.proc import Stopped, UsageError, child_preexec, run_main
 from sitl.scenario_args import add_scenario_args, scenario_from_args
 
@@ -75,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
             "mav-swarm up --count 4 --genome g.npz --map plain --seed 1 --record flights/s1",
             "mav-swarm up --count 4 --genome g.npz --target evader --evader-speed-divisor 4 --json",
             "mav-swarm up --count 8 --genome g.npz --map plain --realtime --speedup 2 --external",
+            "mav-swarm up --count 4 --genome g.npz --realtime --gcs   # all on 127.0.0.1:14550",
             "mav-swarm up --count 4 --genome g.npz --signing-key key.txt --export-credentials creds",
         ),
     )
@@ -109,6 +118,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--external",
         action="store_true",
         help="also send each vehicle's telemetry to P + 10·I + 3, for an external tool",
+    )
+    up.add_argument(
+        "--gcs",
+        metavar="HOST:PORT",
+        nargs="?",
+        const=f"127.0.0.1:{GCS_PORT}",
+        default=None,
+        help="also send every vehicle's telemetry to one ground-control port, each with its own system "
+        f"id I + 1, as QGroundControl and MAVProxy expect (bare --gcs: 127.0.0.1:{GCS_PORT}); the "
+        "tool answers each vehicle at the address its frames come from",
     )
     up.add_argument(
         "--lost-timeout",
@@ -303,6 +322,17 @@ class Children:
             log.close()
 
 
+def _gcs_address(text: str | None) -> str | None:
+    """``--gcs HOST:PORT`` checked before anything starts (None: not asked for)."""
+    if text is None:
+        return None
+    try:
+        host, port = parse_hostport(text)
+    except ValueError as exc:
+        raise UsageError(f"--gcs: {exc}") from None
+    return f"{host}:{port}"
+
+
 def _py(module: str) -> list[str]:
     return [sys.executable, "-m", module]
 
@@ -312,6 +342,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise UsageError(f"--count must be >= 1, got {args.count}")
     if args.realtime and not args.speedup > 0:
         raise UsageError(f"--speedup must be > 0, got {args.speedup}")
+    gcs = _gcs_address(args.gcs)
     sc = scenario_from_args(args)
     gf = load_genome(args.genome)
     want = 9 if sc.cooperative else 7
@@ -415,6 +446,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                 )
                 if args.external:
                     vargv += ["--peer", f"127.0.0.1:{ports_for(base, i).external}"]
+                if gcs:
+                    vargv += ["--peer", gcs]
                 if record:  # its recorder is a member of the barrier: telemetry from state 0
                     vargv += ["--gs-from-start"]
                 kids.start(f"vehicle{i}", vargv, creds=creds[f"vehicle{i}"])
@@ -470,6 +503,11 @@ def cmd_up(args: argparse.Namespace) -> int:
                 print(
                     f"mav-swarm: MAV {i} (system id {i + 1}): MAVLink udp 127.0.0.1:{pt.vehicle}, autopilot "
                     f"{pt.autopilot}, ground station {pt.gs}{extra}",
+                    file=sys.stderr,
+                )
+            if gcs:
+                print(
+                    f"mav-swarm: every MAV's telemetry also to {gcs} (system ids 1-{args.count})",
                     file=sys.stderr,
                 )
             sys.stderr.flush()
