@@ -43,8 +43,6 @@ index unreadable for every user of the kernel.
 from __future__ import annotations
 
 import hashlib
-import importlib
-import importlib.util
 import sys
 import types
 from collections import namedtuple
@@ -55,6 +53,7 @@ import numba as nb
 import numpy as np
 
 from maps.jit import allocating_kernel
+from maps.plugins import PluginError, import_user_module
 
 TEAM_LANES = 4  # rows a step may take side by side (the feed-forward net sums four MAVs at once)
 
@@ -178,23 +177,11 @@ def controller_class(name: str) -> type[Controller]:
     if module is None and ":" in name:
         module = name.split(":", 1)[0]
     if module is None:
-        raise ValueError(f"unknown controller {name!r} (built in: {', '.join(BUILT_IN)}; or module:Class)")
-    if not _module_exists(module):
-        raise ValueError(f"controller {name!r}: there is no module {module} to import")
-    # The one dynamic import of the project (tests/test_layers.py allows it here only): the
-    # controller's module is named by a genome or experiment file. An error raised while importing
-    # a module that exists is the module's own and propagates as it is.
-    importlib.import_module(module)
+        raise PluginError(f"unknown controller {name!r} (built in: {', '.join(BUILT_IN)}; or module:Class)")
+    import_user_module(f"{module}:", f"controller {name!r}")  # maps.plugins: the one dynamic import
     if name not in _REGISTRY:
-        raise ValueError(f"controller {name!r}: {module} registers no controller of that name")
+        raise PluginError(f"controller {name!r}: {module} registers no controller of that name")
     return _REGISTRY[name]
-
-
-def _module_exists(module: str) -> bool:
-    """Whether ``module`` can be found on sys.path, checked package by package (``find_spec`` of
-    ``a.b`` imports ``a`` and raises if ``a`` is missing)."""
-    parts = module.split(".")
-    return all(importlib.util.find_spec(".".join(parts[:i])) is not None for i in range(1, len(parts) + 1))
 
 
 def make_controller(name: str, n_in: int, n_hidden: int) -> Controller:

@@ -180,8 +180,8 @@ class FitnessConfig:
     kind: str = _key(
         "individual",
         str,
-        "formula (1) individual, (2) cooperative, (3) generalization",
-        choices=FITNESS_KINDS,
+        "formula (1) individual, (2) cooperative, (3) generalization, or module:function of your "
+        "own (evolve.fitness.register_fitness)",
     )
     # Not given (None): the kind's default (DEFAULT_BETA_OF), set on construction.
     beta_of: str | None = _key(
@@ -441,7 +441,18 @@ def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
             "in memory and in every checkpoint)"
         )
     fit = cfg.fitness
-    if fit.beta_of == "capturer":
+    if fit.kind not in FITNESS_KINDS:
+        if not _PLUGIN_RE.match(fit.kind):
+            raise ConfigError(
+                f"{source}: 'fitness.kind' must be one of {', '.join(FITNESS_KINDS)} or module:function "
+                f"of your own, got {fit.kind!r}"
+            )
+        if fit.beta_of != "closest_tag" or fit.beta_without_tag != "zero" or fit.beta_approached_only:
+            raise ConfigError(
+                f"{source}: the fitness.beta_* keys are readings of the paper's formulas; "
+                f"fitness.kind = {fit.kind!r} takes none"
+            )
+    elif fit.beta_of == "capturer":
         for key, value, default in (
             ("beta_without_tag", fit.beta_without_tag, "zero"),
             ("beta_approached_only", fit.beta_approached_only, False),

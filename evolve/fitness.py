@@ -57,6 +57,7 @@ import numpy as np
 
 from evolve.config import BETA_OF, BETA_WITHOUT_TAG, DEFAULT_BETA_OF
 from evolve.stats import EpisodeStats
+from maps.plugins import PluginError, import_user_module
 from sitl.params import APPROACH_RADIUS_M, CAPTURED, END_REASON_NAMES, FLYING, TAG, TAG_RADIUS_M
 
 OMEGA = 50.0  # the weight omega of formula (2)
@@ -209,6 +210,8 @@ def fitness_generalization(
     )
 
 
+# The registry: the paper's three formulas by their names, and every user fitness by
+# ``module:function`` (``register_fitness``). ``[fitness] kind`` of an experiment names one.
 FITNESS: dict[str, FitnessFn] = {
     "individual": fitness_individual,
     "cooperative": fitness_cooperative,
@@ -216,15 +219,60 @@ FITNESS: dict[str, FitnessFn] = {
 }
 
 
+def register_fitness(fn: FitnessFn) -> FitnessFn:
+    """Decorator: make ``fn`` a fitness function that an experiment selects with
+    ``[fitness] kind = "module:function"`` (its ``__module__`` and ``__qualname__``), from a module
+    of the user's own, with no edit here. ``fn(stats, tests)`` gets the ``EpisodeStats`` of T teams
+    × ``tests`` episodes, team-major, and returns T float64 scores, higher is better (NaN counts as
+    the worst; ``episode_measures`` gives the paper's per-episode measures to build on)."""
+    name = f"{fn.__module__}:{fn.__qualname__}"
+    if name in FITNESS and FITNESS[name] is not fn:
+        raise ValueError(f"fitness {name!r} is registered already")
+    FITNESS[name] = fn
+    return fn
+
+
+def fitness_function(kind: str) -> FitnessFn:
+    """The registered fitness ``kind``: one of the paper's, or ``module:function`` (its module is
+    imported here so that it registers itself)."""
+    if kind not in FITNESS and ":" in kind:
+        import_user_module(kind, f"fitness {kind!r}")
+    if kind not in FITNESS:
+        known = ", ".join(k for k in FITNESS if ":" not in k)
+        raise PluginError(
+            f"unknown fitness kind {kind!r} (the paper's: {known}; or module:function registered with "
+            "evolve.fitness.register_fitness)"
+        )
+    return _checked(kind, FITNESS[kind]) if ":" in kind else FITNESS[kind]
+
+
+def _checked(kind: str, fn: FitnessFn) -> FitnessFn:
+    """A user fitness whose result is checked: one float per team."""
+
+    @functools.wraps(fn)
+    def checked(stats: EpisodeStats, tests: int) -> np.ndarray:
+        out = np.asarray(fn(stats, tests), dtype=np.float64)
+        teams = stats.steps.shape[0] // int(tests)
+        if out.shape != (teams,):
+            raise ValueError(
+                f"fitness {kind!r} returned shape {out.shape}; expected ({teams},), one per team"
+            )
+        return out
+
+    return checked
+
+
 def fitness_for(
     kind: str, beta_without_tag: str = "zero", beta_approached_only: bool = False, beta_of: str | None = None
 ) -> FitnessFn:
     """The fitness function of an experiment's ``[fitness]`` section (``beta_of`` None: the
-    kind's default, ``evolve.config.DEFAULT_BETA_OF``)."""
-    try:
-        fn = FITNESS[kind]
-    except KeyError:
-        raise ValueError(f"unknown fitness kind {kind!r}; known: {', '.join(FITNESS)}") from None
+    kind's default, ``evolve.config.DEFAULT_BETA_OF``). The beta readings are parameters of the
+    paper's formulas only; a user fitness takes none."""
+    fn = fitness_function(kind)
+    if kind not in DEFAULT_BETA_OF:
+        if beta_without_tag != "zero" or beta_approached_only or beta_of not in (None, "closest_tag"):
+            raise ValueError(f"fitness {kind!r}: the beta readings apply to the paper's formulas only")
+        return fn
     beta_of = DEFAULT_BETA_OF[kind] if beta_of is None else beta_of
     if beta_without_tag == "zero" and not beta_approached_only and beta_of == DEFAULT_BETA_OF[kind]:
         return fn

@@ -174,7 +174,7 @@ def test_beta_approached_only_variant():
         fitness_for("cooperative", beta_approached_only=True)(stats, 4)
 
 
-@pytest.mark.parametrize("kind", sorted(FITNESS))
+@pytest.mark.parametrize("kind", sorted(config.FITNESS_KINDS))  # the paper's three
 def test_fitness_for_applies_the_beta_choice(kind):
     """Default: the plain formula. team_energy: the same formula plus (Δ mean beta) / divisor for
     the tests without a tag (divisor 50 in (1) and (2), 10 in (3))."""
@@ -261,7 +261,7 @@ def test_fitness_generalization_formula_3_by_hand():
 
 
 def test_registry_matches_config_kinds_and_dispatches():
-    assert set(FITNESS) == set(config.FITNESS_KINDS)
+    assert {k for k in FITNESS if ":" not in k} == set(config.FITNESS_KINDS)  # the rest: user ones
     stats = make_stats(TWO_TEAMS)
     for kind, fn in FITNESS.items():
         np.testing.assert_array_equal(fitness(kind, stats, 4), fn(stats, 4))

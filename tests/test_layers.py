@@ -162,9 +162,9 @@ def test_strongly_connected_finds_a_cycle():
     assert _strongly_connected({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"], ["d"]]
 
 
-# The one dynamic import allowed: the controller plugin mechanism (``controller_class`` imports the
-# module a genome or experiment file names, ``module:Class``; documented in autopilot/controller.py).
-ALLOWED_DYNAMIC = {("autopilot/controller.py", "controller_class")}
+# The one dynamic import allowed: the plugin mechanism (``maps.plugins.import_user_module`` imports the
+# module a genome or experiment file names, ``module:Name``, for a controller or a fitness function).
+ALLOWED_DYNAMIC = {("maps/plugins.py", "import_user_module")}
 _DYNAMIC = {
     "import_module",
     "__import__",
@@ -213,7 +213,7 @@ def test_no_hidden_or_dynamic_imports():
             found += _findings(path, path.relative_to(ROOT).as_posix())
     assert not found, "\n".join(found)
     # The allowed call site exists (an allowance for code that is gone would hide a new one there).
-    src = (ROOT / "autopilot" / "controller.py").read_text()
+    src = (ROOT / "maps" / "plugins.py").read_text()
     assert "importlib.import_module(module)" in src
 
 
