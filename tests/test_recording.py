@@ -48,23 +48,39 @@ class Rrd:
                 chunk.to_record_batch()
             )
         self.footer_ok = len(reader.store()) > 0  # LazyStore needs rerun's footer (manifest)
+        self.blueprint: dict[str, list] = defaultdict(list)  # blueprint column -> its values
+        for store in self.blueprints:
+            for chunk in reader.stream(store=store):
+                batch = chunk.to_record_batch()
+                for name in batch.schema.names:
+                    if ":" in name:
+                        self.blueprint[name].extend(v[0] for v in batch.column(name).to_pylist() if v)
 
     def rows(self, entity: str) -> int:
-        return sum(b.num_rows for b in self.temporal.get("/" + entity, []))
+        """Rows of the entity's data (a MAV's show_labels switches are not counted)."""
+        return sum(
+            b.num_rows
+            for b in self.temporal.get("/" + entity, [])
+            if any(":" in n and n != "Points2D:show_labels" for n in b.schema.names)
+        )
 
     def column(self, entity: str, name: str) -> list:
+        """The column's values over every chunk, None in chunks without it."""
         out: list = []
         for b in self.temporal.get("/" + entity, []):
+            if name not in b.schema.names:
+                out.extend([None] * b.num_rows)
+                continue
             col = b.column(name)
             if pa.types.is_duration(col.type):  # sim_time: nanoseconds as int
                 col = col.cast(pa.int64())
             out.extend(col.to_pylist())
         return out
 
-    def sorted_by_step(self, entity: str, name: str) -> list:
-        steps = self.column(entity, "step")
+    def sorted_by_step(self, entity: str, name: str, timeline: str = "step") -> list:
+        steps = self.column(entity, timeline)
         values = self.column(entity, name)
-        return [v for _, v in sorted(zip(steps, values), key=lambda sv: sv[0])]
+        return [v for _, v in sorted(zip(steps, values), key=lambda sv: sv[0]) if v is not None]
 
     def static_value(self, entity: str, name: str) -> list:
         """The rows (each a list of instances) of a static column."""
@@ -173,7 +189,11 @@ def test_flight_rrd_reads_back(tmp_path, downtown, random_flight):
     assert [p.name for p in tmp_path.iterdir()] == ["flight.rrd"]  # no temporary file left behind
     rrd = Rrd(path)
     assert rrd.footer_ok
-    assert [r.application_id for r in rrd.recordings] == ["mavswarm"]
+    # Named after what flew (default: the file's folder) and the episode seed.
+    assert [r.application_id for r in rrd.recordings] == [
+        f"mavswarm flight {tmp_path.name} seed 0 on downtown"
+    ]
+    assert rrd.static_value("__properties", "RecordingInfo:name") == [[f"{tmp_path.name} seed 0 on downtown"]]
     assert len(rrd.blueprints) == 1
 
     # The map: boundary, every building, the enclosure, the y-up transform; all static.
@@ -187,8 +207,9 @@ def test_flight_rrd_reads_back(tmp_path, downtown, random_flight):
         mav = f"world/mav/{i}"
         assert rrd.rows(mav) == end + 1  # one row per state 0..end_step
         assert rrd.timelines(mav) == {"step", "sim_time"}
-        assert sorted(rrd.column(mav, "step")) == list(range(end + 1))
-        sim = sorted(rrd.column(mav, "sim_time"))
+        has_pos = [p is not None for p in rrd.column(mav, "Points2D:positions")]
+        assert sorted(k for k, h in zip(rrd.column(mav, "step"), has_pos) if h) == list(range(end + 1))
+        sim = sorted(t for t, h in zip(rrd.column(mav, "sim_time"), has_pos) if h)
         assert sim[-1] == pytest.approx(end * STEP_S * 1e9, abs=1.0)  # duration, ns
         positions = rrd.sorted_by_step(mav, "Points2D:positions")
         np.testing.assert_allclose(
@@ -197,6 +218,10 @@ def test_flight_rrd_reads_back(tmp_path, downtown, random_flight):
         labels = rrd.sorted_by_step(mav, "Points2D:labels")
         assert labels[0] == [f"MAV {i}"]
         assert labels[-1] == [f"MAV {i}: {outcome['mavs'][i]['end_reason']}"]
+        # Labels on from state 0, off one step after an end before the episode's (no pile-up).
+        shown = dict(zip(rrd.column(mav, "step"), rrd.column(mav, "Points2D:show_labels")))
+        want = {0: [True]} | ({end + 1: [False]} if end < steps else {})
+        assert {k: v for k, v in shown.items() if v is not None} == want
         assert rrd.rows(f"{mav}/trail") == end  # one segment per step flown
         sonar = rrd.sorted_by_step(f"{mav}/sonar", "LineStrips2D:strips")
         assert [len(r) for r in sonar] == [3] * end + [0]  # three rays a step, cleared at the end
@@ -205,6 +230,10 @@ def test_flight_rrd_reads_back(tmp_path, downtown, random_flight):
         length = r_cm / 100.0 if r_cm <= 3000 else 30.0
         np.testing.assert_allclose(ray[0], trace.pos_m[0, 0, i], atol=1e-4)
         np.testing.assert_allclose(np.hypot(*(ray[1] - ray[0])), length, atol=1e-3)
+        for r, ray in enumerate(("left", "front", "right")):  # the sonar's ranges, metres
+            sensed = [v[0] for v in rrd.sorted_by_step(f"mav/{i}/sonar/{ray}", "Scalars:scalars")]
+            want_m = np.minimum(trace.ranges_cm[0, :end, i, r], 3000) / 100.0
+            np.testing.assert_allclose(sensed, want_m, atol=1e-9)
         energy = rrd.sorted_by_step(f"mav/{i}/energy", "Scalars:scalars")
         assert len(energy) == end + 1
         assert energy[-1][0] == pytest.approx(outcome["mavs"][i]["energy_left"])
@@ -213,6 +242,10 @@ def test_flight_rrd_reads_back(tmp_path, downtown, random_flight):
     events = _events(rrd)
     assert len(events) == 4 + _target_transitions(trace, 0, steps)
     assert json.loads(rrd.static_value("outcome", "TextDocument:text")[0][0]) == outcome
+    # The layout opens on the step timeline, with a sonar plot per MAV at the sonar's full range.
+    assert rrd.blueprint["TimePanelBlueprint:timeline"] == ["step"]
+    assert {f"mav/{i}/sonar" for i in range(4)} <= set(rrd.blueprint["ViewBlueprint:space_origin"])
+    assert [0.0, 30.0] in rrd.blueprint["ScalarAxis:range"]
 
 
 def test_flight_events_capture_and_tag_window(tmp_path, downtown):
@@ -303,7 +336,7 @@ def test_evolution_recorder(tmp_path, downtown, random_flight):
     path = tmp_path / "evolution.rrd"
 
     def run() -> Rrd:
-        with EvolutionRecorder(path, downtown, "exp_a") as rec:
+        with EvolutionRecorder(path, downtown, "exp_a", recording_id="mavswarm-evolve-exp_a-s3") as rec:
             for g in range(5):
                 rec.log_generation(
                     g,
@@ -311,6 +344,9 @@ def test_evolution_recorder(tmp_path, downtown, random_flight):
                         "generation": g,
                         "best_fitness": 1.0 + g,
                         "mean_fitness": np.float32(0.5 * g),
+                        "success_pct": 25.0 * g,
+                        "agent_steps": 600_000 + g,
+                        "best_team": 7,
                         "evaluations": 40 * (g + 1),
                         "improved": g % 2 == 0,
                         "note": "text",
@@ -326,28 +362,52 @@ def test_evolution_recorder(tmp_path, downtown, random_flight):
     rrd = run()
     assert path.read_bytes()[:4] == b"RRF2"
     assert rrd.footer_ok and len(rrd.blueprints) == 1
-    assert rrd.rows("evolution/best_fitness") == 5
-    assert rrd.timelines("evolution/best_fitness") == {"generation"}
-    gens = sorted(rrd.column("evolution/best_fitness", "generation"))
-    assert gens == [0, 1, 2, 3, 4]
-    best = [
-        v
-        for _, v in sorted(
-            zip(
-                rrd.column("evolution/best_fitness", "generation"),
-                rrd.column("evolution/best_fitness", "Scalars:scalars"),
-            )
+    assert [r.application_id for r in rrd.recordings] == ["mavswarm evolution exp_a-s3"]
+    assert rrd.static_value("__properties", "RecordingInfo:name") == [["exp_a-s3 evolution"]]
+    # One plot per quantity: fitness together, % on its own, agent-steps on its own, the rest
+    # each alone; the team index, text and None are not logged; "generation" is the time.
+    series = {e for e in rrd.temporal if e.startswith("/evolution/")}
+    assert series == {
+        "/evolution/fitness/best_fitness",
+        "/evolution/fitness/mean_fitness",
+        "/evolution/percent_of_tests/success_pct",
+        "/evolution/agent_steps/agent_steps",
+        "/evolution/evaluations/evaluations",
+        "/evolution/improved/improved",
+    }
+    fit = "evolution/fitness/best_fitness"
+    assert rrd.rows(fit) == 5
+    assert rrd.timelines(fit) == {"generation"}
+    assert sorted(rrd.column(fit, "generation")) == [0, 1, 2, 3, 4]
+    assert rrd.sorted_by_step(fit, "Scalars:scalars", "generation") == [[1.0], [2.0], [3.0], [4.0], [5.0]]
+    pct = rrd.sorted_by_step("evolution/percent_of_tests/success_pct", "Scalars:scalars", "generation")
+    assert pct == [[0.0], [25.0], [50.0], [75.0], [100.0]]  # % as given, not a fraction
+    assert rrd.rows("evolution/improved/improved") == 5
+    # The blueprint: a time-series view per quantity, % on 0..100, opening on the generation timeline.
+    origins = [
+        o
+        for o, k in zip(
+            rrd.blueprint["ViewBlueprint:space_origin"], rrd.blueprint["ViewBlueprint:class_identifier"]
         )
+        if k == "TimeSeries"
     ]
-    assert best == [[1.0], [2.0], [3.0], [4.0], [5.0]]
-    assert rrd.rows("evolution/improved") == 5 and rrd.rows("evolution/evaluations") == 5
-    assert not any(
-        e in rrd.temporal for e in ("/evolution/note", "/evolution/missing", "/evolution/generation")
-    )
+    assert {o for o in origins if o.startswith("evolution/")} == {
+        "evolution/fitness",
+        "evolution/percent_of_tests",
+        "evolution/agent_steps",
+        "evolution/evaluations",
+        "evolution/improved",
+    }
+    assert [0.0, 100.0] in rrd.blueprint["ScalarAxis:range"]
+    assert rrd.blueprint["TimePanelBlueprint:timeline"] == ["generation"]
     for g in (0, 3):
         prefix = f"flights/gen_{g:05d}/"
-        assert rrd.rows(prefix + "world/mav/0") == int(stats.end_step[0, 0]) + 1
-        assert rrd.timelines(prefix + "world/mav/0") == {"step", "sim_time"}
+        mav = prefix + "world/mav/0"
+        assert rrd.rows(mav) == int(stats.end_step[0, 0]) + 1
+        # On the generation timeline too (the file's default), every row at its generation.
+        assert rrd.timelines(mav) == {"step", "sim_time", "generation"}
+        assert set(rrd.column(mav, "generation")) == {g}
+        assert set(rrd.column(prefix + "world/mav/0/trail", "generation")) == {g}
         assert len(_events(rrd, prefix)) == 4 + _target_transitions(trace, 0, int(stats.steps[0]))
         assert "/" + prefix + "world/map/boundary" in rrd.static
         assert json.loads(rrd.static_value(prefix + "outcome", "TextDocument:text")[0][0]) == outcome
@@ -356,7 +416,7 @@ def test_evolution_recorder(tmp_path, downtown, random_flight):
     # --resume writes the file again from scratch: same logical recording, nothing doubled.
     rrd = run()
     assert rrd.recordings[0].recording_id == first_id
-    assert rrd.rows("evolution/best_fitness") == 5
+    assert rrd.rows(fit) == 5
 
 
 def test_closed_recorder_refuses(tmp_path, downtown):

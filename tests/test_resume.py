@@ -143,7 +143,7 @@ def test_kill_9_at_several_moments_then_resume_is_byte_identical(reference, tmp_
     # The recording was rebuilt: every generation exactly once, every flight.
     gens, flights = rrd_generations(out / rd.RECORDING_FILE)
     ref_gens, ref_flights = rrd_generations(ref / rd.RECORDING_FILE)
-    assert gens["/evolution/fitness_max"] == list(range(120))
+    assert gens["/evolution/fitness/fitness_max"] == list(range(120))
     assert gens == ref_gens and flights == ref_flights
     assert flights == {f"gen_{g:05d}" for g in (0, 25, 50, 75, 100, 119)}
 
