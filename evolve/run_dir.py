@@ -434,3 +434,28 @@ def rename_experiment(run_dir: Path, dest: Path, cfg: ExperimentConfig) -> Path:
         raise
     shutil.rmtree(run_dir)
     return dest
+
+
+# ----------------------------------------------------------------------------------------------
+# A quick look at many runs (``mav-gs runs``)
+# ----------------------------------------------------------------------------------------------
+def read_history_columns(path: Path, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Only ``columns`` of a history.csv's complete rows (as ``read_history`` reads them: a torn
+    last line is dropped), as float64 arrays; a column the file lacks is left out. Parses a few
+    numbers a row, for listing hundreds of runs at once."""
+    lines = Path(path).read_text(encoding="utf-8").split("\n")[:-1]
+    if not lines:
+        return {}
+    header = lines[0].split(",")
+    wanted = [(c, header.index(c)) for c in columns if c in header]
+    values: dict[str, list[float]] = {c: [] for c, _ in wanted}
+    for n, line in enumerate(lines[1:], start=1):
+        cells = line.split(",")
+        if len(cells) != len(header):
+            break
+        for c, i in wanted:
+            try:
+                values[c].append(float(cells[i]))
+            except ValueError:
+                raise RunDirError(f"{path}: row {n}, column '{c}': not a number ({cells[i]!r})") from None
+    return {c: np.asarray(v, dtype=np.float64) for c, v in values.items()}

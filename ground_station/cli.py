@@ -37,6 +37,7 @@ def _command_modules() -> tuple:
         map_cmd,
         replay_cmd,
         reproduce_cmd,
+        runs_cmd,
         view_cmd,
         warm_cmd,
     )
@@ -50,6 +51,7 @@ def _command_modules() -> tuple:
         fly_cmd,
         warm_cmd,
         reproduce_cmd,
+        runs_cmd,
         view_cmd,
         keygen_cmd,
     )

@@ -93,10 +93,26 @@ def tag_words(distance_m: float) -> str:
     return f"missed: tag {distance_m:.2f} m from the target (tag radius {TAG_RADIUS_M:g} m)"
 
 
-def write_record(rec: Path, scenario: Scenario, tr, out: dict) -> Path:  # noqa: ANN001 - a Trace
+def run_name(source: Path, generation: int | None) -> str:
+    """What flew, for the recording's name: '<experiment>-s<run seed> gen <G>' of a run
+    directory or an evolved genome file (its provenance), else the genome file's stem."""
+    if source.is_dir():
+        from evolve import run_dir as rd
+
+        return f"{rd.read_run_config(source).name}-s{rd.run_seed_of(source)} gen {generation}"
+    gf = load_genome(source)
+    prov = gf.provenance
+    if not gf.experiment or "run_seed" not in prov:
+        return source.stem
+    gen = f" gen {prov['generation']}" if "generation" in prov else ""
+    return f"{gf.experiment}-s{prov['run_seed']}{gen}"
+
+
+def write_record(rec: Path, scenario: Scenario, tr, out: dict, run: str | None = None) -> Path:  # noqa: ANN001
     """DIR/flight.rrd, then DIR/outcome.json (its presence says the record is complete), each
-    written whole or not at all. An OSError (full disk, read-only) names the file, and a DIR this
-    call made is removed again. Returns the .rrd's path."""
+    written whole or not at all; the recording is named after ``run`` and the episode seed. An
+    OSError (full disk, read-only) names the file, and a DIR this call made is removed again.
+    Returns the .rrd's path."""
     from ground_station.errors import recording_write
     from ground_station.recording import write_flight_rrd
     from maps.files import atomic_write_text
@@ -107,7 +123,7 @@ def write_record(rec: Path, scenario: Scenario, tr, out: dict) -> Path:  # noqa:
     rec.mkdir(parents=True, exist_ok=True)
     try:
         with recording_write(rec / "flight.rrd"):
-            rrd = write_flight_rrd(rec / "flight.rrd", scenario.map_data, tr, 0, out)
+            rrd = write_flight_rrd(rec / "flight.rrd", scenario.map_data, tr, 0, out, run=run)
         atomic_write_text(rec / "outcome.json", outcome_text(out), durable=False)
     except OSError:
         if made and not any(rec.iterdir()):
@@ -120,7 +136,7 @@ def _replay(args: argparse.Namespace) -> int:
     genome, controller, scenario, label = _source(args)
     out, ev, stats, tr = run_replay(genome, controller, scenario, trace=args.record is not None)
     if args.record is not None:
-        rrd = write_record(Path(args.record), scenario, tr, out)
+        rrd = write_record(Path(args.record), scenario, tr, out, run_name(Path(args.source), args.generation))
     if args.json:
         sys.stdout.write(outcome_text(out))
     else:

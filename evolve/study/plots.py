@@ -9,6 +9,7 @@ NaN points break a line. Every series is one legend entry.
 
 from __future__ import annotations
 
+import io
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -204,11 +205,22 @@ def save_figure(path: str | Path, panels: Sequence[Panel], *, title: str | None 
     """Draw ``panels`` one under another into a PNG at ``path`` (parents created)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    _figure(panels, title).save(path, format="PNG", optimize=True)
+    return path
+
+
+def figure_png_bytes(panels: Sequence[Panel], *, title: str | None = None) -> bytes:
+    """The PNG ``save_figure`` would write, as bytes (for a caller that writes it atomically)."""
+    buf = io.BytesIO()
+    _figure(panels, title).save(buf, format="PNG", optimize=True)
+    return buf.getvalue()
+
+
+def _figure(panels: Sequence[Panel], title: str | None) -> Image.Image:
     head = 30 if title else 0
     img = Image.new("RGB", (WIDTH, head + PANEL_HEIGHT * len(panels)), (255, 255, 255))
     if title:
         ImageDraw.Draw(img).text((12, 8), title, fill=(0, 0, 0), font=_font(16))
     for i, p in enumerate(panels):
         _draw_panel(img, (0, head + i * PANEL_HEIGHT, WIDTH, head + (i + 1) * PANEL_HEIGHT), p)
-    img.save(path, format="PNG", optimize=True)
-    return path
+    return img
