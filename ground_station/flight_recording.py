@@ -364,7 +364,9 @@ def flight_container(
         rrb.TextDocumentView(origin=f"{prefix}outcome", name="outcome"),
     ]
     if side_panel == "full":
-        side.insert(0, rrb.TimeSeriesView(origin=f"{prefix}mav", contents="$origin/*/energy", name="energy"))
+        # One rule per MAV: rerun's entity queries know no wildcard but a trailing /**.
+        energy = [f"+ $origin/{mid}/energy" for mid in mav_ids]
+        side.insert(0, rrb.TimeSeriesView(origin=f"{prefix}mav", contents=energy, name="energy"))
     return rrb.Horizontal(view, rrb.Vertical(*side), column_shares=[3, 1], name=name)
 
 

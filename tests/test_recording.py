@@ -54,7 +54,8 @@ class Rrd:
                 batch = chunk.to_record_batch()
                 for name in batch.schema.names:
                     if ":" in name:
-                        self.blueprint[name].extend(v[0] for v in batch.column(name).to_pylist() if v)
+                        rows = [v for v in batch.column(name).to_pylist() if v]
+                        self.blueprint[name].extend(v[0] if len(v) == 1 else v for v in rows)
 
     def rows(self, entity: str) -> int:
         """Rows of the entity's data (a MAV's show_labels switches are not counted)."""
@@ -246,6 +247,7 @@ def test_flight_rrd_reads_back(tmp_path, downtown, random_flight):
     assert rrd.blueprint["TimePanelBlueprint:timeline"] == ["step"]
     assert {f"mav/{i}/sonar" for i in range(4)} <= set(rrd.blueprint["ViewBlueprint:space_origin"])
     assert [0.0, 30.0] in rrd.blueprint["ScalarAxis:range"]
+    assert [f"+ $origin/{i}/energy" for i in range(4)] in rrd.blueprint["ViewContents:query"]
 
 
 def test_flight_events_capture_and_tag_window(tmp_path, downtown):
