@@ -208,8 +208,7 @@ class Curve:
         ok = [(v, g) for g, v in zip(self.generations, self.values) if math.isfinite(v)]
         if not ok:
             return None, None
-        v, g = (max if self.best_is_max else min)(ok, key=lambda vg: vg[0])
-        return v, next(g2 for g2, v2 in zip(self.generations, self.values) if v2 == v)
+        return (max if self.best_is_max else min)(ok, key=lambda vg: vg[0])  # the first of ties
 
 
 @dataclass
@@ -411,14 +410,8 @@ def _compare(args: argparse.Namespace, sources: list[str]) -> int:
     if args.json:
         doc = {
             q: [
-                {
-                    "run": str(c.run),
-                    "label": c.label,
-                    "final": c.final,
-                    "best": c.best()[0],
-                    "best_generation": c.best()[1],
-                    "values": c.values,
-                }
+                dict(zip(("best", "best_generation"), c.best()), run=str(c.run), label=c.label, final=c.final)
+                | {"values": c.values}
                 for c in curves
             ]
             for q, curves in comp.curves.items()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import math
 import shutil
 import struct
 import zlib
@@ -138,6 +139,16 @@ def test_runs_compare_prints_and_plots_one_line_per_run(runs, capsys, tmp_path):
         str(next(r["generation"] for r in rows_a if r["success_pct"] == best_a)),
     ]
     assert lines[2].startswith("prelim-plain s4 ") and lines[-1] == f"plotted {png}"
+
+    rc, out, _ = mav_gs(capsys, "runs", "compare", str(a), "--quantity", "tag-distance", "--json")
+    (curve,) = json.loads(out)["tag-distance"]
+    dist = [r["tag_distance_mean_m"] for r in rows_a]
+    finite = [d for d in dist if math.isfinite(d)]  # NaN: nobody tagged in that generation
+    assert finite and curve["label"] == "prelim-plain s5"
+    assert curve["best"] == min(finite) and curve["best_generation"] == dist.index(
+        min(finite)
+    )  # lower is better
+    assert curve["values"] == [d if math.isfinite(d) else None for d in dist]
 
     # A valid PNG (signature, IHDR size, CRC), nothing else left beside it.
     data = png.read_bytes()
