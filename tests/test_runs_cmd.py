@@ -1,5 +1,6 @@
 """``mav-gs runs`` and ``mav-gs runs compare`` on run directories of real (tiny) evolution runs,
-and the evolution.rrd those runs write: one entity per quantity, success in %.
+the evolution.rrd those runs write (one entity per quantity, success in %), and the name of a
+flight replayed from one of them.
 
 The runs: prelim-plain at population 20 (best 4 make 5 copies), 2 tests, 4 generations, seeds 4
 and 5 finished by ``mav-gs evolve`` (measured when written: seed 5's population success reaches
@@ -214,3 +215,19 @@ def test_evolution_rrd_has_one_entity_per_quantity_and_success_in_percent(runs):
     assert all(0.0 <= v <= 100.0 for v in (*success.values(), *best_team.values()))
     assert max(best_team.values()) == 100.0  # a team that captured on both tests: 100, not 1
     assert flights == {"gen_00000", "gen_00002", "gen_00003"}  # flights_every 2, and the last
+
+
+def test_a_replayed_flight_is_named_after_its_run_and_seed(runs, capsys, tmp_path):
+    from rerun.chunk import RrdReader
+
+    best = runs / "runs" / "prelim-plain-s5" / rd.BEST_FILE
+    rc, _, err = mav_gs(
+        capsys, "replay", str(best), "--map", "plain", "--seed", "7", "--record", str(tmp_path / "a")
+    )
+    assert rc == 0, err
+    reader = RrdReader(tmp_path / "a" / "flight.rrd")
+    name = f"prelim-plain-s5 gen {GENERATIONS - 1} seed 7 on plain"
+    assert [r.application_id for r in reader.recordings()] == [f"mavswarm flight {name}"]
+    (props,) = [c for c in reader.stream() if c.entity_path == "/__properties"]
+    assert props.to_record_batch().column("RecordingInfo:name").to_pylist() == [[name]]
+    assert reader.recordings()[0].recording_id.startswith("prelim-plain-s5-gen-3-seed-7-on-plain-")
