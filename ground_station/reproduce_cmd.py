@@ -281,10 +281,13 @@ def write_reproduction_rrd(path: Path, runs: Mapping[str, Sequence]) -> Path:
         mem = rec.memory_recording()
         rec.send_recording_name(f"reproduction ({path.parent.name})")
 
+        sent: list[str] = []  # the entities logged: a view lists its own (rerun allows `**` only at the end)
+
         def send(entity: str, x: np.ndarray, y: np.ndarray, name: str) -> None:
             ok = np.isfinite(y)
             if not ok.any():
                 return
+            sent.append(entity)
             rec.log(entity, rr.SeriesLines(names=name), static=True)
             rec.send_columns(
                 entity,
@@ -317,19 +320,12 @@ def write_reproduction_rrd(path: Path, runs: Mapping[str, Sequence]) -> Path:
                     rrb.TimeSeriesView(
                         origin=f"reproduction/{exp}",
                         name=f"{exp}: fitness",
-                        contents=[
-                            f"+ reproduction/{exp}/**/fitness_mean",
-                            f"+ reproduction/{exp}/**/fitness_max",
-                        ],
+                        contents=_entities(sent, exp, ("fitness_mean", "fitness_max")),
                     ),
                     rrb.TimeSeriesView(
                         origin=f"reproduction/{exp}",
                         name=f"{exp}: % of tests",
-                        contents=[
-                            f"+ reproduction/{exp}/**/success_pct",
-                            f"+ reproduction/{exp}/**/hit_pct",
-                            f"+ reproduction/{exp}/**/approach_pct",
-                        ],
+                        contents=_entities(sent, exp, ("success_pct", "hit_pct", "approach_pct")),
                     ),
                     name=exp,
                 )
@@ -342,3 +338,9 @@ def write_reproduction_rrd(path: Path, runs: Mapping[str, Sequence]) -> Path:
         rec.disconnect()
     atomic_write_bytes(path, data, durable=False)
     return path
+
+
+def _entities(sent: list[str], exp: str, columns: tuple[str, ...]) -> list[str]:
+    """The view contents that show ``columns`` of experiment ``exp``: each logged entity by path."""
+    prefix = f"reproduction/{exp}/"
+    return [f"+ {e}" for e in sent if e.startswith(prefix) and e.rsplit("/", 1)[1] in columns]
