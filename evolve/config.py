@@ -81,6 +81,7 @@ VARIANT_C_ELITES = 1  # the paper's experiment C keeps exactly one elite
 N_OUTPUTS = 2  # steering and tag
 VARIANTS_DIR = "variants"  # evolve/experiments/variants/: shipped variants, not part of "all"
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+_BARE_MAP_RE = re.compile(r"^[A-Za-z0-9_-]+$")  # a packaged map's name (maps.loader.resolve_map_path)
 
 
 # Memory bounds. Measured with tracemalloc over one generation (evaluate + fitness + history row +
@@ -303,6 +304,9 @@ class ExperimentConfig:
     ga: GAConfig = field(default_factory=GAConfig)
     budget: BudgetConfig = field(default_factory=BudgetConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
+    # The folder a relative ``world.map`` path is relative to: the experiment file's (or the run
+    # directory's, for its config.toml). Not a key: never written, not compared.
+    base_dir: Path | None = field(default=None, compare=False, repr=False)
 
     @property
     def n_inputs(self) -> int:
@@ -315,10 +319,29 @@ class ExperimentConfig:
         return (self.n_inputs, self.network.hidden, N_OUTPUTS)
 
 
+def map_is_file(map_value: str) -> bool:
+    """Whether a ``world.map`` value names a file (anything but a packaged map's bare name)."""
+    return not _BARE_MAP_RE.match(map_value)
+
+
+def resolved_map(cfg: ExperimentConfig) -> str:
+    """``world.map`` as the world loads it: a packaged name as is, a file path made absolute
+    against ``cfg.base_dir`` (the experiment file's folder) when it is relative."""
+    value = cfg.world.map
+    if not map_is_file(value):
+        return value
+    path = Path(value).expanduser()
+    if not path.is_absolute() and cfg.base_dir is not None:
+        path = Path(cfg.base_dir) / path
+    return str(path)
+
+
 def world_settings(cfg: ExperimentConfig) -> WorldSettings:
     """The experiment's world keys as the one settings value every consumer takes: the [world]
-    section key for key (same names), and the network's tag trigger."""
+    section key for key (same names, the map path resolved by ``resolved_map``), and the
+    network's tag trigger."""
     keys = {f.name: getattr(cfg.world, f.name) for f in dataclasses.fields(WorldConfig)}
+    keys["map"] = resolved_map(cfg)
     return WorldSettings(**keys, tag_trigger=cfg.network.tag_trigger)
 
 
@@ -482,11 +505,17 @@ def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
 
 
 def experiment_from_dict(
-    data: dict[str, Any], *, source: str, default_name: str | None = None, record: bool = False
+    data: dict[str, Any],
+    *,
+    source: str,
+    default_name: str | None = None,
+    record: bool = False,
+    base_dir: Path | None = None,
 ) -> ExperimentConfig:
     """Check a parsed TOML document and resolve it; ``source`` names it in error messages and
     ``default_name`` is the name when the document has none (a file's stem). ``record``: the
-    document is a run's config.toml, whose absent keys keep their legacy meaning (module docstring)."""
+    document is a run's config.toml, whose absent keys keep their legacy meaning (module docstring).
+    ``base_dir``: the folder a relative ``world.map`` path is relative to (the file's)."""
     allowed = _TOP_KEYS + tuple(_SECTIONS)
     for key in data:
         if key not in allowed:
@@ -501,24 +530,32 @@ def experiment_from_dict(
         )
     description = _check_value(source, "description", data.get("description", ""), _Spec(str, "description"))
     sections = {sec: _build_section(source, sec, data.get(sec, {}), record) for sec in _SECTIONS}
-    cfg = ExperimentConfig(name=name, description=description, **sections)
+    cfg = ExperimentConfig(name=name, description=description, **sections, base_dir=base_dir)
     _check_consistency(source, cfg)
     return cfg
 
 
 def loads_experiment(
-    text: str, *, source: str = "<string>", default_name: str | None = None, record: bool | None = None
+    text: str,
+    *,
+    source: str = "<string>",
+    default_name: str | None = None,
+    record: bool | None = None,
+    base_dir: Path | None = None,
 ) -> ExperimentConfig:
     """Parse and resolve experiment TOML text. ``record``: the text is a run's config.toml (absent
     keys keep their legacy meaning); None: it is one if it starts with ``RECORD_HEADER``, as every
-    config.toml that ``to_toml`` wrote does."""
+    config.toml that ``to_toml`` wrote does. ``base_dir``: the folder of the file the text is from
+    (a relative ``world.map`` path is relative to it; None: to the working directory)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{source}: not valid TOML: {exc}") from None
     if record is None:
         record = text.startswith(RECORD_HEADER)
-    return experiment_from_dict(data, source=source, default_name=default_name, record=record)
+    return experiment_from_dict(
+        data, source=source, default_name=default_name, record=record, base_dir=base_dir
+    )
 
 
 def _packaged_dir() -> Any:
@@ -547,7 +584,9 @@ def load_experiment(name_or_path: str | Path) -> ExperimentConfig:
             raise ConfigError(f"{path}: no such experiment file") from None
         except (OSError, UnicodeDecodeError) as exc:
             raise ConfigError(f"{path}: cannot read: {exc}") from None
-        return loads_experiment(text, source=str(path), default_name=path.stem)
+        return loads_experiment(
+            text, source=str(path), default_name=path.stem, base_dir=path.expanduser().resolve().parent
+        )
     shipped = {**_packaged_files(VARIANTS_DIR), **_packaged_files()}
     if text_name not in shipped:
         guess = _suggest(text_name, list(shipped))
@@ -556,7 +595,19 @@ def load_experiment(name_or_path: str | Path) -> ExperimentConfig:
             f"unknown experiment '{text_name}' ({hint}shipped: {', '.join(shipped)}; or give a path to a .toml file)"
         )
     entry = shipped[text_name]
-    return loads_experiment(entry.read_text(encoding="utf-8"), source=entry.name, default_name=text_name)
+    return loads_experiment(
+        entry.read_text(encoding="utf-8"),
+        source=entry.name,
+        default_name=text_name,
+        base_dir=Path(str(entry)).parent,
+    )
+
+
+def experiment_paths() -> list[tuple[str, Path]]:
+    """(name, file) of every shipped experiment, the paper's then the variants, sorted by name."""
+    return [
+        (stem, Path(str(e))) for stem, e in {**_packaged_files(), **_packaged_files(VARIANTS_DIR)}.items()
+    ]
 
 
 def list_experiments() -> list[tuple[str, str]]:
@@ -595,13 +646,20 @@ def _toml_value(value: Any) -> str:
     raise TypeError(f"no TOML form for {value!r}")
 
 
-def to_toml(cfg: ExperimentConfig) -> str:
+def to_toml(cfg: ExperimentConfig, *, every_key: bool = False) -> str:
     """The resolved config as TOML with every key written (an unset evader divisor as a comment;
     a key marked ``omit_default`` only when it is not at its default, one with a ``legacy`` value
     only when it is not at that value); ``loads_experiment(to_toml(cfg)) == cfg`` (the text is a
-    record). This is what a run directory saves."""
+    record). This is what a run directory saves. ``every_key``: write those keys too, under a
+    header that is not a record's (``mav-gs experiments show``: the text reads back as the same
+    experiment, every key explicit)."""
+    header = (
+        f"# Experiment {cfg.name}, resolved: every key, defaults included, as a run would use it."
+        if every_key
+        else f"{RECORD_HEADER}: every key written, as the run used it."
+    )
     lines = [
-        f"{RECORD_HEADER}: every key written, as the run used it.",
+        header,
         f"name = {_toml_value(cfg.name)}",
         f"description = {_toml_value(cfg.description)}",
     ]
@@ -612,8 +670,9 @@ def to_toml(cfg: ExperimentConfig) -> str:
             value = getattr(part, f.name)
             spec = f.metadata["spec"]
             doc = spec.doc
-            if (spec.omit_default and value == f.default) or (
-                spec.legacy is not None and value == spec.legacy
+            if not every_key and (
+                (spec.omit_default and value == f.default)
+                or (spec.legacy is not None and value == spec.legacy)
             ):
                 continue
             if value is None:
@@ -629,7 +688,8 @@ def with_overrides(cfg: ExperimentConfig, **overrides: Any) -> ExperimentConfig:
     ``**{"budget.generations": 10}``. A value of None leaves the key as it is (so CLI flags that
     were not given can be passed straight through). Overriding ``target="fixed"`` also drops the
     evader divisor, which a fixed target does not have; overriding the fitness ``kind`` without
-    ``beta_of`` gives the new kind's default beta."""
+    ``beta_of`` gives the new kind's default beta. A relative map path given here is relative to
+    the working directory (made absolute), not to the experiment file."""
     data = to_dict(cfg)
     source = f"{cfg.name} (overrides)"
     given = {k: v for k, v in overrides.items() if v is not None}
@@ -639,6 +699,8 @@ def with_overrides(cfg: ExperimentConfig, **overrides: Any) -> ExperimentConfig:
             guess = _suggest(key, list(_FLAT))
             hint = f"did you mean '{guess}'?" if guess else "known: " + ", ".join(_FLAT)
             raise ConfigError(f"{source}: unknown key '{key}' ({hint})")
+        if dotted == "world.map" and isinstance(value, str) and map_is_file(value):
+            value = str(Path(value).expanduser().absolute())
         if "." in dotted:
             sec, k = dotted.split(".")
             data[sec][k] = value
@@ -650,4 +712,4 @@ def with_overrides(cfg: ExperimentConfig, **overrides: Any) -> ExperimentConfig:
                 data["world"].pop(key, None)
     if given.keys() & {"kind", "fitness.kind"} and not given.keys() & {"beta_of", "fitness.beta_of"}:
         data["fitness"].pop("beta_of", None)
-    return experiment_from_dict(data, source=source)
+    return experiment_from_dict(data, source=source, base_dir=cfg.base_dir)

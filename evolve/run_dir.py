@@ -5,8 +5,15 @@ Layout of ``DIR`` (default ``runs/<experiment>-s<seed>``)::
     config.toml               the resolved experiment, every key written (``evolve.config.to_toml``)
     history.csv               one row per evaluated generation (columns: ``history_columns``)
     best.npz                  the best team of the last generation (``autopilot.genome_file``)
-    run.json                  provenance: run seed, status, versions, host, sessions and wall
-                              times; the only file that holds wall-clock values
+    best_ever.npz             the best team of any generation so far (the optimizer's best;
+                              its generation and fitness in the provenance)
+    map.geojson               a copy of the map file, when ``world.map`` names a file (not a
+                              packaged map): config.toml then says ``map = "map.geojson"``, which
+                              resolves against the run directory, so the directory replays and
+                              resumes wherever it is moved
+    run.json                  provenance: run seed, status, versions, host, git commit, the map's
+                              name and content digest, sessions and wall times; the only file
+                              that holds wall-clock values
     evolution.rrd             rerun recording: fitness curves on a ``generation`` timeline, the
                               map, the best team's flight every ``record.flights_every`` generations
     checkpoints/gen-NNNNNN.npz  optimizer state after N generations (the population of
@@ -27,6 +34,7 @@ trainer, which imports this module.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import io
 import json
@@ -34,25 +42,34 @@ import os
 import re
 import tempfile
 import zipfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from evolve.config import ConfigError, ExperimentConfig, loads_experiment, to_dict, to_toml
+from evolve.config import (
+    ConfigError,
+    ExperimentConfig,
+    loads_experiment,
+    map_is_file,
+    to_dict,
+    to_toml,
+)
 from evolve.optimizers import OptState, state_from_dict, state_to_dict
 from maps.files import atomic_write_bytes, atomic_write_json, atomic_write_text
 
 CONFIG_FILE = "config.toml"
 HISTORY_FILE = "history.csv"
 BEST_FILE = "best.npz"
+BEST_EVER_FILE = "best_ever.npz"
+MAP_FILE = "map.geojson"
 RUN_FILE = "run.json"
 RECORDING_FILE = "evolution.rrd"
 CHECKPOINT_DIR = "checkpoints"
 LOCK_FILE = ".lock"
-RUN_FILES = (CONFIG_FILE, HISTORY_FILE, BEST_FILE, RUN_FILE, RECORDING_FILE)
+RUN_FILES = (CONFIG_FILE, HISTORY_FILE, BEST_FILE, BEST_EVER_FILE, MAP_FILE, RUN_FILE, RECORDING_FILE)
 
 CHECKPOINT_FORMAT = "mavswarm-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -295,6 +312,33 @@ def latest_resumable(run_dir: Path, cfg: ExperimentConfig, run_seed: int) -> Che
     return None
 
 
+def retarget_checkpoints(
+    run_dir: Path, old_sha256: str, new_sha256: str, is_flight_generation: Callable[[int], bool]
+) -> int:
+    """Make the checkpoints of a run whose budget changed (``mav-gs evolve --resume --generations
+    N``) what a run with the new budget writes: each one written under the old config digest gets
+    the new one, and keeps the flights the new budget records (``is_flight_generation``: a shorter
+    budget also flies its last generation, a longer one does not). The optimizer state, the
+    history prefix and the last best team depend on (run seed, generation) only and stay as they
+    are. Checkpoints already rewritten are left alone, so a repeat after a kill is harmless.
+    Returns how many were rewritten."""
+    count = 0
+    for _, path in iter_checkpoints_desc(run_dir):
+        try:
+            ckpt = read_checkpoint(path)
+        except RunDirError:
+            continue
+        if ckpt.config_sha256 != old_sha256:
+            continue
+        keep = np.array([is_flight_generation(int(g)) for g in ckpt.flight_generations], dtype=bool)
+        ckpt.config_sha256 = new_sha256
+        ckpt.flight_generations = ckpt.flight_generations[keep]
+        ckpt.flight_genomes = ckpt.flight_genomes[keep]
+        write_checkpoint(run_dir, ckpt)
+        count += 1
+    return count
+
+
 # ----------------------------------------------------------------------------------------------
 # Run metadata, config comparison, directory state
 # ----------------------------------------------------------------------------------------------
@@ -308,6 +352,8 @@ def read_run_json(run_dir: Path) -> dict[str, Any] | None:
 
 
 def read_run_config(run_dir: Path) -> ExperimentConfig:
+    """The run's config.toml; a relative map path in it (``map.geojson``) is relative to the run
+    directory, wherever that now is."""
     path = Path(run_dir) / CONFIG_FILE
     try:
         text = path.read_text(encoding="utf-8")
@@ -316,9 +362,18 @@ def read_run_config(run_dir: Path) -> ExperimentConfig:
             f"{run_dir}: no readable {CONFIG_FILE} ({exc.strerror or exc}); is this a run directory?"
         ) from None
     try:
-        return loads_experiment(text, source=str(path), record=True)
+        return loads_experiment(text, source=str(path), record=True, base_dir=Path(run_dir).absolute())
     except ConfigError as exc:
         raise RunDirError(str(exc)) from None
+
+
+def run_form(cfg: ExperimentConfig, run_dir: Path) -> ExperimentConfig:
+    """``cfg`` as the run in ``run_dir`` records it: a map file becomes the run directory's copy
+    (``map = "map.geojson"``), so config.toml (and the config digest of every checkpoint) does
+    not depend on where the map or the run directory was."""
+    if map_is_file(cfg.world.map):
+        cfg = dataclasses.replace(cfg, world=dataclasses.replace(cfg.world, map=MAP_FILE))
+    return dataclasses.replace(cfg, base_dir=Path(run_dir).absolute())
 
 
 def run_seed_of(run_dir: Path) -> int:

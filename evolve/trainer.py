@@ -34,10 +34,10 @@ the file, and leaves the files as a kill would: consistent, and resumable once t
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import math
 import os
-import platform
 import signal
 import sys
 import threading
@@ -46,7 +46,6 @@ import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -55,8 +54,9 @@ import numpy as np
 from autopilot.controller import Controller, make_controller
 from autopilot.genome_file import GenomeFile, save_genome
 from autopilot.network import Layout, layout_for
+from evolve import provenance as pv
 from evolve import run_dir as rd
-from evolve.config import ExperimentConfig, to_toml, world_settings
+from evolve.config import ExperimentConfig, map_is_file, resolved_map, to_toml, world_settings
 from evolve.evaluator import BatchEvaluator, Trace
 from evolve.fitness import FitnessFn, fitness_for, team_summary
 from evolve.optimizers import (
@@ -281,45 +281,17 @@ class RunResult:
 ProgressFn = Callable[[dict[str, float | int], Timings], None]
 
 
-def _utc_now() -> str:
-    return datetime.now(UTC).isoformat(timespec="seconds")
+_utc_now = pv.utc_now
+_version = pv.version
 
 
-def _version(dist: str) -> str | None:
-    try:
-        return metadata.version(dist)
-    except metadata.PackageNotFoundError:
-        return None
-
-
-def _versions() -> dict[str, str | None]:
-    return {
-        "python": platform.python_version(),
-        "mavswarm": _version("mavswarm"),
-        "numpy": np.__version__,
-        "numba": _version("numba"),
-        "llvmlite": _version("llvmlite"),
-        "rerun-sdk": _version("rerun-sdk"),
-    }
-
-
-def _host() -> dict[str, Any]:
-    return {
-        "hostname": platform.node(),
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "numba_threads": _numba_threads(),
-    }
-
-
-def _numba_threads() -> int | None:
-    try:
-        import numba
-
-        return int(numba.get_num_threads())
-    except Exception:  # noqa: BLE001 - provenance only
-        return None
+def best_ever_generation(rows: list[dict[str, float]], best_fitness: float) -> int:
+    """The generation of the optimizer's best-ever team: the first whose best fitness equals it
+    (the optimizer keeps the first of equal scores); -1 when no row has it."""
+    for row in rows:
+        if float(row["fitness_max"]) == best_fitness:
+            return int(row["generation"])
+    return -1
 
 
 @contextlib.contextmanager
@@ -381,6 +353,10 @@ class Trainer:
         self.columns = rd.history_columns(cfg.world.cooperative)
         self._stop_requested = False
         self._sigint_count = 0
+        self._map: MapData | None = None  # the run's map, loaded before anything is created
+        self._map_bytes: bytes | None = None  # a map file's bytes, copied into the run directory
+        self._git = pv.git_revision()
+        self._best_ever_generation = -1
 
     # -- paths ---------------------------------------------------------------------------------
     @property
@@ -394,6 +370,11 @@ class Trainer:
     def run(self) -> RunResult:
         if self.run_dir.exists() and not self.run_dir.is_dir():
             raise rd.RunDirError(f"{self.run_dir}: not a directory (give --out a directory for the run)")
+        if self.resume and not rd.is_run_dir(self.run_dir):
+            raise rd.RunDirError(
+                f"{self.run_dir}: nothing to resume (no run there); start it without --resume"
+            )
+        self._check_inputs()  # nothing is created before the map and the controller are known good
         self.run_dir.mkdir(parents=True, exist_ok=True)
         with _dir_lock(self.run_dir), self._sigint_guard():
             return self._run_locked()
@@ -421,6 +402,20 @@ class Trainer:
         finally:
             signal.signal(signal.SIGINT, old)
 
+    def _check_inputs(self) -> None:
+        """Load the map (a MapError names the file) and make the controller (a plugin that does
+        not import is refused), so that a bad input leaves no run directory behind."""
+        world = world_settings(self.cfg)
+        self._map = world.load_map()
+        if map_is_file(self.cfg.world.map):
+            path = Path(resolved_map(self.cfg))
+            try:
+                self._map_bytes = path.read_bytes()
+            except OSError as exc:
+                raise named_os_error(exc, path) from exc
+        lay = layout_for(world.cooperative, self.cfg.network.hidden)
+        make_controller(self.cfg.network.controller, lay.n_in, lay.n_hidden)
+
     def _run_locked(self) -> RunResult:
         started = time.time()
         t_start = time.perf_counter()
@@ -437,6 +432,9 @@ class Trainer:
             flight_gens = [int(g) for g in ckpt.flight_generations]
             flight_genomes = [g.copy() for g in ckpt.flight_genomes]
             resumed_from: int | None = state.generation
+            self._best_ever_generation = best_ever_generation(
+                rd.read_history(self.history_path), state.best_fitness
+            )
         else:
             state = parts.optimizer.init()
             last_best = None
@@ -457,6 +455,8 @@ class Trainer:
             "started_utc": _utc_now(),
             "from_generation": int(state.generation),
             "resumed": resumed_from is not None,
+            "generations": n_gen,  # the budget this session ran towards (an extension raises it)
+            "git": self._git,
         }
         last_ckpt_gen = state.generation
         if self.on_start is not None:
@@ -467,9 +467,12 @@ class Trainer:
                 while state.generation < n_gen:
                     gres = evaluate_generation(parts, state)
                     t0 = time.perf_counter()
+                    best_before = state.best_fitness
                     state = parts.optimizer.tell(state, gres.fitness)
                     t1 = time.perf_counter()
                     g = gres.generation
+                    if state.best_fitness != best_before:  # the optimizer only ever keeps a higher one
+                        self._best_ever_generation = g
                     row = history_row(parts, gres, state.best_fitness)
                     with self._history_errors():
                         hist.write(rd.history_line(self.columns, row))
@@ -526,6 +529,7 @@ class Trainer:
                 self._checkpoint(parts, state, last_best, flight_gens, flight_genomes)
             elif state.generation == n_gen and last_best is not None:  # resumed at the end: same bytes again
                 self._write_best(parts, state.generation - 1, *last_best)
+                self._write_best_ever(parts, state)
             interrupted = state.generation < n_gen
             session.update(
                 ended_utc=_utc_now(),
@@ -598,15 +602,7 @@ class Trainer:
             exists = False  # killed while the run was being created: nothing was computed yet
             self.resume = False
         if self.resume and exists:
-            saved = rd.read_run_config(d)
-            diffs = rd.config_differences(saved, self.cfg)
-            if diffs:
-                raise rd.RunDirError(f"{d}: --resume with a different experiment config: " + "; ".join(diffs))
-            seed = rd.run_seed_of(d)
-            if seed != self.run_seed:
-                raise rd.RunDirError(
-                    f"{d}: --resume with --seed {self.run_seed}, but the run's seed is {seed}"
-                )
+            self._open_resume()
             if rd.is_finished(d):
                 return "finished"
             ckpt = rd.latest_resumable(d, self.cfg, self.run_seed)
@@ -628,10 +624,57 @@ class Trainer:
                 "or --force to start over"
             )
         rd.clear_run_files(d)  # stray checkpoints of nothing
+        if self._map_bytes is not None:  # the run carries its map: config.toml names the copy
+            atomic_write_bytes(d / rd.MAP_FILE, self._map_bytes)
+        self.cfg = rd.run_form(self.cfg, d)
         self._write_run_json(rd.STATUS_RUNNING, 0, None, Timings(), time.time())
         atomic_write_text(d / rd.CONFIG_FILE, to_toml(self.cfg))
         atomic_write_text(self.history_path, rd.history_header(self.columns))
         return None
+
+    def _open_resume(self) -> None:
+        """Check that the given config and seed are the run's (a map file by its content), and
+        extend the run when the config asks for more generations than the run's budget.
+
+        Extending rewrites config.toml first (the new budget), then every checkpoint's config
+        digest and its list of flights (those the new budget records: a shorter run also flies
+        its last generation), then run.json's budget, each file atomically. A kill between two
+        steps is repaired by the next --resume, which finds run.json's budget behind config.toml's."""
+        d = self.run_dir
+        saved = rd.read_run_config(d)
+        given = rd.run_form(self.cfg, d)
+        n_gen = given.budget.generations
+        same_budget = dataclasses.replace(given, budget=saved.budget)
+        diffs = rd.config_differences(saved, same_budget)
+        if diffs:
+            raise rd.RunDirError(f"{d}: --resume with a different experiment config: " + "; ".join(diffs))
+        seed = rd.run_seed_of(d)
+        if seed != self.run_seed:
+            raise rd.RunDirError(f"{d}: --resume with --seed {self.run_seed}, but the run's seed is {seed}")
+        meta = rd.read_run_json(d) or {}
+        recorded = (meta.get("map") or {}).get("content_sha256")
+        if recorded is not None and self._map is not None and recorded != self._map.content_sha256:
+            raise rd.RunDirError(
+                f"{d}: --resume with a different map: {self.cfg.world.map!r} has content digest "
+                f"{self._map.content_sha256[:12]}..., the run's map {recorded[:12]}..."
+            )
+        self.cfg = given
+        done = int(meta.get("generations_done", 0))
+        if n_gen != saved.budget.generations:
+            if n_gen <= done:
+                raise rd.RunDirError(
+                    f"{d}: --generations {n_gen} does not extend the run, which has {done} generations "
+                    f"done; give more than {done}"
+                )
+            atomic_write_text(d / rd.CONFIG_FILE, to_toml(given))
+        budget = meta.get("generations", n_gen)
+        if isinstance(budget, int) and budget != n_gen:
+            old = dataclasses.replace(given, budget=dataclasses.replace(given.budget, generations=budget))
+            rd.retarget_checkpoints(
+                d, rd.config_sha256(old), rd.config_sha256(given), self._is_flight_generation
+            )
+            status = rd.STATUS_RUNNING if meta.get("status") == rd.STATUS_FINISHED else meta.get("status")
+            self._write_run_json(status or rd.STATUS_RUNNING, done, None, Timings(), time.time())
 
     def _truncate_history(self, n_bytes: int) -> None:
         header = rd.history_header(self.columns).encode()
@@ -687,23 +730,54 @@ class Trainer:
         )
         if last_best is not None:  # best.npz first: a checkpoint at the end implies best.npz is there
             self._write_best(parts, state.generation - 1, *last_best)
+            self._write_best_ever(parts, state)
         rd.write_checkpoint(self.run_dir, ckpt)
 
     def _write_best(self, parts: Parts, generation: int, genome: np.ndarray, fitness: float) -> None:
+        what = "best team of the generation (first of ties) on that generation's tests"
+        self._write_team(parts, rd.BEST_FILE, generation, genome, fitness, what)
+
+    def _write_best_ever(self, parts: Parts, state: OptState) -> None:
+        """best_ever.npz: the optimizer's best-ever team (``OptState.best_genome``), none while
+        no finite fitness has been seen. Its bytes depend on (config, seed, generations done)
+        only: the genome and fitness come from the optimizer's state, the generation from them."""
+        g = self._best_ever_generation
+        if not math.isfinite(state.best_fitness) or g < 0:
+            return
+        what = (
+            f"best team of generations 0..{state.generation - 1} (the highest fitness of any team, "
+            "the first to reach it), on the tests of its generation"
+        )
+        extra = {"fitness": float(state.best_fitness), "best_of_generations": int(state.generation)}
+        self._write_team(parts, rd.BEST_EVER_FILE, g, state.best_genome, state.best_fitness, what, extra)
+
+    def _write_team(
+        self,
+        parts: Parts,
+        name: str,
+        generation: int,
+        genome: np.ndarray,
+        fitness: float,
+        what: str,
+        extra: dict[str, Any] | None = None,
+    ) -> None:
+        """Write a team of generation ``generation`` to ``name`` in the run directory: the one
+        place a run's genome files (best.npz, best_ever.npz) are built."""
         seeds = episode_seeds(self.run_seed, generation, parts.tests)
         provenance = {
             "source": "mav-gs evolve",
             "experiment": self.cfg.name,
             "run_seed": self.run_seed,
             "generation": int(generation),
-            "what": "best team of the generation (first of ties) on that generation's tests",
+            "what": what,
             "episode_seeds": [int(s) for s in seeds],
             "config_sha256": rd.config_sha256(self.cfg),
             "mavswarm": _version("mavswarm"),
+            **(extra or {}),
         }
         c = parts.layout
         path = save_genome(
-            self.run_dir / rd.BEST_FILE,
+            self.run_dir / name,
             GenomeFile(
                 genome=genome,
                 layout=Layout(c.n_in, c.n_hidden),
@@ -744,8 +818,12 @@ class Trainer:
             ),
             "updated_utc": _utc_now(),
             "command": sys.argv,
-            "versions": _versions(),
-            "host": _host(),
+            "versions": pv.versions(),
+            "host": pv.host(),
+            "git": self._git,
+            "map": pv.map_record(self._map, rd.MAP_FILE if map_is_file(self.cfg.world.map) else None)
+            if self._map is not None
+            else (old or {}).get("map"),
             "sessions": sessions,
             "last_session_timing_s": {
                 "generations": timings.generations,

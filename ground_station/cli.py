@@ -31,6 +31,7 @@ def _command_modules() -> tuple:
     from ground_station import (
         demo_cmd,
         evolve_cmd,
+        experiments_cmd,
         fly_cmd,
         genome_cmd,
         keygen_cmd,
@@ -47,6 +48,7 @@ def _command_modules() -> tuple:
         genome_cmd,
         replay_cmd,
         evolve_cmd,
+        experiments_cmd,
         fly_cmd,
         warm_cmd,
         reproduce_cmd,
