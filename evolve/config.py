@@ -49,6 +49,12 @@ key's default never changed). A record therefore reads back as the run used it, 
 default is today: ``fitness.beta_of``, absent from every record written before the key existed,
 reads as "closest_tag" in a record and as the kind's default in an experiment file.
 
+Map paths: ``world.map`` is a packaged map's bare name or a .geojson path. A relative path is
+relative to the folder of the file it is written in (``ExperimentConfig.base_dir``: the
+experiment file's, or the run directory's for its config.toml), one given to ``with_overrides``
+(``--set world.map=...``) to the working directory; ``resolved_map`` gives the path the world
+loads. The value is kept as written, so ``to_toml`` does not depend on where the file is.
+
 Anything wrong is a ``ConfigError`` naming the file and the dotted key: an unknown key (with the
 closest known one, by difflib), a wrong type, a value out of range, a missing required key.
 """

@@ -20,7 +20,7 @@ Layout of ``DIR`` (default ``runs/<experiment>-s<seed>``)::
                               generation N), every ``record.checkpoint_every`` generations and at
                               the end; all are kept (about 8 bytes x population x genes each)
 
-Determinism: history.csv and best.npz depend only on (config, run seed) and the code, never on
+Determinism: history.csv, best.npz and best_ever.npz depend only on (config, run seed) and the code, never on
 time, host, directory or interruptions. A checkpoint records the byte length and SHA-256 of
 history.csv as it stood when the checkpoint was written, so a resume can check that prefix,
 truncate the file to it and recompute the generations after it bit for bit; a checkpoint whose

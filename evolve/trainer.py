@@ -18,6 +18,14 @@ The recording is rebuilt from the kept history rows and re-simulated flights (ea
 writes a fresh file). A finished run is refused unless ``force``; a resume whose config or seed
 differs from the run's is refused, naming the differing key.
 
+Extension (``resume=True`` with a config whose only difference is a larger
+``budget.generations``): the run continues to the new budget, and its files end byte-identical
+to a run started with it (``_open_resume``; docs/workflow.md says what "exactly" covers).
+best_ever.npz, written beside best.npz at every checkpoint, is the optimizer's best-ever team; its
+generation is tracked as the optimizer improves and, on resume, found in the kept history rows.
+Before anything is created, the map is loaded and the controller made (``_check_inputs``), so a
+bad input leaves no run directory; a map file is copied into the run directory (``run_form``).
+
 The recording is optional and injected (``recorder_factory``, e.g.
 ``ground_station.recording.EvolutionRecorder``): ``evolve`` never imports ``ground_station``.
 
@@ -56,7 +64,7 @@ from autopilot.genome_file import GenomeFile, save_genome
 from autopilot.network import Layout, layout_for
 from evolve import provenance as pv
 from evolve import run_dir as rd
-from evolve.config import ExperimentConfig, map_is_file, resolved_map, to_toml, world_settings
+from evolve.config import ConfigError, ExperimentConfig, map_is_file, resolved_map, to_toml, world_settings
 from evolve.evaluator import BatchEvaluator, Trace
 from evolve.fitness import FitnessFn, fitness_for, team_summary
 from evolve.optimizers import (
@@ -414,7 +422,12 @@ class Trainer:
             except OSError as exc:
                 raise named_os_error(exc, path) from exc
         lay = layout_for(world.cooperative, self.cfg.network.hidden)
-        make_controller(self.cfg.network.controller, lay.n_in, lay.n_hidden)
+        try:
+            make_controller(self.cfg.network.controller, lay.n_in, lay.n_hidden)
+        except ValueError as exc:  # a plugin that does not import, or no such class
+            if isinstance(exc, ConfigError):
+                raise
+            raise ConfigError(f"{self.cfg.name}: 'network.controller': {exc}") from None
 
     def _run_locked(self) -> RunResult:
         started = time.time()
@@ -644,7 +657,11 @@ class Trainer:
         saved = rd.read_run_config(d)
         given = rd.run_form(self.cfg, d)
         n_gen = given.budget.generations
-        same_budget = dataclasses.replace(given, budget=saved.budget)
+        # Only the budget of generations may change on a resume (an extension); every other key
+        # must be the run's.
+        same_budget = dataclasses.replace(
+            given, budget=dataclasses.replace(given.budget, generations=saved.budget.generations)
+        )
         diffs = rd.config_differences(saved, same_budget)
         if diffs:
             raise rd.RunDirError(f"{d}: --resume with a different experiment config: " + "; ".join(diffs))

@@ -252,7 +252,7 @@ def cmd_evolve(args: argparse.Namespace) -> int:
     _normalise_resume(args)
     if args.seeds is None:
         cfg, seed, out = _resolve(args)
-        resume_cmd = f"mav-gs evolve --resume {shlex.quote(str(out))}"
+        resume_cmd = f"mav-gs evolve --resume --out {shlex.quote(str(out))}"
         return _evolve_seeds(args, cfg, [(seed, out, bool(args.resume))], resume_cmd)
     if args.seed is not None or args.out is not None:
         raise UserError(

@@ -59,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         epilog=examples(
             "mav-gs experiments show A3",
             "mav-gs experiments show prelim-plain --set controller=elman --set generations=50",
-            "mav-gs experiments show my_experiment.toml > resolved.toml",
+            "mav-gs experiments show my_experiment.toml   # its absent keys filled in",
         ),
     )
     s.add_argument("name", metavar="NAME|FILE.toml", help="a shipped experiment or an experiment TOML file")

@@ -153,6 +153,10 @@ def test_the_docs_name_commands_at_all():
     assert {"mav-gs", "mav-swarm"} <= progs
 
 
+def _actions_required(parser: argparse.ArgumentParser) -> bool:
+    return any(a.required for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+
+
 def _resolve(parsers, prog: str, words: list[str]) -> tuple[argparse.ArgumentParser | None, str]:
     """The parser of ``prog words...`` (sub-command, then its action if it has actions)."""
     parser, path = parsers[prog], prog
@@ -161,6 +165,8 @@ def _resolve(parsers, prog: str, words: list[str]) -> tuple[argparse.ArgumentPar
         if not subs:
             break
         if word not in subs:
+            if not _actions_required(parser) and word.startswith(("-", "#")):
+                break  # a command whose actions are optional (``mav-gs experiments --paths``)
             return None, f"{path} has no sub-command {word!r} (it has {', '.join(subs)})"
         parser, path = subs[word], f"{path} {word}"
     return parser, path
