@@ -435,7 +435,7 @@ def clear_run_files(run_dir: Path) -> None:
 def rename_experiment(run_dir: Path, dest: Path, cfg: ExperimentConfig) -> Path:
     """Move the finished run ``run_dir`` to ``dest`` as a run of experiment ``cfg``, which may
     differ from the run's config in name and description only (a reading that became a variant
-    keeps its runs under the variant's name). config.toml, run.json's "experiment", best.npz's
+    keeps its runs under the variant's name). config.toml, run.json's "experiment", best.npz's (and best_ever.npz's)
     experiment and provenance (name, config digest) and summary.json's "experiment" and best.npz
     digest are rewritten; history.csv and the genome are untouched. The new directory is built
     beside ``dest`` and renamed into place, so a kill leaves either the old run or the new one."""
@@ -468,14 +468,16 @@ def rename_experiment(run_dir: Path, dest: Path, cfg: ExperimentConfig) -> Path:
         meta["experiment"] = cfg.name
         atomic_write_json(work / RUN_FILE, meta)
         best = work / BEST_FILE
-        if best.is_file():
-            gf = load_genome(best)
+        for team in (best, work / BEST_EVER_FILE):
+            if not team.is_file():
+                continue
+            gf = load_genome(team)
             gf.experiment = cfg.name
             if "experiment" in gf.provenance:
                 gf.provenance["experiment"] = cfg.name
             if "config_sha256" in gf.provenance:
                 gf.provenance["config_sha256"] = config_sha256(cfg)
-            save_genome(best, gf)
+            save_genome(team, gf)
         summary = work / "summary.json"
         if summary.is_file():
             data = json.loads(summary.read_text(encoding="utf-8"))

@@ -153,6 +153,13 @@ def test_set_takes_the_files_keys_a_map_relative_to_the_working_directory(tmp_pa
     cfg = rd.read_run_config(tmp_path / "cwd" / "runs" / "mine-s0")
     assert (cfg.world.map, cfg.budget.generations, cfg.ga.mutation_rate) == (rd.MAP_FILE, 2, 0.5)
     assert json.loads((tmp_path / "cwd/runs/mine-s0" / rd.RUN_FILE).read_text())["map"]["name"] == "mine-map"
+    # the issue's own command line, resolved (A3 itself is too long a run for a test)
+    capsys.readouterr()
+    show = ("experiments", "show", "A3", "--set", "world.map=my.geojson", "--set", "budget.generations=500")
+    assert gs(*show) == 0
+    a3 = loads_experiment(capsys.readouterr().out)
+    assert (a3.world.map, a3.budget.generations) == (str(tmp_path / "cwd" / "my.geojson"), 500)
+    assert a3 == with_overrides(load_experiment("A3"), map=str(tmp_path / "cwd/my.geojson"), generations=500)
 
 
 def test_experiments_paths_and_show(capsys):
