@@ -25,7 +25,7 @@ from sitl.cli_help import FORMATTER, examples
 
 SET_HELP = (
     "change one key of the experiment, as in its file (repeatable): e.g. --set controller=elman, "
-    "--set world.map=plain, --set population=40; a relative map path is relative to the working directory"
+    "--set world.map=plain, --set generations=500; a relative map path is relative to the working directory"
 )
 
 
@@ -39,7 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         epilog=examples(
             "mav-gs experiments           # then: mav-gs evolve --experiment NAME",
             "mav-gs experiments --paths   # where each shipped TOML file is (copy one to edit it)",
-            "mav-gs experiments show A3 --set population=40",
+            "mav-gs experiments show A3 --set generations=500",
         ),
     )
     e.add_argument(
