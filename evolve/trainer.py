@@ -411,8 +411,9 @@ class Trainer:
             signal.signal(signal.SIGINT, old)
 
     def _check_inputs(self) -> None:
-        """Load the map (a MapError names the file) and make the controller (a plugin that does
-        not import is refused), so that a bad input leaves no run directory behind."""
+        """Load the map (a MapError names the file), make the controller and find the fitness
+        function (a plugin that does not import is refused), so that a bad input leaves no run
+        directory behind."""
         world = world_settings(self.cfg)
         self._map = world.load_map()
         if map_is_file(self.cfg.world.map):
@@ -428,6 +429,11 @@ class Trainer:
             if isinstance(exc, ConfigError):
                 raise
             raise ConfigError(f"{self.cfg.name}: 'network.controller': {exc}") from None
+        fit = self.cfg.fitness
+        try:
+            fitness_for(fit.kind, fit.beta_without_tag, fit.beta_approached_only, fit.beta_of)
+        except ValueError as exc:  # a user fitness that does not import, or no such function
+            raise ConfigError(f"{self.cfg.name}: 'fitness.kind': {exc}") from None
 
     def _run_locked(self) -> RunResult:
         started = time.time()

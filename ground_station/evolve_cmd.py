@@ -162,7 +162,11 @@ def _resolve(args: argparse.Namespace) -> tuple[ExperimentConfig, int, Path]:
         seed = 0 if args.seed is None else args.seed
         if args.resume and args.seed is None and args.out is not None and rd.is_run_dir(args.out):
             seed = rd.run_seed_of(args.out)
-    cfg = with_overrides(cfg, generations=args.generations, **parse_overrides(args.overrides))
+    overrides = parse_overrides(args.overrides)
+    if args.generations is not None:  # the flag is budget.generations, whichever spelling --set used
+        overrides = {k: v for k, v in overrides.items() if k not in ("generations", "budget.generations")}
+        overrides["budget.generations"] = args.generations
+    cfg = with_overrides(cfg, **overrides)
     out = args.out if args.out is not None else rd.default_run_dir(cfg.name, seed)
     if args.resume and args.generations is not None and rd.is_finished(out):
         done = int((rd.read_run_json(out) or {}).get("generations_done", 0))

@@ -69,3 +69,12 @@ def test_the_beta_readings_are_refused_for_a_user_fitness():
         _cfg(generations=1, beta_without_tag="team_energy")
     with pytest.raises(ValueError, match="paper's formulas only"):
         fitness_for(KIND, beta_of="capturer")
+
+
+def test_a_fitness_that_does_not_import_leaves_no_run_directory(tmp_path):
+    cfg = with_overrides(_cfg(generations=1), kind="no_such_module_xyz:f")
+    with pytest.raises(
+        ConfigError, match="'fitness.kind': fitness 'no_such_module_xyz:f': there is no module"
+    ):
+        Trainer(cfg, 0, tmp_path / "run", handle_sigint=False).run()
+    assert not (tmp_path / "run").exists()

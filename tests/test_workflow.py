@@ -103,8 +103,8 @@ def test_map_path_is_relative_to_the_experiment_file_and_the_moved_run_replays(t
     copy = load_map(run / rd.MAP_FILE)
     assert meta["map"] == {"name": "grid", "content_sha256": copy.content_sha256, "file": rd.MAP_FILE}
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
-    if head.returncode == 0:
-        assert meta["git"]["commit"] == head.stdout.strip() and isinstance(meta["git"]["dirty"], bool)
+    assert head.returncode == 0, head.stderr  # the suite runs in a git checkout (CI: a clean clone)
+    assert meta["git"]["commit"] == head.stdout.strip() and isinstance(meta["git"]["dirty"], bool)
     before = resolve_replay(run, 2, 1)
 
     moved = tmp_path / "far" / "away"
@@ -132,6 +132,7 @@ def test_git_revision_outside_a_checkout_is_unknown(tmp_path):
         (("--set", "populaton=8"), "unknown key 'populaton' (did you mean 'population'?)"),
         (("--set", "budget.tests=zero"), "'budget.tests' must be an integer"),
         (("--set", "controller=nomodule:Nope"), "nomodule"),
+        (("--set", "fitness.kind=nomodule:f"), "'fitness.kind': fitness 'nomodule:f': there is no module"),
     ],
 )
 def test_bad_inputs_are_one_line_and_create_nothing(tmp_path, monkeypatch, capsys, extra, expect):
@@ -142,6 +143,17 @@ def test_bad_inputs_are_one_line_and_create_nothing(tmp_path, monkeypatch, capsy
     assert expect in err and len(err.splitlines()) == 1, err
     assert not (tmp_path / "out").exists()
     assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize(
+    "extra", [("--set", "generations=2"), ("--set", "generations=7", "--generations", "2")]
+)
+def test_set_generations_or_the_flag(tmp_path, monkeypatch, capsys, extra):
+    """--set generations=N is budget.generations; the --generations flag, given too, wins."""
+    toml = write_experiment(tmp_path / "mine.toml", "plain", generations=9)
+    monkeypatch.chdir(tmp_path)
+    assert gs("evolve", "-e", str(toml), "--out", "run", *extra) == 0, capsys.readouterr().err
+    assert len(rd.read_history(tmp_path / "run" / rd.HISTORY_FILE)) == 2
 
 
 def test_set_takes_the_files_keys_a_map_relative_to_the_working_directory(tmp_path, monkeypatch, capsys):
