@@ -2,7 +2,9 @@
 (field ``tag_trigger``, written only when not "level", so files from before it existed and
 level-trigger files are byte-identical), the controller that reads the genome (field
 ``controller``, written only when not "feedforward", the paper's network: see
-``autopilot.controller``), the experiment it came from and free-form provenance.
+``autopilot.controller``), the experiment it came from, free-form provenance and the scenario
+it was evolved in (field ``scenario``, written only when known, so files from before it existed
+read as "scenario not recorded": see below).
 Written by ``mav-gs genome`` and ``mav-gs evolve``, read by ``mav-gs replay``, ``mav-autopilot``
 and the swarm.
 
@@ -19,6 +21,15 @@ the file and the field (``FIELDS`` lists them with the dtype and shape each must
   to NaN positions. Large finite genes are accepted (the sigmoids saturate; bounding them is the
   optimizer's business, not the file's);
 - ``fitness`` is a 0-d float64, finite or NaN ("not known": a random genome);
+- ``scenario`` is a 0-d unicode string holding a JSON object with finite numbers only: the world
+  settings the genome was evolved under (``sitl.settings.WorldSettings.to_record``: map name and
+  content digest ``map_sha256``, target, evader speed divisor and clearance, sonar beam,
+  cooperative, tag trigger). This file keeps it a plain dict (the autopilot does not import the
+  world's rules); ``sitl.scenario_args.scenario_with_genome`` interprets it, and ``mav-gs
+  replay`` and ``mav-swarm up`` fly it by default. Only the two keys that are the genome's own
+  fields are checked here: ``tag_trigger`` must equal the file's tag trigger and ``cooperative``
+  its layout (9 inputs). Absent (``GenomeFile.scenario`` None): not recorded, a file from before
+  scenarios were recorded or a random genome;
 - a field this version does not know is refused rather than ignored: it was written by a newer
   mavswarm and may change what the genome means (as ``tag_trigger`` did).
 
@@ -52,6 +63,7 @@ FIELDS = {
     "provenance": "a string holding a JSON object",
     "tag_trigger": "a string",
     "controller": "a string naming a controller",
+    "scenario": "a string holding a JSON object",
 }
 
 
@@ -69,6 +81,9 @@ class GenomeFile:
     provenance: dict = field(default_factory=dict)
     tag_trigger: str = "level"  # autopilot.network.TAG_TRIGGERS: how the network's tag output fires
     controller: str = "feedforward"  # autopilot.controller: the controller that reads the genome
+    # The world settings it was evolved under, as JSON (sitl.settings.WorldSettings.to_record);
+    # None: not recorded (an older file, or a random genome).
+    scenario: dict | None = None
 
     @property
     def cooperative(self) -> bool:
@@ -105,6 +120,12 @@ def save_genome(path, gf: GenomeFile) -> Path:
         provenance = json.dumps(gf.provenance, sort_keys=True, allow_nan=False)
     except ValueError:
         raise GenomeError(f"{path}: provenance holds a NaN or infinite number (JSON has none)") from None
+    if gf.scenario is not None:
+        _check_scenario(path, gf.scenario, gf.tag_trigger, gf.layout)
+        try:
+            extra["scenario"] = np.array(json.dumps(gf.scenario, sort_keys=True, allow_nan=False))
+        except ValueError:
+            raise GenomeError(f"{path}: scenario holds a NaN or infinite number (JSON has none)") from None
     try:
         if path.parent.exists() and not path.parent.is_dir():
             raise NotADirectoryError(errno.ENOTDIR, f"{path.parent} is not a directory", str(path))
@@ -125,6 +146,35 @@ def save_genome(path, gf: GenomeFile) -> Path:
     )
     atomic_write_bytes(path, buf.getvalue(), durable=False)
     return path
+
+
+def _check_scenario(path: Path, scenario, tag_trigger: str, layout: Layout) -> None:  # noqa: ANN001
+    """The recorded scenario agrees with the genome's own fields (tag trigger, layout)."""
+    if not isinstance(scenario, dict):
+        raise GenomeError(
+            f"{path}: field 'scenario' must be {FIELDS['scenario']}, got JSON {type(scenario).__name__}"
+        )
+    if "tag_trigger" in scenario and scenario["tag_trigger"] != tag_trigger:
+        raise GenomeError(
+            f"{path}: field 'scenario' has tag_trigger {scenario['tag_trigger']!r}, the genome {tag_trigger!r}"
+        )
+    if "cooperative" in scenario and scenario["cooperative"] != (layout.n_in == 9):
+        raise GenomeError(
+            f"{path}: field 'scenario' has cooperative {scenario['cooperative']!r}, but the layout is "
+            f"{layout.describe()}"
+        )
+
+
+def _json_object(path: Path, data: dict, key: str) -> dict:
+    """Field ``key``: a 0-d string holding a JSON object with finite numbers only."""
+    text = _string(path, data, key)
+    try:
+        value = json.loads(text, parse_constant=_finite_json_constant)
+    except ValueError as exc:  # JSONDecodeError is a ValueError, and so is a NaN constant
+        raise GenomeError(f"{path}: field '{key}' is not JSON with finite numbers ({exc})") from None
+    if not isinstance(value, dict):
+        raise GenomeError(f"{path}: field '{key}' must be {FIELDS[key]}, got JSON {type(value).__name__}")
+    return value
 
 
 def _string(path: Path, data: dict, key: str) -> str:
@@ -214,17 +264,11 @@ def load_genome(path, expect_layout: Layout | None = None) -> GenomeFile:
         if fit.shape != () or fit.dtype != np.float64 or np.isinf(fit):
             raise GenomeError(f"{path}: field 'fitness' must be {FIELDS['fitness']}, got {_what(fit)}")
         fitness = float(fit)
-    prov = {}
-    if "provenance" in data:
-        text = _string(path, data, "provenance")
-        try:
-            prov = json.loads(text, parse_constant=_finite_json_constant)
-        except ValueError as exc:  # JSONDecodeError is a ValueError, and so is a NaN constant
-            raise GenomeError(f"{path}: field 'provenance' is not JSON with finite numbers ({exc})") from None
-        if not isinstance(prov, dict):
-            raise GenomeError(
-                f"{path}: field 'provenance' must be {FIELDS['provenance']}, got JSON {type(prov).__name__}"
-            )
+    prov = _json_object(path, data, "provenance") if "provenance" in data else {}
+    scenario = None
+    if "scenario" in data:
+        scenario = _json_object(path, data, "scenario")
+        _check_scenario(path, scenario, trigger, layout)
     return GenomeFile(
         genome=genome,
         layout=layout,
@@ -234,4 +278,5 @@ def load_genome(path, expect_layout: Layout | None = None) -> GenomeFile:
         provenance=prov,
         tag_trigger=trigger,
         controller=controller,
+        scenario=scenario,
     )

@@ -27,7 +27,7 @@ from autopilot.controller import Policy
 from autopilot.genome_file import GenomeError, load_genome
 from autopilot.inputs import N_INPUTS_COOPERATIVE, N_INPUTS_INDIVIDUAL, encode_inputs, teammate_nearby
 from autopilot.link import AutopilotLink
-from autopilot.network import decide, tag_fires
+from autopilot.network import TAG_TRIGGERS, decide, tag_fires
 from maps.loader import load_map
 from maps.wire import cdeg_to_heading, e7_to_metres, turn_to_yaw_rate
 from sitl.bus import BroadcastMsg, Bus, ReadyAnnouncer
@@ -77,6 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--map", default="downtown", help="map name or file (geodetic origin and size)")
     p.add_argument("--cooperative", action="store_true", help="cooperative inputs (9-input genomes)")
+    p.add_argument(
+        "--tag-trigger",
+        choices=TAG_TRIGGERS,
+        default=None,
+        help="when the tag output fires: level or rising (default: the genome file's; mav-swarm up "
+        "passes the swarm's)",
+    )
     p.add_argument(
         "--count", type=int, default=4, help="MAVs in the swarm (teammates' broadcasts; default %(default)s)"
     )
@@ -163,7 +170,8 @@ class Autopilot:
                 f"{want} inputs ({'cooperative' if args.cooperative else 'individual'})"
             )
         self.net = Policy(gf.make_controller(), gf.genome)  # the genome file names its controller
-        self.tag_rising = gf.tag_trigger == "rising"  # the genome file says how its tag output fires
+        # The genome file says how its tag output fires, unless the swarm's scenario overrides it.
+        self.tag_rising = (args.tag_trigger or gf.tag_trigger) == "rising"
         self.prev_high = True  # tag output at this MAV's previous step; none yet counts as high
         self.cooperative = bool(args.cooperative)
         m = load_map(args.map)

@@ -712,6 +712,7 @@ class Trainer:
                 provenance=provenance,
                 tag_trigger=self.cfg.network.tag_trigger,
                 controller=c.name,
+                scenario=parts.evaluator.world.to_record(),  # replay and the swarm fly it by default
             ),
         )
         os.chmod(path, FILE_MODE)

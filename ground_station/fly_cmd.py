@@ -28,6 +28,7 @@ from pathlib import Path
 from ground_station.errors import UserError
 from maps.files import atomic_write_text
 from sitl.cli_help import FORMATTER, examples
+from sitl.scenario_args import add_scenario_args, world_from_args
 
 HEARTBEAT_S = 1.0
 DRAIN_S = 0.3  # after the final message: telemetry of the last state still in flight
@@ -80,14 +81,9 @@ def register(subparsers) -> None:
         help="take part in the swarm's ready barrier "
         "(mav-swarm does this, so that nothing is flown before the recorder listens)",
     )
-    p.add_argument(
-        "--map",
-        default="downtown",
-        help="the swarm's map, for a record built from the trace rows "
-        "when the flight is interrupted (default %(default)s)",
-    )
-    p.add_argument("--seed", type=int, default=0, help="the swarm's episode seed, for the same (default 0)")
-    p.add_argument("--cooperative", action="store_true", help="the swarm flies cooperatively, for the same")
+    # The swarm's scenario, for the outcome of a record built from the trace rows when the flight is
+    # interrupted (mav-swarm up passes its own; the target process's outcome carries it otherwise).
+    add_scenario_args(p)
     p.add_argument(
         "--idle-timeout",
         type=float,
@@ -142,7 +138,7 @@ class FlightRows:
     def complete_from_start(self) -> bool:
         return self.first_k == 0
 
-    def outcome(self, map_name: str, seed: int, cooperative: bool, interrupted_by: str) -> dict | None:
+    def outcome(self, world, seed: int, interrupted_by: str) -> dict | None:  # noqa: ANN001 - WorldSettings
         import numpy as np
 
         from sitl.outcome import outcome_dict
@@ -152,9 +148,10 @@ class FlightRows:
         if r is None:
             return None
         out = outcome_dict(
-            map_name=map_name,
+            map_name=world.load_map().name,
             seed=seed,
-            cooperative=cooperative,
+            cooperative=world.cooperative,
+            scenario=world.to_record(),
             steps=r.k,
             target_state=r.target_state,
             target_pos_m=(r.tx_m, r.ty_m),
@@ -215,6 +212,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--count must be >= 1, got {args.count}")
     if args.join_barrier and not args.prefix:
         raise UserError("--join-barrier needs the swarm's --prefix")
+    world = world_from_args(args)  # checked now, not after a Ctrl-C
     base = args.base_port if args.base_port is not None else DEFAULT_BASE_PORT
     key = None
     if args.signing_key:
@@ -363,7 +361,7 @@ def run(args: argparse.Namespace) -> int:
         if final is not None:
             outcome, trace_npz = final
         elif interrupted is not None:
-            outcome = rows.outcome(args.map, args.seed, args.cooperative, interrupted)
+            outcome = rows.outcome(world, args.seed, interrupted)
         if outcome is not None:
             if rec is not None:
                 if trace_npz is not None:

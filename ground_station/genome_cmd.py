@@ -55,6 +55,7 @@ def _show(args: argparse.Namespace) -> int:
         "cooperative": gf.cooperative,
         "tag_trigger": gf.tag_trigger,
         "controller": gf.controller,
+        "scenario": gf.scenario,  # null: not recorded (an older file, a random genome)
         "provenance": gf.provenance,
         "min": float(gf.genome.min()),
         "max": float(gf.genome.max()),
@@ -109,7 +110,7 @@ def register(sub) -> None:
         "show",
         help="print a genome file's layout and provenance",
         description="Print a genome file's layout, controller, tag trigger, experiment, fitness, "
-        "provenance\nand gene range as JSON.",
+        "scenario\n(the world it was evolved in; null: not recorded), provenance and gene range as JSON.",
         formatter_class=FORMATTER,
         epilog=examples("mav-gs genome show g.npz", "mav-gs genome show runs/A3-s0/best.npz"),
     )

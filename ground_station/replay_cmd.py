@@ -3,8 +3,11 @@
 The episode runs inside a batch of REPLAY_BATCH episodes (the others use the following seeds),
 so a replay is exactly what evolution saw: batching can never change an episode. The source is
 a genome file, or an evolution run directory with --generation and --test (the best team of
-that generation on that test, recomputed exactly). The outcome (--json, --record DIR's
-outcome.json) holds no NaN: a value that is not finite is null (``sitl.outcome``)."""
+that generation on that test, recomputed exactly). A genome file is flown in the scenario it
+records (the world it was evolved in: map, target, evader, beam, ...; one line on stderr says
+which), each scenario flag given overriding its key with a warning; a file that records none
+flies the flags' defaults. The outcome (--json, --record DIR's outcome.json) holds the scenario
+flown and no NaN: a value that is not finite is null (``sitl.outcome``)."""
 
 import argparse
 import json
@@ -19,7 +22,8 @@ from autopilot.network import layout_for
 from ground_station.errors import UserError
 from sitl.cli_help import FORMATTER, examples
 from sitl.outcome import outcome_from_stats
-from sitl.scenario_args import Scenario, add_scenario_args, scenario_for, scenario_from_args
+from sitl.scenario_args import Scenario, add_scenario_args, scenario_for, scenario_with_genome
+from sitl.settings import flag_of, world_flag_values
 
 REPLAY_BATCH = 64
 
@@ -34,13 +38,18 @@ def run_replay(genome: np.ndarray, controller, scenario: Scenario, *, trace: boo
     targets = np.array([scenario.target_xy()] + [ev.target_for_seed(int(s)) for s in seeds[1:]])
     stats, tr = ev.evaluate(genome[None, :], seeds, targets=targets, trace_episodes=[0] if trace else ())
     out = outcome_from_stats(
-        stats, 0, map_name=scenario.map_data.name, seed=scenario.seed, cooperative=scenario.cooperative
+        stats,
+        0,
+        map_name=scenario.map_data.name,
+        seed=scenario.seed,
+        cooperative=scenario.cooperative,
+        scenario=scenario.world.to_record(),
     )
     return out, ev, stats, tr
 
 
-def _source(args) -> tuple[np.ndarray, object, Scenario, str]:
-    """(genome, controller, scenario, label) of a genome file or a run's test."""
+def _source(args) -> tuple[np.ndarray, object, Scenario, str, list[str]]:
+    """(genome, controller, scenario, label, lines for stderr) of a genome file or a run's test."""
     src = Path(args.source)
     if src.is_dir():
         if args.generation is None or args.test is None:
@@ -48,6 +57,12 @@ def _source(args) -> tuple[np.ndarray, object, Scenario, str]:
         from evolve.replay import resolve_replay
 
         rs = resolve_replay(src, args.generation, args.test)
+        ignored = [flag_of(k) for k, v in world_flag_values(args).items() if v is not None]
+        notes = (
+            [f"warning: {', '.join(ignored)} ignored: a run's test flies the run's scenario"]
+            if ignored
+            else []
+        )
         scenario = scenario_for(
             rs.world, int(rs.seed), args.target_at
         )  # of the flags only --target-at applies
@@ -56,21 +71,20 @@ def _source(args) -> tuple[np.ndarray, object, Scenario, str]:
             rs.layout,
             scenario,
             f"{src} gen {args.generation} test {args.test}",
+            notes,
         )
     if args.generation is not None or args.test is not None:
         raise UserError("--generation and --test need a run directory, not a genome file")
     gf = load_genome(src)
-    scenario = scenario_from_args(args)
-    if gf.cooperative != scenario.cooperative:
-        need = "--cooperative" if gf.cooperative else "no --cooperative"
+    if args.cooperative and not gf.cooperative:
         raise UserError(
-            f"{src}: a {gf.layout.describe()} genome needs {need} "
-            f"(layout {layout_for(scenario.cooperative).describe()} was asked for)"
+            f"{src}: a {gf.layout.describe()} genome needs no --cooperative "
+            f"(layout {layout_for(True).describe()} was asked for)"
         )
-    scenario = Scenario(
-        world=scenario.world.with_genome(gf), seed=scenario.seed, target_at=scenario.target_at
+    gs = scenario_with_genome(
+        args, gf.scenario, source=str(src), tag_trigger=gf.tag_trigger, cooperative=gf.cooperative
     )
-    return gf.genome, gf.make_controller(), scenario, str(src)
+    return gf.genome, gf.make_controller(), gs.scenario, str(src), [gs.line, *gs.warnings]
 
 
 def outcome_text(out: dict) -> str:
@@ -117,10 +131,14 @@ def write_record(rec: Path, scenario: Scenario, tr, out: dict) -> Path:  # noqa:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    genome, controller, scenario, label = _source(args)
+    genome, controller, scenario, label, notes = _source(args)
     out, ev, stats, tr = run_replay(genome, controller, scenario, trace=args.record is not None)
     if args.record is not None:
         rrd = write_record(Path(args.record), scenario, tr, out)
+    # On stderr, so that stdout stays the report (or the JSON); once the flight is done, so that an
+    # error is the one line a failed command prints.
+    for line in notes:
+        print(f"mav-gs replay: {line}", file=sys.stderr)
     if args.json:
         sys.stdout.write(outcome_text(out))
     else:
@@ -147,6 +165,7 @@ def register(sub) -> None:
         description=__doc__,
         formatter_class=FORMATTER,
         epilog=examples(
+            "mav-gs replay runs/A3-s0/best.npz --seed 1     # in the scenario it was evolved in",
             "mav-gs replay g.npz --map plain --seed 1",
             "mav-gs replay runs/A3-s0/best.npz --target evader --evader-speed-divisor 4 --seed 7 "
             "--record flights/a3",
@@ -157,7 +176,7 @@ def register(sub) -> None:
     p.add_argument("source", help="genome .npz, or an evolution run directory (with --generation and --test)")
     p.add_argument("--generation", type=int, default=None, help="run directory: generation to replay")
     p.add_argument("--test", type=int, default=None, help="run directory: test index within the generation")
-    add_scenario_args(p)
+    add_scenario_args(p, map_default="downtown", from_genome=True)
     p.add_argument("--record", metavar="DIR", default=None, help="write DIR/flight.rrd and DIR/outcome.json")
     p.add_argument("--json", action="store_true", help="print the outcome as JSON")
     p.set_defaults(func=_replay)

@@ -554,6 +554,7 @@ class Arbiter:
             energy_left=self.energy,
             tag_distance_m=self.tag_distance,
             extra=extra,
+            scenario=self.world.to_record(),  # the whole scenario flown, as the flags gave it
         )
 
     def finish(self, outcome: dict, linger: bool = True) -> None:

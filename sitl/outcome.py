@@ -5,7 +5,13 @@ JSON has no NaN or infinity (Python's ``json`` writes them as ``NaN``/``Infinity
 readers refuse): a value that is not finite is written as ``null``. A MAV flown to a NaN position
 (a genome whose huge weights overflow its network) ends at ``[null, null]``. ``json_safe`` does
 the same for any JSON document the project writes (it lives in ``maps.files``, the bottom layer,
-beside the atomic writes that use it)."""
+beside the atomic writes that use it).
+
+``scenario`` (written by ``mav-gs replay``, the swarm's target process and ``mav-gs fly``): the
+whole world settings of the flight, ``sitl.settings.WorldSettings.to_record`` (every world key
+and the map's content digest ``map_sha256``), so that a flight can be told afterwards. The
+records evolution makes for itself (its per-generation flights, the study's flights) leave it out,
+so that their files stay as they were."""
 
 import numpy as np
 
@@ -29,6 +35,7 @@ def outcome_dict(
     energy_left,
     tag_distance_m,
     extra: dict | None = None,
+    scenario: dict | None = None,
 ) -> dict:
     """Arrays are per MAV (N,), end_pos_m (N, 2); codes are sitl.params end reasons / target states."""
     mavs = []
@@ -49,6 +56,7 @@ def outcome_dict(
         "map": map_name,
         "seed": int(seed),
         "cooperative": bool(cooperative),
+        **({"scenario": json_safe(scenario)} if scenario is not None else {}),
         "steps": int(steps),
         "target": {
             "state": TARGET_STATE_NAMES[int(target_state)],
@@ -61,8 +69,10 @@ def outcome_dict(
     return out
 
 
-def outcome_from_stats(stats, e: int, *, map_name: str, seed: int, cooperative: bool) -> dict:
-    """Episode e of an ``evolve.stats.EpisodeStats``."""
+def outcome_from_stats(
+    stats, e: int, *, map_name: str, seed: int, cooperative: bool, scenario: dict | None = None
+) -> dict:
+    """Episode e of an ``evolve.stats.EpisodeStats``; ``scenario``: its world settings' record."""
     return outcome_dict(
         map_name=map_name,
         seed=seed,
@@ -75,4 +85,5 @@ def outcome_from_stats(stats, e: int, *, map_name: str, seed: int, cooperative: 
         end_pos_m=stats.end_pos_m[e],
         energy_left=stats.energy_left[e],
         tag_distance_m=np.asarray(stats.tag_distance_m[e]),
+        scenario=scenario,
     )

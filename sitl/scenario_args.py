@@ -5,14 +5,23 @@ parser, one resolved ``Scenario`` (the world settings, the episode seed and a ta
 the commands can never read a flag differently."""
 
 import argparse
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 from shapely.geometry import Point
 
-from maps.loader import free_space
+from maps.loader import MapError, free_space
 from maps.mapdata import MapData
 from sitl.scenario import place_target
-from sitl.settings import WorldSettings, add_world_args, flag_of, unmet_needs, world_flag_values, world_keys
+from sitl.settings import (
+    WorldSettings,
+    add_world_args,
+    dependents,
+    flag_of,
+    unmet_needs,
+    world_flag_values,
+    world_keys,
+)
 
 
 class ScenarioError(ValueError):
@@ -54,9 +63,15 @@ def _xy(text: str) -> tuple[float, float]:
     return x, y
 
 
-def add_scenario_args(parser: argparse.ArgumentParser, *, map_default: str | None = "downtown") -> None:
-    g = parser.add_argument_group("scenario")
-    add_world_args(g, map_default=map_default)
+def add_scenario_args(
+    parser: argparse.ArgumentParser, *, map_default: str | None = "downtown", from_genome: bool = False
+) -> None:
+    """The scenario flags; ``from_genome``: of a command that flies a genome file, where a flag not
+    given takes the genome's recorded value (``scenario_with_genome``)."""
+    g = parser.add_argument_group(
+        "scenario (default: the genome file's, as it was evolved)" if from_genome else "scenario"
+    )
+    add_world_args(g, map_default=map_default, from_genome=from_genome)
     g.add_argument(
         "--seed",
         type=int,
@@ -75,9 +90,14 @@ def add_scenario_args(parser: argparse.ArgumentParser, *, map_default: str | Non
 def world_from_args(args: argparse.Namespace, map_override: str | None = None) -> WorldSettings:
     """The world settings of the flags in ``args`` (``add_world_args``), checked with the flags'
     names in the messages; the map is loaded."""
-    keys = world_flag_values(args)
+    keys = {k: v for k, v in world_flag_values(args).items() if v is not None}  # None: not given
     if map_override:
         keys["map"] = map_override
+    return _world_of(keys)
+
+
+def _world_of(keys: dict[str, Any]) -> WorldSettings:
+    """The world settings of these keys (by the flags' rules), with the flags' names in the messages."""
     if keys.get("map") is None:
         raise ScenarioError("no map given (--map)")
     divisor = keys.get("evader_speed_divisor")
@@ -118,3 +138,77 @@ def scenario_for(world: WorldSettings, seed: int, target_at: tuple[float, float]
 
 def scenario_from_args(args: argparse.Namespace, map_override: str | None = None) -> Scenario:
     return scenario_for(world_from_args(args, map_override), args.seed, args.target_at)
+
+
+@dataclass(frozen=True)
+class GenomeScenario:
+    """The scenario a genome file is flown in, and what a command says about it (on stderr)."""
+
+    scenario: Scenario
+    line: str  # "scenario from FILE: map plain (sha256 1a2b…), ..."
+    warnings: list[str] = field(
+        default_factory=list
+    )  # each one line: a flag over a recorded value, a map digest
+
+
+def _shown(value: Any) -> str:
+    return "none" if value is None else f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def scenario_with_genome(
+    args: argparse.Namespace, recorded: dict | None, *, source: str, tag_trigger: str, cooperative: bool
+) -> GenomeScenario:
+    """The scenario of the flags in ``args`` (``add_scenario_args(from_genome=True)``: None = not
+    given) over a genome file's recorded scenario ``recorded`` (its field ``scenario``, a
+    ``WorldSettings.to_record`` object; None for a file from before scenarios were recorded:
+    the keys' defaults, the flags' defaults of before, with the genome's ``tag_trigger`` and
+    ``cooperative`` (its layout), which every genome file has). A flag given with another value
+    than the recorded one wins, with a warning; turning an evader into a fixed target drops the
+    recorded evader keys. The map is looked up by its recorded name; a map of that name whose
+    content digest differs from the recorded one is flown, with a warning naming both digests."""
+    given = {k: v for k, v in world_flag_values(args).items() if v is not None}
+    if recorded is not None:
+        try:
+            base_world = WorldSettings.from_record(recorded)
+        except ValueError as exc:
+            raise ScenarioError(f"{source}: field 'scenario': {exc}") from None
+        base = {f.name: getattr(base_world, f.name) for f in world_keys()}
+    else:
+        base = {f.name: f.default for f in world_keys()}
+    base["tag_trigger"], base["cooperative"] = tag_trigger, bool(cooperative)  # what the genome itself says
+    warnings = []
+    if recorded is not None:
+        for key, value in given.items():
+            if value != base[key]:
+                warnings.append(
+                    f"warning: {flag_of(key)} {_shown(value)} overrides the {key} {_shown(base[key])} "
+                    f"recorded in {source}"
+                )
+    keys = dict(base)
+    if given.get("target", base["target"]) != "evader":
+        for dep in dependents("target"):  # an evader's keys do not carry over to a fixed target
+            keys[dep] = next(f.default for f in world_keys() if f.name == dep)
+    keys.update(given)
+    try:
+        world = _world_of(keys)
+    except MapError as exc:
+        if "map" in given or recorded is None:
+            raise
+        raise ScenarioError(
+            f"{source}: its recorded map {keys['map']!r} cannot be loaded here ({exc}); give --map"
+        ) from None
+    recorded_sha = (recorded or {}).get("map_sha256")
+    found_sha = world.load_map().content_sha256
+    if recorded_sha and "map" not in given and recorded_sha != found_sha:
+        warnings.append(
+            f"warning: map {world.map!r} found here has sha256 {found_sha}, but {source} was evolved on "
+            f"sha256 {recorded_sha}; flying the map found here"
+        )
+    if recorded is None:
+        line = (
+            f"scenario from {source}: not recorded (a genome file from before mavswarm recorded it); "
+            f"flying the flags' scenario: {world.describe()}"
+        )
+    else:
+        line = f"scenario from {source}{' and flags' if warnings else ''}: {world.describe()}"
+    return GenomeScenario(scenario_for(world, args.seed, args.target_at), line, warnings)

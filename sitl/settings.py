@@ -171,8 +171,15 @@ class WorldSettings:
         metavar="M",
     )
     # The experiment file's network.tag_trigger (a key of the genome too: the swarm's autopilots
-    # read it from the genome file).
-    tag_trigger: str = _key("level", check=_tag_trigger)
+    # read it from the genome file, or from this flag, which the launcher passes them).
+    tag_trigger: str = _key(
+        "level",
+        check=_tag_trigger,
+        flag="--tag-trigger",
+        help="when the genome's tag output fires: level (whenever it is high) or rising (only when it "
+        "turns high); the genome file records its own",
+        choices=TAG_TRIGGERS,
+    )
     map_data: Any = field(default=None, compare=False, repr=False)  # maps.mapdata.MapData
 
     def __post_init__(self) -> None:
@@ -214,6 +221,49 @@ class WorldSettings:
     def with_genome(self, genome_file) -> WorldSettings:  # noqa: ANN001 - autopilot.genome_file.GenomeFile
         """The keys a genome file fixes (its tag trigger), taken from its metadata."""
         return self.replace(tag_trigger=genome_file.tag_trigger)
+
+    def to_record(self) -> dict[str, Any]:
+        """The settings as a JSON object: every world key, plus ``map_sha256``, the loaded map's
+        content digest (``MapData.content_sha256``), so that a record names the map it flew even
+        if a file of that name changes. What genome files (field ``scenario``) and outcome.json
+        (key ``scenario``) hold; ``from_record`` reads it back."""
+        out: dict[str, Any] = {f.name: getattr(self, f.name) for f in world_keys()}
+        out["map_sha256"] = self.load_map().content_sha256
+        return out
+
+    @classmethod
+    def from_record(cls, record: dict[str, Any]) -> WorldSettings:
+        """The settings of a ``to_record`` object (the map not loaded, ``map_sha256`` not
+        checked: see ``sitl.scenario_args.scenario_with_genome``). A key this version does not
+        know, or a value its check refuses, is a ValueError naming the key; a key missing (a
+        record of an older version) takes its default, the rule's old behaviour."""
+        known = {f.name for f in world_keys()}
+        unknown = sorted(set(record) - known - {"map_sha256"})
+        if unknown:
+            raise ValueError(f"scenario key {unknown[0]!r} is not one this mavswarm knows")
+        keys = {k: v for k, v in record.items() if k in known}
+        try:
+            return cls(**keys)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"scenario {exc}") from None
+
+    def describe(self) -> str:
+        """The settings in words, for one line of a CLI (map and its digest's first 8 digits, then
+        each key off its default)."""
+        sha = self.load_map().content_sha256[:8] if self.map_data is not None else "?"
+        words = [f"map {self.map} (sha256 {sha}…)"]
+        if self.target == "evader":
+            words.append(
+                f"evader speed/{self.evader_speed_divisor:g}, clearance {self.evader_clearance_m:g} m"
+            )
+        else:
+            words.append("fixed target")
+        words.append(f"beam {self.sonar_beam_deg:g}°" if self.sonar_beam_deg else "rays")
+        if self.cooperative:
+            words.append("cooperative")
+        if self.tag_trigger != "level":
+            words.append(f"tag trigger {self.tag_trigger}")
+        return ", ".join(words)
 
     # ------------------------------------------------------------ use
     def load_map(self):  # noqa: ANN201 - maps.mapdata.MapData
@@ -264,8 +314,11 @@ def world_keys() -> tuple[dataclasses.Field, ...]:
     return tuple(f for f in dataclasses.fields(WorldSettings) if f.name != "map_data")
 
 
-def add_world_args(group, *, map_default: str | None = "downtown") -> None:  # noqa: ANN001 - an argparse group
-    """Every world key that has a flag, as an option of ``group`` (a parser or argument group)."""
+def add_world_args(group, *, map_default: str | None = "downtown", from_genome: bool = False) -> None:  # noqa: ANN001
+    """Every world key that has a flag, as an option of ``group`` (a parser or argument group).
+    ``from_genome``: the flags of a command that flies a genome file, whose recorded scenario is
+    the default: every flag defaults to None ("not given"; ``sitl.scenario_args`` fills it in
+    from the genome, or from the key's default for a file that records none)."""
     for f in world_keys():
         flag = f.metadata["flag"]
         if flag is None:
@@ -275,7 +328,13 @@ def add_world_args(group, *, map_default: str | None = "downtown") -> None:  # n
         if isinstance(f.default, bool):
             opts["action"] = "store_true"
         help_text = f.metadata["help"]
-        if f.default is not None or f.name == "map":
+        if from_genome:
+            shown = "on" if default is True else "off" if default is False else default
+            help_text += (
+                f" (default: the genome's, else {shown})" if shown is not None else " (default: the genome's)"
+            ).replace("%", "%%")
+            default = None
+        elif f.default is not None or f.name == "map":
             help_text += " (default: %(default)s)"
         group.add_argument(flag, default=default, help=help_text, **opts)
 

@@ -47,7 +47,7 @@ from sitl.credentials import make_swarm_credentials, pipe_for_child, write_crede
 from sitl.grid_file import save_grid
 from sitl.mavlink_io import DEFAULT_BASE_PORT, load_signing_key, ports_for, swarm_port_span, zenoh_port_for
 from sitl.proc import Stopped, UsageError, child_preexec, run_main
-from sitl.scenario_args import add_scenario_args, scenario_from_args
+from sitl.scenario_args import add_scenario_args, scenario_with_genome
 
 STOP_GRACE_S = 3.0
 RECORD_GRACE_S = 30.0  # the target process and the ground station store what they have
@@ -85,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="G.npz",
         help="the genome file the autopilots fly (mav-gs evolve's best.npz, mav-gs genome random)",
     )
-    add_scenario_args(up)
+    add_scenario_args(up, from_genome=True)
     clock = up.add_mutually_exclusive_group()
     clock.add_argument("--lockstep", action="store_true", help="lockstep steps (the default)")
     clock.add_argument("--realtime", action="store_true", help="wall-clock steps")
@@ -312,15 +312,17 @@ def cmd_up(args: argparse.Namespace) -> int:
         raise UsageError(f"--count must be >= 1, got {args.count}")
     if args.realtime and not args.speedup > 0:
         raise UsageError(f"--speedup must be > 0, got {args.speedup}")
-    sc = scenario_from_args(args)
     gf = load_genome(args.genome)
-    want = 9 if sc.cooperative else 7
-    if gf.layout.n_in != want:
+    if args.cooperative and not gf.cooperative:
         raise GenomeError(
             f"{args.genome}: layout {gf.layout.describe()} does not fit this scenario, which needs "
-            f"{want} inputs ({'cooperative' if sc.cooperative else 'individual'}: "
-            f"{'drop' if want == 7 else 'add'} --cooperative or use another genome)"
+            "9 inputs (cooperative: drop --cooperative or use another genome)"
         )
+    # The genome's recorded scenario, each flag given over it (sitl.scenario_args).
+    gsc = scenario_with_genome(
+        args, gf.scenario, source=args.genome, tag_trigger=gf.tag_trigger, cooperative=gf.cooperative
+    )
+    sc = gsc.scenario
     if not args.lost_timeout > args.command_timeout > 0:
         raise UsageError(
             f"need --lost-timeout > --command-timeout > 0 (a vehicle whose autopilot is silent must "
@@ -362,6 +364,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     grid_path = log_dir / "grid.npz"
     save_grid(grid_path, sc.map_data)
     grid = ["--grid", str(grid_path)]
+    for line in (gsc.line, *gsc.warnings):  # once every input is checked: an error stays one line
+        print(f"mav-swarm: {line}", file=sys.stderr)
     print(
         "mav-swarm: loading the swarm's kernels (a first run compiles them into the cache, "
         "about a minute on two cores)",
@@ -428,7 +432,9 @@ def cmd_up(args: argparse.Namespace) -> int:
                         "--genome",
                         str(Path(args.genome).resolve()),
                         "--map",
-                        args.map,
+                        sc.world.map,
+                        "--tag-trigger",
+                        sc.world.tag_trigger,
                     ]
                     + common
                     + signing
@@ -447,12 +453,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                         "--record",
                         str(record),
                         "--join-barrier",
-                        "--map",
-                        args.map,
-                        "--seed",
-                        str(sc.seed),
                     ]
-                    + (["--cooperative"] if sc.cooperative else [])
+                    + sc.to_argv()  # the scenario, for a record built from trace rows
                     + common
                     + signing,
                     creds=creds["gs"],

@@ -102,7 +102,8 @@ def batch_reference(
     evader_clearance_m: float = 0.0,
     controller: str = "feedforward",
 ):
-    """(outcome dict, Trace) of one episode in the batch evaluator: the parity reference."""
+    """(outcome dict, Trace) of one episode in the batch evaluator: the parity reference (with its
+    scenario, as replay and the swarm record it)."""
     from evolve.evaluator import BatchEvaluator
     from sitl.outcome import outcome_from_stats
     from sitl.scenario import place_target
@@ -119,7 +120,10 @@ def batch_reference(
     )
     tgt = np.array([place_target(map_data, seed) if target_xy is None else target_xy], dtype=np.float64)
     stats, trace = be.evaluate(genome[None, :], [seed], targets=tgt, trace_episodes=[0])
-    return outcome_from_stats(stats, 0, map_name=map_data.name, seed=seed, cooperative=cooperative), trace
+    out = outcome_from_stats(
+        stats, 0, map_name=map_data.name, seed=seed, cooperative=cooperative, scenario=be.world.to_record()
+    )
+    return out, trace
 
 
 @functools.lru_cache(maxsize=1)
