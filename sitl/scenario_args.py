@@ -1,8 +1,13 @@
-"""The scenario options shared by ``mav-gs replay``, ``mav-gs fly`` and ``mav-swarm up``: the world
-keys' flags (``sitl.settings.add_world_args``: --map, --target, --evader-speed-divisor,
---evader-clearance-m, --cooperative, --sonar-beam-deg), --seed and --target-at. One group, one
-parser, one resolved ``Scenario`` (the world settings, the episode seed and a target override), so
-the commands can never read a flag differently."""
+"""The scenario options shared by ``mav-gs replay``, ``mav-gs fly`` and ``mav-swarm up`` (and the
+swarm's processes): the world keys' flags (``sitl.settings.add_world_args``: --map, --target,
+--evader-speed-divisor, --evader-clearance-m, --cooperative, --sonar-beam-deg, --tag-trigger),
+--seed and --target-at. One group, one parser, one resolved ``Scenario`` (the world settings,
+the episode seed and a target override), so the commands can never read a flag differently.
+
+A command that flies a genome file (replay, ``mav-swarm up``) takes the flags with "not given"
+defaults and resolves them over the scenario the file records (``scenario_with_genome``): the
+file's scenario by default, each flag given over it with a warning, a map digest that differs
+warned about, and one line saying what is flown."""
 
 import argparse
 from dataclasses import dataclass, field

@@ -3,7 +3,9 @@
   mav-swarm up --count N --genome G.npz [scenario options of replay] [--lockstep | --realtime
                [--speedup K]] [--base-port P] [--record DIR]
 
-starts the target process (``sitl.arbiter``: zenoh router and step arbiter), N vehicles
+flies the scenario the genome file records (``mav-gs evolve``'s best.npz: the world it was
+evolved in; one line says so, and a scenario flag given over a recorded value is warned about;
+a file that records none flies the flags' defaults), starts the target process (``sitl.arbiter``: zenoh router and step arbiter), N vehicles
 (``mav-sitl``), N autopilots (``mav-autopilot``) and, with ``--record``, the ground station
 (``mav-gs fly``), each as its own OS process under its own zenoh key prefix; prints every
 vehicle's MAVLink port; waits for the episode to end; reports the outcome and writes

@@ -239,3 +239,38 @@ def test_a_scenario_that_contradicts_the_genome_is_refused(tmp_path):
         GenomeError, match=r"bad\.npz: field 'scenario' must be a string holding a JSON object"
     ):
         load_genome(tmp_path / "bad.npz")
+
+
+# ---------------------------------------------------------------------------- the swarm flies it
+@pytest.mark.swarm
+def test_mav_swarm_up_defaults_to_the_genome_s_scenario(tmp_path):
+    """No scenario flag: the target process, the vehicles and the autopilots get the recorded
+    scenario (the outcome the target process writes holds it whole, tag trigger included)."""
+    from tests.conftest import SwarmRun, homing_genome, wait_no_processes
+
+    world = WorldSettings(**EVADER_PLAIN, tag_trigger="rising")
+    lay = layout_for(False)
+    g = save_genome(
+        tmp_path / "g.npz",
+        GenomeFile(
+            genome=homing_genome(False, noise=0.5, seed=1, diagonal_m=world.load_map().diagonal_m),
+            layout=lay,
+            tag_trigger="rising",
+            scenario=world.to_record(),
+        ),
+    )
+    out = tmp_path / "outcome.json"
+    run = SwarmRun(
+        ["--count", "2", "--genome", str(g), "--lockstep", "--max-steps", "20", "--base-port", "0"]
+        + ["--outcome", str(out), "--command-timeout", "20", "--lost-timeout", "40"],
+        tmp_path / "swarm.log",
+    )
+    try:
+        rc, _ = run.wait(timeout=150)
+    finally:
+        run.kill()
+    assert rc == 0, run.stderr()
+    outcome = json.loads(out.read_text())
+    assert outcome["scenario"] == world.to_record() and outcome["map"] == "plain"
+    assert f"mav-swarm: scenario from {g}: map plain (sha256 " in run.stderr()
+    assert not wait_no_processes(str(g))

@@ -31,7 +31,19 @@ def genomes(tmp_path_factory):
         "ind": save_test_genome(d / "ind.npz", homing_genome(False), False),
         "coop": save_test_genome(d / "coop.npz", homing_genome(True), True),
         "junk": _junk(d / "junk.npz"),
+        "lost map": _lost_map(d / "lost-map.npz"),
     }
+
+
+def _lost_map(path):
+    """A genome whose recorded scenario names a map this machine does not have."""
+    from autopilot.genome_file import GenomeFile, save_genome
+    from autopilot.network import layout_for
+
+    lay = layout_for(False)
+    return save_genome(
+        path, GenomeFile(genome=homing_genome(False), layout=lay, scenario={"map": "atlantis"})
+    )
 
 
 def _junk(path):
@@ -54,7 +66,7 @@ def _assert_clean_error(r: subprocess.CompletedProcess, *needles: str) -> None:
         "unknown map",
         "missing genome",
         "not a genome",
-        "wrong layout individual",
+        "recorded map not found",
         "wrong layout cooperative",
         "bad count",
         "bad seed",
@@ -68,7 +80,7 @@ def test_mav_swarm_up_refuses_bad_input(case, genomes, tmp_path):
         "unknown map": ["--genome", str(genomes["ind"]), "--map", "atlantis"],
         "missing genome": ["--genome", str(tmp_path / "nope.npz")],
         "not a genome": ["--genome", str(genomes["junk"])],
-        "wrong layout individual": ["--genome", str(genomes["coop"])],
+        "recorded map not found": ["--genome", str(genomes["lost map"])],
         "wrong layout cooperative": ["--genome", str(genomes["ind"]), "--cooperative"],
         "bad count": ["--genome", str(genomes["ind"]), "--count", "0"],
         "bad seed": ["--genome", str(genomes["ind"]), "--seed", "-3"],
@@ -86,7 +98,7 @@ def test_mav_swarm_up_refuses_bad_input(case, genomes, tmp_path):
         "unknown map": "atlantis",
         "missing genome": "nope.npz",
         "not a genome": "junk.npz",
-        "wrong layout individual": "layout",
+        "recorded map not found": "lost-map.npz: its recorded map 'atlantis' cannot be loaded here",
         "wrong layout cooperative": "layout",
         "bad count": "--count",
         "bad seed": "--seed",
