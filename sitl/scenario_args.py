@@ -151,9 +151,8 @@ class GenomeScenario:
 
     scenario: Scenario
     line: str  # "scenario from FILE: map plain (sha256 1a2b…), ..."
-    warnings: list[str] = field(
-        default_factory=list
-    )  # each one line: a flag over a recorded value, a map digest
+    # Each one line: a flag over a recorded value, a map whose digest is not the recorded one.
+    warnings: list[str] = field(default_factory=list)
 
 
 def _shown(value: Any) -> str:
@@ -169,8 +168,9 @@ def scenario_with_genome(
     the keys' defaults, the flags' defaults of before, with the genome's ``tag_trigger`` and
     ``cooperative`` (its layout), which every genome file has). A flag given with another value
     than the recorded one wins, with a warning; turning an evader into a fixed target drops the
-    recorded evader keys. The map is looked up by its recorded name; a map of that name whose
-    content digest differs from the recorded one is flown, with a warning naming both digests."""
+    recorded evader keys. The map is looked up by its recorded name; a map of that name (given
+    or not) whose content digest differs from the recorded one is flown, with a warning naming
+    both digests."""
     given = {k: v for k, v in world_flag_values(args).items() if v is not None}
     if recorded is not None:
         try:
@@ -202,9 +202,10 @@ def scenario_with_genome(
         raise ScenarioError(
             f"{source}: its recorded map {keys['map']!r} cannot be loaded here ({exc}); give --map"
         ) from None
+    overridden = bool(warnings)
     recorded_sha = (recorded or {}).get("map_sha256")
     found_sha = world.load_map().content_sha256
-    if recorded_sha and "map" not in given and recorded_sha != found_sha:
+    if recorded_sha and world.map == base["map"] and recorded_sha != found_sha:  # that name, given or not
         warnings.append(
             f"warning: map {world.map!r} found here has sha256 {found_sha}, but {source} was evolved on "
             f"sha256 {recorded_sha}; flying the map found here"
@@ -215,5 +216,5 @@ def scenario_with_genome(
             f"flying the flags' scenario: {world.describe()}"
         )
     else:
-        line = f"scenario from {source}{' and flags' if warnings else ''}: {world.describe()}"
+        line = f"scenario from {source}{' and flags' if overridden else ''}: {world.describe()}"
     return GenomeScenario(scenario_for(world, args.seed, args.target_at), line, warnings)

@@ -177,7 +177,7 @@ class WorldSettings:
         check=_tag_trigger,
         flag="--tag-trigger",
         help="when the genome's tag output fires: level (whenever it is high) or rising (only when it "
-        "turns high); the genome file records its own",
+        "turns high)",
         choices=TAG_TRIGGERS,
     )
     map_data: Any = field(default=None, compare=False, repr=False)  # maps.mapdata.MapData

@@ -167,8 +167,11 @@ def test_a_map_whose_content_differs_from_the_recorded_digest_warns_naming_both(
         f"warning: map 'plain' found here has sha256 {now}, but g.npz was evolved on sha256 {'ab' * 32}; "
         "flying the map found here"
     ]
-    # A --map given names the map to fly (equal to the recorded name: no override either).
-    assert _resolve(["--map", "plain"], rec).warnings == []
+    assert gs.line.startswith("scenario from g.npz: map plain")  # no flag overrides anything
+    assert _resolve(["--map", "plain"], rec).warnings == gs.warnings  # the same name given: the same map
+    assert _resolve(["--map", "downtown"], rec).warnings == [
+        "warning: --map downtown overrides the map plain recorded in g.npz"
+    ]
 
 
 def test_a_recorded_map_that_is_not_found_is_one_error_naming_the_genome():
