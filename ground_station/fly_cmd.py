@@ -10,7 +10,9 @@ prints the outcome and stops. Started after the swarm, it records the rest of th
 Interrupted (Ctrl-C, SIGTERM, or its launcher gone) it still writes the record: the target
 process's own interrupted outcome if it comes within a moment, else one built from the per-step
 trace rows it has received (``sitl.bus.TraceRowMsg``), with ``"interrupted": {"step": k, "by":
-...}`` and flight.rrd up to that state; it exits 130 (SIGINT) or 143."""
+...}`` and flight.rrd up to that state; it exits 130 (SIGINT) or 143. The target process's outcome
+carries the scenario flown; a record built from the trace rows takes it from the scenario flags
+(``mav-swarm up`` passes the swarm's)."""
 
 from __future__ import annotations
 

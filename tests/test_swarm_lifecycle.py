@@ -195,7 +195,11 @@ def test_dead_target_process_leaves_the_record_of_the_steps_it_published(long_ge
     finally:
         run.kill()
     assert "target process exit -9" in run.stderr()
-    _check_interrupted_record(rec, "target process lost (exit -9)", 8)
+    out = _check_interrupted_record(rec, "target process lost (exit -9)", 8)
+    # Built by the ground station from the trace rows: the scenario from the flags the launcher gave it.
+    from sitl.settings import WorldSettings
+
+    assert out["scenario"] == WorldSettings(map="downtown").to_record()
 
 
 def test_launcher_killed_while_starting_takes_every_child(long_genome, tmp_path):
