@@ -69,6 +69,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from sitl.params import TEAM_SIZE
 from sitl.settings import WorldSettings, dependents, unmet_needs, world_keys
 
 TARGET_MODES = ("fixed", "evader")
@@ -106,6 +107,9 @@ RUNS_MAX = 1_000  # the paper's 10, x 100: a report holds every run's history (1
 # Each recorded flight's genome is kept in memory and in every checkpoint, and every flight is
 # flown again when a run resumes; the paper's budget records 21 (5,000 generations, every 250).
 FLIGHTS_MAX = 1_000
+# The per-episode outputs grow with the team: a generation's MAV-episodes are bounded so that
+# the estimate above holds with a team of TEAM_SIZE (population and tests at their bounds).
+MAV_EPISODES_MAX = POPULATION_MAX * TESTS_MAX * TEAM_SIZE
 # Genes move by at most this per mutation; a huge range overflows genes to infinity, and a genome
 # with an infinite gene can be neither flown nor saved (autopilot.genome_file refuses it).
 MUTATION_RANGE_MAX = 1_000.0  # the paper's 0.5, x 2,000
@@ -468,6 +472,13 @@ def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
             f"{source}: 'record.flights_every' = {cfg.record.flights_every} records {flights} flights over "
             f"budget.generations = {cfg.budget.generations}; at most {FLIGHTS_MAX} (each flight's genome is kept "
             "in memory and in every checkpoint)"
+        )
+    mav_episodes = cfg.ga.population * cfg.budget.tests * cfg.world.team_size
+    if mav_episodes > MAV_EPISODES_MAX:
+        raise ConfigError(
+            f"{source}: ga.population x budget.tests x world.team_size = {cfg.ga.population} x "
+            f"{cfg.budget.tests} x {cfg.world.team_size} = {mav_episodes:,} MAV-episodes a generation; "
+            f"at most {MAV_EPISODES_MAX:,} (memory grows with each)"
         )
     fit = cfg.fitness
     if fit.kind not in FITNESS_KINDS:

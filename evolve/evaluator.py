@@ -339,14 +339,16 @@ class BatchEvaluator:
     """Evaluates genomes in one world (``sitl.settings.WorldSettings``). ``evaluate`` is the hot path.
 
     ``world``: the settings, or a loaded map with the world keys as keywords
-    (``WorldSettings.of``: ``cooperative=True``, ``evader_divisor=3.0``, ...)."""
+    (``WorldSettings.of``: ``cooperative=True``, ``evader_divisor=3.0``, ...). The team is
+    ``world.team_size`` MAVs at ``default_starts``; ``team_size`` or ``starts`` given override it
+    (and ``self.world`` then says so)."""
 
     def __init__(
         self,
         world: WorldSettings | MapData,
         *,
         n_hidden: int | None = None,
-        team_size: int = 4,
+        team_size: int | None = None,
         starts: np.ndarray | None = None,
         controller: Controller | str = "feedforward",
         **keys,
@@ -356,6 +358,10 @@ class BatchEvaluator:
                 raise TypeError(f"BatchEvaluator: give the world keys in the settings, not as {sorted(keys)}")
         else:
             world = WorldSettings.of(world, **keys)
+        if starts is not None:
+            team_size = len(starts)
+        if team_size is not None and team_size != world.team_size:  # the settings say what flew
+            world = world.replace(team_size=team_size)
         self.world = world
         self.rules = world.rules()
         self.map_data = world.load_map()
@@ -371,7 +377,7 @@ class BatchEvaluator:
             )
         self.layout = self.controller  # genome_length, neuron_slices, describe
         self.starts = np.ascontiguousarray(
-            default_starts(self.map_data, team_size) if starts is None else starts, dtype=np.float64
+            default_starts(self.map_data, world.team_size) if starts is None else starts, dtype=np.float64
         )
         self.team_size = self.starts.shape[0]
         self._targets: dict[int, tuple[float, float]] = {}

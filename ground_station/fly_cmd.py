@@ -214,7 +214,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--count must be >= 1, got {args.count}")
     if args.join_barrier and not args.prefix:
         raise UserError("--join-barrier needs the swarm's --prefix")
-    world = world_from_args(args)  # checked now, not after a Ctrl-C
+    world = world_from_args(args).replace(team_size=args.count)  # checked now, not after a Ctrl-C
     base = args.base_port if args.base_port is not None else DEFAULT_BASE_PORT
     key = None
     if args.signing_key:

@@ -24,4 +24,5 @@ START_INSET_M = 10.0  # m, default start poses sit this far in from each corner
 TARGET_CLEARANCE_M = 5.0  # m, random targets keep this far from buildings and the map edge
 EARTH_RADIUS_M = 6378137.0  # m, WGS-84 equatorial radius for the local projection
 
-TEAM_SIZE = 4
+TEAM_SIZE = 4  # the paper's team (the default of the world key team_size)
+TEAM_SIZE_MAX = 128  # MAVs in one team (memory grows with it: evolve.config bounds episodes x MAVs)

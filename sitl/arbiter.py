@@ -205,7 +205,7 @@ class Arbiter:
             raise UsageError(f"--max-steps must be >= 1, got {args.max_steps}")
         self.max_steps = min(MAX_STEPS, args.max_steps or MAX_STEPS)
         self.sc = scenario_from_args(args)
-        self.world = self.sc.world
+        self.world = self.sc.world.replace(team_size=args.count)  # the team flown, in its record
         self.rules = self.world.rules()
         self.n = n = args.count
         self.grid = load_grid(args.grid, self.sc.map_data) if args.grid else build_grid(self.sc.map_data)

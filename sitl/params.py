@@ -23,6 +23,7 @@ from maps.constants import (  # noqa: F401
     STEP_S,
     TARGET_CLEARANCE_M,
     TEAM_SIZE,
+    TEAM_SIZE_MAX,
     TEAMMATE_NEARBY_M,
 )
 

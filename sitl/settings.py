@@ -20,10 +20,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import operator
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
-from sitl.params import EVADER_CLEARANCE_MAX_M, SONAR_BEAM_MAX_DEG, STEP_LENGTH_M
+from sitl.params import EVADER_CLEARANCE_MAX_M, SONAR_BEAM_MAX_DEG, STEP_LENGTH_M, TEAM_SIZE, TEAM_SIZE_MAX
 
 TARGET_MODES = ("fixed", "evader")
 TAG_TRIGGERS = ("level", "rising")  # autopilot.network.TAG_TRIGGERS (a test checks they agree)
@@ -61,6 +62,17 @@ def evader_clearance(clearance_m: float) -> float:
             f"evader clearance must be in [0, {EVADER_CLEARANCE_MAX_M:g}] m, got {clearance_m!r}"
         )
     return clearance_m
+
+
+def team_size(n: int) -> int:
+    """``n`` checked as a team size: an integer (Python's or numpy's) in [1, TEAM_SIZE_MAX]."""
+    try:
+        value = operator.index(n)
+    except TypeError:
+        value = None
+    if isinstance(n, bool) or value is None or not 1 <= value <= TEAM_SIZE_MAX:
+        raise ValueError(f"team_size must be an integer in [1, {TEAM_SIZE_MAX}], got {n!r}")
+    return value
 
 
 def _tag_trigger(value: str) -> str:
@@ -170,6 +182,20 @@ class WorldSettings:
         type=float,
         metavar="M",
     )
+    # MAVs in the team. No world flag: the swarm's processes take it as --count, which the
+    # launcher defaults to the genome file's recorded team (sitl.swarm).
+    team_size: int = _key(
+        TEAM_SIZE,
+        check=team_size,
+        toml=dict(
+            kind=int,
+            doc="MAVs in the team: start poses from the map's start_poses for that size if it has them, "
+            "else around the corners; the inputs do not change",
+            lo=1,
+            hi=TEAM_SIZE_MAX,
+            omit_default=True,
+        ),
+    )
     # The experiment file's network.tag_trigger (a key of the genome too: the swarm's autopilots
     # read it from the genome file, or from this flag, which the launcher passes them).
     tag_trigger: str = _key(
@@ -261,6 +287,8 @@ class WorldSettings:
         words.append(f"beam {self.sonar_beam_deg:g}°" if self.sonar_beam_deg else "rays")
         if self.cooperative:
             words.append("cooperative")
+        if self.team_size != TEAM_SIZE:
+            words.append(f"{self.team_size} MAVs")
         if self.tag_trigger != "level":
             words.append(f"tag trigger {self.tag_trigger}")
         return ", ".join(words)

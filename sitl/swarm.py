@@ -89,7 +89,13 @@ def build_parser() -> argparse.ArgumentParser:
             "mav-swarm up --count 4 --genome g.npz --signing-key key.txt --export-credentials creds",
         ),
     )
-    up.add_argument("--count", type=int, default=4, help="MAVs (default %(default)s)")
+    up.add_argument(
+        "--count",
+        type=int,
+        default=None,
+        metavar="N",
+        help="MAVs (default: the team the genome was evolved for, 4 if its file does not record it)",
+    )
     up.add_argument(
         "--genome",
         required=True,
@@ -324,6 +330,20 @@ class Children:
             log.close()
 
 
+def _team_size(args: argparse.Namespace, recorded: dict | None, evolved_for: int) -> list[str]:
+    """Set ``args.count`` to the team the genome was evolved for when --count is not given;
+    the warning when it is given as another size (none for a file that records no team)."""
+    if args.count is None:
+        args.count = evolved_for
+        return []
+    if recorded is not None and "team_size" in recorded and args.count != evolved_for:
+        return [
+            f"warning: --count {args.count} overrides the team of {evolved_for} MAVs that {args.genome} "
+            "was evolved for"
+        ]
+    return []
+
+
 def _gcs_address(text: str | None) -> str | None:
     """``--gcs HOST:PORT`` checked before anything starts (None: not asked for)."""
     if text is None:
@@ -340,7 +360,7 @@ def _py(module: str) -> list[str]:
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    if args.count < 1:
+    if args.count is not None and args.count < 1:
         raise UsageError(f"--count must be >= 1, got {args.count}")
     if args.realtime and not args.speedup > 0:
         raise UsageError(f"--speedup must be > 0, got {args.speedup}")
@@ -356,6 +376,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         args, gf.scenario, source=args.genome, tag_trigger=gf.tag_trigger, cooperative=gf.cooperative
     )
     sc = gsc.scenario
+    team_warnings = _team_size(args, gf.scenario, sc.world.team_size)
     if not args.lost_timeout > args.command_timeout > 0:
         raise UsageError(
             f"need --lost-timeout > --command-timeout > 0 (a vehicle whose autopilot is silent must "
@@ -397,7 +418,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     grid_path = log_dir / "grid.npz"
     save_grid(grid_path, sc.map_data)
     grid = ["--grid", str(grid_path)]
-    for line in (gsc.line, *gsc.warnings):  # once every input is checked: an error stays one line
+    # Once every input is checked, so that an error stays the one line printed.
+    for line in (gsc.line, *gsc.warnings, *team_warnings):
         print(f"mav-swarm: {line}", file=sys.stderr)
     print(
         "mav-swarm: loading the swarm's kernels (a first run compiles them into the cache, "

@@ -247,11 +247,12 @@ def test_a_scenario_that_contradicts_the_genome_is_refused(tmp_path):
 # ---------------------------------------------------------------------------- the swarm flies it
 @pytest.mark.swarm
 def test_mav_swarm_up_defaults_to_the_genome_s_scenario(tmp_path):
-    """No scenario flag: the target process, the vehicles and the autopilots get the recorded
-    scenario (the outcome the target process writes holds it whole, tag trigger included)."""
+    """No scenario flag and no --count: the target process, the vehicles and the autopilots get
+    the recorded scenario and team (the outcome the target process writes holds it whole, tag
+    trigger and team size included)."""
     from tests.conftest import SwarmRun, homing_genome, wait_no_processes
 
-    world = WorldSettings(**EVADER_PLAIN, tag_trigger="rising")
+    world = WorldSettings(**EVADER_PLAIN, tag_trigger="rising", team_size=2)  # no --count: 2 MAVs fly
     lay = layout_for(False)
     g = save_genome(
         tmp_path / "g.npz",
@@ -264,7 +265,7 @@ def test_mav_swarm_up_defaults_to_the_genome_s_scenario(tmp_path):
     )
     out = tmp_path / "outcome.json"
     run = SwarmRun(
-        ["--count", "2", "--genome", str(g), "--lockstep", "--max-steps", "20", "--base-port", "0"]
+        ["--genome", str(g), "--lockstep", "--max-steps", "20", "--base-port", "0"]
         + ["--outcome", str(out), "--command-timeout", "20", "--lost-timeout", "40"],
         tmp_path / "swarm.log",
     )
@@ -275,5 +276,6 @@ def test_mav_swarm_up_defaults_to_the_genome_s_scenario(tmp_path):
     assert rc == 0, run.stderr()
     outcome = json.loads(out.read_text())
     assert outcome["scenario"] == world.to_record() and outcome["map"] == "plain"
+    assert len(outcome["mavs"]) == 2  # the team the genome was evolved for
     assert f"mav-swarm: scenario from {g}: map plain (sha256 " in run.stderr()
     assert not wait_no_processes(str(g))

@@ -396,6 +396,26 @@ def build_cases() -> list[Case]:
                 clearance=c,
             )
         )
+    # teams of other sizes (world.team_size) at the start poses of sitl.scenario.default_starts,
+    # individual and cooperative, fixed and fleeing targets; genomes picked (from seeds 3000-3039)
+    # for long flights with several end reasons: 1 MAV reaches the edge at step 68 (a MAV alone at
+    # a corner start has little room); 2 end on a building and the edge; 8 fly the whole 2,336 steps (building, edge, energy); 16 end on the
+    # edge and in two collisions, at step 603
+    for n, coop, div, kind, gseed in (
+        (1, False, None, random_genome, 3019),
+        (2, True, None, random_genome, 3030),
+        (8, False, 3.0, random_genome, 3020),
+        (16, True, 2.0, random_genome, 3016),
+    ):
+        starts = tuple(tuple(float(v) for v in p) for p in default_starts(get_map("downtown"), n))
+        g = kind(coop, gseed)
+        if kind is random_genome:
+            g[out_index(coop)[1]] -= 2.0  # tags less often: longer flights, more MAV-MAV encounters
+        cases.append(
+            _case(
+                f"team-of-{n}-downtown", "downtown", g, 40 + n, cooperative=coop, divisor=div, starts=starts
+            )
+        )
     return cases
 
 
