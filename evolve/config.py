@@ -20,6 +20,8 @@ Schema (every key has the default shown, except ``world.evader_speed_divisor``):
               pairs = 94  immigrants = 5  mutated_neurons = 3
     [budget]  generations = 2500  tests = 4  runs = 10
     [record]  checkpoint_every = 25  flights_every = 250
+    [optimizer] name = "cma_es" | "sep_cma_es" | "openai_es" | "cma_me"  + its hyper-parameters
+              (optional: without it the run uses the GA of [ga]; docs/optimizers.md)
 
 Which GA keys an algorithm reads: "paper" (truncation: the best ``parents`` each make ``copies``
 copies, every gene mutated with probability ``mutation_rate`` by uniform
@@ -63,6 +65,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from evolve.optimizer_params import OPTIMIZER_PARAMS, toml_fields
 from sitl.settings import WorldSettings, dependents, unmet_needs, world_keys
 
 TARGET_MODES = ("fixed", "evader")
@@ -80,6 +83,7 @@ ALGORITHMS = ("paper", "variant_c")
 VARIANT_C_ELITES = 1  # the paper's experiment C keeps exactly one elite
 N_OUTPUTS = 2  # steering and tag
 VARIANTS_DIR = "variants"  # evolve/experiments/variants/: shipped variants, not part of "all"
+OPTIMIZERS_DIR = "optimizers"  # evolve/experiments/optimizers/: other optimizers, not part of "all"
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
@@ -292,6 +296,19 @@ _TOP_KEYS = ("name", "description")
 
 
 @dataclass(frozen=True)
+class OptimizerConfig:
+    """The ``[optimizer]`` table: an optimizer of ``evolve.optimizer_params.OPTIMIZER_PARAMS`` and
+    every one of its hyper-parameters, (key, value) in the params class's order."""
+
+    name: str
+    settings: tuple[tuple[str, Any], ...]
+
+    def params(self, population: int) -> Any:
+        """The optimizer's params object for ``population`` genomes per generation."""
+        return OPTIMIZER_PARAMS[self.name](pop_size=population, **dict(self.settings))
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """A resolved experiment: every key has its value; compare two with ``==``."""
 
@@ -303,6 +320,7 @@ class ExperimentConfig:
     ga: GAConfig = field(default_factory=GAConfig)
     budget: BudgetConfig = field(default_factory=BudgetConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
+    optimizer: OptimizerConfig | None = None  # None: the GA of [ga] (every run made before the key)
 
     @property
     def n_inputs(self) -> int:
@@ -407,6 +425,46 @@ def _build_section(source: str, section: str, table: Any, record: bool = False) 
     return cls(**values)
 
 
+def _build_optimizer(source: str, table: Any) -> OptimizerConfig:
+    """The ``[optimizer]`` table checked like every other: ``name`` required, then only that
+    optimizer's keys (each checked by its ``metadata["toml"]``), absent ones at their defaults."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{source}: 'optimizer' must be a table ([optimizer]), got {_describe(table)}")
+    if "name" not in table:
+        raise ConfigError(f"{source}: 'optimizer.name' is required (one of {', '.join(OPTIMIZER_PARAMS)})")
+    name = _check_value(
+        source, "optimizer.name", table["name"], _Spec(str, "optimizer", choices=tuple(OPTIMIZER_PARAMS))
+    )
+    specs = {f.name: (f.default, _Spec(**f.metadata["toml"])) for f in toml_fields(OPTIMIZER_PARAMS[name])}
+    keys = ("name", *specs)
+    for key in table:
+        if key not in keys:
+            raise _unknown(source, f"optimizer.{key}", key, keys)
+    settings = tuple(
+        (k, _check_value(source, f"optimizer.{k}", table[k], spec) if k in table else default)
+        for k, (default, spec) in specs.items()
+    )
+    return OptimizerConfig(name, settings)
+
+
+def _check_optimizer(source: str, cfg: ExperimentConfig) -> None:
+    """An ``[optimizer]`` reads ga.population only: another [ga] key off its default is refused."""
+    opt = cfg.optimizer
+    assert opt is not None
+    for f in dataclasses.fields(GAConfig):
+        if f.name != "population" and getattr(cfg.ga, f.name) != f.default:
+            raise ConfigError(
+                f"{source}: 'ga.{f.name}' is read only by the GA; [optimizer] '{opt.name}' reads "
+                "ga.population alone (leave the other [ga] keys out)"
+            )
+    try:
+        opt.params(cfg.ga.population)
+    except ValueError as exc:
+        raise ConfigError(
+            f"{source}: [optimizer] '{opt.name}' with ga.population = {cfg.ga.population}: {exc}"
+        ) from None
+
+
 def recorded_flights(generations: int, flights_every: int) -> int:
     """How many best-team flights a run records: generations 0, every, 2 * every, ... and the last
     one (``evolve.trainer``); only the last when ``flights_every`` is 0."""
@@ -452,6 +510,9 @@ def _check_consistency(source: str, cfg: ExperimentConfig) -> None:
                     f"fitness.beta_of = 'closest_tag' (the {fit.kind} fitness defaults to "
                     f"'{DEFAULT_BETA_OF[fit.kind]}')"
                 )
+    if cfg.optimizer is not None:
+        _check_optimizer(source, cfg)
+        return
     if ga.algorithm == "paper":
         if ga.parents > ga.population:
             raise ConfigError(
@@ -487,7 +548,7 @@ def experiment_from_dict(
     """Check a parsed TOML document and resolve it; ``source`` names it in error messages and
     ``default_name`` is the name when the document has none (a file's stem). ``record``: the
     document is a run's config.toml, whose absent keys keep their legacy meaning (module docstring)."""
-    allowed = _TOP_KEYS + tuple(_SECTIONS)
+    allowed = (*_TOP_KEYS, *_SECTIONS, "optimizer")
     for key in data:
         if key not in allowed:
             raise _unknown(source, key, key, allowed)
@@ -501,7 +562,8 @@ def experiment_from_dict(
         )
     description = _check_value(source, "description", data.get("description", ""), _Spec(str, "description"))
     sections = {sec: _build_section(source, sec, data.get(sec, {}), record) for sec in _SECTIONS}
-    cfg = ExperimentConfig(name=name, description=description, **sections)
+    optimizer = _build_optimizer(source, data["optimizer"]) if "optimizer" in data else None
+    cfg = ExperimentConfig(name=name, description=description, **sections, optimizer=optimizer)
     _check_consistency(source, cfg)
     return cfg
 
@@ -548,7 +610,7 @@ def load_experiment(name_or_path: str | Path) -> ExperimentConfig:
         except (OSError, UnicodeDecodeError) as exc:
             raise ConfigError(f"{path}: cannot read: {exc}") from None
         return loads_experiment(text, source=str(path), default_name=path.stem)
-    shipped = {**_packaged_files(VARIANTS_DIR), **_packaged_files()}
+    shipped = {**_packaged_files(OPTIMIZERS_DIR), **_packaged_files(VARIANTS_DIR), **_packaged_files()}
     if text_name not in shipped:
         guess = _suggest(text_name, list(shipped))
         hint = f"did you mean '{guess}'? " if guess else ""
@@ -573,11 +635,22 @@ def list_variants() -> list[tuple[str, str]]:
     ]
 
 
+def list_optimizer_experiments() -> list[tuple[str, str]]:
+    """(name, description) of every shipped experiment with an ``[optimizer]``
+    (``experiments/optimizers/``): a paper experiment flown with an optimizer from a library."""
+    return [
+        (cfg.name, cfg.description)
+        for cfg in (load_experiment(stem) for stem in _packaged_files(OPTIMIZERS_DIR))
+    ]
+
+
 def to_dict(cfg: ExperimentConfig) -> dict[str, Any]:
     """The config as a TOML-shaped dict (sections as sub-dicts); unset optional keys are left out."""
     out: dict[str, Any] = {"name": cfg.name, "description": cfg.description}
     for sec in _SECTIONS:
         out[sec] = {k: v for k, v in dataclasses.asdict(getattr(cfg, sec)).items() if v is not None}
+    if cfg.optimizer is not None:
+        out["optimizer"] = {"name": cfg.optimizer.name, **dict(cfg.optimizer.settings)}
     return out
 
 
@@ -620,6 +693,10 @@ def to_toml(cfg: ExperimentConfig) -> str:
                 lines.append(f"# {f.name} = (not set)  # {doc}")
             else:
                 lines.append(f"{f.name} = {_toml_value(value)}  # {doc}")
+    if cfg.optimizer is not None:  # absent for the GA: every earlier record keeps its bytes
+        lines += ["", "[optimizer]", f"name = {_toml_value(cfg.optimizer.name)}"]
+        docs = {f.name: f.metadata["toml"]["doc"] for f in toml_fields(OPTIMIZER_PARAMS[cfg.optimizer.name])}
+        lines += [f"{k} = {_toml_value(v)}  # {docs[k]}" for k, v in cfg.optimizer.settings]
     return "\n".join(lines) + "\n"
 
 

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import ClassVar, Protocol
 
 import numpy as np
@@ -218,6 +218,11 @@ class OptState:
                   score, not necessarily the best genome: re-evaluate it before trusting it.
     best_fitness: its fitness; -inf until a finite fitness has been seen.
     nan_count:    NaN fitness values received over all tells.
+    library:      "" for the GAs of this module; for an optimizer from a library
+                  (``evolve.library_optimizers``) the library and version that wrote
+                  ``library_state``, e.g. "cma 4.6.0".
+    library_state: (B,) uint8, the library's own optimizer object, pickled after it asked for
+                  ``population`` (empty for the GAs). See docs/optimizers.md, "Checkpoints".
     """
 
     population: np.ndarray
@@ -226,10 +231,20 @@ class OptState:
     best_genome: np.ndarray
     best_fitness: float
     nan_count: int
+    library: str = ""
+    library_state: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint8))
 
 
 _ARRAY_FIELDS = ("population", "fitness", "best_genome")
 _SCALAR_FIELDS = {"generation": np.int64, "best_fitness": np.float64, "nan_count": np.int64}
+# Written only for a library optimizer, so that the GAs' checkpoints keep their keys and bytes.
+_LIBRARY_FIELDS = ("library", "library_state")
+
+
+class OptimizerStateError(ValueError):
+    """A checkpointed state that this optimizer cannot continue (another library or version)."""
+
+    user_facing = True
 
 
 def state_to_dict(state: OptState) -> dict[str, np.ndarray]:
@@ -237,6 +252,9 @@ def state_to_dict(state: OptState) -> dict[str, np.ndarray]:
     d = {name: np.array(getattr(state, name), dtype=np.float64) for name in _ARRAY_FIELDS}
     for name, dtype in _SCALAR_FIELDS.items():
         d[name] = np.array(getattr(state, name), dtype=dtype)
+    if state.library:
+        d["library"] = np.array(state.library)
+        d["library_state"] = np.array(state.library_state, dtype=np.uint8)
     return d
 
 
@@ -247,6 +265,8 @@ def state_from_dict(d: Mapping[str, np.ndarray]) -> OptState:
     """
     expected = set(_ARRAY_FIELDS) | set(_SCALAR_FIELDS)
     keys = set(d.keys())
+    if keys & set(_LIBRARY_FIELDS):
+        expected |= set(_LIBRARY_FIELDS)
     if keys != expected:
         raise ValueError(
             f"optimizer state: missing keys {sorted(expected - keys)}, unknown keys {sorted(keys - expected)}"
@@ -263,6 +283,12 @@ def state_from_dict(d: Mapping[str, np.ndarray]) -> OptState:
             f"optimizer state: inconsistent shapes population {population.shape}, "
             f"fitness {fitness.shape}, best_genome {best_genome.shape}"
         )
+    library = {}
+    if "library" in d:
+        library = {
+            "library": str(d["library"]),
+            "library_state": np.array(d["library_state"], dtype=np.uint8).reshape(-1),
+        }
     return OptState(
         population=population,
         fitness=fitness,
@@ -270,6 +296,7 @@ def state_from_dict(d: Mapping[str, np.ndarray]) -> OptState:
         best_genome=best_genome,
         best_fitness=float(d["best_fitness"]),
         nan_count=int(d["nan_count"]),
+        **library,
     )
 
 
@@ -291,10 +318,15 @@ class Optimizer(abc.ABC):
 
     Construct with (params, genome_length, neuron_slices, run_seed); run_seed is a non-negative
     int. `ask` and `tell` are pure: neither modifies the state it is given.
+
+    descriptor_count: how many behaviour descriptors per genome `tell` needs (a quality-diversity
+    method: `tell(state, fitness, descriptors)` with descriptors (pop, descriptor_count)); 0 for
+    the others, which ignore them.
     """
 
     params_class: ClassVar[type]
     params: _Params
+    descriptor_count: ClassVar[int] = 0
 
     def __init__(self, params: _Params, genome_length: int, neuron_slices: np.ndarray, run_seed: int) -> None:
         if not isinstance(params, self.params_class):
@@ -337,15 +369,27 @@ class Optimizer(abc.ABC):
         self._check_state(state)
         return state.population.copy()
 
-    def tell(self, state: OptState, fitness: np.ndarray) -> OptState:
-        """Take the fitness of ask(state), shape (pop,); return the state of generation + 1."""
+    def tell(self, state: OptState, fitness: np.ndarray, descriptors: np.ndarray | None = None) -> OptState:
+        """Take the fitness of ask(state), shape (pop,); return the state of generation + 1.
+
+        descriptors: (pop, descriptor_count) float64 behaviour descriptors of ask(state), needed
+        only when ``descriptor_count`` > 0 (ignored otherwise).
+        """
         self._check_state(state)
         f, n_nan = sanitize_fitness(fitness, self.pop_size)
+        if self.descriptor_count:
+            descriptors = np.array(descriptors, dtype=np.float64) if descriptors is not None else None
+            if descriptors is None or descriptors.shape != (self.pop_size, self.descriptor_count):
+                got = "none" if descriptors is None else f"shape {descriptors.shape}"
+                raise ValueError(
+                    f"{type(self).__name__}.tell needs descriptors of shape "
+                    f"({self.pop_size}, {self.descriptor_count}), got {got}"
+                )
         best_genome, best_fitness = state.best_genome, state.best_fitness
         i_best = int(np.argmax(f))  # first index of the maximum: ties go to the lower index
         if f[i_best] > best_fitness:
             best_genome, best_fitness = state.population[i_best].copy(), float(f[i_best])
-        population = self._next_population(state.population, f, state.generation)
+        population, library_state = self._advance(state, f, descriptors)
         return OptState(
             population=population,
             fitness=f,
@@ -353,17 +397,37 @@ class Optimizer(abc.ABC):
             best_genome=best_genome.copy(),
             best_fitness=best_fitness,
             nan_count=state.nan_count + n_nan,
+            library=state.library,
+            library_state=library_state,
         )
 
-    @abc.abstractmethod
+    def _advance(
+        self, state: OptState, fitness: np.ndarray, descriptors: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(population of generation + 1, library state); the GAs keep no library state."""
+        return self._next_population(state.population, fitness, state.generation), state.library_state
+
     def _next_population(self, population: np.ndarray, fitness: np.ndarray, generation: int) -> np.ndarray:
         """Population of generation + 1, shape (pop, G), from the ranked fitness (pop,), no NaN."""
+        raise NotImplementedError(f"{type(self).__name__} writes _next_population or _advance")
+
+    @property
+    def library(self) -> str:
+        """What a state's ``library`` must say (OptState): "" for the GAs of this module."""
+        return ""
 
     def _check_state(self, state: OptState) -> None:
         if state.population.shape != (self.pop_size, self.genome_length):
             raise ValueError(
                 f"state population has shape {state.population.shape}, "
                 f"this optimizer expects ({self.pop_size}, {self.genome_length})"
+            )
+        if state.library != self.library:
+            wrote = f"'{state.library}'" if state.library else "this project's own GA"
+            now = f"'{self.library}'" if self.library else "this project's own GA"
+            raise OptimizerStateError(
+                f"the optimizer state (checkpoint) was written by {wrote}; this optimizer is {now}: "
+                "resume with the library version the run was started with, or start the run over"
             )
 
 

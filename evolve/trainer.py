@@ -57,8 +57,10 @@ from autopilot.genome_file import GenomeFile, save_genome
 from autopilot.network import Layout, layout_for
 from evolve import run_dir as rd
 from evolve.config import ExperimentConfig, to_toml, world_settings
+from evolve.descriptors import team_descriptors
 from evolve.evaluator import BatchEvaluator, Trace
 from evolve.fitness import FitnessFn, fitness_for, team_summary
+from evolve.library_optimizers import make_library_optimizer
 from evolve.optimizers import (
     Optimizer,
     OptState,
@@ -78,9 +80,15 @@ from sitl.outcome import outcome_from_stats
 # The parts and one generation
 # ----------------------------------------------------------------------------------------------
 def make_optimizer(cfg: ExperimentConfig, layout: Controller, run_seed: int) -> Optimizer:
-    """The optimizer that ``cfg.ga`` names, for genomes of the controller ``layout``."""
+    """The optimizer that ``cfg.optimizer`` names, else the GA of ``cfg.ga``, for genomes of the
+    controller ``layout``."""
     ga = cfg.ga
     slices = layout.neuron_slices()
+    if cfg.optimizer is not None:
+        opt = cfg.optimizer
+        return make_library_optimizer(
+            opt.name, dict(opt.settings), ga.population, layout.genome_length, slices, run_seed
+        )
     if ga.algorithm == "paper":
         params = PaperGAParams(
             pop_size=ga.population,
@@ -300,6 +308,8 @@ def _versions() -> dict[str, str | None]:
         "numba": _version("numba"),
         "llvmlite": _version("llvmlite"),
         "rerun-sdk": _version("rerun-sdk"),
+        "cma": _version("cma"),
+        "ribs": _version("ribs"),
     }
 
 
@@ -467,7 +477,12 @@ class Trainer:
                 while state.generation < n_gen:
                     gres = evaluate_generation(parts, state)
                     t0 = time.perf_counter()
-                    state = parts.optimizer.tell(state, gres.fitness)
+                    descriptors = (
+                        team_descriptors(gres.stats, parts.tests)
+                        if parts.optimizer.descriptor_count
+                        else None
+                    )
+                    state = parts.optimizer.tell(state, gres.fitness, descriptors)
                     t1 = time.perf_counter()
                     g = gres.generation
                     row = history_row(parts, gres, state.best_fitness)

@@ -4,7 +4,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
-"$PY" -m pip install --quiet --disable-pip-version-check -e ".[test,ray]"
+"$PY" -m pip install --quiet --disable-pip-version-check -e ".[test,ray,qd]"
 # MAVProxy, the real MAVLink client the swarm tests attach: --no-deps keeps its GUI stacks out
 # (it needs only pymavlink, installed above, and pyserial).
 "$PY" -m pip install --quiet --disable-pip-version-check --no-deps mavproxy==1.8.75 pyserial
