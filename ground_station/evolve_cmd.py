@@ -22,7 +22,14 @@ import shlex
 import sys
 from pathlib import Path
 
-from evolve.config import ExperimentConfig, list_experiments, list_variants, load_experiment, with_overrides
+from evolve.config import (
+    ExperimentConfig,
+    list_experiments,
+    list_optimizer_experiments,
+    list_variants,
+    load_experiment,
+    with_overrides,
+)
 from sitl.cli_help import FORMATTER, examples
 
 
@@ -94,13 +101,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def cmd_experiments(args: argparse.Namespace) -> int:
-    entries, variants = list_experiments(), list_variants()
-    width = max(len(name) for name, _ in entries + variants)
+    entries, variants, optimizers = list_experiments(), list_variants(), list_optimizer_experiments()
+    width = max(len(name) for name, _ in entries + variants + optimizers)
     for name, description in entries:
         print(f"{name:<{width}}  {description}")
     if variants:
         print("\nVariants (evolve/experiments/variants/; not part of `--experiments all`):")
         for name, description in variants:
+            print(f"{name:<{width}}  {description}")
+    if optimizers:
+        print(
+            "\nOther optimizers (evolve/experiments/optimizers/; docs/optimizers.md; not part of `--experiments all`):"
+        )
+        for name, description in optimizers:
             print(f"{name:<{width}}  {description}")
     return 0
 

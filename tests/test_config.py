@@ -10,6 +10,7 @@ from evolve.config import (
     ConfigError,
     ExperimentConfig,
     list_experiments,
+    list_optimizer_experiments,
     list_variants,
     load_experiment,
     loads_experiment,
@@ -375,11 +376,17 @@ def test_config_error_is_user_facing_value_error():
     assert issubclass(ConfigError, ValueError) and ConfigError.user_facing is True
 
 
-def test_mav_gs_experiments_lists_the_paper_then_the_variants(capsys):
+def test_mav_gs_experiments_lists_the_paper_then_the_variants_then_the_optimizers(capsys):
     from ground_station.cli import main
 
     assert main(["experiments"]) == 0
     out = capsys.readouterr().out.splitlines()
     head = out.index("Variants (evolve/experiments/variants/; not part of `--experiments all`):")
+    opt = out.index(
+        "Other optimizers (evolve/experiments/optimizers/; docs/optimizers.md; not part of `--experiments all`):"
+    )
     assert [line.split()[0] for line in out[:head] if line.strip()] == [n for n, _ in list_experiments()]
-    assert [line.split()[0] for line in out[head + 1 :]] == [n for n, _ in list_variants()]
+    assert [line.split()[0] for line in out[head + 1 : opt] if line.strip()] == [
+        n for n, _ in list_variants()
+    ]
+    assert [line.split()[0] for line in out[opt + 1 :]] == [n for n, _ in list_optimizer_experiments()]
