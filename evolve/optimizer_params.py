@@ -54,7 +54,7 @@ class OpenAIESParams:
     """OpenAI-ES (pyribs ``OpenAIEvolutionStrategy``, after Salimans et al. 2017): mirrored
     Gaussian perturbations of width sigma0 around theta = 0, rank-centred fitness, an Adam step."""
 
-    pop_size: int = 40
+    pop_size: int = 20
     sigma0: float = _toml(
         0.1,
         float,
@@ -64,7 +64,7 @@ class OpenAIESParams:
         hi=100.0,
         hi_why="genes must stay finite",
     )
-    learning_rate: float = _toml(0.05, float, "Adam step size", lo=0.0, lo_open=True, hi=10.0)
+    learning_rate: float = _toml(0.5, float, "Adam step size", lo=0.0, lo_open=True, hi=10.0)
     l2_coeff: float = _toml(0.0, float, "weight decay of the Adam step", lo=0.0, hi=1.0)
 
     def __post_init__(self) -> None:

@@ -61,7 +61,7 @@ def test_kill_9_then_resume_is_byte_identical(name, tmp_path):
 
 # Generations, and the success points the last five generations' population mean must gain over
 # generation 0's. Measured when written (seed 1): see docs/optimizers.md, "Tests".
-LEARN = {"cma_es": (40, 3.0), "sep_cma_es": (40, 5.0), "openai_es": (20, 5.0), "cma_me": (40, 20.0)}
+LEARN = {"cma_es": (40, 7.0), "sep_cma_es": (40, 15.0), "openai_es": (40, 40.0), "cma_me": (40, 25.0)}
 
 
 @pytest.mark.parametrize("name", list(FILES))
