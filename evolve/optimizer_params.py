@@ -36,7 +36,7 @@ class CMAESParams:
 
     pop_size: int = 20
     sigma0: float = _toml(
-        0.5,
+        1.0,
         float,
         "initial step size (standard deviation of every gene's first samples)",
         lo=0.0,
@@ -56,7 +56,7 @@ class OpenAIESParams:
 
     pop_size: int = 20
     sigma0: float = _toml(
-        0.1,
+        0.5,
         float,
         "perturbation width (standard deviation)",
         lo=0.0,
