@@ -1,14 +1,17 @@
-"""Whole runs with the library optimizers: resume after kill -9 byte-identical, learning on
-prelim-plain, and the comparison harness (bench/optimizers.py) at a smoke budget.
+"""Whole runs with the library optimizers: a crash between checkpoints and a kill -9 each resumed
+byte-identical, learning on prelim-plain, and the comparison harness (bench/optimizers.py) at a
+smoke budget.
 
 The kill test drives ``mav-gs evolve`` as tests/test_resume.py does for the GA (polling the run
-directory, never sleeps standing for events), against an uninterrupted in-process run.
+directory, never sleeps standing for events), against an uninterrupted in-process run; the
+crash test runs every optimizer in-process, as test_resume's crash test does the GA's.
 """
 
 from __future__ import annotations
 
 import signal
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -18,9 +21,10 @@ from evolve import run_dir as rd
 from evolve.config import load_experiment, to_toml, with_overrides
 from evolve.optimizer_params import OPTIMIZER_EXTRAS
 from evolve.trainer import Trainer
-from tests.test_resume import TIMEOUT_S, finish, history_rows, start, wait_until
+from tests.test_resume import TIMEOUT_S, history_rows, start
 
 ROOT = Path(__file__).resolve().parents[1]
+START_TIMEOUT_S = 300.0  # a cold process with pyribs on a loaded 2-core machine
 FILES = {
     "cma_es": "prelim-plain-cma-es",
     "sep_cma_es": "prelim-plain-sep-cma-es",
@@ -35,28 +39,71 @@ def shipped(name: str):
     return load_experiment(FILES[name])
 
 
-@pytest.mark.parametrize("name", list(FILES))
-def test_kill_9_then_resume_is_byte_identical(name, tmp_path):
-    """Killed between two checkpoints (generation 10 written, 13+ rows appended), resumed: the
-    history, best team and config end byte-identical to an uninterrupted run."""
-    cfg = with_overrides(
+def small(name: str):
+    return with_overrides(
         shipped(name), name="small", generations=24, tests=2, checkpoint_every=5, flights_every=0
     )
+
+
+def assert_same_results(a: Path, b: Path) -> None:
+    for f in (rd.HISTORY_FILE, rd.BEST_FILE, rd.CONFIG_FILE):
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
+
+
+class Crash(Exception):
+    pass
+
+
+def crash_at(generation: int):
+    def hook(result):
+        if result.generation == generation:
+            raise Crash
+
+    return hook
+
+
+@pytest.mark.parametrize("name", list(FILES))
+def test_crash_between_checkpoints_then_resume_is_byte_identical(name, tmp_path):
+    """A run that dies after generation 13 (checkpoints 5 and 10 written) and is resumed in a fresh
+    Trainer ends byte-identical to an uninterrupted run: the library state in the checkpoint is
+    complete."""
+    cfg = small(name)
+    Trainer(cfg, 5, tmp_path / "ref", handle_sigint=False).run()
+    out = tmp_path / "run"
+    with pytest.raises(Crash):
+        Trainer(cfg, 5, out, handle_sigint=False, on_result=crash_at(13)).run()
+    assert history_rows(out) == 14 and rd.checkpoint_generations(out) == [5, 10]
+    res = Trainer(cfg, 5, out, resume=True, handle_sigint=False).run()
+    assert res.finished and res.resumed_from == 10
+    assert_same_results(tmp_path / "ref", out)
+
+
+# A process start costs the import of the libraries' stacks (tens of seconds on a busy machine;
+# cma_me adds pyribs' numba compilation): one kill test per library. Every optimizer's checkpoint
+# is shown complete by the crash test above.
+@pytest.mark.parametrize("name", ["cma_es", "openai_es"])
+def test_kill_9_then_resume_is_byte_identical(name, tmp_path):
+    """``mav-gs evolve`` killed between two checkpoints (13+ rows, generation 10 the latest),
+    then ``--resume``: history, best team and config byte-identical to an uninterrupted run."""
+    cfg = small(name)
     ref = tmp_path / "ref"
     Trainer(cfg, 5, ref, handle_sigint=False).run()
     toml = tmp_path / "small.toml"
     toml.write_text(to_toml(cfg))
     out = tmp_path / "run"
     proc = start(toml, out, "--seed", "5")
-    wait_until(proc, lambda: history_rows(out) >= 13, "13 history rows")
+    deadline = time.monotonic() + START_TIMEOUT_S
+    while history_rows(out) < 13 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)  # polling the run directory, not waiting out an event
+    assert proc.poll() is None, proc.communicate()[1][-2000:]
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=TIMEOUT_S)
     rows, ckpt = history_rows(out), rd.checkpoint_generations(out)[-1]
-    assert rows < 24 and ckpt < rows, (rows, ckpt)  # killed mid-run, with rows to recompute
-    code, _, err = finish(start(toml, out, "--resume"))
-    assert code == 0, err
-    for f in (rd.HISTORY_FILE, rd.BEST_FILE, rd.CONFIG_FILE):
-        assert (out / f).read_bytes() == (ref / f).read_bytes(), f
+    assert 13 <= rows < 24 and ckpt < rows, (rows, ckpt)  # killed mid-run, with rows to recompute
+    resumed = start(toml, out, "--resume")
+    _, err = resumed.communicate(timeout=START_TIMEOUT_S)
+    assert resumed.returncode == 0, err
+    assert_same_results(ref, out)
 
 
 # Generations, and the success points the last five generations' population mean must gain over
