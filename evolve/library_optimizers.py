@@ -46,12 +46,18 @@ def library_version(dist: str) -> str:
     return f"{dist} {metadata.version(dist)}"
 
 
+class LibraryMissingError(ValueError):
+    """An optimizer whose library is not installed; the CLI prints it as one line."""
+
+    user_facing = True
+
+
 def require(dist: str, module: str, optimizer: str) -> None:
     """Refuse, in one line, an optimizer whose library is not installed (an optional extra)."""
     if importlib.util.find_spec(module) is None:
         extra = OPTIMIZER_EXTRAS.get(optimizer)
         how = f'pip install -e ".[{extra}]"' if extra else f"pip install {dist}"
-        raise ModuleNotFoundError(f"optimizer '{optimizer}' needs the library {dist}: {how}")
+        raise LibraryMissingError(f"optimizer '{optimizer}' needs the library {dist}: {how}")
 
 
 def finite_told(fitness: np.ndarray) -> np.ndarray:

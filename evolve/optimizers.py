@@ -26,6 +26,11 @@ generation g uses (run_seed, g, STREAM_SELECT / STREAM_CROSSOVER / STREAM_MUTATE
 STREAM_IMMIGRANTS). So `OptState` (arrays and ints only) is a complete checkpoint: a run
 resumed from `state_from_dict(state_to_dict(s))` continues bit for bit without saving generator
 state, and no generator feeds two operators.
+
+Optimizers from libraries (CMA-ES, OpenAI-ES, CMA-ME: ``evolve.library_optimizers``) subclass
+`Optimizer` too; their `OptState` also carries the library's own object, pickled
+(``library_state``), and which library version wrote it (``library``). A quality-diversity
+optimizer (``descriptor_count`` > 0) takes behaviour descriptors in `tell` as well.
 """
 
 from __future__ import annotations

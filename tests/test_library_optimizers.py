@@ -184,6 +184,19 @@ def test_a_state_from_another_library_version_is_refused_in_one_line():
     assert OptimizerStateError.user_facing
 
 
+def test_a_missing_library_is_refused_in_one_line(monkeypatch):
+    """Without pyribs installed, openai_es is refused naming the extra that brings it."""
+    import evolve.library_optimizers as lo
+
+    real = lo.importlib.util.find_spec
+    monkeypatch.setattr(lo.importlib.util, "find_spec", lambda m: None if m == "ribs" else real(m))
+    with pytest.raises(
+        lo.LibraryMissingError, match=r"'openai_es' needs the library ribs: pip install -e \"\.\[qd\]\""
+    ):
+        make_library_optimizer("openai_es", {}, POP, G, SLICES, 0)
+    assert lo.LibraryMissingError.user_facing
+
+
 def test_ga_states_keep_their_checkpoint_keys():
     """A GA's state writes exactly the keys it wrote before library optimizers existed."""
     keys = set(state_to_dict(make("paper_ga").init()))

@@ -92,7 +92,9 @@ def budget_config(cfg: ExperimentConfig, budget: str, *, generations: int | None
         over["generations"] = max(1, round(paper_gens * SHORT_FRACTION))
     elif budget == "smoke":
         over.update(generations=SMOKE_GENERATIONS, tests=SMOKE_TESTS, population=SMOKE_POPULATION)
-        if cfg.ga.algorithm == "paper":
+        if cfg.optimizer is not None:
+            pass  # an [optimizer] reads ga.population alone (docs/optimizers.md)
+        elif cfg.ga.algorithm == "paper":
             over.update(parents=SMOKE_POPULATION // cfg.ga.copies)
         else:
             immigrants = max(1, round(cfg.ga.immigrants * SMOKE_POPULATION / cfg.ga.population))
