@@ -11,6 +11,8 @@ where pyribs is not installed; CI installs it (scripts/setup.sh).
 
 from __future__ import annotations
 
+import importlib.util
+
 import numpy as np
 import pytest
 
@@ -156,7 +158,7 @@ def test_two_runs_interleaved_in_one_process_are_each_unchanged():
     """Runs share no generator: two CMA-ES runs and an OpenAI-ES run advanced alternately, one
     generation each in turn, give the populations each gives alone."""
     names = [("cma_es", 1), ("cma_es", 2), ("sep_cma_es", 1)]
-    if __import__("importlib").util.find_spec("ribs") is not None:
+    if importlib.util.find_spec("ribs") is not None:
         names.append(("openai_es", 1))
     alone = {key: run(make(*key), make(*key).init(), 5)[1] for key in names}
     opts = {key: make(*key) for key in names}
