@@ -40,6 +40,8 @@ def versions() -> dict[str, str | None]:
         "numba": version("numba"),
         "llvmlite": version("llvmlite"),
         "rerun-sdk": version("rerun-sdk"),
+        "cma": version("cma"),
+        "ribs": version("ribs"),
     }
 
 

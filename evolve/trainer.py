@@ -65,8 +65,10 @@ from autopilot.network import Layout, layout_for
 from evolve import provenance as pv
 from evolve import run_dir as rd
 from evolve.config import ConfigError, ExperimentConfig, map_is_file, resolved_map, to_toml, world_settings
+from evolve.descriptors import team_descriptors
 from evolve.evaluator import BatchEvaluator, Trace
 from evolve.fitness import FitnessFn, fitness_for, team_summary
+from evolve.library_optimizers import make_library_optimizer
 from evolve.optimizers import (
     Optimizer,
     OptState,
@@ -86,9 +88,15 @@ from sitl.outcome import outcome_from_stats
 # The parts and one generation
 # ----------------------------------------------------------------------------------------------
 def make_optimizer(cfg: ExperimentConfig, layout: Controller, run_seed: int) -> Optimizer:
-    """The optimizer that ``cfg.ga`` names, for genomes of the controller ``layout``."""
+    """The optimizer that ``cfg.optimizer`` names, else the GA of ``cfg.ga``, for genomes of the
+    controller ``layout``."""
     ga = cfg.ga
     slices = layout.neuron_slices()
+    if cfg.optimizer is not None:
+        opt = cfg.optimizer
+        return make_library_optimizer(
+            opt.name, dict(opt.settings), ga.population, layout.genome_length, slices, run_seed
+        )
     if ga.algorithm == "paper":
         params = PaperGAParams(
             pop_size=ga.population,
@@ -487,7 +495,12 @@ class Trainer:
                     gres = evaluate_generation(parts, state)
                     t0 = time.perf_counter()
                     best_before = state.best_fitness
-                    state = parts.optimizer.tell(state, gres.fitness)
+                    descriptors = (
+                        team_descriptors(gres.stats, parts.tests)
+                        if parts.optimizer.descriptor_count
+                        else None
+                    )
+                    state = parts.optimizer.tell(state, gres.fitness, descriptors)
                     t1 = time.perf_counter()
                     g = gres.generation
                     if state.best_fitness != best_before:  # the optimizer only ever keeps a higher one

@@ -16,6 +16,7 @@ import argparse
 from evolve.config import (
     experiment_paths,
     list_experiments,
+    list_optimizer_experiments,
     list_variants,
     load_experiment,
     to_toml,
@@ -68,15 +69,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def cmd_experiments(args: argparse.Namespace) -> int:
-    entries, variants = list_experiments(), list_variants()
+    entries, variants, optimizers = list_experiments(), list_variants(), list_optimizer_experiments()
     paths = dict(experiment_paths()) if args.paths else {}
-    width = max(len(name) for name, _ in entries + variants)
-    for name, description in entries:
-        print(f"{name:<{width}}  {paths[name]}" if args.paths else f"{name:<{width}}  {description}")
+    width = max(len(name) for name, _ in entries + variants + optimizers)
+
+    def show(group: list[tuple[str, str]]) -> None:
+        for name, description in group:
+            print(f"{name:<{width}}  {paths[name]}" if args.paths else f"{name:<{width}}  {description}")
+
+    show(entries)
     if variants:
         print("\nVariants (evolve/experiments/variants/; not part of `--experiments all`):")
-        for name, description in variants:
-            print(f"{name:<{width}}  {paths[name]}" if args.paths else f"{name:<{width}}  {description}")
+        show(variants)
+    if optimizers:
+        print(
+            "\nOther optimizers (evolve/experiments/optimizers/; docs/optimizers.md; not part of `--experiments all`):"
+        )
+        show(optimizers)
     return 0
 
 
