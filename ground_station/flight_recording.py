@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import uuid
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -387,8 +388,15 @@ def outcome_json(outcome: Mapping[str, Any]) -> str:
     return json.dumps(outcome, indent=2, default=_json_default)
 
 
+def app_id(name: str) -> str:
+    """``name`` as a rerun application id: rerun 0.41 takes letters, digits, spaces, '-', '_' and ':'
+    and rewrites any other character (with a warning on stderr and a hash appended), so each of
+    those becomes '-' here, quietly and the same way every time."""
+    return re.sub(r"[^A-Za-z0-9 _:-]", "-", name)
+
+
 def new_stream(application_id: str, recording_id: str) -> rr.RecordingStream:
-    rec = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
+    rec = rr.RecordingStream(app_id(application_id), recording_id=recording_id, send_properties=False)
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
     return rec

@@ -428,3 +428,15 @@ def test_closed_recorder_refuses(tmp_path, downtown):
     with pytest.raises(RuntimeError, match="closed"):
         rec.log_generation(0, {"best_fitness": 1.0})
     assert Rrd(tmp_path / "e.rrd").recordings[0].recording_id == "fixed"
+
+
+def test_application_ids_need_no_migration_by_rerun():
+    """rerun rewrites an application id with '.', '/', '(' ... (warning on stderr, hash appended):
+    ours keep only what it takes, so a report's flights print no warnings."""
+    import re
+
+    from ground_station.flight_recording import app_id
+
+    got = app_id("mavswarm flight prelim-plain: best team (run s9), fresh placement 1.5/2")
+    assert got == "mavswarm flight prelim-plain: best team -run s9-- fresh placement 1-5-2"
+    assert re.fullmatch(r"[A-Za-z0-9 _:-]+", got)
