@@ -13,7 +13,7 @@ every team sees the same seeds (the same target placements and random draws).
 """
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba as nb
 import numpy as np
@@ -23,96 +23,96 @@ from autopilot.controller import Controller, make_controller
 from autopilot.inputs import encode_inputs, teammate_nearby
 from autopilot.network import decide, layout_for, padded_team, tag_fires
 from evolve.stats import EpisodeStats
-from maps.jit import kernel, parallel_kernel
+from maps.jit import allocating_kernel, kernel, parallel_kernel
 from maps.mapdata import MapData
 from maps.wire import heading_roundtrip_rad, position_roundtrip_m, range_to_cm, turn_roundtrip_rad
 from sitl.geometry import MapGrid, build_grid, heading_sector
-from sitl.params import FLYING, MAX_STEPS, TAGGED, UNTAGGED
+from sitl.params import FLYING, MAX_STEPS, TAGGED
 from sitl.scenario import default_starts, place_target
 from sitl.settings import WorldSettings
-from sitl.world import end_flights, initial_state, sonar_ranges_m, trace_arrays, trace_state, world_step
+from sitl.state import TARGET_STATE, episode_state
+from sitl.world import TraceArrays, end_flights, initial_state, sonar_ranges_m, trace_state, world_step
 
 TWO_PI = 2.0 * math.pi
 PARALLEL_CHUNK = 4  # episodes per work item of the parallel loop
 
 
+class Decide(NamedTuple):
+    """The evaluator's own per-episode scratch for phase 1 (sense and decide), beside the
+    episode's ``sitl.state.EpisodeState``; M = padded_team(N) rows for the controller's step."""
+
+    xw_m: np.ndarray  # (N,) each MAV's position after the wire round trip (its inputs' view)
+    yw_m: np.ndarray  # (N,)
+    prev_high: np.ndarray  # (N,) bool: each MAV's tag output at its previous step (rising trigger)
+    inp: np.ndarray  # (M, n_in) the controller's inputs, one row per flying MAV (zeros past them)
+    out0: np.ndarray  # (M,) its outputs
+    out1: np.ndarray  # (M,)
+    row_mav: np.ndarray  # (M,) int64: the MAV of each row
+
+
+class Outcomes(NamedTuple):
+    """What ``_run_batch`` keeps of each episode e (row e of each array)."""
+
+    reason: np.ndarray  # (E, N) int8
+    end_step: np.ndarray  # (E, N) int32
+    end_pos_m: np.ndarray  # (E, N, 2)
+    energy: np.ndarray  # (E, N)
+    tag_distance_m: np.ndarray  # (E, N)
+    target_state: np.ndarray  # (E,) int8
+    target_pos_m: np.ndarray  # (E, 2)
+    steps: np.ndarray  # (E,) int32
+
+
+@allocating_kernel
+def _decide_scratch(n, m_pad, n_in):
+    return Decide(
+        np.zeros(n),
+        np.zeros(n),
+        np.zeros(n, dtype=np.bool_),
+        np.zeros((m_pad, n_in)),
+        np.zeros(m_pad),
+        np.zeros(m_pad),
+        np.zeros(m_pad, dtype=np.int64),
+    )
+
+
 @kernel
-def _episode(
-    grid,
-    rules,
-    genome,
-    seed,
-    tx0,
-    ty0,
-    starts,
-    spec,
-    out_reason,
-    out_end_step,
-    out_end_pos,
-    out_energy,
-    out_tagdist,
-    tr_slot,
-    tr_pos,
-    tr_heading,
-    tr_reason,
-    tr_ranges,
-    tr_turn,
-    tr_tag,
-    tr_target,
-    tr_tstate,
-    fs,
-    flags,
-    cstate,
-    inp,
-    o0s,
-    o1s,
-    row_mav,
-):
-    """Run one episode to its end; returns (steps, target state, tx, ty). ``rules``: the world
-    settings as the kernels read them (``sitl.settings.WorldRules``: cooperative, the evader's
-    speed and clearance, the sonar beam, the tag trigger). Trace arrays are written at index
-    ``tr_slot`` when it is >= 0. ``spec`` and ``cstate``: the controller's constants and its
-    arrays (``autopilot.controller.alloc``). Scratch (no allocation in a kernel):
-    fs float64 (11, N), flags bool (5, N), and for the controller's step inp (M, n_in) (zeros),
-    o0s, o1s (M,) and row_mav (M,) int64 (the MAV of each row: only flying MAVs get one), with
-    M = padded_team(N)."""
+def _episode(grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec, tr_slot, tr):
+    """Run one episode in ``st`` (``sitl.state.EpisodeState``, any content) from state 0 to its
+    end; returns its steps. ``rules``: the world settings as the kernels read them
+    (``sitl.settings.WorldRules``: cooperative, the evader's speed and clearance, the sonar beam,
+    the tag trigger). ``spec`` and ``cstate``: the controller's constants and its arrays
+    (``autopilot.controller.alloc``); ``dec``: ``Decide`` scratch (no allocation in a kernel).
+    Trace arrays ``tr`` (``sitl.world.TraceArrays``) are written at index ``tr_slot`` when it
+    is >= 0."""
     n = starts.shape[0]
     lat0 = grid.origin_lat_deg
     lon0 = grid.origin_lon_deg
     cooperative = rules.cooperative
     ctl.prepare(spec, genome, cstate)
-    x = fs[0]
-    y = fs[1]
-    hd = fs[2]
-    sh = fs[3]
-    ch = fs[4]
-    energy = fs[5]
-    xw = fs[6]
-    yw = fs[7]
-    turns = fs[8]
-    x0 = fs[9]
-    y0 = fs[10]
-    flying = flags[0]
-    tags = flags[1]
-    moved = flags[2]
-    hit = flags[3]
-    prev_high = flags[4]  # each MAV's tag output at its previous step (rising trigger)
-    reason = out_reason
-    end_step = out_end_step
-    tagdist = out_tagdist
-    initial_state(starts, x, y, hd, sh, ch, energy, reason, end_step, tagdist)
+    x = st.x_m
+    y = st.y_m
+    hd = st.heading_rad
+    sh = st.sin_h
+    ch = st.cos_h
+    reason = st.reason
+    flying = st.flying
+    turns = st.turn_rad
+    tags = st.tag_fired
+    xw = dec.xw_m
+    yw = dec.yw_m
+    prev_high = dec.prev_high
+    inp = dec.inp
+    row_mav = dec.row_mav
+    initial_state(st, starts, target_xy[0], target_xy[1])
     for i in range(n):
-        turns[i] = 0.0
-        tags[i] = False
         prev_high[i] = True  # no previous output: counted as high, so rising cannot fire at step 0
-    tx = tx0
-    ty = ty0
-    state = UNTAGGED
-    tagged_step = -1
-    fleeing = -1
     k = 0
     while True:
         # Phase 1: sense and decide, from state k, through the wire.
+        tx = st.target_m[0]
+        ty = st.target_m[1]
+        tagged = st.target[TARGET_STATE] == TAGGED
         for i in range(n):
             flying[i] = reason[i] == FLYING
             if flying[i]:
@@ -123,9 +123,7 @@ def _episode(
             if not flying[i]:
                 tags[i] = False
                 continue
-            m0, m1, m2 = sonar_ranges_m(
-                grid, i, x, y, sh, ch, flying, tx, ty, heading_sector(hd[i]), rules.beam_cos, rules.beam_sin
-            )
+            m0, m1, m2 = sonar_ranges_m(grid, st, i, heading_sector(hd[i]), rules.beam_cos, rules.beam_sin)
             r0 = range_to_cm(m0)
             r1 = range_to_cm(m1)
             r2 = range_to_cm(m2)
@@ -143,161 +141,83 @@ def _episode(
                 r2,
                 grid.diagonal_m,
                 cooperative,
-                state == TAGGED,
+                tagged,
                 near,
                 inp[rows],
             )
             row_mav[rows] = i
             rows += 1
             if tr_slot >= 0:
-                tr_ranges[tr_slot, k, i, 0] = r0
-                tr_ranges[tr_slot, k, i, 1] = r1
-                tr_ranges[tr_slot, k, i, 2] = r2
+                tr.ranges_cm[tr_slot, k, i, 0] = r0
+                tr.ranges_cm[tr_slot, k, i, 1] = r1
+                tr.ranges_cm[tr_slot, k, i, 2] = r2
         # The flying MAVs' controllers at once, one row each.
-        ctl.step(spec, cstate, rows, row_mav, inp, o0s, o1s)
+        ctl.step(spec, cstate, rows, row_mav, inp, dec.out0, dec.out1)
         for r in range(rows):
             i = row_mav[r]
-            turn, high = decide(o0s[r], o1s[r])
+            turn, high = decide(dec.out0[r], dec.out1[r])
             tag = tag_fires(high, prev_high[i], rules.tag_rising)
             prev_high[i] = high
             turns[i] = turn_roundtrip_rad(turn)
             tags[i] = tag
             if tr_slot >= 0:
-                tr_turn[tr_slot, k, i] = turns[i]
-                tr_tag[tr_slot, k, i] = tag
+                tr.turn_rad[tr_slot, k, i] = turns[i]
+                tr.tag[tr_slot, k, i] = tag
         if tr_slot >= 0:
-            trace_state(
-                tr_slot,
-                k,
-                x,
-                y,
-                hd,
-                reason,
-                tx,
-                ty,
-                state,
-                tr_pos,
-                tr_heading,
-                tr_reason,
-                tr_target,
-                tr_tstate,
-            )
+            trace_state(tr_slot, k, st, tr)
         # Phases 2-6.
-        tx, ty, state, tagged_step, fleeing, over = world_step(
-            grid,
-            rules,
-            k,
-            seed,
-            x,
-            y,
-            hd,
-            sh,
-            ch,
-            energy,
-            reason,
-            end_step,
-            tagdist,
-            turns,
-            tags,
-            x0,
-            y0,
-            moved,
-            hit,
-            tx,
-            ty,
-            state,
-            tagged_step,
-            fleeing,
-        )
+        over = world_step(grid, rules, k, seed, st)
         k += 1
         if over or k >= MAX_STEPS:
             break
-    end_flights(k, reason, end_step)
-    for i in range(n):
-        out_end_pos[i, 0] = x[i]
-        out_end_pos[i, 1] = y[i]
-        out_energy[i] = energy[i]
+    end_flights(k, st)
     if tr_slot >= 0:
-        trace_state(
-            tr_slot, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate
-        )
-    return k, state, tx, ty
+        trace_state(tr_slot, k, st, tr)
+    return k
+
+
+@kernel
+def _store_outcome(e, k, st, out):
+    """Episode e's end (state k in ``st``) into row e of ``out`` (``Outcomes``)."""
+    for i in range(st.x_m.shape[0]):
+        out.reason[e, i] = st.reason[i]
+        out.end_step[e, i] = st.end_step[i]
+        out.end_pos_m[e, i, 0] = st.x_m[i]
+        out.end_pos_m[e, i, 1] = st.y_m[i]
+        out.energy[e, i] = st.energy[i]
+        out.tag_distance_m[e, i] = st.tag_distance_m[i]
+    out.target_state[e] = st.target[TARGET_STATE]
+    out.target_pos_m[e, 0] = st.target_m[0]
+    out.target_pos_m[e, 1] = st.target_m[1]
+    out.steps[e] = k
 
 
 @parallel_kernel
-def _run_batch(
-    grid,
-    rules,
-    genomes,
-    team_of,
-    seeds,
-    targets,
-    starts,
-    spec,
-    n_in,
-    m_pad,
-    o_reason,
-    o_end_step,
-    o_end_pos,
-    o_energy,
-    o_tagdist,
-    o_tstate,
-    o_tpos,
-    o_steps,
-    trace_slot,
-    tr_pos,
-    tr_heading,
-    tr_reason,
-    tr_ranges,
-    tr_turn,
-    tr_tag,
-    tr_target,
-    tr_tstate,
-):
+def _run_batch(grid, rules, genomes, team_of, seeds, targets, starts, spec, n_in, m_pad, out, trace_slot, tr):
+    # Every array an episode writes is allocated here, in the loop body, by calls to jitted
+    # functions (one record per episode, never shared between threads); the phase functions
+    # run inside _episode and _store_outcome, never in this body (see sitl/state.py, "Why this
+    # form").
     n = starts.shape[0]
     for e in nb.prange(seeds.shape[0]):
-        fs = np.empty((11, n))
-        flags = np.empty((5, n), dtype=np.bool_)
+        st = episode_state(n)
+        dec = _decide_scratch(n, m_pad, n_in)
         cstate = ctl.alloc(spec, n, m_pad)
-        inp = np.zeros((m_pad, n_in))
-        row_mav = np.empty(m_pad, dtype=np.int64)
-        o0s = np.empty(m_pad)
-        o1s = np.empty(m_pad)
-        k, state, tx, ty = _episode(
+        k = _episode(
             grid,
             rules,
             genomes[team_of[e]],
             seeds[e],
-            targets[e, 0],
-            targets[e, 1],
+            targets[e],
             starts,
             spec,
-            o_reason[e],
-            o_end_step[e],
-            o_end_pos[e],
-            o_energy[e],
-            o_tagdist[e],
-            trace_slot[e],
-            tr_pos,
-            tr_heading,
-            tr_reason,
-            tr_ranges,
-            tr_turn,
-            tr_tag,
-            tr_target,
-            tr_tstate,
-            fs,
-            flags,
             cstate,
-            inp,
-            o0s,
-            o1s,
-            row_mav,
+            st,
+            dec,
+            trace_slot[e],
+            tr,
         )
-        o_steps[e] = k
-        o_tstate[e] = state
-        o_tpos[e, 0] = tx
-        o_tpos[e, 1] = ty
+        _store_outcome(e, k, st, out)
 
 
 _PLUGIN_BATCH = None
@@ -314,25 +234,10 @@ def _batch_kernel(spec):
     return _PLUGIN_BATCH
 
 
-@dataclass
-class Trace:
-    """Per-step record of traced episodes (S of them), T = MAX_STEPS + 1 state slots: the fields
-    of ``sitl.world.trace_arrays`` (the one trace schema). State slots k = 0..steps hold state k;
-    step slots k = 0..steps-1 hold what was sensed and decided at step k. Beyond an episode's
-    ``steps`` the arrays hold zeros."""
-
-    pos_m: np.ndarray  # (S, T, N, 2) float64
-    heading_rad: np.ndarray  # (S, T, N)
-    reason: np.ndarray  # (S, T, N) int8, end reason as of that state (FLYING while flying)
-    ranges_cm: np.ndarray  # (S, T, N, 3) int32: sonar left/front/right sensed at step k
-    turn_rad: np.ndarray  # (S, T, N): applied turn (after the wire round trip)
-    tag: np.ndarray  # (S, T, N) bool: the tag fired at step k (after the tag trigger)
-    target_m: np.ndarray  # (S, T, 2)
-    target_state: np.ndarray  # (S, T) int8
-
-    @classmethod
-    def empty(cls, s: int, n: int) -> "Trace":
-        return cls(**trace_arrays(s, n))
+# The evaluator's trace is the one trace schema (``sitl.world.TraceArrays``): S traced episodes,
+# T = MAX_STEPS + 1 state slots. State slots k = 0..steps hold state k; step slots k = 0..steps-1
+# hold what was sensed and decided at step k. Beyond an episode's ``steps`` the arrays hold zeros.
+Trace = TraceArrays
 
 
 class BatchEvaluator:
@@ -413,14 +318,16 @@ class BatchEvaluator:
         for s, e in enumerate(trace_episodes):
             trace_slot[int(e)] = s
         trace = Trace.empty(len(trace_episodes), n) if len(trace_episodes) else Trace.empty(0, n)
-        o_reason = np.zeros((e_count, n), np.int8)
-        o_end_step = np.zeros((e_count, n), np.int32)
-        o_end_pos = np.zeros((e_count, n, 2))
-        o_energy = np.zeros((e_count, n))
-        o_tagdist = np.zeros((e_count, n))
-        o_tstate = np.zeros(e_count, np.int8)
-        o_tpos = np.zeros((e_count, 2))
-        o_steps = np.zeros(e_count, np.int32)
+        out = Outcomes(
+            reason=np.zeros((e_count, n), np.int8),
+            end_step=np.zeros((e_count, n), np.int32),
+            end_pos_m=np.zeros((e_count, n, 2)),
+            energy=np.zeros((e_count, n)),
+            tag_distance_m=np.zeros((e_count, n)),
+            target_state=np.zeros(e_count, np.int8),
+            target_pos_m=np.zeros((e_count, 2)),
+            steps=np.zeros(e_count, np.int32),
+        )
         # Episodes differ in length by 100x: small dynamic chunks keep both threads busy (numba's
         # default static split can leave one thread idle for a large part of a generation).
         previous = nb.set_parallel_chunksize(PARALLEL_CHUNK)
@@ -436,41 +343,28 @@ class BatchEvaluator:
                 self.controller.spec,
                 self.controller.n_in,
                 padded_team(n),
-                o_reason,
-                o_end_step,
-                o_end_pos,
-                o_energy,
-                o_tagdist,
-                o_tstate,
-                o_tpos,
-                o_steps,
+                out,
                 trace_slot,
-                trace.pos_m,
-                trace.heading_rad,
-                trace.reason,
-                trace.ranges_cm,
-                trace.turn_rad,
-                trace.tag,
-                trace.target_m,
-                trace.target_state,
+                trace,
             )
         finally:
             nb.set_parallel_chunksize(previous)
+        o_end_pos, o_tpos = out.end_pos_m, out.target_pos_m
         start_d = np.hypot(
             self.starts[None, :, 0] - ep_targets[:, None, 0], self.starts[None, :, 1] - ep_targets[:, None, 1]
         )
         end_d = np.hypot(o_end_pos[..., 0] - o_tpos[:, None, 0], o_end_pos[..., 1] - o_tpos[:, None, 1])
         stats = EpisodeStats(
-            end_reason=o_reason,
-            end_step=o_end_step,
+            end_reason=out.reason,
+            end_step=out.end_step,
             end_pos_m=o_end_pos,
-            energy_left=o_energy,
-            tag_distance_m=o_tagdist,
+            energy_left=out.energy,
+            tag_distance_m=out.tag_distance_m,
             start_distance_m=start_d,
             end_distance_m=end_d,
-            target_state=o_tstate,
+            target_state=out.target_state,
             target_pos_m=o_tpos,
-            steps=o_steps,
+            steps=out.steps,
             diagonal_m=self.grid.diagonal_m,
         )
         return stats, (trace if len(trace_episodes) else None)

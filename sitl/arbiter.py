@@ -57,11 +57,12 @@ from sitl.geometry import build_grid
 from sitl.grid_file import load_grid
 from sitl.mavlink_io import DEFAULT_BASE_PORT, zenoh_port_for
 from sitl.outcome import outcome_dict
-from sitl.params import FLYING, LOST, MAX_STEPS, STEP_S, UNTAGGED
+from sitl.params import FLYING, LOST, MAX_STEPS, STEP_S
 from sitl.proc import Stopped, UsageError, die_with_parent, ignore_stop_signals, run_main, signals_deferred
 from sitl.scenario import default_starts
 from sitl.scenario_args import add_scenario_args, scenario_from_args
 from sitl.settings import WorldSettings
+from sitl.state import TARGET_STATE, episode_state
 from sitl.world import end_flights, initial_state, resolve_step, trace_arrays, trace_state
 
 FINAL_LINGER_S = 0.3
@@ -144,54 +145,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def warm_kernels(grid, n: int, cooperative: bool) -> None:
     """Load (or compile and cache) the kernels the arbiter calls (state 0, phases 4-6, the end,
-    the trace) with the argument types it uses, on scratch arrays: before the barrier, and from
+    the trace) with the argument types it uses, on a scratch record: before the barrier, and from
     ``mav-swarm warm``."""
     rules = WorldSettings(cooperative=cooperative).rules()
-    x = np.zeros(n)
-    r = np.zeros(n, dtype=np.int8)
-    e = np.zeros(n, dtype=np.int32)
-    b = np.zeros(n, dtype=np.bool_)
-    initial_state(np.zeros((n, 3)), x, x.copy(), x.copy(), x.copy(), x.copy(), x.copy(), r, e, x.copy())
-    resolve_step(
-        grid,
-        rules,
-        0,
-        np.uint64(0),
-        x,
-        x.copy(),
-        x.copy(),
-        x.copy(),
-        r,
-        e,
-        np.full(n, np.nan),
-        b,
-        b.copy(),
-        b.copy(),
-        1.0,
-        1.0,
-        UNTAGGED,
-        -1,
-        -1,
-    )
-    end_flights(0, r, e)
-    tr = trace_arrays(1, n)
-    trace_state(
-        0,
-        0,
-        x,
-        x,
-        x,
-        r,
-        1.0,
-        1.0,
-        UNTAGGED,
-        tr["pos_m"],
-        tr["heading_rad"],
-        tr["reason"],
-        tr["target_m"],
-        tr["target_state"],
-    )
-    metres_to_e7(x[0], x[0], grid.origin_lat_deg, grid.origin_lon_deg)
+    st = episode_state(n)
+    initial_state(st, np.zeros((n, 3)), 1.0, 1.0)
+    resolve_step(grid, rules, 0, np.uint64(0), st)
+    end_flights(0, st)
+    trace_state(0, 0, st, trace_arrays(1, n))
+    metres_to_e7(st.x_m[0], st.y_m[0], grid.origin_lat_deg, grid.origin_lon_deg)
 
 
 class Arbiter:
@@ -210,35 +172,17 @@ class Arbiter:
         self.n = n = args.count
         self.grid = load_grid(args.grid, self.sc.map_data) if args.grid else build_grid(self.sc.map_data)
         self.lat0, self.lon0 = self.grid.origin_lat_deg, self.grid.origin_lon_deg
-        self.x, self.y, self.heading, self.energy, self.tag_distance = (np.zeros(n) for _ in range(5))
-        self.reason = np.zeros(n, dtype=np.int8)
-        self.end_step = np.zeros(n, dtype=np.int32)
-        initial_state(
-            default_starts(self.sc.map_data, n),
-            self.x,
-            self.y,
-            self.heading,
-            np.zeros(n),
-            np.zeros(n),
-            self.energy,
-            self.reason,
-            self.end_step,
-            self.tag_distance,
-        )
-        self.x0 = np.zeros(n)
-        self.y0 = np.zeros(n)
-        self.moved = np.zeros(n, dtype=np.bool_)
-        self.hit = np.zeros(n, dtype=np.bool_)
-        self.fired = np.zeros(n, dtype=np.bool_)
+        self.st = st = episode_state(n)  # the episode's state (sitl.state); x0/y0, moved, tag_fired per step
+        initial_state(st, default_starts(self.sc.map_data, n), *(float(v) for v in self.sc.target_xy()))
+        self.x, self.y, self.heading, self.energy = st.x_m, st.y_m, st.heading_rad, st.energy
+        self.reason, self.end_step, self.tag_distance = st.reason, st.end_step, st.tag_distance_m
         self.lat_e7 = np.zeros(n, dtype=np.int32)
         self.lon_e7 = np.zeros(n, dtype=np.int32)
         for i in range(n):
             self.lat_e7[i], self.lon_e7[i] = metres_to_e7(self.x[i], self.y[i], self.lat0, self.lon0)
-        self.tx, self.ty = (float(v) for v in self.sc.target_xy())
-        self.tstate, self.tagged_step, self.fleeing = UNTAGGED, -1, -1
         self.seed = np.uint64(self.sc.seed)
         self._tr1 = trace_arrays(1, n)  # the one trace schema, as the evaluator's Trace of one episode
-        self.tr = {name: a[0] for name, a in self._tr1.items()}
+        self.tr = {name: a[0] for name, a in self._tr1._asdict().items()}
         self.tr["late"] = np.zeros(MAX_STEPS + 1, np.bool_)  # step k was late (real time): a command was held
         self.late_steps = 0
         self.failsafe: dict[int, int] = {}
@@ -354,23 +298,7 @@ class Arbiter:
         )
 
     def record_state(self) -> None:
-        t = self._tr1
-        trace_state(
-            0,
-            self.k,
-            self.x,
-            self.y,
-            self.heading,
-            self.reason,
-            self.tx,
-            self.ty,
-            self.tstate,
-            t["pos_m"],
-            t["heading_rad"],
-            t["reason"],
-            t["target_m"],
-            t["target_state"],
-        )
+        trace_state(0, self.k, self.st, self._tr1)
 
     def collect_moves(self, k: int) -> dict[int, MoveMsg]:
         """Moves of step k from every vehicle flying at state k; the silent ones are lost."""
@@ -427,49 +355,23 @@ class Arbiter:
         """Phases 4-6 of step k from the vehicles' moves; k becomes k + 1."""
         k = self.k
         late = any(mv.flags & MOVE_LATE for mv in moves.values())
-        self.moved[:] = False
-        self.fired[:] = False
-        self.x0[:] = self.x
-        self.y0[:] = self.y
+        st = self.st
+        st.moved[:] = False
+        st.tag_fired[:] = False
+        st.x0_m[:] = st.x_m
+        st.y0_m[:] = st.y_m
         for i, mv in moves.items():
-            self.moved[i] = True
+            st.moved[i] = True
             self.x[i], self.y[i], self.heading[i], self.energy[i] = mv.x_m, mv.y_m, mv.heading_rad, mv.energy
             self.reason[i], self.end_step[i] = mv.reason, mv.end_step
-            self.fired[i] = bool(mv.flags & MOVE_TAG)
+            st.tag_fired[i] = bool(mv.flags & MOVE_TAG)
             self.lat_e7[i], self.lon_e7[i] = mv.lat_e7, mv.lon_e7
             self.tr["ranges_cm"][k, i] = mv.range_cm
             self.tr["turn_rad"][k, i] = mv.turn_rad
-            self.tr["tag"][k, i] = self.fired[i]
+            self.tr["tag"][k, i] = st.tag_fired[i]
             if mv.flags & MOVE_FAILSAFE and i not in self.failsafe:
                 self.failsafe[i] = k
-        tx, ty, state, tagged, fl, over = resolve_step(
-            self.grid,
-            self.rules,
-            k,
-            self.seed,
-            self.x0,
-            self.y0,
-            self.x,
-            self.y,
-            self.reason,
-            self.end_step,
-            self.tag_distance,
-            self.fired,
-            self.moved,
-            self.hit,
-            self.tx,
-            self.ty,
-            self.tstate,
-            self.tagged_step,
-            self.fleeing,
-        )
-        self.tx, self.ty, self.tstate, self.tagged_step, self.fleeing = (
-            float(tx),
-            float(ty),
-            int(state),
-            int(tagged),
-            int(fl),
-        )
+        over = resolve_step(self.grid, self.rules, k, self.seed, st)
         over = bool(over)
         self.k = k + 1
         if self.args.realtime and time.monotonic() > self.t0 + self.k * self.period_s:
@@ -485,9 +387,21 @@ class Arbiter:
                     flush=True,
                 )
         if over or self.k >= self.max_steps:
-            end_flights(self.k, self.reason, self.end_step)
+            end_flights(self.k, self.st)
             return True
         return False
+
+    @property
+    def tx(self) -> float:
+        return float(self.st.target_m[0])
+
+    @property
+    def ty(self) -> float:
+        return float(self.st.target_m[1])
+
+    @property
+    def tstate(self) -> int:
+        return int(self.st.target[TARGET_STATE])
 
     def warm_up(self) -> None:
         warm_kernels(self.grid, self.n, self.world.cooperative)
@@ -516,7 +430,7 @@ class Arbiter:
             ignore_stop_signals()
         wall = time.perf_counter() - t_start
         if interrupted is not None:  # flights still going end as 'flying' at the last state reached
-            end_flights(self.k, self.reason, self.end_step)
+            end_flights(self.k, self.st)
         self.publish_state(over=True)
         outcome = self.outcome(wall)
         if interrupted is not None:

@@ -60,11 +60,12 @@ from sitl.mavlink_io import (
     step_time_us,
     zenoh_port_for,
 )
-from sitl.params import END_REASON_NAMES, ENERGY_START, FLYING, MAX_TURN_RAD, STEP_S, TAG
+from sitl.params import END_REASON_NAMES, FLYING, MAX_TURN_RAD, STEP_S, TAG
 from sitl.proc import UsageError, die_with_parent, process_start_s, run_main
 from sitl.scenario import default_starts
 from sitl.scenario_args import world_from_args
 from sitl.settings import add_world_args
+from sitl.state import episode_state
 from sitl.vehicle_link import Snapshot, VehicleLink
 from sitl.world import fly_own, initial_state, sonar_ranges_cm
 
@@ -175,40 +176,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def warm_kernels(grid, n: int, i: int = 0) -> None:
     """Load (or compile and cache) every kernel a vehicle's step calls, with the argument types
-    the step uses, on scratch arrays: before the barrier, and from ``mav-swarm warm``."""
-    x = np.zeros(n)
-    initial_state(
-        np.zeros((n, 3)),
-        x,
-        x.copy(),
-        x.copy(),
-        x.copy(),
-        x.copy(),
-        x.copy(),
-        np.zeros(n, dtype=np.int8),
-        np.zeros(n, dtype=np.int32),
-        x.copy(),
-    )
-    sonar_ranges_cm(grid, i, x, x.copy(), x.copy(), x.copy(), np.ones(n, dtype=np.bool_), 0.0, 0.0, 1.0, 0.0)
-    fly_own(
-        grid,
-        0,
-        i,
-        x.copy(),
-        x.copy(),
-        x.copy(),
-        x.copy(),
-        x.copy(),
-        np.full(n, ENERGY_START),
-        np.zeros(n, dtype=np.int8),
-        np.zeros(n, dtype=np.int32),
-        0.0,
-        x.copy(),
-        x.copy(),
-    )
+    the step uses, on a scratch record: before the barrier, and from ``mav-swarm warm``."""
+    es = episode_state(n)
+    initial_state(es, np.zeros((n, 3)), 0.0, 0.0)
+    sonar_ranges_cm(grid, es, i, 1.0, 0.0)
+    fly_own(grid, 0, i, es, 0.0)
     yaw_rate_to_turn(0.0)
-    metres_to_e7(x[0], x[0], grid.origin_lat_deg, grid.origin_lon_deg)
-    heading_to_cdeg(x[0])
+    metres_to_e7(es.x_m[0], es.y_m[0], grid.origin_lat_deg, grid.origin_lon_deg)
+    heading_to_cdeg(es.x_m[0])
 
 
 class Vehicle:
@@ -223,25 +198,13 @@ class Vehicle:
         map_data = self.world.map_data
         self.grid = load_grid(args.grid, map_data) if args.grid else build_grid(map_data)
         self.lat0, self.lon0 = self.grid.origin_lat_deg, self.grid.origin_lon_deg
-        self.x, self.y, self.heading, self.sin_h, self.cos_h, self.energy = (np.zeros(n) for _ in range(6))
-        self.reason = np.zeros(n, dtype=np.int8)
-        self.end_step = np.zeros(n, dtype=np.int32)
-        # State 0 of every MAV; only this vehicle's own row is used (the others come with each state).
-        initial_state(
-            default_starts(map_data, n),
-            self.x,
-            self.y,
-            self.heading,
-            self.sin_h,
-            self.cos_h,
-            self.energy,
-            self.reason,
-            self.end_step,
-            np.zeros(n),
-        )
-        self.x0 = np.zeros(n)
-        self.y0 = np.zeros(n)
-        self.flying = np.zeros(n, dtype=np.bool_)
+        # The episode's state (sitl.state) as this vehicle sees it: its own MAV's row is its own,
+        # the others' positions and the target come with each state message (for the sonar).
+        # State 0 of every MAV; the target is not known before state 0 arrives.
+        self.es = es = episode_state(n)
+        initial_state(es, default_starts(map_data, n), 0.0, 0.0)
+        self.x, self.y, self.heading, self.energy = es.x_m, es.y_m, es.heading_rad, es.energy
+        self.reason, self.end_step = es.reason, es.end_step
         self.my_x, self.my_y = self.x[i], self.y[i]
 
         ports = ports_for(args.base_port, i)
@@ -408,20 +371,9 @@ class Vehicle:
         self.x[:] = st.x_m
         self.y[:] = st.y_m
         self.x[i], self.y[i] = self.my_x, self.my_y
-        np.equal(st.reason, FLYING, out=self.flying)
-        ranges = sonar_ranges_cm(
-            self.grid,
-            i,
-            self.x,
-            self.y,
-            self.sin_h,
-            self.cos_h,
-            self.flying,
-            st.tx_m,
-            st.ty_m,
-            self.rules.beam_cos,
-            self.rules.beam_sin,
-        )
+        np.equal(st.reason, FLYING, out=self.es.flying)
+        self.es.target_m[0], self.es.target_m[1] = st.tx_m, st.ty_m
+        ranges = sonar_ranges_cm(self.grid, self.es, i, self.rules.beam_cos, self.rules.beam_sin)
         snap = self.snapshot(k, ranges)
         t_state = time.monotonic()
         self.link.telemetry(snap, flying=True)
@@ -435,22 +387,7 @@ class Vehicle:
         else:
             turn = float(yaw_rate_to_turn(yaw_rate))
         # Phases 2-3.
-        fly_own(
-            self.grid,
-            k,
-            i,
-            self.x,
-            self.y,
-            self.heading,
-            self.sin_h,
-            self.cos_h,
-            self.energy,
-            self.reason,
-            self.end_step,
-            turn,
-            self.x0,
-            self.y0,
-        )
+        fly_own(self.grid, k, i, self.es, turn)
         self.my_x, self.my_y = self.x[i], self.y[i]
         self.last_turn = turn
         if tag:

@@ -6,16 +6,14 @@ processes run it for a single episode, a vehicle calling the per-MAV phases for 
 and the target process (step arbiter) the phases that span vehicles. ``Episode`` at the end of
 the file is the same thing for plain Python callers (tests, scripted steering).
 
-State of one episode, N MAVs (all arrays of length N unless said):
-  x_m, y_m        position (m)            heading_rad  compass heading (rad, [0, 2π))
-  sin_h, cos_h    sin and cos of heading (kept so each is computed once per step)
-  energy          energy units left       reason       end reason code (params.FLYING while flying)
-  end_step        steps flown when the flight ended    tag_distance_m  NaN unless it tagged
-Target: tx_m, ty_m, state (UNTAGGED/TAGGED/CAPTURED), tagged_step (step index of the first tag),
-fleeing_from (MAV index or -1).
+The state of one episode is one record, ``sitl.state.EpisodeState`` (its fields and units are
+there), allocated by ``sitl.state.episode_state``; every function here takes it whole (``st``)
+and changes it in place. The per-MAV phases (sonar, ``fly_own``) take a MAV index and touch that
+MAV's fields only, so a vehicle process runs them for its own MAV.
 """
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -58,6 +56,7 @@ from sitl.params import (
 )
 from sitl.rng import uniform01
 from sitl.settings import WorldRules, WorldSettings, evader_clearance, sonar_beam  # noqa: F401 - re-exported
+from sitl.state import FLEEING_FROM, TAGGED_STEP, TARGET_STATE, EpisodeState, episode_state
 
 TWO_PI = 2.0 * math.pi
 SQRT_HALF = math.sqrt(0.5)
@@ -77,21 +76,25 @@ def _nearer_disc(best, px, py, dx, dy, cx, cy, beam_cos, beam_sin):
 
 
 @kernel(inline=True)
-def sonar_ranges_m(
-    grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, front_sector=-1, beam_cos=1.0, beam_sin=0.0
-):
-    """Ranges (m) of MAV i's (left, front, right) sonars at the current state; inf = nothing in
-    range. ``flying`` is a bool mask of the MAVs whose discs the sonar sees (teammates).
+def sonar_ranges_m(grid, st, i, front_sector=-1, beam_cos=1.0, beam_sin=0.0):
+    """Ranges (m) of MAV i's (left, front, right) sonars at the state in ``st``
+    (``sitl.state.EpisodeState``); inf = nothing in range. The sonar sees the discs of the
+    teammates marked in ``st.flying`` and the target's.
     A disc whose centre is farther than SONAR_RANGE_M + BODY_RADIUS_M (+1 m of slack) cannot be
     hit within range, so its three disc tests are skipped. ``front_sector``: see
     ``sitl.geometry.sonar_buildings_t`` (an optimisation only; the ranges do not depend on it).
     ``beam_cos``, ``beam_sin``: cos and sin of half the sonar beam (``beam_half``); with
     beam_sin = 0 (the default) every sonar is a ray. A beam widens how discs (teammates, the
     target) are perceived; buildings are always cast along the sonar's axis."""
+    x_m = st.x_m
+    y_m = st.y_m
+    flying = st.flying
+    tx_m = st.target_m[0]
+    ty_m = st.target_m[1]
     px = x_m[i]
     py = y_m[i]
-    s = sin_h[i]
-    c = cos_h[i]
+    s = st.sin_h[i]
+    c = st.cos_h[i]
     lx = (s - c) * SQRT_HALF
     ly = (c + s) * SQRT_HALF
     rx = (s + c) * SQRT_HALF
@@ -121,9 +124,9 @@ def sonar_ranges_m(
 
 
 @kernel
-def sonar_ranges_cm(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, beam_cos=1.0, beam_sin=0.0):
+def sonar_ranges_cm(grid, st, i, beam_cos=1.0, beam_sin=0.0):
     """The three ranges as DISTANCE_SENSOR carries them (whole cm; 3001 = nothing in range)."""
-    t0, t1, t2 = sonar_ranges_m(grid, i, x_m, y_m, sin_h, cos_h, flying, tx_m, ty_m, -1, beam_cos, beam_sin)
+    t0, t1, t2 = sonar_ranges_m(grid, st, i, -1, beam_cos, beam_sin)
     return range_to_cm(t0), range_to_cm(t1), range_to_cm(t2)
 
 
@@ -152,33 +155,41 @@ def own_death(grid, x0_m, y0_m, x1_m, y1_m, energy):
 
 
 @kernel(inline=True)
-def fly_own(grid, k, i, x_m, y_m, heading_rad, sin_h, cos_h, energy, reason, end_step, turn_rad, x0_m, y0_m):
+def fly_own(grid, k, i, st, turn_rad):
     """Phases 2-3 for MAV i (if flying) during step k: move, pay energy, own deaths. Keeps the
-    position before the move in x0_m/y0_m for the collision phase."""
-    x0_m[i] = x_m[i]
-    y0_m[i] = y_m[i]
-    if reason[i] != FLYING:
+    position before the move in st.x0_m/st.y0_m for the collision phase. Touches MAV i's fields
+    only, so a vehicle runs it for its own MAV."""
+    st.x0_m[i] = st.x_m[i]
+    st.y0_m[i] = st.y_m[i]
+    if st.reason[i] != FLYING:
         return
-    x1, y1, h, s, c, e = move_mav(x_m[i], y_m[i], heading_rad[i], energy[i], turn_rad)
-    x_m[i] = x1
-    y_m[i] = y1
-    heading_rad[i] = h
-    sin_h[i] = s
-    cos_h[i] = c
-    energy[i] = e
-    r = own_death(grid, x0_m[i], y0_m[i], x1, y1, e)
+    x1, y1, h, s, c, e = move_mav(st.x_m[i], st.y_m[i], st.heading_rad[i], st.energy[i], turn_rad)
+    st.x_m[i] = x1
+    st.y_m[i] = y1
+    st.heading_rad[i] = h
+    st.sin_h[i] = s
+    st.cos_h[i] = c
+    st.energy[i] = e
+    r = own_death(grid, st.x0_m[i], st.y0_m[i], x1, y1, e)
     if r != FLYING:
-        reason[i] = r
-        end_step[i] = k + 1
+        st.reason[i] = r
+        st.end_step[i] = k + 1
 
 
 # ---------------------------------------------------------------- phases 4-6 (span vehicles)
 @kernel(inline=True)
-def resolve_collisions(k, x0_m, y0_m, x_m, y_m, reason, end_step, moved, hit):
+def resolve_collisions(k, st):
     """Phase 4: teammates whose closest approach during the step is within COLLISION_DISTANCE_M
-    both end with COLLISION. ``moved`` marks the MAVs that were flying at the start of the
+    both end with COLLISION. ``st.moved`` marks the MAVs that were flying at the start of the
     step; only those still flying after phase 3 take part. All pairs are tested first
-    (``hit`` is bool scratch of length N)."""
+    (into ``st.hit``)."""
+    x0_m = st.x0_m
+    y0_m = st.y0_m
+    x_m = st.x_m
+    y_m = st.y_m
+    reason = st.reason
+    moved = st.moved
+    hit = st.hit
     n = x_m.shape[0]
     for i in range(n):
         hit[i] = False
@@ -208,24 +219,27 @@ def resolve_collisions(k, x0_m, y0_m, x_m, y_m, reason, end_step, moved, hit):
     for i in range(n):
         if hit[i]:
             reason[i] = COLLISION
-            end_step[i] = k + 1
+            st.end_step[i] = k + 1
 
 
 @kernel(inline=True)
-def resolve_tags(
-    k, cooperative, x_m, y_m, reason, end_step, tag_distance_m, tag_fired, tx_m, ty_m, state, tagged_step
-):
-    """Phase 5: every flying MAV whose tag output fired ends its flight here; a tag within
-    TAG_RADIUS_M of the target counts. Returns the target's (state, tagged_step)."""
-    for i in range(x_m.shape[0]):
-        if reason[i] != FLYING or not tag_fired[i]:
+def resolve_tags(k, cooperative, st):
+    """Phase 5: every flying MAV whose tag fired (``st.tag_fired``) ends its flight here; a tag
+    within TAG_RADIUS_M of the target counts. Updates the target's state and tagged_step."""
+    tx_m = st.target_m[0]
+    ty_m = st.target_m[1]
+    state = st.target[TARGET_STATE]
+    tagged_step = st.target[TAGGED_STEP]
+    reason = st.reason
+    for i in range(st.x_m.shape[0]):
+        if reason[i] != FLYING or not st.tag_fired[i]:
             continue
-        dx = tx_m - x_m[i]
-        dy = ty_m - y_m[i]
+        dx = tx_m - st.x_m[i]
+        dy = ty_m - st.y_m[i]
         d = math.sqrt(dx * dx + dy * dy)
         reason[i] = TAG
-        end_step[i] = k + 1
-        tag_distance_m[i] = d
+        st.end_step[i] = k + 1
+        st.tag_distance_m[i] = d
         if d <= TAG_RADIUS_M and state != CAPTURED:
             if not cooperative or state == TAGGED:
                 state = CAPTURED
@@ -234,16 +248,23 @@ def resolve_tags(
                 tagged_step = k
     if cooperative and state == TAGGED and k - tagged_step >= TAG_WINDOW_STEPS:
         state = UNTAGGED
-    return state, tagged_step
+    st.target[TARGET_STATE] = state
+    st.target[TAGGED_STEP] = tagged_step
 
 
 @kernel(inline=True)
-def move_target(grid, k, seed, speed_m, clearance_m, tx_m, ty_m, fleeing_from, x_m, y_m, reason):
+def move_target(grid, k, seed, speed_m, clearance_m, st):
     """Phase 6 (evader): stop fleeing a pursuer that ended or got farther than EVADER_RELEASE_M;
     otherwise maybe detect a MAV closer than EVADER_DETECT_M; flee the pursuer along the free
     direction closest to straight away. A direction is free if the step stays in the map, crosses
     no building edge and, with ``clearance_m`` > 0, ends at least that far from every building
-    edge and the map edge. Returns (tx, ty, fleeing_from)."""
+    edge and the map edge. Updates the target's position and fleeing_from in ``st``."""
+    x_m = st.x_m
+    y_m = st.y_m
+    reason = st.reason
+    tx_m = st.target_m[0]
+    ty_m = st.target_m[1]
+    fleeing_from = st.target[FLEEING_FROM]
     if fleeing_from >= 0:
         j = fleeing_from
         dx = tx_m - x_m[j]
@@ -260,6 +281,7 @@ def move_target(grid, k, seed, speed_m, clearance_m, tx_m, ty_m, fleeing_from, x
                 if uniform01(seed, k, i, STREAM_DETECT) < EVADER_DETECT_P:
                     fleeing_from = i
                     break
+    st.target[FLEEING_FROM] = fleeing_from
     if fleeing_from >= 0:
         j = fleeing_from
         away = math.atan2(tx_m - x_m[j], ty_m - y_m[j])
@@ -273,8 +295,9 @@ def move_target(grid, k, seed, speed_m, clearance_m, tx_m, ty_m, fleeing_from, x
                 continue
             if clearance_m > 0.0 and point_near_building(grid, nx, ny, clearance_m):
                 continue
-            return nx, ny, fleeing_from
-    return tx_m, ty_m, fleeing_from
+            st.target_m[0] = nx
+            st.target_m[1] = ny
+            return
 
 
 @kernel(inline=True)
@@ -286,187 +309,127 @@ def any_flying(reason):
 
 
 # ---------------------------------------------------------------- state 0, phases 4-6, the end
-@kernel(inline=True)
-def initial_state(starts, x_m, y_m, heading_rad, sin_h, cos_h, energy, reason, end_step, tag_distance_m):
-    """State 0 of every MAV from its start pose (``starts`` (N, 3): x_m, y_m, heading_rad): the
-    heading brought into [0, 2π), full energy, flying. The batch evaluator, ``Episode``, the
-    vehicle and the arbiter all start here."""
+# Not inlined (a call, once per episode), and for a reason: inlined into the evaluator's episode
+# kernel after the controller's ``prepare`` (a numba overload inlined at the typed level), its
+# writes through the record's fields were dropped as dead code: the episode started from zeros.
+# A call's writes are the callee's side effects, which no pass of the caller removes.
+@kernel
+def initial_state(st, starts, tx_m, ty_m):
+    """State 0 into ``st`` (every field): each MAV from its start pose (``starts`` (N, 3):
+    x_m, y_m, heading_rad), the heading brought into [0, 2π), full energy, flying; the target
+    untagged at (tx_m, ty_m), fleeing nobody; no turn, no tag. The batch evaluator, ``Episode``,
+    the vehicle and the arbiter all start here."""
     for i in range(starts.shape[0]):
-        x_m[i] = starts[i, 0]
-        y_m[i] = starts[i, 1]
+        st.x_m[i] = starts[i, 0]
+        st.y_m[i] = starts[i, 1]
         h = starts[i, 2]
         h = h - TWO_PI * math.floor(h / TWO_PI)
-        heading_rad[i] = h
-        sin_h[i] = math.sin(h)
-        cos_h[i] = math.cos(h)
-        energy[i] = ENERGY_START
-        reason[i] = FLYING
-        end_step[i] = 0
-        tag_distance_m[i] = np.nan
+        st.heading_rad[i] = h
+        st.sin_h[i] = math.sin(h)
+        st.cos_h[i] = math.cos(h)
+        st.energy[i] = ENERGY_START
+        st.reason[i] = FLYING
+        st.end_step[i] = 0
+        st.tag_distance_m[i] = np.nan
+        st.flying[i] = True
+        st.turn_rad[i] = 0.0
+        st.tag_fired[i] = False
+        st.x0_m[i] = st.x_m[i]
+        st.y0_m[i] = st.y_m[i]
+        st.moved[i] = False
+        st.hit[i] = False
+    st.target_m[0] = tx_m
+    st.target_m[1] = ty_m
+    st.target[TARGET_STATE] = UNTAGGED
+    st.target[TAGGED_STEP] = -1
+    st.target[FLEEING_FROM] = -1
 
 
 @kernel(inline=True)
-def resolve_step(
-    grid,
-    rules,
-    k,
-    seed,
-    x0_m,
-    y0_m,
-    x_m,
-    y_m,
-    reason,
-    end_step,
-    tag_distance_m,
-    tag_fired,
-    moved,
-    hit,
-    tx_m,
-    ty_m,
-    state,
-    tagged_step,
-    fleeing_from,
-):
+def resolve_step(grid, rules, k, seed, st):
     """Phases 4-6 of step k, once every MAV has run phases 2-3 (``fly_own``): teammate
-    collisions, tags and capture, the evader's move (``rules.evader_speed_m`` > 0 and not
-    captured). The batch world (``world_step``) and the swarm's arbiter both call this.
-    ``moved``: the MAVs flying at the start of the step; ``hit``: bool scratch of length N.
-    Returns the target's (tx, ty, state, tagged_step, fleeing_from, over)."""
-    resolve_collisions(k, x0_m, y0_m, x_m, y_m, reason, end_step, moved, hit)
-    state, tagged_step = resolve_tags(
-        k,
-        rules.cooperative,
-        x_m,
-        y_m,
-        reason,
-        end_step,
-        tag_distance_m,
-        tag_fired,
-        tx_m,
-        ty_m,
-        state,
-        tagged_step,
-    )
-    if rules.evader_speed_m > 0.0 and state != CAPTURED:
-        tx_m, ty_m, fleeing_from = move_target(
-            grid,
-            k,
-            seed,
-            rules.evader_speed_m,
-            rules.evader_clearance_m,
-            tx_m,
-            ty_m,
-            fleeing_from,
-            x_m,
-            y_m,
-            reason,
-        )
-    over = state == CAPTURED or not any_flying(reason)
-    return tx_m, ty_m, state, tagged_step, fleeing_from, over
+    collisions, tags and capture (``st.tag_fired``), the evader's move
+    (``rules.evader_speed_m`` > 0 and not captured). The batch world (``world_step``) and the
+    swarm's arbiter both call this. ``st.moved``: the MAVs flying at the start of the step.
+    Returns whether the episode is over (captured, or nobody flying)."""
+    resolve_collisions(k, st)
+    resolve_tags(k, rules.cooperative, st)
+    if rules.evader_speed_m > 0.0 and st.target[TARGET_STATE] != CAPTURED:
+        move_target(grid, k, seed, rules.evader_speed_m, rules.evader_clearance_m, st)
+    return st.target[TARGET_STATE] == CAPTURED or not any_flying(st.reason)
 
 
-@kernel(inline=True)
-def end_flights(k, reason, end_step):
+@kernel  # not inlined, as initial_state: once per episode, and a call's writes cannot be dropped
+def end_flights(k, st):
     """The episode ended at state k (captured, nobody flying, the step limit, or stopped): a
     flight still going ends there, having flown k steps (its reason stays FLYING)."""
-    for i in range(reason.shape[0]):
-        if reason[i] == FLYING:
-            end_step[i] = k
+    for i in range(st.reason.shape[0]):
+        if st.reason[i] == FLYING:
+            st.end_step[i] = k
 
 
 # ---------------------------------------------------------------- one whole step
 @kernel(inline=True)
-def world_step(
-    grid,
-    rules,
-    k,
-    seed,
-    x_m,
-    y_m,
-    heading_rad,
-    sin_h,
-    cos_h,
-    energy,
-    reason,
-    end_step,
-    tag_distance_m,
-    turn_rad,
-    tag_fired,
-    x0_m,
-    y0_m,
-    moved,
-    hit,
-    tx_m,
-    ty_m,
-    state,
-    tagged_step,
-    fleeing_from,
-):
-    """Phases 2-6 of step k for one episode, given each MAV's turn (already at wire precision)
-    and tag output; ``rules``: ``sitl.settings.WorldRules``. x0_m, y0_m, moved and hit are
-    scratch arrays of length N. Returns the target's (tx, ty, state, tagged_step, fleeing_from, over)."""
-    n = x_m.shape[0]
-    for i in range(n):
-        moved[i] = reason[i] == FLYING
-        fly_own(
-            grid, k, i, x_m, y_m, heading_rad, sin_h, cos_h, energy, reason, end_step, turn_rad[i], x0_m, y0_m
-        )
-    return resolve_step(
-        grid,
-        rules,
-        k,
-        seed,
-        x0_m,
-        y0_m,
-        x_m,
-        y_m,
-        reason,
-        end_step,
-        tag_distance_m,
-        tag_fired,
-        moved,
-        hit,
-        tx_m,
-        ty_m,
-        state,
-        tagged_step,
-        fleeing_from,
-    )
+def world_step(grid, rules, k, seed, st):
+    """Phases 2-6 of step k for one episode, given each MAV's turn (``st.turn_rad``, already at
+    wire precision) and tag (``st.tag_fired``); ``rules``: ``sitl.settings.WorldRules``.
+    Returns whether the episode is over."""
+    for i in range(st.x_m.shape[0]):
+        st.moved[i] = st.reason[i] == FLYING
+        fly_own(grid, k, i, st, st.turn_rad[i])
+    return resolve_step(grid, rules, k, seed, st)
 
 
 # ---------------------------------------------------------------- the trace schema
-def trace_arrays(episodes: int, n: int) -> dict[str, np.ndarray]:
-    """Zeroed per-step record of ``episodes`` episodes of N MAVs, T = MAX_STEPS + 1 slots: the
-    one trace schema (the evaluator's ``Trace``, the arbiter's trace.npz, the ground station's
-    record). State slots k = 0..steps hold state k (``trace_state``); step slots k = 0..steps-1
-    hold what was sensed and decided at step k."""
+class TraceArrays(NamedTuple):
+    """Per-step record of S episodes of N MAVs, T = MAX_STEPS + 1 slots (``trace_arrays``)."""
+
+    pos_m: np.ndarray  # (S, T, N, 2) float64 m
+    heading_rad: np.ndarray  # (S, T, N)
+    reason: np.ndarray  # (S, T, N) int8: end reason as of that state (FLYING while flying)
+    ranges_cm: np.ndarray  # (S, T, N, 3) int32: sonar left/front/right sensed at step k
+    turn_rad: np.ndarray  # (S, T, N): applied turn (after the wire round trip)
+    tag: np.ndarray  # (S, T, N) bool: the tag fired at step k (after the tag trigger)
+    target_m: np.ndarray  # (S, T, 2)
+    target_state: np.ndarray  # (S, T) int8
+
+    @classmethod
+    def empty(cls, episodes: int, n: int) -> "TraceArrays":
+        return trace_arrays(episodes, n)
+
+
+def trace_arrays(episodes: int, n: int) -> TraceArrays:
+    """Zeroed per-step record of ``episodes`` episodes of N MAVs: the one trace schema (the
+    evaluator's ``Trace``, the arbiter's trace.npz, the ground station's record). State slots
+    k = 0..steps hold state k (``trace_state``); step slots k = 0..steps-1 hold what was sensed
+    and decided at step k."""
     s, t = episodes, MAX_STEPS + 1
-    return {
-        "pos_m": np.zeros((s, t, n, 2)),  # float64 m
-        "heading_rad": np.zeros((s, t, n)),
-        "reason": np.zeros((s, t, n), np.int8),  # end reason as of that state (FLYING while flying)
-        "ranges_cm": np.zeros((s, t, n, 3), np.int32),  # sonar left/front/right sensed at step k
-        "turn_rad": np.zeros((s, t, n)),  # applied turn (after the wire round trip)
-        "tag": np.zeros((s, t, n), np.bool_),  # the tag fired at step k (after the tag trigger)
-        "target_m": np.zeros((s, t, 2)),
-        "target_state": np.zeros((s, t), np.int8),
-    }
+    return TraceArrays(
+        pos_m=np.zeros((s, t, n, 2)),
+        heading_rad=np.zeros((s, t, n)),
+        reason=np.zeros((s, t, n), np.int8),
+        ranges_cm=np.zeros((s, t, n, 3), np.int32),
+        turn_rad=np.zeros((s, t, n)),
+        tag=np.zeros((s, t, n), np.bool_),
+        target_m=np.zeros((s, t, 2)),
+        target_state=np.zeros((s, t), np.int8),
+    )
 
 
-TRACE_FIELDS = tuple(trace_arrays(0, 0))
+TRACE_FIELDS = TraceArrays._fields
 
 
 @kernel
-def trace_state(s, k, x, y, hd, reason, tx, ty, state, tr_pos, tr_heading, tr_reason, tr_target, tr_tstate):
-    """State k of episode slot ``s`` into the trace's state fields."""
-    for i in range(x.shape[0]):
-        tr_pos[s, k, i, 0] = x[i]
-        tr_pos[s, k, i, 1] = y[i]
-        tr_heading[s, k, i] = hd[i]
-        tr_reason[s, k, i] = reason[i]
-    tr_target[s, k, 0] = tx
-    tr_target[s, k, 1] = ty
-    tr_tstate[s, k] = state
+def trace_state(s, k, st, tr):
+    """State k of ``st`` into the state fields of episode slot ``s`` of ``tr`` (``TraceArrays``)."""
+    for i in range(st.x_m.shape[0]):
+        tr.pos_m[s, k, i, 0] = st.x_m[i]
+        tr.pos_m[s, k, i, 1] = st.y_m[i]
+        tr.heading_rad[s, k, i] = st.heading_rad[i]
+        tr.reason[s, k, i] = st.reason[i]
+    tr.target_m[s, k, 0] = st.target_m[0]
+    tr.target_m[s, k, 1] = st.target_m[1]
+    tr.target_state[s, k] = st.target[TARGET_STATE]
 
 
 # ---------------------------------------------------------------- plain-Python driver
@@ -474,42 +437,21 @@ class Episode:
     """One episode for Python callers (tests, scripted steering). Same functions as the batch
     evaluator; turns are taken *before* the steering wire round trip, as an autopilot computes them.
     The world keys come as ``world`` (``sitl.settings.WorldSettings``; its map is ``grid``'s) or as
-    keywords of ``WorldSettings.of``."""
+    keywords of ``WorldSettings.of``. The state is ``st`` (``sitl.state.EpisodeState``); its
+    fields are also attributes of the episode (``ep.x_m``, ``ep.reason``, ``ep.state``, ...)."""
 
     def __init__(
         self, grid: MapGrid, seed: int, target_xy, starts, *, world: WorldSettings | None = None, **keys
     ):
         starts = np.ascontiguousarray(starts, dtype=np.float64)
-        n = starts.shape[0]
         self.grid = grid
         self.seed = np.uint64(seed)
         self.world = world if world is not None else WorldSettings.of(**keys)
         self.rules = self.world.rules()
-        self.x_m, self.y_m, self.heading_rad, self.sin_h, self.cos_h, self.energy = (
-            np.zeros(n) for _ in range(6)
-        )
-        self.reason = np.zeros(n, dtype=np.int8)
-        self.end_step = np.zeros(n, dtype=np.int32)
-        self.tag_distance_m = np.zeros(n)
-        initial_state(
-            starts,
-            self.x_m,
-            self.y_m,
-            self.heading_rad,
-            self.sin_h,
-            self.cos_h,
-            self.energy,
-            self.reason,
-            self.end_step,
-            self.tag_distance_m,
-        )
-        self.tx_m, self.ty_m = float(target_xy[0]), float(target_xy[1])
-        self.state, self.tagged_step, self.fleeing_from = UNTAGGED, -1, -1
+        self.st = episode_state(starts.shape[0])
+        initial_state(self.st, starts, float(target_xy[0]), float(target_xy[1]))
         self.k = 0
         self.over = False
-        self._x0, self._y0 = np.zeros(n), np.zeros(n)
-        self._moved = np.zeros(n, dtype=np.bool_)
-        self._hit = np.zeros(n, dtype=np.bool_)
 
     @classmethod
     def for_map(cls, map_name_or_data, seed: int, target_xy=None, starts=None, **kw) -> "Episode":
@@ -521,64 +463,53 @@ class Episode:
         st = default_starts(m) if starts is None else starts
         return cls(build_grid(m), seed, tgt, st, **kw)
 
+    def __getattr__(self, name: str):
+        # The MAVs' fields of the record (x_m, reason, energy, ...), read through the episode.
+        st = self.__dict__.get("st")
+        if st is not None and name in EpisodeState._fields and name != "target":
+            return getattr(st, name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    @property
+    def tx_m(self) -> float:
+        return float(self.st.target_m[0])
+
+    @property
+    def ty_m(self) -> float:
+        return float(self.st.target_m[1])
+
+    @property
+    def state(self) -> int:
+        return int(self.st.target[TARGET_STATE])
+
+    @property
+    def tagged_step(self) -> int:
+        return int(self.st.target[TAGGED_STEP])
+
+    @property
+    def fleeing_from(self) -> int:
+        return int(self.st.target[FLEEING_FROM])
+
     @property
     def cooperative(self) -> bool:
         return self.world.cooperative
 
     @property
     def flying(self) -> np.ndarray:
-        return self.reason == FLYING
+        return self.st.reason == FLYING
 
     def sonar_cm(self, i: int) -> np.ndarray:
-        r = self.rules
-        return np.array(
-            sonar_ranges_cm(
-                self.grid,
-                i,
-                self.x_m,
-                self.y_m,
-                self.sin_h,
-                self.cos_h,
-                self.flying,
-                self.tx_m,
-                self.ty_m,
-                r.beam_cos,
-                r.beam_sin,
-            ),
-            dtype=np.int64,
-        )
+        r, st = self.rules, self.st
+        np.equal(st.reason, FLYING, out=st.flying)
+        return np.array(sonar_ranges_cm(self.grid, st, i, r.beam_cos, r.beam_sin), dtype=np.int64)
 
     def step(self, turns_rad, tags) -> None:
         if self.over:
             raise RuntimeError("the episode is over")
-        turns = np.array([turn_roundtrip_rad(float(t)) for t in turns_rad], dtype=np.float64)
-        fired = np.asarray(tags, dtype=np.bool_)
-        (self.tx_m, self.ty_m, self.state, self.tagged_step, self.fleeing_from, self.over) = world_step(
-            self.grid,
-            self.rules,
-            self.k,
-            self.seed,
-            self.x_m,
-            self.y_m,
-            self.heading_rad,
-            self.sin_h,
-            self.cos_h,
-            self.energy,
-            self.reason,
-            self.end_step,
-            self.tag_distance_m,
-            turns,
-            fired,
-            self._x0,
-            self._y0,
-            self._moved,
-            self._hit,
-            self.tx_m,
-            self.ty_m,
-            self.state,
-            self.tagged_step,
-            self.fleeing_from,
-        )
+        st = self.st
+        st.turn_rad[:] = [turn_roundtrip_rad(float(t)) for t in turns_rad]
+        st.tag_fired[:] = np.asarray(tags, dtype=np.bool_)
+        self.over = bool(world_step(self.grid, self.rules, self.k, self.seed, st))
         self.k += 1
         if self.over:
-            end_flights(self.k, self.reason, self.end_step)
+            end_flights(self.k, st)

@@ -30,6 +30,7 @@ from maps.mapdata import MapData
 from maps.wire import range_to_cm
 from sitl.geometry import build_grid
 from sitl.params import BODY_RADIUS_M, SONAR_NO_HIT_CM, SONAR_RANGE_M
+from sitl.state import episode_state
 from sitl.world import sonar_ranges_m
 
 TOL_M = 1e-6
@@ -125,6 +126,14 @@ def sample_poses(m: MapData, rng: np.random.Generator, n: int):
     return out
 
 
+def sense(grid, xs, ys, sin_h, cos_h, flying, tx, ty):
+    """MAV 0's three ranges (m) with the MAVs and the target at the given places."""
+    st = episode_state(xs.shape[0])
+    st.x_m[:], st.y_m[:], st.sin_h[:], st.cos_h[:], st.flying[:] = xs, ys, sin_h, cos_h, flying
+    st.target_m[:] = tx, ty
+    return sonar_ranges_m(grid, st, 0)
+
+
 @pytest.mark.parametrize("map_name", list(MAPS))
 def test_sonar_equals_exact_shapely_ray_cast(map_name):
     m = MAPS[map_name]()
@@ -146,7 +155,7 @@ def test_sonar_equals_exact_shapely_ray_cast(map_name):
         cos_h = np.array([c, 1.0, 1.0, 1.0])
         fl = np.array(flying, dtype=np.bool_)
         tx, ty = others[3]
-        fast = sonar_ranges_m(grid, 0, xs, ys, sin_h, cos_h, fl, tx, ty)
+        fast = sense(grid, xs, ys, sin_h, cos_h, fl, tx, ty)
         discs = [others[j] for j in range(3) if flying[j + 1]] + [others[3]]
         for k, d in enumerate(dirs):
             rays += 1
@@ -189,15 +198,15 @@ def test_sonar_zero_inside_a_disc_and_blind_to_dead_teammates_and_the_map_edge()
     s, c = 0.0, 1.0  # north
     sin_h, cos_h = np.array([s, 0, 0.0]), np.array([c, 1, 1.0])
     # teammate 1 within 1 m: every ray starts inside its disc
-    assert sonar_ranges_m(grid, 0, xs, ys, sin_h, cos_h, np.array([True, True, True]), 190.0, 10.0) == (
+    assert sense(grid, xs, ys, sin_h, cos_h, np.array([True, True, True]), 190.0, 10.0) == (
         0.0,
         0.0,
         0.0,
     )
     # dead teammates are not seen; the map edge 5 m to the west is not seen either
-    r = sonar_ranges_m(grid, 0, xs, ys, sin_h, cos_h, np.array([True, False, False]), 190.0, 10.0)
+    r = sense(grid, xs, ys, sin_h, cos_h, np.array([True, False, False]), 190.0, 10.0)
     assert r == (math.inf, math.inf, math.inf)
     # teammate 2, 10 m straight ahead: front ray hits its disc at 9 m exactly
-    r = sonar_ranges_m(grid, 0, xs, ys, sin_h, cos_h, np.array([True, False, True]), 190.0, 10.0)
+    r = sense(grid, xs, ys, sin_h, cos_h, np.array([True, False, True]), 190.0, 10.0)
     assert r[1] == 9.0 and r[0] == math.inf and r[2] == math.inf
     assert range_to_cm(r[1]) == 900
