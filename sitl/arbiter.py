@@ -62,7 +62,7 @@ from sitl.proc import Stopped, UsageError, die_with_parent, ignore_stop_signals,
 from sitl.scenario import default_starts
 from sitl.scenario_args import add_scenario_args, scenario_from_args
 from sitl.settings import WorldSettings
-from sitl.state import TARGET_STATE, episode_state
+from sitl.state import episode_state
 from sitl.world import end_flights, initial_state, resolve_step, trace_arrays, trace_state
 
 FINAL_LINGER_S = 0.3
@@ -255,10 +255,18 @@ class Arbiter:
         self.bus.publish(
             self.bus.keys.state,
             StateMsg(
-                k, over, self.tx, self.ty, self.tstate, self.x, self.y, self.reason, self.end_step
+                k,
+                over,
+                self.st.tx_m,
+                self.st.ty_m,
+                self.st.target_state,
+                self.x,
+                self.y,
+                self.reason,
+                self.end_step,
             ).pack(),
         )
-        tla, tlo = metres_to_e7(self.tx, self.ty, self.lat0, self.lon0)
+        tla, tlo = metres_to_e7(self.st.tx_m, self.st.ty_m, self.lat0, self.lon0)
         self.bus.publish(
             self.bus.keys.broadcast,
             BroadcastMsg(
@@ -266,7 +274,7 @@ class Arbiter:
                 over,
                 int(tla),
                 int(tlo),
-                self.tstate,
+                self.st.target_state,
                 self.lat_e7,
                 self.lon_e7,
                 (self.reason == FLYING).astype(np.uint8),
@@ -281,9 +289,9 @@ class Arbiter:
             self.bus.keys.trace,
             TraceRowMsg(
                 k,
-                self.tx,
-                self.ty,
-                self.tstate,
+                self.st.tx_m,
+                self.st.ty_m,
+                self.st.target_state,
                 self.x,
                 self.y,
                 self.heading,
@@ -391,18 +399,6 @@ class Arbiter:
             return True
         return False
 
-    @property
-    def tx(self) -> float:
-        return float(self.st.target_m[0])
-
-    @property
-    def ty(self) -> float:
-        return float(self.st.target_m[1])
-
-    @property
-    def tstate(self) -> int:
-        return int(self.st.target[TARGET_STATE])
-
     def warm_up(self) -> None:
         warm_kernels(self.grid, self.n, self.world.cooperative)
 
@@ -460,8 +456,8 @@ class Arbiter:
             seed=self.sc.seed,
             cooperative=self.sc.cooperative,
             steps=self.k,
-            target_state=self.tstate,
-            target_pos_m=(self.tx, self.ty),
+            target_state=self.st.target_state,
+            target_pos_m=(self.st.tx_m, self.st.ty_m),
             end_reason=self.reason,
             end_step=self.end_step,
             end_pos_m=np.stack([self.x, self.y], axis=1),

@@ -68,6 +68,27 @@ class EpisodeState(NamedTuple):
     target_m: np.ndarray  # (2,) float64
     target: np.ndarray  # (3,) int64: state, tagged_step, fleeing_from
 
+    # The target's values as Python numbers, for Python callers (numba sees only the fields).
+    @property
+    def tx_m(self) -> float:
+        return float(self.target_m[0])
+
+    @property
+    def ty_m(self) -> float:
+        return float(self.target_m[1])
+
+    @property
+    def target_state(self) -> int:
+        return int(self.target[TARGET_STATE])
+
+    @property
+    def tagged_step(self) -> int:
+        return int(self.target[TAGGED_STEP])
+
+    @property
+    def fleeing_from(self) -> int:
+        return int(self.target[FLEEING_FROM])
+
 
 @allocating_kernel
 def episode_state(n):

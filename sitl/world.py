@@ -56,7 +56,7 @@ from sitl.params import (
 )
 from sitl.rng import uniform01
 from sitl.settings import WorldRules, WorldSettings, evader_clearance, sonar_beam  # noqa: F401 - re-exported
-from sitl.state import FLEEING_FROM, TAGGED_STEP, TARGET_STATE, EpisodeState, episode_state
+from sitl.state import FLEEING_FROM, TAGGED_STEP, TARGET_STATE, episode_state
 
 TWO_PI = 2.0 * math.pi
 SQRT_HALF = math.sqrt(0.5)
@@ -464,31 +464,16 @@ class Episode:
         return cls(build_grid(m), seed, tgt, st, **kw)
 
     def __getattr__(self, name: str):
-        # The MAVs' fields of the record (x_m, reason, energy, ...), read through the episode.
+        # The record's fields and values (x_m, reason, tx_m, fleeing_from, ...), read through the
+        # episode.
         st = self.__dict__.get("st")
-        if st is not None and name in EpisodeState._fields and name != "target":
+        if st is not None and name != "target" and hasattr(st, name) and not name.startswith("_"):
             return getattr(st, name)
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     @property
-    def tx_m(self) -> float:
-        return float(self.st.target_m[0])
-
-    @property
-    def ty_m(self) -> float:
-        return float(self.st.target_m[1])
-
-    @property
     def state(self) -> int:
-        return int(self.st.target[TARGET_STATE])
-
-    @property
-    def tagged_step(self) -> int:
-        return int(self.st.target[TAGGED_STEP])
-
-    @property
-    def fleeing_from(self) -> int:
-        return int(self.st.target[FLEEING_FROM])
+        return self.st.target_state
 
     @property
     def cooperative(self) -> bool:
