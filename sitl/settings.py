@@ -8,7 +8,9 @@ NamedTuple of numbers that the numba kernels take as one argument (numba passes 
 
 Adding a world key: a field here (its default is the rule's old behaviour; its flag in the
 field's metadata, if the swarm's processes need it), its value in ``WorldRules`` if a kernel
-reads it, the rule that reads it, and its tests. The CLI flags (``add_world_args``,
+reads it, the rule that reads it, and its tests. A key whose rule needs state of its own (a value
+per MAV that lasts from step to step) also adds that field to ``sitl.state.EpisodeState`` and its
+state 0 to ``sitl.world.initial_state``; the callers pass the record whole and need no edit. The CLI flags (``add_world_args``,
 ``world_from_args``, ``to_argv``) and the evaluator, replay, vehicle, arbiter and launcher pass
 the settings through without naming keys. The experiment file's schema (``evolve.config``,
 ``[world]``) keeps its own copy of the key's documentation, since that text is part of every
