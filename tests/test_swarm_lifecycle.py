@@ -199,7 +199,7 @@ def test_dead_target_process_leaves_the_record_of_the_steps_it_published(long_ge
     # Built by the ground station from the trace rows: the scenario from the flags the launcher gave it.
     from sitl.settings import WorldSettings
 
-    assert out["scenario"] == WorldSettings(map="downtown").to_record()
+    assert out["scenario"] == WorldSettings(map="downtown", team_size=2).to_record()  # --count 2
 
 
 def test_launcher_killed_while_starting_takes_every_child(long_genome, tmp_path):
