@@ -1,15 +1,18 @@
 """The evolution loop of one run: ask -> evaluate -> fitness -> tell, and the run directory's files.
 
-The loop only wires the parts (after EvoJAX's trainer): the optimizer (``evolve.optimizers``),
-the batch evaluator (``evolve.evaluator``), the fitness formula (``evolve.fitness``) and the
-episode seeds (``evolve.seeds``). Everyone in generation g is scored on the same ``tests``
-episodes, seeded by ``episode_seeds(run_seed, g, tests)``. Fitness is higher-is-better.
+The loop only wires the parts (after EvoJAX's trainer; built by ``evolve.generation``): the
+optimizer (``evolve.optimizers``), the batch evaluator (``evolve.evaluator``), the fitness formula
+(``evolve.fitness``) and the episode seeds (``evolve.seeds``). Everyone in generation g is
+scored on the same ``tests`` episodes, seeded by ``episode_seeds(run_seed, g, tests)``. Fitness
+is higher-is-better.
 
 Per generation g, in this order: evaluate the population of g; ``tell`` (population of g + 1);
-append g's row to history.csv; log the row (and, every ``record.flights_every`` generations and
-at the last one, the best team's flight on test 0) to the recording; every
-``record.checkpoint_every`` generations and at the end, write ``checkpoints/gen-(g+1).npz``,
-best.npz and run.json. The files and their guarantees are described in ``evolve.run_dir``.
+append g's row to history.csv (``evolve.history_file``); log the row (and, every
+``record.flights_every`` generations and at the last one, the best team's flight on test 0) to
+the recording; every ``record.checkpoint_every`` generations and at the end, write
+``checkpoints/gen-(g+1).npz``,
+best.npz and run.json (``evolve.run_records``). The files and their guarantees are described in
+``evolve.run_dir``.
 
 Resume (``resume=True``) loads the latest checkpoint whose history.csv prefix is intact,
 truncates history.csv to it and recomputes from there: the generations after the checkpoint are
@@ -26,302 +29,77 @@ generation is tracked as the optimizer improves and, on resume, found in the kep
 Before anything is created, the map is loaded and the controller made (``_check_inputs``), so a
 bad input leaves no run directory; a map file is copied into the run directory (``run_form``).
 
-The recording is optional and injected (``recorder_factory``, e.g.
+The recording is optional and injected (``recorder_factory``, ``evolve.run_types``; e.g.
 ``ground_station.recording.EvolutionRecorder``): ``evolve`` never imports ``ground_station``.
 
-SIGINT (Ctrl-C) while ``run`` is active in the main thread: the current generation is finished,
-a checkpoint written, and ``run`` returns with ``interrupted=True`` (the CLI exits 130). A second
-Ctrl-C raises KeyboardInterrupt at once; the files are still consistent (all writes are atomic
+SIGINT (Ctrl-C) while ``run`` is active in the main thread (``evolve.run_guard``, which also
+holds the run directory's lock): the current generation is finished, a checkpoint written, and
+``run`` returns with ``interrupted=True`` (the CLI exits 130). A second Ctrl-C raises KeyboardInterrupt at once; the files are still consistent (all writes are atomic
 or appends that a resume truncates).
 
 A write the system refuses (a full disk, a read-only file system) raises an OSError that names
 the file, and leaves the files as a kill would: consistent, and resumable once there is room
 (``--resume`` truncates a torn history line and recomputes from the last checkpoint).
+
+This module keeps exporting the names of the parts it wires (``build_parts``,
+``evaluate_generation``, ``GenerationResult``, ``RecorderFactory``, ...) for their importers.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import fcntl
 import math
 import os
-import signal
-import sys
-import threading
 import time
-import warnings
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from autopilot.controller import Controller, make_controller
-from autopilot.genome_file import GenomeFile, save_genome
-from autopilot.network import Layout, layout_for
+from autopilot.controller import make_controller
+from autopilot.network import layout_for
 from evolve import provenance as pv
 from evolve import run_dir as rd
 from evolve.config import ConfigError, ExperimentConfig, map_is_file, resolved_map, to_toml, world_settings
 from evolve.descriptors import team_descriptors
-from evolve.evaluator import BatchEvaluator, Trace
-from evolve.fitness import FitnessFn, fitness_for, team_summary
-from evolve.library_optimizers import make_library_optimizer
-from evolve.optimizers import (
-    Optimizer,
-    OptState,
-    PaperGA,
-    PaperGAParams,
-    VariantC,
-    VariantCParams,
+from evolve.fitness import fitness_for
+from evolve.generation import (
+    GenerationResult,
+    Parts,
+    build_parts,
+    evaluate_generation,
+    fly_best,
+    history_row,
+    make_optimizer,
 )
-from evolve.seeds import episode_seeds
-from evolve.stats import EpisodeStats
-from maps.files import FILE_MODE, atomic_write_bytes, atomic_write_json, atomic_write_text, named_os_error
+from evolve.history_file import history_errors, open_history, truncate_history
+from evolve.optimizers import OptState
+from evolve.run_guard import dir_lock, sigint_guard
+from evolve.run_records import best_ever_generation, write_best, write_best_ever, write_run_json
+from evolve.run_types import ProgressFn, Recorder, RecorderFactory, RunResult, Timings
+from maps.files import atomic_write_bytes, atomic_write_text, named_os_error
 from maps.mapdata import MapData
-from sitl.outcome import outcome_from_stats
 
-
-# ----------------------------------------------------------------------------------------------
-# The parts and one generation
-# ----------------------------------------------------------------------------------------------
-def make_optimizer(cfg: ExperimentConfig, layout: Controller, run_seed: int) -> Optimizer:
-    """The optimizer that ``cfg.optimizer`` names, else the GA of ``cfg.ga``, for genomes of the
-    controller ``layout``."""
-    ga = cfg.ga
-    slices = layout.neuron_slices()
-    if cfg.optimizer is not None:
-        opt = cfg.optimizer
-        return make_library_optimizer(
-            opt.name, dict(opt.settings), ga.population, layout.genome_length, slices, run_seed
-        )
-    if ga.algorithm == "paper":
-        params = PaperGAParams(
-            pop_size=ga.population,
-            n_parents=ga.parents,
-            copies=ga.copies,
-            p_mutation=ga.mutation_rate,
-            mutation_range=ga.mutation_range,
-        )
-        return PaperGA(params, layout.genome_length, slices, run_seed)
-    if ga.algorithm == "variant_c":
-        params_c = VariantCParams(
-            pop_size=ga.population,
-            n_pairs=ga.pairs,
-            n_immigrants=ga.immigrants,
-            n_mutated_neurons=ga.mutated_neurons,
-            mutation_range=ga.mutation_range,
-            sigma_scaling=ga.sigma_scaling,
-        )
-        return VariantC(params_c, layout.genome_length, slices, run_seed)
-    raise ValueError(f"unknown ga.algorithm {ga.algorithm!r}")
-
-
-@dataclass(eq=False)
-class Parts:
-    """Everything one run wires together, built from (config, run seed) alone."""
-
-    cfg: ExperimentConfig
-    run_seed: int
-    map_data: MapData
-    evaluator: BatchEvaluator
-    optimizer: Optimizer
-    fitness_fn: FitnessFn
-    layout: Controller  # the controller: genome length, neuron slices, spec
-
-    @property
-    def tests(self) -> int:
-        return self.cfg.budget.tests
-
-
-def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
-    world = world_settings(cfg)
-    lay = layout_for(world.cooperative, cfg.network.hidden)
-    layout = make_controller(cfg.network.controller, lay.n_in, lay.n_hidden)
-    evaluator = BatchEvaluator(world, n_hidden=cfg.network.hidden, controller=layout)
-    return Parts(
-        cfg=cfg,
-        run_seed=int(run_seed),
-        map_data=evaluator.map_data,
-        evaluator=evaluator,
-        optimizer=make_optimizer(cfg, layout, run_seed),
-        fitness_fn=fitness_for(
-            cfg.fitness.kind,
-            cfg.fitness.beta_without_tag,
-            cfg.fitness.beta_approached_only,
-            cfg.fitness.beta_of,
-        ),
-        layout=layout,
-    )
-
-
-@dataclass(eq=False)
-class GenerationResult:
-    """One evaluated generation: genomes (T, G), seeds (tests,) uint64, stats of T * tests
-    episodes (team-major), fitness (T,) higher-is-better, and the wall time of each part."""
-
-    generation: int
-    genomes: np.ndarray
-    seeds: np.ndarray
-    stats: EpisodeStats
-    fitness: np.ndarray
-    ask_s: float = 0.0
-    evaluate_s: float = 0.0
-
-    @property
-    def best_team(self) -> int:
-        """Index of the highest fitness (first of ties; NaN counts as worst, as the optimizer ranks)."""
-        return int(np.argmax(np.where(np.isnan(self.fitness), -np.inf, self.fitness)))
-
-
-def evaluate_generation(parts: Parts, state: OptState) -> GenerationResult:
-    """Evaluate the population of ``state.generation`` on that generation's episode seeds."""
-    t0 = time.perf_counter()
-    genomes = parts.optimizer.ask(state)
-    t1 = time.perf_counter()
-    seeds = episode_seeds(parts.run_seed, state.generation, parts.tests)
-    stats, _ = parts.evaluator.evaluate(genomes, seeds)
-    fitness = np.asarray(parts.fitness_fn(stats, parts.tests), dtype=np.float64)
-    t2 = time.perf_counter()
-    return GenerationResult(
-        state.generation, genomes, seeds, stats, fitness, ask_s=t1 - t0, evaluate_s=t2 - t1
-    )
-
-
-def _nanmean(x: np.ndarray) -> float:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return float(np.nanmean(x)) if np.any(np.isfinite(x)) else math.nan
-
-
-def history_row(parts: Parts, result: GenerationResult, best_so_far: float) -> dict[str, float | int]:
-    """The history.csv row of a generation (columns: ``evolve.run_dir.history_columns``)."""
-    summary = team_summary(result.stats, parts.tests)
-    best = result.best_team
-    row: dict[str, float | int] = {
-        "generation": int(result.generation),
-        "fitness_max": float(result.fitness[best]),
-        "fitness_mean": float(np.mean(result.fitness)),
-        "fitness_best_so_far": float(best_so_far),
-        "success_pct": float(np.mean(summary["success_pct"])),
-    }
-    if parts.cfg.world.cooperative:
-        row["hit_pct"] = float(np.mean(summary["hit_pct"]))
-        row["approach_pct"] = float(np.mean(summary["approach_pct"]))
-    tag_min = summary["tag_distance_min_m"]
-    row["tag_distance_mean_m"] = _nanmean(summary["tag_distance_mean_m"])
-    row["tag_distance_min_m"] = float(np.nanmin(tag_min)) if np.any(np.isfinite(tag_min)) else math.nan
-    row["best_team"] = best
-    row["best_team_success_pct"] = float(summary["success_pct"][best])
-    row["steps_mean"] = float(np.mean(result.stats.steps))
-    row["agent_steps"] = int(np.sum(result.stats.end_step, dtype=np.int64))
-    return row
-
-
-def fly_best(
-    parts: Parts, genome: np.ndarray, generation: int, test: int = 0
-) -> tuple[Trace, dict[str, Any]]:
-    """Re-fly ``genome`` on test ``test`` of ``generation`` with a step trace: (trace, outcome dict).
-    The episode is the one evolution scored (an episode never depends on its batch)."""
-    seed = int(episode_seeds(parts.run_seed, generation, parts.tests)[test])
-    stats, trace = parts.evaluator.evaluate(
-        genome[None, :], np.array([seed], dtype=np.uint64), trace_episodes=[0]
-    )
-    assert trace is not None
-    outcome = outcome_from_stats(
-        stats, 0, map_name=parts.map_data.name, seed=seed, cooperative=parts.cfg.world.cooperative
-    )
-    outcome["generation"] = int(generation)
-    outcome["test"] = int(test)
-    return trace, outcome
-
-
-# ----------------------------------------------------------------------------------------------
-# The run
-# ----------------------------------------------------------------------------------------------
-class Recorder(Protocol):
-    """What the trainer logs to (``ground_station.recording.EvolutionRecorder``)."""
-
-    def log_generation(self, generation: int, row: dict[str, float]) -> None: ...
-
-    def log_flight(self, generation: int, trace: Trace, slot: int, outcome: dict) -> None: ...
-
-    def close(self) -> None: ...
-
-
-RecorderFactory = Callable[[Path, MapData, str, str], Recorder]
-"""(path, map_data, experiment_name, recording_id) -> Recorder."""
-
-
-@dataclass
-class Timings:
-    """Wall seconds spent in each part of this session's generations."""
-
-    ask_s: float = 0.0
-    evaluate_s: float = 0.0
-    tell_s: float = 0.0
-    history_s: float = 0.0
-    record_s: float = 0.0
-    checkpoint_s: float = 0.0
-    generations: int = 0
-    agent_steps: int = 0
-
-    @property
-    def ga_s(self) -> float:
-        """The optimizer's own time: ask + tell."""
-        return self.ask_s + self.tell_s
-
-    @property
-    def total_s(self) -> float:
-        return self.ask_s + self.evaluate_s + self.tell_s + self.history_s + self.record_s + self.checkpoint_s
-
-
-@dataclass
-class RunResult:
-    run_dir: Path
-    generations_done: int
-    generations: int
-    finished: bool
-    interrupted: bool
-    already_finished: bool = False
-    resumed_from: int | None = None
-    best_fitness: float = math.nan
-    best_generation: int = -1
-    last_row: dict[str, float | int] | None = None
-    timings: Timings = field(default_factory=Timings)
-    wall_s: float = 0.0
-
-
-ProgressFn = Callable[[dict[str, float | int], Timings], None]
-
+__all__ = [
+    "GenerationResult",
+    "Parts",
+    "ProgressFn",
+    "Recorder",
+    "RecorderFactory",
+    "RunResult",
+    "Timings",
+    "Trainer",
+    "best_ever_generation",
+    "build_parts",
+    "evaluate_generation",
+    "fly_best",
+    "history_row",
+    "make_optimizer",
+]
 
 _utc_now = pv.utc_now
-_version = pv.version
-
-
-def best_ever_generation(rows: list[dict[str, float]], best_fitness: float) -> int:
-    """The generation of the optimizer's best-ever team: the first whose best fitness equals it
-    (the optimizer keeps the first of equal scores); -1 when no row has it."""
-    for row in rows:
-        if float(row["fitness_max"]) == best_fitness:
-            return int(row["generation"])
-    return -1
-
-
-@contextlib.contextmanager
-def _dir_lock(run_dir: Path) -> Iterator[None]:
-    """An exclusive lock on DIR/.lock for the run's lifetime (released by the OS on kill -9)."""
-    fh = open(run_dir / rd.LOCK_FILE, "a+")  # noqa: SIM115 - held for the whole block
-    try:
-        try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise rd.RunDirError(f"{run_dir}: another mav-gs evolve is running in this directory") from None
-        yield
-    finally:
-        fh.close()
 
 
 class Trainer:
@@ -368,7 +146,6 @@ class Trainer:
         self.stop_after = stop_after
         self.columns = rd.history_columns(cfg.world.cooperative)
         self._stop_requested = False
-        self._sigint_count = 0
         self._map: MapData | None = None  # the run's map, loaded before anything is created
         self._map_bytes: bytes | None = None  # a map file's bytes, copied into the run directory
         self._git = pv.git_revision()
@@ -392,31 +169,12 @@ class Trainer:
             )
         self._check_inputs()  # nothing is created before the map and the controller are known good
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        with _dir_lock(self.run_dir), self._sigint_guard():
+        with dir_lock(self.run_dir), sigint_guard(self.handle_sigint, self._request_stop):
             return self._run_locked()
 
-    @contextlib.contextmanager
-    def _sigint_guard(self) -> Iterator[None]:
-        if not self.handle_sigint or threading.current_thread() is not threading.main_thread():
-            yield
-            return
-
-        def handler(signum: int, frame: Any) -> None:
-            self._sigint_count += 1
-            if self._sigint_count > 1:
-                raise KeyboardInterrupt
-            self._stop_requested = True
-            print(
-                "\nmav-gs evolve: finishing this generation, then stopping (Ctrl-C again to abort)",
-                file=sys.stderr,
-                flush=True,
-            )
-
-        old = signal.signal(signal.SIGINT, handler)
-        try:
-            yield
-        finally:
-            signal.signal(signal.SIGINT, old)
+    def _request_stop(self) -> None:
+        """Finish the current generation, checkpoint and return (the first Ctrl-C)."""
+        self._stop_requested = True
 
     def _check_inputs(self) -> None:
         """Load the map (a MapError names the file), make the controller and find the fitness
@@ -490,7 +248,7 @@ class Trainer:
             self.on_start(state.generation)
         closed = False
         try:
-            with self._history_file() as hist:
+            with open_history(self.history_path) as hist:
                 while state.generation < n_gen:
                     gres = evaluate_generation(parts, state)
                     t0 = time.perf_counter()
@@ -506,7 +264,7 @@ class Trainer:
                     if state.best_fitness != best_before:  # the optimizer only ever keeps a higher one
                         self._best_ever_generation = g
                     row = history_row(parts, gres, state.best_fitness)
-                    with self._history_errors():
+                    with history_errors(self.history_path):
                         hist.write(rd.history_line(self.columns, row))
                         hist.flush()
                     t2 = time.perf_counter()
@@ -538,7 +296,7 @@ class Trainer:
                     )
                     if due or state.generation == n_gen or self._stop_requested:
                         t4 = time.perf_counter()
-                        with self._history_errors():
+                        with history_errors(self.history_path):
                             hist.flush()
                             os.fsync(hist.fileno())
                         self._checkpoint(parts, state, last_best, flight_gens, flight_genomes)
@@ -560,8 +318,10 @@ class Trainer:
             if state.generation == n_gen and last_ckpt_gen != n_gen:
                 self._checkpoint(parts, state, last_best, flight_gens, flight_genomes)
             elif state.generation == n_gen and last_best is not None:  # resumed at the end: same bytes again
-                self._write_best(parts, state.generation - 1, *last_best)
-                self._write_best_ever(parts, state)
+                write_best(self.run_dir, self.cfg, self.run_seed, parts, state.generation - 1, *last_best)
+                write_best_ever(
+                    self.run_dir, self.cfg, self.run_seed, parts, state, self._best_ever_generation
+                )
             interrupted = state.generation < n_gen
             session.update(
                 ended_utc=_utc_now(),
@@ -589,31 +349,6 @@ class Trainer:
         return result
 
     # -- pieces --------------------------------------------------------------------------------
-    @contextlib.contextmanager
-    def _history_file(self) -> Iterator[Any]:
-        """history.csv open for appending. Closing it after a failed write (its buffer still
-        holds the line) fails again: that second error must not hide the first."""
-        hist = open(self.history_path, "a", encoding="utf-8")  # noqa: SIM115 - closed below
-        try:
-            yield hist
-        except BaseException:
-            with contextlib.suppress(OSError):
-                hist.close()
-            raise
-        with self._history_errors():
-            hist.close()
-
-    @contextlib.contextmanager
-    def _history_errors(self) -> Iterator[None]:
-        """An OSError while appending to history.csv (a full disk fails the write or the flush,
-        with no path) names history.csv."""
-        try:
-            yield
-        except OSError as exc:
-            if exc.filename is not None:
-                raise
-            raise named_os_error(exc, self.history_path) from exc
-
     def _is_flight_generation(self, g: int) -> bool:
         every = self.cfg.record.flights_every
         return g == self.cfg.budget.generations - 1 or (every > 0 and g % every == 0)
@@ -639,7 +374,7 @@ class Trainer:
                 return "finished"
             ckpt = rd.latest_resumable(d, self.cfg, self.run_seed)
             keep = ckpt.history_bytes if ckpt is not None else len(rd.history_header(self.columns).encode())
-            self._truncate_history(keep)
+            truncate_history(self.history_path, self.columns, keep)
             return ckpt
         if self.resume:
             raise rd.RunDirError(f"{d}: nothing to resume (no run there); start it without --resume")
@@ -712,19 +447,6 @@ class Trainer:
             status = rd.STATUS_RUNNING if meta.get("status") == rd.STATUS_FINISHED else meta.get("status")
             self._write_run_json(status or rd.STATUS_RUNNING, done, None, Timings(), time.time())
 
-    def _truncate_history(self, n_bytes: int) -> None:
-        header = rd.history_header(self.columns).encode()
-        path = self.history_path
-        if n_bytes == len(header) and rd.sha256_prefix(path, n_bytes) is None:
-            atomic_write_bytes(path, header)
-            return
-        with open(path, "r+b") as fh:
-            if fh.read(len(header)) != header:
-                fh.seek(0)
-                fh.write(header)
-                n_bytes = len(header)
-            fh.truncate(n_bytes)
-
     def _make_recorder(
         self, parts: Parts, flight_gens: list[int], flight_genomes: list[np.ndarray]
     ) -> Recorder | None:
@@ -765,67 +487,9 @@ class Trainer:
             flight_genomes=np.array(flight_genomes, dtype=np.float64).reshape(len(flight_gens), g_len),
         )
         if last_best is not None:  # best.npz first: a checkpoint at the end implies best.npz is there
-            self._write_best(parts, state.generation - 1, *last_best)
-            self._write_best_ever(parts, state)
+            write_best(self.run_dir, self.cfg, self.run_seed, parts, state.generation - 1, *last_best)
+            write_best_ever(self.run_dir, self.cfg, self.run_seed, parts, state, self._best_ever_generation)
         rd.write_checkpoint(self.run_dir, ckpt)
-
-    def _write_best(self, parts: Parts, generation: int, genome: np.ndarray, fitness: float) -> None:
-        what = "best team of the generation (first of ties) on that generation's tests"
-        self._write_team(parts, rd.BEST_FILE, generation, genome, fitness, what)
-
-    def _write_best_ever(self, parts: Parts, state: OptState) -> None:
-        """best_ever.npz: the optimizer's best-ever team (``OptState.best_genome``), none while
-        no finite fitness has been seen. Its bytes depend on (config, seed, generations done)
-        only: the genome and fitness come from the optimizer's state, the generation from them."""
-        g = self._best_ever_generation
-        if not math.isfinite(state.best_fitness) or g < 0:
-            return
-        what = (
-            f"best team of generations 0..{state.generation - 1} (the highest fitness of any team, "
-            "the first to reach it), on the tests of its generation"
-        )
-        extra = {"fitness": float(state.best_fitness), "best_of_generations": int(state.generation)}
-        self._write_team(parts, rd.BEST_EVER_FILE, g, state.best_genome, state.best_fitness, what, extra)
-
-    def _write_team(
-        self,
-        parts: Parts,
-        name: str,
-        generation: int,
-        genome: np.ndarray,
-        fitness: float,
-        what: str,
-        extra: dict[str, Any] | None = None,
-    ) -> None:
-        """Write a team of generation ``generation`` to ``name`` in the run directory: the one
-        place a run's genome files (best.npz, best_ever.npz) are built."""
-        seeds = episode_seeds(self.run_seed, generation, parts.tests)
-        provenance = {
-            "source": "mav-gs evolve",
-            "experiment": self.cfg.name,
-            "run_seed": self.run_seed,
-            "generation": int(generation),
-            "what": what,
-            "episode_seeds": [int(s) for s in seeds],
-            "config_sha256": rd.config_sha256(self.cfg),
-            "mavswarm": _version("mavswarm"),
-            **(extra or {}),
-        }
-        c = parts.layout
-        path = save_genome(
-            self.run_dir / name,
-            GenomeFile(
-                genome=genome,
-                layout=Layout(c.n_in, c.n_hidden),
-                experiment=self.cfg.name,
-                fitness=float(fitness),
-                provenance=provenance,
-                tag_trigger=self.cfg.network.tag_trigger,
-                controller=c.name,
-                scenario=parts.evaluator.world.to_record(),  # replay and the swarm fly it by default
-            ),
-        )
-        os.chmod(path, FILE_MODE)
 
     def _write_run_json(
         self,
@@ -835,44 +499,16 @@ class Trainer:
         timings: Timings,
         started: float,
     ) -> None:
-        old = rd.read_run_json(self.run_dir) if (self.resume or session is not None) else None
-        sessions = list(old.get("sessions", [])) if old else []
-        if session is not None:
-            if sessions and sessions[-1].get("started_utc") == session["started_utc"]:
-                sessions[-1] = dict(session)
-            else:
-                sessions.append(dict(session))
-        per_gen = timings.total_s / timings.generations if timings.generations else None
-        data = {
-            "format": rd.RUN_FORMAT,
-            "experiment": self.cfg.name,
-            "run_seed": self.run_seed,
-            "status": status,
-            "generations_done": int(generations_done),
-            "generations": self.cfg.budget.generations,
-            "created_utc": (old or {}).get(
-                "created_utc", datetime.fromtimestamp(started, UTC).isoformat(timespec="seconds")
-            ),
-            "updated_utc": _utc_now(),
-            "command": sys.argv,
-            "versions": pv.versions(),
-            "host": pv.host(),
-            "git": self._git,
-            "map": pv.map_record(self._map, rd.MAP_FILE if map_is_file(self.cfg.world.map) else None)
-            if self._map is not None
-            else (old or {}).get("map"),
-            "sessions": sessions,
-            "last_session_timing_s": {
-                "generations": timings.generations,
-                "per_generation": per_gen,
-                "ask": timings.ask_s,
-                "evaluate": timings.evaluate_s,
-                "tell": timings.tell_s,
-                "history": timings.history_s,
-                "record": timings.record_s,
-                "checkpoint": timings.checkpoint_s,
-                "agent_steps": timings.agent_steps,
-                "agent_steps_per_s": timings.agent_steps / timings.evaluate_s if timings.evaluate_s else None,
-            },
-        }
-        atomic_write_json(self.run_dir / rd.RUN_FILE, data)
+        write_run_json(
+            self.run_dir,
+            self.cfg,
+            self.run_seed,
+            status,
+            generations_done,
+            session,
+            timings,
+            started,
+            keep_old=self.resume or session is not None,
+            git=self._git,
+            map_data=self._map,
+        )
