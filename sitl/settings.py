@@ -100,7 +100,7 @@ def _key(
     """A world key: its default; its check (value -> value, or ValueError); ``needs``: (key,
     value) that an experiment file or the flags must also give when this key is off its default
     (the world itself takes any combination); ``toml``: its entry in the experiment file's
-    [world] table (``evolve.config._Spec`` fields: kind, doc, limits; the doc is written into
+    [world] table (``evolve.config_keys.KeySpec`` fields: kind, doc, limits; the doc is written into
     every run's config.toml, so it never changes); and, for the keys the swarm's processes take
     on their command line, its flag (``cli``: argparse options)."""
     return field(
