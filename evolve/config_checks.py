@@ -26,7 +26,7 @@ from sitl.settings import unmet_needs
 _PLUGIN_RE = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
 
 
-def check_optimizer(source: str, cfg: ExperimentConfig) -> None:
+def _check_optimizer(source: str, cfg: ExperimentConfig) -> None:
     """An ``[optimizer]`` reads ga.population only: another [ga] key off its default is refused."""
     opt = cfg.optimizer
     assert opt is not None
@@ -108,7 +108,7 @@ def check_consistency(source: str, cfg: ExperimentConfig) -> None:
                     f"'{DEFAULT_BETA_OF[fit.kind]}')"
                 )
     if cfg.optimizer is not None:
-        check_optimizer(source, cfg)
+        _check_optimizer(source, cfg)
         return
     if ga.algorithm == "paper":
         if ga.parents > ga.population:

@@ -285,6 +285,7 @@ def world_settings(cfg: ExperimentConfig) -> WorldSettings:
 
 
 def section_keys(section: str) -> tuple[str, ...]:
+    """The key names of a section, in its dataclass's order."""
     return tuple(f.name for f in dataclasses.fields(SECTIONS[section]))
 
 

@@ -29,7 +29,8 @@ RECORD_HEADER = "# Resolved mavswarm experiment config"  # first line of every r
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 
 
-def unknown_key(source: str, dotted: str, key: str, candidates: tuple[str, ...]) -> ConfigError:
+def _unknown(source: str, dotted: str, key: str, candidates: tuple[str, ...]) -> ConfigError:
+    """The error for an unknown key: the closest known one, else its section, else the keys."""
     guess = suggest(key, candidates)
     if guess is not None:
         hint = f"did you mean '{guess}'?"
@@ -47,7 +48,7 @@ def _build_section(source: str, section: str, table: Any, record: bool = False) 
     keys = section_keys(section)
     for key in table:
         if key not in keys:
-            raise unknown_key(source, f"{section}.{key}", key, keys)
+            raise _unknown(source, f"{section}.{key}", key, keys)
     values = {}
     for f in dataclasses.fields(cls):
         spec = f.metadata["spec"]
@@ -72,7 +73,7 @@ def _build_optimizer(source: str, table: Any) -> OptimizerConfig:
     keys = ("name", *specs)
     for key in table:
         if key not in keys:
-            raise unknown_key(source, f"optimizer.{key}", key, keys)
+            raise _unknown(source, f"optimizer.{key}", key, keys)
     settings = tuple(
         (k, check_value(source, f"optimizer.{k}", table[k], spec) if k in table else default)
         for k, (default, spec) in specs.items()
@@ -95,7 +96,7 @@ def experiment_from_dict(
     allowed = (*TOP_KEYS, *SECTIONS, "optimizer")
     for key in data:
         if key not in allowed:
-            raise unknown_key(source, key, key, allowed)
+            raise _unknown(source, key, key, allowed)
     name = data.get("name", default_name)
     if name is None:
         raise ConfigError(f"{source}: 'name' is required")
