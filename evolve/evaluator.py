@@ -2,11 +2,11 @@
 
 One numba kernel runs each episode start to finish in a parallel loop over episodes (threads
 share nothing but read-only inputs), so an episode's result never depends on the batch it is in
-or on the thread count. Each step is the contract of ``docs/MODEL.md``: sense (wire round trip,
-sonar in cm) -> controller -> steering wire round trip -> ``sitl.world.world_step``. The
-controller is a part (``autopilot.controller``): the kernel calls only its generic ``alloc``,
-``prepare`` and ``step``, and numba compiles one kernel per controller (the paper's network,
-``feedforward``, by default).
+or on the thread count. Each step is the contract of ``docs/MODEL.md``: sense (the sensors'
+impairments, ``sitl.sensors``, then the wire round trip, sonar in cm) -> controller -> steering
+wire round trip -> ``sitl.world.world_step``. The controller is a part (``autopilot.controller``):
+the kernel calls only its generic ``alloc``, ``prepare`` and ``step``, and numba compiles one
+kernel per controller (the paper's network, ``feedforward``, by default).
 
 Episodes are team-major: with T teams and ``tests`` seeds, episode e = team * tests + test and
 every team sees the same seeds (the same target placements and random draws).
@@ -29,6 +29,7 @@ from maps.wire import heading_roundtrip_rad, position_roundtrip_m, range_to_cm, 
 from sitl.geometry import MapGrid, build_grid, heading_sector
 from sitl.params import FLYING, MAX_STEPS, TAGGED
 from sitl.scenario import default_starts, place_target
+from sitl.sensors import compass_heading_rad, gps_fix_m, sonar_reading_cm
 from sitl.settings import WorldSettings
 from sitl.state import TARGET_STATE, episode_state
 from sitl.world import TraceArrays, end_flights, initial_state, sonar_ranges_m, trace_state, world_step
@@ -116,7 +117,9 @@ def _episode(grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec
         for i in range(n):
             flying[i] = reason[i] == FLYING
             if flying[i]:
-                xw[i], yw[i] = position_roundtrip_m(x[i], y[i], lat0, lon0)
+                # The GPS fix (sitl.sensors; the true position when its impairments are off).
+                gx, gy = gps_fix_m(rules, seed, k, i, x[i], y[i])
+                xw[i], yw[i] = position_roundtrip_m(gx, gy, lat0, lon0)
         txw, tyw = position_roundtrip_m(tx, ty, lat0, lon0)
         rows = 0
         for i in range(n):
@@ -124,16 +127,23 @@ def _episode(grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec
                 tags[i] = False
                 continue
             m0, m1, m2 = sonar_ranges_m(grid, st, i, heading_sector(hd[i]), rules.beam_cos, rules.beam_sin)
-            r0 = range_to_cm(m0)
-            r1 = range_to_cm(m1)
-            r2 = range_to_cm(m2)
+            r0 = sonar_reading_cm(rules, seed, k, i, 0, range_to_cm(m0))
+            r1 = sonar_reading_cm(rules, seed, k, i, 1, range_to_cm(m1))
+            r2 = sonar_reading_cm(rules, seed, k, i, 2, range_to_cm(m2))
             near = cooperative and teammate_nearby(i, xw, yw, flying)
+            sin_hint = sh[i]
+            cos_hint = ch[i]
+            h_compass = hd[i]
+            if rules.compass_sigma_rad > 0.0:  # the bearing's hint must be near the reported heading
+                h_compass = compass_heading_rad(rules, seed, k, i, hd[i])
+                sin_hint = math.sin(h_compass)
+                cos_hint = math.cos(h_compass)
             encode_inputs(
                 xw[i],
                 yw[i],
-                heading_roundtrip_rad(hd[i]),
-                sh[i],
-                ch[i],
+                heading_roundtrip_rad(h_compass),
+                sin_hint,
+                cos_hint,
                 txw,
                 tyw,
                 r0,

@@ -61,6 +61,7 @@ from sitl.params import FLYING, LOST, MAX_STEPS, STEP_S
 from sitl.proc import Stopped, UsageError, die_with_parent, ignore_stop_signals, run_main, signals_deferred
 from sitl.scenario import default_starts
 from sitl.scenario_args import add_scenario_args, scenario_from_args
+from sitl.sensors import gps_fix_m
 from sitl.settings import WorldSettings
 from sitl.state import episode_state
 from sitl.world import end_flights, initial_state, resolve_step, trace_arrays, trace_state
@@ -178,9 +179,10 @@ class Arbiter:
         self.reason, self.end_step, self.tag_distance = st.reason, st.end_step, st.tag_distance_m
         self.lat_e7 = np.zeros(n, dtype=np.int32)
         self.lon_e7 = np.zeros(n, dtype=np.int32)
-        for i in range(n):
-            self.lat_e7[i], self.lon_e7[i] = metres_to_e7(self.x[i], self.y[i], self.lat0, self.lon0)
         self.seed = np.uint64(self.sc.seed)
+        for i in range(n):  # each MAV's GPS fix of state 0 (sitl.sensors; its vehicle sends the later ones)
+            fix = gps_fix_m(self.rules, self.seed, 0, i, self.x[i], self.y[i])
+            self.lat_e7[i], self.lon_e7[i] = metres_to_e7(*fix, self.lat0, self.lon0)
         self._tr1 = trace_arrays(1, n)  # the one trace schema, as the evaluator's Trace of one episode
         self.tr = {name: a[0] for name, a in self._tr1._asdict().items()}
         self.tr["late"] = np.zeros(MAX_STEPS + 1, np.bool_)  # step k was late (real time): a command was held

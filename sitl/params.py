@@ -58,6 +58,20 @@ TARGET_STATE_NAMES = ("untagged", "tagged", "captured")
 # Random streams of the counter-based generator (sitl/rng.py).
 STREAM_DETECT = 0
 STREAM_PLACE = 1
+# Sensor impairments (sitl/sensors.py): a Gaussian takes two streams (Box-Muller), the sonar's
+# per sensor (left, front, right = 0, 1, 2) at STREAM_SONAR_* + sensor.
+STREAM_GPS_A = 2  # with STREAM_GPS_B: one Box-Muller pair, x then y
+STREAM_GPS_B = 3
+STREAM_COMPASS_A = 4
+STREAM_COMPASS_B = 5
+STREAM_SONAR_A = 8  # 8, 9, 10
+STREAM_SONAR_B = 12  # 12, 13, 14
+STREAM_SONAR_DROP = 16  # 16, 17, 18
+# Upper bounds of the impairment keys (far past any real sensor; they keep a typo from flying).
+GPS_NOISE_MAX_M = 50.0
+GPS_QUANTUM_MAX_M = 50.0
+COMPASS_NOISE_MAX_DEG = 90.0
+SONAR_NOISE_MAX_CM = 500.0
 
 # A cap on the steps of an episode, one more than the last step energy allows (2336): never reached.
 MAX_STEPS = int(ENERGY_START // ENERGY_PER_STEP) + 1

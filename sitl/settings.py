@@ -26,7 +26,17 @@ import operator
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
-from sitl.params import EVADER_CLEARANCE_MAX_M, SONAR_BEAM_MAX_DEG, STEP_LENGTH_M, TEAM_SIZE, TEAM_SIZE_MAX
+from sitl.params import (
+    COMPASS_NOISE_MAX_DEG,
+    EVADER_CLEARANCE_MAX_M,
+    GPS_NOISE_MAX_M,
+    GPS_QUANTUM_MAX_M,
+    SONAR_BEAM_MAX_DEG,
+    SONAR_NOISE_MAX_CM,
+    STEP_LENGTH_M,
+    TEAM_SIZE,
+    TEAM_SIZE_MAX,
+)
 
 TARGET_MODES = ("fixed", "evader")
 TAG_TRIGGERS = ("level", "rising")  # autopilot.network.TAG_TRIGGERS (a test checks they agree)
@@ -41,6 +51,12 @@ class WorldRules(NamedTuple):
     beam_cos: float  # cos of half the sonar beam (1.0: rays)
     beam_sin: float  # sin of half the sonar beam (0.0: rays)
     tag_rising: bool  # the tag fires only when its output turns high
+    # Sensor impairments (sitl.sensors); 0 = off, and off draws nothing.
+    gps_sigma_m: float = 0.0  # GPS position noise, m (Gaussian per axis)
+    gps_quantum_m: float = 0.0  # GPS position rounded to multiples of this, m
+    compass_sigma_rad: float = 0.0  # compass heading noise, rad (Gaussian)
+    sonar_sigma_cm: float = 0.0  # sonar range noise, cm (Gaussian, on an echo)
+    sonar_dropout_p: float = 0.0  # probability that a sonar reading reads as no echo
 
 
 def sonar_beam(beam_deg: float) -> tuple[float, float]:
@@ -75,6 +91,32 @@ def team_size(n: int) -> int:
     if isinstance(n, bool) or value is None or not 1 <= value <= TEAM_SIZE_MAX:
         raise ValueError(f"team_size must be an integer in [1, {TEAM_SIZE_MAX}], got {n!r}")
     return value
+
+
+def _in_range(name: str, hi: float, unit: str):
+    """The check of a sensor impairment key: a float in [0, hi] (0 = off)."""
+
+    def check(value: float) -> float:
+        v = float(value)
+        if not 0.0 <= v <= hi:
+            raise ValueError(f"{name} must be in [0, {hi:g}]{unit}, got {value!r}")
+        return v
+
+    return check
+
+
+def _impairment(name: str, hi: float, unit: str, doc: str, flag: str, metavar: str) -> Any:
+    """A sensor impairment key (``sitl.sensors``): default 0.0 (off: no draw, today's bits), an
+    experiment key left out of config.toml at its default, and a flag of the swarm's processes."""
+    return _key(
+        0.0,
+        check=_in_range(name, hi, unit),
+        toml=dict(kind=float, doc=doc, lo=0.0, hi=hi, omit_default=True),
+        flag=flag,
+        help=f"{doc} (0 to {hi:g}; the experiment key world.{name})",
+        type=float,
+        metavar=metavar,
+    )
 
 
 def _tag_trigger(value: str) -> str:
@@ -208,6 +250,47 @@ class WorldSettings:
         "turns high)",
         choices=TAG_TRIGGERS,
     )
+    # Sensor impairments (sitl.sensors, docs/MODEL.md "Sensor impairments"), each off at 0.
+    gps_noise_m: float = _impairment(
+        "gps_noise_m",
+        GPS_NOISE_MAX_M,
+        " m",
+        "GPS position noise: standard deviation per axis, m; 0 = exact",
+        "--gps-noise-m",
+        "M",
+    )
+    gps_quantum_m: float = _impairment(
+        "gps_quantum_m",
+        GPS_QUANTUM_MAX_M,
+        " m",
+        "GPS position quantization: the fix is rounded to multiples of this, m; 0 = none",
+        "--gps-quantum-m",
+        "M",
+    )
+    compass_noise_deg: float = _impairment(
+        "compass_noise_deg",
+        COMPASS_NOISE_MAX_DEG,
+        " degrees",
+        "compass heading noise: standard deviation, degrees; 0 = exact",
+        "--compass-noise-deg",
+        "DEG",
+    )
+    sonar_noise_cm: float = _impairment(
+        "sonar_noise_cm",
+        SONAR_NOISE_MAX_CM,
+        " cm",
+        "sonar range noise on an echo: standard deviation, cm; 0 = exact",
+        "--sonar-noise-cm",
+        "CM",
+    )
+    sonar_dropout_p: float = _impairment(
+        "sonar_dropout_p",
+        1.0,
+        "",
+        "probability that a sonar reading drops out (reads as no echo); 0 = never",
+        "--sonar-dropout-p",
+        "P",
+    )
     map_data: Any = field(default=None, compare=False, repr=False)  # maps.mapdata.MapData
 
     def __post_init__(self) -> None:
@@ -293,6 +376,9 @@ class WorldSettings:
             words.append(f"{self.team_size} MAVs")
         if self.tag_trigger != "level":
             words.append(f"tag trigger {self.tag_trigger}")
+        for name, unit in _IMPAIRMENT_UNITS:
+            if getattr(self, name):
+                words.append(f"{name.rsplit('_', 1)[0].replace('_', ' ')} {getattr(self, name):g}{unit}")
         return ", ".join(words)
 
     # ------------------------------------------------------------ use
@@ -323,6 +409,11 @@ class WorldSettings:
             beam_cos=float(beam_cos),
             beam_sin=float(beam_sin),
             tag_rising=self.tag_trigger == "rising",
+            gps_sigma_m=float(self.gps_noise_m),
+            gps_quantum_m=float(self.gps_quantum_m),
+            compass_sigma_rad=math.radians(self.compass_noise_deg),
+            sonar_sigma_cm=float(self.sonar_noise_cm),
+            sonar_dropout_p=float(self.sonar_dropout_p),
         )
 
     def to_argv(self) -> list[str]:
@@ -337,6 +428,15 @@ class WorldSettings:
             else:
                 out += [flag, value if isinstance(value, str) else repr(value)]
         return out
+
+
+_IMPAIRMENT_UNITS = (
+    ("gps_noise_m", " m"),
+    ("gps_quantum_m", " m"),
+    ("compass_noise_deg", "°"),
+    ("sonar_noise_cm", " cm"),
+    ("sonar_dropout_p", ""),
+)
 
 
 def world_keys() -> tuple[dataclasses.Field, ...]:

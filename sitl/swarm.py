@@ -466,6 +466,7 @@ def cmd_up(args: argparse.Namespace) -> int:
                     _py("sitl.vehicle")
                     + ["--instance", str(i), "--count", str(args.count)]
                     + sc.world.to_argv()
+                    + ["--seed", str(sc.seed)]  # the sensor impairments' draws (sitl.sensors)
                     + common
                     + grid
                     + clock

@@ -64,7 +64,8 @@ from sitl.params import END_REASON_NAMES, FLYING, MAX_TURN_RAD, STEP_S, TAG
 from sitl.proc import UsageError, die_with_parent, process_start_s, run_main
 from sitl.scenario import default_starts
 from sitl.scenario_args import world_from_args
-from sitl.settings import add_world_args
+from sitl.sensors import compass_heading_rad, gps_fix_m, impaired, sonar_reading_cm
+from sitl.settings import WorldSettings, add_world_args
 from sitl.state import episode_state
 from sitl.vehicle_link import Snapshot, VehicleLink
 from sitl.world import fly_own, initial_state, sonar_ranges_cm
@@ -96,6 +97,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--count", type=int, default=4, help="MAVs in the swarm (start poses; default %(default)s)"
     )
     add_world_args(p.add_argument_group("world (the arbiter's: mav-swarm up passes both the same)"))
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=None,
+        help="the episode's seed, the arbiter's --seed: the sensor impairments draw from it "
+        "(sitl.sensors; needed when one is on)",
+    )
     p.add_argument(
         "--base-port", type=int, default=DEFAULT_BASE_PORT, help="base port P (default %(default)s)"
     )
@@ -184,6 +192,10 @@ def warm_kernels(grid, n: int, i: int = 0) -> None:
     yaw_rate_to_turn(0.0)
     metres_to_e7(es.x_m[0], es.y_m[0], grid.origin_lat_deg, grid.origin_lon_deg)
     heading_to_cdeg(es.x_m[0])
+    rules, seed = WorldSettings().rules(), np.uint64(0)  # every WorldRules has the same numba type
+    gps_fix_m(rules, seed, 0, i, es.x_m[0], es.y_m[0])
+    compass_heading_rad(rules, seed, 0, i, es.x_m[0])
+    sonar_reading_cm(rules, seed, 0, i, 0, 3001)
 
 
 class Vehicle:
@@ -195,6 +207,11 @@ class Vehicle:
         self.n = n = args.count
         self.world = world_from_args(args)
         self.rules = self.world.rules()
+        if impaired(self.rules) and (args.seed is None or args.seed < 0):
+            raise UsageError(
+                "--seed: the sensor impairments (--gps-noise-m, ...) draw from the episode's seed"
+            )
+        self.seed = np.uint64(args.seed or 0)
         map_data = self.world.map_data
         self.grid = load_grid(args.grid, map_data) if args.grid else build_grid(map_data)
         self.lat0, self.lon0 = self.grid.origin_lat_deg, self.grid.origin_lon_deg
@@ -263,8 +280,8 @@ class Vehicle:
 
     # ------------------------------------------------------------ telemetry
     def snapshot(self, k: int, ranges=(3001, 3001, 3001)) -> Snapshot:
-        i = self.i
-        lat, lon = metres_to_e7(self.x[i], self.y[i], self.lat0, self.lon0)
+        i, r, seed = self.i, self.rules, self.seed
+        lat, lon = metres_to_e7(*gps_fix_m(r, seed, k, i, self.x[i], self.y[i]), self.lat0, self.lon0)
         if self.reason[i] != FLYING:
             status = mavdef.MAV_STATE_FLIGHT_TERMINATION
         elif self.failsafe:
@@ -277,7 +294,7 @@ class Vehicle:
             time_usec=step_time_us(k),
             lat_e7=int(lat),
             lon_e7=int(lon),
-            hdg_cdeg=int(heading_to_cdeg(self.heading[i])),
+            hdg_cdeg=int(heading_to_cdeg(compass_heading_rad(r, seed, k, i, self.heading[i]))),
             heading_rad=float(self.heading[i]),
             yaw_rate_rad_s=self.last_turn / STEP_S,
             energy=float(self.energy[i]),
@@ -373,7 +390,8 @@ class Vehicle:
         self.x[i], self.y[i] = self.my_x, self.my_y
         np.equal(st.reason, FLYING, out=self.es.flying)
         self.es.target_m[0], self.es.target_m[1] = st.tx_m, st.ty_m
-        ranges = sonar_ranges_cm(self.grid, self.es, i, self.rules.beam_cos, self.rules.beam_sin)
+        true_cm = sonar_ranges_cm(self.grid, self.es, i, self.rules.beam_cos, self.rules.beam_sin)
+        ranges = [int(sonar_reading_cm(self.rules, self.seed, k, i, s, true_cm[s])) for s in range(3)]
         snap = self.snapshot(k, ranges)
         t_state = time.monotonic()
         self.link.telemetry(snap, flying=True)
@@ -392,7 +410,9 @@ class Vehicle:
         self.last_turn = turn
         if tag:
             flags |= MOVE_TAG
-        lat, lon = metres_to_e7(self.x[i], self.y[i], self.lat0, self.lon0)
+        # The GPS fix of state k + 1, which the arbiter broadcasts to the teammates' autopilots.
+        fix = gps_fix_m(self.rules, self.seed, k + 1, i, self.x[i], self.y[i])
+        lat, lon = metres_to_e7(*fix, self.lat0, self.lon0)
         mv = MoveMsg(
             k,
             i,

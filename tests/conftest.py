@@ -101,9 +101,11 @@ def batch_reference(
     sonar_beam_deg: float = 0.0,
     evader_clearance_m: float = 0.0,
     controller: str = "feedforward",
+    **world_keys,
 ):
     """(outcome dict, Trace) of one episode in the batch evaluator: the parity reference (with its
-    scenario, as replay and the swarm record it)."""
+    scenario, as replay and the swarm record it). ``world_keys``: further world keys (the sensor
+    impairments, ...)."""
     from evolve.evaluator import BatchEvaluator
     from sitl.outcome import outcome_from_stats
     from sitl.scenario import place_target
@@ -117,6 +119,7 @@ def batch_reference(
         sonar_beam_deg=sonar_beam_deg,
         evader_clearance_m=evader_clearance_m,
         controller=controller,
+        **world_keys,
     )
     tgt = np.array([place_target(map_data, seed) if target_xy is None else target_xy], dtype=np.float64)
     stats, trace = be.evaluate(genome[None, :], [seed], targets=tgt, trace_episodes=[0])

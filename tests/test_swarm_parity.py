@@ -26,6 +26,8 @@ from maps.loader import load_map
 from maps.wire import heading_to_cdeg, metres_to_e7
 from sitl.mavlink_io import step_of_time_ms
 from sitl.params import FLYING
+from sitl.sensors import compass_heading_rad, gps_fix_m
+from sitl.settings import WorldSettings, flag_of
 from tests.conftest import (
     REPO,
     SwarmRun,
@@ -53,8 +55,10 @@ CASES = {
 }
 
 
-def _scenario_args(coop, divisor, seed, target_at, map_name="plain", beam=0.0, clearance=0.0):
+def _scenario_args(coop, divisor, seed, target_at, map_name="plain", beam=0.0, clearance=0.0, impair=None):
     a = ["--map", map_name, "--seed", str(seed)]
+    for key, value in (impair or {}).items():  # sensor impairments: --gps-noise-m 2.0, ...
+        a += [flag_of(key), repr(value)]
     if beam:
         a += ["--sonar-beam-deg", repr(beam)]
     if clearance:
@@ -140,6 +144,26 @@ def test_lockstep_swarm_equals_batch_sonar_beam(tmp_path):
     _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path, beam=30.0)
 
 
+def test_lockstep_swarm_equals_batch_sensor_impairments(tmp_path):
+    """Every sensor impairment on (``sitl.sensors``): the vehicles draw the batch world's GPS
+    fixes, compass headings and sonar readings (noise and dropouts), the teammates' autopilots
+    read the noisy fixes from the broadcast, and the episode ends exactly as in the batch world,
+    which the impairments change."""
+    coop, divisor, noise, gseed, seed, target_at = CASES["cooperative"]
+    genome = homing_genome(coop, noise=noise, seed=gseed, diagonal_m=PLAIN.diagonal_m)
+    impair = dict(
+        gps_noise_m=2.0, gps_quantum_m=0.5, compass_noise_deg=3.0, sonar_noise_cm=40.0, sonar_dropout_p=0.1
+    )
+    exact, _ = batch_reference(
+        PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor, target_xy=target_at
+    )
+    noisy, _ = batch_reference(
+        PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor, target_xy=target_at, **impair
+    )
+    assert exact["mavs"] != noisy["mavs"]
+    _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path, impair=impair)
+
+
 def test_lockstep_swarm_equals_batch_evader_clearance(tmp_path):
     """--evader-clearance-m reaches the arbiter, which moves the target: a team evolved here (A2,
     small budget) against an evader at / 4, on the first episode where keeping the evader 5 m off
@@ -199,7 +223,9 @@ def _check_parity(
     beam=0.0,
     clearance=0.0,
     controller="feedforward",
+    impair=None,
 ):
+    impair = impair or {}
     ref, trace = batch_reference(
         map_data,
         genome,
@@ -211,6 +237,7 @@ def _check_parity(
         sonar_beam_deg=beam,
         evader_clearance_m=clearance,
         controller=controller,
+        **impair,
     )
     gpath = save_test_genome(tmp_path / "g.npz", genome, coop, tag_trigger, controller)
     rec = tmp_path / "rec"
@@ -220,7 +247,7 @@ def _check_parity(
             "4",
             "--genome",
             str(gpath),
-            *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam, clearance),
+            *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam, clearance, impair),
             "--base-port",
             "0",
             "--record",
@@ -250,7 +277,7 @@ def _check_parity(
             "ground_station.cli",
             "replay",
             str(gpath),
-            *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam, clearance),
+            *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam, clearance, impair),
             "--json",
         ],
         cwd=REPO,
@@ -264,14 +291,16 @@ def _check_parity(
 
     # Positions and headings from the .tlog files, at wire precision, for every state flown.
     lat0, lon0 = map_data.origin_lat_deg, map_data.origin_lon_deg
+    rules = WorldSettings(**impair).rules()  # the sensors' readings of the true state (sitl.sensors)
     for i, m in enumerate(ref["mavs"]):
         seen = {}
         for msg in tlog_messages(rec / f"mav{i}.tlog", ["GLOBAL_POSITION_INT"]):
             seen[step_of_time_ms(msg.time_boot_ms)] = (msg.lat, msg.lon, msg.hdg)
         for k in range(m["end_step"] + 1):
-            x, y = trace.pos_m[0, k, i]
+            x, y = gps_fix_m(rules, np.uint64(seed), k, i, *trace.pos_m[0, k, i])
             lat, lon = metres_to_e7(x, y, lat0, lon0)
-            want = (int(lat), int(lon), int(heading_to_cdeg(trace.heading_rad[0, k, i])))
+            hdg = compass_heading_rad(rules, np.uint64(seed), k, i, trace.heading_rad[0, k, i])
+            want = (int(lat), int(lon), int(heading_to_cdeg(hdg)))
             assert seen.get(k) == want, f"MAV {i} state {k}: tlog {seen.get(k)} != batch {want}"
         assert max(seen) == m["end_step"]
         # What the vehicle sensed is what the batch sensed.
