@@ -426,7 +426,9 @@ class RefEpisode:
         sonar_beam_deg: float = 0.0,
         evader_clearance_m: float = 0.0,
         controller: str = "feedforward",
+        sensors=None,  # tests.reference_sensors.RefSensors: the sensor impairments; None: exact
     ):
+        self.sensors = sensors
         if controller not in ("feedforward", "elman"):
             raise ValueError(f"controller: feedforward or elman, not {controller!r}")
         self.elman = controller == "elman"
@@ -500,20 +502,30 @@ class RefEpisode:
     def observe(self, i: int) -> dict:
         """The wire values MAV i's autopilot receives at state k."""
         m = self.mavs[i]
-        xw, yw = position_wire(m.x, m.y, self.lat0, self.lon0)
-        txw, tyw = position_wire(self.target_x, self.target_y, self.lat0, self.lon0)
+        sn, k = self.sensors, self.k
+        fix = (
+            (lambda j, o: (o.x, o.y))
+            if sn is None
+            else (lambda j, o: sn.gps(uniform01, self.seed, k, j, o.x, o.y))
+        )
+        xw, yw = position_wire(*fix(i, m), self.lat0, self.lon0)
+        txw, tyw = position_wire(self.target_x, self.target_y, self.lat0, self.lon0)  # the broadcast: exact
         mates = [
-            position_wire(o.x, o.y, self.lat0, self.lon0)
+            position_wire(*fix(j, o), self.lat0, self.lon0)
             for j, o in enumerate(self.mavs)
             if j != i and o.flying
         ]
+        psi = m.heading if sn is None else sn.compass(uniform01, self.seed, k, i, m.heading)
+        ranges = [range_cm(r) for r in self.sonar_ranges_m(i)]
+        if sn is not None:
+            ranges = [sn.sonar(uniform01, self.seed, k, i, s, rc) for s, rc in enumerate(ranges)]
         return {
             "x_wire": xw,
             "y_wire": yw,
-            "heading_wire": heading_wire(m.heading),
+            "heading_wire": heading_wire(psi),
             "target_x_wire": txw,
             "target_y_wire": tyw,
-            "ranges_cm": [range_cm(r) for r in self.sonar_ranges_m(i)],
+            "ranges_cm": ranges,
             "target_tagged": self.target_state == "tagged",
             "teammates_wire": mates,
         }

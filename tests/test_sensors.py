@@ -208,3 +208,32 @@ def test_batch_with_impairments_is_deterministic_and_differs_from_off(noisy_run)
     for f in ("end_reason", "end_step", "end_pos_m", "target_state", "steps"):
         assert np.array_equal(getattr(again, f), getattr(stats, f)), f
     assert not np.array_equal(stats.end_pos_m, off.end_pos_m)
+
+
+@pytest.mark.parametrize(
+    "map_name, coop, divisor, seed",
+    [("downtown", False, None, 2), ("plain", True, None, 0), ("downtown", False, 3.0, 5)],
+)
+def test_fast_world_equals_the_oracle_with_impairments_on(map_name, coop, divisor, seed):
+    """The batch world and the plain-Python oracle (``tests/reference_sensors.py``, MODEL.md read
+    again) fly the same episode with every impairment on: same ends, bit for bit."""
+    from tests.conftest import batch_reference
+    from tests.reference_sensors import RefSensors
+    from tests.reference_world import RefEpisode
+
+    m = load_map(map_name)
+    keys = dict(
+        gps_noise_m=2.5, gps_quantum_m=0.5, compass_noise_deg=6.0, sonar_noise_cm=50.0, sonar_dropout_p=0.1
+    )
+    g = homing_genome(coop, noise=0.5, seed=1, diagonal_m=m.diagonal_m)
+    fast, _ = batch_reference(m, g, seed=seed, cooperative=coop, evader_divisor=divisor, **keys)
+    exact, _ = batch_reference(m, g, seed=seed, cooperative=coop, evader_divisor=divisor)
+    ref = RefEpisode(m, seed, cooperative=coop, evader_divisor=divisor, sensors=RefSensors(**keys)).run(g)
+    assert fast["steps"] == ref["steps"] and fast["target"]["state"] == ref["target"]["state"]
+    for a, b in zip(fast["mavs"], ref["mavs"]):
+        assert (a["end_reason"], a["end_step"], a["end_position_m"]) == (
+            b["end_reason"],
+            b["end_step"],
+            b["end_position_m"],
+        )
+    assert fast["mavs"] != exact["mavs"]  # the impairments changed the flight
