@@ -30,7 +30,7 @@ from pathlib import Path
 from ground_station.errors import UserError
 from maps.files import atomic_write_text
 from sitl.cli_help import FORMATTER, examples
-from sitl.scenario_args import add_scenario_args, world_from_args
+from sitl.scenario_args import add_scenario_args, swarm_world
 
 HEARTBEAT_S = 1.0
 DRAIN_S = 0.3  # after the final message: telemetry of the last state still in flight
@@ -74,7 +74,8 @@ def register(subparsers) -> None:
         metavar="FILE",
         default=None,
         help="the swarm's ground-station credentials (mav-swarm up --export-credentials DIR writes "
-        "DIR/gs.json); they also say where the swarm is (base port, zenoh port, prefix, count)",
+        "DIR/gs.json); they also say where the swarm is (base port, zenoh port, prefix, count) and "
+        "what it flies (scenario, seed), which the record then names",
     )
     p.add_argument("--secrets-fd", type=int, default=None, metavar="N", help=argparse.SUPPRESS)
     p.add_argument(
@@ -85,7 +86,7 @@ def register(subparsers) -> None:
     )
     # The swarm's scenario, for the outcome of a record built from the trace rows when the flight is
     # interrupted (mav-swarm up passes its own; the target process's outcome carries it otherwise).
-    add_scenario_args(p)
+    add_scenario_args(p, seed_from="the swarm's, from --credentials")
     p.add_argument(
         "--idle-timeout",
         type=float,
@@ -214,7 +215,13 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--count must be >= 1, got {args.count}")
     if args.join_barrier and not args.prefix:
         raise UserError("--join-barrier needs the swarm's --prefix")
-    world = world_from_args(args).replace(team_size=args.count)  # checked now, not after a Ctrl-C
+    if args.seed is None:
+        args.seed = int(where.get("seed", 0))
+    # Checked now, not after a Ctrl-C: the swarm's own scenario when its credentials carry it.
+    world, warnings = swarm_world(args, where.get("scenario"), source=str(args.credentials or "--secrets-fd"))
+    world = world.replace(team_size=args.count)
+    for line in warnings:
+        print(f"mav-gs fly: {line}", file=sys.stderr)
     base = args.base_port if args.base_port is not None else DEFAULT_BASE_PORT
     key = None
     if args.signing_key:

@@ -16,8 +16,9 @@ What a child receives (one JSON object, read to EOF from ``--secrets-fd N``):
   bus_key               hex, the HMAC key of every bus message
   link_key              hex, the MAVLink signing key of vehicle i <-> autopilot i (those two only)
   dictionary            the arbiter only: every member's "user:password" line, for the router
-  swarm                 where the swarm is (prefix, base_port, zenoh_port, count): in a file made
-                        for a tool that attaches to it (``--export-credentials``)
+  swarm                 where the swarm is (prefix, base_port, zenoh_port, count) and what it
+                        flies (scenario, seed): in a file made for a tool that attaches to it
+                        (``--export-credentials``)
 
 The arbiter writes the dictionary to a private file only for the call that opens the router and
 deletes it at once (zenoh reads it then). ``write_credentials_file`` writes a member's credentials

@@ -69,10 +69,15 @@ def _xy(text: str) -> tuple[float, float]:
 
 
 def add_scenario_args(
-    parser: argparse.ArgumentParser, *, map_default: str | None = "downtown", from_genome: bool = False
+    parser: argparse.ArgumentParser,
+    *,
+    map_default: str | None = "downtown",
+    from_genome: bool = False,
+    seed_from: str | None = None,
 ) -> None:
     """The scenario flags; ``from_genome``: of a command that flies a genome file, where a flag not
-    given takes the genome's recorded value (``scenario_with_genome``)."""
+    given takes the genome's recorded value (``scenario_with_genome``). ``seed_from``: where the
+    seed comes from when --seed is not given (its default is then None), in the help's words."""
     g = parser.add_argument_group(
         "scenario (default: the genome file's, as it was evolved)" if from_genome else "scenario"
     )
@@ -80,8 +85,9 @@ def add_scenario_args(
     g.add_argument(
         "--seed",
         type=int,
-        default=0,
-        help="episode seed: target placement and the world's random draws (default: %(default)s)",
+        default=None if seed_from else 0,
+        help="episode seed: target placement and the world's random draws (default: "
+        + (f"{seed_from}, else 0)" if seed_from else "%(default)s)"),
     )
     g.add_argument(
         "--target-at",
@@ -99,6 +105,32 @@ def world_from_args(args: argparse.Namespace, map_override: str | None = None) -
     if map_override:
         keys["map"] = map_override
     return _world_of(keys)
+
+
+def swarm_world(
+    args: argparse.Namespace, recorded: dict | None, *, source: str
+) -> tuple[WorldSettings, list[str]]:
+    """The world of a tool attached to a running swarm (``mav-gs fly --credentials``): the swarm's
+    own scenario ``recorded`` (its credentials' ``swarm.scenario``, a ``WorldSettings.to_record``
+    object, written by ``mav-swarm up --export-credentials``) when no world flag is given off its
+    default; the flags' world otherwise, with a warning that it replaces the swarm's. Without a
+    recorded scenario, the flags' world. Returns (world, warnings)."""
+    flags_world = world_from_args(args)
+    if recorded is None:
+        return flags_world, []
+    try:
+        swarm = WorldSettings.from_record(recorded)
+    except ValueError as exc:
+        raise ScenarioError(f"{source}: 'swarm.scenario': {exc}") from None
+    defaults = {f.name: f.default for f in world_keys()}
+    given = sorted(k for k, v in world_flag_values(args).items() if v is not None and v != defaults[k])
+    if not given:
+        swarm.load_map()
+        return swarm, []
+    return flags_world, [
+        f"warning: {', '.join(flag_of(k) for k in given)} given: recording the flags' scenario, not the "
+        f"swarm's from {source} ({swarm.describe()})"
+    ]
 
 
 def _world_of(keys: dict[str, Any]) -> WorldSettings:

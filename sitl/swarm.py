@@ -430,7 +430,16 @@ def cmd_up(args: argparse.Namespace) -> int:
     print(f"mav-swarm: kernels ready in {warm_swarm_kernels():.1f} s", file=sys.stderr, flush=True)
     creds = make_swarm_credentials(args.count)
     exported = (
-        _export_credentials(Path(args.export_credentials), creds, prefix, base, zport, args.count)
+        _export_credentials(
+            Path(args.export_credentials),
+            creds,
+            prefix,
+            base,
+            zport,
+            args.count,
+            scenario=sc.world.replace(team_size=args.count).to_record(),
+            seed=sc.seed,
+        )
         if args.export_credentials
         else []
     )
@@ -584,15 +593,31 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def _export_credentials(
-    folder: Path, creds: dict, prefix: str, base: int, zport: int, count: int
+    folder: Path,
+    creds: dict,
+    prefix: str,
+    base: int,
+    zport: int,
+    count: int,
+    *,
+    scenario: dict,
+    seed: int,
 ) -> list[Path]:
     """Every member's credentials as DIR/<member>.json (``--export-credentials``), with where the
-    swarm is; the files are removed when the swarm ends. Each file appears whole, and gs.json is
-    written last: once it exists, so do all the others."""
+    swarm is and what it flies (its scenario record and episode seed, which ``mav-gs fly
+    --credentials`` records); the files are removed when the swarm ends. Each file appears whole,
+    and gs.json is written last: once it exists, so do all the others."""
     import dataclasses
 
     folder.mkdir(parents=True, exist_ok=True)
-    where = {"prefix": prefix, "base_port": base, "zenoh_port": zport, "count": count}
+    where = {
+        "prefix": prefix,
+        "base_port": base,
+        "zenoh_port": zport,
+        "count": count,
+        "scenario": scenario,
+        "seed": seed,
+    }
     out = []
     try:
         for name, c in sorted(creds.items(), key=lambda item: item[0] == "gs"):

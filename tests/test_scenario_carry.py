@@ -279,3 +279,36 @@ def test_mav_swarm_up_defaults_to_the_genome_s_scenario(tmp_path):
     assert len(outcome["mavs"]) == 2  # the team the genome was evolved for
     assert f"mav-swarm: scenario from {g}: map plain (sha256 " in run.stderr()
     assert not wait_no_processes(str(g))
+
+
+# ---------------------------------------------------------------------------- a tool attached later
+def test_exported_credentials_carry_the_swarm_s_scenario_and_seed(tmp_path):
+    from sitl.credentials import make_swarm_credentials, read_credentials_file
+    from sitl.swarm import _export_credentials
+
+    rec = WorldSettings(**EVADER_PLAIN, team_size=2).to_record()
+    creds = make_swarm_credentials(2)
+    _export_credentials(tmp_path / "c", creds, "mavswarm/x", 15000, 15009, 2, scenario=rec, seed=7)
+    swarm = read_credentials_file(tmp_path / "c" / "gs.json").swarm
+    assert swarm["scenario"] == rec and swarm["seed"] == 7
+
+
+def test_fly_records_the_swarm_s_scenario_unless_a_world_flag_replaces_it():
+    """``mav-gs fly --credentials gs.json`` records what the swarm flies (the scenario and seed
+    its credentials carry); a world flag given instead is the flags' scenario, with a warning."""
+    from ground_station.fly_cmd import register
+    from sitl.scenario_args import swarm_world
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    rec = WorldSettings(**EVADER_PLAIN, team_size=2).to_record()
+    args = parser.parse_args(["fly", "--credentials", "gs.json"])
+    assert args.seed is None  # not given: the swarm's
+    world, warnings = swarm_world(args, rec, source="gs.json")
+    assert world.to_record() == rec and warnings == []
+    args = parser.parse_args(["fly", "--credentials", "gs.json", "--sonar-beam-deg", "10"])
+    world, warnings = swarm_world(args, rec, source="gs.json")
+    assert (world.map, world.target, world.sonar_beam_deg) == ("downtown", "fixed", 10.0)
+    assert len(warnings) == 1 and "--sonar-beam-deg given" in warnings[0] and "gs.json" in warnings[0]
+    world, warnings = swarm_world(parser.parse_args(["fly"]), None, source="-")
+    assert world == WorldSettings(map="downtown") and warnings == []
