@@ -3,8 +3,9 @@
 One numba kernel runs each episode start to finish in a parallel loop over episodes (threads
 share nothing but read-only inputs), so an episode's result never depends on the batch it is in
 or on the thread count. Each step is the contract of ``docs/MODEL.md``: sense (the sensors'
-impairments, ``sitl.sensors``, then the wire round trip, sonar in cm) -> controller -> steering
-wire round trip -> ``sitl.world.world_step``. The controller is a part (``autopilot.controller``):
+impairments, ``sitl.sensors``, then the wire round trip, sonar in cm) -> the sensor link
+(``sitl.link_loss``) -> controller -> steering wire round trip -> the command link ->
+``sitl.world.world_step``. The controller is a part (``autopilot.controller``):
 the kernel calls only its generic ``alloc``, ``prepare`` and ``step``, and numba compiles one
 kernel per controller (the paper's network, ``feedforward``, by default).
 
@@ -27,6 +28,7 @@ from maps.jit import allocating_kernel, kernel, parallel_kernel
 from maps.mapdata import MapData
 from maps.wire import heading_roundtrip_rad, position_roundtrip_m, range_to_cm, turn_roundtrip_rad
 from sitl.geometry import MapGrid, build_grid, heading_sector
+from sitl.link_loss import command_delivered, command_link_on, link_state, sensor_delivered, sensor_link_on
 from sitl.params import FLYING, MAX_STEPS, TAGGED
 from sitl.scenario import default_starts, place_target
 from sitl.sensors import compass_heading_rad, gps_fix_m, sonar_reading_cm
@@ -78,18 +80,21 @@ def _decide_scratch(n, m_pad, n_in):
 
 
 @kernel
-def _episode(grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec, tr_slot, tr):
+def _episode(grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec, ln, tr_slot, tr):
     """Run one episode in ``st`` (``sitl.state.EpisodeState``, any content) from state 0 to its
     end; returns its steps. ``rules``: the world settings as the kernels read them
     (``sitl.settings.WorldRules``: cooperative, the evader's speed and clearance, the sonar beam,
     the tag trigger). ``spec`` and ``cstate``: the controller's constants and its arrays
-    (``autopilot.controller.alloc``); ``dec``: ``Decide`` scratch (no allocation in a kernel).
+    (``autopilot.controller.alloc``); ``dec``: ``Decide`` scratch (no allocation in a kernel);
+    ``ln``: the link's messages (``sitl.link_loss.LinkState``, read only with a link impairment on).
     Trace arrays ``tr`` (``sitl.world.TraceArrays``) are written at index ``tr_slot`` when it
     is >= 0."""
     n = starts.shape[0]
     lat0 = grid.origin_lat_deg
     lon0 = grid.origin_lon_deg
     cooperative = rules.cooperative
+    sensor_link = sensor_link_on(rules)
+    command_link = command_link_on(rules)
     ctl.prepare(spec, genome, cstate)
     x = st.x_m
     y = st.y_m
@@ -138,17 +143,29 @@ def _episode(grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec
                 h_compass = compass_heading_rad(rules, seed, k, i, hd[i])
                 sin_hint = math.sin(h_compass)
                 cos_hint = math.cos(h_compass)
+            own_x, own_y, q0, q1, q2 = xw[i], yw[i], r0, r1, r2
+            if sensor_link:  # the message the autopilot holds (sitl.link_loss): maybe an older one
+                own_x, own_y, h_compass, q0, q1, q2 = sensor_delivered(
+                    rules, seed, k, i, ln, own_x, own_y, h_compass, r0, r1, r2
+                )
+                sin_hint = math.sin(h_compass)
+                cos_hint = math.cos(h_compass)
+                if cooperative:  # its own position as held, the teammates' as broadcast now
+                    now_x, now_y = xw[i], yw[i]
+                    xw[i], yw[i] = own_x, own_y
+                    near = teammate_nearby(i, xw, yw, flying)
+                    xw[i], yw[i] = now_x, now_y
             encode_inputs(
-                xw[i],
-                yw[i],
+                own_x,
+                own_y,
                 heading_roundtrip_rad(h_compass),
                 sin_hint,
                 cos_hint,
                 txw,
                 tyw,
-                r0,
-                r1,
-                r2,
+                q0,
+                q1,
+                q2,
                 grid.diagonal_m,
                 cooperative,
                 tagged,
@@ -170,9 +187,11 @@ def _episode(grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec
             prev_high[i] = high
             turns[i] = turn_roundtrip_rad(turn)
             tags[i] = tag
+            if command_link:  # the command the vehicle applies (sitl.link_loss): maybe an older one
+                turns[i], tags[i] = command_delivered(rules, seed, k, i, ln, turns[i], tag)
             if tr_slot >= 0:
                 tr.turn_rad[tr_slot, k, i] = turns[i]
-                tr.tag[tr_slot, k, i] = tag
+                tr.tag[tr_slot, k, i] = tags[i]
         if tr_slot >= 0:
             trace_state(tr_slot, k, st, tr)
         # Phases 2-6.
@@ -213,6 +232,7 @@ def _run_batch(grid, rules, genomes, team_of, seeds, targets, starts, spec, n_in
         st = episode_state(n)
         dec = _decide_scratch(n, m_pad, n_in)
         cstate = ctl.alloc(spec, n, m_pad)
+        ln = link_state(n, rules.sensor_link_delay_steps, rules.command_link_delay_steps)
         k = _episode(
             grid,
             rules,
@@ -224,6 +244,7 @@ def _run_batch(grid, rules, genomes, team_of, seeds, targets, starts, spec, n_in
             cstate,
             st,
             dec,
+            ln,
             trace_slot[e],
             tr,
         )

@@ -72,6 +72,10 @@ GPS_NOISE_MAX_M = 50.0
 GPS_QUANTUM_MAX_M = 50.0
 COMPASS_NOISE_MAX_DEG = 90.0
 SONAR_NOISE_MAX_CM = 500.0
+# Link impairments (sitl/link_loss.py): the loss draw of a message of step j at (seed, j, MAV, stream).
+STREAM_LINK_SENSOR = 20  # the vehicle's sensor message of state j, to its autopilot
+STREAM_LINK_COMMAND = 21  # the autopilot's command for step j, to its vehicle
+LINK_DELAY_MAX_STEPS = 50  # the longest link delay, steps (7.3 s; it keeps a typo from flying)
 
 # A cap on the steps of an episode, one more than the last step energy allows (2336): never reached.
 MAX_STEPS = int(ENERGY_START // ENERGY_PER_STEP) + 1

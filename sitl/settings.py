@@ -31,6 +31,7 @@ from sitl.params import (
     EVADER_CLEARANCE_MAX_M,
     GPS_NOISE_MAX_M,
     GPS_QUANTUM_MAX_M,
+    LINK_DELAY_MAX_STEPS,
     SONAR_BEAM_MAX_DEG,
     SONAR_NOISE_MAX_CM,
     STEP_LENGTH_M,
@@ -57,6 +58,11 @@ class WorldRules(NamedTuple):
     compass_sigma_rad: float = 0.0  # compass heading noise, rad (Gaussian)
     sonar_sigma_cm: float = 0.0  # sonar range noise, cm (Gaussian, on an echo)
     sonar_dropout_p: float = 0.0  # probability that a sonar reading reads as no echo
+    # Link impairments (sitl.link_loss); 0 = off, and off draws nothing.
+    sensor_link_loss_p: float = 0.0  # probability that a sensor message to the autopilot is lost
+    sensor_link_delay_steps: int = 0  # steps a sensor message takes to arrive
+    command_link_loss_p: float = 0.0  # probability that a command to the vehicle is lost
+    command_link_delay_steps: int = 0  # steps a command takes to arrive
 
 
 def sonar_beam(beam_deg: float) -> tuple[float, float]:
@@ -116,6 +122,38 @@ def _impairment(name: str, hi: float, unit: str, doc: str, flag: str, metavar: s
         help=f"{doc} (0 to {hi:g}; the experiment key world.{name})",
         type=float,
         metavar=metavar,
+    )
+
+
+def _delay_steps(name: str):
+    """The check of a link delay key: an integer in [0, LINK_DELAY_MAX_STEPS] (0 = off)."""
+
+    def check(value: int) -> int:
+        try:
+            v = operator.index(value)
+        except TypeError:
+            v = None
+        if isinstance(value, bool) or v is None or not 0 <= v <= LINK_DELAY_MAX_STEPS:
+            raise ValueError(f"{name} must be an integer in [0, {LINK_DELAY_MAX_STEPS}] steps, got {value!r}")
+        return v
+
+    return check
+
+
+def _link_key(name: str, doc: str, flag: str, delay: bool) -> Any:
+    """A link impairment key (``sitl.link_loss``): a loss probability (float) or a delay in steps
+    (int), default 0 (off: no draw, today's bits), left out of config.toml at its default, and a
+    flag of the swarm's processes."""
+    if not delay:
+        return _impairment(name, 1.0, "", doc, flag, "P")
+    return _key(
+        0,
+        check=_delay_steps(name),
+        toml=dict(kind=int, doc=doc, lo=0, hi=LINK_DELAY_MAX_STEPS, omit_default=True),
+        flag=flag,
+        help=f"{doc} (0 to {LINK_DELAY_MAX_STEPS}; the experiment key world.{name})",
+        type=int,
+        metavar="STEPS",
     )
 
 
@@ -291,6 +329,34 @@ class WorldSettings:
         "--sonar-dropout-p",
         "P",
     )
+    # Link impairments between each vehicle and its autopilot (sitl.link_loss, docs/MODEL.md "Link
+    # impairments"), each off at 0.
+    sensor_link_loss_p: float = _link_key(
+        "sensor_link_loss_p",
+        "probability that a step's sensor message to the autopilot is lost (it decides on the last one "
+        "received); 0 = never",
+        "--sensor-link-loss-p",
+        delay=False,
+    )
+    sensor_link_delay_steps: int = _link_key(
+        "sensor_link_delay_steps",
+        "steps a sensor message takes to reach the autopilot (state k's arrives at step k + d); 0 = at once",
+        "--sensor-link-delay-steps",
+        delay=True,
+    )
+    command_link_loss_p: float = _link_key(
+        "command_link_loss_p",
+        "probability that a step's command (steering and tag) to the vehicle is lost (it holds the last "
+        "steering); 0 = never",
+        "--command-link-loss-p",
+        delay=False,
+    )
+    command_link_delay_steps: int = _link_key(
+        "command_link_delay_steps",
+        "steps a command takes to reach the vehicle (step k's is applied at step k + d); 0 = at once",
+        "--command-link-delay-steps",
+        delay=True,
+    )
     map_data: Any = field(default=None, compare=False, repr=False)  # maps.mapdata.MapData
 
     def __post_init__(self) -> None:
@@ -414,6 +480,10 @@ class WorldSettings:
             compass_sigma_rad=math.radians(self.compass_noise_deg),
             sonar_sigma_cm=float(self.sonar_noise_cm),
             sonar_dropout_p=float(self.sonar_dropout_p),
+            sensor_link_loss_p=float(self.sensor_link_loss_p),
+            sensor_link_delay_steps=int(self.sensor_link_delay_steps),
+            command_link_loss_p=float(self.command_link_loss_p),
+            command_link_delay_steps=int(self.command_link_delay_steps),
         )
 
     def to_argv(self) -> list[str]:
@@ -436,6 +506,10 @@ _IMPAIRMENT_UNITS = (
     ("compass_noise_deg", "°"),
     ("sonar_noise_cm", " cm"),
     ("sonar_dropout_p", ""),
+    ("sensor_link_loss_p", ""),
+    ("sensor_link_delay_steps", " steps"),
+    ("command_link_loss_p", ""),
+    ("command_link_delay_steps", " steps"),
 )
 
 

@@ -36,6 +36,7 @@ yaw rate, never a repeated tag) and reports the step as late.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import select
@@ -50,6 +51,7 @@ from sitl.bus import MOVE_FAILSAFE, MOVE_LATE, MOVE_TAG, Bus, MoveMsg, ReadyAnno
 from sitl.credentials import read_secrets_fd
 from sitl.geometry import build_grid
 from sitl.grid_file import load_grid
+from sitl.link_loss import LinkShim, command_link_on, command_source, sensor_link_on, sensor_source
 from sitl.mavlink_io import (
     DEFAULT_BASE_PORT,
     is_loopback,
@@ -196,6 +198,8 @@ def warm_kernels(grid, n: int, i: int = 0) -> None:
     gps_fix_m(rules, seed, 0, i, es.x_m[0], es.y_m[0])
     compass_heading_rad(rules, seed, 0, i, es.x_m[0])
     sonar_reading_cm(rules, seed, 0, i, 0, 3001)
+    sensor_source(rules, seed, 1, i)
+    command_source(rules, seed, 1, i)
 
 
 class Vehicle:
@@ -210,6 +214,11 @@ class Vehicle:
         if impaired(self.rules) and (args.seed is None or args.seed < 0):
             raise UsageError(
                 "--seed: the sensor impairments (--gps-noise-m, ...) draw from the episode's seed"
+            )
+        lossy = self.rules.sensor_link_loss_p > 0.0 or self.rules.command_link_loss_p > 0.0
+        if lossy and (args.seed is None or args.seed < 0):
+            raise UsageError(
+                "--seed: the link losses (--sensor-link-loss-p, ...) draw from the episode's seed"
             )
         self.seed = np.uint64(args.seed or 0)
         map_data = self.world.map_data
@@ -252,6 +261,9 @@ class Vehicle:
         self.refused = 0  # state messages dropped by StateMsg.check
         self.bus.subscribe(self.bus.keys.state)
         self.bus.declare(self.bus.keys.move(i))
+        # The link impairments (sitl.link_loss), applied at this end of the autopilot's link.
+        on = sensor_link_on(self.rules) or command_link_on(self.rules)
+        self.shim = LinkShim(self.rules, int(self.seed), i) if on else None
         self.realtime = bool(args.realtime)
         self.period_s = STEP_S / max(args.speedup, 1e-9)
         self.last_yaw_rate = 0.0
@@ -393,11 +405,15 @@ class Vehicle:
         true_cm = sonar_ranges_cm(self.grid, self.es, i, self.rules.beam_cos, self.rules.beam_sin)
         ranges = [int(sonar_reading_cm(self.rules, self.seed, k, i, s, true_cm[s])) for s in range(3)]
         snap = self.snapshot(k, ranges)
+        ap_snap = snap if self.shim is None else self._autopilot_view(k, snap)
         t_state = time.monotonic()
-        self.link.telemetry(snap, flying=True)
+        self.link.telemetry(snap, flying=True, autopilot_snap=ap_snap)
         t1 = time.perf_counter()
         # Decide: the autopilot's command for step k.
-        yaw_rate, tag, flags = self._await_command(k, snap, t_state)
+        yaw_rate, tag, flags = self._await_command(k, snap, t_state, ap_snap)
+        if self.shim is not None:  # the command that has arrived by step k (sitl.link_loss)
+            arrived = not (flags & MOVE_LATE or self.failsafe)
+            yaw_rate, tag = self.shim.command(k, (yaw_rate, tag) if arrived else None)
         t2 = time.perf_counter()
         if self.failsafe:
             turn, tag = MAX_TURN_RAD, False
@@ -436,6 +452,21 @@ class Vehicle:
         ph["fly_publish"] += t3 - t2
         return True
 
+    def _autopilot_view(self, k: int, snap: Snapshot) -> Snapshot:
+        """Step k's telemetry for the autopilot: the sensor reading that the impaired link has
+        delivered by step k (``LinkShim.reading``), in step k's frames."""
+        held = self.shim.reading(k, snap)
+        if held is snap:
+            return snap
+        return dataclasses.replace(
+            snap,
+            lat_e7=held.lat_e7,
+            lon_e7=held.lon_e7,
+            hdg_cdeg=held.hdg_cdeg,
+            heading_rad=held.heading_rad,
+            ranges_cm=held.ranges_cm,
+        )
+
     def _announce_end(self) -> None:
         i = self.i
         self.ended_reported = True
@@ -443,8 +474,9 @@ class Vehicle:
         sev = mavdef.MAV_SEVERITY_NOTICE if self.reason[i] == TAG else mavdef.MAV_SEVERITY_CRITICAL
         self.link.statustext(sev, f"MAV {i}: flight ended ({name}) at step {int(self.end_step[i])}")
 
-    def _await_command(self, k: int, snap: Snapshot, t_state: float):
-        """(yaw_rate, tag, flags) for step k, by the rules of the clock and the failsafe."""
+    def _await_command(self, k: int, snap: Snapshot, t_state: float, ap_snap: Snapshot):
+        """(yaw_rate, tag, flags) for step k, by the rules of the clock and the failsafe
+        (``ap_snap``: the telemetry the autopilot was sent, repeated if no command comes)."""
         want_ms = step_time_ms(k)
         tag = self.tag_step == k
         timeout = self.args.command_timeout
@@ -490,7 +522,7 @@ class Vehicle:
             if now >= deadline:
                 break
             if now >= resend_at:  # lockstep: the datagram may have been lost; a repeat is idempotent
-                self.link.telemetry(snap, flying=True, only=self.autopilot_peer)
+                self.link.telemetry(ap_snap, flying=True, only=self.autopilot_peer)
                 self.link.counters.resent += 1
                 resend_at = now + RESEND_S
             try:
@@ -527,6 +559,7 @@ class Vehicle:
             "failsafe_step": self.failsafe_step,
             "refused_bus": self.refused + self.bus.refused,
             **self.link.stats(),
+            **({"link_" + k: v for k, v in self.shim.counts.items()} if self.shim else {}),
             "phase_s": {k: round(v, 3) for k, v in self.phase_s.items()},
         }
         print("mav-sitl stats " + json.dumps(stats), file=sys.stderr)

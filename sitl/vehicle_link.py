@@ -332,14 +332,19 @@ class VehicleLink:
         force_position: bool = False,
         prestart: bool = False,
         only: Peer | None = None,
+        autopilot_snap: Snapshot | None = None,
     ) -> None:
         """State k's telemetry to every peer, by that peer's rates. Ended flights send only the
         status messages; ``force_position`` sends the position set once regardless of rates.
         ``prestart``: the once-a-second telemetry before step 0, for tools only (the autopilot
-        must see state 0 only when step 0 has begun)."""
+        must see state 0 only when step 0 has begun). ``autopilot_snap``: what the autopilot's
+        link is sent instead (the link impairments' view, ``sitl.link_loss``)."""
         payloads = {}
         for peer in self.peers if only is None else [only]:
             if not peer.active or (prestart and peer.name == "autopilot"):
+                continue
+            if autopilot_snap is not None and autopilot_snap is not snap and peer.name == "autopilot":
+                self.telemetry(autopilot_snap, flying=flying, force_position=force_position, only=peer)
                 continue
             frames = []
             for name in TELEMETRY_MSGS:

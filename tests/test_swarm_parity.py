@@ -164,6 +164,27 @@ def test_lockstep_swarm_equals_batch_sensor_impairments(tmp_path):
     _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path, impair=impair)
 
 
+def test_lockstep_swarm_equals_batch_link_impairments(tmp_path):
+    """Loss and delay on both links (``sitl.link_loss``): each vehicle sends its autopilot the
+    sensor reading the impaired link has delivered and applies the command that has arrived, and
+    the episode (a collision pair and two tags, no capture) ends exactly as in the batch world,
+    which the impairments change."""
+    coop, divisor, noise, gseed, seed, target_at = CASES["cooperative"]
+    genome = homing_genome(coop, noise=noise, seed=gseed, diagonal_m=PLAIN.diagonal_m)
+    impair = dict(
+        sensor_link_loss_p=0.3, sensor_link_delay_steps=1, command_link_loss_p=0.3, command_link_delay_steps=2
+    )
+    exact, _ = batch_reference(
+        PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor, target_xy=target_at
+    )
+    lossy, _ = batch_reference(
+        PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor, target_xy=target_at, **impair
+    )
+    assert exact["target"]["state"] == "captured" and lossy["target"]["state"] == "untagged"
+    assert {"collision", "tag"} <= _reasons(lossy)
+    _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path, impair=impair)
+
+
 def test_lockstep_swarm_equals_batch_evader_clearance(tmp_path):
     """--evader-clearance-m reaches the arbiter, which moves the target: a team evolved here (A2,
     small budget) against an evader at / 4, on the first episode where keeping the evader 5 m off
