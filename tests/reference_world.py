@@ -427,8 +427,10 @@ class RefEpisode:
         evader_clearance_m: float = 0.0,
         controller: str = "feedforward",
         sensors=None,  # tests.reference_sensors.RefSensors: the sensor impairments; None: exact
+        link=None,  # tests.reference_link.RefLink: the link impairments; None: every message at once
     ):
         self.sensors = sensors
+        self.link = link
         if controller not in ("feedforward", "elman"):
             raise ValueError(f"controller: feedforward or elman, not {controller!r}")
         self.elman = controller == "elman"
@@ -532,6 +534,8 @@ class RefEpisode:
 
     def inputs(self, i: int) -> list[float]:
         ob = self.observe(i)
+        if self.link is not None:
+            ob = self.link.observation(uniform01, self.seed, self.k, i, ob)
         dx = ob["target_x_wire"] - ob["x_wire"]
         dy = ob["target_y_wire"] - ob["y_wire"]
         d = math.sqrt(dx * dx + dy * dy)
@@ -587,6 +591,8 @@ class RefEpisode:
             m.turn_cmd = float(turns[i])
             m.turn = steering_wire(m.turn_cmd)
             m.tag = bool(tags[i])
+            if self.link is not None:
+                m.turn, m.tag = self.link.command(uniform01, self.seed, k, i, m.turn, m.tag)
             psi = m.heading + m.turn
             psi = psi - TWO_PI * math.floor(psi / TWO_PI)
             m.heading = psi

@@ -209,3 +209,36 @@ def test_keys_are_off_by_default_travel_as_flags_and_are_left_out_of_config_file
     assert "sensor link delay 2 steps" in on.replace(map_data=load_map("plain"), map="plain").describe()
     specs = {f.name: f.metadata["spec"] for f in dataclasses.fields(WorldConfig)}
     assert all(specs[k].omit_default for k in KEYS)
+
+
+@pytest.mark.parametrize(
+    "map_name, coop, divisor, seed",
+    [("downtown", False, None, 2), ("plain", True, None, 0), ("downtown", False, 3.0, 5)],
+)
+def test_fast_world_equals_the_oracle_with_link_impairments_on(map_name, coop, divisor, seed):
+    """The batch world and the plain-Python oracle (``tests/reference_link.py``, MODEL.md read
+    again) fly the same episode with loss and delay on both links: same ends, bit for bit."""
+    from tests.conftest import batch_reference, homing_genome
+    from tests.reference_link import RefLink
+    from tests.reference_world import RefEpisode
+
+    m = load_map(map_name)
+    keys = dict(
+        sensor_link_loss_p=0.3,
+        sensor_link_delay_steps=2,
+        command_link_loss_p=0.25,
+        command_link_delay_steps=1,
+    )
+    g = homing_genome(coop, noise=0.5, seed=1, diagonal_m=m.diagonal_m)
+    fast, _ = batch_reference(m, g, seed=seed, cooperative=coop, evader_divisor=divisor, **keys)
+    exact, _ = batch_reference(m, g, seed=seed, cooperative=coop, evader_divisor=divisor)
+    ref = RefEpisode(m, seed, cooperative=coop, evader_divisor=divisor, link=RefLink(**keys)).run(g)
+    assert fast["steps"] == ref["steps"] and fast["target"] == ref["target"]
+    for a, b in zip(fast["mavs"], ref["mavs"]):
+        assert (a["end_reason"], a["end_step"], a["end_position_m"], a["energy_left"]) == (
+            b["end_reason"],
+            b["end_step"],
+            b["end_position_m"],
+            b["energy_left"],
+        )
+    assert fast["mavs"] != exact["mavs"]  # the link changed the flight

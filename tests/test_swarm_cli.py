@@ -180,6 +180,11 @@ def test_mav_sitl_and_autopilot_refuse_bad_input(genomes, tmp_path):
     _assert_clean_error(_run("sitl.vehicle", ["--instance", "0", "--peer", "10.1.2.3:5000"]), "127.0.0.1")
     _assert_clean_error(_run("sitl.vehicle", ["--instance", "0", "--sonar-dropout-p", "0.1"]), "--seed")
     _assert_clean_error(_run("sitl.vehicle", ["--instance", "0", "--gps-noise-m", "-1"]), "gps_noise_m")
+    _assert_clean_error(_run("sitl.vehicle", ["--instance", "0", "--command-link-loss-p", "0.1"]), "--seed")
+    _assert_clean_error(
+        _run("sitl.vehicle", ["--instance", "0", "--sensor-link-delay-steps", "51"]),
+        "sensor_link_delay_steps",
+    )
     _assert_clean_error(
         _run("autopilot.main", ["--instance", "0", "--genome", str(tmp_path / "x.npz")]),
         "mav-autopilot: error:",
