@@ -4,7 +4,8 @@ its autopilot, started by hand with each other's address pointing at the proxy, 
 as step k's telemetry carrying the same reading as step k - 1's (the MAV flies 2.24 m a step, so
 two states never share a degE7 fix): the steps where the proxy sees that are exactly the
 documented draws, and their rate is the configured one within a binomial bound. The command
-link's losses are the vehicle's own counts (its stats line), checked the same way."""
+link's losses are the vehicle's own counts (its stats line), checked the same way. In lockstep and
+in real time (x5): the same rule, so the same messages are lost."""
 
 from __future__ import annotations
 
@@ -73,7 +74,8 @@ def _binomial_ok(lost: int, n: int, p: float) -> bool:
     return abs(lost / n - p) <= 4.0 * math.sqrt(p * (1.0 - p) / n)
 
 
-def test_proxy_measures_the_configured_loss_rate(tmp_path):
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_proxy_measures_the_configured_loss_rate(clock, tmp_path):
     lay = layout_for(False)
     genome = np.zeros(lay.genome_length)  # straight on, never a tag: a long flight across the map
     genome[lay.n_hidden * (lay.n_in + 1) + lay.n_hidden + 1] = -5.0
@@ -86,8 +88,9 @@ def test_proxy_measures_the_configured_loss_rate(tmp_path):
     common = ["--count", "1", "--base-port", str(base), "--prefix", f"mavswarm/linkloss-{os.getpid()}"]
     world = ["--map", "plain", "--seed", str(SEED)]
     loss = ["--sensor-link-loss-p", repr(P_LOSS), "--command-link-loss-p", repr(P_LOSS)]
+    paced = ["--realtime", "--speedup", "5"] if clock == "realtime" else []  # the autopilot has no clock
     argvs = {
-        "arbiter": ["sitl.arbiter", *world, *loss, *common, "--max-steps", str(STEPS)],
+        "arbiter": ["sitl.arbiter", *world, *loss, *common, *paced, "--max-steps", str(STEPS)],
         "vehicle": [
             "sitl.vehicle",
             "--instance",
@@ -97,6 +100,7 @@ def test_proxy_measures_the_configured_loss_rate(tmp_path):
             "--gs",
             "none",
             *common,
+            *paced,
             "--autopilot",
             f"127.0.0.1:{proxy.to_vehicle.getsockname()[1]}",
         ],
@@ -152,4 +156,5 @@ def test_proxy_measures_the_configured_loss_rate(tmp_path):
     lost = stats["link_command_lost"]
     assert lost == sum(command_source(rules, seed, k, 0) < 0 for k in range(STEPS))
     assert _binomial_ok(lost, STEPS, P_LOSS), lost
-    assert stats["failsafe_step"] == -1 and stats["late_steps"] == 0
+    assert stats["failsafe_step"] == -1
+    assert clock == "realtime" or stats["late_steps"] == 0
