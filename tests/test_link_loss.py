@@ -242,3 +242,21 @@ def test_fast_world_equals_the_oracle_with_link_impairments_on(map_name, coop, d
             b["energy_left"],
         )
     assert fast["mavs"] != exact["mavs"]  # the link changed the flight
+
+
+def test_an_experiment_carries_the_keys_into_its_world_and_its_config_file():
+    """Set in an experiment, the keys reach the world settings (which the genome file's scenario
+    records) and the run's config.toml, which reads back the same; at their defaults config.toml
+    leaves them out, so every committed config keeps its digest."""
+    from evolve.config import load_experiment, loads_experiment, to_toml, with_overrides, world_settings
+
+    base = load_experiment("prelim-plain")
+    cfg = with_overrides(base, sensor_link_loss_p=0.1, command_link_delay_steps=2)
+    w = world_settings(cfg)
+    assert (w.sensor_link_loss_p, w.command_link_delay_steps) == (0.1, 2)
+    assert w.to_record()["command_link_delay_steps"] == 2
+    text = to_toml(cfg)
+    assert "sensor_link_loss_p = 0.1" in text and "command_link_delay_steps = 2" in text
+    assert "sensor_link_delay_steps" not in text
+    assert world_settings(loads_experiment(text, source="config.toml", record=True)) == w
+    assert not any(k in to_toml(base) for k in KEYS)
