@@ -31,6 +31,12 @@ waiting for commands; a command for the current step that has arrived by then cl
 Real time (``--realtime``): the arbiter paces the steps; a command that is not there
 0.6 step periods after state k arrived is late, and the vehicle holds the last one (the last
 yaw rate, never a repeated tag) and reports the step as late.
+
+Link impairments (``sitl.link_loss``, the ``--*-link-*`` flags): the vehicle applies both
+directions of its autopilot link's loss and delay, since the autopilot never imports the world's
+rules. It sends its autopilot, as step k's telemetry, the sensor reading the impaired link has
+delivered by step k, and applies the command that has arrived by step k; the datagrams themselves
+all travel, so the lockstep above is unchanged.
 """
 
 from __future__ import annotations
