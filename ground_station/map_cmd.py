@@ -1,12 +1,15 @@
-"""``mav-gs map``: list the packaged maps, check a map file, draw a map to a PNG.
+"""``mav-gs map``: list the packaged maps, check a map file, draw a map to a PNG, generate cities.
 
     mav-gs map list
     mav-gs map check NAME|FILE
     mav-gs map show NAME|FILE --out FILE.png [--scale PX_PER_M]
+    mav-gs map generate --seed N [--count K] [--coverage F] [--size-m W H] ... --out DIR
 
 A map that breaks a rule raises ``maps.loader.MapError``, which ``ground_station.cli`` prints as
 one line with exit status 2; a PNG the system cannot write (full disk, read-only) is one line
 naming it, exit status 1, and no half-written file. The drawing is north-up (y north = up in the image).
+``generate`` (``maps.generate``) makes every map in memory before it writes any, each atomically;
+a parameter no city can be made from is one line naming its flag, exit status 2, nothing written.
 """
 
 from __future__ import annotations
@@ -24,9 +27,11 @@ from maps.loader import (
     target_space,
 )
 from maps.mapdata import MapData
+from maps.measures import built_up_fraction, unreachable_pieces
 from sitl.cli_help import FORMATTER, examples
 
 MAX_IMAGE_PX = 16000  # per side; a larger --scale is refused
+MAX_COUNT = 1000  # maps one `map generate` writes
 
 # Colours (RGB).
 _BACKGROUND = (246, 244, 238)
@@ -49,6 +54,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "mav-gs map list",
             "mav-gs map check my_city.geojson",
             "mav-gs map show downtown --out downtown.png --scale 2",
+            "mav-gs map generate --seed 1 --count 5 --out cities",
         ),
     )
     actions = p.add_subparsers(dest="map_action", metavar="ACTION")
@@ -92,6 +98,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--scale", type=float, default=1.0, metavar="PX_PER_M", help="pixels per metre (default 1)"
     )
     a.set_defaults(func=cmd_show)
+    _register_generate(actions)
 
 
 def cmd_list(args: argparse.Namespace) -> int:
@@ -124,6 +131,11 @@ def summary(m: MapData) -> str:
         text += f"; target space {inside.area:.0f} m² inside, {outside.area:.0f} m² outside"
     sizes = sorted({4, *m.start_poses})
     text += "; start poses for teams of " + ", ".join(str(n) for n in sizes)
+    text += f"; built-up {100.0 * built_up_fraction(m):.1f} %"
+    pockets = unreachable_pieces(m)
+    if pockets:
+        area = sum(p.area for p in pockets)
+        text += f"; {len(pockets)} unreachable piece{'s' if len(pockets) != 1 else ''} of free space ({area:.0f} m²)"
     return text
 
 
@@ -209,3 +221,173 @@ def render(m: MapData, scale: float = 1.0):
     left, _, right, _ = draw.textbbox((0, 0), label)
     draw.text(((w_px - (right - left)) / 2, 2 * line_w), label, fill=_EDGE)  # top centre, clear of starts
     return img
+
+
+# ---------------------------------------------------------------------------------------------
+# generate
+
+# CityParams field -> the flag that sets it (a refused parameter is named by its flag).
+_FLAGS = {
+    "seed": "--seed",
+    "width_m": "--size-m",
+    "height_m": "--size-m",
+    "block_m": "--block-m",
+    "street_m": "--street-m",
+    "lot_m": "--lot-m",
+    "coverage": "--coverage",
+    "jitter": "--jitter",
+    "rotate_deg": "--rotate-deg",
+    "edge_m": "--edge-m",
+    "enclosure": "--no-enclosure",
+    "origin_lat_deg": "--origin",
+    "origin_lon_deg": "--origin",
+}
+
+
+def _register_generate(actions: argparse._SubParsersAction) -> None:
+    from maps.generate import COVERAGE_TOLERANCE, CityParams
+
+    d = CityParams(seed=0)
+    a = actions.add_parser(
+        "generate",
+        help="generate random city maps (a street grid of buildings) into a folder",
+        description="Generate random city maps: rectangular buildings (towers on plazas turned) on a\n"
+        "jittered street grid, with a walled courtyard (the enclosure) near the centre. Seed N..N+K-1\n"
+        "give DIR/city-N.geojson ..., the same bytes for the same flags on every machine. Every map\n"
+        "passes `mav-gs map check`, has no free space a MAV cannot reach, and is built up to\n"
+        f"--coverage within {COVERAGE_TOLERANCE:g} (downtown: 0.494). See docs/maps.md.",
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-gs map generate --seed 1 --out cities",
+            "mav-gs map generate --seed 1 --count 10 --coverage 0.55 --out cities",
+            "mav-gs map generate --seed 7 --size-m 600 600 --block-m 80 --street-m 20 --out small",
+            "mav-gs map generate --seed 3 --coverage 0.3 --rotate-deg 45 --no-enclosure --out open",
+        ),
+    )
+    a.add_argument(
+        "--seed", type=int, required=True, metavar="N", help="seed of the first map (0 to 2**63 - 1)"
+    )
+    a.add_argument(
+        "--count",
+        type=int,
+        default=1,
+        metavar="K",
+        help=f"maps to make, seeds N..N+K-1 (default 1, at most {MAX_COUNT})",
+    )
+    a.add_argument(
+        "--coverage",
+        type=float,
+        default=d.coverage,
+        metavar="F",
+        help=f"built-up fraction of the map (default {d.coverage:g})",
+    )
+    a.add_argument(
+        "--size-m",
+        type=float,
+        nargs=2,
+        default=(d.width_m, d.height_m),
+        metavar=("W", "H"),
+        help=f"map width and height, m (default {d.width_m:g} {d.height_m:g}, downtown's)",
+    )
+    a.add_argument(
+        "--block-m",
+        type=float,
+        default=d.block_m,
+        metavar="M",
+        help=f"city block side, m (default {d.block_m:g})",
+    )
+    a.add_argument(
+        "--street-m",
+        type=float,
+        default=d.street_m,
+        metavar="M",
+        help=f"street width, m (default {d.street_m:g})",
+    )
+    a.add_argument(
+        "--lot-m",
+        type=float,
+        default=d.lot_m,
+        metavar="M",
+        help=f"lot (one building) side, m (default {d.lot_m:g})",
+    )
+    a.add_argument(
+        "--jitter",
+        type=float,
+        default=d.jitter,
+        metavar="F",
+        help=f"relative spread of blocks, streets, lots (default {d.jitter:g})",
+    )
+    a.add_argument(
+        "--rotate-deg",
+        type=float,
+        default=d.rotate_deg,
+        metavar="DEG",
+        help=f"towers on plazas turn up to this (default {d.rotate_deg:g})",
+    )
+    a.add_argument(
+        "--edge-m",
+        type=float,
+        default=d.edge_m,
+        metavar="M",
+        help=f"street along the map edge, m (default {d.edge_m:g})",
+    )
+    a.add_argument("--no-enclosure", action="store_true", help="no walled courtyard (targets anywhere)")
+    a.add_argument(
+        "--origin",
+        type=float,
+        nargs=2,
+        default=(d.origin_lat_deg, d.origin_lon_deg),
+        metavar=("LAT", "LON"),
+        help=f"geodetic origin of the south-west corner, degrees (default {d.origin_lat_deg:g} {d.origin_lon_deg:g})",
+    )
+    a.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        metavar="DIR",
+        help="folder to write the maps into (made if missing)",
+    )
+    a.set_defaults(func=cmd_generate)
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    from ground_station.errors import UserError
+    from maps.files import atomic_write_text
+    from maps.generate import SEED_MAX, CityParams, GenerateError, city_text, file_name
+
+    if not 1 <= args.count <= MAX_COUNT:
+        raise UserError(f"--count must be in [1, {MAX_COUNT}], got {args.count}")
+    if not 0 <= args.seed <= SEED_MAX - args.count + 1:
+        raise UserError(
+            f"--seed must be in [0, 2**63 - {args.count}] for --count {args.count}, got {args.seed}"
+        )
+    if args.out.exists() and not args.out.is_dir():
+        raise UserError(f"--out {args.out}: not a folder")
+    texts: dict[str, str] = {}
+    for seed in range(args.seed, args.seed + args.count):
+        p = CityParams(
+            seed=seed,
+            width_m=args.size_m[0],
+            height_m=args.size_m[1],
+            block_m=args.block_m,
+            street_m=args.street_m,
+            lot_m=args.lot_m,
+            coverage=args.coverage,
+            jitter=args.jitter,
+            rotate_deg=args.rotate_deg,
+            edge_m=args.edge_m,
+            enclosure=not args.no_enclosure,
+            origin_lat_deg=args.origin[0],
+            origin_lon_deg=args.origin[1],
+        )
+        try:
+            texts[file_name(p)] = city_text(p)
+        except GenerateError as exc:
+            raise UserError(f"{_FLAGS[exc.param]}: {exc.reason}") from None
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name, text in texts.items():
+        path = args.out / name
+        atomic_write_text(path, text)
+        m = load_map(path)
+        print(f"wrote {path}: {len(m.buildings)} buildings, built-up {100.0 * built_up_fraction(m):.1f} %")
+    return 0

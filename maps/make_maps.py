@@ -257,9 +257,16 @@ def feature(kind: str, fid: str, p: Polygon) -> dict:
     }
 
 
-def map_text(name: str, size: tuple[float, float], origin: tuple[float, float], features: list[dict]) -> str:
-    """The GeoJSON text: a header, then one feature per line (readable diffs)."""
-    props = {"name": name, "size": list(size), "origin": list(origin)}
+def map_text(
+    name: str,
+    size: tuple[float, float],
+    origin: tuple[float, float],
+    features: list[dict],
+    extra: dict | None = None,
+) -> str:
+    """The GeoJSON text: a header, then one feature per line (readable diffs). ``extra``: more
+    top-level properties after name, size and origin (the loader ignores them)."""
+    props = {"name": name, "size": list(size), "origin": list(origin), **(extra or {})}
     lines = [
         "{",
         '"type": "FeatureCollection",',
