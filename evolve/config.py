@@ -9,6 +9,8 @@ Schema (every key has the default shown, except ``world.evader_speed_divisor``):
     [world]   map = "downtown"  target = "fixed" | "evader"  evader_speed_divisor (evader only, > 1)
               cooperative = false  sonar_beam_deg = 0.0 (0 = rays; up to 90)
               evader_clearance_m = 0.0 (evader only; up to 10)
+              maps = [] (2 to 64 maps the tests spread over, test j on maps[j mod M]; with it
+              world.map stays out; docs/maps.md, "Evolving on several maps")
     [network] hidden = 15            # inputs (7, or 9 when cooperative) are derived, not a key
               tag_trigger = "level" | "rising"
               controller = "feedforward" | "elman" | "module:Class" (autopilot.controller)
@@ -55,7 +57,8 @@ Map paths: ``world.map`` is a packaged map's bare name or a .geojson path. A rel
 relative to the folder of the file it is written in (``ExperimentConfig.base_dir``: the
 experiment file's, or the run directory's for its config.toml), one given to ``with_overrides``
 (``--set world.map=...``) to the working directory; ``resolved_map`` gives the path the world
-loads. The value is kept as written, so ``to_toml`` does not depend on where the file is.
+loads. The value is kept as written, so ``to_toml`` does not depend on where the file is. The
+entries of ``world.maps`` are resolved the same way (``map_worlds``: one world per map).
 
 Anything wrong is a ``ConfigError`` naming the file and the dotted key: an unknown key (with the
 closest known one, by difflib), a wrong type, a value out of range, a missing required key.
@@ -79,6 +82,7 @@ from evolve.config_schema import (
     FLIGHTS_MAX,
     GENERATIONS_MAX,
     HIDDEN_MAX,
+    MAPS_MAX,
     MAV_EPISODES_MAX,
     MUTATION_RANGE_MAX,
     N_OUTPUTS,
@@ -97,6 +101,8 @@ from evolve.config_schema import (
     RecordConfig,
     WorldConfig,
     map_is_file,
+    map_values,
+    map_worlds,
     resolved_map,
     world_settings,
 )
@@ -128,6 +134,7 @@ __all__ = [
     "FLIGHTS_MAX",
     "GENERATIONS_MAX",
     "HIDDEN_MAX",
+    "MAPS_MAX",
     "MAV_EPISODES_MAX",
     "MUTATION_RANGE_MAX",
     "N_OUTPUTS",
@@ -157,6 +164,8 @@ __all__ = [
     "load_experiment",
     "loads_experiment",
     "map_is_file",
+    "map_values",
+    "map_worlds",
     "recorded_flights",
     "resolved_map",
     "to_dict",

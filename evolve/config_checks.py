@@ -1,6 +1,7 @@
 """The checks of a resolved experiment that no single key can make: keys that need another key's
 value (the evader's divisor, a reading of beta, the GA's population arithmetic), the bounds of
-what a run records and flies (flights, MAV-episodes a generation), plugin names, and an
+what a run records and flies (flights, MAV-episodes a generation), the maps its tests spread
+over (``world.maps``), plugin names, and an
 ``[optimizer]`` with the GA keys it does not read (``check_consistency``). Each failure is a
 ``ConfigError`` naming the file and the key.
 """
@@ -14,6 +15,7 @@ from evolve.config_schema import (
     DEFAULT_BETA_OF,
     FITNESS_KINDS,
     FLIGHTS_MAX,
+    MAPS_MAX,
     MAV_EPISODES_MAX,
     N_OUTPUTS,
     VARIANT_C_ELITES,
@@ -44,6 +46,29 @@ def _check_optimizer(source: str, cfg: ExperimentConfig) -> None:
         ) from None
 
 
+def _check_maps(source: str, cfg: ExperimentConfig) -> None:
+    """``world.maps``: 2 to MAPS_MAX maps, world.map left at its default, a test for every map."""
+    maps = cfg.world.maps
+    if not maps:
+        return
+    if not 2 <= len(maps) <= MAPS_MAX:
+        raise ConfigError(
+            f"{source}: 'world.maps' must list 2 to {MAPS_MAX} maps, got {len(maps)} "
+            "(for one map, set world.map instead)"
+        )
+    default_map = next(f.default for f in dataclasses.fields(WorldConfig) if f.name == "map")
+    if cfg.world.map != default_map:
+        raise ConfigError(
+            f"{source}: 'world.map' = {cfg.world.map!r} with 'world.maps': give every map in world.maps "
+            "(its first is the run's main map) and leave world.map out"
+        )
+    if cfg.budget.tests < len(maps):
+        raise ConfigError(
+            f"{source}: budget.tests = {cfg.budget.tests} is fewer than the {len(maps)} maps of "
+            "'world.maps' (test j flies on map j mod M: a map would fly no test)"
+        )
+
+
 def recorded_flights(generations: int, flights_every: int) -> int:
     """How many best-team flights a run records: generations 0, every, 2 * every, ... and the last
     one (``evolve.trainer``); only the last when ``flights_every`` is 0."""
@@ -64,6 +89,7 @@ def check_consistency(source: str, cfg: ExperimentConfig) -> None:
         {f.name: getattr(w, f.name) for f in dataclasses.fields(WorldConfig)}
     ):
         raise ConfigError(f"{source}: 'world.{key}' applies only to world.{other} = '{value}'")
+    _check_maps(source, cfg)
     ctrl = cfg.network.controller
     if ctrl not in CONTROLLERS and not _PLUGIN_RE.match(ctrl):
         raise ConfigError(

@@ -20,7 +20,7 @@ class ConfigError(ValueError):
 class KeySpec:
     """What one key of an experiment file takes and how ``to_toml`` writes it."""
 
-    kind: type  # str, int, float or bool
+    kind: type  # str, int, float, bool, or tuple (an array of strings)
     doc: str
     lo: float | None = None
     hi: float | None = None
@@ -50,7 +50,15 @@ def suggest(word: str, candidates: list[str] | tuple[str, ...]) -> str | None:
 
 def describe_value(value: Any) -> str:
     """A TOML value as an error message names it: its TOML type and its repr."""
-    kind = {bool: "boolean", int: "integer", float: "float", str: "string", dict: "table", list: "array"}
+    kind = {
+        bool: "boolean",
+        int: "integer",
+        float: "float",
+        str: "string",
+        dict: "table",
+        list: "array",
+        tuple: "array",
+    }
     return f"{kind.get(type(value), type(value).__name__)} {value!r}"
 
 
@@ -60,6 +68,12 @@ def check_value(source: str, dotted: str, value: Any, spec: KeySpec) -> Any:
         if not isinstance(value, bool):
             raise ConfigError(f"{source}: '{dotted}' must be true or false, got {describe_value(value)}")
         return value
+    if spec.kind is tuple:  # an array of strings (world.maps)
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) and v for v in value):
+            raise ConfigError(
+                f"{source}: '{dotted}' must be an array of non-empty strings, got {describe_value(value)}"
+            )
+        return tuple(value)
     if spec.kind is str:
         if not isinstance(value, str):
             raise ConfigError(f"{source}: '{dotted}' must be a string, got {describe_value(value)}")

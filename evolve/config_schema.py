@@ -3,7 +3,7 @@
 ``RecordConfig``; ``OptimizerConfig``; ``ExperimentConfig``, the resolved whole), each key a
 ``key_field`` with its default, doc and limits; the names and bounds the keys take (the memory
 bounds and why); the key names by section and flat (``SECTIONS``, ``FLAT_KEYS``); and what a
-config gives the world (``map_is_file``, ``resolved_map``, ``world_settings``).
+config gives the world (``map_is_file``, ``resolved_map``, ``world_settings``, ``map_worlds``).
 
 ``evolve.config``'s docstring describes the schema as an experiment file writes it.
 """
@@ -58,14 +58,25 @@ MAV_EPISODES_MAX = POPULATION_MAX * TESTS_MAX * TEAM_SIZE
 MUTATION_RANGE_MAX = 1_000.0  # the paper's 0.5, x 2,000
 
 
+# world.maps: the maps a generation's tests spread over. Each map costs the run one evaluator (its
+# acceleration grid and target placements), built once; 64 is far more than a study needs.
+MAPS_MAX = 64
+MAPS_DOC = (
+    "maps the tests spread over (names or .geojson paths): test j flies on maps[j mod M]; "
+    "empty: world.map alone"
+)
+
+
 def _world_config() -> type:
     """The [world] table: one key per world key that ``sitl.settings.WorldSettings`` gives a
-    ``toml`` entry (its kind, doc and limits), in the settings' order."""
+    ``toml`` entry (its kind, doc and limits), in the settings' order, then ``maps`` (evolution's
+    own: which world each test flies in; not a world key, since one world has one map)."""
     fields = [
         (f.name, f.type, key_field(f.default, **f.metadata["toml"]))
         for f in world_keys()
         if f.metadata["toml"] is not None
     ]
+    fields.append(("maps", tuple, key_field((), tuple, MAPS_DOC, omit_default=True)))
     cls = dataclasses.make_dataclass("WorldConfig", fields, frozen=True)
     cls.__module__ = __name__
     cls.__doc__ = "The [world] table of an experiment file (the keys of ``sitl.settings.WorldSettings``)."
@@ -263,10 +274,12 @@ def map_is_file(map_value: str) -> bool:
     return not _BARE_MAP_RE.match(map_value)
 
 
-def resolved_map(cfg: ExperimentConfig) -> str:
-    """``world.map`` as the world loads it: a packaged name as is, a file path made absolute
-    against ``cfg.base_dir`` (the experiment file's folder) when it is relative."""
-    value = cfg.world.map
+def map_values(cfg: ExperimentConfig) -> tuple[str, ...]:
+    """The maps of the run as written: ``world.maps``, or ``(world.map,)`` when it is empty."""
+    return cfg.world.maps or (cfg.world.map,)
+
+
+def _resolve(cfg: ExperimentConfig, value: str) -> str:
     if not map_is_file(value):
         return value
     path = Path(value).expanduser()
@@ -275,13 +288,26 @@ def resolved_map(cfg: ExperimentConfig) -> str:
     return str(path)
 
 
+def resolved_map(cfg: ExperimentConfig) -> str:
+    """``world.map`` as the world loads it (``world.maps[0]`` when maps are given): a packaged
+    name as is, a file path made absolute against ``cfg.base_dir`` (the experiment file's folder)
+    when it is relative."""
+    return _resolve(cfg, map_values(cfg)[0])
+
+
 def world_settings(cfg: ExperimentConfig) -> WorldSettings:
     """The experiment's world keys as the one settings value every consumer takes: the [world]
-    section key for key (same names, the map path resolved by ``resolved_map``), and the
-    network's tag trigger."""
-    keys = {f.name: getattr(cfg.world, f.name) for f in dataclasses.fields(WorldConfig)}
+    section key for key (same names, the map path resolved by ``resolved_map``; the first of
+    ``world.maps`` when it is given), and the network's tag trigger."""
+    keys = {f.name: getattr(cfg.world, f.name) for f in dataclasses.fields(WorldConfig) if f.name != "maps"}
     keys["map"] = resolved_map(cfg)
     return WorldSettings(**keys, tag_trigger=cfg.network.tag_trigger)
+
+
+def map_worlds(cfg: ExperimentConfig) -> tuple[WorldSettings, ...]:
+    """The settings of each map of the run (``map_values``, in order), the other keys alike."""
+    first = world_settings(cfg)
+    return tuple(first.replace(map=_resolve(cfg, v)) for v in map_values(cfg))
 
 
 def section_keys(section: str) -> tuple[str, ...]:

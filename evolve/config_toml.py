@@ -155,6 +155,8 @@ def _toml_value(value: Any) -> str:
         return str(value)
     if isinstance(value, float):
         return repr(value)  # shortest round-tripping form, always with '.' or an exponent
+    if isinstance(value, tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     if isinstance(value, str):
         escaped = value.replace("\\", "\\\\").replace('"', '\\"')
         escaped = "".join(c if (ord(c) >= 0x20 and ord(c) != 0x7F) else f"\\u{ord(c):04x}" for c in escaped)
@@ -209,7 +211,7 @@ def with_overrides(cfg: ExperimentConfig, **overrides: Any) -> ExperimentConfig:
     were not given can be passed straight through). Overriding ``target="fixed"`` also drops the
     evader divisor, which a fixed target does not have; overriding the fitness ``kind`` without
     ``beta_of`` gives the new kind's default beta. A relative map path given here is relative to
-    the working directory (made absolute), not to the experiment file."""
+    the working directory (made absolute), not to the experiment file; so is one in ``world.maps``."""
     data = to_dict(cfg)
     source = f"{cfg.name} (overrides)"
     given = {k: v for k, v in overrides.items() if v is not None}
@@ -221,6 +223,11 @@ def with_overrides(cfg: ExperimentConfig, **overrides: Any) -> ExperimentConfig:
             raise ConfigError(f"{source}: unknown key '{key}' ({hint})")
         if dotted == "world.map" and isinstance(value, str) and map_is_file(value):
             value = str(Path(value).expanduser().absolute())
+        if dotted == "world.maps" and isinstance(value, (list, tuple)):
+            value = [
+                str(Path(v).expanduser().absolute()) if isinstance(v, str) and v and map_is_file(v) else v
+                for v in value
+            ]
         if "." in dotted:
             sec, k = dotted.split(".")
             data[sec][k] = value

@@ -6,6 +6,14 @@ team with a step trace.
 Everyone in generation g is scored on the same ``tests`` episodes, seeded by
 ``episode_seeds(run_seed, g, tests)``; fitness is higher-is-better. The run that loops over
 generations is ``evolve.trainer``; replay re-evaluates generations with these same parts.
+
+Several maps (``world.maps``, M of them): the run has one evaluator per map, and test j of every
+generation flies on map j mod M with the seed it has without maps (so with 4 tests on 2 maps each
+map gets one test inside its enclosure and one outside). A generation is evaluated as M batches,
+one per map in the maps' order, whose episodes are put back in the team-major order of one batch
+(episode e = team * tests + test); an episode never depends on its batch, so the result is the
+one a single world holding every map would give. Without ``world.maps`` the one evaluator runs
+one batch, as before the key existed.
 """
 
 from __future__ import annotations
@@ -20,7 +28,7 @@ import numpy as np
 
 from autopilot.controller import Controller, make_controller
 from autopilot.network import layout_for
-from evolve.config import ExperimentConfig, world_settings
+from evolve.config import ExperimentConfig, map_worlds
 from evolve.evaluator import BatchEvaluator, Trace
 from evolve.fitness import FitnessFn, fitness_for, team_summary
 from evolve.library_optimizers import make_library_optimizer
@@ -76,22 +84,32 @@ class Parts:
 
     cfg: ExperimentConfig
     run_seed: int
-    map_data: MapData
-    evaluator: BatchEvaluator
+    map_data: MapData  # the first map's
+    evaluator: BatchEvaluator  # the first map's: what a run without world.maps has alone
     optimizer: Optimizer
     fitness_fn: FitnessFn
     layout: Controller  # the controller: genome length, neuron slices, spec
+    evaluators: tuple[BatchEvaluator, ...] = ()  # one per map of world.maps, in order; () = (evaluator,)
+
+    def __post_init__(self) -> None:
+        if not self.evaluators:
+            self.evaluators = (self.evaluator,)
 
     @property
     def tests(self) -> int:
         return self.cfg.budget.tests
 
+    def evaluator_of_test(self, test: int) -> BatchEvaluator:
+        """The evaluator (map) that test ``test`` of every generation flies on: map test mod M."""
+        return self.evaluators[int(test) % len(self.evaluators)]
+
 
 def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
-    world = world_settings(cfg)
-    lay = layout_for(world.cooperative, cfg.network.hidden)
+    worlds = map_worlds(cfg)
+    lay = layout_for(worlds[0].cooperative, cfg.network.hidden)
     layout = make_controller(cfg.network.controller, lay.n_in, lay.n_hidden)
-    evaluator = BatchEvaluator(world, n_hidden=cfg.network.hidden, controller=layout)
+    evaluators = tuple(BatchEvaluator(w, n_hidden=cfg.network.hidden, controller=layout) for w in worlds)
+    evaluator = evaluators[0]
     return Parts(
         cfg=cfg,
         run_seed=int(run_seed),
@@ -105,7 +123,30 @@ def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
             cfg.fitness.beta_of,
         ),
         layout=layout,
+        evaluators=evaluators,
     )
+
+
+def evaluate_on_maps(
+    evaluators: tuple[BatchEvaluator, ...], genomes: np.ndarray, seeds: np.ndarray
+) -> EpisodeStats:
+    """Every team of ``genomes`` (T, G) on every seed of ``seeds`` (tests,), test j on
+    ``evaluators[j mod M]``: one batch per map, put back in team-major order (module docstring).
+    With one evaluator this is its ``evaluate``, unchanged."""
+    if len(evaluators) == 1:
+        return evaluators[0].evaluate(genomes, seeds)[0]
+    seeds = np.asarray(seeds, dtype=np.uint64).ravel()
+    tests, m = seeds.shape[0], len(evaluators)
+    n_teams = np.atleast_2d(genomes).shape[0]
+    parts, order = [], []
+    for k, ev in enumerate(evaluators):
+        idx = np.arange(k, tests, m)
+        parts.append(ev.evaluate(genomes, seeds[idx])[0])  # team-major over this map's tests
+        order.append(np.arange(n_teams)[:, None] * tests + idx[None, :])  # their places in the whole
+    where = np.concatenate([o.ravel() for o in order])  # episode i of the concatenation goes to where[i]
+    inverse = np.empty_like(where)
+    inverse[where] = np.arange(where.shape[0])
+    return EpisodeStats.concat(parts).take(inverse)
 
 
 @dataclass(eq=False)
@@ -133,7 +174,7 @@ def evaluate_generation(parts: Parts, state: OptState) -> GenerationResult:
     genomes = parts.optimizer.ask(state)
     t1 = time.perf_counter()
     seeds = episode_seeds(parts.run_seed, state.generation, parts.tests)
-    stats, _ = parts.evaluator.evaluate(genomes, seeds)
+    stats = evaluate_on_maps(parts.evaluators, genomes, seeds)
     fitness = np.asarray(parts.fitness_fn(stats, parts.tests), dtype=np.float64)
     t2 = time.perf_counter()
     return GenerationResult(
@@ -175,14 +216,14 @@ def fly_best(
     parts: Parts, genome: np.ndarray, generation: int, test: int = 0
 ) -> tuple[Trace, dict[str, Any]]:
     """Re-fly ``genome`` on test ``test`` of ``generation`` with a step trace: (trace, outcome dict).
-    The episode is the one evolution scored (an episode never depends on its batch)."""
+    The episode is the one evolution scored (an episode never depends on its batch), on the map
+    of that test (``Parts.evaluator_of_test``)."""
     seed = int(episode_seeds(parts.run_seed, generation, parts.tests)[test])
-    stats, trace = parts.evaluator.evaluate(
-        genome[None, :], np.array([seed], dtype=np.uint64), trace_episodes=[0]
-    )
+    evaluator = parts.evaluator_of_test(test)
+    stats, trace = evaluator.evaluate(genome[None, :], np.array([seed], dtype=np.uint64), trace_episodes=[0])
     assert trace is not None
     outcome = outcome_from_stats(
-        stats, 0, map_name=parts.map_data.name, seed=seed, cooperative=parts.cfg.world.cooperative
+        stats, 0, map_name=evaluator.map_data.name, seed=seed, cooperative=parts.cfg.world.cooperative
     )
     outcome["generation"] = int(generation)
     outcome["test"] = int(test)

@@ -104,7 +104,7 @@ def resolve_replay(run_dir: str | Path, generation: int, test: int) -> ReplaySou
     return ReplaySource(
         genome=result.genomes[team].copy(),
         layout=parts.layout,
-        world=parts.evaluator.world,
+        world=parts.evaluator_of_test(test).world,  # the map test T flies on (world.maps)
         seed=int(result.seeds[int(test)]),
         experiment=cfg.name,
         generation=int(generation),

@@ -11,6 +11,7 @@ Layout of ``DIR`` (default ``runs/<experiment>-s<seed>``)::
                               packaged map): config.toml then says ``map = "map.geojson"``, which
                               resolves against the run directory, so the directory replays and
                               resumes wherever it is moved
+    map-K.geojson             the same for entry K of ``world.maps`` that names a file
     run.json                  provenance: run seed, status, versions, host, git commit, the map's
                               name and content digest, sessions and wall times; the only file
                               that holds wall-clock values
@@ -65,6 +66,7 @@ HISTORY_FILE = "history.csv"
 BEST_FILE = "best.npz"
 BEST_EVER_FILE = "best_ever.npz"
 MAP_FILE = "map.geojson"
+_MAP_COPY_RE = re.compile(r"^map-\d+\.geojson$")  # copies of world.maps files (map_copy_name)
 RUN_FILE = "run.json"
 RECORDING_FILE = "evolution.rrd"
 CHECKPOINT_DIR = "checkpoints"
@@ -367,11 +369,20 @@ def read_run_config(run_dir: Path) -> ExperimentConfig:
         raise RunDirError(str(exc)) from None
 
 
+def map_copy_name(k: int, several: bool) -> str:
+    """The run directory's copy of map file k: ``map.geojson`` for ``world.map``, ``map-K.geojson``
+    for entry K of ``world.maps`` (``several``)."""
+    return f"map-{k}.geojson" if several else MAP_FILE
+
+
 def run_form(cfg: ExperimentConfig, run_dir: Path) -> ExperimentConfig:
     """``cfg`` as the run in ``run_dir`` records it: a map file becomes the run directory's copy
-    (``map = "map.geojson"``), so config.toml (and the config digest of every checkpoint) does
-    not depend on where the map or the run directory was."""
-    if map_is_file(cfg.world.map):
+    (``map = "map.geojson"``; ``map-K.geojson`` in ``world.maps``), so config.toml (and the config
+    digest of every checkpoint) does not depend on where the maps or the run directory were."""
+    if cfg.world.maps:
+        maps = tuple(map_copy_name(k, True) if map_is_file(v) else v for k, v in enumerate(cfg.world.maps))
+        cfg = dataclasses.replace(cfg, world=dataclasses.replace(cfg.world, maps=maps))
+    elif map_is_file(cfg.world.map):
         cfg = dataclasses.replace(cfg, world=dataclasses.replace(cfg.world, map=MAP_FILE))
     return dataclasses.replace(cfg, base_dir=Path(run_dir).absolute())
 
@@ -418,6 +429,9 @@ def clear_run_files(run_dir: Path) -> None:
     run_dir = Path(run_dir)
     for name in RUN_FILES:
         (run_dir / name).unlink(missing_ok=True)
+    for p in run_dir.glob("map-*.geojson"):
+        if _MAP_COPY_RE.match(p.name):
+            p.unlink(missing_ok=True)
     folder = run_dir / CHECKPOINT_DIR
     if folder.is_dir():
         for p in folder.iterdir():

@@ -126,10 +126,12 @@ def write_run_json(
     keep_old: bool,
     git: Any,
     map_data: MapData | None,
+    maps_data: tuple[MapData, ...] | None = None,
 ) -> None:
     """run.json. ``keep_old``: carry over the existing file's sessions, creation time and map
     record (a resume, or a session under way); ``session``, when given, replaces the last
-    session of the same start or is appended."""
+    session of the same start or is appended. ``maps_data``: every map of ``world.maps``, recorded
+    as ``maps`` (a run without world.maps has no such entry)."""
     old = rd.read_run_json(run_dir) if keep_old else None
     sessions = list(old.get("sessions", [])) if old else []
     if session is not None:
@@ -156,6 +158,7 @@ def write_run_json(
         "map": pv.map_record(map_data, rd.MAP_FILE if map_is_file(cfg.world.map) else None)
         if map_data is not None
         else (old or {}).get("map"),
+        **_maps_entry(cfg, maps_data, old),
         "sessions": sessions,
         "last_session_timing_s": {
             "generations": timings.generations,
@@ -171,3 +174,17 @@ def write_run_json(
         },
     }
     atomic_write_json(run_dir / rd.RUN_FILE, data)
+
+
+def _maps_entry(cfg: ExperimentConfig, maps_data: tuple[MapData, ...] | None, old: dict | None) -> dict:
+    """run.json's ``maps``: a map record per entry of ``world.maps`` (none without the key)."""
+    if not cfg.world.maps:
+        return {}
+    if maps_data is None:
+        return {"maps": (old or {}).get("maps")} if (old or {}).get("maps") is not None else {}
+    return {
+        "maps": [
+            pv.map_record(m, rd.map_copy_name(k, True) if map_is_file(v) else None)
+            for k, (v, m) in enumerate(zip(cfg.world.maps, maps_data))
+        ]
+    }

@@ -44,7 +44,8 @@ class EpisodeStats:
     target_state     int8    [E]        UNTAGGED / TAGGED / CAPTURED at the end
     target_pos_m     float64 [E, 2]     the target's final position, m
     steps            int32   [E]        steps the episode ran
-    diagonal_m       float              the map's diagonal, m (alpha when no MAV tagged)
+    diagonal_m       float or [E]       the map's diagonal, m (alpha when no MAV tagged); one per
+                                        episode when the episodes flew on several maps
     """
 
     end_reason: np.ndarray
@@ -57,7 +58,7 @@ class EpisodeStats:
     target_state: np.ndarray
     target_pos_m: np.ndarray
     steps: np.ndarray
-    diagonal_m: float
+    diagonal_m: float | np.ndarray
 
     def __post_init__(self) -> None:
         e = n = None
@@ -75,11 +76,19 @@ class EpisodeStats:
             want = (e, *(n if t == "N" else t for t in trailing))
             if arr.shape != want:
                 raise ValueError(f"EpisodeStats.{name}: expected shape {want}, got {arr.shape}")
-        diagonal = float(self.diagonal_m)
-        if not (np.isfinite(diagonal) and diagonal > 0.0):
-            raise ValueError(
-                f"EpisodeStats.diagonal_m must be a positive finite number, got {self.diagonal_m!r}"
-            )
+        if np.ndim(self.diagonal_m) == 0:
+            diagonal = float(self.diagonal_m)
+            if not (np.isfinite(diagonal) and diagonal > 0.0):
+                raise ValueError(
+                    f"EpisodeStats.diagonal_m must be a positive finite number, got {self.diagonal_m!r}"
+                )
+        else:  # episodes on several maps (world.maps): one diagonal per episode
+            diagonal = np.asarray(self.diagonal_m, dtype=np.float64)
+            if diagonal.shape != (e,) or not np.all(np.isfinite(diagonal) & (diagonal > 0.0)):
+                raise ValueError(
+                    f"EpisodeStats.diagonal_m must be a positive finite number or ({e},) of them, "
+                    f"got shape {diagonal.shape}"
+                )
         object.__setattr__(self, "diagonal_m", diagonal)
         if np.any((self.end_reason < 0) | (self.end_reason > LOST)):
             raise ValueError("EpisodeStats.end_reason: codes must be those of sitl.params (0..LOST)")
@@ -100,21 +109,27 @@ class EpisodeStats:
     def take(self, indices: Sequence[int] | np.ndarray) -> "EpisodeStats":
         """The episodes at ``indices`` (integer indices or a boolean mask over episodes), in that order."""
         idx = np.asarray(indices)
-        return EpisodeStats(
-            **{name: getattr(self, name)[idx] for name in _FIELDS}, diagonal_m=self.diagonal_m
-        )
+        diagonal = self.diagonal_m if np.ndim(self.diagonal_m) == 0 else self.diagonal_m[idx]
+        return EpisodeStats(**{name: getattr(self, name)[idx] for name in _FIELDS}, diagonal_m=diagonal)
+
+    def diagonals_m(self) -> np.ndarray:
+        """(E,) the map diagonal of each episode, m."""
+        return np.broadcast_to(np.asarray(self.diagonal_m, dtype=np.float64), (self.n_episodes,))
 
     @classmethod
     def concat(cls, parts: Sequence["EpisodeStats"]) -> "EpisodeStats":
         """Episodes of ``parts`` one after another (e.g. batches evaluated separately). All parts must
-        come from the same map (same ``diagonal_m``) and have the same number of MAVs."""
+        have the same number of MAVs. Parts of one map (the same scalar ``diagonal_m``) keep a
+        scalar diagonal; parts of several maps get one diagonal per episode."""
         if not parts:
             raise ValueError("EpisodeStats.concat needs at least one part")
-        diagonal = parts[0].diagonal_m
-        if any(p.diagonal_m != diagonal for p in parts):
-            raise ValueError("EpisodeStats.concat: parts come from maps with different diagonals")
         if any(p.n_mavs != parts[0].n_mavs for p in parts):
             raise ValueError("EpisodeStats.concat: parts have different numbers of MAVs")
+        first = parts[0].diagonal_m
+        if all(np.ndim(p.diagonal_m) == 0 and p.diagonal_m == first for p in parts):
+            diagonal = first
+        else:
+            diagonal = np.concatenate([p.diagonals_m() for p in parts])
         return cls(
             **{name: np.concatenate([getattr(p, name) for p in parts]) for name in _FIELDS},
             diagonal_m=diagonal,

@@ -62,7 +62,7 @@ from autopilot.controller import make_controller
 from autopilot.network import layout_for
 from evolve import provenance as pv
 from evolve import run_dir as rd
-from evolve.config import ConfigError, ExperimentConfig, map_is_file, resolved_map, to_toml, world_settings
+from evolve.config import ConfigError, ExperimentConfig, map_is_file, map_values, map_worlds, to_toml
 from evolve.descriptors import team_descriptors
 from evolve.fitness import fitness_for
 from evolve.generation import (
@@ -146,8 +146,9 @@ class Trainer:
         self.stop_after = stop_after
         self.columns = rd.history_columns(cfg.world.cooperative)
         self._stop_requested = False
-        self._map: MapData | None = None  # the run's map, loaded before anything is created
-        self._map_bytes: bytes | None = None  # a map file's bytes, copied into the run directory
+        self._map: MapData | None = None  # the run's (first) map, loaded before anything is created
+        self._maps: tuple[MapData, ...] = ()  # every map of the run (world.maps), in order
+        self._map_copies: dict[str, bytes] = {}  # map files' bytes, by their copy's name in the run dir
         self._git = pv.git_revision()
         self._best_ever_generation = -1
 
@@ -180,14 +181,18 @@ class Trainer:
         """Load the map (a MapError names the file), make the controller and find the fitness
         function (a plugin that does not import is refused), so that a bad input leaves no run
         directory behind."""
-        world = world_settings(self.cfg)
-        self._map = world.load_map()
-        if map_is_file(self.cfg.world.map):
-            path = Path(resolved_map(self.cfg))
-            try:
-                self._map_bytes = path.read_bytes()
-            except OSError as exc:
-                raise named_os_error(exc, path) from exc
+        worlds = map_worlds(self.cfg)
+        world = worlds[0]
+        self._maps = tuple(w.load_map() for w in worlds)
+        self._map = self._maps[0]
+        several = bool(self.cfg.world.maps)
+        for k, (value, w) in enumerate(zip(map_values(self.cfg), worlds)):
+            if map_is_file(value):
+                path = Path(w.map)
+                try:
+                    self._map_copies[rd.map_copy_name(k, several)] = path.read_bytes()
+                except OSError as exc:
+                    raise named_os_error(exc, path) from exc
         lay = layout_for(world.cooperative, self.cfg.network.hidden)
         try:
             make_controller(self.cfg.network.controller, lay.n_in, lay.n_hidden)
@@ -391,8 +396,8 @@ class Trainer:
                 "or --force to start over"
             )
         rd.clear_run_files(d)  # stray checkpoints of nothing
-        if self._map_bytes is not None:  # the run carries its map: config.toml names the copy
-            atomic_write_bytes(d / rd.MAP_FILE, self._map_bytes)
+        for name, data in self._map_copies.items():  # the run carries its maps: config.toml names the copies
+            atomic_write_bytes(d / name, data)
         self.cfg = rd.run_form(self.cfg, d)
         self._write_run_json(rd.STATUS_RUNNING, 0, None, Timings(), time.time())
         atomic_write_text(d / rd.CONFIG_FILE, to_toml(self.cfg))
@@ -426,9 +431,15 @@ class Trainer:
         recorded = (meta.get("map") or {}).get("content_sha256")
         if recorded is not None and self._map is not None and recorded != self._map.content_sha256:
             raise rd.RunDirError(
-                f"{d}: --resume with a different map: {self.cfg.world.map!r} has content digest "
+                f"{d}: --resume with a different map: {map_values(self.cfg)[0]!r} has content digest "
                 f"{self._map.content_sha256[:12]}..., the run's map {recorded[:12]}..."
             )
+        for k, (rec, m) in enumerate(zip(meta.get("maps") or [], self._maps)):
+            if isinstance(rec, dict) and rec.get("content_sha256") not in (None, m.content_sha256):
+                raise rd.RunDirError(
+                    f"{d}: --resume with a different map: world.maps[{k}] {map_values(self.cfg)[k]!r} has "
+                    f"content digest {m.content_sha256[:12]}..., the run's {rec['content_sha256'][:12]}..."
+                )
         self.cfg = given
         done = int(meta.get("generations_done", 0))
         if n_gen != saved.budget.generations:
@@ -511,4 +522,5 @@ class Trainer:
             keep_old=self.resume or session is not None,
             git=self._git,
             map_data=self._map,
+            maps_data=self._maps if self.cfg.world.maps else None,
         )

@@ -169,7 +169,9 @@ def _axis(draw: _Draw, p: CityParams, span_m: float, param: str) -> list[tuple[f
     """The blocks (start, end) along one axis of length ``span_m``, west to east or south to north."""
     inner = span_m - 2.0 * p.edge_m
     n = max(1, round((inner + p.street_m) / (p.block_m + p.street_m)))
-    streets = [max(MIN_STREET_M, p.street_m * draw.spread(p.jitter)) for _ in range(n - 1)]
+    streets = [
+        round(max(MIN_STREET_M, p.street_m * draw.spread(p.jitter)), _GRID_ROUND) for _ in range(n - 1)
+    ]
     weights = [draw.spread(p.jitter) for _ in range(n)]
     room = inner - sum(streets)
     if room / n < MIN_BLOCK_M:
@@ -181,7 +183,7 @@ def _axis(draw: _Draw, p: CityParams, span_m: float, param: str) -> list[tuple[f
         if b - a < MIN_BLOCK_M:
             raise GenerateError(param, f"{span_m:g} m leaves a block under {MIN_BLOCK_M:g} m (lower jitter)")
         out.append((a, b))
-        at = end + (streets[i] if i < n - 1 else 0.0)
+        at = round(b + (streets[i] if i < n - 1 else 0.0), _GRID_ROUND)  # streets keep their rounded width
     return out
 
 
@@ -217,7 +219,7 @@ def _tower(draw: _Draw, p: CityParams, x0: float, y0: float, x1: float, y1: floa
     if not draw.chance(TOWER_CHANCE) or reach < MIN_BUILDING_M / math.sqrt(2.0):
         return None
     aspect = draw.uniform(1.0, 1.6)
-    half_diag = reach * draw.uniform(0.7, 1.0)
+    half_diag = reach * draw.uniform(0.7, 0.98)  # 2 % off: the 0.01 m rounding of corners keeps MIN_GAP_M
     w = 2.0 * half_diag * aspect / math.hypot(aspect, 1.0)
     h = 2.0 * half_diag / math.hypot(aspect, 1.0)
     if draw.chance(0.5):

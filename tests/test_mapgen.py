@@ -29,7 +29,7 @@ from maps.measures import built_up_fraction, unreachable_area_m2, unreachable_pi
 
 # sha256 of city_text(CityParams(seed=0)): the bytes must not drift between machines or versions
 # (a deliberate change of the generator updates this, and says so in its commit).
-SEED0_SHA256 = "351d16a9d9ca929b38df3121c222037a5bc97e0dc602a9638d29bba6037a8bb1"
+SEED0_SHA256 = "6684cfe7cf22c2eaa2d01f41e055b2ec2a8a5709992e25789b3bab5f25a988be"
 
 VARIANTS = {
     "default": {},
@@ -75,7 +75,7 @@ def test_every_city_passes_the_loader_and_is_reachable(variant, seed):
     assert min(b.distance(s) for b in m.buildings for s in starts) >= START_CLEAR_M - 1e-9
     # Buildings either share walls or leave a street-wide passage: no alley, no pocket.
     gaps = [a.distance(b) for a, b in combinations(m.buildings, 2)]
-    assert all(g < 1e-9 or g >= MIN_STREET_M - 0.05 for g in gaps)
+    assert all(g < 1e-9 or g >= MIN_STREET_M - 1e-6 for g in gaps)
     assert not any(shapely.intersection(a, b).area > 1e-6 for a, b in combinations(m.buildings, 2))
 
 

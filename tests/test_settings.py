@@ -25,9 +25,12 @@ def test_tag_triggers_agree_with_the_network():
 
 
 def test_the_world_table_is_the_settings_keys():
-    """Every [world] key of an experiment file is a settings key of the same name and default."""
+    """Every [world] key of an experiment file is a settings key of the same name and default,
+    but ``maps`` (evolution's: which world each test flies in; one world has one map)."""
     keys = {f.name: f.default for f in world_keys() if f.metadata["toml"] is not None}
-    assert {f.name: f.default for f in dataclasses.fields(WorldConfig)} == keys
+    table = {f.name: f.default for f in dataclasses.fields(WorldConfig)}
+    assert table.pop("maps") == ()
+    assert table == keys
 
 
 @pytest.mark.parametrize(
