@@ -123,7 +123,30 @@ def direction_sector(dx, dy):
 
 
 def build_grid(map_data: MapData, cell_m: float = CELL_M) -> MapGrid:
-    """Edges of ``map_data`` in a grid of ``cell_m`` cells (cell (ix, iy) has index iy*nx + ix)."""
+    """Edges of ``map_data`` in a grid of ``cell_m`` cells (cell (ix, iy) has index iy*nx + ix).
+
+    Building a grid costs seconds for a city map (the shapely queries behind its candidate
+    lists), and one process builds an evaluator per map over and over (a sweep's runs, a report's
+    fresh placements, the tests): the last ``GRID_CACHE_SIZE`` grids are kept, keyed by what the
+    grid is made of (the map's ``content_sha256``, not its name or ``id()``), and the same grid
+    object is handed out again. Nothing writes to a grid (the kernels only read it); its arrays
+    are left writeable because numba types a read-only array differently and would compile (and
+    cache) every kernel a second time for it."""
+    key = (map_data.content_sha256, float(cell_m))
+    grid = _GRIDS.pop(key, None)
+    if grid is None:
+        grid = _build_grid(map_data, cell_m)
+    _GRIDS[key] = grid  # the most recently used last
+    while len(_GRIDS) > GRID_CACHE_SIZE:
+        del _GRIDS[next(iter(_GRIDS))]
+    return grid
+
+
+GRID_CACHE_SIZE = 8  # grids kept per process (a downtown grid is a few MB)
+_GRIDS: dict[tuple[str, float], MapGrid] = {}
+
+
+def _build_grid(map_data: MapData, cell_m: float) -> MapGrid:
     w, h = float(map_data.width_m), float(map_data.height_m)
     nx, ny = max(1, math.ceil(w / cell_m)), max(1, math.ceil(h / cell_m))
     edges = np.ascontiguousarray(map_data.building_edges(), dtype=np.float64)
