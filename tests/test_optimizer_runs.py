@@ -79,9 +79,10 @@ def test_crash_between_checkpoints_then_resume_is_byte_identical(name, tmp_path)
 
 
 # A process start costs the import of the libraries' stacks (tens of seconds on a busy machine;
-# cma_me adds pyribs' numba compilation): one kill test per library. Every optimizer's checkpoint
-# is shown complete by the crash test above.
-@pytest.mark.parametrize("name", ["cma_es", "openai_es"])
+# cma_me adds pyribs' numba compilation): one kill test, through the CLI, of one library
+# optimizer. Every optimizer's checkpoint is shown complete by the crash test above, and the
+# CLI's kill path is the GA's (tests/test_resume.py).
+@pytest.mark.parametrize("name", ["cma_es"])
 def test_kill_9_then_resume_is_byte_identical(name, tmp_path):
     """``mav-gs evolve`` killed between two checkpoints (13+ rows, generation 10 the latest),
     then ``--resume``: history, best team and config byte-identical to an uninterrupted run."""

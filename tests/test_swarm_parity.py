@@ -1,6 +1,7 @@
 """Parity: a genome flown by the lockstep swarm of separate processes ends exactly as in the batch
 evaluator (every end reason and end step, and bit-identical end positions, energies and tag
-distances in outcome.json, which equals ``mav-gs replay --json`` apart from the swarm's own keys), and the positions and headings read back from each vehicle's .tlog
+distances in outcome.json, which equals ``mav-gs replay --json`` apart from the swarm's own keys in
+the cases with a flag or controller of their own to route through the CLI), and the positions and headings read back from each vehicle's .tlog
 equal the batch trajectory at wire precision (degE7, cdeg) for every state the MAV flew.
 
 Scenarios (plain map, hand-built homing genomes; see ``conftest.homing_genome``):
@@ -99,7 +100,8 @@ def test_lockstep_swarm_equals_batch_evolved_genomes(case, tmp_path):
     downtown = load_map("downtown")
     genome = evolved_genome(experiment)
     seed = episode_seed_where(downtown, genome, want, evader_divisor=divisor)
-    _check_parity(downtown, genome, False, divisor, seed, None, tmp_path)
+    # No flag of its own to route through mav-gs replay: the batch reference suffices here.
+    _check_parity(downtown, genome, False, divisor, seed, None, tmp_path, replay_cli=False)
 
 
 def test_lockstep_swarm_equals_batch_rising_tag_trigger(tmp_path):
@@ -218,7 +220,10 @@ def test_lockstep_swarm_equals_batch_elman(mode, tmp_path):
         _evolved("B-fixed", 20, map="plain", kind="individual") if coop else _evolved("prelim-plain", 40)
     )[2]
     genome, seed = longest_episode(population, PLAIN, coop, divisor)
-    _check_parity(PLAIN, genome, coop, divisor, seed, None, tmp_path, controller="elman")
+    # mav-gs replay of a genome file naming its controller: shown once (fixed) and by the plugin case.
+    _check_parity(
+        PLAIN, genome, coop, divisor, seed, None, tmp_path, controller="elman", replay_cli=mode == "fixed"
+    )
 
 
 def test_lockstep_swarm_flies_a_controller_defined_only_in_tests(tmp_path):
@@ -245,7 +250,11 @@ def _check_parity(
     clearance=0.0,
     controller="feedforward",
     impair=None,
+    replay_cli=True,
 ):
+    """The swarm's outcome.json equals the batch world's (in this process) and, with
+    ``replay_cli``, what ``mav-gs replay --json`` prints for the same flags: the cases whose
+    scenario flags the CLI must route (tag trigger, beam, clearance, impairments, controllers)."""
     impair = impair or {}
     ref, trace = batch_reference(
         map_data,
@@ -291,23 +300,24 @@ def _check_parity(
     assert got["lost"] == [] and got["failsafe"] == [], run.stderr()
     assert got["late_steps"] == 0
     assert strip_swarm_extras(got) == ref, run.stderr()
-    replay = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "ground_station.cli",
-            "replay",
-            str(gpath),
-            *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam, clearance, impair),
-            "--json",
-        ],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert replay.returncode == 0, replay.stderr
-    assert strip_swarm_extras(got) == json.loads(replay.stdout)  # exactly what mav-gs replay --json says
+    if replay_cli:
+        replay = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "ground_station.cli",
+                "replay",
+                str(gpath),
+                *_scenario_args(coop, divisor, seed, target_at, map_data.name, beam, clearance, impair),
+                "--json",
+            ],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=300,  # a plugin controller compiles afresh in the new process
+        )
+        assert replay.returncode == 0, replay.stderr
+        assert strip_swarm_extras(got) == json.loads(replay.stdout)  # exactly what mav-gs replay --json says
     assert wait_no_processes(swarm_marker(run.proc.pid)) == []
 
     # Positions and headings from the .tlog files, at wire precision, for every state flown.
