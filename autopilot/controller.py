@@ -20,6 +20,15 @@ registered with ``numba.extending.overload`` for its own spec type:
                                          that SIMD lanes across episodes need no new interface.
                                          ``inp`` and the outputs have ``padded_rows(n_mavs)`` rows.
 
+A controller with signal outputs (``world.signals`` = K >= 1, ``autopilot.signals``) has
+``n_out`` = 2 + K, sets ``SIGNALS = True``, names K in its spec's field ``n_sig`` and implements a
+fourth function:
+
+  read_signals(spec, state, row, out)    out[0 .. K-1] = row ``row``'s signal outputs of the last
+                                         ``step`` (each in [0, 1])
+
+A controller without signals needs none: for a spec without ``n_sig`` it does nothing.
+
 ``prepare`` and ``step`` run inside the evaluator's kernels, which numba compiles without
 reference counting (``maps.jit``): they must not allocate (no new arrays, no array-to-array slice
 copies: write loops); ``alloc`` may.
@@ -51,7 +60,9 @@ from typing import ClassVar
 
 import numba as nb
 import numpy as np
+from numba.extending import overload
 
+from maps.constants import SIGNALS_MAX
 from maps.jit import allocating_kernel
 from maps.plugins import PluginError, import_user_module
 
@@ -70,6 +81,23 @@ def prepare(spec, genome, state):
 
 def step(spec, state, n_rows, row_mav, inp, out0, out1):
     raise NotImplementedError("a controller implements step with numba.extending.overload for its spec type")
+
+
+def read_signals(spec, state, row, out):
+    raise NotImplementedError(
+        "a controller with signals implements read_signals with numba.extending.overload for its spec type"
+    )
+
+
+@overload(read_signals, inline="always")
+def _no_signals(spec, state, row, out):
+    # Registered first, so tried first: it claims only the specs of controllers without signals.
+    if isinstance(spec, nb.types.BaseNamedTuple) and "n_sig" not in spec.instance_class._fields:
+
+        def impl(spec, state, row, out):
+            pass
+
+        return impl
 
 
 def is_built_in(spec) -> bool:
@@ -117,17 +145,28 @@ def is_spec(spec, cls: type) -> bool:
 class Controller:
     """A controller's description for Python callers: name, sizes, genome layout, spec.
 
-    n_in       inputs (7, or 9 when cooperative)
+    n_in       inputs (7, or 9 when cooperative; plus one per signal channel)
     n_hidden   hidden neurons
-    n_out      outputs (2: steering, tag)
+    n_out      outputs (2: steering, tag; plus one per signal channel when ``SIGNALS``)
     A subclass sets ``name`` and defines ``genome_length``, ``neuron_slices`` and ``spec``."""
 
     name: ClassVar[str] = ""
+    SIGNALS: ClassVar[bool] = False  # whether it may have signal outputs (module docstring)
 
     def __init__(self, n_in: int, n_hidden: int, n_out: int = 2):
-        if n_out != 2:
-            raise ValueError(f"a controller has 2 outputs (steering, tag), got {n_out}")
+        top = 2 + SIGNALS_MAX if self.SIGNALS else 2
+        if not 2 <= int(n_out) <= top:
+            raise ValueError(
+                f"controller {self.name} has 2 outputs (steering, tag)"
+                + (f" and at most {SIGNALS_MAX} signals" if self.SIGNALS else " and no signal outputs")
+                + f", got {n_out} outputs"
+            )
         self.n_in, self.n_hidden, self.n_out = int(n_in), int(n_hidden), int(n_out)
+
+    @property
+    def n_signals(self) -> int:
+        """Signal outputs (``n_out`` - 2)."""
+        return self.n_out - 2
 
     @property
     def genome_length(self) -> int:
@@ -184,8 +223,8 @@ def controller_class(name: str) -> type[Controller]:
     return _REGISTRY[name]
 
 
-def make_controller(name: str, n_in: int, n_hidden: int) -> Controller:
-    return controller_class(name)(n_in, n_hidden)
+def make_controller(name: str, n_in: int, n_hidden: int, n_out: int = 2) -> Controller:
+    return controller_class(name)(n_in, n_hidden, n_out)
 
 
 @allocating_kernel
@@ -203,16 +242,21 @@ def _step_one(spec, state, row_mav, inp, out0, out1):
     step(spec, state, 1, row_mav, inp, out0, out1)
 
 
+@allocating_kernel
+def _read_signals_one(spec, state, out):
+    read_signals(spec, state, 0, out)
+
+
 _PLUGIN_HELPERS: tuple | None = None
 
 
 def _helpers(spec) -> tuple:
-    """(alloc, prepare, step) for one MAV: the cached kernels, or uncached copies for a plugin."""
+    """(alloc, prepare, step, read_signals) for one MAV: the cached kernels, or uncached copies for a plugin."""
     global _PLUGIN_HELPERS
     if is_built_in(spec):
-        return _alloc_one, _prepare_one, _step_one
+        return _alloc_one, _prepare_one, _step_one, _read_signals_one
     if _PLUGIN_HELPERS is None:
-        _PLUGIN_HELPERS = (uncached(_alloc_one), uncached(_prepare_one), uncached(_step_one))
+        _PLUGIN_HELPERS = tuple(uncached(f) for f in (_alloc_one, _prepare_one, _step_one, _read_signals_one))
     return _PLUGIN_HELPERS
 
 
@@ -229,16 +273,23 @@ class Policy:
         self.controller = controller
         self.spec = controller.spec
         rows = padded_rows(1)
-        alloc_one, prepare_one, self._step = _helpers(self.spec)
+        alloc_one, prepare_one, self._step, self._read_signals = _helpers(self.spec)
         self.state = alloc_one(self.spec, rows)
         prepare_one(self.spec, genome, self.state)
         self._inp = np.zeros((rows, controller.n_in))
         self._o0 = np.zeros(rows)
         self._o1 = np.zeros(rows)
         self._row_mav = np.zeros(rows, dtype=np.int64)
+        self._sig = np.zeros(controller.n_signals)
 
     def outputs(self, x: np.ndarray) -> tuple[float, float]:
         """(steering, tag) outputs for this step's inputs; the memory moves on by one step."""
         self._inp[0, :] = x
         self._step(self.spec, self.state, self._row_mav, self._inp, self._o0, self._o1)
         return float(self._o0[0]), float(self._o1[0])
+
+    def signals(self) -> np.ndarray:
+        """(K,) the signal outputs of the last ``outputs`` call (before wire precision)."""
+        if self._sig.size:
+            self._read_signals(self.spec, self.state, self._sig)
+        return self._sig.copy()

@@ -9,6 +9,8 @@ Genome layout, neuron-major (a neuron's bias and incoming weights are one contig
   h_j(t) = s(a_j);   o_k = s(bias_k + v_k1 h_1(t) + ... + v_kH h_H(t))
 with the paper's net's activation s(a) = 0.5 + 0.5 a / (1 + |a|) (``autopilot.network``). The
 memory is h(t) per MAV; a MAV that has stopped flying keeps it but is never stepped again.
+With K signal channels (``autopilot.signals``) the inputs gain K after the paper's and the
+output neurons K after the tag's (k = 2 .. 1 + K, laid out as the others): o_{2+c} is signal c.
 """
 
 import numpy as np
@@ -17,12 +19,13 @@ from numba.extending import overload
 from autopilot import controller as ctl
 from maps.jit import kernel
 
-ElmanSpec = ctl.spec_type("ElmanSpec", ("n_in", "n_hidden"), __name__)
+ElmanSpec = ctl.spec_type("ElmanSpec", ("n_in", "n_hidden", "n_sig"), __name__)
 
 
 @ctl.register
 class Elman(ctl.Controller):
     name = "elman"
+    SIGNALS = True
 
     @property
     def genome_length(self) -> int:
@@ -39,7 +42,7 @@ class Elman(ctl.Controller):
 
     @property
     def spec(self):
-        return ElmanSpec(self.n_in, self.n_hidden)
+        return ElmanSpec(self.n_in, self.n_hidden, self.n_signals)
 
 
 @kernel
@@ -85,6 +88,30 @@ def elman_rows(w, u, b1, v, b2, mem, h, n_rows, row_mav, inp, out0, out1):
         out1[r] = 0.5 + 0.5 * a1 / (1.0 + abs(a1))
 
 
+@kernel
+def unpack_signals(genome, n_in, n_hidden, n_sig, vs, bs):
+    """The signal neurons' weights vs (K, H) and biases bs (K,): the output neurons after the tag's."""
+    at = n_hidden * (n_in + 1 + n_hidden) + 2 * (n_hidden + 1)
+    for c in range(n_sig):
+        bs[c] = genome[at]
+        for j in range(n_hidden):
+            vs[c, j] = genome[at + 1 + j]
+        at += n_hidden + 1
+
+
+@kernel(inline=True)
+def signal_rows(vs, bs, mem, n_rows, row_mav, sig):
+    """sig[r, c] = s(bs[c] + vs[c, 0] h_0(t) + ...) from the hidden values ``elman_rows`` just
+    stored in mem[row_mav[r]]."""
+    for r in range(n_rows):
+        i = row_mav[r]
+        for c in range(bs.shape[0]):
+            a = bs[c]
+            for j in range(vs.shape[1]):
+                a += vs[c, j] * mem[i, j]
+            sig[r, c] = 0.5 + 0.5 * a / (1.0 + abs(a))
+
+
 @overload(ctl.alloc)
 def _alloc(spec, n_mavs, n_rows):
     if ctl.is_spec(spec, ElmanSpec):
@@ -99,6 +126,9 @@ def _alloc(spec, n_mavs, n_rows):
                 np.zeros(2),
                 np.zeros((n_mavs, h)),
                 np.zeros(h),
+                np.zeros((spec.n_sig, h)),  # the signal neurons (K = 0: empty)
+                np.zeros(spec.n_sig),
+                np.zeros((n_rows, spec.n_sig)),  # the rows' signal outputs
             )
 
         return impl
@@ -111,6 +141,8 @@ def _prepare(spec, genome, state):
         def impl(spec, genome, state):
             unpack(genome, spec.n_in, spec.n_hidden, state[0], state[1], state[2], state[3], state[4])
             state[5][:, :] = 0.0  # h(-1) = 0 for every MAV
+            if spec.n_sig:
+                unpack_signals(genome, spec.n_in, spec.n_hidden, spec.n_sig, state[7], state[8])
 
         return impl
 
@@ -134,5 +166,18 @@ def _step(spec, state, n_rows, row_mav, inp, out0, out1):
                 out0,
                 out1,
             )
+            if spec.n_sig:
+                signal_rows(state[7], state[8], state[5], n_rows, row_mav, state[9])
+
+        return impl
+
+
+@overload(ctl.read_signals, inline="always")
+def _read_signals(spec, state, row, out):
+    if ctl.is_spec(spec, ElmanSpec):
+
+        def impl(spec, state, row, out):
+            for c in range(spec.n_sig):
+                out[c] = state[9][row, c]
 
         return impl

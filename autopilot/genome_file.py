@@ -15,7 +15,8 @@ the file and the field (``FIELDS`` lists them with the dtype and shape each must
   strings (``controller`` a built-in name or ``module:Class``);
   ``provenance`` holds a JSON object with finite numbers only;
 - ``model_version`` is a 0-d integer equal to this mavswarm's ``MODEL_VERSION``;
-- ``layout`` is three integers [7 or 9, hidden >= 1, 2];
+- ``layout`` is three integers [7 or 9, hidden >= 1, 2], or with K signal channels
+  (``autopilot.signals``, K = 1 .. SIGNALS_MAX) [7 or 9 + K, hidden >= 1, 2 + K];
 - ``genome`` is float64 of shape (the controller's genome length for the layout,) with every gene finite. A NaN
   or infinite gene is refused: the network's outputs would be NaN, and a NaN turn flies the MAV
   to NaN positions. Large finite genes are accepted (the sigmoids saturate; bounding them is the
@@ -28,7 +29,7 @@ the file and the field (``FIELDS`` lists them with the dtype and shape each must
   world's rules); ``sitl.scenario_args.scenario_with_genome`` interprets it, and ``mav-gs
   replay`` and ``mav-swarm up`` fly it by default. Only the two keys that are the genome's own
   fields are checked here: ``tag_trigger`` must equal the file's tag trigger and ``cooperative``
-  its layout (9 inputs). Absent (``GenomeFile.scenario`` None): not recorded, a file from before
+  its layout (9 inputs), and ``signals`` the layout's signal channels. Absent (``GenomeFile.scenario`` None): not recorded, a file from before
   scenarios were recorded or a random genome;
 - a field this version does not know is refused rather than ignored: it was written by a newer
   mavswarm and may change what the genome means (as ``tag_trigger`` did).
@@ -48,6 +49,7 @@ import numpy as np
 
 from autopilot.controller import make_controller
 from autopilot.network import MODEL_VERSION, TAG_TRIGGERS, Layout
+from maps.constants import SIGNALS_MAX
 from maps.files import atomic_write_bytes, named_os_error
 
 FORMAT = "mavswarm-genome"
@@ -56,7 +58,7 @@ REQUIRED_FIELDS = ("format", "genome", "layout", "model_version")
 FIELDS = {
     "format": f"the string {FORMAT!r}",
     "genome": "a 1-D float64 array of finite genes",
-    "layout": "three integers [7 or 9, hidden >= 1, 2]",
+    "layout": "three integers [7 or 9 (+ K), hidden >= 1, 2 (+ K)], K signals in 0..2",
     "model_version": "an integer",
     "experiment": "a string",
     "fitness": "a finite float64 scalar or NaN (not known)",
@@ -87,11 +89,16 @@ class GenomeFile:
 
     @property
     def cooperative(self) -> bool:
-        return self.layout.n_in == 9
+        return self.layout.n_in - self.signals == 9
+
+    @property
+    def signals(self) -> int:
+        """Signal channels of its controller (outputs beyond steering and tag)."""
+        return self.layout.n_out - 2
 
     def make_controller(self):
         """The ``autopilot.controller.Controller`` of this genome (its name and layout)."""
-        return make_controller(self.controller, self.layout.n_in, self.layout.n_hidden)
+        return make_controller(self.controller, self.layout.n_in, self.layout.n_hidden, self.layout.n_out)
 
     @property
     def genome_length(self) -> int:
@@ -158,7 +165,13 @@ def _check_scenario(path: Path, scenario, tag_trigger: str, layout: Layout) -> N
         raise GenomeError(
             f"{path}: field 'scenario' has tag_trigger {scenario['tag_trigger']!r}, the genome {tag_trigger!r}"
         )
-    if "cooperative" in scenario and scenario["cooperative"] != (layout.n_in == 9):
+    signals = layout.n_out - 2
+    if scenario.get("signals", 0) != signals:
+        raise GenomeError(
+            f"{path}: field 'scenario' has signals {scenario.get('signals', 0)!r}, but the layout "
+            f"{layout.describe()} has {signals}"
+        )
+    if "cooperative" in scenario and scenario["cooperative"] != (layout.n_in - signals == 9):
         raise GenomeError(
             f"{path}: field 'scenario' has cooperative {scenario['cooperative']!r}, but the layout is "
             f"{layout.describe()}"
@@ -225,12 +238,18 @@ def load_genome(path, expect_layout: Layout | None = None) -> GenomeFile:
             f"{path}: field 'model_version' is {version}; this mavswarm flies model version {MODEL_VERSION}"
         )
     lay = data["layout"]
-    if lay.shape != (3,) or lay.dtype.kind not in "iu" or lay[2] != 2 or lay[0] not in (7, 9) or lay[1] < 1:
+    if (
+        lay.shape != (3,)
+        or lay.dtype.kind not in "iu"
+        or not 0 <= lay[2] - 2 <= SIGNALS_MAX
+        or lay[0] - (lay[2] - 2) not in (7, 9)
+        or lay[1] < 1
+    ):
         raise GenomeError(f"{path}: field 'layout' must be {FIELDS['layout']}, got {_what(lay)}")
     layout = Layout(int(lay[0]), int(lay[1]), int(lay[2]))
     controller = _string(path, data, "controller") if "controller" in data else "feedforward"
     try:
-        length = make_controller(controller, layout.n_in, layout.n_hidden).genome_length
+        length = make_controller(controller, layout.n_in, layout.n_hidden, layout.n_out).genome_length
     except ValueError as exc:
         raise GenomeError(f"{path}: field 'controller': {exc}") from None
     genome = data["genome"]

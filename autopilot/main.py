@@ -8,7 +8,10 @@ shared wire and encoding functions (``maps.wire``, ``autopilot.inputs``), runs t
 module as evolution and commands its vehicle every step: the tag (when it fires, by the genome
 file's tag trigger: whenever the output is high, or only when it turns high) as
 MAV_CMD_DO_FLIGHTTERMINATION, waited for until acknowledged, then the steering as
-SET_ATTITUDE_TARGET body_yaw_rate. It never imports the world model (``sitl.world``,
+SET_ATTITUDE_TARGET body_yaw_rate. With signals (a genome with signal outputs, ``autopilot.signals``)
+it publishes what it sends at step k on zenoh (``<prefix>/signal/<i>``, ``sitl.signal_msg``),
+before its commands, and decides step k only once it holds what every teammate flying at state k
+sent at step k - 1 (or SIGNAL_WAIT_S has passed: a missing one then reads 0 and is counted). It never imports the world model (``sitl.world``,
 ``sitl.geometry``) nor ``evolve``; a test checks ``sys.modules``.
 """
 
@@ -28,8 +31,9 @@ from autopilot.genome_file import GenomeError, load_genome
 from autopilot.inputs import N_INPUTS_COOPERATIVE, N_INPUTS_INDIVIDUAL, encode_inputs, teammate_nearby
 from autopilot.link import AutopilotLink
 from autopilot.network import TAG_TRIGGERS, decide, tag_fires
+from autopilot.signals import heard_signals
 from maps.loader import load_map
-from maps.wire import cdeg_to_heading, e7_to_metres, turn_to_yaw_rate
+from maps.wire import cdeg_to_heading, e7_to_metres, signal_roundtrip, turn_to_yaw_rate
 from sitl.bus import BroadcastMsg, Bus, ReadyAnnouncer
 from sitl.credentials import read_secrets_fd
 from sitl.mavlink_io import (
@@ -42,8 +46,10 @@ from sitl.mavlink_io import (
 )
 from sitl.params import TAGGED
 from sitl.proc import UsageError, die_with_parent, process_start_s, run_main
+from sitl.signal_msg import SignalMsg
 
 SILENCE_EXIT_S = 60.0  # nothing from the swarm for this long: stop
+SIGNAL_WAIT_S = 5.0  # a teammate's signal of the last step missing this long reads 0 (counted)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -83,6 +89,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="when the tag output fires: level or rising (default: the genome file's; mav-swarm up "
         "passes the swarm's)",
+    )
+    p.add_argument(
+        "--signal-range-m",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="teammates' signals are heard only within M metres (default: at any distance; mav-swarm up "
+        "passes the swarm's; the genome file says how many signals there are)",
     )
     p.add_argument(
         "--count", type=int, default=4, help="MAVs in the swarm (teammates' broadcasts; default %(default)s)"
@@ -135,6 +149,9 @@ def warm_kernels(controller, n: int, cooperative: bool, lat0: float, lon0: float
     x, y = e7_to_metres(0, 0, lat0, lon0)
     teammate_nearby(0, np.zeros(n), np.zeros(n), np.zeros(n, dtype=np.bool_))
     inp = np.zeros(controller.n_in)
+    sent = np.zeros((n, controller.n_signals))
+    heard_signals(0, sent, np.zeros(n, dtype=np.bool_), np.zeros(n), np.zeros(n), 0.0, inp, 0)
+    signal_roundtrip(0.5)
     encode_inputs(
         x,
         y,
@@ -153,6 +170,7 @@ def warm_kernels(controller, n: int, cooperative: bool, lat0: float, lon0: float
         inp,
     )
     turn, high = decide(*net.outputs(inp))
+    net.signals()
     tag_fires(high, True, False)
     turn_to_yaw_rate(turn)
 
@@ -163,7 +181,9 @@ class Autopilot:
         if args.count < 1 or not 0 <= i < args.count:
             raise UsageError(f"--instance must be in [0, --count), got {i} of {args.count}")
         gf = load_genome(args.genome)
-        want = N_INPUTS_COOPERATIVE if args.cooperative else N_INPUTS_INDIVIDUAL
+        self.n_sig = gf.signals  # the genome's layout says how many signals it sends and hears
+        self.n_base = N_INPUTS_COOPERATIVE if args.cooperative else N_INPUTS_INDIVIDUAL
+        want = self.n_base + self.n_sig
         if gf.layout.n_in != want:
             raise GenomeError(
                 f"{args.genome}: layout {gf.layout.describe()} does not fit this scenario, which needs "
@@ -204,6 +224,17 @@ class Autopilot:
         self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix, self.creds)
         self.refused = 0  # broadcasts dropped by BroadcastMsg.check
         self.bus.subscribe(self.bus.keys.broadcast)
+        if self.n_sig:
+            if not 0.0 <= args.signal_range_m < math.inf:
+                raise UsageError(f"--signal-range-m must be >= 0 metres, got {args.signal_range_m}")
+            self.range_m = float(args.signal_range_m)
+            self.bus.subscribe(self.bus.keys.signal_all)
+            self.bus.declare(self.bus.keys.signal(i))  # before the barrier (sitl.bus.Bus.declare)
+        self.heard: dict[int, dict[int, np.ndarray]] = {}  # step -> {teammate: its signals of that step}
+        self.sent = np.zeros((args.count, self.n_sig))  # what each teammate sent at the last step
+        self.decided_k = -1
+        self.late_signals = 0  # teammates' signals that missed SIGNAL_WAIT_S
+        self._signal_wait_from: float | None = None
         self.inp = np.zeros(self.net.controller.n_in)
         self.xw = np.zeros(args.count)
         self.yw = np.zeros(args.count)
@@ -219,6 +250,10 @@ class Autopilot:
         item = self.bus.get(timeout)
         got = False
         while item is not None:
+            if item[0] != self.bus.keys.broadcast:
+                self._take_signal(*item)
+                item = self.bus.get(0)
+                continue
             b = BroadcastMsg.unpack(item[1])
             want = 0 if self.broadcast is None else self.broadcast.k + 1
             problem = "not a broadcast" if b is None else b.check(self.xw.shape[0], want)
@@ -231,6 +266,48 @@ class Autopilot:
                     print(f"mav-autopilot {self.i}: refused a broadcast: {problem}", file=sys.stderr)
             item = self.bus.get(0)
         return got
+
+    def _take_signal(self, key: str, payload: bytes) -> None:
+        """Keep a teammate's signal (``sitl.signal_msg``), checked; a stale one is dropped, anything
+        else wrong is dropped and counted."""
+        j = key.rsplit("/", 1)[-1]
+        if not j.isdigit() or int(j) == self.i:
+            return  # our own, echoed by the router
+        j = int(j)
+        m = SignalMsg.unpack(payload)
+        lo = max(self.decided_k, 0)
+        problem = (
+            "not a signal message"
+            if m is None or j >= self.sent.shape[0]
+            else m.check(j, self.n_sig, lo, self.decided_k + 1)
+        )
+        if problem is None and j in self.heard.get(m.k, {}):
+            problem = f"a second signal of step {m.k}"
+        if problem is None:
+            self.heard.setdefault(m.k, {})[j] = m.values.copy()
+        elif m is None or m.k >= lo:
+            self.refused += 1
+            if self.refused <= 10:
+                print(f"mav-autopilot {self.i}: refused a signal: {problem}", file=sys.stderr)
+
+    def _signals_missing(self, b: BroadcastMsg) -> bool:
+        """Whether a teammate flying at state b.k has not yet been heard for step b.k - 1; after
+        SIGNAL_WAIT_S of waiting, no longer (the missing ones are counted and read 0)."""
+        if not self.n_sig or b.k == 0:
+            return False
+        got = self.heard.get(b.k - 1, {})
+        missing = [j for j in range(self.sent.shape[0]) if j != self.i and b.flying[j] and j not in got]
+        if not missing:
+            self._signal_wait_from = None
+            return False
+        now = time.monotonic()
+        if self._signal_wait_from is None:
+            self._signal_wait_from = now
+        if now - self._signal_wait_from < SIGNAL_WAIT_S:
+            return True
+        self.late_signals += len(missing)
+        self._signal_wait_from = None
+        return False
 
     def warm_up(self) -> None:
         warm_kernels(
@@ -282,6 +359,9 @@ class Autopilot:
                 self.link.wait(0.005)
                 self._drain_bus(0)
                 continue
+            if self._signals_missing(b):
+                self._drain_bus(0.002)
+                continue
             self.decide(b, t)
             done_k = b.k
             served = t.copies
@@ -294,6 +374,7 @@ class Autopilot:
                     "steps": self.steps,
                     "tags": self.tags,
                     "refused_bus": self.refused + self.bus.refused,
+                    "late_signals": self.late_signals,
                     **self.link.stats(),
                 }
             ),
@@ -307,13 +388,14 @@ class Autopilot:
         xw, yw = e7_to_metres(t.lat_e7, t.lon_e7, self.lat0, self.lon0)
         txw, tyw = e7_to_metres(int(b.target_lat_e7), int(b.target_lon_e7), self.lat0, self.lon0)
         near = False
-        if self.cooperative:
+        if self.cooperative or (self.n_sig and self.range_m):
             for m in range(self.xw.shape[0]):
                 self.xw[m], self.yw[m] = e7_to_metres(
                     int(b.lat_e7[m]), int(b.lon_e7[m]), self.lat0, self.lon0
                 )
             self.xw[i], self.yw[i] = xw, yw
-            self.fly[:] = b.flying != 0
+        self.fly[:] = b.flying != 0
+        if self.cooperative:
             near = bool(teammate_nearby(i, self.xw, self.yw, self.fly))
         heading = cdeg_to_heading(t.hdg_cdeg)
         encode_inputs(
@@ -333,7 +415,18 @@ class Autopilot:
             near,
             self.inp,
         )
+        if self.n_sig:  # what the teammates flying now sent at step k - 1 (autopilot.signals)
+            self.sent[:] = 0.0
+            for j, values in self.heard.get(b.k - 1, {}).items():
+                self.sent[j] = values
+            heard_signals(i, self.sent, self.fly, self.xw, self.yw, self.range_m, self.inp, self.n_base)
         turn, high = decide(*self.net.outputs(self.inp))
+        if self.n_sig:  # sent before the commands: the teammates hear it at step k + 1
+            values = np.array([signal_roundtrip(v) for v in self.net.signals()])
+            self.bus.publish(self.bus.keys.signal(i), SignalMsg(b.k, i, values).pack())
+            self.decided_k = b.k
+            for old in [s for s in self.heard if s < b.k]:
+                del self.heard[old]
         tag = bool(tag_fires(high, self.prev_high, self.tag_rising))
         self.prev_high = high
         if tag:

@@ -5,6 +5,9 @@ Genome layout, neuron-major, so a neuron's bias and incoming weights are one con
   hidden neuron j (j = 0..H-1): [bias_j, w_j1 .. w_jI]          (I + 1 genes)
   output neuron k (k = 0, 1):   [bias_k, v_k1 .. v_kH]          (H + 1 genes)
 7-15-2 (individual) has 152 genes, 9-18-2 (cooperative) 218. Output 0 steers, output 1 tags.
+With K signal channels (``autopilot.signals``) the net is (7 or 9 + K)-H-(2 + K): K more inputs
+after the paper's, and K more output neurons after the tag's, laid out as the others; output
+2 + c is signal c.
 Every non-input neuron uses the rational sigmoid s(a) = 0.5 + 0.5 a / (1 + |a|): no exp, so the
 result is the same bits on every machine and inside every SIMD width.
 
@@ -20,6 +23,7 @@ from numba.extending import overload
 
 from autopilot import controller as ctl
 from autopilot.controller import TEAM_LANES
+from autopilot.signals import signal_inputs
 from maps.constants import MAX_TURN_RAD
 from maps.jit import kernel
 
@@ -54,9 +58,14 @@ HIDDEN_PAD = 16  # hidden arrays are padded to a multiple of this many lanes (se
 LAYOUT_COOPERATIVE = Layout(9, 18)
 
 
-def layout_for(cooperative: bool, n_hidden: int | None = None) -> Layout:
+def layout_for(cooperative: bool, n_hidden: int | None = None, signals: int = 0) -> Layout:
+    """The paper's layout of the mode (hidden neurons ``n_hidden`` if given), with ``signals``
+    signal channels: as many more inputs and outputs."""
     base = LAYOUT_COOPERATIVE if cooperative else LAYOUT_INDIVIDUAL
-    return base if n_hidden is None else Layout(base.n_in, int(n_hidden))
+    if n_hidden is None and not signals:
+        return base
+    hidden = base.n_hidden if n_hidden is None else int(n_hidden)
+    return Layout(signal_inputs(base.n_in, signals), hidden, 2 + int(signals))
 
 
 def padded_hidden(n_hidden: int) -> int:
@@ -262,14 +271,40 @@ class Network:
 
 
 # ---------------------------------------------------------------- the controller "feedforward"
-FeedForwardSpec = ctl.spec_type("FeedForwardSpec", ("n_in", "n_hidden", "h_pad"), __name__)
+FeedForwardSpec = ctl.spec_type("FeedForwardSpec", ("n_in", "n_hidden", "h_pad", "n_sig"), __name__)
+
+
+@kernel
+def prepare_signals(genome, n_in, n_hidden, n_sig, w3, b3):
+    """The signal neurons' bias b3 (K,) and weights w3 (K, H padded) from the genome: the output
+    neurons after the tag's (module docstring)."""
+    at = n_hidden * (n_in + 1) + 2 * (n_hidden + 1)
+    for c in range(n_sig):
+        b3[c] = genome[at]
+        for j in range(n_hidden):
+            w3[c, j] = genome[at + 1 + j]
+        at += n_hidden + 1
+
+
+@kernel(inline=True)
+def signal_layer(w3, b3, n_hidden, n_rows, hm, sig):
+    """sig[m, c] = s(b3[c] + w3[c, 0]·h_0 + ... ) from the hidden values hm[m] that
+    ``forward_team`` left for row m."""
+    for m in range(n_rows):
+        for c in range(b3.shape[0]):
+            a = b3[c]
+            for j in range(n_hidden):
+                a += w3[c, j] * hm[m, j]
+            sig[m, c] = activation(a)
 
 
 @ctl.register
 class FeedForward(ctl.Controller):
-    """The paper's net (7-15-2, or 9-18-2 cooperative): no memory from step to step."""
+    """The paper's net (7-15-2, or 9-18-2 cooperative): no memory from step to step; with K
+    signals, K more inputs and outputs."""
 
     name = "feedforward"
+    SIGNALS = True
 
     @property
     def layout(self) -> Layout:
@@ -284,7 +319,7 @@ class FeedForward(ctl.Controller):
 
     @property
     def spec(self):
-        return FeedForwardSpec(self.n_in, self.n_hidden, padded_hidden(self.n_hidden))
+        return FeedForwardSpec(self.n_in, self.n_hidden, padded_hidden(self.n_hidden), self.n_signals)
 
 
 @overload(ctl.alloc)
@@ -292,13 +327,17 @@ def _ff_alloc(spec, n_mavs, n_rows):
     if ctl.is_spec(spec, FeedForwardSpec):
 
         def impl(spec, n_mavs, n_rows):
-            # w1t, b1, w2, b2 (see prepare) and forward_team's hidden scratch (zeros: finite)
+            # w1t, b1, w2, b2 (see prepare) and forward_team's hidden scratch (zeros: finite);
+            # the signal neurons' w3, b3 and the rows' signal outputs (K = 0: empty)
             return (
                 np.zeros((spec.n_in, spec.h_pad)),
                 np.zeros(spec.h_pad),
                 np.zeros((2, spec.h_pad)),
                 np.zeros(2),
                 np.zeros((n_rows, spec.h_pad)),
+                np.zeros((spec.n_sig, spec.h_pad)),
+                np.zeros(spec.n_sig),
+                np.zeros((n_rows, spec.n_sig)),
             )
 
         return impl
@@ -310,6 +349,8 @@ def _ff_prepare(spec, genome, state):
 
         def impl(spec, genome, state):
             prepare(genome, spec.n_in, spec.n_hidden, state[0], state[1], state[2], state[3])
+            if spec.n_sig:
+                prepare_signals(genome, spec.n_in, spec.n_hidden, spec.n_sig, state[5], state[6])
 
         return impl
 
@@ -322,5 +363,18 @@ def _ff_step(spec, state, n_rows, row_mav, inp, out0, out1):
             forward_team(
                 state[0], state[1], state[2], state[3], spec.n_hidden, n_rows, inp, state[4], out0, out1
             )
+            if spec.n_sig:
+                signal_layer(state[5], state[6], spec.n_hidden, n_rows, state[4], state[7])
+
+        return impl
+
+
+@overload(ctl.read_signals, inline="always")
+def _ff_read_signals(spec, state, row, out):
+    if ctl.is_spec(spec, FeedForwardSpec):
+
+        def impl(spec, state, row, out):
+            for c in range(spec.n_sig):
+                out[c] = state[7][row, c]
 
         return impl

@@ -22,10 +22,17 @@ from autopilot import controller as ctl
 from autopilot.controller import Controller, make_controller
 from autopilot.inputs import encode_inputs, teammate_nearby
 from autopilot.network import decide, layout_for, padded_team, tag_fires
+from autopilot.signals import heard_signals
 from evolve.stats import EpisodeStats
 from maps.jit import allocating_kernel, kernel, parallel_kernel
 from maps.mapdata import MapData
-from maps.wire import heading_roundtrip_rad, position_roundtrip_m, range_to_cm, turn_roundtrip_rad
+from maps.wire import (
+    heading_roundtrip_rad,
+    position_roundtrip_m,
+    range_to_cm,
+    signal_roundtrip,
+    turn_roundtrip_rad,
+)
 from sitl.geometry import MapGrid, build_grid, heading_sector
 from sitl.params import FLYING, MAX_STEPS, TAGGED
 from sitl.scenario import default_starts, place_target
@@ -49,6 +56,7 @@ class Decide(NamedTuple):
     out0: np.ndarray  # (M,) its outputs
     out1: np.ndarray  # (M,)
     row_mav: np.ndarray  # (M,) int64: the MAV of each row
+    sent: np.ndarray  # (N, K) the signals each MAV sent at its last step, at wire precision (K = 0: none)
 
 
 class Outcomes(NamedTuple):
@@ -65,7 +73,7 @@ class Outcomes(NamedTuple):
 
 
 @allocating_kernel
-def _decide_scratch(n, m_pad, n_in):
+def _decide_scratch(n, m_pad, n_in, n_sig):
     return Decide(
         np.zeros(n),
         np.zeros(n),
@@ -74,6 +82,7 @@ def _decide_scratch(n, m_pad, n_in):
         np.zeros(m_pad),
         np.zeros(m_pad),
         np.zeros(m_pad, dtype=np.int64),
+        np.zeros((n, n_sig)),
     )
 
 
@@ -108,6 +117,13 @@ def _episode(grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec
     initial_state(st, starts, target_xy[0], target_xy[1])
     for i in range(n):
         prev_high[i] = True  # no previous output: counted as high, so rising cannot fire at step 0
+    # Signals (autopilot.signals): nothing is heard at step 0.
+    sent = dec.sent
+    n_sig = sent.shape[1]
+    n_base = inp.shape[1] - n_sig
+    for i in range(n):
+        for c in range(n_sig):
+            sent[i, c] = 0.0
     k = 0
     while True:
         # Phase 1: sense and decide, from state k, through the wire.
@@ -155,6 +171,8 @@ def _episode(grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec
                 near,
                 inp[rows],
             )
+            if n_sig:  # what the teammates flying now sent at step k - 1
+                heard_signals(i, sent, flying, xw, yw, rules.signal_range_m, inp[rows], n_base)
             row_mav[rows] = i
             rows += 1
             if tr_slot >= 0:
@@ -170,6 +188,10 @@ def _episode(grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec
             prev_high[i] = high
             turns[i] = turn_roundtrip_rad(turn)
             tags[i] = tag
+            if n_sig:  # what MAV i sends at step k, at wire precision
+                ctl.read_signals(spec, cstate, r, sent[i])
+                for c in range(n_sig):
+                    sent[i, c] = signal_roundtrip(sent[i, c])
             if tr_slot >= 0:
                 tr.turn_rad[tr_slot, k, i] = turns[i]
                 tr.tag[tr_slot, k, i] = tag
@@ -211,7 +233,7 @@ def _run_batch(grid, rules, genomes, team_of, seeds, targets, starts, spec, n_in
     n = starts.shape[0]
     for e in nb.prange(seeds.shape[0]):
         st = episode_state(n)
-        dec = _decide_scratch(n, m_pad, n_in)
+        dec = _decide_scratch(n, m_pad, n_in, rules.signals)
         cstate = ctl.alloc(spec, n, m_pad)
         k = _episode(
             grid,
@@ -281,14 +303,17 @@ class BatchEvaluator:
         self.rules = world.rules()
         self.map_data = world.load_map()
         self.grid: MapGrid = build_grid(self.map_data)
-        lay = layout_for(world.cooperative, n_hidden)
+        lay = layout_for(world.cooperative, n_hidden, world.signals)
         self.controller: Controller = (
-            make_controller(controller, lay.n_in, lay.n_hidden) if isinstance(controller, str) else controller
+            make_controller(controller, lay.n_in, lay.n_hidden, lay.n_out)
+            if isinstance(controller, str)
+            else controller
         )
-        if self.controller.n_in != lay.n_in:
+        if (self.controller.n_in, self.controller.n_out) != (lay.n_in, lay.n_out):
             raise ValueError(
-                f"{self.controller.describe()} takes {self.controller.n_in} inputs; "
-                f"{'cooperative' if world.cooperative else 'individual'} mode gives {lay.n_in}"
+                f"{self.controller.describe()} takes {self.controller.n_in} inputs and has "
+                f"{self.controller.n_out} outputs; {'cooperative' if world.cooperative else 'individual'} "
+                f"mode with {world.signals} signals gives {lay.n_in} and {lay.n_out}"
             )
         self.layout = self.controller  # genome_length, neuron_slices, describe
         self.starts = np.ascontiguousarray(

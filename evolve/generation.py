@@ -89,8 +89,8 @@ class Parts:
 
 def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
     world = world_settings(cfg)
-    lay = layout_for(world.cooperative, cfg.network.hidden)
-    layout = make_controller(cfg.network.controller, lay.n_in, lay.n_hidden)
+    lay = layout_for(world.cooperative, cfg.network.hidden, world.signals)
+    layout = make_controller(cfg.network.controller, lay.n_in, lay.n_hidden, lay.n_out)
     evaluator = BatchEvaluator(world, n_hidden=cfg.network.hidden, controller=layout)
     return Parts(
         cfg=cfg,

@@ -101,7 +101,7 @@ def write_team(
         run_dir / name,
         GenomeFile(
             genome=genome,
-            layout=Layout(c.n_in, c.n_hidden),
+            layout=Layout(c.n_in, c.n_hidden, c.n_out),
             experiment=cfg.name,
             fitness=float(fitness),
             provenance=provenance,

@@ -188,9 +188,9 @@ class Trainer:
                 self._map_bytes = path.read_bytes()
             except OSError as exc:
                 raise named_os_error(exc, path) from exc
-        lay = layout_for(world.cooperative, self.cfg.network.hidden)
+        lay = layout_for(world.cooperative, self.cfg.network.hidden, world.signals)
         try:
-            make_controller(self.cfg.network.controller, lay.n_in, lay.n_hidden)
+            make_controller(self.cfg.network.controller, lay.n_in, lay.n_hidden, lay.n_out)
         except ValueError as exc:  # a plugin that does not import, or no such class
             if isinstance(exc, ConfigError):
                 raise

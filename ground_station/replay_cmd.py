@@ -82,7 +82,12 @@ def _source(args) -> tuple[np.ndarray, object, Scenario, str, list[str]]:
             f"(layout {layout_for(True).describe()} was asked for)"
         )
     gs = scenario_with_genome(
-        args, gf.scenario, source=str(src), tag_trigger=gf.tag_trigger, cooperative=gf.cooperative
+        args,
+        gf.scenario,
+        source=str(src),
+        tag_trigger=gf.tag_trigger,
+        cooperative=gf.cooperative,
+        signals=gf.signals,
     )
     return gf.genome, gf.make_controller(), gs.scenario, str(src), [gs.line, *gs.warnings]
 

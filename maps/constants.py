@@ -26,3 +26,4 @@ EARTH_RADIUS_M = 6378137.0  # m, WGS-84 equatorial radius for the local projecti
 
 TEAM_SIZE = 4  # the paper's team (the default of the world key team_size)
 TEAM_SIZE_MAX = 128  # MAVs in one team (memory grows with it: evolve.config bounds episodes x MAVs)
+SIGNALS_MAX = 2  # signal channels a controller may have (world.signals; docs/MODEL.md, "Signals")

@@ -101,3 +101,32 @@ def yaw_rate_to_turn(yaw_rate_rad_s):
 def turn_roundtrip_rad(turn_rad):
     """The turn a vehicle applies for the turn its autopilot computed."""
     return yaw_rate_to_turn(turn_to_yaw_rate(turn_rad))
+
+
+# Signals between MAVs (docs/MODEL.md, "Signals"): each value in [0, 1] travels as one byte,
+# code = round_half_up(v * SIGNAL_LEVELS), and is read as code / SIGNAL_LEVELS, in the batch world
+# as on the swarm's bus.
+SIGNAL_LEVELS = 255
+
+
+@kernel(inline=True)
+def signal_to_wire(value):
+    """A controller's signal output (in [0, 1]; clipped) -> its wire code, 0 .. SIGNAL_LEVELS."""
+    v = value
+    if not v > 0.0:  # also NaN: a controller's output is finite, but a wire value never is NaN
+        v = 0.0
+    elif v > 1.0:
+        v = 1.0
+    return np.int64(round_half_up(v * SIGNAL_LEVELS))
+
+
+@kernel(inline=True)
+def signal_from_wire(code):
+    """A signal's wire code -> the value every receiver reads, in [0, 1]."""
+    return code / SIGNAL_LEVELS
+
+
+@kernel(inline=True)
+def signal_roundtrip(value):
+    """What a teammate reads of a controller's signal output ``value``."""
+    return signal_from_wire(signal_to_wire(value))

@@ -12,7 +12,7 @@ A closed bus (what ``mav-swarm up`` opens, with ``sitl.credentials``): the route
 sessions that authenticate with a member's user and password, and its access control
 (``swarm_acl``, default deny) lets each member declare subscribers on and receive only its role's
 keys and publish only its own (vehicle i: state in, move/i and ready/vehicle/i out; autopilot i:
-broadcast in, ready/autopilot/i out; ground station: trace and final in, ready/gs/0 and final_ack
+broadcast and signal/* in, ready/autopilot/i and signal/i out; ground station: trace and final in, ready/gs/0 and final_ack
 out); the arbiter's own session is the router and publishes the rest. Every payload also carries
 an HMAC-SHA256 tag (``TAG_BYTES``) over its key and bytes under the swarm's bus key; a receiver
 drops a message whose tag does not verify and counts it (``Bus.refused``). Started by hand without
@@ -24,6 +24,8 @@ Keys, under a per-swarm prefix (``mavswarm/<id>``), so two swarms can share a ro
   <p>/broadcast      arbiter -> autopilots   target broadcast k (degE7, state) and every MAV's
                                              own broadcast position (degE7) and flying flag
   <p>/move/<i>       vehicle i -> arbiter    what vehicle i did in step k (phases 2-3)
+  <p>/signal/<i>     autopilot i -> autopilots  its signals of step k (``sitl.signal_msg``),
+                                             with world.signals >= 1; never relayed by the arbiter
   <p>/trace          arbiter -> ground station  each resolved step: what step k sensed and
                                              decided and state k + 1 (``TraceRowMsg``), so that a
                                              recorder keeps the flight if the arbiter dies
@@ -124,7 +126,9 @@ def swarm_acl(prefix: str, count: int) -> dict:
     k = Keys(prefix)
     rules, subjects, policies = [], [], []
 
-    def grant(subject: str, users: list[str], subs: list[str], pubs: list[str]) -> None:
+    def grant(subject: str, users: list[str], subs: list[str], pubs: list[str], told: tuple = ()) -> None:
+        # told: wider keys whose subscriber declarations the member's publishers must also see
+        # (autopilot i publishes signal/i; its teammates subscribe to signal/*)
         ids = []
         for n, key in enumerate(subs):
             ids += [f"{subject}-sub{n}-decl", f"{subject}-sub{n}-recv"]
@@ -168,12 +172,29 @@ def swarm_acl(prefix: str, count: int) -> dict:
                     "key_exprs": [key],
                 }
             )
+        if told:
+            ids.append(f"{subject}-told")
+            rules.append(
+                {
+                    "id": ids[-1],
+                    "permission": "allow",
+                    "flows": ["egress"],
+                    "messages": ["declare_subscriber"],
+                    "key_exprs": list(told),
+                }
+            )
         subjects.append({"id": subject, "usernames": users})
         policies.append({"rules": ids, "subjects": [subject]})
 
     for i in range(count):
         grant(f"vehicle{i}", [f"vehicle{i}"], [k.state], [k.move(i), k.ready_of("vehicle", i)])
-        grant(f"autopilot{i}", [f"autopilot{i}"], [k.broadcast], [k.ready_of("autopilot", i)])
+        grant(
+            f"autopilot{i}",
+            [f"autopilot{i}"],
+            [k.broadcast, k.signal_all],
+            [k.ready_of("autopilot", i), k.signal(i)],
+            told=(k.signal_all,),
+        )
     grant("gs", ["gs"], [k.trace, k.final], [k.ready_of("gs", 0), k.final_ack])
     return {
         "enabled": True,
@@ -212,12 +233,16 @@ class Keys:
         self.state = f"{p}/state"
         self.broadcast = f"{p}/broadcast"
         self.move_all = f"{p}/move/*"
+        self.signal_all = f"{p}/signal/*"
         self.trace = f"{p}/trace"
         self.final = f"{p}/final"
         self.final_ack = f"{p}/final_ack"
 
     def move(self, i: int) -> str:
         return f"{self.prefix}/move/{int(i)}"
+
+    def signal(self, i: int) -> str:
+        return f"{self.prefix}/signal/{int(i)}"
 
     def ready_of(self, role: str, i: int) -> str:
         return f"{self.prefix}/ready/{role}/{int(i)}"

@@ -14,6 +14,7 @@ from maps.constants import (  # noqa: F401
     COLLISION_DISTANCE_M,
     EARTH_RADIUS_M,
     MAX_TURN_RAD,
+    SIGNALS_MAX,
     SONAR_NO_HIT_CM,
     SONAR_RANGE_CM,
     SONAR_RANGE_M,
@@ -72,6 +73,7 @@ GPS_NOISE_MAX_M = 50.0
 GPS_QUANTUM_MAX_M = 50.0
 COMPASS_NOISE_MAX_DEG = 90.0
 SONAR_NOISE_MAX_CM = 500.0
+SIGNAL_RANGE_MAX_M = 10000.0  # m, the largest world.signal_range_m (past every map's diagonal)
 
 # A cap on the steps of an episode, one more than the last step energy allows (2336): never reached.
 MAX_STEPS = int(ENERGY_START // ENERGY_PER_STEP) + 1

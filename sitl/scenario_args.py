@@ -192,13 +192,19 @@ def _shown(value: Any) -> str:
 
 
 def scenario_with_genome(
-    args: argparse.Namespace, recorded: dict | None, *, source: str, tag_trigger: str, cooperative: bool
+    args: argparse.Namespace,
+    recorded: dict | None,
+    *,
+    source: str,
+    tag_trigger: str,
+    cooperative: bool,
+    signals: int = 0,
 ) -> GenomeScenario:
     """The scenario of the flags in ``args`` (``add_scenario_args(from_genome=True)``: None = not
     given) over a genome file's recorded scenario ``recorded`` (its field ``scenario``, a
     ``WorldSettings.to_record`` object; None for a file from before scenarios were recorded:
     the keys' defaults, the flags' defaults of before, with the genome's ``tag_trigger`` and
-    ``cooperative`` (its layout), which every genome file has). A flag given with another value
+    ``cooperative`` and ``signals`` (its layout), which every genome file has). A flag given with another value
     than the recorded one wins, with a warning; turning an evader into a fixed target drops the
     recorded evader keys. The map is looked up by its recorded name; a map of that name (given
     or not) whose content digest differs from the recorded one is flown, with a warning naming
@@ -213,6 +219,7 @@ def scenario_with_genome(
     else:
         base = {f.name: f.default for f in world_keys()}
     base["tag_trigger"], base["cooperative"] = tag_trigger, bool(cooperative)  # what the genome itself says
+    base["signals"] = int(signals)
     warnings = []
     if recorded is not None:
         for key, value in given.items():

@@ -31,6 +31,8 @@ from sitl.params import (
     EVADER_CLEARANCE_MAX_M,
     GPS_NOISE_MAX_M,
     GPS_QUANTUM_MAX_M,
+    SIGNAL_RANGE_MAX_M,
+    SIGNALS_MAX,
     SONAR_BEAM_MAX_DEG,
     SONAR_NOISE_MAX_CM,
     STEP_LENGTH_M,
@@ -57,6 +59,9 @@ class WorldRules(NamedTuple):
     compass_sigma_rad: float = 0.0  # compass heading noise, rad (Gaussian)
     sonar_sigma_cm: float = 0.0  # sonar range noise, cm (Gaussian, on an echo)
     sonar_dropout_p: float = 0.0  # probability that a sonar reading reads as no echo
+    # Signals between MAVs (autopilot.signals); 0 channels = none, today's bits.
+    signals: int = 0  # signal outputs per controller, heard by teammates at the next step
+    signal_range_m: float = 0.0  # m, a teammate farther than this is not heard; 0 = unlimited
 
 
 def sonar_beam(beam_deg: float) -> tuple[float, float]:
@@ -117,6 +122,17 @@ def _impairment(name: str, hi: float, unit: str, doc: str, flag: str, metavar: s
         type=float,
         metavar=metavar,
     )
+
+
+def signal_count(k: int) -> int:
+    """``k`` checked as a number of signal channels: an integer in [0, SIGNALS_MAX]."""
+    try:
+        value = operator.index(k)
+    except TypeError:
+        value = None
+    if isinstance(k, bool) or value is None or not 0 <= value <= SIGNALS_MAX:
+        raise ValueError(f"signals must be an integer in [0, {SIGNALS_MAX}], got {k!r}")
+    return value
 
 
 def _tag_trigger(value: str) -> str:
@@ -291,6 +307,43 @@ class WorldSettings:
         "--sonar-dropout-p",
         "P",
     )
+    # Signals between MAVs (autopilot.signals, docs/MODEL.md "Signals"), off at 0: the controller's
+    # extra outputs and inputs, so a key of the genome's layout too (its outputs beyond 2).
+    signals: int = _key(
+        0,
+        check=signal_count,
+        toml=dict(
+            kind=int,
+            doc="signal outputs of each MAV's controller (0 to 2), broadcast to its teammates: each MAV "
+            "hears, as that many extra inputs at the next step, the strongest value its teammates sent on "
+            "each channel; 0 = no signals",
+            lo=0,
+            hi=SIGNALS_MAX,
+            omit_default=True,
+        ),
+        flag="--signals",
+        help="signal channels of the genome's controller (0 to 2; the experiment key world.signals); "
+        "mav-swarm up and mav-gs replay take it from the genome file",
+        type=int,
+        metavar="K",
+    )
+    signal_range_m: float = _key(
+        0.0,
+        check=_in_range("signal_range_m", SIGNAL_RANGE_MAX_M, " m"),
+        toml=dict(
+            kind=float,
+            doc="a teammate's signal is heard only within this distance, m (between GPS fixes); "
+            "0 = at any distance",
+            lo=0.0,
+            hi=SIGNAL_RANGE_MAX_M,
+            omit_default=True,
+        ),
+        flag="--signal-range-m",
+        help="a teammate's signal is heard only within M metres (the experiment key "
+        "world.signal_range_m; default: at any distance)",
+        type=float,
+        metavar="M",
+    )
     map_data: Any = field(default=None, compare=False, repr=False)  # maps.mapdata.MapData
 
     def __post_init__(self) -> None:
@@ -308,6 +361,8 @@ class WorldSettings:
             object.__setattr__(self, "evader_speed_divisor", float(d))
         elif self.evader_speed_divisor is not None:
             raise ValueError("evader_speed_divisor applies only to target = 'evader'")
+        if self.signal_range_m and not self.signals:
+            raise ValueError("signal_range_m applies only with signals >= 1")
 
     # ------------------------------------------------------------ construction
     @classmethod
@@ -376,6 +431,9 @@ class WorldSettings:
             words.append(f"{self.team_size} MAVs")
         if self.tag_trigger != "level":
             words.append(f"tag trigger {self.tag_trigger}")
+        if self.signals:
+            reach = f" within {self.signal_range_m:g} m" if self.signal_range_m else ""
+            words.append(f"{self.signals} signal{'s' if self.signals > 1 else ''}{reach}")
         for name, unit in _IMPAIRMENT_UNITS:
             if getattr(self, name):
                 words.append(f"{name.rsplit('_', 1)[0].replace('_', ' ')} {getattr(self, name):g}{unit}")
@@ -414,6 +472,8 @@ class WorldSettings:
             compass_sigma_rad=math.radians(self.compass_noise_deg),
             sonar_sigma_cm=float(self.sonar_noise_cm),
             sonar_dropout_p=float(self.sonar_dropout_p),
+            signals=int(self.signals),
+            signal_range_m=float(self.signal_range_m),
         )
 
     def to_argv(self) -> list[str]:

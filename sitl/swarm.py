@@ -373,9 +373,19 @@ def cmd_up(args: argparse.Namespace) -> int:
         )
     # The genome's recorded scenario, each flag given over it (sitl.scenario_args).
     gsc = scenario_with_genome(
-        args, gf.scenario, source=args.genome, tag_trigger=gf.tag_trigger, cooperative=gf.cooperative
+        args,
+        gf.scenario,
+        source=args.genome,
+        tag_trigger=gf.tag_trigger,
+        cooperative=gf.cooperative,
+        signals=gf.signals,
     )
     sc = gsc.scenario
+    if sc.world.signals != gf.signals:
+        raise GenomeError(
+            f"{args.genome}: layout {gf.layout.describe()} has {gf.signals} signals; --signals "
+            f"{sc.world.signals} asks for another controller"
+        )
     team_warnings = _team_size(args, gf.scenario, sc.world.team_size)
     if not args.lost_timeout > args.command_timeout > 0:
         raise UsageError(
@@ -508,6 +518,8 @@ def cmd_up(args: argparse.Namespace) -> int:
                 )
                 if sc.cooperative:
                     aargv.append("--cooperative")
+                if sc.world.signal_range_m:
+                    aargv += ["--signal-range-m", repr(sc.world.signal_range_m)]
                 kids.start(f"autopilot{i}", aargv, creds=creds[f"autopilot{i}"])
             if record:
                 kids.start(

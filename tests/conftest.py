@@ -75,12 +75,13 @@ def save_test_genome(
     cooperative: bool,
     tag_trigger: str = "level",
     controller: str = "feedforward",
+    signals: int = 0,
 ) -> Path:
     return save_genome(
         path,
         GenomeFile(
             genome=genome,
-            layout=layout_for(cooperative),
+            layout=layout_for(cooperative, signals=signals),
             experiment="swarm-test",
             tag_trigger=tag_trigger,
             controller=controller,

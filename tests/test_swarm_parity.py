@@ -200,6 +200,43 @@ def test_lockstep_swarm_equals_batch_elman(mode, tmp_path):
     _check_parity(PLAIN, genome, coop, divisor, seed, None, tmp_path, controller="elman")
 
 
+def _with_signal(genome: np.ndarray, coop: bool, seed: int, deaf: bool = False) -> np.ndarray:
+    """The homing ``genome`` as a net with one signal channel: the extra input's weights and the
+    signal neuron's genes drawn N(0, 3) (seeded); ``deaf``: the extra input's weights 0."""
+    from autopilot.network import layout_for
+
+    lay0, lay1 = layout_for(coop), layout_for(coop, signals=1)
+    rng = np.random.default_rng(seed)
+    out = []
+    for j in range(lay0.n_hidden):
+        row = genome[j * (lay0.n_in + 1) : (j + 1) * (lay0.n_in + 1)]
+        out += [row, [0.0 if deaf else rng.normal(0.0, 3.0)]]
+    out.append(genome[lay0.n_hidden * (lay0.n_in + 1) :])  # steering and tag neurons
+    out.append(rng.normal(0.0, 3.0, lay1.n_hidden + 1))  # the signal neuron
+    g = np.concatenate(out)
+    assert g.shape == (lay1.genome_length,)
+    return g
+
+
+def test_lockstep_swarm_equals_batch_signals(tmp_path):
+    """Signals over the bus (``autopilot.signals``, ``sitl.signal_msg``): each autopilot publishes
+    its signal on ``signal/<i>`` and hears its teammates' of the step before, within 80 m; the
+    cooperative homing team with one signal channel (whose flight the signals change: the same
+    team deaf to them flies otherwise) ends exactly as in the batch world."""
+    coop, divisor, noise, gseed, seed, target_at = CASES["cooperative"]
+    base = homing_genome(coop, noise=noise, seed=gseed, diagonal_m=PLAIN.diagonal_m)
+    keys = dict(signals=1, signal_range_m=80.0)
+    genome, deaf = _with_signal(base, coop, 5), _with_signal(base, coop, 5, deaf=True)
+    ref = [
+        batch_reference(
+            PLAIN, g, seed=seed, cooperative=coop, evader_divisor=divisor, target_xy=target_at, **keys
+        )[0]
+        for g in (genome, deaf)
+    ]
+    assert ref[0]["mavs"] != ref[1]["mavs"]
+    _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path, impair=keys)
+
+
 def test_lockstep_swarm_flies_a_controller_defined_only_in_tests(tmp_path):
     """tests.plugin_controller: the genome file names it, mav-autopilot imports it, the swarm
     flies it exactly as the batch world does (no edit of sitl/ or evolve/)."""
@@ -239,7 +276,9 @@ def _check_parity(
         controller=controller,
         **impair,
     )
-    gpath = save_test_genome(tmp_path / "g.npz", genome, coop, tag_trigger, controller)
+    gpath = save_test_genome(
+        tmp_path / "g.npz", genome, coop, tag_trigger, controller, signals=impair.get("signals", 0)
+    )
     rec = tmp_path / "rec"
     run = SwarmRun(
         [

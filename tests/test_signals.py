@@ -1,0 +1,127 @@
+"""Signals between MAVs (``autopilot.signals``, docs/MODEL.md "Signals"): the channel by hand with a
+scripted controller defined only in tests (``tests.signal_controller``: each MAV sends its step
+count, and each teammate hears at step t what was sent at step t - 1, the strongest of the
+teammates flying, none of its own); a range limit; the wire precision; genome files and the
+settings that carry K; the signal message's checks. The default (no signals) is the parity
+tests' business: they run unchanged."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from autopilot.genome_file import GenomeError, GenomeFile, load_genome, save_genome
+from autopilot.network import layout_for
+from evolve.evaluator import BatchEvaluator
+from maps.constants import MAX_TURN_RAD
+from maps.loader import load_map
+from maps.wire import (
+    SIGNAL_LEVELS,
+    position_roundtrip_m,
+    signal_roundtrip,
+    signal_to_wire,
+    turn_roundtrip_rad,
+)
+from sitl.params import FLYING
+from sitl.settings import WorldSettings
+from tests.signal_controller import Counter, sent_value, steering
+
+PLAIN = load_map("plain")
+
+
+def _fly(signals: int, cooperative: bool = False, **keys):
+    world = WorldSettings.of(PLAIN, cooperative=cooperative, signals=signals, **keys)
+    base = 9 if cooperative else 7
+    ev = BatchEvaluator(world, controller=Counter(base + signals, 1, 2 + signals))
+    stats, tr = ev.evaluate(np.zeros((1, 1)), np.array([3]), trace_episodes=[0])
+    return int(stats.steps[0]), tr
+
+
+def _want_turn(heard: list[float]) -> float:
+    return float(turn_roundtrip_rad((2.0 * steering(heard) - 1.0) * MAX_TURN_RAD))
+
+
+def _heard(tr, t: int, i: int, signals: int, range_m: float = 0.0) -> list[float]:
+    """What MAV i must hear at step t (module docstring): per channel the largest value sent at
+    t - 1 by another MAV flying at t within ``range_m`` of it (GPS fixes at wire precision)."""
+    n = tr.reason.shape[2]
+    lat0, lon0 = PLAIN.origin_lat_deg, PLAIN.origin_lon_deg
+    wire = [position_roundtrip_m(*tr.pos_m[0, t, j], lat0, lon0) for j in range(n)]
+    near = [
+        j
+        for j in range(n)
+        if j != i and tr.reason[0, t, j] == FLYING and (not range_m or math.dist(wire[i], wire[j]) <= range_m)
+    ]
+    return [max([sent_value(t - 1, j, c) for j in near] or [0.0]) if t > 0 else 0.0 for c in range(signals)]
+
+
+def _check_turns(steps: int, tr, signals: int, range_m: float = 0.0) -> tuple[int, int]:
+    """Every applied turn is the one of what the MAV must hear; returns the (step, MAV) checked and
+    how many of them heard nothing."""
+    checked = silent = 0
+    for t in range(steps):
+        for i in range(tr.reason.shape[2]):
+            if tr.reason[0, t, i] != FLYING:
+                continue
+            heard = _heard(tr, t, i, signals, range_m)
+            assert tr.turn_rad[0, t, i] == _want_turn(heard), (t, i, heard)
+            checked += 1
+            silent += not any(heard)
+    return checked, silent
+
+
+@pytest.mark.parametrize("signals,cooperative", [(1, False), (2, True)])
+def test_each_teammate_hears_the_step_before(signals, cooperative):
+    """At step t, MAV i hears on channel c the largest of (t - 1 + j + 10 c) / 255 over the other
+    MAVs j flying at t (0 at step 0), and steers by it: every applied turn is that one."""
+    steps, tr = _fly(signals, cooperative)
+    checked, silent = _check_turns(steps, tr, signals)
+    assert steps > 20 and checked > 4 * 20 and silent >= 4  # step 0, and a MAV flying alone
+    assert len({float(tr.turn_rad[0, t, 0]) for t in range(1, 20)}) > 10  # the heard value changes
+
+
+def test_out_of_range_teammates_are_not_heard():
+    """With signal_range_m 60 m a teammate is heard only when near (the MAVs start at the map's
+    corners, farther apart): silence at first, then the near teammates' values; with a range
+    past the map's diagonal, the unlimited channel's flight."""
+    steps, tr = _fly(1, signal_range_m=60.0)
+    checked, silent = _check_turns(steps, tr, 1, 60.0)
+    assert 4 < silent < checked
+    far, tr_far = _fly(1, signal_range_m=PLAIN.diagonal_m + 1.0)
+    unlimited, tr_unl = _fly(1)
+    assert far == unlimited and np.array_equal(tr_far.turn_rad, tr_unl.turn_rad)
+
+
+def test_wire_precision_is_one_byte():
+    v = np.linspace(0.0, 1.0, 1001)
+    codes = np.array([signal_to_wire(x) for x in v])
+    assert codes.min() == 0 and codes.max() == SIGNAL_LEVELS == 255
+    back = np.array([signal_roundtrip(x) for x in v])
+    assert np.all(np.abs(back - v) <= 0.5 / SIGNAL_LEVELS + 1e-12)
+    assert all(signal_roundtrip(c / 255) == c / 255 for c in range(256))  # the grid is kept
+    assert signal_roundtrip(-1.0) == 0.0 and signal_roundtrip(2.0) == 1.0 and signal_roundtrip(np.nan) == 0.0
+
+
+def test_settings_and_genome_files_carry_the_signals(tmp_path):
+    """world.signals is left out of a record's digest-bearing config at 0, adds K inputs and
+    outputs to the layout, and genome files record it (layout and scenario) and refuse a scenario
+    that disagrees."""
+    assert layout_for(False, signals=1).describe() == "8-15-3"
+    assert layout_for(True, 18, signals=2).describe() == "11-18-4"
+    assert layout_for(True) == layout_for(True, signals=0)
+    with pytest.raises(ValueError, match="signals must be an integer in"):
+        WorldSettings(signals=3)
+    with pytest.raises(ValueError, match="signal_range_m applies only with signals"):
+        WorldSettings(signal_range_m=10.0)
+    world = WorldSettings.of(PLAIN, cooperative=True, signals=1, signal_range_m=40.0)
+    assert "1 signal within 40 m" in world.describe()
+    assert WorldSettings.from_record(world.to_record()) == world
+    lay = layout_for(True, signals=1)
+    g = np.zeros(lay.genome_length)
+    path = save_genome(tmp_path / "g.npz", GenomeFile(genome=g, layout=lay, scenario=world.to_record()))
+    gf = load_genome(path)
+    assert gf.signals == 1 and gf.cooperative and gf.make_controller().n_out == 3
+    with pytest.raises(GenomeError, match="signals"):
+        save_genome(tmp_path / "h.npz", GenomeFile(genome=g, layout=lay, scenario={"signals": 2}))
