@@ -69,6 +69,23 @@ def homing_genome(
     return g
 
 
+def with_signal(genome: np.ndarray, coop: bool, seed: int, deaf: bool = False) -> np.ndarray:
+    """The homing ``genome`` as a net with one signal channel: the extra input's weights and the
+    signal neuron's genes drawn N(0, 3) (seeded); ``deaf``: the extra input's weights 0."""
+    lay0, lay1 = layout_for(coop), layout_for(coop, signals=1)
+    rng = np.random.default_rng(seed)
+    out = []
+    for j in range(lay0.n_hidden):
+        row = genome[j * (lay0.n_in + 1) : (j + 1) * (lay0.n_in + 1)]
+        w = rng.normal(0.0, 3.0)
+        out += [row, [0.0 if deaf else w]]
+    out.append(genome[lay0.n_hidden * (lay0.n_in + 1) :])  # steering and tag neurons
+    out.append(rng.normal(0.0, 3.0, lay1.n_hidden + 1))  # the signal neuron
+    g = np.concatenate(out)
+    assert g.shape == (lay1.genome_length,)
+    return g
+
+
 def save_test_genome(
     path: Path,
     genome: np.ndarray,

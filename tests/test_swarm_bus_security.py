@@ -30,6 +30,7 @@ from sitl.bus import (
 )
 from sitl.credentials import Credentials, make_swarm_credentials, read_credentials_file
 from sitl.params import FLYING, MAX_TURN_RAD
+from sitl.signal_msg import SignalMsg
 from sitl.swarm import pick_base_port
 from tests.conftest import (
     SwarmRun,
@@ -41,6 +42,7 @@ from tests.conftest import (
     swarm_marker,
     wait_for_line,
     wait_until,
+    with_signal,
 )
 
 pytestmark = pytest.mark.swarm
@@ -229,6 +231,87 @@ def test_an_insider_can_neither_forge_others_keys_nor_get_garbage_through(tmp_pa
     while (item := wide.get(0)) is not None:
         seen.append(item[0])
     assert all(k == wide.keys.state for k in seen), set(seen)  # vehicle 2 may read the state, nothing else
+
+
+def _forge_signals(outsiders: list[Bus], insider: Bus, stop: threading.Event, sent: list[int]) -> None:
+    """Signals (``sitl.signal_msg``) from those who may not send them: a vehicle, the ground
+    station and another autopilot on autopilot 0's key, valid-looking for every step (the router
+    must refuse them); and from autopilot 1 on its own key, everything its checks refuse: garbage,
+    NaN, a value outside [0, 1] or off the wire's levels, the wrong number of channels, a step that
+    never comes, another instance's number."""
+    n = 0
+    while not stop.is_set():
+        for k in range(0, 400, 3):
+            for bus in outsiders:
+                bus.publish(bus.keys.signal(0), SignalMsg(k, 0, np.array([1.0])).pack())
+            own = insider.keys.signal(1)
+            for payload in (
+                b"\xff" * 5,
+                b"",
+                SignalMsg(k, 1, np.array([math.nan])).pack(),
+                SignalMsg(k, 1, np.array([1.5])).pack(),
+                SignalMsg(k, 1, np.array([0.3])).pack(),  # not a multiple of 1/255
+                SignalMsg(k, 1, np.array([0.0, 1.0])).pack(),
+                SignalMsg(k + 100000, 1, np.array([1.0])).pack(),
+                SignalMsg(k, 2, np.array([1.0])).pack(),
+            ):
+                insider.publish(own, payload)
+            n += len(outsiders) + 8
+        sent[0] = n
+        stop.wait(0.02)
+
+
+def test_signals_travel_only_between_the_swarms_autopilots(tmp_path):
+    """With signals on, only autopilot i may publish ``signal/<i>``: forgeries from a vehicle, the
+    ground station and another autopilot never reach a listener, the garbage an insider sends on
+    its own key is refused by the autopilots' checks, and the flight is the batch world's."""
+    genome = with_signal(homing_genome(True, diagonal_m=PLAIN.diagonal_m), True, 5)
+    target_at = (PLAIN.width_m / 2 - 30.0, PLAIN.height_m / 2 + 15.0)
+    ref, _ = batch_reference(
+        PLAIN, genome, seed=0, cooperative=True, evader_divisor=None, target_xy=target_at, signals=1
+    )
+    gpath = save_test_genome(tmp_path / "g.npz", genome, True, signals=1)
+    creds = tmp_path / "creds"
+    run = SwarmRun(
+        ["--count", "4", "--genome", str(gpath), "--map", "plain", "--seed", "0", "--cooperative"]
+        + ["--signals", "1", "--target-at", f"{target_at[0]!r},{target_at[1]!r}", "--base-port", "0"]
+        + ["--export-credentials", str(creds), "--outcome", str(tmp_path / "swarm.json")]
+        + ["--command-timeout", "20", "--lost-timeout", "40"],
+        tmp_path / "swarm.log",
+    )
+    stop = threading.Event()
+    sent = [0]
+    buses = []
+    try:
+        wait_until(lambda: (creds / "gs.json").is_file(), "the exported credentials", 60, run.proc)
+        outsiders = [_session(creds, m) for m in ("vehicle2", "gs", "autopilot3")]
+        insider = _session(creds, "autopilot1")
+        listener = _session(creds, "autopilot2")  # hears what autopilot 2 would hear
+        vehicle_ear = _session(creds, "vehicle0")  # a vehicle may not listen to signals
+        buses += [*outsiders, insider, listener, vehicle_ear]
+        listener.subscribe(listener.keys.signal_all)
+        vehicle_ear.subscribe(vehicle_ear.keys.signal_all)
+        th = threading.Thread(target=_forge_signals, args=(outsiders, insider, stop, sent), daemon=True)
+        th.start()
+        rc, _ = run.wait(timeout=180)
+        stop.set()
+        th.join(timeout=30)
+    finally:
+        stop.set()
+        run.kill()
+        for b in buses:
+            b.close()
+    assert rc == 0, run.stderr()
+    assert sent[0] > 100
+    assert strip_swarm_extras(read_outcome(tmp_path / "swarm.json")) == ref  # nothing forged got in
+    heard = []
+    while (item := listener.get(0)) is not None:
+        heard.append(item)
+    real = [SignalMsg.unpack(p) for key, p in heard if key == listener.keys.signal(0)]
+    assert real and all(m is not None and m.i == 0 and m.k < 1000 for m in real)
+    assert len({m.k for m in real}) == len(real)  # autopilot 0's own, one per step: no forgery
+    assert any(key == listener.keys.signal(1) for key, _ in heard)  # the insider's garbage got through
+    assert vehicle_ear.get(0) is None
 
 
 def test_credentials_are_never_on_a_command_line_in_an_environment_or_left_on_disk(tmp_path):

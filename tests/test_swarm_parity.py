@@ -41,6 +41,7 @@ from tests.conftest import (
     swarm_marker,
     tlog_messages,
     wait_no_processes,
+    with_signal,
 )
 
 pytestmark = pytest.mark.swarm
@@ -200,24 +201,6 @@ def test_lockstep_swarm_equals_batch_elman(mode, tmp_path):
     _check_parity(PLAIN, genome, coop, divisor, seed, None, tmp_path, controller="elman")
 
 
-def _with_signal(genome: np.ndarray, coop: bool, seed: int, deaf: bool = False) -> np.ndarray:
-    """The homing ``genome`` as a net with one signal channel: the extra input's weights and the
-    signal neuron's genes drawn N(0, 3) (seeded); ``deaf``: the extra input's weights 0."""
-    from autopilot.network import layout_for
-
-    lay0, lay1 = layout_for(coop), layout_for(coop, signals=1)
-    rng = np.random.default_rng(seed)
-    out = []
-    for j in range(lay0.n_hidden):
-        row = genome[j * (lay0.n_in + 1) : (j + 1) * (lay0.n_in + 1)]
-        out += [row, [0.0 if deaf else rng.normal(0.0, 3.0)]]
-    out.append(genome[lay0.n_hidden * (lay0.n_in + 1) :])  # steering and tag neurons
-    out.append(rng.normal(0.0, 3.0, lay1.n_hidden + 1))  # the signal neuron
-    g = np.concatenate(out)
-    assert g.shape == (lay1.genome_length,)
-    return g
-
-
 def test_lockstep_swarm_equals_batch_signals(tmp_path):
     """Signals over the bus (``autopilot.signals``, ``sitl.signal_msg``): each autopilot publishes
     its signal on ``signal/<i>`` and hears its teammates' of the step before, within 80 m; the
@@ -226,7 +209,7 @@ def test_lockstep_swarm_equals_batch_signals(tmp_path):
     coop, divisor, noise, gseed, seed, target_at = CASES["cooperative"]
     base = homing_genome(coop, noise=noise, seed=gseed, diagonal_m=PLAIN.diagonal_m)
     keys = dict(signals=1, signal_range_m=80.0)
-    genome, deaf = _with_signal(base, coop, 5), _with_signal(base, coop, 5, deaf=True)
+    genome, deaf = with_signal(base, coop, 5), with_signal(base, coop, 5, deaf=True)
     ref = [
         batch_reference(
             PLAIN, g, seed=seed, cooperative=coop, evader_divisor=divisor, target_xy=target_at, **keys
