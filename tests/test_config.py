@@ -160,6 +160,7 @@ def test_variants_are_shipped_apart_from_the_paper():
         + [f"{b}-beta-approached" for b in bases]
         + [f"{b}-beta-closest" for b in bases]
         + [f"A{i}-evader-clearance" for i in range(1, 6)]
+        + [f"{b}-comm" for b in ("B-evader", "B-fixed")]
     )
     assert not set(names) & {n for n, _ in list_experiments()}
     for name in names:
@@ -186,6 +187,10 @@ def test_variants_are_shipped_apart_from_the_paper():
         elif name.endswith("-evader-clearance"):
             v, base = load_experiment(name), load_experiment(name.removesuffix("-evader-clearance"))
             assert v.world.evader_clearance_m == 5.0 and base.world.evader_clearance_m == 0.0
+            changed = {"world": base.world}
+        elif name.endswith("-comm"):
+            v, base = load_experiment(name), load_experiment(name.removesuffix("-comm"))
+            assert v.world.signals == 1 and base.world.signals == 0
             changed = {"world": base.world}
         else:
             v, base = load_experiment(name), load_experiment(name.removesuffix("-sonar-beam"))
