@@ -125,3 +125,65 @@ def test_settings_and_genome_files_carry_the_signals(tmp_path):
     assert gf.signals == 1 and gf.cooperative and gf.make_controller().n_out == 3
     with pytest.raises(GenomeError, match="signals"):
         save_genome(tmp_path / "h.npz", GenomeFile(genome=g, layout=lay, scenario={"signals": 2}))
+
+
+def _s(a):
+    return 0.5 + 0.5 * a / (1.0 + abs(a))
+
+
+@pytest.mark.parametrize("name", ["feedforward", "elman"])
+def test_signal_neurons_follow_the_genome_layout(name):
+    """The signal outputs (``Policy.signals``, what the autopilot sends before wire precision) are
+    output neurons 2 .. 1 + K after the tag's, laid out as the others (docs/MODEL.md): checked
+    against the formula for a random 10-6-4 genome over three steps (Elman: with its memory)."""
+    from autopilot.controller import Policy, make_controller
+
+    n_in, n_h, k = 10, 6, 2
+    c = make_controller(name, n_in, n_h, 2 + k)
+    g = np.random.default_rng(4).normal(0.0, 1.0, c.genome_length)
+    row = n_in + 1 + (n_h if name == "elman" else 0)
+    pol = Policy(c, g)
+    h = np.zeros(n_h)
+    for t in range(3):
+        x = np.random.default_rng(t).uniform(0.0, 1.0, n_in)
+        o0, o1 = pol.outputs(x)
+        new = np.empty(n_h)
+        for j in range(n_h):
+            a = g[j * row]
+            for i in range(n_in):
+                a += g[j * row + 1 + i] * x[i]
+            if name == "elman":
+                for m in range(n_h):
+                    a += g[j * row + 1 + n_in + m] * h[m]
+            new[j] = _s(a)
+        h = new
+        outs = []
+        for o in range(2 + k):
+            at = n_h * row + o * (n_h + 1)
+            a = g[at]
+            for j in range(n_h):
+                a += g[at + 1 + j] * h[j]
+            outs.append(_s(a))
+        assert (o0, o1) == pytest.approx(outs[:2], abs=1e-12)
+        assert pol.signals() == pytest.approx(outs[2:], abs=1e-12)
+
+
+def test_signal_message_checks():
+    """``sitl.signal_msg.SignalMsg``: round trip, and what its check refuses (the sender's own key,
+    K values, a step in the receiver's window, finite, in [0, 1], on the byte's levels)."""
+    from sitl.signal_msg import SignalMsg
+
+    m = SignalMsg(7, 2, np.array([0.0, 51 / 255]))
+    back = SignalMsg.unpack(m.pack())
+    assert (back.k, back.i, back.values.tolist()) == (7, 2, [0.0, 51 / 255])
+    assert back.check(2, 2, 6, 7) is None
+    assert SignalMsg.unpack(m.pack()[:-1]) is None and SignalMsg.unpack(b"") is None
+    for msg, want in (
+        (m, "autopilot 2 on autopilot 1's key"),
+        (SignalMsg(7, 1, np.array([0.2])), "1 signals, expected 2"),
+        (SignalMsg(9, 1, np.array([0.0, 0.0])), "step 9, expected 6 to 7"),
+        (SignalMsg(7, 1, np.array([np.nan, 0.0])), "not finite or outside"),
+        (SignalMsg(7, 1, np.array([1.5, 0.0])), "not finite or outside"),
+        (SignalMsg(7, 1, np.array([0.3, 0.0])), "off the wire's levels"),
+    ):
+        assert want in SignalMsg.unpack(msg.pack()).check(1, 2, 6, 7)
