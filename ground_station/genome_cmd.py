@@ -8,6 +8,7 @@ import numpy as np
 from autopilot.controller import make_controller
 from autopilot.genome_file import GenomeFile, load_genome, save_genome
 from autopilot.network import TAG_TRIGGERS, layout_for
+from maps.constants import SIGNALS_MAX
 from sitl.cli_help import FORMATTER, examples
 
 
@@ -19,9 +20,11 @@ def _random(args: argparse.Namespace) -> int:
         raise UserError(
             f"--hidden must be in 1..{HIDDEN_MAX} (the bound of network.hidden), got {args.hidden}"
         )
-    layout = layout_for(args.cooperative, args.hidden)
+    if not 0 <= args.signals <= SIGNALS_MAX:
+        raise UserError(f"--signals must be in 0..{SIGNALS_MAX}, got {args.signals}")
+    layout = layout_for(args.cooperative, args.hidden, args.signals)
     try:
-        controller = make_controller(args.controller, layout.n_in, layout.n_hidden)
+        controller = make_controller(args.controller, layout.n_in, layout.n_hidden, layout.n_out)
     except ValueError as exc:
         raise UserError(f"--controller: {exc}") from None
     rng = np.random.default_rng(args.seed)
@@ -84,6 +87,7 @@ def register(sub) -> None:
             "mav-gs genome random --seed 1 --out g.npz",
             "mav-gs genome random --cooperative --out coop.npz   # for --cooperative",
             "mav-gs genome random --controller elman --tag-trigger rising --out elman.npz",
+            "mav-gs genome random --cooperative --signals 1 --out comm.npz   # one signal channel",
         ),
     )
     r.add_argument("--seed", type=int, default=0, help="generator seed (default: %(default)s)")
@@ -91,6 +95,14 @@ def register(sub) -> None:
         "--cooperative", action="store_true", help="9-18-2 layout of experiment B (default 7-15-2)"
     )
     r.add_argument("--hidden", type=int, default=None, help="hidden neurons (default 15, or 18 cooperative)")
+    r.add_argument(
+        "--signals",
+        type=int,
+        default=0,
+        metavar="K",
+        help=f"signal channels to teammates (0 to {SIGNALS_MAX}; docs/MODEL.md, Signals): K more inputs "
+        "and outputs (default: %(default)s)",
+    )
     r.add_argument(
         "--tag-trigger",
         choices=TAG_TRIGGERS,
