@@ -11,7 +11,8 @@ MAV_CMD_DO_FLIGHTTERMINATION, waited for until acknowledged, then the steering a
 SET_ATTITUDE_TARGET body_yaw_rate. With signals (a genome with signal outputs, ``autopilot.signals``)
 it publishes what it sends at step k on zenoh (``<prefix>/signal/<i>``, ``sitl.signal_msg``),
 before its commands, and decides step k only once it holds what every teammate flying at state k
-sent at step k - 1 (or SIGNAL_WAIT_S has passed: a missing one then reads 0 and is counted). It never imports the world model (``sitl.world``,
+sent at step k - 1 (or SIGNAL_WAIT_S has passed: a missing one then reads 0 and is counted, and that
+teammate is not waited for until it is heard again). It never imports the world model (``sitl.world``,
 ``sitl.geometry``) nor ``evolve``; a test checks ``sys.modules``.
 """
 
@@ -49,7 +50,10 @@ from sitl.proc import UsageError, die_with_parent, process_start_s, run_main
 from sitl.signal_msg import SignalMsg
 
 SILENCE_EXIT_S = 60.0  # nothing from the swarm for this long: stop
-SIGNAL_WAIT_S = 5.0  # a teammate's signal of the last step missing this long reads 0 (counted)
+# A teammate's signal of the last step missing this long reads 0 (counted), and that teammate is
+# not waited for again until it is heard: an autopilot that died must not slow its teammates down
+# every step (their vehicles' failsafe, --command-timeout, is 2 s by default).
+SIGNAL_WAIT_S = 1.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -235,6 +239,7 @@ class Autopilot:
         self.decided_k = -1
         self.late_signals = 0  # teammates' signals that missed SIGNAL_WAIT_S
         self._signal_wait_from: float | None = None
+        self.unheard: set[int] = set()  # teammates that missed SIGNAL_WAIT_S: not waited for
         self.inp = np.zeros(self.net.controller.n_in)
         self.xw = np.zeros(args.count)
         self.yw = np.zeros(args.count)
@@ -285,6 +290,7 @@ class Autopilot:
             problem = f"a second signal of step {m.k}"
         if problem is None:
             self.heard.setdefault(m.k, {})[j] = m.values.copy()
+            self.unheard.discard(j)
         elif m is None or m.k >= lo:
             self.refused += 1
             if self.refused <= 10:
@@ -296,7 +302,11 @@ class Autopilot:
         if not self.n_sig or b.k == 0:
             return False
         got = self.heard.get(b.k - 1, {})
-        missing = [j for j in range(self.sent.shape[0]) if j != self.i and b.flying[j] and j not in got]
+        missing = [
+            j
+            for j in range(self.sent.shape[0])
+            if j != self.i and b.flying[j] and j not in got and j not in self.unheard
+        ]
         if not missing:
             self._signal_wait_from = None
             return False
@@ -306,6 +316,7 @@ class Autopilot:
         if now - self._signal_wait_from < SIGNAL_WAIT_S:
             return True
         self.late_signals += len(missing)
+        self.unheard.update(missing)
         self._signal_wait_from = None
         return False
 

@@ -3,8 +3,9 @@
 One numba kernel runs each episode start to finish in a parallel loop over episodes (threads
 share nothing but read-only inputs), so an episode's result never depends on the batch it is in
 or on the thread count. Each step is the contract of ``docs/MODEL.md``: sense (the sensors'
-impairments, ``sitl.sensors``, then the wire round trip, sonar in cm) -> controller -> steering
-wire round trip -> ``sitl.world.world_step``. The controller is a part (``autopilot.controller``):
+impairments, ``sitl.sensors``, then the wire round trip, sonar in cm; with signals, what the
+teammates sent at the step before, ``autopilot.signals``) -> controller -> steering wire round trip
+(and its signals at one byte) -> ``sitl.world.world_step``. The controller is a part (``autopilot.controller``):
 the kernel calls only its generic ``alloc``, ``prepare`` and ``step``, and numba compiles one
 kernel per controller (the paper's network, ``feedforward``, by default).
 
