@@ -9,7 +9,8 @@ capture; cooperative mode with a first tag, then a capture by a second tag in th
 rising tag trigger (from the genome file) with a tag output high from step 0, which fires only
 after it has been low; a sonar beam (``--sonar-beam-deg``), which the vehicles apply to what
 they sense; the evader's clearance from walls (``--evader-clearance-m``), which the arbiter
-applies when it moves the target.
+applies when it moves the target; one signal channel heard within 80 m (``autopilot.signals``),
+which the autopilots carry over the bus.
 Plus genomes of a small evolution made by the test on the downtown map, where the sonar sees
 buildings: a capture with a fixed target, and an evader episode with a building death and tags."""
 
