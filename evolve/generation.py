@@ -106,8 +106,8 @@ class Parts:
 
 def build_parts(cfg: ExperimentConfig, run_seed: int) -> Parts:
     worlds = map_worlds(cfg)
-    lay = layout_for(worlds[0].cooperative, cfg.network.hidden)
-    layout = make_controller(cfg.network.controller, lay.n_in, lay.n_hidden)
+    lay = layout_for(worlds[0].cooperative, cfg.network.hidden, worlds[0].signals)
+    layout = make_controller(cfg.network.controller, lay.n_in, lay.n_hidden, lay.n_out)
     evaluators = tuple(BatchEvaluator(w, n_hidden=cfg.network.hidden, controller=layout) for w in worlds)
     evaluator = evaluators[0]
     return Parts(

@@ -14,6 +14,7 @@ from maps.constants import (  # noqa: F401
     COLLISION_DISTANCE_M,
     EARTH_RADIUS_M,
     MAX_TURN_RAD,
+    SIGNALS_MAX,
     SONAR_NO_HIT_CM,
     SONAR_RANGE_CM,
     SONAR_RANGE_M,
@@ -76,6 +77,7 @@ SONAR_NOISE_MAX_CM = 500.0
 STREAM_LINK_SENSOR = 20  # the vehicle's sensor message of state j, to its autopilot
 STREAM_LINK_COMMAND = 21  # the autopilot's command for step j, to its vehicle
 LINK_DELAY_MAX_STEPS = 50  # the longest link delay, steps (7.3 s; it keeps a typo from flying)
+SIGNAL_RANGE_MAX_M = 10000.0  # m, the largest world.signal_range_m (past every map's diagonal)
 
 # A cap on the steps of an episode, one more than the last step energy allows (2336): never reached.
 MAX_STEPS = int(ENERGY_START // ENERGY_PER_STEP) + 1

@@ -10,7 +10,8 @@ capture; cooperative mode with a first tag, then a capture by a second tag in th
 rising tag trigger (from the genome file) with a tag output high from step 0, which fires only
 after it has been low; a sonar beam (``--sonar-beam-deg``), which the vehicles apply to what
 they sense; the evader's clearance from walls (``--evader-clearance-m``), which the arbiter
-applies when it moves the target.
+applies when it moves the target; one signal channel heard within 80 m (``autopilot.signals``),
+which the autopilots carry over the bus.
 Plus genomes of a small evolution made by the test on the downtown map, where the sonar sees
 buildings: a capture with a fixed target, and an evader episode with a building death and tags."""
 
@@ -42,6 +43,7 @@ from tests.conftest import (
     swarm_marker,
     tlog_messages,
     wait_no_processes,
+    with_signal,
 )
 
 pytestmark = pytest.mark.swarm
@@ -226,6 +228,25 @@ def test_lockstep_swarm_equals_batch_elman(mode, tmp_path):
     )
 
 
+def test_lockstep_swarm_equals_batch_signals(tmp_path):
+    """Signals over the bus (``autopilot.signals``, ``sitl.signal_msg``): each autopilot publishes
+    its signal on ``signal/<i>`` and hears its teammates' of the step before, within 80 m; the
+    cooperative homing team with one signal channel (whose flight the signals change: the same
+    team deaf to them flies otherwise) ends exactly as in the batch world."""
+    coop, divisor, noise, gseed, seed, target_at = CASES["cooperative"]
+    base = homing_genome(coop, noise=noise, seed=gseed, diagonal_m=PLAIN.diagonal_m)
+    keys = dict(signals=1, signal_range_m=80.0)
+    genome, deaf = with_signal(base, coop, 5), with_signal(base, coop, 5, deaf=True)
+    ref = [
+        batch_reference(
+            PLAIN, g, seed=seed, cooperative=coop, evader_divisor=divisor, target_xy=target_at, **keys
+        )[0]
+        for g in (genome, deaf)
+    ]
+    assert ref[0]["mavs"] != ref[1]["mavs"]
+    _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path, impair=keys)
+
+
 def test_lockstep_swarm_flies_a_controller_defined_only_in_tests(tmp_path):
     """tests.plugin_controller: the genome file names it, mav-autopilot imports it, the swarm
     flies it exactly as the batch world does (no edit of sitl/ or evolve/)."""
@@ -269,7 +290,9 @@ def _check_parity(
         controller=controller,
         **impair,
     )
-    gpath = save_test_genome(tmp_path / "g.npz", genome, coop, tag_trigger, controller)
+    gpath = save_test_genome(
+        tmp_path / "g.npz", genome, coop, tag_trigger, controller, signals=impair.get("signals", 0)
+    )
     rec = tmp_path / "rec"
     run = SwarmRun(
         [
