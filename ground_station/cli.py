@@ -36,6 +36,7 @@ def _command_modules() -> tuple:
         genome_cmd,
         keygen_cmd,
         map_cmd,
+        reality_gap_cmd,
         replay_cmd,
         reproduce_cmd,
         runs_cmd,
@@ -54,6 +55,7 @@ def _command_modules() -> tuple:
         warm_cmd,
         reproduce_cmd,
         runs_cmd,
+        reality_gap_cmd,
         view_cmd,
         keygen_cmd,
     )

@@ -110,3 +110,14 @@ class Estimate:
         if self.n == 1:
             return f"{self.mean:.{digits}f} (n=1, no CI)"
         return f"{self.mean:.{digits}f} ± {self.half:.{digits}f}"
+
+
+def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score 95 % interval of the proportion k / n, in % ((0, 100) when n is 0)."""
+    if n <= 0:
+        return 0.0, 100.0
+    p = k / n
+    den = 1.0 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1.0 - p) / n + z * z / (4 * n * n)) / den
+    return 100.0 * max(0.0, mid - half), 100.0 * min(1.0, mid + half)
