@@ -51,6 +51,29 @@ def _progress(done: int, total: int, text: str) -> None:
     print(f"\rreality-gap: {done}/{total} points  {text:<60}", end=end, file=sys.stderr, flush=True)
 
 
+def _render_only(out: Path) -> int:
+    """REALITY-GAP.md and reality-gap.png rebuilt from ``out/reality-gap.json`` (nothing flown)."""
+    import json
+
+    from evolve.study.reality_gap import GAP_FORMAT
+    from evolve.study.reality_gap_report import GAP_JSON, GAP_MD, GAP_PNG, render_markdown, render_png
+    from maps.files import atomic_write_bytes, atomic_write_text
+
+    path = out / GAP_JSON
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read the study's data ({exc.strerror or exc})") from None
+    except ValueError as exc:
+        raise UserError(f"{path}: not JSON ({exc})") from None
+    if not isinstance(data, dict) or data.get("format") != GAP_FORMAT:
+        raise UserError(f"{path}: not a reality-gap.json (format is not {GAP_FORMAT!r})")
+    atomic_write_text(out / GAP_MD, render_markdown(data) + "\n")
+    atomic_write_bytes(out / GAP_PNG, render_png(data))
+    print(f"wrote {out / GAP_MD}, {out / GAP_PNG} from {path}")
+    return 0
+
+
 def cmd_reality_gap(args: argparse.Namespace) -> int:
     from evolve.study.reality_gap import study
     from evolve.study.reality_gap_report import GAP_JSON, GAP_MD, GAP_PNG, render_markdown, render_png
@@ -61,6 +84,12 @@ def cmd_reality_gap(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: --out exists and is not a folder")
+    if args.render_only:
+        if args.run_dirs:
+            raise UserError("--render-only takes no RUN_DIR: it reads DIR/reality-gap.json")
+        return _render_only(out)
+    if not args.run_dirs:
+        raise UserError("no RUN_DIR given (or --render-only to rebuild the note and plot)")
     runs = resolve_runs(args.run_dirs)
     t0 = time.perf_counter()
     data = study(runs, args.episodes, progress=None if args.quiet else _progress)
@@ -98,9 +127,10 @@ def register(sub) -> None:
             "mav-gs reality-gap results/paper/prelim-downtown results/paper/B-fixed-beta-closest "
             "--out results/reality-gap",
             "mav-gs reality-gap runs/A3-s0 --out gap --episodes 100",
+            "mav-gs reality-gap --out results/reality-gap --render-only   # the note and plot from the JSON",
         ),
     )
-    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories, or folders of them")
+    p.add_argument("run_dirs", nargs="*", metavar="RUN_DIR", help="run directories, or folders of them")
     p.add_argument("--out", required=True, metavar="DIR", help="folder to write the three files into")
     p.add_argument(
         "--episodes",
@@ -110,4 +140,9 @@ def register(sub) -> None:
         help="placements per run and level (rounded up to whole blocks of the experiment's tests; default %(default)s)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument(
+        "--render-only",
+        action="store_true",
+        help="fly nothing: rebuild REALITY-GAP.md and reality-gap.png from DIR/reality-gap.json",
+    )
     p.set_defaults(func=cmd_reality_gap)

@@ -85,6 +85,9 @@ def test_the_command_writes_its_three_files_and_leaves_the_run_as_it_was(run, tm
     for imp in gap.IMPAIRMENTS:
         assert f"(`{imp.key}`" in md
     assert (out / "reality-gap.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    (out / "REALITY-GAP.md").unlink()
+    assert main(["reality-gap", "--out", str(out), "--render-only"]) == 0
+    assert (out / "REALITY-GAP.md").read_text() == md  # the note is the data's, rebuilt alike
 
 
 def test_bad_input_is_one_line_naming_the_path(run, tmp_path, capsys):
@@ -104,6 +107,8 @@ def test_bad_input_is_one_line_naming_the_path(run, tmp_path, capsys):
         assert err.count("\n") == 0 and str(path) in err and words in err
     assert main(["reality-gap", str(run), "--out", str(tmp_path / "o"), "--episodes", "0"]) == 2
     assert "--episodes" in capsys.readouterr().err
+    assert main(["reality-gap", "--out", str(tmp_path / "o"), "--render-only"]) == 2
+    assert str(tmp_path / "o" / "reality-gap.json") in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
 

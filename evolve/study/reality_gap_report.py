@@ -28,6 +28,13 @@ def _level(v: float | int) -> str:
     return f"{v:g}"
 
 
+def first_clearly_below(rows: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The first row (after the off level, ``rows[0]``) whose pooled Wilson interval lies wholly
+    below the off level's, or None."""
+    off_lo = rows[0]["wilson95_pct"][0]
+    return next((r for r in rows[1:] if r["wilson95_pct"][1] < off_lo), None)
+
+
 def render_markdown(data: dict[str, Any]) -> str:
     """The generated note: what was flown, then per experiment one table per impairment."""
     prov = data.get("provenance", {})
@@ -47,7 +54,7 @@ def render_markdown(data: dict[str, Any]) -> str:
     ]
     if prov:
         lines += [f"Command: `{prov['command']}`; wall time {prov['wall_s']:.0f} s ({prov['when_utc']}).", ""]
-    for name, exp in data["experiments"].items():
+    for name, exp in sorted(data["experiments"].items()):
         mine = [r for r in runs if r["experiment"] == name]
         seeds = ", ".join(f"s{r['run_seed']}" for r in mine)
         lines += [
@@ -56,6 +63,20 @@ def render_markdown(data: dict[str, Any]) -> str:
             f"{exp['runs']} runs ({seeds}), {exp['episodes_per_run']} episodes per run and level.",
             "",
         ]
+        lines += [
+            "The first level at which the pooled success is clearly below the noiseless one (its Wilson "
+            "interval wholly under the noiseless point's):",
+            "",
+            "| impairment | noiseless success % | first level clearly below | success % there |",
+            "|---|---:|---:|---:|",
+        ]
+        for imp in data["impairments"]:
+            rows = exp["impairments"][imp["key"]]
+            below = first_clearly_below(rows)
+            where = "none of the levels" if below is None else f"{_level(below['level'])} {imp['unit']}"
+            there = "–" if below is None else _pct(below["success_pct_mean"])
+            lines.append(f"| {imp['label']} | {_pct(rows[0]['success_pct_mean'])} | {where} | {there} |")
+        lines.append("")
         for imp in data["impairments"]:
             rows = exp["impairments"][imp["key"]]
             lines += [
@@ -80,7 +101,7 @@ def panels(data: dict[str, Any]) -> list[Panel]:
     out = []
     for imp in data["impairments"]:
         p = Panel(title=f"{imp['label']} ({imp['key']})", xlabel=imp["unit"], ylabel="success %")
-        for j, (name, exp) in enumerate(data["experiments"].items()):
+        for j, (name, exp) in enumerate(sorted(data["experiments"].items())):
             rows = exp["impairments"][imp["key"]]
             x = np.array([r["level"] for r in rows], dtype=np.float64)
             y = np.array([r["success_pct_mean"] for r in rows], dtype=np.float64)
