@@ -73,7 +73,7 @@ def render_markdown(data: dict[str, Any]) -> str:
         for imp in data["impairments"]:
             rows = exp["impairments"][imp["key"]]
             below = first_clearly_below(rows)
-            where = "none of the levels" if below is None else f"{_level(below['level'])} {imp['unit']}"
+            where = "none of the levels" if below is None else f"{_level(below['level'])} ({imp['unit']})"
             there = "–" if below is None else _pct(below["success_pct_mean"])
             lines.append(f"| {imp['label']} | {_pct(rows[0]['success_pct_mean'])} | {where} | {there} |")
         lines.append("")
@@ -100,7 +100,8 @@ def panels(data: dict[str, Any]) -> list[Panel]:
     """One panel per impairment, one line per experiment (the band: its t-interval)."""
     out = []
     for imp in data["impairments"]:
-        p = Panel(title=f"{imp['label']} ({imp['key']})", xlabel=imp["unit"], ylabel="success %")
+        label = imp["label"].replace("σ", "sigma")  # the plots' font has no Greek
+        p = Panel(title=f"{label} ({imp['key']})", xlabel=imp["unit"], ylabel="success %")
         for j, (name, exp) in enumerate(sorted(data["experiments"].items())):
             rows = exp["impairments"][imp["key"]]
             x = np.array([r["level"] for r in rows], dtype=np.float64)
@@ -115,8 +116,8 @@ def panels(data: dict[str, Any]) -> list[Panel]:
                     x=x,
                     y=y,
                     color=PALETTE[j % len(PALETTE)],
-                    lo=y - half if band else None,
-                    hi=y + half if band else None,
+                    lo=np.clip(y - half, 0.0, 100.0) if band else None,  # a success % stays in [0, 100]
+                    hi=np.clip(y + half, 0.0, 100.0) if band else None,
                 )
             )
         out.append(p)
