@@ -253,8 +253,19 @@ def test_lockstep_swarm_flies_a_controller_defined_only_in_tests(tmp_path):
     from tests.plugin_controller import Perceptron
 
     genome = np.random.default_rng(2).normal(0.0, 1.5, Perceptron(7, 15).genome_length)
+    # Not through mav-gs replay: a plugin's kernel is compiled afresh in every process (about a
+    # minute), and the batch reference here is the same computation; the CLI's routing of a genome
+    # file's controller is shown by the Elman case.
     _check_parity(
-        PLAIN, genome, False, None, 1, None, tmp_path, controller="tests.plugin_controller:Perceptron"
+        PLAIN,
+        genome,
+        False,
+        None,
+        1,
+        None,
+        tmp_path,
+        controller="tests.plugin_controller:Perceptron",
+        replay_cli=False,
     )
 
 
@@ -337,7 +348,7 @@ def _check_parity(
             cwd=REPO,
             capture_output=True,
             text=True,
-            timeout=300,  # a plugin controller compiles afresh in the new process
+            timeout=180,
         )
         assert replay.returncode == 0, replay.stderr
         assert strip_swarm_extras(got) == json.loads(replay.stdout)  # exactly what mav-gs replay --json says
