@@ -95,6 +95,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid", metavar="FILE", default=None, help="the map's grid saved by the launcher")
     p.add_argument("--zenoh-port", type=int, default=None, help="router port (default base port + 9)")
     p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ADDR",
+        help="also listen on ADDR for the routers of other hosts (sitl.hosts; default loopback only)",
+    )
+    p.add_argument(
         "--prefix", default="mavswarm/default", help="zenoh key prefix of the swarm (default %(default)s)"
     )
     p.add_argument(
@@ -193,7 +200,7 @@ class Arbiter:
         self.refused = 0  # bus messages dropped by their checks (sitl.bus ... check)
         port = args.zenoh_port or zenoh_port_for(args.base_port)
         creds = read_secrets_fd(args.secrets_fd) if args.secrets_fd is not None else None
-        self.bus = Bus.open_router(port, args.prefix, creds, n)
+        self.bus = Bus.open_router(port, args.prefix, creds, n, listen=("127.0.0.1", *args.listen))
         keys = self.bus.keys
         # Exact keys, not wildcards: under the closed bus's access control a client learns that
         # its key has a subscriber only from a declaration on that very key.
@@ -203,7 +210,7 @@ class Arbiter:
         for key in (keys.state, keys.broadcast, keys.trace, keys.final):
             self.bus.declare(key)
         print(
-            f"arbiter: zenoh router on tcp/127.0.0.1:{port}, prefix {args.prefix}, "
+            f"arbiter: zenoh router on tcp/{'+'.join(['127.0.0.1', *args.listen])}:{port}, prefix {args.prefix}, "
             f"{'closed (members only, access control, HMAC)' if creds else 'open (no credentials given)'}",
             flush=True,
         )

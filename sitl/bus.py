@@ -81,12 +81,26 @@ def router_config(
     acl: dict | None = None,
     user: str = "arbiter",
     password: str | None = None,
+    listen: tuple[str, ...] = ("127.0.0.1",),
+    connect: tuple[str, ...] = (),
+    zid: str | None = None,
 ) -> zenoh.Config:
+    """A router listening on ``port`` of each address in ``listen`` (loopback only unless a hosts
+    file names another, ``sitl.hosts``), linked to the routers at ``connect`` ("ADDR:PORT", the
+    arbiter host's router, with this router's user and password); ``zid``: its zenoh id, so that
+    a linked router's access control can name it."""
     c = _base_config()
     c.insert_json5("mode", '"router"')
-    c.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{int(port)}"]))
+    c.insert_json5("listen/endpoints", json.dumps([f"tcp/{a}:{int(port)}" for a in listen]))
     c.insert_json5("listen/exit_on_failure", "true")
-    c.insert_json5("connect/endpoints", "[]")
+    c.insert_json5("connect/endpoints", json.dumps([f"tcp/{a}" for a in connect]))
+    if connect:  # the arbiter host's router may still be starting: keep trying
+        c.insert_json5("connect/exit_on_failure", "false")
+        c.insert_json5(
+            "connect/retry", '{"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}'
+        )
+    if zid is not None:
+        c.insert_json5("id", json.dumps(zid))
     if dictionary_file is not None:
         c.insert_json5(
             "transport/auth/usrpwd",
@@ -118,13 +132,24 @@ def client_config(
     return c
 
 
-def swarm_acl(prefix: str, count: int) -> dict:
-    """The router's access control for a swarm of ``count`` under ``prefix`` (module docstring):
-    default deny; per member, the keys it may subscribe to (declare, and receive) and publish."""
+def member_keys(prefix: str, role: str, i: int) -> tuple[list[str], list[str]]:
+    """The keys member (``role``, ``i``) may subscribe to and those it may publish (``swarm_acl``)."""
     k = Keys(prefix)
+    if role == "vehicle":
+        return [k.state], [k.move(i), k.ready_of("vehicle", i)]
+    if role == "autopilot":
+        return [k.broadcast], [k.ready_of("autopilot", i)]
+    return [k.trace, k.final], [k.ready_of("gs", 0), k.final_ack]
+
+
+def swarm_acl(prefix: str, count: int, links: tuple = ()) -> dict:
+    """The router's access control for a swarm of ``count`` under ``prefix`` (module docstring):
+    default deny; per member, the keys it may subscribe to (declare, and receive) and publish.
+    ``links``: (subject, {"usernames" or "zids": [...]}, subs, pubs) of linked routers
+    (``sitl.hosts``), each granted only the keys of the members behind it."""
     rules, subjects, policies = [], [], []
 
-    def grant(subject: str, users: list[str], subs: list[str], pubs: list[str]) -> None:
+    def grant(subject: str, users, subs: list[str], pubs: list[str]) -> None:
         ids = []
         for n, key in enumerate(subs):
             ids += [f"{subject}-sub{n}-decl", f"{subject}-sub{n}-recv"]
@@ -168,13 +193,15 @@ def swarm_acl(prefix: str, count: int) -> dict:
                     "key_exprs": [key],
                 }
             )
-        subjects.append({"id": subject, "usernames": users})
+        subjects.append({"id": subject, **(users if isinstance(users, dict) else {"usernames": users})})
         policies.append({"rules": ids, "subjects": [subject]})
 
     for i in range(count):
-        grant(f"vehicle{i}", [f"vehicle{i}"], [k.state], [k.move(i), k.ready_of("vehicle", i)])
-        grant(f"autopilot{i}", [f"autopilot{i}"], [k.broadcast], [k.ready_of("autopilot", i)])
-    grant("gs", ["gs"], [k.trace, k.final], [k.ready_of("gs", 0), k.final_ack])
+        grant(f"vehicle{i}", [f"vehicle{i}"], *member_keys(prefix, "vehicle", i))
+        grant(f"autopilot{i}", [f"autopilot{i}"], *member_keys(prefix, "autopilot", i))
+    grant("gs", ["gs"], *member_keys(prefix, "gs", 0))
+    for subject, who, subs, pubs in links:
+        grant(subject, who, subs, pubs)
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -182,6 +209,23 @@ def swarm_acl(prefix: str, count: int) -> dict:
         "subjects": subjects,
         "policies": policies,
     }
+
+
+def link_grants(prefix: str, links: dict, by: str, mirror: bool = False) -> tuple:
+    """``swarm_acl`` grants of linked routers: ``links`` maps a router's user name (``by`` =
+    "usernames") or zenoh id ("zids") to the instances of the vehicle/autopilot pairs behind it.
+    ``mirror``: the grant of the arbiter host's router as seen from a host router, which publishes
+    what the members behind this router subscribe to, and the reverse."""
+    out = []
+    for n, (who, instances) in enumerate(sorted(links.items())):
+        subs, pubs = [], []
+        for i in instances:
+            for role in ("vehicle", "autopilot"):
+                s, p = member_keys(prefix, role, int(i))
+                subs += [x for x in s if x not in subs]
+                pubs += [x for x in p if x not in pubs]
+        out.append((f"link{n}", {by: [who]}, *((pubs, subs) if mirror else (subs, pubs))))
+    return tuple(out)
 
 
 def _base_config() -> zenoh.Config:
@@ -239,29 +283,36 @@ class Bus:
         self._pubs: dict[str, zenoh.Publisher] = {}
 
     @classmethod
-    def open_router(cls, port: int, prefix: str, creds=None, count: int = 0) -> Bus:
+    def open_router(
+        cls, port: int, prefix: str, creds=None, count: int = 0, listen: tuple[str, ...] = ("127.0.0.1",)
+    ) -> Bus:
         """The swarm's router; with ``creds`` (the arbiter's ``sitl.credentials.Credentials``) a
-        closed one: the members' dictionary is written to a private file only for the open."""
+        closed one: the members' dictionary is written to a private file only for the open. The
+        routers of other hosts (``creds.swarm["links"]``, ``sitl.hosts``) connect on the addresses
+        of ``listen`` beyond loopback."""
         try:
             if creds is None:
-                return cls(zenoh.open(router_config(port)), prefix)
+                return cls(zenoh.open(router_config(port, listen=listen)), prefix)
             fd, path = tempfile.mkstemp(prefix="mavswarm-bus-", suffix=".txt")  # mode 0600
             try:
                 with os.fdopen(fd, "w") as fh:
                     fh.write(creds.dictionary or "")
+                swarm = creds.swarm or {}
                 cfg = router_config(
                     port,
                     dictionary_file=path,
-                    acl=swarm_acl(prefix, count),
+                    acl=swarm_acl(prefix, count, link_grants(prefix, swarm.get("links", {}), "usernames")),
                     user=creds.user,
                     password=creds.password,
+                    listen=listen,
+                    zid=swarm.get("zid"),
                 )
                 return cls(zenoh.open(cfg), prefix, creds.bus_key)
             finally:
                 os.unlink(path)  # zenoh has read it: nothing of the swarm's credentials stays on disk
         except zenoh.ZError as exc:
             raise BusError(
-                f"cannot open the zenoh router on tcp/127.0.0.1:{port}: {_first_line(exc)}"
+                f"cannot open the zenoh router on tcp/{'+'.join(listen)}:{port}: {_first_line(exc)}"
             ) from None
 
     @classmethod

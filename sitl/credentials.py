@@ -153,13 +153,19 @@ def write_credentials_file(path: Path, creds: Credentials) -> Path:
     """A member's credentials in a file (``mav-swarm up --export-credentials DIR``; the ground
     station's is what ``mav-gs fly --credentials FILE`` reads): created with mode 0600, refusing to
     replace an existing file, and never seen half-written. Whoever can read it can join the swarm as that member."""
+    return write_secret_file(path, creds.to_json())
+
+
+def write_secret_file(path: Path, text: str) -> Path:
+    """``text`` in a new file of mode 0600 (``write_credentials_file``; a host's credentials of
+    ``sitl.hosts``), refusing to replace an existing file, never seen half-written."""
     path = Path(path)
     # Written whole beside it (mkstemp: mode 0600), then hard-linked into place, which fails if
     # the name exists: a reader never sees half a file, and nothing is replaced.
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "w") as fh:
-            fh.write(creds.to_json())
+            fh.write(text)
         os.link(tmp, path)
     finally:
         os.unlink(tmp)

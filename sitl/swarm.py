@@ -183,6 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=examples("mav-swarm warm"),
     )
     warm.set_defaults(func=cmd_warm)
+    from sitl.hosts import add_host_parser  # here: sitl.hosts builds on this module's launcher
+
+    add_host_parser(sub)
     return p
 
 

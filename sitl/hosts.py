@@ -1,0 +1,495 @@
+"""``mav-swarm host``: one swarm spread over several hosts, each launched by its own command.
+
+  mav-swarm host --hosts HOSTS.toml --name NAME --genome G.npz [scenario options of up]
+                 [--credentials-out DIR | --credentials DIR/NAME.json] [--json] [--outcome FILE]
+
+The hosts file names every host, its address and the MAV instances it flies; exactly one host is
+the arbiter's (``arbiter = true``)::
+
+  [[host]]
+  name = "a"
+  address = "10.0.0.1"     # placeholder: this host's address on the network the hosts share
+  mavs = [0, 1]
+  arbiter = true
+
+  [[host]]
+  name = "b"
+  address = "10.0.0.2"
+  mavs = [2, 3]
+
+Every host runs its own vehicle/autopilot pairs (MAVLink between a pair on that host's loopback,
+the ports of ``sitl.mavlink_io.ports_for``). The arbiter host runs the target process, whose zenoh
+router listens on loopback and on the arbiter host's address (port P + 9). Every other host runs
+a zenoh router of its own inside this launcher, listening on its loopback only (its members'
+clients connect there, as on one machine) and linked to the arbiter's router at the arbiter host's
+address: the routers carry the lockstep between hosts, and the arbiter's barrier is still the one
+barrier.
+
+Credentials: the arbiter host's launcher makes the swarm's credentials (``sitl.credentials``) and
+writes, for every other host, ``DIR/<host>.json`` (``--credentials-out DIR``, mode 0600, deleted
+when the swarm ends): the link user and password of that host's router, and its members'
+credentials. That host's launcher reads it (``--credentials FILE``; copy it there over a channel
+you trust) and refuses a scenario other than the arbiter host's. Authenticated: the link between
+the routers (zenoh user/password: the arbiter's router admits only the link users it made, and its
+access control grants each link only the keys of the members behind it); each member's session
+with its host's router (user/password and the access control per role of ``sitl.bus.swarm_acl``);
+a host router admits data from the arbiter's router by its zenoh id; every bus message carries the
+swarm's HMAC. Not encrypted: the link is plain TCP (zenoh TLS is not configured here).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import ipaddress
+import json
+import os
+import re
+import secrets
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from sitl.proc import Stopped, UsageError
+
+HOST_KEYS = {"name", "address", "mavs", "arbiter"}
+NAME_RE = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+LINK_CONNECT_TIMEOUT_S = 120.0  # the arbiter host may be started after this one
+
+
+@dataclass(frozen=True)
+class Host:
+    name: str
+    address: str
+    mavs: tuple[int, ...]
+    arbiter: bool
+
+
+@dataclass(frozen=True)
+class HostsPlan:
+    hosts: tuple[Host, ...]
+    source: str
+
+    @property
+    def count(self) -> int:
+        return sum(len(h.mavs) for h in self.hosts)
+
+    @property
+    def arbiter_host(self) -> Host:
+        return next(h for h in self.hosts if h.arbiter)
+
+    def host(self, name: str) -> Host:
+        for h in self.hosts:
+            if h.name == name:
+                return h
+        raise UsageError(
+            f"--name {name}: no such host in {self.source} ({', '.join(h.name for h in self.hosts)})"
+        )
+
+
+def load_hosts(path: str | Path) -> HostsPlan:
+    """The hosts file, checked whole: one line naming the file and the key of the first fault."""
+    src = str(path)
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise UsageError(f"--hosts {src}: cannot read ({exc.strerror or exc})") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise UsageError(f"--hosts {src}: not TOML ({exc})") from None
+    extra = set(doc) - {"host"}
+    if extra:
+        raise UsageError(f"{src}: unknown key {sorted(extra)[0]!r} (only [[host]] tables)")
+    rows = doc.get("host")
+    if not isinstance(rows, list) or not rows:
+        raise UsageError(f"{src}: no [[host]] table")
+    hosts, seen_mavs = [], {}
+    for n, row in enumerate(rows):
+        where = f"{src}: host {n + 1}"
+        if not isinstance(row, dict):
+            raise UsageError(f"{where}: not a table")
+        if set(row) - HOST_KEYS:
+            raise UsageError(f"{where}: unknown key {sorted(set(row) - HOST_KEYS)[0]!r}")
+        name, addr, mavs, arb = (
+            row.get("name"),
+            row.get("address"),
+            row.get("mavs"),
+            row.get("arbiter", False),
+        )
+        if not isinstance(name, str) or not NAME_RE.match(name):
+            raise UsageError(f"{where}: 'name' must be 1-32 letters, digits, '-' or '_', got {name!r}")
+        try:
+            ip = ipaddress.IPv4Address(addr if isinstance(addr, str) else "")
+        except ValueError:
+            raise UsageError(f"{where} ({name}): 'address' must be an IPv4 address, got {addr!r}") from None
+        if ip.is_unspecified or ip.is_multicast:
+            raise UsageError(f"{where} ({name}): 'address' {addr} is not one host's address")
+        if not isinstance(mavs, list) or not all(
+            isinstance(i, int) and not isinstance(i, bool) for i in mavs
+        ):
+            raise UsageError(f"{where} ({name}): 'mavs' must be a list of MAV instances, got {mavs!r}")
+        if not isinstance(arb, bool):
+            raise UsageError(f"{where} ({name}): 'arbiter' must be true or false, got {arb!r}")
+        for i in mavs:
+            if i in seen_mavs:
+                raise UsageError(f"{where} ({name}): MAV {i} is already flown by host {seen_mavs[i]}")
+            seen_mavs[i] = name
+        hosts.append(Host(name, str(ip), tuple(sorted(mavs)), arb))
+    names = [h.name for h in hosts]
+    if len(set(names)) != len(names):
+        raise UsageError(f"{src}: two hosts named {next(x for x in names if names.count(x) > 1)!r}")
+    if sum(h.arbiter for h in hosts) != 1:
+        raise UsageError(f"{src}: exactly one host must have arbiter = true")
+    if sorted(seen_mavs) != list(range(len(seen_mavs))) or not seen_mavs:
+        raise UsageError(f"{src}: the hosts' 'mavs' must be the instances 0 to N-1, each once")
+    return HostsPlan(tuple(hosts), src)
+
+
+def link_user(host: Host) -> str:
+    return f"host-{host.name}"
+
+
+def host_bundles(plan: HostsPlan, creds: dict, where: dict) -> tuple[dict, dict[str, str]]:
+    """(the arbiter's credentials with the link users, {host name: its credentials file's text})
+    for every host but the arbiter's. ``where``: the swarm's prefix, ports, scenario and seed."""
+    arb = plan.arbiter_host
+    zid = secrets.token_hex(16)  # the arbiter router's zenoh id, which the host routers' ACL names
+    links, lines, bundles = {}, [], {}
+    for h in plan.hosts:
+        if h.arbiter:
+            continue
+        user, password = link_user(h), secrets.token_hex(24)
+        links[user] = list(h.mavs)
+        lines.append(f"{user}:{password}\n")
+        members = {f"{r}{i}": creds[f"{r}{i}"].to_json() for i in h.mavs for r in ("vehicle", "autopilot")}
+        bundles[h.name] = json.dumps(
+            {
+                "host": h.name,
+                "link_user": user,
+                "link_password": password,
+                "arbiter_address": arb.address,
+                "arbiter_zid": zid,
+                "swarm": where,
+                "members": members,
+            }
+        )
+    a = creds["arbiter"]
+    arbiter = dataclasses.replace(
+        a, dictionary=(a.dictionary or "") + "".join(lines), swarm={"links": links, "zid": zid}
+    )
+    return arbiter, bundles
+
+
+def read_bundle(path: str, plan: HostsPlan, me: Host) -> dict:
+    from sitl.credentials import Credentials, SecretsError
+
+    try:
+        d = json.loads(Path(path).read_text())
+        if d["host"] != me.name:
+            raise ValueError(f"it is host {d['host']}'s, not {me.name}'s")
+        d["members"] = {k: Credentials.from_json(v, f"{path}: {k}") for k, v in d["members"].items()}
+        if set(d["members"]) != {f"{r}{i}" for i in me.mavs for r in ("vehicle", "autopilot")}:
+            raise ValueError(f"its members are not those of host {me.name} in {plan.source}")
+        for key in ("link_user", "link_password", "arbiter_address", "arbiter_zid", "swarm"):
+            d[key]  # noqa: B018 - a missing key is the fault reported
+    except OSError as exc:
+        raise UsageError(f"--credentials {path}: cannot read ({exc.strerror or exc})") from None
+    except (ValueError, KeyError, TypeError, SecretsError) as exc:
+        raise UsageError(f"--credentials {path}: not this host's credentials ({exc})") from None
+    if d["arbiter_address"] != plan.arbiter_host.address:
+        raise UsageError(
+            f"--credentials {path}: made for another hosts file (arbiter at {d['arbiter_address']})"
+        )
+    return d
+
+
+def open_host_router(bundle: dict, zport: int):
+    """This host's zenoh router: loopback only, linked to the arbiter's router, closed (its members'
+    dictionary, written to a private file only for the open; ACL per role; the arbiter's router
+    admitted by its zenoh id for the keys of this host's members)."""
+    import zenoh
+
+    from sitl.bus import BusError, link_grants, router_config, swarm_acl
+
+    prefix, count = bundle["swarm"]["prefix"], bundle["swarm"]["count"]
+    mine = sorted({m.instance for m in bundle["members"].values()})
+    fd, path = tempfile.mkstemp(prefix="mavswarm-host-", suffix=".txt")  # mode 0600
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write("".join(f"{m.user}:{m.password}\n" for m in bundle["members"].values()))
+        acl = swarm_acl(
+            prefix, count, link_grants(prefix, {bundle["arbiter_zid"]: mine}, "zids", mirror=True)
+        )
+        cfg = router_config(
+            zport,
+            dictionary_file=path,
+            acl=acl,
+            user=bundle["link_user"],
+            password=bundle["link_password"],
+            connect=(f"{bundle['arbiter_address']}:{zport}",),
+        )
+        try:
+            return zenoh.open(cfg)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot open this host's zenoh router on tcp/127.0.0.1:{zport}: {exc}") from None
+    finally:
+        os.unlink(path)
+
+
+def _address_here(address: str) -> bool:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.bind((address, 0))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def add_host_parser(sub) -> None:
+    """``mav-swarm host``: the options of ``up`` that a host needs, and the hosts file's."""
+    from sitl.cli_help import FORMATTER, examples
+    from sitl.mavlink_io import DEFAULT_BASE_PORT
+    from sitl.scenario_args import add_scenario_args
+
+    p = sub.add_parser(
+        "host",
+        help="run this host's part of a swarm spread over several hosts (a hosts file)",
+        description=__doc__,
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-swarm host --hosts hosts.toml --name a --genome g.npz --credentials-out creds --json",
+            "mav-swarm host --hosts hosts.toml --name b --genome g.npz --credentials creds/b.json",
+        ),
+    )
+    p.add_argument(
+        "--hosts", required=True, metavar="FILE", help="the hosts file (TOML, one [[host]] per host)"
+    )
+    p.add_argument("--name", required=True, metavar="NAME", help="which host of the file this is")
+    p.add_argument("--genome", required=True, metavar="G.npz", help="the genome file the autopilots fly")
+    add_scenario_args(p, from_genome=True)
+    p.add_argument(
+        "--base-port",
+        type=int,
+        default=DEFAULT_BASE_PORT,
+        help="arbiter host: base port P (default %(default)s)",
+    )
+    p.add_argument(
+        "--credentials-out",
+        metavar="DIR",
+        default=None,
+        help="arbiter host: write every other host's credentials to DIR/<host>.json (mode 0600; deleted at exit)",
+    )
+    p.add_argument(
+        "--credentials", metavar="FILE", default=None, help="other hosts: this host's credentials file"
+    )
+    p.add_argument(
+        "--outcome", metavar="FILE", default=None, help="arbiter host: also write outcome.json here"
+    )
+    p.add_argument("--json", action="store_true", help="arbiter host: print the outcome JSON on stdout")
+    p.add_argument(
+        "--lost-timeout", type=float, default=5.0, metavar="S", help="as mav-swarm up (default %(default)s)"
+    )
+    p.add_argument(
+        "--command-timeout",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="as mav-swarm up (default %(default)s)",
+    )
+    p.add_argument("--log-dir", metavar="DIR", default=None, help="keep every process's log here")
+    p.set_defaults(func=cmd_host)
+
+
+def _pair_argv(
+    sc, args, i: int, count: int, common: list[str], grid: list[str]
+) -> tuple[list[str], list[str]]:
+    from sitl.swarm import _py
+
+    v = (
+        _py("sitl.vehicle")
+        + ["--instance", str(i), "--count", str(count)]
+        + sc.world.to_argv()
+        + ["--seed", str(sc.seed)]
+        + common
+        + grid
+        + ["--command-timeout", repr(args.command_timeout)]
+    )
+    a = _py("autopilot.main") + [
+        "--instance",
+        str(i),
+        "--count",
+        str(count),
+        "--genome",
+        str(Path(args.genome).resolve()),
+        "--map",
+        sc.world.map,
+        "--tag-trigger",
+        sc.world.tag_trigger,
+        *common,
+    ]
+    if sc.cooperative:
+        a.append("--cooperative")
+    return v, a
+
+
+def cmd_host(args: argparse.Namespace) -> int:
+    from autopilot.genome_file import load_genome
+    from sitl.credentials import make_swarm_credentials, write_secret_file
+    from sitl.grid_file import save_grid
+    from sitl.mavlink_io import zenoh_port_for
+    from sitl.scenario_args import scenario_with_genome
+    from sitl.swarm import Children, pick_base_port, ports_taken, warm_swarm_kernels
+
+    plan = load_hosts(args.hosts)
+    me = plan.host(args.name)
+    count = plan.count
+    if not args.lost_timeout > args.command_timeout > 0:
+        raise UsageError("need --lost-timeout > --command-timeout > 0")
+    if not _address_here(me.address):
+        raise UsageError(
+            f"{plan.source}: host {me.name}'s address {me.address} is not on this machine (--name?)"
+        )
+    gf = load_genome(args.genome)
+    gsc = scenario_with_genome(
+        args, gf.scenario, source=args.genome, tag_trigger=gf.tag_trigger, cooperative=gf.cooperative
+    )
+    sc = gsc.scenario
+    record = sc.world.replace(team_size=count).to_record()
+    others = [h for h in plan.hosts if not h.arbiter]
+    bundle = None
+    if me.arbiter:
+        if others and not args.credentials_out:
+            raise UsageError(
+                "the arbiter host needs --credentials-out DIR: the other hosts' credentials go there"
+            )
+        base = args.base_port if args.base_port else pick_base_port(count)
+        prefix = f"mavswarm/{base}-{os.getpid()}"
+    else:
+        if not args.credentials:
+            raise UsageError(
+                f"host {me.name} needs --credentials FILE (the arbiter host's --credentials-out DIR/{me.name}.json)"
+            )
+        bundle = read_bundle(args.credentials, plan, me)
+        sw = bundle["swarm"]
+        if sw["scenario"] != record or sw["seed"] != sc.seed:
+            raise UsageError(
+                f"--credentials {args.credentials}: the arbiter host flies another scenario or seed "
+                "(give this host the same genome and scenario options)"
+            )
+        base, prefix = int(sw["base_port"]), sw["prefix"]
+    zport = zenoh_port_for(base)
+    busy = ports_taken(base, count, gs=False)
+    if busy:
+        raise UsageError(f"ports already in use on 127.0.0.1: {', '.join(map(str, busy[:8]))}")
+    log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix=f"mavswarm-{me.name}-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    grid_path = log_dir / "grid.npz"
+    save_grid(grid_path, sc.map_data)
+    for line in (gsc.line, *gsc.warnings):
+        print(f"mav-swarm: {line}", file=sys.stderr)
+    print(
+        f"mav-swarm: host {me.name}: kernels ready in {warm_swarm_kernels():.1f} s",
+        file=sys.stderr,
+        flush=True,
+    )
+    common = ["--base-port", str(base), "--zenoh-port", str(zport), "--prefix", prefix]
+    grid = ["--grid", str(grid_path)]
+    written: list[Path] = []
+    kids = Children(log_dir)
+    router = None
+    try:
+        if me.arbiter:
+            creds = make_swarm_credentials(count)
+            where = {"prefix": prefix, "base_port": base, "zenoh_port": zport, "count": count}
+            arb_creds, bundles = host_bundles(plan, creds, {**where, "scenario": record, "seed": sc.seed})
+            if others:
+                out = Path(args.credentials_out)
+                out.mkdir(parents=True, exist_ok=True)
+                for name, text in bundles.items():
+                    try:
+                        written.append(write_secret_file(out / f"{name}.json", text))
+                    except FileExistsError:
+                        raise UsageError(
+                            f"--credentials-out: {out / name}.json exists (another swarm's?)"
+                        ) from None
+            members = {k: v for k, v in creds.items() if k != "arbiter"}
+            return _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds, members)
+        members = bundle["members"]
+        for i in me.mavs:
+            v, a = _pair_argv(sc, args, i, count, common, grid)
+            kids.start(f"vehicle{i}", v, creds=members[f"vehicle{i}"])
+            kids.start(f"autopilot{i}", a, creds=members[f"autopilot{i}"])
+        # Opened after the forks: a child is never forked from a process running zenoh's threads.
+        router = open_host_router(bundle, zport)
+        print(
+            f"mav-swarm: host {me.name}: MAVs {list(me.mavs)}, zenoh router tcp/127.0.0.1:{zport} linked to "
+            f"tcp/{bundle['arbiter_address']}:{zport}",
+            file=sys.stderr,
+            flush=True,
+        )
+        return _wait_members(kids)
+    except (KeyboardInterrupt, Stopped):
+        return 130
+    finally:
+        kids.stop_all()
+        if router is not None:
+            router.close()
+        for p in written:
+            p.unlink(missing_ok=True)
+
+
+def _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds, members) -> int:
+    from maps.files import atomic_write_text
+    from sitl.swarm import _LineReader, _py, _read_outcome, _summary, _watch
+
+    count = plan.count
+    outcome_path = log_dir / "outcome.json"
+    outcome_path.unlink(missing_ok=True)
+    arb = kids.start(
+        "arbiter",
+        _py("sitl.arbiter")
+        + ["--count", str(count)]
+        + sc.to_argv()
+        + common
+        + grid
+        + ["--listen", me.address, "--lost-timeout", repr(args.lost_timeout), "--outcome", str(outcome_path)],
+        stdout=subprocess.PIPE,
+        creds=arb_creds,
+    )
+    for i in me.mavs:
+        v, a = _pair_argv(sc, args, i, count, common, grid)
+        kids.start(f"vehicle{i}", v, creds=members[f"vehicle{i}"])
+        kids.start(f"autopilot{i}", a, creds=members[f"autopilot{i}"])
+    lines = _LineReader(arb.stdout)
+    others = ", ".join(f"{h.name} {h.address} MAVs {list(h.mavs)}" for h in plan.hosts if not h.arbiter)
+    print(
+        f"mav-swarm: host {me.name} (arbiter): MAVs {list(me.mavs)}; other hosts: {others}", file=sys.stderr
+    )
+    rc = _watch(kids, arb, lines)
+    outcome = _read_outcome(outcome_path)
+    if rc != 0 or outcome is None:
+        print(f"mav-swarm: the swarm failed (target process exit {rc}); logs in {log_dir}", file=sys.stderr)
+        return 1
+    text = json.dumps(outcome, indent=2) + "\n"
+    if args.outcome:
+        atomic_write_text(Path(args.outcome), text, durable=False)
+    _summary(outcome)
+    if args.json:
+        sys.stdout.write(text)
+    return 0
+
+
+def _wait_members(kids) -> int:
+    """A non-arbiter host: every pair ends when the arbiter says the episode is over."""
+    while any(p.poll() is None for p in kids.procs.values()):
+        time.sleep(0.1)
+    bad = {n: p.returncode for n, p in kids.procs.items() if p.returncode != 0}
+    for name, code in bad.items():
+        print(f"mav-swarm: {name} exited with status {code}", file=sys.stderr)
+    return 1 if bad else 0

@@ -1,0 +1,195 @@
+"""A swarm spread over two "hosts" (``sitl.hosts``): two network namespaces that the test makes
+itself, joined by one veth pair with private addresses (10.231.X.1 and .2) that exist only inside
+them. Host a (MAVs 0 and 1) runs the target process, whose router listens on a's address; host b
+(MAVs 2 and 3) runs its own router on its loopback, linked to a's with the credentials file that
+a's launcher wrote. The 4-MAV lockstep episode ends exactly as in the batch world; every process
+is gone afterwards, and the namespaces are removed even when the test fails. Skipped (with the
+reason) where this machine cannot make network namespaces (``unshare -n`` fails)."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from maps.loader import load_map
+from sitl.hosts import load_hosts
+from sitl.proc import UsageError
+from tests.conftest import (
+    REPO,
+    batch_reference,
+    ensure_warm,
+    homing_genome,
+    read_outcome,
+    save_test_genome,
+    strip_swarm_extras,
+    wait_for_line,
+    wait_no_processes,
+    wait_until,
+)
+
+PLAIN = load_map("plain")
+
+
+def _can_unshare() -> str | None:
+    try:
+        r = subprocess.run(["unshare", "-n", "true"], capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return f"unshare -n: {exc}"
+    return None if r.returncode == 0 else f"unshare -n failed: {r.stderr.strip() or r.returncode}"
+
+
+def _ip(*argv: str) -> None:
+    subprocess.run(["ip", *argv], check=True, capture_output=True, timeout=10)
+
+
+@pytest.fixture
+def two_hosts():
+    """Namespaces a and b of this test only, a veth pair between them; removed afterwards."""
+    why = _can_unshare()
+    if why:
+        pytest.skip(f"no network namespaces here ({why})")
+    tag = f"{os.getpid() % 100000}"
+    net = 10 + os.getpid() % 240  # 10.231.<net>.0/24: private, and only inside the namespaces
+    ns = {"a": f"msw{tag}a", "b": f"msw{tag}b"}
+    addr = {"a": f"10.231.{net}.1", "b": f"10.231.{net}.2"}
+    made = []
+    try:
+        for h in "ab":
+            _ip("netns", "add", ns[h])
+            made.append(ns[h])
+            _ip("-n", ns[h], "link", "set", "lo", "up")
+        _ip(
+            "link",
+            "add",
+            f"mswv{tag}a",
+            "netns",
+            ns["a"],
+            "type",
+            "veth",
+            "peer",
+            f"mswv{tag}b",
+            "netns",
+            ns["b"],
+        )
+        for h in "ab":
+            _ip("-n", ns[h], "addr", "add", f"{addr[h]}/24", "dev", f"mswv{tag}{h}")
+            _ip("-n", ns[h], "link", "set", f"mswv{tag}{h}", "up")
+        yield ns, addr
+    finally:
+        for name in made:
+            subprocess.run(["ip", "netns", "pids", name], capture_output=True)  # (nothing to wait on)
+            subprocess.run(["ip", "netns", "del", name], capture_output=True, timeout=10)
+
+
+def _hosts_file(path, addr) -> None:
+    path.write_text(
+        f'[[host]]\nname = "a"\naddress = "{addr["a"]}"\nmavs = [0, 1]\narbiter = true\n\n'
+        f'[[host]]\nname = "b"\naddress = "{addr["b"]}"\nmavs = [2, 3]\n'
+    )
+
+
+def _start(ns: str, args: list[str], log) -> subprocess.Popen:
+    return subprocess.Popen(
+        ["ip", "netns", "exec", ns, sys.executable, "-m", "sitl.swarm", "host", *args],
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        stdout=subprocess.PIPE,
+        stderr=log,
+        start_new_session=True,
+    )
+
+
+def _kill(p: subprocess.Popen) -> None:
+    try:
+        os.killpg(p.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    p.wait(timeout=10)
+
+
+@pytest.mark.swarm
+def test_swarm_over_two_namespaced_hosts_equals_batch(two_hosts, tmp_path):
+    ns, addr = two_hosts
+    ensure_warm()
+    genome = homing_genome(False, noise=0.5, seed=1, diagonal_m=PLAIN.diagonal_m)
+    ref, _ = batch_reference(PLAIN, genome, seed=1, cooperative=False, evader_divisor=None)
+    gpath = save_test_genome(tmp_path / "g.npz", genome, False)
+    hosts = tmp_path / "hosts.toml"
+    _hosts_file(hosts, addr)
+    common = ["--hosts", str(hosts), "--genome", str(gpath), "--map", "plain", "--seed", "1"]
+    common += ["--command-timeout", "20", "--lost-timeout", "40"]  # a stalled machine is no fault
+    creds = tmp_path / "creds"
+    logs = {h: open(tmp_path / f"host-{h}.log", "wb") for h in "ab"}
+    procs = {}
+    try:
+        procs["a"] = _start(
+            ns["a"],
+            [
+                *common,
+                "--name",
+                "a",
+                "--credentials-out",
+                str(creds),
+                "--json",
+                "--log-dir",
+                str(tmp_path / "a"),
+            ],
+            logs["a"],
+        )
+        wait_until(lambda: (creds / "b.json").exists(), "host b's credentials", 120, procs["a"])
+        assert (creds / "b.json").stat().st_mode & 0o777 == 0o600
+        procs["b"] = _start(
+            ns["b"],
+            [
+                *common,
+                "--name",
+                "b",
+                "--credentials",
+                str(creds / "b.json"),
+                "--log-dir",
+                str(tmp_path / "b"),
+            ],
+            logs["b"],
+        )
+        out, _ = procs["a"].communicate(timeout=180)
+        assert procs["a"].returncode == 0, (tmp_path / "host-a.log").read_text()
+        assert procs["b"].wait(timeout=60) == 0, (tmp_path / "host-b.log").read_text()
+    finally:
+        for p in procs.values():
+            _kill(p)
+        for f in logs.values():
+            f.close()
+    got = read_outcome(tmp_path / "a" / "outcome.json")
+    assert got["lost"] == [] and got["failsafe"] == [] and got["late_steps"] == 0
+    assert strip_swarm_extras(got) == ref
+    # b's MAVs flew through b's own router, linked to a's (its log says so), and nobody is left.
+    wait_for_line(tmp_path / "host-b.log", "linked to tcp/" + addr["a"], 1)
+    assert not (creds / "b.json").exists()  # the arbiter host deletes the credentials it wrote
+    assert wait_no_processes(str(tmp_path)) == []
+
+
+def test_hosts_file_faults_are_one_line(tmp_path):
+    bad = {
+        "": "no [[host]] table",
+        'name = "a"': "unknown key 'name'",
+        '[[host]]\nname = "a"\naddress = "10.0.0.1"\nmavs = [0]\n': "exactly one host must have arbiter",
+        '[[host]]\nname = "a"\naddress = "nowhere"\nmavs = [0]\narbiter = true\n': "'address' must be",
+        '[[host]]\nname = "a"\naddress = "10.0.0.1"\nmavs = [1]\narbiter = true\n': "instances 0 to N-1",
+        '[[host]]\nname = "a"\naddress = "10.0.0.1"\nmavs = [0]\narbiter = true\n'
+        '[[host]]\nname = "b"\naddress = "10.0.0.2"\nmavs = [0]\n': "already flown by host a",
+    }
+    for n, (text, want) in enumerate(bad.items()):
+        f = tmp_path / f"h{n}.toml"
+        f.write_text(text)
+        with pytest.raises(UsageError, match=re.escape(want)) as e:
+            load_hosts(f)
+        assert str(f) in str(e.value) and "\n" not in str(e.value)
+    f = tmp_path / "ok.toml"
+    _hosts_file(f, {"a": "10.231.0.1", "b": "10.231.0.2"})
+    plan = load_hosts(f)
+    assert plan.count == 4 and plan.arbiter_host.name == "a" and plan.host("b").mavs == (2, 3)
