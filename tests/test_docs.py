@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import ipaddress
 import re
 import shlex
 from pathlib import Path
@@ -197,11 +198,22 @@ def test_documented_commands_are_real_and_their_flags_are_accepted(parsers):
     assert not bad, "\n".join(bad)
 
 
+def _private(addr: str) -> bool:
+    try:
+        return ipaddress.IPv4Address(addr).is_private
+    except ValueError:
+        return False
+
+
 def test_every_documented_socket_address_is_loopback():
+    """Every address is 127.0.0.1, but for a private one on a line that says it is a placeholder
+    (the hosts file of docs/swarm.md, which the user replaces with the machines' own)."""
     bad = []
     for page in PAGES:
         for n, line in enumerate(page.read_text(encoding="utf-8").splitlines(), 1):
             for addr in IPV4_RE.findall(line) + HOST_RE.findall(line):
                 if addr not in ("127.0.0.1", "HOST", "PORT") and not addr.startswith("127.0.0.1"):
+                    if "placeholder" in line and _private(addr):  # a hosts file's example address
+                        continue
                     bad.append(f"{_rel(page)}:{n}: {addr}")
     assert not bad, "addresses other than 127.0.0.1: " + "; ".join(bad)
