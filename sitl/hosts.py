@@ -207,10 +207,11 @@ def read_bundle(path: str, plan: HostsPlan, me: Host) -> dict:
     return d
 
 
-def open_host_router(bundle: dict, zport: int):
+def open_host_router(bundle: dict, zport: int, upstream: str | None = None):
     """This host's zenoh router: loopback only, linked to the arbiter's router, closed (its members'
     dictionary, written to a private file only for the open; ACL per role; the arbiter's router
-    admitted by its zenoh id for the keys of this host's members)."""
+    admitted by its zenoh id for the keys of this host's members). ``upstream``: the arbiter's
+    router as "ADDR:PORT" (default: the bundle's arbiter address, port ``zport``)."""
     import zenoh
 
     from sitl.bus import BusError, link_grants, router_config, swarm_acl
@@ -230,7 +231,7 @@ def open_host_router(bundle: dict, zport: int):
             acl=acl,
             user=bundle["link_user"],
             password=bundle["link_password"],
-            connect=(f"{bundle['arbiter_address']}:{zport}",),
+            connect=(upstream or f"{bundle['arbiter_address']}:{zport}",),
         )
         try:
             return zenoh.open(cfg)

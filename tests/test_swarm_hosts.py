@@ -193,3 +193,105 @@ def test_hosts_file_faults_are_one_line(tmp_path):
     _hosts_file(f, {"a": "10.231.0.1", "b": "10.231.0.2"})
     plan = load_hosts(f)
     assert plan.count == 4 and plan.arbiter_host.name == "a" and plan.host("b").mavs == (2, 3)
+
+
+def _free_tcp_ports(n: int) -> list[int]:
+    import socket
+
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def _got(bus, key: str, timeout_s: float) -> bytes | None:
+    """The first delivery on ``key`` within ``timeout_s`` (None: nothing came)."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while (left := deadline - time.monotonic()) > 0:
+        item = bus.get(left)
+        if item is not None and item[0] == key:
+            return item[1]
+    return None
+
+
+def _keys_until(bus, key: str, timeout_s: float, then_s: float) -> set[str]:
+    """Every key delivered until ``key`` arrives (at most ``timeout_s``) and ``then_s`` after it."""
+    import time
+
+    seen: set[str] = set()
+    deadline = time.monotonic() + timeout_s
+    while (left := deadline - time.monotonic()) > 0:
+        item = bus.get(left)
+        if item is None:
+            break
+        seen.add(item[0])
+        if item[0] == key and deadline - time.monotonic() > then_s:
+            deadline = time.monotonic() + then_s
+    return seen
+
+
+@pytest.mark.swarm
+def test_router_link_is_authenticated_and_limited_to_its_members(tmp_path):
+    """On loopback, no namespace needed: host b's router (MAV 1) linked to the arbiter's router
+    carries vehicle 1's ready message; the same router with a wrong link password is refused (the
+    arbiter's router hears nothing), and through the right link vehicle 1 still cannot publish
+    vehicle 0's move (the link's access control covers only the members behind it)."""
+    import json
+
+    from sitl.bus import Bus
+    from sitl.credentials import Credentials, make_swarm_credentials
+    from sitl.hosts import host_bundles, open_host_router
+
+    f = tmp_path / "hosts.toml"
+    f.write_text(
+        '[[host]]\nname = "a"\naddress = "127.0.0.1"\nmavs = [0]\narbiter = true\n'
+        '[[host]]\nname = "b"\naddress = "127.0.0.1"\nmavs = [1]\n'
+    )
+    plan = load_hosts(f)
+    prefix = "mavswarm/hosts-test"
+    creds = make_swarm_credentials(2)
+    arb_creds, bundles = host_bundles(plan, creds, {"prefix": prefix, "count": 2})
+    bundle = json.loads(bundles["b"])
+    bundle["members"] = {k: Credentials.from_json(v, k) for k, v in bundle["members"].items()}
+    wrong = dict(bundle, link_password="not-the-password")
+    pa, pb, pc = _free_tcp_ports(3)
+    arbiter = Bus.open_router(pa, prefix, arb_creds, 2)
+    k = arbiter.keys
+    for key in (k.ready_of("vehicle", 1), k.move(0), k.move(1)):
+        arbiter.subscribe(key)
+    opened = [arbiter]
+    try:
+        bad_router = open_host_router(wrong, pc, upstream=f"127.0.0.1:{pa}")
+        opened.append(bad_router)
+        v_bad = Bus.open_client(pc, prefix, creds["vehicle1"], connect_timeout_s=10)
+        opened.append(v_bad)
+        for _ in range(30):  # as long as the good link below takes to come up, and more
+            v_bad.publish(k.ready_of("vehicle", 1), b"vehicle/1/1")
+            assert _got(arbiter, k.ready_of("vehicle", 1), 0.1) is None
+
+        router = open_host_router(bundle, pb, upstream=f"127.0.0.1:{pa}")
+        opened.append(router)
+        v1 = Bus.open_client(pb, prefix, creds["vehicle1"], connect_timeout_s=10)
+        opened.append(v1)
+        got = None
+        for _ in range(100):  # the link comes up within a few retries
+            v1.publish(k.ready_of("vehicle", 1), b"vehicle/1/2")
+            got = _got(arbiter, k.ready_of("vehicle", 1), 0.1)
+            if got is not None:
+                break
+        assert got == b"vehicle/1/2"
+        for _ in range(5):
+            v1.publish(k.move(0), b"forged")
+            v1.publish(k.move(1), b"its own")
+        seen = _keys_until(arbiter, k.move(1), 5.0, then_s=1.0)
+        assert k.move(1) in seen  # the link carries its members' keys
+        assert k.move(0) not in seen  # and no other's (sent before and with them)
+    finally:
+        for s in reversed(opened):
+            s.close()
