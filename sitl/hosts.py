@@ -46,6 +46,7 @@ import json
 import os
 import re
 import secrets
+import shutil
 import socket
 import subprocess
 import sys
@@ -404,6 +405,7 @@ def cmd_host(args: argparse.Namespace) -> int:
     written: list[Path] = []
     kids = Children(log_dir)
     router = None
+    rc = None
     try:
         if me.arbiter:
             creds = make_swarm_credentials(count)
@@ -420,7 +422,8 @@ def cmd_host(args: argparse.Namespace) -> int:
                             f"--credentials-out: {out / name}.json exists (another swarm's?)"
                         ) from None
             members = {k: v for k, v in creds.items() if k != "arbiter"}
-            return _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds, members)
+            rc = _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds, members)
+            return rc
         members = bundle["members"]
         for i in me.mavs:
             v, a = _pair_argv(sc, args, i, count, common, grid)
@@ -434,15 +437,20 @@ def cmd_host(args: argparse.Namespace) -> int:
             file=sys.stderr,
             flush=True,
         )
-        return _wait_members(kids)
-    except (KeyboardInterrupt, Stopped):
+        rc = _wait_members(kids)
+        return rc
+    except KeyboardInterrupt:
         return 130
+    except Stopped:
+        return 143
     finally:
         kids.stop_all()
         if router is not None:
             router.close()
         for p in written:
             p.unlink(missing_ok=True)
+        if args.log_dir is None and rc == 0:
+            shutil.rmtree(log_dir, ignore_errors=True)  # logs of a temporary folder, kept on a failure
 
 
 def _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds, members) -> int:

@@ -8,6 +8,7 @@ reason) where this machine cannot make network namespaces (``unshare -n`` fails)
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -81,8 +82,11 @@ def two_hosts():
             _ip("-n", ns[h], "link", "set", f"mswv{tag}{h}", "up")
         yield ns, addr
     finally:
-        for name in made:
-            subprocess.run(["ip", "netns", "pids", name], capture_output=True)  # (nothing to wait on)
+        for name in made:  # whatever this test left inside its own namespaces goes with them
+            left = subprocess.run(["ip", "netns", "pids", name], capture_output=True, text=True, timeout=10)
+            for pid in left.stdout.split():
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(int(pid), signal.SIGKILL)
             subprocess.run(["ip", "netns", "del", name], capture_output=True, timeout=10)
 
 
