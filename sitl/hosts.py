@@ -304,6 +304,13 @@ def add_host_parser(sub) -> None:
         metavar="S",
         help="as mav-swarm up (default %(default)s)",
     )
+    p.add_argument(
+        "--link-timeout",
+        type=float,
+        default=LINK_CONNECT_TIMEOUT_S,
+        metavar="S",
+        help="other hosts: give up when the link to the arbiter's router is not up after S (default %(default)s)",
+    )
     p.add_argument("--log-dir", metavar="DIR", default=None, help="keep every process's log here")
     p.set_defaults(func=cmd_host)
 
@@ -432,12 +439,12 @@ def cmd_host(args: argparse.Namespace) -> int:
         # Opened after the forks: a child is never forked from a process running zenoh's threads.
         router = open_host_router(bundle, zport)
         print(
-            f"mav-swarm: host {me.name}: MAVs {list(me.mavs)}, zenoh router tcp/127.0.0.1:{zport} linked to "
+            f"mav-swarm: host {me.name}: MAVs {list(me.mavs)}, zenoh router tcp/127.0.0.1:{zport}, linking to "
             f"tcp/{bundle['arbiter_address']}:{zport}",
             file=sys.stderr,
             flush=True,
         )
-        rc = _wait_members(kids)
+        rc = _wait_members(kids, router, bundle, args.link_timeout)
         return rc
     except KeyboardInterrupt:
         return 130
@@ -494,9 +501,21 @@ def _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds
     return 0
 
 
-def _wait_members(kids) -> int:
-    """A non-arbiter host: every pair ends when the arbiter says the episode is over."""
+def _wait_members(kids, router, bundle: dict, link_timeout_s: float) -> int:
+    """A non-arbiter host: every pair ends when the arbiter says the episode is over. A link to
+    the arbiter's router that is not up within ``link_timeout_s`` stops this host with one line
+    (a wrong credentials file, or the arbiter host not started)."""
+    deadline = time.monotonic() + link_timeout_s
+    want = bundle["arbiter_zid"]
     while any(p.poll() is None for p in kids.procs.values()):
+        if deadline is not None:
+            if any(str(z) == want for z in router.info.routers_zid()):
+                deadline = None  # linked: from now on the arbiter's own timeouts hold
+            elif time.monotonic() > deadline:
+                raise UsageError(
+                    f"no link to the arbiter host's router at {bundle['arbiter_address']} for "
+                    f"{link_timeout_s:g} s (not started, unreachable, or another swarm's credentials file)"
+                )
         time.sleep(0.1)
     bad = {n: p.returncode for n, p in kids.procs.items() if p.returncode != 0}
     for name, code in bad.items():

@@ -172,7 +172,7 @@ def test_swarm_over_two_namespaced_hosts_equals_batch(two_hosts, tmp_path):
     assert got["lost"] == [] and got["failsafe"] == [] and got["late_steps"] == 0
     assert strip_swarm_extras(got) == ref
     # b's MAVs flew through b's own router, linked to a's (its log says so), and nobody is left.
-    wait_for_line(tmp_path / "host-b.log", "linked to tcp/" + addr["a"], 1)
+    wait_for_line(tmp_path / "host-b.log", "linking to tcp/" + addr["a"], 1)
     assert not (creds / "b.json").exists()  # the arbiter host deletes the credentials it wrote
     assert wait_no_processes(str(tmp_path)) == []
 
@@ -299,3 +299,61 @@ def test_router_link_is_authenticated_and_limited_to_its_members(tmp_path):
     finally:
         for s in reversed(opened):
             s.close()
+
+
+@pytest.mark.swarm
+def test_a_host_without_its_link_stops_with_one_line(tmp_path):
+    """Host b with a credentials file whose arbiter never starts: after --link-timeout it stops
+    with one line (exit status 2), and its vehicle and autopilot go with it."""
+    from sitl.credentials import make_swarm_credentials, write_secret_file
+    from sitl.hosts import host_bundles
+    from sitl.swarm import pick_base_port
+
+    ensure_warm()
+    genome = homing_genome(False, noise=0.5, seed=1, diagonal_m=PLAIN.diagonal_m)
+    gpath = save_test_genome(tmp_path / "g.npz", genome, False)
+    f = tmp_path / "hosts.toml"
+    f.write_text(
+        '[[host]]\nname = "a"\naddress = "127.0.0.1"\nmavs = [0]\narbiter = true\n'
+        '[[host]]\nname = "b"\naddress = "127.0.0.1"\nmavs = [1]\n'
+    )
+    scenario = _flown_record(gpath, 2)
+    base = pick_base_port(2)
+    where = {"prefix": "mavswarm/nolink", "base_port": base, "zenoh_port": base + 9, "count": 2}
+    _, bundles = host_bundles(
+        load_hosts(f), make_swarm_credentials(2), {**where, "scenario": scenario, "seed": 1}
+    )
+    write_secret_file(tmp_path / "b.json", bundles["b"])
+    r = subprocess.run(
+        [sys.executable, "-m", "sitl.swarm", "host", "--hosts", str(f), "--name", "b", "--genome", str(gpath)]
+        + ["--map", "plain", "--seed", "1", "--credentials", str(tmp_path / "b.json"), "--link-timeout", "3"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 2, r.stderr
+    assert (
+        r.stderr.strip().splitlines()[-1].startswith("mav-swarm: error: no link to the arbiter host's router")
+    )
+    assert wait_no_processes(str(tmp_path)) == []
+
+
+def _flown_record(gpath, count: int) -> dict:
+    """The scenario record a host launcher flies for ``--map plain --seed 1`` with this genome."""
+    import argparse
+
+    from autopilot.genome_file import load_genome
+    from sitl.hosts import add_host_parser
+    from sitl.scenario_args import scenario_with_genome
+
+    p = argparse.ArgumentParser()
+    add_host_parser(p.add_subparsers())
+    a = p.parse_args(
+        ["host", "--hosts", "x", "--name", "b", "--genome", str(gpath), "--map", "plain", "--seed", "1"]
+    )
+    gf = load_genome(a.genome)
+    sc = scenario_with_genome(
+        a, gf.scenario, source=a.genome, tag_trigger=gf.tag_trigger, cooperative=gf.cooperative
+    ).scenario
+    return sc.world.replace(team_size=count).to_record()
