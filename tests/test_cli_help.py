@@ -110,6 +110,7 @@ def test_the_walk_sees_every_command() -> None:
         "mav-gs demo",
         "mav-swarm up",
         "mav-swarm warm",
+        "mav-swarm host",
         "mav-sitl",
         "mav-autopilot",
         "arbiter",
