@@ -18,7 +18,7 @@ import sys
 import pytest
 
 from maps.loader import load_map
-from sitl.hosts import load_hosts
+from sitl.hosts_file import load_hosts
 from sitl.proc import UsageError
 from tests.conftest import (
     REPO,
@@ -250,7 +250,8 @@ def test_router_link_is_authenticated_and_limited_to_its_members(tmp_path):
 
     from sitl.bus import Bus
     from sitl.credentials import Credentials, make_swarm_credentials
-    from sitl.hosts import host_bundles, open_host_router
+    from sitl.hosts import open_host_router
+    from sitl.hosts_file import host_bundles
 
     f = tmp_path / "hosts.toml"
     f.write_text(
@@ -306,7 +307,7 @@ def test_a_host_without_its_link_stops_with_one_line(tmp_path):
     """Host b with a credentials file whose arbiter never starts: after --link-timeout it stops
     with one line (exit status 2), and its vehicle and autopilot go with it."""
     from sitl.credentials import make_swarm_credentials, write_secret_file
-    from sitl.hosts import host_bundles
+    from sitl.hosts_file import host_bundles
     from sitl.swarm import pick_base_port
 
     ensure_warm()
