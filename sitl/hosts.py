@@ -1,0 +1,371 @@
+"""``mav-swarm host``: one swarm spread over several hosts, each launched by its own command.
+
+  mav-swarm host --hosts HOSTS.toml --name NAME --genome G.npz [scenario options of up]
+                 [--credentials-out DIR | --credentials DIR/NAME.json] [--json] [--outcome FILE]
+
+The hosts file names every host, its address and the MAV instances it flies; exactly one host is
+the arbiter's (``arbiter = true``)::
+
+  [[host]]
+  name = "a"
+  address = "10.0.0.1"     # placeholder: this host's address on the network the hosts share
+  mavs = [0, 1]
+  arbiter = true
+
+  [[host]]
+  name = "b"
+  address = "10.0.0.2"
+  mavs = [2, 3]
+
+Every host runs its own vehicle/autopilot pairs (MAVLink between a pair on that host's loopback,
+the ports of ``sitl.mavlink_io.ports_for``). The arbiter host runs the target process, whose zenoh
+router listens on loopback and on the arbiter host's address (port P + 9). Every other host runs
+a zenoh router of its own inside this launcher, listening on its loopback only (its members'
+clients connect there, as on one machine) and linked to the arbiter's router at the arbiter host's
+address: the routers carry the lockstep between hosts, and the arbiter's barrier is still the one
+barrier.
+
+Credentials: the arbiter host's launcher makes the swarm's credentials (``sitl.credentials``) and
+writes, for every other host, ``DIR/<host>.json`` (``--credentials-out DIR``, mode 0600, deleted
+when the swarm ends): the link user and password of that host's router, and its members'
+credentials. That host's launcher reads it (``--credentials FILE``; copy it there over a channel
+you trust) and refuses a scenario other than the arbiter host's. Authenticated: the link between
+the routers (zenoh user/password: the arbiter's router admits only the link users it made, and its
+access control grants each link only the keys of the members behind it); each member's session
+with its host's router (user/password and the access control per role of ``sitl.bus.swarm_acl``);
+a host router admits data from the arbiter's router by its zenoh id; every bus message carries the
+swarm's HMAC. Not encrypted: the link is plain TCP (zenoh TLS is not configured here).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from sitl.hosts_file import host_bundles, load_hosts, read_bundle
+from sitl.proc import Stopped, UsageError
+
+LINK_CONNECT_TIMEOUT_S = 120.0  # the arbiter host may be started after this one
+
+
+def open_host_router(bundle: dict, zport: int, upstream: str | None = None):
+    """This host's zenoh router: loopback only, linked to the arbiter's router, closed (its members'
+    dictionary, written to a private file only for the open; ACL per role; the arbiter's router
+    admitted by its zenoh id for the keys of this host's members). ``upstream``: the arbiter's
+    router as "ADDR:PORT" (default: the bundle's arbiter address, port ``zport``)."""
+    import zenoh
+
+    from sitl.bus import BusError, link_grants, router_config, swarm_acl
+
+    prefix, count = bundle["swarm"]["prefix"], bundle["swarm"]["count"]
+    mine = sorted({m.instance for m in bundle["members"].values()})
+    fd, path = tempfile.mkstemp(prefix="mavswarm-host-", suffix=".txt")  # mode 0600
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write("".join(f"{m.user}:{m.password}\n" for m in bundle["members"].values()))
+        acl = swarm_acl(
+            prefix, count, link_grants(prefix, {bundle["arbiter_zid"]: mine}, "zids", mirror=True)
+        )
+        cfg = router_config(
+            zport,
+            dictionary_file=path,
+            acl=acl,
+            user=bundle["link_user"],
+            password=bundle["link_password"],
+            connect=(upstream or f"{bundle['arbiter_address']}:{zport}",),
+        )
+        try:
+            return zenoh.open(cfg)
+        except zenoh.ZError as exc:
+            raise BusError(f"cannot open this host's zenoh router on tcp/127.0.0.1:{zport}: {exc}") from None
+    finally:
+        os.unlink(path)
+
+
+def _address_here(address: str) -> bool:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.bind((address, 0))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def add_host_parser(sub) -> None:
+    """``mav-swarm host``: the options of ``up`` that a host needs, and the hosts file's."""
+    from sitl.cli_help import FORMATTER, examples
+    from sitl.mavlink_io import DEFAULT_BASE_PORT
+    from sitl.scenario_args import add_scenario_args
+
+    p = sub.add_parser(
+        "host",
+        help="run this host's part of a swarm spread over several hosts (a hosts file)",
+        description=__doc__,
+        formatter_class=FORMATTER,
+        epilog=examples(
+            "mav-swarm host --hosts hosts.toml --name a --genome g.npz --credentials-out creds --json",
+            "mav-swarm host --hosts hosts.toml --name b --genome g.npz --credentials creds/b.json",
+        ),
+    )
+    p.add_argument(
+        "--hosts", required=True, metavar="FILE", help="the hosts file (TOML, one [[host]] per host)"
+    )
+    p.add_argument("--name", required=True, metavar="NAME", help="which host of the file this is")
+    p.add_argument("--genome", required=True, metavar="G.npz", help="the genome file the autopilots fly")
+    add_scenario_args(p, from_genome=True)
+    p.add_argument(
+        "--base-port",
+        type=int,
+        default=DEFAULT_BASE_PORT,
+        help="arbiter host: base port P (default %(default)s)",
+    )
+    p.add_argument(
+        "--credentials-out",
+        metavar="DIR",
+        default=None,
+        help="arbiter host: write every other host's credentials to DIR/<host>.json (mode 0600; deleted at exit)",
+    )
+    p.add_argument(
+        "--credentials", metavar="FILE", default=None, help="other hosts: this host's credentials file"
+    )
+    p.add_argument(
+        "--outcome", metavar="FILE", default=None, help="arbiter host: also write outcome.json here"
+    )
+    p.add_argument("--json", action="store_true", help="arbiter host: print the outcome JSON on stdout")
+    p.add_argument(
+        "--lost-timeout", type=float, default=5.0, metavar="S", help="as mav-swarm up (default %(default)s)"
+    )
+    p.add_argument(
+        "--command-timeout",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="as mav-swarm up (default %(default)s)",
+    )
+    p.add_argument(
+        "--link-timeout",
+        type=float,
+        default=LINK_CONNECT_TIMEOUT_S,
+        metavar="S",
+        help="other hosts: give up when the link to the arbiter's router is not up after S (default %(default)s)",
+    )
+    p.add_argument("--log-dir", metavar="DIR", default=None, help="keep every process's log here")
+    p.set_defaults(func=cmd_host)
+
+
+def _pair_argv(
+    sc, args, i: int, count: int, common: list[str], grid: list[str]
+) -> tuple[list[str], list[str]]:
+    from sitl.swarm import _py
+
+    v = (
+        _py("sitl.vehicle")
+        + ["--instance", str(i), "--count", str(count)]
+        + sc.world.to_argv()
+        + ["--seed", str(sc.seed)]
+        + common
+        + grid
+        + ["--command-timeout", repr(args.command_timeout)]
+    )
+    a = _py("autopilot.main") + [
+        "--instance",
+        str(i),
+        "--count",
+        str(count),
+        "--genome",
+        str(Path(args.genome).resolve()),
+        "--map",
+        sc.world.map,
+        "--tag-trigger",
+        sc.world.tag_trigger,
+        *common,
+    ]
+    if sc.cooperative:
+        a.append("--cooperative")
+    return v, a
+
+
+def cmd_host(args: argparse.Namespace) -> int:
+    from autopilot.genome_file import load_genome
+    from sitl.credentials import make_swarm_credentials, write_secret_file
+    from sitl.grid_file import save_grid
+    from sitl.mavlink_io import zenoh_port_for
+    from sitl.scenario_args import scenario_with_genome
+    from sitl.swarm import Children, pick_base_port, ports_taken, warm_swarm_kernels
+
+    plan = load_hosts(args.hosts)
+    me = plan.host(args.name)
+    count = plan.count
+    if not args.lost_timeout > args.command_timeout > 0:
+        raise UsageError("need --lost-timeout > --command-timeout > 0")
+    if not _address_here(me.address):
+        raise UsageError(
+            f"{plan.source}: host {me.name}'s address {me.address} is not on this machine (--name?)"
+        )
+    gf = load_genome(args.genome)
+    gsc = scenario_with_genome(
+        args, gf.scenario, source=args.genome, tag_trigger=gf.tag_trigger, cooperative=gf.cooperative
+    )
+    sc = gsc.scenario
+    record = sc.world.replace(team_size=count).to_record()
+    others = [h for h in plan.hosts if not h.arbiter]
+    bundle = None
+    if me.arbiter:
+        if others and not args.credentials_out:
+            raise UsageError(
+                "the arbiter host needs --credentials-out DIR: the other hosts' credentials go there"
+            )
+        base = args.base_port if args.base_port else pick_base_port(count)
+        prefix = f"mavswarm/{base}-{os.getpid()}"
+    else:
+        if not args.credentials:
+            raise UsageError(
+                f"host {me.name} needs --credentials FILE (the arbiter host's --credentials-out DIR/{me.name}.json)"
+            )
+        bundle = read_bundle(args.credentials, plan, me)
+        sw = bundle["swarm"]
+        if sw["scenario"] != record or sw["seed"] != sc.seed:
+            raise UsageError(
+                f"--credentials {args.credentials}: the arbiter host flies another scenario or seed "
+                "(give this host the same genome and scenario options)"
+            )
+        base, prefix = int(sw["base_port"]), sw["prefix"]
+    zport = zenoh_port_for(base)
+    busy = ports_taken(base, count, gs=False)
+    if busy:
+        raise UsageError(f"ports already in use on 127.0.0.1: {', '.join(map(str, busy[:8]))}")
+    log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix=f"mavswarm-{me.name}-"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    grid_path = log_dir / "grid.npz"
+    save_grid(grid_path, sc.map_data)
+    for line in (gsc.line, *gsc.warnings):
+        print(f"mav-swarm: {line}", file=sys.stderr)
+    print(
+        f"mav-swarm: host {me.name}: kernels ready in {warm_swarm_kernels():.1f} s",
+        file=sys.stderr,
+        flush=True,
+    )
+    common = ["--base-port", str(base), "--zenoh-port", str(zport), "--prefix", prefix]
+    grid = ["--grid", str(grid_path)]
+    written: list[Path] = []
+    kids = Children(log_dir)
+    router = None
+    rc = None
+    try:
+        if me.arbiter:
+            creds = make_swarm_credentials(count)
+            where = {"prefix": prefix, "base_port": base, "zenoh_port": zport, "count": count}
+            arb_creds, bundles = host_bundles(plan, creds, {**where, "scenario": record, "seed": sc.seed})
+            if others:
+                out = Path(args.credentials_out)
+                out.mkdir(parents=True, exist_ok=True)
+                for name, text in bundles.items():
+                    try:
+                        written.append(write_secret_file(out / f"{name}.json", text))
+                    except FileExistsError:
+                        raise UsageError(
+                            f"--credentials-out: {out / name}.json exists (another swarm's?)"
+                        ) from None
+            members = {k: v for k, v in creds.items() if k != "arbiter"}
+            rc = _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds, members)
+            return rc
+        members = bundle["members"]
+        for i in me.mavs:
+            v, a = _pair_argv(sc, args, i, count, common, grid)
+            kids.start(f"vehicle{i}", v, creds=members[f"vehicle{i}"])
+            kids.start(f"autopilot{i}", a, creds=members[f"autopilot{i}"])
+        # Opened after the forks: a child is never forked from a process running zenoh's threads.
+        router = open_host_router(bundle, zport)
+        print(
+            f"mav-swarm: host {me.name}: MAVs {list(me.mavs)}, zenoh router tcp/127.0.0.1:{zport}, linking to "
+            f"tcp/{bundle['arbiter_address']}:{zport}",
+            file=sys.stderr,
+            flush=True,
+        )
+        rc = _wait_members(kids, router, bundle, args.link_timeout)
+        return rc
+    except KeyboardInterrupt:
+        return 130
+    except Stopped:
+        return 143
+    finally:
+        kids.stop_all()
+        if router is not None:
+            router.close()
+        for p in written:
+            p.unlink(missing_ok=True)
+        if args.log_dir is None and rc == 0:
+            shutil.rmtree(log_dir, ignore_errors=True)  # logs of a temporary folder, kept on a failure
+
+
+def _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds, members) -> int:
+    from maps.files import atomic_write_text
+    from sitl.swarm import _LineReader, _py, _read_outcome, _summary, _watch
+
+    count = plan.count
+    outcome_path = log_dir / "outcome.json"
+    outcome_path.unlink(missing_ok=True)
+    arb = kids.start(
+        "arbiter",
+        _py("sitl.arbiter")
+        + ["--count", str(count)]
+        + sc.to_argv()
+        + common
+        + grid
+        + ["--listen", me.address, "--lost-timeout", repr(args.lost_timeout), "--outcome", str(outcome_path)],
+        stdout=subprocess.PIPE,
+        creds=arb_creds,
+    )
+    for i in me.mavs:
+        v, a = _pair_argv(sc, args, i, count, common, grid)
+        kids.start(f"vehicle{i}", v, creds=members[f"vehicle{i}"])
+        kids.start(f"autopilot{i}", a, creds=members[f"autopilot{i}"])
+    lines = _LineReader(arb.stdout)
+    others = ", ".join(f"{h.name} {h.address} MAVs {list(h.mavs)}" for h in plan.hosts if not h.arbiter)
+    print(
+        f"mav-swarm: host {me.name} (arbiter): MAVs {list(me.mavs)}; other hosts: {others}", file=sys.stderr
+    )
+    rc = _watch(kids, arb, lines)
+    outcome = _read_outcome(outcome_path)
+    if rc != 0 or outcome is None:
+        print(f"mav-swarm: the swarm failed (target process exit {rc}); logs in {log_dir}", file=sys.stderr)
+        return 1
+    text = json.dumps(outcome, indent=2) + "\n"
+    if args.outcome:
+        atomic_write_text(Path(args.outcome), text, durable=False)
+    _summary(outcome)
+    if args.json:
+        sys.stdout.write(text)
+    return 0
+
+
+def _wait_members(kids, router, bundle: dict, link_timeout_s: float) -> int:
+    """A non-arbiter host: every pair ends when the arbiter says the episode is over. A link to
+    the arbiter's router that is not up within ``link_timeout_s`` stops this host with one line
+    (a wrong credentials file, or the arbiter host not started)."""
+    deadline = time.monotonic() + link_timeout_s
+    want = bundle["arbiter_zid"]
+    while any(p.poll() is None for p in kids.procs.values()):
+        if deadline is not None:
+            if any(str(z) == want for z in router.info.routers_zid()):
+                deadline = None  # linked: from now on the arbiter's own timeouts hold
+            elif time.monotonic() > deadline:
+                raise UsageError(
+                    f"no link to the arbiter host's router at {bundle['arbiter_address']} for "
+                    f"{link_timeout_s:g} s (not started, unreachable, or another swarm's credentials file)"
+                )
+        time.sleep(0.1)
+    bad = {n: p.returncode for n, p in kids.procs.items() if p.returncode != 0}
+    for name, code in bad.items():
+        print(f"mav-swarm: {name} exited with status {code}", file=sys.stderr)
+    return 1 if bad else 0
