@@ -166,7 +166,7 @@ def add_host_parser(sub) -> None:
 def _pair_argv(
     sc, args, i: int, count: int, common: list[str], grid: list[str]
 ) -> tuple[list[str], list[str]]:
-    from sitl.swarm import _py
+    from sitl.launch import _py
 
     v = (
         _py("sitl.vehicle")
@@ -199,9 +199,9 @@ def cmd_host(args: argparse.Namespace) -> int:
     from autopilot.genome_file import load_genome
     from sitl.credentials import make_swarm_credentials, write_secret_file
     from sitl.grid_file import save_grid
+    from sitl.launch import Children, pick_base_port, ports_taken, warm_swarm_kernels
     from sitl.mavlink_io import zenoh_port_for
     from sitl.scenario_args import scenario_with_genome
-    from sitl.swarm import Children, pick_base_port, ports_taken, warm_swarm_kernels
 
     plan = load_hosts(args.hosts)
     me = plan.host(args.name)
@@ -310,7 +310,7 @@ def cmd_host(args: argparse.Namespace) -> int:
 
 def _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds, members) -> int:
     from maps.files import atomic_write_text
-    from sitl.swarm import _LineReader, _py, _read_outcome, _summary, _watch
+    from sitl.launch import _LineReader, _py, _read_outcome, _summary, _watch
 
     count = plan.count
     outcome_path = log_dir / "outcome.json"

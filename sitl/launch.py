@@ -1,0 +1,240 @@
+"""The launcher's parts shared by ``mav-swarm up`` (``sitl.swarm``) and ``mav-swarm host``
+(``sitl.hosts``): warming the kernels once before the processes start, picking and checking ports,
+the children (started with the launcher's death signal, stopped by process group), and watching
+the target process to its end. Neither launcher imports the other."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from sitl.credentials import pipe_for_child
+from sitl.mavlink_io import (
+    swarm_port_span,
+    zenoh_port_for,
+)
+from sitl.proc import UsageError, child_preexec
+
+STOP_GRACE_S = 3.0
+RECORD_GRACE_S = 30.0  # the target process and the ground station store what they have
+
+
+def warm_swarm_kernels() -> float:
+    """Load every kernel the vehicles, autopilots and target process call, compiling and caching
+    the ones the cache lacks (``maps.jit``: keyed by the sources' digest), for every built-in
+    controller. Returns seconds taken."""
+    from autopilot.controller import BUILT_IN, make_controller
+    from autopilot.main import warm_kernels as warm_autopilot
+    from autopilot.network import layout_for
+    from maps.loader import load_map
+    from sitl.arbiter import warm_kernels as warm_arbiter
+    from sitl.geometry import build_grid
+    from sitl.vehicle import warm_kernels as warm_vehicle
+
+    t0 = time.perf_counter()
+    grid = build_grid(load_map("plain"))  # the argument types are those of every map
+    warm_vehicle(grid, 4)
+    for coop in (False, True):
+        warm_arbiter(grid, 4, coop)
+        lay = layout_for(coop)
+        for name in BUILT_IN:
+            warm_autopilot(
+                make_controller(name, lay.n_in, lay.n_hidden),
+                4,
+                coop,
+                grid.origin_lat_deg,
+                grid.origin_lon_deg,
+                grid.diagonal_m,
+            )
+    return time.perf_counter() - t0
+
+
+def _port_free(port: int, kind: int) -> bool:
+    """Whether the swarm could bind ``port`` now. TCP: probed as a listener with SO_REUSEADDR,
+    as zenoh's router binds it, so that a connection of the last swarm in TIME-WAIT (about a
+    minute after it ended) is not a conflict, while another listener is."""
+    s = socket.socket(socket.AF_INET, kind)
+    try:
+        if kind == socket.SOCK_STREAM:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", port))
+        if kind == socket.SOCK_STREAM:
+            s.listen(1)
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def ports_taken(base: int, count: int, *, gs: bool = True) -> list[int]:
+    """The ports of the swarm's span that are already taken (empty: all free)."""
+    zp = zenoh_port_for(base)
+    busy = []
+    for p in swarm_port_span(base, count, gs=gs):
+        kind = socket.SOCK_STREAM if p == zp else socket.SOCK_DGRAM
+        if not _port_free(p, kind):
+            busy.append(p)
+    return busy
+
+
+def pick_base_port(count: int, tries: int = 200) -> int:
+    rng = random.Random()
+    hi = 60000 - 10 * count - 10
+    for _ in range(tries):
+        base = rng.randrange(20000, hi) // 10 * 10
+        if not ports_taken(base, count):
+            return base
+    raise UsageError("no free range of ports found on 127.0.0.1")
+
+
+# ---------------------------------------------------------------- children
+class Children:
+    """Every process the launcher started, in start order."""
+
+    def __init__(self, log_dir: Path):
+        self.log_dir = log_dir
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs = {}
+
+    def start(self, name: str, argv: list[str], stdout=None, creds=None) -> subprocess.Popen:
+        """Start child ``name``; with ``creds`` it reads them from an inherited pipe (``--secrets-fd``)."""
+        log = open(self.log_dir / f"{name}.log", "wb")
+        self.logs[name] = log
+        fds = ()
+        if creds is not None:
+            fd = pipe_for_child(creds)
+            fds = (fd,)
+            argv = [*argv, "--secrets-fd", str(fd)]
+        try:
+            p = subprocess.Popen(
+                argv,
+                stdin=subprocess.DEVNULL,
+                stdout=stdout if stdout is not None else log,
+                stderr=log,
+                close_fds=True,
+                pass_fds=fds,
+                preexec_fn=child_preexec,
+            )
+        finally:
+            for fd in fds:
+                os.close(fd)
+        self.procs[name] = p
+        return p
+
+    def signal(self, names, sig: int) -> None:
+        for name in names:
+            p = self.procs.get(name)
+            if p is not None and p.poll() is None:
+                try:
+                    p.send_signal(sig)
+                except OSError:
+                    pass
+
+    def wait(self, names, timeout_s: float) -> None:
+        """Wait for these children to exit on their own, at most ``timeout_s`` in all."""
+        deadline = time.monotonic() + timeout_s
+        for name in names:
+            p = self.procs.get(name)
+            if p is None:
+                continue
+            try:
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                return
+
+    def stop_all(self) -> None:
+        self.signal(list(self.procs), signal.SIGTERM)
+        deadline = time.monotonic() + STOP_GRACE_S
+        for p in self.procs.values():
+            left = deadline - time.monotonic()
+            try:
+                p.wait(timeout=max(0.05, left))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for log in self.logs.values():
+            log.close()
+
+
+def _py(module: str) -> list[str]:
+    return [sys.executable, "-m", module]
+
+
+def _read_outcome(path: Path | None) -> dict | None:
+    try:
+        return json.loads(path.read_text()) if path is not None else None
+    except (OSError, ValueError):
+        return None
+
+
+class _LineReader:
+    """Reads the arbiter's stdout in a thread and echoes it to stderr."""
+
+    def __init__(self, stream):
+        self.lines: list[str] = []
+        self.cv = threading.Condition()
+        threading.Thread(target=self._run, args=(stream,), daemon=True).start()
+
+    def _run(self, stream):
+        for raw in stream:
+            line = raw.decode(errors="replace").rstrip()
+            with self.cv:
+                self.lines.append(line)
+                self.cv.notify_all()
+            print(f"mav-swarm: {line}", file=sys.stderr, flush=True)
+
+    def seen(self, text: str) -> bool:
+        with self.cv:
+            return any(text in ln for ln in self.lines)
+
+
+def _watch(kids: Children, arb: subprocess.Popen, lines: _LineReader) -> int:
+    """The arbiter's exit status. A child that fails before the barrier stops the launch (the
+    swarm could never start); after it, a crashed vehicle or autopilot is a fault the swarm
+    flies through (lost, failsafe)."""
+    reported = set()
+    while True:
+        rc = arb.poll()
+        if rc is not None:
+            return rc
+        started = lines.seen("all ready")
+        for name, p in kids.procs.items():
+            code = p.poll()
+            if code is not None and name not in reported and name != "arbiter":
+                reported.add(name)
+                if code != 0:
+                    print(f"mav-swarm: {name} exited with status {code}", file=sys.stderr, flush=True)
+                    _tail(kids.log_dir / f"{name}.log", 2)
+                    if not started:
+                        print("mav-swarm: stopping: the swarm cannot start without it", file=sys.stderr)
+                        return 1
+        time.sleep(0.05)
+
+
+def _tail(path: Path, n: int = 5) -> None:
+    try:
+        for line in path.read_text(errors="replace").splitlines()[-n:]:
+            print(f"  {line}", file=sys.stderr)
+    except OSError:
+        pass
+
+
+def _summary(o: dict) -> None:
+    cut = o.get("interrupted")
+    how = f" (interrupted at step {cut['step']}: {cut['by']})" if cut else ""
+    print(
+        f"mav-swarm: {o['steps']} steps{how}, target {o['target']['state']}, late steps {o.get('late_steps', 0)}",
+        file=sys.stderr,
+    )
+    for m in o["mavs"]:
+        td = f", tag distance {m['tag_distance_m']:.2f} m" if m.get("tag_distance_m") is not None else ""
+        print(f"mav-swarm:   MAV {m['id']}: {m['end_reason']} at step {m['end_step']}{td}", file=sys.stderr)
