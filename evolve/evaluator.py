@@ -90,7 +90,9 @@ def _decide_scratch(n, m_pad, n_in, n_sig):
 
 
 @kernel
-def _episode(grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec, ln, tr_slot, tr):
+def _episode(
+    grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec, ln, tr_slot, tr, ovr, ovr_slot
+):
     """Run one episode in ``st`` (``sitl.state.EpisodeState``, any content) from state 0 to its
     end; returns its steps. ``rules``: the world settings as the kernels read them
     (``sitl.settings.WorldRules``: cooperative, the evader's speed and clearance, the sonar beam,
@@ -98,7 +100,9 @@ def _episode(grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec
     (``autopilot.controller.alloc``); ``dec``: ``Decide`` scratch (no allocation in a kernel);
     ``ln``: the link's messages (``sitl.link_loss.LinkState``, read only with a link impairment on).
     Trace arrays ``tr`` (``sitl.world.TraceArrays``) are written at index ``tr_slot`` when it
-    is >= 0."""
+    is >= 0. ``ovr_slot`` >= 0 (a study's ablation, ``BatchEvaluator.evaluate`` ``sent_override``):
+    at step k each MAV hears the signal rule applied to ``ovr[ovr_slot, k - 1]`` (N, K) in place
+    of what its teammates sent at step k - 1; -1 (always, outside the study): what they sent."""
     n = starts.shape[0]
     lat0 = grid.origin_lat_deg
     lon0 = grid.origin_lon_deg
@@ -190,7 +194,12 @@ def _episode(grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec
                 inp[rows],
             )
             if n_sig:  # what the teammates flying now sent at step k - 1
-                heard_signals(i, sent, flying, xw, yw, rules.signal_range_m, inp[rows], n_base)
+                if ovr_slot >= 0 and k > 0:  # the ablation's stand-in for it (off by default)
+                    heard_signals(
+                        i, ovr[ovr_slot, k - 1], flying, xw, yw, rules.signal_range_m, inp[rows], n_base
+                    )
+                else:
+                    heard_signals(i, sent, flying, xw, yw, rules.signal_range_m, inp[rows], n_base)
             row_mav[rows] = i
             rows += 1
             if tr_slot >= 0:
@@ -210,6 +219,8 @@ def _episode(grid, rules, genome, seed, target_xy, starts, spec, cstate, st, dec
                 ctl.read_signals(spec, cstate, r, sent[i])
                 for c in range(n_sig):
                     sent[i, c] = signal_roundtrip(sent[i, c])
+                    if tr_slot >= 0:
+                        tr.signal[tr_slot, k, i, c] = sent[i, c]
             if command_link:  # the command the vehicle applies (sitl.link_loss): maybe an older one
                 turns[i], tags[i] = command_delivered(rules, seed, k, i, ln, turns[i], tag)
             if tr_slot >= 0:
@@ -245,7 +256,23 @@ def _store_outcome(e, k, st, out):
 
 
 @parallel_kernel
-def _run_batch(grid, rules, genomes, team_of, seeds, targets, starts, spec, n_in, m_pad, out, trace_slot, tr):
+def _run_batch(
+    grid,
+    rules,
+    genomes,
+    team_of,
+    seeds,
+    targets,
+    starts,
+    spec,
+    n_in,
+    m_pad,
+    out,
+    trace_slot,
+    tr,
+    ovr,
+    ovr_slot,
+):
     # Every array an episode writes is allocated here, in the loop body, by calls to jitted
     # functions (one record per episode, never shared between threads); the phase functions
     # run inside _episode and _store_outcome, never in this body (see sitl/state.py, "Why this
@@ -270,6 +297,8 @@ def _run_batch(grid, rules, genomes, team_of, seeds, targets, starts, spec, n_in
             ln,
             trace_slot[e],
             tr,
+            ovr,
+            ovr_slot[e],
         )
         _store_outcome(e, k, st, out)
 
@@ -355,11 +384,20 @@ class BatchEvaluator:
         return t
 
     def evaluate(
-        self, genomes: np.ndarray, seeds, *, targets: np.ndarray | None = None, trace_episodes=()
+        self,
+        genomes: np.ndarray,
+        seeds,
+        *,
+        targets: np.ndarray | None = None,
+        trace_episodes=(),
+        sent_override: np.ndarray | None = None,
     ) -> tuple[EpisodeStats, Trace | None]:
         """Run every team of ``genomes`` (T, G) on every seed of ``seeds`` (tests,): E = T * tests
         episodes, team-major. ``targets`` (tests, 2) overrides the seeds' placements.
-        ``trace_episodes``: episode indices to record step by step (returned Trace, in that order)."""
+        ``trace_episodes``: episode indices to record step by step (returned Trace, in that order).
+        ``sent_override`` (E, MAX_STEPS + 1, N, K), with signals only: what each MAV hears at step
+        k is the signal rule applied to row k - 1 of its episode in place of what its teammates
+        sent (a study's ablation: ``evolve.study.signal_info``); None (the default) changes nothing."""
         genomes = np.ascontiguousarray(np.atleast_2d(genomes), dtype=np.float64)
         if genomes.shape[1] != self.layout.genome_length:
             raise ValueError(
@@ -380,7 +418,19 @@ class BatchEvaluator:
         trace_slot = np.full(e_count, -1, dtype=np.int64)
         for s, e in enumerate(trace_episodes):
             trace_slot[int(e)] = s
-        trace = Trace.empty(len(trace_episodes), n) if len(trace_episodes) else Trace.empty(0, n)
+        n_sig = self.world.signals
+        trace = Trace.empty(len(trace_episodes), n, n_sig)
+        ovr_slot = np.full(e_count, -1, dtype=np.int64)
+        if sent_override is None:
+            ovr = np.zeros((0, 1, n, n_sig))
+        else:
+            ovr = np.ascontiguousarray(sent_override, dtype=np.float64)
+            if n_sig == 0 or ovr.shape != (e_count, MAX_STEPS + 1, n, n_sig):
+                raise ValueError(
+                    f"sent_override has shape {ovr.shape}; {e_count} episodes of {n} MAVs with "
+                    f"{n_sig} signals need {(e_count, MAX_STEPS + 1, n, n_sig)}"
+                )
+            ovr_slot[:] = np.arange(e_count)
         out = Outcomes(
             reason=np.zeros((e_count, n), np.int8),
             end_step=np.zeros((e_count, n), np.int32),
@@ -409,6 +459,8 @@ class BatchEvaluator:
                 out,
                 trace_slot,
                 trace,
+                ovr,
+                ovr_slot,
             )
         finally:
             nb.set_parallel_chunksize(previous)

@@ -40,6 +40,7 @@ def _command_modules() -> tuple:
         replay_cmd,
         reproduce_cmd,
         runs_cmd,
+        signals_cmd,
         view_cmd,
         warm_cmd,
     )
@@ -56,6 +57,7 @@ def _command_modules() -> tuple:
         reproduce_cmd,
         runs_cmd,
         reality_gap_cmd,
+        signals_cmd,
         view_cmd,
         keygen_cmd,
     )

@@ -8,7 +8,9 @@ on the recording's default timeline too: the whole path flown, each MAV where it
 
 Labels: each MAV's point carries "MAV id" (and its end reason on its last row); an ended MAV's
 label is switched off one step after its end, so that MAVs ended at the same spot (a capture)
-leave their dimmed points but no pile of labels there.
+leave their dimmed points but no pile of labels there. With signals (a trace whose ``signal``
+field has K >= 1 channels) each MAV's label also shows what it sent at that step ("MAV 0: 0.42"),
+and ``signals/mav{id}/c{c}`` plots each channel.
 """
 
 from __future__ import annotations
@@ -102,6 +104,7 @@ class Flight:
         self.end_step = end_step
         self.end_reason = end_reason
         self.tag_distance = tag_distance
+        self.n_signals = int(trace.signal.shape[-1])  # K signal channels (0: none)
 
     @classmethod
     def from_trace(
@@ -168,6 +171,9 @@ def log_flight(
 
         colors = np.tile(color, (end + 1, 1))
         labels = [f"MAV {mid}"] * (end + 1)
+        sent = tr.signal[s, :end, i]  # (end, K): what it sent at each step it flew
+        if flight.n_signals:
+            labels[:end] = [f"MAV {mid}: " + ", ".join(f"{v:.2f}" for v in row) for row in sent]
         if flight.end_reason[i] != FLYING:
             colors[-1] = _dim(color)
             labels[-1] = f"MAV {mid}: {END_REASON_NAMES[flight.end_reason[i]]}"
@@ -207,6 +213,11 @@ def log_flight(
             entity = f"{prefix}mav/{mid}/sonar/{ray}"
             rec.log(entity, rr.SeriesLines(colors=RAY_PLOT_COLORS[r], names=f"{ray} (m)"), static=True)
             rec.send_columns(entity, indexes=idx(ks[:-1]), columns=rr.Scalars.columns(scalars=sensed_m[:, r]))
+
+        for c in range(flight.n_signals if end > 0 else 0):
+            entity = f"{prefix}signals/mav{mid}/c{c}"
+            rec.log(entity, rr.SeriesLines(colors=color, names=f"MAV {mid} c{c}"), static=True)
+            rec.send_columns(entity, indexes=idx(ks[:-1]), columns=rr.Scalars.columns(scalars=sent[:, c]))
 
         energy = np.subtract.accumulate(np.r_[ENERGY_START, np.full(end, ENERGY_PER_STEP)])
         rec.log(f"{prefix}mav/{mid}/energy", rr.SeriesLines(colors=color, names=f"MAV {mid}"), static=True)
@@ -324,11 +335,18 @@ def log_map(rec: rr.RecordingStream, prefix: str, m: MapData) -> None:
 
 
 def flight_container(
-    prefix: str, mav_ids: Sequence[int], m: MapData, *, name: str = "flight", side_panel: str = "full"
+    prefix: str,
+    mav_ids: Sequence[int],
+    m: MapData,
+    *,
+    name: str = "flight",
+    side_panel: str = "full",
+    signals: int = 0,
 ) -> rrb.Container:
     """The layout of one flight: the map view (y-up via the world transform, trails revealed
     up to the time cursor on every timeline), and beside it energy ("full" only), each MAV's
-    sonar ranges (one tab per MAV), events and the outcome."""
+    sonar ranges (one tab per MAV), the signals sent (with ``signals`` >= 1 channels), events
+    and the outcome."""
     origin = prefix.rstrip("/") or "/"
     reveal = rrb.VisibleTimeRanges(
         [
@@ -364,6 +382,13 @@ def flight_container(
         rrb.TextLogView(origin=f"{prefix}events", name="events"),
         rrb.TextDocumentView(origin=f"{prefix}outcome", name="outcome"),
     ]
+    if signals:
+        side.insert(
+            1,
+            rrb.TimeSeriesView(
+                origin=f"{prefix}signals", name="signals sent", axis_y=rrb.ScalarAxis(range=(0.0, 1.0))
+            ),
+        )
     if side_panel == "full":
         # One rule per MAV: rerun's entity queries know no wildcard but a trailing /**.
         energy = [f"+ $origin/{mid}/energy" for mid in mav_ids]

@@ -418,10 +418,13 @@ def _write_records(rec: Path, outcome: dict, trace_npz: bytes) -> None:
     from evolve.evaluator import Trace
     from ground_station.recording import write_flight_rrd
     from maps.loader import load_map
-    from sitl.world import TRACE_FIELDS
+    from sitl.world import SIGNAL_TRACE_FIELDS, TRACE_FIELDS
 
     with np.load(io.BytesIO(trace_npz), allow_pickle=False) as z:
-        fields = {f: z[f][None] for f in TRACE_FIELDS}
+        # A world without signals leaves their fields out (sitl.arbiter): none, an empty last axis.
+        fields = {f: z[f][None] for f in TRACE_FIELDS if f in z or f not in SIGNAL_TRACE_FIELDS}
+        for f in SIGNAL_TRACE_FIELDS:
+            fields.setdefault(f, np.zeros((*fields["reason"].shape, 0)))
         map_spec = str(z["map"])
     try:
         write_flight_rrd(rec / "flight.rrd", load_map(map_spec), Trace(**fields), 0, outcome)

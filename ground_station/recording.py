@@ -36,6 +36,10 @@ flight inside an evolution file):
     P world/target             Points2D, one row per state 0..steps, coloured by target state
     P events                   TextLog: each MAV's end (reason, step, tag distance) at its
                                end_step, and each target-state transition at the state it happens
+    P signals/mav{id}/c{c}     Scalars, rows 0..end_step-1, only with signals (K >= 1 channels):
+                               what the MAV sent on channel c at step k (in [0, 1], wire
+                               precision), one plot for the team; its world/mav/{id} labels
+                               then read "MAV id: v0[, v1]" at each step it flew
     P mav/{id}/energy          Scalars, one row per state 0..end_step (energy left)
     P mav/{id}/sonar/{ray}     Scalars, rows 0..end_step-1, ray = left | front | right: the range
                                sensed, metres (SONAR_RANGE_M when nothing is in range), plotted
@@ -160,7 +164,7 @@ def write_flight_rrd(
     rec = new_stream(f"{APP_PREFIX} flight {name}", rid)
     try:
         blueprint = rrb.Blueprint(
-            flight_container("", flight.mav_ids, map_data),
+            flight_container("", flight.mav_ids, map_data, signals=flight.n_signals),
             rrb.TimePanel(timeline="step"),
             collapse_panels=False,
         )
@@ -227,6 +231,7 @@ class EvolutionRecorder:
         self._fields: dict[str, str | None] = {}  # field -> entity path (None: not logged)
         self._quantities: list[str] = []  # in first-logged order
         self._flights: dict[int, list[int]] = {}  # generation -> the flight's MAV ids
+        self._signals = 0  # signal channels of the flights (the run's world: one K for all)
 
     def log_generation(self, generation: int, row: Mapping[str, Any]) -> None:
         """Log each numeric field of ``row`` (bools as 0/1; strings, None, the 'generation' key
@@ -258,6 +263,7 @@ class EvolutionRecorder:
         flight = Flight.from_trace(trace, slot, outcome, self.mav_ids)
         log_flight(rec, _flight_prefix(gen), self.map_data, flight, outcome, generation=gen)
         self._flights[gen] = flight.mav_ids
+        self._signals = flight.n_signals
 
     def close(self) -> None:
         """Send the blueprint, flush and finalise the file. Safe to call twice."""
@@ -308,7 +314,14 @@ class EvolutionRecorder:
         if not self._flights:
             return rrb.Horizontal(curves)
         tabs = [
-            flight_container(_flight_prefix(g), ids, self.map_data, name=f"gen {g}", side_panel="compact")
+            flight_container(
+                _flight_prefix(g),
+                ids,
+                self.map_data,
+                name=f"gen {g}",
+                side_panel="compact",
+                signals=self._signals,
+            )
             for g, ids in sorted(self._flights.items())
         ]
         return rrb.Horizontal(curves, rrb.Tabs(*tabs, active_tab=len(tabs) - 1), column_shares=[1, 2])

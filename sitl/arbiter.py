@@ -20,6 +20,11 @@ In real time (``--realtime``) state k is published at t0 + k·STEP_S/speedup; a 
 when a vehicle held its last command (its autopilot was late) or the step's moves came after
 the next step was due.
 
+With signals on (``world.signals`` >= 1) it also listens, read-only, to the autopilots' signals
+(``<prefix>/signal/*``, ``sitl.signal_msg``): it never relays them (the autopilots hear one
+another through the router, not through it), it only records each step's values into the trace's
+``signal`` field, so that the swarm's recording shows what was sent.
+
 After each step it publishes the step's trace row (``sitl.bus.TraceRowMsg``) for a recorder. At
 the end it writes the outcome (``sitl.outcome.outcome_dict`` with ``lost`` end reasons and
 ``late_steps``) and the per-step trace (.npz, the fields of ``evolve.evaluator.Trace`` for one
@@ -63,10 +68,22 @@ from sitl.scenario import default_starts
 from sitl.scenario_args import add_scenario_args, scenario_from_args
 from sitl.sensors import gps_fix_m
 from sitl.settings import WorldSettings
+from sitl.signal_msg import SignalLog
 from sitl.state import episode_state
-from sitl.world import end_flights, initial_state, resolve_step, trace_arrays, trace_state
+from sitl.world import (
+    SIGNAL_TRACE_FIELDS,
+    end_flights,
+    initial_state,
+    resolve_step,
+    trace_arrays,
+    trace_state,
+)
 
 FINAL_LINGER_S = 0.3
+# At the end, the signals of the last steps may still be on their way (they do not pass the
+# barrier: an autopilot sends its signal before its command, but on another link): this long at
+# most is waited for the missing ones before the trace is written without them.
+SIGNAL_DRAIN_S = 2.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -190,8 +207,17 @@ class Arbiter:
         for i in range(n):  # each MAV's GPS fix of state 0 (sitl.sensors; its vehicle sends the later ones)
             fix = gps_fix_m(self.rules, self.seed, 0, i, self.x[i], self.y[i])
             self.lat_e7[i], self.lon_e7[i] = metres_to_e7(*fix, self.lat0, self.lon0)
-        self._tr1 = trace_arrays(1, n)  # the one trace schema, as the evaluator's Trace of one episode
-        self.tr = {name: a[0] for name, a in self._tr1._asdict().items()}
+        self.n_sig = self.world.signals
+        # The one trace schema, as the evaluator's Trace of one episode.
+        self._tr1 = trace_arrays(1, n, self.n_sig)
+        self.tr = {  # without signals, the keys (and bytes) of trace.npz before there were signals
+            name: a[0]
+            for name, a in self._tr1._asdict().items()
+            if self.n_sig or name not in SIGNAL_TRACE_FIELDS
+        }
+        self.signals = (  # the autopilots' signals, listened to (module docstring)
+            SignalLog(args.prefix, self.tr["signal"], self.max_steps) if self.n_sig else None
+        )
         self.tr["late"] = np.zeros(MAX_STEPS + 1, np.bool_)  # step k was late (real time): a command was held
         self.late_steps = 0
         self.failsafe: dict[int, int] = {}
@@ -207,6 +233,8 @@ class Arbiter:
         ready = [keys.ready_of(role, i) for i in range(n) for role in ("vehicle", "autopilot")]
         for key in (*ready, keys.ready_of("gs", 0), *(keys.move(i) for i in range(n)), keys.final_ack):
             self.bus.subscribe(key)
+        if self.n_sig:  # listen only (module docstring): the autopilots' signals into the trace
+            self.bus.subscribe(keys.signal_all)
         for key in (keys.state, keys.broadcast, keys.trace, keys.final):
             self.bus.declare(key)
         print(
@@ -330,6 +358,8 @@ class Arbiter:
             if item is None:
                 continue
             key, payload = item
+            if self.take_signal(key, payload):
+                continue
             if not key.startswith(self.bus.keys.prefix + "/move/"):
                 continue  # a late ready or final_ack
             mv = MoveMsg.unpack(payload)
@@ -357,6 +387,22 @@ class Arbiter:
             )
         return moves
 
+    def take_signal(self, key: str, payload: bytes) -> bool:
+        """A signal message into the trace (``sitl.signal_msg.SignalLog``); True when ``key`` was one."""
+        if self.signals is None:
+            return False
+        taken = self.signals.take(key, payload)
+        self.refused += taken is False
+        return taken is not None
+
+    def drain_signals(self) -> None:
+        """Wait (at most ``SIGNAL_DRAIN_S``) for the signals still missing of the steps resolved."""
+        deadline = time.monotonic() + SIGNAL_DRAIN_S
+        while self.signals is not None and self.signals.missing(self.k) and time.monotonic() < deadline:
+            item = self.bus.get(max(deadline - time.monotonic(), 0.0))
+            if item is not None:
+                self.take_signal(*item)
+
     def step(self) -> bool:
         """Run step k (phases 4-6 here, 2-3 in the vehicles), record state k + 1 and publish its
         trace row; True when the episode is over. Only the wait for the moves can be interrupted:
@@ -379,6 +425,8 @@ class Arbiter:
         st.y0_m[:] = st.y_m
         for i, mv in moves.items():
             st.moved[i] = True
+            if self.signals is not None:
+                self.signals.moved[k, i] = True
             self.x[i], self.y[i], self.heading[i], self.energy[i] = mv.x_m, mv.y_m, mv.heading_rad, mv.energy
             self.reason[i], self.end_step[i] = mv.reason, mv.end_step
             st.tag_fired[i] = bool(mv.flags & MOVE_TAG)
@@ -437,6 +485,7 @@ class Arbiter:
         if interrupted is not None:  # flights still going end as 'flying' at the last state reached
             end_flights(self.k, self.st)
         self.publish_state(over=True)
+        self.drain_signals()
         outcome = self.outcome(wall)
         if interrupted is not None:
             outcome["interrupted"] = {"step": int(self.k), "by": interrupted}

@@ -25,7 +25,9 @@ Keys, under a per-swarm prefix (``mavswarm/<id>``), so two swarms can share a ro
                                              own broadcast position (degE7) and flying flag
   <p>/move/<i>       vehicle i -> arbiter    what vehicle i did in step k (phases 2-3)
   <p>/signal/<i>     autopilot i -> autopilots  its signals of step k (``sitl.signal_msg``),
-                                             with world.signals >= 1; never relayed by the arbiter
+                                             with world.signals >= 1; never relayed by the arbiter,
+                                             which only listens (its router's own subscriber: no
+                                             member grant) to record them in its trace
   <p>/trace          arbiter -> ground station  each resolved step: what step k sensed and
                                              decided and state k + 1 (``TraceRowMsg``), so that a
                                              recorder keeps the flight if the arbiter dies

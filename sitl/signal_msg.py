@@ -11,6 +11,9 @@ each already at wire precision (``maps.wire.signal_roundtrip``: one of 256 level
 ``check`` says what is wrong with one whose values cannot be: another instance than its key's,
 the wrong number of channels, a step outside the window the receiver expects, a value that is
 not finite, outside [0, 1] or off the wire's levels (the batch world could never have sent it).
+
+``SignalLog`` is what a listener that never relays them (the arbiter, which records them into its
+trace) keeps of the signals: each step's values per autopilot, checked, once.
 """
 
 from __future__ import annotations
@@ -63,3 +66,35 @@ class SignalMsg:
             if signal_roundtrip(v) != v:
                 return "a signal off the wire's levels"
         return None
+
+
+class SignalLog:
+    """The signals of a swarm of N autopilots with K channels, as a listener records them:
+    ``values`` (T, N, K) row k holds what each autopilot sent at step k (0 until heard); ``moved``
+    (T, N) is the listener's to fill: vehicle i moved at step k, so its autopilot sent a signal."""
+
+    def __init__(self, prefix: str, values: np.ndarray, max_steps: int):
+        self.key_head = f"{prefix}/signal/"
+        self.values = values
+        self.max_steps = int(max_steps)
+        self.seen = np.zeros(values.shape[:2], np.bool_)
+        self.moved = np.zeros(values.shape[:2], np.bool_)
+
+    def take(self, key: str, payload: bytes) -> bool | None:
+        """None: ``key`` is no signal key; True: recorded; False: refused (garbage, another's key,
+        a step outside the episode, a second signal of a step)."""
+        if not key.startswith(self.key_head):
+            return None
+        n, n_sig = self.values.shape[1], self.values.shape[2]
+        m = SignalMsg.unpack(payload)
+        if m is None or key != f"{self.key_head}{m.i}" or not 0 <= m.i < n:
+            return False
+        if m.check(m.i, n_sig, 0, self.max_steps - 1) is not None or self.seen[m.k, m.i]:
+            return False
+        self.values[m.k, m.i] = m.values
+        self.seen[m.k, m.i] = True
+        return True
+
+    def missing(self, steps: int) -> bool:
+        """Whether a signal of steps 0 .. ``steps`` - 1 of a vehicle that moved is not yet heard."""
+        return bool(np.any(self.moved[:steps] & ~self.seen[:steps]))

@@ -392,17 +392,23 @@ class TraceArrays(NamedTuple):
     tag: np.ndarray  # (S, T, N) bool: the tag fired at step k (after the tag trigger)
     target_m: np.ndarray  # (S, T, 2)
     target_state: np.ndarray  # (S, T) int8
+    signal: np.ndarray  # (S, T, N, K): the signals sent at step k, at wire precision (K = 0: none)
 
     @classmethod
-    def empty(cls, episodes: int, n: int) -> "TraceArrays":
-        return trace_arrays(episodes, n)
+    def empty(cls, episodes: int, n: int, signals: int = 0) -> "TraceArrays":
+        return trace_arrays(episodes, n, signals)
 
 
-def trace_arrays(episodes: int, n: int) -> TraceArrays:
+# Trace fields that exist only with signals on: a file of a world without them (the arbiter's
+# trace.npz) leaves them out, so that its bytes and keys are those of a world before signals.
+SIGNAL_TRACE_FIELDS = ("signal",)
+
+
+def trace_arrays(episodes: int, n: int, signals: int = 0) -> TraceArrays:
     """Zeroed per-step record of ``episodes`` episodes of N MAVs: the one trace schema (the
     evaluator's ``Trace``, the arbiter's trace.npz, the ground station's record). State slots
     k = 0..steps hold state k (``trace_state``); step slots k = 0..steps-1 hold what was sensed
-    and decided at step k."""
+    and decided at step k; ``signals`` = K channels of ``signal`` (0: an empty last axis)."""
     s, t = episodes, MAX_STEPS + 1
     return TraceArrays(
         pos_m=np.zeros((s, t, n, 2)),
@@ -413,6 +419,7 @@ def trace_arrays(episodes: int, n: int) -> TraceArrays:
         tag=np.zeros((s, t, n), np.bool_),
         target_m=np.zeros((s, t, 2)),
         target_state=np.zeros((s, t), np.int8),
+        signal=np.zeros((s, t, n, int(signals))),
     )
 
 
