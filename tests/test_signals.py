@@ -31,10 +31,15 @@ from tests.signal_controller import Counter, sent_value, steering
 PLAIN = load_map("plain")
 
 
+def _world(signals: int, cooperative: bool = False, **keys) -> WorldSettings:
+    return WorldSettings.of(PLAIN, cooperative=cooperative, signals=signals, **keys)
+
+
 def _fly(signals: int, cooperative: bool = False, **keys):
-    world = WorldSettings.of(PLAIN, cooperative=cooperative, signals=signals, **keys)
     base = 9 if cooperative else 7
-    ev = BatchEvaluator(world, controller=Counter(base + signals, 1, 2 + signals))
+    ev = BatchEvaluator(
+        _world(signals, cooperative, **keys), controller=Counter(base + signals, 1, 2 + signals)
+    )
     stats, tr = ev.evaluate(np.zeros((1, 1)), np.array([3]), trace_episodes=[0])
     return int(stats.steps[0]), tr
 
@@ -80,15 +85,28 @@ def test_each_teammate_hears_the_step_before(signals, cooperative):
     checked, silent = _check_turns(steps, tr, signals)
     assert steps > 20 and checked > 4 * 20 and silent >= 4  # step 0, and a MAV flying alone
     assert len({float(tr.turn_rad[0, t, 0]) for t in range(1, 20)}) > 10  # the heard value changes
+    # The trace records what each MAV sent at each step it flew (the recordings show it).
+    assert tr.signal.shape == (1, tr.reason.shape[1], 4, signals)
+    for t in range(steps):
+        for i in np.flatnonzero(tr.reason[0, t] == FLYING):
+            assert tr.signal[0, t, i].tolist() == [sent_value(t, i, c) for c in range(signals)], (t, i)
 
 
 def test_out_of_range_teammates_are_not_heard():
     """With signal_range_m 60 m a teammate is heard only when near (the MAVs start at the map's
     corners, farther apart): silence at first, then the near teammates' values; with a range
     past the map's diagonal, the unlimited channel's flight."""
+    from evolve.study.signal_info import samples
+
     steps, tr = _fly(1, signal_range_m=60.0)
     checked, silent = _check_turns(steps, tr, 1, 60.0)
     assert 4 < silent < checked
+    # The signals study's reading of what each MAV heard (from the trace) is the rule's.
+    got = samples(_world(1, signal_range_m=60.0), tr, np.array([steps]), np.array([3]))
+    want = [
+        _heard(tr, t, i, 1, 60.0) for t in range(1, steps) for i in np.flatnonzero(tr.reason[0, t] == FLYING)
+    ]
+    assert got.heard.tolist() == want and got.sent.shape[0] == checked
     far, tr_far = _fly(1, signal_range_m=PLAIN.diagonal_m + 1.0)
     unlimited, tr_unl = _fly(1)
     assert far == unlimited and np.array_equal(tr_far.turn_rad, tr_unl.turn_rad)

@@ -71,16 +71,19 @@ def signal_seeds(tests: int, episodes: int) -> np.ndarray:
 
 
 def quantile_edges(values: np.ndarray, bins: int = SIGNAL_BINS) -> np.ndarray:
-    """The inner bin edges of ``values``: its 1/bins, 2/bins, ... quantiles, ties dropped."""
+    """The inner bin edges of ``values``: its 1/bins, 2/bins, ... quantiles (values that occur:
+    the inverted CDF), ties and the largest value dropped (a bin above it would stay empty)."""
     v = np.asarray(values, np.float64)
     if v.size == 0:
         return np.zeros(0)
-    return np.unique(np.quantile(v, np.arange(1, bins) / bins))
+    edges = np.unique(np.quantile(v, np.arange(1, bins) / bins, method="inverted_cdf"))
+    return edges[edges < v.max()]
 
 
 def signal_bin(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """Bin of each value: how many inner ``edges`` are <= it (0 .. len(edges))."""
-    return np.searchsorted(np.asarray(edges), np.asarray(values), side="right").astype(np.int64)
+    """Bin of each value: how many inner ``edges`` lie below it (0 .. len(edges)); bin b holds
+    (edges[b - 1], edges[b]]."""
+    return np.searchsorted(np.asarray(edges), np.asarray(values), side="left").astype(np.int64)
 
 
 def turn_bin(turn_rad: np.ndarray) -> np.ndarray:
@@ -115,7 +118,7 @@ def permutation_test(
     observed = mutual_information_bits(x, y)
     null = np.empty(int(shuffles))
     for s in range(int(shuffles)):
-        order = np.lexsort((rng.random(x.size), groups))  # a random order inside each group
+        order = np.argsort(groups + rng.random(x.size))  # a random order inside each group
         null[s] = mutual_information_bits(x[order], y)
     return {
         "mi_bits": observed,
