@@ -11,7 +11,8 @@ rising tag trigger (from the genome file) with a tag output high from step 0, wh
 after it has been low; a sonar beam (``--sonar-beam-deg``), which the vehicles apply to what
 they sense; the evader's clearance from walls (``--evader-clearance-m``), which the arbiter
 applies when it moves the target; one signal channel heard within 80 m (``autopilot.signals``),
-which the autopilots carry over the bus.
+which the autopilots carry over the bus and the arbiter records (its trace.npz and flight.rrd
+hold what the batch world's MAVs sent).
 Plus genomes of a small evolution made by the test on the downtown map, where the sonar sees
 buildings: a capture with a fixed target, and an evader episode with a building death and tags."""
 
@@ -244,7 +245,14 @@ def test_lockstep_swarm_equals_batch_signals(tmp_path):
         for g in (genome, deaf)
     ]
     assert ref[0]["mavs"] != ref[1]["mavs"]
-    _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path, impair=keys)
+    rec, trace = _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path, impair=keys)
+    # The swarm's flight.rrd plots each MAV's signals (ground_station.recording): the batch's.
+    from tests.test_recording import Rrd
+
+    rrd = Rrd(rec / "flight.rrd")
+    for i, m in enumerate(ref[0]["mavs"]):
+        got = [v[0] for v in rrd.sorted_by_step(f"signals/mav{i}/c0", "Scalars:scalars")]
+        assert got == trace.signal[0, : m["end_step"], i, 0].tolist() and got
 
 
 def test_lockstep_swarm_flies_a_controller_defined_only_in_tests(tmp_path):
@@ -379,3 +387,11 @@ def _check_parity(
                 )
     assert (rec / "flight.rrd").stat().st_size > 0
     assert np.isfinite(got["target"]["position_m"]).all()
+    # The arbiter's trace: with signals, what it heard of the autopilots (it listens, never
+    # relays) is what the batch world's MAVs sent; without, the keys of a trace before signals.
+    n_sig, steps = impair.get("signals", 0), ref["steps"]
+    with np.load(rec / "logs" / "trace.npz") as z:
+        assert ("signal" in z.files) == bool(n_sig)
+        if n_sig:
+            assert np.array_equal(z["signal"][:steps], trace.signal[0, :steps])
+    return rec, trace

@@ -167,7 +167,7 @@ def panels(data: dict[str, Any]) -> list[Panel]:
         )
         info.series.append(
             Series(
-                label=f"{label} null 95th pct",
+                label=f"{label} null p95",
                 x=x4,
                 y=np.array([ch[k]["null_p95_bits"] for k, _ in MEASURES]),
                 color=color,
