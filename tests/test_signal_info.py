@@ -178,3 +178,22 @@ def test_bad_input_is_one_line_naming_the_path(run, tmp_path, capsys):
     assert main(["signals", "--out", str(tmp_path / "o"), "--render-only"]) == 2
     assert str(tmp_path / "o" / "signals.json") in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_mav_gs_replay_records_the_signals(run, tmp_path):
+    """``mav-gs replay RUN_DIR/best_ever.npz --record DIR``: a genome with a signal channel flies
+    with it, and DIR/flight.rrd plots each MAV's signals (what the batch trace says it sent)."""
+    from autopilot.genome_file import load_genome
+    from tests.test_recording import Rrd
+
+    rec = tmp_path / "rec"
+    assert main(["replay", str(run / rd.BEST_EVER_FILE), "--seed", "3", "--record", str(rec)]) == 0
+    gf = load_genome(run / rd.BEST_EVER_FILE)
+    world = WorldSettings.of(PLAIN, cooperative=True, signals=1)
+    stats, tr = BatchEvaluator(world, n_hidden=gf.layout.n_hidden).evaluate(
+        gf.genome[None, :], [3], trace_episodes=[0]
+    )
+    rrd = Rrd(rec / "flight.rrd")
+    for i in range(4):
+        got = [v[0] for v in rrd.sorted_by_step(f"signals/mav{i}/c0", "Scalars:scalars")]
+        assert got == tr.signal[0, : int(stats.end_step[0, i]), i, 0].tolist()
