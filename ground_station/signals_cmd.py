@@ -33,8 +33,6 @@ def signal_runs(words: list[str]) -> list[Path]:
 
     runs = resolve_runs(words)
     for d in runs:
-        if not (d / rd.BEST_EVER_FILE).is_file():
-            raise UserError(f"{d}: no {rd.BEST_EVER_FILE} (is the run finished?)")
         try:
             cfg = rd.read_run_config(d)
         except (rd.RunDirError, OSError, ValueError) as exc:
@@ -43,6 +41,8 @@ def signal_runs(words: list[str]) -> list[Path]:
             raise UserError(
                 f"{d}: experiment {cfg.name} has no signals (world.signals = 0): nothing for mav-gs signals to study"
             )
+        if not (d / rd.BEST_EVER_FILE).is_file():
+            raise UserError(f"{d}: no {rd.BEST_EVER_FILE} (is the run finished?)")
     return runs
 
 

@@ -228,12 +228,14 @@ def shuffled_sent(trace, steps: np.ndarray, rng: np.random.Generator) -> np.ndar
     """(E, T, N, K) stand-ins for what was sent: per episode and MAV, the intact episode's sent
     sequence over the L steps it flew, permuted; row t is that permutation's entry t mod L (an
     ablated episode may outlast the intact one), zeros for a MAV that never flew a step."""
+    from sitl.params import FLYING
+
     e_count, t_count, n, _ = trace.signal.shape
     out = np.zeros_like(trace.signal)
     t = np.arange(t_count)
     for e in range(e_count):
         for i in range(n):
-            flown = int(np.sum(trace.reason[e, : steps[e], i] == 0))  # FLYING = 0 at each step it flew
+            flown = int(np.sum(trace.reason[e, : steps[e], i] == FLYING))  # the steps it flew: 0 .. flown - 1
             if flown:
                 perm = rng.permutation(flown)
                 out[e, :, i] = trace.signal[e, perm[t % flown], i]
@@ -264,9 +266,8 @@ def fly_run(
     """One run's best-ever team: the information its signals carry and the ablation."""
     from autopilot.genome_file import load_genome
     from evolve.generation import build_parts
-    from sitl.params import CAPTURED, FLYING
+    from sitl.params import CAPTURED
 
-    assert FLYING == 0  # shuffled_sent counts the steps flown as reason == 0
     run_dir = Path(run_dir)
     cfg = rd.read_run_config(run_dir)
     seed = rd.run_seed_of(run_dir)
