@@ -1,5 +1,5 @@
 """Signals between MAVs (``autopilot.signals``, docs/MODEL.md "Signals"): the channel by hand with a
-scripted controller defined only in tests (``tests.signal_controller``: each MAV sends its step
+scripted controller defined only in tests (``tests.plugin_controller:Counter``: each MAV sends its step
 count, and each teammate hears at step t what was sent at step t - 1, the strongest of the
 teammates flying, none of its own); a range limit; the wire precision; genome files and the
 settings that carry K; the signal message's checks. The default (no signals) is the parity
@@ -26,7 +26,7 @@ from maps.wire import (
 )
 from sitl.params import FLYING
 from sitl.settings import WorldSettings
-from tests.signal_controller import Counter, sent_value, steering
+from tests.plugin_controller import Counter, sent_value, steering
 
 PLAIN = load_map("plain")
 
