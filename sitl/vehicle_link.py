@@ -29,12 +29,13 @@ autopilot socket first, until it is empty (at most AUTOPILOT_POLL_DATAGRAMS), th
 socket for at most TOOLS_POLL_DATAGRAMS datagrams or TOOLS_POLL_S seconds, leaving the rest in
 the kernel's buffer for the next poll, so no ground station or tool traffic makes the
 autopilot's command wait for more than one such budget. Answers to requests are rate-limited
-per peer (``AnswerBudget``). Commands whose fields are non-finite or out of range are refused
-and counted (``bad_commands``), never applied.
+per peer (``sitl.vehicle_peers.AnswerBudget``). Commands whose fields are non-finite or out of
+range are refused and counted (``bad_commands``), never applied.
 
-Message rates are counted in simulated steps (``sitl.mavlink_io.steps_for_interval_us``): a
-message with interval n is sent with state k when k % n == 0; nothing is sent faster than once
-a step, because the world has one state per step.
+Its parts: ``sitl.vehicle_peers`` (a peer's link, its answer budget, the counters, the sockets),
+``sitl.vehicle_telemetry`` (what each message reports, at which default rate in simulated steps)
+and ``sitl.vehicle_requests`` (the answers to requests). This module owns the sockets' reading
+and sending: which peer gets what, and which frames are accepted, refused or answered.
 """
 
 from __future__ import annotations
@@ -42,7 +43,6 @@ from __future__ import annotations
 import math
 import socket
 import time
-from dataclasses import dataclass, field
 
 import pymavlink.dialects.v20.common as mavdef
 
@@ -52,7 +52,6 @@ from sitl.mavlink_io import (
     MAX_BODY_YAW_RATE_RAD_S,
     MSGS,
     MSGS_BY_ID,
-    STEPS_PER_SECOND,
     VEHICLE_COMPID,
     Encoder,
     Frame,
@@ -62,61 +61,27 @@ from sitl.mavlink_io import (
     pack_datagrams,
     pack_payload,
     parse_datagram,
-    steps_for_interval_us,
     unpack_payload,
 )
-from sitl.params import (
-    ENERGY_PER_STEP,
-    ENERGY_START,
-    MAX_STEPS,
-    MAX_TURN_RAD,
-    SONAR_OFFSETS_RAD,
-    SONAR_RANGE_CM,
-    SPEED_M_S,
-    STEP_LENGTH_M,
-    STEP_S,
+from sitl.params import MAX_STEPS
+from sitl.vehicle_peers import LinkCounters, Peer, udp_socket
+from sitl.vehicle_requests import (
+    ANSWERED,
+    COMMAND_PARAMS_READ,
+    command_result,
+    data_stream,
+    ftp_nak,
+    param_value,
+    vehicle_params,
 )
-
-ALTITUDE_M = 20.0  # flight altitude above the (flat, 0 m MSL) ground: the world is 2-D
-GRAVITY_M_S2 = 9.80665
-SIM_EPOCH_UNIX_US = 1230768000 * 1_000_000  # simulated wall clock: 2009-01-01T00:00:00Z + sim time
-FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 255  # 0.1.0 release
-
-# Default intervals in steps. The autopilot link carries what the network reads, every step.
-AUTOPILOT_RATES = {"HEARTBEAT": STEPS_PER_SECOND, "GLOBAL_POSITION_INT": 1, "DISTANCE_SENSOR": 1}
-STATUS_MSGS = ("HEARTBEAT", "SYS_STATUS", "BATTERY_STATUS", "SYSTEM_TIME")
-GS_RATES = {
-    "HEARTBEAT": STEPS_PER_SECOND,
-    "SYS_STATUS": STEPS_PER_SECOND,
-    "BATTERY_STATUS": STEPS_PER_SECOND,
-    "SYSTEM_TIME": STEPS_PER_SECOND,
-    "GPS_RAW_INT": 1,
-    "GLOBAL_POSITION_INT": 1,
-    "ATTITUDE": 1,
-    "VFR_HUD": 1,
-    "DISTANCE_SENSOR": 1,
-}
-TELEMETRY_MSGS = (
-    "HEARTBEAT",
-    "SYS_STATUS",
-    "BATTERY_STATUS",
-    "SYSTEM_TIME",
-    "GPS_RAW_INT",
-    "GLOBAL_POSITION_INT",
-    "ATTITUDE",
-    "VFR_HUD",
-    "DISTANCE_SENSOR",
+from sitl.vehicle_telemetry import (
+    AUTOPILOT_RATES,
+    GS_RATES,
+    STATUS_MSGS,
+    TELEMETRY_MSGS,
+    Snapshot,
+    telemetry_payloads,
 )
-# REQUEST_DATA_STREAM groups (ArduPilot's grouping).
-DATA_STREAMS = {
-    mavdef.MAV_DATA_STREAM_RAW_SENSORS: (),
-    mavdef.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT"),
-    mavdef.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT",),
-    mavdef.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
-    mavdef.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
-    mavdef.MAV_DATA_STREAM_EXTRA3: ("BATTERY_STATUS", "SYSTEM_TIME", "DISTANCE_SENSOR"),
-}
-
 
 # Poll budgets (see the module docstring). The autopilot sends one datagram a step (two with a
 # tag, a few more on repeats), so its budget only guards against a squatter on its port: 16
@@ -126,137 +91,6 @@ DATA_STREAMS = {
 AUTOPILOT_POLL_DATAGRAMS = 16
 TOOLS_POLL_DATAGRAMS = 32
 TOOLS_POLL_S = 0.002  # wall-clock s of tools' traffic per poll
-
-# Answers per peer: a token bucket of answer frames over wall time (it protects the process's CPU
-# and the loopback, not the simulation, so it runs on the wall clock even in lockstep). Answering
-# costs ~35 us for COMMAND_ACK + AUTOPILOT_VERSION against ~14 us to parse and drop a request, and
-# a ground station that waits for each answer asks as fast as the vehicle answers (hundreds a
-# second in lockstep; tests/test_swarm_wire.py's tool does). 1,000 frames at once and 500 a second
-# serve such a client and a connecting ground station (~40 frames: 9 PARAM_VALUE, the version,
-# mission counts, an FTP NAK, message-interval acks) in full, and hold a flood of requests
-# (the issue's 50,000 a second, 100,000 answer frames) to 500 frames a second per peer: under 1 %
-# of a core.
-ANSWER_BURST_FRAMES = 1000.0
-ANSWER_FRAMES_PER_S = 500.0
-
-# Messages that ask the vehicle for something (each passes the peer's answer budget).
-ANSWERED = (
-    "COMMAND_LONG",
-    "REQUEST_DATA_STREAM",
-    "PARAM_REQUEST_LIST",
-    "PARAM_REQUEST_READ",
-    "PARAM_SET",
-    "FILE_TRANSFER_PROTOCOL",
-    "MISSION_REQUEST_LIST",
-)
-
-COMMAND_PARAMS_READ = {
-    mavdef.MAV_CMD_DO_FLIGHTTERMINATION: ("param1", "param2"),
-    mavdef.MAV_CMD_SET_MESSAGE_INTERVAL: ("param1", "param2"),
-    mavdef.MAV_CMD_GET_MESSAGE_INTERVAL: ("param1",),
-    mavdef.MAV_CMD_REQUEST_MESSAGE: ("param1",),
-    mavdef.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: (),
-}
-
-FTP_NAK = 129
-FTP_ERR_UNKNOWN_COMMAND = 7
-FTP_ERR_FILE_NOT_FOUND = 10
-FTP_OPEN_OPCODES = (4, 6, 11)  # OpenFileRO, CreateFile, OpenFileWO
-
-
-def sensor_orientation(offset_rad: float) -> tuple[int, list[float]]:
-    """DISTANCE_SENSOR orientation of a ray ``offset_rad`` clockwise of the nose: a
-    MAV_SENSOR_ROTATION_YAW_* value where the angle is a multiple of 45°, else
-    MAV_SENSOR_ROTATION_CUSTOM with the yaw quaternion (w, x, y, z)."""
-    deg = math.degrees(offset_rad) % 360.0
-    step = round(deg / 45.0)
-    if abs(deg - 45.0 * step) < 1e-9:
-        return step % 8, [0.0, 0.0, 0.0, 0.0]  # YAW_0 .. YAW_315 are 0..7
-    half = math.radians(deg) / 2.0
-    return mavdef.MAV_SENSOR_ROTATION_CUSTOM, [math.cos(half), 0.0, 0.0, math.sin(half)]
-
-
-SONAR_ORIENTATIONS = tuple(sensor_orientation(o) for o in SONAR_OFFSETS_RAD)
-
-
-# Parameters (read-only): what the vehicle is, for ground stations that ask.
-def vehicle_params(instance: int, command_timeout_s: float) -> list[tuple[str, float]]:
-    return [
-        ("SYSID_THISMAV", float(instance + 1)),
-        ("SIM_STEP_S", STEP_S),
-        ("SIM_STEP_LEN_M", STEP_LENGTH_M),
-        ("SIM_SPEED_MS", SPEED_M_S),
-        ("SIM_MAX_TURN_DEG", math.degrees(MAX_TURN_RAD)),
-        ("SIM_ENERGY_START", ENERGY_START),
-        ("SIM_ENERGY_STEP", ENERGY_PER_STEP),
-        ("SONAR_RANGE_CM", float(SONAR_RANGE_CM)),
-        ("FS_CMD_TIMEOUT", float(command_timeout_s)),
-    ]
-
-
-@dataclass
-class Snapshot:
-    """What telemetry at state k reports (wire units computed by the vehicle with maps.wire)."""
-
-    k: int
-    time_boot_ms: int
-    time_usec: int
-    lat_e7: int
-    lon_e7: int
-    hdg_cdeg: int
-    heading_rad: float
-    yaw_rate_rad_s: float  # of the turn that led into this state
-    energy: float
-    ranges_cm: tuple[int, int, int]
-    system_status: int
-    errors_comm: int
-
-
-@dataclass
-class AnswerBudget:
-    """One peer's token bucket of answer frames (wall clock). A request is answered while the
-    bucket holds at least one frame; its answer's frames are then taken, even if that leaves the
-    bucket below zero (an answer is never cut short), so over any interval T a peer gets at most
-    ANSWER_BURST_FRAMES + ANSWER_FRAMES_PER_S·T frames plus one answer (<= 9 frames)."""
-
-    tokens: float = ANSWER_BURST_FRAMES
-    stamp: float = field(default_factory=time.monotonic)
-
-    def allow(self, now: float) -> bool:
-        self.tokens = min(ANSWER_BURST_FRAMES, self.tokens + (now - self.stamp) * ANSWER_FRAMES_PER_S)
-        self.stamp = now
-        return self.tokens >= 1.0
-
-
-@dataclass
-class Peer:
-    name: str
-    addr: tuple[str, int]
-    encoder: Encoder
-    rates: dict  # message name -> interval in steps (0 = off)
-    defaults: dict
-    sock: socket.socket  # the vehicle's socket this link uses
-    active: bool = True  # telemetry flows; the ground-station peer waits until it is heard from
-    answers: AnswerBudget = field(default_factory=AnswerBudget)
-
-
-@dataclass
-class LinkCounters:
-    unknown_peer: int = 0  # datagrams from addresses that are no configured peer
-    unsigned: int = 0  # refused: unsigned frame while signing is on
-    bad_signature: int = 0  # refused: wrong signature
-    replay: int = 0  # refused: timestamp not newer than the stream's last
-    foreign_commands: int = 0  # steering/tag frames not from the own autopilot (ignored)
-    stale_commands: int = 0  # commands for a step that is not the one awaited (repeats)
-    resent: int = 0  # lockstep telemetry sent again to the autopilot (no command yet)
-    acks_sent: int = 0
-    bad_commands: int = 0  # refused: a command field non-finite or out of range
-    rate_limited: int = 0  # requests left unanswered: the peer's answer budget was spent
-    poll_budget_stops: int = 0  # socket reads that stopped on a poll budget (datagrams may be left)
-    autopilot_link_refused: int = 0  # of unsigned + bad_signature + replay: on the autopilot's link
-
-    def as_dict(self) -> dict:
-        return dict(self.__dict__)
 
 
 class VehicleLink:
@@ -282,8 +116,8 @@ class VehicleLink:
     ):
         self.instance = instance
         self.sysid = instance + 1
-        self.sock = _udp_socket(bind_port)
-        self.autopilot_sock = _udp_socket(autopilot_bind_port)
+        self.sock = udp_socket(bind_port)
+        self.autopilot_sock = udp_socket(autopilot_bind_port)
         self.sockets = [self.autopilot_sock, self.sock]  # for select(): a poll reads both
         self.parse = ParseCounters()
         self.counters = LinkCounters()
@@ -358,179 +192,16 @@ class VehicleLink:
                 if not due:
                     continue
                 if name not in payloads:
-                    payloads[name] = self._payloads(name, snap)
+                    payloads[name] = telemetry_payloads(name, snap)
                 d = MSGS[name]
                 frames.extend(peer.encoder.frame_payload(d, pl) for pl in payloads[name])
             if frames:
                 self.send(peer, frames)
 
-    def _payloads(self, name: str, s: Snapshot) -> list[bytes]:
-        d = MSGS[name]
-        v_cm = SPEED_M_S * 100.0
-        frac = max(0.0, s.energy) / ENERGY_START
-        if name == "HEARTBEAT":
-            return [
-                pack_payload(
-                    d,
-                    {
-                        "type": mavdef.MAV_TYPE_FIXED_WING,
-                        "autopilot": mavdef.MAV_AUTOPILOT_GENERIC,
-                        "base_mode": mavdef.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-                        | mavdef.MAV_MODE_FLAG_GUIDED_ENABLED
-                        | mavdef.MAV_MODE_FLAG_SAFETY_ARMED,
-                        "custom_mode": 0,
-                        "system_status": s.system_status,
-                        "mavlink_version": 3,
-                    },
-                )
-            ]
-        if name == "SYS_STATUS":
-            sensors = (
-                mavdef.MAV_SYS_STATUS_SENSOR_3D_GYRO
-                | mavdef.MAV_SYS_STATUS_SENSOR_3D_MAG
-                | mavdef.MAV_SYS_STATUS_SENSOR_GPS
-                | mavdef.MAV_SYS_STATUS_SENSOR_LASER_POSITION
-                | mavdef.MAV_SYS_STATUS_SENSOR_BATTERY
-            )
-            # As ArduPilot does: the pre-arm checks pass, and the geofence (none here) is not breached.
-            sensors |= mavdef.MAV_SYS_STATUS_PREARM_CHECK
-            health = sensors | mavdef.MAV_SYS_STATUS_GEOFENCE
-            return [
-                pack_payload(
-                    d,
-                    {
-                        "onboard_control_sensors_present": sensors,
-                        "onboard_control_sensors_enabled": sensors,
-                        "onboard_control_sensors_health": health,
-                        "load": 0,
-                        "voltage_battery": _battery_mv(frac),
-                        "current_battery": -1,
-                        "battery_remaining": int(100 * frac),
-                        "drop_rate_comm": 0,
-                        "errors_comm": min(s.errors_comm, 65535),
-                    },
-                )
-            ]
-        if name == "BATTERY_STATUS":
-            return [
-                pack_payload(
-                    d,
-                    {
-                        "id": 0,
-                        "battery_function": mavdef.MAV_BATTERY_FUNCTION_ALL,
-                        "type": mavdef.MAV_BATTERY_TYPE_LIPO,
-                        "temperature": 32767,
-                        "voltages": [_battery_mv(frac)] + [65535] * 9,
-                        "current_battery": -1,
-                        "current_consumed": -1,
-                        "energy_consumed": int(ENERGY_START - s.energy),  # 1 energy unit = 1 hJ
-                        "battery_remaining": int(100 * frac),
-                        "time_remaining": int(max(0.0, s.energy) / ENERGY_PER_STEP * STEP_S),
-                        "charge_state": mavdef.MAV_BATTERY_CHARGE_STATE_OK
-                        if frac > 0.2
-                        else mavdef.MAV_BATTERY_CHARGE_STATE_LOW,
-                    },
-                )
-            ]
-        if name == "SYSTEM_TIME":
-            return [
-                pack_payload(
-                    d, {"time_unix_usec": SIM_EPOCH_UNIX_US + s.time_usec, "time_boot_ms": s.time_boot_ms}
-                )
-            ]
-        if name == "GPS_RAW_INT":
-            return [
-                pack_payload(
-                    d,
-                    {
-                        "time_usec": s.time_usec,
-                        "fix_type": mavdef.GPS_FIX_TYPE_3D_FIX,
-                        "lat": s.lat_e7,
-                        "lon": s.lon_e7,
-                        "alt": int(ALTITUDE_M * 1000),
-                        "eph": 100,
-                        "epv": 100,
-                        "vel": int(v_cm + 0.5),
-                        "cog": s.hdg_cdeg,
-                        "satellites_visible": 12,
-                    },
-                )
-            ]
-        if name == "GLOBAL_POSITION_INT":
-            return [
-                pack_payload(
-                    d,
-                    {
-                        "time_boot_ms": s.time_boot_ms,
-                        "lat": s.lat_e7,
-                        "lon": s.lon_e7,
-                        "alt": int(ALTITUDE_M * 1000),
-                        "relative_alt": int(ALTITUDE_M * 1000),
-                        "vx": int(round(v_cm * math.cos(s.heading_rad))),
-                        "vy": int(round(v_cm * math.sin(s.heading_rad))),
-                        "vz": 0,
-                        "hdg": s.hdg_cdeg,
-                    },
-                )
-            ]
-        if name == "ATTITUDE":
-            yaw = s.heading_rad if s.heading_rad <= math.pi else s.heading_rad - 2.0 * math.pi
-            bank = math.atan(SPEED_M_S * s.yaw_rate_rad_s / GRAVITY_M_S2)  # coordinated turn
-            return [
-                pack_payload(
-                    d,
-                    {
-                        "time_boot_ms": s.time_boot_ms,
-                        "roll": bank,
-                        "pitch": 0.0,
-                        "yaw": yaw,
-                        "rollspeed": 0.0,
-                        "pitchspeed": 0.0,
-                        "yawspeed": s.yaw_rate_rad_s,
-                    },
-                )
-            ]
-        if name == "VFR_HUD":
-            return [
-                pack_payload(
-                    d,
-                    {
-                        "airspeed": SPEED_M_S,
-                        "groundspeed": SPEED_M_S,
-                        "heading": int(s.hdg_cdeg // 100),
-                        "throttle": 50,
-                        "alt": ALTITUDE_M,
-                        "climb": 0.0,
-                    },
-                )
-            ]
-        if name == "DISTANCE_SENSOR":
-            out = []
-            for sid, ((orient, quat), r) in enumerate(zip(SONAR_ORIENTATIONS, s.ranges_cm)):
-                out.append(
-                    pack_payload(
-                        d,
-                        {
-                            "time_boot_ms": s.time_boot_ms,
-                            "min_distance": 0,
-                            "max_distance": SONAR_RANGE_CM,
-                            "current_distance": r,
-                            "type": mavdef.MAV_DISTANCE_SENSOR_ULTRASOUND,
-                            "id": sid,
-                            "orientation": orient,
-                            "covariance": 255,
-                            "quaternion": quat,
-                            "signal_quality": 0,
-                        },
-                    )
-                )
-            return out
-        raise KeyError(name)
-
     def heartbeat(self, snap: Snapshot) -> None:
         """A HEARTBEAT to every active peer now (on a change of system status)."""
         d = MSGS["HEARTBEAT"]
-        (pl,) = self._payloads("HEARTBEAT", snap)
+        (pl,) = telemetry_payloads("HEARTBEAT", snap)
         for peer in self.peers:
             if peer.active:
                 self.send(peer, [peer.encoder.frame_payload(d, pl)])
@@ -655,22 +326,22 @@ class VehicleLink:
             if cmd == mavdef.MAV_CMD_DO_FLIGHTTERMINATION:  # not from the own autopilot
                 return [self._ack_frame(peer, fr, cmd, mavdef.MAV_RESULT_DENIED)]
             extra: list[bytes] = []
-            result = self._command(peer, cmd, f, snap, extra)
+            result = command_result(peer, self.sysid, cmd, f, snap, extra)
             return extra + [self._ack_frame(peer, fr, cmd, result)]
         if name == "REQUEST_DATA_STREAM":
-            self._data_stream(peer, f["req_stream_id"], f["req_message_rate"], f["start_stop"])
+            data_stream(peer, f["req_stream_id"], f["req_message_rate"], f["start_stop"])
             return []
         if name == "PARAM_REQUEST_LIST":
-            return [self._param_value(peer, i) for i in range(len(self.params))]
+            return [param_value(peer, self.params, i) for i in range(len(self.params))]
         if name in ("PARAM_REQUEST_READ", "PARAM_SET"):
             pid = f["param_id"].decode("ascii", "replace")
             idx = next((i for i, (n, _) in enumerate(self.params) if n == pid), -1)
             if name == "PARAM_REQUEST_READ" and idx < 0 and 0 <= f["param_index"] < len(self.params):
                 idx = f["param_index"]
             # PARAM_SET: the parameters are read-only; the answer gives the value kept.
-            return [self._param_value(peer, idx)] if idx >= 0 else []
+            return [param_value(peer, self.params, idx)] if idx >= 0 else []
         if name == "FILE_TRANSFER_PROTOCOL":
-            return [self._ftp_nak(peer, fr, bytes(f["payload"]))]
+            return [ftp_nak(peer, fr, bytes(f["payload"]))]
         if name == "MISSION_REQUEST_LIST":
             return [
                 peer.encoder.encode(
@@ -704,112 +375,5 @@ class VehicleLink:
             target_component=fr.compid,
         )
 
-    def _command(self, peer: Peer, cmd: int, f: dict, snap: Snapshot | None, extra: list[bytes]) -> int:
-        """MAV_RESULT of COMMAND_LONG ``cmd`` (its params read are finite); frames that answer
-        it besides the ack go to ``extra``."""
-        if cmd == mavdef.MAV_CMD_SET_MESSAGE_INTERVAL:
-            d = MSGS_BY_ID.get(int(f["param1"]))
-            if d is None or d.name not in TELEMETRY_MSGS:
-                return mavdef.MAV_RESULT_DENIED
-            interval = f["param2"]
-            if interval == 0:
-                peer.rates[d.name] = peer.defaults.get(d.name, 0)
-            elif interval < 0:
-                peer.rates[d.name] = 0
-            else:
-                peer.rates[d.name] = steps_for_interval_us(interval)
-            return mavdef.MAV_RESULT_ACCEPTED
-        if cmd == mavdef.MAV_CMD_GET_MESSAGE_INTERVAL:
-            d = MSGS_BY_ID.get(int(f["param1"]))
-            if d is None:
-                return mavdef.MAV_RESULT_DENIED
-            n = peer.rates.get(d.name, 0)
-            us = int(n * STEP_S * 1e6) if n else -1
-            extra.append(peer.encoder.encode("MESSAGE_INTERVAL", message_id=d.id, interval_us=us))
-            return mavdef.MAV_RESULT_ACCEPTED
-        if cmd == mavdef.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            extra.append(self._autopilot_version(peer))
-            return mavdef.MAV_RESULT_ACCEPTED
-        if cmd == mavdef.MAV_CMD_REQUEST_MESSAGE:
-            d = MSGS_BY_ID.get(int(f["param1"]))
-            if d is None:
-                return mavdef.MAV_RESULT_DENIED
-            if d.name == "AUTOPILOT_VERSION":
-                extra.append(self._autopilot_version(peer))
-                return mavdef.MAV_RESULT_ACCEPTED
-            if d.name in TELEMETRY_MSGS and snap is not None:
-                extra.extend(peer.encoder.frame_payload(d, pl) for pl in self._payloads(d.name, snap))
-                return mavdef.MAV_RESULT_ACCEPTED
-            return mavdef.MAV_RESULT_DENIED
-        return mavdef.MAV_RESULT_UNSUPPORTED
-
-    def _data_stream(self, peer: Peer, stream_id: int, rate_hz: int, start: int) -> None:
-        groups = list(DATA_STREAMS) if stream_id == mavdef.MAV_DATA_STREAM_ALL else [stream_id]
-        for g in groups:
-            for msg in DATA_STREAMS.get(g, ()):
-                if not start or rate_hz <= 0:
-                    peer.rates[msg] = 0 if not start else peer.defaults.get(msg, 0)
-                else:
-                    peer.rates[msg] = steps_for_interval_us(1e6 / rate_hz)
-
-    def _ftp_nak(self, peer: Peer, fr: Frame, req: bytes) -> bytes:
-        """MAVFTP is not offered: every request gets a NAK at once (FileNotFound for an open,
-        UnknownCommand otherwise), so a ground station falls back to PARAM_REQUEST_LIST at once
-        instead of waiting for its FTP timeout."""
-        seq = int.from_bytes(req[0:2], "little")
-        opcode = req[3]
-        resp = bytearray(251)
-        resp[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
-        resp[2] = req[2]  # session
-        resp[3] = FTP_NAK
-        resp[4] = 1  # data size
-        resp[5] = opcode  # req_opcode
-        resp[12] = FTP_ERR_FILE_NOT_FOUND if opcode in FTP_OPEN_OPCODES else FTP_ERR_UNKNOWN_COMMAND
-        return peer.encoder.encode(
-            "FILE_TRANSFER_PROTOCOL",
-            target_network=0,
-            target_system=fr.sysid,
-            target_component=fr.compid,
-            payload=list(resp),
-        )
-
-    def _param_value(self, peer: Peer, idx: int) -> bytes:
-        name, value = self.params[idx]
-        return peer.encoder.encode(
-            "PARAM_VALUE",
-            param_id=name,
-            param_value=value,
-            param_type=mavdef.MAV_PARAM_TYPE_REAL32,
-            param_count=len(self.params),
-            param_index=idx,
-        )
-
-    def _autopilot_version(self, peer: Peer) -> bytes:
-        caps = (
-            mavdef.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-            | mavdef.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-            | mavdef.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-        )
-        return peer.encoder.encode(
-            "AUTOPILOT_VERSION",
-            capabilities=caps,
-            flight_sw_version=FLIGHT_SW_VERSION,
-            vendor_id=0,
-            product_id=0,
-            uid=self.sysid,
-        )
-
     def stats(self) -> dict:
         return {**self.parse.as_dict(), **self.counters.as_dict()}
-
-
-def _udp_socket(port: int) -> socket.socket:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-    s.bind(("127.0.0.1", port))
-    s.setblocking(False)
-    return s
-
-
-def _battery_mv(frac: float) -> int:
-    return int(10500 + 2100 * frac)

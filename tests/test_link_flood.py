@@ -53,13 +53,9 @@ from sitl.mavlink_io import (
     zenoh_port_for,
 )
 from sitl.params import MAX_STEPS, MAX_TURN_RAD
-from sitl.vehicle_link import (
-    ANSWER_BURST_FRAMES,
-    ANSWER_FRAMES_PER_S,
-    TOOLS_POLL_DATAGRAMS,
-    Snapshot,
-    VehicleLink,
-)
+from sitl.vehicle_link import TOOLS_POLL_DATAGRAMS, VehicleLink
+from sitl.vehicle_peers import ANSWER_BURST_FRAMES, ANSWER_FRAMES_PER_S
+from sitl.vehicle_telemetry import Snapshot
 
 USER_KEY = bytes(range(32))
 AUTOPILOT_KEY = bytes(range(100, 132))

@@ -35,7 +35,7 @@ from sitl.mavlink_io import (
     unpack_payload,
 )
 from sitl.swarm import pick_base_port
-from sitl.vehicle_link import ANSWER_BURST_FRAMES, ANSWER_FRAMES_PER_S
+from sitl.vehicle_peers import ANSWER_BURST_FRAMES, ANSWER_FRAMES_PER_S
 from tests.conftest import (
     SwarmRun,
     batch_reference,

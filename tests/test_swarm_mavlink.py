@@ -26,7 +26,7 @@ from sitl.mavlink_io import (
     x25crc,
     zenoh_port_for,
 )
-from sitl.vehicle_link import SONAR_ORIENTATIONS, sensor_orientation
+from sitl.vehicle_telemetry import SONAR_ORIENTATIONS, sensor_orientation
 
 KEY = bytes(range(32))
 
