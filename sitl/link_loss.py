@@ -152,7 +152,7 @@ class LinkShim:
     ``reading`` gives the sensor message the autopilot holds at step k, ``command`` the command
     the vehicle applies. Counts, per direction, the messages due to arrive and those lost."""
 
-    def __init__(self, rules, seed: int, mav: int):  # noqa: ANN001 - sitl.settings.WorldRules
+    def __init__(self, rules, seed: int, mav: int):  # noqa: ANN001 - sitl.world_rules.WorldRules
         self.rules, self.seed, self.mav = rules, np.uint64(seed), int(mav)
         self._readings: dict[int, Any] = {}  # state j -> its message, while it may still arrive
         self._held_reading: Any = None

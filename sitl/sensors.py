@@ -7,7 +7,7 @@ draw comes from the counter-based generator (``sitl.rng.uniform01``) keyed by (e
 MAV, stream), the stream naming the sensor (``sitl.params.STREAM_*``): a reading depends on its key
 only, never on what was drawn before or on which process draws it.
 
-Every impairment is off at its default (``sitl.settings.WorldRules``: 0), and an impairment that is
+Every impairment is off at its default (``sitl.world_rules.WorldRules``: 0), and an impairment that is
 off draws nothing and leaves the value untouched, so the default model keeps its bits.
 """
 

@@ -1,12 +1,13 @@
-"""The world settings: one frozen value holding every world key, and the record the kernels read.
+"""The world settings: one frozen value holding every world key, and the world flags of the CLIs.
 
 ``WorldSettings`` is built once -- from an experiment file (``evolve.config.world_settings``),
 from the scenario flags (``sitl.scenario_args``) or from a genome file's metadata
 (``with_genome``) -- and handed whole to the batch evaluator, replay, the vehicle and arbiter
-processes, the launcher and the report. ``rules()`` turns it into ``WorldRules``, the plain
-NamedTuple of numbers that the numba kernels take as one argument (numba passes it as a tuple).
+processes, the launcher and the report. ``rules()`` turns it into ``sitl.world_rules.WorldRules``,
+the plain NamedTuple of numbers that the numba kernels take as one argument. A key is declared
+with ``sitl.settings_keys`` (its default, check, experiment-file entry and flag).
 
-Adding a world key: a field here (its default is the rule's old behaviour; its flag in the
+Adding a world key: a field here (``world_key``; its default is the rule's old behaviour; its flag in the
 field's metadata, if the swarm's processes need it), its value in ``WorldRules`` if a kernel
 reads it, the rule that reads it, and its tests. A key whose rule needs state of its own (a value
 per MAV that lasts from step to step) also adds that field to ``sitl.state.EpisodeState`` and its
@@ -22,16 +23,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import operator
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
 from sitl.params import (
     COMPASS_NOISE_MAX_DEG,
     EVADER_CLEARANCE_MAX_M,
     GPS_NOISE_MAX_M,
     GPS_QUANTUM_MAX_M,
-    LINK_DELAY_MAX_STEPS,
     SIGNAL_RANGE_MAX_M,
     SIGNALS_MAX,
     SONAR_BEAM_MAX_DEG,
@@ -40,171 +39,20 @@ from sitl.params import (
     TEAM_SIZE,
     TEAM_SIZE_MAX,
 )
-
-TARGET_MODES = ("fixed", "evader")
-TAG_TRIGGERS = ("level", "rising")  # autopilot.network.TAG_TRIGGERS (a test checks they agree)
-
-
-class WorldRules(NamedTuple):
-    """The world settings as the kernels read them (numbers only; one kernel argument)."""
-
-    cooperative: bool  # two tags capture; the inputs gain the tagged flag and "teammate near"
-    evader_speed_m: float  # m per step of the evader; 0.0: a fixed target
-    evader_clearance_m: float  # m the evader keeps from buildings and the map edge
-    beam_cos: float  # cos of half the sonar beam (1.0: rays)
-    beam_sin: float  # sin of half the sonar beam (0.0: rays)
-    tag_rising: bool  # the tag fires only when its output turns high
-    # Sensor impairments (sitl.sensors); 0 = off, and off draws nothing.
-    gps_sigma_m: float = 0.0  # GPS position noise, m (Gaussian per axis)
-    gps_quantum_m: float = 0.0  # GPS position rounded to multiples of this, m
-    compass_sigma_rad: float = 0.0  # compass heading noise, rad (Gaussian)
-    sonar_sigma_cm: float = 0.0  # sonar range noise, cm (Gaussian, on an echo)
-    sonar_dropout_p: float = 0.0  # probability that a sonar reading reads as no echo
-    # Link impairments (sitl.link_loss); 0 = off, and off draws nothing.
-    sensor_link_loss_p: float = 0.0  # probability that a sensor message to the autopilot is lost
-    sensor_link_delay_steps: int = 0  # steps a sensor message takes to arrive
-    command_link_loss_p: float = 0.0  # probability that a command to the vehicle is lost
-    command_link_delay_steps: int = 0  # steps a command takes to arrive
-    # Signals between MAVs (autopilot.signals); 0 channels = none, today's bits.
-    signals: int = 0  # signal outputs per controller, heard by teammates at the next step
-    signal_range_m: float = 0.0  # m, a teammate farther than this is not heard; 0 = unlimited
-
-
-def sonar_beam(beam_deg: float) -> tuple[float, float]:
-    """(cos, sin) of half a sonar beam of ``beam_deg`` degrees (full width), as the sonar
-    kernels take it; 0 degrees is a ray, (1.0, 0.0)."""
-    beam_deg = float(beam_deg)
-    if not 0.0 <= beam_deg <= SONAR_BEAM_MAX_DEG:
-        raise ValueError(f"sonar beam must be in [0, {SONAR_BEAM_MAX_DEG:g}] degrees, got {beam_deg!r}")
-    if beam_deg == 0.0:
-        return 1.0, 0.0
-    half = math.radians(beam_deg) / 2.0
-    return math.cos(half), math.sin(half)
-
-
-def evader_clearance(clearance_m: float) -> float:
-    """``clearance_m`` checked as the evader kernels take it: metres in [0, EVADER_CLEARANCE_MAX_M]
-    (0: the evader may move right up to walls and the map edge)."""
-    clearance_m = float(clearance_m)
-    if not 0.0 <= clearance_m <= EVADER_CLEARANCE_MAX_M:
-        raise ValueError(
-            f"evader clearance must be in [0, {EVADER_CLEARANCE_MAX_M:g}] m, got {clearance_m!r}"
-        )
-    return clearance_m
-
-
-def team_size(n: int) -> int:
-    """``n`` checked as a team size: an integer (Python's or numpy's) in [1, TEAM_SIZE_MAX]."""
-    try:
-        value = operator.index(n)
-    except TypeError:
-        value = None
-    if isinstance(n, bool) or value is None or not 1 <= value <= TEAM_SIZE_MAX:
-        raise ValueError(f"team_size must be an integer in [1, {TEAM_SIZE_MAX}], got {n!r}")
-    return value
-
-
-def _in_range(name: str, hi: float, unit: str):
-    """The check of a sensor impairment key: a float in [0, hi] (0 = off)."""
-
-    def check(value: float) -> float:
-        v = float(value)
-        if not 0.0 <= v <= hi:
-            raise ValueError(f"{name} must be in [0, {hi:g}]{unit}, got {value!r}")
-        return v
-
-    return check
-
-
-def _impairment(name: str, hi: float, unit: str, doc: str, flag: str, metavar: str) -> Any:
-    """A sensor impairment key (``sitl.sensors``): default 0.0 (off: no draw, today's bits), an
-    experiment key left out of config.toml at its default, and a flag of the swarm's processes."""
-    return _key(
-        0.0,
-        check=_in_range(name, hi, unit),
-        toml=dict(kind=float, doc=doc, lo=0.0, hi=hi, omit_default=True),
-        flag=flag,
-        help=f"{doc} (0 to {hi:g}; the experiment key world.{name})",
-        type=float,
-        metavar=metavar,
-    )
-
-
-def _delay_steps(name: str):
-    """The check of a link delay key: an integer in [0, LINK_DELAY_MAX_STEPS] (0 = off)."""
-
-    def check(value: int) -> int:
-        try:
-            v = operator.index(value)
-        except TypeError:
-            v = None
-        if isinstance(value, bool) or v is None or not 0 <= v <= LINK_DELAY_MAX_STEPS:
-            raise ValueError(f"{name} must be an integer in [0, {LINK_DELAY_MAX_STEPS}] steps, got {value!r}")
-        return v
-
-    return check
-
-
-def _link_key(name: str, doc: str, flag: str, delay: bool) -> Any:
-    """A link impairment key (``sitl.link_loss``): a loss probability (float) or a delay in steps
-    (int), default 0 (off: no draw, today's bits), left out of config.toml at its default, and a
-    flag of the swarm's processes."""
-    if not delay:
-        return _impairment(name, 1.0, "", doc, flag, "P")
-    return _key(
-        0,
-        check=_delay_steps(name),
-        toml=dict(kind=int, doc=doc, lo=0, hi=LINK_DELAY_MAX_STEPS, omit_default=True),
-        flag=flag,
-        help=f"{doc} (0 to {LINK_DELAY_MAX_STEPS}; the experiment key world.{name})",
-        type=int,
-        metavar="STEPS",
-    )
-
-
-def signal_count(k: int) -> int:
-    """``k`` checked as a number of signal channels: an integer in [0, SIGNALS_MAX]."""
-    try:
-        value = operator.index(k)
-    except TypeError:
-        value = None
-    if isinstance(k, bool) or value is None or not 0 <= value <= SIGNALS_MAX:
-        raise ValueError(f"signals must be an integer in [0, {SIGNALS_MAX}], got {k!r}")
-    return value
-
-
-def _tag_trigger(value: str) -> str:
-    if value not in TAG_TRIGGERS:
-        raise ValueError(f"tag_trigger must be one of {TAG_TRIGGERS}, got {value!r}")
-    return value
-
-
-def _target(value: str) -> str:
-    if value not in TARGET_MODES:
-        raise ValueError(f"target must be one of {TARGET_MODES}, got {value!r}")
-    return value
-
-
-def _key(
-    default: Any,
-    *,
-    check=None,
-    needs: tuple[str, Any] | None = None,
-    toml: dict | None = None,
-    flag: str | None = None,
-    help: str = "",
-    **cli: Any,
-) -> Any:  # noqa: A002
-    """A world key: its default; its check (value -> value, or ValueError); ``needs``: (key,
-    value) that an experiment file or the flags must also give when this key is off its default
-    (the world itself takes any combination); ``toml``: its entry in the experiment file's
-    [world] table (``evolve.config_keys.KeySpec`` fields: kind, doc, limits; the doc is written into
-    every run's config.toml, so it never changes); and, for the keys the swarm's processes take
-    on their command line, its flag (``cli``: argparse options)."""
-    return field(
-        default=default,
-        metadata={"check": check, "needs": needs, "toml": toml, "flag": flag, "help": help, "cli": cli},
-    )
+from sitl.settings_keys import (
+    TAG_TRIGGERS,
+    TARGET_MODES,
+    check_tag_trigger,
+    check_target,
+    evader_clearance,
+    impairment_key,
+    link_key,
+    range_check,
+    signal_count,
+    team_size,
+    world_key,
+)
+from sitl.world_rules import WorldRules, sonar_beam
 
 
 @dataclass(frozen=True)
@@ -214,21 +62,21 @@ class WorldSettings:
     ``map`` is the map as the experiment names it (a packaged name or a .geojson path);
     ``map_data`` is that map loaded (given at construction, or loaded on first use)."""
 
-    map: str = _key(
+    map: str = world_key(
         "downtown",
         toml=dict(kind=str, doc="map name (maps/NAME.geojson) or path to a .geojson file"),
         flag="--map",
         help="map name (plain, downtown, defense) or .geojson file",
     )
-    target: str = _key(
+    target: str = world_key(
         "fixed",
-        check=_target,
+        check=check_target,
         toml=dict(kind=str, doc="fixed, or evader (flees MAVs it detects)", choices=TARGET_MODES),
         flag="--target",
         help="fixed target or evader",
         choices=TARGET_MODES,
     )
-    evader_speed_divisor: float | None = _key(
+    evader_speed_divisor: float | None = world_key(
         None,
         needs=("target", "evader"),
         toml=dict(
@@ -239,13 +87,13 @@ class WorldSettings:
         type=float,
         metavar="K",
     )
-    cooperative: bool = _key(
+    cooperative: bool = world_key(
         False,
         toml=dict(kind=bool, doc="two tags capture (experiment B); adds 2 inputs"),
         flag="--cooperative",
         help="two tags are needed (experiment B)",
     )
-    sonar_beam_deg: float = _key(
+    sonar_beam_deg: float = world_key(
         0.0,
         check=lambda v: (sonar_beam(v), float(v))[1],
         toml=dict(
@@ -262,7 +110,7 @@ class WorldSettings:
         type=float,
         metavar="DEG",
     )
-    evader_clearance_m: float = _key(
+    evader_clearance_m: float = world_key(
         0.0,
         check=evader_clearance,
         needs=("target", "evader"),
@@ -282,7 +130,7 @@ class WorldSettings:
     )
     # MAVs in the team. No world flag: the swarm's processes take it as --count, which the
     # launcher defaults to the genome file's recorded team (sitl.swarm).
-    team_size: int = _key(
+    team_size: int = world_key(
         TEAM_SIZE,
         check=team_size,
         toml=dict(
@@ -296,16 +144,16 @@ class WorldSettings:
     )
     # The experiment file's network.tag_trigger (a key of the genome too: the swarm's autopilots
     # read it from the genome file, or from this flag, which the launcher passes them).
-    tag_trigger: str = _key(
+    tag_trigger: str = world_key(
         "level",
-        check=_tag_trigger,
+        check=check_tag_trigger,
         flag="--tag-trigger",
         help="when the genome's tag output fires: level (whenever it is high) or rising (only when it "
         "turns high)",
         choices=TAG_TRIGGERS,
     )
     # Sensor impairments (sitl.sensors, docs/MODEL.md "Sensor impairments"), each off at 0.
-    gps_noise_m: float = _impairment(
+    gps_noise_m: float = impairment_key(
         "gps_noise_m",
         GPS_NOISE_MAX_M,
         " m",
@@ -313,7 +161,7 @@ class WorldSettings:
         "--gps-noise-m",
         "M",
     )
-    gps_quantum_m: float = _impairment(
+    gps_quantum_m: float = impairment_key(
         "gps_quantum_m",
         GPS_QUANTUM_MAX_M,
         " m",
@@ -321,7 +169,7 @@ class WorldSettings:
         "--gps-quantum-m",
         "M",
     )
-    compass_noise_deg: float = _impairment(
+    compass_noise_deg: float = impairment_key(
         "compass_noise_deg",
         COMPASS_NOISE_MAX_DEG,
         " degrees",
@@ -329,7 +177,7 @@ class WorldSettings:
         "--compass-noise-deg",
         "DEG",
     )
-    sonar_noise_cm: float = _impairment(
+    sonar_noise_cm: float = impairment_key(
         "sonar_noise_cm",
         SONAR_NOISE_MAX_CM,
         " cm",
@@ -337,7 +185,7 @@ class WorldSettings:
         "--sonar-noise-cm",
         "CM",
     )
-    sonar_dropout_p: float = _impairment(
+    sonar_dropout_p: float = impairment_key(
         "sonar_dropout_p",
         1.0,
         "",
@@ -347,27 +195,27 @@ class WorldSettings:
     )
     # Link impairments between each vehicle and its autopilot (sitl.link_loss, docs/MODEL.md "Link
     # impairments"), each off at 0.
-    sensor_link_loss_p: float = _link_key(
+    sensor_link_loss_p: float = link_key(
         "sensor_link_loss_p",
         "probability that a step's sensor message to the autopilot is lost (it decides on the last one "
         "received); 0 = never",
         "--sensor-link-loss-p",
         delay=False,
     )
-    sensor_link_delay_steps: int = _link_key(
+    sensor_link_delay_steps: int = link_key(
         "sensor_link_delay_steps",
         "steps a sensor message takes to reach the autopilot (state k's arrives at step k + d); 0 = at once",
         "--sensor-link-delay-steps",
         delay=True,
     )
-    command_link_loss_p: float = _link_key(
+    command_link_loss_p: float = link_key(
         "command_link_loss_p",
         "probability that a step's command (steering and tag) to the vehicle is lost (it holds the last "
         "steering); 0 = never",
         "--command-link-loss-p",
         delay=False,
     )
-    command_link_delay_steps: int = _link_key(
+    command_link_delay_steps: int = link_key(
         "command_link_delay_steps",
         "steps a command takes to reach the vehicle (step k's is applied at step k + d); 0 = at once",
         "--command-link-delay-steps",
@@ -375,7 +223,7 @@ class WorldSettings:
     )
     # Signals between MAVs (autopilot.signals, docs/MODEL.md "Signals"), off at 0: the controller's
     # extra outputs and inputs, so a key of the genome's layout too (its outputs beyond 2).
-    signals: int = _key(
+    signals: int = world_key(
         0,
         check=signal_count,
         toml=dict(
@@ -393,9 +241,9 @@ class WorldSettings:
         type=int,
         metavar="K",
     )
-    signal_range_m: float = _key(
+    signal_range_m: float = world_key(
         0.0,
-        check=_in_range("signal_range_m", SIGNAL_RANGE_MAX_M, " m"),
+        check=range_check("signal_range_m", SIGNAL_RANGE_MAX_M, " m"),
         toml=dict(
             kind=float,
             doc="a teammate's signal is heard only within this distance, m (between GPS fixes); "

@@ -55,8 +55,10 @@ from sitl.params import (
     UNTAGGED,
 )
 from sitl.rng import uniform01
-from sitl.settings import WorldRules, WorldSettings, evader_clearance, sonar_beam  # noqa: F401 - re-exported
+from sitl.settings import WorldSettings
+from sitl.settings_keys import evader_clearance  # noqa: F401 - re-exported
 from sitl.state import FLEEING_FROM, TAGGED_STEP, TARGET_STATE, episode_state
+from sitl.world_rules import WorldRules, sonar_beam  # noqa: F401 - re-exported
 
 TWO_PI = 2.0 * math.pi
 SQRT_HALF = math.sqrt(0.5)
@@ -372,7 +374,7 @@ def end_flights(k, st):
 @kernel(inline=True)
 def world_step(grid, rules, k, seed, st):
     """Phases 2-6 of step k for one episode, given each MAV's turn (``st.turn_rad``, already at
-    wire precision) and tag (``st.tag_fired``); ``rules``: ``sitl.settings.WorldRules``.
+    wire precision) and tag (``st.tag_fired``); ``rules``: ``sitl.world_rules.WorldRules``.
     Returns whether the episode is over."""
     for i in range(st.x_m.shape[0]):
         st.moved[i] = st.reason[i] == FLYING

@@ -11,7 +11,9 @@ from autopilot.network import TAG_TRIGGERS as NETWORK_TAG_TRIGGERS
 from evolve.config import WorldConfig, load_experiment, with_overrides, world_settings
 from maps.loader import load_map
 from sitl.scenario_args import add_scenario_args, scenario_from_args
-from sitl.settings import TAG_TRIGGERS, WorldRules, WorldSettings, world_keys
+from sitl.settings import WorldSettings, world_keys
+from sitl.settings_keys import TAG_TRIGGERS
+from sitl.world_rules import WorldRules
 
 
 def _parse(argv):
