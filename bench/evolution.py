@@ -40,7 +40,7 @@ import numba  # noqa: E402
 
 from evolve import run_dir as rd  # noqa: E402
 from evolve.config import list_experiments, load_experiment, with_overrides  # noqa: E402
-from evolve.optimizers import OptState  # noqa: E402
+from evolve.opt_state import OptState  # noqa: E402
 from evolve.trainer import Trainer, build_parts, evaluate_generation, history_row  # noqa: E402
 from sitl.params import ENERGY_PER_STEP, ENERGY_START  # noqa: E402
 

@@ -32,9 +32,9 @@ from evolve.config import ExperimentConfig, map_worlds
 from evolve.evaluator import BatchEvaluator, Trace
 from evolve.fitness import FitnessFn, fitness_for, team_summary
 from evolve.library_optimizers import make_library_optimizer
+from evolve.opt_state import OptState
 from evolve.optimizers import (
     Optimizer,
-    OptState,
     PaperGA,
     PaperGAParams,
     VariantC,

@@ -35,8 +35,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from evolve.opt_state import OptState
 from evolve.optimizer_params import OPTIMIZER_EXTRAS, CMAESParams, CMAMEParams, OpenAIESParams
-from evolve.optimizers import STREAM_INIT, Optimizer, OptState
+from evolve.optimizers import STREAM_INIT, Optimizer
 
 PICKLE_PROTOCOL = 4  # fixed, so that a newer Python's default does not change the bytes
 

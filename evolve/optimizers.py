@@ -1,9 +1,10 @@
 """Genetic algorithms with an ask/tell interface (after evosax): the paper's baseline and experiment C.
 
-This module owns the optimizers that evolve network genomes: `PaperGA` (the paper's baseline
-GA), `VariantC` (experiment C's roulette, neuron-wise crossover and immigrants), their
-hyper-parameters (frozen dataclasses), their checkpointable state (`OptState`), and the small
-pure operator functions they are built from. It knows nothing of the world, the network or the
+This module owns the optimizers that evolve network genomes: the `Optimizer` base class (its
+bookkeeping), `PaperGA` (the paper's baseline GA), `VariantC` (experiment C's roulette,
+neuron-wise crossover and immigrants) and their hyper-parameters (frozen dataclasses). Their
+checkpointable state (`OptState`) is ``evolve.opt_state``'s, the small pure operator functions
+they are built from ``evolve.ga_operators``'. It knows nothing of the world, the network or the
 fitness formulas: a genome is a float64 vector of length G laid out neuron-major
 (docs/MODEL.md, "Network"), and the layout reaches the optimizer only as `neuron_slices`.
 
@@ -36,11 +37,23 @@ optimizer (``descriptor_count`` > 0) takes behaviour descriptors in `tell` as we
 from __future__ import annotations
 
 import abc
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import ClassVar, Protocol
 
 import numpy as np
+
+from evolve.ga_operators import (
+    gene_mutation,
+    neuron_crossover,
+    neuron_mutation,
+    rank_order,
+    roulette_expected_values,
+    roulette_select,
+    sanitize_fitness,
+    uniform_genomes,
+    validate_neuron_slices,
+)
+from evolve.opt_state import OptimizerStateError, OptState
 
 # Random streams: the third word of every seed, one per operator (see the module docstring).
 STREAM_INIT = 0
@@ -50,264 +63,6 @@ STREAM_MUTATE = 3
 STREAM_IMMIGRANTS = 4
 
 
-# ----------------------------------------------------------------------------------------------
-# Genome layout
-# ----------------------------------------------------------------------------------------------
-def neuron_slices_for(n_in: int, n_hidden: int, n_out: int = 2) -> np.ndarray:
-    """(start, stop) of each non-input neuron's genes in a neuron-major genome, shape (K, 2) int64.
-
-    K = n_hidden + n_out. Hidden neuron j owns [bias_j, w_j1 .. w_j n_in] (n_in + 1 genes), then
-    output k owns [bias_k, v_k1 .. v_k n_hidden] (n_hidden + 1 genes): 7-15-2 gives 15 slices of 8
-    then 2 of 16 (152 genes), 9-18-2 gives 18 of 10 then 2 of 19 (218 genes).
-    """
-    if n_in < 1 or n_hidden < 1 or n_out < 1:
-        raise ValueError(f"layer sizes must be >= 1, got {n_in}-{n_hidden}-{n_out}")
-    lengths = np.array([n_in + 1] * n_hidden + [n_hidden + 1] * n_out, dtype=np.int64)
-    stops = np.cumsum(lengths)
-    return np.stack([stops - lengths, stops], axis=1)
-
-
-def validate_neuron_slices(neuron_slices: np.ndarray, genome_length: int) -> np.ndarray:
-    """Return `neuron_slices` as (K, 2) int64 after checking it tiles [0, genome_length) in order."""
-    s = np.asarray(neuron_slices)
-    if s.ndim != 2 or s.shape[1] != 2 or s.shape[0] < 1:
-        raise ValueError(f"neuron_slices must have shape (K, 2) with K >= 1, got {s.shape}")
-    if not np.issubdtype(s.dtype, np.integer):
-        raise ValueError(f"neuron_slices must be integers, got dtype {s.dtype}")
-    s = s.astype(np.int64)
-    if s[0, 0] != 0 or s[-1, 1] != genome_length:
-        raise ValueError(f"neuron_slices must cover [0, {genome_length}), got [{s[0, 0]}, {s[-1, 1]})")
-    if np.any(s[:, 1] <= s[:, 0]) or np.any(s[1:, 0] != s[:-1, 1]):
-        raise ValueError("neuron_slices must be non-empty, in order and contiguous")
-    return s
-
-
-def _gene_to_neuron(neuron_slices: np.ndarray) -> np.ndarray:
-    """Neuron index of every gene, shape (G,): lets neuron-level masks expand to genes without loops."""
-    return np.repeat(np.arange(len(neuron_slices)), neuron_slices[:, 1] - neuron_slices[:, 0])
-
-
-# ----------------------------------------------------------------------------------------------
-# Operators: small pure functions; the ones that draw take the generator explicitly.
-# ----------------------------------------------------------------------------------------------
-def sanitize_fitness(fitness: np.ndarray, pop_size: int) -> tuple[np.ndarray, int]:
-    """Fitness as ranked, shape (pop_size,) float64, with NaN -> -inf; and the number of NaNs."""
-    f = np.array(fitness, dtype=np.float64)  # a copy: the caller's array is never modified
-    if f.shape != (pop_size,):
-        raise ValueError(f"fitness must have shape ({pop_size},), got {f.shape}")
-    if np.any(f == np.inf):
-        raise ValueError("fitness contains +inf; fitness must be finite, -inf or NaN")
-    nan = np.isnan(f)
-    f[nan] = -np.inf
-    return f, int(nan.sum())
-
-
-def rank_order(fitness: np.ndarray) -> np.ndarray:
-    """Indices from best to worst, shape (pop,); ties go to the lower index (stable sort)."""
-    return np.argsort(-fitness, kind="stable")
-
-
-def uniform_genomes(rng: np.random.Generator, n: int, genome_length: int, init_range: float) -> np.ndarray:
-    """n fresh genomes, genes i.i.d. U[-init_range, init_range), shape (n, G) float64."""
-    return rng.uniform(-init_range, init_range, size=(n, genome_length))
-
-
-def gene_mutation(
-    rng: np.random.Generator, genomes: np.ndarray, p_mutation: float, mutation_range: float
-) -> np.ndarray:
-    """Each gene independently, with probability p_mutation, shifted by U[-range, +range).
-
-    genomes: (n, G). Returns a new (n, G) array; genes left alone are bit-identical (np.where,
-    not `+ 0.0`, which would turn -0.0 into +0.0).
-    """
-    hit = rng.random(genomes.shape) < p_mutation
-    shift = rng.uniform(-mutation_range, mutation_range, size=genomes.shape)
-    return np.where(hit, genomes + shift, genomes)
-
-
-def neuron_crossover(
-    rng: np.random.Generator, parents_a: np.ndarray, parents_b: np.ndarray, neuron_slices: np.ndarray
-) -> np.ndarray:
-    """One child per pair: each neuron's slice (bias + incoming weights) from a or b, chosen 50/50.
-
-    parents_a, parents_b: (n, G); neuron_slices: (K, 2). Returns (n, G): every slice of child i
-    equals that slice of parents_a[i] or of parents_b[i].
-    """
-    from_a = rng.random((parents_a.shape[0], len(neuron_slices))) < 0.5
-    return np.where(from_a[:, _gene_to_neuron(neuron_slices)], parents_a, parents_b)
-
-
-def neuron_mutation(
-    rng: np.random.Generator,
-    genomes: np.ndarray,
-    neuron_slices: np.ndarray,
-    n_neurons: int,
-    mutation_range: float,
-) -> np.ndarray:
-    """In each genome, n_neurons distinct random neurons get every gene shifted by U[-range, +range).
-
-    genomes: (n, G); neuron_slices: (K, 2), n_neurons <= K. Returns a new (n, G) array; the other
-    neurons' genes are bit-identical.
-    """
-    n, k = genomes.shape[0], len(neuron_slices)
-    if not 0 <= n_neurons <= k:
-        raise ValueError(f"n_neurons must be in [0, {k}], got {n_neurons}")
-    # The first n_neurons of a random permutation per row: a uniform subset of distinct neurons.
-    chosen = np.argsort(rng.random((n, k)), axis=1)[:, :n_neurons]
-    neuron_hit = np.zeros((n, k), dtype=bool)
-    np.put_along_axis(neuron_hit, chosen, True, axis=1)
-    shift = rng.uniform(-mutation_range, mutation_range, size=genomes.shape)
-    return np.where(neuron_hit[:, _gene_to_neuron(neuron_slices)], genomes + shift, genomes)
-
-
-def roulette_expected_values(
-    fitness: np.ndarray, sigma_scaling: bool = False, sigma_floor: float = 0.1
-) -> np.ndarray:
-    """Expected number of offspring of each individual per pop_size roulette spins, shape (pop,).
-
-    fitness: (pop,) float64, no NaN (see `sanitize_fitness`); -inf allowed.
-    Unscaled: ev = f / mean(f), the paper's rule. If any finite fitness is negative, f is first
-    shifted by its minimum (f - min f), so the worst gets 0; non-negative fitness is used as is.
-    Sigma scaling: ev = max(1 + (f - mean) / (2 sigma), sigma_floor), sigma the population std
-    (ddof 0); sigma == 0 gives every finite individual ev = 1.
-    The minimum, and sigma scaling's mean and sigma, are taken over finite fitness; a -inf
-    individual gets the lowest value the scheme can give (0 unscaled, sigma_floor scaled). If every weight is 0 (all equal
-    fitness at 0 after the shift, or all -inf) every individual gets ev = 1.
-    """
-    finite = np.isfinite(fitness)
-    ev = np.zeros(fitness.shape, dtype=np.float64)
-    if finite.any():
-        f = fitness[finite]
-        if sigma_scaling:
-            sigma = f.std()
-            if sigma > 0.0:
-                ev[finite] = np.maximum(1.0 + (f - f.mean()) / (2.0 * sigma), sigma_floor)
-            else:
-                ev[finite] = 1.0
-            ev[~finite] = sigma_floor
-        else:
-            ev[finite] = f - min(f.min(), 0.0)
-            mean = ev.mean()  # over everyone, -inf at weight 0, so that ev sums to pop
-            if mean > 0.0:
-                ev /= mean
-    if not np.any(ev > 0.0):
-        ev[:] = 1.0
-    return ev
-
-
-def roulette_select(rng: np.random.Generator, weights: np.ndarray, size: int | tuple[int, ...]) -> np.ndarray:
-    """Independent roulette spins: index i with probability weights[i] / sum(weights).
-
-    weights: (pop,) non-negative with a positive sum. Returns int64 indices of shape `size`.
-    A zero-weight individual is never drawn: the cdf is normalised so its last entry is exactly
-    1.0, every u < 1, and searchsorted(side="right") skips flat steps of the cdf.
-    """
-    cdf = np.cumsum(weights, dtype=np.float64)
-    cdf /= cdf[-1]
-    return np.searchsorted(cdf, rng.random(size), side="right").astype(np.int64)
-
-
-# ----------------------------------------------------------------------------------------------
-# State and checkpoints
-# ----------------------------------------------------------------------------------------------
-@dataclass(eq=False)
-class OptState:
-    """Everything an optimizer carries between generations; a complete checkpoint.
-
-    population:   (pop, G) float64, the genomes of `generation` (what ask returns).
-    fitness:      (pop,) float64, the last tell's fitness as ranked (NaN -> -inf); it belongs to
-                  the population of generation - 1. All -inf before the first tell.
-    generation:   number of tells so far.
-    best_genome:  (G,) float64, the genome with the highest fitness of any tell; all NaN before
-                  a finite fitness has been seen. With noisy fitness this is the best single
-                  score, not necessarily the best genome: re-evaluate it before trusting it.
-    best_fitness: its fitness; -inf until a finite fitness has been seen.
-    nan_count:    NaN fitness values received over all tells.
-    library:      "" for the GAs of this module; for an optimizer from a library
-                  (``evolve.library_optimizers``) the library and version that wrote
-                  ``library_state``, e.g. "cma 4.6.0".
-    library_state: (B,) uint8, the library's own optimizer object, pickled after it asked for
-                  ``population`` (empty for the GAs). See docs/optimizers.md, "Checkpoints".
-    """
-
-    population: np.ndarray
-    fitness: np.ndarray
-    generation: int
-    best_genome: np.ndarray
-    best_fitness: float
-    nan_count: int
-    library: str = ""
-    library_state: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.uint8))
-
-
-_ARRAY_FIELDS = ("population", "fitness", "best_genome")
-_SCALAR_FIELDS = {"generation": np.int64, "best_fitness": np.float64, "nan_count": np.int64}
-# Written only for a library optimizer, so that the GAs' checkpoints keep their keys and bytes.
-_LIBRARY_FIELDS = ("library", "library_state")
-
-
-class OptimizerStateError(ValueError):
-    """A checkpointed state that this optimizer cannot continue (another library or version)."""
-
-    user_facing = True
-
-
-def state_to_dict(state: OptState) -> dict[str, np.ndarray]:
-    """The state as arrays only, for `np.savez(path, **state_to_dict(state))`; copies, not views."""
-    d = {name: np.array(getattr(state, name), dtype=np.float64) for name in _ARRAY_FIELDS}
-    for name, dtype in _SCALAR_FIELDS.items():
-        d[name] = np.array(getattr(state, name), dtype=dtype)
-    if state.library:
-        d["library"] = np.array(state.library)
-        d["library_state"] = np.array(state.library_state, dtype=np.uint8)
-    return d
-
-
-def state_from_dict(d: Mapping[str, np.ndarray]) -> OptState:
-    """Inverse of `state_to_dict` (accepts the NpzFile from np.load); bit-exact round trip.
-
-    Refuses missing or unknown keys, naming them, and inconsistent shapes.
-    """
-    expected = set(_ARRAY_FIELDS) | set(_SCALAR_FIELDS)
-    keys = set(d.keys())
-    if keys & set(_LIBRARY_FIELDS):
-        expected |= set(_LIBRARY_FIELDS)
-    if keys != expected:
-        raise ValueError(
-            f"optimizer state: missing keys {sorted(expected - keys)}, unknown keys {sorted(keys - expected)}"
-        )
-    population = np.array(d["population"], dtype=np.float64)
-    fitness = np.array(d["fitness"], dtype=np.float64)
-    best_genome = np.array(d["best_genome"], dtype=np.float64)
-    if (
-        population.ndim != 2
-        or fitness.shape != population.shape[:1]
-        or best_genome.shape != population.shape[1:]
-    ):
-        raise ValueError(
-            f"optimizer state: inconsistent shapes population {population.shape}, "
-            f"fitness {fitness.shape}, best_genome {best_genome.shape}"
-        )
-    library = {}
-    if "library" in d:
-        library = {
-            "library": str(d["library"]),
-            "library_state": np.array(d["library_state"], dtype=np.uint8).reshape(-1),
-        }
-    return OptState(
-        population=population,
-        fitness=fitness,
-        generation=int(d["generation"]),
-        best_genome=best_genome,
-        best_fitness=float(d["best_fitness"]),
-        nan_count=int(d["nan_count"]),
-        **library,
-    )
-
-
-# ----------------------------------------------------------------------------------------------
-# Optimizers
-# ----------------------------------------------------------------------------------------------
 class _Params(Protocol):
     """What the base class reads from any algorithm's params."""
 

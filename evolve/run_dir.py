@@ -58,7 +58,7 @@ from evolve.config import (
     to_dict,
     to_toml,
 )
-from evolve.optimizers import OptState, state_from_dict, state_to_dict
+from evolve.opt_state import OptState, state_from_dict, state_to_dict
 from maps.files import atomic_write_bytes, atomic_write_json, atomic_write_text
 
 CONFIG_FILE = "config.toml"

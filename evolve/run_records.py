@@ -22,7 +22,7 @@ from evolve import provenance as pv
 from evolve import run_dir as rd
 from evolve.config import ExperimentConfig, map_is_file
 from evolve.generation import Parts
-from evolve.optimizers import OptState
+from evolve.opt_state import OptState
 from evolve.run_types import Timings
 from evolve.seeds import episode_seeds
 from maps.files import FILE_MODE, atomic_write_json

@@ -75,7 +75,7 @@ from evolve.generation import (
     make_optimizer,
 )
 from evolve.history_file import history_errors, open_history, truncate_history
-from evolve.optimizers import OptState
+from evolve.opt_state import OptState
 from evolve.run_guard import dir_lock, sigint_guard
 from evolve.run_records import best_ever_generation, write_best, write_best_ever, write_run_json
 from evolve.run_types import ProgressFn, Recorder, RecorderFactory, RunResult, Timings

@@ -18,17 +18,11 @@ import pytest
 
 from evolve.config import ConfigError, load_experiment, loads_experiment, to_toml, with_overrides
 from evolve.descriptors import team_descriptors
+from evolve.ga_operators import neuron_slices_for
 from evolve.library_optimizers import LIBRARY_OPTIMIZERS, make_library_optimizer
+from evolve.opt_state import OptimizerStateError, OptState, state_from_dict, state_to_dict
 from evolve.optimizer_params import OPTIMIZER_EXTRAS, OPTIMIZER_PARAMS
-from evolve.optimizers import (
-    OPTIMIZERS,
-    Optimizer,
-    OptimizerStateError,
-    OptState,
-    neuron_slices_for,
-    state_from_dict,
-    state_to_dict,
-)
+from evolve.optimizers import OPTIMIZERS, Optimizer
 
 SLICES = neuron_slices_for(3, 4)  # a 3-4-2 net: 4 neurons of 4 genes, 2 of 5
 G = 26

@@ -9,23 +9,23 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from evolve.optimizers import (
-    OPTIMIZERS,
-    Optimizer,
-    OptState,
-    PaperGA,
-    PaperGAParams,
-    VariantC,
-    VariantCParams,
+from evolve.ga_operators import (
     neuron_crossover,
     neuron_mutation,
     neuron_slices_for,
     rank_order,
     roulette_expected_values,
     roulette_select,
-    state_from_dict,
-    state_to_dict,
     validate_neuron_slices,
+)
+from evolve.opt_state import OptState, state_from_dict, state_to_dict
+from evolve.optimizers import (
+    OPTIMIZERS,
+    Optimizer,
+    PaperGA,
+    PaperGAParams,
+    VariantC,
+    VariantCParams,
 )
 
 SLICES_COOP = neuron_slices_for(9, 18)  # 9-18-2: 218 genes
