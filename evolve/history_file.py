@@ -1,6 +1,6 @@
 """history.csv while a run writes it: open for appending (``open_history``), an OSError of an
 append named by the file (``history_errors``), and truncation to a checkpoint's prefix on resume
-(``truncate_history``). Its columns, lines and reading are ``evolve.run_dir``'s.
+(``truncate_history``). Its columns, lines and reading are ``evolve.run_history``'s.
 """
 
 from __future__ import annotations

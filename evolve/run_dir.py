@@ -1,4 +1,4 @@
-"""The run directory of one evolution run: its files, checkpoints, history and replay lookups.
+"""The run directory of one evolution run: its files, checkpoints, history and metadata.
 
 Layout of ``DIR`` (default ``runs/<experiment>-s<seed>``)::
 
@@ -28,28 +28,42 @@ truncate the file to it and recompute the generations after it bit for bit; a ch
 prefix does not match is skipped for an earlier one (generation 0 needs no checkpoint: the
 initial population is a pure function of the run seed).
 
+This module owns reading a run's metadata and config, comparing configs, the directory's state
+(a run? finished?), clearing its files and renaming a finished run; its parts own the rest:
+``evolve.run_files`` (the files' names, the statuses, ``RunDirError``), ``evolve.run_history``
+(history.csv's format) and ``evolve.checkpoints``. Every public name of the parts is importable
+from here too, the one namespace its callers use (``from evolve import run_dir as rd``).
+
 Replaying a generation of a run (``resolve_replay``) lives in ``evolve/replay.py``: it needs the
 trainer, which imports this module.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import hashlib
-import io
 import json
 import os
 import re
 import tempfile
-import zipfile
-from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from evolve.checkpoints import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_NAME_RE,
+    CHECKPOINT_VERSION,
+    Checkpoint,
+    checkpoint_generations,
+    checkpoint_path,
+    config_sha256,
+    iter_checkpoints_desc,
+    latest_resumable,
+    read_checkpoint,
+    retarget_checkpoints,
+    write_checkpoint,
+)
 from evolve.config import (
     ConfigError,
     ExperimentConfig,
@@ -58,292 +72,89 @@ from evolve.config import (
     to_dict,
     to_toml,
 )
-from evolve.opt_state import OptState, state_from_dict, state_to_dict
-from maps.files import atomic_write_bytes, atomic_write_json, atomic_write_text
+from evolve.run_files import (
+    BEST_EVER_FILE,
+    BEST_FILE,
+    CHECKPOINT_DIR,
+    CONFIG_FILE,
+    HISTORY_FILE,
+    LOCK_FILE,
+    MAP_FILE,
+    RECORDING_FILE,
+    RUN_FILE,
+    RUN_FILES,
+    RUN_FORMAT,
+    STATUS_FINISHED,
+    STATUS_INTERRUPTED,
+    STATUS_RUNNING,
+    RunDirError,
+    default_run_dir,
+    npz_bytes,
+)
+from evolve.run_history import (
+    format_value,
+    history_columns,
+    history_header,
+    history_line,
+    read_history,
+    read_history_columns,
+    sha256_prefix,
+)
+from maps.files import atomic_write_json, atomic_write_text
 
-CONFIG_FILE = "config.toml"
-HISTORY_FILE = "history.csv"
-BEST_FILE = "best.npz"
-BEST_EVER_FILE = "best_ever.npz"
-MAP_FILE = "map.geojson"
+# The parts' names, importable from here (see the module docstring), and this module's own.
+__all__ = [
+    "CONFIG_FILE",
+    "HISTORY_FILE",
+    "BEST_FILE",
+    "BEST_EVER_FILE",
+    "MAP_FILE",
+    "RUN_FILE",
+    "RECORDING_FILE",
+    "CHECKPOINT_DIR",
+    "LOCK_FILE",
+    "RUN_FILES",
+    "RUN_FORMAT",
+    "STATUS_RUNNING",
+    "STATUS_INTERRUPTED",
+    "STATUS_FINISHED",
+    "RunDirError",
+    "default_run_dir",
+    "npz_bytes",
+    "history_columns",
+    "format_value",
+    "history_line",
+    "history_header",
+    "read_history",
+    "sha256_prefix",
+    "read_history_columns",
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
+    "CHECKPOINT_NAME_RE",
+    "Checkpoint",
+    "checkpoint_path",
+    "write_checkpoint",
+    "read_checkpoint",
+    "checkpoint_generations",
+    "iter_checkpoints_desc",
+    "config_sha256",
+    "latest_resumable",
+    "retarget_checkpoints",
+    "read_run_json",
+    "read_run_config",
+    "map_copy_name",
+    "run_form",
+    "run_seed_of",
+    "config_differences",
+    "is_run_dir",
+    "is_finished",
+    "clear_run_files",
+    "rename_experiment",
+]
+
 _MAP_COPY_RE = re.compile(r"^map-\d+\.geojson$")  # copies of world.maps files (map_copy_name)
-RUN_FILE = "run.json"
-RECORDING_FILE = "evolution.rrd"
-CHECKPOINT_DIR = "checkpoints"
-LOCK_FILE = ".lock"
-RUN_FILES = (CONFIG_FILE, HISTORY_FILE, BEST_FILE, BEST_EVER_FILE, MAP_FILE, RUN_FILE, RECORDING_FILE)
-
-CHECKPOINT_FORMAT = "mavswarm-checkpoint"
-CHECKPOINT_VERSION = 1
-RUN_FORMAT = "mavswarm-run"
-_CHECKPOINT_RE = re.compile(r"^gen-(\d{6,})\.npz$")
-
-STATUS_RUNNING = "running"
-STATUS_INTERRUPTED = "interrupted"
-STATUS_FINISHED = "finished"
 
 
-class RunDirError(ValueError):
-    """A run directory that cannot be used as asked (finished, foreign, different config, ...);
-    the CLI prints it as one line with exit status 2."""
-
-    user_facing = True
-
-
-def default_run_dir(experiment: str, run_seed: int) -> Path:
-    """``runs/<experiment>-s<seed>``, relative to the working directory."""
-    return Path("runs") / f"{experiment}-s{int(run_seed)}"
-
-
-# Atomic writes: maps.files (re-exported here for the run directory's callers).
-def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
-    """``np.savez`` into memory (entries dated 1980-01-01 by zipfile: the bytes depend only on the arrays)."""
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return buf.getvalue()
-
-
-# ----------------------------------------------------------------------------------------------
-# history.csv
-# ----------------------------------------------------------------------------------------------
-def history_columns(cooperative: bool) -> tuple[str, ...]:
-    """history.csv columns. Fitness is higher-is-better. ``_pct`` columns and distances are
-    population means of ``evolve.fitness.team_summary`` (per team over its tests), except
-    ``tag_distance_min_m`` (the population's minimum) and the ``best_team_`` columns:
-
-    generation           0-based
-    fitness_max          best team's fitness this generation
-    fitness_mean         population mean fitness
-    fitness_best_so_far  highest fitness of any team in generations 0..g (optimizer bookkeeping)
-    success_pct          population mean of the % of tests that captured the target
-    hit_pct, approach_pct  (cooperative only) % of tests hit / approached
-    tag_distance_mean_m  mean over teams (that tagged at all) of their mean closest-tag distance
-    tag_distance_min_m   smallest closest-tag distance in the population; nan if nobody tagged
-    best_team            index of the best team in the generation (first of ties)
-    best_team_success_pct  its success %
-    steps_mean           mean episode length, steps
-    agent_steps          MAV-steps flown in the generation (sum of every MAV's end_step)
-    """
-    cols = ["generation", "fitness_max", "fitness_mean", "fitness_best_so_far", "success_pct"]
-    if cooperative:
-        cols += ["hit_pct", "approach_pct"]
-    cols += [
-        "tag_distance_mean_m",
-        "tag_distance_min_m",
-        "best_team",
-        "best_team_success_pct",
-        "steps_mean",
-        "agent_steps",
-    ]
-    return tuple(cols)
-
-
-def format_value(value: float | int) -> str:
-    """A history.csv cell: integers as is, floats in Python's shortest round-tripping form."""
-    if isinstance(value, (int, np.integer)):
-        return str(int(value))
-    return repr(float(value))
-
-
-def history_line(columns: tuple[str, ...], row: Mapping[str, float | int]) -> str:
-    return ",".join(format_value(row[c]) for c in columns) + "\n"
-
-
-def history_header(columns: tuple[str, ...]) -> str:
-    return ",".join(columns) + "\n"
-
-
-def read_history(path: Path) -> list[dict[str, float]]:
-    """The complete rows of a history.csv (a torn last line is dropped), values as floats
-    (``generation``, ``best_team`` and ``agent_steps`` as ints)."""
-    text = Path(path).read_text(encoding="utf-8")
-    lines = text.split("\n")
-    complete = lines[:-1]  # the part after the last newline is torn or empty
-    rows: list[dict[str, float]] = []
-    if not complete:
-        return rows
-    reader = csv.reader(complete)
-    header = next(reader)
-    for values in reader:
-        if len(values) != len(header):
-            break
-        row: dict[str, float] = {}
-        for name, v in zip(header, values):
-            try:
-                row[name] = int(v) if name in ("generation", "best_team", "agent_steps") else float(v)
-            except ValueError:
-                raise RunDirError(
-                    f"{path}: row {len(rows) + 1}, column '{name}': not a number ({v!r})"
-                ) from None
-        rows.append(row)
-    return rows
-
-
-def sha256_prefix(path: Path, n_bytes: int) -> str | None:
-    """SHA-256 hex of the first ``n_bytes`` of the file, or None if it is shorter or missing."""
-    try:
-        with open(path, "rb") as fh:
-            data = fh.read(n_bytes)
-    except OSError:
-        return None
-    if len(data) != n_bytes:
-        return None
-    return hashlib.sha256(data).hexdigest()
-
-
-# ----------------------------------------------------------------------------------------------
-# Checkpoints
-# ----------------------------------------------------------------------------------------------
-@dataclass(eq=False)
-class Checkpoint:
-    """What a run needs to continue after ``generation`` generations (0..generation-1 done).
-
-    state             optimizer state holding the population of ``generation``
-    run_seed          the run seed
-    config_sha256     SHA-256 of config.toml's text
-    history_bytes     length of history.csv (header + ``generation`` rows) when written
-    history_sha256    SHA-256 of those bytes
-    last_best_genome  (G,) best team of generation - 1 (empty at generation 0)
-    last_best_fitness its fitness (nan at generation 0)
-    last_best_generation  generation - 1
-    flight_generations  (F,) int64 generations whose best team's flight is in evolution.rrd
-    flight_genomes    (F, G) those teams' genomes, to re-simulate the flights on resume
-    """
-
-    state: OptState
-    run_seed: int
-    config_sha256: str
-    history_bytes: int
-    history_sha256: str
-    last_best_genome: np.ndarray
-    last_best_fitness: float
-    flight_generations: np.ndarray
-    flight_genomes: np.ndarray
-
-    @property
-    def generation(self) -> int:
-        return int(self.state.generation)
-
-
-def checkpoint_path(run_dir: Path, generation: int) -> Path:
-    return Path(run_dir) / CHECKPOINT_DIR / f"gen-{int(generation):06d}.npz"
-
-
-def write_checkpoint(run_dir: Path, ckpt: Checkpoint) -> Path:
-    """Atomically write ``checkpoints/gen-NNNNNN.npz`` and return its path."""
-    arrays: dict[str, np.ndarray] = {
-        "format": np.array(CHECKPOINT_FORMAT),
-        "version": np.array(CHECKPOINT_VERSION, dtype=np.int64),
-        "run_seed": np.array(ckpt.run_seed, dtype=np.uint64),
-        "config_sha256": np.array(ckpt.config_sha256),
-        "history_bytes": np.array(ckpt.history_bytes, dtype=np.int64),
-        "history_sha256": np.array(ckpt.history_sha256),
-        "last_best_genome": np.asarray(ckpt.last_best_genome, dtype=np.float64),
-        "last_best_fitness": np.array(ckpt.last_best_fitness, dtype=np.float64),
-        "flight_generations": np.asarray(ckpt.flight_generations, dtype=np.int64),
-        "flight_genomes": np.asarray(ckpt.flight_genomes, dtype=np.float64),
-    }
-    for key, value in state_to_dict(ckpt.state).items():
-        arrays[f"opt_{key}"] = value
-    path = checkpoint_path(run_dir, ckpt.generation)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, npz_bytes(arrays))
-    return path
-
-
-def read_checkpoint(path: Path) -> Checkpoint:
-    """Load one checkpoint; a RunDirError names the file if it is not a valid one."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-        if str(d["format"]) != CHECKPOINT_FORMAT or int(d["version"]) != CHECKPOINT_VERSION:
-            raise ValueError(f"format {str(d['format'])!r} version {int(d['version'])}")
-        state = state_from_dict({k[4:]: v for k, v in d.items() if k.startswith("opt_")})
-        flights = np.asarray(d["flight_genomes"], dtype=np.float64)
-        if flights.ndim != 2:
-            flights = flights.reshape(0, state.population.shape[1])
-        return Checkpoint(
-            state=state,
-            run_seed=int(d["run_seed"]),
-            config_sha256=str(d["config_sha256"]),
-            history_bytes=int(d["history_bytes"]),
-            history_sha256=str(d["history_sha256"]),
-            last_best_genome=np.asarray(d["last_best_genome"], dtype=np.float64),
-            last_best_fitness=float(d["last_best_fitness"]),
-            flight_generations=np.asarray(d["flight_generations"], dtype=np.int64),
-            flight_genomes=flights,
-        )
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise RunDirError(f"{path}: not a valid checkpoint: {exc}") from None
-
-
-def checkpoint_generations(run_dir: Path) -> list[int]:
-    """Generations that have a checkpoint file, ascending (temporary files are ignored)."""
-    folder = Path(run_dir) / CHECKPOINT_DIR
-    if not folder.is_dir():
-        return []
-    gens = [int(m.group(1)) for p in folder.iterdir() if (m := _CHECKPOINT_RE.match(p.name))]
-    return sorted(gens)
-
-
-def iter_checkpoints_desc(run_dir: Path, at_most: int | None = None) -> Iterator[tuple[int, Path]]:
-    for g in reversed(checkpoint_generations(run_dir)):
-        if at_most is None or g <= at_most:
-            yield g, checkpoint_path(run_dir, g)
-
-
-def config_sha256(cfg: ExperimentConfig) -> str:
-    return hashlib.sha256(to_toml(cfg).encode("utf-8")).hexdigest()
-
-
-def latest_resumable(run_dir: Path, cfg: ExperimentConfig, run_seed: int) -> Checkpoint | None:
-    """The latest checkpoint that belongs to this (config, seed) and whose history.csv prefix is
-    intact; None if there is none (the run restarts from generation 0)."""
-    want_cfg = config_sha256(cfg)
-    history = Path(run_dir) / HISTORY_FILE
-    for _, path in iter_checkpoints_desc(run_dir):
-        try:
-            ckpt = read_checkpoint(path)
-        except RunDirError:
-            continue
-        if ckpt.run_seed != run_seed or ckpt.config_sha256 != want_cfg:
-            continue
-        if sha256_prefix(history, ckpt.history_bytes) != ckpt.history_sha256:
-            continue
-        return ckpt
-    return None
-
-
-def retarget_checkpoints(
-    run_dir: Path, old_sha256: str, new_sha256: str, is_flight_generation: Callable[[int], bool]
-) -> int:
-    """Make the checkpoints of a run whose budget changed (``mav-gs evolve --resume --generations
-    N``) what a run with the new budget writes: each one written under the old config digest gets
-    the new one, and keeps the flights the new budget records (``is_flight_generation``: a shorter
-    budget also flies its last generation, a longer one does not). The optimizer state, the
-    history prefix and the last best team depend on (run seed, generation) only and stay as they
-    are. Checkpoints already rewritten are left alone, so a repeat after a kill is harmless.
-    Returns how many were rewritten."""
-    count = 0
-    for _, path in iter_checkpoints_desc(run_dir):
-        try:
-            ckpt = read_checkpoint(path)
-        except RunDirError:
-            continue
-        if ckpt.config_sha256 != old_sha256:
-            continue
-        keep = np.array([is_flight_generation(int(g)) for g in ckpt.flight_generations], dtype=bool)
-        ckpt.config_sha256 = new_sha256
-        ckpt.flight_generations = ckpt.flight_generations[keep]
-        ckpt.flight_genomes = ckpt.flight_genomes[keep]
-        write_checkpoint(run_dir, ckpt)
-        count += 1
-    return count
-
-
-# ----------------------------------------------------------------------------------------------
-# Run metadata, config comparison, directory state
-# ----------------------------------------------------------------------------------------------
 def read_run_json(run_dir: Path) -> dict[str, Any] | None:
     path = Path(run_dir) / RUN_FILE
     try:
@@ -435,7 +246,7 @@ def clear_run_files(run_dir: Path) -> None:
     folder = run_dir / CHECKPOINT_DIR
     if folder.is_dir():
         for p in folder.iterdir():
-            if _CHECKPOINT_RE.match(p.name) or (p.name.startswith(".gen-") and p.name.endswith(".tmp")):
+            if CHECKPOINT_NAME_RE.match(p.name) or (p.name.startswith(".gen-") and p.name.endswith(".tmp")):
                 p.unlink(missing_ok=True)
         try:
             folder.rmdir()
@@ -505,28 +316,3 @@ def rename_experiment(run_dir: Path, dest: Path, cfg: ExperimentConfig) -> Path:
         raise
     shutil.rmtree(run_dir)
     return dest
-
-
-# ----------------------------------------------------------------------------------------------
-# A quick look at many runs (``mav-gs runs``)
-# ----------------------------------------------------------------------------------------------
-def read_history_columns(path: Path, columns: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """Only ``columns`` of a history.csv's complete rows (as ``read_history`` reads them: a torn
-    last line is dropped), as float64 arrays; a column the file lacks is left out. Parses a few
-    numbers a row, for listing hundreds of runs at once."""
-    lines = Path(path).read_text(encoding="utf-8").split("\n")[:-1]
-    if not lines:
-        return {}
-    header = lines[0].split(",")
-    wanted = [(c, header.index(c)) for c in columns if c in header]
-    values: dict[str, list[float]] = {c: [] for c, _ in wanted}
-    for n, line in enumerate(lines[1:], start=1):
-        cells = line.split(",")
-        if len(cells) != len(header):
-            break
-        for c, i in wanted:
-            try:
-                values[c].append(float(cells[i]))
-            except ValueError:
-                raise RunDirError(f"{path}: row {n}, column '{c}': not a number ({cells[i]!r})") from None
-    return {c: np.asarray(v, dtype=np.float64) for c, v in values.items()}
