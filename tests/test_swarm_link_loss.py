@@ -12,12 +12,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import select
-import signal
-import socket
-import subprocess
-import sys
-import threading
 
 import numpy as np
 import pytest
@@ -28,6 +22,7 @@ from sitl.mavlink_io import MSGS, parse_datagram, ports_for, step_of_time_ms, un
 from sitl.settings import WorldSettings
 from sitl.swarm import pick_base_port
 from tests.conftest import REPO, ensure_warm, save_test_genome
+from tests.udp_proxy import UdpProxy, fly_through
 
 pytestmark = pytest.mark.swarm
 
@@ -37,37 +32,20 @@ STEPS = 300
 _GPI = MSGS["GLOBAL_POSITION_INT"]
 
 
-class Proxy(threading.Thread):
+class Proxy(UdpProxy):
     """Passes every datagram through, noting each step's GLOBAL_POSITION_INT reading on the way to
     the autopilot."""
 
     def __init__(self, vehicle_port: int, autopilot_port: int):
-        super().__init__(daemon=True)
-        self.to_vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the vehicle's "autopilot"
-        self.to_vehicle.bind(("127.0.0.1", 0))
-        self.to_autopilot = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the autopilot's "vehicle"
-        self.to_autopilot.bind(("127.0.0.1", 0))
-        self.vehicle = ("127.0.0.1", vehicle_port)
-        self.autopilot = ("127.0.0.1", autopilot_port)
+        super().__init__(vehicle_port, autopilot_port)
         self.readings: dict[int, tuple[int, int, int]] = {}  # step -> (lat, lon, hdg) sent to the autopilot
-        self.stop = False
 
-    def run(self):
-        while not self.stop:
-            ready, _, _ = select.select([self.to_vehicle, self.to_autopilot], [], [], 0.2)
-            for s in ready:
-                try:
-                    data, _ = s.recvfrom(65535)
-                except OSError:
-                    continue
-                if s is self.to_vehicle:
-                    for fr in parse_datagram(data):
-                        if fr.msgid == _GPI.id:
-                            f = unpack_payload(_GPI, fr.payload)
-                            self.readings[step_of_time_ms(f["time_boot_ms"])] = (f["lat"], f["lon"], f["hdg"])
-                    self.to_autopilot.sendto(data, self.autopilot)
-                else:
-                    self.to_vehicle.sendto(data, self.vehicle)
+    def from_vehicle(self, data: bytes) -> bytes:
+        for fr in parse_datagram(data):
+            if fr.msgid == _GPI.id:
+                f = unpack_payload(_GPI, fr.payload)
+                self.readings[step_of_time_ms(f["time_boot_ms"])] = (f["lat"], f["lon"], f["hdg"])
+        return data
 
 
 def _binomial_ok(lost: int, n: int, p: float) -> bool:
@@ -117,27 +95,7 @@ def test_proxy_measures_the_configured_loss_rate(clock, tmp_path):
             f"127.0.0.1:{proxy.to_autopilot.getsockname()[1]}",
         ],
     }
-    procs = {}
-    try:
-        for name, argv in argvs.items():
-            procs[name] = subprocess.Popen(
-                [sys.executable, "-m", *argv],
-                cwd=REPO,
-                start_new_session=True,
-                stdout=open(tmp_path / f"{name}.log", "wb"),
-                stderr=subprocess.STDOUT,
-            )
-        assert procs["arbiter"].wait(timeout=120) == 0, (tmp_path / "arbiter.log").read_text()
-        for name in ("vehicle", "autopilot"):
-            procs[name].wait(timeout=20)
-    finally:
-        proxy.stop = True
-        for p in procs.values():
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.wait(timeout=10)
+    fly_through(proxy, argvs, tmp_path, REPO)
     rules = WorldSettings(sensor_link_loss_p=P_LOSS, command_link_loss_p=P_LOSS).rules()
     seed = np.uint64(SEED)
     seen = proxy.readings

@@ -10,11 +10,6 @@ failsafe and no change to the flight."""
 from __future__ import annotations
 
 import os
-import signal
-import socket
-import subprocess
-import sys
-import threading
 
 import pytest
 
@@ -30,6 +25,7 @@ from tests.conftest import (
     read_outcome,
     save_test_genome,
 )
+from tests.udp_proxy import UdpProxy, fly_through
 
 pytestmark = pytest.mark.swarm
 
@@ -41,66 +37,50 @@ _DS = MSGS["DISTANCE_SENSOR"]
 _SAT = MSGS["SET_ATTITUDE_TARGET"]
 
 
-class Proxy(threading.Thread):
+class Proxy(UdpProxy):
+    """Rewrites DISTANCE_SENSOR from step SWITCH on, notes the autopilot's yaw rates and drops the
+    first telemetry datagram of step DROP_TELEMETRY and the first command of step DROP_COMMAND."""
+
     def __init__(self, vehicle_port: int, autopilot_port: int):
-        super().__init__(daemon=True)
-        self.to_vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the vehicle's "autopilot"
-        self.to_vehicle.bind(("127.0.0.1", 0))
-        self.to_autopilot = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the autopilot's "vehicle"
-        self.to_autopilot.bind(("127.0.0.1", 0))
-        for s in (self.to_vehicle, self.to_autopilot):
-            s.settimeout(0.2)
-        self.vehicle = ("127.0.0.1", vehicle_port)
-        self.autopilot = ("127.0.0.1", autopilot_port)
+        super().__init__(vehicle_port, autopilot_port)
         self.reframe = Encoder(1, 1)
         self.yaw_rates: dict[int, float] = {}
         self.altered = 0
         self.dropped: list[str] = []
-        self.stop = False
 
-    def run(self):
-        import select
-
-        while not self.stop:
-            ready, _, _ = select.select([self.to_vehicle, self.to_autopilot], [], [], 0.2)
-            for s in ready:
-                try:
-                    data, addr = s.recvfrom(65535)
-                except OSError:
+    def from_vehicle(self, data: bytes) -> bytes | None:  # telemetry from the vehicle
+        out = []
+        frames = parse_datagram(data)
+        if "telemetry" not in self.dropped and any(
+            fr.msgid == _DS.id
+            and step_of_time_ms(unpack_payload(_DS, fr.payload)["time_boot_ms"]) == DROP_TELEMETRY
+            for fr in frames
+        ):
+            self.dropped.append("telemetry")
+            return None
+        for fr in frames:
+            if fr.msgid == _DS.id:
+                f = unpack_payload(_DS, fr.payload)
+                if step_of_time_ms(f["time_boot_ms"]) >= SWITCH:
+                    f["current_distance"] = 500
+                    self.reframe.seq = fr.seq
+                    out.append(self.reframe.encode("DISTANCE_SENSOR", **f))
+                    self.altered += 1
                     continue
-                if s is self.to_vehicle:  # telemetry from the vehicle
-                    out = []
-                    frames = parse_datagram(data)
-                    if "telemetry" not in self.dropped and any(
-                        fr.msgid == _DS.id
-                        and step_of_time_ms(unpack_payload(_DS, fr.payload)["time_boot_ms"]) == DROP_TELEMETRY
-                        for fr in frames
-                    ):
-                        self.dropped.append("telemetry")
-                        continue
-                    for fr in frames:
-                        if fr.msgid == _DS.id:
-                            f = unpack_payload(_DS, fr.payload)
-                            if step_of_time_ms(f["time_boot_ms"]) >= SWITCH:
-                                f["current_distance"] = 500
-                                self.reframe.seq = fr.seq
-                                out.append(self.reframe.encode("DISTANCE_SENSOR", **f))
-                                self.altered += 1
-                                continue
-                        out.append(fr.raw)
-                    self.to_autopilot.sendto(b"".join(out), self.autopilot)
-                else:  # commands from the autopilot
-                    drop = False
-                    for fr in parse_datagram(data):
-                        if fr.msgid == _SAT.id:
-                            f = unpack_payload(_SAT, fr.payload)
-                            k = step_of_time_ms(f["time_boot_ms"])
-                            self.yaw_rates[k] = f["body_yaw_rate"]
-                            if k == DROP_COMMAND and "command" not in self.dropped:
-                                self.dropped.append("command")
-                                drop = True
-                    if not drop:
-                        self.to_vehicle.sendto(data, self.vehicle)
+            out.append(fr.raw)
+        return b"".join(out)
+
+    def from_autopilot(self, data: bytes) -> bytes | None:  # commands from the autopilot
+        drop = False
+        for fr in parse_datagram(data):
+            if fr.msgid == _SAT.id:
+                f = unpack_payload(_SAT, fr.payload)
+                k = step_of_time_ms(f["time_boot_ms"])
+                self.yaw_rates[k] = f["body_yaw_rate"]
+                if k == DROP_COMMAND and "command" not in self.dropped:
+                    self.dropped.append("command")
+                    drop = True
+        return None if drop else data
 
 
 def test_altered_distance_sensor_changes_the_steering(tmp_path):
@@ -115,7 +95,6 @@ def test_altered_distance_sensor_changes_the_steering(tmp_path):
     common = ["--count", "1", "--base-port", str(base), "--prefix", f"mavswarm/proxytest-{os.getpid()}"]
     argvs = {
         "arbiter": [
-            "-m",
             "sitl.arbiter",
             "--map",
             "plain",
@@ -126,7 +105,6 @@ def test_altered_distance_sensor_changes_the_steering(tmp_path):
             str(tmp_path / "outcome.json"),
         ],
         "vehicle": [
-            "-m",
             "sitl.vehicle",
             "--instance",
             "0",
@@ -139,7 +117,6 @@ def test_altered_distance_sensor_changes_the_steering(tmp_path):
             f"127.0.0.1:{proxy.to_vehicle.getsockname()[1]}",
         ],
         "autopilot": [
-            "-m",
             "autopilot.main",
             "--instance",
             "0",
@@ -152,27 +129,7 @@ def test_altered_distance_sensor_changes_the_steering(tmp_path):
             f"127.0.0.1:{proxy.to_autopilot.getsockname()[1]}",
         ],
     }
-    procs = {}
-    try:
-        for name, argv in argvs.items():
-            procs[name] = subprocess.Popen(
-                [sys.executable, *argv],
-                cwd=REPO,
-                start_new_session=True,
-                stdout=open(tmp_path / f"{name}.log", "wb"),
-                stderr=subprocess.STDOUT,
-            )
-        assert procs["arbiter"].wait(timeout=120) == 0, (tmp_path / "arbiter.log").read_text()
-        for name in ("vehicle", "autopilot"):
-            procs[name].wait(timeout=20)
-    finally:
-        proxy.stop = True
-        for p in procs.values():
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.wait(timeout=10)
+    fly_through(proxy, argvs, tmp_path, REPO)
     assert proxy.altered > 0
     assert proxy.dropped == ["telemetry", "command"]
     assert read_outcome(tmp_path / "outcome.json")["failsafe"] == []
