@@ -179,6 +179,21 @@ def warm_kernels(controller, n: int, cooperative: bool, lat0: float, lon0: float
     turn_to_yaw_rate(turn)
 
 
+def warm_every_controller() -> None:
+    """``warm_kernels`` for every built-in controller, individual and cooperative, with the argument
+    types of every map: what ``mav-swarm warm`` and the autopilots' fork server load."""
+    from autopilot.controller import BUILT_IN, make_controller
+    from autopilot.network import layout_for
+
+    m = load_map("plain")
+    diagonal_m = math.sqrt(float(m.width_m) ** 2 + float(m.height_m) ** 2)
+    for coop in (False, True):
+        lay = layout_for(coop)
+        for name in BUILT_IN:
+            controller = make_controller(name, lay.n_in, lay.n_hidden)
+            warm_kernels(controller, 4, coop, float(m.origin_lat_deg), float(m.origin_lon_deg), diagonal_m)
+
+
 class Autopilot:
     def __init__(self, args: argparse.Namespace):
         self.i = i = args.instance

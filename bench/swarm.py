@@ -5,8 +5,12 @@
                                                   barrier to last step), speed-up over real time,
                                                   and the launcher's total wall time
   python bench/swarm.py realtime --sizes 8,16,32  real-time swarms (speed-up 1) of each size for
-                                                  --steps steps: late steps (%) and memory per
-                                                  vehicle and per autopilot process (RSS and PSS)
+                                                  --steps steps, each size without the fork server
+                                                  and then with it (--fork-server both|on|off):
+                                                  seconds from launch to "all ready", late steps
+                                                  (%), memory per vehicle, autopilot, fork server
+                                                  (RSS, PSS median and maximum at 25/50/75 % of
+                                                  the flight) and the whole swarm's PSS
 
 Each run is a real ``mav-swarm up`` (separate processes, MAVLink over UDP, zenoh), on
 127.0.0.1 with a free base port. Genomes: the best of a fixed random batch for that team size
@@ -36,11 +40,11 @@ from maps.loader import load_map  # noqa: E402
 from sitl.params import STEP_S  # noqa: E402
 
 
-def busy_genome(map_name: str, team: int, horizon: int, seed: int = 1) -> np.ndarray:
+def busy_genome(map_name: str, team: int, horizon: int, seed: int = 1, batch: int = 2000) -> np.ndarray:
     m = load_map(map_name)
     be = BatchEvaluator(m, team_size=team)
     rng = np.random.default_rng(seed)
-    g = rng.normal(0.0, 2.0, size=(2000, be.layout.genome_length))
+    g = rng.normal(0.0, 2.0, size=(batch, be.layout.genome_length))
     stats, _ = be.evaluate(g, [0])
     flown = np.minimum(stats.end_step, horizon).sum(axis=1)
     best = int(np.argmax(flown))
@@ -61,28 +65,59 @@ def _mem_kib(pid: int) -> tuple[int, int]:
     return rss, pss
 
 
-def _children_by_role(marker: str) -> dict[str, list[int]]:
-    roles: dict[str, list[int]] = {"vehicle": [], "autopilot": [], "arbiter": []}
+ROLES = ("vehicle", "autopilot", "arbiter", "forkserver", "launcher")
+
+
+def _role_of(pid: int) -> str | None:
+    """A swarm process's role: by its command line (a fresh interpreter, a fork server) or, for a
+    child forked by a fork server (whose command line is its server's), by its name ("vehicle3")."""
+    try:
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        comm = Path(f"/proc/{pid}/comm").read_text().strip()
+    except OSError:
+        return None
+    for role in ("vehicle", "autopilot"):
+        if comm.startswith(role) and comm[len(role) :].isdigit():
+            return role
+    for role, text in (
+        ("forkserver", "-m sitl.forkserver "),
+        ("vehicle", "-m sitl.vehicle "),
+        ("autopilot", "-m autopilot.main "),
+        ("arbiter", "-m sitl.arbiter "),
+        ("launcher", "-m sitl.swarm "),
+    ):
+        if text in cmd:
+            return role
+    return None
+
+
+def _swarm_by_role(launcher: int) -> dict[str, list[int]]:
+    """Every process of the swarm whose launcher is ``launcher`` (it and its descendants), by role."""
+    parent = {}
     for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        if marker not in cmd:
-            continue
-        for role, mod in (
-            ("vehicle", "sitl.vehicle"),
-            ("autopilot", "autopilot.main"),
-            ("arbiter", "sitl.arbiter"),
-        ):
-            if f"-m {mod} " in cmd:
-                roles[role].append(int(d.name))
+        if d.name.isdigit():
+            try:
+                parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                pass
+    ours, grew = {launcher}, True
+    while grew:
+        more = {p for p, pp in parent.items() if pp in ours and p not in ours}
+        ours |= more
+        grew = bool(more)
+    roles: dict[str, list[int]] = {r: [] for r in ROLES}
+    for pid in ours:
+        role = _role_of(pid)
+        if role is not None:
+            roles[role].append(pid)
     return roles
 
 
-def run_swarm(args: list[str], sample_memory: bool = False) -> dict:
+def run_swarm(args: list[str], sample_memory: bool = False, flight_s: float = 0.0) -> dict:
+    """One ``mav-swarm up``: its outcome's figures, seconds from launch to the arbiter's "all ready"
+    line, and with ``sample_memory`` the memory of every process at 25, 50 and 75 % of a flight
+    of ``flight_s`` seconds (three samples, not a stream: reading smaps_rollup of hundreds of
+    processes costs CPU the real-time swarm needs)."""
     with tempfile.TemporaryDirectory(prefix="bench-swarm-") as tmp:
         out = Path(tmp) / "outcome.json"
         t0 = time.perf_counter()
@@ -92,27 +127,37 @@ def run_swarm(args: list[str], sample_memory: bool = False) -> dict:
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
         )
-        mem: dict[str, list[tuple[int, int]]] = {"vehicle": [], "autopilot": []}
+        mem: dict[str, list[tuple[int, int]]] = {r: [] for r in ROLES}
+        total_pss: list[int] = []
         err = []
+        ready_at: list[float] = []
 
         def read():
             for line in p.stderr:
                 err.append(line.decode(errors="replace"))
+                if not ready_at and "all ready" in err[-1]:
+                    ready_at.append(time.perf_counter())
 
         threading.Thread(target=read, daemon=True).start()
-        marker = f"-{p.pid} "
+        samples = [0.25, 0.5, 0.75] if sample_memory else []
         while p.poll() is None:
-            time.sleep(0.5)
-            if sample_memory and any("all ready" in e for e in err):
-                roles = _children_by_role(marker)
-                for role in ("vehicle", "autopilot"):
-                    mem[role].extend(_mem_kib(pid) for pid in roles[role])
+            time.sleep(0.1)
+            if samples and ready_at and time.perf_counter() >= ready_at[0] + samples[0] * flight_s:
+                samples.pop(0)
+                pss_sum = 0
+                for role, pids in _swarm_by_role(p.pid).items():
+                    for pid in pids:
+                        m = _mem_kib(pid)
+                        mem[role].append(m)
+                        pss_sum += m[1]
+                total_pss.append(pss_sum)
         total = time.perf_counter() - t0
         if p.returncode != 0 or not out.exists():
             raise RuntimeError(f"mav-swarm failed ({p.returncode}):\n{''.join(err[-20:])}")
         o = json.loads(out.read_text())
     res = {
         "steps": o["steps"],
+        "ready_s": round(ready_at[0] - t0, 2) if ready_at else None,
         "flight_wall_s": o["wall_s"],
         "launcher_wall_s": round(total, 2),
         "late_steps": o["late_steps"],
@@ -122,6 +167,9 @@ def run_swarm(args: list[str], sample_memory: bool = False) -> dict:
         if vals:
             res[f"{role}_rss_mib"] = round(float(np.median([v[0] for v in vals])) / 1024, 1)
             res[f"{role}_pss_mib"] = round(float(np.median([v[1] for v in vals])) / 1024, 1)
+            res[f"{role}_pss_max_mib"] = round(max(v[1] for v in vals) / 1024, 1)
+    if total_pss:
+        res["swarm_pss_max_mib"] = round(max(total_pss) / 1024, 1)
     return res
 
 
@@ -140,43 +188,53 @@ def bench_lockstep(a) -> None:
 
 
 def bench_realtime(a) -> None:
+    modes = {
+        "both": ["--no-fork-server", "--fork-server"],
+        "on": ["--fork-server"],
+        "off": ["--no-fork-server"],
+    }
     for n in [int(v) for v in a.sizes.split(",")]:
-        genome, _, flown = busy_genome("downtown", n, a.steps)
+        # The best of a fixed random batch (fewer for large teams: the batch world flies them all).
+        genome, _, flown = busy_genome("downtown", n, a.steps, batch=min(2000, 64000 // n))
         with tempfile.TemporaryDirectory() as tmp:
             g = save_genome(
                 Path(tmp) / "g.npz",
                 GenomeFile(genome=genome, layout=BatchEvaluator(load_map("downtown")).layout),
             )
-            r = run_swarm(
-                [
-                    "--count",
-                    str(n),
-                    "--genome",
-                    str(g),
-                    "--map",
-                    "downtown",
-                    "--seed",
-                    "0",
-                    "--realtime",
-                    "--speedup",
-                    str(a.speedup),
-                    "--max-steps",
-                    str(a.steps),
-                    "--lost-timeout",
-                    "10",
-                    "--command-timeout",
-                    "5",
-                ],
-                sample_memory=True,
-            )
-        r.update(
-            kind="realtime",
-            mavs=n,
-            speedup_asked=a.speedup,
-            mean_steps_flown_per_mav=round(flown, 1),
-            late_pct=round(100.0 * r["late_steps"] / max(1, r["steps"]), 2),
-        )
-        print(json.dumps(r), flush=True)
+            for mode in modes[a.fork_server]:
+                r = run_swarm(
+                    [
+                        "--count",
+                        str(n),
+                        "--genome",
+                        str(g),
+                        "--map",
+                        "downtown",
+                        "--seed",
+                        "0",
+                        "--realtime",
+                        "--speedup",
+                        str(a.speedup),
+                        "--max-steps",
+                        str(a.steps),
+                        "--lost-timeout",
+                        "10",
+                        "--command-timeout",
+                        "5",
+                        mode,
+                    ],
+                    sample_memory=True,
+                    flight_s=a.steps * STEP_S / a.speedup,
+                )
+                r.update(
+                    kind="realtime",
+                    mavs=n,
+                    fork_server=mode == "--fork-server",
+                    speedup_asked=a.speedup,
+                    mean_steps_flown_per_mav=round(flown, 1),
+                    late_pct=round(100.0 * r["late_steps"] / max(1, r["steps"]), 2),
+                )
+                print(json.dumps(r), flush=True)
 
 
 def bench_startup(a) -> None:
@@ -243,6 +301,13 @@ def bench_startup(a) -> None:
     )
 
 
+def _cpu_name() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return "unknown CPU"
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="what", required=True)
@@ -253,10 +318,16 @@ def main() -> int:
     rt.add_argument("--sizes", default="8,16,32")
     rt.add_argument("--steps", type=int, default=200)
     rt.add_argument("--speedup", type=float, default=1.0)
+    rt.add_argument(
+        "--fork-server",
+        choices=("both", "on", "off"),
+        default="both",
+        help="both: each size without the fork server (separate interpreters), then with it",
+    )
     st = sub.add_parser("startup")
     st.add_argument("--repeat", type=int, default=5)
     a = p.parse_args()
-    print(f"# {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}", flush=True)
+    print(f"# {os.cpu_count()} CPUs ({_cpu_name()}), load average {os.getloadavg()[0]:.1f}", flush=True)
     {"lockstep": bench_lockstep, "realtime": bench_realtime, "startup": bench_startup}[a.what](a)
     return 0
 

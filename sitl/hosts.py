@@ -163,36 +163,14 @@ def add_host_parser(sub) -> None:
     p.set_defaults(func=cmd_host)
 
 
-def _pair_argv(
-    sc, args, i: int, count: int, common: list[str], grid: list[str]
-) -> tuple[list[str], list[str]]:
-    from sitl.launch import _py
+def _start_pair(kids, sc, args, i: int, count: int, common: list[str], grid: list[str], members) -> None:
+    """Vehicle ``i`` and its autopilot, with the argument lists of ``mav-swarm up`` (``sitl.launch``)."""
+    from sitl.launch import autopilot_args, vehicle_args
 
-    v = (
-        _py("sitl.vehicle")
-        + ["--instance", str(i), "--count", str(count)]
-        + sc.world.to_argv()
-        + ["--seed", str(sc.seed)]
-        + common
-        + grid
-        + ["--command-timeout", repr(args.command_timeout)]
-    )
-    a = _py("autopilot.main") + [
-        "--instance",
-        str(i),
-        "--count",
-        str(count),
-        "--genome",
-        str(Path(args.genome).resolve()),
-        "--map",
-        sc.world.map,
-        "--tag-trigger",
-        sc.world.tag_trigger,
-        *common,
-    ]
-    if sc.cooperative:
-        a.append("--cooperative")
-    return v, a
+    v = vehicle_args(sc, i, count, common, grid, command_timeout_s=args.command_timeout)
+    kids.start_program(f"vehicle{i}", "vehicle", v, creds=members[f"vehicle{i}"])
+    a = autopilot_args(sc, i, count, args.genome, common)
+    kids.start_program(f"autopilot{i}", "autopilot", a, creds=members[f"autopilot{i}"])
 
 
 def cmd_host(args: argparse.Namespace) -> int:
@@ -281,9 +259,7 @@ def cmd_host(args: argparse.Namespace) -> int:
             return rc
         members = bundle["members"]
         for i in me.mavs:
-            v, a = _pair_argv(sc, args, i, count, common, grid)
-            kids.start(f"vehicle{i}", v, creds=members[f"vehicle{i}"])
-            kids.start(f"autopilot{i}", a, creds=members[f"autopilot{i}"])
+            _start_pair(kids, sc, args, i, count, common, grid, members)
         # Opened after the forks: a child is never forked from a process running zenoh's threads.
         router = open_host_router(bundle, zport)
         print(
@@ -327,9 +303,7 @@ def _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds
         creds=arb_creds,
     )
     for i in me.mavs:
-        v, a = _pair_argv(sc, args, i, count, common, grid)
-        kids.start(f"vehicle{i}", v, creds=members[f"vehicle{i}"])
-        kids.start(f"autopilot{i}", a, creds=members[f"autopilot{i}"])
+        _start_pair(kids, sc, args, i, count, common, grid, members)
     lines = _LineReader(arb.stdout)
     others = ", ".join(f"{h.name} {h.address} MAVs {list(h.mavs)}" for h in plan.hosts if not h.arbiter)
     print(

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from sitl.credentials import pipe_for_child
+from sitl.forkserver import ROLES, ForkServer
 from sitl.mavlink_io import (
     swarm_port_span,
     zenoh_port_for,
@@ -31,9 +32,7 @@ def warm_swarm_kernels() -> float:
     """Load every kernel the vehicles, autopilots and target process call, compiling and caching
     the ones the cache lacks (``maps.jit``: keyed by the sources' digest), for every built-in
     controller. Returns seconds taken."""
-    from autopilot.controller import BUILT_IN, make_controller
-    from autopilot.main import warm_kernels as warm_autopilot
-    from autopilot.network import layout_for
+    from autopilot.main import warm_every_controller
     from maps.loader import load_map
     from sitl.arbiter import warm_kernels as warm_arbiter
     from sitl.geometry import build_grid
@@ -44,17 +43,64 @@ def warm_swarm_kernels() -> float:
     warm_vehicle(grid, 4)
     for coop in (False, True):
         warm_arbiter(grid, 4, coop)
-        lay = layout_for(coop)
-        for name in BUILT_IN:
-            warm_autopilot(
-                make_controller(name, lay.n_in, lay.n_hidden),
-                4,
-                coop,
-                grid.origin_lat_deg,
-                grid.origin_lon_deg,
-                grid.diagonal_m,
-            )
+    warm_every_controller()
     return time.perf_counter() - t0
+
+
+# ---------------------------------------------------------------- the programs' argument lists
+def vehicle_args(
+    sc,
+    i: int,
+    count: int,
+    common: list[str],
+    grid: list[str],
+    *,
+    command_timeout_s: float,
+    clock: list[str] = (),
+    signing: list[str] = (),
+    peers: list[str] = (),
+    gs_from_start: bool = False,
+) -> list[str]:
+    """``mav-sitl``'s arguments for vehicle ``i`` of scenario ``sc`` (``sitl.scenario_args``):
+    ``common`` names the swarm (base port, zenoh port, prefix), ``grid`` its map file."""
+    out = (
+        ["--instance", str(i), "--count", str(count)]
+        + sc.world.to_argv()
+        + ["--seed", str(sc.seed)]  # the sensor impairments' draws (sitl.sensors)
+        + list(common)
+        + list(grid)
+        + list(clock)
+        + list(signing)
+        + ["--command-timeout", repr(command_timeout_s)]
+    )
+    for peer in peers:
+        out += ["--peer", peer]
+    if gs_from_start:  # its recorder is a member of the barrier: telemetry from state 0
+        out.append("--gs-from-start")
+    return out
+
+
+def autopilot_args(sc, i: int, count: int, genome: Path, common: list[str], *, signing=()) -> list[str]:
+    """``mav-autopilot``'s arguments for autopilot ``i`` of scenario ``sc`` flying ``genome``."""
+    out = [
+        "--instance",
+        str(i),
+        "--count",
+        str(count),
+        "--genome",
+        str(Path(genome).resolve()),
+        "--map",
+        sc.world.map,
+        "--tag-trigger",
+        sc.world.tag_trigger,
+        *common,
+        *signing,
+    ]
+    if sc.cooperative:
+        out.append("--cooperative")
+    if sc.world.signal_range_m:
+        out += ["--signal-range-m", repr(sc.world.signal_range_m)]
+    return out
 
 
 def _port_free(port: int, kind: int) -> bool:
@@ -98,17 +144,54 @@ def pick_base_port(count: int, tries: int = 200) -> int:
 
 # ---------------------------------------------------------------- children
 class Children:
-    """Every process the launcher started, in start order."""
+    """Every process the launcher started, in start order. After ``start_fork_servers`` the
+    vehicles and autopilots are forked by a fork server per program (``sitl.forkserver``), else
+    each is a fresh interpreter (``python -m sitl.vehicle``)."""
 
     def __init__(self, log_dir: Path):
         self.log_dir = log_dir
-        self.procs: dict[str, subprocess.Popen] = {}
+        self.procs: dict = {}  # name -> subprocess.Popen or sitl.forkserver.ForkedProcess
         self.logs = {}
+        self.servers: dict[str, ForkServer] = {}
+
+    def start_fork_servers(self, prefix: str) -> None:
+        """One fork server per program (``sitl.forkserver``); from now on ``start_program`` forks."""
+        for role in ROLES:
+            name = f"forkserver-{role}"
+            self.servers[role] = server = ForkServer(role, prefix, self._log(name))
+            self.procs[name] = server.proc
+
+    def _log(self, name: str):
+        log = open(self.log_dir / f"{name}.log", "wb")
+        self.logs[name] = log
+        return log
+
+    def wait_fork_servers(self) -> float:
+        """Wait until every fork server has loaded its program's kernels; the seconds the slowest
+        took to load them (``sitl.forkserver.ForkServerError`` if one failed)."""
+        return max(
+            (s.wait_ready(self.log_dir / f"forkserver-{r}.log")["warm_s"] for r, s in self.servers.items()),
+            default=0.0,
+        )
+
+    def start_program(self, name: str, role: str, args: list[str], creds=None):
+        """Start ``mav-sitl`` (role "vehicle") or ``mav-autopilot`` (role "autopilot") with ``args``."""
+        server = self.servers.get(role)
+        if server is None:
+            return self.start(name, _py(ROLES[role]) + list(args), creds=creds)
+        log = self._log(name)
+        fd = pipe_for_child(creds) if creds is not None else None
+        try:
+            p = server.start(name, list(args), log.fileno(), fd)
+        finally:
+            if fd is not None:
+                os.close(fd)
+        self.procs[name] = p
+        return p
 
     def start(self, name: str, argv: list[str], stdout=None, creds=None) -> subprocess.Popen:
         """Start child ``name``; with ``creds`` it reads them from an inherited pipe (``--secrets-fd``)."""
-        log = open(self.log_dir / f"{name}.log", "wb")
-        self.logs[name] = log
+        log = self._log(name)
         fds = ()
         if creds is not None:
             fd = pipe_for_child(creds)
@@ -163,6 +246,8 @@ class Children:
                 p.wait()
         for log in self.logs.values():
             log.close()
+        for server in self.servers.values():
+            server.close()
 
 
 def _py(module: str) -> list[str]:

@@ -17,6 +17,7 @@ import sys
 from collections.abc import Callable, Iterator
 
 _PR_SET_PDEATHSIG = 1
+_PR_SET_NAME = 15
 try:  # loaded here, in the parent, so that the forked child only makes the call
     _LIBC = ctypes.CDLL(None, use_errno=True)
 except OSError:  # pragma: no cover - not Linux
@@ -36,6 +37,14 @@ def die_with_parent() -> None:
     launcher killed with SIGKILL leaves no child behind."""
     try:
         _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+def set_process_name(name: str) -> None:
+    """This process's name as ``ps`` and ``top`` show it (Linux: 15 bytes at most)."""
+    try:
+        _LIBC.prctl(_PR_SET_NAME, name.encode()[:15], 0, 0, 0)
     except (OSError, AttributeError):
         pass
 

@@ -42,6 +42,7 @@ from pathlib import Path
 from autopilot.genome_file import GenomeError, load_genome
 from maps.files import atomic_write_text
 from sitl.credentials import make_swarm_credentials, write_credentials_file
+from sitl.forkserver import ForkServerError
 from sitl.grid_file import save_grid
 from sitl.launch import (  # noqa: F401 - re-exported: the launcher's parts, shared with sitl.hosts
     RECORD_GRACE_S,
@@ -53,8 +54,10 @@ from sitl.launch import (  # noqa: F401 - re-exported: the launcher's parts, sha
     _summary,
     _tail,
     _watch,
+    autopilot_args,
     pick_base_port,
     ports_taken,
+    vehicle_args,
     warm_swarm_kernels,
 )
 from sitl.mavlink_io import (
@@ -67,6 +70,10 @@ from sitl.mavlink_io import (
 )
 from sitl.proc import Stopped, UsageError, run_main
 from sitl.scenario_args import add_scenario_args, scenario_with_genome
+
+
+class LaunchFailed(Exception):
+    """A part of the swarm that could not start (one line; the swarm is stopped)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -169,6 +176,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         default=None,
         help="keep every process's log here (default: DIR/logs with --record, else discarded)",
+    )
+    up.add_argument(
+        "--fork-server",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="fork the vehicles and the autopilots from one process per program that has loaded their "
+        "kernels (fast start, memory shared); --no-fork-server (the default for now) starts each as a "
+        "fresh interpreter",
     )
     up.add_argument(
         "--export-credentials",
@@ -304,7 +319,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
-    print(f"mav-swarm: kernels ready in {warm_swarm_kernels():.1f} s", file=sys.stderr, flush=True)
+    if not args.fork_server:  # else the fork servers and the target process load them
+        print(f"mav-swarm: kernels ready in {warm_swarm_kernels():.1f} s", file=sys.stderr, flush=True)
     creds = make_swarm_credentials(args.count)
     exported = (
         _export_credentials(
@@ -325,6 +341,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     interrupted = None
     try:
         try:
+            if args.fork_server:  # first: they load the kernels while the target process starts
+                kids.start_fork_servers(prefix)
             arb = kids.start(
                 "arbiter",
                 _py("sitl.arbiter")
@@ -347,47 +365,29 @@ def cmd_up(args: argparse.Namespace) -> int:
                 stdout=subprocess.PIPE,
                 creds=creds["arbiter"],
             )
+            if kids.servers:
+                try:
+                    ready_s = kids.wait_fork_servers()
+                except ForkServerError as exc:
+                    raise LaunchFailed(str(exc)) from None
+                print(f"mav-swarm: fork servers ready in {ready_s:.1f} s", file=sys.stderr, flush=True)
+            peers = [f"127.0.0.1:{ports_for(base, i).external}" for i in range(args.count)]
             for i in range(args.count):  # the clients connect as soon as the router listens
-                vargv = (
-                    _py("sitl.vehicle")
-                    + ["--instance", str(i), "--count", str(args.count)]
-                    + sc.world.to_argv()
-                    + ["--seed", str(sc.seed)]  # the sensor impairments' draws (sitl.sensors)
-                    + common
-                    + grid
-                    + clock
-                    + signing
-                    + ["--command-timeout", repr(args.command_timeout)]
+                vargs = vehicle_args(
+                    sc,
+                    i,
+                    args.count,
+                    common,
+                    grid,
+                    command_timeout_s=args.command_timeout,
+                    clock=clock,
+                    signing=signing,
+                    peers=([peers[i]] if args.external else []) + ([gcs] if gcs else []),
+                    gs_from_start=bool(record),
                 )
-                if args.external:
-                    vargv += ["--peer", f"127.0.0.1:{ports_for(base, i).external}"]
-                if gcs:
-                    vargv += ["--peer", gcs]
-                if record:  # its recorder is a member of the barrier: telemetry from state 0
-                    vargv += ["--gs-from-start"]
-                kids.start(f"vehicle{i}", vargv, creds=creds[f"vehicle{i}"])
-                aargv = (
-                    _py("autopilot.main")
-                    + [
-                        "--instance",
-                        str(i),
-                        "--count",
-                        str(args.count),
-                        "--genome",
-                        str(Path(args.genome).resolve()),
-                        "--map",
-                        sc.world.map,
-                        "--tag-trigger",
-                        sc.world.tag_trigger,
-                    ]
-                    + common
-                    + signing
-                )
-                if sc.cooperative:
-                    aargv.append("--cooperative")
-                if sc.world.signal_range_m:
-                    aargv += ["--signal-range-m", repr(sc.world.signal_range_m)]
-                kids.start(f"autopilot{i}", aargv, creds=creds[f"autopilot{i}"])
+                kids.start_program(f"vehicle{i}", "vehicle", vargs, creds=creds[f"vehicle{i}"])
+                aargs = autopilot_args(sc, i, args.count, args.genome, common, signing=signing)
+                kids.start_program(f"autopilot{i}", "autopilot", aargs, creds=creds[f"autopilot{i}"])
             if record:
                 kids.start(
                     "gs",
@@ -427,6 +427,9 @@ def cmd_up(args: argparse.Namespace) -> int:
                 )
             sys.stderr.flush()
             rc = _watch(kids, arb, lines)
+        except LaunchFailed as exc:
+            print(f"mav-swarm: {exc}", file=sys.stderr)
+            rc = 1
         except (KeyboardInterrupt, Stopped) as exc:
             interrupted = "SIGINT" if isinstance(exc, KeyboardInterrupt) else str(exc) or "SIGTERM"
             # The target process and the ground station store what they have (a terminal's Ctrl-C

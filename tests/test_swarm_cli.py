@@ -200,10 +200,15 @@ def test_mav_sitl_and_autopilot_refuse_bad_input(genomes, tmp_path):
     )
 
 
-def test_autopilot_never_imports_the_world_model():
+@pytest.mark.parametrize("how", ["import", "fork-server"])
+def test_autopilot_never_imports_the_world_model(how):
+    """Neither ``mav-autopilot`` nor the fork server of the autopilots (``sitl.forkserver``, which
+    every forked autopilot is a copy of) holds the world model or evolution."""
+    load = "from sitl.forkserver import preload; preload('autopilot'); " if how == "fork-server" else ""
     code = (
         "import sys, autopilot.main, autopilot.link; "
-        "bad = sorted(m for m in sys.modules if m in ('sitl.world', 'sitl.geometry', 'sitl.scenario', "
+        + load
+        + "bad = sorted(m for m in sys.modules if m in ('sitl.world', 'sitl.geometry', 'sitl.scenario', "
         "'sitl.rng', 'sitl.arbiter', 'sitl.vehicle') or m == 'evolve' or m.startswith('evolve.')); "
         "print(','.join(bad))"
     )
