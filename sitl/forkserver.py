@@ -166,7 +166,13 @@ class _Server:
     def _fork(self, name: str, argv: list[str], log_fd: int, secrets_fd: int | None) -> None:
         n = _threads()
         if n != 1:  # a forked copy would hold the locks of threads that do not exist in it
-            self._send({"op": "error", "name": name, "message": f"the fork server runs {n} threads, not 1"})
+            self._send(
+                {
+                    "op": "error",
+                    "name": name,
+                    "message": f"the fork server runs {n} threads, not 1 (--no-fork-server)",
+                }
+            )
             return
         if secrets_fd is not None:
             argv = [*argv, "--secrets-fd", str(secrets_fd)]

@@ -10,8 +10,10 @@ a file that records none flies the flags' defaults), starts the target process (
 (``mav-gs fly``), each as its own OS process under its own zenoh key prefix; prints every
 vehicle's MAVLink port; waits for the episode to end; reports the outcome and writes
 outcome.json (the schema of ``mav-gs replay --json`` with ``lost`` end reasons and
-``late_steps``). Before it starts any process it loads the swarm's numba kernels itself, compiling
-them into the shared cache on a first run, so that the processes only load them.
+``late_steps``). The vehicles and the autopilots are forked by a fork server per program, which
+loads the program's numba kernels once (``sitl.forkserver``; compiling them into the shared cache
+on a first run); with ``--no-fork-server`` each is a fresh interpreter, and the launcher loads the
+kernels itself before it starts any process, so that the processes only load them.
 
 Stopping: on Ctrl-C or SIGTERM the target process and the ground station record the steps
 resolved so far (outcome.json with ``"interrupted": {"step": k, ...}``, flight.rrd up to state
@@ -19,7 +21,8 @@ k) and every child ends within seconds (SIGTERM, then SIGKILL), however the laun
 (SIGINT is taken back from an inherited SIG_IGN, ``sitl.proc``); the exit status is 130 or 143. A
 target process that dies mid-flight leaves the ground station's record of the steps it had
 published, marked ``"by": "target process lost"``, and exit status 1. Every child gets SIGTERM
-from the kernel the moment the launcher dies, from its fork on (``sitl.proc.child_preexec``).
+from the kernel the moment its parent (the launcher, or its fork server, which dies with the
+launcher) dies, from its fork on (``sitl.proc.child_preexec``, ``sitl.forkserver``).
 A crashed vehicle is reported ``lost`` by the arbiter and the others fly on; a crashed
 autopilot makes its vehicle's failsafe engage (``sitl.vehicle``).
 
@@ -180,10 +183,10 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument(
         "--fork-server",
         action=argparse.BooleanOptionalAction,
-        default=False,
+        default=True,
         help="fork the vehicles and the autopilots from one process per program that has loaded their "
-        "kernels (fast start, memory shared); --no-fork-server (the default for now) starts each as a "
-        "fresh interpreter",
+        "kernels (the default: fast start, memory shared); --no-fork-server starts each as a fresh "
+        "interpreter",
     )
     up.add_argument(
         "--export-credentials",

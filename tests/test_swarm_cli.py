@@ -200,18 +200,18 @@ def test_mav_sitl_and_autopilot_refuse_bad_input(genomes, tmp_path):
     )
 
 
-@pytest.mark.parametrize("how", ["import", "fork-server"])
-def test_autopilot_never_imports_the_world_model(how):
-    """Neither ``mav-autopilot`` nor the fork server of the autopilots (``sitl.forkserver``, which
-    every forked autopilot is a copy of) holds the world model or evolution."""
-    load = "from sitl.forkserver import preload; preload('autopilot'); " if how == "fork-server" else ""
+def test_autopilot_never_imports_the_world_model():
+    """Neither ``mav-autopilot`` nor, once it has loaded the kernels, the fork server of the
+    autopilots (``sitl.forkserver``, of which every forked autopilot is a copy) holds the world
+    model or evolution."""
+    bad = (
+        "sorted(m for m in sys.modules if m in ('sitl.world', 'sitl.geometry', 'sitl.scenario', "
+        "'sitl.rng', 'sitl.arbiter', 'sitl.vehicle') or m == 'evolve' or m.startswith('evolve.'))"
+    )
     code = (
-        "import sys, autopilot.main, autopilot.link; "
-        + load
-        + "bad = sorted(m for m in sys.modules if m in ('sitl.world', 'sitl.geometry', 'sitl.scenario', "
-        "'sitl.rng', 'sitl.arbiter', 'sitl.vehicle') or m == 'evolve' or m.startswith('evolve.')); "
-        "print(','.join(bad))"
+        f"import sys, autopilot.main, autopilot.link; print(','.join({bad})); "
+        f"from sitl.forkserver import preload; preload('autopilot'); print(','.join({bad}))"
     )
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "", f"autopilot imports the world model or evolve: {r.stdout}"
+    assert r.stdout.split("\n")[:2] == ["", ""], f"autopilot imports the world model or evolve: {r.stdout}"

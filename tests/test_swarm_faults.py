@@ -152,6 +152,11 @@ def test_killed_vehicle_is_lost_and_dead_autopilot_engages_failsafe(long_genome,
     assert (rec / "flight.rrd").is_file()
 
 
+def _cmdline(pid: int) -> bytes:
+    with open(f"/proc/{pid}/cmdline", "rb") as fh:
+        return fh.read()
+
+
 def test_ctrl_c_leaves_no_process(long_genome, tmp_path):
     log = tmp_path / "swarm.log"
     run = SwarmRun(
@@ -162,12 +167,18 @@ def test_ctrl_c_leaves_no_process(long_genome, tmp_path):
     try:
         wait_for_line(log, "all ready", timeout=90, proc=run.proc)
         children = processes_with(marker)
-        assert len(children) >= 5  # arbiter, 2 vehicles, 2 autopilots
+        assert len(children) == 7  # arbiter, 2 fork servers, 2 vehicles, 2 autopilots
         # Loopback only: every socket of every swarm process, listening or connected.
         for pid in children:
             for proto, local, remote in socket_addresses(pid):
                 assert is_loopback_address(local) and is_loopback_address(remote), (pid, proto, local, remote)
-            assert any(p == "tcp" for p, _, _ in socket_addresses(pid))  # zenoh over tcp/127.0.0.1
+            forked = open(f"/proc/{pid}/comm").read().startswith(("vehicle", "autopilot"))
+            if (
+                b"sitl.forkserver" in _cmdline(pid) and not forked
+            ):  # a fork server (its children: their names)
+                assert socket_addresses(pid) == []  # a fork server opens neither zenoh nor MAVLink
+            else:
+                assert any(p == "tcp" for p, _, _ in socket_addresses(pid))  # zenoh over tcp/127.0.0.1
         os.killpg(run.pgid, signal.SIGINT)  # what a terminal's Ctrl-C does
         rc, _ = run.wait(timeout=30)
         assert rc == 130, run.stderr()

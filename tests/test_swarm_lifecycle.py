@@ -232,7 +232,9 @@ def test_launcher_killed_while_starting_takes_every_child(long_genome, tmp_path)
 
 def test_children_start_with_sigint_at_its_default(long_genome, tmp_path):
     """Every child of a launcher started with SIGINT ignored has SIGINT back at its default when it
-    execs (its Python then installs the KeyboardInterrupt handler): read from /proc."""
+    execs (its Python then installs the KeyboardInterrupt handler): read from /proc. The vehicle and
+    the autopilot are forked by their fork servers (the default): each its own PID in the
+    launcher's process group, a child of its program's fork server, itself the launcher's child."""
     run = SwarmRun(
         ["--count", "1", "--genome", str(long_genome), "--map", "downtown", "--base-port", "0", "--realtime"],
         tmp_path / "swarm.log",
@@ -240,16 +242,28 @@ def test_children_start_with_sigint_at_its_default(long_genome, tmp_path):
     )
     marker = swarm_marker(run.proc.pid)
     try:
-        wait_for_line(run.log_path, "all ready", timeout=120, proc=run.proc)
+        pids = ready_pids(wait_for_line(run.log_path, "all ready", timeout=120, proc=run.proc))
         children = processes_with(marker)
-        assert len(children) == 3
+        assert len(children) == 5  # the target process, two fork servers, the vehicle, the autopilot
+        status = {}
         for pid in children:
-            fields = dict(
+            status[pid] = dict(
                 line.split(":\t", 1)
                 for line in open(f"/proc/{pid}/status").read().splitlines()
                 if ":\t" in line
             )
-            assert not int(fields["SigIgn"], 16) & (1 << (signal.SIGINT - 1)), pid
+            assert not int(status[pid]["SigIgn"], 16) & (1 << (signal.SIGINT - 1)), pid
+            assert os.getpgid(pid) == run.pgid, pid
+        for name in ("vehicle0", "autopilot0"):
+            pid = pids[name]
+            assert pid in children and status[pid]["Name"].strip() == name
+            server = int(status[pid]["PPid"])
+            role = name.rstrip("0")
+            assert (
+                f"sitl.forkserver --role {role} "
+                in open(f"/proc/{server}/cmdline", "rb").read().replace(b"\0", b" ").decode()
+            )
+            assert int(status[server]["PPid"]) == run.proc.pid
         os.killpg(run.pgid, signal.SIGINT)
         assert run.wait(timeout=30)[0] == 130
     finally:
