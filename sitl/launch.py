@@ -1,7 +1,8 @@
 """The launcher's parts shared by ``mav-swarm up`` (``sitl.swarm``) and ``mav-swarm host``
 (``sitl.hosts``): warming the kernels once before the processes start, picking and checking ports,
-the children (started with the launcher's death signal, stopped by process group), and watching
-the target process to its end. Neither launcher imports the other."""
+the vehicle's and the autopilot's argument lists, the children (started with the launcher's death
+signal, as fresh interpreters or forked by the fork servers of ``sitl.forkserver``, stopped by
+process group), and watching the target process to its end. Neither launcher imports the other."""
 
 from __future__ import annotations
 
