@@ -10,7 +10,8 @@
                                                   seconds from launch to "all ready", late steps
                                                   (%), memory per vehicle, autopilot, fork server
                                                   (RSS, PSS median and maximum at 25/50/75 % of
-                                                  the flight) and the whole swarm's PSS
+                                                  the flight), the whole swarm's PSS and the CPU
+                                                  time per step of each role's processes
 
 Each run is a real ``mav-swarm up`` (separate processes, MAVLink over UDP, zenoh), on
 127.0.0.1 with a free base port. Genomes: the best of a fixed random batch for that team size
@@ -113,6 +114,12 @@ def _swarm_by_role(launcher: int) -> dict[str, list[int]]:
     return roles
 
 
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, every thread) process ``pid`` has used so far."""
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def run_swarm(args: list[str], sample_memory: bool = False, flight_s: float = 0.0) -> dict:
     """One ``mav-swarm up``: its outcome's figures, seconds from launch to the arbiter's "all ready"
     line, and with ``sample_memory`` the memory of every process at 25, 50 and 75 % of a flight
@@ -140,8 +147,20 @@ def run_swarm(args: list[str], sample_memory: bool = False, flight_s: float = 0.
 
         threading.Thread(target=read, daemon=True).start()
         samples = [0.25, 0.5, 0.75] if sample_memory else []
+        cpu_ready: dict[tuple[str, int], float] = {}  # CPU seconds at "all ready", and the latest
+        cpu_last: dict[tuple[str, int], float] = {}
+        next_cpu = 0.0
         while p.poll() is None:
             time.sleep(0.1)
+            if ready_at and time.perf_counter() >= next_cpu:  # where the flight's time goes, by role
+                next_cpu = time.perf_counter() + 0.5
+                for role, pids in _swarm_by_role(p.pid).items():
+                    for pid in pids:
+                        try:
+                            cpu_last[(role, pid)] = c = _cpu_s(pid)
+                        except (OSError, IndexError, ValueError):
+                            continue
+                        cpu_ready.setdefault((role, pid), c)
             if samples and ready_at and time.perf_counter() >= ready_at[0] + samples[0] * flight_s:
                 samples.pop(0)
                 pss_sum = 0
@@ -170,6 +189,11 @@ def run_swarm(args: list[str], sample_memory: bool = False, flight_s: float = 0.
             res[f"{role}_pss_max_mib"] = round(max(v[1] for v in vals) / 1024, 1)
     if total_pss:
         res["swarm_pss_max_mib"] = round(max(total_pss) / 1024, 1)
+    cpu: dict[str, float] = {}
+    for key, c in cpu_last.items():
+        cpu[key[0]] = cpu.get(key[0], 0.0) + c - cpu_ready[key]
+    # CPU per step of all the processes of a role together (sampled every 0.5 s: a lower bound).
+    res["cpu_ms_per_step"] = {r: round(1000.0 * c / max(1, o["steps"]), 1) for r, c in cpu.items() if c > 0}
     return res
 
 
