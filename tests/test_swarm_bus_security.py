@@ -238,34 +238,35 @@ def _forge_signals(outsiders: list[Bus], insider: Bus, stop: threading.Event, se
     station and another autopilot on autopilot 0's key, valid-looking for every step (the router
     must refuse them); and from autopilot 1 on its own key, everything its checks refuse: garbage,
     NaN, a value outside [0, 1] or off the wire's levels, the wrong number of channels, a step that
-    never comes, another instance's number."""
+    never comes, another instance's number.
+
+    Paced (one step's forgeries every 5 ms, about 2,000 messages a second): unpaced, tens of
+    thousands a second, the four autopilots spent the flight checking them (27 s instead of 7 s
+    on a quiet machine; on a loaded one the swarm stalled past the test's timeout). A member that
+    floods its own key is outside the bus's threat model (docs/swarm.md "The closed bus")."""
     n = 0
+    k = 0
+    own = insider.keys.signal(1)
     while not stop.is_set():
-        for k in range(0, 400, 3):
-            for bus in outsiders:
-                bus.publish(bus.keys.signal(0), SignalMsg(k, 0, np.array([1.0])).pack())
-            own = insider.keys.signal(1)
-            for payload in (
-                b"\xff" * 5,
-                b"",
-                SignalMsg(k, 1, np.array([math.nan])).pack(),
-                SignalMsg(k, 1, np.array([1.5])).pack(),
-                SignalMsg(k, 1, np.array([0.3])).pack(),  # not a multiple of 1/255
-                SignalMsg(k, 1, np.array([0.0, 1.0])).pack(),
-                SignalMsg(k + 100000, 1, np.array([1.0])).pack(),
-                SignalMsg(k, 2, np.array([1.0])).pack(),
-            ):
-                insider.publish(own, payload)
-            n += len(outsiders) + 8
+        for bus in outsiders:
+            bus.publish(bus.keys.signal(0), SignalMsg(k, 0, np.array([1.0])).pack())
+        for payload in (
+            b"\xff" * 5,
+            b"",
+            SignalMsg(k, 1, np.array([math.nan])).pack(),
+            SignalMsg(k, 1, np.array([1.5])).pack(),
+            SignalMsg(k, 1, np.array([0.3])).pack(),  # not a multiple of 1/255
+            SignalMsg(k, 1, np.array([0.0, 1.0])).pack(),
+            SignalMsg(k + 100000, 1, np.array([1.0])).pack(),
+            SignalMsg(k, 2, np.array([1.0])).pack(),
+        ):
+            insider.publish(own, payload)
+        n += len(outsiders) + 8
         sent[0] = n
-        stop.wait(0.02)
+        k = (k + 1) % 400
+        stop.wait(0.005)
 
 
-@pytest.mark.skip(
-    reason="hangs: the swarm stalls after 'all ready' while this test's forging sessions flood "
-    "signal/* (seen in a fresh-clone CI run and then twice in a row on 2026-12-17; it passed in 24 s "
-    "earlier the same day); open in issue 17, to be fixed before signals are relied on"
-)
 def test_signals_travel_only_between_the_swarms_autopilots(tmp_path):
     """With signals on, only autopilot i may publish ``signal/<i>``: forgeries from a vehicle, the
     ground station and another autopilot never reach a listener, the garbage an insider sends on
