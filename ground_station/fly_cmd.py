@@ -170,10 +170,11 @@ class FlightRows:
 
 def _install_signal_handlers() -> None:
     """Ctrl-C raises KeyboardInterrupt even if this process was started with SIGINT ignored;
-    SIGTERM (the launcher stopping it, or its parent-death signal) raises ``Stopped``."""
-    from sitl.proc import install_stop_handlers
+    SIGTERM (the launcher stopping it, or its parent-death signal) raises ``Stopped``; only the
+    first of them, so that the record is written whole (``sitl.proc.stop_once_handlers``)."""
+    from sitl.proc import stop_once_handlers
 
-    install_stop_handlers()
+    stop_once_handlers()
 
 
 def run(args: argparse.Namespace) -> int:

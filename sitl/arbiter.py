@@ -63,7 +63,15 @@ from sitl.grid_file import load_grid
 from sitl.mavlink_io import DEFAULT_BASE_PORT, zenoh_port_for
 from sitl.outcome import outcome_dict
 from sitl.params import FLYING, LOST, MAX_STEPS, STEP_S
-from sitl.proc import Stopped, UsageError, die_with_parent, ignore_stop_signals, run_main, signals_deferred
+from sitl.proc import (
+    Stopped,
+    UsageError,
+    die_with_parent,
+    ignore_stop_signals,
+    run_main,
+    signals_deferred,
+    stop_once_handlers,
+)
 from sitl.scenario import default_starts
 from sitl.scenario_args import add_scenario_args, scenario_from_args
 from sitl.sensors import gps_fix_m
@@ -466,6 +474,7 @@ class Arbiter:
         self.t0 = time.monotonic()
         t_start = time.perf_counter()
         interrupted = None
+        stop_once_handlers()  # from the first step on, a stop ends the flight with its record
         try:
             with signals_deferred():
                 self.record_state()

@@ -96,6 +96,24 @@ def install_stop_handlers() -> None:
     signal.signal(signal.SIGHUP, _raise_stopped)
 
 
+def _stop_once(signum, frame):
+    ignore_stop_signals()  # before anything else runs: no window for a second signal to land in
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
+    raise Stopped(signal.Signals(signum).name)
+
+
+def stop_once_handlers() -> None:
+    """SIGINT raises KeyboardInterrupt and SIGTERM or SIGHUP ``Stopped``, as with
+    ``install_stop_handlers``, but only the first of them: the handler ignores all three before it
+    raises. For a program that writes its record once stopped (the arbiter, ``mav-gs fly``): a
+    Ctrl-C reaches it from the terminal and again from its launcher, and a second signal landing
+    between the first one's raise and the program's own ``ignore_stop_signals`` would cut the
+    record off (seen once in six Ctrl-C tests on a machine at load 100)."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _stop_once)
+
+
 def run_main(prog: str, fn: Callable[[], int]) -> int:
     """``_run_main``, then the stop signals back at their defaults: a signal that comes while
     the interpreter shuts down (a launcher's SIGTERM after a Ctrl-C the program already took)
