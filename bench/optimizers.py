@@ -30,7 +30,6 @@ x 5 optimizers x 5 runs). ``--episodes`` and ``--held-out`` shrink it to a smoke
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import sys
 import time
@@ -51,7 +50,7 @@ from evolve.config import (
 from evolve.fitness import team_summary
 from evolve.seeds import episode_seeds
 from evolve.study.paper import PAPER_FIGURES
-from evolve.study.stats import Estimate
+from evolve.study.stats import Estimate, wilson
 from evolve.trainer import Trainer, build_parts
 from maps.files import atomic_write_text
 
@@ -110,16 +109,6 @@ def paper_success(experiment: str) -> float | None:
         if f.experiment == experiment and f.column == "success_pct":
             return f.paper
     return None
-
-
-def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """Wilson score 95 % interval of a proportion k / n, in % (0, 100 when n is 0)."""
-    if n == 0:
-        return 0.0, 100.0
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return 100 * max(0.0, centre - half), 100 * min(1.0, centre + half)
 
 
 @dataclass
