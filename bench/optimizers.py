@@ -8,8 +8,8 @@ paper's population and tests, 10 % of its generations), so an optimizer with a p
 episodes / (P x tests) generations. An optimizer's run is the experiment's world, network,
 fitness and tests with the optimizer file's ``[optimizer]`` and ``ga.population``.
 
-After each run its best-ever team (``OptState.best_genome``, the best single score of the run)
-is re-scored on one held-out seed range shared by every run (``HELD_OUT_RUN_SEED``, which no
+After each run its best-ever team (``best_ever.npz``, ``OptState.best_genome``: the best single
+score of the run) is re-scored on one held-out seed range shared by every run (``HELD_OUT_RUN_SEED``, which no
 training run uses). The report (``OUT/optimizers.md``), per experiment, one row per optimizer:
 
 - runs that reached the paper's figure (the population-mean success %, as the paper's tables
@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from autopilot.genome_file import load_genome
 from evolve import run_dir as rd
 from evolve.config import (
     ExperimentConfig,
@@ -122,7 +123,8 @@ class RunOutcome:
 
 def fly_run(cfg: ExperimentConfig, seed: int, out: Path, held_out: int, target: float | None) -> RunOutcome:
     t0 = time.perf_counter()
-    Trainer(cfg, seed, out, resume=rd.is_run_dir(out), handle_sigint=False).run()
+    if not rd.is_finished(out):  # a finished run is read, not flown again (it needs no checkpoint)
+        Trainer(cfg, seed, out, resume=rd.is_run_dir(out), handle_sigint=False).run()
     wall = time.perf_counter() - t0
     meta = rd.read_run_json(out) or {}
     wall = sum(s.get("wall_s", 0.0) for s in meta.get("sessions", [])) or wall
@@ -131,10 +133,10 @@ def fly_run(cfg: ExperimentConfig, seed: int, out: Path, held_out: int, target: 
     reach = next(
         (i for i, r in enumerate(history) if target is not None and r["success_pct"] >= target), None
     )
-    state = rd.read_checkpoint(rd.checkpoint_path(out, rd.checkpoint_generations(out)[-1])).state
+    best_ever = load_genome(out / rd.BEST_EVER_FILE).genome  # the optimizer's best-ever team
     parts = build_parts(cfg, seed)
     seeds = episode_seeds(HELD_OUT_RUN_SEED, 0, held_out)
-    stats, _ = parts.evaluator.evaluate(state.best_genome[None, :], seeds)
+    stats, _ = parts.evaluator.evaluate(np.asarray(best_ever, np.float64)[None, :], seeds)
     success = float(team_summary(stats, held_out)["success_pct"][0])
     return RunOutcome(
         None if reach is None else (reach + 1) * per_gen,
