@@ -53,21 +53,13 @@ def _progress(done: int, total: int, text: str) -> None:
 
 def _render_only(out: Path) -> int:
     """REALITY-GAP.md and reality-gap.png rebuilt from ``out/reality-gap.json`` (nothing flown)."""
-    import json
-
     from evolve.study.reality_gap import GAP_FORMAT
     from evolve.study.reality_gap_report import GAP_JSON, GAP_MD, GAP_PNG, render_markdown, render_png
+    from ground_station.study_files import read_study_json
     from maps.files import atomic_write_bytes, atomic_write_text
 
     path = out / GAP_JSON
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read the study's data ({exc.strerror or exc})") from None
-    except ValueError as exc:
-        raise UserError(f"{path}: not JSON ({exc})") from None
-    if not isinstance(data, dict) or data.get("format") != GAP_FORMAT:
-        raise UserError(f"{path}: not a reality-gap.json (format is not {GAP_FORMAT!r})")
+    data = read_study_json(path, GAP_FORMAT)
     atomic_write_text(out / GAP_MD, render_markdown(data) + "\n")
     atomic_write_bytes(out / GAP_PNG, render_png(data))
     print(f"wrote {out / GAP_MD}, {out / GAP_PNG} from {path}")

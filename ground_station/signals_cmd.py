@@ -53,8 +53,6 @@ def _progress(done: int, total: int, text: str) -> None:
 
 def _render_only(out: Path) -> int:
     """SIGNALS.md and signals.png rebuilt from ``out/signals.json`` (nothing flown)."""
-    import json
-
     from evolve.study.signal_info import SIGNALS_FORMAT
     from evolve.study.signal_info_report import (
         SIGNALS_JSON,
@@ -63,17 +61,11 @@ def _render_only(out: Path) -> int:
         render_markdown,
         render_png,
     )
+    from ground_station.study_files import read_study_json
     from maps.files import atomic_write_bytes, atomic_write_text
 
     path = out / SIGNALS_JSON
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read the study's data ({exc.strerror or exc})") from None
-    except ValueError as exc:
-        raise UserError(f"{path}: not JSON ({exc})") from None
-    if not isinstance(data, dict) or data.get("format") != SIGNALS_FORMAT:
-        raise UserError(f"{path}: not a signals.json (format is not {SIGNALS_FORMAT!r})")
+    data = read_study_json(path, SIGNALS_FORMAT)
     atomic_write_text(out / SIGNALS_MD, render_markdown(data) + "\n")
     atomic_write_bytes(out / SIGNALS_PNG, render_png(data))
     print(f"wrote {out / SIGNALS_MD}, {out / SIGNALS_PNG} from {path}")
