@@ -113,11 +113,20 @@ def link_user(host: Host) -> str:
     return f"host-{host.name}"
 
 
+def router_zid(draw=secrets.token_bytes) -> str:
+    """A random zenoh id (16 bytes as 32 hex digits) that zenoh accepts: it refuses one whose hex
+    text starts with 0 ("Leading 0s are not valid"), which a plain ``token_hex(16)`` gives one
+    time in 16, so the top bit is set."""
+    b = bytearray(draw(16))
+    b[0] |= 0x80
+    return b.hex()
+
+
 def host_bundles(plan: HostsPlan, creds: dict, where: dict) -> tuple[dict, dict[str, str]]:
     """(the arbiter's credentials with the link users, {host name: its credentials file's text})
     for every host but the arbiter's. ``where``: the swarm's prefix, ports, scenario and seed."""
     arb = plan.arbiter_host
-    zid = secrets.token_hex(16)  # the arbiter router's zenoh id, which the host routers' ACL names
+    zid = router_zid()  # the arbiter router's zenoh id, which the host routers' ACL names
     links, lines, bundles = {}, [], {}
     for h in plan.hosts:
         if h.arbiter:

@@ -358,3 +358,18 @@ def _flown_record(gpath, count: int) -> dict:
         a, gf.scenario, source=a.genome, tag_trigger=gf.tag_trigger, cooperative=gf.cooperative
     ).scenario
     return sc.world.replace(team_size=count).to_record()
+
+
+def test_the_arbiter_routers_zenoh_id_is_one_zenoh_accepts_whatever_is_drawn():
+    """zenoh refuses an id whose hex text starts with 0; a draw of zero bytes must still give a
+    valid one (a plain token_hex failed one host start in 16)."""
+    import zenoh
+
+    from sitl.hosts_file import router_zid
+
+    for fill in (0x00, 0x0F, 0x7F, 0xFF):
+        zid = router_zid(lambda n, fill=fill: bytes([fill]) * n)
+        assert len(zid) == 32 and zid[0] != "0"
+        zenoh.Config().insert_json5("id", f'"{zid}"')  # raises zenoh.ZError for an invalid id
+    with pytest.raises(zenoh.ZError):
+        zenoh.Config().insert_json5("id", '"' + "0c" * 16 + '"')  # the refusal the test guards against
