@@ -1,4 +1,5 @@
-"""Writes the packaged maps (``maps/plain.geojson``, ``downtown.geojson``, ``defense.geojson``).
+"""Writes the packaged maps (``maps/plain.geojson``, ``downtown.geojson``, ``defense.geojson``,
+``oldtown.geojson``).
 
 Run ``python -m maps.make_maps`` to regenerate them; the output is deterministic (no random
 numbers), so a change here shows up as a reviewable diff of the files. This script owns how the
@@ -18,6 +19,12 @@ Design, in metres (1 px = 1 m; x east, y north, origin at the south-west corner)
   pose.
 - defense (after Fig. 8): 600 x 600, a walled compound of 6 buildings 22 m deep around an
   80 x 80 m enclosed area with 2 entrances (south 12 m, west 10 m), and 7 scattered buildings.
+- oldtown (ours, not the paper's: a hand-made map that no experiment trains on, for flying teams
+  on a city they never saw): 700 x 660, denser than downtown (built-up 57 % against 49.4 %) with
+  narrower streets (16-20 m); its west and east halves have their own rows, so no east-west
+  street crosses the map; an off-centre cloister of 6 buildings 22 m deep rings a 58 x 78 m
+  enclosed area with 2 entrances (west 10 m, south 14 m); a market square, a park and a
+  churchyard are open with turned buildings in them.
 """
 
 from __future__ import annotations
@@ -236,6 +243,85 @@ def defense_buildings() -> list[tuple[str, Polygon]]:
 
 
 # ---------------------------------------------------------------------------------------------
+# oldtown
+
+
+OLDTOWN_W, OLDTOWN_H = 700, 660
+# The west and east halves have their own rows, so no east-west street runs across the map: a
+# street of one half ends at a block of the other (the central north-south avenue is x 340-358).
+OT_WEST_COLS = ((16, 120), (138, 250), (268, 340))
+OT_WEST_ROWS = ((16, 110), (128, 250), (270, 390), (408, 520), (538, 644))
+OT_EAST_COLS = ((358, 470), (488, 590), (606, 684))
+OT_EAST_ROWS = ((16, 140), (160, 280), (298, 420), (440, 540), (558, 644))
+OT_ENCLOSURE = (510, 320, 568, 398)  # the cloister's courtyard, 58 x 78 m, off the map's centre
+OT_CORNER_CUT_M = 62  # corner blocks leave this square free at the map corner (starts 50+ m clear)
+
+
+def _oldtown_cloister() -> list[tuple[str, Polygon]]:
+    """The ring around the courtyard, 22 m deep, with 2 entrances: west y 350-360 (10 m) and
+    south x 530-544 (14 m)."""
+    (x0, x1), (y0, y1) = OT_EAST_COLS[1], OT_EAST_ROWS[2]  # 488-590, 298-420
+    ex0, ey0, ex1, ey1 = OT_ENCLOSURE
+    return [
+        ("cloister-s1", rect(x0, y0, 530, ey0)),
+        ("cloister-s2", rect(544, y0, x1, ey0)),
+        ("cloister-e", rect(ex1, ey0, x1, ey1)),
+        ("cloister-n", rect(x0, ey1, x1, y1)),
+        ("cloister-w1", rect(x0, ey0, ex0, 350)),
+        ("cloister-w2", rect(x0, 360, ex0, ey1)),
+    ]
+
+
+def oldtown_buildings() -> list[tuple[str, Polygon]]:
+    """Every block of both halves built up wall to wall, but: the four corner blocks cut back at
+    the map corner; every third other block split by an 8 m alley across its longer side; the market
+    square (west column 1, row 1) open with two turned kiosks; the park (east column 0, row 1)
+    open with one turned tower; the cloister (east column 1, row 2) ringing the enclosure."""
+    out: list[tuple[str, Polygon]] = []
+    halves = (("w", OT_WEST_COLS, OT_WEST_ROWS), ("e", OT_EAST_COLS, OT_EAST_ROWS))
+    for side, cols, rows in halves:
+        for c, (x0, x1) in enumerate(cols):
+            for r, (y0, y1) in enumerate(rows):
+                name = f"{side}{c}{r}"
+                if (side, c, r) == ("w", 1, 1):
+                    out += [
+                        ("kiosk-1", rotated_rect(170, 200, 14, 9, 30)),
+                        ("kiosk-2", rotated_rect(220, 165, 10, 10, -20)),
+                    ]
+                    continue
+                if (side, c, r) == ("e", 0, 1):
+                    out.append(("park-tower", rotated_rect(414, 220, 26, 18, 40)))
+                    continue
+                if (side, c, r) == ("w", 0, 3):
+                    out.append(("chapel", rotated_rect(68, 464, 30, 16, 75)))
+                    continue
+                if (side, c, r) == ("e", 1, 2):
+                    out += _oldtown_cloister()
+                    continue
+                block = rect(x0, y0, x1, y1)
+                west_edge, east_edge = (side, c) == ("w", 0), (side, c) == ("e", len(cols) - 1)
+                corner = (west_edge or east_edge) and r in (0, len(rows) - 1)
+                if corner:
+                    cut = OT_CORNER_CUT_M
+                    cx0 = 0 if west_edge else OLDTOWN_W - cut
+                    cy0 = 0 if r == 0 else OLDTOWN_H - cut
+                    block = minus(block, rect(cx0, cy0, cx0 + cut, cy0 + cut))
+                if not corner and (c + r + (side == "e")) % 3 == 0:
+                    if x1 - x0 >= y1 - y0:
+                        xm = round((x0 + x1) / 2)
+                        halves_of = (rect(x0, y0, xm - 4, y1), rect(xm + 4, y0, x1, y1))
+                    else:
+                        ym = round((y0 + y1) / 2)
+                        halves_of = (rect(x0, y0, x1, ym - 4), rect(x0, ym + 4, x1, y1))
+                    out += [
+                        (f"{name}{k}", h.intersection(block)) for k, h in zip("ab", halves_of, strict=True)
+                    ]
+                else:
+                    out.append((name, block))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
 # Writing
 
 
@@ -284,20 +370,25 @@ def all_maps() -> dict[str, str]:
     downtown.append(feature("enclosure", "enclosed-area", rect(*DT_ENCLOSURE)))
     defense = [feature("building", fid, p) for fid, p in defense_buildings()]
     defense.append(feature("enclosure", "compound", rect(*DF_ENCLOSURE)))
+    oldtown = [feature("building", fid, p) for fid, p in oldtown_buildings()]
+    oldtown.append(feature("enclosure", "cloister", rect(*OT_ENCLOSURE)))
     return {
         "plain.geojson": map_text("plain", (710, 760), (46.5191, 6.5668), []),
         "downtown.geojson": map_text("downtown", (DOWNTOWN_W, DOWNTOWN_H), (48.8566, 2.3522), downtown),
         "defense.geojson": map_text("defense", (DEFENSE_W, DEFENSE_H), (43.6045, 1.4440), defense),
+        "oldtown.geojson": map_text("oldtown", (OLDTOWN_W, OLDTOWN_H), (50.0875, 14.4213), oldtown),
     }
 
 
 def main(out_dir: Path = HERE) -> int:
+    from maps.files import atomic_write_text
     from maps.loader import parse_map
 
+    out_dir.mkdir(parents=True, exist_ok=True)
     for fname, text in all_maps().items():
         path = out_dir / fname
         m = parse_map(text, path)  # refuse to write a map that breaks a rule
-        path.write_text(text, encoding="utf-8")
+        atomic_write_text(path, text)
         print(f"wrote {path}: {len(m.buildings)} buildings")
     return 0
 

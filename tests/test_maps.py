@@ -28,7 +28,7 @@ from maps.loader import (
 )
 from sitl.params import START_INSET_M
 
-SHIPPED = ("plain", "downtown", "defense")
+SHIPPED = ("plain", "downtown", "defense", "oldtown")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -50,7 +50,7 @@ def test_shipped_map_loads_and_checks(name, capsys):
 
 
 def test_shipped_map_sizes_and_contents():
-    plain, downtown, defense = (load_map(n) for n in SHIPPED)
+    plain, downtown, defense, _ = (load_map(n) for n in SHIPPED)
     assert (plain.width_m, plain.height_m) == (710, 760)
     assert plain.buildings == () and plain.enclosure is None
     assert (downtown.width_m, downtown.height_m) == (710, 760)
@@ -478,3 +478,17 @@ def test_cli_show_is_north_up(tmp_path):
 def test_cli_show_refuses_bad_scale(tmp_path, capsys):
     assert cli_main(["map", "show", "plain", "--out", str(tmp_path / "p.png"), "--scale", "-1"]) == 2
     assert "--scale" in capsys.readouterr().err
+
+
+def test_oldtown_is_a_denser_city_than_downtown_with_its_enclosure_off_centre():
+    """The hand-made unseen map holds what docs/maps.md says of it."""
+    from maps.measures import built_up_fraction, unreachable_pieces
+
+    old, downtown = load_map("oldtown"), load_map("downtown")
+    assert built_up_fraction(old) >= built_up_fraction(downtown) + 0.05
+    assert unreachable_pieces(old) == []
+    cx, cy = old.enclosure.centroid.x, old.enclosure.centroid.y
+    assert math.hypot(cx - old.width_m / 2, cy - old.height_m / 2) > 150
+    # no building within 50 m of a default start pose, as in downtown
+    for p in start_poses_for(old, 4):
+        assert min(b.distance(Point(p.x_m, p.y_m)) for b in old.buildings) >= 50
