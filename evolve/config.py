@@ -115,9 +115,11 @@ from evolve.config_toml import (
     with_overrides,
 )
 from evolve.shipped_experiments import (
+    BEYOND_DIR,
     OPTIMIZERS_DIR,
     VARIANTS_DIR,
     experiment_paths,
+    list_beyond_experiments,
     list_experiments,
     list_optimizer_experiments,
     list_variants,
@@ -127,6 +129,7 @@ from evolve.shipped_experiments import (
 __all__ = [
     "ALGORITHMS",
     "BETA_OF",
+    "BEYOND_DIR",
     "BETA_WITHOUT_TAG",
     "CONTROLLERS",
     "DEFAULT_BETA_OF",
@@ -158,6 +161,7 @@ __all__ = [
     "WorldConfig",
     "experiment_from_dict",
     "experiment_paths",
+    "list_beyond_experiments",
     "list_experiments",
     "list_optimizer_experiments",
     "list_variants",

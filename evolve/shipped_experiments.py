@@ -1,6 +1,7 @@
 """The experiments that ship with mavswarm (``evolve/experiments/``: the paper's; ``variants/``:
-one choice of the paper's changed; ``optimizers/``: flown with a library's optimizer), found by
-name, and an experiment loaded by shipped name or by path (``load_experiment``).
+one choice of the paper's changed; ``optimizers/``: flown with a library's optimizer; ``beyond/``:
+ours, past the paper's setting, with the files they read beside them), found by name, and an
+experiment loaded by shipped name or by path (``load_experiment``).
 """
 
 from importlib import resources
@@ -13,6 +14,7 @@ from evolve.config_toml import loads_experiment
 
 VARIANTS_DIR = "variants"  # evolve/experiments/variants/: shipped variants, not part of "all"
 OPTIMIZERS_DIR = "optimizers"  # evolve/experiments/optimizers/: other optimizers, not part of "all"
+BEYOND_DIR = "beyond"  # evolve/experiments/beyond/: past the paper (docs/beyond.md), not part of "all"
 
 
 def _packaged_dir() -> Any:
@@ -44,7 +46,12 @@ def load_experiment(name_or_path: str | Path) -> ExperimentConfig:
         return loads_experiment(
             text, source=str(path), default_name=path.stem, base_dir=path.expanduser().resolve().parent
         )
-    shipped = {**_packaged_files(OPTIMIZERS_DIR), **_packaged_files(VARIANTS_DIR), **_packaged_files()}
+    shipped = {
+        **_packaged_files(BEYOND_DIR),
+        **_packaged_files(OPTIMIZERS_DIR),
+        **_packaged_files(VARIANTS_DIR),
+        **_packaged_files(),
+    }
     if text_name not in shipped:
         guess = suggest(text_name, list(shipped))
         hint = f"did you mean '{guess}'? " if guess else ""
@@ -61,8 +68,14 @@ def load_experiment(name_or_path: str | Path) -> ExperimentConfig:
 
 
 def experiment_paths() -> list[tuple[str, Path]]:
-    """(name, file) of every shipped experiment: the paper's, the variants, the other optimizers'."""
-    files = {**_packaged_files(), **_packaged_files(VARIANTS_DIR), **_packaged_files(OPTIMIZERS_DIR)}
+    """(name, file) of every shipped experiment: the paper's, the variants, the other optimizers',
+    the ones beyond the paper."""
+    files = {
+        **_packaged_files(),
+        **_packaged_files(VARIANTS_DIR),
+        **_packaged_files(OPTIMIZERS_DIR),
+        **_packaged_files(BEYOND_DIR),
+    }
     return [(stem, Path(str(e))) for stem, e in files.items()]
 
 
@@ -86,4 +99,12 @@ def list_optimizer_experiments() -> list[tuple[str, str]]:
     return [
         (cfg.name, cfg.description)
         for cfg in (load_experiment(stem) for stem in _packaged_files(OPTIMIZERS_DIR))
+    ]
+
+
+def list_beyond_experiments() -> list[tuple[str, str]]:
+    """(name, description) of every shipped experiment past the paper's setting
+    (``experiments/beyond/``, docs/beyond.md): e.g. a team evolved on several maps."""
+    return [
+        (cfg.name, cfg.description) for cfg in (load_experiment(stem) for stem in _packaged_files(BEYOND_DIR))
     ]

@@ -41,6 +41,7 @@ def _command_modules() -> tuple:
         reproduce_cmd,
         runs_cmd,
         signals_cmd,
+        transfer_cmd,
         view_cmd,
         warm_cmd,
     )
@@ -58,6 +59,7 @@ def _command_modules() -> tuple:
         runs_cmd,
         reality_gap_cmd,
         signals_cmd,
+        transfer_cmd,
         view_cmd,
         keygen_cmd,
     )

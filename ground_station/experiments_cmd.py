@@ -1,6 +1,7 @@
 """``mav-gs experiments``: the shipped experiments, where their TOML files are, and one resolved.
 
-    mav-gs experiments                  the paper's experiments, then the variants, one line each
+    mav-gs experiments                  the paper's experiments, then the variants, the other
+                                        optimizers and the ones beyond the paper, one line each
     mav-gs experiments --paths          the same with the file each one is read from
     mav-gs experiments show NAME        the experiment as a run would use it: every key written,
                                         defaults included (NAME may be a .toml file; --set applies)
@@ -15,6 +16,7 @@ import argparse
 
 from evolve.config import (
     experiment_paths,
+    list_beyond_experiments,
     list_experiments,
     list_optimizer_experiments,
     list_variants,
@@ -70,8 +72,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def cmd_experiments(args: argparse.Namespace) -> int:
     entries, variants, optimizers = list_experiments(), list_variants(), list_optimizer_experiments()
+    beyond = list_beyond_experiments()
     paths = dict(experiment_paths()) if args.paths else {}
-    width = max(len(name) for name, _ in entries + variants + optimizers)
+    width = max(len(name) for name, _ in entries + variants + optimizers + beyond)
 
     def show(group: list[tuple[str, str]]) -> None:
         for name, description in group:
@@ -86,6 +89,11 @@ def cmd_experiments(args: argparse.Namespace) -> int:
             "\nOther optimizers (evolve/experiments/optimizers/; docs/optimizers.md; not part of `--experiments all`):"
         )
         show(optimizers)
+    if beyond:
+        print(
+            "\nBeyond the paper (evolve/experiments/beyond/; docs/beyond.md; not part of `--experiments all`):"
+        )
+        show(beyond)
     return 0
 
 

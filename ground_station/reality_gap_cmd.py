@@ -13,14 +13,13 @@ vs level, one panel per impairment, one line per experiment). A progress line go
 from __future__ import annotations
 
 import argparse
-import shlex
 import sys
 import time
-from datetime import UTC, datetime
 from pathlib import Path
 
 from evolve.study.reality_gap import DEFAULT_GAP_EPISODES
 from ground_station.errors import UserError
+from ground_station.study_files import provenance
 from sitl.cli_help import FORMATTER, examples
 
 
@@ -85,22 +84,8 @@ def cmd_reality_gap(args: argparse.Namespace) -> int:
     runs = resolve_runs(args.run_dirs)
     t0 = time.perf_counter()
     data = study(runs, args.episodes, progress=None if args.quiet else _progress)
-    data["provenance"] = {
-        "command": " ".join(
-            shlex.quote(w)
-            for w in [
-                "mav-gs",
-                "reality-gap",
-                *args.run_dirs,
-                "--out",
-                args.out,
-                "--episodes",
-                str(args.episodes),
-            ]
-        ),
-        "wall_s": round(time.perf_counter() - t0, 1),
-        "when_utc": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
-    }
+    words = ["mav-gs", "reality-gap", *args.run_dirs, "--out", args.out, "--episodes", str(args.episodes)]
+    data["provenance"] = provenance(words, t0)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / GAP_JSON, data)
     atomic_write_text(out / GAP_MD, render_markdown(data) + "\n")

@@ -14,14 +14,13 @@ signals.png (the ablation and the information). A progress line goes to stderr.
 from __future__ import annotations
 
 import argparse
-import shlex
 import sys
 import time
-from datetime import UTC, datetime
 from pathlib import Path
 
 from evolve.study.signal_info import DEFAULT_SIGNAL_EPISODES, SHUFFLES
 from ground_station.errors import UserError
+from ground_station.study_files import provenance
 from sitl.cli_help import FORMATTER, examples
 
 
@@ -102,11 +101,7 @@ def cmd_signals(args: argparse.Namespace) -> int:
     words = ["mav-gs", "signals", *args.run_dirs, "--out", args.out, "--episodes", str(args.episodes)]
     if args.shuffles != SHUFFLES:
         words += ["--shuffles", str(args.shuffles)]
-    data["provenance"] = {
-        "command": " ".join(shlex.quote(w) for w in words),
-        "wall_s": round(time.perf_counter() - t0, 1),
-        "when_utc": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
-    }
+    data["provenance"] = provenance(words, t0)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / SIGNALS_JSON, data)
     atomic_write_text(out / SIGNALS_MD, render_markdown(data) + "\n")

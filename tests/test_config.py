@@ -9,6 +9,7 @@ import pytest
 from evolve.config import (
     ConfigError,
     ExperimentConfig,
+    list_beyond_experiments,
     list_experiments,
     list_optimizer_experiments,
     list_variants,
@@ -381,7 +382,7 @@ def test_config_error_is_user_facing_value_error():
     assert issubclass(ConfigError, ValueError) and ConfigError.user_facing is True
 
 
-def test_mav_gs_experiments_lists_the_paper_then_the_variants_then_the_optimizers(capsys):
+def test_mav_gs_experiments_lists_the_paper_then_the_variants_the_optimizers_and_beyond(capsys):
     from ground_station.cli import main
 
     assert main(["experiments"]) == 0
@@ -394,4 +395,10 @@ def test_mav_gs_experiments_lists_the_paper_then_the_variants_then_the_optimizer
     assert [line.split()[0] for line in out[head + 1 : opt] if line.strip()] == [
         n for n, _ in list_variants()
     ]
-    assert [line.split()[0] for line in out[opt + 1 :]] == [n for n, _ in list_optimizer_experiments()]
+    beyond = out.index(
+        "Beyond the paper (evolve/experiments/beyond/; docs/beyond.md; not part of `--experiments all`):"
+    )
+    assert [line.split()[0] for line in out[opt + 1 : beyond] if line.strip()] == [
+        n for n, _ in list_optimizer_experiments()
+    ]
+    assert [line.split()[0] for line in out[beyond + 1 :]] == [n for n, _ in list_beyond_experiments()]
