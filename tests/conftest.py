@@ -6,6 +6,7 @@ positions back from .tlog files. Every process a test starts is killed on teardo
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import os
 import signal
@@ -20,6 +21,13 @@ from autopilot.genome_file import GenomeFile, save_genome
 from autopilot.network import layout_for
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def tree_digests(folder: Path) -> dict[str, str]:
+    """SHA-256 of every file below ``folder``, by path: equal before and after = nothing written."""
+    return {
+        str(p): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
 
 
 def homing_genome(

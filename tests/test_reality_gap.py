@@ -6,7 +6,6 @@ input and a Ctrl-C are one line and leave nothing behind."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from evolve.trainer import Trainer
 from ground_station import reality_gap_cmd
 from ground_station.cli import main
 from sitl.params import CAPTURED
+from tests.conftest import tree_digests
 
 SMALL = (
     gap.Impairment("gps_noise_m", "GPS noise σ", "m", (0.0, 20.0)),
@@ -39,12 +39,6 @@ def run(tmp_path_factory) -> Path:
     Trainer(cfg, 3, out, handle_sigint=False).run()
     assert (out / rd.BEST_FILE).is_file()
     return out
-
-
-def _digests(folder: Path) -> dict[str, str]:
-    return {
-        str(p): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()
-    }
 
 
 def test_the_off_level_is_the_noiseless_success_flown_independently(run):
@@ -74,10 +68,10 @@ def test_a_level_is_deterministic_and_its_placements_the_same_for_every_run(run)
 
 
 def test_the_command_writes_its_three_files_and_leaves_the_run_as_it_was(run, tmp_path, capsys):
-    before = _digests(run)
+    before = tree_digests(run)
     out = tmp_path / "out"
     assert main(["reality-gap", str(run.parent), "--out", str(out), "--episodes", "2", "--quiet"]) == 0
-    assert _digests(run) == before
+    assert tree_digests(run) == before
     data = json.loads((out / "reality-gap.json").read_text())
     assert [r["path"] for r in data["runs"]] == [str(run)]
     assert data["provenance"]["command"].startswith("mav-gs reality-gap ")

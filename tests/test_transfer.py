@@ -7,7 +7,6 @@ nothing behind."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -28,6 +27,7 @@ from ground_station.cli import main
 from maps.generate import CityParams, city_text
 from maps.loader import MAPS_DIR, load_map
 from sitl.params import CAPTURED
+from tests.conftest import tree_digests
 
 
 @pytest.fixture(scope="module")
@@ -45,12 +45,6 @@ def run(tmp_path_factory) -> Path:
     Trainer(cfg, 3, out, handle_sigint=False).run()
     assert (out / rd.BEST_FILE).is_file()
     return out
-
-
-def _digests(folder: Path) -> dict[str, str]:
-    return {
-        str(p): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()
-    }
 
 
 def test_a_maps_success_is_the_team_flown_there_independently(run):
@@ -96,12 +90,12 @@ def test_pooling_and_the_wilson_rule_for_reached(run):
 
 
 def test_the_command_writes_its_two_files_and_leaves_the_run_as_it_was(run, tmp_path, monkeypatch):
-    before = _digests(run)
+    before = tree_digests(run)
     monkeypatch.chdir(tmp_path)
     shutil.copyfile(MAPS_DIR / "oldtown.geojson", tmp_path / "old.geojson")
     args = ["transfer", str(run.parent), "--maps", "old.geojson", "plain", "--out", "out", "--episodes", "2"]
     assert main([*args, "--quiet"]) == 0
-    assert _digests(run) == before
+    assert tree_digests(run) == before
     data = json.loads((tmp_path / "out" / "transfer.json").read_text())
     assert [r["map"] for r in data["runs"][0]["maps"]] == ["old.geojson", "plain"]  # as the user named them
     assert data["provenance"]["command"].startswith("mav-gs transfer ")
