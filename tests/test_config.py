@@ -162,6 +162,7 @@ def test_variants_are_shipped_apart_from_the_paper():
         + [f"{b}-beta-closest" for b in bases]
         + [f"A{i}-evader-clearance" for i in range(1, 6)]
         + [f"{b}-comm" for b in ("B-evader", "B-fixed")]
+        + [f"{b}-impaired" for b in ("B-fixed", "prelim-downtown")]
     )
     assert not set(names) & {n for n, _ in list_experiments()}
     for name in names:
@@ -188,6 +189,18 @@ def test_variants_are_shipped_apart_from_the_paper():
         elif name.endswith("-evader-clearance"):
             v, base = load_experiment(name), load_experiment(name.removesuffix("-evader-clearance"))
             assert v.world.evader_clearance_m == 5.0 and base.world.evader_clearance_m == 0.0
+            changed = {"world": base.world}
+        elif name.endswith("-impaired"):
+            v, base = load_experiment(name), load_experiment(name.removesuffix("-impaired"))
+            keys = (
+                "gps_noise_m",
+                "compass_noise_deg",
+                "sonar_noise_cm",
+                "sensor_link_loss_p",
+                "command_link_loss_p",
+            )
+            assert all(getattr(v.world, k) > 0 and getattr(base.world, k) == 0 for k in keys)
+            assert v.world.sensor_link_delay_steps == v.world.command_link_delay_steps == 0
             changed = {"world": base.world}
         elif name.endswith("-comm"):
             v, base = load_experiment(name), load_experiment(name.removesuffix("-comm"))
