@@ -4,7 +4,8 @@ Each RUN_DIR (a folder that is not a run directory stands for every run below it
 written: its team (best.npz, or best_ever.npz with --team best-ever) is flown on the same fresh
 placements on every map of --maps (packaged names or .geojson files, e.g. the packaged oldtown and
 cities from ``mav-gs map generate``), every other world key as the run had it
-(``evolve.study.transfer``, docs/beyond.md). Each map is told apart as seen (its content is a map
+or as ``--set KEY=VALUE`` sets it (world keys only: e.g. a team evolved noiseless flown with
+sensor noise; ``evolve.study.transfer``, docs/beyond.md). Each map is told apart as seen (its content is a map
 the run trained on) or unseen. Written into DIR, each file atomically and only once every map is
 flown (a Ctrl-C leaves DIR as it was): transfer.json (every number, the command and its wall time)
 and TRANSFER.md (a table per experiment: success % mean ± 95 % t-interval over runs, the pooled
@@ -45,6 +46,24 @@ def resolve_maps(words: list[str]) -> list[str]:
     return out
 
 
+def world_overrides(items: list[str]) -> dict:
+    """``--set KEY=VALUE`` items as world keys (``gps_noise_m=2``): anything but a ``[world]`` key,
+    or ``map`` / ``maps`` (which ``--maps`` gives), is a UserError naming it."""
+    import dataclasses
+
+    from evolve.config import WorldConfig
+    from ground_station.experiments_cmd import parse_overrides
+
+    settable = {f.name for f in dataclasses.fields(WorldConfig)} - {"map", "maps"}
+    out = {}
+    for key, value in parse_overrides(items).items():
+        bare = key.removeprefix("world.")
+        if bare not in settable:
+            raise UserError(f"--set {key}: not a world key that transfer can set (the maps come from --maps)")
+        out[bare] = value
+    return out
+
+
 def _progress(done: int, total: int, text: str) -> None:
     end = "\n" if done == total else ""
     print(f"\rtransfer: {done}/{total} maps flown  {text:<60}", end=end, file=sys.stderr, flush=True)
@@ -62,6 +81,7 @@ def _render_only(out: Path) -> int:
 
 
 def cmd_transfer(args: argparse.Namespace) -> int:
+    from evolve.config import ConfigError
     from evolve.study.transfer import study
     from evolve.study.transfer_report import TRANSFER_JSON, TRANSFER_MD, render_markdown
     from maps.files import atomic_write_json, atomic_write_text
@@ -82,14 +102,19 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     if not args.maps:
         raise UserError("no --maps given: the maps to fly the teams on (e.g. --maps oldtown)")
     maps = resolve_maps(args.maps)
+    world = world_overrides(args.overrides)
     runs = resolve_runs(args.run_dirs)
     missing = [d for d in runs if not (d / TEAMS[args.team]).is_file()]
     if missing:
         raise UserError(f"{missing[0]}: no {TEAMS[args.team]} (is the run finished?)")
     t0 = time.perf_counter()
     progress = None if args.quiet else _progress
-    data = study(runs, maps, args.episodes, args.team, args.target_pct, progress, labels=args.maps)
+    try:
+        data = study(runs, maps, args.episodes, args.team, args.target_pct, progress, args.maps, world)
+    except ConfigError as exc:
+        raise UserError(f"--set: {exc}") from None
     words = ["mav-gs", "transfer", *args.run_dirs, "--maps", *args.maps, "--out", args.out]
+    words += [w for item in args.overrides for w in ("--set", item)]
     words += ["--episodes", str(args.episodes), "--team", args.team, "--target-pct", f"{args.target_pct:g}"]
     data["provenance"] = provenance(words, t0)
     out.mkdir(parents=True, exist_ok=True)
@@ -109,6 +134,7 @@ def register(sub) -> None:
             "mav-gs map generate --seed 101 --count 4 --out unseen   # cities no shipped experiment trains on",
             "mav-gs transfer runs/maps-fixed-s0 --maps oldtown unseen/city-101.geojson --out transfer",
             "mav-gs transfer results/beyond/maps-fixed --maps downtown oldtown --episodes 200 --out t",
+            "mav-gs transfer results/short/prelim-downtown --maps downtown --set gps_noise_m=2.1 --out noisy",
             "mav-gs transfer --out transfer --render-only   # the note from the JSON",
         ),
     )
@@ -142,6 +168,15 @@ def register(sub) -> None:
         default=DEFAULT_TARGET_PCT,
         metavar="PCT",
         help="a map reaches it when its Wilson 95 %% lower bound is at least PCT (default %(default)g)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
+        help="a world key set over every run's own, as in an experiment file (repeatable): e.g. "
+        "--set gps_noise_m=2.1 --set command_link_loss_p=0.1",
     )
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument(

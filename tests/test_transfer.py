@@ -68,6 +68,22 @@ def test_a_maps_success_is_the_team_flown_there_independently(run):
     assert tr.transfer_seeds(5).size == 6  # rounded up to whole pairs
 
 
+def test_world_keys_set_by_the_study_are_flown(run):
+    """--set gps_noise_m=20: the team flown in the run's world with that key changed, and nothing else."""
+    from evolve.evaluator import BatchEvaluator
+
+    res = tr.fly_run(run, ["downtown"], episodes=12, world={"gps_noise_m": 20.0})
+    cfg, seed = rd.read_run_config(run), rd.run_seed_of(run)
+    base = build_parts(cfg, seed).evaluator
+    world = base.world.replace(gps_noise_m=20.0)
+    genome = load_genome(run / rd.BEST_FILE).genome[None, :]
+    stats, _ = BatchEvaluator(world, n_hidden=cfg.network.hidden, controller=base.controller).evaluate(
+        genome, tr.transfer_seeds(12)
+    )
+    assert res["maps"][0]["captured"] == int(np.sum(stats.target_state == CAPTURED))
+    assert res["maps"][0]["seen"] is True  # the keys change the world, not which maps were trained on
+
+
 def test_seen_is_decided_by_content_not_by_name(run, tmp_path):
     copy = tmp_path / "renamed.geojson"
     shutil.copyfile(MAPS_DIR / "defense.geojson", copy)
@@ -117,6 +133,9 @@ def test_bad_input_is_one_line_naming_it_and_writes_nothing(run, tmp_path, capsy
         ([str(run)], "no --maps"),
         ([str(run), "--maps", "plain", "--team", "best-ever", "--episodes", "0"], "--episodes"),
         ([str(run), "--maps", "plain", "--target-pct", "120"], "--target-pct"),
+        ([str(run), "--maps", "plain", "--set", "generations=3"], "--set generations"),
+        ([str(run), "--maps", "plain", "--set", "maps=['plain']"], "--set maps"),
+        ([str(run), "--maps", "plain", "--set", "gps_noise_m=-1"], "gps_noise_m"),
         ([str(tmp_path / "nope"), "--maps", "plain"], "no such run directory"),
     ):
         capsys.readouterr()

@@ -3,7 +3,8 @@ the run trained on ("seen") or one it never saw ("unseen").
 
 For each run directory (its config.toml, run.json and best.npz or best_ever.npz, only read) the
 team is flown on every map given, with every other world key as the run had it (the team's start
-poses are each map's own). The placements are ``transfer_seeds``: pairs of seeds from
+poses are each map's own) or as the study sets it (``world``: e.g. a team evolved noiseless flown
+with sensor noise, or the other way round). The placements are ``transfer_seeds``: pairs of seeds from
 ``TRANSFER_SEED_BASE`` (one target inside the map's enclosure, one outside), which no evolution
 run, no summary.json's fresh flight and no reality-gap study uses, the same for every run and map.
 The team was chosen by its run before any of them is drawn.
@@ -22,7 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -78,13 +79,17 @@ def fly_run(
     done_before: int = 0,
     total: int = 0,
     labels: Sequence[str] | None = None,
+    world: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """One run's team (``team``: "best" = best.npz, "best-ever" = best_ever.npz) on every map of
     ``maps`` (packaged names or .geojson paths): per map its label (``labels``, default the map
     as given), digest, whether the run trained on it, the episodes, captures, success % and
-    Wilson interval. ``progress(done, total, text)`` after each map. A map that cannot be loaded
-    raises ``maps.loader.MapError`` naming it."""
+    Wilson interval. ``world``: world keys set over the run's own (e.g. ``{"gps_noise_m": 2.0}``),
+    checked as ``--set`` checks them (``evolve.config.with_overrides``; a ``ConfigError`` names
+    the key). ``progress(done, total, text)`` after each map. A map that cannot be loaded raises
+    ``maps.loader.MapError`` naming it."""
     from autopilot.genome_file import load_genome
+    from evolve.config import map_worlds, with_overrides
     from evolve.evaluator import BatchEvaluator
     from evolve.generation import build_parts
     from sitl.params import CAPTURED
@@ -94,9 +99,8 @@ def fly_run(
     seed = rd.run_seed_of(run_dir)
     team_file = run_dir / TEAMS[team]
     genome = np.asarray(load_genome(team_file).genome, dtype=np.float64)[None, :]
-    parts = build_parts(cfg, seed)
-    trained = {ev.world.load_map().content_sha256 for ev in parts.evaluators}
-    base = parts.evaluator
+    trained = {w.load_map().content_sha256 for w in map_worlds(cfg)}
+    base = build_parts(with_overrides(cfg, **dict(world or {})), seed).evaluator
     seeds = transfer_seeds(episodes)
     rows = []
     labels = list(maps) if labels is None else list(labels)
@@ -172,12 +176,13 @@ def study(
     target_pct: float = DEFAULT_TARGET_PCT,
     progress: Progress | None = None,
     labels: Sequence[str] | None = None,
+    world: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Every run of ``run_dirs`` flown on every map (``fly_run``) and pooled (``summarize``): the
     whole of transfer.json but its provenance (which the command adds)."""
     total = len(maps) * len(run_dirs)
     runs = [
-        fly_run(d, maps, episodes, team, target_pct, progress, j * len(maps), total, labels)
+        fly_run(d, maps, episodes, team, target_pct, progress, j * len(maps), total, labels, world)
         for j, d in enumerate(run_dirs)
     ]
     return {
@@ -187,6 +192,7 @@ def study(
         "seed_base": TRANSFER_SEED_BASE,
         "team": team,
         "target_pct": float(target_pct),
+        "world": dict(world or {}),
         "runs": runs,
         "experiments": summarize(runs, target_pct),
     }

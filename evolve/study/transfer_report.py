@@ -48,6 +48,9 @@ def render_markdown(data: dict[str, Any]) -> str:
         f"lower bound is at least {target:g} %.",
         "",
     ]
+    if data.get("world"):
+        keys = ", ".join(f"`{k} = {v}`" for k, v in data["world"].items())
+        lines += [f"World keys set over every run's own: {keys}.", ""]
     if prov:
         lines += [f"Command: `{prov['command']}`; wall time {prov['wall_s']:.0f} s ({prov['when_utc']}).", ""]
     for name, exp in data["experiments"].items():
