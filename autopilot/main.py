@@ -47,13 +47,9 @@ from sitl.mavlink_io import (
 )
 from sitl.params import TAGGED
 from sitl.proc import UsageError, die_with_parent, process_start_s, run_main
-from sitl.signal_msg import SignalMsg
+from sitl.signal_msg import SIGNAL_WAIT_S, SignalMsg  # a missing signal reads 0 after it
 
 SILENCE_EXIT_S = 60.0  # nothing from the swarm for this long: stop
-# A teammate's signal of the last step missing this long reads 0 (counted), and that teammate is
-# not waited for again until it is heard: an autopilot that died must not slow its teammates down
-# every step (their vehicles' failsafe, --command-timeout, is 2 s by default).
-SIGNAL_WAIT_S = 1.0
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -10,7 +10,8 @@ prints the outcome and stops. Started after the swarm, it records the rest of th
 Interrupted (Ctrl-C, SIGTERM, or its launcher gone) it still writes the record: the target
 process's own interrupted outcome if it comes within a moment, else one built from the per-step
 trace rows it has received (``sitl.bus.TraceRowMsg``), with ``"interrupted": {"step": k, "by":
-...}`` and flight.rrd up to that state; it exits 130 (SIGINT) or 143. The target process's outcome
+...}`` and flight.rrd up to that state (with signals, the signals the rows carry, logged as from
+the target process's trace); it exits 130 (SIGINT) or 143. The target process's outcome
 carries the scenario flown; a record built from the trace rows takes it from the scenario flags
 (``mav-swarm up`` passes the swarm's)."""
 
@@ -106,10 +107,12 @@ def register(subparsers) -> None:
 
 class FlightRows:
     """The trace rows of one flight as they arrive, for a record of an interrupted flight:
-    ``Trace`` arrays of one episode (``evolve.evaluator.Trace``) filled state by state, and the
-    latest row (what an outcome needs)."""
+    ``Trace`` arrays of one episode (``evolve.evaluator.Trace``, with ``n_signals`` signal
+    channels: what each MAV sent, which the rows carry with signals on) filled state by state, and
+    the latest row (what an outcome needs)."""
 
-    def __init__(self) -> None:
+    def __init__(self, n_signals: int = 0) -> None:
+        self.n_signals = int(n_signals)
         self.trace = None
         self.last = None
         self.first_k: int | None = None
@@ -119,7 +122,7 @@ class FlightRows:
 
         n = row.x_m.shape[0]
         if self.trace is None:
-            self.trace = Trace.empty(1, n)
+            self.trace = Trace.empty(1, n, self.n_signals)
             self.first_k = row.k
         t, k = self.trace, row.k
         if not 0 <= k < t.pos_m.shape[1] or t.pos_m.shape[2] != n:
@@ -134,6 +137,8 @@ class FlightRows:
             t.ranges_cm[0, k - 1] = row.ranges_cm
             t.turn_rad[0, k - 1] = row.turn_rad
             t.tag[0, k - 1] = row.tag
+            if self.n_signals:
+                t.signal[0, k - 1] = row.signal
         if self.last is None or k >= self.last.k:
             self.last = row
 
@@ -242,7 +247,7 @@ def run(args: argparse.Namespace) -> int:
 
     socks, vehicles, encs, tlogs = [], [], [], []
     bus = None
-    rows = FlightRows()
+    rows = FlightRows(world.signals)
     interrupted: str | None = None
     final = None
     try:
@@ -284,7 +289,7 @@ def run(args: argparse.Namespace) -> int:
                 k, payload = item
                 if k.endswith("/trace"):
                     row = TraceRowMsg.unpack(payload)
-                    if row is not None and row.check(args.count) is None:
+                    if row is not None and row.check(args.count, world.signals) is None:
                         rows.add(row)
                         announcer = None  # the run has started
                         last_rx = time.monotonic()

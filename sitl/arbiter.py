@@ -23,7 +23,9 @@ the next step was due.
 With signals on (``world.signals`` >= 1) it also listens, read-only, to the autopilots' signals
 (``<prefix>/signal/*``, ``sitl.signal_msg``): it never relays them (the autopilots hear one
 another through the router, not through it), it only records each step's values into the trace's
-``signal`` field, so that the swarm's recording shows what was sent.
+``signal`` field and the step's trace row, so that the swarm's recordings show what was sent.
+Before it publishes step k's row it waits for the step-k signal of every vehicle that moved in it
+(``SIGNAL_WAIT_S`` at most, once per autopilot: a dead autopilot's signal reads 0).
 
 After each step it publishes the step's trace row (``sitl.bus.TraceRowMsg``) for a recorder. At
 the end it writes the outcome (``sitl.outcome.outcome_dict`` with ``lost`` end reasons and
@@ -31,6 +33,8 @@ the end it writes the outcome (``sitl.outcome.outcome_dict`` with ``lost`` end r
 episode) where asked, and publishes both on ``<prefix>/final`` for a ground station. Interrupted
 (SIGINT, SIGTERM) it does the same for the steps resolved so far, with ``"interrupted": {"step":
 k, "by": signal}`` in the outcome, and exits 130 / 143.
+
+Its flags are ``sitl.arbiter_cli``'s, its ready barrier ``sitl.arbiter_ready``'s.
 """
 
 from __future__ import annotations
@@ -45,6 +49,8 @@ import numpy as np
 
 from maps.files import atomic_write_bytes
 from maps.wire import metres_to_e7
+from sitl.arbiter_cli import build_parser
+from sitl.arbiter_ready import wait_ready
 from sitl.bus import (
     MOVE_FAILSAFE,
     MOVE_LATE,
@@ -55,12 +61,11 @@ from sitl.bus import (
     StateMsg,
     TraceRowMsg,
     pack_final,
-    parse_ready,
 )
 from sitl.credentials import read_secrets_fd
 from sitl.geometry import build_grid
 from sitl.grid_file import load_grid
-from sitl.mavlink_io import DEFAULT_BASE_PORT, zenoh_port_for
+from sitl.mavlink_io import zenoh_port_for
 from sitl.outcome import outcome_dict
 from sitl.params import FLYING, LOST, MAX_STEPS, STEP_S
 from sitl.proc import (
@@ -73,10 +78,10 @@ from sitl.proc import (
     stop_once_handlers,
 )
 from sitl.scenario import default_starts
-from sitl.scenario_args import add_scenario_args, scenario_from_args
+from sitl.scenario_args import scenario_from_args
 from sitl.sensors import gps_fix_m
 from sitl.settings import WorldSettings
-from sitl.signal_msg import SignalLog
+from sitl.signal_msg import SIGNAL_WAIT_S, SignalLog
 from sitl.state import episode_state
 from sitl.world import (
     SIGNAL_TRACE_FIELDS,
@@ -88,92 +93,6 @@ from sitl.world import (
 )
 
 FINAL_LINGER_S = 0.3
-# At the end, the signals of the last steps may still be on their way (they do not pass the
-# barrier: an autopilot sends its signal before its command, but on another link): this long at
-# most is waited for the missing ones before the trace is written without them.
-SIGNAL_DRAIN_S = 2.0
-
-
-def build_parser() -> argparse.ArgumentParser:
-    from sitl.cli_help import FORMATTER, examples
-
-    p = argparse.ArgumentParser(
-        prog="mav-sitl-arbiter",
-        description="The swarm's target process: zenoh "
-        "router, lockstep barrier, collisions, tags, capture and the evader.\n"
-        "mav-swarm up starts it as python -m sitl.arbiter; by hand, start it first, then "
-        "the vehicles\nand autopilots with the same flags.",
-        formatter_class=FORMATTER,
-        epilog=examples(
-            "python -m sitl.arbiter --count 4 --map plain --seed 1 --outcome outcome.json",
-            "python -m sitl.arbiter --count 4 --target evader --max-steps 200 --no-autopilots",
-        ),
-    )
-    p.add_argument("--count", type=int, default=4, help="MAVs in the swarm (default %(default)s)")
-    add_scenario_args(p)
-    p.add_argument(
-        "--base-port",
-        type=int,
-        default=DEFAULT_BASE_PORT,
-        help="base port P: the zenoh router listens on P + 9 (default %(default)s)",
-    )
-    p.add_argument("--grid", metavar="FILE", default=None, help="the map's grid saved by the launcher")
-    p.add_argument("--zenoh-port", type=int, default=None, help="router port (default base port + 9)")
-    p.add_argument(
-        "--listen",
-        action="append",
-        default=[],
-        metavar="ADDR",
-        help="also listen on ADDR for the routers of other hosts (sitl.hosts; default loopback only)",
-    )
-    p.add_argument(
-        "--prefix", default="mavswarm/default", help="zenoh key prefix of the swarm (default %(default)s)"
-    )
-    p.add_argument(
-        "--realtime", action="store_true", help="pace the steps by the wall clock (default: lockstep)"
-    )
-    p.add_argument("--speedup", type=float, default=1.0, help="real-time speed-up (default %(default)s)")
-    p.add_argument(
-        "--lost-timeout",
-        type=float,
-        default=5.0,
-        metavar="S",
-        help="a vehicle silent this long (s of wall time) in a step is lost (default %(default)s)",
-    )
-    p.add_argument(
-        "--ready-timeout",
-        type=float,
-        default=120.0,
-        metavar="S",
-        help="give up when no participant has become ready for this long (default %(default)s)",
-    )
-    p.add_argument("--expect-gs", type=int, default=0, help="ground stations that join the ready barrier")
-    p.add_argument("--no-autopilots", action="store_true", help="do not wait for autopilots at the barrier")
-    p.add_argument(
-        "--max-steps",
-        type=int,
-        default=None,
-        metavar="STEPS",
-        help="end the episode after STEPS steps (benchmarks; MAVs still flying end as 'flying')",
-    )
-    p.add_argument("--outcome", metavar="FILE", default=None, help="write outcome.json here")
-    p.add_argument("--trace", metavar="FILE", default=None, help="write the per-step trace (.npz) here")
-    p.add_argument(
-        "--final-wait",
-        type=float,
-        default=5.0,
-        metavar="S",
-        help="wait this long for ground stations to acknowledge the final message (default %(default)s)",
-    )
-    p.add_argument(
-        "--secrets-fd",
-        type=int,
-        default=None,
-        metavar="N",
-        help="read the swarm's credentials from this inherited pipe (mav-swarm up does this; "
-        "without it the bus is open)",
-    )
-    return p
 
 
 def warm_kernels(grid, n: int, cooperative: bool) -> None:
@@ -251,47 +170,11 @@ class Arbiter:
             flush=True,
         )
 
-    # ------------------------------------------------------------ barrier
     def barrier(self) -> None:
-        want = {("vehicle", i) for i in range(self.n)}
-        if not self.args.no_autopilots:
-            want |= {("autopilot", i) for i in range(self.n)}
-        gs_want = self.args.expect_gs
-        seen: dict[tuple[str, int], int] = {}
-        gs_seen = set()
-        deadline = time.monotonic() + self.args.ready_timeout
-        progress = 0
-        while not (want <= set(seen) and len(gs_seen) >= gs_want):
-            if (
-                len(seen) + len(gs_seen) > progress
-            ):  # the timeout follows readiness: a big swarm starts slowly
-                progress = len(seen) + len(gs_seen)
-                deadline = time.monotonic() + self.args.ready_timeout
-            left = deadline - time.monotonic()
-            if left <= 0:
-                missing = sorted(f"{r} {i}" for r, i in want - set(seen))
-                if len(gs_seen) < gs_want:
-                    missing.append("ground station")
-                raise UsageError(
-                    f"no participant became ready for {self.args.ready_timeout:g} s; missing: "
-                    f"{', '.join(missing)}"
-                )
-            item = self.bus.get(min(left, 0.5))
-            if item is None or not item[0].startswith(self.bus.keys.prefix + "/ready/"):
-                continue
-            r = parse_ready(item[1])
-            if (
-                r is None
-                or item[0] != self.bus.keys.ready_of(r[0], r[1])
-                or not ((r[0], r[1]) in want or (r[0], r[1]) == ("gs", 0))
-            ):
-                self.refused += 1  # garbage, or a member claiming to be another
-                continue
-            if r[0] == "gs":
-                gs_seen.add(r[2])
-            else:
-                seen[(r[0], r[1])] = r[2]
-        pids = {f"{r}{i}": pid for (r, i), pid in sorted(seen.items())}
+        pids, refused = wait_ready(
+            self.bus, self.n, not self.args.no_autopilots, self.args.expect_gs, self.args.ready_timeout
+        )
+        self.refused += refused
         print(f"arbiter: all ready {json.dumps(pids)}", flush=True)
 
     # ------------------------------------------------------------ steps
@@ -347,6 +230,7 @@ class Arbiter:
                 self.end_step,
                 tr["ranges_cm"][prev] if k else np.zeros((self.n, 3), np.int32),
                 tr["tag"][prev] if k else np.zeros(self.n, np.bool_),
+                None if self.signals is None else self.signals.flown(prev),  # none moved before step 0
             ).pack(),
         )
 
@@ -403,19 +287,33 @@ class Arbiter:
         self.refused += taken is False
         return taken is not None
 
-    def drain_signals(self) -> None:
-        """Wait (at most ``SIGNAL_DRAIN_S``) for the signals still missing of the steps resolved."""
-        deadline = time.monotonic() + SIGNAL_DRAIN_S
-        while self.signals is not None and self.signals.missing(self.k) and time.monotonic() < deadline:
-            item = self.bus.get(max(deadline - time.monotonic(), 0.0))
+    def await_signals(self, k: int, moves: dict[int, MoveMsg]) -> None:
+        """With signals, wait for the step-``k`` signal of every vehicle that moved in it, for the
+        step's trace row (they travel beside the barrier: an autopilot sends its signal before its
+        command, but on another link); one missing after ``SIGNAL_WAIT_S`` reads 0 and its
+        autopilot is not waited for again until it is heard (``SignalLog``)."""
+        log = self.signals
+        if log is None:
+            return
+        log.moved[k, list(moves)] = True
+        deadline = time.monotonic() + SIGNAL_WAIT_S
+        while log.awaited(k) and (left := deadline - time.monotonic()) > 0:
+            item = self.bus.get(left)
             if item is not None:
                 self.take_signal(*item)
+        for i in log.awaited(k):
+            log.unheard.add(i)
+            print(
+                f"arbiter: step {k}: no signal of autopilot {i} in {SIGNAL_WAIT_S:g} s; it reads 0",
+                flush=True,
+            )
 
     def step(self) -> bool:
         """Run step k (phases 4-6 here, 2-3 in the vehicles), record state k + 1 and publish its
         trace row; True when the episode is over. Only the wait for the moves can be interrupted:
         once they are in, the step is resolved and recorded whole."""
         moves = self.collect_moves(self.k)
+        self.await_signals(self.k, moves)
         with signals_deferred():
             over = self.resolve(moves)
             self.record_state()
@@ -433,8 +331,6 @@ class Arbiter:
         st.y0_m[:] = st.y_m
         for i, mv in moves.items():
             st.moved[i] = True
-            if self.signals is not None:
-                self.signals.moved[k, i] = True
             self.x[i], self.y[i], self.heading[i], self.energy[i] = mv.x_m, mv.y_m, mv.heading_rad, mv.energy
             self.reason[i], self.end_step[i] = mv.reason, mv.end_step
             st.tag_fired[i] = bool(mv.flags & MOVE_TAG)
@@ -494,7 +390,6 @@ class Arbiter:
         if interrupted is not None:  # flights still going end as 'flying' at the last state reached
             end_flights(self.k, self.st)
         self.publish_state(over=True)
-        self.drain_signals()
         outcome = self.outcome(wall)
         if interrupted is not None:
             outcome["interrupted"] = {"step": int(self.k), "by": interrupted}
@@ -535,6 +430,8 @@ class Arbiter:
         )
 
     def finish(self, outcome: dict, linger: bool = True) -> None:
+        if self.signals is not None:
+            self.signals.keep_flown()
         buf = io.BytesIO()
         np.savez(buf, steps=np.int64(self.k), map=np.array(self.world.map), **self.tr)
         trace_npz = buf.getvalue()

@@ -56,6 +56,7 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
+from maps.wire import signals_problem
 from sitl.params import LOST, MAX_STEPS, MAX_TURN_RAD, SONAR_RANGE_M, TARGET_STATE_NAMES
 
 VERSION = 1
@@ -658,10 +659,15 @@ class MoveMsg:
 @dataclass
 class TraceRowMsg:
     """One resolved step for a recorder: what step ``k - 1`` sensed and decided (ranges in cm,
-    applied turn, tag fired; zeros for ``k = 0``) and state ``k`` (true pose, end reason, end step,
-    energy and tag distance of every MAV, the target's position and state): the per-step fields of
-    ``evolve.evaluator.Trace`` plus what an outcome needs, so that the ground station can write
-    outcome.json and flight.rrd up to the last step if the arbiter stops answering."""
+    applied turn, tag fired, and with signals what each MAV sent; zeros for ``k = 0``) and state
+    ``k`` (true pose, end reason, end step, energy and tag distance of every MAV, the target's
+    position and state): the per-step fields of ``evolve.evaluator.Trace`` plus what an outcome
+    needs, so that the ground station can write outcome.json and flight.rrd up to the last step if
+    the arbiter stops answering.
+
+    ``signal`` (N, K) exists only with signals (K >= 1): it travels after the other fields as the
+    byte K and N·K float64 values, each on the wire's levels (0 for a MAV that did not fly step
+    k - 1). K = 0 packs no trailer: the bytes of a trace row before there were signals."""
 
     k: int
     tx_m: float
@@ -677,9 +683,15 @@ class TraceRowMsg:
     end_step: np.ndarray  # (N,) int32
     ranges_cm: np.ndarray  # (N, 3) int32, step k - 1
     tag: np.ndarray  # (N,) bool, step k - 1
+    signal: np.ndarray | None = None  # (N, K) float64, step k - 1; None or K = 0: no signals
 
     _HEAD = struct.Struct("<BIddBH")
     _F64 = ("x_m", "y_m", "heading_rad", "energy", "tag_distance_m", "turn_rad")
+    _PER_MAV = 8 * len(_F64) + 1 + 4 + 12 + 1  # bytes of one MAV before the signal trailer
+
+    @property
+    def n_signals(self) -> int:
+        return 0 if self.signal is None else int(np.shape(self.signal)[-1])
 
     def pack(self) -> bytes:
         n = self.x_m.shape[0]
@@ -691,6 +703,11 @@ class TraceRowMsg:
             np.ascontiguousarray(self.ranges_cm, np.int32).reshape(n, 3).tobytes(),
             np.ascontiguousarray(self.tag, np.bool_).tobytes(),
         ]
+        if self.n_signals:
+            parts += [
+                struct.pack("<B", self.n_signals),
+                np.ascontiguousarray(self.signal, np.float64).reshape(n, self.n_signals).tobytes(),
+            ]
         return b"".join(parts)
 
     @classmethod
@@ -699,8 +716,14 @@ class TraceRowMsg:
         if len(b) < h.size:
             return None
         ver, k, tx, ty, ts, n = h.unpack_from(b)
-        if ver != VERSION or len(b) != h.size + n * (8 * len(cls._F64) + 1 + 4 + 12 + 1):
+        end = h.size + n * cls._PER_MAV  # where the signal trailer starts, if any
+        if ver != VERSION or len(b) < end:
             return None
+        n_sig = 0  # no trailer: a row without signals
+        if len(b) > end:
+            n_sig = b[end]
+            if not n_sig or len(b) != end + 1 + 8 * n * n_sig:
+                return None
         o = h.size
         f64 = {}
         for f in cls._F64:
@@ -710,10 +733,14 @@ class TraceRowMsg:
         end_step = np.frombuffer(b, np.int32, n, o + n)
         ranges = np.frombuffer(b, np.int32, 3 * n, o + 5 * n).reshape(n, 3)
         tag = np.frombuffer(b, np.uint8, n, o + 17 * n).astype(np.bool_)
-        return cls(k, tx, ty, ts, reason=reason, end_step=end_step, ranges_cm=ranges, tag=tag, **f64)
+        signal = np.frombuffer(b, np.float64, n * n_sig, end + 1).reshape(n, n_sig) if n_sig else None
+        return cls(
+            k, tx, ty, ts, reason=reason, end_step=end_step, ranges_cm=ranges, tag=tag, signal=signal, **f64
+        )
 
-    def check(self, n: int) -> str | None:
-        """What is wrong with this as a trace row of ``n`` MAVs, or None."""
+    def check(self, n: int, n_signals: int = 0) -> str | None:
+        """What is wrong with this as a trace row of ``n`` MAVs (0: any number) with ``n_signals``
+        signal channels, or None."""
         if self.x_m.shape[0] != n and n:
             return f"{self.x_m.shape[0]} MAVs, expected {n}"
         if not 0 <= self.k <= MAX_STEPS:
@@ -724,6 +751,10 @@ class TraceRowMsg:
             return "a value is not finite or out of range"
         if _bad_codes(self.reason, self.target_state):
             return "an unknown end reason or target state"
+        if self.n_signals != n_signals:
+            return f"{self.n_signals} signals, expected {n_signals}"
+        if n_signals:
+            return signals_problem(self.signal)
         return None
 
 

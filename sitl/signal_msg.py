@@ -13,20 +13,25 @@ the wrong number of channels, a step outside the window the receiver expects, a 
 not finite, outside [0, 1] or off the wire's levels (the batch world could never have sent it).
 
 ``SignalLog`` is what a listener that never relays them (the arbiter, which records them into its
-trace) keeps of the signals: each step's values per autopilot, checked, once.
+trace and its trace rows) keeps of the signals: each step's values per autopilot, checked, once.
+``SIGNAL_WAIT_S`` is how long a receiver waits for a signal that should come (the autopilots for
+their teammates', the arbiter for those of the vehicles that moved) before it reads 0.
 """
 
 from __future__ import annotations
 
-import math
 import struct
 from dataclasses import dataclass
 
 import numpy as np
 
-from maps.wire import signal_roundtrip
+from maps.wire import signals_problem
 
 VERSION = 1
+# A signal missing this long reads 0, and its sender is not waited for again until it is heard:
+# an autopilot that died must not slow the swarm down every step (its vehicle's failsafe,
+# --command-timeout, is 2 s by default).
+SIGNAL_WAIT_S = 1.0
 
 
 @dataclass
@@ -60,18 +65,16 @@ class SignalMsg:
             return f"{self.values.shape[0]} signals, expected {n_signals}"
         if not lo <= self.k <= hi:
             return f"step {self.k}, expected {lo}" + (f" to {hi}" if hi > lo else "")
-        for v in self.values:
-            if not (math.isfinite(v) and 0.0 <= v <= 1.0):
-                return "a signal is not finite or outside [0, 1]"
-            if signal_roundtrip(v) != v:
-                return "a signal off the wire's levels"
-        return None
+        return signals_problem(self.values)
 
 
 class SignalLog:
     """The signals of a swarm of N autopilots with K channels, as a listener records them:
     ``values`` (T, N, K) row k holds what each autopilot sent at step k (0 until heard); ``moved``
-    (T, N) is the listener's to fill: vehicle i moved at step k, so its autopilot sent a signal."""
+    (T, N) is the listener's to fill: vehicle i moved at step k, so its autopilot sent a signal
+    (``awaited`` names those not yet heard). An autopilot that missed ``SIGNAL_WAIT_S`` once is
+    ``unheard``: not awaited again until a signal of it comes (a dead autopilot, whose vehicle
+    flies on in its failsafe, must not hold up every step)."""
 
     def __init__(self, prefix: str, values: np.ndarray, max_steps: int):
         self.key_head = f"{prefix}/signal/"
@@ -79,6 +82,7 @@ class SignalLog:
         self.max_steps = int(max_steps)
         self.seen = np.zeros(values.shape[:2], np.bool_)
         self.moved = np.zeros(values.shape[:2], np.bool_)
+        self.unheard: set[int] = set()
 
     def take(self, key: str, payload: bytes) -> bool | None:
         """None: ``key`` is no signal key; True: recorded; False: refused (garbage, another's key,
@@ -93,8 +97,20 @@ class SignalLog:
             return False
         self.values[m.k, m.i] = m.values
         self.seen[m.k, m.i] = True
+        self.unheard.discard(m.i)
         return True
 
-    def missing(self, steps: int) -> bool:
-        """Whether a signal of steps 0 .. ``steps`` - 1 of a vehicle that moved is not yet heard."""
-        return bool(np.any(self.moved[:steps] & ~self.seen[:steps]))
+    def awaited(self, k: int) -> list[int]:
+        """The autopilots whose vehicle moved at step ``k`` and whose signal of it is not yet in,
+        but those ``unheard``."""
+        return [int(i) for i in np.flatnonzero(self.moved[k] & ~self.seen[k]) if i not in self.unheard]
+
+    def flown(self, k: int) -> np.ndarray:
+        """(N, K) what each autopilot sent at step ``k``, 0 where its vehicle did not move then (an
+        autopilot whose vehicle was lost in that step may have sent one: it was never flown)."""
+        return np.where(self.moved[k, :, None], self.values[k], 0.0)
+
+    def keep_flown(self) -> None:
+        """Clear every signal of a step its vehicle did not move in: the trace then holds, as the
+        batch world's does, only what each MAV sent at the steps it flew."""
+        self.values[~self.moved] = 0.0

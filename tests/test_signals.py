@@ -205,3 +205,80 @@ def test_signal_message_checks():
         (SignalMsg(7, 1, np.array([0.3, 0.0])), "off the wire's levels"),
     ):
         assert want in SignalMsg.unpack(msg.pack()).check(1, 2, 6, 7)
+
+
+def _rows_of(tr, upto: int, n_sig: int):
+    """The trace rows (``sitl.bus.TraceRowMsg``) of states 0 .. ``upto`` of a batch trace, as the
+    arbiter publishes them (row k: state k and what step k - 1 sensed, decided and sent)."""
+    from sitl.bus import TraceRowMsg
+
+    n = tr.reason.shape[2]
+    for k in range(upto + 1):
+
+        def step(a, k=k):
+            return a[0, k - 1] if k else np.zeros_like(a[0, 0])
+
+        yield TraceRowMsg(
+            k,
+            *tr.target_m[0, k],
+            int(tr.target_state[0, k]),
+            tr.pos_m[0, k, :, 0],
+            tr.pos_m[0, k, :, 1],
+            tr.heading_rad[0, k],
+            np.zeros(n),
+            np.full(n, np.nan),
+            step(tr.turn_rad),
+            tr.reason[0, k],
+            np.array(
+                [np.flatnonzero(tr.reason[0, : k + 1, i] != FLYING)[:1].sum() for i in range(n)], np.int32
+            ),
+            step(tr.ranges_cm),
+            step(tr.tag),
+            step(tr.signal) if n_sig else None,
+        )
+
+
+def test_trace_rows_carry_the_signals_into_a_rebuilt_recording(tmp_path):
+    """A trace row (``sitl.bus.TraceRowMsg``) with signals carries what each MAV sent at step
+    k - 1 and passes its checks; the ground station's record of an interrupted flight, rebuilt
+    from the rows (``ground_station.fly_cmd.FlightRows``), plots the signals the MAVs sent, under
+    the entity paths of the arbiter's own recording. Without signals a row's bytes are those of a
+    row before signals. The swarm's own case: ``tests/test_swarm_lifecycle.py``."""
+    from ground_station.fly_cmd import FlightRows, _write_records_from_rows
+    from sitl.bus import TraceRowMsg
+    from tests.conftest import batch_reference, homing_genome, with_signal
+    from tests.test_recording import Rrd
+
+    base = homing_genome(True, noise=0.0, seed=0, diagonal_m=PLAIN.diagonal_m)
+    world = _world(1, cooperative=True).replace(team_size=4)
+    ref, tr = batch_reference(
+        PLAIN, with_signal(base, True, 5), seed=0, cooperative=True, evader_divisor=None, signals=1
+    )
+    cut = min(ref["steps"], 40)  # interrupted there
+    rows = FlightRows(1)
+    for row in _rows_of(tr, cut, 1):
+        back = TraceRowMsg.unpack(row.pack())
+        assert back.check(4, 1) is None and back.check(4, 0) == "1 signals, expected 0"
+        rows.add(back)
+    assert np.array_equal(rows.trace.signal[0, :cut], tr.signal[0, :cut]) and tr.signal[0, :cut].any()
+    _write_records_from_rows(tmp_path, rows.outcome(world, 0, "SIGTERM"), rows, "plain")
+    rrd = Rrd(tmp_path / "flight.rrd")
+    for i in range(4):
+        end = min(cut, next((k for k in range(cut + 1) if tr.reason[0, k, i] != FLYING), cut))
+        got = [v[0] for v in rrd.sorted_by_step(f"signals/mav{i}/c0", "Scalars:scalars")]
+        assert got == tr.signal[0, :end, i, 0].tolist() and got
+
+    # The checks of the signal field: the length the swarm's K says, finite, in [0, 1], on the wire.
+    row = next(iter(_rows_of(tr, 1, 1)))
+    assert "2 signals, expected 1" in TraceRowMsg(**{**row.__dict__, "signal": np.zeros((4, 2))}).check(4, 1)
+    for bad, what in ((np.nan, "not finite"), (1.5, "outside [0, 1]"), (0.3, "off the wire's levels")):
+        sig = np.zeros((4, 1))
+        sig[2, 0] = bad
+        assert what in TraceRowMsg.unpack(TraceRowMsg(**{**row.__dict__, "signal": sig}).pack()).check(4, 1)
+    packed = row.pack()
+    assert TraceRowMsg.unpack(packed[:-1]) is None and TraceRowMsg.unpack(packed + b"\0") is None
+    plain = TraceRowMsg(**{**row.__dict__, "signal": None})
+    assert plain.pack() == packed[: -(1 + 8 * 4)]  # K = 0: no trailer, today's bytes
+    assert (
+        TraceRowMsg.unpack(plain.pack()).n_signals == 0 and TraceRowMsg.unpack(plain.pack()).check(4) is None
+    )
