@@ -130,15 +130,3 @@ def signal_from_wire(code):
 def signal_roundtrip(value):
     """What a teammate reads of a controller's signal output ``value``."""
     return signal_from_wire(signal_to_wire(value))
-
-
-def signals_problem(values) -> str | None:  # noqa: ANN001 - an array of any shape
-    """What is wrong with ``values`` as signals that crossed the wire, or None: each must be
-    finite, in [0, 1] and one of the byte's levels (what the batch world could have sent). Plain
-    Python: the receivers' check of a message, never in a kernel."""
-    for v in np.asarray(values, np.float64).ravel():
-        if not (math.isfinite(v) and 0.0 <= v <= 1.0):
-            return "a signal is not finite or outside [0, 1]"
-        if signal_roundtrip(v) != v:
-            return "a signal off the wire's levels"
-    return None

@@ -56,8 +56,8 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from maps.wire import signals_problem
 from sitl.params import LOST, MAX_STEPS, MAX_TURN_RAD, SONAR_RANGE_M, TARGET_STATE_NAMES
+from sitl.signal_msg import signals_problem
 
 VERSION = 1
 DEFAULT_PREFIX = "mavswarm/default"

@@ -20,18 +20,31 @@ their teammates', the arbiter for those of the vehicles that moved) before it re
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 
 import numpy as np
 
-from maps.wire import signals_problem
+from maps.wire import signal_roundtrip
 
 VERSION = 1
 # A signal missing this long reads 0, and its sender is not waited for again until it is heard:
 # an autopilot that died must not slow the swarm down every step (its vehicle's failsafe,
 # --command-timeout, is 2 s by default).
 SIGNAL_WAIT_S = 1.0
+
+
+def signals_problem(values) -> str | None:  # noqa: ANN001 - an array of any shape
+    """What is wrong with ``values`` as signals that crossed the wire, or None: each must be
+    finite, in [0, 1] and one of the byte's levels (what the batch world could have sent). The
+    check of the signal message and of the trace row's signal field (``sitl.bus.TraceRowMsg``)."""
+    for v in np.asarray(values, np.float64).ravel():
+        if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+            return "a signal is not finite or outside [0, 1]"
+        if signal_roundtrip(v) != v:
+            return "a signal off the wire's levels"
+    return None
 
 
 @dataclass

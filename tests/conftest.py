@@ -339,6 +339,24 @@ def tlog_steps(path: Path) -> int:
     return max((step_of_time_ms(m.time_boot_ms) for m in msgs), default=0)
 
 
+def live_step(tool, seen: list[int]) -> int:  # noqa: ANN001 - a bound, non-blocking UDP socket
+    """The latest step a vehicle has reported on its external link (its GLOBAL_POSITION_INT, to
+    ``tool``, bound to that port; ``seen[0]``: the latest so far):
+    reads what is queued now (non-blocking, so a stream of one datagram a step cannot hold it)."""
+    from sitl.mavlink_io import MSGS, parse_datagram, step_of_time_ms, unpack_payload
+
+    gpi = MSGS["GLOBAL_POSITION_INT"]
+    for _ in range(100_000):
+        try:
+            data = tool.recv(65535)
+        except BlockingIOError:
+            break
+        for fr in parse_datagram(data):
+            if fr.msgid == gpi.id:
+                seen[0] = max(seen[0], step_of_time_ms(unpack_payload(gpi, fr.payload)["time_boot_ms"]))
+    return seen[0]
+
+
 def wait_for_line(path: Path, text: str, timeout: float, proc=None) -> str:
     """The first line of the log at ``path`` containing ``text`` (polls the file)."""
     deadline = time.monotonic() + timeout

@@ -9,6 +9,7 @@ slack. Then: SIGINT to a running ``mav-swarm`` leaves no process of it behind.""
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import socket
@@ -17,15 +18,23 @@ import numpy as np
 import pymavlink.dialects.v20.common as mavdef
 import pytest
 
+from autopilot.controller import Policy
 from autopilot.genome_file import load_genome
+from autopilot.inputs import N_INPUTS_INDIVIDUAL, encode_inputs
+from autopilot.network import decide
+from autopilot.signals import heard_signals
 from maps.loader import load_map
-from sitl.mavlink_io import MSGS, parse_datagram, ports_for, step_of_time_ms, unpack_payload
-from sitl.params import MAX_TURN_RAD, STEP_S
+from maps.wire import cdeg_to_heading, e7_to_metres, heading_to_cdeg, metres_to_e7, turn_roundtrip_rad
+from sitl.mavlink_io import ports_for, step_of_time_ms
+from sitl.params import FLYING, MAX_TURN_RAD, STEP_S, TAGGED
+from sitl.sensors import compass_heading_rad, gps_fix_m
+from sitl.settings import WorldSettings
 from sitl.swarm import pick_base_port
 from tests.conftest import (
     SwarmRun,
     batch_reference,
     is_loopback_address,
+    live_step,
     long_flight_genome,
     processes_with,
     read_outcome,
@@ -37,12 +46,12 @@ from tests.conftest import (
     wait_for_line,
     wait_no_processes,
     wait_until,
+    with_signal,
 )
 
 pytestmark = pytest.mark.swarm
 
 DOWNTOWN = load_map("downtown")
-_GPI = MSGS["GLOBAL_POSITION_INT"]
 
 
 @pytest.fixture(scope="module")
@@ -53,20 +62,6 @@ def long_genome(tmp_path_factory):
 
 def _long(path) -> np.ndarray:
     return load_genome(path).genome
-
-
-def _live_step(tool: socket.socket, seen: list[int]) -> int:
-    """The latest step vehicle 1 has reported on its external link (its GLOBAL_POSITION_INT):
-    reads what is queued now (non-blocking, so a stream of one datagram a step cannot hold it)."""
-    for _ in range(100_000):
-        try:
-            data = tool.recv(65535)
-        except BlockingIOError:
-            break
-        for fr in parse_datagram(data):
-            if fr.msgid == _GPI.id:
-                seen[0] = max(seen[0], step_of_time_ms(unpack_payload(_GPI, fr.payload)["time_boot_ms"]))
-    return seen[0]
 
 
 def test_killed_vehicle_is_lost_and_dead_autopilot_engages_failsafe(long_genome, tmp_path):
@@ -111,7 +106,7 @@ def test_killed_vehicle_is_lost_and_dead_autopilot_engages_failsafe(long_genome,
         # Really separate: one OS process per vehicle and per autopilot, none of them the launcher.
         assert len(set(pids.values())) == 8 and run.proc.pid not in pids.values()
         seen = [0]
-        wait_until(lambda: _live_step(tool, seen) >= 20, "step 20 from vehicle 1", timeout=60, proc=run.proc)
+        wait_until(lambda: live_step(tool, seen) >= 20, "step 20 from vehicle 1", timeout=60, proc=run.proc)
         os.kill(pids["vehicle1"], signal.SIGKILL)  # mid-flight
         os.kill(pids["autopilot2"], signal.SIGKILL)
         killed_after = seen[0]
@@ -204,3 +199,103 @@ def test_launcher_killed_takes_its_children(long_genome, tmp_path):
         assert wait_no_processes(marker, timeout=15) == []
     finally:
         run.kill()
+
+
+def _turn_as_decided(policy: Policy, tr, t: int, i: int, heard_from: np.ndarray) -> float:
+    """The turn MAV i's autopilot applies at step t of the swarm's trace ``tr`` (trace.npz of an
+    individual-mode flight on downtown without impairments), had it heard, by the signal rule, the
+    step-(t - 1) signals of the MAVs ``heard_from`` (N,) bool: its inputs rebuilt from the trace at
+    wire precision as the vehicle and the arbiter send them, then its controller."""
+    lat0, lon0 = DOWNTOWN.origin_lat_deg, DOWNTOWN.origin_lon_deg
+    rules = WorldSettings().rules()
+    seed = np.uint64(0)
+    xw, yw = e7_to_metres(
+        *(int(v) for v in metres_to_e7(*gps_fix_m(rules, seed, t, i, *tr["pos_m"][t, i]), lat0, lon0)),
+        lat0,
+        lon0,
+    )
+    hdg = cdeg_to_heading(heading_to_cdeg(compass_heading_rad(rules, seed, t, i, tr["heading_rad"][t, i])))
+    txw, tyw = e7_to_metres(*(int(v) for v in metres_to_e7(*tr["target_m"][t], lat0, lon0)), lat0, lon0)
+    inp = np.zeros(N_INPUTS_INDIVIDUAL + 1)
+    diagonal_m = math.sqrt(DOWNTOWN.width_m**2 + DOWNTOWN.height_m**2)
+    encode_inputs(
+        xw,
+        yw,
+        hdg,
+        math.sin(hdg),
+        math.cos(hdg),
+        txw,
+        tyw,
+        *tr["ranges_cm"][t, i],
+        diagonal_m,
+        False,
+        tr["target_state"][t] == TAGGED,
+        False,
+        inp,
+    )
+    n = heard_from.shape[0]
+    heard_signals(i, tr["signal"][t - 1], heard_from, np.zeros(n), np.zeros(n), 0.0, inp, N_INPUTS_INDIVIDUAL)
+    turn, _ = decide(*policy.outputs(inp))
+    return float(turn_roundtrip_rad(turn))
+
+
+def test_faults_with_signals_follow_the_documented_hearing_rule(tmp_path):
+    """Signals on (one channel, a team that steers by them), mid-flight vehicle 1 killed (lost at
+    step L) and autopilot 2 killed (its vehicle's failsafe at step F). docs/signals.md "Faults":
+    the trace holds no signal of a step a MAV did not fly (MAV 1 from L, MAV 2 none heard from F);
+    a dead autopilot's silence reads 0 (its trace's 0, as the batch world's rule reads the trace);
+    a lost MAV is heard once more at the step it is lost at (broadcast L still showed it flying:
+    no one knows yet that its vehicle will fall silent in step L), never after. Checked on every
+    decision of MAVs 0 and 3: each applied turn is the one of what that rule says they heard.
+    Before the kill the flight is the batch world's, signals included."""
+    genome = with_signal(long_flight_genome(DOWNTOWN), False, 15)
+    ref, ref_tr = batch_reference(DOWNTOWN, genome, seed=0, cooperative=False, evader_divisor=None, signals=1)
+    assert min(m["end_step"] for m in ref["mavs"]) >= 300, ref["mavs"]
+    gpath = save_test_genome(tmp_path / "g.npz", genome, False, signals=1)
+    rec = tmp_path / "rec"
+    base = pick_base_port(4)
+    tool = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tool.bind(("127.0.0.1", ports_for(base, 1).external))
+    tool.setblocking(False)
+    run = SwarmRun(
+        ["--count", "4", "--genome", str(gpath), "--map", "downtown", "--seed", "0", "--base-port", str(base)]
+        + ["--external", "--record", str(rec), "--max-steps", "300"]
+        # The teammates wait SIGNAL_WAIT_S (1 s) once for the dead autopilot: their vehicles'
+        # command timeout must be longer, or they too would take the failsafe.
+        + ["--lost-timeout", "1.0", "--command-timeout", "2.0"],
+        tmp_path / "swarm.log",
+    )
+    try:
+        pids = ready_pids(wait_for_line(tmp_path / "swarm.log", "all ready", timeout=90, proc=run.proc))
+        seen = [0]
+        wait_until(lambda: live_step(tool, seen) >= 20, "step 20 from vehicle 1", timeout=60, proc=run.proc)
+        os.kill(pids["vehicle1"], signal.SIGKILL)
+        os.kill(pids["autopilot2"], signal.SIGKILL)
+        rc, _ = run.wait(timeout=150)
+    finally:
+        run.kill()
+        tool.close()
+    assert rc == 0, run.stderr()
+    out = read_outcome(rec / "outcome.json")
+    lost = out["lost"][0]["step"]
+    fs = {f["id"]: f["step"] for f in out["failsafe"]}
+    assert [m["id"] for m in out["lost"]] == [1] and set(fs) == {2} and out["steps"] > max(lost, fs[2]) + 5
+    with np.load(rec / "logs" / "trace.npz") as z:
+        tr = {f: z[f] for f in z.files}
+    steps = out["steps"]
+    assert np.array_equal(tr["signal"][:20], ref_tr.signal[0, :20])  # as flown, before the faults
+    assert not tr["signal"][lost:, 1].any() and not tr["signal"][fs[2] :, 2].any()
+    policy = Policy(load_genome(gpath).make_controller(), genome)
+    checked = told = 0
+    for t in range(1, steps):
+        flying = tr["reason"][t] == FLYING
+        heard_from = flying.copy()
+        heard_from[1] |= t == lost  # the documented rule: heard at the step it is lost at
+        for i in (0, 3):
+            if flying[i]:
+                want = _turn_as_decided(policy, tr, t, i, heard_from)
+                assert tr["turn_rad"][t, i] == want, (t, i)
+                checked += 1
+                told += want != _turn_as_decided(policy, tr, t, i, flying)
+    assert checked > 400
+    print(f"decisions checked {checked}; where the batch-world reading of the lost MAV would differ: {told}")

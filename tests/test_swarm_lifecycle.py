@@ -14,9 +14,12 @@ import socket
 import pytest
 
 from maps.loader import load_map
+from sitl.mavlink_io import ports_for
 from sitl.swarm import _port_free, pick_base_port
 from tests.conftest import (
     SwarmRun,
+    batch_reference,
+    live_step,
     long_flight_genome,
     processes_with,
     read_outcome,
@@ -27,6 +30,7 @@ from tests.conftest import (
     wait_for_line,
     wait_no_processes,
     wait_until,
+    with_signal,
 )
 
 pytestmark = pytest.mark.swarm
@@ -268,3 +272,52 @@ def test_children_start_with_sigint_at_its_default(long_genome, tmp_path):
         assert run.wait(timeout=30)[0] == 130
     finally:
         run.kill()
+
+
+def test_dead_target_process_leaves_the_signals_it_published(tmp_path):
+    """With signals, the trace rows carry what each MAV sent (``sitl.bus.TraceRowMsg``): a
+    lockstep flight (so the batch world's, step for step) whose target process is killed mid-flight
+    leaves, rebuilt by the ground station from the rows, a flight.rrd whose ``signals/mav<i>/c0``
+    are the signals the batch world's MAVs sent at every step the record covers (MAV 1 ends at step
+    30, MAV 0 flies on) — the entities of the target process's own recording."""
+    from tests.test_recording import Rrd
+
+    genome = with_signal(long_flight_genome(DOWNTOWN), False, 15)
+    ref, ref_tr = batch_reference(
+        DOWNTOWN, genome, seed=0, cooperative=False, evader_divisor=None, signals=1, team_size=2
+    )
+    assert [m["end_step"] for m in ref["mavs"]] == [2336, 30]
+    gpath = save_test_genome(tmp_path / "g.npz", genome, False, signals=1)
+    rec = tmp_path / "rec"
+    base = pick_base_port(2)
+    tool = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tool.bind(("127.0.0.1", ports_for(base, 0).external))
+    tool.setblocking(False)
+    run = SwarmRun(
+        ["--count", "2", "--genome", str(gpath), "--map", "downtown", "--base-port", str(base)]
+        + ["--external", "--record", str(rec), "--command-timeout", "20", "--lost-timeout", "40"],
+        tmp_path / "swarm.log",
+    )
+    marker = swarm_marker(run.proc.pid)
+    try:
+        pids = ready_pids(wait_for_line(run.log_path, "all ready", timeout=120, proc=run.proc))
+        arbiter = [
+            p
+            for p in processes_with(marker)
+            if p not in pids.values() and b"sitl.arbiter" in open(f"/proc/{p}/cmdline", "rb").read()
+        ]
+        seen = [0]
+        wait_until(lambda: live_step(tool, seen) >= 60, "step 60 from vehicle 0", timeout=60, proc=run.proc)
+        os.kill(arbiter[0], signal.SIGKILL)
+        rc, _ = run.wait(timeout=30)
+        assert rc == 1, run.stderr()
+        assert wait_no_processes(marker, timeout=10) == []
+    finally:
+        run.kill()
+        tool.close()
+    out = _check_interrupted_record(rec, "target process lost (exit -9)", 60)
+    assert out["steps"] < ref["steps"]
+    rrd = Rrd(rec / "flight.rrd")
+    for i, end in enumerate((out["steps"], 30)):
+        got = [v[0] for v in rrd.sorted_by_step(f"signals/mav{i}/c0", "Scalars:scalars")]
+        assert got == ref_tr.signal[0, :end, i, 0].tolist() and len(set(got)) > 3, i
