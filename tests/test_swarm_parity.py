@@ -12,7 +12,7 @@ after it has been low; a sonar beam (``--sonar-beam-deg``), which the vehicles a
 they sense; the evader's clearance from walls (``--evader-clearance-m``), which the arbiter
 applies when it moves the target; one signal channel heard within 80 m (``autopilot.signals``),
 which the autopilots carry over the bus and the arbiter records (its trace.npz and flight.rrd
-hold what the batch world's MAVs sent).
+hold what the batch world's MAVs sent), with the feed-forward and the Elman controller.
 Plus genomes of a small evolution made by the test on the downtown map, where the sonar sees
 buildings: a capture with a fixed target, and an evader episode with a building death and tags."""
 
@@ -25,6 +25,7 @@ import sys
 import numpy as np
 import pytest
 
+from autopilot.network import layout_for
 from maps.loader import load_map
 from maps.wire import heading_to_cdeg, metres_to_e7
 from sitl.mavlink_io import step_of_time_ms
@@ -111,8 +112,6 @@ def test_lockstep_swarm_equals_batch_rising_tag_trigger(tmp_path):
     """The autopilot applies the genome file's tag trigger: here the tag output is high from step
     0, so level would end every flight at step 0; rising fires each MAV's tag only after its output
     has dipped, at steps 2 to 4, as in the batch world."""
-    from autopilot.network import layout_for
-
     lay = layout_for(False)
     genome = homing_genome(False, noise=0.5, seed=0, diagonal_m=PLAIN.diagonal_m)
     genome[lay.n_hidden * (lay.n_in + 1) + lay.n_hidden + 1] += 10.0  # output 1's bias
@@ -229,23 +228,60 @@ def test_lockstep_swarm_equals_batch_elman(mode, tmp_path):
     )
 
 
-def test_lockstep_swarm_equals_batch_signals(tmp_path):
+def elman_of(genome: np.ndarray, coop: bool, signals: int, seed: int, memory: float = 0.5) -> np.ndarray:
+    """The feed-forward ``genome`` as an Elman net (docs/MODEL.md "Elman"): each hidden neuron
+    keeps its bias and input weights and gains recurrent weights drawn N(0, ``memory``) (seeded;
+    0: no memory, the feed-forward net's flight); the output neurons are unchanged."""
+    lay = layout_for(coop, signals=signals)
+    cut = lay.n_hidden * (lay.n_in + 1)
+    rows = genome[:cut].reshape(lay.n_hidden, lay.n_in + 1)
+    u = np.random.default_rng(seed).normal(0.0, 1.0, (lay.n_hidden, lay.n_hidden)) * memory
+    return np.concatenate([np.hstack([rows, u]).ravel(), genome[cut:]])
+
+
+@pytest.mark.parametrize("controller", ["feedforward", "elman"])
+def test_lockstep_swarm_equals_batch_signals(controller, tmp_path):
     """Signals over the bus (``autopilot.signals``, ``sitl.signal_msg``): each autopilot publishes
     its signal on ``signal/<i>`` and hears its teammates' of the step before, within 80 m; the
     cooperative homing team with one signal channel (whose flight the signals change: the same
-    team deaf to them flies otherwise) ends exactly as in the batch world."""
+    team deaf to them flies otherwise) ends exactly as in the batch world. Elman: the same team
+    with a memory (``elman_of``; without it, another flight), each autopilot carrying its hidden
+    state and its signals from step to step as the batch world does."""
     coop, divisor, noise, gseed, seed, target_at = CASES["cooperative"]
     base = homing_genome(coop, noise=noise, seed=gseed, diagonal_m=PLAIN.diagonal_m)
     keys = dict(signals=1, signal_range_m=80.0)
     genome, deaf = with_signal(base, coop, 5), with_signal(base, coop, 5, deaf=True)
+    variants = [genome, deaf]
+    if controller == "elman":
+        variants = [elman_of(g, coop, 1, 7) for g in variants] + [elman_of(genome, coop, 1, 7, memory=0.0)]
+        genome = variants[0]
     ref = [
         batch_reference(
-            PLAIN, g, seed=seed, cooperative=coop, evader_divisor=divisor, target_xy=target_at, **keys
+            PLAIN,
+            g,
+            seed=seed,
+            cooperative=coop,
+            evader_divisor=divisor,
+            target_xy=target_at,
+            controller=controller,
+            **keys,
         )[0]
-        for g in (genome, deaf)
+        for g in variants
     ]
-    assert ref[0]["mavs"] != ref[1]["mavs"]
-    rec, trace = _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path, impair=keys)
+    assert all(r["mavs"] != ref[0]["mavs"] for r in ref[1:])  # deaf (and without memory): other flights
+    # mav-gs replay of a signalling genome file: shown once (feed-forward).
+    rec, trace = _check_parity(
+        PLAIN,
+        genome,
+        coop,
+        divisor,
+        seed,
+        target_at,
+        tmp_path,
+        controller=controller,
+        impair=keys,
+        replay_cli=controller == "feedforward",
+    )
     # The swarm's flight.rrd plots each MAV's signals (ground_station.recording): the batch's.
     from tests.test_recording import Rrd
 
