@@ -262,7 +262,7 @@ def test_faults_with_signals_follow_the_documented_hearing_rule(tmp_path):
         + ["--external", "--record", str(rec), "--max-steps", "300"]
         # The teammates wait SIGNAL_WAIT_S (1 s) once for the dead autopilot: their vehicles'
         # command timeout must be longer, or they too would take the failsafe.
-        + ["--lost-timeout", "1.0", "--command-timeout", "2.0"],
+        + ["--lost-timeout", "3.0", "--command-timeout", "1.5"],
         tmp_path / "swarm.log",
     )
     try:
@@ -286,7 +286,7 @@ def test_faults_with_signals_follow_the_documented_hearing_rule(tmp_path):
     assert np.array_equal(tr["signal"][:20], ref_tr.signal[0, :20])  # as flown, before the faults
     assert not tr["signal"][lost:, 1].any() and not tr["signal"][fs[2] :, 2].any()
     policy = Policy(load_genome(gpath).make_controller(), genome)
-    checked = told = 0
+    checked = told = steered = 0
     for t in range(1, steps):
         flying = tr["reason"][t] == FLYING
         heard_from = flying.copy()
@@ -297,5 +297,8 @@ def test_faults_with_signals_follow_the_documented_hearing_rule(tmp_path):
                 assert tr["turn_rad"][t, i] == want, (t, i)
                 checked += 1
                 told += want != _turn_as_decided(policy, tr, t, i, flying)
-    assert checked > 400
-    print(f"decisions checked {checked}; where the batch-world reading of the lost MAV would differ: {told}")
+                steered += want != _turn_as_decided(policy, tr, t, i, np.zeros_like(flying))
+    assert checked > 400 and steered > checked // 10  # the check sees what they heard: deaf, other turns
+    print(
+        f"decisions checked {checked}, {steered} steered by signals; {told} where the lost MAV's last one mattered"
+    )

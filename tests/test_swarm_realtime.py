@@ -2,7 +2,9 @@
 held and counted, and the outcome says so. Only lower bounds on time are asserted (pacing can
 make a flight slower than the clock, never faster); when no step was late, the flight is the
 lockstep one, so it must equal the batch evaluator's. A ground station (``mav-gs fly``) attached
-by hand to the running swarm records the flight and the outcome."""
+by hand to the running swarm records the flight and the outcome. The team flies with one signal
+channel (``autopilot.signals``): in real time too each autopilot hears its teammates' signals of the
+step before, over the swarm's closed bus."""
 
 from __future__ import annotations
 
@@ -23,11 +25,13 @@ from tests.conftest import (
     SwarmRun,
     batch_reference,
     homing_genome,
+    process_stats,
     read_outcome,
     save_test_genome,
     strip_swarm_extras,
     tlog_messages,
     wait_until,
+    with_signal,
 )
 
 pytestmark = pytest.mark.swarm
@@ -36,9 +40,19 @@ PLAIN = load_map("plain")
 
 
 def test_realtime_paces_steps_and_counts_late_ones(tmp_path):
-    genome = homing_genome(False, noise=0.5, seed=1, diagonal_m=PLAIN.diagonal_m)
-    ref, trace = batch_reference(PLAIN, genome, seed=1, cooperative=False, evader_divisor=None)
-    gpath = save_test_genome(tmp_path / "g.npz", genome, False)
+    base = homing_genome(False, noise=0.5, seed=1, diagonal_m=PLAIN.diagonal_m)
+    genome = with_signal(base, False, 5)
+    ref, trace = batch_reference(PLAIN, genome, seed=1, cooperative=False, evader_divisor=None, signals=1)
+    deaf, _ = batch_reference(
+        PLAIN,
+        with_signal(base, False, 5, deaf=True),
+        seed=1,
+        cooperative=False,
+        evader_divisor=None,
+        signals=1,
+    )
+    assert deaf["mavs"] != ref["mavs"]  # the team steers by what it hears
+    gpath = save_test_genome(tmp_path / "g.npz", genome, False, signals=1)
     speedup = 5.0
     out_path = tmp_path / "outcome.json"
     base = pick_base_port(4)
@@ -120,7 +134,23 @@ def test_realtime_paces_steps_and_counts_late_ones(tmp_path):
     with np.load(tmp_path / "logs" / "trace.npz") as z:
         late = np.flatnonzero(z["late"][: got["steps"]])
         pos = z["pos_m"][: got["steps"] + 1]
+        sent = z["signal"]
     assert got["late_steps"] == late.size
     k0 = int(late[0]) if late.size else got["steps"]
     assert np.array_equal(pos[: k0 + 1], trace.pos_m[0, : k0 + 1])
     assert late.size > 0 or strip_swarm_extras(got) == ref
+    # The signals: what the arbiter heard is what the batch world's MAVs sent (up to the first late
+    # step, and over the flight unless one was late), and no autopilot heard anything it refused
+    # (the bus admits only the swarm's members: tests/test_swarm_bus_security.py).
+    assert np.array_equal(sent[:k0], trace.signal[0, :k0]) and sent[:k0].any()
+    assert late.size > 0 or np.array_equal(sent[: got["steps"]], trace.signal[0, : got["steps"]])
+    assert got["refused_bus_messages"] == 0
+    for i in range(4):
+        assert process_stats(tmp_path / "logs", f"autopilot{i}", "mav-autopilot stats ")["refused_bus"] == 0
+    # The attached ground station's flight.rrd plots them (from the target process's trace).
+    from tests.test_recording import Rrd
+
+    rrd = Rrd(rec / "flight.rrd")
+    for i, m in enumerate(got["mavs"]):
+        rows = [v[0] for v in rrd.sorted_by_step(f"signals/mav{i}/c0", "Scalars:scalars")]
+        assert rows == sent[: m["end_step"], i, 0].tolist() and rows
