@@ -29,8 +29,9 @@ Keys, under a per-swarm prefix (``mavswarm/<id>``), so two swarms can share a ro
                                              which only listens (its router's own subscriber: no
                                              member grant) to record them in its trace
   <p>/trace          arbiter -> ground station  each resolved step: what step k sensed and
-                                             decided and state k + 1 (``TraceRowMsg``), so that a
-                                             recorder keeps the flight if the arbiter dies
+                                             decided (with signals, what each MAV sent) and state
+                                             k + 1 (``TraceRowMsg``), so that a recorder keeps
+                                             the flight if the arbiter dies
   <p>/final          arbiter -> anyone       outcome JSON + trace (.npz bytes) at the end (also
                                              when interrupted: the outcome then says so)
   <p>/final_ack      ground station -> arbiter, once it has stored the final message

@@ -5,7 +5,8 @@ kills vehicle 1's process (SIGKILL) and vehicle 2's autopilot. Vehicle 1 must be
 ``lost`` at a definite step while the others fly on; vehicle 2's documented failsafe must engage
 (STATUSTEXT, HEARTBEAT MAV_STATE_CRITICAL, a loiter at the maximum turn rate) and it must keep
 flying; the records must stay valid. Timeouts are configured short and only ever asserted with
-slack. Then: SIGINT to a running ``mav-swarm`` leaves no process of it behind."""
+slack. The same faults with signals on: what the intact MAVs hear follows docs/signals.md
+"Faults". Then: SIGINT to a running ``mav-swarm`` leaves no process of it behind."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Day one of a swarm: it starts again at once on the same ports, and however it is stopped —
 Ctrl-C with SIGINT ignored by the shell that started it, a dead target process, a launcher killed
 while it starts — every process ends within seconds and a recorded flight keeps outcome.json and
-flight.rrd up to the last step it reached.
+flight.rrd up to the last step it reached (with signals, the signals flown).
 
 Every wait is on an event (a log line, a step in a .tlog, a process gone), with a timeout."""
 
