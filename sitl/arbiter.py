@@ -295,13 +295,12 @@ class Arbiter:
         log = self.signals
         if log is None:
             return
-        log.moved[k, list(moves)] = True
         deadline = time.monotonic() + SIGNAL_WAIT_S
-        while log.awaited(k) and (left := deadline - time.monotonic()) > 0:
+        while log.awaited(k, moves) and (left := deadline - time.monotonic()) > 0:
             item = self.bus.get(left)
             if item is not None:
                 self.take_signal(*item)
-        for i in log.awaited(k):
+        for i in log.awaited(k, moves):
             log.unheard.add(i)
             print(
                 f"arbiter: step {k}: no signal of autopilot {i} in {SIGNAL_WAIT_S:g} s; it reads 0",
@@ -331,6 +330,8 @@ class Arbiter:
         st.y0_m[:] = st.y_m
         for i, mv in moves.items():
             st.moved[i] = True
+            if self.signals is not None:
+                self.signals.moved[k, i] = True
             self.x[i], self.y[i], self.heading[i], self.energy[i] = mv.x_m, mv.y_m, mv.heading_rad, mv.energy
             self.reason[i], self.end_step[i] = mv.reason, mv.end_step
             st.tag_fired[i] = bool(mv.flags & MOVE_TAG)

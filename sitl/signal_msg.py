@@ -85,9 +85,9 @@ class SignalLog:
     """The signals of a swarm of N autopilots with K channels, as a listener records them:
     ``values`` (T, N, K) row k holds what each autopilot sent at step k (0 until heard); ``moved``
     (T, N) is the listener's to fill: vehicle i moved at step k, so its autopilot sent a signal
-    (``awaited`` names those not yet heard). An autopilot that missed ``SIGNAL_WAIT_S`` once is
-    ``unheard``: not awaited again until a signal of it comes (a dead autopilot, whose vehicle
-    flies on in its failsafe, must not hold up every step)."""
+    (``awaited`` names, of the vehicles that moved, those not yet heard). An autopilot that
+    missed ``SIGNAL_WAIT_S`` once is ``unheard``: not awaited again until a signal of it comes (a
+    dead autopilot, whose vehicle flies on in its failsafe, must not hold up every step)."""
 
     def __init__(self, prefix: str, values: np.ndarray, max_steps: int):
         self.key_head = f"{prefix}/signal/"
@@ -113,10 +113,10 @@ class SignalLog:
         self.unheard.discard(m.i)
         return True
 
-    def awaited(self, k: int) -> list[int]:
-        """The autopilots whose vehicle moved at step ``k`` and whose signal of it is not yet in,
-        but those ``unheard``."""
-        return [int(i) for i in np.flatnonzero(self.moved[k] & ~self.seen[k]) if i not in self.unheard]
+    def awaited(self, k: int, movers) -> list[int]:  # noqa: ANN001 - instances
+        """Those of the autopilots ``movers`` (whose vehicles moved at step ``k``) whose signal of
+        step ``k`` is not yet in, but those ``unheard``."""
+        return [int(i) for i in sorted(movers) if not self.seen[k, i] and i not in self.unheard]
 
     def flown(self, k: int) -> np.ndarray:
         """(N, K) what each autopilot sent at step ``k``, 0 where its vehicle did not move then (an
