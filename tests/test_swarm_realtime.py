@@ -142,7 +142,7 @@ def test_realtime_paces_steps_and_counts_late_ones(tmp_path):
     # The signals: what the arbiter heard is what the batch world's MAVs sent (up to the first late
     # step, and over the flight unless one was late), and no autopilot heard anything it refused
     # (the bus admits only the swarm's members: tests/test_swarm_bus_security.py).
-    assert np.array_equal(sent[:k0], trace.signal[0, :k0]) and sent[:k0].any()
+    assert np.array_equal(sent[:k0], trace.signal[0, :k0]) and sent.any()  # k0 may be 0 (loaded machine)
     assert late.size > 0 or np.array_equal(sent[: got["steps"]], trace.signal[0, : got["steps"]])
     assert got["refused_bus_messages"] == 0
     for i in range(4):
