@@ -198,27 +198,28 @@ def cell_index(grid, x_m, y_m):
 def ray_segment_t(px, py, dx, dy, ax, ay, bx, by):
     """Distance along the unit ray (p, d) to segment a-b, or inf if the ray misses it.
 
-    The sign tests before each division reject most candidates without dividing; they are exact
-    (a quotient's sign is its operands'), so the result is that of the plain formula."""
+    The sign tests reject a miss on the exact signs of the numerators (a quotient's sign is its
+    operands'), so the result is that of the plain formula. They are combined without branches
+    and both quotients are always computed: which test rejects an edge is a coin toss the CPU
+    cannot predict, and a mispredicted branch cost more than two divisions (bench/world_profile.py).
+    A parallel pair (denom ~ 0) divides by ~0 under numpy's error model and is masked to inf."""
     ex = bx - ax
     ey = by - ay
     denom = dx * ey - dy * ex
-    if abs(denom) < PARALLEL_EPS:
-        return np.inf
     wx = ax - px
     wy = ay - py
     tn = wx * ey - wy * ex
-    if tn != 0.0 and (tn < 0.0) != (denom < 0.0):
-        return np.inf  # t < 0: behind the ray
     un = wx * dy - wy * dx
-    if un != 0.0 and (un < 0.0) != (denom < 0.0):
-        return np.inf  # u < 0
-    if abs(un) > 2.0 * abs(denom):
-        return np.inf  # u > 1 by far
+    neg = denom < 0.0
+    miss = (
+        (abs(denom) < PARALLEL_EPS)
+        | ((tn != 0.0) & ((tn < 0.0) != neg))  # t < 0: behind the ray
+        | ((un != 0.0) & ((un < 0.0) != neg))  # u < 0
+        | (abs(un) > 2.0 * abs(denom))  # u > 1 by far
+    )
     u = un / denom
-    if u > 1.0:
-        return np.inf
-    return tn / denom
+    t = tn / denom
+    return np.inf if miss | (u > 1.0) else t
 
 
 @kernel(inline=True)
@@ -264,19 +265,18 @@ def beam_disc_t(px, py, dx, dy, cx, cy, radius, cos_half, sin_half):
 
 @kernel(inline=True)
 def segments_cross(px, py, qx, qy, ax, ay, bx, by):
-    """True if the segment p-q meets the segment a-b (touching counts)."""
+    """True if the segment p-q meets the segment a-b (touching counts). The tests are combined
+    without branches, as in ``ray_segment_t``; a parallel pair's quotients (by ~0) are masked."""
     rx = qx - px
     ry = qy - py
     ex = bx - ax
     ey = by - ay
     denom = rx * ey - ry * ex
-    if abs(denom) < PARALLEL_EPS:
-        return False
     wx = ax - px
     wy = ay - py
     t = (wx * ey - wy * ex) / denom
     u = (wx * ry - wy * rx) / denom
-    return t >= 0.0 and t <= 1.0 and u >= 0.0 and u <= 1.0
+    return (abs(denom) >= PARALLEL_EPS) & (t >= 0.0) & (t <= 1.0) & (u >= 0.0) & (u <= 1.0)
 
 
 @kernel(inline=True)

@@ -65,6 +65,10 @@ SQRT_HALF = math.sqrt(0.5)
 DODGE_RAD = np.array([d * math.pi / 180.0 for d in EVADER_DODGE_DEG], dtype=np.float64)
 COLLISION_D2 = COLLISION_DISTANCE_M * COLLISION_DISTANCE_M
 DISC_FAR_M2 = (SONAR_RANGE_M + BODY_RADIUS_M + 1.0) ** 2
+# Below this (well under 2π, so that h / 2π cannot round up to 1) a heading h >= 0 wraps to
+# h - 2π·0 = h exactly: the move skips the wrap's division and floor, which sit in front of its
+# sin and cos on the path from one step to the next.
+WRAP_FREE_RAD = 6.0
 
 
 # ---------------------------------------------------------------- phase 1: sense (per MAV)
@@ -138,7 +142,8 @@ def move_mav(x_m, y_m, heading_rad, energy, turn_rad):
     """Phase 2: turn (already at wire precision), then fly one step; returns the new
     (x, y, heading, sin, cos, energy)."""
     h = heading_rad + turn_rad
-    h = h - TWO_PI * math.floor(h / TWO_PI)
+    if not (h >= 0.0 and h < WRAP_FREE_RAD):  # else floor(h / 2π) is 0 and the wrap gives h itself
+        h = h - TWO_PI * math.floor(h / TWO_PI)
     s = math.sin(h)
     c = math.cos(h)
     return x_m + STEP_LENGTH_M * s, y_m + STEP_LENGTH_M * c, h, s, c, energy - ENERGY_PER_STEP
