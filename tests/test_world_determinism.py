@@ -21,7 +21,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
-from evolve.evaluator import BatchEvaluator
+from evolve.evaluator import PARALLEL_CHUNK, BatchEvaluator
 from evolve.stats import EpisodeStats
 from maps.loader import load_map
 from sitl.scenario import place_target
@@ -152,6 +152,12 @@ def test_batch_size_and_position_do_not_change_an_episode():
         b7 = run(teams7, [s])
         assert b7.n_episodes == 7
         assert_same(b7, full.take([episode_index(t, s) for t in teams7]), f"batch of 7, seed index {s}")
+    # batches of one work item of the parallel loop (PARALLEL_CHUNK episodes), one episode more
+    # and one less: an item's episodes share a thread, never a result
+    for size in (PARALLEL_CHUNK - 1, PARALLEL_CHUNK, PARALLEL_CHUNK + 1):
+        teams_k = rng.permutation(N_TEAMS)[:size]
+        bk = run(teams_k, [3])
+        assert_same(bk, full.take([episode_index(t, 3) for t in teams_k]), f"batch of {size}")
     # batch of 1: every one of the 500 episodes alone
     for t in range(N_TEAMS):
         for s in range(4):
