@@ -38,6 +38,8 @@ sys.path.insert(0, str(ROOT))
 
 import numba  # noqa: E402
 
+from bench.baseline.evaluator import BatchEvaluator as BaselineEvaluator  # noqa: E402
+from bench.world import same_stats  # noqa: E402
 from evolve import run_dir as rd  # noqa: E402
 from evolve.config import list_experiments, load_experiment, with_overrides  # noqa: E402
 from evolve.opt_state import OptState  # noqa: E402
@@ -90,11 +92,21 @@ def evolved_population(cooperative: bool, hidden: int) -> np.ndarray | None:
     return pop if pop.shape[1] == want else None
 
 
-def loop_generations(name: str, generations: int, population: np.ndarray | None) -> dict | None:
+def loop_generations(
+    name: str, generations: int, population: np.ndarray | None, baseline: bool = False
+) -> dict | None:
     """The trainer's per-generation work (evaluate, fitness, tell, history row) on ``population``
-    (None: the run's own first generations), without files. Per-generation means."""
+    (None: the run's own first generations), without files. Per-generation means. ``baseline``:
+    each generation is also flown by ``bench/baseline`` (the kernel before issue 18; one map),
+    timed right after, and its outcomes compared ("base_eval_s", "equal")."""
     cfg = load_experiment(name)
     parts = build_parts(cfg, 0)
+    ev = parts.evaluator
+    base = (
+        BaselineEvaluator(ev.world, n_hidden=cfg.network.hidden, controller=ev.controller)
+        if baseline
+        else None
+    )
     state = parts.optimizer.init()
     if population is not None:
         if population.shape != state.population.shape:
@@ -108,20 +120,32 @@ def loop_generations(name: str, generations: int, population: np.ndarray | None)
             nan_count=0,
         )
     evaluate_generation(parts, state)  # numba's cache load and first-call costs stay out
-    tot = {"gen_s": 0.0, "ga_s": 0.0, "eval_s": 0.0, "agent_steps": 0.0}
+    tot = {"gen_s": 0.0, "ga_s": 0.0, "eval_s": 0.0, "agent_steps": 0.0, "base_eval_s": 0.0}
+    equal = True
+    if base is not None:
+        base.evaluate(population[:1], np.arange(1, dtype=np.uint64))  # its first-call costs stay out
     for _ in range(generations):
         t0 = time.perf_counter()
         res = evaluate_generation(parts, state)
         t1 = time.perf_counter()
+        b_s = 0.0  # the baseline's time is no part of the generation's
+        if base is not None:
+            b0 = time.perf_counter()
+            base_stats, _ = base.evaluate(res.genomes, res.seeds)
+            b_s = time.perf_counter() - b0
+            tot["base_eval_s"] += b_s
+            equal = equal and same_stats(res.stats, base_stats)
+            t1 += b_s
+
         state = parts.optimizer.tell(state, res.fitness)
         t2 = time.perf_counter()
         row = history_row(parts, res, state.best_fitness)
         t3 = time.perf_counter()
-        tot["gen_s"] += t3 - t0
+        tot["gen_s"] += t3 - t0 - b_s
         tot["ga_s"] += res.ask_s + (t2 - t1)
         tot["eval_s"] += res.evaluate_s
         tot["agent_steps"] += row["agent_steps"]
-    return {k: v / generations for k, v in tot.items()}
+    return {**{k: v / generations for k, v in tot.items()}, "equal": equal}
 
 
 def fmt_h(seconds: float) -> str:
@@ -158,11 +182,14 @@ def main(argv: list[str] | None = None) -> int:
     print("\n== Per-generation loop on evolved-looking populations (bench/genomes: teams that fly long)")
     print(
         f"{'experiment':<10} {'s/gen':>8} {'GA %':>6} {'agent-steps/gen':>16} {'agent-steps/s':>14} "
-        f"{'ckpt % at K':>12}"
+        f"{'ckpt % at K':>12} {'baseline eval':>14} {'outcomes':>9}"
     )
+    unequal = []
     for name in ("A5", "B-fixed"):
         cfg = load_experiment(name)
-        m = loop_generations(name, n_loop, evolved_population(cfg.world.cooperative, cfg.network.hidden))
+        m = loop_generations(
+            name, n_loop, evolved_population(cfg.world.cooperative, cfg.network.hidden), baseline=True
+        )
         if m is None:
             print(f"{name:<10} (no bench/genomes population of this layout; run bench/make_genomes.py)")
             continue
@@ -170,8 +197,11 @@ def main(argv: list[str] | None = None) -> int:
         ckpt_pct = 100.0 * detail[name]["checkpoint_s"] / (k * m["gen_s"]) if k else 0.0
         print(
             f"{name:<10} {m['gen_s']:8.4f} {100 * m['ga_s'] / m['gen_s']:6.3f} {m['agent_steps']:16,.0f} "
-            f"{m['agent_steps'] / m['eval_s']:14,.0f} {ckpt_pct:9.3f} K={k}"
+            f"{m['agent_steps'] / m['eval_s']:14,.0f} {ckpt_pct:9.3f} K={k} "
+            f"{m['base_eval_s'] / m['eval_s']:12.2f}x {'equal' if m['equal'] else 'DIFFER':>9}"
         )
+        if not m["equal"]:
+            unequal.append(name)
 
     print(
         "\n== Projected wall time of ONE paper-budget run (projection from early generations; see docstring)"
@@ -196,7 +226,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{name:<16} {gens:5d} {pop:5d} x {tests:<3d} {early['gen_s']:11.4f} {fmt_h(gens * early['gen_s']):>11} "
             f"{fmt_h(evolved_s):>11} {fmt_h(ceiling_s):>11}   runs={cfg.budget.runs}"
         )
-    return 0
+    if unequal:
+        print(f"MISMATCH against the baseline kernel in: {unequal}")
+    return 1 if unequal else 0
 
 
 if __name__ == "__main__":

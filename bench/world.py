@@ -140,7 +140,8 @@ def main() -> int:
         if not same_stats(stats, stats0):
             unequal.append(label)
         wall, wall0 = float(np.median(walls)), float(np.median(walls0))
-        cpu, cpu0 = float(np.median(cpus)), float(np.median(cpus0))
+        # CPU time: the least of the repeats (a load on the machine slows a call, never speeds it up)
+        cpu, cpu0 = float(cpus.min()), float(cpus0.min())
         total_steps += steps
         total_s += wall
         base_s += wall0
@@ -170,8 +171,8 @@ def main() -> int:
         print(f"MISMATCH in episodes: {ref_bad}")
     print(
         f"baseline: outcomes equal to the batch evaluator's in {len(cases) - len(unequal)}/{len(cases)} cases; "
-        f"speed-up {base_s / total_s:.2f}x in wall time, {base_cpu / total_cpu:.2f}x in CPU time "
-        "(same episodes, threads and sitting; CPU time is the steadier figure on a loaded machine)"
+        f"speed-up {base_s / total_s:.2f}x in wall time (medians), {base_cpu / total_cpu:.2f}x in CPU time "
+        "(least of the repeats; same episodes, threads and sitting: the steadier figure on a loaded machine)"
     )
     if unequal:
         print(f"MISMATCH against the baseline in: {unequal}")
