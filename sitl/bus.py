@@ -68,14 +68,26 @@ MAX_ABS_M = 1e7  # no position of any map is farther from its origin
 MOVE_FLAGS = 0x07  # MOVE_TAG | MOVE_LATE | MOVE_FAILSAFE
 
 
+# The checks run on every message a vehicle, an autopilot or the arbiter takes, so they use Python's
+# builtins over ``tolist()`` (C loops, well under a microsecond for a swarm's arrays) rather than
+# numpy reductions (several microseconds each, a sizeable share of a vehicle's step).
+def _out_of(values: list, lo, hi) -> bool:
+    """Whether a number of ``values`` is below ``lo`` or above ``hi``; NaN is out. A sum holding
+    NaN is NaN (and an inf among the values is out of any finite bounds), so with it min and
+    max, which NaN would fool, decide exactly what a test of every value would."""
+    if not values:
+        return False
+    s = sum(values)
+    return s != s or min(values) < lo or max(values) > hi
+
+
 def _bad_positions(*arrays) -> bool:
-    return any(not np.all(np.isfinite(a)) or np.any(np.abs(a) > MAX_ABS_M) for a in arrays)
+    """Whether a value is not finite or farther than MAX_ABS_M from the origin."""
+    return any(_out_of(a.tolist(), -MAX_ABS_M, MAX_ABS_M) for a in arrays)
 
 
 def _bad_codes(reason, target_state) -> bool:
-    return (
-        bool(np.any((reason < 0) | (reason >= N_END_REASONS))) or not 0 <= int(target_state) < N_TARGET_STATES
-    )
+    return _out_of(reason.tolist(), 0, N_END_REASONS - 1) or not 0 <= int(target_state) < N_TARGET_STATES
 
 
 def router_config(
@@ -504,11 +516,11 @@ class StateMsg:
             return f"step {self.k}, expected {k}"
         if self.x_m.shape[0] != n:
             return f"{self.x_m.shape[0]} MAVs, expected {n}"
-        if _bad_positions(self.x_m, self.y_m, np.array([self.tx_m, self.ty_m])):
+        if _bad_positions(self.x_m, self.y_m) or _out_of([self.tx_m, self.ty_m], -MAX_ABS_M, MAX_ABS_M):
             return "a position is not finite or out of range"
         if _bad_codes(self.reason, self.target_state):
             return "an unknown end reason or target state"
-        if np.any((self.end_step < 0) | (self.end_step > k)):
+        if _out_of(self.end_step.tolist(), 0, k):
             return "an end step out of range"
         return None
 
@@ -572,7 +584,7 @@ class BroadcastMsg:
             return f"step {self.k}, expected {k}"
         if self.lat_e7.shape[0] != n:
             return f"{self.lat_e7.shape[0]} MAVs, expected {n}"
-        if not 0 <= self.target_state < N_TARGET_STATES or np.any(self.flying > 1):
+        if not 0 <= self.target_state < N_TARGET_STATES or _out_of(self.flying.tolist(), 0, 1):
             return "an unknown target state or flying flag"
         return None
 

@@ -52,7 +52,7 @@ import time
 import numpy as np
 import pymavlink.dialects.v20.common as mavdef
 
-from maps.wire import heading_to_cdeg, metres_to_e7, yaw_rate_to_turn
+from maps.wire import yaw_rate_to_turn
 from sitl.bus import MOVE_FAILSAFE, MOVE_LATE, MOVE_TAG, Bus, MoveMsg, ReadyAnnouncer, StateMsg
 from sitl.credentials import read_secrets_fd
 from sitl.geometry import build_grid
@@ -72,11 +72,12 @@ from sitl.params import END_REASON_NAMES, FLYING, MAX_TURN_RAD, STEP_S, TAG
 from sitl.proc import UsageError, die_with_parent, process_start_s, run_main
 from sitl.scenario import default_starts
 from sitl.scenario_args import world_from_args
-from sitl.sensors import compass_heading_rad, gps_fix_m, impaired, sonar_reading_cm
+from sitl.sensors import impaired
 from sitl.settings import WorldSettings, add_world_args
 from sitl.state import episode_state
+from sitl.vehicle_kernels import fly, sense
 from sitl.vehicle_link import Snapshot, VehicleLink
-from sitl.world import fly_own, initial_state, sonar_ranges_cm
+from sitl.world import initial_state
 
 REALTIME_COMMAND_FRACTION = 0.6  # of a step period: the autopilot's budget in real time
 PRESTART_HEARTBEAT_S = 1.0
@@ -195,15 +196,11 @@ def warm_kernels(grid, n: int, i: int = 0) -> None:
     the step uses, on a scratch record: before the barrier, and from ``mav-swarm warm``."""
     es = episode_state(n)
     initial_state(es, np.zeros((n, 3)), 0.0, 0.0)
-    sonar_ranges_cm(grid, es, i, 1.0, 0.0)
-    fly_own(grid, 0, i, es, 0.0)
-    yaw_rate_to_turn(0.0)
-    metres_to_e7(es.x_m[0], es.y_m[0], grid.origin_lat_deg, grid.origin_lon_deg)
-    heading_to_cdeg(es.x_m[0])
     rules, seed = WorldSettings().rules(), np.uint64(0)  # every WorldRules has the same numba type
-    gps_fix_m(rules, seed, 0, i, es.x_m[0], es.y_m[0])
-    compass_heading_rad(rules, seed, 0, i, es.x_m[0])
-    sonar_reading_cm(rules, seed, 0, i, 0, 3001)
+    lat0, lon0 = grid.origin_lat_deg, grid.origin_lon_deg
+    sense(grid, rules, seed, 0, i, es, lat0, lon0, True)
+    fly(grid, rules, seed, 0, i, es, 0.0, lat0, lon0)
+    yaw_rate_to_turn(0.0)
     sensor_source(rules, seed, 1, i)
     command_source(rules, seed, 1, i)
 
@@ -297,9 +294,13 @@ class Vehicle:
         return (host, port)
 
     # ------------------------------------------------------------ telemetry
-    def snapshot(self, k: int, ranges=(3001, 3001, 3001)) -> Snapshot:
-        i, r, seed = self.i, self.rules, self.seed
-        lat, lon = metres_to_e7(*gps_fix_m(r, seed, k, i, self.x[i], self.y[i]), self.lat0, self.lon0)
+    def snapshot(self, k: int, sensed: tuple | None = None) -> Snapshot:
+        """State k's telemetry; ``sensed``: what ``sense`` returned for it with the sonar (a
+        flying step), else the position and heading are sensed here and the ranges read 3001."""
+        i = self.i
+        if sensed is None:
+            sensed = sense(self.grid, self.rules, self.seed, k, i, self.es, self.lat0, self.lon0, False)
+        r0, r1, r2, lat, lon, hdg = sensed
         if self.reason[i] != FLYING:
             status = mavdef.MAV_STATE_FLIGHT_TERMINATION
         elif self.failsafe:
@@ -312,11 +313,11 @@ class Vehicle:
             time_usec=step_time_us(k),
             lat_e7=int(lat),
             lon_e7=int(lon),
-            hdg_cdeg=int(heading_to_cdeg(compass_heading_rad(r, seed, k, i, self.heading[i]))),
+            hdg_cdeg=int(hdg),
             heading_rad=float(self.heading[i]),
             yaw_rate_rad_s=self.last_turn / STEP_S,
             energy=float(self.energy[i]),
-            ranges_cm=tuple(int(r) for r in ranges),
+            ranges_cm=(int(r0), int(r1), int(r2)),
             system_status=status,
             errors_comm=self.link.parse.bad_crc,
         )
@@ -408,9 +409,9 @@ class Vehicle:
         self.x[i], self.y[i] = self.my_x, self.my_y
         np.equal(st.reason, FLYING, out=self.es.flying)
         self.es.target_m[0], self.es.target_m[1] = st.tx_m, st.ty_m
-        true_cm = sonar_ranges_cm(self.grid, self.es, i, self.rules.beam_cos, self.rules.beam_sin)
-        ranges = [int(sonar_reading_cm(self.rules, self.seed, k, i, s, true_cm[s])) for s in range(3)]
-        snap = self.snapshot(k, ranges)
+        sensed = sense(self.grid, self.rules, self.seed, k, i, self.es, self.lat0, self.lon0, True)
+        snap = self.snapshot(k, sensed)
+        ranges = snap.ranges_cm
         ap_snap = snap if self.shim is None else self._autopilot_view(k, snap)
         t_state = time.monotonic()
         self.link.telemetry(snap, flying=True, autopilot_snap=ap_snap)
@@ -427,14 +428,12 @@ class Vehicle:
         else:
             turn = float(yaw_rate_to_turn(yaw_rate))
         # Phases 2-3.
-        fly_own(self.grid, k, i, self.es, turn)
+        # ... and the GPS fix of state k + 1, which the arbiter broadcasts to the teammates' autopilots.
+        lat, lon = fly(self.grid, self.rules, self.seed, k, i, self.es, turn, self.lat0, self.lon0)
         self.my_x, self.my_y = self.x[i], self.y[i]
         self.last_turn = turn
         if tag:
             flags |= MOVE_TAG
-        # The GPS fix of state k + 1, which the arbiter broadcasts to the teammates' autopilots.
-        fix = gps_fix_m(self.rules, self.seed, k + 1, i, self.x[i], self.y[i])
-        lat, lon = metres_to_e7(*fix, self.lat0, self.lon0)
         mv = MoveMsg(
             k,
             i,

@@ -5,6 +5,12 @@ message, wire units at the edge (degE7, cdeg, mm, mV).
 Message rates are counted in simulated steps (``sitl.mavlink_io.steps_for_interval_us``): a
 message with interval n is sent with state k when k % n == 0; nothing is sent faster than once
 a step, because the world has one state per step. ``sitl.vehicle_link`` sends them.
+
+The two messages every link carries every step, GLOBAL_POSITION_INT and DISTANCE_SENSOR, are
+packed positionally with their struct (``_GPI``, ``_DS``) rather than by ``pack_payload``'s walk
+over a dict of fields: the same bytes (``tests/test_vehicle_step.py`` checks them against
+pymavlink's), a fifth of the cost, four times every step. The wire order they rely on is checked
+at import, so a dialect that reorders the fields stops the vehicle instead of scrambling them.
 """
 
 from __future__ import annotations
@@ -61,6 +67,30 @@ def sensor_orientation(offset_rad: float) -> tuple[int, list[float]]:
 
 
 SONAR_ORIENTATIONS = tuple(sensor_orientation(o) for o in SONAR_OFFSETS_RAD)
+
+_GPI = MSGS["GLOBAL_POSITION_INT"].unpacker
+_DS = MSGS["DISTANCE_SENSOR"].unpacker
+_WIRE_ORDER = {
+    "GLOBAL_POSITION_INT": ("time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz", "hdg"),
+    "DISTANCE_SENSOR": (
+        "time_boot_ms",
+        "min_distance",
+        "max_distance",
+        "current_distance",
+        "type",
+        "id",
+        "orientation",
+        "covariance",
+        "horizontal_fov",
+        "vertical_fov",
+        "quaternion",
+        "signal_quality",
+    ),
+}
+for _name, _order in _WIRE_ORDER.items():
+    if tuple(f[0] for f in MSGS[_name].fields) != _order:
+        raise RuntimeError(f"pymavlink's {_name} is not laid out as sitl.vehicle_telemetry packs it")
+ALTITUDE_MM = int(ALTITUDE_M * 1000)
 
 
 @dataclass
@@ -174,21 +204,18 @@ def telemetry_payloads(name: str, s: Snapshot) -> list[bytes]:
                 },
             )
         ]
-    if name == "GLOBAL_POSITION_INT":
+    if name == "GLOBAL_POSITION_INT":  # positionally, in _WIRE_ORDER (module docstring)
         return [
-            pack_payload(
-                d,
-                {
-                    "time_boot_ms": s.time_boot_ms,
-                    "lat": s.lat_e7,
-                    "lon": s.lon_e7,
-                    "alt": int(ALTITUDE_M * 1000),
-                    "relative_alt": int(ALTITUDE_M * 1000),
-                    "vx": int(round(v_cm * math.cos(s.heading_rad))),
-                    "vy": int(round(v_cm * math.sin(s.heading_rad))),
-                    "vz": 0,
-                    "hdg": s.hdg_cdeg,
-                },
+            _GPI.pack(
+                s.time_boot_ms,
+                s.lat_e7,
+                s.lon_e7,
+                ALTITUDE_MM,
+                ALTITUDE_MM,
+                int(round(v_cm * math.cos(s.heading_rad))),
+                int(round(v_cm * math.sin(s.heading_rad))),
+                0,
+                s.hdg_cdeg,
             )
         ]
     if name == "ATTITUDE":
@@ -222,27 +249,13 @@ def telemetry_payloads(name: str, s: Snapshot) -> list[bytes]:
                 },
             )
         ]
-    if name == "DISTANCE_SENSOR":
-        out = []
-        for sid, ((orient, quat), r) in enumerate(zip(SONAR_ORIENTATIONS, s.ranges_cm)):
-            out.append(
-                pack_payload(
-                    d,
-                    {
-                        "time_boot_ms": s.time_boot_ms,
-                        "min_distance": 0,
-                        "max_distance": SONAR_RANGE_CM,
-                        "current_distance": r,
-                        "type": mavdef.MAV_DISTANCE_SENSOR_ULTRASOUND,
-                        "id": sid,
-                        "orientation": orient,
-                        "covariance": 255,
-                        "quaternion": quat,
-                        "signal_quality": 0,
-                    },
-                )
-            )
-        return out
+    if name == "DISTANCE_SENSOR":  # positionally, in _WIRE_ORDER; no field of view (0: unknown)
+        t = s.time_boot_ms
+        ultrasound = mavdef.MAV_DISTANCE_SENSOR_ULTRASOUND
+        return [
+            _DS.pack(t, 0, SONAR_RANGE_CM, r, ultrasound, sid, orient, 255, 0.0, 0.0, *quat, 0)
+            for sid, ((orient, quat), r) in enumerate(zip(SONAR_ORIENTATIONS, s.ranges_cm))
+        ]
     raise KeyError(name)
 
 

@@ -433,3 +433,32 @@ def test_message_checks_name_what_is_wrong():
     assert row.check(n) is None  # a NaN tag distance means "did not tag"
     assert TraceRowMsg.unpack(row.pack()).check(n) is None
     assert StateMsg.unpack(b"\x01" + struct.pack("<I", 1)) is None  # too short: not a message at all
+
+
+def test_message_checks_refuse_what_numpy_refuses():
+    """The checks' builtin form (``sitl.bus._out_of``: sum, min, max) refuses exactly the arrays
+    that a test of every value with numpy refuses: NaN or an infinity anywhere, first or last
+    (where min and max alone would be fooled by NaN), a value just out of range, none in range."""
+    n, big = 5, 1e7
+    zi8, zi32 = np.zeros(n, np.int8), np.zeros(n, np.int32)
+    for bad in (math.nan, math.inf, -math.inf, big * (1 + 1e-15), -2 * big, None):
+        for at in range(n):
+            x = np.linspace(-big, big, n)
+            if bad is not None:
+                x[at] = bad
+            want = not (np.all(np.isfinite(x)) and not np.any(np.abs(x) > big))
+            got = StateMsg(3, False, 1.0, 1.0, 0, x, np.zeros(n), zi8, zi32).check(n, 3)
+            assert (got is not None) == want, (bad, at, got)
+            both = x.copy()
+            both[(at + 1) % n] = math.inf if bad is not None and bad != bad else math.nan
+            assert StateMsg(3, False, 1.0, 1.0, 0, np.zeros(n), both, zi8, zi32).check(n, 3) is not None
+    for at in range(n):
+        e = np.zeros(n, np.int32)
+        e[at] = 4
+        assert "end step" in StateMsg(3, False, 1.0, 1.0, 0, np.zeros(n), np.zeros(n), zi8, e).check(n, 3)
+        e[at] = 3
+        assert StateMsg(3, False, 1.0, 1.0, 0, np.zeros(n), np.zeros(n), zi8, e).check(n, 3) is None
+        r = np.zeros(n, np.int8)
+        r[at] = -1
+        assert "unknown" in StateMsg(3, False, 1.0, 1.0, 0, np.zeros(n), np.zeros(n), r, zi32).check(n, 3)
+    assert "finite" in StateMsg(3, False, 1.0, math.nan, 0, np.zeros(n), np.zeros(n), zi8, zi32).check(n, 3)
