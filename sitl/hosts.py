@@ -2,6 +2,8 @@
 
   mav-swarm host --hosts HOSTS.toml --name NAME --genome G.npz [scenario options of up]
                  [--credentials-out DIR | --credentials DIR/NAME.json] [--json] [--outcome FILE]
+                 [--realtime [--speedup K]] [--record DIR] [--signing-key FILE] [--gcs [HOST:PORT]]
+                 [--no-fork-server]
 
 The hosts file names every host, its address and the MAV instances it flies; exactly one host is
 the arbiter's (``arbiter = true``)::
@@ -35,6 +37,15 @@ access control grants each link only the keys of the members behind it); each me
 with its host's router (user/password and the access control per role of ``sitl.bus.swarm_acl``);
 a host router admits data from the arbiter's router by its zenoh id; every bus message carries the
 swarm's HMAC. Not encrypted: the link is plain TCP (zenoh TLS is not configured here).
+
+The options of how the swarm flies are ``mav-swarm up``'s own (``sitl.launch.add_flight_args``): as
+there, each host forks its vehicles and autopilots from its fork servers (``--no-fork-server``:
+fresh interpreters). The clock (``--realtime``, ``--speedup``) is the arbiter host's: it travels in
+every other host's credentials file, and another host refuses a different one. ``--record DIR`` is
+for the arbiter host: its ground station joins the target process's barrier and writes outcome.json
+and flight.rrd of the whole swarm and the .tlog files of that host's vehicles (each host's MAVLink
+stays on its loopback). ``--signing-key`` and ``--gcs`` hold for the host that is given them: its
+own key file, its own ground-control port on its loopback.
 """
 
 from __future__ import annotations
@@ -50,7 +61,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from sitl.forkserver import ForkServerError
 from sitl.hosts_file import host_bundles, load_hosts, read_bundle
+from sitl.launch import add_flight_args, check_flight_args, clock_args, signing_args
 from sitl.proc import Stopped, UsageError
 
 LINK_CONNECT_TIMEOUT_S = 120.0  # the arbiter host may be started after this one
@@ -142,16 +155,9 @@ def add_host_parser(sub) -> None:
         "--outcome", metavar="FILE", default=None, help="arbiter host: also write outcome.json here"
     )
     p.add_argument("--json", action="store_true", help="arbiter host: print the outcome JSON on stdout")
-    p.add_argument(
-        "--lost-timeout", type=float, default=5.0, metavar="S", help="as mav-swarm up (default %(default)s)"
-    )
-    p.add_argument(
-        "--command-timeout",
-        type=float,
-        default=2.0,
-        metavar="S",
-        help="as mav-swarm up (default %(default)s)",
-    )
+    add_flight_args(
+        p
+    )  # mav-swarm up's: the clock, --record, --signing-key, --gcs, timeouts, logs, fork server
     p.add_argument(
         "--link-timeout",
         type=float,
@@ -159,18 +165,37 @@ def add_host_parser(sub) -> None:
         metavar="S",
         help="other hosts: give up when the link to the arbiter's router is not up after S (default %(default)s)",
     )
-    p.add_argument("--log-dir", metavar="DIR", default=None, help="keep every process's log here")
     p.set_defaults(func=cmd_host)
 
 
-def _start_pair(kids, sc, args, i: int, count: int, common: list[str], grid: list[str], members) -> None:
-    """Vehicle ``i`` and its autopilot, with the argument lists of ``mav-swarm up`` (``sitl.launch``)."""
+def _start_pair(kids, sc, args, i: int, count: int, common: list[str], grid: list[str], members, fly) -> None:
+    """Vehicle ``i`` and its autopilot, with the argument lists of ``mav-swarm up`` (``sitl.launch``);
+    ``fly``: this host's ``_Flight``."""
     from sitl.launch import autopilot_args, vehicle_args
 
-    v = vehicle_args(sc, i, count, common, grid, command_timeout_s=args.command_timeout)
+    v = vehicle_args(
+        sc,
+        i,
+        count,
+        common,
+        grid,
+        command_timeout_s=args.command_timeout,
+        clock=fly.clock,
+        signing=fly.signing,
+        peers=[fly.gcs] if fly.gcs else [],
+        gs_from_start=fly.record is not None,
+    )
     kids.start_program(f"vehicle{i}", "vehicle", v, creds=members[f"vehicle{i}"])
-    a = autopilot_args(sc, i, count, args.genome, common)
+    a = autopilot_args(sc, i, count, args.genome, common, signing=fly.signing)
     kids.start_program(f"autopilot{i}", "autopilot", a, creds=members[f"autopilot{i}"])
+
+
+class _Flight:
+    """How this host's part flies: the clock's arguments, the signing option, the ground-control
+    address and the record directory (``--record``: the arbiter host only)."""
+
+    def __init__(self, clock: list[str], signing: list[str], gcs: str | None, record: Path | None):
+        self.clock, self.signing, self.gcs, self.record = clock, signing, gcs, record
 
 
 def cmd_host(args: argparse.Namespace) -> int:
@@ -184,8 +209,8 @@ def cmd_host(args: argparse.Namespace) -> int:
     plan = load_hosts(args.hosts)
     me = plan.host(args.name)
     count = plan.count
-    if not args.lost_timeout > args.command_timeout > 0:
-        raise UsageError("need --lost-timeout > --command-timeout > 0")
+    gcs = check_flight_args(args)
+    clock = clock_args(args)
     if not _address_here(me.address):
         raise UsageError(
             f"{plan.source}: host {me.name}'s address {me.address} is not on this machine (--name?)"
@@ -195,7 +220,7 @@ def cmd_host(args: argparse.Namespace) -> int:
         args, gf.scenario, source=args.genome, tag_trigger=gf.tag_trigger, cooperative=gf.cooperative
     )
     sc = gsc.scenario
-    record = sc.world.replace(team_size=count).to_record()
+    flown = sc.world.replace(team_size=count).to_record()
     others = [h for h in plan.hosts if not h.arbiter]
     bundle = None
     if me.arbiter:
@@ -206,33 +231,53 @@ def cmd_host(args: argparse.Namespace) -> int:
         base = args.base_port if args.base_port else pick_base_port(count)
         prefix = f"mavswarm/{base}-{os.getpid()}"
     else:
+        if args.record:
+            raise UsageError(
+                "--record: only the arbiter host records (its ground station joins the target "
+                "process's barrier)"
+            )
         if not args.credentials:
             raise UsageError(
                 f"host {me.name} needs --credentials FILE (the arbiter host's --credentials-out DIR/{me.name}.json)"
             )
         bundle = read_bundle(args.credentials, plan, me)
         sw = bundle["swarm"]
-        if sw["scenario"] != record or sw["seed"] != sc.seed:
+        if sw["scenario"] != flown or sw["seed"] != sc.seed:
             raise UsageError(
                 f"--credentials {args.credentials}: the arbiter host flies another scenario or seed "
                 "(give this host the same genome and scenario options)"
             )
-        base, prefix = int(sw["base_port"]), sw["prefix"]
+        if clock and clock != sw.get("clock", []):
+            raise UsageError(
+                f"--realtime/--speedup: the arbiter host flies {' '.join(sw.get('clock', [])) or 'lockstep'} "
+                "(this host takes the clock from its credentials file: give it the same or none)"
+            )
+        base, prefix, clock = int(sw["base_port"]), sw["prefix"], list(sw.get("clock", []))
     zport = zenoh_port_for(base)
-    busy = ports_taken(base, count, gs=False)
+    record = Path(args.record).resolve() if args.record else None
+    busy = ports_taken(base, count, gs=record is not None)
     if busy:
         raise UsageError(f"ports already in use on 127.0.0.1: {', '.join(map(str, busy[:8]))}")
-    log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix=f"mavswarm-{me.name}-"))
+    if record is not None:
+        record.mkdir(parents=True, exist_ok=True)
+        (record / "outcome.json").unlink(missing_ok=True)  # a DIR used before
+    tmp_logs = args.log_dir is None and record is None
+    if args.log_dir or record is not None:
+        log_dir = Path(args.log_dir) if args.log_dir else record / "logs"
+    else:
+        log_dir = Path(tempfile.mkdtemp(prefix=f"mavswarm-{me.name}-"))
     log_dir.mkdir(parents=True, exist_ok=True)
+    fly = _Flight(clock, signing_args(args), gcs, record)
     grid_path = log_dir / "grid.npz"
     save_grid(grid_path, sc.map_data)
     for line in (gsc.line, *gsc.warnings):
         print(f"mav-swarm: {line}", file=sys.stderr)
-    print(
-        f"mav-swarm: host {me.name}: kernels ready in {warm_swarm_kernels():.1f} s",
-        file=sys.stderr,
-        flush=True,
-    )
+    if not args.fork_server:  # else the fork servers and the target process load them
+        print(
+            f"mav-swarm: host {me.name}: kernels ready in {warm_swarm_kernels():.1f} s",
+            file=sys.stderr,
+            flush=True,
+        )
     common = ["--base-port", str(base), "--zenoh-port", str(zport), "--prefix", prefix]
     grid = ["--grid", str(grid_path)]
     written: list[Path] = []
@@ -240,10 +285,12 @@ def cmd_host(args: argparse.Namespace) -> int:
     router = None
     rc = None
     try:
+        if args.fork_server:  # first, and before any zenoh session of this process (sitl.forkserver)
+            kids.start_fork_servers(prefix)
         if me.arbiter:
             creds = make_swarm_credentials(count)
-            where = {"prefix": prefix, "base_port": base, "zenoh_port": zport, "count": count}
-            arb_creds, bundles = host_bundles(plan, creds, {**where, "scenario": record, "seed": sc.seed})
+            where = {"prefix": prefix, "base_port": base, "zenoh_port": zport, "count": count, "clock": clock}
+            arb_creds, bundles = host_bundles(plan, creds, {**where, "scenario": flown, "seed": sc.seed})
             if others:
                 out = Path(args.credentials_out)
                 out.mkdir(parents=True, exist_ok=True)
@@ -255,11 +302,12 @@ def cmd_host(args: argparse.Namespace) -> int:
                             f"--credentials-out: {out / name}.json exists (another swarm's?)"
                         ) from None
             members = {k: v for k, v in creds.items() if k != "arbiter"}
-            rc = _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds, members)
+            rc = _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds, members, fly)
             return rc
         members = bundle["members"]
+        _wait_fork_servers(kids)
         for i in me.mavs:
-            _start_pair(kids, sc, args, i, count, common, grid, members)
+            _start_pair(kids, sc, args, i, count, common, grid, members, fly)
         # Opened after the forks: a child is never forked from a process running zenoh's threads.
         router = open_host_router(bundle, zport)
         print(
@@ -269,6 +317,10 @@ def cmd_host(args: argparse.Namespace) -> int:
             flush=True,
         )
         rc = _wait_members(kids, router, bundle, args.link_timeout)
+        return rc
+    except ForkServerError as exc:
+        print(f"mav-swarm: {exc}", file=sys.stderr)
+        rc = 1
         return rc
     except KeyboardInterrupt:
         return 130
@@ -280,13 +332,21 @@ def cmd_host(args: argparse.Namespace) -> int:
             router.close()
         for p in written:
             p.unlink(missing_ok=True)
-        if args.log_dir is None and rc == 0:
+        if tmp_logs and rc == 0:
             shutil.rmtree(log_dir, ignore_errors=True)  # logs of a temporary folder, kept on a failure
 
 
-def _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds, members) -> int:
+def _wait_fork_servers(kids) -> None:
+    """Wait until this host's fork servers have loaded their kernels (none: fresh interpreters)."""
+    if kids.servers:
+        print(
+            f"mav-swarm: fork servers ready in {kids.wait_fork_servers():.1f} s", file=sys.stderr, flush=True
+        )
+
+
+def _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds, members, fly) -> int:
     from maps.files import atomic_write_text
-    from sitl.launch import _LineReader, _py, _read_outcome, _summary, _watch
+    from sitl.launch import RECORD_GRACE_S, _LineReader, _py, _read_outcome, _summary, _watch
 
     count = plan.count
     outcome_path = log_dir / "outcome.json"
@@ -298,25 +358,47 @@ def _run_arbiter_host(args, plan, me, sc, kids, common, grid, log_dir, arb_creds
         + sc.to_argv()
         + common
         + grid
-        + ["--listen", me.address, "--lost-timeout", repr(args.lost_timeout), "--outcome", str(outcome_path)],
+        + fly.clock
+        + ([] if me.address == "127.0.0.1" else ["--listen", me.address])  # the router listens there anyway
+        + ["--lost-timeout", repr(args.lost_timeout), "--outcome", str(outcome_path)]
+        + ["--expect-gs", "1" if fly.record else "0"],
         stdout=subprocess.PIPE,
         creds=arb_creds,
     )
+    _wait_fork_servers(kids)
     for i in me.mavs:
-        _start_pair(kids, sc, args, i, count, common, grid, members)
+        _start_pair(kids, sc, args, i, count, common, grid, members, fly)
+    if fly.record:  # as mav-swarm up's: in the barrier, the whole swarm's outcome and flight.rrd
+        kids.start(
+            "gs",
+            _py("ground_station.cli")
+            + ["fly", "--count", str(count), "--record", str(fly.record), "--join-barrier"]
+            + sc.to_argv()
+            + common
+            + fly.signing,
+            creds=members["gs"],
+        )
     lines = _LineReader(arb.stdout)
     others = ", ".join(f"{h.name} {h.address} MAVs {list(h.mavs)}" for h in plan.hosts if not h.arbiter)
     print(
         f"mav-swarm: host {me.name} (arbiter): MAVs {list(me.mavs)}; other hosts: {others}", file=sys.stderr
     )
     rc = _watch(kids, arb, lines)
-    outcome = _read_outcome(outcome_path)
+    if fly.record:
+        kids.wait(["gs"], RECORD_GRACE_S)  # it stores what it has
+    outcome = _read_outcome(fly.record / "outcome.json" if fly.record else None) or _read_outcome(
+        outcome_path
+    )
     if rc != 0 or outcome is None:
         print(f"mav-swarm: the swarm failed (target process exit {rc}); logs in {log_dir}", file=sys.stderr)
         return 1
     text = json.dumps(outcome, indent=2) + "\n"
-    if args.outcome:
-        atomic_write_text(Path(args.outcome), text, durable=False)
+    for dest in [
+        fly.record / "outcome.json" if fly.record else None,
+        Path(args.outcome) if args.outcome else None,
+    ]:
+        if dest is not None:
+            atomic_write_text(dest, text, durable=False)
     _summary(outcome)
     if args.json:
         sys.stdout.write(text)

@@ -1,11 +1,13 @@
 """The launcher's parts shared by ``mav-swarm up`` (``sitl.swarm``) and ``mav-swarm host``
-(``sitl.hosts``): warming the kernels once before the processes start, picking and checking ports,
-the vehicle's and the autopilot's argument lists, the children (started with the launcher's death
+(``sitl.hosts``): the options both take and their checks (``add_flight_args``,
+``check_flight_args``), warming the kernels once before the processes start, picking and checking
+ports, the vehicle's and the autopilot's argument lists, the children (started with the launcher's death
 signal, as fresh interpreters or forked by the fork servers of ``sitl.forkserver``, stopped by
 process group), and watching the target process to its end. Neither launcher imports the other."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import random
@@ -20,6 +22,9 @@ from pathlib import Path
 from sitl.credentials import pipe_for_child
 from sitl.forkserver import ROLES, ForkServer
 from sitl.mavlink_io import (
+    GCS_PORT,
+    load_signing_key,
+    parse_hostport,
     swarm_port_span,
     zenoh_port_for,
 )
@@ -46,6 +51,98 @@ def warm_swarm_kernels() -> float:
         warm_arbiter(grid, 4, coop)
     warm_every_controller()
     return time.perf_counter() - t0
+
+
+# ---------------------------------------------------------------- the launchers' shared options
+def add_flight_args(p: argparse.ArgumentParser) -> None:
+    """The options of how a swarm flies, which ``mav-swarm up`` and ``mav-swarm host`` share: the
+    clock, the recorder, MAVLink signing, the ground-control port, the timeouts, the logs and the
+    fork server (one definition, so that the two commands cannot drift apart)."""
+    clock = p.add_mutually_exclusive_group()
+    clock.add_argument("--lockstep", action="store_true", help="lockstep steps (the default)")
+    clock.add_argument("--realtime", action="store_true", help="wall-clock steps")
+    p.add_argument("--speedup", type=float, default=1.0, help="real-time speed-up K (default %(default)s)")
+    p.add_argument(
+        "--record",
+        metavar="DIR",
+        default=None,
+        help="run the ground station: one .tlog per vehicle, flight.rrd and outcome.json in DIR "
+        "(mav-swarm host: on the arbiter host, the .tlog files of its own vehicles)",
+    )
+    p.add_argument("--signing-key", metavar="FILE", default=None, help="MAVLink 2 signing on every link")
+    p.add_argument(
+        "--gcs",
+        metavar="HOST:PORT",
+        nargs="?",
+        const=f"127.0.0.1:{GCS_PORT}",
+        default=None,
+        help="also send every vehicle's telemetry to one ground-control port, each with its own system "
+        f"id I + 1, as QGroundControl and MAVProxy expect (bare --gcs: 127.0.0.1:{GCS_PORT}); the "
+        "tool answers each vehicle at the address its frames come from",
+    )
+    p.add_argument(
+        "--lost-timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="a vehicle silent this long in a step is lost (default %(default)s)",
+    )
+    p.add_argument(
+        "--command-timeout",
+        type=float,
+        default=2.0,
+        metavar="S",
+        help="autopilot silence that engages a vehicle's failsafe (default %(default)s)",
+    )
+    p.add_argument(
+        "--log-dir",
+        metavar="DIR",
+        default=None,
+        help="keep every process's log here (default: DIR/logs with --record, else discarded)",
+    )
+    p.add_argument(
+        "--fork-server",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="fork the vehicles and the autopilots from one process per program that has loaded their "
+        "kernels (the default: fast start, memory shared); --no-fork-server starts each as a fresh "
+        "interpreter",
+    )
+
+
+def check_flight_args(args: argparse.Namespace) -> str | None:
+    """``add_flight_args``'s options checked before anything starts, each fault one line; the
+    ``--gcs`` address as "HOST:PORT" (None: not asked for)."""
+    if args.realtime and not args.speedup > 0:
+        raise UsageError(f"--speedup must be > 0, got {args.speedup}")
+    if not args.lost_timeout > args.command_timeout > 0:
+        raise UsageError(
+            f"need --lost-timeout > --command-timeout > 0 (a vehicle whose autopilot is silent must "
+            f"engage its failsafe before it is taken for lost), got {args.lost_timeout:g} and "
+            f"{args.command_timeout:g}"
+        )
+    if args.signing_key:
+        try:
+            load_signing_key(args.signing_key)
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"--signing-key: {exc}") from None
+    if args.gcs is None:
+        return None
+    try:
+        host, port = parse_hostport(args.gcs)
+    except ValueError as exc:
+        raise UsageError(f"--gcs: {exc}") from None
+    return f"{host}:{port}"
+
+
+def clock_args(args: argparse.Namespace) -> list[str]:
+    """The clock options of the target process and the vehicles (none: lockstep)."""
+    return ["--realtime", "--speedup", repr(args.speedup)] if args.realtime else []
+
+
+def signing_args(args: argparse.Namespace) -> list[str]:
+    """The signing option of the vehicles, autopilots and ground station (an absolute path)."""
+    return ["--signing-key", str(Path(args.signing_key).resolve())] if args.signing_key else []
 
 
 # ---------------------------------------------------------------- the programs' argument lists

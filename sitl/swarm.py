@@ -57,17 +57,18 @@ from sitl.launch import (  # noqa: F401 - re-exported: the launcher's parts, sha
     _summary,
     _tail,
     _watch,
+    add_flight_args,
     autopilot_args,
+    check_flight_args,
+    clock_args,
     pick_base_port,
     ports_taken,
+    signing_args,
     vehicle_args,
     warm_swarm_kernels,
 )
 from sitl.mavlink_io import (
     DEFAULT_BASE_PORT,
-    GCS_PORT,
-    load_signing_key,
-    parse_hostport,
     ports_for,
     zenoh_port_for,
 )
@@ -119,53 +120,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="the genome file the autopilots fly (mav-gs evolve's best.npz, mav-gs genome random)",
     )
     add_scenario_args(up, from_genome=True)
-    clock = up.add_mutually_exclusive_group()
-    clock.add_argument("--lockstep", action="store_true", help="lockstep steps (the default)")
-    clock.add_argument("--realtime", action="store_true", help="wall-clock steps")
-    up.add_argument("--speedup", type=float, default=1.0, help="real-time speed-up K (default %(default)s)")
+    add_flight_args(up)  # the clock, --record, --signing-key, --gcs, timeouts, logs, fork server
     up.add_argument(
         "--base-port",
         type=int,
         default=DEFAULT_BASE_PORT,
         help="base port P (default %(default)s; 0 picks a free one)",
     )
-    up.add_argument(
-        "--record",
-        metavar="DIR",
-        default=None,
-        help="run the ground station: one .tlog per vehicle, flight.rrd and outcome.json in DIR",
-    )
     up.add_argument("--outcome", metavar="FILE", default=None, help="also write outcome.json here")
     up.add_argument("--json", action="store_true", help="print the outcome JSON on stdout")
-    up.add_argument("--signing-key", metavar="FILE", default=None, help="MAVLink 2 signing on every link")
     up.add_argument(
         "--external",
         action="store_true",
         help="also send each vehicle's telemetry to P + 10·I + 3, for an external tool",
-    )
-    up.add_argument(
-        "--gcs",
-        metavar="HOST:PORT",
-        nargs="?",
-        const=f"127.0.0.1:{GCS_PORT}",
-        default=None,
-        help="also send every vehicle's telemetry to one ground-control port, each with its own system "
-        f"id I + 1, as QGroundControl and MAVProxy expect (bare --gcs: 127.0.0.1:{GCS_PORT}); the "
-        "tool answers each vehicle at the address its frames come from",
-    )
-    up.add_argument(
-        "--lost-timeout",
-        type=float,
-        default=5.0,
-        metavar="S",
-        help="a vehicle silent this long in a step is lost (default %(default)s)",
-    )
-    up.add_argument(
-        "--command-timeout",
-        type=float,
-        default=2.0,
-        metavar="S",
-        help="autopilot silence that engages a vehicle's failsafe (default %(default)s)",
     )
     up.add_argument(
         "--max-steps",
@@ -173,20 +140,6 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="STEPS",
         help="end the episode after STEPS steps (benchmarks)",
-    )
-    up.add_argument(
-        "--log-dir",
-        metavar="DIR",
-        default=None,
-        help="keep every process's log here (default: DIR/logs with --record, else discarded)",
-    )
-    up.add_argument(
-        "--fork-server",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="fork the vehicles and the autopilots from one process per program that has loaded their "
-        "kernels (the default: fast start, memory shared); --no-fork-server starts each as a fresh "
-        "interpreter",
     )
     up.add_argument(
         "--export-credentials",
@@ -218,7 +171,6 @@ def cmd_warm(args: argparse.Namespace) -> int:
     return 0
 
 
-# ---------------------------------------------------------------- ports
 def _team_size(args: argparse.Namespace, recorded: dict | None, evolved_for: int) -> list[str]:
     """Set ``args.count`` to the team the genome was evolved for when --count is not given;
     the warning when it is given as another size (none for a file that records no team)."""
@@ -233,23 +185,10 @@ def _team_size(args: argparse.Namespace, recorded: dict | None, evolved_for: int
     return []
 
 
-def _gcs_address(text: str | None) -> str | None:
-    """``--gcs HOST:PORT`` checked before anything starts (None: not asked for)."""
-    if text is None:
-        return None
-    try:
-        host, port = parse_hostport(text)
-    except ValueError as exc:
-        raise UsageError(f"--gcs: {exc}") from None
-    return f"{host}:{port}"
-
-
 def cmd_up(args: argparse.Namespace) -> int:
     if args.count is not None and args.count < 1:
         raise UsageError(f"--count must be >= 1, got {args.count}")
-    if args.realtime and not args.speedup > 0:
-        raise UsageError(f"--speedup must be > 0, got {args.speedup}")
-    gcs = _gcs_address(args.gcs)
+    gcs = check_flight_args(args)
     gf = load_genome(args.genome)
     if args.cooperative and not gf.cooperative:
         raise GenomeError(
@@ -272,17 +211,6 @@ def cmd_up(args: argparse.Namespace) -> int:
             f"{sc.world.signals} asks for another controller"
         )
     team_warnings = _team_size(args, gf.scenario, sc.world.team_size)
-    if not args.lost_timeout > args.command_timeout > 0:
-        raise UsageError(
-            f"need --lost-timeout > --command-timeout > 0 (a vehicle whose autopilot is silent must "
-            f"engage its failsafe before it is taken for lost), got {args.lost_timeout:g} and "
-            f"{args.command_timeout:g}"
-        )
-    if args.signing_key:
-        try:
-            load_signing_key(args.signing_key)
-        except (OSError, ValueError) as exc:
-            raise UsageError(f"--signing-key: {exc}") from None
     base = args.base_port if args.base_port else pick_base_port(args.count)
     busy = ports_taken(base, args.count, gs=bool(args.record))
     if busy:
@@ -308,8 +236,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         if stale is not None:
             stale.unlink(missing_ok=True)
     common = ["--base-port", str(base), "--zenoh-port", str(zport), "--prefix", prefix]
-    clock = ["--realtime", "--speedup", repr(args.speedup)] if args.realtime else []
-    signing = ["--signing-key", str(Path(args.signing_key).resolve())] if args.signing_key else []
+    clock = clock_args(args)
+    signing = signing_args(args)
     grid_path = log_dir / "grid.npz"
     save_grid(grid_path, sc.map_data)
     grid = ["--grid", str(grid_path)]

@@ -177,6 +177,43 @@ def test_swarm_over_two_namespaced_hosts_equals_batch(two_hosts, tmp_path):
     assert wait_no_processes(str(tmp_path)) == []
 
 
+@pytest.mark.swarm
+def test_host_mode_records_through_the_fork_server(tmp_path):
+    """``mav-swarm host --record DIR`` (a plan of one host, the arbiter's, on loopback: no namespace
+    needed): the vehicles and autopilots are forked by the host's fork servers (the default, as with
+    mav-swarm up), the ground station joins the barrier, and DIR holds the outcome, equal to the
+    batch world's, flight.rrd and every vehicle's .tlog with its telemetry from state 0."""
+    from tests.conftest import tlog_messages
+
+    ensure_warm()
+    genome = homing_genome(False, noise=0.5, seed=1, diagonal_m=PLAIN.diagonal_m)
+    ref, _ = batch_reference(PLAIN, genome, seed=1, cooperative=False, evader_divisor=None, team_size=2)
+    gpath = save_test_genome(tmp_path / "g.npz", genome, False)
+    f = tmp_path / "hosts.toml"
+    f.write_text('[[host]]\nname = "a"\naddress = "127.0.0.1"\nmavs = [0, 1]\narbiter = true\n')
+    rec = tmp_path / "rec"
+    r = subprocess.run(
+        [sys.executable, "-m", "sitl.swarm", "host", "--hosts", str(f), "--name", "a", "--genome", str(gpath)]
+        + ["--map", "plain", "--seed", "1", "--base-port", "0", "--record", str(rec)]
+        + ["--command-timeout", "20", "--lost-timeout", "40"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    assert "fork servers ready" in r.stderr
+    assert (rec / "logs" / "forkserver-vehicle.log").exists()
+    got = read_outcome(rec / "outcome.json")
+    assert got["lost"] == [] and got["failsafe"] == []
+    assert strip_swarm_extras(got) == ref
+    assert (rec / "flight.rrd").stat().st_size > 0
+    for i in range(2):
+        pos = tlog_messages(rec / f"mav{i}.tlog", ["GLOBAL_POSITION_INT"])
+        assert pos and pos[0].time_boot_ms == 0  # from state 0: the recorder was in the barrier
+    assert wait_no_processes(str(tmp_path)) == []
+
+
 def test_hosts_file_faults_are_one_line(tmp_path):
     bad = {
         "": "no [[host]] table",
