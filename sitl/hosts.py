@@ -411,7 +411,9 @@ def _wait_members(kids, router, bundle: dict, link_timeout_s: float) -> int:
     (a wrong credentials file, or the arbiter host not started)."""
     deadline = time.monotonic() + link_timeout_s
     want = bundle["arbiter_zid"]
-    while any(p.poll() is None for p in kids.procs.values()):
+    servers = {s.proc for s in kids.servers.values()}  # they serve until stopped: not waited for
+    pairs = {n: p for n, p in kids.procs.items() if p not in servers}
+    while any(p.poll() is None for p in pairs.values()):
         if deadline is not None:
             if any(str(z) == want for z in router.info.routers_zid()):
                 deadline = None  # linked: from now on the arbiter's own timeouts hold
@@ -421,7 +423,7 @@ def _wait_members(kids, router, bundle: dict, link_timeout_s: float) -> int:
                     f"{link_timeout_s:g} s (not started, unreachable, or another swarm's credentials file)"
                 )
         time.sleep(0.1)
-    bad = {n: p.returncode for n, p in kids.procs.items() if p.returncode != 0}
+    bad = {n: p.returncode for n, p in pairs.items() if p.returncode != 0}
     for name, code in bad.items():
         print(f"mav-swarm: {name} exited with status {code}", file=sys.stderr)
     return 1 if bad else 0
