@@ -36,14 +36,34 @@ from sitl.mavlink_io import (
     Signer,
     pack_datagrams,
     parse_datagram,
+    positional,
     step_of_time_ms,
     step_time_ms,
+    unpack_flat,
     unpack_payload,
 )
 
 _GPI = MSGS["GLOBAL_POSITION_INT"]
 _DS = MSGS["DISTANCE_SENSOR"]
 _ACK = MSGS["COMMAND_ACK"]
+_SAT = MSGS["SET_ATTITUDE_TARGET"]
+# Read and written every step, positionally (sitl.mavlink_messages.positional checks these orders):
+# GLOBAL_POSITION_INT's time_boot_ms, lat, lon and hdg; DISTANCE_SENSOR's time_boot_ms,
+# current_distance and id; the steering's SET_ATTITUDE_TARGET. The same values and bytes as the
+# dict forms (tests/test_vehicle_step.py), at a fraction of their cost.
+positional(
+    "GLOBAL_POSITION_INT", ("time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz", "hdg")
+)
+positional(
+    "DISTANCE_SENSOR",
+    ("time_boot_ms", "min_distance", "max_distance", "current_distance", "type", "id", "orientation")
+    + ("covariance", "horizontal_fov", "vertical_fov", "quaternion", "signal_quality"),
+)
+_SAT_STRUCT = positional(
+    "SET_ATTITUDE_TARGET",
+    ("time_boot_ms", "q", "body_roll_rate", "body_pitch_rate", "body_yaw_rate", "thrust")
+    + ("target_system", "target_component", "type_mask"),
+)
 STEER_TYPE_MASK = (
     mavdef.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
     | mavdef.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
@@ -132,16 +152,14 @@ class AutopilotLink:
                         setattr(self.counters, verdict, getattr(self.counters, verdict) + 1)
                         continue
                 if fr.msgid == _GPI.id:
-                    f = unpack_payload(_GPI, fr.payload)
-                    t = self._step(step_of_time_ms(f["time_boot_ms"]))
-                    t.lat_e7, t.lon_e7, t.hdg_cdeg = f["lat"], f["lon"], f["hdg"]
+                    f = unpack_flat(_GPI, fr.payload)  # time_boot_ms, lat, lon, ..., hdg
+                    t = self._step(step_of_time_ms(f[0]))
+                    t.lat_e7, t.lon_e7, t.hdg_cdeg = f[1], f[2], f[8]
                     t.copies += 1
                 elif fr.msgid == _DS.id:
-                    f = unpack_payload(_DS, fr.payload)
-                    if 0 <= f["id"] <= 2:
-                        self._step(step_of_time_ms(f["time_boot_ms"])).ranges_cm[f["id"]] = f[
-                            "current_distance"
-                        ]
+                    f = unpack_flat(_DS, fr.payload)  # time_boot_ms, .., current_distance, .., id
+                    if 0 <= f[5] <= 2:
+                        self._step(step_of_time_ms(f[0])).ranges_cm[f[5]] = f[3]
                 elif fr.msgid == _ACK.id:
                     f = unpack_payload(_ACK, fr.payload)
                     if (
@@ -189,20 +207,21 @@ class AutopilotLink:
             self.counters.clipped_yaw_rate += 1
             yaw_rate_rad_s = math.copysign(MAX_BODY_YAW_RATE_RAD_S, yaw_rate_rad_s)
         self.commands[k] = (yaw_rate_rad_s, self.commands.get(k, (0.0, False))[1])
-        frames = [
-            self.enc.encode(
-                "SET_ATTITUDE_TARGET",
-                time_boot_ms=step_time_ms(k),
-                target_system=self.sysid,
-                target_component=VEHICLE_COMPID,
-                type_mask=STEER_TYPE_MASK,
-                q=[1.0, 0.0, 0.0, 0.0],
-                body_roll_rate=0.0,
-                body_pitch_rate=0.0,
-                body_yaw_rate=yaw_rate_rad_s,
-                thrust=0.0,
-            )
-        ]
+        payload = _SAT_STRUCT.pack(
+            step_time_ms(k),
+            1.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            yaw_rate_rad_s,
+            0.0,
+            self.sysid,
+            VEHICLE_COMPID,
+            STEER_TYPE_MASK,
+        )
+        frames = [self.enc.frame_payload(_SAT, payload)]
         if k % STEPS_PER_SECOND == 0:
             frames.append(
                 self.enc.encode(

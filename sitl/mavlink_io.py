@@ -33,6 +33,8 @@ from sitl.mavlink_messages import (
     MSGS_BY_ID,
     MsgDef,
     pack_payload,
+    positional,
+    unpack_flat,
     unpack_payload,
     x25crc,
 )
@@ -90,6 +92,8 @@ __all__ = [
     "CRC_EXTRA",
     "pack_payload",
     "unpack_payload",
+    "positional",
+    "unpack_flat",
     "SIGNING_EPOCH_UNIX_S",
     "REPLAY_WINDOW_10US",
     "load_signing_key",

@@ -1,6 +1,6 @@
 """MAVLink 2 messages as bytes: each message's layout from pymavlink's dialect (``MsgDef``,
 ``MSGS``, ``MSGS_BY_ID``, ``CRC_EXTRA``), payloads packed and unpacked (``pack_payload``,
-``unpack_payload``), and MAVLink's CRC-16/MCRF4XX at C speed (``x25crc``) with the byte tables
+``unpack_payload``; positionally for the hot few, ``positional``, ``unpack_flat``), and MAVLink's CRC-16/MCRF4XX at C speed (``x25crc``) with the byte tables
 its fast forms use (``sitl.mavlink_parse``'s prefix CRCs read them too).
 """
 
@@ -85,13 +85,31 @@ def pack_payload(d: MsgDef, values: dict) -> bytes:
     return d.unpacker.pack(*flat)
 
 
-def unpack_payload(d: MsgDef, payload: bytes) -> dict:
-    """Fields of a (possibly truncated) MAVLink 2 payload; arrays as lists, chars as bytes
-    without trailing NULs."""
+def positional(name: str, order: tuple[str, ...]) -> struct.Struct:
+    """The struct of message ``name`` for packing and unpacking its fields positionally, in
+    ``order`` (the wire order; an array field's values one after another), for the few messages
+    sent or read every step, where a walk over a dict of fields costs several times the packing.
+    Checked here, once: a dialect that lays the message out otherwise stops the program at import
+    instead of scrambling its fields."""
+    d = MSGS[name]
+    if tuple(f[0] for f in d.fields) != tuple(order):
+        raise RuntimeError(f"pymavlink's {name} is not laid out as {', '.join(order)}")
+    return d.unpacker
+
+
+def unpack_flat(d: MsgDef, payload: bytes) -> tuple:
+    """The values of a (possibly truncated) payload of ``d`` in wire order, arrays flattened: what
+    ``positional``'s struct reads (MAVLink 2 drops trailing zeros; they are put back)."""
     size = d.unpacker.size
     if len(payload) < size:
         payload = payload + bytes(size - len(payload))
-    t = d.unpacker.unpack_from(payload)
+    return d.unpacker.unpack_from(payload)
+
+
+def unpack_payload(d: MsgDef, payload: bytes) -> dict:
+    """Fields of a (possibly truncated) MAVLink 2 payload; arrays as lists, chars as bytes
+    without trailing NULs."""
+    t = unpack_flat(d, payload)
     out = {}
     at = 0
     for name, count, is_char in d.fields:

@@ -7,10 +7,10 @@ message with interval n is sent with state k when k % n == 0; nothing is sent fa
 a step, because the world has one state per step. ``sitl.vehicle_link`` sends them.
 
 The two messages every link carries every step, GLOBAL_POSITION_INT and DISTANCE_SENSOR, are
-packed positionally with their struct (``_GPI``, ``_DS``) rather than by ``pack_payload``'s walk
-over a dict of fields: the same bytes (``tests/test_vehicle_step.py`` checks them against
-pymavlink's), a fifth of the cost, four times every step. The wire order they rely on is checked
-at import, so a dialect that reorders the fields stops the vehicle instead of scrambling them.
+packed positionally (``sitl.mavlink_messages.positional``, which checks the wire order at import)
+rather than by ``pack_payload``'s walk over a dict of fields: the same bytes
+(``tests/test_vehicle_step.py`` checks them against pymavlink's), a fifth of the cost, four times
+every step.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import pymavlink.dialects.v20.common as mavdef
 
-from sitl.mavlink_io import MSGS, STEPS_PER_SECOND, pack_payload
+from sitl.mavlink_io import MSGS, STEPS_PER_SECOND, pack_payload, positional
 from sitl.params import ENERGY_PER_STEP, ENERGY_START, SONAR_OFFSETS_RAD, SONAR_RANGE_CM, SPEED_M_S, STEP_S
 
 ALTITUDE_M = 20.0  # flight altitude above the (flat, 0 m MSL) ground: the world is 2-D
@@ -68,11 +68,12 @@ def sensor_orientation(offset_rad: float) -> tuple[int, list[float]]:
 
 SONAR_ORIENTATIONS = tuple(sensor_orientation(o) for o in SONAR_OFFSETS_RAD)
 
-_GPI = MSGS["GLOBAL_POSITION_INT"].unpacker
-_DS = MSGS["DISTANCE_SENSOR"].unpacker
-_WIRE_ORDER = {
-    "GLOBAL_POSITION_INT": ("time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz", "hdg"),
-    "DISTANCE_SENSOR": (
+_GPI = positional(
+    "GLOBAL_POSITION_INT", ("time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz", "hdg")
+)
+_DS = positional(
+    "DISTANCE_SENSOR",
+    (
         "time_boot_ms",
         "min_distance",
         "max_distance",
@@ -86,10 +87,7 @@ _WIRE_ORDER = {
         "quaternion",
         "signal_quality",
     ),
-}
-for _name, _order in _WIRE_ORDER.items():
-    if tuple(f[0] for f in MSGS[_name].fields) != _order:
-        raise RuntimeError(f"pymavlink's {_name} is not laid out as sitl.vehicle_telemetry packs it")
+)
 ALTITUDE_MM = int(ALTITUDE_M * 1000)
 
 
@@ -204,7 +202,7 @@ def telemetry_payloads(name: str, s: Snapshot) -> list[bytes]:
                 },
             )
         ]
-    if name == "GLOBAL_POSITION_INT":  # positionally, in _WIRE_ORDER (module docstring)
+    if name == "GLOBAL_POSITION_INT":  # positionally (module docstring)
         return [
             _GPI.pack(
                 s.time_boot_ms,
@@ -249,7 +247,7 @@ def telemetry_payloads(name: str, s: Snapshot) -> list[bytes]:
                 },
             )
         ]
-    if name == "DISTANCE_SENSOR":  # positionally, in _WIRE_ORDER; no field of view (0: unknown)
+    if name == "DISTANCE_SENSOR":  # positionally; no field of view (0: unknown)
         t = s.time_boot_ms
         ultrasound = mavdef.MAV_DISTANCE_SENSOR_ULTRASOUND
         return [

@@ -140,3 +140,50 @@ def test_hand_packed_telemetry_equals_pymavlink():
             assert pl == pack_payload(MSGS[name], fields)
             enc.seq = seq = (7 * n) % 256
             assert enc.frame_payload(MSGS[name], pl) == _pymavlink_frame(name, fields, seq), (n, name)
+
+
+def test_autopilot_link_reads_and_steers_positionally_as_the_dict_forms():
+    """The autopilot's positional reads of GLOBAL_POSITION_INT and DISTANCE_SENSOR (truncated
+    payloads included) take what the vehicle sent, and its SET_ATTITUDE_TARGET is byte for byte
+    the dict form's frame (itself pymavlink's, tests/test_swarm_mavlink.py)."""
+    import socket
+
+    from autopilot.link import STEER_TYPE_MASK, AutopilotLink
+    from sitl.mavlink_io import AUTOPILOT_COMPID, VEHICLE_COMPID, parse_datagram, step_time_ms
+
+    veh = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    veh.bind(("127.0.0.1", 0))
+    veh.settimeout(5.0)
+    link = AutopilotLink(2, 0, veh.getsockname(), None)
+    try:
+        venc = Encoder(3, VEHICLE_COMPID)
+        for k, ranges in ((4, (0, 3001, 17)), (5, (2999, 0, 0))):
+            s = Snapshot(k, step_time_ms(k), 0, -5, 1_234_567_890, 35999 - k, 1.0, 0.0, 1.0, ranges, 4, 0)
+            frames = [
+                venc.frame_payload(MSGS[n], pl)
+                for n in ("GLOBAL_POSITION_INT", "DISTANCE_SENSOR")
+                for pl in telemetry_payloads(n, s)
+            ]
+            veh.sendto(b"".join(frames), link.sock.getsockname())
+            link.wait(5.0)
+            t = link.steps[k]
+            assert (t.lat_e7, t.lon_e7, t.hdg_cdeg, t.copies) == (-5, 1_234_567_890, 35999 - k, 1)
+            assert t.ranges_cm == dict(enumerate(ranges)) and t.complete()
+        aenc = Encoder(3, AUTOPILOT_COMPID)
+        for k, rate in ((3, 0.0), (7, -2.25), (8, 1e-3)):
+            aenc.seq = link.enc.seq
+            link.steer(k, rate)
+            data, _ = veh.recvfrom(4096)
+            want = aenc.encode(
+                "SET_ATTITUDE_TARGET",
+                time_boot_ms=step_time_ms(k),
+                target_system=3,
+                target_component=VEHICLE_COMPID,
+                type_mask=STEER_TYPE_MASK,
+                q=[1.0, 0.0, 0.0, 0.0],
+                body_yaw_rate=rate,
+            )
+            assert parse_datagram(data)[0].raw == want, k
+    finally:
+        link.close()
+        veh.close()
