@@ -305,7 +305,14 @@ class Bus:
     """One zenoh session; subscriptions deliver (key, payload bytes) into one thread-safe inbox
     (a zenoh callback puts, the process's main loop takes: the lowest-latency hand-over that
     zenoh-python offers, measured). With ``bus_key`` every publication is tagged and every
-    delivery checked (module docstring); ``refused`` counts the deliveries dropped."""
+    delivery checked (module docstring); ``refused`` counts the deliveries dropped.
+
+    ``wakeup_fd``: a descriptor that turns readable when a delivery is put in the inbox, so that a
+    process that also waits on sockets (the vehicle: its MAVLink links) waits for both in one
+    ``select`` instead of polling each in turn with short timeouts, which cost a real-time vehicle
+    dozens of wake-ups per step. Its order: a delivery is put in the inbox, then a byte written,
+    so that ``drain_wakeups`` followed by a look at the inbox misses nothing that came before it,
+    and whatever comes after wakes the next ``select``."""
 
     def __init__(self, session: zenoh.Session, prefix: str, bus_key: bytes | None = None):
         self.session = session
@@ -313,6 +320,8 @@ class Bus:
         self.bus_key = bus_key
         self.refused = 0
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._wake_r: int | None = None
+        self._wake_w: int | None = None
         self._subs: dict[str, zenoh.Subscriber] = {}
         self._pubs: dict[str, zenoh.Publisher] = {}
 
@@ -373,8 +382,41 @@ class Bus:
     def _tag(self, key: str, payload: bytes) -> bytes:
         return hmac.digest(self.bus_key, key.encode() + b"\0" + payload, "sha256")[:TAG_BYTES]
 
+    def wakeup_fd(self) -> int:
+        """The read end of the wake-up pipe (class docstring); made on the first call, before any
+        ``subscribe`` whose deliveries it must signal."""
+        if self._wake_r is None:
+            self._wake_r, self._wake_w = os.pipe()
+            os.set_blocking(self._wake_r, False)
+            os.set_blocking(self._wake_w, False)
+        return self._wake_r
+
+    def drain_wakeups(self) -> None:
+        """Empty the wake-up pipe (then look at the inbox: class docstring)."""
+        try:
+            while os.read(self._wake_r, 4096):
+                pass
+        except BlockingIOError:
+            pass
+
+    def _deliver(self):
+        """The inbox's put, followed by a wake-up byte when a pipe is in use. A full pipe already
+        signals (its reader drains it and then looks at the inbox), so a write it refuses is none lost."""
+        put, w = self.inbox.put, self._wake_w
+        if w is None:
+            return put
+
+        def put_and_wake(item, put=put, w=w):
+            put(item)
+            try:
+                os.write(w, b"\x01")
+            except (BlockingIOError, OSError):
+                pass
+
+        return put_and_wake
+
     def subscribe(self, key: str) -> None:
-        put = self.inbox.put
+        put = self._deliver()
         if self.bus_key is None:
 
             def cb(sample, put=put):
@@ -428,7 +470,11 @@ class Bus:
                 p.undeclare()
             self.session.close()
         except Exception:  # noqa: BLE001 - closing after the peer went away must not fail the exit
-            pass
+            return  # the pipe stays open: a callback might still write to its (reused) number
+        for fd in (self._wake_r, self._wake_w):
+            if fd is not None:
+                os.close(fd)
+        self._wake_r = self._wake_w = None
 
 
 # ---------------------------------------------------------------- ready barrier

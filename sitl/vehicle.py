@@ -82,6 +82,8 @@ from sitl.world import initial_state
 REALTIME_COMMAND_FRACTION = 0.6  # of a step period: the autopilot's budget in real time
 PRESTART_HEARTBEAT_S = 1.0
 RESEND_S = 0.25  # lockstep: no command this long after the telemetry: send the step's telemetry again
+ARBITER_CHECK_S = 0.5  # between steps: how often the vehicle looks whether the target process is silent
+INBOX_FIRST_S = 0.005  # between steps: waited on the bus's inbox alone before the links join the wait
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -262,6 +264,9 @@ class Vehicle:
         self.autopilot_peer = self.link.peers[0]
         self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix, self.creds)
         self.refused = 0  # state messages dropped by StateMsg.check
+        # Between steps the vehicle waits for the next state and its links' datagrams in one select
+        # (sitl.bus.Bus.wakeup_fd): no polling, so a real-time vehicle sleeps until something comes.
+        self.wait_fds = [self.bus.wakeup_fd(), *self.link.sockets]
         self.bus.subscribe(self.bus.keys.state)
         self.bus.declare(self.bus.keys.move(i))
         # The link impairments (sitl.link_loss), applied at this end of the autopilot's link.
@@ -347,25 +352,48 @@ class Vehicle:
             if now >= next_hb:
                 self.link.telemetry(snap0, flying=True, prestart=True)
                 next_hb = now + PRESTART_HEARTBEAT_S
-            self.link.poll(snap0)
-            state = self._next_state(0.02)
+            state = self._await_state(min(next_hb, announcer.next_t) - time.monotonic(), snap0)
         silent_since = time.monotonic()
         while True:
             if state is None:
                 if time.monotonic() - silent_since > self.args.arbiter_timeout:
                     print(f"mav-sitl {self.i}: the target process is silent; stopping", file=sys.stderr)
                     return 3
-                self.link.poll(None)
-                state = self._next_state(0.005)
+                state = self._await_state(ARBITER_CHECK_S, None)
                 continue
             silent_since = time.monotonic()
             if not self.step(state):
                 break
             t0 = time.perf_counter()
-            state = self._next_state(0.005)
+            state = self._await_state(ARBITER_CHECK_S, None)
             self.phase_s["wait_state"] += time.perf_counter() - t0
         self._report()
         return 0
+
+    def _await_state(self, timeout_s: float, snap: Snapshot | None) -> StateMsg | None:
+        """The next state, within ``timeout_s`` (None if none came), answering the links'
+        datagrams as they arrive (``snap``: the telemetry a request is answered from). First on
+        the inbox alone for INBOX_FIRST_S (a lockstep state comes sooner, and the inbox wakes its
+        waiter faster than a pipe does), then in one select on the bus's wake-up pipe and both
+        sockets: woken by what comes, never by a timer (a real-time step is 147 ms long)."""
+        deadline = time.monotonic() + max(timeout_s, 0.0)
+        state = self._next_state(min(INBOX_FIRST_S, max(timeout_s, 0.0)))
+        if state is not None:
+            return state
+        while True:
+            self.bus.drain_wakeups()  # then the inbox (sitl.bus.Bus: nothing is missed)
+            state = self._next_state(0)
+            if state is not None:
+                return state
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            try:
+                ready, _, _ = select.select(self.wait_fds, [], [], left)
+            except InterruptedError:
+                continue
+            if any(fd is not self.wait_fds[0] for fd in ready):
+                self.link.poll(snap)
 
     def _next_state(self, timeout: float) -> StateMsg | None:
         """The next state (k = the one after the last), checked; anything else is dropped and
