@@ -70,14 +70,26 @@ MAX_ABS_M = 1e7  # no position of any map is farther from its origin
 MOVE_FLAGS = 0x07  # MOVE_TAG | MOVE_LATE | MOVE_FAILSAFE
 
 
+# The checks run on every message a vehicle, an autopilot or the arbiter takes, so they use Python's
+# builtins over ``tolist()`` (C loops, well under a microsecond for a swarm's arrays) rather than
+# numpy reductions (several microseconds each, a sizeable share of a vehicle's step).
+def _out_of(values: list, lo, hi) -> bool:
+    """Whether a number of ``values`` is below ``lo`` or above ``hi``; NaN is out. A sum holding
+    NaN is NaN (and an inf among the values is out of any finite bounds), so with it min and
+    max, which NaN would fool, decide exactly what a test of every value would."""
+    if not values:
+        return False
+    s = sum(values)
+    return s != s or min(values) < lo or max(values) > hi
+
+
 def _bad_positions(*arrays) -> bool:
-    return any(not np.all(np.isfinite(a)) or np.any(np.abs(a) > MAX_ABS_M) for a in arrays)
+    """Whether a value is not finite or farther than MAX_ABS_M from the origin."""
+    return any(_out_of(a.tolist(), -MAX_ABS_M, MAX_ABS_M) for a in arrays)
 
 
 def _bad_codes(reason, target_state) -> bool:
-    return (
-        bool(np.any((reason < 0) | (reason >= N_END_REASONS))) or not 0 <= int(target_state) < N_TARGET_STATES
-    )
+    return _out_of(reason.tolist(), 0, N_END_REASONS - 1) or not 0 <= int(target_state) < N_TARGET_STATES
 
 
 def router_config(
@@ -295,7 +307,14 @@ class Bus:
     """One zenoh session; subscriptions deliver (key, payload bytes) into one thread-safe inbox
     (a zenoh callback puts, the process's main loop takes: the lowest-latency hand-over that
     zenoh-python offers, measured). With ``bus_key`` every publication is tagged and every
-    delivery checked (module docstring); ``refused`` counts the deliveries dropped."""
+    delivery checked (module docstring); ``refused`` counts the deliveries dropped.
+
+    ``wakeup_fd``: a descriptor that turns readable when a delivery is put in the inbox, so that a
+    process that also waits on sockets (the vehicle: its MAVLink links) waits for both in one
+    ``select`` instead of polling each in turn with short timeouts, which cost a real-time vehicle
+    dozens of wake-ups per step. Its order: a delivery is put in the inbox, then a byte written,
+    so that ``drain_wakeups`` followed by a look at the inbox misses nothing that came before it,
+    and whatever comes after wakes the next ``select``."""
 
     def __init__(self, session: zenoh.Session, prefix: str, bus_key: bytes | None = None):
         self.session = session
@@ -303,6 +322,8 @@ class Bus:
         self.bus_key = bus_key
         self.refused = 0
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._wake_r: int | None = None
+        self._wake_w: int | None = None
         self._subs: dict[str, zenoh.Subscriber] = {}
         self._pubs: dict[str, zenoh.Publisher] = {}
 
@@ -363,8 +384,41 @@ class Bus:
     def _tag(self, key: str, payload: bytes) -> bytes:
         return hmac.digest(self.bus_key, key.encode() + b"\0" + payload, "sha256")[:TAG_BYTES]
 
+    def wakeup_fd(self) -> int:
+        """The read end of the wake-up pipe (class docstring); made on the first call, before any
+        ``subscribe`` whose deliveries it must signal."""
+        if self._wake_r is None:
+            self._wake_r, self._wake_w = os.pipe()
+            os.set_blocking(self._wake_r, False)
+            os.set_blocking(self._wake_w, False)
+        return self._wake_r
+
+    def drain_wakeups(self) -> None:
+        """Empty the wake-up pipe (then look at the inbox: class docstring)."""
+        try:
+            while os.read(self._wake_r, 4096):
+                pass
+        except BlockingIOError:
+            pass
+
+    def _deliver(self):
+        """The inbox's put, followed by a wake-up byte when a pipe is in use. A full pipe already
+        signals (its reader drains it and then looks at the inbox), so a write it refuses is none lost."""
+        put, w = self.inbox.put, self._wake_w
+        if w is None:
+            return put
+
+        def put_and_wake(item, put=put, w=w):
+            put(item)
+            try:
+                os.write(w, b"\x01")
+            except (BlockingIOError, OSError):
+                pass
+
+        return put_and_wake
+
     def subscribe(self, key: str) -> None:
-        put = self.inbox.put
+        put = self._deliver()
         if self.bus_key is None:
 
             def cb(sample, put=put):
@@ -418,7 +472,11 @@ class Bus:
                 p.undeclare()
             self.session.close()
         except Exception:  # noqa: BLE001 - closing after the peer went away must not fail the exit
-            pass
+            return  # the pipe stays open: a callback might still write to its (reused) number
+        for fd in (self._wake_r, self._wake_w):
+            if fd is not None:
+                os.close(fd)
+        self._wake_r = self._wake_w = None
 
 
 # ---------------------------------------------------------------- ready barrier
@@ -506,11 +564,11 @@ class StateMsg:
             return f"step {self.k}, expected {k}"
         if self.x_m.shape[0] != n:
             return f"{self.x_m.shape[0]} MAVs, expected {n}"
-        if _bad_positions(self.x_m, self.y_m, np.array([self.tx_m, self.ty_m])):
+        if _bad_positions(self.x_m, self.y_m) or _out_of([self.tx_m, self.ty_m], -MAX_ABS_M, MAX_ABS_M):
             return "a position is not finite or out of range"
         if _bad_codes(self.reason, self.target_state):
             return "an unknown end reason or target state"
-        if np.any((self.end_step < 0) | (self.end_step > k)):
+        if _out_of(self.end_step.tolist(), 0, k):
             return "an end step out of range"
         return None
 
@@ -574,7 +632,7 @@ class BroadcastMsg:
             return f"step {self.k}, expected {k}"
         if self.lat_e7.shape[0] != n:
             return f"{self.lat_e7.shape[0]} MAVs, expected {n}"
-        if not 0 <= self.target_state < N_TARGET_STATES or np.any(self.flying > 1):
+        if not 0 <= self.target_state < N_TARGET_STATES or _out_of(self.flying.tolist(), 0, 1):
             return "an unknown target state or flying flag"
         return None
 

@@ -52,7 +52,7 @@ import time
 import numpy as np
 import pymavlink.dialects.v20.common as mavdef
 
-from maps.wire import heading_to_cdeg, metres_to_e7, yaw_rate_to_turn
+from maps.wire import yaw_rate_to_turn
 from sitl.bus import MOVE_FAILSAFE, MOVE_LATE, MOVE_TAG, Bus, MoveMsg, ReadyAnnouncer, StateMsg
 from sitl.credentials import read_secrets_fd
 from sitl.geometry import build_grid
@@ -72,15 +72,18 @@ from sitl.params import END_REASON_NAMES, FLYING, MAX_TURN_RAD, STEP_S, TAG
 from sitl.proc import UsageError, die_with_parent, process_start_s, run_main
 from sitl.scenario import default_starts
 from sitl.scenario_args import world_from_args
-from sitl.sensors import compass_heading_rad, gps_fix_m, impaired, sonar_reading_cm
+from sitl.sensors import impaired
 from sitl.settings import WorldSettings, add_world_args
 from sitl.state import episode_state
+from sitl.vehicle_kernels import fly, sense
 from sitl.vehicle_link import Snapshot, VehicleLink
-from sitl.world import fly_own, initial_state, sonar_ranges_cm
+from sitl.world import initial_state
 
 REALTIME_COMMAND_FRACTION = 0.6  # of a step period: the autopilot's budget in real time
 PRESTART_HEARTBEAT_S = 1.0
 RESEND_S = 0.25  # lockstep: no command this long after the telemetry: send the step's telemetry again
+ARBITER_CHECK_S = 0.5  # between steps: how often the vehicle looks whether the target process is silent
+INBOX_FIRST_S = 0.005  # between steps: waited on the bus's inbox alone before the links join the wait
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -195,15 +198,11 @@ def warm_kernels(grid, n: int, i: int = 0) -> None:
     the step uses, on a scratch record: before the barrier, and from ``mav-swarm warm``."""
     es = episode_state(n)
     initial_state(es, np.zeros((n, 3)), 0.0, 0.0)
-    sonar_ranges_cm(grid, es, i, 1.0, 0.0)
-    fly_own(grid, 0, i, es, 0.0)
-    yaw_rate_to_turn(0.0)
-    metres_to_e7(es.x_m[0], es.y_m[0], grid.origin_lat_deg, grid.origin_lon_deg)
-    heading_to_cdeg(es.x_m[0])
     rules, seed = WorldSettings().rules(), np.uint64(0)  # every WorldRules has the same numba type
-    gps_fix_m(rules, seed, 0, i, es.x_m[0], es.y_m[0])
-    compass_heading_rad(rules, seed, 0, i, es.x_m[0])
-    sonar_reading_cm(rules, seed, 0, i, 0, 3001)
+    lat0, lon0 = grid.origin_lat_deg, grid.origin_lon_deg
+    sense(grid, rules, seed, 0, i, es, lat0, lon0, True)
+    fly(grid, rules, seed, 0, i, es, 0.0, lat0, lon0)
+    yaw_rate_to_turn(0.0)
     sensor_source(rules, seed, 1, i)
     command_source(rules, seed, 1, i)
 
@@ -265,6 +264,9 @@ class Vehicle:
         self.autopilot_peer = self.link.peers[0]
         self.bus = Bus.open_client(args.zenoh_port or zenoh_port_for(args.base_port), args.prefix, self.creds)
         self.refused = 0  # state messages dropped by StateMsg.check
+        # Between steps the vehicle waits for the next state and its links' datagrams in one select
+        # (sitl.bus.Bus.wakeup_fd): no polling, so a real-time vehicle sleeps until something comes.
+        self.wait_fds = [self.bus.wakeup_fd(), *self.link.sockets]
         self.bus.subscribe(self.bus.keys.state)
         self.bus.declare(self.bus.keys.move(i))
         # The link impairments (sitl.link_loss), applied at this end of the autopilot's link.
@@ -297,9 +299,13 @@ class Vehicle:
         return (host, port)
 
     # ------------------------------------------------------------ telemetry
-    def snapshot(self, k: int, ranges=(3001, 3001, 3001)) -> Snapshot:
-        i, r, seed = self.i, self.rules, self.seed
-        lat, lon = metres_to_e7(*gps_fix_m(r, seed, k, i, self.x[i], self.y[i]), self.lat0, self.lon0)
+    def snapshot(self, k: int, sensed: tuple | None = None) -> Snapshot:
+        """State k's telemetry; ``sensed``: what ``sense`` returned for it with the sonar (a
+        flying step), else the position and heading are sensed here and the ranges read 3001."""
+        i = self.i
+        if sensed is None:
+            sensed = sense(self.grid, self.rules, self.seed, k, i, self.es, self.lat0, self.lon0, False)
+        r0, r1, r2, lat, lon, hdg = sensed
         if self.reason[i] != FLYING:
             status = mavdef.MAV_STATE_FLIGHT_TERMINATION
         elif self.failsafe:
@@ -312,11 +318,11 @@ class Vehicle:
             time_usec=step_time_us(k),
             lat_e7=int(lat),
             lon_e7=int(lon),
-            hdg_cdeg=int(heading_to_cdeg(compass_heading_rad(r, seed, k, i, self.heading[i]))),
+            hdg_cdeg=int(hdg),
             heading_rad=float(self.heading[i]),
             yaw_rate_rad_s=self.last_turn / STEP_S,
             energy=float(self.energy[i]),
-            ranges_cm=tuple(int(r) for r in ranges),
+            ranges_cm=(int(r0), int(r1), int(r2)),
             system_status=status,
             errors_comm=self.link.parse.bad_crc,
         )
@@ -346,25 +352,48 @@ class Vehicle:
             if now >= next_hb:
                 self.link.telemetry(snap0, flying=True, prestart=True)
                 next_hb = now + PRESTART_HEARTBEAT_S
-            self.link.poll(snap0)
-            state = self._next_state(0.02)
+            state = self._await_state(min(next_hb, announcer.next_t) - time.monotonic(), snap0)
         silent_since = time.monotonic()
         while True:
             if state is None:
                 if time.monotonic() - silent_since > self.args.arbiter_timeout:
                     print(f"mav-sitl {self.i}: the target process is silent; stopping", file=sys.stderr)
                     return 3
-                self.link.poll(None)
-                state = self._next_state(0.005)
+                state = self._await_state(ARBITER_CHECK_S, None)
                 continue
             silent_since = time.monotonic()
             if not self.step(state):
                 break
             t0 = time.perf_counter()
-            state = self._next_state(0.005)
+            state = self._await_state(ARBITER_CHECK_S, None)
             self.phase_s["wait_state"] += time.perf_counter() - t0
         self._report()
         return 0
+
+    def _await_state(self, timeout_s: float, snap: Snapshot | None) -> StateMsg | None:
+        """The next state, within ``timeout_s`` (None if none came), answering the links'
+        datagrams as they arrive (``snap``: the telemetry a request is answered from). First on
+        the inbox alone for INBOX_FIRST_S (a lockstep state comes sooner, and the inbox wakes its
+        waiter faster than a pipe does), then in one select on the bus's wake-up pipe and both
+        sockets: woken by what comes, never by a timer (a real-time step is 147 ms long)."""
+        deadline = time.monotonic() + max(timeout_s, 0.0)
+        state = self._next_state(min(INBOX_FIRST_S, max(timeout_s, 0.0)))
+        if state is not None:
+            return state
+        while True:
+            self.bus.drain_wakeups()  # then the inbox (sitl.bus.Bus: nothing is missed)
+            state = self._next_state(0)
+            if state is not None:
+                return state
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            try:
+                ready, _, _ = select.select(self.wait_fds, [], [], left)
+            except InterruptedError:
+                continue
+            if any(fd is not self.wait_fds[0] for fd in ready):
+                self.link.poll(snap)
 
     def _next_state(self, timeout: float) -> StateMsg | None:
         """The next state (k = the one after the last), checked; anything else is dropped and
@@ -408,9 +437,9 @@ class Vehicle:
         self.x[i], self.y[i] = self.my_x, self.my_y
         np.equal(st.reason, FLYING, out=self.es.flying)
         self.es.target_m[0], self.es.target_m[1] = st.tx_m, st.ty_m
-        true_cm = sonar_ranges_cm(self.grid, self.es, i, self.rules.beam_cos, self.rules.beam_sin)
-        ranges = [int(sonar_reading_cm(self.rules, self.seed, k, i, s, true_cm[s])) for s in range(3)]
-        snap = self.snapshot(k, ranges)
+        sensed = sense(self.grid, self.rules, self.seed, k, i, self.es, self.lat0, self.lon0, True)
+        snap = self.snapshot(k, sensed)
+        ranges = snap.ranges_cm
         ap_snap = snap if self.shim is None else self._autopilot_view(k, snap)
         t_state = time.monotonic()
         self.link.telemetry(snap, flying=True, autopilot_snap=ap_snap)
@@ -427,14 +456,12 @@ class Vehicle:
         else:
             turn = float(yaw_rate_to_turn(yaw_rate))
         # Phases 2-3.
-        fly_own(self.grid, k, i, self.es, turn)
+        # ... and the GPS fix of state k + 1, which the arbiter broadcasts to the teammates' autopilots.
+        lat, lon = fly(self.grid, self.rules, self.seed, k, i, self.es, turn, self.lat0, self.lon0)
         self.my_x, self.my_y = self.x[i], self.y[i]
         self.last_turn = turn
         if tag:
             flags |= MOVE_TAG
-        # The GPS fix of state k + 1, which the arbiter broadcasts to the teammates' autopilots.
-        fix = gps_fix_m(self.rules, self.seed, k + 1, i, self.x[i], self.y[i])
-        lat, lon = metres_to_e7(*fix, self.lat0, self.lon0)
         mv = MoveMsg(
             k,
             i,
