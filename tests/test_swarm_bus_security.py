@@ -29,6 +29,7 @@ from sitl.bus import (
     TraceRowMsg,
 )
 from sitl.credentials import Credentials, make_swarm_credentials, read_credentials_file
+from sitl.launch import RECORD_GRACE_S
 from sitl.params import FLYING, MAX_TURN_RAD
 from sitl.signal_msg import SignalMsg
 from sitl.swarm import pick_base_port
@@ -349,7 +350,10 @@ def test_credentials_are_never_on_a_command_line_in_an_environment_or_left_on_di
                 assert s not in cmdline and s not in environ, f"pid {d.name}"
         assert scanned >= 10  # the launcher, the arbiter, 4 vehicles, 4 autopilots, the ground station
         os.killpg(run.pgid, 2)
-        run.wait(timeout=30)
+        # A recorded swarm may take up to the launcher's own RECORD_GRACE_S to store its record
+        # after a Ctrl-C (about 3 s on a quiet machine; it came near 30 s at load 20, where a
+        # 30 s wait once ran out): wait past that bound, not on it.
+        run.wait(timeout=RECORD_GRACE_S + 30)
     finally:
         run.kill()
     assert not list(creds.glob("*.json"))  # the exported credentials went with the swarm
