@@ -245,6 +245,14 @@ def run(args: argparse.Namespace) -> int:
         import maps.loader  # noqa: F401
     import pymavlink.dialects.v20.common as mavdef
 
+    if world.signals:
+        # The trace rows' signal check runs a compiled kernel (sitl.signal_msg.signals_problem):
+        # loaded now, not on the first row, where its second or so of loading was a window in
+        # which a stop signal cut that row (state 0) out of the record (docs/swarm.md).
+        from sitl.signal_msg import signals_problem
+
+        signals_problem([0.0])
+
     socks, vehicles, encs, tlogs = [], [], [], []
     bus = None
     rows = FlightRows(world.signals)
@@ -282,21 +290,37 @@ def run(args: argparse.Namespace) -> int:
         last_rx = None  # the flight has begun once the first trace row or vehicle frame is in
         drain_until = None
 
+        taken: list = []  # the bus message in hand: dropped only once handled whole
+
         def take_bus(timeout: float = 0.0) -> None:
-            nonlocal final, drain_until, announcer, last_rx
-            item = bus.get(timeout)
-            while item is not None:
-                k, payload = item
-                if k.endswith("/trace"):
-                    row = TraceRowMsg.unpack(payload)
-                    if row is not None and row.check(args.count, world.signals) is None:
-                        rows.add(row)
-                        announcer = None  # the run has started
-                        last_rx = time.monotonic()
-                elif k.endswith("/final") and final is None:
-                    final = unpack_final(payload)
-                    drain_until = time.monotonic() + DRAIN_S
+            """Handle what the bus has delivered. A stop signal (``Stopped``, KeyboardInterrupt) can
+            land while a message is handled: it stays in ``taken`` and the drain after the signal
+            handles it first, so no trace row taken from the inbox is lost."""
+            if not taken:
+                item = bus.get(timeout)
+                if item is None:
+                    return
+                taken.append(item)
+            while taken:
+                take(*taken[0])
+                taken.clear()
                 item = bus.get(0)
+                if item is not None:
+                    taken.append(item)
+
+        def take(k: str, payload: bytes) -> None:
+            nonlocal final, drain_until, announcer, last_rx
+            # Handling a message twice (a stop signal between its end and its drop) changes nothing:
+            # a row rewrites its own state, and only the first final message is kept.
+            if k.endswith("/trace"):
+                row = TraceRowMsg.unpack(payload)
+                if row is not None and row.check(args.count, world.signals) is None:
+                    rows.add(row)
+                    announcer = None  # the run has started
+                    last_rx = time.monotonic()
+            elif k.endswith("/final") and final is None:
+                final = unpack_final(payload)
+                drain_until = time.monotonic() + DRAIN_S
 
         try:
             while True:

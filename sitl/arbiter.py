@@ -375,11 +375,6 @@ class Arbiter:
         try:
             with signals_deferred():
                 self.record_state()
-                # Twice: the first put on the trace key after the barrier has been seen lost at the
-                # ground station (zenoh 1.10.2, closed bus, signals on: its rebuilt record then
-                # lacked state 0; tests/test_swarm_lifecycle.py), the second arrives; the same row
-                # twice changes nothing in a recorder.
-                self.publish_trace_row()
                 self.publish_trace_row()
             while True:
                 if self.args.realtime:

@@ -73,6 +73,7 @@ from sitl.mavlink_io import (
 )
 from sitl.proc import Stopped, UsageError, run_main
 from sitl.scenario_args import add_scenario_args, scenario_with_genome
+from sitl.signal_msg import SIGNAL_WAIT_S
 
 
 class LaunchFailed(Exception):
@@ -277,6 +278,13 @@ def cmd_up(args: argparse.Namespace) -> int:
             f"need --lost-timeout > --command-timeout > 0 (a vehicle whose autopilot is silent must "
             f"engage its failsafe before it is taken for lost), got {args.lost_timeout:g} and "
             f"{args.command_timeout:g}"
+        )
+    if sc.world.signals and not args.command_timeout > SIGNAL_WAIT_S:
+        # A teammate waits SIGNAL_WAIT_S once for a dead autopilot's signal (docs/signals.md
+        # "Faults"): a failsafe that engages within that wait would ground the living ones too.
+        raise UsageError(
+            f"with --signals {sc.world.signals}, --command-timeout must exceed the teammates' "
+            f"{SIGNAL_WAIT_S:g} s wait for a silent autopilot's signal, got {args.command_timeout:g}"
         )
     if args.signing_key:
         try:

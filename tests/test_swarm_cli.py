@@ -215,3 +215,40 @@ def test_autopilot_never_imports_the_world_model():
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split("\n")[:2] == ["", ""], f"autopilot imports the world model or evolve: {r.stdout}"
+
+
+@pytest.mark.parametrize("timeout_s", ["1", "0.5"])
+def test_mav_swarm_up_with_signals_refuses_a_command_timeout_within_the_signal_wait(timeout_s, tmp_path):
+    """docs/signals.md "Faults": the teammates' one wait for a silent autopilot's signal
+    (``SIGNAL_WAIT_S``) must stay below the failsafe's ``--command-timeout``."""
+    from sitl.signal_msg import SIGNAL_WAIT_S
+    from tests.conftest import with_signal
+
+    assert float(timeout_s) <= SIGNAL_WAIT_S
+    sig = save_test_genome(
+        tmp_path / "sig.npz", with_signal(homing_genome(False), False, 5), False, signals=1
+    )
+    up = ["up", "--genome", str(sig), "--base-port", "0", "--record", str(tmp_path / "rec")]
+    r = _run("sitl.swarm", up + ["--command-timeout", timeout_s])
+    _assert_clean_error(
+        r, "mav-swarm: error:", "--signals 1", "--command-timeout", f"got {float(timeout_s):g}"
+    )
+    assert not (tmp_path / "rec" / "outcome.json").exists()
+
+
+def test_mav_swarm_up_signal_wait_check_passes_above_it_and_without_signals(genomes, tmp_path):
+    """Just above the signal wait, or without signals, the check lets a short --command-timeout
+    through: the next check (an empty signing key) is the one that refuses."""
+    from tests.conftest import with_signal
+
+    (tmp_path / "empty.key").write_bytes(b"")
+    sig = save_test_genome(
+        tmp_path / "sig.npz", with_signal(homing_genome(False), False, 5), False, signals=1
+    )
+    for genome, timeout_s in ((sig, "1.5"), (genomes["ind"], "0.5")):
+        r = _run(
+            "sitl.swarm",
+            ["up", "--genome", str(genome), "--base-port", "0", "--command-timeout", timeout_s]
+            + ["--lost-timeout", "5", "--signing-key", str(tmp_path / "empty.key")],
+        )
+        _assert_clean_error(r, "mav-swarm: error:", "--signing-key")
