@@ -173,6 +173,33 @@ class FlightRows:
         return out
 
 
+class BusDrain:
+    """Hands what a ``sitl.bus.Bus`` delivered to ``handle(key, payload)``, each message once
+    handled whole. A stop signal (``Stopped``, KeyboardInterrupt) can land while a message is
+    handled (a trace row's first check once took a second, loading its kernel): the message then
+    stays in hand and the next call, the drain after the signal, handles it first, so no trace row
+    taken from the inbox is lost. ``handle`` must take a message twice as once (a signal can land
+    after it is done, before the message is let go)."""
+
+    def __init__(self, bus, handle) -> None:  # noqa: ANN001 - a Bus and a callable
+        self.bus = bus
+        self.handle = handle
+        self.taken: list = []  # the message in hand
+
+    def __call__(self, timeout: float = 0.0) -> None:
+        if not self.taken:
+            item = self.bus.get(timeout)
+            if item is None:
+                return
+            self.taken.append(item)
+        while self.taken:
+            self.handle(*self.taken[0])
+            self.taken.clear()
+            item = self.bus.get(0)
+            if item is not None:
+                self.taken.append(item)
+
+
 def _install_signal_handlers() -> None:
     """Ctrl-C raises KeyboardInterrupt even if this process was started with SIGINT ignored;
     SIGTERM (the launcher stopping it, or its parent-death signal) raises ``Stopped``; only the
@@ -290,24 +317,6 @@ def run(args: argparse.Namespace) -> int:
         last_rx = None  # the flight has begun once the first trace row or vehicle frame is in
         drain_until = None
 
-        taken: list = []  # the bus message in hand: dropped only once handled whole
-
-        def take_bus(timeout: float = 0.0) -> None:
-            """Handle what the bus has delivered. A stop signal (``Stopped``, KeyboardInterrupt) can
-            land while a message is handled: it stays in ``taken`` and the drain after the signal
-            handles it first, so no trace row taken from the inbox is lost."""
-            if not taken:
-                item = bus.get(timeout)
-                if item is None:
-                    return
-                taken.append(item)
-            while taken:
-                take(*taken[0])
-                taken.clear()
-                item = bus.get(0)
-                if item is not None:
-                    taken.append(item)
-
         def take(k: str, payload: bytes) -> None:
             nonlocal final, drain_until, announcer, last_rx
             # Handling a message twice (a stop signal between its end and its drop) changes nothing:
@@ -321,6 +330,8 @@ def run(args: argparse.Namespace) -> int:
             elif k.endswith("/final") and final is None:
                 final = unpack_final(payload)
                 drain_until = time.monotonic() + DRAIN_S
+
+        take_bus = BusDrain(bus, take)
 
         try:
             while True:

@@ -282,3 +282,42 @@ def test_trace_rows_carry_the_signals_into_a_rebuilt_recording(tmp_path):
     assert (
         TraceRowMsg.unpack(plain.pack()).n_signals == 0 and TraceRowMsg.unpack(plain.pack()).check(4) is None
     )
+
+
+def test_ground_station_keeps_the_trace_row_a_stop_signal_landed_in():
+    """The first trace row after the barrier (state 0) was lost when the swarm's SIGTERM landed
+    while ``mav-gs fly`` handled it (its first signal check loaded a kernel for a second): the row
+    was out of the inbox and never recorded, so a record rebuilt from the rows lacked state 0. A
+    message taken from the bus is now handled again by the drain after the signal."""
+    import queue
+
+    from ground_station.fly_cmd import BusDrain
+    from sitl.proc import Stopped
+
+    class FakeBus:
+        def __init__(self, items):
+            self.inbox = queue.SimpleQueue()
+            for it in items:
+                self.inbox.put(it)
+
+        def get(self, timeout):
+            try:
+                return self.inbox.get_nowait()
+            except queue.Empty:
+                return None
+
+    got, stops = [], ["SIGTERM"]
+
+    def handle(key, payload):
+        if payload == b"0" and stops:  # the signal lands while state 0 is being checked
+            raise Stopped(stops.pop())
+        got.append(payload)
+
+    drain = BusDrain(FakeBus([("p/trace", b"%d" % k) for k in range(3)]), handle)
+    with pytest.raises(Stopped):
+        drain()
+    assert got == []
+    drain(1.0)  # the drain after the signal (mav-gs fly: its wait for the final message)
+    assert got == [b"0", b"1", b"2"]
+    drain()
+    assert got == [b"0", b"1", b"2"]  # nothing twice once handled
