@@ -63,7 +63,7 @@ from pathlib import Path
 
 from sitl.forkserver import ForkServerError
 from sitl.hosts_file import host_bundles, load_hosts, read_bundle
-from sitl.launch import add_flight_args, check_flight_args, clock_args, signing_args
+from sitl.launch import add_flight_args, check_flight_args, check_signal_wait, clock_args, signing_args
 from sitl.proc import Stopped, UsageError
 
 LINK_CONNECT_TIMEOUT_S = 120.0  # the arbiter host may be started after this one
@@ -220,6 +220,7 @@ def cmd_host(args: argparse.Namespace) -> int:
         args, gf.scenario, source=args.genome, tag_trigger=gf.tag_trigger, cooperative=gf.cooperative
     )
     sc = gsc.scenario
+    check_signal_wait(args, sc.world.signals)
     flown = sc.world.replace(team_size=count).to_record()
     others = [h for h in plan.hosts if not h.arbiter]
     bundle = None

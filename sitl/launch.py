@@ -29,6 +29,7 @@ from sitl.mavlink_io import (
     zenoh_port_for,
 )
 from sitl.proc import UsageError, child_preexec
+from sitl.signal_msg import SIGNAL_WAIT_S
 
 STOP_GRACE_S = 3.0
 RECORD_GRACE_S = 30.0  # the target process and the ground station store what they have
@@ -133,6 +134,17 @@ def check_flight_args(args: argparse.Namespace) -> str | None:
     except ValueError as exc:
         raise UsageError(f"--gcs: {exc}") from None
     return f"{host}:{port}"
+
+
+def check_signal_wait(args: argparse.Namespace, signals: int) -> None:
+    """With signals on, --command-timeout must exceed ``SIGNAL_WAIT_S``: a teammate waits that
+    long once for a dead autopilot's signal (docs/signals.md "Faults"), and a failsafe that
+    engaged within that wait would ground the living MAVs too."""
+    if signals and not args.command_timeout > SIGNAL_WAIT_S:
+        raise UsageError(
+            f"with --signals {signals}, --command-timeout must exceed the teammates' "
+            f"{SIGNAL_WAIT_S:g} s wait for a silent autopilot's signal, got {args.command_timeout:g}"
+        )
 
 
 def clock_args(args: argparse.Namespace) -> list[str]:

@@ -60,6 +60,7 @@ from sitl.launch import (  # noqa: F401 - re-exported: the launcher's parts, sha
     add_flight_args,
     autopilot_args,
     check_flight_args,
+    check_signal_wait,
     clock_args,
     pick_base_port,
     ports_taken,
@@ -211,6 +212,7 @@ def cmd_up(args: argparse.Namespace) -> int:
             f"{sc.world.signals} asks for another controller"
         )
     team_warnings = _team_size(args, gf.scenario, sc.world.team_size)
+    check_signal_wait(args, sc.world.signals)
     base = args.base_port if args.base_port else pick_base_port(args.count)
     busy = ports_taken(base, args.count, gs=bool(args.record))
     if busy:
