@@ -58,24 +58,46 @@ def child_preexec() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
 @contextlib.contextmanager
 def signals_deferred() -> Iterator[None]:
     """SIGINT, SIGTERM and SIGHUP held back inside the block and delivered at its end: a step
     that has begun to change the state finishes, so what an interrupted run records is a state
-    it really reached."""
-    held = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    it really reached. Main thread only (as ``signal.signal``).
+
+    Held by their Python handlers, not by the signal mask: a process with more than one thread
+    (numpy's OpenBLAS thread, zenoh's runtime) has the kernel deliver a blocked signal to another
+    thread, and CPython then runs the handler in the main thread all the same. Inside the block
+    each stop signal's handler only notes the first signal that came (an ignored signal stays
+    ignored); at its end the handlers are put back and that signal is raised again, so whatever
+    handler the program has, or the default action, takes it then."""
+    came: list[int] = []
+
+    def note(signum, frame):
+        if not came:
+            came.append(signum)
+
+    # None: a handler set outside Python, left alone.
+    old = {sig: h for sig in _STOP_SIGNALS if (h := signal.getsignal(sig)) is not None}
+    for sig, handler in old.items():
+        if handler is not signal.SIG_IGN:
+            signal.signal(sig, note)
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        if came:
+            signal.raise_signal(came[0])
 
 
 def ignore_stop_signals() -> None:
     """From now on SIGINT, SIGTERM and SIGHUP change nothing: an interrupted program is writing
     its record of what it did and must not be cut off half-way by a second Ctrl-C or its
     launcher's SIGTERM (the launcher's SIGKILL after its grace period still ends it)."""
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+    for sig in _STOP_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
 
 
