@@ -131,8 +131,8 @@ def register(sub) -> None:
         description=__doc__,
         formatter_class=FORMATTER,
         epilog=examples(
-            "mav-gs map generate --seed 101 --count 4 --out unseen   # cities no shipped experiment trains on",
-            "mav-gs transfer runs/maps-fixed-s0 --maps oldtown unseen/city-101.geojson --out transfer",
+            "mav-gs transfer runs/maps-fixed-s0 --maps oldtown unseen/city-101.geojson --out transfer"
+            "   # unseen/: mav-gs map generate --seed 101 --count 4 --out unseen",
             "mav-gs transfer results/beyond/maps-fixed --maps downtown oldtown --episodes 200 --out t",
             "mav-gs transfer results/short/prelim-downtown --maps downtown --set gps_noise_m=2.1 --out noisy",
             "mav-gs transfer --out transfer --render-only   # the note from the JSON",
