@@ -58,7 +58,11 @@ def the_two_worlds(base: Path, variant: Path) -> tuple[dict, dict]:
         )
     if not differ:
         raise SystemExit(f"evolved_impaired: {cv} sets no impairment that {cb} does not")
-    return {k: wb.get(k, 0) for k in differ}, {k: wv[k] for k in differ}
+    from sitl.settings import WorldSettings
+
+    default = WorldSettings()  # config.toml leaves a key at its default out
+    base = {k: wb.get(k, getattr(default, k)) for k in differ}
+    return base, {k: wv.get(k, getattr(default, k)) for k in differ}
 
 
 def fly(results: Path, exp: str, world: str, overrides: dict, out: Path, episodes: int) -> None:
