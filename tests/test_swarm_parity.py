@@ -13,6 +13,8 @@ they sense; the evader's clearance from walls (``--evader-clearance-m``), which 
 applies when it moves the target; one signal channel heard within 80 m (``autopilot.signals``),
 which the autopilots carry over the bus and the arbiter records (its trace.npz and flight.rrd
 hold what the batch world's MAVs sent), with the feed-forward and the Elman controller.
+Sensor and link impairments (``sitl.sensors``, ``sitl.link_loss``): each kind on its own in
+cooperative mode, and all at once with a fixed target and with the evader.
 Plus genomes of a small evolution made by the test on the downtown map, where the sonar sees
 buildings: a capture with a fixed target, and an evader episode with a building death and tags."""
 
@@ -58,6 +60,12 @@ CASES = {
     "evader": (False, 3.0, 0.5, 1, 1, None),
     "cooperative": (True, None, 0.0, 0, 0, (W / 2 - 30.0, H / 2 + 15.0)),
 }
+SENSOR_IMPAIRMENTS = dict(
+    gps_noise_m=2.0, gps_quantum_m=0.5, compass_noise_deg=3.0, sonar_noise_cm=40.0, sonar_dropout_p=0.1
+)
+LINK_IMPAIRMENTS = dict(
+    sensor_link_loss_p=0.3, sensor_link_delay_steps=1, command_link_loss_p=0.3, command_link_delay_steps=2
+)
 
 
 def _scenario_args(coop, divisor, seed, target_at, map_name="plain", beam=0.0, clearance=0.0, impair=None):
@@ -155,9 +163,7 @@ def test_lockstep_swarm_equals_batch_sensor_impairments(tmp_path):
     which the impairments change."""
     coop, divisor, noise, gseed, seed, target_at = CASES["cooperative"]
     genome = homing_genome(coop, noise=noise, seed=gseed, diagonal_m=PLAIN.diagonal_m)
-    impair = dict(
-        gps_noise_m=2.0, gps_quantum_m=0.5, compass_noise_deg=3.0, sonar_noise_cm=40.0, sonar_dropout_p=0.1
-    )
+    impair = SENSOR_IMPAIRMENTS
     exact, _ = batch_reference(
         PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor, target_xy=target_at
     )
@@ -175,9 +181,7 @@ def test_lockstep_swarm_equals_batch_link_impairments(tmp_path):
     which the impairments change."""
     coop, divisor, noise, gseed, seed, target_at = CASES["cooperative"]
     genome = homing_genome(coop, noise=noise, seed=gseed, diagonal_m=PLAIN.diagonal_m)
-    impair = dict(
-        sensor_link_loss_p=0.3, sensor_link_delay_steps=1, command_link_loss_p=0.3, command_link_delay_steps=2
-    )
+    impair = LINK_IMPAIRMENTS
     exact, _ = batch_reference(
         PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor, target_xy=target_at
     )
@@ -186,6 +190,24 @@ def test_lockstep_swarm_equals_batch_link_impairments(tmp_path):
     )
     assert exact["target"]["state"] == "captured" and lossy["target"]["state"] == "untagged"
     assert {"collision", "tag"} <= _reasons(lossy)
+    _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path, impair=impair)
+
+
+@pytest.mark.parametrize("case", ["fixed", "evader"])
+def test_lockstep_swarm_equals_batch_every_impairment(case, tmp_path):
+    """Every sensor and link impairment on at once, with a fixed target and with the evader (the
+    two tests above show each kind in cooperative mode): the episode ends exactly as in the batch
+    world, where the impairments turn a capture into four tags that miss."""
+    coop, divisor, noise, gseed, seed, target_at = CASES[case]
+    genome = homing_genome(coop, noise=noise, seed=gseed, diagonal_m=PLAIN.diagonal_m)
+    impair = {**SENSOR_IMPAIRMENTS, **LINK_IMPAIRMENTS}
+    exact, _ = batch_reference(
+        PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor, target_xy=target_at
+    )
+    impaired, _ = batch_reference(
+        PLAIN, genome, seed=seed, cooperative=coop, evader_divisor=divisor, target_xy=target_at, **impair
+    )
+    assert exact["target"]["state"] == "captured" and impaired["target"]["state"] == "untagged"
     _check_parity(PLAIN, genome, coop, divisor, seed, target_at, tmp_path, impair=impair)
 
 
