@@ -35,7 +35,8 @@ from autopilot.network import TAG_TRIGGERS, decide, tag_fires
 from autopilot.signals import heard_signals
 from maps.loader import load_map
 from maps.wire import cdeg_to_heading, e7_to_metres, signal_roundtrip, turn_to_yaw_rate
-from sitl.bus import BroadcastMsg, Bus, ReadyAnnouncer
+from sitl.bus import Bus, ReadyAnnouncer
+from sitl.bus_messages import BroadcastMsg
 from sitl.credentials import read_secrets_fd
 from sitl.mavlink_io import (
     DEFAULT_BASE_PORT,

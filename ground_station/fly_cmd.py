@@ -9,7 +9,7 @@ prints the outcome and stops. Started after the swarm, it records the rest of th
 
 Interrupted (Ctrl-C, SIGTERM, or its launcher gone) it still writes the record: the target
 process's own interrupted outcome if it comes within a moment, else one built from the per-step
-trace rows it has received (``sitl.bus.TraceRowMsg``), with ``"interrupted": {"step": k, "by":
+trace rows it has received (``sitl.bus_messages.TraceRowMsg``), with ``"interrupted": {"step": k, "by":
 ...}`` and flight.rrd up to that state (with signals, the signals the rows carry, logged as from
 the target process's trace); it exits 130 (SIGINT) or 143. The target process's outcome
 carries the scenario flown; a record built from the trace rows takes it from the scenario flags
@@ -211,7 +211,8 @@ def _install_signal_handlers() -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ground_station.tlog import TlogWriter
-    from sitl.bus import Bus, ReadyAnnouncer, TraceRowMsg, unpack_final
+    from sitl.bus import Bus, ReadyAnnouncer
+    from sitl.bus_messages import TraceRowMsg, unpack_final
     from sitl.credentials import read_credentials_file, read_secrets_fd
     from sitl.mavlink_io import (
         DEFAULT_BASE_PORT,

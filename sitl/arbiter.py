@@ -27,7 +27,7 @@ another through the router, not through it), it only records each step's values 
 Before it publishes step k's row it waits for the step-k signal of every vehicle that moved in it
 (``SIGNAL_WAIT_S`` at most, once per autopilot: a dead autopilot's signal reads 0).
 
-After each step it publishes the step's trace row (``sitl.bus.TraceRowMsg``) for a recorder. At
+After each step it publishes the step's trace row (``sitl.bus_messages.TraceRowMsg``) for a recorder. At
 the end it writes the outcome (``sitl.outcome.outcome_dict`` with ``lost`` end reasons and
 ``late_steps``) and the per-step trace (.npz, the fields of ``evolve.evaluator.Trace`` for one
 episode) where asked, and publishes both on ``<prefix>/final`` for a ground station. Interrupted
@@ -51,12 +51,12 @@ from maps.files import atomic_write_bytes
 from maps.wire import metres_to_e7
 from sitl.arbiter_cli import build_parser
 from sitl.arbiter_ready import wait_ready
-from sitl.bus import (
+from sitl.bus import Bus
+from sitl.bus_messages import (
     MOVE_FAILSAFE,
     MOVE_LATE,
     MOVE_TAG,
     BroadcastMsg,
-    Bus,
     MoveMsg,
     StateMsg,
     TraceRowMsg,
@@ -150,7 +150,7 @@ class Arbiter:
         self.failsafe: dict[int, int] = {}
         self.lost: dict[int, int] = {}
         self.k = 0
-        self.refused = 0  # bus messages dropped by their checks (sitl.bus ... check)
+        self.refused = 0  # bus messages dropped by their checks (sitl.bus_messages ... check)
         port = args.zenoh_port or zenoh_port_for(args.base_port)
         creds = read_secrets_fd(args.secrets_fd) if args.secrets_fd is not None else None
         self.bus = Bus.open_router(port, args.prefix, creds, n, listen=("127.0.0.1", *args.listen))

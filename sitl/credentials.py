@@ -5,7 +5,7 @@ outlives the moment it is needed.
 Threat model: another process on this machine that does not hold the swarm's credentials (here
 everything runs as root, so file modes alone protect nothing). With them it is a member; without
 them the zenoh router refuses its session (user/password authentication), the router's access
-control lets each member publish and subscribe only its role's keys (``sitl.bus.swarm_acl``),
+control lets each member publish and subscribe only its role's keys (``sitl.bus_config.swarm_acl``),
 every bus message carries an HMAC under the swarm's bus key (``sitl.bus.Bus``) and the link
 between each vehicle and its autopilot is MAVLink 2 signed with a key of its own.
 

@@ -34,7 +34,7 @@ credentials. That host's launcher reads it (``--credentials FILE``; copy it ther
 you trust) and refuses a scenario other than the arbiter host's. Authenticated: the link between
 the routers (zenoh user/password: the arbiter's router admits only the link users it made, and its
 access control grants each link only the keys of the members behind it); each member's session
-with its host's router (user/password and the access control per role of ``sitl.bus.swarm_acl``);
+with its host's router (user/password and the access control per role of ``sitl.bus_config.swarm_acl``);
 a host router admits data from the arbiter's router by its zenoh id; every bus message carries the
 swarm's HMAC. Not encrypted: the link is plain TCP (zenoh TLS is not configured here).
 
@@ -76,7 +76,8 @@ def open_host_router(bundle: dict, zport: int, upstream: str | None = None):
     router as "ADDR:PORT" (default: the bundle's arbiter address, port ``zport``)."""
     import zenoh
 
-    from sitl.bus import BusError, link_grants, router_config, swarm_acl
+    from sitl.bus import BusError
+    from sitl.bus_config import link_grants, router_config, swarm_acl
 
     prefix, count = bundle["swarm"]["prefix"], bundle["swarm"]["count"]
     mine = sorted({m.instance for m in bundle["members"].values()})

@@ -1,7 +1,7 @@
 """The signal message of the swarm's bus: what autopilot i sent its teammates at step k.
 
-Key ``<prefix>/signal/<i>`` (``sitl.bus.Keys.signal``): autopilot i publishes there, and only
-there (the bus's access control, ``sitl.bus.swarm_acl``); every autopilot subscribes to
+Key ``<prefix>/signal/<i>`` (``sitl.bus_config.Keys.signal``): autopilot i publishes there, and only
+there (the bus's access control, ``sitl.bus_config.swarm_acl``); every autopilot subscribes to
 ``<prefix>/signal/*``. The arbiter never relays it: the autopilots hear one another directly
 through the router, as the signal rule of the world model says (``autopilot.signals``,
 ``docs/MODEL.md`` "Signals"): what MAV i sends at step k its teammates hear at step k + 1.
@@ -38,7 +38,7 @@ SIGNAL_WAIT_S = 1.0
 def signals_problem(values) -> str | None:  # noqa: ANN001 - an array of any shape
     """What is wrong with ``values`` as signals that crossed the wire, or None: each must be
     finite, in [0, 1] and one of the byte's levels (what the batch world could have sent). The
-    check of the signal message and of the trace row's signal field (``sitl.bus.TraceRowMsg``)."""
+    check of the signal message and of the trace row's signal field (``sitl.bus_messages.TraceRowMsg``)."""
     for v in np.asarray(values, np.float64).ravel():
         if not (math.isfinite(v) and 0.0 <= v <= 1.0):
             return "a signal is not finite or outside [0, 1]"

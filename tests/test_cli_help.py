@@ -32,7 +32,7 @@ def _swarm() -> argparse.ArgumentParser:
 
 
 def _sitl() -> argparse.ArgumentParser:
-    from sitl.vehicle import build_parser
+    from sitl.vehicle_cli import build_parser
 
     return build_parser()
 

@@ -208,9 +208,9 @@ def test_signal_message_checks():
 
 
 def _rows_of(tr, upto: int, n_sig: int):
-    """The trace rows (``sitl.bus.TraceRowMsg``) of states 0 .. ``upto`` of a batch trace, as the
+    """The trace rows (``sitl.bus_messages.TraceRowMsg``) of states 0 .. ``upto`` of a batch trace, as the
     arbiter publishes them (row k: state k and what step k - 1 sensed, decided and sent)."""
-    from sitl.bus import TraceRowMsg
+    from sitl.bus_messages import TraceRowMsg
 
     n = tr.reason.shape[2]
     for k in range(upto + 1):
@@ -239,13 +239,13 @@ def _rows_of(tr, upto: int, n_sig: int):
 
 
 def test_trace_rows_carry_the_signals_into_a_rebuilt_recording(tmp_path):
-    """A trace row (``sitl.bus.TraceRowMsg``) with signals carries what each MAV sent at step
+    """A trace row (``sitl.bus_messages.TraceRowMsg``) with signals carries what each MAV sent at step
     k - 1 and passes its checks; the ground station's record of an interrupted flight, rebuilt
     from the rows (``ground_station.fly_cmd.FlightRows``), plots the signals the MAVs sent, under
     the entity paths of the arbiter's own recording. Without signals a row's bytes are those of a
     row before signals. The swarm's own case: ``tests/test_swarm_lifecycle.py``."""
     from ground_station.fly_cmd import FlightRows, _write_records_from_rows
-    from sitl.bus import TraceRowMsg
+    from sitl.bus_messages import TraceRowMsg
     from tests.conftest import batch_reference, homing_genome, with_signal
     from tests.test_recording import Rrd
 

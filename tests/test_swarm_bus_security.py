@@ -1,8 +1,8 @@
-"""The swarm's zenoh bus is closed (``sitl.bus``, ``sitl.credentials``): a session without the
-swarm's credentials, or with the previous swarm's, is refused; a member can publish only its own
-keys and read only its role's; every message is authenticated and checked, so an insider sending
-garbage, NaN or wrong steps changes nothing; the credentials never appear on a command line, in
-an environment or in a file that outlives the swarm.
+"""The swarm's zenoh bus is closed (``sitl.bus``, ``sitl.bus_config``, ``sitl.credentials``): a session
+without the swarm's credentials, or with the previous swarm's, is refused; a member can publish only
+its own keys and read only its role's; every message is authenticated and checked, so an insider
+sending garbage, NaN or wrong steps changes nothing; the credentials never appear on a command line,
+in an environment or in a file that outlives the swarm.
 
 The flights are lockstep and compared with the batch evaluator: a forged message that got through
 would change the outcome."""
@@ -20,14 +20,8 @@ import numpy as np
 import pytest
 
 from maps.loader import load_map
-from sitl.bus import (
-    BroadcastMsg,
-    Bus,
-    BusError,
-    MoveMsg,
-    StateMsg,
-    TraceRowMsg,
-)
+from sitl.bus import Bus, BusError
+from sitl.bus_messages import BroadcastMsg, MoveMsg, StateMsg, TraceRowMsg
 from sitl.credentials import Credentials, make_swarm_credentials, read_credentials_file
 from sitl.launch import RECORD_GRACE_S
 from sitl.params import FLYING, MAX_TURN_RAD
@@ -440,7 +434,7 @@ def test_message_checks_name_what_is_wrong():
 
 
 def test_message_checks_refuse_what_numpy_refuses():
-    """The checks' builtin form (``sitl.bus._out_of``: sum, min, max) refuses exactly the arrays
+    """The checks' builtin form (``sitl.bus_messages._out_of``: sum, min, max) refuses exactly the arrays
     that a test of every value with numpy refuses: NaN or an infinity anywhere, first or last
     (where min and max alone would be fooled by NaN), a value just out of range, none in range."""
     n, big = 5, 1e7

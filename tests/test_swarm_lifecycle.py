@@ -275,7 +275,7 @@ def test_children_start_with_sigint_at_its_default(long_genome, tmp_path):
 
 
 def test_dead_target_process_leaves_the_signals_it_published(tmp_path):
-    """With signals, the trace rows carry what each MAV sent (``sitl.bus.TraceRowMsg``): a
+    """With signals, the trace rows carry what each MAV sent (``sitl.bus_messages.TraceRowMsg``): a
     lockstep flight (so the batch world's, step for step) whose target process is killed mid-flight
     leaves, rebuilt by the ground station from the rows, a flight.rrd whose ``signals/mav<i>/c0``
     are the signals the batch world's MAVs sent at every step the record covers (MAV 1 ends at step
