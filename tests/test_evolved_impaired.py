@@ -36,7 +36,9 @@ TINY = dict(population=20, parents=4, copies=5, tests=2, generations=2)
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("evolved_impaired", REPO / "scripts" / "evolved_impaired.py")
+    spec = importlib.util.spec_from_file_location(
+        "evolved_impaired", REPO / "scripts" / "evolved_impaired.py"
+    )
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -52,8 +54,16 @@ def made(tmp_path_factory) -> tuple[Path, Path, dict]:
             run = results / name / f"s{seed}"
             Trainer(with_overrides(load_experiment(name), **TINY), seed, run, handle_sigint=False).run()
             # A team that captures, so that the two worlds can differ: a hand-built homing net.
-            save_test_genome(run / rd.BEST_FILE, homing_genome(False, noise=0.2 * (seed + 2 * (name == VARIANT)), seed=seed,
-                             diagonal_m=DOWNTOWN.diagonal_m), cooperative=False)
+            save_test_genome(
+                run / rd.BEST_FILE,
+                homing_genome(
+                    False,
+                    noise=0.2 * (seed + 2 * (name == VARIANT)),
+                    seed=seed,
+                    diagonal_m=DOWNTOWN.diagonal_m,
+                ),
+                cooperative=False,
+            )
     out = root / "out"
     argv = ["--out", str(out), "--results", str(results), "--experiments", EXP, "--episodes", str(EPISODES)]
     assert _script().main(argv) == 0
@@ -73,8 +83,15 @@ def test_the_impaired_world_is_where_the_variant_differs(made):
     _, _, data = made
     base, variant = load_experiment(EXP).world, load_experiment(VARIANT).world
     e = data["experiments"][EXP]
-    keys = {"gps_noise_m", "gps_quantum_m", "compass_noise_deg", "sonar_noise_cm", "sonar_dropout_p",
-            "sensor_link_loss_p", "command_link_loss_p"}
+    keys = {
+        "gps_noise_m",
+        "gps_quantum_m",
+        "compass_noise_deg",
+        "sonar_noise_cm",
+        "sonar_dropout_p",
+        "sensor_link_loss_p",
+        "command_link_loss_p",
+    }
     assert set(e["impaired_world"]) == keys
     assert e["impaired_world"] == {k: getattr(variant, k) for k in keys}
     assert e["noiseless_world"] == {k: getattr(base, k) for k in keys}
@@ -106,7 +123,10 @@ def test_render_only_rebuilds_the_same_table(made, tmp_path):
     copy = tmp_path / "out"
     shutil.copytree(out, copy)
     (copy / "EVOLVED-IMPAIRED.md").unlink()
-    assert _script().main(["--out", str(copy), "--results", str(results), "--experiments", EXP, "--render-only"]) == 0
+    assert (
+        _script().main(["--out", str(copy), "--results", str(results), "--experiments", EXP, "--render-only"])
+        == 0
+    )
     md = (copy / "EVOLVED-IMPAIRED.md").read_text()
     assert md == (out / "EVOLVED-IMPAIRED.md").read_text()
     assert "| with impairments (`prelim-downtown-impaired`) | 2 |" in md
@@ -123,6 +143,8 @@ def test_a_variant_differing_in_another_key_is_refused_naming_its_config(made, t
     text = config.read_text()
     assert 'map = "downtown"' in text
     config.write_text(text.replace('map = "downtown"', 'map = "plain"'))
-    with pytest.raises(SystemExit, match=r"s0/config.toml and .* differ in \[world\] map: not impairment keys"):
+    with pytest.raises(
+        SystemExit, match=r"s0/config.toml and .* differ in \[world\] map: not impairment keys"
+    ):
         _script().main(["--out", str(tmp_path / "o"), "--results", str(bad), "--experiments", EXP])
     assert not (tmp_path / "o").exists()
