@@ -219,11 +219,11 @@ def bench_realtime(a) -> None:
     }
     for n in [int(v) for v in a.sizes.split(",")]:
         # The best of a fixed random batch (fewer for large teams: the batch world flies them all).
-        genome, _, flown = busy_genome("downtown", n, a.steps, batch=min(2000, 64000 // n))
+        genome, _, flown = busy_genome(a.map, n, a.steps, batch=min(2000, 64000 // n))
         with tempfile.TemporaryDirectory() as tmp:
             g = save_genome(
                 Path(tmp) / "g.npz",
-                GenomeFile(genome=genome, layout=BatchEvaluator(load_map("downtown")).layout),
+                GenomeFile(genome=genome, layout=BatchEvaluator(load_map(a.map)).layout),
             )
             for mode in modes[a.fork_server]:
                 r = run_swarm(
@@ -233,7 +233,7 @@ def bench_realtime(a) -> None:
                         "--genome",
                         str(g),
                         "--map",
-                        "downtown",
+                        a.map,
                         "--seed",
                         "0",
                         "--realtime",
@@ -253,6 +253,8 @@ def bench_realtime(a) -> None:
                 r.update(
                     kind="realtime",
                     mavs=n,
+                    map=a.map,
+                    flown_pct=round(100.0 * flown / a.steps, 1),
                     fork_server=mode == "--fork-server",
                     speedup_asked=a.speedup,
                     mean_steps_flown_per_mav=round(flown, 1),
@@ -342,6 +344,12 @@ def main() -> int:
     rt.add_argument("--sizes", default="8,16,32")
     rt.add_argument("--steps", type=int, default=200)
     rt.add_argument("--speedup", type=float, default=1.0)
+    rt.add_argument(
+        "--map",
+        default="downtown",
+        help="downtown (default) or plain: on plain (no buildings) the team of each size flies "
+        "most of its MAV-steps (flown_pct), on downtown its MAVs that start among the buildings crash",
+    )
     rt.add_argument(
         "--fork-server",
         choices=("both", "on", "off"),

@@ -9,6 +9,7 @@ dies, from the moment they are forked (``child_preexec``), not only once their i
 
 from __future__ import annotations
 
+import _signal
 import contextlib
 import ctypes
 import os
@@ -59,6 +60,7 @@ def child_preexec() -> None:
 
 
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+_STOP_SIGNAL_NUMBERS = tuple(int(s) for s in _STOP_SIGNALS)
 
 
 @contextlib.contextmanager
@@ -79,18 +81,20 @@ def signals_deferred() -> Iterator[None]:
         if not came:
             came.append(signum)
 
+    # The C module's calls, not ``signal``'s wrappers: the same handlers, without converting
+    # each number and handler to an enum and back, which cost the arbiter about 60 us a step.
     # None: a handler set outside Python, left alone.
-    old = {sig: h for sig in _STOP_SIGNALS if (h := signal.getsignal(sig)) is not None}
+    old = {sig: h for sig in _STOP_SIGNAL_NUMBERS if (h := _signal.getsignal(sig)) is not None}
     for sig, handler in old.items():
-        if handler is not signal.SIG_IGN:
-            signal.signal(sig, note)
+        if handler != _signal.SIG_IGN:
+            _signal.signal(sig, note)
     try:
         yield
     finally:
         for sig, handler in old.items():
-            signal.signal(sig, handler)
+            _signal.signal(sig, handler)
         if came:
-            signal.raise_signal(came[0])
+            _signal.raise_signal(came[0])
 
 
 def ignore_stop_signals() -> None:
