@@ -159,3 +159,25 @@ def test_comparison_harness_at_a_smoke_budget(tmp_path):
     for name in names:
         runs = sorted((tmp_path / "cmp" / "prelim-plain" / name).iterdir())
         assert [r.name for r in runs] == ["s0", "s1"] and all(rd.is_finished(r) for r in runs)
+
+
+def test_comparison_report_counts_runs_ended_at_tag_at_once():
+    """The report's tag-at-once column counts, for fitness (2) only, the runs whose last generation's
+    mean episode was shorter than docs/MODEL.md's TAG_AT_ONCE_STEPS; a run exactly at the threshold
+    has left the optimum, as in the paper report's reading."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    try:
+        import optimizers as bench_optimizers
+    finally:
+        sys.path.remove(str(ROOT / "bench"))
+    from evolve.study.readings import TAG_AT_ONCE_STEPS
+
+    def run(steps: float) -> bench_optimizers.RunOutcome:
+        return bench_optimizers.RunOutcome(None, 10.0, 5, 20, 1.0, steps)
+
+    lengths = [1.0, TAG_AT_ONCE_STEPS - 0.5, float(TAG_AT_ONCE_STEPS), 900.0]
+    results = {exp: {"ga": [run(s) for s in lengths]} for exp in ("B-fixed", "A2")}
+    text = bench_optimizers.report(results, {"B-fixed": 4800, "A2": 800}, {"B-fixed": True, "A2": False})
+    b_row, a_row = [line for line in text.splitlines() if line.startswith("| paper GA")]
+    assert b_row.split("|")[6].strip() == "2 of 4"
+    assert a_row.split("|")[6].strip() == "–"
