@@ -43,6 +43,7 @@ sys.path.insert(0, str(REPO))
 from sitl.bus import Bus  # noqa: E402
 from sitl.credentials import Credentials, make_swarm_credentials  # noqa: E402
 from sitl.params import STEP_S  # noqa: E402
+from sitl.proc import die_with_parent  # noqa: E402
 from sitl.swarm import pick_base_port  # noqa: E402
 
 END = (2**32 - 1).to_bytes(4, "little")
@@ -206,6 +207,7 @@ def main() -> int:
     p.add_argument("--udp", type=int, help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.role:
+        die_with_parent()  # a floor killed mid-run leaves no member behind
         {"vehicle": vehicle, "autopilot": autopilot}[a.role](a.port, a.i, a.udp)
         return 0
     from swarm import _cpu_name, bench_lockstep  # bench/swarm.py, beside this file
