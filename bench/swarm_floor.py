@@ -92,8 +92,8 @@ def target(port: int, n: int, steps: int, creds: Credentials | None) -> dict:
     return {"wall_s": wall, "target_cpu_s": cpu}
 
 
-def _loop_cpu(role: str, c0: float | None) -> None:
-    print(json.dumps({"role": role, "cpu_s": time.process_time() - (c0 or time.process_time())}), flush=True)
+def _loop_cpu(role: str, c0: float) -> None:
+    print(json.dumps({"role": role, "cpu_s": time.process_time() - c0}), flush=True)
 
 
 def _member_creds() -> Credentials | None:
@@ -122,9 +122,8 @@ def vehicle(port: int, i: int, udp_port: int) -> None:
     autopilot_addr = ("127.0.0.1", udp_port + 1)
     telemetry, move = bytes(TELEMETRY_B - 4), bytes(MOVE_B - 4)
     p = _announce(bus, keys.ready_of("vehicle", i))
-    c0 = None
+    c0 = time.process_time()  # from the first message on
     while True:
-        c0 = c0 or time.process_time()
         if p[:4] == END:
             bus.close()  # a session left open keeps zenoh's threads, and the process, alive
             return _loop_cpu("vehicle", c0)
@@ -142,9 +141,8 @@ def autopilot(port: int, i: int, udp_port: int) -> None:
     s.bind(("127.0.0.1", udp_port + 1))
     command = bytes(COMMAND_B)
     p = _announce(bus, keys.ready_of("autopilot", i))
-    c0 = None
+    c0 = time.process_time()  # from the first message on
     while True:
-        c0 = c0 or time.process_time()
         if p[:4] == END:
             bus.close()
             return _loop_cpu("autopilot", c0)
